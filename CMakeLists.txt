@@ -1,0 +1,54 @@
+cmake_minimum_required(VERSION 3.20)
+project(shape-transformer VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(ST_WERROR "Treat warnings as errors" OFF)
+option(ST_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
+option(ST_NATIVE "Optimise for the building machine's CPU (-march=native)" ON)
+option(ST_BUILD_TESTS "Build the GoogleTest suite" ON)
+option(ST_BUILD_BENCH "Build the Google Benchmark binaries" ON)
+
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+find_package(TBB REQUIRED)
+find_package(nlohmann_json 3.9 REQUIRED)
+
+add_library(st_warnings INTERFACE)
+target_compile_options(st_warnings INTERFACE -Wall -Wextra -Wpedantic
+  # GCC 12 reports a false positive inside its own AVX-512 intrinsics
+  # (avx512fintrin.h, `__Y` "may be used uninitialized") as Eigen inlines them.
+  -Wno-maybe-uninitialized)
+if(ST_WERROR)
+  target_compile_options(st_warnings INTERFACE -Werror)
+endif()
+if(ST_NATIVE)
+  add_compile_options(-march=native)
+endif()
+# Eigen runs single-threaded inside each tile; TBB distributes the tiles.
+add_compile_definitions(EIGEN_DONT_PARALLELIZE)
+if(ST_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
+  add_link_options(-fsanitize=address,undefined)
+endif()
+
+add_subdirectory(model)
+add_subdirectory(io)
+add_subdirectory(pipeline)
+
+if(ST_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()
+if(ST_BUILD_BENCH)
+  find_package(benchmark QUIET)
+  if(benchmark_FOUND)
+    add_subdirectory(bench)
+  else()
+    message(STATUS "Google Benchmark not found: bench/ is skipped")
+  endif()
+endif()

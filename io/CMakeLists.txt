@@ -1,0 +1,9 @@
+# File formats: safetensors model files, code JSON, PLY meshes.
+add_library(st_io
+  atomic_file.cpp
+  safetensors.cpp
+  model_file.cpp
+  code_json.cpp
+  ply.cpp
+)
+target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json st_warnings)

@@ -1,0 +1,31 @@
+// Atomic output: write to `<path>.tmp.<pid>`, then rename over `path` on
+// commit(). A writer that throws (or is destroyed uncommitted) removes its
+// temporary, so no command ever leaves a half-written file behind.
+#pragma once
+#include <cstdio>
+#include <string>
+
+namespace st::io {
+
+class AtomicFile {
+ public:
+  explicit AtomicFile(const std::string& path);
+  ~AtomicFile();
+  AtomicFile(const AtomicFile&) = delete;
+  AtomicFile& operator=(const AtomicFile&) = delete;
+
+  void write(const void* data, size_t bytes);
+  void write(const std::string& s) { write(s.data(), s.size()); }
+  /// Flushes, closes and renames into place. Throws IoError naming the path.
+  void commit();
+
+ private:
+  std::string path_, temp_;
+  std::FILE* file_ = nullptr;
+  bool committed_ = false;
+};
+
+/// Reads a whole file; throws IoError naming the path.
+std::string readWholeFile(const std::string& path);
+
+}  // namespace st::io

@@ -1,0 +1,27 @@
+// Shape codes on disk (MODEL-SPEC.md, "Shape codes on disk"):
+//   one code:     {"code": [C numbers]}
+//   several:      {"codes": {"name": [C numbers], ...}}
+// Disentangled models may add "identity" and "expression" arrays beside "code".
+// Readers check that the JSON parses, that every code has the expected size
+// and that every value is finite; errors name the file and the code.
+#pragma once
+#include <string>
+#include <utility>
+#include <vector>
+
+namespace st::io {
+
+struct NamedCode {
+  std::string name;  ///< "code" for a single-code file
+  std::vector<float> values;
+};
+
+/// Reads either form; expectedSize > 0 enforces the size.
+std::vector<NamedCode> readCodes(const std::string& path, int expectedSize);
+/// Reads a single-code file (or a one-entry "codes" file).
+std::vector<float> readCode(const std::string& path, int expectedSize);
+/// Writes {"code": [...]} atomically, with round-trip float precision.
+void writeCode(const std::string& path, const std::vector<float>& code);
+void writeCodes(const std::string& path, const std::vector<NamedCode>& codes);
+
+}  // namespace st::io

@@ -1,0 +1,219 @@
+#include "io/model_file.h"
+
+#include <cmath>
+#include <nlohmann/json.hpp>
+#include <set>
+
+#include "io/safetensors.h"
+#include "model/errors.h"
+
+namespace st::io {
+
+namespace {
+
+[[noreturn]] void fail(const std::string& file, const std::string& what) { throw FormatError(file + ": " + what); }
+
+std::string shapeString(const std::vector<int64_t>& s) {
+  std::string out = "[";
+  for (size_t i = 0; i < s.size(); ++i) out += (i ? ", " : "") + std::to_string(s[i]);
+  return out + "]";
+}
+
+const StTensor& require(const SafetensorsFile& f, const std::string& file, const std::string& name, DType dtype,
+                        const std::vector<int64_t>& shape) {
+  const StTensor* t = f.find(name);
+  if (!t) fail(file, "missing tensor '" + name + "'");
+  if (t->dtype != dtype)
+    fail(file, "tensor '" + name + "' has dtype " + dtypeName(t->dtype) + ", expected " + dtypeName(dtype));
+  bool ok = t->shape.size() == shape.size();
+  for (size_t i = 0; ok && i < shape.size(); ++i) ok = shape[i] < 0 || t->shape[i] == shape[i];
+  if (!ok) {
+    std::string want = "[";
+    for (size_t i = 0; i < shape.size(); ++i) want += (i ? ", " : "") + (shape[i] < 0 ? "N" : std::to_string(shape[i]));
+    fail(file, "tensor '" + name + "' has shape " + shapeString(t->shape) + ", expected " + want + "]");
+  }
+  return *t;
+}
+
+std::vector<float> finiteFloats(const StTensor& t, const std::string& file) {
+  std::vector<float> v = t.as<float>();
+  for (float x : v)
+    if (!std::isfinite(x)) fail(file, "tensor '" + t.name + "' holds NaN or Inf");
+  return v;
+}
+
+const std::set<std::string> kConfigKeys = {"format",      "width",          "heads",
+                                           "encoder_blocks", "decoder_blocks", "mlp_ratio",
+                                           "code_size",   "layer_norm_eps", "position_center",
+                                           "position_scale", "offset_scale", "units",
+                                           "identity_code_size", "expression_inputs"};
+
+}  // namespace
+
+std::string configToJson(const ModelConfig& c) {
+  nlohmann::ordered_json j;
+  j["format"] = kModelFormat;
+  j["width"] = c.width;
+  j["heads"] = c.heads;
+  j["encoder_blocks"] = c.encoderBlocks;
+  j["decoder_blocks"] = c.decoderBlocks;
+  j["mlp_ratio"] = c.mlpRatio;
+  j["code_size"] = c.codeSize;
+  j["layer_norm_eps"] = c.layerNormEps;
+  j["position_center"] = c.positionCenter;
+  j["position_scale"] = c.positionScale;
+  j["offset_scale"] = c.offsetScale;
+  j["units"] = c.units;
+  j["identity_code_size"] = c.identityCodeSize;
+  j["expression_inputs"] = c.expressionInputs;
+  return j.dump();
+}
+
+ModelConfig configFromJson(const std::string& text, const std::string& where, bool requireAll,
+                           const ModelConfig& defaults) {
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(text);
+  } catch (const nlohmann::json::exception& e) {
+    throw FormatError(where + ": config is not valid JSON (" + e.what() + ")");
+  }
+  if (!j.is_object()) throw FormatError(where + ": config is not a JSON object");
+  for (auto it = j.begin(); it != j.end(); ++it)
+    if (!kConfigKeys.count(it.key())) throw FormatError(where + ": unknown config key '" + it.key() + "'");
+  if (requireAll)
+    for (const std::string& k : kConfigKeys)
+      if (!j.contains(k)) throw FormatError(where + ": config key '" + k + "' is missing");
+  if (j.contains("format")) {
+    if (!j["format"].is_string() || j["format"].get<std::string>() != kModelFormat)
+      throw FormatError(where + ": unknown format " + j["format"].dump() + " (this build reads '" + kModelFormat +
+                        "')");
+  }
+  ModelConfig c = defaults;
+  auto getInt = [&](const char* key, int& dst) {
+    if (!j.contains(key)) return;
+    if (!j[key].is_number_integer()) throw FormatError(where + ": config key '" + key + "' must be an integer");
+    const int64_t v = j[key].get<int64_t>();
+    if (v < 0 || v > (int64_t(1) << 30)) throw FormatError(where + ": config key '" + key + "' is out of range");
+    dst = int(v);
+  };
+  auto getNum = [&](const char* key, double& dst) {
+    if (!j.contains(key)) return;
+    if (!j[key].is_number()) throw FormatError(where + ": config key '" + key + "' must be a number");
+    dst = j[key].get<double>();
+  };
+  getInt("width", c.width);
+  getInt("heads", c.heads);
+  getInt("encoder_blocks", c.encoderBlocks);
+  getInt("decoder_blocks", c.decoderBlocks);
+  getInt("mlp_ratio", c.mlpRatio);
+  getInt("code_size", c.codeSize);
+  getInt("identity_code_size", c.identityCodeSize);
+  getInt("expression_inputs", c.expressionInputs);
+  getNum("layer_norm_eps", c.layerNormEps);
+  getNum("position_scale", c.positionScale);
+  getNum("offset_scale", c.offsetScale);
+  if (j.contains("position_center")) {
+    const auto& pc = j["position_center"];
+    if (!pc.is_array() || pc.size() != 3)
+      throw FormatError(where + ": config key 'position_center' must be an array of 3 numbers");
+    for (size_t i = 0; i < 3; ++i) {
+      if (!pc[i].is_number()) throw FormatError(where + ": config key 'position_center' must hold numbers");
+      c.positionCenter[i] = pc[i].get<double>();
+    }
+  }
+  if (j.contains("units")) {
+    if (!j["units"].is_string()) throw FormatError(where + ": config key 'units' must be a string");
+    c.units = j["units"].get<std::string>();
+  }
+  try {
+    c.validate();
+  } catch (const ValueError& e) {
+    throw FormatError(where + ": " + e.what());
+  }
+  if (c.encoderBlocks < 1 || c.decoderBlocks < 1)
+    throw FormatError(where + ": encoder_blocks and decoder_blocks must be at least 1");
+  if (c.disentangled())
+    throw FormatError(where + ": the disentangled identity/expression variant is not supported by this build yet");
+  return c;
+}
+
+Model loadModel(const std::string& path) {
+  const SafetensorsFile f = readSafetensors(path);
+  auto meta = f.metadata.find("shape_transformer");
+  if (meta == f.metadata.end()) fail(path, "no __metadata__[\"shape_transformer\"]: not a shape-transformer model");
+  const ModelConfig config = configFromJson(meta->second, path, true);
+  auto layout = std::make_shared<const ParameterLayout>(config);
+  Model m;
+  m.params = Parameters<float>(layout);
+  std::set<std::string> known;
+  for (const TensorSlot& t : layout->tensors()) {
+    std::vector<int64_t> shape(t.shape.begin(), t.shape.end());
+    const StTensor& st = require(f, path, t.name, DType::F32, shape);
+    const std::vector<float> v = finiteFloats(st, path);
+    std::copy(v.begin(), v.end(), m.params.values.begin() + t.offset);
+    known.insert(t.name);
+  }
+  // canonical surface
+  const StTensor& cv = require(f, path, "canonical.vertices", DType::F32, {-1, 3});
+  const StTensor& cf = require(f, path, "canonical.faces", DType::I32, {-1, 3});
+  known.insert({"canonical.vertices", "canonical.faces"});
+  const int64_t V = cv.shape[0], F = cf.shape[0];
+  if (V < 1) fail(path, "tensor 'canonical.vertices' is empty");
+  const std::vector<float> vv = finiteFloats(cv, path);
+  m.canonical.vertices = Eigen::Map<const Mat<float>>(vv.data(), V, 3);
+  const std::vector<int32_t> ff = cf.as<int32_t>();
+  for (int32_t i : ff)
+    if (i < 0 || i >= V) fail(path, "tensor 'canonical.faces' holds vertex index " + std::to_string(i) + " outside [0, " + std::to_string(V) + ")");
+  m.canonical.faces = Eigen::Map<const Faces>(ff.data(), F, 3);
+  if (f.find("canonical.uv")) {
+    const StTensor& uv = require(f, path, "canonical.uv", DType::F32, {V, 2});
+    const std::vector<float> u = finiteFloats(uv, path);
+    m.canonical.uv = Eigen::Map<const Mat<float>>(u.data(), V, 2);
+    known.insert("canonical.uv");
+  }
+  const bool hasFace = f.find("encoder.samples.face"), hasBary = f.find("encoder.samples.barycentric");
+  if (hasFace != hasBary) fail(path, "encoder.samples.face and encoder.samples.barycentric must come together");
+  if (hasFace) {
+    const StTensor& sf = require(f, path, "encoder.samples.face", DType::I32, {-1});
+    const int64_t S = sf.shape[0];
+    const StTensor& sb = require(f, path, "encoder.samples.barycentric", DType::F32, {S, 3});
+    known.insert({"encoder.samples.face", "encoder.samples.barycentric"});
+    if (S < 1) fail(path, "tensor 'encoder.samples.face' is empty");
+    EncoderSamples s;
+    s.face = sf.as<int32_t>();
+    for (int32_t i : s.face)
+      if (i < 0 || i >= F) fail(path, "tensor 'encoder.samples.face' holds face index " + std::to_string(i) + " outside [0, " + std::to_string(F) + ")");
+    const std::vector<float> b = finiteFloats(sb, path);
+    s.barycentric = Eigen::Map<const Mat<float>>(b.data(), S, 3);
+    for (int64_t i = 0; i < S; ++i) {
+      const auto r = s.barycentric.row(i);
+      if (r.minCoeff() < -1e-4f || std::abs(r.sum() - 1.0f) > 1e-4f)
+        fail(path, "tensor 'encoder.samples.barycentric' row " + std::to_string(i) + " is not a barycentric weight");
+    }
+    m.samples = std::move(s);
+  }
+  for (const StTensor& t : f.tensors)
+    if (!known.count(t.name)) fail(path, "unknown tensor '" + t.name + "'");
+  return m;
+}
+
+void saveModel(const std::string& path, const Model& m) {
+  SafetensorsFile f;
+  f.metadata["shape_transformer"] = configToJson(m.config());
+  f.metadata["format"] = "pt";  // lets the reference `safetensors` loaders open it as PyTorch tensors
+  const ParameterLayout& L = *m.params.layout;
+  for (const TensorSlot& t : L.tensors())
+    f.add(t.name, DType::F32, std::vector<int64_t>(t.shape.begin(), t.shape.end()), m.params.data() + t.offset);
+  const Index V = m.canonical.vertices.rows();
+  f.add("canonical.vertices", DType::F32, {V, 3}, m.canonical.vertices.data());
+  f.add("canonical.faces", DType::I32, {m.canonical.faces.rows(), 3}, m.canonical.faces.data());
+  if (m.canonical.uv.size()) f.add("canonical.uv", DType::F32, {V, 2}, m.canonical.uv.data());
+  if (m.samples) {
+    f.add("encoder.samples.face", DType::I32, {int64_t(m.samples->face.size())}, m.samples->face.data());
+    f.add("encoder.samples.barycentric", DType::F32, {m.samples->barycentric.rows(), 3},
+          m.samples->barycentric.data());
+  }
+  writeSafetensors(path, f);
+}
+
+}  // namespace st::io

@@ -1,0 +1,47 @@
+// A whole model in one safetensors file (MODEL-SPEC.md, "Weight file"):
+// every parameter tensor (F32, PyTorch names and [out, in] layouts), the
+// canonical surface (`canonical.vertices` F32 [V, 3], `canonical.faces` I32
+// [F, 3], optional `canonical.uv` F32 [V, 2] per vertex), the optional fixed
+// encoder sample set (`encoder.samples.face` I32 [S], `encoder.samples.barycentric`
+// F32 [S, 3]) and the config as JSON in __metadata__["shape_transformer"].
+//
+// The reader rejects, naming the tensor: a missing or unknown tensor, a wrong
+// shape or dtype, non-finite values, face or sample indices out of range,
+// barycentric weights that do not sum to 1, an unknown `format`, and config
+// fields that are missing, unknown or out of range.
+#pragma once
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "io/mesh.h"
+#include "model/config.h"
+#include "model/parameters.h"
+
+namespace st::io {
+
+inline constexpr const char* kModelFormat = "shape-transformer/1";
+
+struct EncoderSamples {
+  std::vector<int32_t> face;  ///< S canonical triangle indices
+  Mat<float> barycentric;     ///< S x 3 weights of the triangle's corners
+};
+
+struct Model {
+  Parameters<float> params;
+  Mesh canonical;
+  std::optional<EncoderSamples> samples;
+  const ModelConfig& config() const { return params.config(); }
+};
+
+Model loadModel(const std::string& path);
+void saveModel(const std::string& path, const Model& model);
+
+/// The config object of MODEL-SPEC.md. `where` names the source in errors.
+std::string configToJson(const ModelConfig& config);
+/// Strict: every architecture key is required in model metadata
+/// (requireAll); unknown keys are rejected.
+ModelConfig configFromJson(const std::string& json, const std::string& where, bool requireAll,
+                           const ModelConfig& defaults = {});
+
+}  // namespace st::io

@@ -1,0 +1,193 @@
+#include "io/safetensors.h"
+
+#include <algorithm>
+#include <nlohmann/json.hpp>
+
+#include "io/atomic_file.h"
+#include "model/errors.h"
+
+namespace st::io {
+
+namespace {
+
+struct DTypeInfo {
+  DType type;
+  const char* name;
+  size_t size;
+};
+constexpr DTypeInfo kDTypes[] = {
+    {DType::F64, "F64", 8}, {DType::F32, "F32", 4}, {DType::F16, "F16", 2}, {DType::BF16, "BF16", 2},
+    {DType::I64, "I64", 8}, {DType::I32, "I32", 4}, {DType::I16, "I16", 2}, {DType::I8, "I8", 1},
+    {DType::U64, "U64", 8}, {DType::U32, "U32", 4}, {DType::U16, "U16", 2}, {DType::U8, "U8", 1},
+    {DType::BOOL, "BOOL", 1},
+};
+
+constexpr uint64_t kMaxHeader = uint64_t(100) << 20;  // the reference implementation's limit
+
+[[noreturn]] void fail(const std::string& file, const std::string& what) { throw FormatError(file + ": " + what); }
+
+}  // namespace
+
+const char* dtypeName(DType d) {
+  for (const auto& i : kDTypes)
+    if (i.type == d) return i.name;
+  return "?";
+}
+
+size_t dtypeSize(DType d) {
+  for (const auto& i : kDTypes)
+    if (i.type == d) return i.size;
+  return 0;
+}
+
+int64_t StTensor::elementCount() const {
+  int64_t n = 1;
+  for (int64_t d : shape) n *= d;
+  return n;
+}
+
+const StTensor* SafetensorsFile::find(const std::string& name) const {
+  for (const StTensor& t : tensors)
+    if (t.name == name) return &t;
+  return nullptr;
+}
+
+StTensor& SafetensorsFile::add(std::string name, DType dtype, std::vector<int64_t> shape, const void* data) {
+  StTensor t;
+  t.name = std::move(name);
+  t.dtype = dtype;
+  t.shape = std::move(shape);
+  t.bytes.resize(size_t(t.elementCount()) * dtypeSize(dtype));
+  if (!t.bytes.empty()) std::memcpy(t.bytes.data(), data, t.bytes.size());
+  tensors.push_back(std::move(t));
+  return tensors.back();
+}
+
+SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& file) {
+  if (bytes.size() < 8)
+    fail(file, "truncated: " + std::to_string(bytes.size()) + " bytes, too short for the 8-byte header length");
+  uint64_t n = 0;
+  for (int i = 7; i >= 0; --i) n = (n << 8) | uint8_t(bytes[size_t(i)]);
+  if (n > kMaxHeader) fail(file, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
+  if (n > bytes.size() - 8)
+    fail(file, "header length " + std::to_string(n) + " overruns the file (" + std::to_string(bytes.size()) +
+                   " bytes)");
+  nlohmann::json header;
+  try {
+    header = nlohmann::json::parse(bytes.begin() + 8, bytes.begin() + 8 + std::ptrdiff_t(n));
+  } catch (const nlohmann::json::exception& e) {
+    fail(file, std::string("header is not valid JSON (") + e.what() + ")");
+  }
+  if (!header.is_object()) fail(file, "header is not a JSON object");
+  const uint64_t dataSize = bytes.size() - 8 - n;
+  const char* data = bytes.data() + 8 + n;
+
+  SafetensorsFile out;
+  struct Range {
+    uint64_t begin, end;
+    size_t index;
+  };
+  std::vector<Range> ranges;
+  for (auto it = header.begin(); it != header.end(); ++it) {
+    const std::string& key = it.key();
+    const nlohmann::json& v = it.value();
+    if (key == "__metadata__") {
+      if (!v.is_object()) fail(file, "__metadata__ is not an object");
+      for (auto m = v.begin(); m != v.end(); ++m) {
+        if (!m.value().is_string()) fail(file, "__metadata__[\"" + m.key() + "\"] is not a string");
+        out.metadata[m.key()] = m.value().get<std::string>();
+      }
+      continue;
+    }
+    const std::string where = "tensor '" + key + "'";
+    if (!v.is_object()) fail(file, where + ": entry is not an object");
+    for (auto f = v.begin(); f != v.end(); ++f)
+      if (f.key() != "dtype" && f.key() != "shape" && f.key() != "data_offsets")
+        fail(file, where + ": unknown field '" + f.key() + "'");
+    if (!v.contains("dtype") || !v["dtype"].is_string()) fail(file, where + ": missing or non-string dtype");
+    if (!v.contains("shape") || !v["shape"].is_array()) fail(file, where + ": missing or non-array shape");
+    if (!v.contains("data_offsets") || !v["data_offsets"].is_array() || v["data_offsets"].size() != 2)
+      fail(file, where + ": data_offsets must be an array [begin, end]");
+    StTensor t;
+    t.name = key;
+    const std::string dt = v["dtype"].get<std::string>();
+    bool known = false;
+    for (const auto& i : kDTypes)
+      if (dt == i.name) {
+        t.dtype = i.type;
+        known = true;
+      }
+    if (!known) fail(file, where + ": unknown dtype '" + dt + "'");
+    uint64_t count = 1;
+    for (const auto& d : v["shape"]) {
+      if (!d.is_number_unsigned()) fail(file, where + ": shape entries must be non-negative integers");
+      const uint64_t dim = d.get<uint64_t>();
+      if (dim != 0 && count > (uint64_t(1) << 62) / dim) fail(file, where + ": shape overflows");
+      count *= dim;
+      t.shape.push_back(int64_t(dim));
+    }
+    for (const auto& o : v["data_offsets"])
+      if (!o.is_number_unsigned()) fail(file, where + ": data_offsets must be non-negative integers");
+    const uint64_t b = v["data_offsets"][0].get<uint64_t>(), e = v["data_offsets"][1].get<uint64_t>();
+    if (b > e) fail(file, where + ": data_offsets begin > end");
+    if (e > dataSize)
+      fail(file, where + ": data_offsets [" + std::to_string(b) + ", " + std::to_string(e) +
+                     ") overrun the data region (" + std::to_string(dataSize) + " bytes)");
+    if (e - b != count * dtypeSize(t.dtype))
+      fail(file, where + ": " + std::to_string(e - b) + " bytes for shape of " + std::to_string(count) + " " + dt +
+                     " elements");
+    t.bytes.assign(data + b, data + e);
+    ranges.push_back({b, e, out.tensors.size()});
+    out.tensors.push_back(std::move(t));
+  }
+  std::sort(ranges.begin(), ranges.end(), [](const Range& a, const Range& b) { return a.begin < b.begin; });
+  uint64_t at = 0;
+  for (const Range& r : ranges) {
+    if (r.begin < at) fail(file, "tensor '" + out.tensors[r.index].name + "' overlaps another tensor's bytes");
+    if (r.begin > at) fail(file, "tensor '" + out.tensors[r.index].name + "' leaves a gap in the data region");
+    at = r.end;
+  }
+  if (at != dataSize) fail(file, "the data region has " + std::to_string(dataSize - at) + " unused trailing bytes");
+  std::vector<StTensor> ordered;
+  for (const Range& r : ranges) ordered.push_back(std::move(out.tensors[r.index]));
+  out.tensors = std::move(ordered);
+  return out;
+}
+
+SafetensorsFile readSafetensors(const std::string& path) { return parseSafetensors(readWholeFile(path), path); }
+
+std::string serializeSafetensors(const SafetensorsFile& file) {
+  // nlohmann::ordered_json keeps our tensor order in the header.
+  nlohmann::ordered_json header;
+  if (!file.metadata.empty()) {
+    nlohmann::ordered_json meta = nlohmann::ordered_json::object();
+    for (const auto& [k, v] : file.metadata) meta[k] = v;
+    header["__metadata__"] = meta;
+  }
+  uint64_t offset = 0;
+  for (const StTensor& t : file.tensors) {
+    nlohmann::ordered_json e;
+    e["dtype"] = dtypeName(t.dtype);
+    e["shape"] = t.shape;
+    e["data_offsets"] = {offset, offset + t.bytes.size()};
+    offset += t.bytes.size();
+    header[t.name] = e;
+  }
+  std::string h = header.dump();
+  while (h.size() % 8) h.push_back(' ');
+  std::string out(8, '\0');
+  uint64_t n = h.size();
+  for (int i = 0; i < 8; ++i) out[size_t(i)] = char((n >> (8 * i)) & 0xff);
+  out += h;
+  out.reserve(out.size() + offset);
+  for (const StTensor& t : file.tensors) out.append(reinterpret_cast<const char*>(t.bytes.data()), t.bytes.size());
+  return out;
+}
+
+void writeSafetensors(const std::string& path, const SafetensorsFile& file) {
+  AtomicFile f(path);
+  f.write(serializeSafetensors(file));
+  f.commit();
+}
+
+}  // namespace st::io

@@ -1,0 +1,61 @@
+// AdamW with bias correction and decoupled weight decay (Loshchilov & Hutter),
+// over a flat parameter buffer. Weight decay applies to matrices only.
+#pragma once
+#include <cmath>
+#include <vector>
+
+#include "model/parameters.h"
+
+namespace st {
+
+struct AdamWOptions {
+  double learningRate = 1e-4;
+  double beta1 = 0.9, beta2 = 0.999, epsilon = 1e-8;
+  double weightDecay = 0.0;
+};
+
+template <class T>
+class AdamW {
+ public:
+  explicit AdamW(const ParameterLayout& layout, AdamWOptions options = {})
+      : options_(options),
+        m_(size_t(layout.size()), T(0)),
+        v_(size_t(layout.size()), T(0)),
+        decay_(size_t(layout.size()), 0) {
+    for (const TensorSlot& t : layout.tensors())
+      if (t.decays())
+        for (Index i = 0; i < t.size(); ++i) decay_[size_t(t.offset + i)] = 1;
+  }
+
+  /// One update of params with grad; lr overrides the options' rate when > 0.
+  void step(Parameters<T>& params, const Parameters<T>& grad, double lr = -1) {
+    ++t_;
+    const double rate = lr > 0 ? lr : options_.learningRate;
+    const double c1 = 1.0 - std::pow(options_.beta1, double(t_));
+    const double c2 = 1.0 - std::pow(options_.beta2, double(t_));
+    const T b1 = T(options_.beta1), b2 = T(options_.beta2);
+    const T stepSize = T(rate / c1), invC2 = T(1.0 / c2), eps = T(options_.epsilon);
+    const T decay = T(rate * options_.weightDecay);
+    T* p = params.data();
+    const T* g = grad.data();
+    for (size_t i = 0; i < m_.size(); ++i) {
+      m_[i] = b1 * m_[i] + (T(1) - b1) * g[i];
+      v_[i] = b2 * v_[i] + (T(1) - b2) * g[i] * g[i];
+      if (decay_[i]) p[i] -= decay * p[i];
+      p[i] -= stepSize * m_[i] / (std::sqrt(v_[i] * invC2) + eps);
+    }
+  }
+
+  long steps() const { return t_; }
+  std::vector<T>& firstMoment() { return m_; }
+  std::vector<T>& secondMoment() { return v_; }
+  void setSteps(long t) { t_ = t; }
+
+ private:
+  AdamWOptions options_;
+  std::vector<T> m_, v_;
+  std::vector<unsigned char> decay_;
+  long t_ = 0;
+};
+
+}  // namespace st

@@ -1,0 +1,42 @@
+// Seeded, deterministic initialisation (the same seed gives the same weights on
+// every platform: the generator and the normal transform are our own).
+//
+//  - transformer-block linears, the merge and code layers: truncated normal
+//    (|x| <= 2 std), std 0.02, biases 0 (XCiT's recipe);
+//  - the point MLPs (position, offset, head) and the style MLP: truncated normal
+//    with std 1/sqrt(fan_in), so the 3-d inputs are not damped to nothing
+//    before the first LayerNorm; biases 0;
+//  - per-block style layers start near identity: weight std 0.02, bias 1;
+//  - LayerNorm weight 1, bias 0; layer scales (gamma) 1; temperatures 1;
+//    the query token std 0.02.
+#pragma once
+#include <cstdint>
+
+#include "model/parameters.h"
+
+namespace st {
+
+/// SplitMix64: small, fast, identical everywhere.
+class Rng {
+ public:
+  explicit Rng(uint64_t seed) : state_(seed) {}
+  uint64_t next() {
+    uint64_t z = (state_ += 0x9E3779B97F4A7C15ull);
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+  }
+  /// Uniform in (0, 1).
+  double uniform() { return (double(next() >> 11) + 0.5) * (1.0 / 9007199254740992.0); }
+  /// Standard normal (Box-Muller; one value per call).
+  double normal();
+  /// Normal with the given std, redrawn until |x| <= 2 std.
+  double truncatedNormal(double std);
+
+ private:
+  uint64_t state_;
+};
+
+Parameters<float> initializeParameters(std::shared_ptr<const ParameterLayout> layout, uint64_t seed);
+
+}  // namespace st

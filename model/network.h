@@ -1,0 +1,87 @@
+// The Shape Transformer of MODEL-SPEC.md: encoder (point set -> code) and
+// style-modulated decoder (code + canonical points -> offsets), forward and
+// backward, evaluated exactly in chunks.
+//
+// Exactness: tokens of one set meet only through XCA's sums, so each block is
+// evaluated in passes over tiles of `chunk` tokens: the first gathers the sums,
+// the second applies the attention; the backward pass has the same structure.
+// Results equal the one-shot evaluation (chunk >= N) to float rounding, and are
+// independent of the thread count (tiles are reduced in a fixed order).
+// Working memory: a few tile buffers per thread plus N x w per stored block
+// input (decode can recompute block inputs instead, see ChunkOptions).
+//
+// Units: positions and offsets are in model units (the config's `units`);
+// normalisation by position_center/position_scale/offset_scale happens inside.
+#pragma once
+#include <cstdint>
+#include <vector>
+
+#include "model/parameters.h"
+#include "model/tensor.h"
+
+namespace st {
+
+struct ChunkOptions {
+  /// Tokens per tile: the unit of parallel work and of per-thread working memory.
+  Index chunk = 256;
+  /// decode(): keep the N x w block inputs in memory while they fit in this many
+  /// bytes; above it, recompute them per tile (exact, ~2x the arithmetic, O(chunk) memory).
+  size_t memoryBudget = size_t(512) << 20;
+};
+
+/// The codes that drive the decoder's style modulation.
+///  - one global code: tables = {1 x C}, tokenCode empty;
+///  - style mixing: tables = one 1 x C table per decoder block;
+///  - local codes: tables = {K x C} and tokenCode[n] in [0, K) per decoded point.
+template <class T>
+struct DecoderCodes {
+  std::vector<Mat<T>> tables;
+  std::vector<int32_t> tokenCode;
+
+  static DecoderCodes global(const RowVec<T>& code) {
+    DecoderCodes c;
+    c.tables.push_back(code);
+    return c;
+  }
+  /// Throws ShapeError if the tables or indices do not fit the model and point count.
+  void validate(const ModelConfig& config, Index points) const;
+};
+
+/// The code of a point set. positions/offsets: N x 3 (canonical positions and
+/// target - canonical), N >= 1. Returns 1 x C.
+template <class T>
+RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
+                 const ChunkOptions& options = {});
+
+/// Offsets (N x 3, model units) at canonical positions (N x 3), with the full
+/// decoded set as context.
+template <class T>
+Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+              const ChunkOptions& options = {});
+
+/// One training shape: the encoder's input set and the decoder's target set.
+template <class T>
+struct ShapeSample {
+  Mat<T> encoderPositions, encoderOffsets;  ///< Ne x 3
+  Mat<T> decoderPositions, decoderOffsets;  ///< Nd x 3
+};
+
+/// Reconstruction loss: mean over decoder points and coordinates of the squared
+/// difference of normalised offsets (raw decoder output vs offset / offset_scale).
+/// Adds weight * dLoss/dParams to grad (same layout) and returns the loss.
+template <class T>
+T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
+                  const ChunkOptions& options = {});
+
+/// The same loss with given codes instead of the encoder. Adds weight * gradients
+/// to paramGrad (if not null) and to codeGrad (if not null; resized like codes.tables).
+template <class T>
+T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+                         const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad,
+                         T weight, const ChunkOptions& options = {});
+
+/// Floating-point operations of one forward pass (multiply-adds count 2), for GFLOP/s reports.
+double encoderForwardFlops(const ModelConfig& config, Index points);
+double decoderForwardFlops(const ModelConfig& config, Index points);
+
+}  // namespace st

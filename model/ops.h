@@ -1,0 +1,267 @@
+// Kernels: free functions on Eigen views, forward next to backward, templated
+// on the scalar so tests run them in double. No allocation policy, no I/O.
+//
+// Gradient convention: parameter gradients (dW, db, dgamma, ...) are
+// ACCUMULATED (+=) so that tiles of one token set add up; gradients of
+// activations (dX) are OVERWRITTEN.
+#pragma once
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "model/tensor.h"
+
+namespace st::ops {
+
+// ---------------------------------------------------------------- reductions
+/// dst += sum over rows of M, row by row in order. (Eigen's vectorised
+/// colwise().sum() on row-major blocks was seen to vary between calls for
+/// widths that are not a multiple of the packet size; this loop does not.)
+template <class D, class M>
+void addColumnSums(D&& dst, const Eigen::MatrixBase<M>& m) {
+  for (Index i = 0; i < m.rows(); ++i) dst += m.row(i);
+}
+/// dst += sum over rows of A .* B.
+template <class D, class MA, class MB>
+void addColumnDots(D&& dst, const Eigen::MatrixBase<MA>& a, const Eigen::MatrixBase<MB>& b) {
+  for (Index i = 0; i < a.rows(); ++i) dst += a.row(i).cwiseProduct(b.row(i));
+}
+
+// ---------------------------------------------------------------- Linear
+/// Y = X W^T + b.  X: n x in, W: out x in, b: 1 x out, Y: n x out.
+template <class T, class DX, class DW, class DB>
+void linearForward(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DW>& W,
+                   const Eigen::MatrixBase<DB>& b, MatRef<T> Y) {
+  Y.noalias() = X * W.transpose();
+  Y.rowwise() += b;
+}
+
+/// dW += dY^T X, db += colsum(dY).
+template <class T, class DX, class DY>
+void linearBackwardParams(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DY>& dY, MatMap<T> dW,
+                          VecMap<T> db) {
+  dW.noalias() += dY.transpose() * X;
+  addColumnSums(db, dY);
+}
+
+/// dX = dY W.
+template <class T, class DY, class DW>
+void linearBackwardInput(const Eigen::MatrixBase<DY>& dY, const Eigen::MatrixBase<DW>& W, MatRef<T> dX) {
+  dX.noalias() = dY * W;
+}
+
+// ---------------------------------------------------------------- GELU (tanh form)
+template <class T>
+constexpr T kGeluC = T(0.7978845608028654);  // sqrt(2/pi)
+template <class T>
+constexpr T kGeluA = T(0.044715);
+
+/// Y = 0.5 X (1 + tanh(sqrt(2/pi) (X + 0.044715 X^3))), elementwise; Y may alias X.
+template <class T>
+void geluForward(CMatRef<T> X, MatRef<T> Y) {
+  auto x = X.array();
+  Y.array() = T(0.5) * x * (T(1) + (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh());
+}
+
+/// dX = dY * gelu'(X) where X is the pre-activation; dX may alias dY.
+template <class T>
+void geluBackward(CMatRef<T> X, CMatRef<T> dY, MatRef<T> dX) {
+  auto x = X.array();
+  auto t = (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh();
+  auto d = T(0.5) * (T(1) + t) + T(0.5) * x * (T(1) - t * t) * kGeluC<T> * (T(1) + T(3) * kGeluA<T> * x * x);
+  dX.array() = dY.array() * d;
+}
+
+// ---------------------------------------------------------------- ReLU
+template <class T>
+void reluForward(CMatRef<T> X, MatRef<T> Y) {
+  Y.array() = X.array().max(T(0));
+}
+/// dX = dY where X > 0, else 0 (X is the pre-activation); dX may alias dY.
+template <class T>
+void reluBackward(CMatRef<T> X, CMatRef<T> dY, MatRef<T> dX) {
+  dX.array() = (X.array() > T(0)).select(dY.array(), T(0));
+}
+
+// ---------------------------------------------------------------- LayerNorm
+/// Per row: xhat = (x - mean) / sqrt(var + eps) (biased var), y = gamma xhat + beta.
+/// Saves xhat (n x w) and rstd (n) for the backward pass. Y may alias X.
+template <class T, class DG, class DB>
+void layerNormForward(CMatRef<T> X, const Eigen::MatrixBase<DG>& gamma, const Eigen::MatrixBase<DB>& beta,
+                      T eps, MatRef<T> Xhat, Eigen::Ref<RowVec<T>> rstd, MatRef<T> Y) {
+  const Index w = X.cols();
+  for (Index i = 0; i < X.rows(); ++i) {
+    const T mean = X.row(i).sum() / T(w);
+    const T var = (X.row(i).array() - mean).square().sum() / T(w);
+    const T r = T(1) / std::sqrt(var + eps);
+    rstd[i] = r;
+    Xhat.row(i) = (X.row(i).array() - mean) * r;
+  }
+  Y = (Xhat.array().rowwise() * gamma.array()).rowwise() + beta.array();
+}
+
+/// g = dY*gamma; dX = (g - mean(g) - xhat mean(g xhat)) * rstd;
+/// dgamma += sum_rows dY xhat; dbeta += sum_rows dY. dX may alias dY.
+template <class T, class DG, class DGG, class DBB>
+void layerNormBackward(CMatRef<T> Xhat, const Eigen::Ref<const RowVec<T>>& rstd,
+                       const Eigen::MatrixBase<DG>& gamma, CMatRef<T> dY, Eigen::MatrixBase<DGG>& dgamma,
+                       Eigen::MatrixBase<DBB>& dbeta, MatRef<T> dX) {
+  const Index w = Xhat.cols();
+  addColumnDots(dgamma, dY, Xhat);
+  addColumnSums(dbeta, dY);
+  for (Index i = 0; i < Xhat.rows(); ++i) {
+    RowVec<T> g = dY.row(i).cwiseProduct(gamma);
+    const T mg = g.sum() / T(w);
+    const T mgx = g.dot(Xhat.row(i)) / T(w);
+    dX.row(i) = (g.array() - mg - Xhat.row(i).array() * mgx) * rstd[i];
+  }
+}
+
+// ---------------------------------------------------------------- XCA pieces
+// Cross-covariance attention over a token set, for one block. Q, K, V are
+// n x w with channel = head * dh + j. Tokens meet only through sums, so the
+// set may be visited in tiles: (1) accumulate the statistics, (2) form the
+// dh x dh attention per head, (3) apply it per tile. The backward pass
+// likewise: (1) accumulate dP = sum dO^T V per tile, (2) reduce to dS,
+// (3) per tile dQ, dK, dV. See MODEL-SPEC.md, appendix.
+
+/// Accumulates G_h += Q_h^T K_h (stacked: w x dh), qsq += colsum(Q^2), ksq += colsum(K^2).
+template <class T, class S>
+void xcaAccumulateStats(CMatRef<T> Q, CMatRef<T> K, int heads, Mat<S>& G, RowVec<S>& qsq, RowVec<S>& ksq) {
+  const Index dh = Q.cols() / heads;
+  for (int h = 0; h < heads; ++h) {
+    Mat<T> g = Q.middleCols(h * dh, dh).transpose() * K.middleCols(h * dh, dh);
+    G.middleRows(h * dh, dh) += g.template cast<S>();
+  }
+  RowVec<T> q2 = RowVec<T>::Zero(Q.cols()), k2 = RowVec<T>::Zero(K.cols());
+  addColumnDots(q2, Q, Q);
+  addColumnDots(k2, K, K);
+  qsq += q2.template cast<S>();
+  ksq += k2.template cast<S>();
+}
+
+constexpr double kXcaNormFloor = 1e-12;
+
+/// The attention of one block over a whole token set.
+template <class T>
+struct XcaAttention {
+  Mat<T> A;     ///< w x dh, rows h*dh.. hold softmax_rows(tau_h Ghat_h)
+  Mat<T> Ghat;  ///< w x dh, Qhat_h^T Khat_h
+  RowVec<T> rq, rk;  ///< w, max(||Q[:, j]||, 1e-12) and likewise for K
+  RowVec<T> tau;     ///< heads
+};
+
+/// From the accumulated sums and the temperatures, the softmax matrices.
+template <class T, class A>
+XcaAttention<T> xcaAttention(const Eigen::MatrixBase<A>& G, const RowVec<typename A::Scalar>& qsq,
+                             const RowVec<typename A::Scalar>& ksq, const RowVec<T>& tau) {
+  using S = typename A::Scalar;
+  const Index w = G.rows(), dh = G.cols(), heads = w / dh;
+  XcaAttention<T> att;
+  att.tau = tau;
+  att.rq.resize(w);
+  att.rk.resize(w);
+  for (Index j = 0; j < w; ++j) {
+    att.rq[j] = T(std::max<S>(std::sqrt(qsq[j]), S(kXcaNormFloor)));
+    att.rk[j] = T(std::max<S>(std::sqrt(ksq[j]), S(kXcaNormFloor)));
+  }
+  att.Ghat.resize(w, dh);
+  att.A.resize(w, dh);
+  for (Index h = 0; h < heads; ++h) {
+    for (Index i = 0; i < dh; ++i) {
+      const Index r = h * dh + i;
+      S mx = -std::numeric_limits<S>::infinity();
+      Eigen::Matrix<S, 1, Eigen::Dynamic> s(dh);
+      for (Index j = 0; j < dh; ++j) {
+        const S gh = G(r, j) / (S(att.rq[r]) * S(att.rk[h * dh + j]));
+        att.Ghat(r, j) = T(gh);
+        s[j] = S(tau[h]) * gh;
+        mx = std::max(mx, s[j]);
+      }
+      s = (s.array() - mx).exp();
+      s /= s.sum();
+      for (Index j = 0; j < dh; ++j) att.A(r, j) = T(s[j]);
+    }
+  }
+  return att;
+}
+
+/// O_h = V_h A_h^T per head (n x w).
+template <class T>
+void xcaApply(CMatRef<T> V, const Mat<T>& A, MatRef<T> O) {
+  const Index dh = A.cols(), heads = A.rows() / dh;
+  for (Index h = 0; h < heads; ++h)
+    O.middleCols(h * dh, dh).noalias() = V.middleCols(h * dh, dh) * A.middleRows(h * dh, dh).transpose();
+}
+
+/// Per tile: dP_h += dO_h^T V_h (stacked w x dh); dV_h = dO_h A_h.
+template <class T, class DP>
+void xcaBackwardTile(CMatRef<T> dO, CMatRef<T> V, const Mat<T>& A, Eigen::MatrixBase<DP>& dP, MatRef<T> dV) {
+  const Index dh = A.cols(), heads = A.rows() / dh;
+  for (Index h = 0; h < heads; ++h) {
+    dP.middleRows(h * dh, dh).noalias() += dO.middleCols(h * dh, dh).transpose() * V.middleCols(h * dh, dh);
+    dV.middleCols(h * dh, dh).noalias() = dO.middleCols(h * dh, dh) * A.middleRows(h * dh, dh);
+  }
+}
+
+/// The set-level part of the backward pass, from the summed dP.
+template <class T>
+struct XcaBackwardSums {
+  Mat<T> dS;         ///< w x dh, dS_h
+  RowVec<T> dtau;    ///< heads
+  RowVec<T> cq, ck;  ///< w: Qhat[:, j] . dQhat[:, j] and Khat[:, j] . dKhat[:, j]
+};
+
+template <class T>
+XcaBackwardSums<T> xcaBackwardReduce(const XcaAttention<T>& att, const Mat<T>& dP) {
+  const Index w = att.A.rows(), dh = att.A.cols(), heads = w / dh;
+  XcaBackwardSums<T> r;
+  r.dS.resize(w, dh);
+  r.dtau = RowVec<T>::Zero(heads);
+  r.cq = RowVec<T>::Zero(w);
+  r.ck = RowVec<T>::Zero(w);
+  for (Index h = 0; h < heads; ++h) {
+    const T tau = att.tau[h];
+    for (Index i = 0; i < dh; ++i) {
+      const Index row = h * dh + i;
+      T dot = 0;
+      for (Index j = 0; j < dh; ++j) dot += att.A(row, j) * dP(row, j);
+      for (Index j = 0; j < dh; ++j) r.dS(row, j) = att.A(row, j) * (dP(row, j) - dot);
+    }
+    for (Index i = 0; i < dh; ++i)
+      for (Index j = 0; j < dh; ++j) {
+        const T ds = r.dS(h * dh + i, j), g = att.Ghat(h * dh + i, j);
+        r.dtau[h] += ds * g;
+        r.cq[h * dh + i] += tau * ds * g;  // row i of head h
+        r.ck[h * dh + j] += tau * ds * g;  // column j of head h
+      }
+  }
+  return r;
+}
+
+/// Per tile: dQ, dK from the raw Q, K of the tile (n x w each).
+template <class T>
+void xcaBackwardQK(CMatRef<T> Q, CMatRef<T> K, const XcaAttention<T>& att, const XcaBackwardSums<T>& s,
+                   MatRef<T> dQ, MatRef<T> dK) {
+  const Index w = att.A.rows(), dh = att.A.cols(), heads = w / dh;
+  Mat<T> Qh = Q.array().rowwise() / att.rq.array();
+  Mat<T> Kh = K.array().rowwise() / att.rk.array();
+  for (Index h = 0; h < heads; ++h) {
+    const T tau = att.tau[h];
+    auto dS = s.dS.middleRows(h * dh, dh);
+    dQ.middleCols(h * dh, dh).noalias() = tau * Kh.middleCols(h * dh, dh) * dS.transpose();
+    dK.middleCols(h * dh, dh).noalias() = tau * Qh.middleCols(h * dh, dh) * dS;
+  }
+  for (Index j = 0; j < w; ++j) {
+    if (att.rq[j] > T(kXcaNormFloor))
+      dQ.col(j) = (dQ.col(j) - Qh.col(j) * s.cq[j]) / att.rq[j];
+    else
+      dQ.col(j) /= T(kXcaNormFloor);
+    if (att.rk[j] > T(kXcaNormFloor))
+      dK.col(j) = (dK.col(j) - Kh.col(j) * s.ck[j]) / att.rk[j];
+    else
+      dK.col(j) /= T(kXcaNormFloor);
+  }
+}
+
+}  // namespace st::ops

@@ -1,0 +1,9 @@
+# Commands and the `shape-transformer` executable (a thin CLI over commands.cpp).
+add_library(st_pipeline commands.cpp)
+target_link_libraries(st_pipeline PUBLIC st_io st_model PRIVATE nlohmann_json::nlohmann_json st_warnings)
+target_compile_definitions(st_pipeline PRIVATE ST_VERSION="${PROJECT_VERSION}")
+
+add_executable(shape-transformer main.cpp)
+target_link_libraries(shape-transformer PRIVATE st_pipeline st_warnings)
+set_target_properties(shape-transformer PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR})
+install(TARGETS shape-transformer RUNTIME DESTINATION bin)

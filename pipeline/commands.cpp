@@ -1,0 +1,182 @@
+#include "pipeline/commands.h"
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <fstream>
+#include <sstream>
+#include <vector>
+
+#include "io/atomic_file.h"
+#include "io/code_json.h"
+#include "io/model_file.h"
+#include "io/ply.h"
+#include "model/errors.h"
+#include "model/init.h"
+#include "model/network.h"
+
+namespace st::pipeline {
+
+const char* version() { return ST_VERSION; }
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double secondsSince(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+
+io::Mesh readMesh(const std::string& path) {
+  const auto dot = path.rfind('.');
+  const std::string ext = dot == std::string::npos ? "" : path.substr(dot);
+  if (ext != ".ply" && ext != ".PLY")
+    throw IoError(path + ": unsupported mesh format '" + ext + "' (this build reads binary PLY)");
+  return io::readPly(path);
+}
+
+/// Vertex indices, one per line; '#' comments and blank lines allowed.
+std::vector<Index> readMask(const std::string& path, Index count) {
+  std::istringstream in(io::readWholeFile(path));
+  std::vector<Index> ids;
+  std::vector<char> seen(size_t(count), 0);
+  std::string line;
+  int lineNo = 0;
+  while (std::getline(in, line)) {
+    ++lineNo;
+    const auto hash = line.find('#');
+    if (hash != std::string::npos) line.resize(hash);
+    std::istringstream ls(line);
+    long long v;
+    if (!(ls >> v)) {
+      std::string rest;
+      ls.clear();
+      if (ls >> rest) throw FormatError(path + ":" + std::to_string(lineNo) + ": not a vertex index: '" + rest + "'");
+      continue;
+    }
+    std::string extra;
+    if (ls >> extra) throw FormatError(path + ":" + std::to_string(lineNo) + ": one index per line expected");
+    if (v < 0 || v >= count)
+      throw FormatError(path + ":" + std::to_string(lineNo) + ": vertex index " + std::to_string(v) +
+                        " outside [0, " + std::to_string(count) + ")");
+    if (seen[size_t(v)]) throw FormatError(path + ":" + std::to_string(lineNo) + ": duplicate vertex index " + std::to_string(v));
+    seen[size_t(v)] = 1;
+    ids.push_back(Index(v));
+  }
+  if (ids.empty()) throw FormatError(path + ": the mask selects no vertex");
+  return ids;
+}
+
+ChunkOptions chunkOptions(long chunk, double budgetMiB = 512) {
+  if (chunk < 1) throw ValueError("--chunk must be at least 1");
+  if (!(budgetMiB >= 0)) throw ValueError("--memory-budget must be non-negative");
+  ChunkOptions c;
+  c.chunk = chunk;
+  c.memoryBudget = size_t(budgetMiB * 1024 * 1024);
+  return c;
+}
+
+}  // namespace
+
+void runInit(const InitOptions& o) {
+  io::Mesh canonical = readMesh(o.canonical);
+  if (canonical.faces.rows() == 0)
+    throw FormatError(o.canonical + ": the canonical mesh has no faces (a triangulated surface is needed)");
+  ModelConfig defaults;
+  const Eigen::RowVector3f lo = canonical.vertices.colwise().minCoeff(), hi = canonical.vertices.colwise().maxCoeff();
+  for (int k = 0; k < 3; ++k) defaults.positionCenter[size_t(k)] = 0.5 * (double(lo[k]) + double(hi[k]));
+  defaults.positionScale = std::max(0.5 * double((hi - lo).maxCoeff()), 1e-12);
+  defaults.offsetScale = 0.05 * defaults.positionScale;
+  ModelConfig config = defaults;
+  if (!o.config.empty()) config = io::configFromJson(io::readWholeFile(o.config), o.config, false, defaults);
+  io::Model m;
+  m.params = initializeParameters(std::make_shared<const ParameterLayout>(config), o.seed);
+  m.canonical = std::move(canonical);
+  io::saveModel(o.out, m);
+  std::fprintf(stderr, "init: %s: %zu parameters, canonical %ld vertices / %ld triangles\n", o.out.c_str(),
+               m.params.values.size(), long(m.canonical.vertices.rows()), long(m.canonical.faces.rows()));
+}
+
+void runEncode(const EncodeOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  const io::Mesh mesh = readMesh(o.mesh);
+  const Index V = m.canonical.vertices.rows();
+  if (mesh.vertices.rows() != V)
+    throw ShapeError(o.mesh + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
+                     std::to_string(V) + " (map other topologies onto the canonical first)");
+  std::vector<char> keep(size_t(V), 1);
+  if (!o.mask.empty()) {
+    std::fill(keep.begin(), keep.end(), 0);
+    for (Index i : readMask(o.mask, V)) keep[size_t(i)] = 1;
+  }
+  const Mat<float> offsets = mesh.vertices - m.canonical.vertices;
+  Mat<float> p, d;
+  if (!m.samples) {
+    Index n = 0;
+    for (char k : keep) n += k;
+    p.resize(n, 3);
+    d.resize(n, 3);
+    for (Index i = 0, r = 0; i < V; ++i)
+      if (keep[size_t(i)]) {
+        p.row(r) = m.canonical.vertices.row(i);
+        d.row(r++) = offsets.row(i);
+      }
+  } else {
+    // A sample is used when all three corners of its canonical triangle are kept.
+    std::vector<Index> use;
+    for (size_t s = 0; s < m.samples->face.size(); ++s) {
+      const auto f = m.canonical.faces.row(m.samples->face[s]);
+      if (keep[size_t(f[0])] && keep[size_t(f[1])] && keep[size_t(f[2])]) use.push_back(Index(s));
+    }
+    if (use.empty()) throw ValueError(o.mask + ": the mask leaves no encoder sample (no triangle fully inside it)");
+    p.resize(Index(use.size()), 3);
+    d.resize(Index(use.size()), 3);
+    for (size_t r = 0; r < use.size(); ++r) {
+      const Index s = use[r];
+      const auto f = m.canonical.faces.row(m.samples->face[size_t(s)]);
+      const auto b = m.samples->barycentric.row(s);
+      p.row(Index(r)) = b[0] * m.canonical.vertices.row(f[0]) + b[1] * m.canonical.vertices.row(f[1]) +
+                        b[2] * m.canonical.vertices.row(f[2]);
+      d.row(Index(r)) = b[0] * offsets.row(f[0]) + b[1] * offsets.row(f[1]) + b[2] * offsets.row(f[2]);
+    }
+  }
+  const auto t0 = Clock::now();
+  const RowVec<float> z = encode(m.params, p, d, chunkOptions(o.chunk));
+  if (!z.allFinite()) throw ValueError(o.model + ": the encoder produced a non-finite code");
+  io::writeCode(o.out, std::vector<float>(z.data(), z.data() + z.size()));
+  std::fprintf(stderr, "encode: %ld points -> %s (%.2f s)\n", long(p.rows()), o.out.c_str(), secondsSince(t0));
+}
+
+void runDecode(const DecodeOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  if (!o.blendweights.empty())
+    throw ValueError(o.model + ": --blendweights needs a disentangled model (identity_code_size > 0); this one is not");
+  const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
+  io::Mesh topo = readMesh(o.topology);
+  const ChunkOptions opt = chunkOptions(o.chunk, o.memoryBudgetMiB);
+  std::optional<io::Mesh> reference;
+  if (!o.reference.empty()) {
+    reference = readMesh(o.reference);
+    if (reference->vertices.rows() != topo.vertices.rows())
+      throw ShapeError(o.reference + ": " + std::to_string(reference->vertices.rows()) + " vertices, the topology has " +
+                       std::to_string(topo.vertices.rows()));
+  }
+  const auto t0 = Clock::now();
+  const Mat<float> off =
+      decode(m.params, DecoderCodes<float>::global(Eigen::Map<const RowVec<float>>(code.data(), Index(code.size()))),
+             topo.vertices, opt);
+  const double secs = secondsSince(t0);
+  if (!off.allFinite()) throw ValueError(o.model + ": the decoder produced non-finite offsets");
+  io::Mesh out;
+  out.vertices = topo.vertices + off;
+  out.faces = topo.faces;
+  out.uv = topo.uv;
+  io::writePly(o.out, out);
+  std::fprintf(stderr, "decode: %ld points -> %s (%.2f s, %.0f points/s)\n", long(topo.vertices.rows()),
+               o.out.c_str(), secs, double(topo.vertices.rows()) / std::max(secs, 1e-9));
+  if (reference) {
+    const Eigen::VectorXf e = (out.vertices - reference->vertices).rowwise().norm();
+    std::printf("reconstruction error vs %s: mean %.4f %s, max %.4f %s over %ld vertices\n", o.reference.c_str(),
+                double(e.mean()), m.config().units.c_str(), double(e.maxCoeff()), m.config().units.c_str(),
+                long(e.size()));
+  }
+}
+
+}  // namespace st::pipeline

@@ -1,0 +1,215 @@
+// shape-transformer: the command-line tool. Parses options, calls one
+// function per command (commands.h), turns errors into one line + exit 2.
+#include <tbb/global_control.h>
+
+#include <cerrno>
+#include <cstdio>
+#include <cstdlib>
+#include <functional>
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "model/errors.h"
+#include "pipeline/commands.h"
+
+namespace {
+
+using namespace st;
+
+struct Flag {
+  std::string name, metavar, help;
+  bool required = false;
+};
+
+struct Command {
+  std::string name, summary, usage;
+  std::vector<Flag> flags;
+  std::function<void(const std::map<std::string, std::string>&)> run;
+};
+
+struct UsageError : Error {
+  using Error::Error;
+};
+
+const std::vector<Flag> kCommonFlags = {
+    {"--threads", "N", "worker threads (default: all cores)", false},
+};
+
+long toLong(const std::map<std::string, std::string>& a, const std::string& k, long def) {
+  auto it = a.find(k);
+  if (it == a.end()) return def;
+  errno = 0;
+  char* end = nullptr;
+  const long v = std::strtol(it->second.c_str(), &end, 10);
+  if (errno || end == it->second.c_str() || *end) throw UsageError(k + ": not an integer: '" + it->second + "'");
+  return v;
+}
+
+double toDouble(const std::map<std::string, std::string>& a, const std::string& k, double def) {
+  auto it = a.find(k);
+  if (it == a.end()) return def;
+  errno = 0;
+  char* end = nullptr;
+  const double v = std::strtod(it->second.c_str(), &end);
+  if (errno || end == it->second.c_str() || *end) throw UsageError(k + ": not a number: '" + it->second + "'");
+  return v;
+}
+
+std::string get(const std::map<std::string, std::string>& a, const std::string& k) {
+  auto it = a.find(k);
+  return it == a.end() ? std::string() : it->second;
+}
+
+std::vector<Command> commands() {
+  std::vector<Command> c;
+  c.push_back({"init", "a freshly initialised model for a canonical surface",
+               "init --canonical MESH --out M.safetensors [--config C.json] [--seed S]",
+               {{"--canonical", "MESH", "canonical surface (triangulated PLY; its faces are kept)", true},
+                {"--out", "M.safetensors", "model file to write", true},
+                {"--config", "C.json", "architecture/normalisation overrides (MODEL-SPEC.md keys)", false},
+                {"--seed", "S", "initialisation seed (default 0)", false}},
+               [](const auto& a) {
+                 pipeline::InitOptions o;
+                 o.canonical = get(a, "--canonical");
+                 o.out = get(a, "--out");
+                 o.config = get(a, "--config");
+                 const long s = toLong(a, "--seed", 0);
+                 if (s < 0) throw UsageError("--seed must be non-negative");
+                 o.seed = uint64_t(s);
+                 pipeline::runInit(o);
+               }});
+  c.push_back({"encode", "mesh (complete, or masked) -> shape code",
+               "encode --model M --mesh MESH [--mask IDS.txt] --out CODE.json [--chunk N]",
+               {{"--model", "M", "model file", true},
+                {"--mesh", "MESH", "mesh in the canonical topology (same vertex count and order)", true},
+                {"--mask", "IDS.txt", "encode only these vertex indices (one per line)", false},
+                {"--out", "CODE.json", "code file to write", true},
+                {"--chunk", "N", "tokens per tile (default 256); the result does not depend on it", false}},
+               [](const auto& a) {
+                 pipeline::EncodeOptions o;
+                 o.model = get(a, "--model");
+                 o.mesh = get(a, "--mesh");
+                 o.mask = get(a, "--mask");
+                 o.out = get(a, "--out");
+                 o.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runEncode(o);
+               }});
+  c.push_back({"decode", "shape code -> mesh on any topology",
+               "decode --model M --code CODE.json --topology MESH --out OUT.ply [--chunk N] [--memory-budget MIB] "
+               "[--reference MESH]",
+               {{"--model", "M", "model file", true},
+                {"--code", "CODE.json", "code file ({\"code\": [...]})", true},
+                {"--topology", "MESH", "its vertices are the canonical positions to decode; its faces are kept", true},
+                {"--out", "OUT.ply", "decoded mesh to write", true},
+                {"--chunk", "N", "tokens per tile (default 256); the exact full-context result for any N", false},
+                {"--memory-budget", "MIB",
+                 "keep block inputs in memory up to this size, else recompute them (default 512)", false},
+                {"--blendweights", "W.json", "expression blend weights (disentangled models only)", false},
+                {"--reference", "MESH", "print the per-vertex error against this mesh (same vertex count)", false}},
+               [](const auto& a) {
+                 pipeline::DecodeOptions o;
+                 o.model = get(a, "--model");
+                 o.code = get(a, "--code");
+                 o.topology = get(a, "--topology");
+                 o.out = get(a, "--out");
+                 o.blendweights = get(a, "--blendweights");
+                 o.reference = get(a, "--reference");
+                 o.chunk = toLong(a, "--chunk", 256);
+                 o.memoryBudgetMiB = toDouble(a, "--memory-budget", 512);
+                 pipeline::runDecode(o);
+               }});
+  return c;
+}
+
+void printHelp(const Command& c) {
+  std::printf("usage: shape-transformer %s\n\n%s\n\noptions:\n", c.usage.c_str(), c.summary.c_str());
+  auto show = [](const Flag& f) {
+    std::string left = f.name + " " + f.metavar;
+    std::printf("  %-26s %s%s\n", left.c_str(), f.help.c_str(), f.required ? " (required)" : "");
+  };
+  for (const Flag& f : c.flags) show(f);
+  for (const Flag& f : kCommonFlags) show(f);
+  std::printf("  %-26s %s\n", "--help", "this text");
+}
+
+void printMainHelp(const std::vector<Command>& cs) {
+  std::printf(
+      "shape-transformer %s: topology-independent 3D shape models with transformers\n\n"
+      "usage: shape-transformer COMMAND [options]   (shape-transformer COMMAND --help for its options)\n\n"
+      "commands:\n",
+      pipeline::version());
+  for (const Command& c : cs) std::printf("  %-10s %s\n", c.name.c_str(), c.summary.c_str());
+  std::printf("\nErrors print one line naming the file or option and exit with status 2.\n");
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  const std::vector<Command> cs = commands();
+  if (argc < 2 || std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h" ||
+      std::string(argv[1]) == "help") {
+    printMainHelp(cs);
+    return argc < 2 ? 2 : 0;
+  }
+  if (std::string(argv[1]) == "--version") {
+    std::printf("shape-transformer %s\n", pipeline::version());
+    return 0;
+  }
+  const std::string name = argv[1];
+  const Command* cmd = nullptr;
+  for (const Command& c : cs)
+    if (c.name == name) cmd = &c;
+  if (!cmd) {
+    std::fprintf(stderr, "shape-transformer: error: unknown command '%s' (see shape-transformer --help)\n",
+                 name.c_str());
+    return 2;
+  }
+  try {
+    std::map<std::string, std::string> args;
+    for (int i = 2; i < argc; ++i) {
+      std::string a = argv[i];
+      if (a == "--help" || a == "-h") {
+        printHelp(*cmd);
+        return 0;
+      }
+      std::string value;
+      const auto eq = a.find('=');
+      if (eq != std::string::npos) {
+        value = a.substr(eq + 1);
+        a = a.substr(0, eq);
+      }
+      const Flag* flag = nullptr;
+      for (const auto* list : {&cmd->flags, &kCommonFlags})
+        for (const Flag& f : *list)
+          if (f.name == a) flag = &f;
+      if (!flag) throw UsageError("unknown option '" + a + "' (see shape-transformer " + name + " --help)");
+      if (eq == std::string::npos) {
+        if (i + 1 >= argc) throw UsageError(a + " needs a value (" + flag->metavar + ")");
+        value = argv[++i];
+      }
+      if (args.count(a)) throw UsageError(a + " given twice");
+      args[a] = value;
+    }
+    for (const Flag& f : cmd->flags)
+      if (f.required && !args.count(f.name)) throw UsageError("missing required option " + f.name + " " + f.metavar);
+    std::unique_ptr<tbb::global_control> threads;
+    if (args.count("--threads")) {
+      const long n = toLong(args, "--threads", 0);
+      if (n < 1 || n > 4096) throw UsageError("--threads must be in 1..4096");
+      threads = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(n));
+    }
+    cmd->run(args);
+    return 0;
+  } catch (const st::Error& e) {
+    std::fprintf(stderr, "shape-transformer %s: error: %s\n", name.c_str(), e.what());
+    return 2;
+  } catch (const std::bad_alloc&) {
+    std::fprintf(stderr, "shape-transformer %s: error: out of memory\n", name.c_str());
+    return 2;
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "shape-transformer %s: internal error: %s\n", name.c_str(), e.what());
+    return 1;
+  }
+}

@@ -1,0 +1,278 @@
+#!/usr/bin/env python3
+"""An independent PyTorch implementation of MODEL-SPEC.md that loads the
+project's model.safetensors files.
+
+It is written the way a PyTorch user would write the network (nn.Modules whose
+parameter names are the spec's tensor names, XCA in the usual XCiT form with
+F.normalize over tokens), not by translating the C++ engine, so that it checks
+the spec's details: tensor names and layouts, normalisation, the GELU form,
+LayerNorm eps, the softmax axis, the query token first.
+
+  torch_reference.py compare DIR     check a case written by st_reference_case
+  torch_reference.py bench [--steps N] [--decode-points N]
+                                     time the spec's training step and decoding
+                                     (the peer numbers in docs/PERFORMANCE.md)
+  torch_reference.py encode MODEL MESH.ply   print the code of a mesh (all vertices)
+"""
+import argparse
+import json
+import os
+import struct
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+DTYPES = {"F32": np.float32, "F64": np.float64, "I32": np.int32, "I64": np.int64, "F16": np.float16,
+          "U8": np.uint8, "I8": np.int8, "I16": np.int16, "U16": np.uint16, "U32": np.uint32,
+          "U64": np.uint64, "BOOL": np.bool_}
+
+
+def load_safetensors(path):
+    """Returns ({name: np.ndarray}, metadata dict), parsing the format by hand."""
+    with open(path, "rb") as f:
+        data = f.read()
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + n])
+    meta = header.pop("__metadata__", {})
+    base = 8 + n
+    tensors = {}
+    for name, e in header.items():
+        b, end = e["data_offsets"]
+        arr = np.frombuffer(data[base + b:base + end], dtype=DTYPES[e["dtype"]]).reshape(e["shape"])
+        tensors[name] = arr.copy()
+    return tensors, meta
+
+
+class MLP4(nn.ModuleList):
+    """Linear GELU Linear GELU Linear GELU Linear; parameters prefix.0 ... prefix.3."""
+
+    def __init__(self, inp, width, out):
+        super().__init__([nn.Linear(inp, width), nn.Linear(width, width), nn.Linear(width, width),
+                          nn.Linear(width, out)])
+
+    def forward(self, x):
+        for i, layer in enumerate(self):
+            x = layer(x)
+            if i < 3:
+                x = F.gelu(x, approximate="tanh")
+        return x
+
+
+class XCA(nn.Module):
+    def __init__(self, width, heads):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(width, 3 * width)
+        self.temperature = nn.Parameter(torch.ones(heads))
+        self.proj = nn.Linear(width, width)
+
+    def forward(self, x):  # x: (N, w)
+        n, w = x.shape
+        qkv = self.qkv(x).reshape(n, 3, self.heads, w // self.heads).permute(1, 2, 3, 0)  # 3, H, dh, N
+        q, k, v = qkv[0], qkv[1], qkv[2]
+        q = F.normalize(q, dim=-1)  # over tokens, max(norm, 1e-12)
+        k = F.normalize(k, dim=-1)
+        attn = (q @ k.transpose(-2, -1)) * self.temperature.view(-1, 1, 1)  # H, dh, dh
+        attn = attn.softmax(dim=-1)
+        out = (attn @ v).permute(2, 0, 1).reshape(n, w)  # O[n, i] = sum_j A[i, j] V[n, j]
+        return self.proj(out)
+
+
+class XCiTBlock(nn.Module):
+    def __init__(self, width, heads, ratio, eps, style):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, eps=eps)
+        self.attn = XCA(width, heads)
+        self.gamma1 = nn.Parameter(torch.ones(width))
+        self.norm3 = nn.LayerNorm(width, eps=eps)
+        self.lpi = nn.ModuleList([nn.Linear(width, width), nn.Linear(width, width)])
+        self.gamma3 = nn.Parameter(torch.ones(width))
+        self.norm2 = nn.LayerNorm(width, eps=eps)
+        self.mlp = nn.ModuleList([nn.Linear(width, ratio * width), nn.Linear(ratio * width, width)])
+        self.gamma2 = nn.Parameter(torch.ones(width))
+        if style:
+            self.style = nn.Linear(width, width)
+
+    def forward(self, x):
+        x = x + self.gamma1 * self.attn(self.norm1(x))
+        x = x + self.gamma3 * self.lpi[1](F.gelu(self.lpi[0](self.norm3(x)), approximate="tanh"))
+        x = x + self.gamma2 * self.mlp[1](F.gelu(self.mlp[0](self.norm2(x)), approximate="tanh"))
+        return x
+
+
+class Encoder(nn.Module):
+    def __init__(self, c):
+        super().__init__()
+        w = c["width"]
+        self.position = MLP4(3, w, w)
+        self.offset = MLP4(3, w, w)
+        self.merge = nn.Linear(2 * w, w)
+        self.query = nn.Parameter(torch.zeros(w))
+        self.blocks = nn.ModuleList([XCiTBlock(w, c["heads"], c["mlp_ratio"], c["layer_norm_eps"], False)
+                                     for _ in range(c["encoder_blocks"])])
+        self.norm = nn.LayerNorm(w, eps=c["layer_norm_eps"])
+        self.code = nn.Linear(w, c["code_size"])
+
+    def forward(self, p, o):
+        t = self.merge(torch.cat([self.position(p), self.offset(o)], dim=1))
+        x = torch.cat([self.query[None, :], t], dim=0)  # the query token first
+        for b in self.blocks:
+            x = b(x)
+        return self.code(self.norm(x[0]))
+
+
+class Decoder(nn.Module):
+    def __init__(self, c):
+        super().__init__()
+        w = c["width"]
+        self.position = MLP4(3, w, w)
+        self.style = nn.ModuleList([nn.Linear(c["code_size"], w)] + [nn.Linear(w, w) for _ in range(3)])
+        self.blocks = nn.ModuleList([XCiTBlock(w, c["heads"], c["mlp_ratio"], c["layer_norm_eps"], True)
+                                     for _ in range(c["decoder_blocks"])])
+        self.norm = nn.LayerNorm(w, eps=c["layer_norm_eps"])
+        self.offset = MLP4(w, w, 3)
+
+    def forward(self, z, p):
+        s = z
+        for layer in self.style:
+            s = F.relu(layer(s))
+        t = self.position(p)
+        for b in self.blocks:
+            t = t * b.style(s)
+            t = b(t)
+        return self.offset(self.norm(t))
+
+
+class ShapeTransformer(nn.Module):
+    def __init__(self, config):
+        super().__init__()
+        self.config = config
+        self.encoder = Encoder(config)
+        self.decoder = Decoder(config)
+        self.register_buffer("center", torch.tensor(config["position_center"], dtype=torch.float32))
+        self.pscale = float(config["position_scale"])
+        self.oscale = float(config["offset_scale"])
+
+    def encode(self, positions, offsets):
+        return self.encoder((positions - self.center) / self.pscale, offsets / self.oscale)
+
+    def decode(self, code, positions):
+        return self.oscale * self.decoder(code, (positions - self.center) / self.pscale)
+
+    def loss(self, ep, eo, dp, do):
+        z = self.encode(ep, eo)
+        raw = self.decoder(z, (dp - self.center) / self.pscale)
+        return ((raw - do / self.oscale) ** 2).mean()
+
+
+def load_model(path):
+    tensors, meta = load_safetensors(path)
+    config = json.loads(meta["shape_transformer"])
+    assert config["format"] == "shape-transformer/1", config["format"]
+    model = ShapeTransformer(config)
+    weights = {k: torch.from_numpy(v) for k, v in tensors.items()
+               if not k.startswith("canonical.") and not k.startswith("encoder.samples.")}
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    missing = [m for m in missing if m != "center"]
+    if missing or unexpected:
+        raise SystemExit(f"{path}: missing tensors {missing}, unexpected tensors {unexpected}")
+    return model, tensors
+
+
+def read_f32(path, cols):
+    return torch.from_numpy(np.fromfile(path, dtype="<f4").reshape(-1, cols))
+
+
+def rel(a, b):
+    return float((a - b).norm() / b.norm().clamp_min(1e-30))
+
+
+def cmd_compare(d):
+    model, _ = load_model(os.path.join(d, "model.safetensors"))
+    ep, eo = read_f32(os.path.join(d, "enc_positions.f32"), 3), read_f32(os.path.join(d, "enc_offsets.f32"), 3)
+    dp = read_f32(os.path.join(d, "dec_positions.f32"), 3)
+    cpp_code = read_f32(os.path.join(d, "code.f32"), model.config["code_size"])[0]
+    cpp_off = read_f32(os.path.join(d, "offsets.f32"), 3)
+    with torch.no_grad():
+        z = model.encode(ep, eo)
+        off = model.decode(cpp_code, dp)
+    ez, eoff = rel(cpp_code, z), rel(cpp_off, off)
+    print(f"code: relative difference {ez:.3g}; offsets: relative difference {eoff:.3g} "
+          f"({ep.shape[0]} encoded, {dp.shape[0]} decoded points)")
+    ok = ez <= 1e-4 and eoff <= 1e-4
+    print("1 passed, 0 failed" if ok else "0 passed, 1 failed")
+    return 0 if ok else 1
+
+
+def cmd_bench(args):
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    c = {"width": 64, "heads": 4, "encoder_blocks": 4, "decoder_blocks": 4, "mlp_ratio": 4, "code_size": 64,
+         "layer_norm_eps": 1e-6, "position_center": [0, 0, 0], "position_scale": 1.0, "offset_scale": 1.0}
+    model = ShapeTransformer(c)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    n = 20000
+    ep, eo, dp, do = (torch.randn(n, 3) for _ in range(4))
+    times = []
+    for i in range(args.steps + 1):
+        t0 = time.perf_counter()
+        opt.zero_grad()
+        loss = model.loss(ep, eo, dp, do)
+        loss.backward()
+        opt.step()
+        if i:
+            times.append(time.perf_counter() - t0)
+    step = float(np.median(times))
+    with torch.no_grad():
+        z = torch.randn(64)
+        pts = torch.randn(args.decode_points, 3)
+        model.decode(z, pts[:1000])
+        t0 = time.perf_counter()
+        model.decode(z, pts)
+        dec = time.perf_counter() - t0
+    print(json.dumps({"torch": torch.__version__, "threads": args.threads, "train_step_s": step,
+                      "decode_points": args.decode_points, "decode_points_per_s": args.decode_points / dec}))
+
+
+def read_ply_vertices(path):
+    with open(path, "rb") as f:
+        data = f.read()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    count = int([l for l in data[:end].decode().splitlines() if l.startswith("element vertex")][0].split()[2])
+    return torch.from_numpy(np.frombuffer(data[end:end + 12 * count], "<f4").reshape(count, 3).copy())
+
+
+def cmd_encode(model_path, mesh):
+    model, tensors = load_model(model_path)
+    canon = torch.from_numpy(tensors["canonical.vertices"])
+    with torch.no_grad():
+        z = model.encode(canon, read_ply_vertices(mesh) - canon)
+    print(json.dumps({"code": z.tolist()}))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("compare")
+    c.add_argument("dir")
+    b = sub.add_parser("bench")
+    b.add_argument("--steps", type=int, default=3)
+    b.add_argument("--decode-points", type=int, default=200000)
+    b.add_argument("--threads", type=int, default=os.cpu_count())
+    e = sub.add_parser("encode")
+    e.add_argument("model")
+    e.add_argument("mesh")
+    a = ap.parse_args()
+    if a.cmd == "compare":
+        return cmd_compare(a.dir)
+    if a.cmd == "bench":
+        return cmd_bench(a)
+    return cmd_encode(a.model, a.mesh)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

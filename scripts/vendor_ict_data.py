@@ -1,0 +1,85 @@
+#!/usr/bin/env python3
+"""Builds data/ict-face/ from the ICT-FaceKit files in ../shared/data/ict-face.
+
+What is kept (see data/ict-face/README.md): the face + head-and-neck region's
+neutral mesh, triangulated (each quad split along its 0-2 diagonal), and the
+first 10 identity modes and 12 expression blendshapes, as full meshes
+(neutral + mode). Positions are converted from centimetres to millimetres and
+stored as float32 in binary little-endian PLY.
+
+Usage: scripts/vendor_ict_data.py [SOURCE_DIR] [DEST_DIR]
+"""
+import os
+import struct
+import sys
+
+import numpy as np
+
+EXPRESSIONS = ["jawOpen", "mouthSmile_L", "mouthSmile_R", "eyeBlink_L", "eyeBlink_R", "browInnerUp_L",
+               "browInnerUp_R", "mouthFunnel", "mouthPucker", "cheekPuff_L", "noseSneer_L", "mouthFrown_R"]
+
+
+def read_obj(path):
+    verts, faces = [], []
+    with open(path) as f:
+        for line in f:
+            parts = line.split()
+            if not parts:
+                continue
+            if parts[0] == "v":
+                verts.append([float(x) for x in parts[1:4]])
+            elif parts[0] == "f":
+                idx = [int(p.split("/")[0]) - 1 for p in parts[1:]]
+                for j in range(1, len(idx) - 1):
+                    faces.append([idx[0], idx[j], idx[j + 1]])
+    return np.array(verts, np.float32), np.array(faces, np.int32)
+
+
+def read_ply_vertices(path):
+    with open(path, "rb") as f:
+        data = f.read()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode()
+    count = int([l for l in header.splitlines() if l.startswith("element vertex")][0].split()[2])
+    assert "binary_little_endian" in header and header.count("property float") == 3
+    return np.frombuffer(data[end:end + count * 12], "<f4").reshape(count, 3)
+
+
+def write_ply(path, verts, faces, comment):
+    header = ["ply", "format binary_little_endian 1.0", "comment " + comment,
+              f"element vertex {len(verts)}", "property float x", "property float y", "property float z"]
+    if faces is not None:
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    header.append("end_header")
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode())
+        f.write(np.ascontiguousarray(verts, "<f4").tobytes())
+        if faces is not None:
+            rec = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", 3)])
+            rec["n"] = 3
+            rec["i"] = faces
+            f.write(rec.tobytes())
+
+
+def main():
+    here = os.path.dirname(os.path.abspath(__file__))
+    src = sys.argv[1] if len(sys.argv) > 1 else os.path.join(here, "..", "..", "shared", "data", "ict-face")
+    dst = sys.argv[2] if len(sys.argv) > 2 else os.path.join(here, "..", "data", "ict-face")
+    os.makedirs(os.path.join(dst, "identity"), exist_ok=True)
+    os.makedirs(os.path.join(dst, "expression"), exist_ok=True)
+    verts, faces = read_obj(os.path.join(src, "neutral.obj"))
+    note = "ICT-FaceKit (MIT), face+head region, units mm"
+    write_ply(os.path.join(dst, "neutral.ply"), verts * 10.0, faces, note + ", triangulated")
+    for k in range(10):
+        v = read_ply_vertices(os.path.join(src, "identity", f"identity{k:03d}.ply"))
+        assert v.shape == verts.shape
+        write_ply(os.path.join(dst, "identity", f"identity{k:03d}.ply"), v * 10.0, None, note)
+    for name in EXPRESSIONS:
+        v = read_ply_vertices(os.path.join(src, "expression", name + ".ply"))
+        write_ply(os.path.join(dst, "expression", name + ".ply"), v * 10.0, None, note)
+    with open(os.path.join(src, "LICENSE")) as f, open(os.path.join(dst, "LICENSE"), "w") as g:
+        g.write(f.read())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,26 @@
+find_package(GTest REQUIRED)
+include(GoogleTest)
+
+add_executable(st_tests
+  model/test_ops.cpp
+  model/test_network.cpp
+  model/test_adamw.cpp
+  io/test_safetensors.cpp
+  io/test_ply.cpp
+  io/test_code_json.cpp
+)
+target_link_libraries(st_tests PRIVATE st_io st_model GTest::gtest_main st_warnings)
+target_include_directories(st_tests PRIVATE ${PROJECT_SOURCE_DIR})
+target_compile_definitions(st_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+gtest_discover_tests(st_tests DISCOVERY_TIMEOUT 60)
+
+# Command-line behaviour: exit codes, one-line errors, no half-written outputs.
+add_test(NAME cli.contract
+  COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/test_cli.sh $<TARGET_FILE:shape-transformer> ${PROJECT_SOURCE_DIR})
+
+# An independent implementation of MODEL-SPEC (PyTorch) loads our weight file
+# and must produce the same codes and offsets.
+add_executable(st_reference_case pipeline/make_reference_case.cpp)
+target_link_libraries(st_reference_case PRIVATE st_io st_model st_warnings)
+add_test(NAME spec.pytorch_reference
+  COMMAND bash -c "d=$(mktemp -d) && $<TARGET_FILE:st_reference_case> $d && /usr/bin/python3 ${PROJECT_SOURCE_DIR}/scripts/torch_reference.py compare $d; rc=$?; rm -rf $d; exit $rc")

@@ -1,0 +1,190 @@
+#include "io/safetensors.h"
+
+#include <gtest/gtest.h>
+
+#include "io/atomic_file.h"
+#include "io/model_file.h"
+#include "model/errors.h"
+#include "model/init.h"
+#include "tests/io/test_util.h"
+#include "tests/model/test_util.h"
+
+namespace st::io {
+namespace {
+
+using test::expectThrowContaining;
+using test::TempDir;
+
+/// Builds a raw safetensors file from a header string and a data region.
+std::string rawFile(const std::string& header, const std::string& data) {
+  std::string out(8, '\0');
+  const uint64_t n = header.size();
+  for (int i = 0; i < 8; ++i) out[size_t(i)] = char((n >> (8 * i)) & 0xff);
+  return out + header + data;
+}
+
+Model smallModel() {
+  Model m;
+  m.params = initializeParameters(std::make_shared<const ParameterLayout>(test::tinyConfig()), 3);
+  m.canonical.vertices = test::randomMat(4, 3, 1).cast<float>();
+  m.canonical.faces.resize(2, 3);
+  m.canonical.faces << 0, 1, 2, 0, 2, 3;
+  return m;
+}
+
+TEST(Safetensors, RoundTripIsBitIdentical) {
+  TempDir dir;
+  SafetensorsFile f;
+  f.metadata["k"] = "v";
+  std::vector<float> a = {1.5f, -2.25f, 3e-8f, 7.0f, 0.0f, -0.0f};
+  std::vector<int32_t> b = {1, -2, 3};
+  f.add("a", DType::F32, {2, 3}, a.data());
+  f.add("b", DType::I32, {3}, b.data());
+  writeSafetensors(dir.file("x.safetensors"), f);
+  const std::string bytes = readWholeFile(dir.file("x.safetensors"));
+  const SafetensorsFile g = readSafetensors(dir.file("x.safetensors"));
+  EXPECT_EQ(g.metadata.at("k"), "v");
+  ASSERT_NE(g.find("a"), nullptr);
+  EXPECT_EQ(g.find("a")->shape, (std::vector<int64_t>{2, 3}));
+  EXPECT_EQ(g.find("a")->as<float>(), a);
+  EXPECT_EQ(g.find("b")->as<int32_t>(), b);
+  EXPECT_EQ(serializeSafetensors(g), bytes);  // write(read(x)) == x
+  EXPECT_EQ((uint8_t(bytes[0]) + 8) % 8, 0);  // header padded to 8 bytes
+}
+
+TEST(Safetensors, ModelRoundTripIsBitIdentical) {
+  TempDir dir;
+  Model m = smallModel();
+  EncoderSamples s;
+  s.face = {1, 0};
+  s.barycentric.resize(2, 3);
+  s.barycentric << 0.2f, 0.3f, 0.5f, 1.0f, 0.0f, 0.0f;
+  m.samples = s;
+  saveModel(dir.file("m.safetensors"), m);
+  const Model r = loadModel(dir.file("m.safetensors"));
+  EXPECT_EQ(r.params.values, m.params.values);
+  EXPECT_EQ(r.canonical.vertices, m.canonical.vertices);
+  EXPECT_EQ(r.canonical.faces, m.canonical.faces);
+  ASSERT_TRUE(r.samples);
+  EXPECT_EQ(r.samples->face, s.face);
+  EXPECT_EQ(r.samples->barycentric, s.barycentric);
+  EXPECT_EQ(r.config().offsetScale, m.config().offsetScale);
+  EXPECT_EQ(r.config().positionCenter, m.config().positionCenter);
+  saveModel(dir.file("m2.safetensors"), r);
+  EXPECT_EQ(readWholeFile(dir.file("m2.safetensors")), readWholeFile(dir.file("m.safetensors")));
+}
+
+TEST(Safetensors, RejectsMalformedContainers) {
+  const std::string good = R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})";
+  const std::string data(8, '\0');
+  EXPECT_NO_THROW(parseSafetensors(rawFile(good, data), "f"));
+  expectThrowContaining<FormatError>([] { parseSafetensors("abc", "f.st"); }, "f.st: truncated");
+  std::string lying = rawFile(good, data);
+  lying[0] = char(0xff);
+  lying[1] = char(0x7f);
+  expectThrowContaining<FormatError>([&] { parseSafetensors(lying, "f"); }, "overruns the file");
+  expectThrowContaining<FormatError>([&] { parseSafetensors(rawFile("{not json", data), "f"); }, "not valid JSON");
+  expectThrowContaining<FormatError>([&] { parseSafetensors(rawFile("[1,2]", ""), "f"); }, "not a JSON object");
+  expectThrowContaining<FormatError>(
+      [&] { parseSafetensors(rawFile(R"({"a":{"dtype":"Q8","shape":[2],"data_offsets":[0,8]}})", data), "f"); },
+      "unknown dtype");
+  expectThrowContaining<FormatError>(
+      [&] { parseSafetensors(rawFile(R"({"a":{"dtype":"F32","shape":[3],"data_offsets":[0,8]}})", data), "f"); },
+      "tensor 'a': 8 bytes for shape of 3");
+  expectThrowContaining<FormatError>(
+      [&] { parseSafetensors(rawFile(R"({"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}})", data), "f"); },
+      "overrun the data region");
+  expectThrowContaining<FormatError>(
+      [&] {
+        parseSafetensors(rawFile(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
+                                 R"("b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})",
+                                 data),
+                         "f");
+      },
+      "overlaps");
+  expectThrowContaining<FormatError>(
+      [&] { parseSafetensors(rawFile(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})", data), "f"); },
+      "gap");
+  expectThrowContaining<FormatError>(
+      [&] { parseSafetensors(rawFile(R"({"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,8]}})", data), "f"); },
+      "non-negative");
+  expectThrowContaining<FormatError>(
+      [&] { parseSafetensors(rawFile(R"({"__metadata__":{"x":1}})", ""), "f"); }, "not a string");
+  expectThrowContaining<IoError>([] { readSafetensors("/nonexistent/m.safetensors"); }, "/nonexistent/m.safetensors");
+}
+
+/// Edits one tensor of a saved model and expects loadModel to name it.
+class ModelValidation : public ::testing::Test {
+ protected:
+  TempDir dir;
+  SafetensorsFile file;
+  void SetUp() override {
+    saveModel(dir.file("m.safetensors"), smallModel());
+    file = readSafetensors(dir.file("m.safetensors"));
+  }
+  void expectRejected(const std::string& needle) {
+    writeSafetensors(dir.file("bad.safetensors"), file);
+    expectThrowContaining<FormatError>([&] { loadModel(dir.file("bad.safetensors")); }, needle);
+  }
+  StTensor& tensor(const std::string& name) {
+    for (StTensor& t : file.tensors)
+      if (t.name == name) return t;
+    throw std::runtime_error("no tensor " + name);
+  }
+};
+
+TEST_F(ModelValidation, MissingTensor) {
+  file.tensors.erase(file.tensors.begin() + 3);
+  expectRejected("missing tensor 'encoder.position.1.bias'");
+}
+
+TEST_F(ModelValidation, WrongShape) {
+  StTensor& t = tensor("decoder.blocks.1.attn.qkv.weight");
+  t.shape = {t.shape[1], t.shape[0]};
+  expectRejected("tensor 'decoder.blocks.1.attn.qkv.weight' has shape [8, 24], expected [24, 8]");
+}
+
+TEST_F(ModelValidation, WrongDtype) {
+  tensor("encoder.query").dtype = DType::I32;
+  expectRejected("tensor 'encoder.query' has dtype I32, expected F32");
+}
+
+TEST_F(ModelValidation, NonFiniteWeight) {
+  float nan = std::nanf("");
+  std::memcpy(tensor("encoder.code.bias").bytes.data(), &nan, 4);
+  expectRejected("tensor 'encoder.code.bias' holds NaN or Inf");
+}
+
+TEST_F(ModelValidation, UnknownFormat) {
+  std::string& meta = file.metadata["shape_transformer"];
+  meta.replace(meta.find("shape-transformer/1"), 19, "shape-transformer/9");
+  expectRejected("unknown format");
+}
+
+TEST_F(ModelValidation, MissingConfigKey) {
+  std::string& meta = file.metadata["shape_transformer"];
+  const auto at = meta.find(",\"heads\":2");
+  ASSERT_NE(at, std::string::npos) << meta;
+  meta.erase(at, 10);
+  expectRejected("config key 'heads' is missing");
+}
+
+TEST_F(ModelValidation, FaceIndexOutOfRange) {
+  int32_t big = 4;
+  std::memcpy(tensor("canonical.faces").bytes.data(), &big, 4);
+  expectRejected("canonical.faces' holds vertex index 4");
+}
+
+TEST_F(ModelValidation, UnknownTensor) {
+  float x = 1;
+  file.add("encoder.extra", DType::F32, {1}, &x);
+  expectRejected("unknown tensor 'encoder.extra'");
+}
+
+TEST_F(ModelValidation, NoMetadata) {
+  file.metadata.clear();
+  expectRejected("not a shape-transformer model");
+}
+
+}  // namespace
+}  // namespace st::io

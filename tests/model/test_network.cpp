@@ -1,0 +1,204 @@
+// The whole network: finite-difference gradients (double) for all parameters
+// and the codes; chunked == one-shot, forward and backward; 1 vs 2 threads;
+// float vs double; stored vs recomputed decoding; code variants that must agree.
+#include "model/network.h"
+
+#include <gtest/gtest.h>
+#include <tbb/global_control.h>
+#include <tbb/task_arena.h>
+
+#include "tests/model/test_util.h"
+
+namespace st {
+namespace {
+
+using test::numericGradient;
+using test::randomMat;
+using test::randomParameters;
+using test::relativeError;
+using test::tinyConfig;
+
+ShapeSample<double> randomSample(Index ne, Index nd, uint64_t seed) {
+  ShapeSample<double> s;
+  s.encoderPositions = randomMat(ne, 3, seed);
+  s.encoderOffsets = randomMat(ne, 3, seed + 1, 0.5);
+  s.decoderPositions = randomMat(nd, 3, seed + 2);
+  s.decoderOffsets = randomMat(nd, 3, seed + 3, 0.5);
+  return s;
+}
+
+template <class T>
+ShapeSample<T> castSample(const ShapeSample<double>& s) {
+  return {s.encoderPositions.cast<T>(), s.encoderOffsets.cast<T>(), s.decoderPositions.cast<T>(),
+          s.decoderOffsets.cast<T>()};
+}
+
+double maxRel(const MatD& a, const MatD& b) { return (a - b).norm() / std::max(b.norm(), 1e-30); }
+
+TEST(Network, FullGradientMatchesFiniteDifferences) {
+  Parameters<double> p = randomParameters(tinyConfig(), 5);
+  const ShapeSample<double> s = randomSample(9, 11, 100);
+  ChunkOptions opt;
+  opt.chunk = 4;  // several tiles in every pass
+  Parameters<double> g(p.layout);
+  lossAndGradient(p, s, g, 1.0, opt);
+  auto f = [&] {
+    Parameters<double> scratch(p.layout);
+    return lossAndGradient(p, s, scratch, 0.0, opt);
+  };
+  const std::vector<double> num = numericGradient(f, p.values.data(), p.values.size());
+  for (const TensorSlot& t : p.layout->tensors()) {
+    const double e = relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9);
+    EXPECT_LT(e, 1e-6) << t.name;
+  }
+  EXPECT_LT(relativeError(g.values.data(), num.data(), num.size()), 1e-7);
+}
+
+TEST(Network, CodeGradientsForGlobalMixedAndLocalCodes) {
+  Parameters<double> p = randomParameters(tinyConfig(), 6);
+  const Index n = 13;
+  const MatD pos = randomMat(n, 3, 40), target = randomMat(n, 3, 41, 0.5);
+  ChunkOptions opt;
+  opt.chunk = 5;
+  std::vector<DecoderCodes<double>> variants(3);
+  variants[0].tables = {randomMat(1, 5, 42)};
+  variants[1].tables = {randomMat(1, 5, 43), randomMat(1, 5, 44)};  // style mixing
+  variants[2].tables = {randomMat(3, 5, 45)};                       // local codes
+  for (Index i = 0; i < n; ++i) variants[2].tokenCode.push_back(int32_t(i % 3));
+  for (auto& codes : variants) {
+    Parameters<double> pg(p.layout);
+    std::vector<MatD> cg;
+    decoderLossAndGradient(p, codes, pos, target, &pg, &cg, 1.0, opt);
+    for (size_t t = 0; t < codes.tables.size(); ++t) {
+      auto f = [&] { return decoderLossAndGradient<double>(p, codes, pos, target, nullptr, nullptr, 0.0, opt); };
+      MatD& tab = codes.tables[t];
+      const auto num = numericGradient(f, tab.data(), size_t(tab.size()));
+      EXPECT_LT(relativeError(cg[t].data(), num.data(), num.size()), 1e-6) << "table " << t;
+    }
+    // and the decoder's own parameters (style layers in particular)
+    auto f = [&] { return decoderLossAndGradient<double>(p, codes, pos, target, nullptr, nullptr, 0.0, opt); };
+    const auto num = numericGradient(f, p.values.data(), p.values.size());
+    const Index dBegin = p.layout->decPosition[0].weight;
+    EXPECT_LT(relativeError(pg.values.data() + dBegin, num.data() + dBegin, num.size() - size_t(dBegin)), 1e-6);
+  }
+}
+
+TEST(Network, ChunkedEqualsOneShotInFloat) {
+  ModelConfig c = tinyConfig();
+  c.width = 16;
+  c.heads = 4;
+  c.codeSize = 8;
+  const Parameters<float> p = randomParameters(c, 7, 0.1).cast<float>();
+  const Index n = 1500;
+  const ShapeSample<float> s = castSample<float>(randomSample(n, n, 200));
+  ChunkOptions one;
+  one.chunk = n;
+  const RowVec<float> z = encode(p, s.encoderPositions, s.encoderOffsets, one);
+  const Mat<float> off = decode(p, DecoderCodes<float>::global(z), s.decoderPositions, one);
+  Parameters<float> g(p.layout);
+  lossAndGradient(p, s, g, 1.0f, one);
+  for (Index chunk : {Index(1), Index(7), Index(1000), n}) {
+    ChunkOptions o;
+    o.chunk = chunk;
+    const RowVec<float> zc = encode(p, s.encoderPositions, s.encoderOffsets, o);
+    EXPECT_LT(maxRel(zc.cast<double>(), z.cast<double>()), 1e-5) << "chunk " << chunk;
+    const Mat<float> oc = decode(p, DecoderCodes<float>::global(z), s.decoderPositions, o);
+    EXPECT_LT(maxRel(oc.cast<double>(), off.cast<double>()), 1e-5) << "chunk " << chunk;
+    Parameters<float> gc(p.layout);
+    lossAndGradient(p, s, gc, 1.0f, o);
+    const Eigen::Map<const Eigen::VectorXf> a(gc.values.data(), Index(gc.values.size())),
+        b(g.values.data(), Index(g.values.size()));
+    EXPECT_LT((a - b).norm() / b.norm(), 1e-5) << "chunk " << chunk;
+  }
+}
+
+TEST(Network, RecomputedDecodeEqualsStoredDecode) {
+  const Parameters<float> p = randomParameters(tinyConfig(), 8).cast<float>();
+  const Mat<float> pos = randomMat(300, 3, 50).cast<float>();
+  const auto codes = DecoderCodes<float>::global(randomMat(1, 5, 51).cast<float>());
+  ChunkOptions stored, streamed;
+  stored.chunk = streamed.chunk = 64;
+  streamed.memoryBudget = 0;  // forces the recompute path
+  const Mat<float> a = decode(p, codes, pos, stored), b = decode(p, codes, pos, streamed);
+  EXPECT_EQ((a - b).cwiseAbs().maxCoeff(), 0.0f);  // same tiles, same arithmetic: bit-identical
+}
+
+TEST(Network, OneAndTwoThreadsAreBitIdentical) {
+  const Parameters<float> p = randomParameters(tinyConfig(), 9).cast<float>();
+  const ShapeSample<float> s = castSample<float>(randomSample(700, 600, 300));
+  ChunkOptions o;
+  o.chunk = 32;
+  auto run = [&](int threads) {
+    tbb::task_arena arena(threads);
+    Parameters<float> g(p.layout);
+    float loss = 0;
+    arena.execute([&] { loss = lossAndGradient(p, s, g, 1.0f, o); });
+    g.values.push_back(loss);
+    return g.values;
+  };
+  const auto a = run(1), b = run(2);
+  ASSERT_EQ(a.size(), b.size());
+  for (const TensorSlot& ts : p.layout->tensors())
+    for (Index k = 0; k < ts.size(); ++k)
+      ASSERT_EQ(a[size_t(ts.offset + k)], b[size_t(ts.offset + k)]) << ts.name << "[" << k << "]";
+  EXPECT_EQ(a.back(), b.back()) << "loss";
+}
+
+TEST(Network, FloatAgreesWithDouble) {
+  const Parameters<double> pd = randomParameters(tinyConfig(), 10, 0.1);
+  const Parameters<float> pf = pd.cast<float>();
+  const ShapeSample<double> sd = randomSample(200, 150, 400);
+  const ShapeSample<float> sf = castSample<float>(sd);
+  const RowVec<double> zd = encode(pd, sd.encoderPositions, sd.encoderOffsets);
+  const RowVec<float> zf = encode(pf, sf.encoderPositions, sf.encoderOffsets);
+  EXPECT_LT(maxRel(zf.cast<double>(), zd), 1e-4);
+  const MatD od = decode(pd, DecoderCodes<double>::global(zd), sd.decoderPositions);
+  const Mat<float> of = decode(pf, DecoderCodes<float>::global(zd.cast<float>()), sf.decoderPositions);
+  EXPECT_LT(maxRel(of.cast<double>(), od), 1e-4);
+}
+
+TEST(Network, MixingWithOneCodeEverywhereEqualsGlobalDecode) {
+  const Parameters<double> p = randomParameters(tinyConfig(), 11);
+  const MatD pos = randomMat(40, 3, 60);
+  const MatD z = randomMat(1, 5, 61);
+  DecoderCodes<double> mixed;
+  mixed.tables = {z, z};
+  DecoderCodes<double> local;
+  local.tables = {MatD(2, 5)};
+  local.tables[0] << z, randomMat(1, 5, 62);
+  local.tokenCode.assign(40, 0);
+  const MatD ref = decode(p, DecoderCodes<double>::global(z), pos);
+  EXPECT_LT(maxRel(decode(p, mixed, pos), ref), 1e-14);
+  EXPECT_LT(maxRel(decode(p, local, pos), ref), 1e-14);
+  // a different code in the second block changes the result
+  mixed.tables[1] = randomMat(1, 5, 63);
+  EXPECT_GT(maxRel(decode(p, mixed, pos), ref), 1e-6);
+}
+
+TEST(Network, DecodedSetIsTheContext) {
+  // Decoding is a set function: permuting the points permutes the offsets,
+  // while decoding a subset alone changes them (the context shrank).
+  const Parameters<double> p = randomParameters(tinyConfig(), 12);
+  const MatD pos = randomMat(30, 3, 70);
+  const auto codes = DecoderCodes<double>::global(randomMat(1, 5, 71));
+  const MatD all = decode(p, codes, pos);
+  MatD rev = pos.colwise().reverse();
+  const MatD outRev = decode(p, codes, rev);
+  EXPECT_LT(maxRel(MatD(outRev.colwise().reverse()), all), 1e-12);
+  const MatD half = decode(p, codes, MatD(pos.topRows(15)));
+  EXPECT_GT(maxRel(half, MatD(all.topRows(15))), 1e-6);
+}
+
+TEST(Network, RejectsMismatchedShapes) {
+  const Parameters<double> p = randomParameters(tinyConfig(), 13);
+  EXPECT_THROW(encode(p, randomMat(5, 3, 1), randomMat(4, 3, 2)), ShapeError);
+  EXPECT_THROW(encode(p, MatD(0, 3), MatD(0, 3)), ShapeError);
+  EXPECT_THROW(decode(p, DecoderCodes<double>::global(randomMat(1, 4, 3)), randomMat(5, 3, 4)), ShapeError);
+  DecoderCodes<double> bad;
+  bad.tables = {randomMat(2, 5, 5)};
+  bad.tokenCode = {0, 1, 2};
+  EXPECT_THROW(decode(p, bad, randomMat(3, 3, 6)), ShapeError);
+}
+
+}  // namespace
+}  // namespace st

@@ -1,0 +1,194 @@
+// Finite-difference gradient tests (double) for every op in model/ops.h.
+#include "model/ops.h"
+
+#include <gtest/gtest.h>
+
+#include "tests/model/test_util.h"
+
+namespace st {
+namespace {
+
+using test::numericGradient;
+using test::randomMat;
+using test::relativeError;
+
+constexpr double kTol = 1e-6;
+
+// Scalar test loss: sum(Y .* R) for a fixed random R.
+double contract(const MatD& Y, const MatD& R) { return (Y.array() * R.array()).sum(); }
+
+TEST(Ops, LinearGradients) {
+  MatD X = randomMat(5, 4, 1), W = randomMat(3, 4, 2), R = randomMat(5, 3, 3);
+  RowVec<double> b = randomMat(1, 3, 4);
+  auto f = [&] {
+    MatD Y(5, 3);
+    ops::linearForward<double>(X, W, b, Y);
+    return contract(Y, R);
+  };
+  MatD dW = MatD::Zero(3, 4), dX(5, 4);
+  RowVec<double> db = RowVec<double>::Zero(3);
+  ops::linearBackwardParams<double>(X, R, MatMap<double>(dW.data(), 3, 4), VecMap<double>(db.data(), 3));
+  ops::linearBackwardInput<double>(R, W, dX);
+  EXPECT_LT(relativeError(dX.data(), numericGradient(f, X.data(), X.size()).data(), X.size()), kTol);
+  EXPECT_LT(relativeError(dW.data(), numericGradient(f, W.data(), W.size()).data(), W.size()), kTol);
+  EXPECT_LT(relativeError(db.data(), numericGradient(f, b.data(), b.size()).data(), b.size()), kTol);
+  // accumulation: a second call adds the same again
+  MatD dW2 = dW;
+  ops::linearBackwardParams<double>(X, R, MatMap<double>(dW2.data(), 3, 4), VecMap<double>(db.data(), 3));
+  EXPECT_NEAR((dW2 - 2 * dW).norm(), 0.0, 1e-12);
+}
+
+TEST(Ops, GeluMatchesTanhFormAndGradient) {
+  MatD X = randomMat(6, 5, 5, 2.0), R = randomMat(6, 5, 6);
+  MatD Y(6, 5);
+  ops::geluForward<double>(X, Y);
+  for (Index i = 0; i < X.size(); ++i) {
+    const double x = X.data()[i];
+    const double ref = 0.5 * x * (1 + std::tanh(std::sqrt(2 / M_PI) * (x + 0.044715 * x * x * x)));
+    EXPECT_NEAR(Y.data()[i], ref, 1e-15);
+  }
+  auto f = [&] {
+    MatD Z(6, 5);
+    ops::geluForward<double>(X, Z);
+    return contract(Z, R);
+  };
+  MatD dX(6, 5);
+  ops::geluBackward<double>(X, R, dX);
+  EXPECT_LT(relativeError(dX.data(), numericGradient(f, X.data(), X.size()).data(), X.size()), kTol);
+}
+
+TEST(Ops, ReluGradientAwayFromKink) {
+  MatD X = randomMat(6, 5, 7), R = randomMat(6, 5, 8);
+  for (Index i = 0; i < X.size(); ++i)
+    if (std::abs(X.data()[i]) < 1e-3) X.data()[i] = 0.5;  // the kink escape
+  auto f = [&] {
+    MatD Z(6, 5);
+    ops::reluForward<double>(X, Z);
+    return contract(Z, R);
+  };
+  MatD dX(6, 5);
+  ops::reluBackward<double>(X, R, dX);
+  EXPECT_LT(relativeError(dX.data(), numericGradient(f, X.data(), X.size()).data(), X.size()), kTol);
+}
+
+TEST(Ops, LayerNormForwardAndGradients) {
+  const double eps = 1e-6;
+  MatD X = randomMat(7, 6, 9, 3.0), R = randomMat(7, 6, 10);
+  RowVec<double> g = randomMat(1, 6, 11), b = randomMat(1, 6, 12);
+  auto run = [&](MatD& Xh, RowVec<double>& rs, MatD& Y) {
+    Xh.resize(7, 6);
+    rs.resize(7);
+    Y.resize(7, 6);
+    ops::layerNormForward<double>(X, g, b, eps, Xh, rs, Y);
+  };
+  MatD Xh, Y;
+  RowVec<double> rs;
+  run(Xh, rs, Y);
+  // forward against the definition
+  for (Index i = 0; i < 7; ++i) {
+    const double m = X.row(i).mean();
+    const double v = (X.row(i).array() - m).square().mean();
+    for (Index j = 0; j < 6; ++j) EXPECT_NEAR(Y(i, j), (X(i, j) - m) / std::sqrt(v + eps) * g[j] + b[j], 1e-12);
+  }
+  auto f = [&] {
+    MatD a, c;
+    RowVec<double> r;
+    run(a, r, c);
+    return contract(c, R);
+  };
+  MatD dX(7, 6);
+  RowVec<double> dg = RowVec<double>::Zero(6), db = RowVec<double>::Zero(6);
+  ops::layerNormBackward<double>(Xh, rs, g, R, dg, db, dX);
+  EXPECT_LT(relativeError(dX.data(), numericGradient(f, X.data(), X.size()).data(), X.size()), kTol);
+  EXPECT_LT(relativeError(dg.data(), numericGradient(f, g.data(), g.size()).data(), g.size()), kTol);
+  EXPECT_LT(relativeError(db.data(), numericGradient(f, b.data(), b.size()).data(), b.size()), kTol);
+}
+
+/// XCA over a whole set assembled from the tile pieces, with the set split into tiles.
+struct XcaCase {
+  int heads = 2;
+  Index n = 11, w = 6, tile = 4;
+  MatD Q, K, V, R;
+  RowVec<double> tau;
+  XcaCase() {
+    Q = randomMat(n, w, 21);
+    K = randomMat(n, w, 22);
+    V = randomMat(n, w, 23);
+    R = randomMat(n, w, 24);
+    tau = randomMat(1, heads, 25) * 0.5;
+    tau.array() += 1.0;
+  }
+  ops::XcaAttention<double> attention() const {
+    const Index dh = w / heads;
+    MatD G = MatD::Zero(w, dh);
+    RowVec<double> qsq = RowVec<double>::Zero(w), ksq = RowVec<double>::Zero(w);
+    for (Index b = 0; b < n; b += tile) {
+      const Index m = std::min(tile, n - b);
+      ops::xcaAccumulateStats<double>(Q.middleRows(b, m), K.middleRows(b, m), heads, G, qsq, ksq);
+    }
+    return ops::xcaAttention<double>(G, qsq, ksq, tau);
+  }
+  MatD forward() const {
+    const auto att = attention();
+    MatD O(n, w);
+    for (Index b = 0; b < n; b += tile) {
+      const Index m = std::min(tile, n - b);
+      ops::xcaApply<double>(V.middleRows(b, m), att.A, O.middleRows(b, m));
+    }
+    return O;
+  }
+};
+
+TEST(Ops, XcaForwardMatchesDefinition) {
+  XcaCase c;
+  const MatD O = c.forward();
+  const Index dh = c.w / c.heads;
+  for (int h = 0; h < c.heads; ++h) {
+    MatD Qh = c.Q.middleCols(h * dh, dh), Kh = c.K.middleCols(h * dh, dh), Vh = c.V.middleCols(h * dh, dh);
+    for (Index j = 0; j < dh; ++j) {
+      Qh.col(j) /= Qh.col(j).norm();
+      Kh.col(j) /= Kh.col(j).norm();
+    }
+    MatD S = c.tau[h] * Qh.transpose() * Kh;
+    for (Index i = 0; i < dh; ++i) {
+      S.row(i) = (S.row(i).array() - S.row(i).maxCoeff()).exp();
+      S.row(i) /= S.row(i).sum();
+    }
+    const MatD ref = Vh * S.transpose();
+    EXPECT_LT((O.middleCols(h * dh, dh) - ref).norm(), 1e-12 * ref.norm());
+  }
+}
+
+TEST(Ops, XcaGradientsChunked) {
+  XcaCase c;
+  const auto att = c.attention();
+  const Index dh = c.w / c.heads;
+  // Pass A (per tile): dP sums and dV.
+  MatD dP = MatD::Zero(c.w, dh), dV(c.n, c.w), dQ(c.n, c.w), dK(c.n, c.w);
+  for (Index b = 0; b < c.n; b += c.tile) {
+    const Index m = std::min(c.tile, c.n - b);
+    ops::xcaBackwardTile<double>(c.R.middleRows(b, m), c.V.middleRows(b, m), att.A, dP, dV.middleRows(b, m));
+  }
+  const auto sums = ops::xcaBackwardReduce(att, dP);
+  for (Index b = 0; b < c.n; b += c.tile) {
+    const Index m = std::min(c.tile, c.n - b);
+    ops::xcaBackwardQK<double>(c.Q.middleRows(b, m), c.K.middleRows(b, m), att, sums, dQ.middleRows(b, m),
+                               dK.middleRows(b, m));
+  }
+  auto f = [&] { return contract(c.forward(), c.R); };
+  EXPECT_LT(relativeError(dQ.data(), numericGradient(f, c.Q.data(), c.Q.size()).data(), c.Q.size()), kTol);
+  EXPECT_LT(relativeError(dK.data(), numericGradient(f, c.K.data(), c.K.size()).data(), c.K.size()), kTol);
+  EXPECT_LT(relativeError(dV.data(), numericGradient(f, c.V.data(), c.V.size()).data(), c.V.size()), kTol);
+  EXPECT_LT(relativeError(sums.dtau.data(), numericGradient(f, c.tau.data(), c.tau.size()).data(), c.tau.size()),
+            kTol);
+}
+
+TEST(Ops, XcaZeroColumnIsFinite) {
+  XcaCase c;
+  c.Q.col(1).setZero();  // a channel with no energy: the 1e-12 floor keeps it finite
+  const MatD O = c.forward();
+  EXPECT_TRUE(O.allFinite());
+}
+
+}  // namespace
+}  // namespace st

@@ -1,0 +1,87 @@
+#!/usr/bin/env bash
+# The command-line contract: --help/--version, the init -> encode -> decode
+# path on the bundled face, chunk-independence of decode, and bad input:
+# exit code 2, one line naming the file or option, no output left behind.
+set -u
+st="$1"
+root="$2"
+data="$root/data/ict-face"
+tmp="$(mktemp -d)"
+trap 'rm -rf "$tmp"' EXIT
+pass=0
+fail=0
+ok() { pass=$((pass + 1)); }
+bad() { fail=$((fail + 1)); echo "FAIL: $*"; }
+
+# expect_error NEEDLE OUTPUT_THAT_MUST_NOT_EXIST -- command...
+expect_error() {
+  local needle="$1" out="$2"
+  shift 3
+  local err rc
+  err="$("$@" 2>&1 >/dev/null)"
+  rc=$?
+  if [ $rc -ne 2 ]; then bad "exit $rc (expected 2): $*"; return; fi
+  if [ "$(printf '%s\n' "$err" | wc -l)" -ne 1 ]; then bad "not one line: $err"; return; fi
+  case "$err" in *"$needle"*) ;; *) bad "message '$err' lacks '$needle'"; return ;; esac
+  if [ -n "$out" ] && ls "$out"* >/dev/null 2>&1; then bad "output left behind: $(ls "$out"*)"; return; fi
+  ok
+}
+
+"$st" --version | grep -q "shape-transformer [0-9]" && ok || bad "--version"
+for c in init encode decode; do
+  "$st" $c --help | grep -q "usage: shape-transformer $c" && ok || bad "$c --help"
+done
+
+m="$tmp/m.safetensors"
+"$st" init --canonical "$data/neutral.ply" --out "$m" --seed 3 2>/dev/null && ok || bad "init"
+"$st" encode --model "$m" --mesh "$data/identity/identity001.ply" --out "$tmp/c.json" 2>/dev/null && ok || bad "encode"
+"$st" encode --model "$m" --mesh "$data/identity/identity001.ply" --out "$tmp/c7.json" --chunk 7 2>/dev/null &&
+  ok || bad "encode --chunk 7"
+"$st" decode --model "$m" --code "$tmp/c.json" --topology "$data/neutral.ply" --out "$tmp/d.ply" 2>/dev/null &&
+  ok || bad "decode"
+# chunked decoding gives the one-shot result (here: chunk 13 vs the default, compared as meshes)
+"$st" decode --model "$m" --code "$tmp/c.json" --topology "$data/neutral.ply" --out "$tmp/d13.ply" --chunk 13 \
+  --memory-budget 0 --threads 1 2>/dev/null && ok || bad "decode --chunk 13"
+err=$("$st" decode --model "$m" --code "$tmp/c.json" --topology "$data/neutral.ply" --out "$tmp/dd.ply" \
+  --reference "$tmp/d13.ply" 2>/dev/null | sed -n 's/.*max \([0-9.e+-]*\) mm.*/\1/p')
+awk -v e="$err" 'BEGIN { exit !(e != "" && e + 0 < 1e-3) }' && ok || bad "chunk 13 vs default differ by '$err' mm"
+# the decoded mesh keeps the topology's faces
+[ "$(head -c 400 "$tmp/d.ply" | grep -a -c 'element face 22288')" = 1 ] && ok || bad "faces not kept"
+
+# bad input
+expect_error "missing.ply" "$tmp/x" -- "$st" init --canonical "$tmp/missing.ply" --out "$tmp/x.safetensors"
+head -c 1000 "$m" >"$tmp/trunc.safetensors"
+expect_error "trunc.safetensors" "$tmp/o1" -- "$st" decode --model "$tmp/trunc.safetensors" --code "$tmp/c.json" \
+  --topology "$data/neutral.ply" --out "$tmp/o1.ply"
+printf 'junk' >"$tmp/junk.ply"
+expect_error "junk.ply: not a PLY file" "$tmp/o2" -- "$st" decode --model "$m" --code "$tmp/c.json" \
+  --topology "$tmp/junk.ply" --out "$tmp/o2.ply"
+echo '{"code": [1, 2, 3]}' >"$tmp/short.json"
+expect_error "has 3 values, the model expects 64" "$tmp/o3" -- "$st" decode --model "$m" --code "$tmp/short.json" \
+  --topology "$data/neutral.ply" --out "$tmp/o3.ply"
+echo '{"code": [NaN]}' >"$tmp/nan.json"
+expect_error "nan.json" "$tmp/o4" -- "$st" decode --model "$m" --code "$tmp/nan.json" \
+  --topology "$data/neutral.ply" --out "$tmp/o4.ply"
+expect_error "vertices, the model's canonical has 11248" "$tmp/o5" -- "$st" encode --model "$m" \
+  --mesh "$root/tests/assets/triangle.ply" --out "$tmp/o5.json"
+expect_error "--chunk must be at least 1" "$tmp/o6" -- "$st" decode --model "$m" --code "$tmp/c.json" \
+  --topology "$data/neutral.ply" --out "$tmp/o6.ply" --chunk 0
+expect_error "unknown option '--bogus'" "" -- "$st" decode --bogus 1
+expect_error "missing required option --out" "" -- "$st" encode --model "$m" --mesh "$data/neutral.ply"
+printf '1\n2\n2\n' >"$tmp/dup.txt"
+expect_error "dup.txt:3: duplicate vertex index 2" "$tmp/o7" -- "$st" encode --model "$m" \
+  --mesh "$data/neutral.ply" --mask "$tmp/dup.txt" --out "$tmp/o7.json"
+printf '5\n99999\n' >"$tmp/range.txt"
+expect_error "range.txt:2: vertex index 99999 outside" "$tmp/o8" -- "$st" encode --model "$m" \
+  --mesh "$data/neutral.ply" --mask "$tmp/range.txt" --out "$tmp/o8.json"
+expect_error "cannot create file" "" -- "$st" encode --model "$m" --mesh "$data/neutral.ply" \
+  --out "$tmp/no/such/dir/c.json"
+
+# a masked encode works and differs from the full one
+seq 0 2 11247 >"$tmp/half.txt"
+"$st" encode --model "$m" --mesh "$data/identity/identity001.ply" --mask "$tmp/half.txt" --out "$tmp/ch.json" \
+  2>/dev/null && ok || bad "masked encode"
+cmp -s "$tmp/c.json" "$tmp/ch.json" && bad "masked code equals full code" || ok
+
+echo "$pass passed, $fail failed"
+[ $fail -eq 0 ]
