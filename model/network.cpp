@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <map>
 #include <optional>
 #include <string>
 #include <type_traits>
@@ -24,7 +25,7 @@ using ops::XcaBackwardSums;
 /// slab is one sequential task with its own accumulators; slabs are reduced
 /// in order, so results do not depend on how many threads ran them.
 struct TilePlan {
-  static constexpr Index kMaxSlabs = 16;
+  static constexpr Index kMaxSlabs = 8;
   Index n = 0, chunk = 1, tiles = 0, slabs = 0;
   TilePlan(Index count, Index chunkSize) : n(count) {
     chunk = std::max<Index>(1, std::min<Index>(chunkSize, std::max<Index>(count, 1)));
@@ -106,6 +107,30 @@ class WorkPool {
   tbb::enumerable_thread_specific<Work<T>> local_;
 };
 
+/// Buffers reused across calls (training loops call the engine thousands of
+/// times; fresh N x w buffers each time would page-fault on every step).
+/// Matrices only grow; callers use the rows they need.
+template <class T>
+struct Arena {
+  explicit Arena(const ModelConfig& c) : config(c), pool(config) {}
+  ModelConfig config;
+  WorkPool<T> pool;
+  std::map<std::string, Mat<T>> mats;
+  std::map<std::string, std::vector<T>> vecs;
+
+  Mat<T>& mat(const std::string& key, Index rows, Index cols) {
+    Mat<T>& m = mats[key];
+    if (m.rows() < rows || m.cols() != cols) m.resize(std::max(rows, m.cols() == cols ? m.rows() : Index(0)), cols);
+    return m;
+  }
+  /// n zeros (the vector keeps its capacity).
+  T* zeros(const std::string& key, size_t n) {
+    std::vector<T>& v = vecs[key];
+    v.assign(n, T(0));
+    return v.data();
+  }
+};
+
 // ------------------------------------------------------------------ MLP4
 /// x (n x in) -> out (n x outDim); caches pre-activations a and activations h.
 template <class T>
@@ -175,13 +200,13 @@ class Block {
 
   /// Pass 1: XCA sums of LN1(xin) over all tokens -> attention.
   XcaAttention<T> attention(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan,
-                            WorkPool<T>& pool) const {
+                            Arena<T>& ar) const {
     const Index w = c_.width, dh = c_.headDim();
     std::vector<Mat<double>> G(plan.slabs, Mat<double>::Zero(w, dh));
     std::vector<RowVec<double>> qsq(plan.slabs, RowVec<double>::Zero(w)), ksq(plan.slabs, RowVec<double>::Zero(w));
     forTiles(plan, [&](Index slab, Index b, Index e) {
       const Index n = e - b;
-      statsTile(X, b, b, n, mod, pool.get(plan.chunk), G[slab], qsq[slab], ksq[slab]);
+      statsTile(X, b, b, n, mod, ar.pool.get(plan.chunk), G[slab], qsq[slab], ksq[slab]);
     });
     for (Index s = 1; s < plan.slabs; ++s) {
       G[0] += G[s];
@@ -194,12 +219,12 @@ class Block {
 
   /// Pass 2: Xout[rows] = block(xin[rows]) for rows < activeRows. Xout may be X.
   void apply(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>& att, const TilePlan& plan,
-             Index activeRows, Mat<T>& Xout, WorkPool<T>& pool) const {
+             Index activeRows, Mat<T>& Xout, Arena<T>& ar) const {
     forTiles(plan, [&](Index, Index b, Index e) {
       e = std::min(e, activeRows);
       if (e <= b) return;
       const Index n = e - b;
-      Work<T>& W = pool.get(plan.chunk);
+      Work<T>& W = ar.pool.get(plan.chunk);
       applyTile(X, b, b, n, mod, att, W);
       Xout.middleRows(b, n) = W.out.topRows(n);
     });
@@ -227,9 +252,9 @@ class Block {
   /// modulation gradients to dmod (K x w).
   void backward(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>& att, const TilePlan& plan,
                 Index activeRows, Mat<T>& dX, T* gradBlock, Mat<T>* dmod, Mat<T>& dXres, Mat<T>& dV,
-                WorkPool<T>& pool) const {
+                Arena<T>& ar) const {
     const Index w = c_.width, dh = c_.headDim(), blockSize = s_.end - s_.begin;
-    std::vector<std::vector<T>> slabGrad(plan.slabs, std::vector<T>(size_t(blockSize), T(0)));
+    T* slabGrad = ar.zeros("block.grad", size_t(plan.slabs * blockSize));
     std::vector<Mat<T>> dP(plan.slabs, Mat<T>::Zero(w, dh));
     // Pass A: MLP, LPI and projection backward per tile; dP sums; dV per token.
     forTiles(plan, [&](Index slab, Index b, Index e) {
@@ -240,8 +265,8 @@ class Block {
       }
       if (eA <= b) return;
       const Index n = eA - b;
-      Work<T>& W = pool.get(plan.chunk);
-      GradView<T> G{slabGrad[slab].data(), s_.begin};
+      Work<T>& W = ar.pool.get(plan.chunk);
+      GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
       forwardTile(W, n, att);
       auto d = W.d.topRows(n);
@@ -265,8 +290,8 @@ class Block {
     // Pass B: dQ, dK, the qkv layer and LN1 per tile; the input gradient.
     forTiles(plan, [&](Index slab, Index b, Index e) {
       const Index n = e - b;
-      Work<T>& W = pool.get(plan.chunk);
-      GradView<T> G{slabGrad[slab].data(), s_.begin};
+      Work<T>& W = ar.pool.get(plan.chunk);
+      GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
       norm1QK(W, n);
       auto dqkv = W.dqkv.topRows(n);
@@ -295,10 +320,10 @@ class Block {
       }
     });
     for (Index s = 1; s < plan.slabs; ++s) {
-      for (Index i = 0; i < blockSize; ++i) slabGrad[0][size_t(i)] += slabGrad[s][size_t(i)];
+      for (Index i = 0; i < blockSize; ++i) slabGrad[i] += slabGrad[s * blockSize + i];
       dm[0] += dm[s];
     }
-    for (Index i = 0; i < blockSize; ++i) gradBlock[i] += slabGrad[0][size_t(i)];
+    for (Index i = 0; i < blockSize; ++i) gradBlock[i] += slabGrad[i];
     // temperature: dtau = sum dS * Ghat
     for (int h = 0; h < c_.heads; ++h) gradBlock[s_.temperature - s_.begin + h] += sums.dtau[h];
     if (mod.table && dmod) {
@@ -416,7 +441,7 @@ Mat<T> styleBackward(const T* P, const ParameterLayout& L, const Mat<T>& table, 
 // ------------------------------------------------------------------ encoder
 template <class T>
 struct EncoderRun {
-  std::vector<Mat<T>> X;  // block inputs X[0..L-1] (+ X[L] row 0 holds the final query token)
+  std::vector<Mat<T>*> X;  // block inputs X[0..L-1] (+ X[L] row 0 holds the final query token), in the arena
   std::vector<XcaAttention<T>> att;
   RowVec<T> xhat;  // final LN of the query token
   T rstd = 0;
@@ -448,21 +473,21 @@ void encoderEmbedTile(const T* P, const ParameterLayout& L, const Mat<T>& pos, c
 
 template <class T>
 EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off,
-                             const ChunkOptions& opt, bool keepAll, WorkPool<T>& pool) {
+                             const ChunkOptions& opt, bool keepAll, Arena<T>& ar) {
   checkSet(pos, off, "encode");
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
   const Index N = pos.rows(), w = c.width, nb = c.encoderBlocks;
   EncoderRun<T> run;
-  run.X.resize(keepAll ? size_t(nb) + 1 : 1);
-  Mat<T>& X0 = run.X[0];
-  X0.resize(N + 1, w);
+  for (Index k = 0; k < (keepAll ? nb + 1 : 1); ++k)
+    run.X.push_back(&ar.mat("enc.X" + std::to_string(k), N + 1, w));
+  Mat<T>& X0 = *run.X[0];
   X0.row(0) = vecOf(P, L.encQuery, w);
   TilePlan ep(N, opt.chunk);
   forTiles(ep, [&](Index, Index b, Index e) {
     const Index n = e - b;
-    Work<T>& W = pool.get(ep.chunk);
+    Work<T>& W = ar.pool.get(ep.chunk);
     encoderEmbedTile(P, L, pos, off, b, n, W);
     auto out = X0.middleRows(b + 1, n);
     ops::linearForward<T>(W.cat.topRows(n), weightOf(P, L.encMerge), biasOf(P, L.encMerge), out);
@@ -471,18 +496,17 @@ EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, con
   Modulation<T> none;
   for (Index bi = 0; bi < nb; ++bi) {
     Block<T> blk(P, L.encBlocks[size_t(bi)], c);
-    const Mat<T>& Xin = keepAll ? run.X[size_t(bi)] : run.X[0];
-    run.att.push_back(blk.attention(Xin, none, plan, pool));
+    const Mat<T>& Xin = keepAll ? *run.X[size_t(bi)] : *run.X[0];
+    run.att.push_back(blk.attention(Xin, none, plan, ar));
     // Only the query token is read after the last block.
     const Index active = bi + 1 == nb ? 1 : N + 1;
     if (keepAll) {
-      run.X[size_t(bi) + 1].resize(N + 1, w);
-      blk.apply(Xin, none, run.att.back(), plan, active, run.X[size_t(bi) + 1], pool);
+      blk.apply(Xin, none, run.att.back(), plan, active, *run.X[size_t(bi) + 1], ar);
     } else {
-      blk.apply(run.X[0], none, run.att.back(), plan, active, run.X[0], pool);
+      blk.apply(*run.X[0], none, run.att.back(), plan, active, *run.X[0], ar);
     }
   }
-  const RowVec<T> q = run.X.back().row(0);
+  const RowVec<T> q = run.X.back()->row(0);
   const T mean = q.sum() / T(w);
   const T var = (q.array() - mean).square().sum() / T(w);
   run.rstd = T(1) / std::sqrt(var + T(c.layerNormEps));
@@ -494,7 +518,7 @@ EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, con
 
 template <class T>
 void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const EncoderRun<T>& run,
-                     const RowVec<T>& dcode, T* grad, const ChunkOptions& opt, WorkPool<T>& pool) {
+                     const RowVec<T>& dcode, T* grad, const ChunkOptions& opt, Arena<T>& ar) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
@@ -508,28 +532,29 @@ void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T
   G.v(L.encNorm.bias, w) += dy;
   RowVec<T> g = dy.cwiseProduct(vecOf(P, L.encNorm.weight, w));
   const T mg = g.sum() / T(w), mgx = g.dot(run.xhat) / T(w);
-  Mat<T> dX = Mat<T>::Zero(N + 1, w);
+  Mat<T>& dX = ar.mat("dX", N + 1, w);
+  dX.topRows(N + 1).setZero();
   dX.row(0) = (g.array() - mg - run.xhat.array() * mgx) * run.rstd;
   TilePlan plan(N + 1, opt.chunk);
-  Mat<T> dXres(N + 1, w), dV(N + 1, w);
+  Mat<T>& dXres = ar.mat("dXres", N + 1, w);
+  Mat<T>& dV = ar.mat("dV", N + 1, w);
   Modulation<T> none;
   for (Index bi = nb - 1; bi >= 0; --bi) {
     const BlockSlot& s = L.encBlocks[size_t(bi)];
     Block<T> blk(P, s, c);
     const Index active = bi + 1 == nb ? 1 : N + 1;
-    blk.backward(run.X[size_t(bi)], none, run.att[size_t(bi)], plan, active, dX, grad + s.begin, nullptr, dXres, dV,
-                 pool);
+    blk.backward(*run.X[size_t(bi)], none, run.att[size_t(bi)], plan, active, dX, grad + s.begin, nullptr, dXres, dV,
+                 ar);
   }
   G.v(L.encQuery, w) += dX.row(0);
   TilePlan ep(N, opt.chunk);
-  std::vector<std::vector<T>> slabGrad(ep.slabs, std::vector<T>(size_t(L.size()), T(0)));
   // The embedding's parameters precede the blocks in the layout: accumulate per slab over that prefix only.
   const Index prefix = L.encQuery;
-  for (auto& v : slabGrad) v.resize(size_t(prefix));
+  T* slabGrad = ar.zeros("embed.grad", size_t(ep.slabs * prefix));
   forTiles(ep, [&](Index slab, Index b, Index e) {
     const Index n = e - b;
-    Work<T>& W = pool.get(ep.chunk);
-    GradView<T> SG{slabGrad[slab].data(), 0};
+    Work<T>& W = ar.pool.get(ep.chunk);
+    GradView<T> SG{slabGrad + slab * prefix, 0};
     encoderEmbedTile(P, L, pos, off, b, n, W);
     auto dm = dX.middleRows(b + 1, n);
     ops::linearBackwardParams<T>(W.cat.topRows(n), dm, SG.W(L.encMerge), SG.b(L.encMerge));
@@ -544,7 +569,7 @@ void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T
     mlp4Backward(P, L.encPosition, W.in3.topRows(n), n, W.ma, W.mh, dcat.leftCols(w), SG, W.e1, nullptr);
   });
   for (Index sl = 0; sl < ep.slabs; ++sl)
-    for (Index i = 0; i < prefix; ++i) grad[i] += slabGrad[sl][size_t(i)];
+    for (Index i = 0; i < prefix; ++i) grad[i] += slabGrad[sl * prefix + i];
 }
 
 // ------------------------------------------------------------------ decoder
@@ -605,7 +630,7 @@ Modulation<T> modulationOf(const DecoderStyle<T>& st, const DecoderCodes<T>& cod
 /// The streaming decoder: block inputs are recomputed per tile instead of stored.
 template <class T>
 Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
-                       const ChunkOptions& opt, WorkPool<T>& pool) {
+                       const ChunkOptions& opt, Arena<T>& ar) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
@@ -622,7 +647,7 @@ Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes
     std::vector<RowVec<double>> qsq(plan.slabs, RowVec<double>::Zero(w)), ksq(plan.slabs, RowVec<double>::Zero(w));
     forTiles(plan, [&](Index slab, Index b, Index e) {
       const Index n = e - b;
-      Work<T>& W = pool.get(plan.chunk);
+      Work<T>& W = ar.pool.get(plan.chunk);
       Mat<T>& tileX = W.e2;  // the tile's tokens, rows [0, n)
       decoderPositionTile(P, L, pos, b, n, W);
       tileX.topRows(n) = W.e1.topRows(n);
@@ -655,27 +680,28 @@ Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes
 /// Decoding with the block inputs kept in one N x w buffer (updated in place).
 template <class T>
 Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
-                    const ChunkOptions& opt, WorkPool<T>& pool) {
+                    const ChunkOptions& opt, Arena<T>& ar) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
   const Index N = pos.rows(), w = c.width;
   const DecoderStyle<T> st = decoderStyle(params, codes);
   TilePlan plan(N, opt.chunk);
-  Mat<T> X(N, w), out(N, 3);
+  Mat<T>& X = ar.mat("X", N, w);
+  Mat<T> out(N, 3);
   forTiles(plan, [&](Index, Index b, Index e) {
-    Work<T>& W = pool.get(plan.chunk);
+    Work<T>& W = ar.pool.get(plan.chunk);
     decoderPositionTile(P, L, pos, b, e - b, W);
     X.middleRows(b, e - b) = W.e1.topRows(e - b);
   });
   for (size_t bi = 0; bi < L.decBlocks.size(); ++bi) {
     Block<T> blk(P, L.decBlocks[bi], c);
     const Modulation<T> mod = modulationOf(st, codes, bi);
-    const XcaAttention<T> att = blk.attention(X, mod, plan, pool);
-    blk.apply(X, mod, att, plan, N, X, pool);
+    const XcaAttention<T> att = blk.attention(X, mod, plan, ar);
+    blk.apply(X, mod, att, plan, N, X, ar);
   }
   forTiles(plan, [&](Index, Index b, Index e) {
-    Work<T>& W = pool.get(plan.chunk);
+    Work<T>& W = ar.pool.get(plan.chunk);
     decoderHeadTile(P, L, X, b, e - b, W);
     out.middleRows(b, e - b) = W.head.topRows(e - b) * T(c.offsetScale);
   });
@@ -685,7 +711,7 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, c
 /// Decoder forward, loss, and (when asked) backward.
 template <class T>
 T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos, const Mat<T>& target,
-               T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, WorkPool<T>& pool) {
+               T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, Arena<T>& ar) {
   checkDecodeInput(params, codes, pos);
   if (target.rows() != pos.rows() || target.cols() != 3)
     throw ShapeError("decoder loss: target offsets must be " + std::to_string(pos.rows()) + " x 3 (got " +
@@ -698,18 +724,20 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   const bool backward = paramGrad || codeGrad;
   const DecoderStyle<T> st = decoderStyle(params, codes);
   TilePlan plan(N, opt.chunk);
-  std::vector<Mat<T>> X(size_t(nb) + 1, Mat<T>(N, w));
+  std::vector<Mat<T>*> Xp;
+  for (Index k = 0; k <= nb; ++k) Xp.push_back(&ar.mat("dec.X" + std::to_string(k), N, w));
+  auto X = [&](size_t k) -> Mat<T>& { return *Xp[k]; };
   std::vector<XcaAttention<T>> att;
   forTiles(plan, [&](Index, Index b, Index e) {
-    Work<T>& W = pool.get(plan.chunk);
+    Work<T>& W = ar.pool.get(plan.chunk);
     decoderPositionTile(P, L, pos, b, e - b, W);
-    X[0].middleRows(b, e - b) = W.e1.topRows(e - b);
+    X(0).middleRows(b, e - b) = W.e1.topRows(e - b);
   });
   for (size_t bi = 0; bi < size_t(nb); ++bi) {
     Block<T> blk(P, L.decBlocks[bi], c);
     const Modulation<T> mod = modulationOf(st, codes, bi);
-    att.push_back(blk.attention(X[bi], mod, plan, pool));
-    blk.apply(X[bi], mod, att.back(), plan, N, X[bi + 1], pool);
+    att.push_back(blk.attention(X(bi), mod, plan, ar));
+    blk.apply(X(bi), mod, att.back(), plan, N, X(bi + 1), ar);
   }
   std::vector<T> ownGrad;
   if (backward && !paramGrad) {
@@ -719,19 +747,20 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   // Head, loss and head backward, per tile.
   const Index headBegin = L.decNorm.weight, headEnd = L.size();
   std::vector<double> slabLoss(size_t(plan.slabs), 0.0);
-  std::vector<std::vector<T>> slabGrad(backward ? plan.slabs : 0, std::vector<T>(size_t(headEnd - headBegin), T(0)));
-  Mat<T> dX(backward ? N : 0, w);
+  const Index headSize = headEnd - headBegin;
+  T* slabGrad = backward ? ar.zeros("head.grad", size_t(plan.slabs * headSize)) : nullptr;
+  Mat<T>& dX = ar.mat("dX", backward ? N : 0, w);
   const T invScale = T(1) / T(c.offsetScale), seed = T(2) * weight / T(3 * N);
   forTiles(plan, [&](Index slab, Index b, Index e) {
     const Index n = e - b;
-    Work<T>& W = pool.get(plan.chunk);
-    decoderHeadTile(P, L, X[size_t(nb)], b, n, W);
+    Work<T>& W = ar.pool.get(plan.chunk);
+    decoderHeadTile(P, L, X(size_t(nb)), b, n, W);
     auto r = W.dhead.topRows(n);
     r = W.head.topRows(n) - target.middleRows(b, n) * invScale;
     slabLoss[size_t(slab)] += double(r.squaredNorm());
     if (!backward) return;
     r *= seed;
-    GradView<T> G{slabGrad[slab].data(), headBegin};
+    GradView<T> G{slabGrad + slab * headSize, headBegin};
     auto dy = W.dy.topRows(n);
     MatRef<T> dyRef(dy);
     mlp4Backward(P, L.decOffset, W.y1.topRows(n), n, W.ma, W.mh, r, G, W.e2, &dyRef);
@@ -744,31 +773,33 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   for (double l : slabLoss) loss += l;
   loss /= double(3 * N);
   if (!backward) return T(loss);
-  for (const auto& g : slabGrad)
-    for (Index i = 0; i < headEnd - headBegin; ++i) paramGrad[headBegin + i] += g[size_t(i)];
+  for (Index s = 0; s < plan.slabs; ++s)
+    for (Index i = 0; i < headSize; ++i) paramGrad[headBegin + i] += slabGrad[s * headSize + i];
   // Blocks, last to first.
-  Mat<T> dXres(N, w), dV(N, w);
+  Mat<T>& dXres = ar.mat("dXres", N, w);
+  Mat<T>& dV = ar.mat("dV", N, w);
   std::vector<Mat<T>> dmod(static_cast<size_t>(nb));
   for (Index bi = nb - 1; bi >= 0; --bi) {
     const BlockSlot& s = L.decBlocks[size_t(bi)];
     Block<T> blk(P, s, c);
     dmod[size_t(bi)] = Mat<T>::Zero(st.mod[size_t(bi)].rows(), w);
-    blk.backward(X[size_t(bi)], modulationOf(st, codes, size_t(bi)), att[size_t(bi)], plan, N, dX,
-                 paramGrad + s.begin, &dmod[size_t(bi)], dXres, dV, pool);
+    blk.backward(X(size_t(bi)), modulationOf(st, codes, size_t(bi)), att[size_t(bi)], plan, N, dX,
+                 paramGrad + s.begin, &dmod[size_t(bi)], dXres, dV, ar);
   }
   // Position MLP.
   {
     const Index pBegin = L.decPosition[0].weight, pEnd = L.decStyle[0].weight;
-    std::vector<std::vector<T>> pg(plan.slabs, std::vector<T>(size_t(pEnd - pBegin), T(0)));
+    const Index pSize = pEnd - pBegin;
+    T* pg = ar.zeros("position.grad", size_t(plan.slabs * pSize));
     forTiles(plan, [&](Index slab, Index b, Index e) {
       const Index n = e - b;
-      Work<T>& W = pool.get(plan.chunk);
+      Work<T>& W = ar.pool.get(plan.chunk);
       decoderPositionTile(P, L, pos, b, n, W);
-      GradView<T> G{pg[slab].data(), pBegin};
+      GradView<T> G{pg + slab * pSize, pBegin};
       mlp4Backward(P, L.decPosition, W.in3.topRows(n), n, W.ma, W.mh, dX.middleRows(b, n), G, W.e2, nullptr);
     });
-    for (const auto& g : pg)
-      for (Index i = 0; i < pEnd - pBegin; ++i) paramGrad[pBegin + i] += g[size_t(i)];
+    for (Index s = 0; s < plan.slabs; ++s)
+      for (Index i = 0; i < pSize; ++i) paramGrad[pBegin + i] += pg[s * pSize + i];
   }
   // Style layers and the shared style MLP, down to the codes.
   GradView<T> G{paramGrad, 0};
@@ -797,6 +828,43 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
 using namespace network_internal;
 
 template <class T>
+struct Workspace<T>::Impl : Arena<T> {
+  using Arena<T>::Arena;
+};
+template <class T>
+Workspace<T>::Workspace() = default;
+template <class T>
+Workspace<T>::~Workspace() = default;
+template <class T>
+Workspace<T>::Workspace(Workspace&&) noexcept = default;
+template <class T>
+Workspace<T>& Workspace<T>::operator=(Workspace&&) noexcept = default;
+template <class T>
+typename Workspace<T>::Impl& Workspace<T>::impl(const ModelConfig& c) {
+  const auto same = [](const ModelConfig& a, const ModelConfig& b) {
+    return a.width == b.width && a.heads == b.heads && a.mlpRatio == b.mlpRatio && a.codeSize == b.codeSize;
+  };
+  if (!impl_ || !same(impl_->config, c)) impl_ = std::make_unique<Impl>(c);
+  return *impl_;
+}
+
+namespace {
+/// The caller's workspace, or a call-local one.
+template <class T>
+struct ArenaFor {
+  ArenaFor(const ModelConfig& c, Workspace<T>* ws) {
+    if (!ws) {
+      local.emplace();
+      ws = &*local;
+    }
+    arena = &ws->impl(c);
+  }
+  std::optional<Workspace<T>> local;
+  Arena<T>* arena;
+};
+}  // namespace
+
+template <class T>
 void DecoderCodes<T>::validate(const ModelConfig& config, Index points) const {
   if (tables.empty()) throw ShapeError("decoder codes: no code given");
   if (tables.size() != 1 && tables.size() != size_t(config.decoderBlocks))
@@ -823,45 +891,47 @@ void DecoderCodes<T>::validate(const ModelConfig& config, Index points) const {
 
 template <class T>
 RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
-                 const ChunkOptions& options) {
-  WorkPool<T> pool(params.config());
-  return encoderForward(params, positions, offsets, options, false, pool).code;
+                 const ChunkOptions& options, Workspace<T>* workspace) {
+  ArenaFor<T> a(params.config(), workspace);
+  return encoderForward(params, positions, offsets, options, false, *a.arena).code;
 }
 
 template <class T>
 Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
-              const ChunkOptions& options) {
+              const ChunkOptions& options, Workspace<T>* workspace) {
   checkDecodeInput(params, codes, positions);
   if (positions.rows() == 0) return Mat<T>(0, 3);
-  WorkPool<T> pool(params.config());
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
   const double stored = double(positions.rows()) * params.config().width * sizeof(T);
-  if (stored <= double(options.memoryBudget)) return decodeStored(params, codes, positions, options, pool);
-  return decodeRecompute(params, codes, positions, options, pool);
+  if (stored <= double(options.memoryBudget)) return decodeStored(params, codes, positions, options, ar);
+  return decodeRecompute(params, codes, positions, options, ar);
 }
 
 template <class T>
 T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
-                  const ChunkOptions& options) {
+                  const ChunkOptions& options, Workspace<T>* workspace) {
   if (grad.values.size() != params.values.size()) throw ShapeError("lossAndGradient: gradient buffer size mismatch");
-  WorkPool<T> pool(params.config());
-  const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, pool);
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
   std::vector<Mat<T>> dcode;
   const T loss = decoderTrain(params, DecoderCodes<T>::global(run.code), sample.decoderPositions,
-                              sample.decoderOffsets, grad.data(), &dcode, weight, options, pool);
+                              sample.decoderOffsets, grad.data(), &dcode, weight, options, ar);
   encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, RowVec<T>(dcode[0].row(0)),
-                  grad.data(), options, pool);
+                  grad.data(), options, ar);
   return loss;
 }
 
 template <class T>
 T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
                          const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad,
-                         T weight, const ChunkOptions& options) {
+                         T weight, const ChunkOptions& options, Workspace<T>* workspace) {
   if (paramGrad && paramGrad->values.size() != params.values.size())
     throw ShapeError("decoderLossAndGradient: gradient buffer size mismatch");
-  WorkPool<T> pool(params.config());
+  ArenaFor<T> a(params.config(), workspace);
   return decoderTrain(params, codes, positions, targetOffsets, paramGrad ? paramGrad->data() : nullptr, codeGrad,
-                      weight, options, pool);
+                      weight, options, *a.arena);
 }
 
 namespace {
@@ -874,8 +944,11 @@ double mlp4Flops(double in, double w, double out) { return 2 * (in * w + 2 * w *
 }  // namespace
 
 double encoderForwardFlops(const ModelConfig& c, Index points) {
-  const double w = c.width;
-  const double perToken = 2 * mlp4Flops(3, w, w) + 2 * 2 * w * w + c.encoderBlocks * blockFlops(c);
+  const double w = c.width, dh = c.headDim();
+  // After the last block only the query token is read: that block needs Q, K
+  // and their sums from every token, the rest for one token only.
+  const double lastBlock = 2 * (2 * w * w) + 2 * w * dh;
+  const double perToken = 2 * mlp4Flops(3, w, w) + 2 * 2 * w * w + (c.encoderBlocks - 1) * blockFlops(c) + lastBlock;
   return perToken * double(points);
 }
 
@@ -887,12 +960,15 @@ double decoderForwardFlops(const ModelConfig& c, Index points) {
 
 #define ST_INSTANTIATE(T)                                                                                         \
   template struct DecoderCodes<T>;                                                                                \
-  template RowVec<T> encode<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const ChunkOptions&);           \
-  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&);     \
+  template class Workspace<T>;                                                                                    \
+  template RowVec<T> encode<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const ChunkOptions&,            \
+                               Workspace<T>*);                                                                    \
+  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&,      \
+                            Workspace<T>*);                                                                       \
   template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T,                  \
-                                const ChunkOptions&);                                                             \
+                                const ChunkOptions&, Workspace<T>*);                                              \
   template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&, \
-                                       Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&);
+                                       Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*);
 ST_INSTANTIATE(float)
 ST_INSTANTIATE(double)
 #undef ST_INSTANTIATE

@@ -14,6 +14,7 @@
 // normalisation by position_center/position_scale/offset_scale happens inside.
 #pragma once
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "model/parameters.h"
@@ -27,6 +28,24 @@ struct ChunkOptions {
   /// decode(): keep the N x w block inputs in memory while they fit in this many
   /// bytes; above it, recompute them per tile (exact, ~2x the arithmetic, O(chunk) memory).
   size_t memoryBudget = size_t(512) << 20;
+};
+
+/// Buffers kept between calls with one model (training loops, batch decoding):
+/// large N x w buffers are allocated once instead of page-faulted on every
+/// call. Optional everywhere; one workspace must not serve concurrent calls.
+template <class T>
+class Workspace {
+ public:
+  Workspace();
+  ~Workspace();
+  Workspace(Workspace&&) noexcept;
+  Workspace& operator=(Workspace&&) noexcept;
+  struct Impl;
+  /// (internal) the buffers for this config, created or rebuilt on demand.
+  Impl& impl(const ModelConfig& config);
+
+ private:
+  std::unique_ptr<Impl> impl_;
 };
 
 /// The codes that drive the decoder's style modulation.
@@ -51,13 +70,13 @@ struct DecoderCodes {
 /// target - canonical), N >= 1. Returns 1 x C.
 template <class T>
 RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
-                 const ChunkOptions& options = {});
+                 const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// Offsets (N x 3, model units) at canonical positions (N x 3), with the full
 /// decoded set as context.
 template <class T>
 Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
-              const ChunkOptions& options = {});
+              const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// One training shape: the encoder's input set and the decoder's target set.
 template <class T>
@@ -71,16 +90,17 @@ struct ShapeSample {
 /// Adds weight * dLoss/dParams to grad (same layout) and returns the loss.
 template <class T>
 T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
-                  const ChunkOptions& options = {});
+                  const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// The same loss with given codes instead of the encoder. Adds weight * gradients
 /// to paramGrad (if not null) and to codeGrad (if not null; resized like codes.tables).
 template <class T>
 T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
                          const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad,
-                         T weight, const ChunkOptions& options = {});
+                         T weight, const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
-/// Floating-point operations of one forward pass (multiply-adds count 2), for GFLOP/s reports.
+/// Floating-point operations of one forward pass (multiply-adds count 2) that
+/// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.
 double encoderForwardFlops(const ModelConfig& config, Index points);
 double decoderForwardFlops(const ModelConfig& config, Index points);
 
