@@ -32,7 +32,12 @@ endif()
 # Eigen runs single-threaded inside each tile; TBB distributes the tiles.
 add_compile_definitions(EIGEN_DONT_PARALLELIZE)
 if(ST_SANITIZE)
-  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
+  # The sanitizers turn GCC 12's AVX-512 intrinsics false positive (see above)
+  # into -Wuninitialized as well.
+  target_compile_options(st_warnings INTERFACE -Wno-uninitialized)
+  # -O1 keeps the instrumented build quick; -UNDEBUG turns Eigen's index checks on.
+  add_compile_options(-O1 -UNDEBUG -fsanitize=address,undefined -fno-omit-frame-pointer
+                      -fno-sanitize-recover=undefined)
   add_link_options(-fsanitize=address,undefined)
 endif()
 

@@ -202,3 +202,30 @@ TEST(Network, RejectsMismatchedShapes) {
 
 }  // namespace
 }  // namespace st
+
+namespace st {
+namespace {
+
+TEST(Network, WorkspaceReuseGivesTheSameResults) {
+  // One workspace across calls of different sizes and kinds (buffers only grow;
+  // stale rows from a larger call must never leak into a smaller one).
+  const Parameters<float> p = randomParameters(tinyConfig(), 14).cast<float>();
+  Workspace<float> ws;
+  ChunkOptions o;
+  o.chunk = 16;
+  for (Index n : {Index(300), Index(120), Index(301)}) {
+    const ShapeSample<float> s = castSample<float>(randomSample(n, n + 7, 500 + uint64_t(n)));
+    Parameters<float> g1(p.layout), g2(p.layout);
+    const float l1 = lossAndGradient(p, s, g1, 1.0f, o);
+    const float l2 = lossAndGradient(p, s, g2, 1.0f, o, &ws);
+    EXPECT_EQ(l1, l2);
+    EXPECT_EQ(g1.values, g2.values);
+    const RowVec<float> z = encode(p, s.encoderPositions, s.encoderOffsets, o);
+    EXPECT_EQ(z, encode(p, s.encoderPositions, s.encoderOffsets, o, &ws));
+    const auto codes = DecoderCodes<float>::global(z);
+    EXPECT_EQ(decode(p, codes, s.decoderPositions, o), decode(p, codes, s.decoderPositions, o, &ws));
+  }
+}
+
+}  // namespace
+}  // namespace st
