@@ -47,7 +47,7 @@ void BM_TrainStep(benchmark::State& state) {
   state.counters["encoder_tokens"] = double(n);
   state.counters["decoder_tokens"] = double(n);
 }
-BENCHMARK(BM_TrainStep)->Args({20000, 256})->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
+BENCHMARK(BM_TrainStep)->ArgNames({"tokens", "chunk"})->Args({20000, 256})->Args({20000, 128})->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
 
 void BM_Decode(benchmark::State& state) {
   const Index n = state.range(0);
@@ -59,8 +59,8 @@ void BM_Decode(benchmark::State& state) {
   o.memoryBudget = state.range(2) ? size_t(1) << 40 : 0;  // 1: store block inputs, 0: recompute them
   for (auto _ : state) benchmark::DoNotOptimize(decode(p, codes, pos, o).data());
   state.counters["points_per_second"] = benchmark::Counter(double(n), benchmark::Counter::kIsIterationInvariantRate);
-  state.counters["GFLOP/s"] = benchmark::Counter(decoderForwardFlops(p.config(), n) * 1e-9,
-                                                 benchmark::Counter::kIsIterationInvariantRate);
+  state.counters["GFLOP/s"] =
+      benchmark::Counter(decoderForwardFlops(p.config(), n) * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
 }
 BENCHMARK(BM_Decode)
     ->ArgNames({"points", "chunk", "stored"})
@@ -75,8 +75,8 @@ void BM_Encode(benchmark::State& state) {
   const Mat<float> pos = randomPoints(n, 7, 1.0), off = randomPoints(n, 8, 0.1);
   for (auto _ : state) benchmark::DoNotOptimize(encode(p, pos, off).data());
   state.counters["points_per_second"] = benchmark::Counter(double(n), benchmark::Counter::kIsIterationInvariantRate);
-  state.counters["GFLOP/s"] = benchmark::Counter(encoderForwardFlops(p.config(), n) * 1e-9,
-                                                 benchmark::Counter::kIsIterationInvariantRate);
+  state.counters["GFLOP/s"] =
+      benchmark::Counter(encoderForwardFlops(p.config(), n) * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
 }
 BENCHMARK(BM_Encode)->Arg(20000)->Unit(benchmark::kMillisecond)->UseRealTime();
 

@@ -11,8 +11,7 @@
 
 namespace st::io {
 
-AtomicFile::AtomicFile(const std::string& path)
-    : path_(path), temp_(path + ".tmp." + std::to_string(::getpid())) {
+AtomicFile::AtomicFile(const std::string& path) : path_(path), temp_(path + ".tmp." + std::to_string(::getpid())) {
   file_ = std::fopen(temp_.c_str(), "wb");
   if (!file_) throw IoError(path_ + ": cannot create file (" + std::strerror(errno) + ")");
 }

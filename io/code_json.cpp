@@ -10,8 +10,7 @@ namespace st::io {
 
 namespace {
 
-std::vector<float> codeArray(const nlohmann::json& a, const std::string& file, const std::string& name,
-                             int expected) {
+std::vector<float> codeArray(const nlohmann::json& a, const std::string& file, const std::string& name, int expected) {
   if (!a.is_array()) throw FormatError(file + ": code '" + name + "' is not an array");
   if (expected > 0 && a.size() != size_t(expected))
     throw FormatError(file + ": code '" + name + "' has " + std::to_string(a.size()) + " values, the model expects " +
@@ -22,7 +21,8 @@ std::vector<float> codeArray(const nlohmann::json& a, const std::string& file, c
   for (const auto& x : a) {
     if (!x.is_number()) throw FormatError(file + ": code '" + name + "' holds a non-number");
     const double d = x.get<double>();
-    if (!std::isfinite(d) || std::abs(d) > 3.0e38) throw FormatError(file + ": code '" + name + "' holds a non-finite value");
+    if (!std::isfinite(d) || std::abs(d) > 3.0e38)
+      throw FormatError(file + ": code '" + name + "' holds a non-finite value");
     v.push_back(float(d));
   }
   return v;

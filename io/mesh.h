@@ -13,6 +13,8 @@ struct Mesh {
   Mat<float> vertices;  ///< V x 3
   Faces faces;          ///< F x 3, indices into vertices
   Mat<float> uv;        ///< V x 2 per-vertex texture coordinates, or empty
+  Mat<float> texcoords; ///< T x 2 per-corner texture coordinates (OBJ vt, PLY texcoord), or empty
+  Faces faceTexcoords;  ///< F x 3 indices into texcoords (one per face corner), or empty
 };
 
 }  // namespace st::io

@@ -42,11 +42,20 @@ std::vector<float> finiteFloats(const StTensor& t, const std::string& file) {
   return v;
 }
 
-const std::set<std::string> kConfigKeys = {"format",      "width",          "heads",
-                                           "encoder_blocks", "decoder_blocks", "mlp_ratio",
-                                           "code_size",   "layer_norm_eps", "position_center",
-                                           "position_scale", "offset_scale", "units",
-                                           "identity_code_size", "expression_inputs"};
+const std::set<std::string> kConfigKeys = {"format",
+                                           "width",
+                                           "heads",
+                                           "encoder_blocks",
+                                           "decoder_blocks",
+                                           "mlp_ratio",
+                                           "code_size",
+                                           "layer_norm_eps",
+                                           "position_center",
+                                           "position_scale",
+                                           "offset_scale",
+                                           "units",
+                                           "identity_code_size",
+                                           "expression_inputs"};
 
 }  // namespace
 
@@ -163,7 +172,9 @@ Model loadModel(const std::string& path) {
   m.canonical.vertices = Eigen::Map<const Mat<float>>(vv.data(), V, 3);
   const std::vector<int32_t> ff = cf.as<int32_t>();
   for (int32_t i : ff)
-    if (i < 0 || i >= V) fail(path, "tensor 'canonical.faces' holds vertex index " + std::to_string(i) + " outside [0, " + std::to_string(V) + ")");
+    if (i < 0 || i >= V)
+      fail(path, "tensor 'canonical.faces' holds vertex index " + std::to_string(i) + " outside [0, " +
+                     std::to_string(V) + ")");
   m.canonical.faces = Eigen::Map<const Faces>(ff.data(), F, 3);
   if (f.find("canonical.uv")) {
     const StTensor& uv = require(f, path, "canonical.uv", DType::F32, {V, 2});
@@ -182,7 +193,9 @@ Model loadModel(const std::string& path) {
     EncoderSamples s;
     s.face = sf.as<int32_t>();
     for (int32_t i : s.face)
-      if (i < 0 || i >= F) fail(path, "tensor 'encoder.samples.face' holds face index " + std::to_string(i) + " outside [0, " + std::to_string(F) + ")");
+      if (i < 0 || i >= F)
+        fail(path, "tensor 'encoder.samples.face' holds face index " + std::to_string(i) + " outside [0, " +
+                       std::to_string(F) + ")");
     const std::vector<float> b = finiteFloats(sb, path);
     s.barycentric = Eigen::Map<const Mat<float>>(b.data(), S, 3);
     for (int64_t i = 0; i < S; ++i) {
@@ -210,8 +223,7 @@ void saveModel(const std::string& path, const Model& m) {
   if (m.canonical.uv.size()) f.add("canonical.uv", DType::F32, {V, 2}, m.canonical.uv.data());
   if (m.samples) {
     f.add("encoder.samples.face", DType::I32, {int64_t(m.samples->face.size())}, m.samples->face.data());
-    f.add("encoder.samples.barycentric", DType::F32, {m.samples->barycentric.rows(), 3},
-          m.samples->barycentric.data());
+    f.add("encoder.samples.barycentric", DType::F32, {m.samples->barycentric.rows(), 3}, m.samples->barycentric.data());
   }
   writeSafetensors(path, f);
 }

@@ -1,5 +1,7 @@
 #include "io/ply.h"
 
+#include <cerrno>
+#include <charconv>
 #include <cmath>
 #include <cstring>
 #include <sstream>
@@ -13,6 +15,7 @@ namespace st::io {
 namespace {
 
 enum class Scalar { I8, U8, I16, U16, I32, U32, F32, F64, None };
+enum class Format { Ascii, BinaryLE, BinaryBE };
 
 Scalar scalarFromName(const std::string& s) {
   if (s == "char" || s == "int8") return Scalar::I8;
@@ -47,49 +50,136 @@ size_t scalarSize(Scalar s) {
 
 bool isInteger(Scalar s) { return s != Scalar::F32 && s != Scalar::F64; }
 
-double readScalar(const char* p, Scalar s) {
-  switch (s) {
-    case Scalar::I8: return double(*reinterpret_cast<const int8_t*>(p));
-    case Scalar::U8: return double(*reinterpret_cast<const uint8_t*>(p));
-    case Scalar::I16: { int16_t v; std::memcpy(&v, p, 2); return v; }
-    case Scalar::U16: { uint16_t v; std::memcpy(&v, p, 2); return v; }
-    case Scalar::I32: { int32_t v; std::memcpy(&v, p, 4); return v; }
-    case Scalar::U32: { uint32_t v; std::memcpy(&v, p, 4); return v; }
-    case Scalar::F32: { float v; std::memcpy(&v, p, 4); return v; }
-    case Scalar::F64: { double v; std::memcpy(&v, p, 8); return v; }
-    default: return 0;
-  }
-}
-
 struct Property {
   std::string name;
   Scalar type = Scalar::None;       // scalar type, or list item type
   Scalar countType = Scalar::None;  // != None: a list
+  bool isList() const { return countType != Scalar::None; }
 };
 
 struct Element {
   std::string name;
   uint64_t count = 0;
   std::vector<Property> props;
-  bool fixedSize() const {
-    for (const Property& p : props)
-      if (p.countType != Scalar::None) return false;
-    return true;
-  }
-  size_t rowSize() const {
+  /// The fewest bytes (binary) one record can take.
+  size_t minRecordBytes() const {
     size_t s = 0;
-    for (const Property& p : props) s += scalarSize(p.type);
+    for (const Property& p : props) s += scalarSize(p.isList() ? p.countType : p.type);
     return s;
   }
 };
 
+std::string printable(const char* b, const char* e);
+
+/// Reads the body value by value, in either encoding, never past the end.
+class Body {
+ public:
+  Body(const std::string& bytes, size_t start, Format f, const std::string& file)
+      : d_(bytes.data()), size_(bytes.size()), pos_(start), format_(f), file_(file) {}
+
+  double next(Scalar t) {
+    if (format_ == Format::Ascii) return nextAscii(t);
+    const size_t n = scalarSize(t);
+    if (n > size_ - pos_) fail("truncated: a value is missing at byte " + std::to_string(pos_));
+    unsigned char b[8];
+    std::memcpy(b, d_ + pos_, n);
+    if (format_ == Format::BinaryBE)
+      for (size_t i = 0; i < n / 2; ++i) std::swap(b[i], b[n - 1 - i]);
+    pos_ += n;
+    switch (t) {
+      case Scalar::I8: return double(int8_t(b[0]));
+      case Scalar::U8: return double(b[0]);
+      case Scalar::I16: { int16_t v; std::memcpy(&v, b, 2); return v; }
+      case Scalar::U16: { uint16_t v; std::memcpy(&v, b, 2); return v; }
+      case Scalar::I32: { int32_t v; std::memcpy(&v, b, 4); return v; }
+      case Scalar::U32: { uint32_t v; std::memcpy(&v, b, 4); return v; }
+      case Scalar::F32: { float v; std::memcpy(&v, b, 4); return v; }
+      case Scalar::F64: { double v; std::memcpy(&v, b, 8); return v; }
+      default: return 0;
+    }
+  }
+
+  size_t bytesLeft() const { return size_ - pos_; }
+  /// Where the reader stands, for messages: a byte offset or an ascii line.
+  std::string where() const {
+    if (format_ != Format::Ascii) return "byte " + std::to_string(pos_);
+    return "line " + std::to_string(line_);
+  }
+  /// After the last element: only whitespace may follow (ascii), at most a newline (binary).
+  void finish() {
+    if (format_ == Format::Ascii) {
+      skipSpace();
+      if (pos_ != size_) fail("unexpected data after the last element (" + where() + ")");
+    } else if (size_ - pos_ > 1 || (size_ - pos_ == 1 && d_[pos_] != '\n')) {
+      fail(std::to_string(size_ - pos_) + " unexpected trailing bytes after the last element (" + where() + ")");
+    }
+  }
+  void setLine(long l) { line_ = l; }
+  [[noreturn]] void fail(const std::string& what) const { throw FormatError(file_ + ": " + what); }
+
+ private:
+  void skipSpace() {
+    while (pos_ < size_ && (d_[pos_] == ' ' || d_[pos_] == '\t' || d_[pos_] == '\r' || d_[pos_] == '\n')) {
+      if (d_[pos_] == '\n') ++line_;
+      ++pos_;
+    }
+  }
+  double nextAscii(Scalar t) {
+    skipSpace();
+    if (pos_ >= size_) fail("truncated: a value is missing at the end of the file (" + where() + ")");
+    const char* b = d_ + pos_;
+    const char* e = b;
+    while (e < d_ + size_ && !std::isspace(static_cast<unsigned char>(*e))) ++e;
+    double v = 0;
+    if (isInteger(t)) {
+      long long x = 0;
+      auto r = std::from_chars(b, e, x);
+      if (r.ec != std::errc() || r.ptr != e) fail("not an integer: '" + printable(b, e) + "' (" + where() + ")");
+      v = double(x);
+    } else {
+      auto r = std::from_chars(b, e, v);
+      if (r.ec == std::errc::result_out_of_range) v = HUGE_VAL;  // reported as non-finite by the caller
+      else if (r.ec != std::errc() || r.ptr != e)
+        fail("not a number: '" + printable(b, e) + "' (" + where() + ")");
+    }
+    pos_ = size_t(e - d_);
+    return v;
+  }
+
+  const char* d_;
+  size_t size_, pos_;
+  Format format_;
+  const std::string& file_;
+  long line_ = 0;
+};
+
+/// A token for an error message: at most 24 characters, non-printables as '?'.
+std::string printable(const char* b, const char* e) {
+  std::string s;
+  for (const char* c = b; c < e && s.size() < 24; ++c) s.push_back(std::isprint(static_cast<unsigned char>(*c)) ? *c : '?');
+  if (e - b > 24) s += "...";
+  return s;
+}
+
+bool inRange(double v, Scalar t) {
+  switch (t) {
+    case Scalar::I8: return v >= -128 && v <= 127;
+    case Scalar::U8: return v >= 0 && v <= 255;
+    case Scalar::I16: return v >= -32768 && v <= 32767;
+    case Scalar::U16: return v >= 0 && v <= 65535;
+    case Scalar::I32: return v >= -2147483648.0 && v <= 2147483647.0;
+    case Scalar::U32: return v >= 0 && v <= 4294967295.0;
+    default: return true;
+  }
+}
+
 }  // namespace
 
 Mesh parsePly(const std::string& bytes, const std::string& file) {
-  auto fail = [&](const std::string& what) -> void { throw FormatError(file + ": " + what); };
+  auto fail = [&](const std::string& what) { throw FormatError(file + ": " + what); };
   // ---- header
-  const size_t headerEnd = bytes.find("end_header");
   if (bytes.compare(0, 3, "ply") != 0) fail("not a PLY file (no 'ply' magic)");
+  const size_t headerEnd = bytes.find("end_header");
   if (headerEnd == std::string::npos) fail("no end_header in the PLY header");
   size_t dataStart = bytes.find('\n', headerEnd);
   if (dataStart == std::string::npos) fail("header ends without a newline after end_header");
@@ -99,6 +189,7 @@ Mesh parsePly(const std::string& bytes, const std::string& file) {
   std::vector<Element> elements;
   int lineNo = 0;
   bool formatSeen = false;
+  Format format = Format::BinaryLE;
   while (std::getline(header, line)) {
     ++lineNo;
     if (!line.empty() && line.back() == '\r') line.pop_back();
@@ -110,8 +201,10 @@ Mesh parsePly(const std::string& bytes, const std::string& file) {
     if (kw == "format") {
       std::string fmt, ver;
       ls >> fmt >> ver;
-      if (fmt != "binary_little_endian")
-        fail(at + ": PLY format '" + fmt + "' is not supported yet (binary_little_endian only)");
+      if (fmt == "ascii") format = Format::Ascii;
+      else if (fmt == "binary_little_endian") format = Format::BinaryLE;
+      else if (fmt == "binary_big_endian") format = Format::BinaryBE;
+      else fail(at + ": unknown PLY format '" + fmt + "'");
       if (ver != "1.0") fail(at + ": PLY version '" + ver + "' (expected 1.0)");
       formatSeen = true;
     } else if (kw == "element") {
@@ -147,111 +240,142 @@ Mesh parsePly(const std::string& bytes, const std::string& file) {
   if (!formatSeen) fail("the PLY header has no format line");
 
   // ---- body
+  Body body(bytes, dataStart, format, file);
+  body.setLine(lineNo + 2);  // the first line after end_header
   Mesh mesh;
-  size_t pos = dataStart;
-  const size_t size = bytes.size();
-  const char* d = bytes.data();
+  std::vector<int32_t> tris, cornerUv;
+  std::vector<float> texcoords;
   bool haveVertices = false;
   for (const Element& e : elements) {
     const std::string where = "element '" + e.name + "'";
-    if (e.fixedSize()) {
-      const size_t row = e.rowSize();
-      if (row && e.count > (size - pos) / row)
-        fail(where + ": " + std::to_string(e.count) + " records of " + std::to_string(row) +
-             " bytes overrun the file at byte " + std::to_string(pos));
-    } else if (e.count > size - pos) {
-      fail(where + ": count " + std::to_string(e.count) + " exceeds the bytes left at byte " + std::to_string(pos));
-    }
-    if (e.name == "vertex") {
-      haveVertices = true;
-      int ix = -1, iy = -1, iz = -1, iu = -1, iv = -1;
-      for (size_t k = 0; k < e.props.size(); ++k) {
-        const std::string& n = e.props[k].name;
-        if (e.props[k].countType != Scalar::None) continue;
+    // No count is trusted: a record takes at least minRecordBytes (binary) or 2 chars per value (ascii).
+    const size_t minBytes = format == Format::Ascii ? 2 * std::max<size_t>(e.props.size(), 1) : e.minRecordBytes();
+    if (minBytes && e.count > body.bytesLeft() / minBytes)
+      fail(where + ": " + std::to_string(e.count) + " records cannot fit in the " + std::to_string(body.bytesLeft()) +
+           " bytes left (" + body.where() + ")");
+    const bool isVertex = e.name == "vertex", isFace = e.name == "face", isStrips = e.name == "tristrips";
+    int ix = -1, iy = -1, iz = -1, iu = -1, iv = -1, iIdx = -1, iTex = -1;
+    for (size_t k = 0; k < e.props.size(); ++k) {
+      const Property& p = e.props[k];
+      const std::string& n = p.name;
+      if (!p.isList()) {
         if (n == "x") ix = int(k);
         if (n == "y") iy = int(k);
         if (n == "z") iz = int(k);
         if (n == "u" || n == "s" || n == "texture_u") iu = int(k);
         if (n == "v" || n == "t" || n == "texture_v") iv = int(k);
+      } else {
+        if (n == "vertex_indices" || n == "vertex_index") iIdx = int(k);
+        if (n == "texcoord") iTex = int(k);
       }
+    }
+    if (isVertex) {
+      if (haveVertices) fail("more than one vertex element");
       if (ix < 0 || iy < 0 || iz < 0) fail(where + ": needs scalar properties x, y and z");
-      if (!e.fixedSize()) fail(where + ": list properties on vertices are not supported");
-      std::vector<size_t> offs(e.props.size());
-      size_t o = 0;
-      for (size_t k = 0; k < e.props.size(); ++k) {
-        offs[k] = o;
-        o += scalarSize(e.props[k].type);
-      }
+      haveVertices = true;
       mesh.vertices.resize(Index(e.count), 3);
-      const bool uv = iu >= 0 && iv >= 0;
-      if (uv) mesh.uv.resize(Index(e.count), 2);
-      for (uint64_t i = 0; i < e.count; ++i, pos += o) {
-        const int idx[3] = {ix, iy, iz};
-        for (int c = 0; c < 3; ++c) {
-          const double v = readScalar(d + pos + offs[size_t(idx[c])], e.props[size_t(idx[c])].type);
-          if (!std::isfinite(v))
-            fail("vertex " + std::to_string(i) + " has a non-finite coordinate (byte " + std::to_string(pos) + ")");
-          mesh.vertices(Index(i), c) = float(v);
-        }
-        if (uv) {
-          mesh.uv(Index(i), 0) = float(readScalar(d + pos + offs[size_t(iu)], e.props[size_t(iu)].type));
-          mesh.uv(Index(i), 1) = float(readScalar(d + pos + offs[size_t(iv)], e.props[size_t(iv)].type));
-        }
-      }
-      continue;
+      if (iu >= 0 && iv >= 0) mesh.uv.resize(Index(e.count), 2);
     }
-    const bool isFace = e.name == "face";
-    std::vector<int32_t> tris;
-    int listIndex = -1;
-    if (isFace) {
-      for (size_t k = 0; k < e.props.size(); ++k)
-        if (e.props[k].countType != Scalar::None &&
-            (e.props[k].name == "vertex_indices" || e.props[k].name == "vertex_index"))
-          listIndex = int(k);
-      if (listIndex < 0) fail(where + ": needs a list property vertex_indices or vertex_index");
-      if (!isInteger(e.props[size_t(listIndex)].type)) fail(where + ": vertex indices must be integers");
-      if (!haveVertices) fail(where + ": faces come before the vertices");
-      tris.reserve(size_t(std::min<uint64_t>(e.count, 1u << 26)) * 3);
-    }
+    if ((isFace || isStrips) && iIdx < 0) fail(where + ": needs a list property vertex_indices or vertex_index");
+    if ((isFace || isStrips) && !isInteger(e.props[size_t(iIdx)].type)) fail(where + ": vertex indices must be integers");
+    if ((isFace || isStrips) && !haveVertices) fail(where + ": comes before the vertex element");
     const int64_t V = mesh.vertices.rows();
+    std::vector<int32_t> list;
+    std::vector<double> tex;
     for (uint64_t i = 0; i < e.count; ++i) {
+      bool hasTex = false;
       for (size_t k = 0; k < e.props.size(); ++k) {
         const Property& p = e.props[k];
-        if (p.countType == Scalar::None) {
-          if (pos + scalarSize(p.type) > size) fail(where + ": truncated at byte " + std::to_string(pos));
-          pos += scalarSize(p.type);
+        if (!p.isList()) {
+          const double v = body.next(p.type);
+          if (isVertex) {
+            const int c = int(k) == ix ? 0 : int(k) == iy ? 1 : int(k) == iz ? 2 : -1;
+            if (c >= 0) {
+              if (!std::isfinite(v) || std::abs(v) > 3.0e38)
+                fail("vertex " + std::to_string(i) + " has a non-finite coordinate (" + body.where() + ")");
+              mesh.vertices(Index(i), c) = float(v);
+            } else if (mesh.uv.size() && (int(k) == iu || int(k) == iv)) {
+              if (!std::isfinite(v)) fail("vertex " + std::to_string(i) + " has a non-finite UV (" + body.where() + ")");
+              mesh.uv(Index(i), int(k) == iu ? 0 : 1) = float(v);
+            }
+          }
           continue;
         }
-        if (pos + scalarSize(p.countType) > size) fail(where + ": truncated at byte " + std::to_string(pos));
-        const double cnt = readScalar(d + pos, p.countType);
-        pos += scalarSize(p.countType);
-        if (cnt < 0) fail(where + ": negative list length at byte " + std::to_string(pos));
+        const double cnt = body.next(p.countType);
+        if (cnt < 0) fail(where + ": negative list length (" + body.where() + ")");
         const uint64_t n = uint64_t(cnt);
-        const size_t is = scalarSize(p.type);
-        if (n > (size - pos) / is)
-          fail(where + ": record " + std::to_string(i) + " list of " + std::to_string(n) +
-               " overruns the file at byte " + std::to_string(pos));
-        if (isFace && int(k) == listIndex) {
-          if (n < 3) fail("face " + std::to_string(i) + " has " + std::to_string(n) + " vertices (byte " + std::to_string(pos) + ")");
-          std::vector<int32_t> poly(n);
-          for (uint64_t j = 0; j < n; ++j) {
-            const double v = readScalar(d + pos + j * is, p.type);
-            if (v < 0 || v >= double(V))
-              fail("face " + std::to_string(i) + " references vertex " + std::to_string((long long)v) +
-                   " outside [0, " + std::to_string(V) + ") (byte " + std::to_string(pos + j * is) + ")");
-            poly[j] = int32_t(v);
-          }
-          for (uint64_t j = 1; j + 1 < n; ++j) tris.insert(tris.end(), {poly[0], poly[j], poly[j + 1]});
+        const size_t minItem = format == Format::Ascii ? 2 : scalarSize(p.type);
+        if (n > body.bytesLeft() / minItem)
+          fail(where + ": record " + std::to_string(i) + " lists " + std::to_string(n) + " values past the end (" +
+               body.where() + ")");
+        const bool wanted = (isFace || isStrips) && (int(k) == iIdx || int(k) == iTex);
+        if (!wanted) {
+          for (uint64_t j = 0; j < n; ++j) body.next(p.type);
+          continue;
         }
-        pos += n * is;
+        if (int(k) == iTex) {
+          tex.resize(n);
+          for (uint64_t j = 0; j < n; ++j) {
+            tex[j] = body.next(p.type);
+            if (!std::isfinite(tex[j])) fail("face " + std::to_string(i) + " has a non-finite texcoord (" + body.where() + ")");
+          }
+          hasTex = true;
+          continue;
+        }
+        list.resize(n);
+        for (uint64_t j = 0; j < n; ++j) {
+          const double v = body.next(p.type);
+          if (isStrips && v == -1) {
+            list[j] = -1;
+            continue;
+          }
+          if (v < 0 || v >= double(V) || !inRange(v, p.type))
+            fail(std::string(isFace ? "face " : "strip ") + std::to_string(i) + " references vertex " +
+                 std::to_string((long long)v) + " outside [0, " + std::to_string(V) + ") (" + body.where() + ")");
+          list[j] = int32_t(v);
+        }
+      }
+      if (isFace) {
+        const size_t n = list.size();
+        if (n < 3) fail("face " + std::to_string(i) + " has " + std::to_string(n) + " vertices (" + body.where() + ")");
+        if (hasTex && tex.size() != 2 * n)
+          fail("face " + std::to_string(i) + " has " + std::to_string(tex.size()) + " texcoord values for " +
+               std::to_string(n) + " corners (" + body.where() + ")");
+        const int32_t t0 = int32_t(texcoords.size() / 2);
+        if (hasTex) texcoords.insert(texcoords.end(), tex.begin(), tex.end());
+        for (size_t j = 1; j + 1 < n; ++j) {
+          tris.insert(tris.end(), {list[0], list[j], list[j + 1]});
+          if (hasTex) cornerUv.insert(cornerUv.end(), {t0, t0 + int32_t(j), t0 + int32_t(j + 1)});
+        }
+        if (!hasTex && !cornerUv.empty())
+          fail("face " + std::to_string(i) + " has no texcoord while earlier faces do (" + body.where() + ")");
+      } else if (isStrips) {
+        // A strip a b c d ... makes triangles (a b c), (c b d), ... alternating
+        // orientation; -1 restarts. Degenerate triangles (repeated index) are dropped.
+        size_t start = 0;
+        for (size_t j = 0; j <= list.size(); ++j) {
+          if (j < list.size() && list[j] != -1) continue;
+          for (size_t k = start; k + 2 < j; ++k) {
+            const int32_t a = list[k], b = list[k + 1], c = list[k + 2];
+            if (a == b || b == c || a == c) continue;
+            if ((k - start) % 2 == 0) tris.insert(tris.end(), {a, b, c});
+            else tris.insert(tris.end(), {b, a, c});
+          }
+          start = j + 1;
+        }
       }
     }
-    if (isFace) mesh.faces = Eigen::Map<const Faces>(tris.data(), Index(tris.size() / 3), 3);
   }
   if (!haveVertices) fail("no vertex element");
-  if (pos != size && size - pos > 1)  // tolerate one trailing newline
-    fail(std::to_string(size - pos) + " unexpected trailing bytes after the last element (byte " +
-         std::to_string(pos) + ")");
+  body.finish();
+  if (!cornerUv.empty() && cornerUv.size() != tris.size())
+    fail("texcoords are given for only some faces");  // e.g. faces with texcoords plus tristrips without
+  mesh.faces = Eigen::Map<const Faces>(tris.data(), Index(tris.size() / 3), 3);
+  if (!cornerUv.empty()) {
+    mesh.texcoords = Eigen::Map<const Mat<float>>(std::vector<float>(texcoords.begin(), texcoords.end()).data(),
+                                                  Index(texcoords.size() / 2), 2);
+    mesh.faceTexcoords = Eigen::Map<const Faces>(cornerUv.data(), Index(cornerUv.size() / 3), 3);
+  }
   return mesh;
 }
 
@@ -259,15 +383,19 @@ Mesh readPly(const std::string& path) { return parsePly(readWholeFile(path), pat
 
 void writePly(const std::string& path, const Mesh& m) {
   const bool uv = m.uv.rows() == m.vertices.rows() && m.uv.cols() == 2 && m.uv.rows() > 0;
+  const bool cornerUv = m.faceTexcoords.rows() == m.faces.rows() && m.faces.rows() > 0 && m.texcoords.rows() > 0;
   std::ostringstream h;
   h << "ply\nformat binary_little_endian 1.0\ncomment written by shape-transformer\n"
     << "element vertex " << m.vertices.rows() << "\nproperty float x\nproperty float y\nproperty float z\n";
   if (uv) h << "property float u\nproperty float v\n";
-  if (m.faces.rows()) h << "element face " << m.faces.rows() << "\nproperty list uchar int vertex_indices\n";
+  if (m.faces.rows()) {
+    h << "element face " << m.faces.rows() << "\nproperty list uchar int vertex_indices\n";
+    if (cornerUv) h << "property list uchar float texcoord\n";
+  }
   h << "end_header\n";
-  std::string body = h.str();
-  const size_t vrow = uv ? 20 : 12;
-  std::vector<char> buf(size_t(m.vertices.rows()) * vrow + size_t(m.faces.rows()) * 13);
+  const std::string head = h.str();
+  const size_t vrow = uv ? 20 : 12, frow = cornerUv ? 13 + 25 : 13;
+  std::vector<char> buf(size_t(m.vertices.rows()) * vrow + size_t(m.faces.rows()) * frow);
   char* p = buf.data();
   for (Index i = 0; i < m.vertices.rows(); ++i) {
     std::memcpy(p, m.vertices.row(i).data(), 12);
@@ -281,9 +409,18 @@ void writePly(const std::string& path, const Mesh& m) {
     *p++ = 3;
     std::memcpy(p, m.faces.row(i).data(), 12);
     p += 12;
+    if (cornerUv) {
+      *p++ = 6;
+      for (int c = 0; c < 3; ++c) {
+        const int32_t t = m.faceTexcoords(i, c);
+        if (t < 0 || t >= m.texcoords.rows()) throw ValueError(path + ": face texcoord index out of range");
+        std::memcpy(p, m.texcoords.row(t).data(), 8);
+        p += 8;
+      }
+    }
   }
   AtomicFile f(path);
-  f.write(body);
+  f.write(head);
   f.write(buf.data(), buf.size());
   f.commit();
 }

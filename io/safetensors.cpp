@@ -16,9 +16,9 @@ struct DTypeInfo {
   size_t size;
 };
 constexpr DTypeInfo kDTypes[] = {
-    {DType::F64, "F64", 8}, {DType::F32, "F32", 4}, {DType::F16, "F16", 2}, {DType::BF16, "BF16", 2},
-    {DType::I64, "I64", 8}, {DType::I32, "I32", 4}, {DType::I16, "I16", 2}, {DType::I8, "I8", 1},
-    {DType::U64, "U64", 8}, {DType::U32, "U32", 4}, {DType::U16, "U16", 2}, {DType::U8, "U8", 1},
+    {DType::F64, "F64", 8},   {DType::F32, "F32", 4}, {DType::F16, "F16", 2}, {DType::BF16, "BF16", 2},
+    {DType::I64, "I64", 8},   {DType::I32, "I32", 4}, {DType::I16, "I16", 2}, {DType::I8, "I8", 1},
+    {DType::U64, "U64", 8},   {DType::U32, "U32", 4}, {DType::U16, "U16", 2}, {DType::U8, "U8", 1},
     {DType::BOOL, "BOOL", 1},
 };
 
@@ -70,8 +70,8 @@ SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& fi
   for (int i = 7; i >= 0; --i) n = (n << 8) | uint8_t(bytes[size_t(i)]);
   if (n > kMaxHeader) fail(file, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
   if (n > bytes.size() - 8)
-    fail(file, "header length " + std::to_string(n) + " overruns the file (" + std::to_string(bytes.size()) +
-                   " bytes)");
+    fail(file,
+         "header length " + std::to_string(n) + " overruns the file (" + std::to_string(bytes.size()) + " bytes)");
   nlohmann::json header;
   try {
     header = nlohmann::json::parse(bytes.begin() + 8, bytes.begin() + 8 + std::ptrdiff_t(n));

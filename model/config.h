@@ -9,12 +9,12 @@
 namespace st {
 
 struct ModelConfig {
-  int width = 64;           ///< token width w
-  int heads = 4;            ///< attention heads H (w % H == 0)
-  int encoderBlocks = 4;    ///< XCiT blocks in the encoder
-  int decoderBlocks = 4;    ///< XCiT blocks in the decoder
-  int mlpRatio = 4;         ///< r: hidden width of each block's MLP is r*w
-  int codeSize = 64;        ///< C
+  int width = 64;         ///< token width w
+  int heads = 4;          ///< attention heads H (w % H == 0)
+  int encoderBlocks = 4;  ///< XCiT blocks in the encoder
+  int decoderBlocks = 4;  ///< XCiT blocks in the decoder
+  int mlpRatio = 4;       ///< r: hidden width of each block's MLP is r*w
+  int codeSize = 64;      ///< C
   double layerNormEps = 1e-6;
   std::array<double, 3> positionCenter{0, 0, 0};
   double positionScale = 1.0;

@@ -71,8 +71,8 @@ struct Work {
     if (rows >= n) return;
     rows = n;
     const Index w = c.width, r = Index(c.mlpRatio) * w;
-    for (Mat<T>* m : {&xin, &xh1, &y1, &v, &o, &z, &x1, &xh3, &y3, &a3, &h3, &u3, &x2, &xh2, &y2, &u2, &out, &dq,
-                      &dk, &d, &du, &dy, &e1, &e2})
+    for (Mat<T>* m : {&xin, &xh1, &y1, &v,  &o,   &z,  &x1, &xh3, &y3, &a3, &h3, &u3,
+                      &x2,  &xh2, &y2, &u2, &out, &dq, &dk, &d,   &du, &dy, &e1, &e2})
       m->resize(n, w);
     a2.resize(n, r);
     h2.resize(n, r);
@@ -134,8 +134,8 @@ struct Arena {
 // ------------------------------------------------------------------ MLP4
 /// x (n x in) -> out (n x outDim); caches pre-activations a and activations h.
 template <class T>
-void mlp4Forward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>> x, Index n,
-                 std::array<Mat<T>, 3>& a, std::array<Mat<T>, 3>& h, std::type_identity_t<MatRef<T>> out) {
+void mlp4Forward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>> x, Index n, std::array<Mat<T>, 3>& a,
+                 std::array<Mat<T>, 3>& h, std::type_identity_t<MatRef<T>> out) {
   for (int i = 0; i < 3; ++i) {
     auto ai = a[i].topRows(n);
     if (i == 0)
@@ -150,9 +150,9 @@ void mlp4Forward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>>
 /// Backward of mlp4Forward; accumulates parameter gradients; dx (if given) = dL/dx.
 /// Uses `scratch` (n x w) and destroys the cached pre-activations.
 template <class T>
-void mlp4Backward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>> x, Index n,
-                  std::array<Mat<T>, 3>& a, std::array<Mat<T>, 3>& h, std::type_identity_t<CMatRef<T>> dout,
-                  const GradView<T>& G, Mat<T>& scratch, std::type_identity_t<MatRef<T>>* dx) {
+void mlp4Backward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>> x, Index n, std::array<Mat<T>, 3>& a,
+                  std::array<Mat<T>, 3>& h, std::type_identity_t<CMatRef<T>> dout, const GradView<T>& G,
+                  Mat<T>& scratch, std::type_identity_t<MatRef<T>>* dx) {
   ops::linearBackwardParams<T>(h[2].topRows(n), dout, G.W(m[3]), G.b(m[3]));
   auto dcur = scratch.topRows(n);
   ops::linearBackwardInput<T>(dout, weightOf(P, m[3]), dcur);
@@ -174,7 +174,7 @@ void mlp4Backward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>
 /// Per-token style modulation of a decoder block's input: X * m[code(n)].
 template <class T>
 struct Modulation {
-  const Mat<T>* table = nullptr;           ///< K x w, nullptr: none (encoder)
+  const Mat<T>* table = nullptr;                ///< K x w, nullptr: none (encoder)
   const std::vector<int32_t>* index = nullptr;  ///< per token, or empty/null: row 0
   bool perToken() const { return index && !index->empty(); }
   auto row(Index n) const { return table->row(perToken() ? (*index)[n] : 0); }
@@ -199,8 +199,7 @@ class Block {
   Block(const T* P, const BlockSlot& s, const ModelConfig& c) : P_(P), s_(s), c_(c) {}
 
   /// Pass 1: XCA sums of LN1(xin) over all tokens -> attention.
-  XcaAttention<T> attention(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan,
-                            Arena<T>& ar) const {
+  XcaAttention<T> attention(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan, Arena<T>& ar) const {
     const Index w = c_.width, dh = c_.headDim();
     std::vector<Mat<double>> G(plan.slabs, Mat<double>::Zero(w, dh));
     std::vector<RowVec<double>> qsq(plan.slabs, RowVec<double>::Zero(w)), ksq(plan.slabs, RowVec<double>::Zero(w));
@@ -295,8 +294,8 @@ class Block {
       gatherInput(X, b, b, n, mod, W.xin);
       norm1QK(W, n);
       auto dqkv = W.dqkv.topRows(n);
-      ops::xcaBackwardQK<T>(W.qk.topRows(n).leftCols(w), W.qk.topRows(n).rightCols(w), att, sums,
-                            W.dq.topRows(n), W.dk.topRows(n));
+      ops::xcaBackwardQK<T>(W.qk.topRows(n).leftCols(w), W.qk.topRows(n).rightCols(w), att, sums, W.dq.topRows(n),
+                            W.dk.topRows(n));
       dqkv.leftCols(w) = W.dq.topRows(n);
       dqkv.middleCols(w, w) = W.dk.topRows(n);
       dqkv.rightCols(w) = dV.middleRows(b, n);
@@ -366,8 +365,8 @@ class Block {
                       const LinearSlot& l1, Index gamma) const {
     const Index w = c_.width;
     (void)W;
-    ops::layerNormForward<T>(xin.topRows(n), vecOf(P_, norm.weight, w), vecOf(P_, norm.bias, w),
-                             T(c_.layerNormEps), xh.topRows(n), rs.head(n), y.topRows(n));
+    ops::layerNormForward<T>(xin.topRows(n), vecOf(P_, norm.weight, w), vecOf(P_, norm.bias, w), T(c_.layerNormEps),
+                             xh.topRows(n), rs.head(n), y.topRows(n));
     ops::linearForward<T>(y.topRows(n), weightOf(P_, l0), biasOf(P_, l0), a.topRows(n));
     ops::geluForward<T>(a.topRows(n), h.topRows(n));
     ops::linearForward<T>(h.topRows(n), weightOf(P_, l1), biasOf(P_, l1), u.topRows(n));
@@ -472,16 +471,15 @@ void encoderEmbedTile(const T* P, const ParameterLayout& L, const Mat<T>& pos, c
 }
 
 template <class T>
-EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off,
-                             const ChunkOptions& opt, bool keepAll, Arena<T>& ar) {
+EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const ChunkOptions& opt,
+                             bool keepAll, Arena<T>& ar) {
   checkSet(pos, off, "encode");
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
   const Index N = pos.rows(), w = c.width, nb = c.encoderBlocks;
   EncoderRun<T> run;
-  for (Index k = 0; k < (keepAll ? nb + 1 : 1); ++k)
-    run.X.push_back(&ar.mat("enc.X" + std::to_string(k), N + 1, w));
+  for (Index k = 0; k < (keepAll ? nb + 1 : 1); ++k) run.X.push_back(&ar.mat("enc.X" + std::to_string(k), N + 1, w));
   Mat<T>& X0 = *run.X[0];
   X0.row(0) = vecOf(P, L.encQuery, w);
   TilePlan ep(N, opt.chunk);
@@ -564,8 +562,7 @@ void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T
     const T s = T(1) / T(c.positionScale), os = T(1) / T(c.offsetScale);
     W.in3.topRows(n) = off.middleRows(b, n) * os;
     mlp4Backward(P, L.encOffset, W.in3.topRows(n), n, W.na, W.nh, dcat.rightCols(w), SG, W.e2, nullptr);
-    for (int k = 0; k < 3; ++k)
-      W.in3.col(k).head(n) = (pos.col(k).segment(b, n).array() - T(c.positionCenter[k])) * s;
+    for (int k = 0; k < 3; ++k) W.in3.col(k).head(n) = (pos.col(k).segment(b, n).array() - T(c.positionCenter[k])) * s;
     mlp4Backward(P, L.encPosition, W.in3.topRows(n), n, W.ma, W.mh, dcat.leftCols(w), SG, W.e1, nullptr);
   });
   for (Index sl = 0; sl < ep.slabs; ++sl)
@@ -783,8 +780,8 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     const BlockSlot& s = L.decBlocks[size_t(bi)];
     Block<T> blk(P, s, c);
     dmod[size_t(bi)] = Mat<T>::Zero(st.mod[size_t(bi)].rows(), w);
-    blk.backward(X(size_t(bi)), modulationOf(st, codes, size_t(bi)), att[size_t(bi)], plan, N, dX,
-                 paramGrad + s.begin, &dmod[size_t(bi)], dXres, dV, ar);
+    blk.backward(X(size_t(bi)), modulationOf(st, codes, size_t(bi)), att[size_t(bi)], plan, N, dX, paramGrad + s.begin,
+                 &dmod[size_t(bi)], dXres, dV, ar);
   }
   // Position MLP.
   {
@@ -916,17 +913,17 @@ T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Par
   Arena<T>& ar = *a.arena;
   const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
   std::vector<Mat<T>> dcode;
-  const T loss = decoderTrain(params, DecoderCodes<T>::global(run.code), sample.decoderPositions,
-                              sample.decoderOffsets, grad.data(), &dcode, weight, options, ar);
-  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, RowVec<T>(dcode[0].row(0)),
-                  grad.data(), options, ar);
+  const T loss = decoderTrain(params, DecoderCodes<T>::global(run.code), sample.decoderPositions, sample.decoderOffsets,
+                              grad.data(), &dcode, weight, options, ar);
+  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, RowVec<T>(dcode[0].row(0)), grad.data(),
+                  options, ar);
   return loss;
 }
 
 template <class T>
 T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
-                         const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad,
-                         T weight, const ChunkOptions& options, Workspace<T>* workspace) {
+                         const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad, T weight,
+                         const ChunkOptions& options, Workspace<T>* workspace) {
   if (paramGrad && paramGrad->values.size() != params.values.size())
     throw ShapeError("decoderLossAndGradient: gradient buffer size mismatch");
   ArenaFor<T> a(params.config(), workspace);
@@ -958,16 +955,16 @@ double decoderForwardFlops(const ModelConfig& c, Index points) {
   return perToken * double(points);
 }
 
-#define ST_INSTANTIATE(T)                                                                                         \
-  template struct DecoderCodes<T>;                                                                                \
-  template class Workspace<T>;                                                                                    \
-  template RowVec<T> encode<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const ChunkOptions&,            \
-                               Workspace<T>*);                                                                    \
-  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&,      \
-                            Workspace<T>*);                                                                       \
-  template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T,                  \
-                                const ChunkOptions&, Workspace<T>*);                                              \
-  template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&, \
+#define ST_INSTANTIATE(T)                                                                                            \
+  template struct DecoderCodes<T>;                                                                                   \
+  template class Workspace<T>;                                                                                       \
+  template RowVec<T> encode<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const ChunkOptions&,              \
+                               Workspace<T>*);                                                                       \
+  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&,        \
+                            Workspace<T>*);                                                                          \
+  template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T, const ChunkOptions&, \
+                                Workspace<T>*);                                                                      \
+  template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \
                                        Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*);
 ST_INSTANTIATE(float)
 ST_INSTANTIATE(double)

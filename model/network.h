@@ -96,8 +96,8 @@ T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Par
 /// to paramGrad (if not null) and to codeGrad (if not null; resized like codes.tables).
 template <class T>
 T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
-                         const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad,
-                         T weight, const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
+                         const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad, T weight,
+                         const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.

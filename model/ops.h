@@ -30,16 +30,15 @@ void addColumnDots(D&& dst, const Eigen::MatrixBase<MA>& a, const Eigen::MatrixB
 // ---------------------------------------------------------------- Linear
 /// Y = X W^T + b.  X: n x in, W: out x in, b: 1 x out, Y: n x out.
 template <class T, class DX, class DW, class DB>
-void linearForward(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DW>& W,
-                   const Eigen::MatrixBase<DB>& b, MatRef<T> Y) {
+void linearForward(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DW>& W, const Eigen::MatrixBase<DB>& b,
+                   MatRef<T> Y) {
   Y.noalias() = X * W.transpose();
   Y.rowwise() += b;
 }
 
 /// dW += dY^T X, db += colsum(dY).
 template <class T, class DX, class DY>
-void linearBackwardParams(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DY>& dY, MatMap<T> dW,
-                          VecMap<T> db) {
+void linearBackwardParams(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DY>& dY, MatMap<T> dW, VecMap<T> db) {
   dW.noalias() += dY.transpose() * X;
   addColumnSums(db, dY);
 }
@@ -87,8 +86,8 @@ void reluBackward(CMatRef<T> X, CMatRef<T> dY, MatRef<T> dX) {
 /// Per row: xhat = (x - mean) / sqrt(var + eps) (biased var), y = gamma xhat + beta.
 /// Saves xhat (n x w) and rstd (n) for the backward pass. Y may alias X.
 template <class T, class DG, class DB>
-void layerNormForward(CMatRef<T> X, const Eigen::MatrixBase<DG>& gamma, const Eigen::MatrixBase<DB>& beta,
-                      T eps, MatRef<T> Xhat, Eigen::Ref<RowVec<T>> rstd, MatRef<T> Y) {
+void layerNormForward(CMatRef<T> X, const Eigen::MatrixBase<DG>& gamma, const Eigen::MatrixBase<DB>& beta, T eps,
+                      MatRef<T> Xhat, Eigen::Ref<RowVec<T>> rstd, MatRef<T> Y) {
   const Index w = X.cols();
   for (Index i = 0; i < X.rows(); ++i) {
     const T mean = X.row(i).sum() / T(w);
@@ -103,9 +102,8 @@ void layerNormForward(CMatRef<T> X, const Eigen::MatrixBase<DG>& gamma, const Ei
 /// g = dY*gamma; dX = (g - mean(g) - xhat mean(g xhat)) * rstd;
 /// dgamma += sum_rows dY xhat; dbeta += sum_rows dY. dX may alias dY.
 template <class T, class DG, class DGG, class DBB>
-void layerNormBackward(CMatRef<T> Xhat, const Eigen::Ref<const RowVec<T>>& rstd,
-                       const Eigen::MatrixBase<DG>& gamma, CMatRef<T> dY, Eigen::MatrixBase<DGG>& dgamma,
-                       Eigen::MatrixBase<DBB>& dbeta, MatRef<T> dX) {
+void layerNormBackward(CMatRef<T> Xhat, const Eigen::Ref<const RowVec<T>>& rstd, const Eigen::MatrixBase<DG>& gamma,
+                       CMatRef<T> dY, Eigen::MatrixBase<DGG>& dgamma, Eigen::MatrixBase<DBB>& dbeta, MatRef<T> dX) {
   const Index w = Xhat.cols();
   addColumnDots(dgamma, dY, Xhat);
   addColumnSums(dbeta, dY);
@@ -145,8 +143,8 @@ constexpr double kXcaNormFloor = 1e-12;
 /// The attention of one block over a whole token set.
 template <class T>
 struct XcaAttention {
-  Mat<T> A;     ///< w x dh, rows h*dh.. hold softmax_rows(tau_h Ghat_h)
-  Mat<T> Ghat;  ///< w x dh, Qhat_h^T Khat_h
+  Mat<T> A;          ///< w x dh, rows h*dh.. hold softmax_rows(tau_h Ghat_h)
+  Mat<T> Ghat;       ///< w x dh, Qhat_h^T Khat_h
   RowVec<T> rq, rk;  ///< w, max(||Q[:, j]||, 1e-12) and likewise for K
   RowVec<T> tau;     ///< heads
 };
@@ -241,8 +239,8 @@ XcaBackwardSums<T> xcaBackwardReduce(const XcaAttention<T>& att, const Mat<T>& d
 
 /// Per tile: dQ, dK from the raw Q, K of the tile (n x w each).
 template <class T>
-void xcaBackwardQK(CMatRef<T> Q, CMatRef<T> K, const XcaAttention<T>& att, const XcaBackwardSums<T>& s,
-                   MatRef<T> dQ, MatRef<T> dK) {
+void xcaBackwardQK(CMatRef<T> Q, CMatRef<T> K, const XcaAttention<T>& att, const XcaBackwardSums<T>& s, MatRef<T> dQ,
+                   MatRef<T> dK) {
   const Index w = att.A.rows(), dh = att.A.cols(), heads = w / dh;
   Mat<T> Qh = Q.array().rowwise() / att.rq.array();
   Mat<T> Kh = K.array().rowwise() / att.rk.array();

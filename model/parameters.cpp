@@ -59,8 +59,7 @@ NormSlot ParameterLayout::addNorm(const std::string& prefix, int dim) {
 Mlp4Slot ParameterLayout::addMlp4(const std::string& prefix, int in, int out) {
   const int w = config_.width;
   Mlp4Slot m;
-  for (int i = 0; i < 4; ++i)
-    m[i] = addLinear(prefix + "." + std::to_string(i), i == 0 ? in : w, i == 3 ? out : w);
+  for (int i = 0; i < 4; ++i) m[i] = addLinear(prefix + "." + std::to_string(i), i == 0 ? in : w, i == 3 ? out : w);
   return m;
 }
 

@@ -54,9 +54,10 @@ std::vector<Index> readMask(const std::string& path, Index count) {
     std::string extra;
     if (ls >> extra) throw FormatError(path + ":" + std::to_string(lineNo) + ": one index per line expected");
     if (v < 0 || v >= count)
-      throw FormatError(path + ":" + std::to_string(lineNo) + ": vertex index " + std::to_string(v) +
-                        " outside [0, " + std::to_string(count) + ")");
-    if (seen[size_t(v)]) throw FormatError(path + ":" + std::to_string(lineNo) + ": duplicate vertex index " + std::to_string(v));
+      throw FormatError(path + ":" + std::to_string(lineNo) + ": vertex index " + std::to_string(v) + " outside [0, " +
+                        std::to_string(count) + ")");
+    if (seen[size_t(v)])
+      throw FormatError(path + ":" + std::to_string(lineNo) + ": duplicate vertex index " + std::to_string(v));
     seen[size_t(v)] = 1;
     ids.push_back(Index(v));
   }
@@ -155,8 +156,8 @@ void runDecode(const DecodeOptions& o) {
   if (!o.reference.empty()) {
     reference = readMesh(o.reference);
     if (reference->vertices.rows() != topo.vertices.rows())
-      throw ShapeError(o.reference + ": " + std::to_string(reference->vertices.rows()) + " vertices, the topology has " +
-                       std::to_string(topo.vertices.rows()));
+      throw ShapeError(o.reference + ": " + std::to_string(reference->vertices.rows()) +
+                       " vertices, the topology has " + std::to_string(topo.vertices.rows()));
   }
   const auto t0 = Clock::now();
   const Mat<float> off =
@@ -169,8 +170,8 @@ void runDecode(const DecodeOptions& o) {
   out.faces = topo.faces;
   out.uv = topo.uv;
   io::writePly(o.out, out);
-  std::fprintf(stderr, "decode: %ld points -> %s (%.2f s, %.0f points/s)\n", long(topo.vertices.rows()),
-               o.out.c_str(), secs, double(topo.vertices.rows()) / std::max(secs, 1e-9));
+  std::fprintf(stderr, "decode: %ld points -> %s (%.2f s, %.0f points/s)\n", long(topo.vertices.rows()), o.out.c_str(),
+               secs, double(topo.vertices.rows()) / std::max(secs, 1e-9));
   if (reference) {
     const Eigen::VectorXf e = (out.vertices - reference->vertices).rowwise().norm();
     std::printf("reconstruction error vs %s: mean %.4f %s, max %.4f %s over %ld vertices\n", o.reference.c_str(),

@@ -64,7 +64,8 @@ std::string get(const std::map<std::string, std::string>& a, const std::string& 
 
 std::vector<Command> commands() {
   std::vector<Command> c;
-  c.push_back({"init", "a freshly initialised model for a canonical surface",
+  c.push_back({"init",
+               "a freshly initialised model for a canonical surface",
                "init --canonical MESH --out M.safetensors [--config C.json] [--seed S]",
                {{"--canonical", "MESH", "canonical surface (triangulated PLY; its faces are kept)", true},
                 {"--out", "M.safetensors", "model file to write", true},
@@ -80,7 +81,8 @@ std::vector<Command> commands() {
                  o.seed = uint64_t(s);
                  pipeline::runInit(o);
                }});
-  c.push_back({"encode", "mesh (complete, or masked) -> shape code",
+  c.push_back({"encode",
+               "mesh (complete, or masked) -> shape code",
                "encode --model M --mesh MESH [--mask IDS.txt] --out CODE.json [--chunk N]",
                {{"--model", "M", "model file", true},
                 {"--mesh", "MESH", "mesh in the canonical topology (same vertex count and order)", true},
@@ -96,7 +98,8 @@ std::vector<Command> commands() {
                  o.chunk = toLong(a, "--chunk", 256);
                  pipeline::runEncode(o);
                }});
-  c.push_back({"decode", "shape code -> mesh on any topology",
+  c.push_back({"decode",
+               "shape code -> mesh on any topology",
                "decode --model M --code CODE.json --topology MESH --out OUT.ply [--chunk N] [--memory-budget MIB] "
                "[--reference MESH]",
                {{"--model", "M", "model file", true},
@@ -148,8 +151,7 @@ void printMainHelp(const std::vector<Command>& cs) {
 
 int main(int argc, char** argv) {
   const std::vector<Command> cs = commands();
-  if (argc < 2 || std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h" ||
-      std::string(argv[1]) == "help") {
+  if (argc < 2 || std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h" || std::string(argv[1]) == "help") {
     printMainHelp(cs);
     return argc < 2 ? 2 : 0;
   }

@@ -1,7 +1,6 @@
-#include "io/code_json.h"
-
 #include <gtest/gtest.h>
 
+#include "io/code_json.h"
 #include "model/errors.h"
 #include "tests/io/test_util.h"
 

@@ -1,8 +1,10 @@
-#include "io/ply.h"
-
 #include <gtest/gtest.h>
 
+#include <Eigen/Geometry>
+#include <algorithm>
+
 #include "io/atomic_file.h"
+#include "io/ply.h"
 #include "model/errors.h"
 #include "tests/io/test_util.h"
 
@@ -64,13 +66,13 @@ TEST(Ply, RejectsJunkTruncationAndLies) {
   writePly(d.file("m.ply"), quadMesh());
   const std::string good = readWholeFile(d.file("m.ply"));
   expectThrowContaining<FormatError>([] { parsePly("hello", "j.ply"); }, "j.ply: not a PLY file");
-  expectThrowContaining<FormatError>([&] { parsePly(good.substr(0, good.size() - 5), "t.ply"); }, "overruns");
+  expectThrowContaining<FormatError>([&] { parsePly(good.substr(0, good.size() - 5), "t.ply"); }, "past the end");
   std::string lie = good;
   lie.replace(lie.find("element vertex 4"), 16, "element vertex 9999999");
-  expectThrowContaining<FormatError>([&] { parsePly(lie, "l.ply"); }, "overrun the file");
+  expectThrowContaining<FormatError>([&] { parsePly(lie, "l.ply"); }, "9999999 records cannot fit");
   std::string ascii = good;
   ascii.replace(ascii.find("binary_little_endian"), 20, "ascii");
-  expectThrowContaining<FormatError>([&] { parsePly(ascii, "a.ply"); }, "not supported yet");
+  expectThrowContaining<FormatError>([&] { parsePly(ascii, "a.ply"); }, "a.ply: not a number");
   std::string badIndex = good;
   const size_t faceData = badIndex.size() - 2 * 13;
   int32_t big = 17;
@@ -83,6 +85,78 @@ TEST(Ply, RejectsJunkTruncationAndLies) {
   expectThrowContaining<FormatError>([&] { parsePly(nan, "n.ply"); }, "vertex 0 has a non-finite coordinate");
   expectThrowContaining<FormatError>([&] { parsePly(good + "garbage!", "g.ply"); }, "trailing bytes");
   expectThrowContaining<IoError>([&] { readPly(d.file("none.ply")); }, "none.ply");
+}
+
+TEST(Ply, AsciiWithVertexIndexCommentsAndSt) {
+  const std::string text =
+      "ply\r\nformat ascii 1.0\r\ncomment made by hand\r\nelement vertex 4\r\nproperty float x\r\n"
+      "property float y\r\nproperty float z\r\nproperty float s\r\nproperty float t\r\nelement face 2\r\n"
+      "property list uchar int vertex_index\r\nend_header\r\n"
+      "0 0 0 0 0\r\n1 0 0 1 0\r\n1 1 0.5 1 1\r\n0 1 1e-7 0 1\r\n3 0 1 2\r\n4 0 2 3 1\r\n";
+  const Mesh m = parsePly(text, "a.ply");
+  EXPECT_EQ(m.vertices, quadMesh().vertices);
+  ASSERT_EQ(m.faces.rows(), 3);
+  EXPECT_EQ(m.uv(2, 0), 1.0f);
+  EXPECT_EQ(m.uv(3, 1), 1.0f);
+  std::string bad = text;
+  bad.replace(bad.find("1 1 0.5"), 7, "1 x 0.5");
+  expectThrowContaining<FormatError>([&] { parsePly(bad, "b.ply"); }, "b.ply: not a number: 'x' (line 15)");
+  std::string range = text;
+  range.replace(range.find("4 0 2 3 1"), 9, "4 0 2 3 9");
+  expectThrowContaining<FormatError>([&] { parsePly(range, "r.ply"); }, "face 1 references vertex 9 outside [0, 4)");
+  expectThrowContaining<FormatError>([&] { parsePly(text.substr(0, text.size() - 6), "t.ply"); }, "(line 18)");
+}
+
+TEST(Ply, BigEndianMatchesLittleEndian) {
+  auto be = [](auto v) {
+    std::string s = bin(v);
+    std::reverse(s.begin(), s.end());
+    return s;
+  };
+  std::string h =
+      "ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+      "property double z\nelement face 1\nproperty list uchar short vertex_indices\nend_header\n";
+  std::string body;
+  for (int i = 0; i < 3; ++i) body += be(float(i)) + be(float(2 * i)) + be(double(0.25 * i));
+  body += bin(uint8_t(3)) + be(int16_t(2)) + be(int16_t(1)) + be(int16_t(0));
+  const Mesh m = parsePly(h + body, "be.ply");
+  ASSERT_EQ(m.vertices.rows(), 3);
+  EXPECT_EQ(m.vertices(2, 1), 4.0f);
+  EXPECT_EQ(m.vertices(1, 2), 0.25f);
+  EXPECT_EQ(m.faces.row(0), (Eigen::RowVector3i(2, 1, 0)).cast<int32_t>());
+}
+
+TEST(Ply, TriStripsWithRestarts) {
+  std::string h =
+      "ply\nformat ascii 1.0\nelement vertex 6\nproperty float x\nproperty float y\nproperty float z\n"
+      "element tristrips 1\nproperty list int int vertex_indices\nend_header\n";
+  std::string v = "0 0 0\n1 0 0\n0 1 0\n1 1 0\n2 0 0\n2 1 0\n";
+  const Mesh m = parsePly(h + v + "8 0 1 2 3 -1 1 4 3\n", "s.ply");
+  ASSERT_EQ(m.faces.rows(), 3);
+  EXPECT_EQ(m.faces.row(0), (Eigen::RowVector3i(0, 1, 2)).cast<int32_t>());
+  EXPECT_EQ(m.faces.row(1), (Eigen::RowVector3i(2, 1, 3)).cast<int32_t>());
+  EXPECT_EQ(m.faces.row(2), (Eigen::RowVector3i(1, 4, 3)).cast<int32_t>());
+  // every strip triangle faces the same way as the first (+z normals)
+  for (Index f = 0; f < m.faces.rows(); ++f) {
+    const Eigen::Vector3f a = m.vertices.row(m.faces(f, 0)), b = m.vertices.row(m.faces(f, 1)),
+                          c = m.vertices.row(m.faces(f, 2));
+    EXPECT_GT((b - a).cross(c - a).z(), 0) << "triangle " << f;
+  }
+}
+
+TEST(Ply, PerFaceTexcoordsRoundTrip) {
+  TempDir d;
+  Mesh m = quadMesh();
+  m.texcoords.resize(6, 2);
+  m.texcoords << 0, 0, 1, 0, 1, 1, 0.5f, 0.5f, 0.25f, 0.75f, 0, 1;
+  m.faceTexcoords.resize(2, 3);
+  m.faceTexcoords << 0, 1, 2, 3, 4, 5;
+  writePly(d.file("t.ply"), m);
+  const Mesh r = readPly(d.file("t.ply"));
+  ASSERT_EQ(r.faceTexcoords.rows(), 2);
+  for (Index f = 0; f < 2; ++f)
+    for (int c = 0; c < 3; ++c)
+      EXPECT_EQ(r.texcoords.row(r.faceTexcoords(f, c)), m.texcoords.row(m.faceTexcoords(f, c)));
 }
 
 TEST(Ply, FailedWriteLeavesNoFile) {

@@ -1,9 +1,8 @@
-#include "io/safetensors.h"
-
 #include <gtest/gtest.h>
 
 #include "io/atomic_file.h"
 #include "io/model_file.h"
+#include "io/safetensors.h"
 #include "model/errors.h"
 #include "model/init.h"
 #include "tests/io/test_util.h"
@@ -108,8 +107,8 @@ TEST(Safetensors, RejectsMalformedContainers) {
   expectThrowContaining<FormatError>(
       [&] { parseSafetensors(rawFile(R"({"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,8]}})", data), "f"); },
       "non-negative");
-  expectThrowContaining<FormatError>(
-      [&] { parseSafetensors(rawFile(R"({"__metadata__":{"x":1}})", ""), "f"); }, "not a string");
+  expectThrowContaining<FormatError>([&] { parseSafetensors(rawFile(R"({"__metadata__":{"x":1}})", ""), "f"); },
+                                     "not a string");
   expectThrowContaining<IoError>([] { readSafetensors("/nonexistent/m.safetensors"); }, "/nonexistent/m.safetensors");
 }
 

@@ -1,7 +1,6 @@
-#include "model/adamw.h"
-
 #include <gtest/gtest.h>
 
+#include "model/adamw.h"
 #include "tests/model/test_util.h"
 
 namespace st {

@@ -1,12 +1,11 @@
 // The whole network: finite-difference gradients (double) for all parameters
 // and the codes; chunked == one-shot, forward and backward; 1 vs 2 threads;
 // float vs double; stored vs recomputed decoding; code variants that must agree.
-#include "model/network.h"
-
 #include <gtest/gtest.h>
 #include <tbb/global_control.h>
 #include <tbb/task_arena.h>
 
+#include "model/network.h"
 #include "tests/model/test_util.h"
 
 namespace st {

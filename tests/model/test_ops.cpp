@@ -1,8 +1,7 @@
 // Finite-difference gradient tests (double) for every op in model/ops.h.
-#include "model/ops.h"
-
 #include <gtest/gtest.h>
 
+#include "model/ops.h"
 #include "tests/model/test_util.h"
 
 namespace st {
@@ -179,8 +178,7 @@ TEST(Ops, XcaGradientsChunked) {
   EXPECT_LT(relativeError(dQ.data(), numericGradient(f, c.Q.data(), c.Q.size()).data(), c.Q.size()), kTol);
   EXPECT_LT(relativeError(dK.data(), numericGradient(f, c.K.data(), c.K.size()).data(), c.K.size()), kTol);
   EXPECT_LT(relativeError(dV.data(), numericGradient(f, c.V.data(), c.V.size()).data(), c.V.size()), kTol);
-  EXPECT_LT(relativeError(sums.dtau.data(), numericGradient(f, c.tau.data(), c.tau.size()).data(), c.tau.size()),
-            kTol);
+  EXPECT_LT(relativeError(sums.dtau.data(), numericGradient(f, c.tau.data(), c.tau.size()).data(), c.tau.size()), kTol);
 }
 
 TEST(Ops, XcaZeroColumnIsFinite) {
