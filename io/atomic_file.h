@@ -1,9 +1,12 @@
+// Whole-file input (read or memory-mapped) and atomic output.
+//
 // Atomic output: write to `<path>.tmp.<pid>`, then rename over `path` on
 // commit(). A writer that throws (or is destroyed uncommitted) removes its
 // temporary, so no command ever leaves a half-written file behind.
 #pragma once
 #include <cstdio>
 #include <string>
+#include <string_view>
 
 namespace st::io {
 
@@ -25,7 +28,21 @@ class AtomicFile {
   bool committed_ = false;
 };
 
-/// Reads a whole file; throws IoError naming the path.
+/// Reads a whole regular file; throws IoError naming the path.
 std::string readWholeFile(const std::string& path);
+
+/// A read-only memory mapping of a whole regular file (RAII).
+class MappedFile {
+ public:
+  explicit MappedFile(const std::string& path);
+  ~MappedFile();
+  MappedFile(const MappedFile&) = delete;
+  MappedFile& operator=(const MappedFile&) = delete;
+  std::string_view bytes() const { return {data_ ? data_ : "", size_}; }
+
+ private:
+  const char* data_ = nullptr;
+  size_t size_ = 0;
+};
 
 }  // namespace st::io

@@ -74,7 +74,7 @@ std::string printable(const char* b, const char* e);
 /// Reads the body value by value, in either encoding, never past the end.
 class Body {
  public:
-  Body(const std::string& bytes, size_t start, Format f, const std::string& file)
+  Body(std::string_view bytes, size_t start, Format f, const std::string& file)
       : d_(bytes.data()), size_(bytes.size()), pos_(start), format_(f), file_(file) {}
 
   double next(Scalar t) {
@@ -100,6 +100,8 @@ class Body {
   }
 
   size_t bytesLeft() const { return size_ - pos_; }
+  const char* cursor() const { return d_ + pos_; }
+  void skip(size_t n) { pos_ += n; }
   /// Where the reader stands, for messages: a byte offset or an ascii line.
   std::string where() const {
     if (format_ != Format::Ascii) return "byte " + std::to_string(pos_);
@@ -173,9 +175,29 @@ bool inRange(double v, Scalar t) {
   }
 }
 
+/// One binary value at p (no bounds check: the caller checked).
+inline double readBinary(const char* p, Scalar t, bool bigEndian) {
+  unsigned char b[8];
+  const size_t n = scalarSize(t);
+  std::memcpy(b, p, n);
+  if (bigEndian)
+    for (size_t i = 0; i < n / 2; ++i) std::swap(b[i], b[n - 1 - i]);
+  switch (t) {
+    case Scalar::I8: return double(int8_t(b[0]));
+    case Scalar::U8: return double(b[0]);
+    case Scalar::I16: { int16_t v; std::memcpy(&v, b, 2); return v; }
+    case Scalar::U16: { uint16_t v; std::memcpy(&v, b, 2); return v; }
+    case Scalar::I32: { int32_t v; std::memcpy(&v, b, 4); return v; }
+    case Scalar::U32: { uint32_t v; std::memcpy(&v, b, 4); return v; }
+    case Scalar::F32: { float v; std::memcpy(&v, b, 4); return v; }
+    case Scalar::F64: { double v; std::memcpy(&v, b, 8); return v; }
+    default: return 0;
+  }
+}
+
 }  // namespace
 
-Mesh parsePly(const std::string& bytes, const std::string& file) {
+Mesh parsePly(std::string_view bytes, const std::string& file) {
   auto fail = [&](const std::string& what) { throw FormatError(file + ": " + what); };
   // ---- header
   if (bytes.compare(0, 3, "ply") != 0) fail("not a PLY file (no 'ply' magic)");
@@ -184,7 +206,7 @@ Mesh parsePly(const std::string& bytes, const std::string& file) {
   size_t dataStart = bytes.find('\n', headerEnd);
   if (dataStart == std::string::npos) fail("header ends without a newline after end_header");
   ++dataStart;
-  std::istringstream header(bytes.substr(0, headerEnd));
+  std::istringstream header{std::string(bytes.substr(0, headerEnd))};
   std::string line;
   std::vector<Element> elements;
   int lineNo = 0;
@@ -280,6 +302,106 @@ Mesh parsePly(const std::string& bytes, const std::string& file) {
     if ((isFace || isStrips) && !isInteger(e.props[size_t(iIdx)].type)) fail(where + ": vertex indices must be integers");
     if ((isFace || isStrips) && !haveVertices) fail(where + ": comes before the vertex element");
     const int64_t V = mesh.vertices.rows();
+    const bool binary = format != Format::Ascii, bigEndian = format == Format::BinaryBE;
+    // Fast path: binary vertices (fixed-size records, count already checked against the bytes left).
+    if (binary && isVertex && e.props.size() && [&] {
+          for (const Property& q : e.props)
+            if (q.isList()) return false;
+          return true;
+        }()) {
+      std::vector<size_t> off(e.props.size());
+      size_t rec = 0;
+      for (size_t k = 0; k < e.props.size(); ++k) {
+        off[k] = rec;
+        rec += scalarSize(e.props[k].type);
+      }
+      const char* base = body.cursor();
+      const Scalar tx = e.props[size_t(ix)].type;
+      const bool packedFloat = !bigEndian && tx == Scalar::F32 && e.props[size_t(iy)].type == Scalar::F32 &&
+                               e.props[size_t(iz)].type == Scalar::F32 && off[size_t(iy)] == off[size_t(ix)] + 4 &&
+                               off[size_t(iz)] == off[size_t(ix)] + 8;
+      float* out = mesh.vertices.data();
+      if (packedFloat && rec == 12) {
+        std::memcpy(out, base, size_t(e.count) * 12);
+      } else {
+        for (uint64_t i = 0; i < e.count; ++i) {
+          const char* r = base + i * rec;
+          if (packedFloat) {
+            std::memcpy(out + 3 * i, r + off[size_t(ix)], 12);
+          } else {
+            out[3 * i] = float(readBinary(r + off[size_t(ix)], tx, bigEndian));
+            out[3 * i + 1] = float(readBinary(r + off[size_t(iy)], e.props[size_t(iy)].type, bigEndian));
+            out[3 * i + 2] = float(readBinary(r + off[size_t(iz)], e.props[size_t(iz)].type, bigEndian));
+          }
+        }
+      }
+      if (mesh.uv.size())
+        for (uint64_t i = 0; i < e.count; ++i) {
+          const char* r = base + i * rec;
+          mesh.uv(Index(i), 0) = float(readBinary(r + off[size_t(iu)], e.props[size_t(iu)].type, bigEndian));
+          mesh.uv(Index(i), 1) = float(readBinary(r + off[size_t(iv)], e.props[size_t(iv)].type, bigEndian));
+        }
+      if (!mesh.vertices.allFinite() || (mesh.uv.size() && !mesh.uv.allFinite()))
+        for (Index i = 0; i < mesh.vertices.rows(); ++i)
+          if (!mesh.vertices.row(i).allFinite() || (mesh.uv.size() && !mesh.uv.row(i).allFinite()))
+            fail("vertex " + std::to_string(i) + " has a non-finite coordinate (byte " +
+                 std::to_string(size_t(base - bytes.data()) + size_t(i) * rec) + ")");
+      body.skip(size_t(e.count) * rec);
+      continue;
+    }
+    // Fast path: binary faces holding only their index list.
+    if (binary && isFace && e.props.size() == 1) {
+      const Property& q = e.props[0];
+      const size_t cs = scalarSize(q.countType), is = scalarSize(q.type);
+      const bool int32le = !bigEndian && (q.type == Scalar::I32 || q.type == Scalar::U32);
+      const char* p = body.cursor();
+      const char* end = p + body.bytesLeft();
+      // Written straight into the face matrix (one row per triangle); polygons grow it.
+      Faces out(Index(e.count), 3);
+      Index f = 0;
+      int32_t poly[3];
+      for (uint64_t i = 0; i < e.count; ++i) {
+        if (size_t(end - p) < cs) fail(where + ": truncated at byte " + std::to_string(p - bytes.data()));
+        const double cnt = q.countType == Scalar::U8 ? double(uint8_t(*p)) : readBinary(p, q.countType, bigEndian);
+        p += cs;
+        if (cnt < 3)
+          fail("face " + std::to_string(i) + " has " + std::to_string((long long)cnt) + " vertices (byte " +
+               std::to_string(p - bytes.data()) + ")");
+        const uint64_t n = uint64_t(cnt);
+        if (n > size_t(end - p) / is)
+          fail(where + ": record " + std::to_string(i) + " lists " + std::to_string(n) + " values past the end (byte " +
+               std::to_string(p - bytes.data()) + ")");
+        if (f + Index(n) - 2 > out.rows()) out.conservativeResize(std::max(2 * out.rows(), f + Index(n)), 3);
+        for (uint64_t j = 0; j < n; ++j) {
+          int64_t v;
+          if (int32le) {
+            int32_t x;
+            std::memcpy(&x, p + j * 4, 4);
+            v = q.type == Scalar::U32 ? int64_t(uint32_t(x)) : int64_t(x);
+          } else {
+            v = int64_t(readBinary(p + j * is, q.type, bigEndian));
+          }
+          if (v < 0 || v >= V)
+            fail("face " + std::to_string(i) + " references vertex " + std::to_string(v) + " outside [0, " +
+                 std::to_string(V) + ") (byte " + std::to_string(p + j * is - bytes.data()) + ")");
+          if (j < 2) {
+            poly[j] = int32_t(v);
+          } else {
+            out.row(f++) << poly[0], poly[1], int32_t(v);
+            poly[1] = int32_t(v);
+          }
+        }
+        p += n * is;
+      }
+      if (f != out.rows()) out.conservativeResize(f, 3);
+      if (tris.empty() && mesh.faces.rows() == 0) {
+        mesh.faces = std::move(out);
+      } else {
+        tris.insert(tris.end(), out.data(), out.data() + out.size());
+      }
+      body.skip(size_t(p - body.cursor()));
+      continue;
+    }
     std::vector<int32_t> list;
     std::vector<double> tex;
     for (uint64_t i = 0; i < e.count; ++i) {
@@ -368,18 +490,25 @@ Mesh parsePly(const std::string& bytes, const std::string& file) {
   }
   if (!haveVertices) fail("no vertex element");
   body.finish();
-  if (!cornerUv.empty() && cornerUv.size() != tris.size())
+  if (!tris.empty()) {
+    std::vector<int32_t> all(mesh.faces.data(), mesh.faces.data() + mesh.faces.size());
+    all.insert(all.end(), tris.begin(), tris.end());
+    mesh.faces = Eigen::Map<const Faces>(all.data(), Index(all.size() / 3), 3);
+  }
+  if (!cornerUv.empty() && cornerUv.size() != size_t(mesh.faces.size()))
     fail("texcoords are given for only some faces");  // e.g. faces with texcoords plus tristrips without
-  mesh.faces = Eigen::Map<const Faces>(tris.data(), Index(tris.size() / 3), 3);
   if (!cornerUv.empty()) {
-    mesh.texcoords = Eigen::Map<const Mat<float>>(std::vector<float>(texcoords.begin(), texcoords.end()).data(),
+    mesh.texcoords = Eigen::Map<const Mat<float>>(texcoords.data(),
                                                   Index(texcoords.size() / 2), 2);
     mesh.faceTexcoords = Eigen::Map<const Faces>(cornerUv.data(), Index(cornerUv.size() / 3), 3);
   }
   return mesh;
 }
 
-Mesh readPly(const std::string& path) { return parsePly(readWholeFile(path), path); }
+Mesh readPly(const std::string& path) {
+  const MappedFile f(path);
+  return parsePly(f.bytes(), path);
+}
 
 void writePly(const std::string& path, const Mesh& m) {
   const bool uv = m.uv.rows() == m.vertices.rows() && m.uv.cols() == 2 && m.uv.rows() > 0;

@@ -26,13 +26,14 @@
 // the byte offset (binary) or line (ascii, header).
 #pragma once
 #include <string>
+#include <string_view>
 
 #include "io/mesh.h"
 
 namespace st::io {
 
 Mesh readPly(const std::string& path);
-Mesh parsePly(const std::string& bytes, const std::string& nameForErrors);
+Mesh parsePly(std::string_view bytes, const std::string& nameForErrors);
 /// Binary little-endian: float x y z (and u v when present), uchar/int faces
 /// (and per-corner texcoord lists when present). Atomic.
 void writePly(const std::string& path, const Mesh& mesh);
