@@ -37,7 +37,9 @@ void AtomicFile::commit() {
   committed_ = true;
 }
 
-std::string readWholeFile(const std::string& path) {
+namespace {
+/// Opens a regular file for reading; returns the descriptor and sets size.
+int openRegular(const std::string& path, size_t& size) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) throw IoError(path + ": cannot open file (" + std::strerror(errno) + ")");
   struct stat st;
@@ -45,7 +47,15 @@ std::string readWholeFile(const std::string& path) {
     ::close(fd);
     throw IoError(path + ": not a regular file");
   }
-  std::string out(size_t(st.st_size), '\0');
+  size = size_t(st.st_size);
+  return fd;
+}
+}  // namespace
+
+std::string readWholeFile(const std::string& path) {
+  size_t size = 0;
+  const int fd = openRegular(path, size);
+  std::string out(size, '\0');
   size_t got = 0;
   while (got < out.size()) {
     const ssize_t r = ::read(fd, out.data() + got, out.size() - got);
@@ -61,14 +71,7 @@ std::string readWholeFile(const std::string& path) {
 }
 
 MappedFile::MappedFile(const std::string& path) {
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) throw IoError(path + ": cannot open file (" + std::strerror(errno) + ")");
-  struct stat st;
-  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
-    ::close(fd);
-    throw IoError(path + ": not a regular file");
-  }
-  size_ = size_t(st.st_size);
+  const int fd = openRegular(path, size_);
   if (size_ > 0) {
     void* p = ::mmap(nullptr, size_, PROT_READ, MAP_PRIVATE | MAP_POPULATE, fd, 0);
     if (p == MAP_FAILED) {

@@ -69,6 +69,53 @@ struct Element {
   }
 };
 
+/// One binary value at p (no bounds check: the caller checked).
+inline double readBinary(const char* p, Scalar t, bool bigEndian) {
+  unsigned char b[8];
+  const size_t n = scalarSize(t);
+  std::memcpy(b, p, n);
+  if (bigEndian)
+    for (size_t i = 0; i < n / 2; ++i) std::swap(b[i], b[n - 1 - i]);
+  switch (t) {
+    case Scalar::I8:
+      return double(int8_t(b[0]));
+    case Scalar::U8:
+      return double(b[0]);
+    case Scalar::I16: {
+      int16_t v;
+      std::memcpy(&v, b, 2);
+      return v;
+    }
+    case Scalar::U16: {
+      uint16_t v;
+      std::memcpy(&v, b, 2);
+      return v;
+    }
+    case Scalar::I32: {
+      int32_t v;
+      std::memcpy(&v, b, 4);
+      return v;
+    }
+    case Scalar::U32: {
+      uint32_t v;
+      std::memcpy(&v, b, 4);
+      return v;
+    }
+    case Scalar::F32: {
+      float v;
+      std::memcpy(&v, b, 4);
+      return v;
+    }
+    case Scalar::F64: {
+      double v;
+      std::memcpy(&v, b, 8);
+      return v;
+    }
+    default:
+      return 0;
+  }
+}
+
 std::string printable(const char* b, const char* e);
 
 /// Reads the body value by value, in either encoding, never past the end.
@@ -81,22 +128,9 @@ class Body {
     if (format_ == Format::Ascii) return nextAscii(t);
     const size_t n = scalarSize(t);
     if (n > size_ - pos_) fail("truncated: a value is missing at byte " + std::to_string(pos_));
-    unsigned char b[8];
-    std::memcpy(b, d_ + pos_, n);
-    if (format_ == Format::BinaryBE)
-      for (size_t i = 0; i < n / 2; ++i) std::swap(b[i], b[n - 1 - i]);
+    const double v = readBinary(d_ + pos_, t, format_ == Format::BinaryBE);
     pos_ += n;
-    switch (t) {
-      case Scalar::I8: return double(int8_t(b[0]));
-      case Scalar::U8: return double(b[0]);
-      case Scalar::I16: { int16_t v; std::memcpy(&v, b, 2); return v; }
-      case Scalar::U16: { uint16_t v; std::memcpy(&v, b, 2); return v; }
-      case Scalar::I32: { int32_t v; std::memcpy(&v, b, 4); return v; }
-      case Scalar::U32: { uint32_t v; std::memcpy(&v, b, 4); return v; }
-      case Scalar::F32: { float v; std::memcpy(&v, b, 4); return v; }
-      case Scalar::F64: { double v; std::memcpy(&v, b, 8); return v; }
-      default: return 0;
-    }
+    return v;
   }
 
   size_t bytesLeft() const { return size_ - pos_; }
@@ -140,7 +174,8 @@ class Body {
       v = double(x);
     } else {
       auto r = std::from_chars(b, e, v);
-      if (r.ec == std::errc::result_out_of_range) v = HUGE_VAL;  // reported as non-finite by the caller
+      if (r.ec == std::errc::result_out_of_range)
+        v = HUGE_VAL;  // reported as non-finite by the caller
       else if (r.ec != std::errc() || r.ptr != e)
         fail("not a number: '" + printable(b, e) + "' (" + where() + ")");
     }
@@ -158,40 +193,28 @@ class Body {
 /// A token for an error message: at most 24 characters, non-printables as '?'.
 std::string printable(const char* b, const char* e) {
   std::string s;
-  for (const char* c = b; c < e && s.size() < 24; ++c) s.push_back(std::isprint(static_cast<unsigned char>(*c)) ? *c : '?');
+  for (const char* c = b; c < e && s.size() < 24; ++c)
+    s.push_back(std::isprint(static_cast<unsigned char>(*c)) ? *c : '?');
   if (e - b > 24) s += "...";
   return s;
 }
 
 bool inRange(double v, Scalar t) {
   switch (t) {
-    case Scalar::I8: return v >= -128 && v <= 127;
-    case Scalar::U8: return v >= 0 && v <= 255;
-    case Scalar::I16: return v >= -32768 && v <= 32767;
-    case Scalar::U16: return v >= 0 && v <= 65535;
-    case Scalar::I32: return v >= -2147483648.0 && v <= 2147483647.0;
-    case Scalar::U32: return v >= 0 && v <= 4294967295.0;
-    default: return true;
-  }
-}
-
-/// One binary value at p (no bounds check: the caller checked).
-inline double readBinary(const char* p, Scalar t, bool bigEndian) {
-  unsigned char b[8];
-  const size_t n = scalarSize(t);
-  std::memcpy(b, p, n);
-  if (bigEndian)
-    for (size_t i = 0; i < n / 2; ++i) std::swap(b[i], b[n - 1 - i]);
-  switch (t) {
-    case Scalar::I8: return double(int8_t(b[0]));
-    case Scalar::U8: return double(b[0]);
-    case Scalar::I16: { int16_t v; std::memcpy(&v, b, 2); return v; }
-    case Scalar::U16: { uint16_t v; std::memcpy(&v, b, 2); return v; }
-    case Scalar::I32: { int32_t v; std::memcpy(&v, b, 4); return v; }
-    case Scalar::U32: { uint32_t v; std::memcpy(&v, b, 4); return v; }
-    case Scalar::F32: { float v; std::memcpy(&v, b, 4); return v; }
-    case Scalar::F64: { double v; std::memcpy(&v, b, 8); return v; }
-    default: return 0;
+    case Scalar::I8:
+      return v >= -128 && v <= 127;
+    case Scalar::U8:
+      return v >= 0 && v <= 255;
+    case Scalar::I16:
+      return v >= -32768 && v <= 32767;
+    case Scalar::U16:
+      return v >= 0 && v <= 65535;
+    case Scalar::I32:
+      return v >= -2147483648.0 && v <= 2147483647.0;
+    case Scalar::U32:
+      return v >= 0 && v <= 4294967295.0;
+    default:
+      return true;
   }
 }
 
@@ -223,10 +246,14 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
     if (kw == "format") {
       std::string fmt, ver;
       ls >> fmt >> ver;
-      if (fmt == "ascii") format = Format::Ascii;
-      else if (fmt == "binary_little_endian") format = Format::BinaryLE;
-      else if (fmt == "binary_big_endian") format = Format::BinaryBE;
-      else fail(at + ": unknown PLY format '" + fmt + "'");
+      if (fmt == "ascii")
+        format = Format::Ascii;
+      else if (fmt == "binary_little_endian")
+        format = Format::BinaryLE;
+      else if (fmt == "binary_big_endian")
+        format = Format::BinaryBE;
+      else
+        fail(at + ": unknown PLY format '" + fmt + "'");
       if (ver != "1.0") fail(at + ": PLY version '" + ver + "' (expected 1.0)");
       formatSeen = true;
     } else if (kw == "element") {
@@ -299,7 +326,8 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
       if (iu >= 0 && iv >= 0) mesh.uv.resize(Index(e.count), 2);
     }
     if ((isFace || isStrips) && iIdx < 0) fail(where + ": needs a list property vertex_indices or vertex_index");
-    if ((isFace || isStrips) && !isInteger(e.props[size_t(iIdx)].type)) fail(where + ": vertex indices must be integers");
+    if ((isFace || isStrips) && !isInteger(e.props[size_t(iIdx)].type))
+      fail(where + ": vertex indices must be integers");
     if ((isFace || isStrips) && !haveVertices) fail(where + ": comes before the vertex element");
     const int64_t V = mesh.vertices.rows();
     const bool binary = format != Format::Ascii, bigEndian = format == Format::BinaryBE;
@@ -417,7 +445,8 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
                 fail("vertex " + std::to_string(i) + " has a non-finite coordinate (" + body.where() + ")");
               mesh.vertices(Index(i), c) = float(v);
             } else if (mesh.uv.size() && (int(k) == iu || int(k) == iv)) {
-              if (!std::isfinite(v)) fail("vertex " + std::to_string(i) + " has a non-finite UV (" + body.where() + ")");
+              if (!std::isfinite(v))
+                fail("vertex " + std::to_string(i) + " has a non-finite UV (" + body.where() + ")");
               mesh.uv(Index(i), int(k) == iu ? 0 : 1) = float(v);
             }
           }
@@ -439,7 +468,8 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
           tex.resize(n);
           for (uint64_t j = 0; j < n; ++j) {
             tex[j] = body.next(p.type);
-            if (!std::isfinite(tex[j])) fail("face " + std::to_string(i) + " has a non-finite texcoord (" + body.where() + ")");
+            if (!std::isfinite(tex[j]))
+              fail("face " + std::to_string(i) + " has a non-finite texcoord (" + body.where() + ")");
           }
           hasTex = true;
           continue;
@@ -480,8 +510,10 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
           for (size_t k = start; k + 2 < j; ++k) {
             const int32_t a = list[k], b = list[k + 1], c = list[k + 2];
             if (a == b || b == c || a == c) continue;
-            if ((k - start) % 2 == 0) tris.insert(tris.end(), {a, b, c});
-            else tris.insert(tris.end(), {b, a, c});
+            if ((k - start) % 2 == 0)
+              tris.insert(tris.end(), {a, b, c});
+            else
+              tris.insert(tris.end(), {b, a, c});
           }
           start = j + 1;
         }
@@ -498,8 +530,7 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
   if (!cornerUv.empty() && cornerUv.size() != size_t(mesh.faces.size()))
     fail("texcoords are given for only some faces");  // e.g. faces with texcoords plus tristrips without
   if (!cornerUv.empty()) {
-    mesh.texcoords = Eigen::Map<const Mat<float>>(texcoords.data(),
-                                                  Index(texcoords.size() / 2), 2);
+    mesh.texcoords = Eigen::Map<const Mat<float>>(texcoords.data(), Index(texcoords.size() / 2), 2);
     mesh.faceTexcoords = Eigen::Map<const Faces>(cornerUv.data(), Index(cornerUv.size() / 3), 3);
   }
   return mesh;

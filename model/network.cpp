@@ -131,6 +131,26 @@ struct Arena {
   }
 };
 
+/// XCA sums of one block over a token set, one accumulator per slab (double).
+struct XcaSums {
+  std::vector<Mat<double>> G;
+  std::vector<RowVec<double>> qsq, ksq;
+  XcaSums(Index slabs, Index w, Index dh)
+      : G(size_t(slabs), Mat<double>::Zero(w, dh)),
+        qsq(size_t(slabs), RowVec<double>::Zero(w)),
+        ksq(size_t(slabs), RowVec<double>::Zero(w)) {}
+  /// Reduces the slabs in order and forms the attention.
+  template <class T>
+  XcaAttention<T> attention(const RowVec<T>& tau) {
+    for (size_t s = 1; s < G.size(); ++s) {
+      G[0] += G[s];
+      qsq[0] += qsq[s];
+      ksq[0] += ksq[s];
+    }
+    return ops::xcaAttention<T>(G[0], qsq[0], ksq[0], tau);
+  }
+};
+
 // ------------------------------------------------------------------ MLP4
 /// x (n x in) -> out (n x outDim); caches pre-activations a and activations h.
 template <class T>
@@ -200,20 +220,11 @@ class Block {
 
   /// Pass 1: XCA sums of LN1(xin) over all tokens -> attention.
   XcaAttention<T> attention(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan, Arena<T>& ar) const {
-    const Index w = c_.width, dh = c_.headDim();
-    std::vector<Mat<double>> G(plan.slabs, Mat<double>::Zero(w, dh));
-    std::vector<RowVec<double>> qsq(plan.slabs, RowVec<double>::Zero(w)), ksq(plan.slabs, RowVec<double>::Zero(w));
+    XcaSums sums(plan.slabs, c_.width, c_.headDim());
     forTiles(plan, [&](Index slab, Index b, Index e) {
-      const Index n = e - b;
-      statsTile(X, b, b, n, mod, ar.pool.get(plan.chunk), G[slab], qsq[slab], ksq[slab]);
+      statsTile(X, b, b, e - b, mod, ar.pool.get(plan.chunk), sums, slab);
     });
-    for (Index s = 1; s < plan.slabs; ++s) {
-      G[0] += G[s];
-      qsq[0] += qsq[s];
-      ksq[0] += ksq[s];
-    }
-    RowVec<T> tau = vecOf(P_, s_.temperature, c_.heads);
-    return ops::xcaAttention<T>(G[0], qsq[0], ksq[0], tau);
+    return sums.attention<T>(temperature());
   }
 
   /// Pass 2: Xout[rows] = block(xin[rows]) for rows < activeRows. Xout may be X.
@@ -231,12 +242,16 @@ class Block {
 
   /// Adds the XCA sums of tokens [globalRow, globalRow + n), read from X rows [srcRow, srcRow + n).
   void statsTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod, Work<T>& W,
-                 Mat<double>& G, RowVec<double>& qsq, RowVec<double>& ksq) const {
+                 XcaSums& sums, Index slab) const {
     const Index w = c_.width;
+    const size_t s = size_t(slab);
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
     norm1QK(W, n);
-    ops::xcaAccumulateStats<T>(W.qk.topRows(n).leftCols(w), W.qk.topRows(n).rightCols(w), c_.heads, G, qsq, ksq);
+    ops::xcaAccumulateStats<T>(W.qk.topRows(n).leftCols(w), W.qk.topRows(n).rightCols(w), c_.heads, sums.G[s],
+                               sums.qsq[s], sums.ksq[s]);
   }
+
+  RowVec<T> temperature() const { return vecOf(P_, s_.temperature, c_.heads); }
 
   /// The block on tokens [globalRow, globalRow + n) read from X rows [srcRow, ...) -> W.out.
   void applyTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod,
@@ -639,9 +654,7 @@ Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes
   // Stage k: recompute the input of block k tile by tile (blocks < k applied with
   // their known attention), then gather block k's sums; the last stage decodes.
   for (Index k = 0; k <= nb; ++k) {
-    const Index dh = c.headDim();
-    std::vector<Mat<double>> G(plan.slabs, Mat<double>::Zero(w, dh));
-    std::vector<RowVec<double>> qsq(plan.slabs, RowVec<double>::Zero(w)), ksq(plan.slabs, RowVec<double>::Zero(w));
+    XcaSums sums(plan.slabs, w, c.headDim());
     forTiles(plan, [&](Index slab, Index b, Index e) {
       const Index n = e - b;
       Work<T>& W = ar.pool.get(plan.chunk);
@@ -655,21 +668,13 @@ Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes
       }
       if (k < nb) {
         Block<T> blk(P, L.decBlocks[size_t(k)], c);
-        blk.statsTile(tileX, 0, b, n, modulationOf(st, codes, size_t(k)), W, G[slab], qsq[slab], ksq[slab]);
+        blk.statsTile(tileX, 0, b, n, modulationOf(st, codes, size_t(k)), W, sums, slab);
       } else {
         decoderHeadTile(P, L, tileX, 0, n, W);
         out.middleRows(b, n) = W.head.topRows(n) * T(c.offsetScale);
       }
     });
-    if (k < nb) {
-      for (Index s = 1; s < plan.slabs; ++s) {
-        G[0] += G[s];
-        qsq[0] += qsq[s];
-        ksq[0] += ksq[s];
-      }
-      RowVec<T> tau = vecOf(P, L.decBlocks[size_t(k)].temperature, c.heads);
-      att.push_back(ops::xcaAttention<T>(G[0], qsq[0], ksq[0], tau));
-    }
+    if (k < nb) att.push_back(sums.attention<T>(Block<T>(P, L.decBlocks[size_t(k)], c).temperature()));
   }
   return out;
 }
