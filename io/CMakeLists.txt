@@ -5,5 +5,7 @@ add_library(st_io
   model_file.cpp
   code_json.cpp
   ply.cpp
+  obj.cpp
+  mesh_io.cpp
 )
 target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json st_warnings)

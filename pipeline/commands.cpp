@@ -9,8 +9,8 @@
 
 #include "io/atomic_file.h"
 #include "io/code_json.h"
+#include "io/mesh_io.h"
 #include "io/model_file.h"
-#include "io/ply.h"
 #include "model/errors.h"
 #include "model/init.h"
 #include "model/network.h"
@@ -24,13 +24,7 @@ namespace {
 using Clock = std::chrono::steady_clock;
 double secondsSince(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
 
-io::Mesh readMesh(const std::string& path) {
-  const auto dot = path.rfind('.');
-  const std::string ext = dot == std::string::npos ? "" : path.substr(dot);
-  if (ext != ".ply" && ext != ".PLY")
-    throw IoError(path + ": unsupported mesh format '" + ext + "' (this build reads binary PLY)");
-  return io::readPly(path);
-}
+using io::readMesh;
 
 /// Vertex indices, one per line; '#' comments and blank lines allowed.
 std::vector<Index> readMask(const std::string& path, Index count) {
@@ -169,7 +163,9 @@ void runDecode(const DecodeOptions& o) {
   out.vertices = topo.vertices + off;
   out.faces = topo.faces;
   out.uv = topo.uv;
-  io::writePly(o.out, out);
+  out.texcoords = topo.texcoords;
+  out.faceTexcoords = topo.faceTexcoords;
+  io::writeMesh(o.out, out);
   std::fprintf(stderr, "decode: %ld points -> %s (%.2f s, %.0f points/s)\n", long(topo.vertices.rows()), o.out.c_str(),
                secs, double(topo.vertices.rows()) / std::max(secs, 1e-9));
   if (reference) {

@@ -7,6 +7,7 @@ add_executable(st_tests
   model/test_adamw.cpp
   io/test_safetensors.cpp
   io/test_ply.cpp
+  io/test_obj.cpp
   io/test_code_json.cpp
 )
 target_link_libraries(st_tests PRIVATE st_io st_model GTest::gtest_main st_warnings)
