@@ -13,6 +13,7 @@
 
 #include "model/errors.h"
 #include "pipeline/commands.h"
+#include "pipeline/synth.h"
 
 namespace {
 
@@ -123,6 +124,27 @@ std::vector<Command> commands() {
                  o.memoryBudgetMiB = toDouble(a, "--memory-budget", 512);
                  pipeline::runDecode(o);
                }});
+  c.push_back({"synth ict",
+               "the ICT-bench data set: meshes + manifest with true coefficients (DATA.md)",
+               "synth ict --out DIR --count N --seed S [--per-subject K] [--val-count M] [--face-model F]",
+               {{"--out", "DIR", "output folder (meshes in DIR/scans, DIR/manifest.json)", true},
+                {"--count", "N", "training meshes (default 2000)", false},
+                {"--seed", "S", "seed; the same seed gives the same set (default 0)", false},
+                {"--per-subject", "K", "expression draws per identity (default 10)", false},
+                {"--val-count", "M", "validation meshes of fresh identities (default N/10)", false},
+                {"--face-model", "F", "linear face model (default: the bundled ICT-FaceKit model)", false}},
+               [](const auto& a) {
+                 pipeline::SynthIctOptions o;
+                 o.out = get(a, "--out");
+                 o.count = toLong(a, "--count", 2000);
+                 const long s = toLong(a, "--seed", 0);
+                 if (s < 0) throw UsageError("--seed must be non-negative");
+                 o.seed = uint64_t(s);
+                 o.perSubject = toLong(a, "--per-subject", 10);
+                 o.valCount = toLong(a, "--val-count", -1);
+                 o.faceModel = get(a, "--face-model");
+                 pipeline::runSynthIct(o);
+               }});
   return c;
 }
 
@@ -143,7 +165,7 @@ void printMainHelp(const std::vector<Command>& cs) {
       "usage: shape-transformer COMMAND [options]   (shape-transformer COMMAND --help for its options)\n\n"
       "commands:\n",
       pipeline::version());
-  for (const Command& c : cs) std::printf("  %-10s %s\n", c.name.c_str(), c.summary.c_str());
+  for (const Command& c : cs) std::printf("  %-12s %s\n", c.name.c_str(), c.summary.c_str());
   std::printf("\nErrors print one line naming the file or option and exit with status 2.\n");
 }
 
@@ -159,7 +181,12 @@ int main(int argc, char** argv) {
     std::printf("shape-transformer %s\n", pipeline::version());
     return 0;
   }
-  const std::string name = argv[1];
+  std::string name = argv[1];
+  int first = 2;  // the first option's index
+  if (name == "synth" && argc >= 3 && argv[2][0] != '-') {
+    name += std::string(" ") + argv[2];
+    first = 3;
+  }
   const Command* cmd = nullptr;
   for (const Command& c : cs)
     if (c.name == name) cmd = &c;
@@ -170,7 +197,7 @@ int main(int argc, char** argv) {
   }
   try {
     std::map<std::string, std::string> args;
-    for (int i = 2; i < argc; ++i) {
+    for (int i = first; i < argc; ++i) {
       std::string a = argv[i];
       if (a == "--help" || a == "-h") {
         printHelp(*cmd);

@@ -1,14 +1,19 @@
 #!/usr/bin/env python3
 """Builds data/ict-face/ from the ICT-FaceKit files in ../shared/data/ict-face.
 
-What is kept (see data/ict-face/README.md): the face + head-and-neck region's
-neutral mesh, triangulated (each quad split along its 0-2 diagonal), and the
-first 10 identity modes and 12 expression blendshapes, as full meshes
-(neutral + mode). Positions are converted from centimetres to millimetres and
-stored as float32 in binary little-endian PLY.
+What is kept (see data/ict-face/README.md):
+- neutral.ply: the face + head-and-neck region's neutral mesh, triangulated
+  (each quad split along its 0-2 diagonal), float32, millimetres;
+- identity/ and expression/: the first 10 identity modes and 12 expression
+  blendshapes as full meshes (neutral + mode), float32 PLY, millimetres;
+- ict-face-model.safetensors: the whole linear model for `synth ict`:
+  neutral F32 [V, 3], faces I32 [F, 3], identity F16 [100, V, 3] and
+  expression F16 [57, V, 3] offsets from the neutral (millimetres), the
+  expression names in the metadata.
 
 Usage: scripts/vendor_ict_data.py [SOURCE_DIR] [DEST_DIR]
 """
+import json
 import os
 import struct
 import sys
@@ -79,6 +84,35 @@ def main():
         write_ply(os.path.join(dst, "expression", name + ".ply"), v * 10.0, None, note)
     with open(os.path.join(src, "LICENSE")) as f, open(os.path.join(dst, "LICENSE"), "w") as g:
         g.write(f.read())
+    write_model(src, os.path.join(dst, "ict-face-model.safetensors"), verts * 10.0, faces)
+
+
+def write_model(src, path, neutral, faces):
+    ids = sorted(f for f in os.listdir(os.path.join(src, "identity")) if f.endswith(".ply"))
+    exps = sorted(f[:-4] for f in os.listdir(os.path.join(src, "expression")) if f.endswith(".ply"))
+    identity = np.stack([read_ply_vertices(os.path.join(src, "identity", f)) * 10.0 - neutral for f in ids])
+    expression = np.stack([read_ply_vertices(os.path.join(src, "expression", e + ".ply")) * 10.0 - neutral
+                           for e in exps])
+    tensors = [("neutral", "F32", np.ascontiguousarray(neutral, "<f4")),
+               ("faces", "I32", np.ascontiguousarray(faces, "<i4")),
+               ("identity", "F16", np.ascontiguousarray(identity, "<f2")),
+               ("expression", "F16", np.ascontiguousarray(expression, "<f2"))]
+    header, offset = {}, 0
+    for name, dtype, arr in tensors:
+        header[name] = {"dtype": dtype, "shape": list(arr.shape), "data_offsets": [offset, offset + arr.nbytes]}
+        offset += arr.nbytes
+    header["__metadata__"] = {"source": "ICT-FaceKit (MIT), face+head region (vertices 0..11247)",
+                              "units": "mm", "expression_names": json.dumps(exps),
+                              "identity_names": json.dumps([f[:-4] for f in ids])}
+    h = json.dumps(header, separators=(",", ":")).encode()
+    h += b" " * ((8 - len(h) % 8) % 8)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(h)))
+        f.write(h)
+        for _, _, arr in tensors:
+            f.write(arr.tobytes())
+    err = np.abs(identity.astype(np.float16).astype(np.float32) - identity).max()
+    print(f"{path}: {len(ids)} identity and {len(exps)} expression modes, float16 rounding <= {err:.4f} mm")
 
 
 if __name__ == "__main__":

@@ -9,8 +9,10 @@ add_executable(st_tests
   io/test_ply.cpp
   io/test_obj.cpp
   io/test_code_json.cpp
+  pipeline/test_synth.cpp
 )
-target_link_libraries(st_tests PRIVATE st_io st_model GTest::gtest_main st_warnings)
+target_link_libraries(st_tests PRIVATE st_pipeline st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
+                      st_warnings)
 target_include_directories(st_tests PRIVATE ${PROJECT_SOURCE_DIR})
 target_compile_definitions(st_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(st_tests DISCOVERY_TIMEOUT 60)
