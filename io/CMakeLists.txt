@@ -8,5 +8,6 @@ add_library(st_io
   obj.cpp
   mesh_io.cpp
   linear_model.cpp
+  manifest.cpp
 )
 target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json st_warnings)

@@ -8,6 +8,7 @@ add_executable(st_tests
   io/test_safetensors.cpp
   io/test_ply.cpp
   io/test_obj.cpp
+  io/test_manifest.cpp
   io/test_code_json.cpp
   pipeline/test_synth.cpp
 )

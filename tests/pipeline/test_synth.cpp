@@ -9,6 +9,7 @@
 
 #include "io/atomic_file.h"
 #include "io/linear_model.h"
+#include "io/manifest.h"
 #include "io/ply.h"
 #include "pipeline/synth.h"
 #include "tests/io/test_util.h"
@@ -78,6 +79,15 @@ TEST_F(SynthIct, CoefficientStatisticsMatchDataMd) {
   EXPECT_NEAR(std::sqrt(var), 0.9975, 0.02);  // a normal clipped to [-3, 3]
   EXPECT_NEAR(active / draws, 0.1, 0.01);     // 39,330 Bernoulli(0.1): sd ~0.0015
   EXPECT_NEAR(wsum / active, 0.5, 0.03);      // U(0, 1)
+}
+
+TEST_F(SynthIct, ManifestReadsBack) {
+  const io::Manifest m = io::readManifest(dir_->file("manifest.json"));
+  ASSERT_EQ(m.scans.size(), 690u);
+  EXPECT_EQ(m.units, "mm");
+  EXPECT_EQ(m.topologies.at(0).canonical, dir_->file("neutral.ply"));
+  EXPECT_EQ(m.scans.back().split, "val");
+  EXPECT_EQ(m.scans[0].identityCoefficients.size(), 100u);
 }
 
 TEST_F(SynthIct, SplitIsBySubject) {
