@@ -4,6 +4,7 @@
 #include <nlohmann/json.hpp>
 #include <set>
 
+#include "io/atomic_file.h"
 #include "io/safetensors.h"
 #include "model/errors.h"
 
@@ -146,8 +147,10 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
   return c;
 }
 
-Model loadModel(const std::string& path) {
-  const SafetensorsFile f = readSafetensors(path);
+Model loadModel(const std::string& path) { return modelFromBytes(readWholeFile(path), path); }
+
+Model modelFromBytes(const std::string& bytes, const std::string& path) {
+  const SafetensorsFile f = parseSafetensors(bytes, path);
   auto meta = f.metadata.find("shape_transformer");
   if (meta == f.metadata.end()) fail(path, "no __metadata__[\"shape_transformer\"]: not a shape-transformer model");
   const ModelConfig config = configFromJson(meta->second, path, true);

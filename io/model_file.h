@@ -35,6 +35,8 @@ struct Model {
 };
 
 Model loadModel(const std::string& path);
+/// The same from a file's bytes; `path` names it in errors.
+Model modelFromBytes(const std::string& bytes, const std::string& path);
 void saveModel(const std::string& path, const Model& model);
 
 /// The config object of MODEL-SPEC.md. `where` names the source in errors.

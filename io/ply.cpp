@@ -349,7 +349,9 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
                                e.props[size_t(iz)].type == Scalar::F32 && off[size_t(iy)] == off[size_t(ix)] + 4 &&
                                off[size_t(iz)] == off[size_t(ix)] + 8;
       float* out = mesh.vertices.data();
-      if (packedFloat && rec == 12) {
+      if (e.count == 0) {
+        // nothing to copy (an empty matrix has no storage)
+      } else if (packedFloat && rec == 12) {
         std::memcpy(out, base, size_t(e.count) * 12);
       } else {
         for (uint64_t i = 0; i < e.count; ++i) {

@@ -159,6 +159,17 @@ TEST(Ply, PerFaceTexcoordsRoundTrip) {
       EXPECT_EQ(r.texcoords.row(r.faceTexcoords(f, c)), m.texcoords.row(m.faceTexcoords(f, c)));
 }
 
+TEST(Ply, EmptyElements) {
+  // found by the fuzzer: zero vertices must not copy into an empty matrix
+  const std::string h =
+      "ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+      "property float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n";
+  const Mesh m = parsePly(h, "e.ply");
+  EXPECT_EQ(m.vertices.rows(), 0);
+  EXPECT_EQ(m.faces.rows(), 0);
+  expectThrowContaining<FormatError>([&] { parsePly(h + std::string(40, '\0'), "e.ply"); }, "trailing bytes");
+}
+
 TEST(Ply, FailedWriteLeavesNoFile) {
   TempDir d;
   const std::string target = d.file("sub/missing/m.ply");
