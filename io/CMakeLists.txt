@@ -9,5 +9,6 @@ add_library(st_io
   mesh_io.cpp
   linear_model.cpp
   manifest.cpp
+  dataset_store.cpp
 )
 target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json st_warnings)

@@ -13,6 +13,7 @@
 
 #include "model/errors.h"
 #include "pipeline/commands.h"
+#include "pipeline/prepare.h"
 #include "pipeline/synth.h"
 
 namespace {
@@ -123,6 +124,23 @@ std::vector<Command> commands() {
                  o.chunk = toLong(a, "--chunk", 256);
                  o.memoryBudgetMiB = toDouble(a, "--memory-budget", 512);
                  pipeline::runDecode(o);
+               }});
+  c.push_back({"prepare", "validate scans, build the canonical surface, normalisation and the dataset store",
+               "prepare --manifest M.json --out STORE [--canonical mean|manifest] [--seed S]",
+               {{"--manifest", "M.json", "the scans (DESIGN.md's manifest)", true},
+                {"--out", "STORE", "store folder to write (an earlier store there is replaced)", true},
+                {"--canonical", "mean|manifest",
+                 "canonical positions: mean of the training scans (default) or the manifest's canonical mesh", false},
+                {"--seed", "S", "seed of the stored vertex order (default 0)", false}},
+               [](const auto& a) {
+                 pipeline::PrepareOptions o;
+                 o.manifest = get(a, "--manifest");
+                 o.out = get(a, "--out");
+                 if (a.count("--canonical")) o.canonical = get(a, "--canonical");
+                 const long s = toLong(a, "--seed", 0);
+                 if (s < 0) throw UsageError("--seed must be non-negative");
+                 o.seed = uint64_t(s);
+                 pipeline::runPrepare(o);
                }});
   c.push_back({"synth ict",
                "the ICT-bench data set: meshes + manifest with true coefficients (DATA.md)",
