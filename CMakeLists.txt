@@ -17,6 +17,7 @@ option(ST_BUILD_BENCH "Build the Google Benchmark binaries" ON)
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(TBB REQUIRED)
 find_package(nlohmann_json 3.9 REQUIRED)
+find_package(embree 3 REQUIRED)
 
 add_library(st_warnings INTERFACE)
 target_compile_options(st_warnings INTERFACE -Wall -Wextra -Wpedantic
@@ -43,6 +44,7 @@ endif()
 
 add_subdirectory(model)
 add_subdirectory(io)
+add_subdirectory(io/embree)
 add_subdirectory(pipeline)
 
 if(ST_BUILD_TESTS)

@@ -9,6 +9,7 @@
 
 #include "io/atomic_file.h"
 #include "io/code_json.h"
+#include "io/embree/scene.h"
 #include "io/mesh_io.h"
 #include "io/model_file.h"
 #include "model/errors.h"
@@ -174,6 +175,42 @@ void runDecode(const DecodeOptions& o) {
                 double(e.mean()), m.config().units.c_str(), double(e.maxCoeff()), m.config().units.c_str(),
                 long(e.size()));
   }
+}
+
+void runMapTopology(const MapTopologyOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  io::Mesh mesh = readMesh(o.mesh);
+  if (mesh.vertices.rows() == 0) throw FormatError(o.mesh + ": the mesh has no vertices");
+  const double limit = o.maxDistance >= 0 ? o.maxDistance : 0.1 * m.config().positionScale;
+  const auto t0 = Clock::now();
+  io::embree::Device device;
+  const io::embree::TriangleScene scene(device, m.canonical.vertices, m.canonical.faces);
+  const std::vector<io::embree::ClosestPoint> hits = scene.closest(mesh.vertices);
+  double sum = 0, worst = -1;
+  Index worstVertex = 0;
+  for (size_t i = 0; i < hits.size(); ++i) {
+    if (hits[i].face < 0) throw ValueError(o.mesh + ": vertex " + std::to_string(i) + " found no canonical triangle");
+    sum += hits[i].distance;
+    if (hits[i].distance > worst) {
+      worst = hits[i].distance;
+      worstVertex = Index(i);
+    }
+  }
+  const double mean = sum / double(hits.size());
+  const std::string& u = m.config().units;
+  if (worst > limit) {
+    char buf[256];
+    std::snprintf(buf, sizeof buf,
+                  ": vertex %ld is %.4g %s from the canonical surface (mean %.4g %s; limit %.4g %s): is the mesh "
+                  "aligned with the canonical? (--max-distance raises the limit)",
+                  long(worstVertex), worst, u.c_str(), mean, u.c_str(), limit, u.c_str());
+    throw ValueError(o.mesh + buf);
+  }
+  for (size_t i = 0; i < hits.size(); ++i)
+    mesh.vertices.row(Index(i)) << hits[i].point[0], hits[i].point[1], hits[i].point[2];
+  io::writeMesh(o.out, mesh);
+  std::printf("map-topology: %ld vertices onto the canonical surface: mean distance %.4g %s, max %.4g %s (%.2f s)\n",
+              long(hits.size()), mean, u.c_str(), worst, u.c_str(), secondsSince(t0));
 }
 
 }  // namespace st::pipeline

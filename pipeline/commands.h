@@ -27,6 +27,12 @@ struct DecodeOptions {
 };
 void runDecode(const DecodeOptions& o);
 
+struct MapTopologyOptions {
+  std::string model, mesh, out;
+  double maxDistance = -1;  ///< < 0: 10 % of the model's position_scale
+};
+void runMapTopology(const MapTopologyOptions& o);
+
 const char* version();
 
 }  // namespace st::pipeline

@@ -125,7 +125,23 @@ std::vector<Command> commands() {
                  o.memoryBudgetMiB = toDouble(a, "--memory-budget", 512);
                  pipeline::runDecode(o);
                }});
-  c.push_back({"prepare", "validate scans, build the canonical surface, normalisation and the dataset store",
+  c.push_back({"map-topology",
+               "project a mesh of another topology onto the model's canonical surface",
+               "map-topology --model M --mesh MESH --out MAPPED.ply [--max-distance D]",
+               {{"--model", "M", "model file (its canonical surface)", true},
+                {"--mesh", "MESH", "a mesh aligned with the canonical, in any topology", true},
+                {"--out", "MAPPED.ply", "the mesh with its vertices moved to their closest canonical points", true},
+                {"--max-distance", "D", "refuse vertices farther than D (default: 10% of position_scale)", false}},
+               [](const auto& a) {
+                 pipeline::MapTopologyOptions o;
+                 o.model = get(a, "--model");
+                 o.mesh = get(a, "--mesh");
+                 o.out = get(a, "--out");
+                 o.maxDistance = toDouble(a, "--max-distance", -1);
+                 pipeline::runMapTopology(o);
+               }});
+  c.push_back({"prepare",
+               "validate scans, build the canonical surface, normalisation and the dataset store",
                "prepare --manifest M.json --out STORE [--canonical mean|manifest] [--seed S]",
                {{"--manifest", "M.json", "the scans (DESIGN.md's manifest)", true},
                 {"--out", "STORE", "store folder to write (an earlier store there is replaced)", true},

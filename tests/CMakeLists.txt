@@ -9,11 +9,12 @@ add_executable(st_tests
   io/test_ply.cpp
   io/test_obj.cpp
   io/test_manifest.cpp
+  io/test_embree.cpp
   io/test_code_json.cpp
   pipeline/test_synth.cpp
   pipeline/test_prepare.cpp
 )
-target_link_libraries(st_tests PRIVATE st_pipeline st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
+target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
                       st_warnings)
 target_include_directories(st_tests PRIVATE ${PROJECT_SOURCE_DIR})
 target_compile_definitions(st_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")

@@ -83,5 +83,21 @@ seq 0 2 11247 >"$tmp/half.txt"
   2>/dev/null && ok || bad "masked encode"
 cmp -s "$tmp/c.json" "$tmp/ch.json" && bad "masked code equals full code" || ok
 
+# map-topology: the canonical itself maps onto itself; a far-away mesh is refused
+"$st" map-topology --model "$m" --mesh "$data/neutral.ply" --out "$tmp/mapped.ply" | grep -q "max 0 mm" &&
+  ok || bad "map-topology of the canonical"
+/usr/bin/python3 - "$data/neutral.ply" "$tmp/shifted.ply" <<'PY2'
+import sys
+d = open(sys.argv[1], 'rb').read()
+e = d.index(b'end_header\n') + 11
+import struct
+n = int([l for l in d[:e].decode().splitlines() if l.startswith('element vertex')][0].split()[2])
+v = list(struct.unpack('<%df' % (3 * n), d[e:e + 12 * n]))
+for i in range(0, 3 * n, 3): v[i] += 100.0
+open(sys.argv[2], 'wb').write(d[:e] + struct.pack('<%df' % (3 * n), *v) + d[e + 12 * n:])
+PY2
+expect_error "from the canonical surface" "$tmp/far" -- "$st" map-topology --model "$m" --mesh "$tmp/shifted.ply" \
+  --out "$tmp/far.ply"
+
 echo "$pass passed, $fail failed"
 [ $fail -eq 0 ]

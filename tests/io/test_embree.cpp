@@ -1,0 +1,92 @@
+#include <gtest/gtest.h>
+
+#include "io/embree/scene.h"
+#include "io/ply.h"
+#include "model/errors.h"
+#include "model/init.h"
+
+namespace st::io::embree {
+namespace {
+
+TEST(Embree, ClosestPointOnTriangleMatchesDenseSearch) {
+  Rng rng(4);
+  for (int trial = 0; trial < 200; ++trial) {
+    float a[3], b[3], c[3], p[3];
+    for (int k = 0; k < 3; ++k) {
+      a[k] = float(rng.normal());
+      b[k] = float(rng.normal());
+      c[k] = float(rng.normal());
+      p[k] = float(2 * rng.normal());
+    }
+    float q[3], bary[3];
+    closestPointOnTriangle(p, a, b, c, q, bary);
+    EXPECT_NEAR(bary[0] + bary[1] + bary[2], 1.0f, 1e-5f);
+    for (float w : bary) EXPECT_GE(w, -1e-6f);
+    const auto dist = [&](const float* x) {
+      return std::sqrt((x[0] - p[0]) * (x[0] - p[0]) + (x[1] - p[1]) * (x[1] - p[1]) + (x[2] - p[2]) * (x[2] - p[2]));
+    };
+    // no point of a dense barycentric grid is closer
+    const int n = 150;
+    float best = 1e30f;
+    for (int i = 0; i <= n; ++i)
+      for (int j = 0; i + j <= n; ++j) {
+        const float u = float(i) / n, v = float(j) / n, w = 1 - u - v,
+                    x[3] = {u * a[0] + v * b[0] + w * c[0], u * a[1] + v * b[1] + w * c[1],
+                            u * a[2] + v * b[2] + w * c[2]};
+        best = std::min(best, dist(x));
+      }
+    EXPECT_LE(dist(q), best + 1e-5f) << "trial " << trial;
+    EXPECT_GT(dist(q), best - 0.05f) << "trial " << trial;  // the grid is ~1/150 of the triangle apart
+  }
+}
+
+TEST(Embree, SceneQueriesMatchBruteForce) {
+  const Mesh face = readPly(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral.ply");
+  Device device;
+  const TriangleScene scene(device, face.vertices, face.faces);
+  Rng rng(9);
+  Mat<float> P(300, 3);
+  for (Index i = 0; i < P.rows(); ++i) {
+    const Index v = Index(rng.next() % uint64_t(face.vertices.rows()));
+    for (int k = 0; k < 3; ++k) P(i, k) = face.vertices(v, k) + float(5 * rng.normal());
+  }
+  const std::vector<ClosestPoint> hits = scene.closest(P);
+  for (Index i = 0; i < P.rows(); i += 7) {  // brute force on a subset
+    float best = 1e30f;
+    for (Index f = 0; f < face.faces.rows(); ++f) {
+      float q[3], bary[3];
+      closestPointOnTriangle(P.row(i).data(), face.vertices.row(face.faces(f, 0)).data(),
+                             face.vertices.row(face.faces(f, 1)).data(), face.vertices.row(face.faces(f, 2)).data(), q,
+                             bary);
+      best = std::min(best, (Eigen::Map<const Eigen::RowVector3f>(q) - P.row(i)).norm());
+    }
+    EXPECT_NEAR(hits[size_t(i)].distance, best, 1e-4f) << "point " << i;
+    // the reported point is the barycentric combination of the face's corners
+    const auto f = face.faces.row(hits[size_t(i)].face);
+    const Eigen::RowVector3f q = hits[size_t(i)].bary[0] * face.vertices.row(f[0]) +
+                                 hits[size_t(i)].bary[1] * face.vertices.row(f[1]) +
+                                 hits[size_t(i)].bary[2] * face.vertices.row(f[2]);
+    EXPECT_LT((q - Eigen::Map<const Eigen::RowVector3f>(hits[size_t(i)].point)).norm(), 1e-3f);
+  }
+  // one at a time equals the parallel batch
+  for (Index i = 0; i < 20; ++i) {
+    const ClosestPoint one = scene.closest(P.row(i).data());
+    EXPECT_EQ(one.face, hits[size_t(i)].face);
+    EXPECT_EQ(one.distance, hits[size_t(i)].distance);
+  }
+  // nothing within a tiny search distance of a far point
+  const float far[3] = {1e4f, 0, 0};
+  EXPECT_EQ(scene.closest(far, 1.0f).face, -1);
+}
+
+TEST(Embree, RejectsEmptyAndBadMeshes) {
+  Device device;
+  Mat<float> V = Mat<float>::Zero(3, 3);
+  Faces none(0, 3), bad(1, 3);
+  bad << 0, 1, 5;
+  EXPECT_THROW(TriangleScene(device, V, none), ShapeError);
+  EXPECT_THROW(TriangleScene(device, V, bad), ShapeError);
+}
+
+}  // namespace
+}  // namespace st::io::embree
