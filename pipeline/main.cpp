@@ -179,6 +179,25 @@ std::vector<Command> commands() {
                  o.faceModel = get(a, "--face-model");
                  pipeline::runSynthIct(o);
                }});
+  c.push_back({"synth dense-actor",
+               "24 dense (>= 500k vertices) scans of one actor with synthetic fine detail",
+               "synth dense-actor --out DIR --seed S [--vertices N] [--count K] [--face-model F]",
+               {{"--out", "DIR", "output folder (meshes in DIR/scans, DIR/manifest.json)", true},
+                {"--seed", "S", "seed (identity, expressions, detail); default 0", false},
+                {"--vertices", "N", "subdivide until at least N vertices (default 500000)", false},
+                {"--count", "K", "number of scans (default 24)", false},
+                {"--face-model", "F", "linear face model (default: the bundled ICT-FaceKit model)", false}},
+               [](const auto& a) {
+                 pipeline::SynthDenseActorOptions o;
+                 o.out = get(a, "--out");
+                 const long s = toLong(a, "--seed", 0);
+                 if (s < 0) throw UsageError("--seed must be non-negative");
+                 o.seed = uint64_t(s);
+                 o.vertices = toLong(a, "--vertices", 500000);
+                 o.scans = toLong(a, "--count", 24);
+                 o.faceModel = get(a, "--face-model");
+                 pipeline::runSynthDenseActor(o);
+               }});
   return c;
 }
 

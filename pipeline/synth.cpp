@@ -10,6 +10,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <nlohmann/json.hpp>
+#include <unordered_map>
 
 #include "io/atomic_file.h"
 #include "io/linear_model.h"
@@ -120,6 +121,236 @@ void runSynthIct(const SynthIctOptions& o) {
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::fprintf(stderr, "synth ict: %ld train + %ld val meshes (%ld + %ld subjects) in %s, %.1f s\n", o.count, val,
                trainSubjects, (val + o.perSubject - 1) / o.perSubject, o.out.c_str(), secs);
+}
+
+}  // namespace st::pipeline
+
+// ------------------------------------------------------------------ dense actor
+namespace st::pipeline {
+
+namespace {
+
+/// Linear subdivision as a recipe: per level, the new vertices' parent pairs.
+struct Subdivision {
+  std::vector<std::vector<std::pair<int32_t, int32_t>>> levels;
+  io::Faces faces;
+  Index vertices = 0;
+
+  Subdivision(const io::Faces& coarse, Index coarseVertices, Index minVertices)
+      : faces(coarse), vertices(coarseVertices) {
+    while (vertices < minVertices) {
+      std::unordered_map<uint64_t, int32_t> edge;
+      edge.reserve(size_t(faces.rows()) * 2);
+      std::vector<std::pair<int32_t, int32_t>> parents;
+      io::Faces next(faces.rows() * 4, 3);
+      auto mid = [&](int32_t a, int32_t b) {
+        const uint64_t key = uint64_t(uint32_t(std::min(a, b))) << 32 | uint32_t(std::max(a, b));
+        auto [it, fresh] = edge.emplace(key, int32_t(vertices + Index(parents.size())));
+        if (fresh) parents.emplace_back(a, b);
+        return it->second;
+      };
+      for (Index f = 0; f < faces.rows(); ++f) {
+        const int32_t a = faces(f, 0), b = faces(f, 1), c = faces(f, 2);
+        const int32_t ab = mid(a, b), bc = mid(b, c), ca = mid(c, a);
+        next.row(4 * f) << a, ab, ca;
+        next.row(4 * f + 1) << ab, b, bc;
+        next.row(4 * f + 2) << ca, bc, c;
+        next.row(4 * f + 3) << ab, bc, ca;
+      }
+      vertices += Index(parents.size());
+      levels.push_back(std::move(parents));
+      faces = std::move(next);
+    }
+  }
+
+  Mat<float> apply(const Mat<float>& coarse) const {
+    Mat<float> v(vertices, 3);
+    Index n = coarse.rows();
+    v.topRows(n) = coarse;
+    for (const auto& level : levels)
+      for (const auto& [a, b] : level) v.row(n++) = 0.5f * (v.row(a) + v.row(b));
+    return v;
+  }
+};
+
+Mat<float> vertexNormals(const Mat<float>& V, const io::Faces& F) {
+  Mat<float> n = Mat<float>::Zero(V.rows(), 3);
+  for (Index f = 0; f < F.rows(); ++f) {  // area-weighted face normals (plain floats: see CMakeLists' GCC note)
+    const float* a = V.row(F(f, 0)).data();
+    const float* b = V.row(F(f, 1)).data();
+    const float* c = V.row(F(f, 2)).data();
+    const float u[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]}, w[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
+    const float fn[3] = {u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]};
+    for (int k = 0; k < 3; ++k)
+      for (int j = 0; j < 3; ++j) n(F(f, k), j) += fn[j];
+  }
+  for (Index i = 0; i < n.rows(); ++i) {
+    const float l = n.row(i).norm();
+    if (l > 0) n.row(i) /= l;
+  }
+  return n;
+}
+
+/// Value noise in [-1, 1] on the integer lattice, smoothly interpolated.
+float valueNoise(float x, float y, float z, uint64_t seed) {
+  const float fx = std::floor(x), fy = std::floor(y), fz = std::floor(z);
+  const int64_t ix = int64_t(fx), iy = int64_t(fy), iz = int64_t(fz);
+  auto smooth = [](float t) { return t * t * t * (t * (t * 6 - 15) + 10); };
+  const float u = smooth(x - fx), v = smooth(y - fy), w = smooth(z - fz);
+  auto lattice = [&](int64_t a, int64_t b, int64_t c) {
+    uint64_t h = seed ^ (uint64_t(a) * 0x9E3779B97F4A7C15ull) ^ (uint64_t(b) * 0xC2B2AE3D27D4EB4Full) ^
+                 (uint64_t(c) * 0x165667B19E3779F9ull);
+    h = (h ^ (h >> 31)) * 0xBF58476D1CE4E5B9ull;
+    h ^= h >> 29;
+    return float(double(h >> 11) * (2.0 / 9007199254740992.0) - 1.0);
+  };
+  float r = 0;
+  for (int c = 0; c < 8; ++c) {
+    const int dx = c & 1, dy = (c >> 1) & 1, dz = (c >> 2) & 1;
+    r += (dx ? u : 1 - u) * (dy ? v : 1 - v) * (dz ? w : 1 - w) * lattice(ix + dx, iy + dy, iz + dz);
+  }
+  return r;
+}
+
+float smoothstep(float a, float b, float x) {
+  const float t = std::clamp((x - a) / (b - a), 0.0f, 1.0f);
+  return t * t * (3 - 2 * t);
+}
+
+struct Detail {
+  float forehead = 0, squintL = 0, squintR = 0;  ///< wrinkle drivers in [0, 1]
+  uint64_t seed = 0;
+  /// Displacement along the normal (mm) at canonical position p.
+  float at(const float* p) const {
+    const float x = p[0], y = p[1], z = p[2];
+    float d = 0;
+    const float f0 = 1.0f / 0.8f;  // pores: 0.8 mm base wavelength, 3 octaves
+    for (int o = 0; o < 3; ++o) {
+      const float s = f0 * float(1 << o);
+      d += 0.09f * std::pow(0.5f, float(o)) * valueNoise(x * s, y * s, z * s, seed + uint64_t(o));
+    }
+    if (forehead > 0 && z > 50) {  // horizontal lines 9 mm apart above the brows
+      const float mask = smoothstep(58, 68, y) * (1 - smoothstep(98, 112, y)) * (1 - smoothstep(40, 58, std::abs(x)));
+      if (mask > 0) {
+        const float wobble = 1.5f * valueNoise(x * 0.05f, 0, 0, seed + 11);
+        const float crease = std::pow(1 - std::abs(std::sin(3.14159265f * (y + wobble) / 9.0f)), 6.0f);
+        d -= 0.8f * forehead * mask * crease;
+      }
+    }
+    for (int side = 0; side < 2; ++side) {  // crow's feet at the outer eye corners
+      const float w = side ? squintR : squintL;
+      const float sx = side ? -x : x;
+      if (w <= 0 || sx < 40 || z < 50) continue;
+      const float dx = sx - 49, dy = y - 37, r = std::sqrt(dx * dx + dy * dy);
+      const float mask = smoothstep(3, 7, r) * (1 - smoothstep(16, 24, r)) * smoothstep(-4, 2, dx);
+      if (mask <= 0) continue;
+      const float theta = std::atan2(dy, dx);
+      const float crease = std::pow(1 - std::abs(std::sin(theta * 6.0f)), 8.0f);
+      d -= 0.5f * w * mask * crease;
+    }
+    return d;
+  }
+};
+
+}  // namespace
+
+Mat<float> subdivideLinear(const Mat<float>& V, const io::Faces& F, Index minVertices, io::Faces* denseFaces) {
+  const Subdivision sub(F, V.rows(), minVertices);
+  if (denseFaces) *denseFaces = sub.faces;
+  return sub.apply(V);
+}
+
+void runSynthDenseActor(const SynthDenseActorOptions& o) {
+  if (o.scans < 1) throw ValueError("--count must be at least 1");
+  if (o.vertices < 1 || o.vertices > 50000000) throw ValueError("--vertices must be in 1..50000000");
+  const std::string modelPath = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
+  const io::LinearShapeModel m = io::readLinearShapeModel(modelPath);
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  fs::create_directories(fs::path(o.out) / "scans", ec);
+  if (ec) throw IoError(o.out + ": cannot create the output folder (" + ec.message() + ")");
+  const auto t0 = std::chrono::steady_clock::now();
+  const Subdivision sub(m.faces, m.neutral.rows(), o.vertices);
+  const Mat<float> canonical = sub.apply(m.neutral);
+  const Mat<float> normals = vertexNormals(canonical, sub.faces);
+  const Index K = m.identity.rows(), J = m.expression.rows();
+  Rng rid(mix(o.seed, 0xA11CE));
+  std::vector<double> identity(static_cast<size_t>(K));
+  for (double& a : identity) a = std::clamp(rid.normal(), -3.0, 3.0);
+  auto index = [&](const char* name) {
+    const auto it = std::find(m.expressionNames.begin(), m.expressionNames.end(), name);
+    return it == m.expressionNames.end() ? -1 : int(it - m.expressionNames.begin());
+  };
+  const int brows[4] = {index("browInnerUp_L"), index("browInnerUp_R"), index("browOuterUp_L"), index("browOuterUp_R")};
+  const int squintL = index("eyeSquint_L"), squintR = index("eyeSquint_R");
+  std::vector<std::vector<double>> weights(static_cast<size_t>(o.scans));
+  const bool tty = ::isatty(2);
+  std::atomic<long> done{0};
+  tbb::parallel_for(long(0), o.scans, [&](long s) {
+    Rng rex(mix(o.seed, uint64_t(s) + 1));
+    std::vector<double>& b = weights[size_t(s)];
+    b.assign(size_t(J), 0.0);
+    for (double& x : b) {
+      const bool active = rex.uniform() < 0.1;
+      const double w = rex.uniform();
+      if (active) x = w;
+    }
+    Detail det;
+    det.seed = mix(o.seed, 0xD37A11);
+    for (int i : brows)
+      if (i >= 0) det.forehead = std::max(det.forehead, float(b[size_t(i)]));
+    if (squintL >= 0) det.squintL = float(b[size_t(squintL)]);
+    if (squintR >= 0) det.squintR = float(b[size_t(squintR)]);
+    io::Mesh mesh;
+    mesh.vertices = sub.apply(m.evaluate(identity, b));
+    for (Index i = 0; i < mesh.vertices.rows(); ++i)
+      mesh.vertices.row(i) += det.at(canonical.row(i).data()) * normals.row(i);
+    char name[64];
+    std::snprintf(name, sizeof name, "dense_%02ld.ply", s);
+    io::writePly((fs::path(o.out) / "scans" / name).string(), mesh);
+    const long n = ++done;
+    std::fprintf(stderr, tty ? "\rsynth dense-actor: %ld / %ld scans" : "synth dense-actor: %ld / %ld scans\n", n,
+                 o.scans);
+  });
+  if (tty) std::fprintf(stderr, "\n");
+  io::Mesh rest;
+  rest.vertices = canonical;
+  rest.faces = sub.faces;
+  io::writePly((fs::path(o.out) / "neutral.ply").string(), rest);
+  nlohmann::ordered_json man;
+  man["units"] = m.units;
+  man["topologies"] = {{"face-dense", {{"canonical", "neutral.ply"}}}};
+  man["generator"] = {
+      {"name", "dense-actor"},
+      {"seed", o.seed},
+      {"subdivision_levels", sub.levels.size()},
+      {"vertices", sub.vertices},
+      {"detail", "synthetic: pores (value noise) + forehead lines + crow's feet, along canonical normals"}};
+  nlohmann::ordered_json scans = nlohmann::ordered_json::array();
+  for (long s = 0; s < o.scans; ++s) {
+    char name[64];
+    std::snprintf(name, sizeof name, "scans/dense_%02ld.ply", s);
+    nlohmann::ordered_json e;
+    e["path"] = name;
+    e["subject"] = "actor";
+    e["expression"] = std::string(name).substr(6, 8);
+    e["topology"] = "face-dense";
+    e["split"] = "train";
+    nlohmann::ordered_json bw = nlohmann::ordered_json::object();
+    for (Index j = 0; j < J; ++j)
+      if (weights[size_t(s)][size_t(j)] != 0) bw[m.expressionNames[size_t(j)]] = weights[size_t(s)][size_t(j)];
+    e["blendweights"] = bw;
+    e["identity_coefficients"] = identity;
+    scans.push_back(e);
+  }
+  man["scans"] = scans;
+  io::AtomicFile f((fs::path(o.out) / "manifest.json").string());
+  f.write(man.dump(1) + "\n");
+  f.commit();
+  const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  std::fprintf(stderr,
+               "synth dense-actor: %ld scans of %ld vertices / %ld triangles (%zu subdivision levels) in %s, %.1f s\n",
+               o.scans, long(sub.vertices), long(sub.faces.rows()), sub.levels.size(), o.out.c_str(), secs);
 }
 
 }  // namespace st::pipeline

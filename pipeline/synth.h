@@ -17,15 +17,46 @@
 #include <cstdint>
 #include <string>
 
+#include "io/mesh.h"
+
 namespace st::pipeline {
 
 struct SynthIctOptions {
-  std::string out, faceModel;  ///< faceModel: empty = the bundled ICT model
+  std::string out, faceModel;                         ///< faceModel: empty = the bundled ICT model
   long count = 2000, perSubject = 10, valCount = -1;  ///< valCount < 0: count / 10
   uint64_t seed = 0;
   double activeProbability = 0.1;
 };
 void runSynthIct(const SynthIctOptions& o);
+
+// `synth dense-actor`: the stand-in for 24 dense scans of one actor (DATA.md),
+// honestly synthetic detail on real geometry.
+//  - one ICT identity (a ~ N(0, 1)^K clipped to [-3, 3]) and `scans` expression
+//    draws (each blendshape active with probability 0.1 at weight U(0, 1));
+//  - the coarse meshes are subdivided linearly (edge midpoints, repeated until
+//    at least `vertices` vertices: 3 levels give 713k for the ICT face), so
+//    every scan keeps the same vertex correspondence;
+//  - fine detail in canonical space along the dense canonical's normals, a
+//    deterministic function of (canonical position, blend weights, seed):
+//    a static pore field (3 octaves of value noise, 0.8 mm base wavelength,
+//    ~0.1 mm amplitude) plus expression-driven wrinkles: horizontal forehead
+//    lines (9 mm apart, up to 0.8 mm deep) with the brow-raise blendshapes and
+//    crow's feet (radial lines at the outer eye corners, up to 0.5 mm) with
+//    eyeSquint_L/R.
+// Output: DIR/neutral.ply (dense canonical, with faces), DIR/scans/*.ply and
+// DIR/manifest.json (all scans `train`, with blend weights and coefficients).
+struct SynthDenseActorOptions {
+  std::string out, faceModel;
+  long scans = 24, vertices = 500000;
+  uint64_t seed = 0;
+};
+void runSynthDenseActor(const SynthDenseActorOptions& o);
+
+/// Linear (edge-midpoint) subdivision of V (n x 3) on triangles F, repeated
+/// until at least minVertices vertices: the coarse vertices come first, every
+/// new vertex is the mean of its edge's two ends. Returns the dense positions
+/// and sets denseFaces.
+Mat<float> subdivideLinear(const Mat<float>& V, const io::Faces& F, Index minVertices, io::Faces* denseFaces);
 
 /// The bundled ICT-FaceKit model file (data/ict-face/ict-face-model.safetensors).
 std::string bundledFaceModel();

@@ -2,6 +2,7 @@
 // manifest's true coefficients, and splits by subject.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <map>
 #include <nlohmann/json.hpp>
@@ -135,6 +136,61 @@ TEST(SynthIctModel, HalfToFloat) {
   EXPECT_EQ(io::halfToFloat(0x7bff), 65504.0f);
   EXPECT_TRUE(std::isinf(io::halfToFloat(0x7c00)));
   EXPECT_TRUE(std::isnan(io::halfToFloat(0x7e00)));
+}
+
+TEST(SynthDenseActor, CorrespondenceDetailAndDeterminism) {
+  test::TempDir d;
+  SynthDenseActorOptions o;
+  o.out = d.file("a");
+  o.scans = 24;
+  o.vertices = 40000;  // one subdivision level: fast
+  o.seed = 2;
+  runSynthDenseActor(o);
+  o.out = d.file("b");
+  runSynthDenseActor(o);
+  const io::LinearShapeModel m = io::readLinearShapeModel(bundledFaceModel());
+  io::Faces faces;
+  const Mat<float> canonical = subdivideLinear(m.neutral, m.faces, 40000, &faces);
+  const io::Mesh rest = io::readPly(d.file("a/neutral.ply"));
+  EXPECT_EQ(rest.vertices, canonical);
+  EXPECT_EQ(rest.faces.rows(), 4 * m.faces.rows());
+  EXPECT_GE(rest.vertices.rows(), 40000);
+  const io::Manifest man = io::readManifest(d.file("a/manifest.json"));
+  ASSERT_EQ(man.scans.size(), 24u);
+  double foreheadActive = 0, foreheadQuiet = 0, nActive = 0, nQuiet = 0, poreSq = 0, poreN = 0;
+  for (size_t s = 0; s < man.scans.size(); ++s) {
+    const auto& sc = man.scans[s];
+    EXPECT_EQ(io::readWholeFile(sc.resolved), io::readWholeFile(d.file("b/" + sc.path))) << "deterministic";
+    std::vector<double> b(size_t(m.expression.rows()), 0.0);
+    double brow = 0;
+    for (const auto& [name, w] : sc.blendweights) {
+      const auto at = std::find(m.expressionNames.begin(), m.expressionNames.end(), name);
+      b[size_t(at - m.expressionNames.begin())] = w;
+      if (name.rfind("browInnerUp", 0) == 0 || name.rfind("browOuterUp", 0) == 0) brow = std::max(brow, w);
+    }
+    const Mat<float> base = subdivideLinear(m.evaluate(sc.identityCoefficients, b), m.faces, 40000, nullptr);
+    const io::Mesh scan = io::readPly(sc.resolved);
+    ASSERT_EQ(scan.vertices.rows(), base.rows());
+    const Eigen::VectorXf detail = (scan.vertices - base).rowwise().norm();
+    EXPECT_LT(detail.maxCoeff(), 1.5f) << sc.path;  // pores <= 0.16 mm, wrinkles <= 0.8 + 0.5 mm
+    for (Index i = 0; i < canonical.rows(); ++i) {
+      const float x = canonical(i, 0), y = canonical(i, 1), z = canonical(i, 2);
+      if (z > 60 && y > 70 && y < 95 && std::abs(x) < 30) {  // the middle of the forehead
+        (brow > 0.5 ? foreheadActive : foreheadQuiet) += detail[i];
+        (brow > 0.5 ? nActive : nQuiet) += 1;
+      }
+      if (y < -20 && z > 60) {  // the chin and lips: pores only
+        poreSq += double(detail[i]) * detail[i];
+        ++poreN;
+      }
+    }
+  }
+  ASSERT_GT(nActive, 0);
+  ASSERT_GT(nQuiet, 0);
+  const double poreRms = std::sqrt(poreSq / poreN);
+  EXPECT_GT(poreRms, 0.02);  // sub-millimetre skin texture, DATA.md's 0.05-0.2 mm amplitude
+  EXPECT_LT(poreRms, 0.2);
+  EXPECT_GT(foreheadActive / nActive, 2 * foreheadQuiet / nQuiet);  // brow raises add forehead lines
 }
 
 }  // namespace
