@@ -12,6 +12,7 @@
 #include <utility>
 
 #include "io/dataset_store.h"
+#include "io/embree/scene.h"
 #include "io/manifest.h"
 #include "io/mesh_io.h"
 #include "io/ply.h"
@@ -155,6 +156,28 @@ void runPrepare(const PrepareOptions& o) {
     const Eigen::RowVector3f lo = c.colwise().minCoeff(), hi = c.colwise().maxCoeff();
     for (int k = 0; k < 3; ++k) norm.positionCenter[k] = 0.5 * (double(lo[k]) + double(hi[k]));
     norm.positionScale = std::max(0.5 * double((hi - lo).maxCoeff()), 1e-12);
+  }
+  // Other topologies live on the main canonical surface: their canonical
+  // positions are projected onto it (as map-topology does), so that every
+  // topology decodes from one shared canonical space.
+  std::vector<double> projection(tops.size(), 0.0);
+  if (tops.size() > 1) {
+    io::embree::Device device;
+    const io::embree::TriangleScene scene(device, tops[main].canonical.vertices, tops[main].canonical.faces);
+    for (size_t t = 0; t < tops.size(); ++t) {
+      if (t == main || tops[t].vertices == 0) continue;
+      const std::vector<io::embree::ClosestPoint> hits = scene.closest(tops[t].canonical.vertices);
+      for (size_t i = 0; i < hits.size(); ++i) {
+        projection[t] = std::max(projection[t], double(hits[i].distance));
+        tops[t].canonical.vertices.row(Index(i)) << hits[i].point[0], hits[i].point[1], hits[i].point[2];
+      }
+      if (projection[t] > 0.1 * norm.positionScale)
+        throw ValueError(man.file + ": topology '" + tops[t].name + "' lies up to " + std::to_string(projection[t]) +
+                         " " + man.units + " from the canonical surface of '" + tops[main].name +
+                         "': are its scans aligned with the others?");
+      std::fprintf(stderr, "prepare: topology '%s' projected onto '%s' (max distance %.4g %s)\n", tops[t].name.c_str(),
+                   tops[main].name.c_str(), projection[t], man.units.c_str());
+    }
   }
 
   // Pass 2: offsets in permuted order, streamed into the store.

@@ -4,6 +4,7 @@
 
 #include <filesystem>
 #include <fstream>
+#include <nlohmann/json.hpp>
 
 #include "io/atomic_file.h"
 #include "io/dataset_store.h"
@@ -110,6 +111,55 @@ TEST_F(Prepare, DetectsCorruptionAndTruncation) {
   expectThrowContaining<FormatError>([&] { io::DatasetStore s2(store); }, "offsets.f32 has 1000 bytes");
   fs::remove(store + "/permutation.0.i32");
   expectThrowContaining<IoError>([&] { io::DatasetStore s3(store); }, "permutation.0.i32");
+}
+
+TEST_F(Prepare, MixedTopologiesShareOneCanonicalSurface) {
+  // A second topology: every scan subdivided once (edge midpoints), so its
+  // mean lies exactly on the main canonical's triangles.
+  const io::Manifest man = io::readManifest(data + "/manifest.json");
+  const io::Mesh rest = io::readPly(data + "/neutral.ply");
+  io::Faces fine;
+  subdivideLinear(rest.vertices, rest.faces, rest.vertices.rows() + 1, &fine);
+  nlohmann::json j = nlohmann::json::parse(io::readWholeFile(data + "/manifest.json"));
+  io::Mesh restFine;
+  restFine.vertices = subdivideLinear(rest.vertices, rest.faces, rest.vertices.rows() + 1, nullptr);
+  restFine.faces = fine;
+  io::writePly(data + "/neutral-fine.ply", restFine);
+  j["topologies"]["fine"] = {{"canonical", "neutral-fine.ply"}};
+  for (size_t i = 0; i < 30; ++i) {  // the same training scans: the fine mean is the subdivided coarse mean
+    io::Mesh m;
+    m.vertices =
+        subdivideLinear(io::readPly(man.scans[i].resolved).vertices, rest.faces, rest.vertices.rows() + 1, nullptr);
+    const std::string p = "scans/fine_" + std::to_string(i) + ".ply";
+    io::writePly(data + "/" + p, m);
+    nlohmann::json s = j["scans"][i];
+    s["path"] = p;
+    s["topology"] = "fine";
+    j["scans"].push_back(s);
+  }
+  {
+    io::AtomicFile f(data + "/manifest.json");
+    f.write(j.dump());
+    f.commit();
+  }
+  prepare(store);
+  const io::DatasetStore st(store);
+  ASSERT_EQ(st.topologies().size(), 2u);
+  const io::StoreTopology& coarse = st.topologies()[0];
+  const io::StoreTopology& top = st.topologies()[1];
+  EXPECT_EQ(top.vertices, restFine.vertices.rows());
+  // the projected fine canonical is (to float rounding) the subdivided coarse canonical
+  const Mat<float> expect = subdivideLinear(coarse.canonical.vertices, rest.faces, rest.vertices.rows() + 1, nullptr);
+  EXPECT_LT((top.canonical.vertices - expect).cwiseAbs().maxCoeff(), 1e-3f);
+  // a fine scan's offsets are its positions minus the fine canonical
+  const size_t s = 36 + 5;
+  ASSERT_EQ(st.scans()[s].topology, 1);
+  const io::Mesh scan = io::readPly(data + "/scans/fine_5.ply");
+  const Mat<float> rows = st.offsets(s, 0, top.vertices);
+  for (Index r = 0; r < top.vertices; r += 97) {
+    const int32_t v = top.permutation[size_t(r)];
+    EXPECT_EQ(rows.row(r), Eigen::RowVector3f(scan.vertices.row(v) - top.canonical.vertices.row(v)));
+  }
 }
 
 TEST_F(Prepare, BadScanFailsCleanly) {
