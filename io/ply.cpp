@@ -118,6 +118,17 @@ inline double readBinary(const char* p, Scalar t, bool bigEndian) {
 
 std::string printable(const char* b, const char* e);
 
+/// No NaN or Inf among n floats (exponent bits not all set); a loop the compiler vectorises.
+bool allFinite(const float* x, size_t n) {
+  uint32_t bad = 0;
+  for (size_t i = 0; i < n; ++i) {
+    uint32_t b;
+    std::memcpy(&b, x + i, 4);
+    bad |= uint32_t((b & 0x7f800000u) == 0x7f800000u);
+  }
+  return bad == 0;
+}
+
 /// Reads the body value by value, in either encoding, never past the end.
 class Body {
  public:
@@ -371,7 +382,8 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
           mesh.uv(Index(i), 0) = float(readBinary(r + off[size_t(iu)], e.props[size_t(iu)].type, bigEndian));
           mesh.uv(Index(i), 1) = float(readBinary(r + off[size_t(iv)], e.props[size_t(iv)].type, bigEndian));
         }
-      if (!mesh.vertices.allFinite() || (mesh.uv.size() && !mesh.uv.allFinite()))
+      if (!allFinite(mesh.vertices.data(), size_t(mesh.vertices.size())) ||
+          (mesh.uv.size() && !allFinite(mesh.uv.data(), size_t(mesh.uv.size()))))
         for (Index i = 0; i < mesh.vertices.rows(); ++i)
           if (!mesh.vertices.row(i).allFinite() || (mesh.uv.size() && !mesh.uv.row(i).allFinite()))
             fail("vertex " + std::to_string(i) + " has a non-finite coordinate (byte " +
@@ -402,6 +414,19 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
           fail(where + ": record " + std::to_string(i) + " lists " + std::to_string(n) + " values past the end (byte " +
                std::to_string(p - bytes.data()) + ")");
         if (f + Index(n) - 2 > out.rows()) out.conservativeResize(std::max(2 * out.rows(), f + Index(n)), 3);
+        if (n == 3 && int32le) {  // the common case: one triangle of 32-bit indices
+          uint32_t t[3];
+          std::memcpy(t, p, 12);
+          const uint64_t limit = uint64_t(V);
+          const bool ok = q.type == Scalar::U32 ? (t[0] < limit && t[1] < limit && t[2] < limit)
+                                                : (int32_t(t[0]) >= 0 && int32_t(t[1]) >= 0 && int32_t(t[2]) >= 0 &&
+                                                   t[0] < limit && t[1] < limit && t[2] < limit);
+          if (ok) {
+            std::memcpy(out.data() + 3 * f++, t, 12);
+            p += 12;
+            continue;
+          }  // else: the general loop below names the bad index
+        }
         for (uint64_t j = 0; j < n; ++j) {
           int64_t v;
           if (int32le) {
