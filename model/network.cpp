@@ -370,16 +370,15 @@ class Block {
     ops::xcaApply<T>(W.v.topRows(n), att.A, W.o.topRows(n));
     ops::linearForward<T>(W.o.topRows(n), weightOf(P_, s_.proj), biasOf(P_, s_.proj), W.z.topRows(n));
     W.x1.topRows(n) = W.xin.topRows(n) + (W.z.topRows(n).array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
-    residualBranch(W, n, W.x1, W.xh3, W.rs3, W.y3, W.a3, W.h3, W.u3, W.x2, s_.norm3, s_.lpi0, s_.lpi1, s_.gamma3);
-    residualBranch(W, n, W.x2, W.xh2, W.rs2, W.y2, W.a2, W.h2, W.u2, W.out, s_.norm2, s_.mlp0, s_.mlp1, s_.gamma2);
+    residualBranch(n, W.x1, W.xh3, W.rs3, W.y3, W.a3, W.h3, W.u3, W.x2, s_.norm3, s_.lpi0, s_.lpi1, s_.gamma3);
+    residualBranch(n, W.x2, W.xh2, W.rs2, W.y2, W.a2, W.h2, W.u2, W.out, s_.norm2, s_.mlp0, s_.mlp1, s_.gamma2);
   }
 
   /// xout = xin + gamma * L1(GELU(L0(LN(xin))))
-  void residualBranch(Work<T>& W, Index n, const Mat<T>& xin, Mat<T>& xh, RowVec<T>& rs, Mat<T>& y, Mat<T>& a,
-                      Mat<T>& h, Mat<T>& u, Mat<T>& xout, const NormSlot& norm, const LinearSlot& l0,
-                      const LinearSlot& l1, Index gamma) const {
+  void residualBranch(Index n, const Mat<T>& xin, Mat<T>& xh, RowVec<T>& rs, Mat<T>& y, Mat<T>& a, Mat<T>& h, Mat<T>& u,
+                      Mat<T>& xout, const NormSlot& norm, const LinearSlot& l0, const LinearSlot& l1,
+                      Index gamma) const {
     const Index w = c_.width;
-    (void)W;
     ops::layerNormForward<T>(xin.topRows(n), vecOf(P_, norm.weight, w), vecOf(P_, norm.bias, w), T(c_.layerNormEps),
                              xh.topRows(n), rs.head(n), y.topRows(n));
     ops::linearForward<T>(y.topRows(n), weightOf(P_, l0), biasOf(P_, l0), a.topRows(n));

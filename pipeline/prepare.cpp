@@ -54,6 +54,29 @@ struct Progress {
   }
 };
 
+/// Runs produce(i) for i in [0, n) in parallel and consume(i, data) in index
+/// order, with at most `inFlight` items between them. Only indices travel
+/// through the TBB pipeline; the data waits in `slots`, so an exception that
+/// cancels the pipeline frees everything (TBB does not destroy in-flight items).
+template <class Produce, class Consume>
+void streamScans(size_t n, size_t inFlight, Produce&& produce, Consume&& consume) {
+  std::vector<Mat<float>> slots(n);
+  std::atomic<size_t> next{0};
+  tbb::parallel_pipeline(
+      inFlight, tbb::make_filter<void, size_t>(tbb::filter_mode::serial_in_order, [&](tbb::flow_control& fc) -> size_t {
+                  const size_t i = next++;
+                  if (i >= n) fc.stop();
+                  return i;
+                }) & tbb::make_filter<size_t, size_t>(tbb::filter_mode::parallel, [&](size_t i) {
+                  if (i < n) slots[i] = produce(i);
+                  return i;
+                }) & tbb::make_filter<size_t, void>(tbb::filter_mode::serial_in_order, [&](size_t i) {
+                  if (i >= n) return;
+                  consume(i, slots[i]);
+                  slots[i] = Mat<float>();
+                }));
+}
+
 }  // namespace
 
 void runPrepare(const PrepareOptions& o) {
@@ -97,40 +120,26 @@ void runPrepare(const PrepareOptions& o) {
   for (size_t t = 0; t < tops.size(); ++t) sums[t] = Eigen::MatrixXd::Zero(tops[t].vertices, 3);
   Progress p1{"checking", man.scans.size()};
   const size_t inFlight = size_t(2 * tbb::this_task_arena::max_concurrency());
-  std::atomic<size_t> next{0};
-  tbb::parallel_pipeline(inFlight,
-                         tbb::make_filter<void, size_t>(tbb::filter_mode::serial_in_order,
-                                                        [&](tbb::flow_control& fc) -> size_t {
-                                                          const size_t i = next++;
-                                                          if (i >= man.scans.size()) fc.stop();
-                                                          return i;
-                                                        }) &
-                             tbb::make_filter<size_t, std::pair<size_t, Mat<float>>>(
-                                 tbb::filter_mode::parallel,
-                                 [&](size_t i) {
-                                   std::pair<size_t, Mat<float>> out{i, {}};
-                                   if (i >= man.scans.size()) return out;
-                                   const auto& s = man.scans[i];
-                                   io::Mesh m = io::readMesh(s.resolved);
-                                   const size_t t = size_t(scanTopology[i]);
-                                   if (m.vertices.rows() != tops[t].vertices)
-                                     throw FormatError(s.resolved + ": " + std::to_string(m.vertices.rows()) +
-                                                       " vertices, topology '" + tops[t].name + "' has " +
-                                                       std::to_string(tops[t].vertices) + " (" + man.file + ")");
-                                   if (s.split == "train") out.second = std::move(m.vertices);
-                                   return out;
-                                 }) &
-                             // in manifest order, so that the sums (and the canonical) do not depend on scheduling
-                             tbb::make_filter<std::pair<size_t, Mat<float>>, void>(
-                                 tbb::filter_mode::serial_in_order, [&](const std::pair<size_t, Mat<float>>& it) {
-                                   if (it.first >= man.scans.size()) return;
-                                   if (it.second.size()) {
-                                     const size_t t = size_t(scanTopology[it.first]);
-                                     sums[t] += it.second.cast<double>();
-                                     ++trainCount[t];
-                                   }
-                                   p1.tick();
-                                 }));
+  streamScans(
+      man.scans.size(), inFlight,
+      [&](size_t i) {
+        const auto& s = man.scans[i];
+        io::Mesh m = io::readMesh(s.resolved);
+        const size_t t = size_t(scanTopology[i]);
+        if (m.vertices.rows() != tops[t].vertices)
+          throw FormatError(s.resolved + ": " + std::to_string(m.vertices.rows()) + " vertices, topology '" +
+                            tops[t].name + "' has " + std::to_string(tops[t].vertices) + " (" + man.file + ")");
+        return s.split == "train" ? std::move(m.vertices) : Mat<float>();
+      },
+      // in manifest order, so that the sums (and the canonical) do not depend on scheduling
+      [&](size_t i, const Mat<float>& v) {
+        if (v.size()) {
+          const size_t t = size_t(scanTopology[i]);
+          sums[t] += v.cast<double>();
+          ++trainCount[t];
+        }
+        p1.tick();
+      });
 
   // Canonical surfaces.
   for (size_t t = 0; t < tops.size(); ++t) {
@@ -194,52 +203,41 @@ void runPrepare(const PrepareOptions& o) {
   double sumSq = 0;
   long sumN = 0;
   Progress p2{"writing", man.scans.size()};
-  next = 0;
-  struct Item {
-    size_t index;
-    Mat<float> rows;
-  };
-  tbb::parallel_pipeline(
-      inFlight, tbb::make_filter<void, size_t>(tbb::filter_mode::serial_in_order, [&](tbb::flow_control& fc) -> size_t {
-                  const size_t i = next++;
-                  if (i >= man.scans.size()) fc.stop();
-                  return i;
-                }) & tbb::make_filter<size_t, Item>(tbb::filter_mode::parallel, [&](size_t i) {
-                  Item it{i, {}};
-                  if (i >= man.scans.size()) return it;
-                  const size_t t = size_t(scanTopology[i]);
-                  const io::Mesh m = io::readMesh(man.scans[i].resolved);
-                  if (m.vertices.rows() != tops[t].vertices)
-                    throw FormatError(man.scans[i].resolved + ": changed during prepare");
-                  it.rows.resize(tops[t].vertices, 3);
-                  for (Index r = 0; r < tops[t].vertices; ++r) {
-                    const int32_t v = tops[t].permutation[size_t(r)];
-                    it.rows.row(r) = m.vertices.row(v) - tops[t].canonical.vertices.row(v);
-                  }
-                  return it;
-                }) & tbb::make_filter<Item, void>(tbb::filter_mode::serial_in_order, [&](const Item& it) {
-                  if (it.index >= man.scans.size()) return;
-                  const auto& s = man.scans[it.index];
-                  io::StoreScan& d = scans[it.index];
-                  d.path = s.path;
-                  d.subject = s.subject;
-                  d.expression = s.expression;
-                  d.split = s.split;
-                  d.topology = scanTopology[it.index];
-                  d.blendweights = s.blendweights;
-                  d.identityCoefficients = s.identityCoefficients;
-                  d.offset = written;
-                  const size_t bytes = size_t(it.rows.size()) * sizeof(float);
-                  d.checksum = io::fnv1a64(it.rows.data(), bytes);
-                  if (std::fwrite(it.rows.data(), 1, bytes, data) != bytes)
-                    throw IoError(tmp + "/offsets.f32: write failed");
-                  written += bytes;
-                  if (s.split == "train") {
-                    sumSq += it.rows.cast<double>().squaredNorm();
-                    sumN += long(it.rows.size());
-                  }
-                  p2.tick();
-                }));
+  streamScans(
+      man.scans.size(), inFlight,
+      [&](size_t i) {
+        const size_t t = size_t(scanTopology[i]);
+        const io::Mesh m = io::readMesh(man.scans[i].resolved);
+        if (m.vertices.rows() != tops[t].vertices)
+          throw FormatError(man.scans[i].resolved + ": changed during prepare");
+        Mat<float> rows(tops[t].vertices, 3);
+        for (Index r = 0; r < tops[t].vertices; ++r) {
+          const int32_t v = tops[t].permutation[size_t(r)];
+          rows.row(r) = m.vertices.row(v) - tops[t].canonical.vertices.row(v);
+        }
+        return rows;
+      },
+      [&](size_t i, const Mat<float>& rows) {
+        const auto& s = man.scans[i];
+        io::StoreScan& d = scans[i];
+        d.path = s.path;
+        d.subject = s.subject;
+        d.expression = s.expression;
+        d.split = s.split;
+        d.topology = scanTopology[i];
+        d.blendweights = s.blendweights;
+        d.identityCoefficients = s.identityCoefficients;
+        d.offset = written;
+        const size_t bytes = size_t(rows.size()) * sizeof(float);
+        d.checksum = io::fnv1a64(rows.data(), bytes);
+        if (std::fwrite(rows.data(), 1, bytes, data) != bytes) throw IoError(tmp + "/offsets.f32: write failed");
+        written += bytes;
+        if (s.split == "train") {
+          sumSq += rows.cast<double>().squaredNorm();
+          sumN += long(rows.size());
+        }
+        p2.tick();
+      });
   if (std::fflush(data) != 0) throw IoError(tmp + "/offsets.f32: write failed");
   norm.offsetScale = sumN > 0 && sumSq > 0 ? std::sqrt(sumSq / double(sumN)) : 1.0;
   for (size_t t = 0; t < tops.size(); ++t) {
