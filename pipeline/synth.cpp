@@ -33,6 +33,57 @@ struct Draw {
   std::vector<double> identity, expression;
 };
 
+/// The linear face model, and DIR/scans created.
+io::LinearShapeModel openModelAndOutput(const std::string& faceModel, const std::string& out) {
+  io::LinearShapeModel m = io::readLinearShapeModel(faceModel.empty() ? bundledFaceModel() : faceModel);
+  std::error_code ec;
+  std::filesystem::create_directories(std::filesystem::path(out) / "scans", ec);
+  if (ec) throw IoError(out + ": cannot create the output folder (" + ec.message() + ")");
+  return m;
+}
+
+/// DATA.md's identity draw: N(0, 1) per mode, clipped to [-3, 3].
+std::vector<double> drawIdentity(Rng& rng, Index modes) {
+  std::vector<double> a(static_cast<size_t>(modes));
+  for (double& x : a) x = std::clamp(rng.normal(), -3.0, 3.0);
+  return a;
+}
+
+/// DATA.md's expression draw: each blendshape active with probability p at weight U(0, 1).
+std::vector<double> drawExpression(Rng& rng, Index modes, double p) {
+  std::vector<double> b(static_cast<size_t>(modes), 0.0);
+  for (double& x : b) {
+    const bool active = rng.uniform() < p;
+    const double w = rng.uniform();  // drawn either way: the stream does not depend on p's outcome
+    if (active) x = w;
+  }
+  return b;
+}
+
+/// A manifest scan entry with the true coefficients.
+nlohmann::ordered_json scanEntry(const std::string& path, const std::string& subject, const std::string& expression,
+                                 const std::string& topology, const std::string& split, const io::LinearShapeModel& m,
+                                 const Draw& d) {
+  nlohmann::ordered_json s;
+  s["path"] = path;
+  s["subject"] = subject;
+  s["expression"] = expression;
+  s["topology"] = topology;
+  s["split"] = split;
+  nlohmann::ordered_json bw = nlohmann::ordered_json::object();
+  for (size_t j = 0; j < d.expression.size(); ++j)
+    if (d.expression[j] != 0) bw[m.expressionNames[j]] = d.expression[j];
+  s["blendweights"] = bw;
+  s["identity_coefficients"] = d.identity;
+  return s;
+}
+
+void writeManifest(const std::string& out, const nlohmann::ordered_json& man) {
+  io::AtomicFile f((std::filesystem::path(out) / "manifest.json").string());
+  f.write(man.dump(1) + "\n");
+  f.commit();
+}
+
 }  // namespace
 
 void runSynthIct(const SynthIctOptions& o) {
@@ -40,11 +91,8 @@ void runSynthIct(const SynthIctOptions& o) {
   if (o.perSubject < 1) throw ValueError("--per-subject must be at least 1");
   const long val = o.valCount < 0 ? std::max(1L, o.count / 10) : o.valCount;
   const std::string modelPath = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
-  const io::LinearShapeModel m = io::readLinearShapeModel(modelPath);
+  const io::LinearShapeModel m = openModelAndOutput(o.faceModel, o.out);
   namespace fs = std::filesystem;
-  std::error_code ec;
-  fs::create_directories(fs::path(o.out) / "scans", ec);
-  if (ec) throw IoError(o.out + ": cannot create the output folder (" + ec.message() + ")");
 
   const auto t0 = std::chrono::steady_clock::now();
   const long total = o.count + val;
@@ -61,15 +109,9 @@ void runSynthIct(const SynthIctOptions& o) {
     const long within = isVal ? (i - o.count) % o.perSubject : i % o.perSubject;
     Draw& d = draws[size_t(i)];
     Rng rid(mix(o.seed, uint64_t(2 * subject)));
-    d.identity.resize(size_t(K));
-    for (double& a : d.identity) a = std::clamp(rid.normal(), -3.0, 3.0);
+    d.identity = drawIdentity(rid, K);
     Rng rex(mix(o.seed, uint64_t(2 * i + 1) + (uint64_t(1) << 40)));
-    d.expression.assign(size_t(J), 0.0);
-    for (double& b : d.expression) {
-      const bool active = rex.uniform() < o.activeProbability;
-      const double w = rex.uniform();
-      if (active) b = w;
-    }
+    d.expression = drawExpression(rex, J, o.activeProbability);
     char buf[64];
     std::snprintf(buf, sizeof buf, "s%04ld", subject);
     subjects[size_t(i)] = buf;
@@ -99,25 +141,11 @@ void runSynthIct(const SynthIctOptions& o) {
                       {"per_subject", o.perSubject},
                       {"face_model", fs::path(modelPath).filename().string()}};
   nlohmann::ordered_json scans = nlohmann::ordered_json::array();
-  for (long i = 0; i < total; ++i) {
-    nlohmann::ordered_json s;
-    s["path"] = "scans/" + names[size_t(i)] + ".ply";
-    s["subject"] = subjects[size_t(i)];
-    s["expression"] = names[size_t(i)].substr(6);
-    s["topology"] = "face";
-    s["split"] = i < o.count ? "train" : "val";
-    nlohmann::ordered_json bw = nlohmann::ordered_json::object();
-    for (Index j = 0; j < J; ++j)
-      if (draws[size_t(i)].expression[size_t(j)] != 0)
-        bw[m.expressionNames[size_t(j)]] = draws[size_t(i)].expression[size_t(j)];
-    s["blendweights"] = bw;
-    s["identity_coefficients"] = draws[size_t(i)].identity;
-    scans.push_back(s);
-  }
+  for (long i = 0; i < total; ++i)
+    scans.push_back(scanEntry("scans/" + names[size_t(i)] + ".ply", subjects[size_t(i)], names[size_t(i)].substr(6),
+                              "face", i < o.count ? "train" : "val", m, draws[size_t(i)]));
   man["scans"] = scans;
-  io::AtomicFile f((fs::path(o.out) / "manifest.json").string());
-  f.write(man.dump(1) + "\n");
-  f.commit();
+  writeManifest(o.out, man);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::fprintf(stderr, "synth ict: %ld train + %ld val meshes (%ld + %ld subjects) in %s, %.1f s\n", o.count, val,
                trainSubjects, (val + o.perSubject - 1) / o.perSubject, o.out.c_str(), secs);
@@ -263,20 +291,15 @@ Mat<float> subdivideLinear(const Mat<float>& V, const io::Faces& F, Index minVer
 void runSynthDenseActor(const SynthDenseActorOptions& o) {
   if (o.scans < 1) throw ValueError("--count must be at least 1");
   if (o.vertices < 1 || o.vertices > 50000000) throw ValueError("--vertices must be in 1..50000000");
-  const std::string modelPath = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
-  const io::LinearShapeModel m = io::readLinearShapeModel(modelPath);
+  const io::LinearShapeModel m = openModelAndOutput(o.faceModel, o.out);
   namespace fs = std::filesystem;
-  std::error_code ec;
-  fs::create_directories(fs::path(o.out) / "scans", ec);
-  if (ec) throw IoError(o.out + ": cannot create the output folder (" + ec.message() + ")");
   const auto t0 = std::chrono::steady_clock::now();
   const Subdivision sub(m.faces, m.neutral.rows(), o.vertices);
   const Mat<float> canonical = sub.apply(m.neutral);
   const Mat<float> normals = vertexNormals(canonical, sub.faces);
   const Index K = m.identity.rows(), J = m.expression.rows();
   Rng rid(mix(o.seed, 0xA11CE));
-  std::vector<double> identity(static_cast<size_t>(K));
-  for (double& a : identity) a = std::clamp(rid.normal(), -3.0, 3.0);
+  const std::vector<double> identity = drawIdentity(rid, K);
   auto index = [&](const char* name) {
     const auto it = std::find(m.expressionNames.begin(), m.expressionNames.end(), name);
     return it == m.expressionNames.end() ? -1 : int(it - m.expressionNames.begin());
@@ -289,12 +312,7 @@ void runSynthDenseActor(const SynthDenseActorOptions& o) {
   tbb::parallel_for(long(0), o.scans, [&](long s) {
     Rng rex(mix(o.seed, uint64_t(s) + 1));
     std::vector<double>& b = weights[size_t(s)];
-    b.assign(size_t(J), 0.0);
-    for (double& x : b) {
-      const bool active = rex.uniform() < 0.1;
-      const double w = rex.uniform();
-      if (active) x = w;
-    }
+    b = drawExpression(rex, J, 0.1);
     Detail det;
     det.seed = mix(o.seed, 0xD37A11);
     for (int i : brows)
@@ -329,24 +347,12 @@ void runSynthDenseActor(const SynthDenseActorOptions& o) {
   nlohmann::ordered_json scans = nlohmann::ordered_json::array();
   for (long s = 0; s < o.scans; ++s) {
     char name[64];
-    std::snprintf(name, sizeof name, "scans/dense_%02ld.ply", s);
-    nlohmann::ordered_json e;
-    e["path"] = name;
-    e["subject"] = "actor";
-    e["expression"] = std::string(name).substr(6, 8);
-    e["topology"] = "face-dense";
-    e["split"] = "train";
-    nlohmann::ordered_json bw = nlohmann::ordered_json::object();
-    for (Index j = 0; j < J; ++j)
-      if (weights[size_t(s)][size_t(j)] != 0) bw[m.expressionNames[size_t(j)]] = weights[size_t(s)][size_t(j)];
-    e["blendweights"] = bw;
-    e["identity_coefficients"] = identity;
-    scans.push_back(e);
+    std::snprintf(name, sizeof name, "dense_%02ld", s);
+    scans.push_back(scanEntry(std::string("scans/") + name + ".ply", "actor", name, "face-dense", "train", m,
+                              Draw{identity, weights[size_t(s)]}));
   }
   man["scans"] = scans;
-  io::AtomicFile f((fs::path(o.out) / "manifest.json").string());
-  f.write(man.dump(1) + "\n");
-  f.commit();
+  writeManifest(o.out, man);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::fprintf(stderr,
                "synth dense-actor: %ld scans of %ld vertices / %ld triangles (%zu subdivision levels) in %s, %.1f s\n",
