@@ -401,6 +401,32 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
       // Written straight into the face matrix (one row per triangle); polygons grow it.
       Faces out(Index(e.count), 3);
       Index f = 0;
+      // Bulk path: every record "3 i j k" with a uchar count and 32-bit indices (13 bytes).
+      const size_t rec = 13, count = size_t(e.count);
+      if (int32le && q.countType == Scalar::U8 && count && count <= size_t(end - p) / rec) {
+        // One pass: counts, copy and range together (the data is touched once).
+        int32_t* dst = out.data();
+        uint32_t notThree = 0, biggest = 0;  // as unsigned, negative indices are huge too
+        for (size_t i = 0; i < count; ++i) {
+          const char* r = p + i * rec;
+          uint32_t t[3];
+          std::memcpy(t, r + 1, 12);
+          notThree |= uint32_t(uint8_t(r[0]) ^ 3u);
+          biggest = std::max(biggest, std::max(t[0], std::max(t[1], t[2])));
+          std::memcpy(dst + 3 * i, t, 12);
+        }
+        if (notThree == 0) {
+          if (biggest < uint64_t(V)) {
+            if (tris.empty() && mesh.faces.rows() == 0)
+              mesh.faces = std::move(out);
+            else
+              tris.insert(tris.end(), out.data(), out.data() + out.size());
+            body.skip(count * rec);
+            continue;
+          }
+          // else: the general loop below names the face and the index
+        }
+      }
       int32_t poly[3];
       for (uint64_t i = 0; i < e.count; ++i) {
         if (size_t(end - p) < cs) fail(where + ": truncated at byte " + std::to_string(p - bytes.data()));

@@ -78,6 +78,13 @@ TEST(Ply, RejectsJunkTruncationAndLies) {
   int32_t big = 17;
   std::memcpy(&badIndex[faceData + 1], &big, 4);
   expectThrowContaining<FormatError>([&] { parsePly(badIndex, "i.ply"); }, "face 0 references vertex 17");
+  std::string negative = good;
+  int32_t minus = -1;
+  std::memcpy(&negative[faceData + 13 + 5], &minus, 4);
+  expectThrowContaining<FormatError>([&] { parsePly(negative, "m.ply"); }, "face 1 references vertex -1");
+  std::string quad = good;  // a count that is not 3 leaves the bulk path
+  quad[faceData + 13] = 4;
+  expectThrowContaining<FormatError>([&] { parsePly(quad, "q.ply"); }, "q.ply");
   std::string nan = good;
   const size_t vertexData = nan.find("end_header\n") + 11;
   float qnan = std::nanf("");
