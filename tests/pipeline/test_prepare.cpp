@@ -162,6 +162,26 @@ TEST_F(Prepare, MixedTopologiesShareOneCanonicalSurface) {
   }
 }
 
+TEST_F(Prepare, RejectsJunkHeaders) {
+  prepare(store);
+  const std::string header = io::readWholeFile(store + "/store.json");
+  auto bad = [&](const std::string& text, const std::string& needle) {
+    test::writeBytes(store + "/store.json", text);
+    expectThrowContaining<FormatError>([&] { io::DatasetStore s(store); }, needle);
+  };
+  bad("{not json", "store.json: not valid JSON");
+  bad("{\"format\": \"other\"}", "not a shape-transformer-store/1 store header");
+  nlohmann::json j = nlohmann::json::parse(header);
+  j["scans"][3]["offset"] = 1ull << 40;
+  bad(j.dump(), "scans[3] (scans/s0001_e00.ply) lies outside offsets.f32");
+  j = nlohmann::json::parse(header);
+  j["normalisation"]["offset_scale"] = -1.0;
+  bad(j.dump(), "normalisation scales must be positive");
+  j = nlohmann::json::parse(header);
+  j["scans"][0].erase("split");
+  bad(j.dump(), "malformed header");
+}
+
 TEST_F(Prepare, BadScanFailsCleanly) {
   io::Mesh tri = io::readPly(std::string(ST_SOURCE_DIR) + "/tests/assets/triangle.ply");
   io::writePly(data + "/scans/s0004_e01.ply", tri);

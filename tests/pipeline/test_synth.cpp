@@ -12,6 +12,8 @@
 #include "io/linear_model.h"
 #include "io/manifest.h"
 #include "io/ply.h"
+#include "io/safetensors.h"
+#include "model/errors.h"
 #include "pipeline/synth.h"
 #include "tests/io/test_util.h"
 
@@ -127,6 +129,21 @@ TEST(SynthIctModel, Float16ModesMatchTheFullPrecisionMeshes) {
   a[3] = 1.0;
   const io::Mesh id3 = io::readPly(std::string(ST_SOURCE_DIR) + "/data/ict-face/identity/identity003.ply");
   EXPECT_LT((m.evaluate(a, {}) - id3.vertices).cwiseAbs().maxCoeff(), 0.005f);  // float16 rounding
+}
+
+TEST(SynthIctModel, RejectsBadModelFiles) {
+  test::TempDir d;
+  io::SafetensorsFile f;
+  const std::vector<float> v(9, 0.0f);
+  f.add("neutral", io::DType::F32, {3, 3}, v.data());
+  io::writeSafetensors(d.file("m.safetensors"), f);
+  test::expectThrowContaining<FormatError>([&] { io::readLinearShapeModel(d.file("m.safetensors")); },
+                                           "missing tensor 'faces'");
+  const std::vector<int32_t> faces = {0, 1, 7};
+  f.add("faces", io::DType::I32, {1, 3}, faces.data());
+  io::writeSafetensors(d.file("m.safetensors"), f);
+  test::expectThrowContaining<FormatError>([&] { io::readLinearShapeModel(d.file("m.safetensors")); },
+                                           "vertex index 7 out of range");
 }
 
 TEST(SynthIctModel, HalfToFloat) {
