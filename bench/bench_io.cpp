@@ -1,6 +1,7 @@
 // I/O benchmarks: reading a 500k-vertex, 1M-triangle binary PLY against a raw
 // fread of the same file (the DESIGN target: within 2x).
 #include <benchmark/benchmark.h>
+#include <tbb/global_control.h>
 #include <unistd.h>
 
 #include <cstdio>
@@ -46,6 +47,17 @@ void BM_ReadPlyBinary(benchmark::State& state) {
   state.counters["vertices"] = 708.0 * 708.0;
 }
 BENCHMARK(BM_ReadPlyBinary)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// The same on one thread (the reader's blocks otherwise go to every core).
+void BM_ReadPlyBinaryOneThread(benchmark::State& state) {
+  const std::string& path = denseMeshPath();
+  tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+  for (auto _ : state) {
+    io::Mesh m = io::readPly(path);
+    benchmark::DoNotOptimize(m.vertices.data());
+  }
+}
+BENCHMARK(BM_ReadPlyBinaryOneThread)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_RawFread(benchmark::State& state) {
   const std::string& path = denseMeshPath();

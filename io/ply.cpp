@@ -1,11 +1,20 @@
 #include "io/ply.h"
 
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
 #include <cerrno>
 #include <charconv>
 #include <cmath>
 #include <cstring>
 #include <sstream>
 #include <vector>
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
 
 #include "io/atomic_file.h"
 #include "model/errors.h"
@@ -120,13 +129,36 @@ std::string printable(const char* b, const char* e);
 
 /// No NaN or Inf among n floats (exponent bits not all set); a loop the compiler vectorises.
 bool allFinite(const float* x, size_t n) {
+  // Exponent bits all set: Inf or NaN. Blocks of 16 so that the compiler vectorises.
+  constexpr uint32_t kExp = 0x7f800000u;
   uint32_t bad = 0;
-  for (size_t i = 0; i < n; ++i) {
+  size_t i = 0;
+  for (; i + 16 <= n; i += 16) {
+    uint32_t b[16];
+    std::memcpy(b, x + i, sizeof b);
+    for (int j = 0; j < 16; ++j) bad |= uint32_t((b[j] & kExp) == kExp);
+  }
+  for (; i < n; ++i) {
     uint32_t b;
     std::memcpy(&b, x + i, 4);
-    bad |= uint32_t((b & 0x7f800000u) == 0x7f800000u);
+    bad |= uint32_t((b & kExp) == kExp);
   }
   return bad == 0;
+}
+
+/// The largest of n 32-bit values taken as unsigned (negative indices are huge).
+uint32_t maxUnsigned(const int32_t* x, size_t n) {
+  uint32_t m[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  size_t i = 0;
+  for (; i + 8 <= n; i += 8) {
+    uint32_t b[8];
+    std::memcpy(b, x + i, sizeof b);
+    for (int j = 0; j < 8; ++j) m[j] = std::max(m[j], b[j]);
+  }
+  uint32_t r = 0;
+  for (int j = 0; j < 8; ++j) r = std::max(r, m[j]);
+  for (; i < n; ++i) r = std::max(r, uint32_t(x[i]));
+  return r;
 }
 
 /// Reads the body value by value, in either encoding, never past the end.
@@ -229,11 +261,16 @@ bool inRange(double v, Scalar t) {
   }
 }
 
-}  // namespace
+struct Header {
+  std::vector<Element> elements;
+  Format format = Format::BinaryLE;
+  size_t dataStart = 0;  ///< the byte after end_header's newline
+  int lines = 0;         ///< header lines before end_header
+};
 
-Mesh parsePly(std::string_view bytes, const std::string& file) {
+/// The header at the start of bytes (which may hold just a prefix of the file).
+Header parseHeader(std::string_view bytes, const std::string& file) {
   auto fail = [&](const std::string& what) { throw FormatError(file + ": " + what); };
-  // ---- header
   if (bytes.compare(0, 3, "ply") != 0) fail("not a PLY file (no 'ply' magic)");
   const size_t headerEnd = bytes.find("end_header");
   if (headerEnd == std::string::npos) fail("no end_header in the PLY header");
@@ -298,10 +335,18 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
     }
   }
   if (!formatSeen) fail("the PLY header has no format line");
+  return Header{std::move(elements), format, dataStart, lineNo};
+}
 
-  // ---- body
-  Body body(bytes, dataStart, format, file);
-  body.setLine(lineNo + 2);  // the first line after end_header
+}  // namespace
+
+Mesh parsePly(std::string_view bytes, const std::string& file) {
+  auto fail = [&](const std::string& what) { throw FormatError(file + ": " + what); };
+  const Header header = parseHeader(bytes, file);
+  const std::vector<Element>& elements = header.elements;
+  const Format format = header.format;
+  Body body(bytes, header.dataStart, format, file);
+  body.setLine(header.lines + 2);  // the first line after end_header
   Mesh mesh;
   std::vector<int32_t> tris, cornerUv;
   std::vector<float> texcoords;
@@ -589,7 +634,114 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
   return mesh;
 }
 
+namespace {
+
+/// pread() exactly n bytes from offset; false on a short read.
+bool preadExactly(int fd, void* dst, size_t n, size_t offset) {
+  char* p = static_cast<char*>(dst);
+  while (n) {
+    const ssize_t r = ::pread(fd, p, n, off_t(offset));
+    if (r < 0 && errno == EINTR) continue;
+    if (r <= 0) return false;
+    p += r;
+    n -= size_t(r);
+    offset += size_t(r);
+  }
+  return true;
+}
+
+/// The layout almost every scanner and DCC tool writes: binary little endian,
+/// vertices of exactly float x y z, triangles as uchar 3 + three 32-bit indices,
+/// nothing else. Read with read() straight into the vertex matrix and through a
+/// cache-sized buffer into the face matrix: no mapping, no second copy of the
+/// file. Returns false (nothing thrown) when the file is anything else, or
+/// anything is wrong with it, so that parsePly() reads it and names the problem.
+bool readCommonLayout(int fd, size_t fileSize, std::string_view prefix, const std::string& path, Mesh& mesh) {
+  Header h;
+  try {
+    h = parseHeader(prefix, path);
+  } catch (const FormatError&) {
+    return false;  // also: a header longer than the prefix
+  }
+  if (h.format != Format::BinaryLE || h.elements.size() != 2) return false;
+  const Element& ve = h.elements[0];
+  const Element& fe = h.elements[1];
+  if (ve.name != "vertex" || ve.props.size() != 3 || fe.name != "face" || fe.props.size() != 1) return false;
+  for (int k = 0; k < 3; ++k)
+    if (ve.props[size_t(k)].isList() || ve.props[size_t(k)].type != Scalar::F32 ||
+        ve.props[size_t(k)].name != std::string(1, char('x' + k)))
+      return false;
+  const Property& q = fe.props[0];
+  if (!q.isList() || q.countType != Scalar::U8 || (q.type != Scalar::I32 && q.type != Scalar::U32) ||
+      (q.name != "vertex_indices" && q.name != "vertex_index"))
+    return false;
+  const uint64_t V = ve.count, F = fe.count;
+  if (V == 0 || V > (uint64_t(1) << 31) || F > (uint64_t(1) << 40)) return false;
+  const uint64_t body = V * 12 + F * 13;
+  if (fileSize != h.dataStart + body && fileSize != h.dataStart + body + 1) return false;
+  const size_t vertexBytes = size_t(V) * 12;
+  if (fileSize == h.dataStart + body + 1) {
+    char last = 0;
+    if (::pread(fd, &last, 1, off_t(h.dataStart + body)) != 1 || last != '\n') return false;
+  }
+  mesh.vertices.resize(Index(V), 3);
+  mesh.faces.resize(Index(F), 3);
+  // Blocks of 8192 records (96 or 104 KiB) read with pread() in parallel, each
+  // checked and unpacked while it sits in cache: vertices straight into the
+  // matrix, faces through a per-task buffer (13-byte records to 12-byte rows).
+  constexpr size_t kBlock = 8192;
+  const size_t vertexBlocks = (size_t(V) + kBlock - 1) / kBlock, faceBlocks = (size_t(F) + kBlock - 1) / kBlock;
+  std::atomic<bool> bad{false};
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, vertexBlocks + faceBlocks, 4), [&](const tbb::blocked_range<size_t>& r) {
+    std::vector<char> buf;
+    for (size_t blk = r.begin(); blk != r.end() && !bad.load(std::memory_order_relaxed); ++blk) {
+      if (blk < vertexBlocks) {
+        const size_t first = blk * kBlock, n = std::min(kBlock, size_t(V) - first);
+        float* out = mesh.vertices.data() + 3 * first;
+        if (!preadExactly(fd, out, n * 12, h.dataStart + first * 12) || !allFinite(out, 3 * n)) bad = true;
+        continue;
+      }
+      const size_t first = (blk - vertexBlocks) * kBlock, n = std::min(kBlock, size_t(F) - first);
+      buf.resize(n * 13);
+      if (!preadExactly(fd, buf.data(), n * 13, h.dataStart + vertexBytes + first * 13)) {
+        bad = true;
+        continue;
+      }
+      int32_t* out = mesh.faces.data() + 3 * first;
+      const char* in = buf.data();
+      uint32_t counts = 0;
+      for (size_t i = 0; i < n; ++i) {
+        counts |= uint32_t(uint8_t(in[13 * i]) ^ 3u);
+        std::memcpy(out + 3 * i, in + 13 * i + 1, 12);
+      }
+      if (counts != 0 || maxUnsigned(out, 3 * n) >= V) bad = true;
+    }
+  });
+  if (bad) {
+    mesh = Mesh();
+    return false;
+  }
+  return true;
+}
+
+}  // namespace
+
 Mesh readPly(const std::string& path) {
+  {
+    const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+    if (fd >= 0) {
+      struct stat st;
+      char prefix[4096];
+      ssize_t got = 0;
+      if (::fstat(fd, &st) == 0 && S_ISREG(st.st_mode)) got = ::pread(fd, prefix, sizeof prefix, 0);
+      Mesh mesh;
+      const bool ok =
+          got > 0 && readCommonLayout(fd, size_t(st.st_size), std::string_view(prefix, size_t(got)), path, mesh);
+      ::close(fd);
+      if (ok) return mesh;
+    }
+  }
+  // Everything else, and every error message: the general parser over the mapped file.
   const MappedFile f(path);
   return parsePly(f.bytes(), path);
 }

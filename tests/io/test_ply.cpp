@@ -2,6 +2,7 @@
 
 #include <Eigen/Geometry>
 #include <algorithm>
+#include <limits>
 
 #include "io/atomic_file.h"
 #include "io/ply.h"
@@ -92,6 +93,68 @@ TEST(Ply, RejectsJunkTruncationAndLies) {
   expectThrowContaining<FormatError>([&] { parsePly(nan, "n.ply"); }, "vertex 0 has a non-finite coordinate");
   expectThrowContaining<FormatError>([&] { parsePly(good + "garbage!", "g.ply"); }, "trailing bytes");
   expectThrowContaining<IoError>([&] { readPly(d.file("none.ply")); }, "none.ply");
+}
+
+// readPly() streams the common layout (float xyz, uchar/int triangles) block by
+// block in parallel; it must agree with parsePly() on the same bytes, and every
+// corruption must still get the parser's message (several blocks, so that the
+// bad record is not in the first one).
+TEST(Ply, StreamedReaderAgreesWithParserAndNamesErrors) {
+  TempDir d;
+  Mesh m;
+  const Index side = 120;  // 14,400 vertices, 28,322 triangles: 2 and 4 blocks
+  m.vertices.resize(side * side, 3);
+  for (Index i = 0; i < side * side; ++i) m.vertices.row(i) << float(i % side), float(i / side), float(i % 7) * 0.1f;
+  m.faces.resize(2 * (side - 1) * (side - 1), 3);
+  Index f = 0;
+  for (Index y = 0; y + 1 < side; ++y)
+    for (Index x = 0; x + 1 < side; ++x) {
+      const int32_t a = int32_t(y * side + x), b = a + 1, c = a + int32_t(side), e = c + 1;
+      m.faces.row(f++) << a, b, e;
+      m.faces.row(f++) << a, e, c;
+    }
+  const std::string path = d.file("grid.ply");
+  writePly(path, m);
+  const Mesh r = readPly(path);
+  EXPECT_EQ(r.vertices, m.vertices);
+  EXPECT_EQ(r.faces, m.faces);
+  const std::string good = readWholeFile(path);
+  const size_t vertexData = good.find("end_header\n") + 11, faceData = vertexData + size_t(side * side) * 12;
+  auto corrupt = [&](const std::string& name, auto edit) {
+    std::string bytes = good;
+    edit(bytes);
+    writeBytes(d.file(name), bytes);
+    return d.file(name);
+  };
+  const Index lastFace = m.faces.rows() - 1;
+  const std::string badIndex = corrupt("index.ply", [&](std::string& b) {
+    const int32_t big = int32_t(side * side);
+    std::memcpy(&b[faceData + size_t(lastFace) * 13 + 5], &big, 4);
+  });
+  expectThrowContaining<FormatError>([&] { readPly(badIndex); },
+                                     "face " + std::to_string(lastFace) + " references vertex " +
+                                         std::to_string(side * side));
+  const std::string nan = corrupt("nan.ply", [&](std::string& b) {
+    const float inf = std::numeric_limits<float>::infinity();
+    std::memcpy(&b[vertexData + size_t(side * side - 1) * 12 + 8], &inf, 4);
+  });
+  expectThrowContaining<FormatError>([&] { readPly(nan); },
+                                     "vertex " + std::to_string(side * side - 1) + " has a non-finite coordinate");
+  // A quad and a 2-gon take 17 + 9 bytes, the size of two triangles: the byte count
+  // matches the common layout, the records do not.
+  const std::string mixed = corrupt("mixed.ply", [&](std::string& b) {
+    std::string tail;
+    tail += char(4);
+    for (int32_t v : {0, 1, 2, 3}) tail.append(reinterpret_cast<const char*>(&v), 4);
+    tail += char(2);
+    for (int32_t v : {0, 1}) tail.append(reinterpret_cast<const char*>(&v), 4);
+    b.replace(b.size() - 26, 26, tail);
+  });
+  expectThrowContaining<FormatError>([&] { readPly(mixed); }, "has 2 vertices");
+  const std::string truncated = corrupt("short.ply", [&](std::string& b) { b.resize(b.size() - 7); });
+  expectThrowContaining<FormatError>([&] { readPly(truncated); }, "short.ply");
+  const std::string trailing = corrupt("trail.ply", [&](std::string& b) { b += "x"; });
+  expectThrowContaining<FormatError>([&] { readPly(trailing); }, "trailing");
 }
 
 TEST(Ply, AsciiWithVertexIndexCommentsAndSt) {
