@@ -18,6 +18,13 @@ find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(TBB REQUIRED)
 find_package(nlohmann_json 3.9 REQUIRED)
 find_package(embree 3 REQUIRED)
+# OpenVDB (Debian's libopenvdb-dev ships no CMake config of its own): only
+# pipeline/surface_samples.cpp includes it.
+find_path(OPENVDB_INCLUDE_DIR openvdb/openvdb.h REQUIRED)
+find_library(OPENVDB_LIBRARY openvdb REQUIRED)
+add_library(st_openvdb INTERFACE)
+target_include_directories(st_openvdb SYSTEM INTERFACE ${OPENVDB_INCLUDE_DIR})
+target_link_libraries(st_openvdb INTERFACE ${OPENVDB_LIBRARY} TBB::tbb)
 
 add_library(st_warnings INTERFACE)
 target_compile_options(st_warnings INTERFACE -Wall -Wextra -Wpedantic

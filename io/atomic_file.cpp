@@ -87,4 +87,27 @@ MappedFile::~MappedFile() {
   if (data_) ::munmap(const_cast<char*>(data_), size_);
 }
 
+PositionalFile::PositionalFile(const std::string& path) : path_(path) { fd_ = openRegular(path, size_); }
+
+PositionalFile::~PositionalFile() {
+  if (fd_ >= 0) ::close(fd_);
+}
+
+void PositionalFile::read(uint64_t offset, size_t bytes, void* dst) const {
+  if (offset > size_ || bytes > size_ - offset)
+    throw IoError(path_ + ": read of " + std::to_string(bytes) + " bytes at " + std::to_string(offset) +
+                  " runs past the end (" + std::to_string(size_) + " bytes)");
+  char* p = static_cast<char*>(dst);
+  while (bytes) {
+    const ssize_t r = ::pread(fd_, p, bytes, off_t(offset));
+    if (r < 0 && errno == EINTR) continue;
+    if (r <= 0)
+      throw IoError(path_ + ": read failed at byte " + std::to_string(offset) + " (" +
+                    (r < 0 ? std::strerror(errno) : "file shrank while reading") + ")");
+    p += r;
+    bytes -= size_t(r);
+    offset += uint64_t(r);
+  }
+}
+
 }  // namespace st::io

@@ -45,4 +45,24 @@ class MappedFile {
   size_t size_ = 0;
 };
 
+/// A regular file open for positioned reads (pread): any thread may read any
+/// range concurrently, and nothing stays resident beyond the caller's buffer
+/// (the dataset store reads batches this way, so memory stays bounded).
+class PositionalFile {
+ public:
+  explicit PositionalFile(const std::string& path);
+  ~PositionalFile();
+  PositionalFile(const PositionalFile&) = delete;
+  PositionalFile& operator=(const PositionalFile&) = delete;
+  size_t size() const { return size_; }
+  const std::string& path() const { return path_; }
+  /// Exactly `bytes` bytes from `offset` into dst; IoError naming the file otherwise.
+  void read(uint64_t offset, size_t bytes, void* dst) const;
+
+ private:
+  std::string path_;
+  int fd_ = -1;
+  size_t size_ = 0;
+};
+
 }  // namespace st::io

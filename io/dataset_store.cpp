@@ -1,5 +1,7 @@
 #include "io/dataset_store.h"
 
+#include <algorithm>
+
 #include <cmath>
 #include <cstring>
 #include <filesystem>
@@ -122,9 +124,9 @@ DatasetStore::DatasetStore(const std::string& dir) : dir_(dir) {
       topologies_.push_back(std::move(top));
     }
     const uint64_t total = j.at("offsets_bytes").get<uint64_t>();
-    data_ = std::make_unique<MappedFile>((fs::path(dir) / "offsets.f32").string());
-    if (data_->bytes().size() != total)
-      fail("offsets.f32 has " + std::to_string(data_->bytes().size()) + " bytes, the header says " +
+    data_ = std::make_unique<PositionalFile>((fs::path(dir) / "offsets.f32").string());
+    if (data_->size() != total)
+      fail("offsets.f32 has " + std::to_string(data_->size()) + " bytes, the header says " +
            std::to_string(total));
     const auto& scans = j.at("scans");
     if (!scans.is_array() || scans.empty()) fail("no scans");
@@ -159,15 +161,19 @@ DatasetStore::DatasetStore(const std::string& dir) : dir_(dir) {
 }
 
 Mat<float> DatasetStore::offsets(size_t scan, Index begin, Index count) const {
+  Mat<float> out(count < 0 ? 0 : count, 3);
+  readRows(scan, begin, count, out.data());
+  return out;
+}
+
+void DatasetStore::readRows(size_t scan, Index begin, Index count, float* dst) const {
   if (scan >= scans_.size()) throw ShapeError(dir_ + ": scan " + std::to_string(scan) + " out of range");
   const StoreScan& s = scans_[scan];
   const Index V = topologies_[size_t(s.topology)].vertices;
   if (begin < 0 || count < 0 || begin + count > V)
     throw ShapeError(dir_ + ": rows [" + std::to_string(begin) + ", " + std::to_string(begin + count) +
                      ") outside scan " + s.path + " (" + std::to_string(V) + " rows)");
-  Mat<float> out(count, 3);
-  if (count) std::memcpy(out.data(), data_->bytes().data() + s.offset + size_t(begin) * 12, size_t(count) * 12);
-  return out;
+  if (count) data_->read(s.offset + uint64_t(begin) * 12, size_t(count) * 12, dst);
 }
 
 Mat<float> DatasetStore::canonicalRows(int topology) const {
@@ -178,9 +184,17 @@ Mat<float> DatasetStore::canonicalRows(int topology) const {
 }
 
 void DatasetStore::verify() const {
+  std::vector<char> buf(size_t(1) << 20);
   for (const StoreScan& s : scans_) {
     const uint64_t bytes = uint64_t(topologies_[size_t(s.topology)].vertices) * 12;
-    if (fnv1a64(data_->bytes().data() + s.offset, bytes) != s.checksum)
+    uint64_t h = fnv1a64(nullptr, 0);
+    for (uint64_t done = 0; done < bytes;) {
+      const size_t n = size_t(std::min<uint64_t>(buf.size(), bytes - done));
+      data_->read(s.offset + done, n, buf.data());
+      h = fnv1a64(buf.data(), n, h);
+      done += n;
+    }
+    if (h != s.checksum)
       throw FormatError((fs::path(dir_) / "offsets.f32").string() + ": checksum mismatch for scan " + s.path +
                         " (the store is corrupt; run prepare again)");
   }

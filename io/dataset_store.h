@@ -1,5 +1,7 @@
 // The dataset store written by `prepare` and read by training: per-scan
-// offsets to the canonical surface, on disk, memory-mapped, never loaded whole.
+// offsets to the canonical surface, on disk, read by positioned reads (pread)
+// of just the rows asked for, never loaded or mapped whole: resident memory
+// stays bounded whatever the store's size.
 //
 // Layout of STORE/ (a folder):
 //   store.json            the header (below)
@@ -82,6 +84,8 @@ class DatasetStore {
 
   /// Rows [begin, begin + count) of scan s (permuted order) as count x 3 offsets.
   Mat<float> offsets(size_t scan, Index begin, Index count) const;
+  /// The same into dst (count * 3 floats). Thread-safe: positioned reads.
+  void readRows(size_t scan, Index begin, Index count, float* dst) const;
   /// The canonical positions of topology t in store (permuted) row order.
   Mat<float> canonicalRows(int topology) const;
   /// Recomputes every scan's checksum; throws FormatError naming the first bad scan.
@@ -93,7 +97,7 @@ class DatasetStore {
   StoreNormalisation norm_;
   std::vector<StoreTopology> topologies_;
   std::vector<StoreScan> scans_;
-  std::unique_ptr<MappedFile> data_;
+  std::unique_ptr<PositionalFile> data_;
 };
 
 }  // namespace st::io

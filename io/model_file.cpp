@@ -150,7 +150,10 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
 Model loadModel(const std::string& path) { return modelFromBytes(readWholeFile(path), path); }
 
 Model modelFromBytes(const std::string& bytes, const std::string& path) {
-  const SafetensorsFile f = parseSafetensors(bytes, path);
+  return modelFromSafetensors(parseSafetensors(bytes, path), path);
+}
+
+Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
   auto meta = f.metadata.find("shape_transformer");
   if (meta == f.metadata.end()) fail(path, "no __metadata__[\"shape_transformer\"]: not a shape-transformer model");
   const ModelConfig config = configFromJson(meta->second, path, true);
@@ -208,12 +211,16 @@ Model modelFromBytes(const std::string& bytes, const std::string& path) {
     }
     m.samples = std::move(s);
   }
+  const bool checkpoint = f.metadata.count("training") > 0;
   for (const StTensor& t : f.tensors)
-    if (!known.count(t.name)) fail(path, "unknown tensor '" + t.name + "'");
+    if (!known.count(t.name) && !(checkpoint && t.name.rfind("training.", 0) == 0))
+      fail(path, "unknown tensor '" + t.name + "'");
   return m;
 }
 
-void saveModel(const std::string& path, const Model& m) {
+void saveModel(const std::string& path, const Model& m) { writeSafetensors(path, modelToSafetensors(m)); }
+
+SafetensorsFile modelToSafetensors(const Model& m) {
   SafetensorsFile f;
   f.metadata["shape_transformer"] = configToJson(m.config());
   f.metadata["format"] = "pt";  // lets the reference `safetensors` loaders open it as PyTorch tensors
@@ -228,7 +235,7 @@ void saveModel(const std::string& path, const Model& m) {
     f.add("encoder.samples.face", DType::I32, {int64_t(m.samples->face.size())}, m.samples->face.data());
     f.add("encoder.samples.barycentric", DType::F32, {m.samples->barycentric.rows(), 3}, m.samples->barycentric.data());
   }
-  writeSafetensors(path, f);
+  return f;
 }
 
 }  // namespace st::io

@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "io/mesh.h"
+#include "io/safetensors.h"
 #include "model/config.h"
 #include "model/parameters.h"
 
@@ -38,6 +39,11 @@ Model loadModel(const std::string& path);
 /// The same from a file's bytes; `path` names it in errors.
 Model modelFromBytes(const std::string& bytes, const std::string& path);
 void saveModel(const std::string& path, const Model& model);
+/// The in-memory forms (training checkpoints add their own tensors to them).
+/// A file whose __metadata__ has a "training" entry is a checkpoint: its
+/// `training.*` tensors are not the model's and are skipped by the reader.
+SafetensorsFile modelToSafetensors(const Model& model);
+Model modelFromSafetensors(const SafetensorsFile& file, const std::string& path);
 
 /// The config object of MODEL-SPEC.md. `where` names the source in errors.
 std::string configToJson(const ModelConfig& config);

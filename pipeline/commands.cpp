@@ -15,6 +15,7 @@
 #include "model/errors.h"
 #include "model/init.h"
 #include "model/network.h"
+#include "pipeline/model_input.h"
 
 namespace st::pipeline {
 
@@ -102,37 +103,9 @@ void runEncode(const EncodeOptions& o) {
     std::fill(keep.begin(), keep.end(), 0);
     for (Index i : readMask(o.mask, V)) keep[size_t(i)] = 1;
   }
-  const Mat<float> offsets = mesh.vertices - m.canonical.vertices;
-  Mat<float> p, d;
-  if (!m.samples) {
-    Index n = 0;
-    for (char k : keep) n += k;
-    p.resize(n, 3);
-    d.resize(n, 3);
-    for (Index i = 0, r = 0; i < V; ++i)
-      if (keep[size_t(i)]) {
-        p.row(r) = m.canonical.vertices.row(i);
-        d.row(r++) = offsets.row(i);
-      }
-  } else {
-    // A sample is used when all three corners of its canonical triangle are kept.
-    std::vector<Index> use;
-    for (size_t s = 0; s < m.samples->face.size(); ++s) {
-      const auto f = m.canonical.faces.row(m.samples->face[s]);
-      if (keep[size_t(f[0])] && keep[size_t(f[1])] && keep[size_t(f[2])]) use.push_back(Index(s));
-    }
-    if (use.empty()) throw ValueError(o.mask + ": the mask leaves no encoder sample (no triangle fully inside it)");
-    p.resize(Index(use.size()), 3);
-    d.resize(Index(use.size()), 3);
-    for (size_t r = 0; r < use.size(); ++r) {
-      const Index s = use[r];
-      const auto f = m.canonical.faces.row(m.samples->face[size_t(s)]);
-      const auto b = m.samples->barycentric.row(s);
-      p.row(Index(r)) = b[0] * m.canonical.vertices.row(f[0]) + b[1] * m.canonical.vertices.row(f[1]) +
-                        b[2] * m.canonical.vertices.row(f[2]);
-      d.row(Index(r)) = b[0] * offsets.row(f[0]) + b[1] * offsets.row(f[1]) + b[2] * offsets.row(f[2]);
-    }
-  }
+  const PointSet in = encoderInput(m, mesh.vertices, o.mask.empty() ? nullptr : &keep, o.mask.empty() ? o.mesh : o.mask);
+  const Mat<float>& p = in.positions;
+  const Mat<float>& d = in.offsets;
   const auto t0 = Clock::now();
   const RowVec<float> z = encode(m.params, p, d, chunkOptions(o.chunk));
   if (!z.allFinite()) throw ValueError(o.model + ": the encoder produced a non-finite code");

@@ -2,7 +2,9 @@
 // function per command (commands.h), turns errors into one line + exit 2.
 #include <tbb/global_control.h>
 
+#include <atomic>
 #include <cerrno>
+#include <csignal>
 #include <cstdio>
 #include <cstdlib>
 #include <functional>
@@ -13,17 +15,30 @@
 
 #include "model/errors.h"
 #include "pipeline/commands.h"
+#include "pipeline/evaluate.h"
 #include "pipeline/prepare.h"
 #include "pipeline/synth.h"
+#include "pipeline/train.h"
 
 namespace {
 
 using namespace st;
 
+/// A flag with an empty metavar is a switch: it takes no value.
 struct Flag {
   std::string name, metavar, help;
   bool required = false;
 };
+
+/// Ctrl-C during training: the first one stops after the step in progress
+/// (and checkpoints), the second one kills.
+std::atomic<bool> gStop{false};
+extern "C" void onInterrupt(int) {
+  gStop.store(true);
+  std::signal(SIGINT, SIG_DFL);
+}
+
+struct Interrupted {};
 
 struct Command {
   std::string name, summary, usage;
@@ -140,6 +155,87 @@ std::vector<Command> commands() {
                  o.maxDistance = toDouble(a, "--max-distance", -1);
                  pipeline::runMapTopology(o);
                }});
+  c.push_back({"train",
+               "train a model on a dataset store (the TBB training graph)",
+               "train --data STORE --out M.safetensors [--config C.json] [--steps N] [--time-limit SECONDS] [--seed S] "
+               "[--checkpoint-dir D] [--resume] [--log-json FILE] ...",
+               {{"--data", "STORE", "the dataset store written by prepare", true},
+                {"--out", "M.safetensors", "the trained model (and M.curves.svg beside it)", true},
+                {"--config", "C.json", "model architecture (MODEL-SPEC keys; default w 64, 4 + 4 blocks, code 64)", false},
+                {"--steps", "N", "training steps (default 2000)", false},
+                {"--time-limit", "SECONDS", "stop after this long (then validate and write the model)", false},
+                {"--seed", "S", "seed of the weights, samples and batches (default 0)", false},
+                {"--batch", "K", "scans per step (default 8)", false},
+                {"--encoder-samples", "N", "dart-thrown encoder samples on the canonical surface (default 20000)", false},
+                {"--decoder-points", "N", "decoder points per scan per step (default 20000; all when fewer)", false},
+                {"--lr", "RATE", "AdamW learning rate (default 5e-4)", false},
+                {"--warmup", "N", "linear warm-up steps (default 100)", false},
+                {"--lr-half-life", "N", "the rate halves every N steps after warm-up (default 3000)", false},
+                {"--weight-decay", "W", "AdamW decoupled weight decay on matrices (default 0)", false},
+                {"--val-every", "N", "validate every N steps (default 100; also at the first and last)", false},
+                {"--val-scans", "N", "validation scans used during training (default 32; the last step uses all; 0: all)",
+                 false},
+                {"--patience", "N", "early stop after N validations without improvement, best weights kept (default off)",
+                 false},
+                {"--checkpoint-dir", "D", "write checkpoints there (atomically)", false},
+                {"--checkpoint-every", "N", "steps between checkpoints (default 100)", false},
+                {"--keep", "K", "checkpoints kept (default 3)", false},
+                {"--resume", "", "continue from the newest checkpoint in --checkpoint-dir", false},
+                {"--log-json", "FILE", "one JSON object per step: step, loss, lr, val_mm when validated", false},
+                {"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight)", false},
+                {"--chunk", "N", "tokens per tile of the engine (default 256)", false},
+                {"--disentangle", "", "identity/expression variant (not in this build yet)", false}},
+               [](const auto& a) {
+                 pipeline::TrainOptions o;
+                 o.data = get(a, "--data");
+                 o.out = get(a, "--out");
+                 o.config = get(a, "--config");
+                 o.checkpointDir = get(a, "--checkpoint-dir");
+                 o.logJson = get(a, "--log-json");
+                 o.steps = toLong(a, "--steps", o.steps);
+                 o.timeLimit = toDouble(a, "--time-limit", 0);
+                 const long s = toLong(a, "--seed", 0);
+                 if (s < 0) throw UsageError("--seed must be non-negative");
+                 o.seed = uint64_t(s);
+                 o.resume = a.count("--resume") > 0;
+                 o.batch = toLong(a, "--batch", o.batch);
+                 o.encoderSamples = toLong(a, "--encoder-samples", o.encoderSamples);
+                 o.decoderPoints = toLong(a, "--decoder-points", o.decoderPoints);
+                 o.learningRate = toDouble(a, "--lr", o.learningRate);
+                 o.warmup = toLong(a, "--warmup", o.warmup);
+                 o.lrHalfLife = toDouble(a, "--lr-half-life", o.lrHalfLife);
+                 o.weightDecay = toDouble(a, "--weight-decay", o.weightDecay);
+                 o.valEvery = toLong(a, "--val-every", o.valEvery);
+                 o.valScans = toLong(a, "--val-scans", o.valScans);
+                 o.patience = toLong(a, "--patience", o.patience);
+                 o.checkpointEvery = toLong(a, "--checkpoint-every", o.checkpointEvery);
+                 o.keep = toLong(a, "--keep", o.keep);
+                 o.memoryLimitMiB = toDouble(a, "--memory-limit", 0);
+                 o.chunk = toLong(a, "--chunk", o.chunk);
+                 o.disentangle = a.count("--disentangle") > 0;
+                 o.stop = &gStop;
+                 std::signal(SIGINT, onInterrupt);
+                 const pipeline::TrainResult r = pipeline::runTrain(o);
+                 std::signal(SIGINT, SIG_DFL);
+                 if (r.interrupted) throw Interrupted{};
+               }});
+  c.push_back({"evaluate",
+               "per-vertex reconstruction error of a model on a manifest's scans, in mm",
+               "evaluate --model M --manifest F [--split train|val|test|all] [--json OUT]",
+               {{"--model", "M", "model file", true},
+                {"--manifest", "F", "scans in the model's canonical topology", true},
+                {"--split", "NAME", "train, val, test or all (default all)", false},
+                {"--json", "OUT", "statistics and per-scan rows as JSON", false},
+                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::EvaluateOptions o;
+                 o.model = get(a, "--model");
+                 o.manifest = get(a, "--manifest");
+                 if (a.count("--split")) o.split = get(a, "--split");
+                 o.json = get(a, "--json");
+                 o.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runEvaluate(o);
+               }});
   c.push_back({"prepare",
                "validate scans, build the canonical surface, normalisation and the dataset store",
                "prepare --manifest M.json --out STORE [--canonical mean|manifest] [--seed S]",
@@ -204,7 +300,7 @@ std::vector<Command> commands() {
 void printHelp(const Command& c) {
   std::printf("usage: shape-transformer %s\n\n%s\n\noptions:\n", c.usage.c_str(), c.summary.c_str());
   auto show = [](const Flag& f) {
-    std::string left = f.name + " " + f.metavar;
+    std::string left = f.metavar.empty() ? f.name : f.name + " " + f.metavar;
     std::printf("  %-26s %s%s\n", left.c_str(), f.help.c_str(), f.required ? " (required)" : "");
   };
   for (const Flag& f : c.flags) show(f);
@@ -267,7 +363,10 @@ int main(int argc, char** argv) {
         for (const Flag& f : *list)
           if (f.name == a) flag = &f;
       if (!flag) throw UsageError("unknown option '" + a + "' (see shape-transformer " + name + " --help)");
-      if (eq == std::string::npos) {
+      if (flag->metavar.empty()) {
+        if (eq != std::string::npos) throw UsageError(a + " takes no value");
+        value.assign(1, '1');
+      } else if (eq == std::string::npos) {
         if (i + 1 >= argc) throw UsageError(a + " needs a value (" + flag->metavar + ")");
         value = argv[++i];
       }
@@ -284,6 +383,8 @@ int main(int argc, char** argv) {
     }
     cmd->run(args);
     return 0;
+  } catch (const Interrupted&) {
+    return 130;
   } catch (const st::Error& e) {
     std::fprintf(stderr, "shape-transformer %s: error: %s\n", name.c_str(), e.what());
     return 2;

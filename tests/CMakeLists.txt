@@ -13,6 +13,7 @@ add_executable(st_tests
   io/test_code_json.cpp
   pipeline/test_synth.cpp
   pipeline/test_prepare.cpp
+  pipeline/test_train.cpp
 )
 target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
                       st_warnings)

@@ -1,0 +1,97 @@
+#include "pipeline/evaluate.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <nlohmann/json.hpp>
+
+#include "io/atomic_file.h"
+#include "io/manifest.h"
+#include "io/mesh_io.h"
+#include "io/model_file.h"
+#include "model/errors.h"
+#include "model/network.h"
+#include "pipeline/model_input.h"
+
+namespace st::pipeline {
+
+EvaluateResult runEvaluate(const EvaluateOptions& o) {
+  if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
+    throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
+  if (o.chunk < 1) throw ValueError("--chunk must be at least 1");
+  const io::Model m = io::loadModel(o.model);
+  const io::Manifest man = io::readManifest(o.manifest);
+  const double modelMm = millimetresPerUnit(m.config().units);
+  const double toModel = millimetresPerUnit(man.units) / modelMm;  // manifest units -> model units
+  std::vector<const io::ManifestScan*> scans;
+  for (const io::ManifestScan& s : man.scans)
+    if (o.split == "all" || s.split == o.split) scans.push_back(&s);
+  if (scans.empty()) throw ValueError(o.manifest + ": no scans in split '" + o.split + "'");
+  ChunkOptions chunk;
+  chunk.chunk = o.chunk;
+  Workspace<float> ws;
+  std::vector<float> errors;  // mm, every vertex of every scan
+  nlohmann::json rows = nlohmann::json::array();
+  const auto t0 = std::chrono::steady_clock::now();
+  for (size_t i = 0; i < scans.size(); ++i) {
+    const io::ManifestScan& s = *scans[i];
+    io::Mesh mesh = io::readMesh(s.resolved);
+    mesh.vertices *= float(toModel);
+    const PointSet in = encoderInput(m, mesh.vertices, nullptr, s.resolved);
+    const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
+    const Mat<float> off = decode(m.params, DecoderCodes<float>::global(z), m.canonical.vertices, chunk, &ws);
+    if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+    const Eigen::VectorXf e = ((m.canonical.vertices + off - mesh.vertices).rowwise().norm() * float(modelMm));
+    const size_t first = errors.size();
+    errors.insert(errors.end(), e.data(), e.data() + e.size());
+    double sum = 0, sq = 0, worst = 0;
+    for (size_t k = first; k < errors.size(); ++k) {
+      sum += errors[k];
+      sq += double(errors[k]) * errors[k];
+      worst = std::max(worst, double(errors[k]));
+    }
+    const double n = double(e.size());
+    rows.push_back({{"path", s.path}, {"subject", s.subject}, {"expression", s.expression}, {"split", s.split},
+                    {"mean_mm", sum / n}, {"rms_mm", std::sqrt(sq / n)}, {"max_mm", worst}});
+    if ((i + 1) % 50 == 0 || i + 1 == scans.size()) {
+      const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      std::fprintf(stderr, "evaluate: %zu/%zu scans (%.1f scans/s)\n", i + 1, scans.size(), double(i + 1) / el);
+    }
+  }
+  EvaluateResult r;
+  r.scans = scans.size();
+  r.vertices = errors.size();
+  double sum = 0, sq = 0;
+  for (float v : errors) {
+    sum += v;
+    sq += double(v) * v;
+  }
+  const double n = double(errors.size());
+  r.meanMm = sum / n;
+  r.stdMm = std::sqrt(std::max(0.0, sq / n - r.meanMm * r.meanMm));
+  auto quantile = [&](double q) {
+    const size_t k = std::min(errors.size() - 1, size_t(q * double(errors.size() - 1) + 0.5));
+    std::nth_element(errors.begin(), errors.begin() + long(k), errors.end());
+    return double(errors[k]);
+  };
+  r.medianMm = quantile(0.5);
+  r.p95Mm = quantile(0.95);
+  r.maxMm = double(*std::max_element(errors.begin(), errors.end()));
+  std::printf("evaluate: %zu scans (%s), %zu vertices: mean %.4f mm, median %.4f mm, std %.4f mm, p95 %.4f mm, "
+              "max %.4f mm\n",
+              r.scans, o.split.c_str(), r.vertices, r.meanMm, r.medianMm, r.stdMm, r.p95Mm, r.maxMm);
+  if (!o.json.empty()) {
+    const nlohmann::json j{{"model", o.model},       {"manifest", o.manifest}, {"split", o.split},
+                           {"scans", r.scans},       {"vertices", r.vertices}, {"mean_mm", r.meanMm},
+                           {"median_mm", r.medianMm}, {"std_mm", r.stdMm},      {"p95_mm", r.p95Mm},
+                           {"max_mm", r.maxMm},       {"per_scan", rows}};
+    const std::string text = j.dump(1) + "\n";
+    io::AtomicFile f(o.json);
+    f.write(text.data(), text.size());
+    f.commit();
+  }
+  return r;
+}
+
+}  // namespace st::pipeline

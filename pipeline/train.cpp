@@ -1,0 +1,727 @@
+#include "pipeline/train.h"
+
+#include <unistd.h>
+
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <numeric>
+#include <optional>
+#include <sstream>
+
+#include "io/atomic_file.h"
+#include "io/dataset_store.h"
+#include "io/model_file.h"
+#include "io/safetensors.h"
+#include "model/adamw.h"
+#include "model/errors.h"
+#include "model/init.h"
+#include "model/network.h"
+#include "pipeline/model_input.h"
+#include "pipeline/plot.h"
+#include "pipeline/step_graph.h"
+#include "pipeline/surface_samples.h"
+
+namespace st::pipeline {
+
+namespace fs = std::filesystem;
+using Json = nlohmann::json;
+using Clock = std::chrono::steady_clock;
+
+inline constexpr const char* kCheckpointFormat = "shape-transformer-checkpoint/1";
+
+namespace {
+
+uint64_t hashMix(uint64_t a, uint64_t b) {
+  Rng r(a * 0x9E3779B97F4A7C15ull ^ (b + 0x632BE59BD9B4E019ull));
+  r.next();
+  return r.next();
+}
+
+std::string hex64(uint64_t v) {
+  char b[17];
+  std::snprintf(b, sizeof b, "%016llx", static_cast<unsigned long long>(v));
+  return b;
+}
+
+double seconds(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+
+std::string duration(double s) {
+  char b[32];
+  if (s < 0 || !std::isfinite(s)) return "?";
+  const long t = long(s + 0.5);
+  if (t >= 3600)
+    std::snprintf(b, sizeof b, "%ldh%02ldm", t / 3600, (t / 60) % 60);
+  else if (t >= 60)
+    std::snprintf(b, sizeof b, "%ldm%02lds", t / 60, t % 60);
+  else
+    std::snprintf(b, sizeof b, "%lds", t);
+  return b;
+}
+
+/// What one topology contributes to every batch.
+struct TopologyData {
+  Index rows = 0;
+  Mat<float> canonicalRows;     ///< V x 3 canonical positions in store row order
+  Mat<float> encoderPositions;  ///< S x 3
+  // topology 0: the encoder targets are interpolated from these store rows
+  bool interpolated = false;
+  std::vector<Index> needRows;                ///< sorted, unique
+  std::vector<std::array<int32_t, 3>> corner; ///< per sample: indices into needRows
+  Mat<float> bary;                            ///< S x 3
+};
+
+struct HistoryRow {
+  double step, loss, valMm;  ///< valMm NaN where no validation ran
+};
+
+struct CheckpointState {
+  long step = 0;  ///< steps completed
+  std::vector<float> params, m, v, best;
+  long adamSteps = 0;
+  double bestVal = -1;
+  long sinceBest = 0;
+  std::vector<HistoryRow> history;
+};
+
+struct Plan {
+  long step = 0;
+  std::vector<size_t> scans;
+  std::vector<long> visits;
+};
+
+struct Batch {
+  long step = 0;
+  std::vector<ShapeSample<float>> shapes;
+};
+
+struct Report {
+  long step = 0;  ///< steps completed after this one (1-based)
+  bool skipped = false;
+  double loss = 0, lr = 0, valMm = -1, elapsed = 0, stepsPerSecond = 0;
+  long valScans = 0;
+  std::shared_ptr<const CheckpointState> checkpoint;
+};
+
+/// The checkpoint files of a folder, newest first.
+std::vector<std::pair<long, std::string>> listCheckpoints(const std::string& dir) {
+  std::vector<std::pair<long, std::string>> out;
+  std::error_code ec;
+  if (!fs::is_directory(dir, ec)) return out;
+  for (const auto& e : fs::directory_iterator(dir, ec)) {
+    const std::string name = e.path().filename().string();
+    if (name.size() == 25 && name.rfind("step-", 0) == 0 && name.substr(13) == ".safetensors") {
+      const std::string digits = name.substr(5, 8);
+      if (std::all_of(digits.begin(), digits.end(), [](char c) { return c >= '0' && c <= '9'; }))
+        out.emplace_back(std::stol(digits), e.path().string());
+    }
+  }
+  std::sort(out.begin(), out.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+  return out;
+}
+
+class Trainer {
+ public:
+  explicit Trainer(const TrainOptions& o) : o_(o), store_(o.data) { setUp(); }
+  TrainResult run();
+
+ private:
+  void setUp();
+  void checkOptions() const;
+  Json trainingMeta(const CheckpointState& s) const;
+  void loadCheckpoint(const std::string& path);
+  void writeCheckpoint(const CheckpointState& s) const;
+  std::shared_ptr<CheckpointState> snapshot() const;
+  bool nextPlan(Plan& p);
+  Batch assemble(const Plan& p) const;
+  Report trainStep(Batch&& b);
+  void encoderTargets(size_t scan, Mat<float>& offsets) const;
+  double validate(const std::vector<size_t>& scans);
+  double learningRate(long step) const;
+  void progress(const Report& r);
+  void logJson(const Report& r);
+
+  TrainOptions o_;
+  io::DatasetStore store_;
+  std::string storeFingerprint_;
+  io::Model model_;
+  std::vector<TopologyData> topo_;
+  std::vector<size_t> train_, val_, valAll_;
+  bool valIsTrain_ = false;
+  std::unique_ptr<AdamW<float>> adam_;
+  Parameters<float> grad_;
+  Workspace<float> ws_;
+  ChunkOptions chunk_;
+  long startStep_ = 0, done_ = 0;
+  double bestVal_ = -1;
+  long sinceBest_ = 0;
+  std::vector<float> best_;
+  std::vector<HistoryRow> history_;
+  // source state
+  long nextStep_ = 0;
+  long epochCached_ = -1;
+  std::vector<size_t> epochOrder_;
+  Clock::time_point start_;
+  bool stopRequested_ = false, earlyStopped_ = false, timeUp_ = false;
+  size_t inFlight_ = 2;
+  double lastLoss_ = 0;
+  // sinks
+  std::unique_ptr<std::ofstream> log_;
+  bool tty_ = false;
+  double lastPrint_ = -1e9;
+  double lastVal_ = -1;
+};
+
+void Trainer::checkOptions() const {
+  auto atLeast = [](long v, long lo, const char* name) {
+    if (v < lo) throw ValueError(std::string(name) + " must be at least " + std::to_string(lo));
+  };
+  atLeast(o_.steps, 1, "--steps");
+  atLeast(o_.batch, 1, "--batch");
+  atLeast(o_.encoderSamples, 1, "--encoder-samples");
+  atLeast(o_.decoderPoints, 1, "--decoder-points");
+  atLeast(o_.warmup, 0, "--warmup");
+  atLeast(o_.valEvery, 1, "--val-every");
+  atLeast(o_.valScans, 0, "--val-scans");
+  atLeast(o_.checkpointEvery, 1, "--checkpoint-every");
+  atLeast(o_.keep, 1, "--keep");
+  atLeast(o_.patience, 0, "--patience");
+  atLeast(o_.chunk, 1, "--chunk");
+  if (!(o_.learningRate > 0) || !std::isfinite(o_.learningRate)) throw ValueError("--lr must be positive");
+  if (!(o_.lrHalfLife > 0)) throw ValueError("--lr-half-life must be positive");
+  if (!(o_.weightDecay >= 0)) throw ValueError("--weight-decay must be non-negative");
+  if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
+  if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
+  if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
+  if (o_.disentangle)
+    throw ValueError("--disentangle: the identity/expression variant is not implemented in this build yet");
+  if (o_.out.empty()) throw ValueError("--out is required");
+}
+
+void Trainer::setUp() {
+  checkOptions();
+  const std::string header = io::readWholeFile((fs::path(o_.data) / "store.json").string());
+  storeFingerprint_ = hex64(io::fnv1a64(header.data(), header.size()));
+  for (size_t s = 0; s < store_.scans().size(); ++s) {
+    const std::string& split = store_.scans()[s].split;
+    if (split == "train") train_.push_back(s);
+    if (split == "val") valAll_.push_back(s);
+  }
+  if (train_.empty()) throw ValueError(o_.data + ": the store has no training scans");
+  if (valAll_.empty()) {  // no val split: report the error on (some) training scans
+    valIsTrain_ = true;
+    valAll_ = train_;
+  }
+  val_ = valAll_;
+  if (o_.valScans > 0 && Index(val_.size()) > o_.valScans) val_.resize(size_t(o_.valScans));
+
+  // The model: a checkpoint's, or a fresh one for the store's canonical surface.
+  std::optional<std::string> checkpoint;
+  if (o_.resume) {
+    for (const auto& [step, path] : listCheckpoints(o_.checkpointDir)) {
+      try {
+        loadCheckpoint(path);
+        checkpoint = path;
+        break;
+      } catch (const FormatError& e) {
+        std::fprintf(stderr, "train: skipping unreadable checkpoint %s (%s)\n", path.c_str(), e.what());
+      } catch (const IoError& e) {
+        std::fprintf(stderr, "train: skipping unreadable checkpoint %s (%s)\n", path.c_str(), e.what());
+      }
+    }
+    if (!checkpoint && !o_.quiet)
+      std::fprintf(stderr, "train: no checkpoint in %s, starting at step 0\n", o_.checkpointDir.c_str());
+  }
+  const io::StoreTopology& main = store_.topologies()[0];
+  if (!checkpoint) {
+    ModelConfig defaults;
+    const io::StoreNormalisation& n = store_.normalisation();
+    for (int k = 0; k < 3; ++k) defaults.positionCenter[size_t(k)] = n.positionCenter[k];
+    defaults.positionScale = n.positionScale;
+    defaults.offsetScale = n.offsetScale;
+    defaults.units = store_.units();
+    ModelConfig config = defaults;
+    if (!o_.config.empty()) config = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, defaults);
+    model_.params = initializeParameters(std::make_shared<const ParameterLayout>(config), o_.seed);
+    model_.canonical = main.canonical;
+    if (main.canonical.faces.rows() == 0)
+      throw FormatError(store_.dir() + ": the canonical surface has no triangles (the encoder samples need them)");
+    const SurfaceSamples s =
+        poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
+    model_.samples = io::EncoderSamples{s.face, s.barycentric};
+    if (!o_.quiet)
+      std::fprintf(stderr, "train: %ld encoder samples on the canonical surface (Poisson disk, radius %.4g %s)\n",
+                   o_.encoderSamples, s.radius, store_.units().c_str());
+    adam_ = std::make_unique<AdamW<float>>(*model_.params.layout, AdamWOptions{o_.learningRate, 0.9, 0.999, 1e-8,
+                                                                               o_.weightDecay});
+  } else if (!o_.quiet) {
+    std::fprintf(stderr, "train: resuming from %s at step %ld\n", checkpoint->c_str(), startStep_);
+  }
+  if (!o_.config.empty() && checkpoint) {
+    const ModelConfig c = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, model_.config());
+    if (io::configToJson(c) != io::configToJson(model_.config()))
+      throw ValueError(o_.config + ": differs from the config of checkpoint " + *checkpoint);
+  }
+  grad_ = Parameters<float>(model_.params.layout);
+  chunk_.chunk = o_.chunk;
+
+  // Per topology: canonical rows, the encoder set and how to fill it.
+  const Index S = Index(model_.samples->face.size());
+  for (size_t t = 0; t < store_.topologies().size(); ++t) {
+    const io::StoreTopology& top = store_.topologies()[t];
+    TopologyData d;
+    d.rows = top.vertices;
+    d.canonicalRows = store_.canonicalRows(int(t));
+    if (t == 0) {
+      d.interpolated = true;
+      std::vector<int32_t> rowOf(size_t(top.vertices));
+      for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = int32_t(r);
+      std::vector<Index> rows;
+      for (int32_t f : model_.samples->face)
+        for (int k = 0; k < 3; ++k) rows.push_back(rowOf[size_t(top.canonical.faces(f, k))]);
+      std::sort(rows.begin(), rows.end());
+      rows.erase(std::unique(rows.begin(), rows.end()), rows.end());
+      d.needRows = rows;
+      d.corner.resize(size_t(S));
+      for (Index s = 0; s < S; ++s)
+        for (int k = 0; k < 3; ++k) {
+          const Index r = rowOf[size_t(top.canonical.faces(model_.samples->face[size_t(s)], k))];
+          d.corner[size_t(s)][size_t(k)] = int32_t(std::lower_bound(rows.begin(), rows.end(), r) - rows.begin());
+        }
+      d.bary = model_.samples->barycentric;
+      d.encoderPositions = samplePositions(top.canonical.vertices, top.canonical.faces,
+                                           SurfaceSamples{model_.samples->face, model_.samples->barycentric, 0, 0});
+    } else {
+      d.encoderPositions = d.canonicalRows.topRows(std::min<Index>(S, top.vertices));
+    }
+    topo_.push_back(std::move(d));
+  }
+
+  // Items in flight from the memory limit: one batch's points, plus the engine.
+  const double perBatch = double(o_.batch) * double(o_.encoderSamples + o_.decoderPoints) * 6 * 4;
+  const ModelConfig& c = model_.config();
+  const double engine = double(o_.encoderSamples + o_.decoderPoints) * double(c.width) * 4 *
+                        double(c.encoderBlocks + c.decoderBlocks) * 14;
+  double fixed = engine + 4.0 * double(model_.params.values.size()) * 8;
+  for (const TopologyData& d : topo_) fixed += double(d.canonicalRows.size()) * 4 * 2;
+  fixed += 64.0 * 1024 * 1024;  // the program, the libraries, the model file buffers
+  if (o_.memoryLimitMiB > 0) {
+    const double limit = o_.memoryLimitMiB * 1024 * 1024;
+    if (limit < fixed + 2 * perBatch)
+      throw ValueError("--memory-limit " + std::to_string(long(o_.memoryLimitMiB)) + " MiB is below what training " +
+                       "needs (about " + std::to_string(long((fixed + 2 * perBatch) / 1048576) + 1) +
+                       " MiB: the engine, the canonical rows and two batches); lower --batch or the point counts");
+    inFlight_ = size_t(std::clamp((limit - fixed) / perBatch - 1, 1.0, 3.0));
+  }
+  tty_ = ::isatty(2) && !o_.quiet;
+  if (!o_.logJson.empty()) {
+    log_ = std::make_unique<std::ofstream>(o_.logJson, o_.resume && startStep_ > 0 ? std::ios::app : std::ios::trunc);
+    if (!*log_) throw IoError(o_.logJson + ": cannot open for writing");
+  }
+  if (!o_.checkpointDir.empty()) {
+    std::error_code ec;
+    fs::create_directories(o_.checkpointDir, ec);
+    if (ec) throw IoError(o_.checkpointDir + ": cannot create the checkpoint folder (" + ec.message() + ")");
+  }
+}
+
+Json Trainer::trainingMeta(const CheckpointState& s) const {
+  return Json{{"format", kCheckpointFormat},
+              {"step", s.step},
+              {"adam_steps", s.adamSteps},
+              {"seed", o_.seed},
+              {"batch", o_.batch},
+              {"encoder_samples", o_.encoderSamples},
+              {"decoder_points", o_.decoderPoints},
+              {"lr", o_.learningRate},
+              {"warmup", o_.warmup},
+              {"lr_half_life", o_.lrHalfLife},
+              {"weight_decay", o_.weightDecay},
+              {"store", storeFingerprint_},
+              {"best_val_mm", s.bestVal},
+              {"validations_since_best", s.sinceBest}};
+}
+
+void Trainer::loadCheckpoint(const std::string& path) {
+  const io::SafetensorsFile f = io::readSafetensors(path);
+  const auto meta = f.metadata.find("training");
+  if (meta == f.metadata.end()) throw FormatError(path + ": not a training checkpoint (no training metadata)");
+  io::Model m = io::modelFromSafetensors(f, path);
+  Json j;
+  try {
+    j = Json::parse(meta->second);
+    if (j.at("format").get<std::string>() != kCheckpointFormat) throw FormatError(path + ": unknown checkpoint format");
+  } catch (const Json::exception& e) {
+    throw FormatError(path + ": malformed training metadata (" + e.what() + ")");
+  }
+  if (!m.samples) throw FormatError(path + ": the checkpoint has no encoder samples");
+  // Options that change the trajectory must match (a mismatch is a user error, not a corrupt file).
+  auto same = [&](const char* key, const Json& now, const char* option) {
+    if (j.at(key) != now)
+      throw ValueError(path + ": " + option + " " + now.dump() + " differs from the checkpoint's " + j.at(key).dump() +
+                       " (resume with the same options, or start a new --checkpoint-dir)");
+  };
+  same("seed", o_.seed, "--seed");
+  same("batch", o_.batch, "--batch");
+  same("encoder_samples", o_.encoderSamples, "--encoder-samples");
+  same("decoder_points", o_.decoderPoints, "--decoder-points");
+  same("lr", o_.learningRate, "--lr");
+  same("warmup", o_.warmup, "--warmup");
+  same("lr_half_life", o_.lrHalfLife, "--lr-half-life");
+  same("weight_decay", o_.weightDecay, "--weight-decay");
+  if (j.at("store") != storeFingerprint_)
+    throw ValueError(path + ": the checkpoint was trained on a different store than " + o_.data);
+  const size_t P = m.params.values.size();
+  auto tensor = [&](const char* name, std::vector<float>& dst) {
+    const io::StTensor* t = f.find(name);
+    if (!t || t->dtype != io::DType::F32 || t->elementCount() != int64_t(P))
+      throw FormatError(path + ": tensor '" + name + "' is missing or has the wrong shape");
+    dst = t->as<float>();
+  };
+  std::vector<float> mm, vv;
+  tensor("training.adam_m", mm);
+  tensor("training.adam_v", vv);
+  if (f.find("training.best")) tensor("training.best", best_);
+  if (const io::StTensor* h = f.find("training.history")) {
+    if (h->dtype != io::DType::F64 || h->shape.size() != 2 || h->shape[1] != 3)
+      throw FormatError(path + ": tensor 'training.history' has the wrong shape");
+    const std::vector<double> v = h->as<double>();
+    history_.clear();
+    for (size_t i = 0; i + 2 < v.size(); i += 3) history_.push_back({v[i], v[i + 1], v[i + 2]});
+  }
+  model_ = std::move(m);
+  adam_ = std::make_unique<AdamW<float>>(*model_.params.layout, AdamWOptions{o_.learningRate, 0.9, 0.999, 1e-8,
+                                                                             o_.weightDecay});
+  adam_->firstMoment() = mm;
+  adam_->secondMoment() = vv;
+  adam_->setSteps(j.at("adam_steps").get<long>());
+  startStep_ = done_ = nextStep_ = j.at("step").get<long>();
+  bestVal_ = j.at("best_val_mm").get<double>();
+  sinceBest_ = j.at("validations_since_best").get<long>();
+}
+
+std::shared_ptr<CheckpointState> Trainer::snapshot() const {
+  auto s = std::make_shared<CheckpointState>();
+  s->step = done_;
+  s->params.assign(model_.params.data(), model_.params.data() + model_.params.values.size());
+  s->m = adam_->firstMoment();
+  s->v = adam_->secondMoment();
+  s->adamSteps = adam_->steps();
+  s->best = best_;
+  s->bestVal = bestVal_;
+  s->sinceBest = sinceBest_;
+  s->history = history_;
+  return s;
+}
+
+void Trainer::writeCheckpoint(const CheckpointState& s) const {
+  io::Model m;
+  m.params = Parameters<float>(model_.params.layout);
+  std::copy(s.params.begin(), s.params.end(), m.params.data());
+  m.canonical = model_.canonical;
+  m.samples = model_.samples;
+  io::SafetensorsFile f = io::modelToSafetensors(m);
+  f.metadata["training"] = trainingMeta(s).dump();
+  const int64_t P = int64_t(s.params.size());
+  f.add("training.adam_m", io::DType::F32, {P}, s.m.data());
+  f.add("training.adam_v", io::DType::F32, {P}, s.v.data());
+  if (!s.best.empty()) f.add("training.best", io::DType::F32, {P}, s.best.data());
+  std::vector<double> h;
+  for (const HistoryRow& r : s.history) h.insert(h.end(), {r.step, r.loss, r.valMm});
+  if (!h.empty()) f.add("training.history", io::DType::F64, {int64_t(s.history.size()), 3}, h.data());
+  char name[32];
+  std::snprintf(name, sizeof name, "step-%08ld.safetensors", s.step);
+  io::writeSafetensors((fs::path(o_.checkpointDir) / name).string(), f);
+  const auto all = listCheckpoints(o_.checkpointDir);
+  for (size_t i = size_t(o_.keep); i < all.size(); ++i) {
+    std::error_code ec;
+    fs::remove(all[i].second, ec);
+  }
+}
+
+double Trainer::learningRate(long step) const {
+  const double warm = o_.warmup > 0 ? std::min(1.0, double(step + 1) / double(o_.warmup)) : 1.0;
+  return o_.learningRate * warm * std::exp2(-double(step) / o_.lrHalfLife);
+}
+
+bool Trainer::nextPlan(Plan& p) {
+  if (o_.stop && o_.stop->load()) stopRequested_ = true;
+  if (o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit) timeUp_ = true;
+  if (stopRequested_ || timeUp_ || earlyStopped_ || nextStep_ >= o_.steps) return false;
+  p.step = nextStep_++;
+  const size_t n = train_.size();
+  for (long i = 0; i < o_.batch; ++i) {
+    const uint64_t g = uint64_t(p.step) * uint64_t(o_.batch) + uint64_t(i);
+    const long epoch = long(g / n);
+    if (epoch != epochCached_) {  // a fresh order per epoch (Fisher-Yates, seeded by epoch)
+      epochOrder_.resize(n);
+      std::iota(epochOrder_.begin(), epochOrder_.end(), size_t(0));
+      Rng r(hashMix(o_.seed, 0x5ca7 + uint64_t(epoch)));
+      for (size_t k = n; k > 1; --k) std::swap(epochOrder_[k - 1], epochOrder_[r.next() % k]);
+      epochCached_ = epoch;
+    }
+    p.scans.push_back(train_[epochOrder_[g % n]]);
+    p.visits.push_back(epoch);
+  }
+  return true;
+}
+
+void Trainer::encoderTargets(size_t scan, Mat<float>& offsets) const {
+  const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+  if (!d.interpolated) {
+    offsets.resize(d.encoderPositions.rows(), 3);
+    store_.readRows(scan, 0, d.encoderPositions.rows(), offsets.data());
+    return;
+  }
+  // The needed rows, read in blocks of the scan (bounded memory, contiguous reads).
+  Mat<float> gathered(Index(d.needRows.size()), 3);
+  constexpr Index kBlock = 65536;
+  Mat<float> block;
+  size_t k = 0;
+  for (Index b = 0; b < d.rows && k < d.needRows.size(); b += kBlock) {
+    const Index n = std::min(kBlock, d.rows - b);
+    if (d.needRows[k] >= b + n) continue;
+    if (d.needRows.size() * 2 < size_t(d.rows)) {
+      // sparse: read only from the first needed row of the block to its last
+      Index last = d.needRows[k];
+      size_t e = k;
+      while (e < d.needRows.size() && d.needRows[e] < b + n) last = d.needRows[e++];
+      const Index first = d.needRows[k];
+      block.resize(last - first + 1, 3);
+      store_.readRows(scan, first, last - first + 1, block.data());
+      for (; k < e; ++k) gathered.row(Index(k)) = block.row(d.needRows[k] - first);
+    } else {
+      block.resize(n, 3);
+      store_.readRows(scan, b, n, block.data());
+      for (; k < d.needRows.size() && d.needRows[k] < b + n; ++k) gathered.row(Index(k)) = block.row(d.needRows[k] - b);
+    }
+  }
+  const Index S = Index(d.corner.size());
+  offsets.resize(S, 3);
+  for (Index s = 0; s < S; ++s) {
+    const auto& c = d.corner[size_t(s)];
+    for (int j = 0; j < 3; ++j)
+      offsets(s, j) = d.bary(s, 0) * gathered(c[0], j) + d.bary(s, 1) * gathered(c[1], j) +
+                      d.bary(s, 2) * gathered(c[2], j);
+  }
+}
+
+Batch Trainer::assemble(const Plan& p) const {
+  Batch b;
+  b.step = p.step;
+  b.shapes.resize(p.scans.size());
+  for (size_t i = 0; i < p.scans.size(); ++i) {
+    const size_t scan = p.scans[i];
+    const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+    ShapeSample<float>& s = b.shapes[i];
+    s.encoderPositions = d.encoderPositions;
+    encoderTargets(scan, s.encoderOffsets);
+    const RowWindow w = decoderWindow(o_.seed, scan, p.visits[i], long(d.rows), o_.decoderPoints);
+    s.decoderPositions.resize(w.count, 3);
+    s.decoderOffsets.resize(w.count, 3);
+    const Index first = std::min<Index>(w.count, d.rows - w.begin);  // up to the wrap
+    store_.readRows(scan, w.begin, first, s.decoderOffsets.data());
+    if (w.count > first) store_.readRows(scan, 0, w.count - first, s.decoderOffsets.data() + 3 * first);
+    s.decoderPositions.topRows(first) = d.canonicalRows.middleRows(w.begin, first);
+    if (w.count > first) s.decoderPositions.bottomRows(w.count - first) = d.canonicalRows.topRows(w.count - first);
+  }
+  return b;
+}
+
+double Trainer::validate(const std::vector<size_t>& scans) {
+  double sum = 0, count = 0;
+  Mat<float> enc, all;
+  for (size_t scan : scans) {
+    const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+    encoderTargets(scan, enc);
+    const RowVec<float> z = encode(model_.params, d.encoderPositions, enc, chunk_, &ws_);
+    const Mat<float> dec = decode(model_.params, DecoderCodes<float>::global(z), d.canonicalRows, chunk_, &ws_);
+    all.resize(d.rows, 3);
+    store_.readRows(scan, 0, d.rows, all.data());
+    sum += double((dec - all).rowwise().norm().cast<double>().sum());
+    count += double(d.rows);
+  }
+  return sum / count * millimetresPerUnit(store_.units());
+}
+
+Report Trainer::trainStep(Batch&& b) {
+  Report r;
+  r.step = b.step + 1;
+  if ((o_.stop && o_.stop->load()) || (o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit) || earlyStopped_) {
+    r.skipped = true;  // in flight when the run was told to stop: not trained
+    return r;
+  }
+  std::fill(grad_.values.begin(), grad_.values.end(), 0.0f);
+  double loss = 0;
+  const float w = 1.0f / float(b.shapes.size());
+  for (const ShapeSample<float>& s : b.shapes) loss += double(lossAndGradient(model_.params, s, grad_, w, chunk_, &ws_)) * w;
+  if (!std::isfinite(loss) ||
+      !std::all_of(grad_.values.begin(), grad_.values.end(), [](float g) { return std::isfinite(g); }))
+    throw ValueError("training diverged at step " + std::to_string(r.step) + " (non-finite loss or gradient): lower --lr");
+  r.lr = learningRate(b.step);
+  adam_->step(model_.params, grad_, r.lr);
+  done_ = r.step;
+  r.loss = lastLoss_ = loss;
+  const bool validation = r.step == startStep_ + 1 || r.step % o_.valEvery == 0 || r.step == o_.steps;
+  if (validation) {
+    const std::vector<size_t>& set = r.step == o_.steps ? valAll_ : val_;
+    r.valMm = validate(set);
+    r.valScans = long(set.size());
+    if (bestVal_ < 0 || r.valMm < bestVal_) {
+      bestVal_ = r.valMm;
+      sinceBest_ = 0;
+      if (o_.patience > 0) best_.assign(model_.params.data(), model_.params.data() + model_.params.values.size());
+    } else if (++sinceBest_ >= o_.patience && o_.patience > 0) {
+      earlyStopped_ = true;
+    }
+  }
+  history_.push_back({double(r.step), r.loss, validation ? r.valMm : std::nan("")});
+  r.elapsed = seconds(start_);
+  r.stepsPerSecond = double(r.step - startStep_) / std::max(r.elapsed, 1e-9);
+  if (!o_.checkpointDir.empty() && (r.step % o_.checkpointEvery == 0 || r.step == o_.steps || earlyStopped_))
+    r.checkpoint = snapshot();
+  return r;
+}
+
+void Trainer::progress(const Report& r) {
+  if (r.skipped || o_.quiet) return;
+  if (r.valMm >= 0) lastVal_ = r.valMm;
+  const bool important = r.valMm >= 0 || r.step == o_.steps;
+  if (!tty_ && !important && r.elapsed - lastPrint_ < 10) return;
+  lastPrint_ = r.elapsed;
+  double eta = double(o_.steps - r.step) / std::max(r.stepsPerSecond, 1e-9);
+  if (o_.timeLimit > 0) eta = std::min(eta, o_.timeLimit - r.elapsed);
+  char val[64] = "";
+  if (lastVal_ >= 0) std::snprintf(val, sizeof val, "  %s %.4f mm", valIsTrain_ ? "train-err" : "val", lastVal_);
+  char line[256];
+  std::snprintf(line, sizeof line, "step %ld/%ld  loss %.5f%s  lr %.2e  %.2f steps/s  ETA %s", r.step, o_.steps, r.loss,
+                val, r.lr, r.stepsPerSecond, duration(eta).c_str());
+  if (tty_)
+    std::fprintf(stderr, "\r\033[K%s%s", line, important ? "\n" : "");
+  else
+    std::fprintf(stderr, "%s\n", line);
+}
+
+void Trainer::logJson(const Report& r) {
+  if (r.skipped || !log_) return;
+  Json j{{"step", r.step}, {"loss", r.loss}, {"lr", r.lr}, {"elapsed_s", r.elapsed}};
+  if (r.valMm >= 0) {
+    j["val_mm"] = r.valMm;
+    j["val_scans"] = r.valScans;
+    if (valIsTrain_) j["val_on_training_scans"] = true;
+  }
+  *log_ << j.dump() << '\n';
+  log_->flush();
+}
+
+TrainResult Trainer::run() {
+  start_ = Clock::now();
+  if (!o_.quiet)
+    std::fprintf(stderr,
+                 "train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
+                 "points) per step, %zu in flight; steps %ld..%ld\n",
+                 train_.size(), val_.size(), valIsTrain_ ? "training (no val split)" : "validation",
+                 store_.topologies().size(), o_.batch, long(model_.samples->face.size()), o_.decoderPoints, inFlight_,
+                 startStep_ + 1, o_.steps);
+  TrainResult res;
+  Report last;
+  StepGraphStats stats;
+  if (startStep_ < o_.steps) {
+    std::function<bool(Plan&)> next = [this](Plan& p) { return nextPlan(p); };
+    std::function<Batch(const Plan&)> assembleFn = [this](const Plan& p) { return assemble(p); };
+    std::function<Report(Batch&&)> consume = [this](Batch&& b) { return trainStep(std::move(b)); };
+    std::vector<std::function<void(const Report&)>> sinks;
+    sinks.push_back([this](const Report& r) { progress(r); });
+    sinks.push_back([this](const Report& r) { logJson(r); });
+    if (!o_.checkpointDir.empty())
+      sinks.push_back([this](const Report& r) {
+        if (!r.skipped && r.checkpoint) writeCheckpoint(*r.checkpoint);
+      });
+    sinks.push_back([&last](const Report& r) {
+      if (!r.skipped) last = r;
+    });
+    stats = runStepGraph<Plan, Batch, Report>({inFlight_, 1}, next, assembleFn, consume, sinks);
+  }
+  res.steps = done_;
+  res.finalLoss = lastLoss_;
+  res.dataWaitFraction = stats.dataWaitFraction();
+  res.maxInFlight = stats.maxInFlight;
+  res.earlyStopped = earlyStopped_;
+  if (stopRequested_ || (o_.stop && o_.stop->load())) {
+    res.interrupted = true;
+    if (!o_.checkpointDir.empty() && done_ > startStep_ && (last.step != done_ || !last.checkpoint))
+      writeCheckpoint(*snapshot());
+    if (!o_.quiet)
+      std::fprintf(stderr, "\ntrain: interrupted after step %ld%s\n", done_,
+                   o_.checkpointDir.empty() ? "" : ("; resume with --resume --checkpoint-dir " + o_.checkpointDir).c_str());
+    return res;
+  }
+  // The last step's validation, unless it already ran (time limit, early stop, resume at the end).
+  double finalVal = last.step == done_ && last.valMm >= 0 && last.valScans == long(valAll_.size()) ? last.valMm : -1;
+  if (earlyStopped_ && !best_.empty()) {
+    std::copy(best_.begin(), best_.end(), model_.params.data());
+    finalVal = -1;  // validate the restored weights on the whole set
+  }
+  if (finalVal < 0) {
+    finalVal = validate(valAll_);
+    if (log_) {
+      Json j{{"step", done_}, {"loss", lastLoss_}, {"val_mm", finalVal}, {"val_scans", long(valAll_.size())},
+             {"elapsed_s", seconds(start_)}, {"final", true}};
+      if (earlyStopped_) j["restored_best"] = true;
+      *log_ << j.dump() << '\n';
+    }
+    if (!history_.empty() && history_.back().step == double(done_))
+      history_.back().valMm = finalVal;
+    else
+      history_.push_back({double(done_), lastLoss_, finalVal});
+  }
+  res.finalValMm = finalVal;
+  if (!o_.checkpointDir.empty() && (last.step != done_ || !last.checkpoint) && done_ > startStep_)
+    writeCheckpoint(*snapshot());
+  io::saveModel(o_.out, model_);
+  // The curves, as a picture beside the model.
+  std::vector<double> steps, losses, vsteps, vals;
+  for (const HistoryRow& h : history_) {
+    steps.push_back(h.step);
+    losses.push_back(h.loss);
+    if (std::isfinite(h.valMm)) {
+      vsteps.push_back(h.step);
+      vals.push_back(h.valMm);
+    }
+  }
+  const std::string svg = fs::path(o_.out).replace_extension(".curves.svg").string();
+  writeTrainingCurves(svg, steps, losses, vsteps, vals, valIsTrain_ ? "error on training scans (mm)" : "validation error (mm)");
+  if (!o_.quiet)
+    std::fprintf(stderr,
+                 "%strain: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; trainer waited on data %.1f %% of "
+                 "the time; wrote %s and %s\n",
+                 tty_ ? "\n" : "", done_, duration(seconds(start_)).c_str(), lastLoss_,
+                 valIsTrain_ ? "error on training scans" : "validation error", finalVal, valAll_.size(),
+                 earlyStopped_ ? " (early stop: best weights restored)" : timeUp_ ? " (time limit)" : "",
+                 100 * res.dataWaitFraction, o_.out.c_str(), svg.c_str());
+  return res;
+}
+
+}  // namespace
+
+RowWindow decoderWindow(uint64_t seed, size_t scan, long visit, long rows, long points) {
+  if (rows < 1 || points < 1 || visit < 0) throw ValueError("decoderWindow: rows, points and visit out of range");
+  if (points >= rows) return {0, rows};
+  const long perCycle = (rows + points - 1) / points;  // windows that tile every row once
+  const long cycle = visit / perCycle, j = visit % perCycle;
+  const long phase = long(hashMix(hashMix(seed, 0xdec0de + scan), uint64_t(cycle)) % uint64_t(rows));
+  return {(phase + j * points) % rows, points};
+}
+
+TrainResult runTrain(const TrainOptions& options) {
+  Trainer t(options);
+  return t.run();
+}
+
+}  // namespace st::pipeline

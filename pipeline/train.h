@@ -1,0 +1,75 @@
+// `train`: the dataset store -> a trained model, through the step graph of
+// pipeline/step_graph.h:
+//
+//   plans (which scans, which rows; a pure function of seed and step)
+//     ─► limiter (items in flight from --memory-limit) ─► batch assembly (pread
+//     from the store: encoder targets at the fixed samples, a decoder window
+//     per scan) ─► trainer (chunked forward/backward of every scan, AdamW,
+//     validation) ─► progress, --log-json and checkpoint sinks.
+//
+// The encoder set: `--encoder-samples` Poisson-disk samples on the canonical
+// surface (pipeline/surface_samples.h), stored in the model; a scan's targets
+// there are barycentric interpolations of its offsets. Scans of another
+// topology (mapped onto the canonical by prepare) use a fixed random subset of
+// their own vertices. The decoder set: per step and per scan, a window of
+// `--decoder-points` consecutive rows of the store's random vertex order;
+// within a cycle of ceil(V / points) visits the windows tile every row, and
+// each cycle starts at a new random phase. Every scan is visited once per
+// epoch, in a fresh random order per epoch.
+//
+// Because every batch is a function of (seed, step), a resumed run continues
+// exactly: checkpoints hold the weights, the AdamW moments and the step.
+// The learning rate: linear warm-up, then halving every --lr-half-life steps
+// (independent of --steps, so 30 steps + resume to 60 equals 60 steps).
+#pragma once
+#include <atomic>
+#include <cstdint>
+#include <string>
+
+namespace st::pipeline {
+
+struct TrainOptions {
+  std::string data, out, config, checkpointDir, logJson;
+  long steps = 2000;
+  double timeLimit = 0;  ///< seconds; 0: none
+  uint64_t seed = 0;
+  bool resume = false;
+  long batch = 8;                ///< scans per step
+  long encoderSamples = 20000;   ///< the fixed dart-thrown encoder set
+  long decoderPoints = 20000;    ///< decoder points per scan per step (all when fewer)
+  double learningRate = 5e-4;
+  long warmup = 100;
+  double lrHalfLife = 3000;      ///< steps
+  double weightDecay = 0;
+  long valEvery = 100;
+  long valScans = 32;            ///< validation scans used during training (0: all)
+  long checkpointEvery = 100;
+  long keep = 3;                 ///< checkpoints kept
+  long patience = 0;             ///< stop after this many validations without improvement (0: never)
+  double memoryLimitMiB = 0;     ///< 0: no limit (2 batches in flight)
+  long chunk = 256;
+  bool disentangle = false;
+  bool quiet = false;            ///< no progress lines (tests)
+  std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress
+};
+
+struct TrainResult {
+  long steps = 0;              ///< steps completed in total (including before a resume)
+  double finalLoss = 0;
+  double finalValMm = -1;      ///< -1 when nothing was validated
+  double dataWaitFraction = 0;
+  size_t maxInFlight = 0;
+  bool interrupted = false;    ///< stopped by options.stop: no --out written
+  bool earlyStopped = false;
+};
+
+TrainResult runTrain(const TrainOptions& options);
+
+/// The first row and the row count of scan `scan`'s decoder window on its
+/// `visit`-th visit (rows wrap around modulo V). Exposed for the coverage test.
+struct RowWindow {
+  long begin = 0, count = 0;
+};
+RowWindow decoderWindow(uint64_t seed, size_t scan, long visit, long rows, long points);
+
+}  // namespace st::pipeline

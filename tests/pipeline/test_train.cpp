@@ -1,0 +1,388 @@
+// The training pipeline: dart throwing, decoder windows, the bounded step
+// graph, and train itself (exact resume, determinism, cancellation, bad
+// options), plus evaluate against train's own validation.
+#include <gtest/gtest.h>
+#include <tbb/global_control.h>
+
+#include <atomic>
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <set>
+#include <stdexcept>
+#include <thread>
+
+#include "io/atomic_file.h"
+#include "io/model_file.h"
+#include "model/errors.h"
+#include "pipeline/evaluate.h"
+#include "pipeline/prepare.h"
+#include "pipeline/step_graph.h"
+#include "pipeline/surface_samples.h"
+#include "pipeline/synth.h"
+#include "pipeline/train.h"
+#include "tests/io/test_util.h"
+
+namespace st::pipeline {
+namespace {
+
+namespace fs = std::filesystem;
+using test::expectThrowContaining;
+using test::TempDir;
+
+/// A side x side grid on the unit square; the left half's cells are split into
+/// 4 x 4 finer cells, so that area weighting matters.
+io::Mesh gridMesh(int side) {
+  io::Mesh m;
+  std::vector<float> v;
+  std::vector<int32_t> f;
+  auto add = [&](double x, double y) {
+    v.insert(v.end(), {float(x), float(y), 0.0f});
+    return int32_t(v.size() / 3 - 1);
+  };
+  for (int j = 0; j < side; ++j)
+    for (int i = 0; i < side; ++i) {
+      const int sub = i < side / 2 ? 4 : 1;
+      const double h = 1.0 / side / sub;
+      for (int b = 0; b < sub; ++b)
+        for (int a = 0; a < sub; ++a) {
+          const double x = double(i) / side + a * h, y = double(j) / side + b * h;
+          const int32_t p = add(x, y), q = add(x + h, y), r = add(x + h, y + h), s = add(x, y + h);
+          f.insert(f.end(), {p, q, r, p, r, s});
+        }
+    }
+  m.vertices = Eigen::Map<const Mat<float>>(v.data(), Index(v.size() / 3), 3);
+  m.faces = Eigen::Map<const io::Faces>(f.data(), Index(f.size() / 3), 3);
+  return m;
+}
+
+TEST(SurfaceSamples, ExactCountMinimumDistanceAndAreaWeighting) {
+  const io::Mesh m = gridMesh(8);
+  const Index count = 600;
+  const SurfaceSamples s = poissonDiskSamples(m.vertices, m.faces, count, 11);
+  ASSERT_EQ(Index(s.face.size()), count);
+  ASSERT_EQ(s.barycentric.rows(), count);
+  EXPECT_NEAR(s.area, 1.0, 1e-9);
+  for (Index i = 0; i < count; ++i) {
+    EXPECT_GE(s.barycentric.row(i).minCoeff(), 0.0f);
+    EXPECT_NEAR(s.barycentric.row(i).sum(), 1.0f, 1e-6f);
+  }
+  const Mat<float> p = samplePositions(m.vertices, m.faces, s);
+  double closest = 1e9;
+  for (Index i = 0; i < count; ++i)
+    for (Index j = i + 1; j < count; ++j) closest = std::min(closest, double((p.row(i) - p.row(j)).norm()));
+  EXPECT_GE(closest, s.radius * (1 - 1e-5));
+  // a dart-thrown set is dense: the radius is not far below the hexagonal packing's
+  EXPECT_GT(s.radius, 0.6 * std::sqrt(1.0 / (0.866 * double(count))));
+  // the finely triangulated left half gets half the samples, not 16x more
+  Index left = 0;
+  for (Index i = 0; i < count; ++i) left += p(i, 0) < 0.5f ? 1 : 0;
+  EXPECT_NEAR(double(left) / double(count), 0.5, 0.05);
+}
+
+TEST(SurfaceSamples, DeterministicAndSeeded) {
+  const io::Mesh m = gridMesh(4);
+  const SurfaceSamples a = poissonDiskSamples(m.vertices, m.faces, 200, 3);
+  const SurfaceSamples b = poissonDiskSamples(m.vertices, m.faces, 200, 3);
+  const SurfaceSamples c = poissonDiskSamples(m.vertices, m.faces, 200, 4);
+  EXPECT_EQ(a.face, b.face);
+  EXPECT_EQ(a.barycentric, b.barycentric);
+  EXPECT_NE(a.barycentric, c.barycentric);
+  // one thread gives the same set
+  tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+  const SurfaceSamples d = poissonDiskSamples(m.vertices, m.faces, 200, 3);
+  EXPECT_EQ(a.face, d.face);
+  EXPECT_EQ(a.barycentric, d.barycentric);
+}
+
+TEST(SurfaceSamples, RejectsDegenerateInput) {
+  io::Mesh m = gridMesh(2);
+  expectThrowContaining<ValueError>([&] { poissonDiskSamples(m.vertices, m.faces, 0, 1); }, "at least 1");
+  m.vertices.col(1).setZero();  // every triangle flat
+  expectThrowContaining<ValueError>([&] { poissonDiskSamples(m.vertices, m.faces, 10, 1); }, "no area");
+}
+
+TEST(DecoderWindow, CoversEveryRowOverACycleAndMovesBetweenCycles) {
+  const long V = 1000, B = 300;
+  std::vector<int> hits(size_t(V), 0);
+  for (long visit = 0; visit < 4; ++visit) {  // ceil(1000 / 300) = 4 visits
+    const RowWindow w = decoderWindow(5, 2, visit, V, B);
+    EXPECT_EQ(w.count, B);
+    for (long k = 0; k < w.count; ++k) ++hits[size_t((w.begin + k) % V)];
+  }
+  for (long r = 0; r < V; ++r) EXPECT_GE(hits[size_t(r)], 1) << "row " << r;
+  std::set<long> phases;
+  for (long cycle = 0; cycle < 8; ++cycle) phases.insert(decoderWindow(5, 2, 4 * cycle, V, B).begin);
+  EXPECT_GT(phases.size(), 4u);
+  const RowWindow all = decoderWindow(5, 2, 7, 100, 300);
+  EXPECT_EQ(all.begin, 0);
+  EXPECT_EQ(all.count, 100);
+}
+
+TEST(StepGraph, BoundedInFlightWithASlowConsumerAndOrdered) {
+  std::atomic<long> produced{0}, consumed{0}, worst{0};
+  std::vector<long> order;
+  const long N = 40;
+  std::function<bool(long&)> next = [&](long& p) {
+    if (produced >= N) return false;
+    worst = std::max<long>(worst, produced - consumed);
+    p = produced++;
+    return true;
+  };
+  std::function<long(const long&)> assemble = [](const long& p) {
+    std::this_thread::sleep_for(std::chrono::microseconds(100 * ((p * 7) % 5)));  // out-of-order finishes
+    return p;
+  };
+  std::function<long(long&&)> consume = [&](long&& b) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(3));
+    ++consumed;
+    return b;
+  };
+  std::vector<std::function<void(const long&)>> sinks = {[&](const long& r) { order.push_back(r); }};
+  const StepGraphStats s = runStepGraph<long, long, long>({2, 3}, next, assemble, consume, sinks);
+  EXPECT_EQ(s.items, size_t(N));
+  EXPECT_LE(s.maxInFlight, 2u);
+  // the source runs at most one item ahead of the limiter
+  EXPECT_LE(worst.load(), 3);
+  ASSERT_EQ(order.size(), size_t(N));
+  for (long i = 0; i < N; ++i) EXPECT_EQ(order[size_t(i)], i);
+  EXPECT_GT(s.consumeSeconds, 0.0);
+}
+
+TEST(StepGraph, AnExceptionCancelsTheGraphAndIsRethrown) {
+  std::atomic<long> produced{0};
+  std::function<bool(long&)> next = [&](long& p) {
+    p = produced++;
+    return produced < 100000;
+  };
+  std::function<long(const long&)> assemble = [](const long& p) { return p; };
+  std::function<long(long&&)> consume = [](long&& b) -> long {
+    if (b == 5) throw IoError("disk gone");
+    return b;
+  };
+  std::vector<std::function<void(const long&)>> sinks;
+  expectThrowContaining<IoError>(
+      [&] { runStepGraph<long, long, long>({2, 1}, next, assemble, consume, sinks); }, "disk gone");
+  EXPECT_LT(produced.load(), 20);  // the source stopped soon after
+}
+
+/// A small ICT-bench store and a tiny model config, shared by the train tests.
+class Train : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    dir_ = new TempDir;
+    SynthIctOptions s;
+    s.out = dir_->file("ict");
+    s.count = 24;
+    s.perSubject = 4;
+    s.valCount = 4;
+    s.seed = 9;
+    runSynthIct(s);
+    PrepareOptions p;
+    p.manifest = dir_->file("ict/manifest.json");
+    p.out = dir_->file("store");
+    runPrepare(p);
+    std::ofstream(dir_->file("tiny.json"))
+        << R"({"width": 16, "heads": 2, "encoder_blocks": 1, "decoder_blocks": 1, "mlp_ratio": 2, "code_size": 8})";
+  }
+  static void TearDownTestSuite() {
+    delete dir_;
+    dir_ = nullptr;
+  }
+  TrainOptions options(const std::string& out, long steps) const {
+    TrainOptions o;
+    o.data = dir_->file("store");
+    o.out = local.file(out);
+    o.config = dir_->file("tiny.json");
+    o.steps = steps;
+    o.seed = 4;
+    o.batch = 3;
+    o.encoderSamples = 300;
+    o.decoderPoints = 500;
+    o.warmup = 3;
+    o.learningRate = 2e-3;
+    o.valEvery = 5;
+    o.checkpointEvery = 4;
+    o.quiet = true;
+    return o;
+  }
+  static std::vector<float> weights(const std::string& path) { return io::loadModel(path).params.values; }
+
+  static TempDir* dir_;
+  TempDir local;
+};
+TempDir* Train::dir_ = nullptr;
+
+TEST_F(Train, ResumeContinuesExactly) {
+  TrainOptions straight = options("straight.safetensors", 12);
+  straight.checkpointDir = local.file("ckA");
+  const TrainResult a = runTrain(straight);
+  EXPECT_EQ(a.steps, 12);
+  TrainOptions first = options("half.safetensors", 6);
+  first.checkpointDir = local.file("ckB");
+  runTrain(first);
+  TrainOptions second = options("resumed.safetensors", 12);
+  second.checkpointDir = local.file("ckB");
+  second.resume = true;
+  const TrainResult b = runTrain(second);
+  EXPECT_EQ(b.steps, 12);
+  EXPECT_EQ(weights(local.file("straight.safetensors")), weights(local.file("resumed.safetensors")));
+  EXPECT_EQ(a.finalValMm, b.finalValMm);
+  // the checkpoint of step 12 holds the optimizer state too, and loads as a model
+  EXPECT_EQ(io::loadModel(local.file("ckB/step-00000012.safetensors")).params.values,
+            weights(local.file("straight.safetensors")));
+  // the last --keep (3) checkpoints are kept
+  size_t files = 0;
+  for (const auto& e : fs::directory_iterator(local.file("ckA"))) files += e.path().extension() == ".safetensors";
+  EXPECT_EQ(files, 3u);
+}
+
+TEST_F(Train, DeterministicAndIndependentOfTheThreadCount) {
+  runTrain(options("a.safetensors", 5));
+  runTrain(options("b.safetensors", 5));
+  {
+    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+    runTrain(options("c.safetensors", 5));
+  }
+  EXPECT_EQ(weights(local.file("a.safetensors")), weights(local.file("b.safetensors")));
+  EXPECT_EQ(weights(local.file("a.safetensors")), weights(local.file("c.safetensors")));
+  TrainOptions other = options("d.safetensors", 5);
+  other.seed = 5;
+  runTrain(other);
+  EXPECT_NE(weights(local.file("a.safetensors")), weights(local.file("d.safetensors")));
+}
+
+TEST_F(Train, LearnsAndLogsValidation) {
+  // Four scans and no val split: the error is reported on the training scans,
+  // and a tiny model must fit them far below the mean shape's error.
+  SynthIctOptions s;
+  s.out = local.file("four");
+  s.count = 4;
+  s.perSubject = 1;
+  s.valCount = 0;
+  s.seed = 2;
+  runSynthIct(s);
+  PrepareOptions p;
+  p.manifest = local.file("four/manifest.json");
+  p.out = local.file("four-store");
+  runPrepare(p);
+  TrainOptions o = options("m.safetensors", 400);
+  o.data = p.out;
+  o.batch = 4;
+  o.learningRate = 3e-4;
+  o.warmup = 10;
+  o.valEvery = 100;
+  o.logJson = local.file("log.jsonl");
+  const TrainResult r = runTrain(o);
+  std::ifstream in(o.logJson);
+  std::string line;
+  std::vector<nlohmann::json> rows;
+  while (std::getline(in, line)) rows.push_back(nlohmann::json::parse(line));
+  ASSERT_EQ(rows.size(), 400u);
+  EXPECT_EQ(rows.front().at("step"), 1);
+  EXPECT_TRUE(rows.front().contains("val_mm"));
+  EXPECT_TRUE(rows.front().at("val_on_training_scans").get<bool>());
+  EXPECT_TRUE(rows[99].contains("val_mm"));
+  EXPECT_FALSE(rows[98].contains("val_mm"));
+  EXPECT_TRUE(rows.back().contains("val_mm"));
+  EXPECT_EQ(rows.back().at("val_scans"), 4);
+  EXPECT_EQ(rows.back().at("val_mm").get<double>(), r.finalValMm);
+  EXPECT_LT(r.finalValMm, 0.6 * rows.front().at("val_mm").get<double>());  // it learns
+  EXPECT_TRUE(fs::exists(local.file("m.curves.svg")));
+  EXPECT_NE(io::readWholeFile(local.file("m.curves.svg")).find("<polyline"), std::string::npos);
+  const io::Model m = io::loadModel(o.out);
+  ASSERT_TRUE(m.samples.has_value());
+  EXPECT_EQ(m.samples->face.size(), 300u);
+}
+
+TEST_F(Train, EvaluateAgreesWithTrainingValidation) {
+  TrainOptions o = options("m.safetensors", 8);
+  const TrainResult r = runTrain(o);
+  EvaluateOptions e;
+  e.model = o.out;
+  e.manifest = dir_->file("ict/manifest.json");
+  e.split = "val";
+  e.json = local.file("eval.json");
+  const EvaluateResult ev = runEvaluate(e);
+  EXPECT_EQ(ev.scans, 4u);
+  EXPECT_NEAR(ev.meanMm, r.finalValMm, 1e-4 * r.finalValMm);
+  const nlohmann::json j = nlohmann::json::parse(io::readWholeFile(e.json));
+  EXPECT_EQ(j.at("per_scan").size(), 4u);
+  EXPECT_DOUBLE_EQ(j.at("mean_mm").get<double>(), ev.meanMm);
+  EXPECT_LE(j.at("median_mm").get<double>(), j.at("max_mm").get<double>());
+  EXPECT_GT(j.at("std_mm").get<double>(), 0.0);
+}
+
+TEST_F(Train, StopLeavesAGoodCheckpointThatResumesExactly) {
+  std::atomic<bool> stop{false};
+  TrainOptions o = options("stopped.safetensors", 400);
+  o.checkpointDir = local.file("ck");
+  o.checkpointEvery = 2;
+  o.stop = &stop;
+  std::thread watcher([&] {  // "Ctrl-C" once the first checkpoint is there
+    for (int i = 0; i < 20000 && !stop; ++i) {
+      std::error_code ec;
+      if (fs::exists(local.file("ck/step-00000002.safetensors"), ec)) stop = true;
+      std::this_thread::sleep_for(std::chrono::milliseconds(1));
+    }
+    stop = true;
+  });
+  const TrainResult r = runTrain(o);
+  watcher.join();
+  ASSERT_TRUE(r.interrupted);
+  EXPECT_LT(r.steps, 400);
+  EXPECT_FALSE(fs::exists(o.out));  // no model from an interrupted run
+  const long at = r.steps;
+  char name[40];
+  std::snprintf(name, sizeof name, "ck/step-%08ld.safetensors", at);
+  ASSERT_TRUE(fs::exists(local.file(name))) << name;
+  // resuming from it to step at + 3 equals training at + 3 steps straight
+  TrainOptions resumed = options("resumed.safetensors", at + 3);
+  resumed.checkpointDir = local.file("ck");
+  resumed.checkpointEvery = 2;
+  resumed.resume = true;
+  runTrain(resumed);
+  TrainOptions straight = options("straight.safetensors", at + 3);
+  runTrain(straight);
+  EXPECT_EQ(weights(resumed.out), weights(straight.out));
+}
+
+TEST_F(Train, ACorruptNewestCheckpointFallsBackToTheOneBefore) {
+  TrainOptions o = options("m.safetensors", 8);
+  o.checkpointDir = local.file("ck");
+  runTrain(o);  // checkpoints at 4 and 8
+  const std::string newest = local.file("ck/step-00000008.safetensors");
+  std::string bytes = io::readWholeFile(newest);
+  bytes.resize(bytes.size() / 2);
+  test::writeBytes(newest, bytes);
+  TrainOptions resumed = options("resumed.safetensors", 10);
+  resumed.checkpointDir = local.file("ck");
+  resumed.resume = true;
+  runTrain(resumed);  // from step 4
+  runTrain(options("straight.safetensors", 10));
+  EXPECT_EQ(weights(resumed.out), weights(local.file("straight.safetensors")));
+}
+
+TEST_F(Train, RejectsMismatchedResumeAndBadOptions) {
+  TrainOptions o = options("m.safetensors", 4);
+  o.checkpointDir = local.file("ck");
+  runTrain(o);
+  TrainOptions other = options("m2.safetensors", 8);
+  other.checkpointDir = local.file("ck");
+  other.resume = true;
+  other.batch = 2;
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "--batch 2 differs from the checkpoint's 3");
+  TrainOptions tight = options("m3.safetensors", 4);
+  tight.memoryLimitMiB = 8;
+  expectThrowContaining<ValueError>([&] { runTrain(tight); }, "--memory-limit 8 MiB is below");
+  TrainOptions noData = options("m4.safetensors", 4);
+  noData.data = local.file("missing-store");
+  EXPECT_THROW(runTrain(noData), Error);
+  TrainOptions zero = options("m5.safetensors", 0);
+  expectThrowContaining<ValueError>([&] { runTrain(zero); }, "--steps must be at least 1");
+  EXPECT_FALSE(fs::exists(local.file("m5.safetensors")));
+}
+
+}  // namespace
+}  // namespace st::pipeline
