@@ -1,13 +1,15 @@
 // Seeded, deterministic initialisation (the same seed gives the same weights on
 // every platform: the generator and the normal transform are our own).
 //
-//  - transformer-block linears, the merge and code layers: truncated normal
-//    (|x| <= 2 std), std 0.02, biases 0 (XCiT's recipe);
+//  - XCA's qkv and proj: truncated normal std 1/sqrt(w) (the path from the
+//    point set to the query token at unit scale); the other transformer-block
+//    linears, the merge and code layers: std 0.02 (XCiT's recipe); biases 0;
 //  - the point MLPs (position, offset, head) and the style MLP: truncated normal
 //    with std 1/sqrt(fan_in), so the 3-d inputs are not damped to nothing
 //    before the first LayerNorm; biases 0;
 //  - per-block style layers start near identity: weight std 0.02, bias 1;
-//  - LayerNorm weight 1, bias 0; layer scales (gamma) 1; temperatures 1;
+//  - LayerNorm weight 1, bias 0; layer scales (gamma) 1; temperatures 4 in
+//    the encoder, 1 in the decoder;
 //    the query token std 0.02.
 #pragma once
 #include <cstdint>

@@ -168,7 +168,7 @@ std::vector<Command> commands() {
                 {"--batch", "K", "scans per step (default 8)", false},
                 {"--encoder-samples", "N", "dart-thrown encoder samples on the canonical surface (default 20000)", false},
                 {"--decoder-points", "N", "decoder points per scan per step (default 20000; all when fewer)", false},
-                {"--lr", "RATE", "AdamW learning rate (default 5e-4)", false},
+                {"--lr", "RATE", "AdamW learning rate (default 3e-4; 1e-3 stalls the default model)", false},
                 {"--warmup", "N", "linear warm-up steps (default 100)", false},
                 {"--lr-half-life", "N", "the rate halves every N steps after warm-up (default 3000)", false},
                 {"--weight-decay", "W", "AdamW decoupled weight decay on matrices (default 0)", false},

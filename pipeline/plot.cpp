@@ -62,19 +62,37 @@ void writeTrainingCurves(const std::string& path, const std::vector<double>& ste
     const double v = v1 * k / 5, y = YV(v);
     o << "<text x=\"" << left + pw + 6 << "\" y=\"" << y + 4 << "\" fill=\"#c0392b\">" << num(v) << "</text>\n";
     const double s = s0 + (s1 - s0) * k / 5;
-    o << "<text x=\"" << X(s) << "\" y=\"" << top + ph + 18 << "\" text-anchor=\"middle\">" << num(std::round(s))
-      << "</text>\n";
+    char label[32];
+    std::snprintf(label, sizeof label, "%.0f", std::round(s));
+    o << "<text x=\"" << X(s) << "\" y=\"" << top + ph + 18 << "\" text-anchor=\"middle\">" << label << "</text>\n";
   }
   o << "<text x=\"" << left + pw / 2 << "\" y=\"" << H - 12 << "\" text-anchor=\"middle\">step</text>\n";
   o << "<text transform=\"translate(18," << top + ph / 2 << ") rotate(-90)\" text-anchor=\"middle\" fill=\"#1f5fa8\">"
     << "training loss (normalised MSE, log)</text>\n";
   o << "<text transform=\"translate(" << W - 14 << "," << top + ph / 2
     << ") rotate(90)\" text-anchor=\"middle\" fill=\"#c0392b\">" << valLabel << "</text>\n";
-  o << "<polyline fill=\"none\" stroke=\"#1f5fa8\" stroke-width=\"1.2\" points=\"";
-  // at most ~2000 points: a long run's curve is thinned evenly
-  const size_t stride = std::max<size_t>(1, steps.size() / 2000);
-  for (size_t i = 0; i < steps.size() && i < loss.size(); i += stride)
+  // the raw loss, light (at most ~2000 points: a long run is thinned evenly),
+  // and its running mean over 2 % of the run, dark
+  const size_t n = std::min(steps.size(), loss.size());
+  const size_t stride = std::max<size_t>(1, n / 2000);
+  o << "<polyline fill=\"none\" stroke=\"#9dbbe0\" stroke-width=\"1\" points=\"";
+  for (size_t i = 0; i < n; i += stride)
     if (loss[i] > 0 && std::isfinite(loss[i])) o << X(steps[i]) << "," << YL(loss[i]) << " ";
+  o << "\"/>\n<polyline fill=\"none\" stroke=\"#1f5fa8\" stroke-width=\"2\" points=\"";
+  const size_t window = std::max<size_t>(1, n / 50);
+  double run = 0;
+  size_t inRun = 0;
+  for (size_t i = 0; i < n; ++i) {
+    if (loss[i] > 0 && std::isfinite(loss[i])) {
+      run += loss[i];
+      ++inRun;
+    }
+    if (i >= window && loss[i - window] > 0 && std::isfinite(loss[i - window])) {
+      run -= loss[i - window];
+      --inRun;
+    }
+    if (inRun && (i % stride == 0 || i + 1 == n) && run > 0) o << X(steps[i]) << "," << YL(run / double(inRun)) << " ";
+  }
   o << "\"/>\n<polyline fill=\"none\" stroke=\"#c0392b\" stroke-width=\"2\" points=\"";
   for (size_t i = 0; i < valSteps.size() && i < valMm.size(); ++i)
     if (std::isfinite(valMm[i])) o << X(valSteps[i]) << "," << YV(valMm[i]) << " ";

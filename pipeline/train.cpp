@@ -1,5 +1,6 @@
 #include "pipeline/train.h"
 
+#include <sys/resource.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -168,7 +169,8 @@ class Trainer {
   long epochCached_ = -1;
   std::vector<size_t> epochOrder_;
   Clock::time_point start_;
-  bool stopRequested_ = false, earlyStopped_ = false, timeUp_ = false;
+  bool stopRequested_ = false, timeUp_ = false;   // the source's
+  std::atomic<bool> earlyStopped_{false};          // set by the trainer, read by the source
   size_t inFlight_ = 2;
   double lastLoss_ = 0;
   // sinks
@@ -219,7 +221,11 @@ void Trainer::setUp() {
     valAll_ = train_;
   }
   val_ = valAll_;
-  if (o_.valScans > 0 && Index(val_.size()) > o_.valScans) val_.resize(size_t(o_.valScans));
+  if (o_.valScans > 0 && Index(val_.size()) > o_.valScans) {  // evenly spread: every subject has its share
+    val_.clear();
+    for (long k = 0; k < o_.valScans; ++k) val_.push_back(valAll_[size_t(k) * valAll_.size() / size_t(o_.valScans)]);
+  }
+  if (valIsTrain_) valAll_ = val_;  // a sample of the training scans, at the end too
 
   // The model: a checkpoint's, or a fresh one for the store's canonical surface.
   std::optional<std::string> checkpoint;
@@ -303,25 +309,48 @@ void Trainer::setUp() {
     topo_.push_back(std::move(d));
   }
 
-  // Items in flight from the memory limit: one batch's points, plus the engine.
-  const double perBatch = double(o_.batch) * double(o_.encoderSamples + o_.decoderPoints) * 6 * 4;
+  // Items in flight from the memory limit. Measured on the dense actor (w 64,
+  // 4 + 4 blocks): about 1.8 KB per encoder or decoder token of a step (the
+  // engine's stored activations), the canonical surface three times (store,
+  // model, row order), whole-scan buffers for validation plus the decoder's
+  // block-input budget, and ~32 MiB of program, libraries and model buffers;
+  // the estimate came out 5-10 % above the measured peak RSS.
   const ModelConfig& c = model_.config();
+  const double perBatch = double(o_.batch) * double(o_.encoderSamples + o_.decoderPoints) * 6 * 4;
   const double engine = double(o_.encoderSamples + o_.decoderPoints) * double(c.width) * 4 *
-                        double(c.encoderBlocks + c.decoderBlocks) * 14;
-  double fixed = engine + 4.0 * double(model_.params.values.size()) * 8;
-  for (const TopologyData& d : topo_) fixed += double(d.canonicalRows.size()) * 4 * 2;
-  fixed += 64.0 * 1024 * 1024;  // the program, the libraries, the model file buffers
+                        double(c.encoderBlocks + c.decoderBlocks);
+  double fixed = engine + 4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
+  for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
+  fixed += double(main.canonical.faces.size()) * 4 * 2;
   if (o_.memoryLimitMiB > 0) {
     const double limit = o_.memoryLimitMiB * 1024 * 1024;
+    // validation decodes whole scans: beyond this budget it recomputes block inputs
+    chunk_.memoryBudget = std::min(chunk_.memoryBudget, size_t(0.15 * limit));
+    fixed += double(chunk_.memoryBudget);
     if (limit < fixed + 2 * perBatch)
       throw ValueError("--memory-limit " + std::to_string(long(o_.memoryLimitMiB)) + " MiB is below what training " +
                        "needs (about " + std::to_string(long((fixed + 2 * perBatch) / 1048576) + 1) +
-                       " MiB: the engine, the canonical rows and two batches); lower --batch or the point counts");
+                       " MiB: the engine, the canonical surface and two batches); lower --batch or the point counts");
     inFlight_ = size_t(std::clamp((limit - fixed) / perBatch - 1, 1.0, 3.0));
   }
   tty_ = ::isatty(2) && !o_.quiet;
   if (!o_.logJson.empty()) {
-    log_ = std::make_unique<std::ofstream>(o_.logJson, o_.resume && startStep_ > 0 ? std::ios::app : std::ios::trunc);
+    // On resume the log continues from the checkpoint's step: lines of steps
+    // after it (a crash between checkpoints) and earlier summaries are dropped.
+    std::string kept;
+    std::error_code ec;
+    if (startStep_ > 0 && fs::exists(o_.logJson, ec)) {
+      std::istringstream in(io::readWholeFile(o_.logJson));
+      std::string line;
+      while (std::getline(in, line)) {
+        const Json j = Json::parse(line, nullptr, false);
+        if (j.is_object() && j.contains("step") && j["step"].is_number_integer() && j["step"].get<long>() <= startStep_ &&
+            !j.contains("final"))
+          kept += line + "\n";
+      }
+    }
+    log_ = std::make_unique<std::ofstream>(o_.logJson, std::ios::trunc);
+    if (*log_) *log_ << kept;
     if (!*log_) throw IoError(o_.logJson + ": cannot open for writing");
   }
   if (!o_.checkpointDir.empty()) {
@@ -670,18 +699,30 @@ TrainResult Trainer::run() {
   }
   if (finalVal < 0) {
     finalVal = validate(valAll_);
-    if (log_) {
-      Json j{{"step", done_}, {"loss", lastLoss_}, {"val_mm", finalVal}, {"val_scans", long(valAll_.size())},
-             {"elapsed_s", seconds(start_)}, {"final", true}};
-      if (earlyStopped_) j["restored_best"] = true;
-      *log_ << j.dump() << '\n';
-    }
     if (!history_.empty() && history_.back().step == double(done_))
       history_.back().valMm = finalVal;
     else
       history_.push_back({double(done_), lastLoss_, finalVal});
   }
   res.finalValMm = finalVal;
+  struct rusage ru {};
+  ::getrusage(RUSAGE_SELF, &ru);
+  const double peakMiB = double(ru.ru_maxrss) / 1024.0;
+  if (log_) {  // the run's summary: the last step's values plus the pipeline's statistics
+    Json j{{"step", done_},
+           {"loss", lastLoss_},
+           {"val_mm", finalVal},
+           {"val_scans", long(valAll_.size())},
+           {"elapsed_s", seconds(start_)},
+           {"final", true},
+           {"data_wait_fraction", res.dataWaitFraction},
+           {"max_in_flight", res.maxInFlight},
+           {"peak_rss_mib", peakMiB}};
+    if (valIsTrain_) j["val_on_training_scans"] = true;
+    if (earlyStopped_) j["restored_best"] = true;
+    *log_ << j.dump() << '\n';
+    log_->flush();
+  }
   if (!o_.checkpointDir.empty() && (last.step != done_ || !last.checkpoint) && done_ > startStep_)
     writeCheckpoint(*snapshot());
   io::saveModel(o_.out, model_);
@@ -700,11 +741,11 @@ TrainResult Trainer::run() {
   if (!o_.quiet)
     std::fprintf(stderr,
                  "%strain: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; trainer waited on data %.1f %% of "
-                 "the time; wrote %s and %s\n",
+                 "the time; peak RSS %.0f MiB; wrote %s and %s\n",
                  tty_ ? "\n" : "", done_, duration(seconds(start_)).c_str(), lastLoss_,
                  valIsTrain_ ? "error on training scans" : "validation error", finalVal, valAll_.size(),
                  earlyStopped_ ? " (early stop: best weights restored)" : timeUp_ ? " (time limit)" : "",
-                 100 * res.dataWaitFraction, o_.out.c_str(), svg.c_str());
+                 100 * res.dataWaitFraction, peakMiB, o_.out.c_str(), svg.c_str());
   return res;
 }
 

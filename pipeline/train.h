@@ -37,7 +37,7 @@ struct TrainOptions {
   long batch = 8;                ///< scans per step
   long encoderSamples = 20000;   ///< the fixed dart-thrown encoder set
   long decoderPoints = 20000;    ///< decoder points per scan per step (all when fewer)
-  double learningRate = 5e-4;
+  double learningRate = 3e-4;
   long warmup = 100;
   double lrHalfLife = 3000;      ///< steps
   double weightDecay = 0;

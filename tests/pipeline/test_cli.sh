@@ -99,5 +99,42 @@ PY2
 expect_error "from the canonical surface" "$tmp/far" -- "$st" map-topology --model "$m" --mesh "$tmp/shifted.ply" \
   --out "$tmp/far.ply"
 
+# train -> evaluate on a small ICT-bench set, and train's failure modes
+"$st" synth ict --out "$tmp/ict" --count 12 --per-subject 4 --val-count 4 --seed 1 2>/dev/null && ok || bad "synth ict"
+"$st" prepare --manifest "$tmp/ict/manifest.json" --out "$tmp/store" 2>/dev/null && ok || bad "prepare"
+echo '{"width": 16, "heads": 2, "encoder_blocks": 1, "decoder_blocks": 1, "mlp_ratio": 2, "code_size": 8}' \
+  >"$tmp/tiny.json"
+train=("$st" train --data "$tmp/store" --config "$tmp/tiny.json" --batch 2 --encoder-samples 200 --decoder-points 300)
+"${train[@]}" --out "$tmp/t.safetensors" --steps 6 --log-json "$tmp/log.jsonl" 2>/dev/null && ok || bad "train"
+[ "$(wc -l <"$tmp/log.jsonl")" = 7 ] && ok || bad "log-json has $(wc -l <"$tmp/log.jsonl") lines, not 6 + summary"
+tail -1 "$tmp/log.jsonl" | grep -q '"val_mm"' && ok || bad "no val_mm at the last step"
+[ -s "$tmp/t.curves.svg" ] && ok || bad "no curves picture"
+"$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/e.json" \
+  2>/dev/null | grep -q "4 scans (val)" && ok || bad "evaluate"
+grep -q '"median_mm"' "$tmp/e.json" && ok || bad "evaluate --json lacks median_mm"
+expect_error "store.json" "$tmp/t2" -- "$st" train --data "$tmp/nostore" --out "$tmp/t2.safetensors"
+expect_error "--resume needs --checkpoint-dir" "$tmp/t3" -- "${train[@]}" --out "$tmp/t3.safetensors" --resume
+expect_error "--steps must be at least 1" "$tmp/t4" -- "${train[@]}" --out "$tmp/t4.safetensors" --steps 0
+expect_error "--resume takes no value" "$tmp/t5" -- "${train[@]}" --out "$tmp/t5.safetensors" --resume=yes
+expect_error "not implemented" "$tmp/t6" -- "${train[@]}" --out "$tmp/t6.safetensors" --disentangle
+expect_error "--split must be" "$tmp/e2" -- "$st" evaluate --model "$tmp/t.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --split dev --json "$tmp/e2.json"
+# Ctrl-C: the run stops after the step in progress, checkpoints, writes no model, exits 130; --resume finishes it
+"${train[@]}" --out "$tmp/int.safetensors" --steps 100000 --checkpoint-dir "$tmp/ck" --checkpoint-every 1000 \
+  2>"$tmp/int.err" &
+pid=$!
+for _ in $(seq 200); do grep -q "^step 1/" "$tmp/int.err" 2>/dev/null && break; sleep 0.05; done
+kill -INT $pid
+wait $pid
+rc=$?
+[ $rc = 130 ] && ok || bad "interrupted train exited $rc, not 130"
+[ ! -e "$tmp/int.safetensors" ] && ok || bad "interrupted train wrote its model"
+ls "$tmp/ck"/step-*.safetensors >/dev/null 2>&1 && ok || bad "interrupted train left no checkpoint"
+grep -q "interrupted after step" "$tmp/int.err" && ok || bad "no interruption message"
+last=$(ls "$tmp/ck" | sed -n 's/step-0*\([0-9]*\).safetensors/\1/p' | sort -n | tail -1)
+"${train[@]}" --out "$tmp/int.safetensors" --steps $((last + 2)) --checkpoint-dir "$tmp/ck" --checkpoint-every 1000 \
+  --resume 2>"$tmp/res.err" && ok || bad "resume after Ctrl-C"
+grep -q "resuming from .*step-0*$last.safetensors at step $last" "$tmp/res.err" && ok || bad "resume message"
+
 echo "$pass passed, $fail failed"
 [ $fail -eq 0 ]

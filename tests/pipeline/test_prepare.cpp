@@ -14,13 +14,14 @@
 #include "pipeline/prepare.h"
 #include "pipeline/synth.h"
 #include "tests/io/test_util.h"
+#include "tests/pipeline/fixtures.h"
 
 namespace st::pipeline {
 namespace {
 
 namespace fs = std::filesystem;
-using test::expectThrowContaining;
-using test::TempDir;
+using st::test::expectThrowContaining;
+using st::test::TempDir;
 
 class Prepare : public ::testing::Test {
  protected:
@@ -29,13 +30,7 @@ class Prepare : public ::testing::Test {
   void SetUp() override {
     data = dir.file("ict");
     store = dir.file("store");
-    SynthIctOptions s;
-    s.out = data;
-    s.count = 30;
-    s.perSubject = 3;
-    s.valCount = 6;
-    s.seed = 3;
-    runSynthIct(s);
+    test::synthIct(data, 30, 3, 6, 3);
   }
   void prepare(const std::string& out, uint64_t seed = 5) {
     PrepareOptions o;
@@ -114,34 +109,10 @@ TEST_F(Prepare, DetectsCorruptionAndTruncation) {
 }
 
 TEST_F(Prepare, MixedTopologiesShareOneCanonicalSurface) {
-  // A second topology: every scan subdivided once (edge midpoints), so its
-  // mean lies exactly on the main canonical's triangles.
-  const io::Manifest man = io::readManifest(data + "/manifest.json");
+  // A second topology: the 30 training scans subdivided once (edge midpoints),
+  // so its mean lies exactly on the main canonical's triangles.
+  const io::Mesh restFine = test::addSubdividedTopology(data, 30);
   const io::Mesh rest = io::readPly(data + "/neutral.ply");
-  io::Faces fine;
-  subdivideLinear(rest.vertices, rest.faces, rest.vertices.rows() + 1, &fine);
-  nlohmann::json j = nlohmann::json::parse(io::readWholeFile(data + "/manifest.json"));
-  io::Mesh restFine;
-  restFine.vertices = subdivideLinear(rest.vertices, rest.faces, rest.vertices.rows() + 1, nullptr);
-  restFine.faces = fine;
-  io::writePly(data + "/neutral-fine.ply", restFine);
-  j["topologies"]["fine"] = {{"canonical", "neutral-fine.ply"}};
-  for (size_t i = 0; i < 30; ++i) {  // the same training scans: the fine mean is the subdivided coarse mean
-    io::Mesh m;
-    m.vertices =
-        subdivideLinear(io::readPly(man.scans[i].resolved).vertices, rest.faces, rest.vertices.rows() + 1, nullptr);
-    const std::string p = "scans/fine_" + std::to_string(i) + ".ply";
-    io::writePly(data + "/" + p, m);
-    nlohmann::json s = j["scans"][i];
-    s["path"] = p;
-    s["topology"] = "fine";
-    j["scans"].push_back(s);
-  }
-  {
-    io::AtomicFile f(data + "/manifest.json");
-    f.write(j.dump());
-    f.commit();
-  }
   prepare(store);
   const io::DatasetStore st(store);
   ASSERT_EQ(st.topologies().size(), 2u);
@@ -166,7 +137,7 @@ TEST_F(Prepare, RejectsJunkHeaders) {
   prepare(store);
   const std::string header = io::readWholeFile(store + "/store.json");
   auto bad = [&](const std::string& text, const std::string& needle) {
-    test::writeBytes(store + "/store.json", text);
+    st::test::writeBytes(store + "/store.json", text);
     expectThrowContaining<FormatError>([&] { io::DatasetStore s(store); }, needle);
   };
   bad("{not json", "store.json: not valid JSON");

@@ -5,6 +5,7 @@
 #include <tbb/global_control.h>
 
 #include <atomic>
+#include <cmath>
 #include <chrono>
 #include <filesystem>
 #include <fstream>
@@ -14,7 +15,10 @@
 #include <thread>
 
 #include "io/atomic_file.h"
+#include "io/dataset_store.h"
+#include "io/manifest.h"
 #include "io/model_file.h"
+#include "io/ply.h"
 #include "model/errors.h"
 #include "pipeline/evaluate.h"
 #include "pipeline/prepare.h"
@@ -23,13 +27,14 @@
 #include "pipeline/synth.h"
 #include "pipeline/train.h"
 #include "tests/io/test_util.h"
+#include "tests/pipeline/fixtures.h"
 
 namespace st::pipeline {
 namespace {
 
 namespace fs = std::filesystem;
-using test::expectThrowContaining;
-using test::TempDir;
+using st::test::expectThrowContaining;
+using st::test::TempDir;
 
 /// A side x side grid on the unit square; the left half's cells are split into
 /// 4 x 4 finer cells, so that area weighting matters.
@@ -172,13 +177,7 @@ class Train : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
     dir_ = new TempDir;
-    SynthIctOptions s;
-    s.out = dir_->file("ict");
-    s.count = 24;
-    s.perSubject = 4;
-    s.valCount = 4;
-    s.seed = 9;
-    runSynthIct(s);
+    test::synthIct(dir_->file("ict"), 24, 4, 4, 9);
     PrepareOptions p;
     p.manifest = dir_->file("ict/manifest.json");
     p.out = dir_->file("store");
@@ -256,13 +255,7 @@ TEST_F(Train, DeterministicAndIndependentOfTheThreadCount) {
 TEST_F(Train, LearnsAndLogsValidation) {
   // Four scans and no val split: the error is reported on the training scans,
   // and a tiny model must fit them far below the mean shape's error.
-  SynthIctOptions s;
-  s.out = local.file("four");
-  s.count = 4;
-  s.perSubject = 1;
-  s.valCount = 0;
-  s.seed = 2;
-  runSynthIct(s);
+  test::synthIct(local.file("four"), 4, 1, 0, 2);
   PrepareOptions p;
   p.manifest = local.file("four/manifest.json");
   p.out = local.file("four-store");
@@ -279,7 +272,14 @@ TEST_F(Train, LearnsAndLogsValidation) {
   std::string line;
   std::vector<nlohmann::json> rows;
   while (std::getline(in, line)) rows.push_back(nlohmann::json::parse(line));
-  ASSERT_EQ(rows.size(), 400u);
+  ASSERT_EQ(rows.size(), 401u);  // one per step, then the summary
+  const nlohmann::json summary = rows.back();
+  rows.pop_back();
+  EXPECT_TRUE(summary.at("final").get<bool>());
+  EXPECT_EQ(summary.at("step"), 400);
+  EXPECT_EQ(summary.at("val_mm").get<double>(), r.finalValMm);
+  EXPECT_LE(summary.at("max_in_flight").get<int>(), 2);
+  EXPECT_GT(summary.at("peak_rss_mib").get<double>(), 0.0);
   EXPECT_EQ(rows.front().at("step"), 1);
   EXPECT_TRUE(rows.front().contains("val_mm"));
   EXPECT_TRUE(rows.front().at("val_on_training_scans").get<bool>());
@@ -355,13 +355,55 @@ TEST_F(Train, ACorruptNewestCheckpointFallsBackToTheOneBefore) {
   const std::string newest = local.file("ck/step-00000008.safetensors");
   std::string bytes = io::readWholeFile(newest);
   bytes.resize(bytes.size() / 2);
-  test::writeBytes(newest, bytes);
+  st::test::writeBytes(newest, bytes);
   TrainOptions resumed = options("resumed.safetensors", 10);
   resumed.checkpointDir = local.file("ck");
   resumed.resume = true;
   runTrain(resumed);  // from step 4
   runTrain(options("straight.safetensors", 10));
   EXPECT_EQ(weights(resumed.out), weights(local.file("straight.safetensors")));
+}
+
+TEST_F(Train, MixedTopologiesTrainTogether) {
+  // A second topology: the 24 training scans subdivided once (edge midpoints),
+  // mapped onto the main canonical surface by prepare.
+  const std::string data = local.file("mixed");
+  fs::copy(dir_->file("ict"), data, fs::copy_options::recursive);
+  test::addSubdividedTopology(data, 24);
+  PrepareOptions p;
+  p.manifest = data + "/manifest.json";
+  p.out = local.file("mixed-store");
+  runPrepare(p);
+  TrainOptions o = options("mixed.safetensors", 6);
+  o.data = p.out;
+  o.batch = 8;  // every step sees both topologies
+  const TrainResult r = runTrain(o);
+  EXPECT_EQ(r.steps, 6);
+  EXPECT_TRUE(std::isfinite(r.finalValMm));
+  EXPECT_EQ(io::DatasetStore(p.out).topologies().size(), 2u);
+  TrainOptions again = o;
+  again.out = local.file("mixed2.safetensors");
+  runTrain(again);
+  EXPECT_EQ(weights(o.out), weights(again.out));
+  TrainOptions coarse = options("coarse.safetensors", 6);
+  coarse.batch = 8;
+  runTrain(coarse);
+  EXPECT_NE(weights(o.out), weights(coarse.out));  // the fine scans took part
+}
+
+TEST_F(Train, EarlyStoppingAfterPatienceValidations) {
+  // A rate so small that no weight moves: the validation error never improves.
+  TrainOptions o = options("m.safetensors", 50);
+  o.learningRate = 1e-20;
+  o.valEvery = 1;
+  o.patience = 2;
+  o.logJson = local.file("log.jsonl");
+  const TrainResult r = runTrain(o);
+  EXPECT_TRUE(r.earlyStopped);
+  EXPECT_EQ(r.steps, 3);  // best at step 1, no better at 2 and 3
+  const std::string log = io::readWholeFile(o.logJson);
+  EXPECT_NE(log.find("\"restored_best\":true"), std::string::npos);
+  EXPECT_TRUE(fs::exists(o.out));
 }
 
 TEST_F(Train, RejectsMismatchedResumeAndBadOptions) {
