@@ -44,7 +44,10 @@ if(ST_SANITIZE)
   # into -Wuninitialized as well.
   target_compile_options(st_warnings INTERFACE -Wno-uninitialized)
   # -O1 keeps the instrumented build quick; -UNDEBUG turns Eigen's index checks on.
-  add_compile_options(-O1 -UNDEBUG -fsanitize=address,undefined -fno-omit-frame-pointer
+  # UBSan's vptr check is off: oneTBB's flow graph downcasts its own task
+  # objects in a way the check misreads ("invalid vptr" inside
+  # _flow_graph_impl.h); the project itself has no polymorphic downcasts.
+  add_compile_options(-O1 -UNDEBUG -fsanitize=address,undefined -fno-sanitize=vptr -fno-omit-frame-pointer
                       -fno-sanitize-recover=undefined)
   add_link_options(-fsanitize=address,undefined)
 endif()
