@@ -214,22 +214,26 @@ class Train : public ::testing::Test {
 TempDir* Train::dir_ = nullptr;
 
 TEST_F(Train, ResumeContinuesExactly) {
-  TrainOptions straight = options("straight.safetensors", 12);
+  // the check: 30 steps + resume to 60 ends with the weights of 60 straight steps
+  TrainOptions straight = options("straight.safetensors", 60);
   straight.checkpointDir = local.file("ckA");
+  straight.checkpointEvery = 20;
   const TrainResult a = runTrain(straight);
-  EXPECT_EQ(a.steps, 12);
-  TrainOptions first = options("half.safetensors", 6);
+  EXPECT_EQ(a.steps, 60);
+  TrainOptions first = options("half.safetensors", 30);
   first.checkpointDir = local.file("ckB");
+  first.checkpointEvery = 20;
   runTrain(first);
-  TrainOptions second = options("resumed.safetensors", 12);
+  TrainOptions second = options("resumed.safetensors", 60);
   second.checkpointDir = local.file("ckB");
+  second.checkpointEvery = 20;
   second.resume = true;
   const TrainResult b = runTrain(second);
-  EXPECT_EQ(b.steps, 12);
+  EXPECT_EQ(b.steps, 60);
   EXPECT_EQ(weights(local.file("straight.safetensors")), weights(local.file("resumed.safetensors")));
   EXPECT_EQ(a.finalValMm, b.finalValMm);
-  // the checkpoint of step 12 holds the optimizer state too, and loads as a model
-  EXPECT_EQ(io::loadModel(local.file("ckB/step-00000012.safetensors")).params.values,
+  // the checkpoint of step 60 holds the optimizer state too, and loads as a model
+  EXPECT_EQ(io::loadModel(local.file("ckB/step-00000060.safetensors")).params.values,
             weights(local.file("straight.safetensors")));
   // the last --keep (3) checkpoints are kept
   size_t files = 0;
