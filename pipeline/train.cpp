@@ -142,7 +142,8 @@ class Trainer {
   bool nextPlan(Plan& p);
   Batch assemble(const Plan& p) const;
   Report trainStep(Batch&& b);
-  void encoderTargets(size_t scan, Mat<float>& offsets) const;
+  /// The scan's offsets at the encoder set; `whole` (optional): all its rows, already read.
+  void encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole = nullptr) const;
   double validate(const std::vector<size_t>& scans);
   double learningRate(long step) const;
   void progress(const Report& r);
@@ -501,34 +502,33 @@ bool Trainer::nextPlan(Plan& p) {
   return true;
 }
 
-void Trainer::encoderTargets(size_t scan, Mat<float>& offsets) const {
+void Trainer::encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole) const {
   const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
   if (!d.interpolated) {
     offsets.resize(d.encoderPositions.rows(), 3);
-    store_.readRows(scan, 0, d.encoderPositions.rows(), offsets.data());
+    if (whole)
+      offsets = whole->topRows(d.encoderPositions.rows());
+    else
+      store_.readRows(scan, 0, d.encoderPositions.rows(), offsets.data());
     return;
   }
-  // The needed rows, read in blocks of the scan (bounded memory, contiguous reads).
+  // The needed rows: from the whole scan when the caller has it, else read block
+  // by block, each block from its first needed row to its last (bounded memory,
+  // contiguous reads).
   Mat<float> gathered(Index(d.needRows.size()), 3);
-  constexpr Index kBlock = 65536;
-  Mat<float> block;
-  size_t k = 0;
-  for (Index b = 0; b < d.rows && k < d.needRows.size(); b += kBlock) {
-    const Index n = std::min(kBlock, d.rows - b);
-    if (d.needRows[k] >= b + n) continue;
-    if (d.needRows.size() * 2 < size_t(d.rows)) {
-      // sparse: read only from the first needed row of the block to its last
-      Index last = d.needRows[k];
+  if (whole) {
+    for (size_t k = 0; k < d.needRows.size(); ++k) gathered.row(Index(k)) = whole->row(d.needRows[k]);
+  } else {
+    constexpr Index kBlock = 65536;
+    Mat<float> block;
+    for (size_t k = 0; k < d.needRows.size();) {
+      const Index first = d.needRows[k], blockEnd = (first / kBlock + 1) * kBlock;
       size_t e = k;
-      while (e < d.needRows.size() && d.needRows[e] < b + n) last = d.needRows[e++];
-      const Index first = d.needRows[k];
-      block.resize(last - first + 1, 3);
-      store_.readRows(scan, first, last - first + 1, block.data());
+      while (e < d.needRows.size() && d.needRows[e] < blockEnd) ++e;
+      const Index count = d.needRows[e - 1] - first + 1;
+      block.resize(count, 3);
+      store_.readRows(scan, first, count, block.data());
       for (; k < e; ++k) gathered.row(Index(k)) = block.row(d.needRows[k] - first);
-    } else {
-      block.resize(n, 3);
-      store_.readRows(scan, b, n, block.data());
-      for (; k < d.needRows.size() && d.needRows[k] < b + n; ++k) gathered.row(Index(k)) = block.row(d.needRows[k] - b);
     }
   }
   const Index S = Index(d.corner.size());
@@ -568,11 +568,11 @@ double Trainer::validate(const std::vector<size_t>& scans) {
   Mat<float> enc, all;
   for (size_t scan : scans) {
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
-    encoderTargets(scan, enc);
+    all.resize(d.rows, 3);
+    store_.readRows(scan, 0, d.rows, all.data());  // once: the encoder's targets and the reference
+    encoderTargets(scan, enc, &all);
     const RowVec<float> z = encode(model_.params, d.encoderPositions, enc, chunk_, &ws_);
     const Mat<float> dec = decode(model_.params, DecoderCodes<float>::global(z), d.canonicalRows, chunk_, &ws_);
-    all.resize(d.rows, 3);
-    store_.readRows(scan, 0, d.rows, all.data());
     sum += double((dec - all).rowwise().norm().cast<double>().sum());
     count += double(d.rows);
   }
