@@ -211,6 +211,23 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
     }
     m.samples = std::move(s);
   }
+  const bool hasMean = f.find("statistics.code_mean"), hasCov = f.find("statistics.code_covariance");
+  if (hasMean != hasCov) fail(path, "statistics.code_mean and statistics.code_covariance must come together");
+  if (hasMean) {
+    const int64_t C = config.codeSize;
+    const std::vector<float> mu = finiteFloats(require(f, path, "statistics.code_mean", DType::F32, {C}), path);
+    const std::vector<float> cov =
+        finiteFloats(require(f, path, "statistics.code_covariance", DType::F32, {C, C}), path);
+    CodeDistribution d;
+    d.mean = Eigen::Map<const RowVec<float>>(mu.data(), C).cast<double>();
+    d.covariance = Eigen::Map<const Mat<float>>(cov.data(), C, C).cast<double>();
+    for (int64_t i = 0; i < C; ++i)
+      if (d.covariance(i, i) < 0) fail(path, "tensor 'statistics.code_covariance' has a negative diagonal entry");
+    if (!d.covariance.isApprox(d.covariance.transpose(), 1e-4))
+      fail(path, "tensor 'statistics.code_covariance' is not symmetric");
+    known.insert({"statistics.code_mean", "statistics.code_covariance"});
+    m.codeDistribution = std::move(d);
+  }
   const bool checkpoint = f.metadata.count("training") > 0;
   for (const StTensor& t : f.tensors)
     if (!known.count(t.name) && !(checkpoint && t.name.rfind("training.", 0) == 0))
@@ -234,6 +251,15 @@ SafetensorsFile modelToSafetensors(const Model& m) {
   if (m.samples) {
     f.add("encoder.samples.face", DType::I32, {int64_t(m.samples->face.size())}, m.samples->face.data());
     f.add("encoder.samples.barycentric", DType::F32, {m.samples->barycentric.rows(), 3}, m.samples->barycentric.data());
+  }
+  if (m.codeDistribution) {
+    const int64_t C = m.config().codeSize;
+    const RowVec<float> mu = m.codeDistribution->mean.cast<float>();
+    const Mat<float> cov = m.codeDistribution->covariance.cast<float>();
+    if (mu.size() != C || cov.rows() != C || cov.cols() != C)
+      throw ShapeError("model: the code distribution does not match the code size " + std::to_string(C));
+    f.add("statistics.code_mean", DType::F32, {C}, mu.data());
+    f.add("statistics.code_covariance", DType::F32, {C, C}, cov.data());
   }
   return f;
 }

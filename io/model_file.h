@@ -3,7 +3,10 @@
 // canonical surface (`canonical.vertices` F32 [V, 3], `canonical.faces` I32
 // [F, 3], optional `canonical.uv` F32 [V, 2] per vertex), the optional fixed
 // encoder sample set (`encoder.samples.face` I32 [S], `encoder.samples.barycentric`
-// F32 [S, 3]) and the config as JSON in __metadata__["shape_transformer"].
+// F32 [S, 3]), the optional Gaussian of the training codes that `sample` draws
+// from (`statistics.code_mean` F32 [C], `statistics.code_covariance` F32 [C, C];
+// written by train, this project's addition to MODEL-SPEC) and the config as
+// JSON in __metadata__["shape_transformer"].
 //
 // The reader rejects, naming the tensor: a missing or unknown tensor, a wrong
 // shape or dtype, non-finite values, face or sample indices out of range,
@@ -28,10 +31,18 @@ struct EncoderSamples {
   Mat<float> barycentric;     ///< S x 3 weights of the triangle's corners
 };
 
+/// The distribution of the training codes: mean and covariance (C and C x C).
+struct CodeDistribution {
+  RowVec<double> mean;
+  Mat<double> covariance;
+  long count = 0;  ///< codes it was fitted to (not stored)
+};
+
 struct Model {
   Parameters<float> params;
   Mesh canonical;
   std::optional<EncoderSamples> samples;
+  std::optional<CodeDistribution> codeDistribution;
   const ModelConfig& config() const { return params.config(); }
 };
 

@@ -42,7 +42,9 @@ void fillMlp4(Parameters<float>& p, const Mlp4Slot& m, Rng& rng) {
 }
 
 void fillBlock(Parameters<float>& p, const BlockSlot& b, int width, int heads, double temperature, Rng& rng) {
-  if (b.hasStyle) fillLinear(p, b.style, 0.02, 1.0, rng);
+  // Per-block style layers: bias 1 (identity), weight std 1/sqrt(w): the code's
+  // route into the decoder (0.02 left it at ~2 % modulation, see docs/ENGINE.md).
+  if (b.hasStyle) fillLinear(p, b.style, 1.0 / std::sqrt(double(width)), 1.0, rng);
   fillNorm(p, b.norm1);
   fillNorm(p, b.norm2);
   fillNorm(p, b.norm3);
@@ -69,7 +71,7 @@ Parameters<float> initializeParameters(std::shared_ptr<const ParameterLayout> la
   for (Index i = 0; i < c.width; ++i) p.data()[L.encQuery + i] = float(rng.truncatedNormal(0.02));
   for (const BlockSlot& b : L.encBlocks) fillBlock(p, b, c.width, c.heads, kEncoderTemperature, rng);
   fillNorm(p, L.encNorm);
-  fillLinear(p, L.encCode, 0.02, 0.0, rng);
+  fillLinear(p, L.encCode, 1.0 / std::sqrt(double(c.width)), 0.0, rng);  // unit-scale codes
   fillMlp4(p, L.decPosition, rng);
   for (const LinearSlot& l : L.decStyle) fillLinear(p, l, 1.0 / std::sqrt(double(l.in)), 0.0, rng);
   for (const BlockSlot& b : L.decBlocks) fillBlock(p, b, c.width, c.heads, 1.0, rng);

@@ -712,7 +712,8 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, c
 /// Decoder forward, loss, and (when asked) backward.
 template <class T>
 T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos, const Mat<T>& target,
-               T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, Arena<T>& ar) {
+               T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, Arena<T>& ar,
+               DecoderLoss kind = DecoderLoss::MeanSquared) {
   checkDecodeInput(params, codes, pos);
   if (target.rows() != pos.rows() || target.cols() != 3)
     throw ShapeError("decoder loss: target offsets must be " + std::to_string(pos.rows()) + " x 3 (got " +
@@ -751,16 +752,26 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   const Index headSize = headEnd - headBegin;
   T* slabGrad = backward ? ar.zeros("head.grad", size_t(plan.slabs * headSize)) : nullptr;
   Mat<T>& dX = ar.mat("dX", backward ? N : 0, w);
-  const T invScale = T(1) / T(c.offsetScale), seed = T(2) * weight / T(3 * N);
+  const bool distance = kind == DecoderLoss::MeanDistance;
+  const T invScale = T(1) / T(c.offsetScale), seed = distance ? weight / T(N) : T(2) * weight / T(3 * N);
   forTiles(plan, [&](Index slab, Index b, Index e) {
     const Index n = e - b;
     Work<T>& W = ar.pool.get(plan.chunk);
     decoderHeadTile(P, L, X(size_t(nb)), b, n, W);
     auto r = W.dhead.topRows(n);
     r = W.head.topRows(n) - target.middleRows(b, n) * invScale;
-    slabLoss[size_t(slab)] += double(r.squaredNorm());
-    if (!backward) return;
-    r *= seed;
+    if (distance) {
+      for (Index i = 0; i < n; ++i) {
+        const T d = std::sqrt(r.row(i).squaredNorm() + T(1e-12));
+        slabLoss[size_t(slab)] += double(d);
+        if (backward) r.row(i) *= seed / d;  // d|r|/dr = r / |r|
+      }
+      if (!backward) return;
+    } else {
+      slabLoss[size_t(slab)] += double(r.squaredNorm());
+      if (!backward) return;
+      r *= seed;
+    }
     GradView<T> G{slabGrad + slab * headSize, headBegin};
     auto dy = W.dy.topRows(n);
     MatRef<T> dyRef(dy);
@@ -772,7 +783,7 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   });
   double loss = 0;
   for (double l : slabLoss) loss += l;
-  loss /= double(3 * N);
+  loss /= distance ? double(N) : double(3 * N);
   if (!backward) return T(loss);
   for (Index s = 0; s < plan.slabs; ++s)
     for (Index i = 0; i < headSize; ++i) paramGrad[headBegin + i] += slabGrad[s * headSize + i];
@@ -927,12 +938,12 @@ T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Par
 template <class T>
 T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
                          const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad, T weight,
-                         const ChunkOptions& options, Workspace<T>* workspace) {
+                         const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss loss) {
   if (paramGrad && paramGrad->values.size() != params.values.size())
     throw ShapeError("decoderLossAndGradient: gradient buffer size mismatch");
   ArenaFor<T> a(params.config(), workspace);
   return decoderTrain(params, codes, positions, targetOffsets, paramGrad ? paramGrad->data() : nullptr, codeGrad,
-                      weight, options, *a.arena);
+                      weight, options, *a.arena, loss);
 }
 
 namespace {
@@ -969,7 +980,8 @@ double decoderForwardFlops(const ModelConfig& c, Index points) {
   template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T, const ChunkOptions&, \
                                 Workspace<T>*);                                                                      \
   template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \
-                                       Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*);
+                                       Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*,   \
+                                       DecoderLoss);
 ST_INSTANTIATE(float)
 ST_INSTANTIATE(double)
 #undef ST_INSTANTIATE

@@ -92,12 +92,19 @@ template <class T>
 T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
                   const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
-/// The same loss with given codes instead of the encoder. Adds weight * gradients
+/// The decoder-only losses, on normalised offsets r = raw output - offset / offset_scale:
+///  - MeanSquared: mean over points and coordinates of r^2 (the training loss);
+///  - MeanDistance: mean over points of sqrt(|r|^2 + 1e-12) (times offset_scale: the
+///    mean per-point distance; what code fitting minimises).
+enum class DecoderLoss { MeanSquared, MeanDistance };
+
+/// The decoder loss with given codes instead of the encoder. Adds weight * gradients
 /// to paramGrad (if not null) and to codeGrad (if not null; resized like codes.tables).
 template <class T>
 T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
                          const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad, T weight,
-                         const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
+                         const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
+                         DecoderLoss loss = DecoderLoss::MeanSquared);
 
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.

@@ -4,6 +4,8 @@
 #include <cmath>
 #include <cstdio>
 #include <fstream>
+#include <map>
+#include <optional>
 #include <sstream>
 #include <vector>
 
@@ -15,53 +17,14 @@
 #include "model/errors.h"
 #include "model/init.h"
 #include "model/network.h"
+#include "pipeline/applications.h"
 #include "pipeline/model_input.h"
 
 namespace st::pipeline {
 
 const char* version() { return ST_VERSION; }
 
-namespace {
-
-using Clock = std::chrono::steady_clock;
-double secondsSince(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
-
-using io::readMesh;
-
-/// Vertex indices, one per line; '#' comments and blank lines allowed.
-std::vector<Index> readMask(const std::string& path, Index count) {
-  std::istringstream in(io::readWholeFile(path));
-  std::vector<Index> ids;
-  std::vector<char> seen(size_t(count), 0);
-  std::string line;
-  int lineNo = 0;
-  while (std::getline(in, line)) {
-    ++lineNo;
-    const auto hash = line.find('#');
-    if (hash != std::string::npos) line.resize(hash);
-    std::istringstream ls(line);
-    long long v;
-    if (!(ls >> v)) {
-      std::string rest;
-      ls.clear();
-      if (ls >> rest) throw FormatError(path + ":" + std::to_string(lineNo) + ": not a vertex index: '" + rest + "'");
-      continue;
-    }
-    std::string extra;
-    if (ls >> extra) throw FormatError(path + ":" + std::to_string(lineNo) + ": one index per line expected");
-    if (v < 0 || v >= count)
-      throw FormatError(path + ":" + std::to_string(lineNo) + ": vertex index " + std::to_string(v) + " outside [0, " +
-                        std::to_string(count) + ")");
-    if (seen[size_t(v)])
-      throw FormatError(path + ":" + std::to_string(lineNo) + ": duplicate vertex index " + std::to_string(v));
-    seen[size_t(v)] = 1;
-    ids.push_back(Index(v));
-  }
-  if (ids.empty()) throw FormatError(path + ": the mask selects no vertex");
-  return ids;
-}
-
-ChunkOptions chunkOptions(long chunk, double budgetMiB = 512) {
+ChunkOptions chunkOptions(long chunk, double budgetMiB) {
   if (chunk < 1) throw ValueError("--chunk must be at least 1");
   if (!(budgetMiB >= 0)) throw ValueError("--memory-budget must be non-negative");
   ChunkOptions c;
@@ -69,6 +32,14 @@ ChunkOptions chunkOptions(long chunk, double budgetMiB = 512) {
   c.memoryBudget = size_t(budgetMiB * 1024 * 1024);
   return c;
 }
+
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double secondsSince(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+
+using io::readMesh;
 
 }  // namespace
 
@@ -94,32 +65,103 @@ void runInit(const InitOptions& o) {
 void runEncode(const EncodeOptions& o) {
   const io::Model m = io::loadModel(o.model);
   const io::Mesh mesh = readMesh(o.mesh);
-  const Index V = m.canonical.vertices.rows();
-  if (mesh.vertices.rows() != V)
-    throw ShapeError(o.mesh + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
-                     std::to_string(V) + " (map other topologies onto the canonical first)");
-  std::vector<char> keep(size_t(V), 1);
-  if (!o.mask.empty()) {
-    std::fill(keep.begin(), keep.end(), 0);
-    for (Index i : readMask(o.mask, V)) keep[size_t(i)] = 1;
+  const ChunkOptions chunk = chunkOptions(o.chunk);
+  if (o.markers < 0 || o.points < 0) throw ValueError("--markers and --points must be positive");
+  if (o.markerSeed < 0 || o.pointsSeed < 0) throw ValueError("seeds must be non-negative");
+  PointSet in;
+  std::string kind;
+  if (!o.topology.empty()) {
+    if (!o.landmarks.empty() || o.markers > 0)
+      throw ValueError("--topology takes every (masked) vertex of the mesh; --landmarks and --markers need the "
+                       "canonical topology");
+    const io::Mesh topo = readMesh(o.topology);
+    const std::vector<char> keep = o.mask.empty() ? std::vector<char>() : readVertexMask(o.mask, topo.vertices.rows());
+    in = randomSubset(topologyEncoderInput(topo.vertices, mesh.vertices, keep, o.mesh), o.points, uint64_t(o.pointsSeed));
+    kind = "vertices of " + o.topology;
+  } else {
+    const Index V = m.canonical.vertices.rows();
+    if (mesh.vertices.rows() != V)
+      throw ShapeError(o.mesh + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
+                       std::to_string(V) + " (map other topologies with map-topology and pass --topology)");
+    EncoderSelection sel;
+    if (!o.mask.empty()) sel.keep = readVertexMask(o.mask, V);
+    if (!o.landmarks.empty()) sel.vertices = readVertexList(o.landmarks, V);
+    sel.markers = o.markers;
+    sel.markerSeed = uint64_t(o.markerSeed);
+    sel.subset = o.points;
+    sel.subsetSeed = uint64_t(o.pointsSeed);
+    in = selectEncoderInput(m, mesh.vertices, sel, o.mask.empty() ? o.mesh : o.mask);
+    kind = !o.landmarks.empty() ? "landmark vertices"
+           : o.markers > 0      ? "markers"
+           : m.samples          ? "encoder samples"
+                                : "vertices";
   }
-  const PointSet in = encoderInput(m, mesh.vertices, o.mask.empty() ? nullptr : &keep, o.mask.empty() ? o.mesh : o.mask);
-  const Mat<float>& p = in.positions;
-  const Mat<float>& d = in.offsets;
   const auto t0 = Clock::now();
-  const RowVec<float> z = encode(m.params, p, d, chunkOptions(o.chunk));
+  const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk);
   if (!z.allFinite()) throw ValueError(o.model + ": the encoder produced a non-finite code");
   io::writeCode(o.out, std::vector<float>(z.data(), z.data() + z.size()));
-  std::fprintf(stderr, "encode: %ld points -> %s (%.2f s)\n", long(p.rows()), o.out.c_str(), secondsSince(t0));
+  std::fprintf(stderr, "encode: %ld %s -> %s (%.2f s)\n", long(in.positions.rows()), kind.c_str(), o.out.c_str(),
+               secondsSince(t0));
 }
+
+namespace {
+
+/// The codes of a decode: one global code, per-region or per-vertex codes, or a local code on a subset.
+DecoderCodes<float> decodeCodes(const DecodeOptions& o, const io::Model& m, Index points) {
+  const int C = m.config().codeSize;
+  const int modes = int(!o.regions.empty()) + int(o.perVertex) + int(!o.localCode.empty());
+  if (modes > 1) throw ValueError("--regions, --per-vertex and --local-code exclude each other");
+  if (o.localCode.empty() != o.localMask.empty()) throw ValueError("--local-code and --local-mask come together");
+  if (!o.regions.empty() || o.perVertex) {
+    const std::vector<io::NamedCode> named = io::readCodes(o.code, C);
+    std::map<std::string, size_t> byName;
+    for (size_t i = 0; i < named.size(); ++i) byName[named[i].name] = i;
+    DecoderCodes<float> c;
+    c.tokenCode.resize(size_t(points));
+    std::vector<std::string> names;
+    if (o.perVertex) {
+      for (Index i = 0; i < points; ++i) names.push_back(std::to_string(i));
+      for (Index i = 0; i < points; ++i) c.tokenCode[size_t(i)] = int32_t(i);
+    } else {
+      const Regions r = readRegions(o.regions, points);
+      names = r.names;
+      c.tokenCode = r.ofVertex;
+    }
+    Mat<float> table(Index(names.size()), C);
+    for (size_t k = 0; k < names.size(); ++k) {
+      auto it = byName.find(names[k]);
+      if (it == byName.end()) throw ValueError(o.code + ": no code named '" + names[k] + "'");
+      table.row(Index(k)) = Eigen::Map<const RowVec<float>>(named[it->second].values.data(), C);
+    }
+    c.tables.push_back(std::move(table));
+    return c;
+  }
+  const std::vector<float> code = io::readCode(o.code, C);
+  DecoderCodes<float> c = DecoderCodes<float>::global(Eigen::Map<const RowVec<float>>(code.data(), C));
+  if (!o.localCode.empty()) {
+    const std::vector<float> local = io::readCode(o.localCode, C);
+    const std::vector<char> keep = readVertexMask(o.localMask, points);
+    Mat<float> table(2, C);
+    table.row(0) = c.tables[0];
+    table.row(1) = Eigen::Map<const RowVec<float>>(local.data(), C);
+    c.tables[0] = table;
+    c.tokenCode.resize(size_t(points));
+    for (Index i = 0; i < points; ++i) c.tokenCode[size_t(i)] = keep[size_t(i)] ? 1 : 0;
+  }
+  return c;
+}
+
+}  // namespace
 
 void runDecode(const DecodeOptions& o) {
   const io::Model m = io::loadModel(o.model);
   if (!o.blendweights.empty())
     throw ValueError(o.model + ": --blendweights needs a disentangled model (identity_code_size > 0); this one is not");
-  const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
+  if (o.contextSize < 0) throw ValueError("--context-size must be positive (0: the whole decoded set)");
+  if (o.contextSeed < 0) throw ValueError("--context-seed must be non-negative");
   io::Mesh topo = readMesh(o.topology);
   const ChunkOptions opt = chunkOptions(o.chunk, o.memoryBudgetMiB);
+  DecoderCodes<float> codes = decodeCodes(o, m, topo.vertices.rows());
   std::optional<io::Mesh> reference;
   if (!o.reference.empty()) {
     reference = readMesh(o.reference);
@@ -127,18 +169,25 @@ void runDecode(const DecodeOptions& o) {
       throw ShapeError(o.reference + ": " + std::to_string(reference->vertices.rows()) +
                        " vertices, the topology has " + std::to_string(topo.vertices.rows()));
   }
+  if (!o.mask.empty()) {  // decode a subset: the kept vertices (and their per-vertex codes) only
+    const std::vector<char> keep = readVertexMask(o.mask, topo.vertices.rows());
+    if (!codes.tokenCode.empty()) {
+      std::vector<int32_t> sub;
+      for (size_t i = 0; i < keep.size(); ++i)
+        if (keep[i]) sub.push_back(codes.tokenCode[i]);
+      codes.tokenCode = std::move(sub);
+    }
+    if (reference) *reference = subMesh(*reference, keep);
+    topo = subMesh(topo, keep);
+  }
   const auto t0 = Clock::now();
-  const Mat<float> off =
-      decode(m.params, DecoderCodes<float>::global(Eigen::Map<const RowVec<float>>(code.data(), Index(code.size()))),
-             topo.vertices, opt);
+  const Mat<float> off = o.contextSize > 0
+                             ? decodeInGroups(m.params, codes, topo.vertices, o.contextSize, uint64_t(o.contextSeed), opt)
+                             : decode(m.params, codes, topo.vertices, opt);
   const double secs = secondsSince(t0);
   if (!off.allFinite()) throw ValueError(o.model + ": the decoder produced non-finite offsets");
-  io::Mesh out;
+  io::Mesh out = topo;
   out.vertices = topo.vertices + off;
-  out.faces = topo.faces;
-  out.uv = topo.uv;
-  out.texcoords = topo.texcoords;
-  out.faceTexcoords = topo.faceTexcoords;
   io::writeMesh(o.out, out);
   std::fprintf(stderr, "decode: %ld points -> %s (%.2f s, %.0f points/s)\n", long(topo.vertices.rows()), o.out.c_str(),
                secs, double(topo.vertices.rows()) / std::max(secs, 1e-9));

@@ -6,6 +6,8 @@
 #include <optional>
 #include <string>
 
+#include "model/network.h"
+
 namespace st::pipeline {
 
 struct InitOptions {
@@ -16,12 +18,21 @@ void runInit(const InitOptions& o);
 
 struct EncodeOptions {
   std::string model, mesh, mask, out;
+  std::string landmarks;  ///< sparse input: these vertices (IDS.txt)
+  std::string topology;   ///< the mesh is in this topology (mapped onto the canonical by map-topology)
+  long markers = 0, markerSeed = 0, points = 0, pointsSeed = 0;
   long chunk = 256;
 };
 void runEncode(const EncodeOptions& o);
 
 struct DecodeOptions {
   std::string model, code, topology, out, blendweights, reference;
+  std::string mask;                  ///< decode only these vertices (the faces among them are kept)
+  std::string localCode, localMask;  ///< a second code for the vertices of localMask
+  std::string regions;               ///< per-region codes: CODE.json holds one code per region name
+  bool perVertex = false;            ///< CODE.json holds one code per vertex ("0", "1", ...)
+  long contextSize = 0;              ///< > 0: the paper's decoding in random groups of this size
+  long contextSeed = 0;
   long chunk = 256;
   double memoryBudgetMiB = 512;
 };
@@ -33,6 +44,63 @@ struct MapTopologyOptions {
 };
 void runMapTopology(const MapTopologyOptions& o);
 
+struct FitCommandOptions {
+  std::string model, target, topology, out, decoded, init = "encoder", regions, logJson;
+  bool perVertex = false;
+  long iterations = 300;
+  double timeLimit = 0, tolerance = 1e-4, learningRate = 0.03, localLearningRate = 0.1;
+  long chunk = 256;
+};
+void runFit(const FitCommandOptions& o);
+
+/// Where batch commands write: DIR/<name>.<format>, each file atomically.
+struct BatchOutput {
+  std::string outDir, format = "ply";
+  long inFlight = 0;
+  long chunk = 256;
+};
+
+struct InterpolateOptions {
+  std::string model, from, to, topology;
+  long steps = 5;
+  BatchOutput output;
+};
+void runInterpolate(const InterpolateOptions& o);
+
+struct SampleOptions {
+  std::string model, topology;
+  long count = 10, seed = 0;
+  double scale = 1;
+  BatchOutput output;
+};
+void runSample(const SampleOptions& o);
+
+struct MixOptions {
+  std::string model, blockCodes, topology, out;
+  long chunk = 256;
+};
+void runMix(const MixOptions& o);
+
+struct DecodeBatchOptions {
+  std::string model, codes, topology;
+  BatchOutput output;
+};
+void runDecodeBatch(const DecodeBatchOptions& o);
+
+struct CodeDistributionOptions {
+  std::string model, manifest, split = "train", out;
+  long limit = 1024;
+};
+void runCodeDistribution(const CodeDistributionOptions& o);
+
+struct MaskOptions {
+  std::string mesh, out, keep;  ///< keep: "x>0", "y<-20", "z>=5"... (model units)
+};
+void runMask(const MaskOptions& o);
+
 const char* version();
+
+/// --chunk and --memory-budget checked and turned into engine options (ValueError when out of range).
+ChunkOptions chunkOptions(long chunk, double budgetMiB = 512);
 
 }  // namespace st::pipeline

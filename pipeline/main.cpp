@@ -99,12 +99,21 @@ std::vector<Command> commands() {
                  pipeline::runInit(o);
                }});
   c.push_back({"encode",
-               "mesh (complete, or masked) -> shape code",
-               "encode --model M --mesh MESH [--mask IDS.txt] --out CODE.json [--chunk N]",
+               "mesh (complete, partial, sparse, or another topology) -> shape code",
+               "encode --model M --mesh MESH --out CODE.json [--mask IDS.txt] [--landmarks IDS.txt | --markers N] "
+               "[--points N] [--topology MAPPED.ply]",
                {{"--model", "M", "model file", true},
-                {"--mesh", "MESH", "mesh in the canonical topology (same vertex count and order)", true},
-                {"--mask", "IDS.txt", "encode only these vertex indices (one per line)", false},
+                {"--mesh", "MESH", "mesh in the canonical topology (or in --topology's)", true},
                 {"--out", "CODE.json", "code file to write", true},
+                {"--mask", "IDS.txt", "partial input: only these vertex indices (one per line) are seen", false},
+                {"--landmarks", "IDS.txt", "sparse input: exactly these vertices, e.g. data/ict-face/landmarks68.txt",
+                 false},
+                {"--markers", "N", "sparse input: N dart-thrown markers on the canonical surface (inside --mask)", false},
+                {"--marker-seed", "S", "seed of the marker layout (default 0)", false},
+                {"--points", "N", "a random subset of N of the selected points", false},
+                {"--points-seed", "S", "seed of that subset (default 0)", false},
+                {"--topology", "MAPPED.ply",
+                 "the mesh is in this topology, mapped onto the canonical surface by map-topology", false},
                 {"--chunk", "N", "tokens per tile (default 256); the result does not depend on it", false}},
                [](const auto& a) {
                  pipeline::EncodeOptions o;
@@ -112,17 +121,34 @@ std::vector<Command> commands() {
                  o.mesh = get(a, "--mesh");
                  o.mask = get(a, "--mask");
                  o.out = get(a, "--out");
+                 o.landmarks = get(a, "--landmarks");
+                 o.topology = get(a, "--topology");
+                 o.markers = toLong(a, "--markers", 0);
+                 o.markerSeed = toLong(a, "--marker-seed", 0);
+                 o.points = toLong(a, "--points", 0);
+                 o.pointsSeed = toLong(a, "--points-seed", 0);
                  o.chunk = toLong(a, "--chunk", 256);
                  pipeline::runEncode(o);
                }});
   c.push_back({"decode",
                "shape code -> mesh on any topology",
-               "decode --model M --code CODE.json --topology MESH --out OUT.ply [--chunk N] [--memory-budget MIB] "
-               "[--reference MESH]",
+               "decode --model M --code CODE.json --topology MESH --out OUT.ply [--mask IDS.txt] [--context-size N] "
+               "[--local-code B.json --local-mask IDS.txt | --regions R.json | --per-vertex] [--reference MESH]",
                {{"--model", "M", "model file", true},
-                {"--code", "CODE.json", "code file ({\"code\": [...]})", true},
+                {"--code", "CODE.json", "code file ({\"code\": [...]}; per region / vertex: {\"codes\": {...}})", true},
                 {"--topology", "MESH", "its vertices are the canonical positions to decode; its faces are kept", true},
                 {"--out", "OUT.ply", "decoded mesh to write", true},
+                {"--mask", "IDS.txt", "decode only these vertices (the context is then this subset)", false},
+                {"--context-size", "N",
+                 "decode in random groups of N points, each its own context (the paper's chunked decoding; default: "
+                 "the whole set, exact)",
+                 false},
+                {"--context-seed", "S", "seed of those groups (default 0)", false},
+                {"--local-code", "B.json", "a second code for the vertices of --local-mask", false},
+                {"--local-mask", "IDS.txt", "the vertices that use --local-code", false},
+                {"--regions", "R.json", "per-region codes ({\"regions\": {name: [ids]}}, as fit --regions wrote them)",
+                 false},
+                {"--per-vertex", "", "CODE.json holds one code per vertex (as fit --per-vertex wrote it)", false},
                 {"--chunk", "N", "tokens per tile (default 256); the exact full-context result for any N", false},
                 {"--memory-budget", "MIB",
                  "keep block inputs in memory up to this size, else recompute them (default 512)", false},
@@ -136,9 +162,168 @@ std::vector<Command> commands() {
                  o.out = get(a, "--out");
                  o.blendweights = get(a, "--blendweights");
                  o.reference = get(a, "--reference");
+                 o.mask = get(a, "--mask");
+                 o.localCode = get(a, "--local-code");
+                 o.localMask = get(a, "--local-mask");
+                 o.regions = get(a, "--regions");
+                 o.perVertex = a.count("--per-vertex") > 0;
+                 o.contextSize = toLong(a, "--context-size", 0);
+                 o.contextSeed = toLong(a, "--context-seed", 0);
                  o.chunk = toLong(a, "--chunk", 256);
                  o.memoryBudgetMiB = toDouble(a, "--memory-budget", 512);
                  pipeline::runDecode(o);
+               }});
+  c.push_back({"fit",
+               "optimise a code (global, per region or per vertex) against a target mesh, through the decoder",
+               "fit --model M --target MESH --out CODE.json [--decoded OUT.ply] [--iterations N] "
+               "[--per-vertex | --regions R.json] [--init encoder|zero|CODE.json] [--topology MESH]",
+               {{"--model", "M", "model file", true},
+                {"--target", "MESH", "the target, in the canonical topology (or --topology's)", true},
+                {"--out", "CODE.json", "the fitted code(s)", true},
+                {"--decoded", "OUT.ply", "the decoded fit", false},
+                {"--topology", "MESH", "the target's topology mapped onto the canonical (map-topology)", false},
+                {"--init", "FROM", "start from the encoder's code (default), zero, or a code file", false},
+                {"--iterations", "N", "Adam iterations per stage (default 300)", false},
+                {"--time-limit", "SECONDS", "stop after this long (default: none)", false},
+                {"--tolerance", "T", "stop when 20 iterations improve the loss by less than T (default 1e-4)", false},
+                {"--lr", "RATE", "Adam step on the global code (default 0.03)", false},
+                {"--local-lr", "RATE", "Adam step on per-region / per-vertex codes (default 0.1)", false},
+                {"--regions", "R.json", "then one code per region ({\"regions\": {name: [vertex ids]}})", false},
+                {"--per-vertex", "", "then one code per vertex", false},
+                {"--log-json", "FILE", "one JSON line per iteration: stage, iteration, mean_error", false},
+                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::FitCommandOptions o;
+                 o.model = get(a, "--model");
+                 o.target = get(a, "--target");
+                 o.out = get(a, "--out");
+                 o.decoded = get(a, "--decoded");
+                 o.topology = get(a, "--topology");
+                 if (a.count("--init")) o.init = get(a, "--init");
+                 o.iterations = toLong(a, "--iterations", 300);
+                 o.timeLimit = toDouble(a, "--time-limit", 0);
+                 o.tolerance = toDouble(a, "--tolerance", 1e-4);
+                 o.learningRate = toDouble(a, "--lr", 0.03);
+                 o.localLearningRate = toDouble(a, "--local-lr", 0.1);
+                 o.regions = get(a, "--regions");
+                 o.perVertex = a.count("--per-vertex") > 0;
+                 o.logJson = get(a, "--log-json");
+                 o.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runFit(o);
+               }});
+  c.push_back({"interpolate",
+               "K meshes between two codes (first = A, last = B)",
+               "interpolate --model M --from A.json --to B.json --steps K --topology MESH --out-dir DIR [--format ply|obj]",
+               {{"--model", "M", "model file", true},
+                {"--from", "A.json", "first code", true},
+                {"--to", "B.json", "last code", true},
+                {"--steps", "K", "meshes, both ends included (>= 2)", true},
+                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
+                {"--out-dir", "DIR", "DIR/interp_000.ply ... and DIR/codes.json", true},
+                {"--format", "EXT", "ply (default) or obj", false},
+                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::InterpolateOptions o;
+                 o.model = get(a, "--model");
+                 o.from = get(a, "--from");
+                 o.to = get(a, "--to");
+                 o.steps = toLong(a, "--steps", 5);
+                 o.topology = get(a, "--topology");
+                 o.output.outDir = get(a, "--out-dir");
+                 if (a.count("--format")) o.output.format = get(a, "--format");
+                 o.output.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runInterpolate(o);
+               }});
+  c.push_back({"sample",
+               "new shapes from the Gaussian of the training codes (stored in the model by train)",
+               "sample --model M --count K --seed S --topology MESH --out-dir DIR [--scale T] [--format ply|obj]",
+               {{"--model", "M", "model file (with a code distribution)", true},
+                {"--count", "K", "shapes to draw", true},
+                {"--seed", "S", "seed (default 0)", false},
+                {"--scale", "T", "scale of the deviation from the mean code (default 1)", false},
+                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
+                {"--out-dir", "DIR", "DIR/sample_000.ply ... and DIR/codes.json", true},
+                {"--format", "EXT", "ply (default) or obj", false},
+                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::SampleOptions o;
+                 o.model = get(a, "--model");
+                 o.count = toLong(a, "--count", 10);
+                 o.seed = toLong(a, "--seed", 0);
+                 o.scale = toDouble(a, "--scale", 1);
+                 o.topology = get(a, "--topology");
+                 o.output.outDir = get(a, "--out-dir");
+                 if (a.count("--format")) o.output.format = get(a, "--format");
+                 o.output.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runSample(o);
+               }});
+  c.push_back({"mix",
+               "style mixing: one code per decoder block",
+               "mix --model M --block-codes A.json,B.json,... --topology MESH --out OUT.ply",
+               {{"--model", "M", "model file", true},
+                {"--block-codes", "LIST", "comma-separated code files, one per decoder block (first = block 0)", true},
+                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
+                {"--out", "OUT.ply", "decoded mesh", true},
+                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::MixOptions o;
+                 o.model = get(a, "--model");
+                 o.blockCodes = get(a, "--block-codes");
+                 o.topology = get(a, "--topology");
+                 o.out = get(a, "--out");
+                 o.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runMix(o);
+               }});
+  c.push_back({"decode-batch",
+               "many codes x one topology -> one mesh per code (a TBB flow graph, ordered output)",
+               "decode-batch --model M --codes CODES.json --topology MESH --out-dir DIR [--format ply|obj] [--in-flight N]",
+               {{"--model", "M", "model file", true},
+                {"--codes", "CODES.json", "{\"codes\": {name: [...], ...}} -> DIR/name.ply", true},
+                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
+                {"--out-dir", "DIR", "output folder (created)", true},
+                {"--format", "EXT", "ply (default) or obj", false},
+                {"--in-flight", "N", "meshes in flight, bounds memory (default 2 x threads)", false},
+                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::DecodeBatchOptions o;
+                 o.model = get(a, "--model");
+                 o.codes = get(a, "--codes");
+                 o.topology = get(a, "--topology");
+                 o.output.outDir = get(a, "--out-dir");
+                 if (a.count("--format")) o.output.format = get(a, "--format");
+                 o.output.inFlight = toLong(a, "--in-flight", 0);
+                 o.output.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runDecodeBatch(o);
+               }});
+  c.push_back({"code-distribution",
+               "store the Gaussian of a manifest's codes in a model (for sample; train does this itself)",
+               "code-distribution --model M --manifest F [--split NAME] [--limit N] [--out M2]",
+               {{"--model", "M", "model file", true},
+                {"--manifest", "F", "the scans to encode (canonical topology)", true},
+                {"--split", "NAME", "train (default), val, test or all", false},
+                {"--limit", "N", "at most N scans, evenly spread (default 1024)", false},
+                {"--out", "M2", "write the model here (default: replace M)", false}},
+               [](const auto& a) {
+                 pipeline::CodeDistributionOptions o;
+                 o.model = get(a, "--model");
+                 o.manifest = get(a, "--manifest");
+                 if (a.count("--split")) o.split = get(a, "--split");
+                 o.limit = toLong(a, "--limit", 1024);
+                 o.out = get(a, "--out");
+                 pipeline::runCodeDistribution(o);
+               }});
+  c.push_back({"mask",
+               "vertex indices of a mesh inside a box of half-spaces (for --mask, --local-mask, crops)",
+               "mask --mesh MESH --keep \"x>0,y<20\" --out IDS.txt",
+               {{"--mesh", "MESH", "the mesh (e.g. the canonical)", true},
+                {"--keep", "CONDS", "comma-separated AXIS OP VALUE conditions, all must hold (x>0, z<=-12.5)", true},
+                {"--out", "IDS.txt", "one vertex index per line", true}},
+               [](const auto& a) {
+                 pipeline::MaskOptions o;
+                 o.mesh = get(a, "--mesh");
+                 o.keep = get(a, "--keep");
+                 o.out = get(a, "--out");
+                 pipeline::runMask(o);
                }});
   c.push_back({"map-topology",
                "project a mesh of another topology onto the model's canonical surface",
@@ -314,7 +499,7 @@ void printMainHelp(const std::vector<Command>& cs) {
       "usage: shape-transformer COMMAND [options]   (shape-transformer COMMAND --help for its options)\n\n"
       "commands:\n",
       pipeline::version());
-  for (const Command& c : cs) std::printf("  %-12s %s\n", c.name.c_str(), c.summary.c_str());
+  for (const Command& c : cs) std::printf("  %-17s %s\n", c.name.c_str(), c.summary.c_str());
   std::printf("\nErrors print one line naming the file or option and exit with status 2.\n");
 }
 

@@ -24,6 +24,7 @@
 #include "model/errors.h"
 #include "model/init.h"
 #include "model/network.h"
+#include "pipeline/applications.h"
 #include "pipeline/model_input.h"
 #include "pipeline/plot.h"
 #include "pipeline/step_graph.h"
@@ -145,6 +146,8 @@ class Trainer {
   /// The scan's offsets at the encoder set; `whole` (optional): all its rows, already read.
   void encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole = nullptr) const;
   double validate(const std::vector<size_t>& scans);
+  /// The Gaussian of the codes of up to kDistributionScans training scans (evenly spread).
+  std::optional<io::CodeDistribution> codeDistribution();
   double learningRate(long step) const;
   void progress(const Report& r);
   void logJson(const Report& r);
@@ -579,6 +582,22 @@ double Trainer::validate(const std::vector<size_t>& scans) {
   return sum / count * millimetresPerUnit(store_.units());
 }
 
+std::optional<io::CodeDistribution> Trainer::codeDistribution() {
+  constexpr size_t kDistributionScans = 1024;
+  const size_t n = std::min(train_.size(), kDistributionScans);
+  if (n < 2) return std::nullopt;
+  Mat<double> codes(Index(n), model_.config().codeSize);
+  Mat<float> enc;
+  for (size_t i = 0; i < n; ++i) {
+    const size_t scan = train_[i * train_.size() / n];
+    const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+    encoderTargets(scan, enc);
+    codes.row(Index(i)) = encode(model_.params, d.encoderPositions, enc, chunk_, &ws_).cast<double>();
+  }
+  if (!codes.allFinite()) return std::nullopt;
+  return fitCodeDistribution(codes);
+}
+
 Report Trainer::trainStep(Batch&& b) {
   Report r;
   r.step = b.step + 1;
@@ -725,6 +744,13 @@ TrainResult Trainer::run() {
   }
   if (!o_.checkpointDir.empty() && (last.step != done_ || !last.checkpoint) && done_ > startStep_)
     writeCheckpoint(*snapshot());
+  {
+    const auto t0 = Clock::now();
+    model_.codeDistribution = codeDistribution();
+    if (!o_.quiet && model_.codeDistribution)
+      std::fprintf(stderr, "train: code distribution of %ld training scans for `sample` (%.1f s)\n",
+                   model_.codeDistribution->count, seconds(t0));
+  }
   io::saveModel(o_.out, model_);
   // The curves, as a picture beside the model.
   std::vector<double> steps, losses, vsteps, vals;

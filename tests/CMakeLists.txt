@@ -21,6 +21,15 @@ target_include_directories(st_tests PRIVATE ${PROJECT_SOURCE_DIR})
 target_compile_definitions(st_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(st_tests DISCOVERY_TIMEOUT 60)
 
+# The applications share one small trained model (trained once in the suite's
+# set-up), so they run as one process instead of one per test.
+add_executable(st_app_tests pipeline/test_applications.cpp)
+target_link_libraries(st_app_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json
+                      GTest::gtest_main st_warnings)
+target_include_directories(st_app_tests PRIVATE ${PROJECT_SOURCE_DIR})
+target_compile_definitions(st_app_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+add_test(NAME applications COMMAND st_app_tests)
+
 # Command-line behaviour: exit codes, one-line errors, no half-written outputs.
 add_test(NAME cli.contract
   COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/test_cli.sh $<TARGET_FILE:shape-transformer> ${PROJECT_SOURCE_DIR})

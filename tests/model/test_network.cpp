@@ -45,7 +45,8 @@ TEST(Network, FullGradientMatchesFiniteDifferences) {
     Parameters<double> scratch(p.layout);
     return lossAndGradient(p, s, scratch, 0.0, opt);
   };
-  const std::vector<double> num = numericGradient(f, p.values.data(), p.values.size());
+  // h = 1e-5: with 1e-4 the stencil (+-2h) moves one of the style MLP's ReLUs across its kink
+  const std::vector<double> num = numericGradient(f, p.values.data(), p.values.size(), 1e-5);
   for (const TensorSlot& t : p.layout->tensors()) {
     const double e = relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9);
     EXPECT_LT(e, 1e-6) << t.name;
@@ -64,22 +65,31 @@ TEST(Network, CodeGradientsForGlobalMixedAndLocalCodes) {
   variants[1].tables = {randomMat(1, 5, 43), randomMat(1, 5, 44)};  // style mixing
   variants[2].tables = {randomMat(3, 5, 45)};                       // local codes
   for (Index i = 0; i < n; ++i) variants[2].tokenCode.push_back(int32_t(i % 3));
-  for (auto& codes : variants) {
-    Parameters<double> pg(p.layout);
-    std::vector<MatD> cg;
-    decoderLossAndGradient(p, codes, pos, target, &pg, &cg, 1.0, opt);
-    for (size_t t = 0; t < codes.tables.size(); ++t) {
-      auto f = [&] { return decoderLossAndGradient<double>(p, codes, pos, target, nullptr, nullptr, 0.0, opt); };
-      MatD& tab = codes.tables[t];
-      const auto num = numericGradient(f, tab.data(), size_t(tab.size()));
-      EXPECT_LT(relativeError(cg[t].data(), num.data(), num.size()), 1e-6) << "table " << t;
+  for (DecoderLoss kind : {DecoderLoss::MeanSquared, DecoderLoss::MeanDistance})
+    for (auto& codes : variants) {
+      Parameters<double> pg(p.layout);
+      std::vector<MatD> cg;
+      decoderLossAndGradient<double>(p, codes, pos, target, &pg, &cg, 1.0, opt, nullptr, kind);
+      auto f = [&] {
+        return decoderLossAndGradient<double>(p, codes, pos, target, nullptr, nullptr, 0.0, opt, nullptr, kind);
+      };
+      for (size_t t = 0; t < codes.tables.size(); ++t) {
+        MatD& tab = codes.tables[t];
+        const auto num = numericGradient(f, tab.data(), size_t(tab.size()));
+        EXPECT_LT(relativeError(cg[t].data(), num.data(), num.size()), 1e-6) << "table " << t;
+      }
+      // and the decoder's own parameters (style layers in particular)
+      const auto num = numericGradient(f, p.values.data(), p.values.size());
+      const Index dBegin = p.layout->decPosition[0].weight;
+      EXPECT_LT(relativeError(pg.values.data() + dBegin, num.data() + dBegin, num.size() - size_t(dBegin)), 1e-6);
     }
-    // and the decoder's own parameters (style layers in particular)
-    auto f = [&] { return decoderLossAndGradient<double>(p, codes, pos, target, nullptr, nullptr, 0.0, opt); };
-    const auto num = numericGradient(f, p.values.data(), p.values.size());
-    const Index dBegin = p.layout->decPosition[0].weight;
-    EXPECT_LT(relativeError(pg.values.data() + dBegin, num.data() + dBegin, num.size() - size_t(dBegin)), 1e-6);
-  }
+  // the mean distance is what it says, in normalised units
+  const auto codes = variants[0];
+  const MatD raw = decode(p, codes, pos, opt) / p.config().offsetScale;
+  const double expect = (raw - target / p.config().offsetScale).rowwise().norm().mean();
+  EXPECT_NEAR(decoderLossAndGradient<double>(p, codes, pos, target, nullptr, nullptr, 0.0, opt, nullptr,
+                                             DecoderLoss::MeanDistance),
+              expect, 1e-9);
 }
 
 TEST(Network, ChunkedEqualsOneShotInFloat) {

@@ -136,5 +136,74 @@ last=$(ls "$tmp/ck" | sed -n 's/step-0*\([0-9]*\).safetensors/\1/p' | sort -n | 
   --resume 2>"$tmp/res.err" && ok || bad "resume after Ctrl-C"
 grep -q "resuming from .*step-0*$last.safetensors at step $last" "$tmp/res.err" && ok || bad "resume message"
 
+# the applications, on the model trained above (t.safetensors: 8-d codes, 1 decoder block)
+tm="$tmp/t.safetensors"
+scan="$(ls "$tmp/ict/scans"/*.ply | head -1)"
+scan2="$(ls "$tmp/ict/scans"/*.ply | sed -n 2p)"
+"$st" encode --model "$tm" --mesh "$scan" --out "$tmp/a.json" 2>/dev/null && ok || bad "encode a"
+"$st" encode --model "$tm" --mesh "$scan2" --out "$tmp/b.json" 2>/dev/null && ok || bad "encode b"
+"$st" encode --model "$tm" --mesh "$scan" --landmarks "$data/landmarks68.txt" --out "$tmp/lm.json" 2>&1 |
+  grep -q "68 landmark vertices" && ok || bad "encode --landmarks"
+"$st" encode --model "$tm" --mesh "$scan" --markers 160 --out "$tmp/mk.json" 2>&1 | grep -q "160 markers" &&
+  ok || bad "encode --markers"
+"$st" encode --model "$tm" --mesh "$scan" --points 100 --out "$tmp/p100.json" 2>&1 | grep -q "^encode: 100 " &&
+  ok || bad "encode --points"
+"$st" mask --mesh "$data/neutral.ply" --keep "x>0" --out "$tmp/right.txt" 2>/dev/null && ok || bad "mask"
+[ "$(grep -vc '^#' "$tmp/right.txt")" -gt 1000 ] && ok || bad "mask kept too few vertices"
+expect_error "cannot read 'q>0'" "$tmp/m2" -- "$st" mask --mesh "$data/neutral.ply" --keep "q>0" --out "$tmp/m2.txt"
+"$st" encode --model "$tm" --mesh "$scan" --mask "$tmp/right.txt" --out "$tmp/half.json" 2>/dev/null &&
+  ok || bad "encode --mask"
+"$st" fit --model "$tm" --target "$scan" --out "$tmp/fit.json" --decoded "$tmp/fit.ply" --iterations 15 \
+  --log-json "$tmp/fit.jsonl" 2>/dev/null | grep -q "fit: mean error" && ok || bad "fit"
+[ "$(wc -l <"$tmp/fit.jsonl")" = 16 ] && ok || bad "fit --log-json has $(wc -l <"$tmp/fit.jsonl") lines, not 16"
+[ -s "$tmp/fit.ply" ] && ok || bad "fit --decoded"
+echo "{\"regions\": {\"right\": [$(grep -v '^#' "$tmp/right.txt" | paste -sd,)]}}" >"$tmp/regions.json"
+"$st" fit --model "$tm" --target "$scan" --out "$tmp/fitr.json" --iterations 5 --regions "$tmp/regions.json" >/dev/null \
+  2>/dev/null && ok || bad "fit --regions"
+grep -q '"right"' "$tmp/fitr.json" && grep -q '"rest"' "$tmp/fitr.json" && ok || bad "region codes not named"
+"$st" decode --model "$tm" --code "$tmp/fitr.json" --regions "$tmp/regions.json" --topology "$data/neutral.ply" \
+  --out "$tmp/dr.ply" 2>/dev/null && ok || bad "decode --regions"
+"$st" decode --model "$tm" --code "$tmp/a.json" --local-code "$tmp/b.json" --local-mask "$tmp/right.txt" \
+  --topology "$data/neutral.ply" --out "$tmp/dl.ply" 2>/dev/null && ok || bad "decode --local-code"
+"$st" decode --model "$tm" --code "$tmp/a.json" --mask "$tmp/right.txt" --topology "$data/neutral.ply" \
+  --out "$tmp/dm.ply" 2>/dev/null && ok || bad "decode --mask"
+[ "$(head -c 300 "$tmp/dm.ply" | grep -a -c "element vertex $(grep -vc '^#' "$tmp/right.txt")")" = 1 ] &&
+  ok || bad "decode --mask: wrong vertex count"
+"$st" decode --model "$tm" --code "$tmp/a.json" --context-size 2000 --topology "$data/neutral.ply" \
+  --out "$tmp/dg.ply" 2>/dev/null && ok || bad "decode --context-size"
+"$st" interpolate --model "$tm" --from "$tmp/a.json" --to "$tmp/b.json" --steps 4 --topology "$data/neutral.ply" \
+  --out-dir "$tmp/interp" 2>/dev/null && ok || bad "interpolate"
+[ "$(ls "$tmp/interp"/interp_*.ply | wc -l)" = 4 ] && [ -s "$tmp/interp/codes.json" ] && ok || bad "interpolate files"
+"$st" decode --model "$tm" --code "$tmp/a.json" --topology "$data/neutral.ply" --out "$tmp/da.ply" 2>/dev/null
+cmp -s "$tmp/da.ply" "$tmp/interp/interp_000.ply" && ok || bad "interpolation start differs from decode of A"
+"$st" sample --model "$tm" --count 3 --seed 2 --topology "$data/neutral.ply" --out-dir "$tmp/samples" --format obj \
+  2>/dev/null && ok || bad "sample"
+[ "$(ls "$tmp/samples"/sample_*.obj | wc -l)" = 3 ] && ok || bad "sample files"
+expect_error "holds no code distribution" "$tmp/s2" -- "$st" sample --model "$m" --count 2 \
+  --topology "$data/neutral.ply" --out-dir "$tmp/s2"
+"$st" code-distribution --model "$m" --manifest "$tmp/ict/manifest.json" --out "$tmp/md.safetensors" 2>/dev/null &&
+  ok || bad "code-distribution"
+"$st" sample --model "$tmp/md.safetensors" --count 1 --topology "$data/neutral.ply" --out-dir "$tmp/s3" 2>/dev/null &&
+  ok || bad "sample after code-distribution"
+"$st" mix --model "$tm" --block-codes "$tmp/a.json" --topology "$data/neutral.ply" --out "$tmp/mix.ply" 2>/dev/null &&
+  ok || bad "mix"
+cmp -s "$tmp/da.ply" "$tmp/mix.ply" && ok || bad "mix with one code differs from decode"
+expect_error "2 codes for 1 decoder blocks" "$tmp/mix2" -- "$st" mix --model "$tm" \
+  --block-codes "$tmp/a.json,$tmp/b.json" --topology "$data/neutral.ply" --out "$tmp/mix2.ply"
+/usr/bin/python3 - "$tmp/a.json" "$tmp/b.json" "$tmp/batch.json" "$tmp/badname.json" <<'PY3'
+import json, sys
+a = json.load(open(sys.argv[1]))["code"]; b = json.load(open(sys.argv[2]))["code"]
+json.dump({"codes": {"frame_0000": a, "frame_0001": b, "frame_0002": a}}, open(sys.argv[3], "w"))
+json.dump({"codes": {"ok": a, "../evil": b}}, open(sys.argv[4], "w"))
+PY3
+"$st" decode-batch --model "$tm" --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch" \
+  2>/dev/null && ok || bad "decode-batch"
+cmp -s "$tmp/da.ply" "$tmp/batch/frame_0000.ply" && cmp -s "$tmp/da.ply" "$tmp/batch/frame_0002.ply" &&
+  ok || bad "decode-batch differs from decode"
+expect_error "'../evil' cannot be a file name" "$tmp/batch2" -- "$st" decode-batch --model "$tm" \
+  --codes "$tmp/badname.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch2"
+expect_error "--format must be ply or obj" "$tmp/batch3" -- "$st" decode-batch --model "$tm" \
+  --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch3" --format stl
+
 echo "$pass passed, $fail failed"
 [ $fail -eq 0 ]

@@ -1,0 +1,322 @@
+// The application commands: fit, interpolate, sample, mix, decode-batch,
+// code-distribution, mask (the library functions are in applications.h).
+#include <unistd.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <map>
+#include <nlohmann/json.hpp>
+#include <sstream>
+
+#include "io/atomic_file.h"
+#include "io/code_json.h"
+#include "io/manifest.h"
+#include "io/mesh_io.h"
+#include "io/model_file.h"
+#include "model/errors.h"
+#include "pipeline/applications.h"
+#include "pipeline/commands.h"
+
+namespace st::pipeline {
+
+namespace {
+
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+double secondsSince(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+
+/// A progress line at most every half second (every line when not a terminal: one per call).
+class Progress {
+ public:
+  explicit Progress(std::string what) : what_(std::move(what)), tty_(::isatty(2)) {}
+  template <class... A>
+  void line(bool force, const char* fmt, A... args) {
+    const double now = secondsSince(start_);
+    if (!force && now - last_ < (tty_ ? 0.25 : 2.0)) return;
+    last_ = now;
+    char buf[512];
+    std::snprintf(buf, sizeof buf, fmt, args...);
+    std::fprintf(stderr, tty_ ? "\r%s: %s\033[K" : "%s: %s\n", what_.c_str(), buf);
+    pending_ = tty_;
+  }
+  void done() {
+    if (pending_) std::fprintf(stderr, "\n");
+    pending_ = false;
+  }
+  double elapsed() const { return secondsSince(start_); }
+
+ private:
+  std::string what_;
+  bool tty_;
+  Clock::time_point start_ = Clock::now();
+  double last_ = -1e9;
+  bool pending_ = false;
+};
+
+std::string indexName(const std::string& prefix, size_t i, size_t count) {
+  const int digits = std::max(3, int(std::to_string(count > 0 ? count - 1 : 0).size()));
+  char buf[64];
+  std::snprintf(buf, sizeof buf, "%0*zu", digits, i);
+  return prefix + buf;
+}
+
+/// Decodes codes[i] on the topology to DIR/names[i].FORMAT (plus DIR/codes.json when asked).
+void writeBatch(const io::Model& m, const std::vector<std::string>& names, const std::vector<RowVec<float>>& codes,
+                const std::string& topologyPath, const BatchOutput& out, bool writeCodesJson, const char* what) {
+  if (out.format != "ply" && out.format != "obj") throw ValueError("--format must be ply or obj");
+  if (out.inFlight < 0) throw ValueError("--in-flight must be positive");
+  for (const std::string& n : names) checkOutputName(n, what);
+  const io::Mesh topo = io::readMesh(topologyPath);
+  std::error_code ec;
+  fs::create_directories(out.outDir, ec);
+  if (ec || !fs::is_directory(out.outDir)) throw IoError(out.outDir + ": cannot create the output folder");
+  std::vector<DecoderCodes<float>> dc;
+  for (const RowVec<float>& c : codes) dc.push_back(DecoderCodes<float>::global(c));
+  if (writeCodesJson) {
+    std::vector<io::NamedCode> named;
+    for (size_t i = 0; i < codes.size(); ++i)
+      named.push_back({names[i], std::vector<float>(codes[i].data(), codes[i].data() + codes[i].size())});
+    io::writeCodes((fs::path(out.outDir) / "codes.json").string(), named);
+  }
+  Progress progress(what);
+  BatchOptions bo;
+  bo.chunk = chunkOptions(out.chunk);
+  bo.inFlight = out.inFlight;
+  bo.progress = [&](size_t done, size_t total) {
+    const double el = progress.elapsed(), rate = double(done) / std::max(el, 1e-9);
+    progress.line(done == total, "%zu / %zu meshes (%.1f meshes/s, ETA %.0f s)", done, total, rate,
+                  double(total - done) / std::max(rate, 1e-9));
+  };
+  decodeBatch(
+      m.params, dc, topo,
+      [&](size_t i, const io::Mesh& mesh) {
+        io::writeMesh((fs::path(out.outDir) / (names[i] + "." + out.format)).string(), mesh);
+      },
+      bo);
+  progress.done();
+  std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s)\n", what, codes.size(),
+               long(topo.vertices.rows()), out.outDir.c_str(), progress.elapsed());
+}
+
+RowVec<float> codeRow(const std::vector<float>& v) { return Eigen::Map<const RowVec<float>>(v.data(), Index(v.size())); }
+
+}  // namespace
+
+void runFit(const FitCommandOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  const io::Mesh target = io::readMesh(o.target);
+  const int C = m.config().codeSize;
+  io::Mesh topo;
+  if (o.topology.empty()) {
+    topo = m.canonical;
+    if (target.vertices.rows() != topo.vertices.rows())
+      throw ShapeError(o.target + ": " + std::to_string(target.vertices.rows()) +
+                       " vertices, the model's canonical has " + std::to_string(topo.vertices.rows()) +
+                       " (give --topology for a target in another topology)");
+  } else {
+    topo = io::readMesh(o.topology);
+    if (target.vertices.rows() != topo.vertices.rows())
+      throw ShapeError(o.target + ": " + std::to_string(target.vertices.rows()) + " vertices, the topology " +
+                       o.topology + " has " + std::to_string(topo.vertices.rows()));
+  }
+  if (o.perVertex && !o.regions.empty()) throw ValueError("--per-vertex and --regions exclude each other");
+  std::optional<Regions> regions;
+  if (!o.regions.empty()) regions = readRegions(o.regions, topo.vertices.rows());
+  const Mat<float> offsets = target.vertices - topo.vertices;
+  RowVec<float> initial;
+  if (o.init == "encoder") {
+    const PointSet in = o.topology.empty() ? encoderInput(m, target.vertices, nullptr, o.target)
+                                           : topologyEncoderInput(topo.vertices, target.vertices, {}, o.target);
+    initial = encode(m.params, in.positions, in.offsets, chunkOptions(o.chunk));
+  } else if (o.init == "zero") {
+    initial = RowVec<float>::Zero(C);
+  } else {
+    initial = codeRow(io::readCode(o.init, C));
+  }
+  FitOptions fo;
+  fo.iterations = o.iterations;
+  fo.timeLimit = o.timeLimit;
+  fo.tolerance = o.tolerance;
+  fo.learningRate = o.learningRate;
+  fo.localLearningRate = o.localLearningRate;
+  fo.chunk = chunkOptions(o.chunk);
+  if (o.timeLimit < 0) throw ValueError("--time-limit must be non-negative");
+  const std::string& units = m.config().units;
+  Progress progress("fit");
+  nlohmann::json log = nlohmann::json::array();
+  fo.progress = [&](const std::string& stage, long it, double err) {
+    progress.line(false, "%s iteration %ld: mean error %.4f %s", stage.c_str(), it, err, units.c_str());
+    if (!o.logJson.empty()) log.push_back({{"stage", stage}, {"iteration", it}, {"mean_error", err}});
+  };
+  const auto meanError = [&](const DecoderCodes<float>& codes) {
+    const Mat<float> off = decode(m.params, codes, topo.vertices, fo.chunk);
+    return double((off - offsets).rowwise().norm().mean());
+  };
+  const double before = meanError(DecoderCodes<float>::global(initial));
+  const FitResult r = fitCodes(m.params, initial, topo.vertices, offsets, fo, regions ? &regions->ofVertex : nullptr,
+                               o.perVertex);
+  progress.done();
+  const double after = meanError(r.codes);
+  for (const FitStage& s : r.stages)
+    std::fprintf(stderr, "fit: %s: %ld iterations (%s), mean error %.4f -> %.4f %s, %.2f s\n", s.name.c_str(),
+                 s.iterations, s.stopReason.c_str(), s.error.front(), s.error.back(), units.c_str(), s.seconds);
+  // outputs: the codes, then the decoded mesh
+  const Mat<float>& table = r.codes.tables[0];
+  if (table.rows() == 1) {
+    io::writeCode(o.out, std::vector<float>(table.data(), table.data() + C));
+  } else {
+    std::vector<io::NamedCode> named;
+    for (Index k = 0; k < table.rows(); ++k) {
+      const RowVec<float> row = table.row(k);
+      named.push_back({regions ? regions->names[size_t(k)] : std::to_string(k),
+                       std::vector<float>(row.data(), row.data() + C)});
+    }
+    io::writeCodes(o.out, named);
+  }
+  if (!o.decoded.empty()) {
+    io::Mesh out = topo;
+    out.vertices = topo.vertices + decode(m.params, r.codes, topo.vertices, fo.chunk);
+    io::writeMesh(o.decoded, out);
+  }
+  if (!o.logJson.empty()) {
+    std::string text;
+    for (const auto& row : log) text += row.dump() + "\n";
+    io::AtomicFile f(o.logJson);
+    f.write(text.data(), text.size());
+    f.commit();
+  }
+  std::printf("fit: mean error %.4f %s (%s code) -> %.4f %s (%s) in %.2f s; wrote %s\n", before, units.c_str(),
+              o.init.c_str(), after, units.c_str(), r.stages.back().name.c_str(), r.seconds, o.out.c_str());
+}
+
+void runInterpolate(const InterpolateOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  const int C = m.config().codeSize;
+  const std::vector<RowVec<float>> codes =
+      interpolateCodes(codeRow(io::readCode(o.from, C)), codeRow(io::readCode(o.to, C)), o.steps);
+  std::vector<std::string> names;
+  for (size_t i = 0; i < codes.size(); ++i) names.push_back(indexName("interp_", i, codes.size()));
+  writeBatch(m, names, codes, o.topology, o.output, true, "interpolate");
+}
+
+void runSample(const SampleOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  if (!m.codeDistribution)
+    throw ValueError(o.model + ": the model holds no code distribution (train writes one; for an older model run "
+                               "`shape-transformer code-distribution --model M --manifest F`)");
+  if (o.seed < 0) throw ValueError("--seed must be non-negative");
+  const std::vector<RowVec<float>> codes = sampleCodes(*m.codeDistribution, o.count, uint64_t(o.seed), o.scale);
+  std::vector<std::string> names;
+  for (size_t i = 0; i < codes.size(); ++i) names.push_back(indexName("sample_", i, codes.size()));
+  writeBatch(m, names, codes, o.topology, o.output, true, "sample");
+}
+
+void runMix(const MixOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  const int C = m.config().codeSize, blocks = m.config().decoderBlocks;
+  std::vector<std::string> files;
+  std::stringstream ss(o.blockCodes);
+  for (std::string f; std::getline(ss, f, ',');) files.push_back(f);
+  if (int(files.size()) != blocks)
+    throw ValueError("--block-codes: " + std::to_string(files.size()) + " codes for " + std::to_string(blocks) +
+                     " decoder blocks (give one code file per block, comma-separated)");
+  DecoderCodes<float> codes;
+  for (const std::string& f : files) codes.tables.push_back(codeRow(io::readCode(f, C)));
+  const io::Mesh topo = io::readMesh(o.topology);
+  io::Mesh out = topo;
+  out.vertices = topo.vertices + decode(m.params, codes, topo.vertices, chunkOptions(o.chunk));
+  if (!out.vertices.allFinite()) throw ValueError(o.model + ": the decoder produced non-finite offsets");
+  io::writeMesh(o.out, out);
+  std::fprintf(stderr, "mix: %d block codes, %ld points -> %s\n", blocks, long(topo.vertices.rows()), o.out.c_str());
+}
+
+void runDecodeBatch(const DecodeBatchOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  const std::vector<io::NamedCode> named = io::readCodes(o.codes, m.config().codeSize);
+  std::vector<std::string> names;
+  std::vector<RowVec<float>> codes;
+  for (const io::NamedCode& c : named) {
+    names.push_back(c.name);
+    codes.push_back(codeRow(c.values));
+  }
+  writeBatch(m, names, codes, o.topology, o.output, false, "decode-batch");
+}
+
+void runCodeDistribution(const CodeDistributionOptions& o) {
+  io::Model m = io::loadModel(o.model);
+  const io::Manifest man = io::readManifest(o.manifest);
+  if (o.limit < 2) throw ValueError("--limit must be at least 2");
+  std::vector<const io::ManifestScan*> scans;
+  for (const io::ManifestScan& s : man.scans)
+    if (o.split == "all" || s.split == o.split) scans.push_back(&s);
+  if (scans.size() < 2) throw ValueError(o.manifest + ": fewer than 2 scans in split '" + o.split + "'");
+  const size_t n = std::min(scans.size(), size_t(o.limit));
+  const double toModel = millimetresPerUnit(man.units) / millimetresPerUnit(m.config().units);
+  Mat<double> codes(Index(n), m.config().codeSize);
+  Workspace<float> ws;
+  Progress progress("code-distribution");
+  for (size_t i = 0; i < n; ++i) {
+    const io::ManifestScan& s = *scans[i * scans.size() / n];
+    io::Mesh mesh = io::readMesh(s.resolved);
+    mesh.vertices *= float(toModel);
+    const PointSet in = encoderInput(m, mesh.vertices, nullptr, s.resolved);
+    codes.row(Index(i)) = encode(m.params, in.positions, in.offsets, ChunkOptions{}, &ws).cast<double>();
+    progress.line(i + 1 == n, "%zu / %zu scans encoded", i + 1, n);
+  }
+  progress.done();
+  m.codeDistribution = fitCodeDistribution(codes);
+  const std::string out = o.out.empty() ? o.model : o.out;
+  io::saveModel(out, m);
+  std::fprintf(stderr, "code-distribution: the Gaussian of %zu codes -> %s\n", n, out.c_str());
+}
+
+void runMask(const MaskOptions& o) {
+  const io::Mesh mesh = io::readMesh(o.mesh);
+  struct Cond {
+    int axis;
+    std::string op;
+    double value;
+  };
+  std::vector<Cond> conds;
+  std::stringstream ss(o.keep);
+  for (std::string term; std::getline(ss, term, ',');) {
+    term.erase(std::remove(term.begin(), term.end(), ' '), term.end());
+    const auto bad = [&] {
+      return ValueError("--keep: cannot read '" + term + "' (expected AXIS OP VALUE, e.g. x>0 or z<=-12.5)");
+    };
+    if (term.size() < 3 || (term[0] != 'x' && term[0] != 'y' && term[0] != 'z')) throw bad();
+    Cond c;
+    c.axis = term[0] - 'x';
+    const size_t opLen = (term[2] == '=') ? 2 : 1;
+    c.op = term.substr(1, opLen);
+    if (c.op != "<" && c.op != ">" && c.op != "<=" && c.op != ">=") throw bad();
+    const std::string num = term.substr(1 + opLen);
+    char* end = nullptr;
+    c.value = std::strtod(num.c_str(), &end);
+    if (num.empty() || *end || !std::isfinite(c.value)) throw bad();
+    conds.push_back(c);
+  }
+  if (conds.empty()) throw ValueError("--keep: no condition given");
+  std::string text = "# vertices of " + o.mesh + " where " + o.keep + "\n";
+  long kept = 0;
+  for (Index i = 0; i < mesh.vertices.rows(); ++i) {
+    bool in = true;
+    for (const Cond& c : conds) {
+      const double v = mesh.vertices(i, c.axis);
+      in = in && (c.op == "<" ? v < c.value : c.op == ">" ? v > c.value : c.op == "<=" ? v <= c.value : v >= c.value);
+    }
+    if (in) {
+      text += std::to_string(i) + "\n";
+      ++kept;
+    }
+  }
+  if (kept == 0) throw ValueError(o.mesh + ": no vertex satisfies " + o.keep);
+  io::AtomicFile f(o.out);
+  f.write(text.data(), text.size());
+  f.commit();
+  std::fprintf(stderr, "mask: %ld of %ld vertices -> %s\n", kept, long(mesh.vertices.rows()), o.out.c_str());
+}
+
+}  // namespace st::pipeline

@@ -1,0 +1,461 @@
+// The applications on a small trained model: batch decoding, style mixing,
+// interpolation, fitting (global, per region, per vertex), partial and sparse
+// encoding, grouped decoding, the code distribution and the input files.
+#include <gtest/gtest.h>
+#include <tbb/global_control.h>
+
+#include <algorithm>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <mutex>
+
+#include "io/manifest.h"
+#include "io/mesh_io.h"
+#include "io/model_file.h"
+#include "model/errors.h"
+#include "pipeline/applications.h"
+#include "pipeline/prepare.h"
+#include "pipeline/train.h"
+#include "tests/io/test_util.h"
+#include "tests/pipeline/fixtures.h"
+
+namespace st::pipeline {
+namespace {
+
+using st::test::expectThrowContaining;
+using st::test::TempDir;
+
+/// One small model trained on a small ICT-bench set, shared by every test here.
+class Applications : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    dir_ = new TempDir;
+    test::synthIct(dir_->file("ict"), 24, 4, 4, 11);
+    PrepareOptions p;
+    p.manifest = dir_->file("ict/manifest.json");
+    p.out = dir_->file("store");
+    runPrepare(p);
+    std::ofstream(dir_->file("small.json"))
+        << R"({"width": 32, "heads": 4, "encoder_blocks": 1, "decoder_blocks": 2, "mlp_ratio": 2, "code_size": 16})";
+    TrainOptions o;
+    o.data = p.out;
+    o.out = dir_->file("model.safetensors");
+    o.config = dir_->file("small.json");
+    o.steps = 600;
+    o.batch = 4;
+    o.encoderSamples = 400;
+    o.decoderPoints = 600;
+    o.learningRate = 1e-3;
+    o.warmup = 10;
+    o.valEvery = 1000;
+    o.quiet = true;
+    runTrain(o);
+    model_ = new io::Model(io::loadModel(o.out));
+    const io::Manifest man = io::readManifest(p.manifest);
+    for (const io::ManifestScan& s : man.scans)
+      (s.split == "val" ? val_ : train_).push_back(io::readMesh(s.resolved).vertices);
+  }
+  static void TearDownTestSuite() {
+    delete model_;
+    delete dir_;
+    model_ = nullptr;
+    dir_ = nullptr;
+    val_.clear();
+    train_.clear();
+  }
+  static const io::Model& model() { return *model_; }
+  static const Mat<float>& canonical() { return model_->canonical.vertices; }
+  static RowVec<float> encodeFull(const Mat<float>& mesh) {
+    const PointSet in = selectEncoderInput(model(), mesh, {}, "mesh");
+    return encode(model().params, in.positions, in.offsets);
+  }
+  static Mat<float> decodeGlobal(const RowVec<float>& z) {
+    return decode(model().params, DecoderCodes<float>::global(z), canonical());
+  }
+  /// Mean per-vertex distance of decoded offsets to a mesh, over the rows where keep (empty: all).
+  static double meanError(const Mat<float>& offsets, const Mat<float>& mesh, const std::vector<char>& keep = {}) {
+    const Eigen::VectorXf e = (canonical() + offsets - mesh).rowwise().norm();
+    double sum = 0;
+    long n = 0;
+    for (Index i = 0; i < e.size(); ++i)
+      if (keep.empty() || keep[size_t(i)]) {
+        sum += e[i];
+        ++n;
+      }
+    return sum / double(n);
+  }
+
+  static TempDir* dir_;
+  static io::Model* model_;
+  static std::vector<Mat<float>> train_, val_;
+  TempDir local;
+};
+TempDir* Applications::dir_ = nullptr;
+io::Model* Applications::model_ = nullptr;
+std::vector<Mat<float>> Applications::train_, Applications::val_;
+
+TEST_F(Applications, TheTrainedModelUsesItsCode) {
+  // the fixture must be a model whose decodes depend on the code, or the checks below prove little
+  const Mat<float> a = decodeGlobal(encodeFull(train_[0])), b = decodeGlobal(encodeFull(train_[5]));
+  EXPECT_GT((a - b).rowwise().norm().mean(), 0.05 * (train_[0] - train_[5]).rowwise().norm().mean());
+  double full = 0, mean = 0;
+  for (const Mat<float>& v : train_) {
+    full += meanError(decodeGlobal(encodeFull(v)), v);
+    mean += meanError(Mat<float>::Zero(v.rows(), 3), v);
+  }
+  EXPECT_LT(full, 0.9 * mean);
+}
+
+TEST_F(Applications, DecodeBatchEqualsOneByOneInOrderForOneAndTwoThreads) {
+  std::vector<DecoderCodes<float>> codes;
+  for (size_t i = 0; i < 6; ++i) codes.push_back(DecoderCodes<float>::global(encodeFull(train_[i])));
+  io::Mesh topo = model().canonical;
+  for (size_t threads : {1, 2}) {
+    tbb::global_control limit(tbb::global_control::max_allowed_parallelism, threads);
+    std::vector<size_t> order;
+    std::vector<Mat<float>> got(codes.size());
+    BatchOptions o;
+    o.inFlight = 2;
+    size_t progressCalls = 0;
+    o.progress = [&](size_t done, size_t total) {
+      EXPECT_EQ(total, codes.size());
+      EXPECT_EQ(done, ++progressCalls);
+    };
+    decodeBatch(
+        model().params, codes, topo,
+        [&](size_t i, const io::Mesh& m) {
+          order.push_back(i);
+          got[i] = m.vertices;
+          EXPECT_EQ(m.faces, topo.faces);
+        },
+        o);
+    ASSERT_EQ(order.size(), codes.size());
+    for (size_t i = 0; i < order.size(); ++i) EXPECT_EQ(order[i], i);
+    for (size_t i = 0; i < codes.size(); ++i) {
+      const Mat<float> one = canonical() + decode(model().params, codes[i], canonical());
+      EXPECT_EQ((got[i] - one).cwiseAbs().maxCoeff(), 0.0f) << "code " << i << ", " << threads << " threads";
+    }
+  }
+}
+
+TEST_F(Applications, DecodeBatchRethrowsAWriterError) {
+  std::vector<DecoderCodes<float>> codes(4, DecoderCodes<float>::global(encodeFull(train_[0])));
+  size_t written = 0;
+  expectThrowContaining<IoError>(
+      [&] {
+        decodeBatch(
+            model().params, codes, model().canonical,
+            [&](size_t i, const io::Mesh&) {
+              if (i == 1) throw IoError("disk full");
+              ++written;
+            },
+            {});
+      },
+      "disk full");
+  EXPECT_EQ(written, 1u);
+}
+
+TEST_F(Applications, MixWithOneCodeInEveryBlockEqualsDecodeAndBlocksMatter) {
+  const RowVec<float> a = encodeFull(val_[0]), b = encodeFull(val_[1]);
+  DecoderCodes<float> same;
+  same.tables = {a, a};
+  EXPECT_EQ((decode(model().params, same, canonical()) - decodeGlobal(a)).cwiseAbs().maxCoeff(), 0.0f);
+  DecoderCodes<float> ab, ba;
+  ab.tables = {a, b};
+  ba.tables = {b, a};
+  const Mat<float> mab = decode(model().params, ab, canonical()), mba = decode(model().params, ba, canonical());
+  const double scale = (decodeGlobal(a) - decodeGlobal(b)).rowwise().norm().mean();
+  EXPECT_GT((mab - mba).rowwise().norm().mean(), 1e-3 * scale);
+  EXPECT_GT((mab - decodeGlobal(a)).rowwise().norm().mean(), 1e-3 * scale);
+}
+
+TEST_F(Applications, PerVertexAndRegionCodesAllEqualToOneCodeEqualTheGlobalDecode) {
+  const RowVec<float> a = encodeFull(train_[0]);
+  const Index N = canonical().rows();
+  DecoderCodes<float> perVertex, regions;
+  perVertex.tables = {a.replicate(N, 1)};
+  regions.tables = {a.replicate(3, 1)};
+  for (Index i = 0; i < N; ++i) {
+    perVertex.tokenCode.push_back(int32_t(i));
+    regions.tokenCode.push_back(int32_t(i % 3));
+  }
+  const Mat<float> global = decodeGlobal(a);
+  const float tol = 1e-5f * std::max(1.0f, global.cwiseAbs().maxCoeff());  // float rounding only
+  EXPECT_LT((decode(model().params, perVertex, canonical()) - global).cwiseAbs().maxCoeff(), tol);
+  EXPECT_LT((decode(model().params, regions, canonical()) - global).cwiseAbs().maxCoeff(), tol);
+}
+
+TEST_F(Applications, LocalCodesChangeTheirVerticesMost) {
+  // a different code on the vertices with x > 0: those move towards its decode
+  const RowVec<float> a = encodeFull(val_[0]), b = encodeFull(val_[1]);
+  DecoderCodes<float> local;
+  local.tables = {Mat<float>(2, a.size())};
+  local.tables[0].row(0) = a;
+  local.tables[0].row(1) = b;
+  std::vector<char> right(size_t(canonical().rows()));
+  for (Index i = 0; i < canonical().rows(); ++i) {
+    right[size_t(i)] = canonical()(i, 0) > 0;
+    local.tokenCode.push_back(right[size_t(i)] ? 1 : 0);
+  }
+  const Mat<float> mixed = decode(model().params, local, canonical());
+  const Mat<float> da = decodeGlobal(a), db = decodeGlobal(b);
+  double rightToB = 0, rightToA = 0, leftToA = 0, leftToB = 0;
+  for (Index i = 0; i < canonical().rows(); ++i)
+    if (right[size_t(i)]) {
+      rightToB += (mixed.row(i) - db.row(i)).norm();
+      rightToA += (mixed.row(i) - da.row(i)).norm();
+    } else {
+      leftToA += (mixed.row(i) - da.row(i)).norm();
+      leftToB += (mixed.row(i) - db.row(i)).norm();
+    }
+  EXPECT_LT(rightToB, rightToA);
+  EXPECT_LT(leftToA, leftToB);
+}
+
+TEST_F(Applications, InterpolationEndsReproduceTheEndpointDecodes) {
+  const RowVec<float> a = encodeFull(val_[0]), b = encodeFull(val_[2]);
+  const std::vector<RowVec<float>> codes = interpolateCodes(a, b, 5);
+  ASSERT_EQ(codes.size(), 5u);
+  EXPECT_EQ(codes.front(), a);
+  EXPECT_EQ(codes.back(), b);
+  EXPECT_LT((codes[2] - 0.5f * (a + b)).cwiseAbs().maxCoeff(), 1e-6f);
+  EXPECT_EQ((decodeGlobal(codes.front()) - decodeGlobal(a)).cwiseAbs().maxCoeff(), 0.0f);
+  EXPECT_EQ((decodeGlobal(codes.back()) - decodeGlobal(b)).cwiseAbs().maxCoeff(), 0.0f);
+  expectThrowContaining<ValueError>([&] { interpolateCodes(a, b, 1); }, "at least 2");
+}
+
+TEST_F(Applications, FitImprovesOnTheEncoderAndPerVertexCodesHalveTheGlobalError) {
+  const Mat<float>& target = train_[3];
+  const Mat<float> offsets = target - canonical();
+  const RowVec<float> z = encodeFull(target);
+  FitOptions o;
+  o.iterations = 80;
+  o.tolerance = 0;
+  const double encoderError = meanError(decodeGlobal(z), target);
+  const FitResult perVertex = fitCodes(model().params, z, canonical(), offsets, o, nullptr, true);
+  ASSERT_EQ(perVertex.stages.size(), 2u);
+  const FitStage& global = perVertex.stages[0];
+  EXPECT_EQ(global.name, "global");
+  EXPECT_EQ(global.iterations, 80);
+  EXPECT_EQ(global.stopReason, "iterations");
+  EXPECT_NEAR(global.error.front(), encoderError, 1e-3 * encoderError);  // the loss is the mean error
+  // the global fit's result is the best code of its stage; the second stage starts from it
+  const double globalError = *std::min_element(global.error.begin(), global.error.end());
+  EXPECT_LT(globalError, encoderError);
+  EXPECT_NEAR(perVertex.stages[1].error.front(), globalError, 1e-3 * globalError);
+  EXPECT_EQ(perVertex.codes.tables[0].rows(), canonical().rows());
+  const double perVertexError = meanError(decode(model().params, perVertex.codes, canonical()), target);
+  EXPECT_LE(perVertexError, 0.5 * globalError);
+
+  // per-region codes: between the two
+  std::vector<int32_t> region(size_t(canonical().rows()));
+  for (Index i = 0; i < canonical().rows(); ++i)
+    region[size_t(i)] = (canonical()(i, 0) > 0 ? 1 : 0) + (canonical()(i, 1) > canonical().col(1).mean() ? 2 : 0);
+  const FitResult regions = fitCodes(model().params, z, canonical(), offsets, o, &region);
+  EXPECT_EQ(regions.codes.tables[0].rows(), 4);
+  EXPECT_LE(meanError(decode(model().params, regions.codes, canonical()), target), globalError * 1.0001);
+}
+
+TEST_F(Applications, FitStopsOnToleranceAndTimeAndStartsFromZero) {
+  const Mat<float> offsets = val_[0] - canonical();
+  FitOptions o;
+  o.iterations = 5000;
+  o.tolerance = 0.5;  // 20 iterations must halve the loss: stops early
+  const FitResult r = fitCodes(model().params, RowVec<float>::Zero(model().config().codeSize), canonical(), offsets, o);
+  EXPECT_EQ(r.stages[0].stopReason, "tolerance");
+  EXPECT_LT(r.stages[0].iterations, 5000);
+  FitOptions t;
+  t.iterations = 1000000;
+  t.tolerance = 0;
+  t.timeLimit = 0.3;
+  const FitResult timed = fitCodes(model().params, encodeFull(val_[0]), canonical(), offsets, t);
+  EXPECT_EQ(timed.stages[0].stopReason, "time limit");
+  expectThrowContaining<ShapeError>(
+      [&] { fitCodes(model().params, RowVec<float>::Zero(3), canonical(), offsets, o); }, "initial code has 3");
+  Mat<float> bad = offsets;
+  bad(5, 1) = NAN;
+  expectThrowContaining<ValueError>([&] { fitCodes(model().params, encodeFull(val_[0]), canonical(), bad, o); },
+                                    "NaN");
+}
+
+TEST_F(Applications, PartialEncodingOfTheVisibleHalfStaysWithinTwiceTheFullEncoding) {
+  EncoderSelection half;
+  half.keep.resize(size_t(canonical().rows()));
+  for (Index i = 0; i < canonical().rows(); ++i) half.keep[size_t(i)] = canonical()(i, 0) > 0;
+  double full = 0, partial = 0;
+  for (const Mat<float>& v : val_) {
+    full += meanError(decodeGlobal(encodeFull(v)), v, half.keep);
+    const PointSet in = selectEncoderInput(model(), v, half, "half");
+    EXPECT_LT(in.positions.rows(), model().samples->face.size());
+    EXPECT_GT(in.positions.rows(), 0);
+    EXPECT_GT(in.positions.col(0).minCoeff(), -1e-3f);  // only visible-side samples
+    partial += meanError(decodeGlobal(encode(model().params, in.positions, in.offsets)), v, half.keep);
+  }
+  EXPECT_LE(partial, 2.0 * full);
+}
+
+TEST_F(Applications, SparseLandmarksMarkersAndSubsets) {
+  const Mat<float>& v = val_[0];
+  EncoderSelection lm;
+  lm.vertices = readVertexList(std::string(ST_SOURCE_DIR) + "/data/ict-face/landmarks68.txt", canonical().rows());
+  ASSERT_EQ(lm.vertices.size(), 68u);
+  const PointSet l = selectEncoderInput(model(), v, lm, "landmarks");
+  ASSERT_EQ(l.positions.rows(), 68);
+  EXPECT_EQ(l.positions.row(10), canonical().row(lm.vertices[10]));
+  EXPECT_EQ(l.offsets.row(10), v.row(lm.vertices[10]) - canonical().row(lm.vertices[10]));
+
+  EncoderSelection mk;
+  mk.markers = 160;
+  mk.markerSeed = 3;
+  const PointSet m1 = selectEncoderInput(model(), v, mk, "markers"), m2 = selectEncoderInput(model(), v, mk, "markers");
+  ASSERT_EQ(m1.positions.rows(), 160);
+  EXPECT_EQ(m1.positions, m2.positions);  // one layout per seed
+  mk.markerSeed = 4;
+  EXPECT_NE(selectEncoderInput(model(), v, mk, "markers").positions, m1.positions);
+  // markers inside a mask stay inside it
+  mk.keep.resize(size_t(canonical().rows()));
+  for (Index i = 0; i < canonical().rows(); ++i) mk.keep[size_t(i)] = canonical()(i, 1) > canonical().col(1).mean();
+  const PointSet inside = selectEncoderInput(model(), v, mk, "markers");
+  EXPECT_GT(inside.positions.col(1).minCoeff(), canonical().col(1).mean() - 1e-3f);
+  // markers on the undeformed canonical carry zero offsets; on v, barycentric offsets
+  EXPECT_LT(selectEncoderInput(model(), canonical(), mk, "c").offsets.cwiseAbs().maxCoeff(), 1e-5f);
+
+  EncoderSelection sub;
+  sub.subset = 50;
+  const PointSet s = selectEncoderInput(model(), v, sub, "subset");
+  EXPECT_EQ(s.positions.rows(), 50);
+  EXPECT_TRUE(encode(model().params, s.positions, s.offsets).allFinite());
+  expectThrowContaining<ValueError>(
+      [&] {
+        EncoderSelection both = lm;
+        both.markers = 5;
+        selectEncoderInput(model(), v, both, "both");
+      },
+      "exclude");
+}
+
+TEST_F(Applications, AnotherTopologyEncodesLikeTheCanonicalOne) {
+  // the canonical vertices themselves as "another topology": the vertex tokens
+  const Mat<float>& v = val_[1];
+  const PointSet t = topologyEncoderInput(canonical(), v, {}, "topo");
+  ASSERT_EQ(t.positions.rows(), canonical().rows());
+  EXPECT_EQ(t.offsets, v - canonical());
+  const double viaTopology = meanError(decodeGlobal(encode(model().params, t.positions, t.offsets)), v);
+  const double viaSamples = meanError(decodeGlobal(encodeFull(v)), v);
+  EXPECT_LT(viaTopology, 1.5 * viaSamples);
+  expectThrowContaining<ShapeError>([&] { topologyEncoderInput(canonical(), v.topRows(10), {}, "short.ply"); },
+                                    "short.ply: 10 vertices");
+}
+
+TEST_F(Applications, GroupedDecodingIsExactPerGroupAndFullWhenLarge) {
+  const DecoderCodes<float> c = DecoderCodes<float>::global(encodeFull(val_[0]));
+  const Mat<float>& p = canonical();
+  const Index N = p.rows();
+  EXPECT_EQ((decodeInGroups(model().params, c, p, N, 0, {}) - decode(model().params, c, p)).cwiseAbs().maxCoeff(),
+            0.0f);
+  const Mat<float> g1 = decodeInGroups(model().params, c, p, 1000, 7, {});
+  EXPECT_EQ(g1, decodeInGroups(model().params, c, p, 1000, 7, {}));
+  // each point's result depends on its group: not the full-context decode, but close for a smooth model
+  const double diff = (g1 - decode(model().params, c, p)).rowwise().norm().mean();
+  EXPECT_GT(diff, 0.0);
+  // a decoded subset is its own context: decoding the subset alone equals decodeInGroups with one group
+  const Mat<float> sub = p.topRows(500);
+  EXPECT_EQ((decodeInGroups(model().params, c, sub, 500, 1, {}) - decode(model().params, c, sub)).cwiseAbs().maxCoeff(),
+            0.0f);
+}
+
+TEST_F(Applications, TheCodeDistributionIsStoredAndSampled) {
+  ASSERT_TRUE(model().codeDistribution.has_value());
+  const io::CodeDistribution& d = *model().codeDistribution;
+  EXPECT_EQ(d.mean.size(), model().config().codeSize);
+  EXPECT_EQ(d.covariance.rows(), model().config().codeSize);
+  // it is the Gaussian of the training codes
+  Mat<double> codes(Index(train_.size()), model().config().codeSize);
+  for (size_t i = 0; i < train_.size(); ++i) codes.row(Index(i)) = encodeFull(train_[i]).cast<double>();
+  EXPECT_LT((d.mean - codes.colwise().mean()).cwiseAbs().maxCoeff(), 1e-4 + 1e-3 * d.mean.cwiseAbs().maxCoeff());
+  // sampling: deterministic per seed, and many draws recover the distribution
+  const std::vector<RowVec<float>> s1 = sampleCodes(d, 4, 5, 1.0), s2 = sampleCodes(d, 4, 5, 1.0);
+  EXPECT_EQ(s1[3], s2[3]);
+  EXPECT_NE(sampleCodes(d, 4, 6, 1.0)[3], s1[3]);
+  const std::vector<RowVec<float>> zero = sampleCodes(d, 2, 5, 0.0);
+  EXPECT_LT((zero[1].cast<double>() - d.mean).cwiseAbs().maxCoeff(), 1e-5);
+  const std::vector<RowVec<float>> many = sampleCodes(d, 20000, 1, 1.0);
+  Mat<double> m(Index(many.size()), d.mean.size());
+  for (size_t i = 0; i < many.size(); ++i) m.row(Index(i)) = many[i].cast<double>();
+  const io::CodeDistribution back = fitCodeDistribution(m);
+  const double sd = std::sqrt(d.covariance.diagonal().maxCoeff());
+  EXPECT_LT((back.mean - d.mean).cwiseAbs().maxCoeff(), 0.05 * sd);
+  EXPECT_LT((back.covariance - d.covariance).cwiseAbs().maxCoeff(), 0.05 * sd * sd);
+  // and it survives the model file
+  const io::Model again = io::modelFromBytes(io::serializeSafetensors(io::modelToSafetensors(model())), "m");
+  ASSERT_TRUE(again.codeDistribution.has_value());
+  EXPECT_LT((again.codeDistribution->covariance - d.covariance).cwiseAbs().maxCoeff(), 1e-6 * sd * sd + 1e-12);
+}
+
+TEST_F(Applications, TheModelReaderChecksTheCodeDistribution) {
+  io::SafetensorsFile f = io::modelToSafetensors(model());
+  const int C = model().config().codeSize;
+  auto without = [&](const std::string& name) {
+    io::SafetensorsFile g;
+    g.metadata = f.metadata;
+    for (const io::StTensor& t : f.tensors)
+      if (t.name != name) g.tensors.push_back(t);
+    return io::serializeSafetensors(g);
+  };
+  expectThrowContaining<FormatError>([&] { io::modelFromBytes(without("statistics.code_mean"), "m.st"); },
+                                     "must come together");
+  for (io::StTensor& t : f.tensors)
+    if (t.name == "statistics.code_covariance") {
+      std::vector<float> v = t.as<float>();
+      v[1] += 1.0f;  // (0, 1) != (1, 0)
+      std::memcpy(t.bytes.data(), v.data(), v.size() * sizeof(float));
+    }
+  expectThrowContaining<FormatError>([&] { io::modelFromBytes(io::serializeSafetensors(f), "m.st"); },
+                                     "not symmetric");
+  EXPECT_EQ(C, model().config().codeSize);
+}
+
+TEST_F(Applications, MasksListsAndRegionFilesNameTheirErrors) {
+  auto write = [&](const std::string& name, const std::string& text) {
+    std::ofstream(local.file(name)) << text;
+    return local.file(name);
+  };
+  EXPECT_EQ(readVertexList(write("a.txt", "# c\n3\n\n1 # one\n"), 5), (std::vector<Index>{3, 1}));
+  expectThrowContaining<FormatError>([&] { readVertexList(write("b.txt", "1\n1\n"), 5); }, "b.txt:2: duplicate");
+  expectThrowContaining<FormatError>([&] { readVertexList(write("c.txt", "7\n"), 5); }, "c.txt:1: vertex index 7");
+  expectThrowContaining<FormatError>([&] { readVertexList(write("d.txt", "x\n"), 5); }, "not a vertex index");
+  expectThrowContaining<FormatError>([&] { readVertexList(write("e.txt", "# nothing\n"), 5); }, "selects no vertex");
+
+  const Regions r = readRegions(write("r.json", R"({"regions": {"left": [0, 1], "right": [3]}})"), 5);
+  EXPECT_EQ(r.names, (std::vector<std::string>{"left", "right", "rest"}));
+  EXPECT_EQ(r.ofVertex, (std::vector<int32_t>{0, 0, 2, 1, 2}));
+  expectThrowContaining<FormatError>(
+      [&] { readRegions(write("o.json", R"({"regions": {"a": [0, 1], "b": [1]}})"), 5); },
+      "o.json: vertex 1 is in regions 'a' and 'b'");
+  expectThrowContaining<FormatError>([&] { readRegions(write("n.json", R"({"regions": {"a": [9]}})"), 5); },
+                                     "holds vertex 9 outside");
+  expectThrowContaining<FormatError>([&] { readRegions(write("s.json", R"({"regions": {"rest": [1]}})"), 5); },
+                                     "reserved");
+  expectThrowContaining<FormatError>([&] { readRegions(write("j.json", R"({"regions": [1]})"), 5); }, "expected");
+  expectThrowContaining<FormatError>([&] { readRegions(write("k.json", "{"), 5); }, "not valid JSON");
+
+  expectThrowContaining<ValueError>([] { checkOutputName("../x", "codes.json"); }, "cannot be a file name");
+  expectThrowContaining<ValueError>([] { checkOutputName("..", "codes.json"); }, "cannot be a file name");
+  checkOutputName("frame_0001", "codes.json");
+}
+
+TEST_F(Applications, SubMeshKeepsTheFacesInsideAndReindexes) {
+  io::Mesh m;
+  m.vertices = Mat<float>::Random(5, 3);
+  m.faces.resize(3, 3);
+  m.faces << 0, 1, 2, 1, 3, 4, 2, 3, 4;
+  const io::Mesh s = subMesh(m, {0, 1, 1, 1, 1});
+  ASSERT_EQ(s.vertices.rows(), 4);
+  EXPECT_EQ(s.vertices.row(0), m.vertices.row(1));
+  ASSERT_EQ(s.faces.rows(), 2);
+  EXPECT_EQ(s.faces.row(0), (Eigen::Matrix<int32_t, 1, 3>() << 0, 2, 3).finished());
+}
+
+}  // namespace
+}  // namespace st::pipeline
