@@ -12,6 +12,7 @@
 #include "io/model_file.h"
 #include "model/errors.h"
 #include "model/network.h"
+#include "pipeline/applications.h"
 #include "pipeline/model_input.h"
 
 namespace st::pipeline {
@@ -28,8 +29,25 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   for (const io::ManifestScan& s : man.scans)
     if (o.split == "all" || s.split == o.split) scans.push_back(&s);
   if (scans.empty()) throw ValueError(o.manifest + ": no scans in split '" + o.split + "'");
+  if (o.limit < 0 || o.fitIterations < 0 || o.contextSize < 0 || o.markers < 0 || o.points < 0)
+    throw ValueError("--limit, --fit, --context-size, --markers and --points must be non-negative");
+  if (o.markerSeed < 0 || o.pointsSeed < 0) throw ValueError("seeds must be non-negative");
+  if (o.limit > 0 && size_t(o.limit) < scans.size()) {
+    std::vector<const io::ManifestScan*> some;
+    for (size_t i = 0; i < size_t(o.limit); ++i) some.push_back(scans[i * scans.size() / size_t(o.limit)]);
+    scans = some;
+  }
+  const Index V = m.canonical.vertices.rows();
+  EncoderSelection sel;
+  if (!o.mask.empty()) sel.keep = readVertexMask(o.mask, V);
+  if (!o.landmarks.empty()) sel.vertices = readVertexList(o.landmarks, V);
+  sel.markers = o.markers;
+  sel.markerSeed = uint64_t(o.markerSeed);
+  sel.subset = o.points;
+  sel.subsetSeed = uint64_t(o.pointsSeed);
   ChunkOptions chunk;
   chunk.chunk = o.chunk;
+  double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
   Workspace<float> ws;
   std::vector<float> errors;  // mm, every vertex of every scan
   nlohmann::json rows = nlohmann::json::array();
@@ -38,11 +56,27 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     const io::ManifestScan& s = *scans[i];
     io::Mesh mesh = io::readMesh(s.resolved);
     mesh.vertices *= float(toModel);
-    const PointSet in = encoderInput(m, mesh.vertices, nullptr, s.resolved);
-    const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
-    const Mat<float> off = decode(m.params, DecoderCodes<float>::global(z), m.canonical.vertices, chunk, &ws);
+    const PointSet in = selectEncoderInput(m, mesh.vertices, sel, s.resolved);
+    tokens += double(in.positions.rows());
+    RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
+    if (o.fitIterations > 0) {
+      FitOptions fo;
+      fo.iterations = o.fitIterations;
+      fo.chunk = chunk;
+      const FitResult fit = fitCodes(m.params, z, m.canonical.vertices, mesh.vertices - m.canonical.vertices, fo);
+      z = fit.codes.tables[0];
+      fitSeconds += fit.seconds;
+    }
+    const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
+    const Mat<float> off = o.contextSize > 0
+                               ? decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i, chunk)
+                               : decode(m.params, codes, m.canonical.vertices, chunk, &ws);
     if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
     const Eigen::VectorXf e = ((m.canonical.vertices + off - mesh.vertices).rowwise().norm() * float(modelMm));
+    for (Index v = 0; !sel.keep.empty() && v < V; ++v) {
+      (sel.keep[size_t(v)] ? visibleSum : hiddenSum) += e[v];
+      (sel.keep[size_t(v)] ? visibleCount : hiddenCount) += 1;
+    }
     const size_t first = errors.size();
     errors.insert(errors.end(), e.data(), e.data() + e.size());
     double sum = 0, sq = 0, worst = 0;
@@ -78,15 +112,32 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   r.medianMm = quantile(0.5);
   r.p95Mm = quantile(0.95);
   r.maxMm = double(*std::max_element(errors.begin(), errors.end()));
+  r.encoderPoints = tokens / double(scans.size());
+  r.fitSecondsPerScan = fitSeconds / double(scans.size());
+  if (visibleCount > 0) r.visibleMeanMm = visibleSum / visibleCount;
+  if (hiddenCount > 0) r.hiddenMeanMm = hiddenSum / hiddenCount;
   std::printf("evaluate: %zu scans (%s), %zu vertices: mean %.4f mm, median %.4f mm, std %.4f mm, p95 %.4f mm, "
-              "max %.4f mm\n",
-              r.scans, o.split.c_str(), r.vertices, r.meanMm, r.medianMm, r.stdMm, r.p95Mm, r.maxMm);
+              "max %.4f mm; %.0f encoder points\n",
+              r.scans, o.split.c_str(), r.vertices, r.meanMm, r.medianMm, r.stdMm, r.p95Mm, r.maxMm, r.encoderPoints);
+  if (visibleCount > 0)
+    std::printf("evaluate: masked-in (visible) vertices mean %.4f mm, the others (completed) %.4f mm\n",
+                r.visibleMeanMm, r.hiddenMeanMm);
+  if (o.fitIterations > 0)
+    std::printf("evaluate: fit of %ld iterations: %.2f s per scan\n", o.fitIterations, r.fitSecondsPerScan);
   if (!o.json.empty()) {
     const nlohmann::json j{{"model", o.model},       {"manifest", o.manifest}, {"split", o.split},
                            {"scans", r.scans},       {"vertices", r.vertices}, {"mean_mm", r.meanMm},
                            {"median_mm", r.medianMm}, {"std_mm", r.stdMm},      {"p95_mm", r.p95Mm},
-                           {"max_mm", r.maxMm},       {"per_scan", rows}};
-    const std::string text = j.dump(1) + "\n";
+                           {"max_mm", r.maxMm},       {"encoder_points", r.encoderPoints},
+                           {"per_scan", rows}};
+    nlohmann::json out = j;
+    if (visibleCount > 0) {
+      out["visible_mean_mm"] = r.visibleMeanMm;
+      out["hidden_mean_mm"] = r.hiddenMeanMm;
+    }
+    if (o.fitIterations > 0) out["fit_seconds_per_scan"] = r.fitSecondsPerScan;
+    if (o.contextSize > 0) out["context_size"] = o.contextSize;
+    const std::string text = out.dump(1) + "\n";
     io::AtomicFile f(o.json);
     f.write(text.data(), text.size());
     f.commit();

@@ -3,6 +3,10 @@
 // encoder set and decoded at every canonical vertex; the error of a vertex is
 // the Euclidean distance to the scan's vertex, in mm. Statistics run over all
 // vertices of all selected scans; the JSON holds them and a row per scan.
+// The encoder input can be partial (--mask: then the error is also split into
+// the visible and the hidden vertices), sparse (--landmarks, --markers) or a
+// subset (--points); codes can be refined by fitting (--fit) and decoding can
+// use the paper's fixed-size groups (--context-size).
 #pragma once
 #include <string>
 
@@ -11,11 +15,20 @@ namespace st::pipeline {
 struct EvaluateOptions {
   std::string model, manifest, split = "all", json;
   long chunk = 256;
+  long limit = 0;  ///< at most this many scans, evenly spread (0: all)
+  // What the encoder sees (as for encode; applications.h's EncoderSelection)
+  std::string mask, landmarks;
+  long markers = 0, markerSeed = 0, points = 0, pointsSeed = 0;
+  long fitIterations = 0;  ///< > 0: refine each code by fit (global) for this many iterations
+  long contextSize = 0;    ///< > 0: decode in random groups of this size (the paper's chunked decoding)
 };
 
 struct EvaluateResult {
   size_t scans = 0, vertices = 0;
   double meanMm = 0, medianMm = 0, stdMm = 0, p95Mm = 0, maxMm = 0;
+  double visibleMeanMm = -1, hiddenMeanMm = -1;  ///< with a mask: over the masked-in / -out vertices
+  double encoderPoints = 0;                       ///< mean tokens per encode
+  double fitSecondsPerScan = 0;
 };
 
 EvaluateResult runEvaluate(const EvaluateOptions& options);

@@ -406,11 +406,23 @@ std::vector<Command> commands() {
                }});
   c.push_back({"evaluate",
                "per-vertex reconstruction error of a model on a manifest's scans, in mm",
-               "evaluate --model M --manifest F [--split train|val|test|all] [--json OUT]",
+               "evaluate --model M --manifest F [--split train|val|test|all] [--json OUT] [--limit N] "
+               "[--mask IDS.txt] [--landmarks IDS.txt | --markers N] [--points N] [--fit N] [--context-size N]",
                {{"--model", "M", "model file", true},
                 {"--manifest", "F", "scans in the model's canonical topology", true},
                 {"--split", "NAME", "train, val, test or all (default all)", false},
                 {"--json", "OUT", "statistics and per-scan rows as JSON", false},
+                {"--limit", "N", "at most N scans, evenly spread (default: all)", false},
+                {"--mask", "IDS.txt", "partial input: encode only these vertices; errors split visible / completed",
+                 false},
+                {"--landmarks", "IDS.txt", "sparse input: these vertices only (e.g. data/ict-face/landmarks68.txt)",
+                 false},
+                {"--markers", "N", "sparse input: N dart-thrown markers (inside --mask)", false},
+                {"--marker-seed", "S", "seed of the marker layout (default 0)", false},
+                {"--points", "N", "a random subset of N encoder points", false},
+                {"--points-seed", "S", "seed of that subset (default 0)", false},
+                {"--fit", "N", "refine every code by N iterations of fit (reports the time per scan)", false},
+                {"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
                  pipeline::EvaluateOptions o;
@@ -419,6 +431,15 @@ std::vector<Command> commands() {
                  if (a.count("--split")) o.split = get(a, "--split");
                  o.json = get(a, "--json");
                  o.chunk = toLong(a, "--chunk", 256);
+                 o.limit = toLong(a, "--limit", 0);
+                 o.mask = get(a, "--mask");
+                 o.landmarks = get(a, "--landmarks");
+                 o.markers = toLong(a, "--markers", 0);
+                 o.markerSeed = toLong(a, "--marker-seed", 0);
+                 o.points = toLong(a, "--points", 0);
+                 o.pointsSeed = toLong(a, "--points-seed", 0);
+                 o.fitIterations = toLong(a, "--fit", 0);
+                 o.contextSize = toLong(a, "--context-size", 0);
                  pipeline::runEvaluate(o);
                }});
   c.push_back({"prepare",

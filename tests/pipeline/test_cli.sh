@@ -202,6 +202,14 @@ cmp -s "$tmp/da.ply" "$tmp/batch/frame_0000.ply" && cmp -s "$tmp/da.ply" "$tmp/b
   ok || bad "decode-batch differs from decode"
 expect_error "'../evil' cannot be a file name" "$tmp/batch2" -- "$st" decode-batch --model "$tm" \
   --codes "$tmp/badname.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch2"
+"$st" evaluate --model "$tm" --manifest "$tmp/ict/manifest.json" --split val --mask "$tmp/right.txt" --fit 3 \
+  --landmarks "$data/landmarks68.txt" 2>/dev/null >/dev/null && bad "evaluate accepted --mask with --landmarks" || ok
+"$st" evaluate --model "$tm" --manifest "$tmp/ict/manifest.json" --split val --mask "$tmp/right.txt" --fit 3 \
+  --limit 2 --json "$tmp/ev.json" 2>/dev/null | grep -q "masked-in (visible) vertices mean" && ok || bad "evaluate --mask"
+grep -q '"visible_mean_mm"' "$tmp/ev.json" && grep -q '"fit_seconds_per_scan"' "$tmp/ev.json" && grep -q '"scans": 2' \
+  "$tmp/ev.json" && ok || bad "evaluate --mask --fit --limit JSON"
+"$st" evaluate --model "$tm" --manifest "$tmp/ict/manifest.json" --split val --markers 50 --context-size 3000 \
+  2>/dev/null | grep -q "50 encoder points" && ok || bad "evaluate --markers --context-size"
 expect_error "--format must be ply or obj" "$tmp/batch3" -- "$st" decode-batch --model "$tm" \
   --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch3" --format stl
 
