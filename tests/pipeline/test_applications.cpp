@@ -5,6 +5,7 @@
 #include <tbb/global_control.h>
 
 #include <algorithm>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -26,6 +27,16 @@ namespace {
 using st::test::expectThrowContaining;
 using st::test::TempDir;
 
+/// ST_TEST_QUICK=1 (the ASan/UBSan pass of scripts/test): the fixture trains a
+/// few steps only and the checks of what a well-trained model achieves are
+/// skipped (the Release pass runs them); everything else runs.
+bool quick() {
+  const char* q = std::getenv("ST_TEST_QUICK");
+  return q && std::string(q) == "1";
+}
+#define ST_NEEDS_TRAINED_MODEL() \
+  if (quick()) GTEST_SKIP() << "a quality check: needs the fully trained fixture (ST_TEST_QUICK is set)"
+
 /// One small model trained on a small ICT-bench set, shared by every test here.
 class Applications : public ::testing::Test {
  protected:
@@ -42,7 +53,7 @@ class Applications : public ::testing::Test {
     o.data = p.out;
     o.out = dir_->file("model.safetensors");
     o.config = dir_->file("small.json");
-    o.steps = 600;
+    o.steps = quick() ? 30 : 600;
     o.batch = 4;
     o.encoderSamples = 400;
     o.decoderPoints = 600;
@@ -96,6 +107,7 @@ io::Model* Applications::model_ = nullptr;
 std::vector<Mat<float>> Applications::train_, Applications::val_;
 
 TEST_F(Applications, TheTrainedModelUsesItsCode) {
+  ST_NEEDS_TRAINED_MODEL();
   // the fixture must be a model whose decodes depend on the code, or the checks below prove little
   const Mat<float> a = decodeGlobal(encodeFull(train_[0])), b = decodeGlobal(encodeFull(train_[5]));
   EXPECT_GT((a - b).rowwise().norm().mean(), 0.05 * (train_[0] - train_[5]).rowwise().norm().mean());
@@ -226,6 +238,7 @@ TEST_F(Applications, InterpolationEndsReproduceTheEndpointDecodes) {
 }
 
 TEST_F(Applications, FitImprovesOnTheEncoderAndPerVertexCodesHalveTheGlobalError) {
+  ST_NEEDS_TRAINED_MODEL();
   const Mat<float>& target = train_[3];
   const Mat<float> offsets = target - canonical();
   const RowVec<float> z = encodeFull(target);
@@ -271,6 +284,13 @@ TEST_F(Applications, FitStopsOnToleranceAndTimeAndStartsFromZero) {
   t.timeLimit = 0.3;
   const FitResult timed = fitCodes(model().params, encodeFull(val_[0]), canonical(), offsets, t);
   EXPECT_EQ(timed.stages[0].stopReason, "time limit");
+  // two iterations per stage: the per-vertex path runs (also under the sanitizers) and never ends worse
+  FitOptions two;
+  two.iterations = 2;
+  const FitResult pv = fitCodes(model().params, encodeFull(val_[0]), canonical(), offsets, two, nullptr, true);
+  ASSERT_EQ(pv.stages.size(), 2u);
+  EXPECT_EQ(pv.stages[1].iterations, 2);
+  EXPECT_LE(*std::min_element(pv.stages[1].error.begin(), pv.stages[1].error.end()), pv.stages[1].error.front());
   expectThrowContaining<ShapeError>(
       [&] { fitCodes(model().params, RowVec<float>::Zero(3), canonical(), offsets, o); }, "initial code has 3");
   Mat<float> bad = offsets;
@@ -280,6 +300,7 @@ TEST_F(Applications, FitStopsOnToleranceAndTimeAndStartsFromZero) {
 }
 
 TEST_F(Applications, PartialEncodingOfTheVisibleHalfStaysWithinTwiceTheFullEncoding) {
+  ST_NEEDS_TRAINED_MODEL();
   EncoderSelection half;
   half.keep.resize(size_t(canonical().rows()));
   for (Index i = 0; i < canonical().rows(); ++i) half.keep[size_t(i)] = canonical()(i, 0) > 0;
