@@ -12,6 +12,7 @@
 #include "model/adamw.h"
 #include "model/init.h"
 #include "model/network.h"
+#include "pipeline/applications.h"
 
 namespace st {
 namespace {
@@ -96,6 +97,30 @@ void BM_DecodeLarge(benchmark::State& state) {
   state.counters["points_per_second"] = benchmark::Counter(double(n), benchmark::Counter::kIsIterationInvariantRate);
 }
 BENCHMARK(BM_DecodeLarge)->Arg(4000000)->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+
+/// decode-batch: 32 codes x an ICT-size topology (11,248 points), through the
+/// flow graph (concurrent decodes) against a plain loop of decodes; rates in meshes/s.
+void BM_DecodeBatch(benchmark::State& state) {
+  const Parameters<float> p = defaultModel();
+  io::Mesh topo;
+  topo.vertices = randomPoints(11248, 7, 1.0);
+  std::vector<DecoderCodes<float>> codes;
+  for (int i = 0; i < 32; ++i) {
+    const Mat<float> z = randomPoints(22, 10 + uint64_t(i), 1.0);  // 66 numbers
+    codes.push_back(DecoderCodes<float>::global(Eigen::Map<const RowVec<float>>(z.data(), 64)));
+  }
+  const bool graph = state.range(0) == 1;
+  for (auto _ : state) {
+    if (graph) {
+      pipeline::decodeBatch(p, codes, topo, [](size_t, const io::Mesh& m) { benchmark::DoNotOptimize(m.vertices.data()); }, {});
+    } else {
+      Workspace<float> ws;
+      for (const auto& c : codes) benchmark::DoNotOptimize(decode(p, c, topo.vertices, {}, &ws).data());
+    }
+  }
+  state.counters["meshes_per_s"] = benchmark::Counter(double(codes.size()) * double(state.iterations()), benchmark::Counter::kIsRate);
+}
+BENCHMARK(BM_DecodeBatch)->ArgNames({"graph"})->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
 
 }  // namespace
 }  // namespace st
