@@ -264,9 +264,11 @@ class Block {
   /// Rows >= activeRows of dXout must be zero. Adds parameter gradients to
   /// gradBlock (the block's range of the gradient buffer) and, when modulated,
   /// modulation gradients to dmod (K x w).
+  /// wantParams false: only the input and modulation gradients (code fitting); the
+  /// weight-gradient GEMMs, half the arithmetic, are skipped.
   void backward(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>& att, const TilePlan& plan,
                 Index activeRows, Mat<T>& dX, T* gradBlock, Mat<T>* dmod, Mat<T>& dXres, Mat<T>& dV,
-                Arena<T>& ar) const {
+                Arena<T>& ar, bool wantParams = true) const {
     const Index w = c_.width, dh = c_.headDim(), blockSize = s_.end - s_.begin;
     T* slabGrad = ar.zeros("block.grad", size_t(plan.slabs * blockSize));
     std::vector<Mat<T>> dP(plan.slabs, Mat<T>::Zero(w, dh));
@@ -285,13 +287,15 @@ class Block {
       forwardTile(W, n, att);
       auto d = W.d.topRows(n);
       d = dX.middleRows(b, n);
-      residualBranchBackward(W, n, d, W.u2, W.xh2, W.rs2, W.a2, W.h2, W.y2, s_.gamma2, s_.mlp0, s_.mlp1, s_.norm2, G);
-      residualBranchBackward(W, n, d, W.u3, W.xh3, W.rs3, W.a3, W.h3, W.y3, s_.gamma3, s_.lpi0, s_.lpi1, s_.norm3, G);
+      residualBranchBackward(W, n, d, W.u2, W.xh2, W.rs2, W.a2, W.h2, W.y2, s_.gamma2, s_.mlp0, s_.mlp1, s_.norm2, G,
+                             wantParams);
+      residualBranchBackward(W, n, d, W.u3, W.xh3, W.rs3, W.a3, W.h3, W.y3, s_.gamma3, s_.lpi0, s_.lpi1, s_.norm3, G,
+                             wantParams);
       // attention: x1 = xin + gamma1 * (O Wp^T + bp)
       ops::addColumnDots(G.v(s_.gamma1, w), d, W.z.topRows(n));
       auto dz = W.du.topRows(n);
       dz = d.array().rowwise() * vecOf(P_, s_.gamma1, w).array();
-      ops::linearBackwardParams<T>(W.o.topRows(n), dz, G.W(s_.proj), G.b(s_.proj));
+      if (wantParams) ops::linearBackwardParams<T>(W.o.topRows(n), dz, G.W(s_.proj), G.b(s_.proj));
       auto dO = W.dy.topRows(n);
       ops::linearBackwardInput<T>(dz, weightOf(P_, s_.proj), dO);
       ops::xcaBackwardTile<T>(dO, W.v.topRows(n), att.A, dP[slab], dV.middleRows(b, n));
@@ -314,7 +318,7 @@ class Block {
       dqkv.leftCols(w) = W.dq.topRows(n);
       dqkv.middleCols(w, w) = W.dk.topRows(n);
       dqkv.rightCols(w) = dV.middleRows(b, n);
-      ops::linearBackwardParams<T>(W.y1.topRows(n), dqkv, G.W(s_.qkv), G.b(s_.qkv));
+      if (wantParams) ops::linearBackwardParams<T>(W.y1.topRows(n), dqkv, G.W(s_.qkv), G.b(s_.qkv));
       auto dy1 = W.dy.topRows(n);
       ops::linearBackwardInput<T>(dqkv, weightOf(P_, s_.qkv), dy1);
       auto g1 = G.v(s_.norm1.weight, w);
@@ -391,17 +395,17 @@ class Block {
   void residualBranchBackward(Work<T>& W, Index n, Eigen::Ref<Mat<T>> d, const Mat<T>& u, const Mat<T>& xh,
                               const RowVec<T>& rs, Mat<T>& a, const Mat<T>& h, const Mat<T>& y, Index gamma,
                               const LinearSlot& l0, const LinearSlot& l1, const NormSlot& norm,
-                              const GradView<T>& G) const {
+                              const GradView<T>& G, bool wantParams) const {
     const Index w = c_.width, hid = l0.out;
     ops::addColumnDots(G.v(gamma, w), d, u.topRows(n));
     auto du = W.du.topRows(n);
     du = d.array().rowwise() * vecOf(P_, gamma, w).array();
-    ops::linearBackwardParams<T>(h.topRows(n), du, G.W(l1), G.b(l1));
+    if (wantParams) ops::linearBackwardParams<T>(h.topRows(n), du, G.W(l1), G.b(l1));
     auto dh = W.dhid.topRows(n).leftCols(hid);
     ops::linearBackwardInput<T>(du, weightOf(P_, l1), dh);
     auto da = a.topRows(n);
     ops::geluBackward<T>(da, dh, da);
-    ops::linearBackwardParams<T>(y.topRows(n), da, G.W(l0), G.b(l0));
+    if (wantParams) ops::linearBackwardParams<T>(y.topRows(n), da, G.W(l0), G.b(l0));
     auto dy = W.dy.topRows(n);
     ops::linearBackwardInput<T>(da, weightOf(P_, l0), dy);
     auto gg = G.v(norm.weight, w);
@@ -741,6 +745,7 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     att.push_back(blk.attention(X(bi), mod, plan, ar));
     blk.apply(X(bi), mod, att.back(), plan, N, X(bi + 1), ar);
   }
+  const bool wantParams = paramGrad != nullptr;  // false: code gradients only (fitting)
   std::vector<T> ownGrad;
   if (backward && !paramGrad) {
     ownGrad.assign(size_t(L.size()), T(0));
@@ -796,10 +801,10 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     Block<T> blk(P, s, c);
     dmod[size_t(bi)] = Mat<T>::Zero(st.mod[size_t(bi)].rows(), w);
     blk.backward(X(size_t(bi)), modulationOf(st, codes, size_t(bi)), att[size_t(bi)], plan, N, dX, paramGrad + s.begin,
-                 &dmod[size_t(bi)], dXres, dV, ar);
+                 &dmod[size_t(bi)], dXres, dV, ar, wantParams);
   }
-  // Position MLP.
-  {
+  // Position MLP (its gradient only feeds its own parameters).
+  if (wantParams) {
     const Index pBegin = L.decPosition[0].weight, pEnd = L.decStyle[0].weight;
     const Index pSize = pEnd - pBegin;
     T* pg = ar.zeros("position.grad", size_t(plan.slabs * pSize));

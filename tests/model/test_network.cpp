@@ -73,6 +73,11 @@ TEST(Network, CodeGradientsForGlobalMixedAndLocalCodes) {
       auto f = [&] {
         return decoderLossAndGradient<double>(p, codes, pos, target, nullptr, nullptr, 0.0, opt, nullptr, kind);
       };
+      // without parameter gradients (code fitting skips their GEMMs): the same code gradients
+      std::vector<MatD> codeOnly;
+      decoderLossAndGradient<double>(p, codes, pos, target, nullptr, &codeOnly, 1.0, opt, nullptr, kind);
+      for (size_t t = 0; t < codes.tables.size(); ++t)
+        EXPECT_LT((codeOnly[t] - cg[t]).cwiseAbs().maxCoeff(), 1e-12 * (1 + cg[t].cwiseAbs().maxCoeff()));
       for (size_t t = 0; t < codes.tables.size(); ++t) {
         MatD& tab = codes.tables[t];
         const auto num = numericGradient(f, tab.data(), size_t(tab.size()));
