@@ -10,5 +10,6 @@ add_library(st_io
   linear_model.cpp
   manifest.cpp
   dataset_store.cpp
+  exr.cpp
 )
-target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json st_warnings)
+target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json OpenEXR::OpenEXR st_warnings)

@@ -11,6 +11,7 @@ add_executable(st_tests
   io/test_manifest.cpp
   io/test_embree.cpp
   io/test_code_json.cpp
+  io/test_exr.cpp
   pipeline/test_synth.cpp
   pipeline/test_prepare.cpp
   pipeline/test_train.cpp
