@@ -4,6 +4,8 @@
 What is kept (see data/ict-face/README.md):
 - neutral.ply: the face + head-and-neck region's neutral mesh, triangulated
   (each quad split along its 0-2 diagonal), float32, millimetres;
+- neutral_uv.obj: the same mesh with its UV layout (one texture coordinate
+  per corner; the layout has seams);
 - identity/ and expression/: the first 10 identity modes and 12 expression
   blendshapes as full meshes (neutral + mode), float32 PLY, millimetres;
 - ict-face-model.safetensors: the whole linear model for `synth ict`:
@@ -38,6 +40,32 @@ def read_obj(path):
                 for j in range(1, len(idx) - 1):
                     faces.append([idx[0], idx[j], idx[j + 1]])
     return np.array(verts, np.float32), np.array(faces, np.int32)
+
+
+def write_uv_obj(src_obj, path, comment, verts_mm):
+    """The neutral with its UV layout: the same vertices (mm) and triangles as
+    neutral.ply (each polygon fanned from its first corner), with one
+    texture coordinate per corner (the layout has seams)."""
+    uvs, tris = [], []
+    with open(src_obj) as f:
+        for line in f:
+            parts = line.split()
+            if not parts:
+                continue
+            if parts[0] == "vt":
+                uvs.append([float(x) for x in parts[1:3]])
+            elif parts[0] == "f":
+                corners = [(int(p.split("/")[0]), int(p.split("/")[1])) for p in parts[1:]]
+                for j in range(1, len(corners) - 1):
+                    tris.append([corners[0], corners[j], corners[j + 1]])
+    with open(path, "w") as f:
+        f.write("# " + comment + "\n")
+        for v in verts_mm:  # the float32 values of neutral.ply, printed exactly
+            f.write("v %.9g %.9g %.9g\n" % tuple(float(x) for x in v))
+        for t in uvs:
+            f.write("vt %.9g %.9g\n" % tuple(t))
+        for t in tris:
+            f.write("f " + " ".join("%d/%d" % c for c in t) + "\n")
 
 
 def read_ply_vertices(path):
@@ -75,6 +103,8 @@ def main():
     verts, faces = read_obj(os.path.join(src, "neutral.obj"))
     note = "ICT-FaceKit (MIT), face+head region, units mm"
     write_ply(os.path.join(dst, "neutral.ply"), verts * 10.0, faces, note + ", triangulated")
+    write_uv_obj(os.path.join(src, "neutral.obj"), os.path.join(dst, "neutral_uv.obj"),
+                 note + ", triangulated like neutral.ply, with its UV layout", verts * 10.0)
     for k in range(10):
         v = read_ply_vertices(os.path.join(src, "identity", f"identity{k:03d}.ply"))
         assert v.shape == verts.shape

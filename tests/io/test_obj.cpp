@@ -81,3 +81,23 @@ TEST(Obj, RejectsJunk) {
 
 }  // namespace
 }  // namespace st::io
+
+namespace st::io {
+namespace {
+
+TEST(Obj, TheBundledUvLayoutIsTheNeutralWithTwoUdimTiles) {
+  const std::string dir = std::string(ST_SOURCE_DIR) + "/data/ict-face/";
+  const Mesh uv = readMesh(dir + "neutral_uv.obj"), ply = readMesh(dir + "neutral.ply");
+  ASSERT_EQ(uv.vertices.rows(), ply.vertices.rows());
+  EXPECT_EQ(uv.vertices, ply.vertices);  // both float32 of the same millimetre values
+  EXPECT_EQ(uv.faces, ply.faces);        // the same triangulation
+  ASSERT_EQ(uv.faceTexcoords.rows(), uv.faces.rows());
+  EXPECT_GT(uv.texcoords.rows(), uv.vertices.rows());  // seams: more corners' UVs than vertices
+  EXPECT_GE(uv.texcoords.minCoeff(), 0.0f);
+  EXPECT_LT(uv.texcoords.col(0).maxCoeff(), 2.0f);  // u in [0, 2): UDIM tiles 1001 and 1002
+  EXPECT_GT(uv.texcoords.col(0).maxCoeff(), 1.0f);
+  EXPECT_LT(uv.texcoords.col(1).maxCoeff(), 1.0f);
+}
+
+}  // namespace
+}  // namespace st::io
