@@ -18,6 +18,7 @@
 #include "model/errors.h"
 #include "pipeline/applications.h"
 #include "pipeline/commands.h"
+#include "pipeline/displacement.h"
 
 namespace st::pipeline {
 
@@ -270,6 +271,58 @@ void runCodeDistribution(const CodeDistributionOptions& o) {
   const std::string out = o.out.empty() ? o.model : o.out;
   io::saveModel(out, m);
   std::fprintf(stderr, "code-distribution: the Gaussian of %zu codes -> %s\n", n, out.c_str());
+}
+
+void runExportOffsets(const ExportOffsetsOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
+  const io::Mesh uv = io::readMesh(o.uvMesh);
+  if (uv.vertices.rows() != m.canonical.vertices.rows())
+    throw ShapeError(o.uvMesh + ": " + std::to_string(uv.vertices.rows()) + " vertices, the model's canonical has " +
+                     std::to_string(m.canonical.vertices.rows()) + " (the UV mesh must be in the canonical topology)");
+  if (o.resolution < 1 || o.resolution > 16384) throw ValueError("--resolution must be in 1..16384");
+  if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
+  io::ExrWriteOptions wo;
+  if (o.compression == "zip")
+    wo.compression = io::ExrCompression::Zip;
+  else if (o.compression == "piz")
+    wo.compression = io::ExrCompression::Piz;
+  else
+    throw ValueError("--compression must be zip or piz (lossless; DWA is lossy on R, G, B and is not offered)");
+  wo.tiled = o.tiled;
+  OffsetMapOptions mo;
+  mo.resolution = int(o.resolution);
+  mo.gutter = int(o.gutter);
+  mo.chunk = chunkOptions(o.chunk);
+  const auto t0 = Clock::now();
+  std::map<int, io::ExrImage> maps;
+  try {
+    maps = offsetMaps(m.params, DecoderCodes<float>::global(codeRow(code)), m.canonical.vertices, uv, mo);
+  } catch (const ValueError& e) {
+    throw ValueError(o.uvMesh + ": " + e.what());
+  }
+  // every tile encoded before any is written
+  std::vector<std::pair<std::string, std::string>> files;
+  size_t covered = 0;
+  for (auto& [udim, im] : maps) {
+    im.attributes = {{"space", "R, G, B: object-space offset; disp: along the canonical's unit normal"},
+                     {"units", m.config().units},
+                     {"sign", "offset = decoded - canonical; disp > 0 along the normal of counter-clockwise triangles"},
+                     {"source", "shape-transformer " + std::string(version()) + " export-offsets"},
+                     {"model", o.model},
+                     {"code", o.code}};
+    for (float v : im.channel("mask", o.out)) covered += v > 0 ? 1 : 0;
+    const std::string path = io::udimPath(o.out, udim);
+    files.emplace_back(path, io::encodeExr(im, wo, path));
+  }
+  for (const auto& [path, bytes] : files) {
+    io::AtomicFile f(path);
+    f.write(bytes);
+    f.commit();
+  }
+  std::fprintf(stderr, "export-offsets: %zu texels decoded -> %zu tile(s) %s.<udim>.exr at %ld^2 (%.2f s)\n", covered,
+               files.size(), o.out.c_str(), o.resolution, secondsSince(t0));
+  for (const auto& f : files) std::printf("%s\n", f.first.c_str());
 }
 
 void runMask(const MaskOptions& o) {

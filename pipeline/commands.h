@@ -93,6 +93,14 @@ struct CodeDistributionOptions {
 };
 void runCodeDistribution(const CodeDistributionOptions& o);
 
+struct ExportOffsetsOptions {
+  std::string model, code, uvMesh, out, compression = "zip";
+  long resolution = 1024, gutter = 4, chunk = 256;
+  bool tiled = false;
+};
+/// Decoded offsets rasterised over a UV layout: PREFIX.<udim>.exr (pipeline/displacement.h).
+void runExportOffsets(const ExportOffsetsOptions& o);
+
 struct MaskOptions {
   std::string mesh, out, keep;  ///< keep: "x>0", "y<-20", "z>=5"... (model units)
 };

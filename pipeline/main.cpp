@@ -312,6 +312,32 @@ std::vector<Command> commands() {
                  o.out = get(a, "--out");
                  pipeline::runCodeDistribution(o);
                }});
+  c.push_back({"export-offsets",
+               "decoded offsets rasterised over a UV layout as displacement EXRs (PREFIX.<udim>.exr, no rays)",
+               "export-offsets --model M --code CODE.json --uv-mesh MESH --out PREFIX [--resolution R] [--gutter G] "
+               "[--compression zip|piz] [--tiled]",
+               {{"--model", "M", "model file", true},
+                {"--code", "CODE.json", "the shape code to decode", true},
+                {"--uv-mesh", "MESH", "the canonical topology with UVs (e.g. data/ict-face/neutral_uv.obj)", true},
+                {"--out", "PREFIX", "writes PREFIX.<udim>.exr for every UDIM tile the layout touches", true},
+                {"--resolution", "R", "texels per tile side (default 1024)", false},
+                {"--gutter", "G", "rings of gutter padding (default 4)", false},
+                {"--compression", "zip|piz", "lossless EXR compression (default zip)", false},
+                {"--tiled", "", "tiled instead of scanline EXR", false},
+                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::ExportOffsetsOptions o;
+                 o.model = get(a, "--model");
+                 o.code = get(a, "--code");
+                 o.uvMesh = get(a, "--uv-mesh");
+                 o.out = get(a, "--out");
+                 o.resolution = toLong(a, "--resolution", 1024);
+                 o.gutter = toLong(a, "--gutter", 4);
+                 if (a.count("--compression")) o.compression = get(a, "--compression");
+                 o.tiled = a.count("--tiled") > 0;
+                 o.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runExportOffsets(o);
+               }});
   c.push_back({"mask",
                "vertex indices of a mesh inside a box of half-spaces (for --mask, --local-mask, crops)",
                "mask --mesh MESH --keep \"x>0,y<20\" --out IDS.txt",

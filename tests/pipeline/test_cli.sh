@@ -210,6 +210,16 @@ grep -q '"visible_mean_mm"' "$tmp/ev.json" && grep -q '"fit_seconds_per_scan"' "
   "$tmp/ev.json" && ok || bad "evaluate --mask --fit --limit JSON"
 "$st" evaluate --model "$tm" --manifest "$tmp/ict/manifest.json" --split val --markers 50 --context-size 3000 \
   2>/dev/null | grep -q "50 encoder points" && ok || bad "evaluate --markers --context-size"
+# decoded offsets as displacement EXRs over the bundled UV layout: one file per UDIM tile
+"$st" export-offsets --model "$tm" --code "$tmp/a.json" --uv-mesh "$data/neutral_uv.obj" --out "$tmp/disp" \
+  --resolution 32 2>/dev/null >/dev/null && ok || bad "export-offsets"
+[ -s "$tmp/disp.1001.exr" ] && [ -s "$tmp/disp.1002.exr" ] && ok || bad "export-offsets: UDIM files missing"
+expect_error "DWA is lossy" "$tmp/dwa" -- "$st" export-offsets --model "$tm" --code "$tmp/a.json" \
+  --uv-mesh "$data/neutral_uv.obj" --out "$tmp/dwa" --compression dwa
+expect_error "the UV mesh must be in the canonical topology" "$tmp/tri" -- "$st" export-offsets --model "$tm" \
+  --code "$tmp/a.json" --uv-mesh "$root/tests/assets/triangle.ply" --out "$tmp/tri"
+expect_error "no texture coordinates" "$tmp/nouv" -- "$st" export-offsets --model "$tm" --code "$tmp/a.json" \
+  --uv-mesh "$data/neutral.ply" --out "$tmp/nouv"
 expect_error "--format must be ply or obj" "$tmp/batch3" -- "$st" decode-batch --model "$tm" \
   --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch3" --format stl
 

@@ -1,0 +1,125 @@
+// Direct offset export: UV rasterisation (coverage, UDIM tiles, the V flip)
+// and the offset maps against the decoder.
+#include <gtest/gtest.h>
+
+#include "model/errors.h"
+#include "model/init.h"
+#include "pipeline/displacement.h"
+#include "tests/io/test_util.h"
+
+namespace st::pipeline {
+namespace {
+
+using st::test::expectThrowContaining;
+
+/// Triangles with per-vertex UVs; positions are the UVs lifted to z = 0.1 u v.
+io::Mesh uvMesh(const std::vector<std::array<float, 2>>& uv, const std::vector<std::array<int32_t, 3>>& tris) {
+  io::Mesh m;
+  m.vertices.resize(Index(uv.size()), 3);
+  m.uv.resize(Index(uv.size()), 2);
+  for (size_t i = 0; i < uv.size(); ++i) {
+    m.uv.row(Index(i)) << uv[i][0], uv[i][1];
+    m.vertices.row(Index(i)) << uv[i][0], uv[i][1], 0.1f * uv[i][0] * uv[i][1];
+  }
+  m.faces.resize(Index(tris.size()), 3);
+  for (size_t f = 0; f < tris.size(); ++f) m.faces.row(Index(f)) << tris[f][0], tris[f][1], tris[f][2];
+  return m;
+}
+
+TEST(UvRaster, CoversTexelCentresInsideTrianglesWithTheVFlip) {
+  // the lower-left half of tile 1001: texel (x, y) is inside when x <= y (row 0 at v = 1)
+  const io::Mesh m = uvMesh({{0, 0}, {1, 0}, {0, 1}}, {{0, 1, 2}});
+  const std::vector<TexelSample> s = rasterizeUv(m, 64);
+  EXPECT_EQ(s.size(), size_t(64 * 65 / 2));
+  for (const TexelSample& t : s) {
+    EXPECT_EQ(t.udim, 1001);
+    EXPECT_LE(t.x, t.y);
+    // the blend of the corners' UVs is the texel centre
+    double u, v;
+    io::texelCentre({t.udim, t.x, t.y}, 64, 64, u, v);
+    const double bu = t.bary[1] * 1.0, bv = t.bary[2] * 1.0;
+    EXPECT_NEAR(bu, u, 1e-6);
+    EXPECT_NEAR(bv, v, 1e-6);
+    EXPECT_NEAR(t.bary[0] + t.bary[1] + t.bary[2], 1.0f, 1e-6f);
+  }
+  // a sliver at the top of tile 1002 lands in its first rows; a degenerate triangle covers nothing
+  const io::Mesh two = uvMesh({{1.1f, 0.95f}, {1.9f, 0.95f}, {1.5f, 0.999f}, {0.2f, 0.2f}, {0.4f, 0.4f}, {0.6f, 0.6f}},
+                              {{0, 1, 2}, {3, 4, 5}});
+  const std::vector<TexelSample> top = rasterizeUv(two, 100);
+  ASSERT_FALSE(top.empty());
+  for (const TexelSample& t : top) {
+    EXPECT_EQ(t.udim, 1002);
+    EXPECT_LT(t.y, 5);
+    EXPECT_EQ(t.face, 0);
+  }
+  io::Mesh none = m;
+  none.uv.resize(0, 2);
+  expectThrowContaining<ValueError>([&] { rasterizeUv(none, 8); }, "no texture coordinates");
+  io::Mesh outside = uvMesh({{-1, 0}, {-0.5f, 0}, {-1, 0.5f}}, {{0, 1, 2}});
+  expectThrowContaining<ValueError>([&] { rasterizeUv(outside, 8); }, "outside");
+}
+
+TEST(UvRaster, SharedEdgesAreCoveredOnce) {
+  // two triangles tiling the unit square: every texel exactly once
+  const io::Mesh quad = uvMesh({{0, 0}, {1, 0}, {1, 1}, {0, 1}}, {{0, 1, 2}, {0, 2, 3}});
+  const std::vector<TexelSample> s = rasterizeUv(quad, 37);
+  EXPECT_EQ(s.size(), size_t(37 * 37));
+}
+
+TEST(OffsetMaps, TexelsHoldTheDecodedOffsetsAndTheNormalComponent) {
+  ModelConfig c;
+  c.width = 16;
+  c.heads = 2;
+  c.encoderBlocks = c.decoderBlocks = 1;
+  c.mlpRatio = 2;
+  c.codeSize = 8;
+  const Parameters<float> p = initializeParameters(std::make_shared<const ParameterLayout>(c), 3);
+  RowVec<float> z(8);
+  for (int i = 0; i < 8; ++i) z[i] = 0.3f * float(i) - 1.0f;
+  const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
+  const io::Mesh m = uvMesh({{0.1f, 0.1f}, {0.9f, 0.1f}, {0.9f, 0.9f}, {0.1f, 0.9f}, {1.2f, 0.2f}, {1.8f, 0.2f},
+                             {1.5f, 0.8f}},
+                            {{0, 1, 2}, {0, 2, 3}, {4, 5, 6}});
+  OffsetMapOptions o;
+  o.resolution = 32;
+  o.gutter = 2;
+  const std::map<int, io::ExrImage> maps = offsetMaps(p, codes, m.vertices, m, o);
+  ASSERT_EQ(maps.size(), 2u);
+  // the same texels decoded directly
+  const std::vector<TexelSample> s = rasterizeUv(m, 32);
+  Mat<float> P(Index(s.size()), 3);
+  for (size_t i = 0; i < s.size(); ++i) {
+    P.row(Index(i)).setZero();
+    for (int k = 0; k < 3; ++k) P.row(Index(i)) += s[i].bary[k] * m.vertices.row(m.faces(s[i].face, k));
+  }
+  const Mat<float> off = decode(p, codes, P);
+  const Mat<float> normals = vertexNormals(m.vertices, m.faces);
+  for (size_t i = 0; i < s.size(); ++i) {
+    const io::ExrImage& im = maps.at(s[i].udim);
+    const size_t t = size_t(s[i].y) * 32 + size_t(s[i].x);
+    for (int k = 0; k < 3; ++k) EXPECT_EQ(im.channel(std::string(1, "RGB"[k]), "t")[t], off(Index(i), k));
+    EXPECT_EQ(im.channel("mask", "t")[t], 1.0f);
+    Eigen::RowVector3f n = Eigen::RowVector3f::Zero();
+    for (int k = 0; k < 3; ++k) n += s[i].bary[k] * normals.row(m.faces(s[i].face, k));
+    EXPECT_NEAR(im.channel("disp", "t")[t], off.row(Index(i)).dot(n.normalized()), 1e-5f);
+  }
+  // gutter: uncovered texels next to covered ones hold values, far ones stay 0
+  const io::ExrImage& a = maps.at(1001);
+  const std::vector<float>& mask = a.channel("mask", "t");
+  const std::vector<float>& r = a.channel("R", "t");
+  EXPECT_EQ(mask[0], 0.0f);  // the corner texel is 3 texels from the covered square: beyond 2 rings
+  EXPECT_EQ(r[0], 0.0f);
+  size_t padded = 0;
+  for (size_t t = 0; t < mask.size(); ++t) padded += mask[t] == 0.0f && r[t] != 0.0f;
+  EXPECT_GT(padded, 0u);
+}
+
+TEST(OffsetMaps, VertexNormalsAreAreaWeightedUnitVectors) {
+  const io::Mesh m = uvMesh({{0, 0}, {1, 0}, {0, 1}}, {{0, 1, 2}});
+  const Mat<float> n = vertexNormals(m.vertices, m.faces);
+  for (Index i = 0; i < 3; ++i) EXPECT_NEAR(n.row(i).norm(), 1.0f, 1e-6f);
+  EXPECT_GT(n(0, 2), 0.9f);  // counter-clockwise in the xy plane: +z
+}
+
+}  // namespace
+}  // namespace st::pipeline
