@@ -1,6 +1,7 @@
 // Embree wrappers: an RAII device (Embree's error callback becomes an
 // exception at the call that caused it) and a triangle scene answering
-// closest-point queries (rtcPointQuery), one point or many across TBB threads.
+// closest-point queries (rtcPointQuery) and ray queries (rtcIntersect16
+// packets of 16 rays), one or many across TBB threads.
 //
 //   V  #V x 3 float positions      F  #F x 3 int32 triangles
 //
@@ -44,6 +45,12 @@ struct ClosestPoint {
   float point[3] = {0, 0, 0};
 };
 
+struct RayHit {
+  int32_t face = -1;          ///< -1: no hit in [tnear, tfar]
+  float bary[3] = {0, 0, 0};  ///< weights of the face's corners at the hit
+  float t = std::numeric_limits<float>::infinity();  ///< distance along the (unit) direction
+};
+
 class TriangleScene {
  public:
   /// Throws ShapeError for an empty mesh or out-of-range indices.
@@ -57,6 +64,10 @@ class TriangleScene {
   /// For every row of P (n x 3), in parallel.
   std::vector<ClosestPoint> closest(const Mat<float>& P,
                                     float maxDistance = std::numeric_limits<float>::infinity()) const;
+  /// The first hit of every ray origin[i] + t dir[i], t in [tnear, tfar] (rows of
+  /// n x 3 matrices; directions need not be unit, t is then in their units), in
+  /// packets of 16 across threads. Both faces of a triangle are hit.
+  std::vector<RayHit> intersect(const Mat<float>& origins, const Mat<float>& dirs, float tnear, float tfar) const;
 
  private:
   const Device& device_;

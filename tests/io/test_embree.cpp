@@ -1,5 +1,7 @@
 #include <gtest/gtest.h>
 
+#include <Eigen/Geometry>
+
 #include "io/embree/scene.h"
 #include "io/ply.h"
 #include "model/errors.h"
@@ -77,6 +79,81 @@ TEST(Embree, SceneQueriesMatchBruteForce) {
   // nothing within a tiny search distance of a far point
   const float far[3] = {1e4f, 0, 0};
   EXPECT_EQ(scene.closest(far, 1.0f).face, -1);
+}
+
+/// Moller-Trumbore in double: the distance along d to triangle (a, b, c), or -1.
+double rayTriangle(const Eigen::Vector3d& o, const Eigen::Vector3d& d, const Eigen::Vector3d& a,
+                   const Eigen::Vector3d& b, const Eigen::Vector3d& c) {
+  const Eigen::Vector3d e1 = b - a, e2 = c - a, pv = d.cross(e2);
+  const double det = e1.dot(pv);
+  if (std::abs(det) < 1e-14) return -1;
+  const Eigen::Vector3d tv = o - a;
+  const double u = tv.dot(pv) / det;
+  if (u < 0 || u > 1) return -1;
+  const Eigen::Vector3d qv = tv.cross(e1);
+  const double v = d.dot(qv) / det;
+  if (v < 0 || u + v > 1) return -1;
+  return e2.dot(qv) / det;
+}
+
+TEST(Embree, RayPacketsMatchBruteForce) {
+  const Mesh face = readPly(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral.ply");
+  Device device;
+  const TriangleScene scene(device, face.vertices, face.faces);
+  Rng rng(11);
+  const Index n = 301;  // not a multiple of the packet size
+  Mat<float> O(n, 3), D(n, 3);
+  for (Index i = 0; i < n; ++i) {
+    // aimed at a point inside a random triangle (not at a vertex or an edge, where rounding decides)
+    const Index f = Index(rng.next() % uint64_t(face.faces.rows()));
+    double w[3] = {0.2 + rng.uniform(), 0.2 + rng.uniform(), 0.2 + rng.uniform()};
+    const double sum = w[0] + w[1] + w[2];
+    Eigen::Vector3d d(rng.normal(), rng.normal(), rng.normal());
+    d.normalize();
+    for (int k = 0; k < 3; ++k) {
+      double target = 0;
+      for (int c = 0; c < 3; ++c) target += w[c] / sum * face.vertices(face.faces(f, c), k);
+      O(i, k) = float(target + 8 * d[k]);  // 8 mm off the surface, pointing back
+      D(i, k) = float(-d[k]);
+    }
+  }
+  const std::vector<RayHit> hits = scene.intersect(O, D, 0.0f, 1e6f);
+  int hitCount = 0;
+  for (Index i = 0; i < n; i += 3) {
+    double best = -1;
+    for (Index f = 0; f < face.faces.rows(); ++f) {
+      const double t = rayTriangle(O.row(i).cast<double>().transpose(), D.row(i).cast<double>().transpose(),
+                                   face.vertices.row(face.faces(f, 0)).cast<double>().transpose(),
+                                   face.vertices.row(face.faces(f, 1)).cast<double>().transpose(),
+                                   face.vertices.row(face.faces(f, 2)).cast<double>().transpose());
+      if (t >= 0 && (best < 0 || t < best)) best = t;
+    }
+    if (best < 0) {
+      EXPECT_EQ(hits[size_t(i)].face, -1) << "ray " << i;
+      continue;
+    }
+    ++hitCount;
+    ASSERT_GE(hits[size_t(i)].face, 0) << "ray " << i;
+    EXPECT_NEAR(hits[size_t(i)].t, best, 1e-3) << "ray " << i;
+    // the barycentric hit point lies on the ray at t
+    const auto f = face.faces.row(hits[size_t(i)].face);
+    const Eigen::RowVector3f q = hits[size_t(i)].bary[0] * face.vertices.row(f[0]) +
+                                 hits[size_t(i)].bary[1] * face.vertices.row(f[1]) +
+                                 hits[size_t(i)].bary[2] * face.vertices.row(f[2]);
+    EXPECT_LT((q - (O.row(i) + hits[size_t(i)].t * D.row(i))).norm(), 1e-3f);
+  }
+  EXPECT_GT(hitCount, 50);
+  // tfar limits the search: a ray whose first hit is beyond it reports none
+  const std::vector<RayHit> near = scene.intersect(O, D, 0.0f, 1.0f);
+  for (Index i = 0; i < n; ++i) {
+    if (near[size_t(i)].face >= 0) {
+      EXPECT_LE(near[size_t(i)].t, 1.0f);
+    } else if (hits[size_t(i)].face >= 0) {
+      EXPECT_GT(hits[size_t(i)].t, 1.0f);
+    }
+  }
+  EXPECT_THROW(scene.intersect(O, D.topRows(3), 0.0f, 1.0f), ShapeError);
+  EXPECT_THROW(scene.intersect(O, D, 2.0f, 1.0f), ValueError);
 }
 
 TEST(Embree, RejectsEmptyAndBadMeshes) {
