@@ -273,6 +273,86 @@ void runCodeDistribution(const CodeDistributionOptions& o) {
   std::fprintf(stderr, "code-distribution: the Gaussian of %zu codes -> %s\n", n, out.c_str());
 }
 
+namespace {
+io::ExrWriteOptions exrOptions(const std::string& compression, bool tiled) {
+  io::ExrWriteOptions wo;
+  if (compression == "zip")
+    wo.compression = io::ExrCompression::Zip;
+  else if (compression == "piz")
+    wo.compression = io::ExrCompression::Piz;
+  else
+    throw ValueError("--compression must be zip or piz (lossless; DWA is lossy on R, G, B and is not offered)");
+  wo.tiled = tiled;
+  return wo;
+}
+
+/// Every tile encoded before any is written; then each file atomically. Prints the paths.
+void writeTiles(std::map<int, io::ExrImage>& tiles, const std::string& prefix, const io::ExrWriteOptions& wo) {
+  std::vector<std::pair<std::string, std::string>> files;
+  for (auto& [udim, im] : tiles) {
+    const std::string path = io::udimPath(prefix, udim);
+    files.emplace_back(path, io::encodeExr(im, wo, path));
+  }
+  for (const auto& [path, bytes] : files) {
+    io::AtomicFile f(path);
+    f.write(bytes);
+    f.commit();
+  }
+  for (const auto& f : files) std::printf("%s\n", f.first.c_str());
+}
+}  // namespace
+
+void runBake(const BakeCommandOptions& o) {
+  const io::ExrWriteOptions wo = exrOptions(o.compression, o.tiled);
+  if (o.resolution < 1 || o.resolution > 16384) throw ValueError("--resolution must be in 1..16384");
+  if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
+  if (o.space != "tangent" && o.space != "object") throw ValueError("--space must be tangent or object");
+  if (o.model.empty() != o.code.empty()) throw ValueError("--model and --code come together");
+  const io::Mesh base = io::readMesh(o.base);
+  if (base.faces.rows() == 0) throw ValueError(o.base + ": the base mesh has no faces");
+  io::Mesh dense = io::readMesh(o.dense);
+  if (dense.faces.rows() == 0) throw ValueError(o.dense + ": the dense mesh has no faces");
+  const auto t0 = Clock::now();
+  std::string source = o.dense;
+  std::string units = o.units;
+  if (!o.model.empty()) {  // the dense surface decoded on the fly: --dense is the topology
+    const io::Model m = io::loadModel(o.model);
+    const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
+    dense.vertices += decode(m.params, DecoderCodes<float>::global(codeRow(code)), dense.vertices, chunkOptions(o.chunk));
+    if (!dense.vertices.allFinite()) throw ValueError(o.model + ": the decoder produced non-finite offsets");
+    source = o.code + " decoded by " + o.model + " on " + o.dense;
+    units = m.config().units;
+  }
+  BakeOptions bo;
+  bo.resolution = int(o.resolution);
+  bo.gutter = int(o.gutter);
+  bo.searchDistance = o.searchDistance;
+  bo.space = o.space == "object" ? BakeSpace::Object : BakeSpace::Tangent;
+  BakeResult r;
+  try {
+    r = bakeDisplacement(base, dense, bo);
+  } catch (const ValueError& e) {
+    throw ValueError(o.base + ": " + e.what());
+  }
+  if (r.misses == r.texels)
+    throw ValueError(o.dense + ": no ray from the base hit it within " + std::to_string(r.searchDistance) +
+                     " (are the meshes aligned? raise --search-distance)");
+  for (auto& [udim, im] : r.tiles)
+    im.attributes = {{"space", o.space == "object" ? "R, G, B: object-space vector; disp: along the base normal"
+                                                   : "R, G, B: tangent space (T = dP/du orthogonalised, B = N x T, "
+                                                     "N = interpolated normal); disp: along N"},
+                     {"units", units},
+                     {"sign", "disp > 0 along the base's normal (counter-clockwise triangles)"},
+                     {"source", "shape-transformer " + std::string(version()) + " bake: " + source},
+                     {"base", o.base}};
+  writeTiles(r.tiles, o.out, wo);
+  std::fprintf(stderr,
+               "bake: %zu texels in %zu tile(s) at %ld^2, %.2f %% missed (search distance %.4g), displacement "
+               "%.4g .. %.4g %s (%.2f s)\n",
+               r.texels, r.tiles.size(), o.resolution, 100.0 * double(r.misses) / double(r.texels), r.searchDistance,
+               r.minDisp, r.maxDisp, units.c_str(), secondsSince(t0));
+}
+
 void runExportOffsets(const ExportOffsetsOptions& o) {
   const io::Model m = io::loadModel(o.model);
   const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
@@ -282,14 +362,7 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
                      std::to_string(m.canonical.vertices.rows()) + " (the UV mesh must be in the canonical topology)");
   if (o.resolution < 1 || o.resolution > 16384) throw ValueError("--resolution must be in 1..16384");
   if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
-  io::ExrWriteOptions wo;
-  if (o.compression == "zip")
-    wo.compression = io::ExrCompression::Zip;
-  else if (o.compression == "piz")
-    wo.compression = io::ExrCompression::Piz;
-  else
-    throw ValueError("--compression must be zip or piz (lossless; DWA is lossy on R, G, B and is not offered)");
-  wo.tiled = o.tiled;
+  const io::ExrWriteOptions wo = exrOptions(o.compression, o.tiled);
   OffsetMapOptions mo;
   mo.resolution = int(o.resolution);
   mo.gutter = int(o.gutter);
@@ -301,8 +374,6 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   } catch (const ValueError& e) {
     throw ValueError(o.uvMesh + ": " + e.what());
   }
-  // every tile encoded before any is written
-  std::vector<std::pair<std::string, std::string>> files;
   size_t covered = 0;
   for (auto& [udim, im] : maps) {
     im.attributes = {{"space", "R, G, B: object-space offset; disp: along the canonical's unit normal"},
@@ -312,17 +383,10 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
                      {"model", o.model},
                      {"code", o.code}};
     for (float v : im.channel("mask", o.out)) covered += v > 0 ? 1 : 0;
-    const std::string path = io::udimPath(o.out, udim);
-    files.emplace_back(path, io::encodeExr(im, wo, path));
   }
-  for (const auto& [path, bytes] : files) {
-    io::AtomicFile f(path);
-    f.write(bytes);
-    f.commit();
-  }
+  writeTiles(maps, o.out, wo);
   std::fprintf(stderr, "export-offsets: %zu texels decoded -> %zu tile(s) %s.<udim>.exr at %ld^2 (%.2f s)\n", covered,
-               files.size(), o.out.c_str(), o.resolution, secondsSince(t0));
-  for (const auto& f : files) std::printf("%s\n", f.first.c_str());
+               maps.size(), o.out.c_str(), o.resolution, secondsSince(t0));
 }
 
 void runMask(const MaskOptions& o) {

@@ -101,6 +101,15 @@ struct ExportOffsetsOptions {
 /// Decoded offsets rasterised over a UV layout: PREFIX.<udim>.exr (pipeline/displacement.h).
 void runExportOffsets(const ExportOffsetsOptions& o);
 
+struct BakeCommandOptions {
+  std::string base, dense, out, space = "tangent", compression = "zip", model, code, units = "mm";
+  long resolution = 1024, gutter = 4, chunk = 256;
+  double searchDistance = -1;
+  bool tiled = false;
+};
+/// Displacement EXRs of a dense surface (a mesh, or decoded from a model) on a base mesh's UVs, by ray casting.
+void runBake(const BakeCommandOptions& o);
+
 struct MaskOptions {
   std::string mesh, out, keep;  ///< keep: "x>0", "y<-20", "z>=5"... (model units)
 };

@@ -1,6 +1,7 @@
 #include "pipeline/displacement.h"
 
 #include <algorithm>
+#include <Eigen/Geometry>
 #include <cmath>
 
 #include "model/errors.h"
@@ -151,6 +152,96 @@ std::map<int, io::ExrImage> offsetMaps(const Parameters<float>& params, const De
     im.channels.push_back(masks[udim]);
   }
   return images;
+}
+
+BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const BakeOptions& o) {
+  if (dense.faces.rows() == 0 || dense.vertices.rows() == 0) throw ValueError("bake: the dense mesh has no faces");
+  if (!dense.vertices.allFinite()) throw ValueError("bake: the dense mesh holds NaN or Inf");
+  if (o.gutter < 0) throw ValueError("bake: the gutter must be non-negative");
+  const std::vector<TexelSample> samples = rasterizeUv(base, o.resolution);
+  if (samples.empty()) throw ValueError("bake: no texel is covered by a UV triangle of the base");
+  const Mat<float> normals = vertexNormals(base.vertices, base.faces);
+  BakeResult r;
+  r.searchDistance = o.searchDistance >= 0 ? o.searchDistance
+                                           : 0.05 * double((base.vertices.colwise().maxCoeff() -
+                                                            base.vertices.colwise().minCoeff()).norm());
+  const Index N = Index(samples.size());
+  Mat<float> P(N, 3), nrm(N, 3), up(N, 3);
+  for (Index i = 0; i < N; ++i) {
+    const TexelSample& s = samples[size_t(i)];
+    P.row(i).setZero();
+    nrm.row(i).setZero();
+    for (int k = 0; k < 3; ++k) {
+      P.row(i) += s.bary[k] * base.vertices.row(base.faces(s.face, k));
+      nrm.row(i) += s.bary[k] * normals.row(base.faces(s.face, k));
+    }
+    const float len = nrm.row(i).norm();
+    if (len > 0) nrm.row(i) /= len;
+    up.row(i) = -nrm.row(i);
+  }
+  io::embree::Device device;
+  const io::embree::TriangleScene scene(device, dense.vertices, dense.faces);
+  const float D = float(r.searchDistance);
+  const std::vector<io::embree::RayHit> out = scene.intersect(P, nrm, 0.0f, D), in = scene.intersect(P, up, 0.0f, D);
+  // per-face tangent frames from the UV derivatives
+  auto tangentOf = [&](int32_t f) {
+    Eigen::Vector2d uv[3];
+    for (int c = 0; c < 3; ++c) uv[c] = cornerUv(base, f, c);
+    const Eigen::Vector3d p0 = base.vertices.row(base.faces(f, 0)).cast<double>().transpose(),
+                          p1 = base.vertices.row(base.faces(f, 1)).cast<double>().transpose(),
+                          p2 = base.vertices.row(base.faces(f, 2)).cast<double>().transpose();
+    const Eigen::Vector3d e1 = p1 - p0, e2 = p2 - p0;
+    const double du1 = uv[1].x() - uv[0].x(), dv1 = uv[1].y() - uv[0].y(), du2 = uv[2].x() - uv[0].x(),
+                 dv2 = uv[2].y() - uv[0].y();
+    const double det = du1 * dv2 - du2 * dv1;
+    return Eigen::Vector3d(det != 0 ? ((e1 * dv2 - e2 * dv1) / det).eval() : e1);  // dP/du
+  };
+  const int R = o.resolution;
+  const size_t texels = size_t(R) * size_t(R);
+  std::map<int, std::vector<float>> masks;
+  bool first = true;
+  for (Index i = 0; i < N; ++i) {
+    const TexelSample& s = samples[size_t(i)];
+    io::ExrImage& im = r.tiles[s.udim];
+    if (im.channels.empty()) {
+      im.width = im.height = R;
+      im.channelNames = {"R", "G", "B", "disp"};
+      im.channels.assign(4, std::vector<float>(texels, 0.0f));
+      masks[s.udim].assign(texels, 0.0f);
+    }
+    const io::embree::RayHit& a = out[size_t(i)];
+    const io::embree::RayHit& b = in[size_t(i)];
+    const bool ha = a.face >= 0, hb = b.face >= 0;
+    if (!ha && !hb) {
+      ++r.misses;
+      continue;
+    }
+    const double t = (ha && (!hb || a.t <= b.t)) ? double(a.t) : -double(b.t);
+    const Eigen::Vector3d n = nrm.row(i).cast<double>().transpose(), d = t * n;
+    Eigen::Vector3d v = d;
+    if (o.space == BakeSpace::Tangent) {
+      Eigen::Vector3d T = tangentOf(s.face);
+      T -= n * n.dot(T);
+      if (T.norm() < 1e-12) T = n.unitOrthogonal();
+      T.normalize();
+      const Eigen::Vector3d B = n.cross(T);
+      v = Eigen::Vector3d(d.dot(T), d.dot(B), d.dot(n));
+    }
+    const size_t px = size_t(s.y) * size_t(R) + size_t(s.x);
+    for (int k = 0; k < 3; ++k) im.channels[size_t(k)][px] = float(v[k]);
+    im.channels[3][px] = float(t);
+    masks[s.udim][px] = 1.0f;
+    r.minDisp = first ? t : std::min(r.minDisp, t);
+    r.maxDisp = first ? t : std::max(r.maxDisp, t);
+    first = false;
+  }
+  r.texels = size_t(N);
+  for (auto& [udim, im] : r.tiles) {
+    io::padGutter(im, masks[udim], o.gutter);
+    im.channelNames.push_back("mask");
+    im.channels.push_back(masks[udim]);
+  }
+  return r;
 }
 
 }  // namespace st::pipeline

@@ -17,6 +17,7 @@
 #include <string>
 #include <vector>
 
+#include "io/embree/scene.h"
 #include "io/exr.h"
 #include "io/mesh.h"
 #include "model/network.h"
@@ -50,5 +51,36 @@ struct OffsetMapOptions {
 std::map<int, io::ExrImage> offsetMaps(const Parameters<float>& params, const DecoderCodes<float>& codes,
                                        const Mat<float>& canonical, const io::Mesh& uvMesh,
                                        const OffsetMapOptions& options);
+
+// ---------------------------------------------------------------- baking
+
+/// Baking a dense surface onto a base mesh's UV layout by ray casting: from
+/// each covered texel's point p on the base, along the interpolated unit
+/// normal n, both ways within the search distance, the nearest hit h on the
+/// dense surface. Channels:
+///   disp     the signed distance t (h = p + t n; positive along n),
+///   R, G, B  the vector h - p, in object space or in the base triangle's
+///            tangent frame (T along dP/du made orthogonal to n, B = n x T,
+///            N = n: R = T component, G = B component, B = N component),
+///   mask     1 where a ray hit (0: a miss or outside the layout),
+/// gutter-padded like the offset maps.
+enum class BakeSpace { Tangent, Object };
+
+struct BakeOptions {
+  int resolution = 1024;
+  int gutter = 4;
+  double searchDistance = -1;  ///< < 0: 5 % of the base's bounding-box diagonal
+  BakeSpace space = BakeSpace::Tangent;
+};
+
+struct BakeResult {
+  std::map<int, io::ExrImage> tiles;
+  size_t texels = 0, misses = 0;
+  double searchDistance = 0;
+  double minDisp = 0, maxDisp = 0;  ///< over the hits
+};
+
+/// ValueError for a base without UVs or faces, a dense mesh without faces.
+BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const BakeOptions& options);
 
 }  // namespace st::pipeline

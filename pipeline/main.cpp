@@ -338,6 +338,41 @@ std::vector<Command> commands() {
                  o.chunk = toLong(a, "--chunk", 256);
                  pipeline::runExportOffsets(o);
                }});
+  c.push_back({"bake",
+               "displacement EXRs of a dense surface on a base mesh's UVs, by Embree ray casting (PREFIX.<udim>.exr)",
+               "bake --base LOW.obj --dense HIGH.ply --out PREFIX [--resolution R] [--search-distance D] "
+               "[--space tangent|object] [--model M --code CODE.json]",
+               {{"--base", "LOW.obj", "the base mesh with UVs (per corner or per vertex)", true},
+                {"--dense", "HIGH.ply", "the dense surface (any topology); with --model: the topology to decode", true},
+                {"--out", "PREFIX", "writes PREFIX.<udim>.exr for every UDIM tile of the base's layout", true},
+                {"--resolution", "R", "texels per tile side (default 1024)", false},
+                {"--search-distance", "D", "ray length each way (default 5 % of the base's bounding-box diagonal)",
+                 false},
+                {"--space", "SPACE", "vector displacement in tangent (default) or object space", false},
+                {"--gutter", "G", "rings of gutter padding (default 4)", false},
+                {"--compression", "zip|piz", "lossless EXR compression (default zip)", false},
+                {"--tiled", "", "tiled instead of scanline EXR", false},
+                {"--model", "M", "decode the dense surface from this model ...", false},
+                {"--code", "CODE.json", "... and this code, at --dense's vertices", false},
+                {"--units", "U", "units attribute for a mesh --dense (default mm)", false},
+                {"--chunk", "N", "tokens per tile when decoding (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::BakeCommandOptions o;
+                 o.base = get(a, "--base");
+                 o.dense = get(a, "--dense");
+                 o.out = get(a, "--out");
+                 o.resolution = toLong(a, "--resolution", 1024);
+                 o.searchDistance = toDouble(a, "--search-distance", -1);
+                 if (a.count("--space")) o.space = get(a, "--space");
+                 o.gutter = toLong(a, "--gutter", 4);
+                 if (a.count("--compression")) o.compression = get(a, "--compression");
+                 o.tiled = a.count("--tiled") > 0;
+                 o.model = get(a, "--model");
+                 o.code = get(a, "--code");
+                 if (a.count("--units")) o.units = get(a, "--units");
+                 o.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runBake(o);
+               }});
   c.push_back({"mask",
                "vertex indices of a mesh inside a box of half-spaces (for --mask, --local-mask, crops)",
                "mask --mesh MESH --keep \"x>0,y<20\" --out IDS.txt",

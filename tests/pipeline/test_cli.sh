@@ -220,6 +220,17 @@ expect_error "the UV mesh must be in the canonical topology" "$tmp/tri" -- "$st"
   --code "$tmp/a.json" --uv-mesh "$root/tests/assets/triangle.ply" --out "$tmp/tri"
 expect_error "no texture coordinates" "$tmp/nouv" -- "$st" export-offsets --model "$tm" --code "$tmp/a.json" \
   --uv-mesh "$data/neutral.ply" --out "$tmp/nouv"
+# bake: a decoded face (the model and a code on the neutral's vertices) onto the bundled UV layout
+"$st" bake --base "$data/neutral_uv.obj" --dense "$data/neutral.ply" --model "$tm" --code "$tmp/a.json" \
+  --out "$tmp/bake" --resolution 32 --space object 2>"$tmp/bake.err" >/dev/null && ok || bad "bake"
+[ -s "$tmp/bake.1001.exr" ] && [ -s "$tmp/bake.1002.exr" ] && grep -q "missed" "$tmp/bake.err" && ok ||
+  bad "bake: files or summary missing"
+expect_error "has no faces" "$tmp/bk2" -- "$st" bake --base "$data/neutral_uv.obj" \
+  --dense "$data/identity/identity003.ply" --out "$tmp/bk2"
+expect_error "no ray from the base hit it" "$tmp/bk3" -- "$st" bake --base "$data/neutral_uv.obj" \
+  --dense "$tmp/shifted.ply" --out "$tmp/bk3" --resolution 16 --search-distance 1
+expect_error "--space must be tangent or object" "$tmp/bk4" -- "$st" bake --base "$data/neutral_uv.obj" \
+  --dense "$data/neutral.ply" --out "$tmp/bk4" --space world
 expect_error "--format must be ply or obj" "$tmp/batch3" -- "$st" decode-batch --model "$tm" \
   --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch3" --format stl
 

@@ -2,6 +2,9 @@
 // and the offset maps against the decoder.
 #include <gtest/gtest.h>
 
+#include <cmath>
+#include <functional>
+
 #include "model/errors.h"
 #include "model/init.h"
 #include "pipeline/displacement.h"
@@ -119,6 +122,89 @@ TEST(OffsetMaps, VertexNormalsAreAreaWeightedUnitVectors) {
   const Mat<float> n = vertexNormals(m.vertices, m.faces);
   for (Index i = 0; i < 3; ++i) EXPECT_NEAR(n.row(i).norm(), 1.0f, 1e-6f);
   EXPECT_GT(n(0, 2), 0.9f);  // counter-clockwise in the xy plane: +z
+}
+
+}  // namespace
+}  // namespace st::pipeline
+
+namespace st::pipeline {
+namespace {
+
+/// An n x n grid over [x0, x1] x [0, 1] in the xy plane (counter-clockwise), UV = (x, y), z = height(x, y).
+io::Mesh grid(int n, double x0, double x1, const std::function<double(double, double)>& height) {
+  io::Mesh m;
+  m.vertices.resize(Index((n + 1) * (n + 1)), 3);
+  m.uv.resize(m.vertices.rows(), 2);
+  for (int j = 0; j <= n; ++j)
+    for (int i = 0; i <= n; ++i) {
+      const double x = x0 + (x1 - x0) * i / n, y = double(j) / n;
+      const Index v = Index(j * (n + 1) + i);
+      m.vertices.row(v) << float(x), float(y), float(height(x, y));
+      m.uv.row(v) << float(std::min(x, 0.999999)), float(std::min(y, 0.999999));
+    }
+  m.faces.resize(Index(2 * n * n), 3);
+  Index f = 0;
+  for (int j = 0; j < n; ++j)
+    for (int i = 0; i < n; ++i) {
+      const int32_t a = j * (n + 1) + i, b = a + 1, c = a + n + 2, d = a + n + 1;
+      m.faces.row(f++) << a, b, c;
+      m.faces.row(f++) << a, c, d;
+    }
+  return m;
+}
+
+TEST(Bake, ADisplacedPlaneBakesToItsHeightInBothSpaces) {
+  const auto height = [](double x, double y) { return 0.02 * std::sin(6.283185307 * x) * std::sin(6.283185307 * y); };
+  const io::Mesh base = grid(8, 0, 1, [](double, double) { return 0.0; });
+  const io::Mesh dense = grid(96, -0.05, 1.05, height);
+  BakeOptions o;
+  o.resolution = 48;
+  o.gutter = 1;
+  o.searchDistance = 0.1;
+  const BakeResult tangent = bakeDisplacement(base, dense, o);
+  ASSERT_EQ(tangent.tiles.size(), 1u);
+  EXPECT_EQ(tangent.misses, 0u);
+  EXPECT_EQ(tangent.texels, size_t(48 * 48));
+  const io::ExrImage& im = tangent.tiles.at(1001);
+  double worst = 0;
+  for (int y = 0; y < 48; ++y)
+    for (int x = 0; x < 48; ++x) {
+      double u, v;
+      io::texelCentre({1001, x, y}, 48, 48, u, v);
+      const size_t t = size_t(y) * 48 + size_t(x);
+      worst = std::max(worst, std::abs(double(im.channel("disp", "t")[t]) - height(u, v)));
+      // the base is the xy plane: T = +x, B = +y, N = +z, so the vector is (0, 0, disp)
+      EXPECT_NEAR(im.channel("R", "t")[t], 0.0f, 1e-6f);
+      EXPECT_NEAR(im.channel("G", "t")[t], 0.0f, 1e-6f);
+      EXPECT_EQ(im.channel("B", "t")[t], im.channel("disp", "t")[t]);
+      EXPECT_EQ(im.channel("mask", "t")[t], 1.0f);
+    }
+  EXPECT_LT(worst, 0.01 * 0.04);  // 1 % of the displacement range
+  EXPECT_NEAR(tangent.maxDisp, 0.02, 0.002);
+  EXPECT_NEAR(tangent.minDisp, -0.02, 0.002);
+  o.space = BakeSpace::Object;
+  const BakeResult object = bakeDisplacement(base, dense, o);
+  EXPECT_EQ(object.tiles.at(1001).channel("B", "t"), im.channel("B", "t"));
+}
+
+TEST(Bake, MissesAreMaskedAndCounted) {
+  const io::Mesh base = grid(4, 0, 1, [](double, double) { return 0.0; });
+  const io::Mesh half = grid(16, -0.1, 0.5, [](double, double) { return 0.01; });  // covers x < 0.5 only
+  BakeOptions o;
+  o.resolution = 32;
+  o.gutter = 0;
+  o.searchDistance = 0.05;
+  const BakeResult r = bakeDisplacement(base, half, o);
+  EXPECT_EQ(r.misses, size_t(32 * 16));  // the right half of the columns
+  const std::vector<float>& mask = r.tiles.at(1001).channel("mask", "t");
+  EXPECT_EQ(mask[0], 1.0f);
+  EXPECT_EQ(mask[31], 0.0f);
+  EXPECT_NEAR(r.tiles.at(1001).channel("disp", "t")[0], 0.01f, 1e-6f);
+  // too short a search finds nothing
+  o.searchDistance = 0.005;
+  EXPECT_EQ(bakeDisplacement(base, half, o).misses, size_t(32 * 32));
+  io::Mesh empty;
+  expectThrowContaining<ValueError>([&] { bakeDisplacement(base, empty, o); }, "no faces");
 }
 
 }  // namespace
