@@ -19,6 +19,7 @@ find_package(TBB REQUIRED)
 find_package(nlohmann_json 3.9 REQUIRED)
 find_package(embree 3 REQUIRED)
 find_package(OpenEXR 3 CONFIG REQUIRED)
+find_package(ZLIB REQUIRED)
 # OpenVDB (Debian's libopenvdb-dev ships no CMake config of its own): only
 # pipeline/surface_samples.cpp includes it.
 find_path(OPENVDB_INCLUDE_DIR openvdb/openvdb.h REQUIRED)

@@ -11,5 +11,6 @@ add_library(st_io
   manifest.cpp
   dataset_store.cpp
   exr.cpp
+  png.cpp
 )
-target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json OpenEXR::OpenEXR st_warnings)
+target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json OpenEXR::OpenEXR ZLIB::ZLIB st_warnings)

@@ -746,20 +746,24 @@ Mesh readPly(const std::string& path) {
   return parsePly(f.bytes(), path);
 }
 
-void writePly(const std::string& path, const Mesh& m) {
+void writePly(const std::string& path, const Mesh& m, const std::vector<uint8_t>* colors) {
   const bool uv = m.uv.rows() == m.vertices.rows() && m.uv.cols() == 2 && m.uv.rows() > 0;
+  if (colors && colors->size() != size_t(m.vertices.rows()) * 3)
+    throw ShapeError(path + ": " + std::to_string(colors->size()) + " colour bytes for " +
+                     std::to_string(m.vertices.rows()) + " vertices");
   const bool cornerUv = m.faceTexcoords.rows() == m.faces.rows() && m.faces.rows() > 0 && m.texcoords.rows() > 0;
   std::ostringstream h;
   h << "ply\nformat binary_little_endian 1.0\ncomment written by shape-transformer\n"
     << "element vertex " << m.vertices.rows() << "\nproperty float x\nproperty float y\nproperty float z\n";
   if (uv) h << "property float u\nproperty float v\n";
+  if (colors) h << "property uchar red\nproperty uchar green\nproperty uchar blue\n";
   if (m.faces.rows()) {
     h << "element face " << m.faces.rows() << "\nproperty list uchar int vertex_indices\n";
     if (cornerUv) h << "property list uchar float texcoord\n";
   }
   h << "end_header\n";
   const std::string head = h.str();
-  const size_t vrow = uv ? 20 : 12, frow = cornerUv ? 13 + 25 : 13;
+  const size_t vrow = (uv ? 20 : 12) + (colors ? 3 : 0), frow = cornerUv ? 13 + 25 : 13;
   std::vector<char> buf(size_t(m.vertices.rows()) * vrow + size_t(m.faces.rows()) * frow);
   char* p = buf.data();
   for (Index i = 0; i < m.vertices.rows(); ++i) {
@@ -768,6 +772,10 @@ void writePly(const std::string& path, const Mesh& m) {
     if (uv) {
       std::memcpy(p, m.uv.row(i).data(), 8);
       p += 8;
+    }
+    if (colors) {
+      std::memcpy(p, &(*colors)[size_t(i) * 3], 3);
+      p += 3;
     }
   }
   for (Index i = 0; i < m.faces.rows(); ++i) {

@@ -25,8 +25,10 @@
 // ranges, coordinates must be finite. Errors (FormatError) name the file and
 // the byte offset (binary) or line (ascii, header).
 #pragma once
+#include <cstdint>
 #include <string>
 #include <string_view>
+#include <vector>
 
 #include "io/mesh.h"
 
@@ -36,6 +38,7 @@ Mesh readPly(const std::string& path);
 Mesh parsePly(std::string_view bytes, const std::string& nameForErrors);
 /// Binary little-endian: float x y z (and u v when present), uchar/int faces
 /// (and per-corner texcoord lists when present). Atomic.
-void writePly(const std::string& path, const Mesh& mesh);
+/// vertexColors (optional): V x 3 bytes, written as uchar red, green, blue.
+void writePly(const std::string& path, const Mesh& mesh, const std::vector<uint8_t>* vertexColors = nullptr);
 
 }  // namespace st::io

@@ -19,6 +19,9 @@
 #include "pipeline/applications.h"
 #include "pipeline/commands.h"
 #include "pipeline/displacement.h"
+#include "pipeline/surface_eval.h"
+#include "io/png.h"
+#include "io/ply.h"
 
 namespace st::pipeline {
 
@@ -387,6 +390,60 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   writeTiles(maps, o.out, wo);
   std::fprintf(stderr, "export-offsets: %zu texels decoded -> %zu tile(s) %s.<udim>.exr at %ld^2 (%.2f s)\n", covered,
                maps.size(), o.out.c_str(), o.resolution, secondsSince(t0));
+}
+
+void runEvaluateSurface(const EvaluateSurfaceOptions& o) {
+  const io::Mesh mesh = io::readMesh(o.mesh);
+  io::Mesh ref = io::readMesh(o.reference);
+  if (!o.referenceFaces.empty()) {  // a vertices-only scan (synth ict) takes the faces of its topology
+    const io::Mesh topo = io::readMesh(o.referenceFaces);
+    if (topo.vertices.rows() != ref.vertices.rows())
+      throw ShapeError(o.referenceFaces + ": " + std::to_string(topo.vertices.rows()) + " vertices, the reference has " +
+                       std::to_string(ref.vertices.rows()));
+    ref.faces = topo.faces;
+  }
+  if (mesh.faces.rows() == 0) throw ValueError(o.mesh + ": the mesh has no faces");
+  if (ref.faces.rows() == 0)
+    throw ValueError(o.reference + ": the reference has no faces (give --reference-faces for a vertices-only scan)");
+  if (!mesh.vertices.allFinite()) throw ValueError(o.mesh + ": the mesh holds NaN or Inf");
+  if (!ref.vertices.allFinite()) throw ValueError(o.reference + ": the reference holds NaN or Inf");
+  if (o.size < 16 || o.size > 16384) throw ValueError("--size must be in 16..16384");
+  const double D = o.searchDistance > 0 ? o.searchDistance
+                                        : 0.05 * double((mesh.vertices.colwise().maxCoeff() -
+                                                         mesh.vertices.colwise().minCoeff()).norm());
+  const auto t0 = Clock::now();
+  const std::vector<float> there = surfaceDistances(mesh, ref, D), back = surfaceDistances(ref, mesh, D);
+  const DistanceStats a = distanceStats(there), b = distanceStats(back);
+  const char* u = o.units.c_str();
+  std::printf("evaluate-surface: mesh -> reference: mean %.4f %s, median %.4f, p95 %.4f, max %.4f, %.2f %% missed "
+              "(%zu vertices)\n", a.mean, u, a.median, a.p95, a.max, 100 * a.missFraction(), a.count);
+  std::printf("evaluate-surface: reference -> mesh: mean %.4f %s, median %.4f, p95 %.4f, max %.4f, %.2f %% missed "
+              "(%zu vertices)\n", b.mean, u, b.median, b.p95, b.max, 100 * b.missFraction(), b.count);
+  std::printf("evaluate-surface: symmetric mean %.4f %s (search distance %.4g, %.2f s)\n", 0.5 * (a.mean + b.mean), u,
+              D, secondsSince(t0));
+  const double scale = o.maxError > 0 ? o.maxError : std::max(a.p95, 1e-9);
+  const std::vector<uint8_t> colours = errorColours(there, scale);
+  if (!o.outPly.empty()) io::writePly(o.outPly, mesh, &colours);
+  if (!o.png.empty()) {
+    const Image im = renderErrorMap(mesh, colours, int(o.size), int(o.size * 3 / 4));
+    char range[128];
+    std::snprintf(range, sizeof range, "0 .. %.4g %s (bottom .. top of the bar); magenta: no hit", scale, u);
+    io::writePng(o.png, im.width, im.height, im.rgb, {{"Title", "error map of " + o.mesh}, {"Comment", range}});
+    std::printf("evaluate-surface: %s: colour bar %s\n", o.png.c_str(), range);
+  }
+  if (!o.json.empty()) {
+    auto row = [](const DistanceStats& s) {
+      return nlohmann::json{{"mean", s.mean}, {"median", s.median}, {"p95", s.p95}, {"max", s.max},
+                            {"miss_fraction", s.missFraction()}, {"vertices", s.count}};
+    };
+    const nlohmann::json j{{"mesh", o.mesh}, {"reference", o.reference}, {"units", o.units},
+                           {"search_distance", D}, {"mesh_to_reference", row(a)}, {"reference_to_mesh", row(b)},
+                           {"symmetric_mean", 0.5 * (a.mean + b.mean)}};
+    const std::string text = j.dump(1) + "\n";
+    io::AtomicFile f(o.json);
+    f.write(text);
+    f.commit();
+  }
 }
 
 void runMask(const MaskOptions& o) {

@@ -110,6 +110,14 @@ struct BakeCommandOptions {
 /// Displacement EXRs of a dense surface (a mesh, or decoded from a model) on a base mesh's UVs, by ray casting.
 void runBake(const BakeCommandOptions& o);
 
+struct EvaluateSurfaceOptions {
+  std::string mesh, reference, referenceFaces, outPly, png, json, units = "mm";
+  double searchDistance = -1, maxError = -1;
+  long size = 1024;
+};
+/// Ray-tested distances between a (decoded) mesh and a reference of any topology, both ways.
+void runEvaluateSurface(const EvaluateSurfaceOptions& o);
+
 struct MaskOptions {
   std::string mesh, out, keep;  ///< keep: "x>0", "y<-20", "z>=5"... (model units)
 };

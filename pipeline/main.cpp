@@ -373,6 +373,35 @@ std::vector<Command> commands() {
                  o.chunk = toLong(a, "--chunk", 256);
                  pipeline::runBake(o);
                }});
+  c.push_back({"evaluate-surface",
+               "ray-tested distances between a mesh and a reference of any topology, both ways; error map PLY/PNG",
+               "evaluate-surface --mesh DECODED.ply --reference SCAN.ply [--search-distance D] [--out-ply ERR.ply] "
+               "[--png ERR.png] [--json OUT] [--max-error E]",
+               {{"--mesh", "MESH", "the mesh to test (e.g. a decode)", true},
+                {"--reference", "SCAN", "the reference surface, any topology", true},
+                {"--reference-faces", "MESH", "faces for a vertices-only reference (same vertex count)", false},
+                {"--search-distance", "D", "ray length each way (default 5 % of the mesh's bounding-box diagonal)",
+                 false},
+                {"--out-ply", "ERR.ply", "the mesh with per-vertex error colours", false},
+                {"--png", "ERR.png", "a rendered front view of the error map with a colour bar", false},
+                {"--size", "W", "PNG width in pixels (default 1024; height 3/4 of it)", false},
+                {"--max-error", "E", "the top of the colour scale (default: the p95 error)", false},
+                {"--json", "OUT", "the statistics as JSON", false},
+                {"--units", "U", "units to print (default mm)", false}},
+               [](const auto& a) {
+                 pipeline::EvaluateSurfaceOptions o;
+                 o.mesh = get(a, "--mesh");
+                 o.reference = get(a, "--reference");
+                 o.referenceFaces = get(a, "--reference-faces");
+                 o.searchDistance = toDouble(a, "--search-distance", -1);
+                 o.outPly = get(a, "--out-ply");
+                 o.png = get(a, "--png");
+                 o.size = toLong(a, "--size", 1024);
+                 o.maxError = toDouble(a, "--max-error", -1);
+                 o.json = get(a, "--json");
+                 if (a.count("--units")) o.units = get(a, "--units");
+                 pipeline::runEvaluateSurface(o);
+               }});
   c.push_back({"mask",
                "vertex indices of a mesh inside a box of half-spaces (for --mask, --local-mask, crops)",
                "mask --mesh MESH --keep \"x>0,y<20\" --out IDS.txt",

@@ -231,6 +231,14 @@ expect_error "no ray from the base hit it" "$tmp/bk3" -- "$st" bake --base "$dat
   --dense "$tmp/shifted.ply" --out "$tmp/bk3" --resolution 16 --search-distance 1
 expect_error "--space must be tangent or object" "$tmp/bk4" -- "$st" bake --base "$data/neutral_uv.obj" \
   --dense "$data/neutral.ply" --out "$tmp/bk4" --space world
+# evaluate-surface: a decode against a (vertices-only) scan given its faces, both ways, with pictures
+"$st" evaluate-surface --mesh "$tmp/da.ply" --reference "$scan" --reference-faces "$data/neutral.ply" \
+  --out-ply "$tmp/err.ply" --png "$tmp/err.png" --json "$tmp/es.json" --size 64 2>/dev/null |
+  grep -q "symmetric mean" && ok || bad "evaluate-surface"
+[ -s "$tmp/err.ply" ] && [ "$(head -c 8 "$tmp/err.png" | od -An -c | tr -d ' ')" = '211PNG\r\n032\n' ] &&
+  grep -q '"miss_fraction"' "$tmp/es.json" && ok || bad "evaluate-surface outputs"
+expect_error "give --reference-faces" "$tmp/es2" -- "$st" evaluate-surface --mesh "$tmp/da.ply" --reference "$scan" \
+  --json "$tmp/es2.json"
 expect_error "--format must be ply or obj" "$tmp/batch3" -- "$st" decode-batch --model "$tm" \
   --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch3" --format stl
 

@@ -1,0 +1,135 @@
+#include "pipeline/surface_eval.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "io/embree/scene.h"
+#include "model/errors.h"
+#include "pipeline/displacement.h"
+
+namespace st::pipeline {
+
+std::vector<float> surfaceDistances(const io::Mesh& from, const io::Mesh& to, double searchDistance) {
+  if (from.vertices.rows() == 0 || from.faces.rows() == 0) throw ValueError("the mesh has no faces");
+  if (to.vertices.rows() == 0 || to.faces.rows() == 0) throw ValueError("the reference has no faces");
+  if (!(searchDistance > 0)) throw ValueError("the search distance must be positive");
+  const Mat<float> n = vertexNormals(from.vertices, from.faces);
+  const Mat<float> back = -n;
+  io::embree::Device device;
+  const io::embree::TriangleScene scene(device, to.vertices, to.faces);
+  const float D = float(searchDistance);
+  const std::vector<io::embree::RayHit> a = scene.intersect(from.vertices, n, 0.0f, D),
+                                        b = scene.intersect(from.vertices, back, 0.0f, D);
+  std::vector<float> d(size_t(from.vertices.rows()), std::numeric_limits<float>::quiet_NaN());
+  for (size_t i = 0; i < d.size(); ++i) {
+    if (n.row(Index(i)).squaredNorm() == 0) continue;  // an unused vertex: no normal, no ray
+    if (a[i].face >= 0) d[i] = a[i].t;
+    if (b[i].face >= 0 && !(d[i] <= b[i].t)) d[i] = b[i].t;
+  }
+  return d;
+}
+
+DistanceStats distanceStats(const std::vector<float>& d) {
+  DistanceStats s;
+  s.count = d.size();
+  std::vector<float> hits;
+  for (float v : d)
+    if (std::isnan(v))
+      ++s.misses;
+    else
+      hits.push_back(v);
+  if (hits.empty()) return s;
+  double sum = 0;
+  for (float v : hits) sum += v;
+  s.mean = sum / double(hits.size());
+  auto q = [&](double f) {
+    const size_t k = std::min(hits.size() - 1, size_t(f * double(hits.size() - 1) + 0.5));
+    std::nth_element(hits.begin(), hits.begin() + long(k), hits.end());
+    return double(hits[k]);
+  };
+  s.median = q(0.5);
+  s.p95 = q(0.95);
+  s.max = double(*std::max_element(hits.begin(), hits.end()));
+  return s;
+}
+
+void rampColour(double t, uint8_t rgb[3]) {
+  // blue -> cyan -> green -> yellow -> red
+  static const double stops[5][3] = {{0.15, 0.25, 0.9}, {0.1, 0.8, 0.9}, {0.2, 0.8, 0.2}, {0.95, 0.85, 0.1},
+                                     {0.85, 0.1, 0.1}};
+  t = std::clamp(std::isfinite(t) ? t : 1.0, 0.0, 1.0) * 4.0;
+  const int k = std::min(3, int(t));
+  const double f = t - k;
+  for (int c = 0; c < 3; ++c) rgb[c] = uint8_t(std::lround(255.0 * ((1 - f) * stops[k][c] + f * stops[k + 1][c])));
+}
+
+std::vector<uint8_t> errorColours(const std::vector<float>& d, double maxError) {
+  std::vector<uint8_t> rgb(d.size() * 3);
+  for (size_t i = 0; i < d.size(); ++i) {
+    if (std::isnan(d[i])) {
+      rgb[3 * i] = 230;
+      rgb[3 * i + 1] = 0;
+      rgb[3 * i + 2] = 230;
+    } else {
+      rampColour(maxError > 0 ? double(d[i]) / maxError : 0.0, &rgb[3 * i]);
+    }
+  }
+  return rgb;
+}
+
+Image renderErrorMap(const io::Mesh& m, const std::vector<uint8_t>& vrgb, int W, int H) {
+  if (W < 16 || H < 16 || W > 16384 || H > 16384) throw ValueError("render: the image size must be in 16..16384");
+  if (vrgb.size() != size_t(m.vertices.rows()) * 3) throw ShapeError("render: one colour per vertex is needed");
+  if (m.faces.rows() == 0) throw ValueError("render: the mesh has no faces");
+  Image im;
+  im.width = W;
+  im.height = H;
+  im.rgb.assign(size_t(W) * size_t(H) * 3, 40);
+  const int bar = std::max(8, W / 24), margin = bar / 2, viewW = W - bar - 2 * margin;
+  const Eigen::RowVector3f lo = m.vertices.colwise().minCoeff(), hi = m.vertices.colwise().maxCoeff();
+  const double sx = double(hi[0] - lo[0]), sy = double(hi[1] - lo[1]);
+  const double scale = 0.95 * std::min(viewW / std::max(sx, 1e-9), H / std::max(sy, 1e-9));  // pixels per unit
+  const double cx = 0.5 * double(lo[0] + hi[0]), cy = 0.5 * double(lo[1] + hi[1]);
+  // primary rays: one per pixel, from in front of the mesh along -z
+  const Index n = Index(viewW) * H;
+  Mat<float> O(n, 3), D(n, 3);
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < viewW; ++x) {
+      const Index i = Index(y) * viewW + x;
+      O(i, 0) = float(cx + (x + 0.5 - 0.5 * viewW) / scale);
+      O(i, 1) = float(cy - (y + 0.5 - 0.5 * H) / scale);
+      O(i, 2) = hi[2] + 1.0f + 0.01f * float(std::max(sx, sy));
+      D.row(i) << 0.0f, 0.0f, -1.0f;
+    }
+  io::embree::Device device;
+  const io::embree::TriangleScene scene(device, m.vertices, m.faces);
+  const std::vector<io::embree::RayHit> hits = scene.intersect(O, D, 0.0f, std::numeric_limits<float>::infinity());
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < viewW; ++x) {
+      const io::embree::RayHit& h = hits[size_t(y) * size_t(viewW) + size_t(x)];
+      if (h.face < 0) continue;
+      const auto f = m.faces.row(h.face);
+      const Eigen::RowVector3f a = m.vertices.row(f[0]), b = m.vertices.row(f[1]), c = m.vertices.row(f[2]);
+      const Eigen::RowVector3f e1 = b - a, e2 = c - a;
+      Eigen::RowVector3f nrm(e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]);
+      const float len = nrm.norm();
+      const double shade = 0.25 + 0.75 * (len > 0 ? std::abs(double(nrm[2] / len)) : 1.0);  // headlight along z
+      uint8_t* px = &im.rgb[(size_t(y) * size_t(W) + size_t(x + margin)) * 3];
+      for (int k = 0; k < 3; ++k) {
+        const double col = h.bary[0] * vrgb[size_t(f[0]) * 3 + size_t(k)] + h.bary[1] * vrgb[size_t(f[1]) * 3 + size_t(k)] +
+                           h.bary[2] * vrgb[size_t(f[2]) * 3 + size_t(k)];
+        px[k] = uint8_t(std::clamp(std::lround(col * shade), 0L, 255L));
+      }
+    }
+  // the colour bar: bottom = 0, top = the scale's maximum
+  const int bx0 = W - bar - margin / 2, by0 = H / 10, by1 = H - H / 10;
+  for (int y = by0; y < by1; ++y) {
+    uint8_t rgb[3];
+    rampColour(double(by1 - 1 - y) / double(std::max(1, by1 - by0 - 1)), rgb);
+    for (int x = bx0; x < bx0 + bar && x < W; ++x) std::copy(rgb, rgb + 3, &im.rgb[(size_t(y) * size_t(W) + size_t(x)) * 3]);
+  }
+  return im;
+}
+
+}  // namespace st::pipeline
