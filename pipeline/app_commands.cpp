@@ -326,6 +326,13 @@ void runBake(const BakeCommandOptions& o) {
     source = o.code + " decoded by " + o.model + " on " + o.dense;
     units = m.config().units;
   }
+  const MeshDiagnostics diag = diagnose(base);
+  if (diag.degenerateUvTriangles)
+    std::fprintf(stderr, "bake: warning: %s: %zu triangles have zero area in UV and get no texels\n", o.base.c_str(),
+                 diag.degenerateUvTriangles);
+  if (diag.nonManifoldEdges)
+    std::fprintf(stderr, "bake: warning: %s: %zu edges are shared by more than two triangles (normals there are "
+                 "averages)\n", o.base.c_str(), diag.nonManifoldEdges);
   BakeOptions bo;
   bo.resolution = int(o.resolution);
   bo.gutter = int(o.gutter);
@@ -366,6 +373,10 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   if (o.resolution < 1 || o.resolution > 16384) throw ValueError("--resolution must be in 1..16384");
   if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
   const io::ExrWriteOptions wo = exrOptions(o.compression, o.tiled);
+  const MeshDiagnostics diag = diagnose(uv);
+  if (diag.degenerateUvTriangles)
+    std::fprintf(stderr, "export-offsets: warning: %s: %zu triangles have zero area in UV and get no texels\n",
+                 o.uvMesh.c_str(), diag.degenerateUvTriangles);
   OffsetMapOptions mo;
   mo.resolution = int(o.resolution);
   mo.gutter = int(o.gutter);

@@ -81,6 +81,33 @@ std::vector<TexelSample> rasterizeUv(const io::Mesh& m, int R) {
   return out;
 }
 
+MeshDiagnostics diagnose(const io::Mesh& m) {
+  MeshDiagnostics d;
+  const bool corners = m.faceTexcoords.rows() == m.faces.rows() && m.texcoords.rows() > 0;
+  const bool hasUv = corners || m.uv.rows() == m.vertices.rows();
+  std::vector<std::pair<uint64_t, int>> edges;
+  edges.reserve(size_t(m.faces.rows()) * 3);
+  for (Index f = 0; f < m.faces.rows(); ++f) {
+    if (hasUv) {
+      const Eigen::Vector2d a = cornerUv(m, f, 0), b = cornerUv(m, f, 1), c = cornerUv(m, f, 2);
+      const double area = (b - a).x() * (c - a).y() - (b - a).y() * (c - a).x();
+      if (!(std::abs(area) > 1e-18)) ++d.degenerateUvTriangles;
+    }
+    for (int k = 0; k < 3; ++k) {
+      const uint64_t i = uint64_t(m.faces(f, k)), j = uint64_t(m.faces(f, (k + 1) % 3));
+      edges.emplace_back(std::min(i, j) << 32 | std::max(i, j), 1);
+    }
+  }
+  std::sort(edges.begin(), edges.end());
+  for (size_t i = 0; i < edges.size();) {
+    size_t j = i;
+    while (j < edges.size() && edges[j].first == edges[i].first) ++j;
+    if (j - i > 2) ++d.nonManifoldEdges;
+    i = j;
+  }
+  return d;
+}
+
 Mat<float> vertexNormals(const Mat<float>& v, const io::Faces& faces) {
   std::vector<double> n(size_t(v.rows()) * 3, 0.0);
   for (Index f = 0; f < faces.rows(); ++f) {

@@ -37,6 +37,13 @@ struct TexelSample {
 /// column order. ValueError for a mesh without UVs or UVs outside [0, 10) x [0, inf).
 std::vector<TexelSample> rasterizeUv(const io::Mesh& uvMesh, int resolution);
 
+/// What can make a bake or an export surprising, for warnings: UV triangles of
+/// zero area (they cover no texel) and edges shared by more than two triangles.
+struct MeshDiagnostics {
+  size_t degenerateUvTriangles = 0, nonManifoldEdges = 0;
+};
+MeshDiagnostics diagnose(const io::Mesh& uvMesh);
+
 /// Unit area-weighted vertex normals of a triangle mesh (zero for unused vertices).
 Mat<float> vertexNormals(const Mat<float>& vertices, const io::Faces& faces);
 

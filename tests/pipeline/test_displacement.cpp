@@ -62,6 +62,15 @@ TEST(UvRaster, CoversTexelCentresInsideTrianglesWithTheVFlip) {
   expectThrowContaining<ValueError>([&] { rasterizeUv(outside, 8); }, "outside");
 }
 
+TEST(UvRaster, DiagnosticsCountDegenerateUvsAndNonManifoldEdges) {
+  io::Mesh m = uvMesh({{0, 0}, {1, 0}, {0, 1}, {0.5f, 0.5f}, {0.2f, 0.2f}}, {{0, 1, 2}, {0, 1, 3}, {0, 1, 4}, {2, 3, 4}});
+  m.uv.row(4) = m.uv.row(3) * 0.4f;  // (0.2, 0.2): on the line from (0, 0) to (0.5, 0.5)
+  m.uv.row(2) << 0.1f, 0.1f;         // triangle 2, 3, 4 collinear in UV
+  const MeshDiagnostics d = diagnose(m);
+  EXPECT_EQ(d.nonManifoldEdges, 1u);  // edge 0-1 in three triangles
+  EXPECT_EQ(d.degenerateUvTriangles, 1u);
+}
+
 TEST(UvRaster, SharedEdgesAreCoveredOnce) {
   // two triangles tiling the unit square: every texel exactly once
   const io::Mesh quad = uvMesh({{0, 0}, {1, 0}, {1, 1}, {0, 1}}, {{0, 1, 2}, {0, 2, 3}});
