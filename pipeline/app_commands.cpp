@@ -457,6 +457,29 @@ void runEvaluateSurface(const EvaluateSurfaceOptions& o) {
   }
 }
 
+void runDisplace(const DisplaceOptions& o) {
+  io::Mesh mesh = io::readMesh(o.mesh);
+  if (mesh.faces.rows() == 0) throw ValueError(o.mesh + ": the mesh has no faces");
+  std::map<int, io::ExrImage> tiles;
+  for (int udim = 1001; udim < 1101; ++udim) {
+    const std::string path = io::udimPath(o.maps, udim);
+    if (std::FILE* f = std::fopen(path.c_str(), "rb")) {
+      std::fclose(f);
+      tiles[udim] = io::readExr(path);
+      tiles[udim].channel("disp", path);  // checked here, so that the error names the file
+    }
+  }
+  if (tiles.empty()) throw IoError(o.maps + ".<udim>.exr: no tile found (1001 .. 1100)");
+  try {
+    mesh.vertices = displaceAlongNormals(mesh, tiles);
+  } catch (const ValueError& e) {
+    throw ValueError(o.mesh + ": " + e.what());
+  }
+  io::writeMesh(o.out, mesh);
+  std::fprintf(stderr, "displace: %ld vertices moved by %zu tile(s) of %s -> %s\n", long(mesh.vertices.rows()),
+               tiles.size(), o.maps.c_str(), o.out.c_str());
+}
+
 void runMask(const MaskOptions& o) {
   const io::Mesh mesh = io::readMesh(o.mesh);
   struct Cond {

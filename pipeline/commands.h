@@ -118,6 +118,12 @@ struct EvaluateSurfaceOptions {
 /// Ray-tested distances between a (decoded) mesh and a reference of any topology, both ways.
 void runEvaluateSurface(const EvaluateSurfaceOptions& o);
 
+struct DisplaceOptions {
+  std::string mesh, maps, out;
+};
+/// A mesh with UVs moved along its normals by the `disp` channel of PREFIX.<udim>.exr.
+void runDisplace(const DisplaceOptions& o);
+
 struct MaskOptions {
   std::string mesh, out, keep;  ///< keep: "x>0", "y<-20", "z>=5"... (model units)
 };

@@ -271,4 +271,52 @@ BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const B
   return r;
 }
 
+float sampleMap(const io::ExrImage& im, const std::vector<float>& ch, double u, double v) {
+  const double fu = u - std::floor(u), fv = v - std::floor(v);
+  const double x = fu * im.width - 0.5, y = (1.0 - fv) * im.height - 0.5;
+  const int x0 = int(std::floor(x)), y0 = int(std::floor(y));
+  const double ax = x - x0, ay = y - y0;
+  auto at = [&](int xx, int yy) {
+    xx = std::clamp(xx, 0, im.width - 1);
+    yy = std::clamp(yy, 0, im.height - 1);
+    return double(ch[size_t(yy) * size_t(im.width) + size_t(xx)]);
+  };
+  return float((1 - ay) * ((1 - ax) * at(x0, y0) + ax * at(x0 + 1, y0)) +
+               ay * ((1 - ax) * at(x0, y0 + 1) + ax * at(x0 + 1, y0 + 1)));
+}
+
+Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrImage>& tiles) {
+  const bool corners = m.faceTexcoords.rows() == m.faces.rows() && m.texcoords.rows() > 0;
+  if (!corners && m.uv.rows() != m.vertices.rows()) throw ValueError("displace: the mesh has no texture coordinates");
+  const Index V = m.vertices.rows();
+  Mat<double> uv(V, 2);
+  std::vector<char> has(size_t(V), 0);
+  if (corners) {
+    for (Index f = 0; f < m.faces.rows(); ++f)
+      for (int c = 0; c < 3; ++c) {
+        const Index v = m.faces(f, c);
+        if (has[size_t(v)]) continue;
+        // element by element: a 2-vector copy trips GCC 12's AVX-512 array-bounds warning
+        uv(v, 0) = double(m.texcoords(m.faceTexcoords(f, c), 0));
+        uv(v, 1) = double(m.texcoords(m.faceTexcoords(f, c), 1));
+        has[size_t(v)] = 1;
+      }
+  } else {
+    uv = m.uv.cast<double>();
+    std::fill(has.begin(), has.end(), 1);
+  }
+  const Mat<float> n = vertexNormals(m.vertices, m.faces);
+  Mat<float> out = m.vertices;
+  for (Index v = 0; v < V; ++v) {
+    if (!has[size_t(v)]) continue;  // a vertex in no face stays
+    const int udim = io::udimOf(uv(v, 0), uv(v, 1));
+    auto it = tiles.find(udim);
+    if (it == tiles.end()) throw ValueError("displace: vertex " + std::to_string(v) + " is in UDIM tile " +
+                                            std::to_string(udim) + ", which was not given");
+    const float d = sampleMap(it->second, it->second.channel("disp", "displace"), uv(v, 0), uv(v, 1));
+    out.row(v) += d * n.row(v);
+  }
+  return out;
+}
+
 }  // namespace st::pipeline

@@ -90,4 +90,14 @@ struct BakeResult {
 /// ValueError for a base without UVs or faces, a dense mesh without faces.
 BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const BakeOptions& options);
 
+/// Bilinear lookup of a channel at texture coordinate (u, v) in its tile
+/// (texel centres, clamped at the borders, the V flip as everywhere).
+float sampleMap(const io::ExrImage& tile, const std::vector<float>& channel, double u, double v);
+
+/// The mesh moved along its (area-weighted) vertex normals by the `disp`
+/// channel of the tiles (udim -> image) at each vertex's UV (the first corner's
+/// at a seam): what a renderer does with a scalar displacement map. ValueError
+/// for a mesh without UVs or a UV in a tile that is missing.
+Mat<float> displaceAlongNormals(const io::Mesh& mesh, const std::map<int, io::ExrImage>& tiles);
+
 }  // namespace st::pipeline

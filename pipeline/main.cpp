@@ -402,6 +402,19 @@ std::vector<Command> commands() {
                  if (a.count("--units")) o.units = get(a, "--units");
                  pipeline::runEvaluateSurface(o);
                }});
+  c.push_back({"displace",
+               "a mesh with UVs moved along its normals by a baked map's disp channel (checks a bake)",
+               "displace --mesh MESH --maps PREFIX --out OUT.ply",
+               {{"--mesh", "MESH", "the (subdivided) base mesh with UVs", true},
+                {"--maps", "PREFIX", "reads PREFIX.<udim>.exr (bake's or export-offsets' output)", true},
+                {"--out", "OUT.ply", "the displaced mesh", true}},
+               [](const auto& a) {
+                 pipeline::DisplaceOptions o;
+                 o.mesh = get(a, "--mesh");
+                 o.maps = get(a, "--maps");
+                 o.out = get(a, "--out");
+                 pipeline::runDisplace(o);
+               }});
   c.push_back({"mask",
                "vertex indices of a mesh inside a box of half-spaces (for --mask, --local-mask, crops)",
                "mask --mesh MESH --keep \"x>0,y<20\" --out IDS.txt",

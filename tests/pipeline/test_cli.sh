@@ -225,6 +225,11 @@ expect_error "no texture coordinates" "$tmp/nouv" -- "$st" export-offsets --mode
   --out "$tmp/bake" --resolution 32 --space object 2>"$tmp/bake.err" >/dev/null && ok || bad "bake"
 [ -s "$tmp/bake.1001.exr" ] && [ -s "$tmp/bake.1002.exr" ] && grep -q "missed" "$tmp/bake.err" && ok ||
   bad "bake: files or summary missing"
+# displace the base by the baked map: the round trip lands near the decoded face
+"$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/bake" --out "$tmp/displaced.ply" 2>/dev/null &&
+  ok || bad "displace"
+expect_error "no tile found" "$tmp/dp2" -- "$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/nomaps" \
+  --out "$tmp/dp2.ply"
 expect_error "has no faces" "$tmp/bk2" -- "$st" bake --base "$data/neutral_uv.obj" \
   --dense "$data/identity/identity003.ply" --out "$tmp/bk2"
 expect_error "no ray from the base hit it" "$tmp/bk3" -- "$st" bake --base "$data/neutral_uv.obj" \

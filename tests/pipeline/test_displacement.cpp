@@ -196,6 +196,27 @@ TEST(Bake, ADisplacedPlaneBakesToItsHeightInBothSpaces) {
   EXPECT_EQ(object.tiles.at(1001).channel("B", "t"), im.channel("B", "t"));
 }
 
+TEST(Bake, RoundTripASubdividedBaseDisplacedByTheMapMatchesTheDenseSurface) {
+  // the check, at test size: within 1 % of the displacement range
+  const auto height = [](double x, double y) { return 0.02 * std::sin(6.283185307 * x) * std::sin(6.283185307 * y); };
+  const io::Mesh base = grid(8, 0, 1, [](double, double) { return 0.0; });
+  const io::Mesh dense = grid(128, -0.05, 1.05, height);
+  BakeOptions o;
+  o.resolution = 128;
+  o.searchDistance = 0.1;
+  const BakeResult r = bakeDisplacement(base, dense, o);
+  const io::Mesh fine = grid(40, 0, 1, [](double, double) { return 0.0; });  // the "subdivided base"
+  const Mat<float> moved = displaceAlongNormals(fine, r.tiles);
+  double sum = 0;
+  for (Index v = 0; v < fine.vertices.rows(); ++v)
+    sum += std::abs(double(moved(v, 2)) - height(double(fine.vertices(v, 0)), double(fine.vertices(v, 1))));
+  EXPECT_LT(sum / double(fine.vertices.rows()), 0.01 * 0.04);
+  // a UV in a tile that is not there
+  io::Mesh other = fine;
+  other.uv.col(0).array() += 1.0f;
+  expectThrowContaining<ValueError>([&] { displaceAlongNormals(other, r.tiles); }, "UDIM tile 1002");
+}
+
 TEST(Bake, MissesAreMaskedAndCounted) {
   const io::Mesh base = grid(4, 0, 1, [](double, double) { return 0.0; });
   const io::Mesh half = grid(16, -0.1, 0.5, [](double, double) { return 0.01; });  // covers x < 0.5 only
