@@ -314,7 +314,15 @@ void runBake(const BakeCommandOptions& o) {
   const io::Mesh base = io::readMesh(o.base);
   if (base.faces.rows() == 0) throw ValueError(o.base + ": the base mesh has no faces");
   io::Mesh dense = io::readMesh(o.dense);
-  if (dense.faces.rows() == 0) throw ValueError(o.dense + ": the dense mesh has no faces");
+  if (!o.denseFaces.empty()) {  // a vertices-only scan takes the faces of its topology
+    const io::Mesh topo = io::readMesh(o.denseFaces);
+    if (topo.vertices.rows() != dense.vertices.rows())
+      throw ShapeError(o.denseFaces + ": " + std::to_string(topo.vertices.rows()) + " vertices, the dense mesh has " +
+                       std::to_string(dense.vertices.rows()));
+    dense.faces = topo.faces;
+  }
+  if (dense.faces.rows() == 0)
+    throw ValueError(o.dense + ": the dense mesh has no faces (give --dense-faces for a vertices-only scan)");
   const auto t0 = Clock::now();
   std::string source = o.dense;
   std::string units = o.units;

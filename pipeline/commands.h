@@ -102,7 +102,7 @@ struct ExportOffsetsOptions {
 void runExportOffsets(const ExportOffsetsOptions& o);
 
 struct BakeCommandOptions {
-  std::string base, dense, out, space = "tangent", compression = "zip", model, code, units = "mm";
+  std::string base, dense, denseFaces, out, space = "tangent", compression = "zip", model, code, units = "mm";
   long resolution = 1024, gutter = 4, chunk = 256;
   double searchDistance = -1;
   bool tiled = false;

@@ -344,6 +344,7 @@ std::vector<Command> commands() {
                "[--space tangent|object] [--model M --code CODE.json]",
                {{"--base", "LOW.obj", "the base mesh with UVs (per corner or per vertex)", true},
                 {"--dense", "HIGH.ply", "the dense surface (any topology); with --model: the topology to decode", true},
+                {"--dense-faces", "MESH", "faces for a vertices-only --dense (same vertex count)", false},
                 {"--out", "PREFIX", "writes PREFIX.<udim>.exr for every UDIM tile of the base's layout", true},
                 {"--resolution", "R", "texels per tile side (default 1024)", false},
                 {"--search-distance", "D", "ray length each way (default 5 % of the base's bounding-box diagonal)",
@@ -360,6 +361,7 @@ std::vector<Command> commands() {
                  pipeline::BakeCommandOptions o;
                  o.base = get(a, "--base");
                  o.dense = get(a, "--dense");
+                 o.denseFaces = get(a, "--dense-faces");
                  o.out = get(a, "--out");
                  o.resolution = toLong(a, "--resolution", 1024);
                  o.searchDistance = toDouble(a, "--search-distance", -1);
