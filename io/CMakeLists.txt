@@ -13,4 +13,4 @@ add_library(st_io
   exr.cpp
   png.cpp
 )
-target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json OpenEXR::OpenEXR ZLIB::ZLIB st_warnings)
+target_link_libraries(st_io PUBLIC st_model PRIVATE nlohmann_json::nlohmann_json OpenEXR::OpenEXR ZLIB::ZLIB TBB::tbb st_warnings)

@@ -9,8 +9,12 @@
 #include <ImfOutputFile.h>
 #include <ImfStringAttribute.h>
 #include <ImfTileDescription.h>
+#include <ImfThreading.h>
 #include <ImfTiledOutputFile.h>
+#include <tbb/global_control.h>
+#include <tbb/parallel_for.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -79,6 +83,10 @@ const std::vector<float>& ExrImage::channel(const std::string& name, const std::
 
 std::string encodeExr(const ExrImage& im, const ExrWriteOptions& o, const std::string& what) {
   check(im, o, what);
+  // OpenEXR compresses line blocks in its own thread pool: as many threads as TBB may use
+  const int threads =
+      int(std::max<size_t>(1, tbb::global_control::active_value(tbb::global_control::max_allowed_parallelism)));
+  if (Imf::globalThreadCount() != threads) Imf::setGlobalThreadCount(threads);
   try {
     Imf::Header header(im.width, im.height);
     header.compression() = toImf(o.compression);
@@ -92,11 +100,11 @@ std::string encodeExr(const ExrImage& im, const ExrWriteOptions& o, const std::s
     MemoryOStream out;
     if (o.tiled) {
       header.setTileDescription(Imf::TileDescription(unsigned(o.tileSize), unsigned(o.tileSize), Imf::ONE_LEVEL));
-      Imf::TiledOutputFile file(out, header, 1);
+      Imf::TiledOutputFile file(out, header, threads);
       file.setFrameBuffer(fb);
       file.writeTiles(0, file.numXTiles() - 1, 0, file.numYTiles() - 1);
     } else {
-      Imf::OutputFile file(out, header, 1);
+      Imf::OutputFile file(out, header, threads);
       file.setFrameBuffer(fb);
       file.writePixels(im.height);
     }
@@ -178,7 +186,8 @@ void padGutter(ExrImage& im, const std::vector<float>& mask, int rings) {
   for (size_t i = 0; i < mask.size(); ++i) filled[i] = mask[i] > 0;
   for (int r = 0; r < rings; ++r) {
     std::vector<char> next = filled;
-    for (int y = 0; y < H; ++y)
+    // each texel reads `filled` and writes only itself: rows in parallel
+    tbb::parallel_for(0, H, [&](int y) {
       for (int x = 0; x < W; ++x) {
         const size_t i = size_t(y) * size_t(W) + size_t(x);
         if (filled[i]) continue;
@@ -202,6 +211,7 @@ void padGutter(ExrImage& im, const std::vector<float>& mask, int rings) {
         }
         next[i] = 1;
       }
+    });
     filled.swap(next);
   }
 }
