@@ -87,6 +87,20 @@ PointSet randomSubset(const PointSet& points, long count, uint64_t seed) {
   return out;
 }
 
+EncoderSelection encoderSelection(const std::string& mask, const std::string& landmarks, long markers,
+                                  long markerSeed, long points, long pointsSeed, Index vertices) {
+  if (markers < 0 || points < 0) throw ValueError("--markers and --points must be non-negative");
+  if (markerSeed < 0 || pointsSeed < 0) throw ValueError("seeds must be non-negative");
+  EncoderSelection sel;
+  if (!mask.empty()) sel.keep = readVertexMask(mask, vertices);
+  if (!landmarks.empty()) sel.vertices = readVertexList(landmarks, vertices);
+  sel.markers = markers;
+  sel.markerSeed = uint64_t(markerSeed);
+  sel.subset = points;
+  sel.subsetSeed = uint64_t(pointsSeed);
+  return sel;
+}
+
 PointSet selectEncoderInput(const io::Model& m, const Mat<float>& vertices, const EncoderSelection& sel,
                             const std::string& what) {
   const Index V = m.canonical.vertices.rows();
@@ -241,8 +255,9 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
   double bestLoss = INFINITY;
   std::vector<double> losses;
   st.stopReason = "iterations";
+  bool stopping = false;
   for (long it = 0; it <= o.iterations; ++it) {
-    const bool last = it == o.iterations;
+    const bool last = it == o.iterations || stopping;
     for (Mat<float>& g : grad) g.setZero();
     const double loss = decoderLossAndGradient<float>(params, codes, positions, target, nullptr, last ? nullptr : &grad,
                                                1.0f, o.chunk, &ws, DecoderLoss::MeanDistance);
@@ -263,27 +278,12 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
       v[k] = float(b2) * v[k] + float(1 - b2) * grad[k].cwiseProduct(grad[k]);
       codes.tables[k].array() -= float(lr) * m[k].array() / (v[k].array().sqrt() + float(eps));
     }
-    if (o.tolerance > 0 && it >= 20 && losses[size_t(it - 20)] - loss < o.tolerance * losses[size_t(it - 20)]) {
+    // an early stop evaluates the updated codes once more (the loop's next pass), then ends
+    if (o.tolerance > 0 && it >= 20 && losses[size_t(it - 20)] - loss < o.tolerance * losses[size_t(it - 20)])
       st.stopReason = "tolerance";
-      // evaluate the updated codes once more, then stop
-      const double l2 = decoderLossAndGradient<float>(params, codes, positions, target, nullptr, nullptr, 1.0f, o.chunk, &ws, DecoderLoss::MeanDistance);
-      st.error.push_back(scale * l2);
-      if (l2 < bestLoss) {
-        bestLoss = l2;
-        best = codes.tables;
-      }
-      break;
-    }
-    if (o.timeLimit > 0 && secondsSince(start) >= o.timeLimit) {
+    else if (o.timeLimit > 0 && secondsSince(start) >= o.timeLimit)
       st.stopReason = "time limit";
-      const double l2 = decoderLossAndGradient<float>(params, codes, positions, target, nullptr, nullptr, 1.0f, o.chunk, &ws, DecoderLoss::MeanDistance);
-      st.error.push_back(scale * l2);
-      if (l2 < bestLoss) {
-        bestLoss = l2;
-        best = codes.tables;
-      }
-      break;
-    }
+    stopping = st.stopReason != "iterations";
   }
   codes.tables = std::move(best);
   st.seconds = secondsSince(t0);

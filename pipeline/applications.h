@@ -43,6 +43,10 @@ struct EncoderSelection {
   uint64_t subsetSeed = 0;
 };
 
+/// The selection the CLI's options describe (files read and checked; V vertices).
+EncoderSelection encoderSelection(const std::string& mask, const std::string& landmarks, long markers,
+                                  long markerSeed, long points, long pointsSeed, Index vertices);
+
 /// The encoder input for `vertices` (V x 3, the canonical's vertex order).
 /// Throws ShapeError / ValueError naming `what`.
 PointSet selectEncoderInput(const io::Model& model, const Mat<float>& vertices, const EncoderSelection& selection,

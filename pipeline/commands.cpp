@@ -83,13 +83,8 @@ void runEncode(const EncodeOptions& o) {
     if (mesh.vertices.rows() != V)
       throw ShapeError(o.mesh + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
                        std::to_string(V) + " (map other topologies with map-topology and pass --topology)");
-    EncoderSelection sel;
-    if (!o.mask.empty()) sel.keep = readVertexMask(o.mask, V);
-    if (!o.landmarks.empty()) sel.vertices = readVertexList(o.landmarks, V);
-    sel.markers = o.markers;
-    sel.markerSeed = uint64_t(o.markerSeed);
-    sel.subset = o.points;
-    sel.subsetSeed = uint64_t(o.pointsSeed);
+    const EncoderSelection sel =
+        encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
     in = selectEncoderInput(m, mesh.vertices, sel, o.mask.empty() ? o.mesh : o.mask);
     kind = !o.landmarks.empty() ? "landmark vertices"
            : o.markers > 0      ? "markers"

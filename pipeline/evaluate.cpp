@@ -38,13 +38,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     scans = some;
   }
   const Index V = m.canonical.vertices.rows();
-  EncoderSelection sel;
-  if (!o.mask.empty()) sel.keep = readVertexMask(o.mask, V);
-  if (!o.landmarks.empty()) sel.vertices = readVertexList(o.landmarks, V);
-  sel.markers = o.markers;
-  sel.markerSeed = uint64_t(o.markerSeed);
-  sel.subset = o.points;
-  sel.subsetSeed = uint64_t(o.pointsSeed);
+  const EncoderSelection sel =
+      encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
   ChunkOptions chunk;
   chunk.chunk = o.chunk;
   double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
