@@ -27,6 +27,17 @@ void AtomicFile::write(const void* data, size_t bytes) {
     throw IoError(path_ + ": write failed (" + std::strerror(errno) + ")");
 }
 
+uint64_t AtomicFile::tell() {
+  const off_t p = ::ftello(file_);
+  if (p < 0) throw IoError(path_ + ": cannot tell the write position (" + std::strerror(errno) + ")");
+  return uint64_t(p);
+}
+
+void AtomicFile::seek(uint64_t position) {
+  if (::fseeko(file_, off_t(position), SEEK_SET) != 0)
+    throw IoError(path_ + ": cannot seek (" + std::strerror(errno) + ")");
+}
+
 void AtomicFile::commit() {
   const bool ok = std::fflush(file_) == 0;
   const bool closed = std::fclose(file_) == 0;

@@ -4,6 +4,7 @@
 // commit(). A writer that throws (or is destroyed uncommitted) removes its
 // temporary, so no command ever leaves a half-written file behind.
 #pragma once
+#include <cstdint>
 #include <cstdio>
 #include <string>
 #include <string_view>
@@ -19,6 +20,9 @@ class AtomicFile {
 
   void write(const void* data, size_t bytes);
   void write(const std::string& s) { write(s.data(), s.size()); }
+  /// Position in the temporary (for writers that patch a table written earlier).
+  uint64_t tell();
+  void seek(uint64_t position);
   /// Flushes, closes and renames into place. Throws IoError naming the path.
   void commit();
 

@@ -27,22 +27,18 @@ namespace st::io {
 
 namespace {
 
-/// An in-memory Imf::OStream (the file is written atomically afterwards).
-class MemoryOStream : public Imf::OStream {
+/// An Imf::OStream into an uncommitted AtomicFile: the bytes go straight to
+/// its temporary (no copy of the whole file in memory), and nothing appears at
+/// the path until the caller commits.
+class AtomicOStream : public Imf::OStream {
  public:
-  MemoryOStream() : Imf::OStream("memory") {}
-  void write(const char c[], int n) override {
-    if (pos_ + size_t(n) > bytes_.size()) bytes_.resize(pos_ + size_t(n));
-    std::memcpy(&bytes_[pos_], c, size_t(n));
-    pos_ += size_t(n);
-  }
-  uint64_t tellp() override { return pos_; }
-  void seekp(uint64_t pos) override { pos_ = size_t(pos); }
-  std::string take() { return std::move(bytes_); }
+  explicit AtomicOStream(AtomicFile& f) : Imf::OStream("atomic file"), file_(f) {}
+  void write(const char c[], int n) override { file_.write(c, size_t(n)); }
+  uint64_t tellp() override { return file_.tell(); }
+  void seekp(uint64_t pos) override { file_.seek(pos); }
 
  private:
-  std::string bytes_;
-  size_t pos_ = 0;
+  AtomicFile& file_;
 };
 
 Imf::Compression toImf(ExrCompression c) {
@@ -81,7 +77,7 @@ const std::vector<float>& ExrImage::channel(const std::string& name, const std::
   throw FormatError(what + ": no channel '" + name + "'");
 }
 
-std::string encodeExr(const ExrImage& im, const ExrWriteOptions& o, const std::string& what) {
+void encodeExr(const ExrImage& im, const ExrWriteOptions& o, AtomicFile& file, const std::string& what) {
   check(im, o, what);
   // OpenEXR compresses line blocks in its own thread pool: as many threads as TBB may use
   const int threads =
@@ -97,27 +93,25 @@ std::string encodeExr(const ExrImage& im, const ExrWriteOptions& o, const std::s
       fb.insert(im.channelNames[c], Imf::Slice(Imf::FLOAT, const_cast<char*>(reinterpret_cast<const char*>(im.channels[c].data())),
                                                sizeof(float), sizeof(float) * size_t(im.width)));
     }
-    MemoryOStream out;
+    AtomicOStream out(file);
     if (o.tiled) {
       header.setTileDescription(Imf::TileDescription(unsigned(o.tileSize), unsigned(o.tileSize), Imf::ONE_LEVEL));
-      Imf::TiledOutputFile file(out, header, threads);
-      file.setFrameBuffer(fb);
-      file.writeTiles(0, file.numXTiles() - 1, 0, file.numYTiles() - 1);
+      Imf::TiledOutputFile exr(out, header, threads);
+      exr.setFrameBuffer(fb);
+      exr.writeTiles(0, exr.numXTiles() - 1, 0, exr.numYTiles() - 1);
     } else {
-      Imf::OutputFile file(out, header, threads);
-      file.setFrameBuffer(fb);
-      file.writePixels(im.height);
+      Imf::OutputFile exr(out, header, threads);
+      exr.setFrameBuffer(fb);
+      exr.writePixels(im.height);
     }
-    return out.take();
   } catch (const Iex::BaseExc& e) {
     throw IoError(what + ": OpenEXR: " + std::string(e.what()));
   }
 }
 
 void writeExr(const std::string& path, const ExrImage& im, const ExrWriteOptions& o) {
-  const std::string bytes = encodeExr(im, o, path);
   AtomicFile f(path);
-  f.write(bytes);
+  encodeExr(im, o, f, path);
   f.commit();
 }
 

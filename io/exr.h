@@ -15,6 +15,8 @@
 #include <string>
 #include <vector>
 
+#include "io/atomic_file.h"
+
 namespace st::io {
 
 enum class ExrCompression { Zip, Piz, None };
@@ -38,8 +40,10 @@ struct ExrWriteOptions {
 /// Writes atomically (nothing is left behind on error). ValueError for an
 /// empty image, mismatched planes, duplicate or empty channel names.
 void writeExr(const std::string& path, const ExrImage& image, const ExrWriteOptions& options = {});
-/// The same, into memory.
-std::string encodeExr(const ExrImage& image, const ExrWriteOptions& options = {}, const std::string& what = "exr");
+/// The same into an uncommitted atomic file, which the caller commits (several
+/// files can thus be encoded before any of them appears).
+void encodeExr(const ExrImage& image, const ExrWriteOptions& options, AtomicFile& file,
+               const std::string& what = "exr");
 ExrImage readExr(const std::string& path);
 
 /// The UDIM tile of a texture coordinate: 1001 + floor(u) + 10 floor(v), for

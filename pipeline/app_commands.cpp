@@ -7,6 +7,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <map>
+#include <memory>
 #include <nlohmann/json.hpp>
 #include <sstream>
 
@@ -30,6 +31,12 @@ namespace {
 namespace fs = std::filesystem;
 using Clock = std::chrono::steady_clock;
 double secondsSince(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+double secondsBetween(Clock::time_point a, Clock::time_point b) { return std::chrono::duration<double>(b - a).count(); }
+std::string fixed(double x, int digits) {
+  char buf[64];
+  std::snprintf(buf, sizeof buf, "%.*f", digits, x);
+  return buf;
+}
 
 /// A progress line at most every half second (every line when not a terminal: one per call).
 class Progress {
@@ -291,16 +298,13 @@ io::ExrWriteOptions exrOptions(const std::string& compression, bool tiled) {
 
 /// Every tile encoded before any is written; then each file atomically. Prints the paths.
 void writeTiles(std::map<int, io::ExrImage>& tiles, const std::string& prefix, const io::ExrWriteOptions& wo) {
-  std::vector<std::pair<std::string, std::string>> files;
+  std::vector<std::pair<std::string, std::unique_ptr<io::AtomicFile>>> files;
   for (auto& [udim, im] : tiles) {
     const std::string path = io::udimPath(prefix, udim);
-    files.emplace_back(path, io::encodeExr(im, wo, path));
+    files.emplace_back(path, std::make_unique<io::AtomicFile>(path));
+    io::encodeExr(im, wo, *files.back().second, path);
   }
-  for (const auto& [path, bytes] : files) {
-    io::AtomicFile f(path);
-    f.write(bytes);
-    f.commit();
-  }
+  for (auto& f : files) f.second->commit();
   for (const auto& f : files) std::printf("%s\n", f.first.c_str());
 }
 }  // namespace
@@ -311,6 +315,7 @@ void runBake(const BakeCommandOptions& o) {
   if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
   if (o.space != "tangent" && o.space != "object") throw ValueError("--space must be tangent or object");
   if (o.model.empty() != o.code.empty()) throw ValueError("--model and --code come together");
+  const auto tRead = Clock::now();
   const io::Mesh base = io::readMesh(o.base);
   if (base.faces.rows() == 0) throw ValueError(o.base + ": the base mesh has no faces");
   io::Mesh dense = io::readMesh(o.dense);
@@ -363,7 +368,12 @@ void runBake(const BakeCommandOptions& o) {
                      {"sign", "disp > 0 along the base's normal (counter-clockwise triangles)"},
                      {"source", "shape-transformer " + std::string(version()) + " bake: " + source},
                      {"base", o.base}};
+  const auto tWrite = Clock::now();
   writeTiles(r.tiles, o.out, wo);
+  std::string phases = "read " + fixed(secondsBetween(tRead, t0), 2);
+  for (const auto& [name, s] : r.phases) phases += ", " + name + " " + fixed(s, 2);
+  phases += ", encode + write " + fixed(secondsSince(tWrite), 2);
+  std::fprintf(stderr, "bake: seconds: %s\n", phases.c_str());
   std::fprintf(stderr,
                "bake: %zu texels in %zu tile(s) at %ld^2, %.2f %% missed (search distance %.4g), displacement "
                "%.4g .. %.4g %s (%.2f s)\n",
@@ -444,7 +454,10 @@ void runEvaluateSurface(const EvaluateSurfaceOptions& o) {
   const std::vector<uint8_t> colours = errorColours(there, scale);
   if (!o.outPly.empty()) io::writePly(o.outPly, mesh, &colours);
   if (!o.png.empty()) {
-    const Image im = renderErrorMap(mesh, colours, int(o.size), int(o.size * 3 / 4));
+    ColourBar bar;
+    bar.max = scale;
+    bar.units = o.units;
+    const Image im = renderErrorMap(mesh, colours, int(o.size), int(o.size * 3 / 4), bar);
     char range[128];
     std::snprintf(range, sizeof range, "0 .. %.4g %s (bottom .. top of the bar); magenta: no hit", scale, u);
     io::writePng(o.png, im.width, im.height, im.rgb, {{"Title", "error map of " + o.mesh}, {"Comment", range}});
@@ -478,14 +491,21 @@ void runDisplace(const DisplaceOptions& o) {
     }
   }
   if (tiles.empty()) throw IoError(o.maps + ".<udim>.exr: no tile found (1001 .. 1100)");
+  if (o.subdivide < 0 || o.subdivide > 8) throw ValueError("--subdivide must be in 0..8");
   try {
-    mesh.vertices = displaceAlongNormals(mesh, tiles);
+    if (o.subdivide > 0) {
+      Subdivided s = subdivideLinear(mesh, int(o.subdivide));
+      s.mesh.vertices = displaceAlongNormals(s.mesh, tiles, s.normals);
+      mesh = std::move(s.mesh);
+    } else {
+      mesh.vertices = displaceAlongNormals(mesh, tiles);
+    }
   } catch (const ValueError& e) {
     throw ValueError(o.mesh + ": " + e.what());
   }
   io::writeMesh(o.out, mesh);
-  std::fprintf(stderr, "displace: %ld vertices moved by %zu tile(s) of %s -> %s\n", long(mesh.vertices.rows()),
-               tiles.size(), o.maps.c_str(), o.out.c_str());
+  std::fprintf(stderr, "displace: %ld vertices, %ld triangles moved by %zu tile(s) of %s -> %s\n",
+               long(mesh.vertices.rows()), long(mesh.faces.rows()), tiles.size(), o.maps.c_str(), o.out.c_str());
 }
 
 void runMask(const MaskOptions& o) {

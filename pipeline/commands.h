@@ -120,6 +120,7 @@ void runEvaluateSurface(const EvaluateSurfaceOptions& o);
 
 struct DisplaceOptions {
   std::string mesh, maps, out;
+  long subdivide = 0;
 };
 /// A mesh with UVs moved along its normals by the `disp` channel of PREFIX.<udim>.exr.
 void runDisplace(const DisplaceOptions& o);

@@ -1,10 +1,15 @@
 #include "pipeline/displacement.h"
 
 #include <algorithm>
+#include <chrono>
 #include <Eigen/Geometry>
 #include <cmath>
+#include <limits>
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
 
 #include "model/errors.h"
+#include "pipeline/subdivision.h"
 
 namespace st::pipeline {
 
@@ -17,67 +22,195 @@ Eigen::Vector2d cornerUv(const io::Mesh& m, Index f, int c) {
   return m.uv.row(m.faces(f, c)).cast<double>().transpose();
 }
 
+/// The surface point and unit interpolated normal of every texel sample, in parallel.
+void texelPoints(const std::vector<TexelSample>& samples, const Mat<float>& V, const io::Faces& F,
+                 const Mat<float>& normals, Mat<float>& P, Mat<float>& nrm) {
+  const Index N = Index(samples.size());
+  P.resize(N, 3);
+  nrm.resize(N, 3);
+  tbb::parallel_for(tbb::blocked_range<Index>(0, N, 4096), [&](const tbb::blocked_range<Index>& r) {
+    for (Index i = r.begin(); i < r.end(); ++i) {
+      const TexelSample& s = samples[size_t(i)];
+      P.row(i).setZero();
+      nrm.row(i).setZero();
+      for (int k = 0; k < 3; ++k) {
+        P.row(i) += s.bary[k] * V.row(F(s.face, k));
+        nrm.row(i) += s.bary[k] * normals.row(F(s.face, k));
+      }
+      const float len = nrm.row(i).norm();
+      if (len > 0) nrm.row(i) /= len;
+    }
+  });
+}
+
+/// One R x R image (channels R, G, B, disp, zero) and one zero mask per tile
+/// that the samples touch; `at[i]` is the index into `tiles` of sample i.
+struct TileSet {
+  std::vector<int> udims;
+  std::vector<io::ExrImage> images;
+  std::vector<std::vector<float>> masks;
+  std::vector<uint32_t> at;
+};
+TileSet tilesFor(const std::vector<TexelSample>& samples, int R) {
+  TileSet t;
+  t.at.resize(samples.size());
+  for (size_t i = 0; i < samples.size(); ++i) {
+    if (t.udims.empty() || t.udims.back() != samples[i].udim) {  // samples come tile by tile
+      t.udims.push_back(samples[i].udim);
+      io::ExrImage im;
+      im.width = im.height = R;
+      im.channelNames = {"R", "G", "B", "disp"};
+      im.channels.assign(4, std::vector<float>(size_t(R) * size_t(R), 0.0f));
+      t.images.push_back(std::move(im));
+      t.masks.emplace_back(size_t(R) * size_t(R), 0.0f);
+    }
+    t.at[i] = uint32_t(t.udims.size() - 1);
+  }
+  return t;
+}
+
+/// Pads every tile's gutter, appends the mask channel, and hands the tiles over by UDIM.
+std::map<int, io::ExrImage> finishTiles(TileSet& t, int gutter) {
+  std::map<int, io::ExrImage> out;
+  for (size_t k = 0; k < t.udims.size(); ++k) {
+    io::ExrImage& im = t.images[k];
+    io::padGutter(im, t.masks[k], gutter);
+    im.channelNames.push_back("mask");
+    im.channels.push_back(std::move(t.masks[k]));
+    out.emplace(t.udims[k], std::move(im));
+  }
+  return out;
+}
+
 }  // namespace
 
-std::vector<TexelSample> rasterizeUv(const io::Mesh& m, int R) {
+namespace {
+
+/// A UV triangle in its tile's pixel space (x right, y down: row 0 at v = 1).
+struct UvTri {
+  Eigen::Vector2d p[3];
+  double area = 0;
+  int udim = 0, x0 = 0, x1 = -1, y0 = 0, y1 = -1;  // the texel box; empty for degenerate faces
+};
+
+/// A band of rows of one tile and the faces that reach into it, in face order.
+struct UvBand {
+  int udim = 0, y0 = 0, y1 = 0;
+  std::vector<int32_t> faces;
+};
+
+struct UvLayout {
+  int resolution = 0;
+  std::vector<UvTri> tris;
+  std::vector<UvBand> bands;  // tile by tile, top to bottom
+  std::vector<int> udims;     // the tiles that some non-degenerate triangle touches
+};
+
+UvLayout layoutOf(const io::Mesh& m, int R) {
   if (R < 1 || R > 65536) throw ValueError("UV raster: the resolution must be in 1..65536");
   const bool corners = m.faceTexcoords.rows() == m.faces.rows() && m.texcoords.rows() > 0;
   if (!corners && m.uv.rows() != m.vertices.rows())
     throw ValueError("UV raster: the mesh has no texture coordinates (per corner or per vertex)");
   if (m.faces.rows() == 0) throw ValueError("UV raster: the mesh has no faces");
-  std::map<int, std::vector<int32_t>> owner;  // per tile: the covering face per texel, -1 none
-  std::map<int, std::vector<float>> baryOf;   // per tile: 3 weights per texel
-  const size_t texels = size_t(R) * size_t(R);
-  for (Index f = 0; f < m.faces.rows(); ++f) {
-    Eigen::Vector2d uv[3];
-    for (int c = 0; c < 3; ++c) uv[c] = cornerUv(m, f, c);
-    const Eigen::Vector2d centroid = (uv[0] + uv[1] + uv[2]) / 3.0;
-    const int udim = io::udimOf(centroid.x(), centroid.y());
-    const double u0 = double((udim - 1001) % 10), v0 = double((udim - 1001) / 10);
-    // pixel space of the tile: x right, y down (row 0 at v = 1)
-    Eigen::Vector2d p[3];
-    for (int c = 0; c < 3; ++c) p[c] = {(uv[c].x() - u0) * R, (1.0 - (uv[c].y() - v0)) * R};
-    const double area = (p[1] - p[0]).x() * (p[2] - p[0]).y() - (p[1] - p[0]).y() * (p[2] - p[0]).x();
-    if (!(std::abs(area) > 1e-18)) continue;  // degenerate in UV: covers no texel
-    auto& own = owner[udim];
-    auto& bw = baryOf[udim];
-    if (own.empty()) {
-      own.assign(texels, -1);
-      bw.assign(3 * texels, 0.0f);
+  UvLayout L;
+  L.resolution = R;
+  const Index F = m.faces.rows();
+  L.tris.resize(size_t(F));
+  tbb::parallel_for(tbb::blocked_range<Index>(0, F, 1024), [&](const tbb::blocked_range<Index>& r) {
+    for (Index f = r.begin(); f < r.end(); ++f) {
+      UvTri& t = L.tris[size_t(f)];
+      Eigen::Vector2d uv[3];
+      for (int c = 0; c < 3; ++c) uv[c] = cornerUv(m, f, c);
+      const Eigen::Vector2d centroid = (uv[0] + uv[1] + uv[2]) / 3.0;
+      t.udim = io::udimOf(centroid.x(), centroid.y());
+      const double u0 = double((t.udim - 1001) % 10), v0 = double((t.udim - 1001) / 10);
+      for (int c = 0; c < 3; ++c) t.p[c] = {(uv[c].x() - u0) * R, (1.0 - (uv[c].y() - v0)) * R};
+      const Eigen::Vector2d e1 = t.p[1] - t.p[0], e2 = t.p[2] - t.p[0];
+      t.area = e1.x() * e2.y() - e1.y() * e2.x();
+      if (!(std::abs(t.area) > 1e-18)) continue;  // degenerate in UV: covers no texel
+      const double minx = std::min({t.p[0].x(), t.p[1].x(), t.p[2].x()});
+      const double maxx = std::max({t.p[0].x(), t.p[1].x(), t.p[2].x()});
+      const double miny = std::min({t.p[0].y(), t.p[1].y(), t.p[2].y()});
+      const double maxy = std::max({t.p[0].y(), t.p[1].y(), t.p[2].y()});
+      t.x0 = std::max(0, int(std::floor(minx - 0.5)));
+      t.x1 = std::min(R - 1, int(std::ceil(maxx - 0.5)));
+      t.y0 = std::max(0, int(std::floor(miny - 0.5)));
+      t.y1 = std::min(R - 1, int(std::ceil(maxy - 0.5)));
     }
-    const double minx = std::min({p[0].x(), p[1].x(), p[2].x()}), maxx = std::max({p[0].x(), p[1].x(), p[2].x()});
-    const double miny = std::min({p[0].y(), p[1].y(), p[2].y()}), maxy = std::max({p[0].y(), p[1].y(), p[2].y()});
-    const int x0 = std::max(0, int(std::floor(minx - 0.5))), x1 = std::min(R - 1, int(std::ceil(maxx - 0.5)));
-    const int y0 = std::max(0, int(std::floor(miny - 0.5))), y1 = std::min(R - 1, int(std::ceil(maxy - 0.5)));
-    for (int y = y0; y <= y1; ++y)
-      for (int x = x0; x <= x1; ++x) {
+  });
+  constexpr int rows = 16;
+  const int perTile = (R + rows - 1) / rows;
+  std::map<int, std::vector<std::vector<int32_t>>> byTile;
+  for (Index f = 0; f < F; ++f) {
+    const UvTri& t = L.tris[size_t(f)];
+    if (t.x1 < t.x0 || t.y1 < t.y0) continue;
+    auto& b = byTile[t.udim];
+    if (b.empty()) b.resize(size_t(perTile));
+    for (int k = t.y0 / rows; k <= t.y1 / rows; ++k) b[size_t(k)].push_back(int32_t(f));
+  }
+  for (auto& [udim, b] : byTile) {
+    L.udims.push_back(udim);
+    for (int k = 0; k < perTile; ++k)
+      if (!b[size_t(k)].empty()) L.bands.push_back({udim, k * rows, std::min(R, (k + 1) * rows), std::move(b[size_t(k)])});
+  }
+  return L;
+}
+
+/// The covered texels of one band, in row, column order (ties to the first
+/// triangle); `own` and `weights` are scratch.
+void rasterBand(const UvLayout& L, const UvBand& band, std::vector<TexelSample>& out, std::vector<int32_t>& own,
+                std::vector<float>& weights) {
+  const int R = L.resolution;
+  own.assign(size_t(band.y1 - band.y0) * size_t(R), -1);
+  weights.resize(3 * own.size());
+  for (const int32_t f : band.faces) {
+    const UvTri& t = L.tris[size_t(f)];
+    const Eigen::Vector2d* p = t.p;
+    for (int y = std::max(t.y0, band.y0); y <= std::min(t.y1, band.y1 - 1); ++y)
+      for (int x = t.x0; x <= t.x1; ++x) {
         const Eigen::Vector2d q(x + 0.5, y + 0.5);
         auto edge = [&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
           return (b - a).x() * (q - a).y() - (b - a).y() * (q - a).x();
         };
-        const double w0 = edge(p[1], p[2]) / area, w1 = edge(p[2], p[0]) / area, w2 = edge(p[0], p[1]) / area;
+        const double w0 = edge(p[1], p[2]) / t.area, w1 = edge(p[2], p[0]) / t.area, w2 = edge(p[0], p[1]) / t.area;
         constexpr double eps = -1e-9;
         if (w0 < eps || w1 < eps || w2 < eps) continue;
-        const size_t i = size_t(y) * size_t(R) + size_t(x);
-        if (own[i] >= 0) continue;  // ties go to the first triangle
-        own[i] = int32_t(f);
-        bw[3 * i] = float(w0);
-        bw[3 * i + 1] = float(w1);
-        bw[3 * i + 2] = float(1.0 - w0 - w1);
+        const size_t i = size_t(y - band.y0) * size_t(R) + size_t(x);
+        if (own[i] >= 0) continue;
+        own[i] = f;
+        weights[3 * i] = float(w0);
+        weights[3 * i + 1] = float(w1);
+        weights[3 * i + 2] = float(1.0 - w0 - w1);
       }
   }
+  out.clear();
+  for (size_t i = 0; i < own.size(); ++i)
+    if (own[i] >= 0) {
+      TexelSample s;
+      s.udim = band.udim;
+      s.x = int(i % size_t(R));
+      s.y = band.y0 + int(i / size_t(R));
+      s.face = own[i];
+      for (int k = 0; k < 3; ++k) s.bary[k] = weights[3 * i + size_t(k)];
+      out.push_back(s);
+    }
+}
+
+}  // namespace
+
+std::vector<TexelSample> rasterizeUv(const io::Mesh& m, int R) {
+  const UvLayout L = layoutOf(m, R);
+  std::vector<std::vector<TexelSample>> found(L.bands.size());
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, L.bands.size(), 1), [&](const tbb::blocked_range<size_t>& r) {
+    std::vector<int32_t> own;
+    std::vector<float> weights;
+    for (size_t j = r.begin(); j < r.end(); ++j) rasterBand(L, L.bands[j], found[j], own, weights);
+  });
+  size_t total = 0;
+  for (const auto& v : found) total += v.size();
   std::vector<TexelSample> out;
-  for (const auto& [udim, own] : owner)
-    for (size_t i = 0; i < texels; ++i)
-      if (own[i] >= 0) {
-        TexelSample s;
-        s.udim = udim;
-        s.x = int(i % size_t(R));
-        s.y = int(i / size_t(R));
-        s.face = own[i];
-        for (int k = 0; k < 3; ++k) s.bary[k] = baryOf.at(udim)[3 * i + size_t(k)];
-        out.push_back(s);
-      }
+  out.reserve(total);
+  for (const auto& v : found) out.insert(out.end(), v.begin(), v.end());
   return out;
 }
 
@@ -140,76 +273,55 @@ std::map<int, io::ExrImage> offsetMaps(const Parameters<float>& params, const De
   const std::vector<TexelSample> samples = rasterizeUv(uvMesh, o.resolution);
   if (samples.empty()) throw ValueError("offset maps: no texel is covered by a UV triangle");
   const Mat<float> normals = vertexNormals(canonical, uvMesh.faces);
-  const Index N = Index(samples.size());
-  Mat<float> P(N, 3), nrm(N, 3);
-  for (Index i = 0; i < N; ++i) {
-    const TexelSample& s = samples[size_t(i)];
-    P.row(i).setZero();
-    nrm.row(i).setZero();
-    for (int k = 0; k < 3; ++k) {
-      P.row(i) += s.bary[k] * canonical.row(uvMesh.faces(s.face, k));
-      nrm.row(i) += s.bary[k] * normals.row(uvMesh.faces(s.face, k));
-    }
-    const float len = nrm.row(i).norm();
-    if (len > 0) nrm.row(i) /= len;
-  }
+  Mat<float> P, nrm;
+  texelPoints(samples, canonical, uvMesh.faces, normals, P, nrm);
   const Mat<float> off = decode(params, codes, P, o.chunk);
   if (!off.allFinite()) throw ValueError("offset maps: the decoder produced non-finite offsets");
   const int R = o.resolution;
-  const size_t texels = size_t(R) * size_t(R);
-  std::map<int, io::ExrImage> images;
-  std::map<int, std::vector<float>> masks;
-  for (Index i = 0; i < N; ++i) {
-    const TexelSample& s = samples[size_t(i)];
-    io::ExrImage& im = images[s.udim];
-    if (im.channels.empty()) {
-      im.width = im.height = R;
-      im.channelNames = {"R", "G", "B", "disp"};
-      im.channels.assign(4, std::vector<float>(texels, 0.0f));
-      masks[s.udim].assign(texels, 0.0f);
+  TileSet tiles = tilesFor(samples, R);
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, samples.size(), 4096), [&](const tbb::blocked_range<size_t>& r) {
+    for (size_t i = r.begin(); i < r.end(); ++i) {
+      const TexelSample& s = samples[i];
+      io::ExrImage& im = tiles.images[tiles.at[i]];
+      const size_t t = size_t(s.y) * size_t(R) + size_t(s.x);
+      for (int k = 0; k < 3; ++k) im.channels[size_t(k)][t] = off(Index(i), k);
+      im.channels[3][t] = off.row(Index(i)).dot(nrm.row(Index(i)));
+      tiles.masks[tiles.at[i]][t] = 1.0f;
     }
-    const size_t t = size_t(s.y) * size_t(R) + size_t(s.x);
-    for (int k = 0; k < 3; ++k) im.channels[size_t(k)][t] = off(i, k);
-    im.channels[3][t] = off.row(i).dot(nrm.row(i));
-    masks[s.udim][t] = 1.0f;
-  }
-  for (auto& [udim, im] : images) {
-    io::padGutter(im, masks[udim], o.gutter);
-    im.channelNames.push_back("mask");
-    im.channels.push_back(masks[udim]);
-  }
-  return images;
+  });
+  return finishTiles(tiles, o.gutter);
 }
 
 BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const BakeOptions& o) {
   if (dense.faces.rows() == 0 || dense.vertices.rows() == 0) throw ValueError("bake: the dense mesh has no faces");
   if (!dense.vertices.allFinite()) throw ValueError("bake: the dense mesh holds NaN or Inf");
   if (o.gutter < 0) throw ValueError("bake: the gutter must be non-negative");
-  const std::vector<TexelSample> samples = rasterizeUv(base, o.resolution);
-  if (samples.empty()) throw ValueError("bake: no texel is covered by a UV triangle of the base");
-  const Mat<float> normals = vertexNormals(base.vertices, base.faces);
   BakeResult r;
+  auto tick = std::chrono::steady_clock::now();
+  auto phase = [&](const char* name) {
+    const auto now = std::chrono::steady_clock::now();
+    r.phases.emplace_back(name, std::chrono::duration<double>(now - tick).count());
+    tick = now;
+  };
+  const UvLayout L = layoutOf(base, o.resolution);
+  const Mat<float> normals = vertexNormals(base.vertices, base.faces);
   r.searchDistance = o.searchDistance >= 0 ? o.searchDistance
                                            : 0.05 * double((base.vertices.colwise().maxCoeff() -
                                                             base.vertices.colwise().minCoeff()).norm());
-  const Index N = Index(samples.size());
-  Mat<float> P(N, 3), nrm(N, 3), up(N, 3);
-  for (Index i = 0; i < N; ++i) {
-    const TexelSample& s = samples[size_t(i)];
-    P.row(i).setZero();
-    nrm.row(i).setZero();
-    for (int k = 0; k < 3; ++k) {
-      P.row(i) += s.bary[k] * base.vertices.row(base.faces(s.face, k));
-      nrm.row(i) += s.bary[k] * normals.row(base.faces(s.face, k));
-    }
-    const float len = nrm.row(i).norm();
-    if (len > 0) nrm.row(i) /= len;
-    up.row(i) = -nrm.row(i);
-  }
+  const int R = o.resolution;
+  const size_t texels = size_t(R) * size_t(R);
+  std::vector<io::ExrImage> images(L.udims.size());
+  std::vector<std::vector<float>> masks(L.udims.size());
+  tbb::parallel_for(size_t(0), L.udims.size(), [&](size_t k) {
+    images[k].width = images[k].height = R;
+    images[k].channelNames = {"R", "G", "B", "disp"};
+    images[k].channels.assign(4, std::vector<float>(texels, 0.0f));
+    masks[k].assign(texels, 0.0f);
+  });
+  phase("layout");
   io::embree::Device device;
   const io::embree::TriangleScene scene(device, dense.vertices, dense.faces);
-  const float D = float(r.searchDistance);
-  const std::vector<io::embree::RayHit> out = scene.intersect(P, nrm, 0.0f, D), in = scene.intersect(P, up, 0.0f, D);
+  phase("scene");
   // per-face tangent frames from the UV derivatives
   auto tangentOf = [&](int32_t f) {
     Eigen::Vector2d uv[3];
@@ -223,51 +335,114 @@ BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const B
     const double det = du1 * dv2 - du2 * dv1;
     return Eigen::Vector3d(det != 0 ? ((e1 * dv2 - e2 * dv1) / det).eval() : e1);  // dP/du
   };
-  const int R = o.resolution;
-  const size_t texels = size_t(R) * size_t(R);
-  std::map<int, std::vector<float>> masks;
-  bool first = true;
-  for (Index i = 0; i < N; ++i) {
-    const TexelSample& s = samples[size_t(i)];
-    io::ExrImage& im = r.tiles[s.udim];
-    if (im.channels.empty()) {
-      im.width = im.height = R;
-      im.channelNames = {"R", "G", "B", "disp"};
-      im.channels.assign(4, std::vector<float>(texels, 0.0f));
-      masks[s.udim].assign(texels, 0.0f);
+  // Band by band, in parallel and without whole-layout buffers: raster, surface
+  // points, rays (outwards, then inwards only as far as the outward hit: a
+  // nearer one is all that can win), then the texels of the tile.
+  struct BandResult {
+    size_t texels = 0, misses = 0;
+    double minDisp = std::numeric_limits<double>::infinity(), maxDisp = -std::numeric_limits<double>::infinity();
+  };
+  struct Scratch {
+    std::vector<TexelSample> samples;
+    std::vector<int32_t> own;
+    std::vector<float> weights, points, up, down, far;
+    std::vector<io::embree::RayHit> out, in;
+  };
+  std::vector<BandResult> results(L.bands.size());
+  const float D = float(r.searchDistance);
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, L.bands.size(), 1), [&](const tbb::blocked_range<size_t>& range) {
+    Scratch w;
+    for (size_t j = range.begin(); j < range.end(); ++j) {
+      const UvBand& band = L.bands[j];
+      rasterBand(L, band, w.samples, w.own, w.weights);
+      const size_t n = w.samples.size();
+      w.points.assign(3 * n, 0.0f);
+      w.up.assign(3 * n, 0.0f);
+      w.down.resize(3 * n);
+      w.far.assign(n, D);
+      w.out.resize(n);
+      w.in.resize(n);
+      for (size_t i = 0; i < n; ++i) {
+        const TexelSample& s = w.samples[i];
+        float* p = &w.points[3 * i];
+        float* nn = &w.up[3 * i];
+        for (int c = 0; c < 3; ++c) {
+          const Index v = base.faces(s.face, c);
+          for (int k = 0; k < 3; ++k) {
+            p[k] += s.bary[c] * base.vertices(v, k);
+            nn[k] += s.bary[c] * normals(v, k);
+          }
+        }
+        const float len = std::sqrt(nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]);
+        for (int k = 0; k < 3; ++k) {
+          if (len > 0) nn[k] /= len;
+          w.down[3 * i + size_t(k)] = -nn[k];
+        }
+      }
+      scene.intersectSerial(w.points.data(), w.up.data(), 0.0f, w.far.data(), n, w.out.data());
+      for (size_t i = 0; i < n; ++i)
+        if (w.out[i].face >= 0) w.far[i] = std::min(D, w.out[i].t);
+      scene.intersectSerial(w.points.data(), w.down.data(), 0.0f, w.far.data(), n, w.in.data());
+      const size_t k = size_t(std::lower_bound(L.udims.begin(), L.udims.end(), band.udim) - L.udims.begin());
+      io::ExrImage& im = images[k];
+      std::vector<float>& mask = masks[k];
+      BandResult& res = results[j];
+      res.texels = n;
+      for (size_t i = 0; i < n; ++i) {
+        const TexelSample& s = w.samples[i];
+        const io::embree::RayHit& a = w.out[i];
+        const io::embree::RayHit& b = w.in[i];
+        const bool ha = a.face >= 0, hb = b.face >= 0;
+        if (!ha && !hb) {
+          ++res.misses;
+          continue;
+        }
+        const double t = (ha && (!hb || a.t <= b.t)) ? double(a.t) : -double(b.t);
+        const Eigen::Vector3d nrm(w.up[3 * i], w.up[3 * i + 1], w.up[3 * i + 2]);
+        const Eigen::Vector3d d = t * nrm;
+        Eigen::Vector3d v = d;
+        if (o.space == BakeSpace::Tangent) {
+          Eigen::Vector3d T = tangentOf(s.face);
+          T -= nrm * nrm.dot(T);
+          if (T.norm() < 1e-12) T = nrm.unitOrthogonal();
+          T.normalize();
+          const Eigen::Vector3d B = nrm.cross(T);
+          v = Eigen::Vector3d(d.dot(T), d.dot(B), d.dot(nrm));
+        }
+        const size_t px = size_t(s.y) * size_t(R) + size_t(s.x);
+        for (int c = 0; c < 3; ++c) im.channels[size_t(c)][px] = float(v[c]);
+        im.channels[3][px] = float(t);
+        mask[px] = 1.0f;
+        res.minDisp = std::min(res.minDisp, t);
+        res.maxDisp = std::max(res.maxDisp, t);
+      }
     }
-    const io::embree::RayHit& a = out[size_t(i)];
-    const io::embree::RayHit& b = in[size_t(i)];
-    const bool ha = a.face >= 0, hb = b.face >= 0;
-    if (!ha && !hb) {
-      ++r.misses;
-      continue;
+  });
+  device.check("bake: embree intersect");
+  size_t hits = 0;
+  for (const BandResult& b : results) {
+    r.texels += b.texels;
+    r.misses += b.misses;
+    if (b.texels > b.misses) {
+      r.minDisp = hits ? std::min(r.minDisp, b.minDisp) : b.minDisp;
+      r.maxDisp = hits ? std::max(r.maxDisp, b.maxDisp) : b.maxDisp;
+      hits += b.texels - b.misses;
     }
-    const double t = (ha && (!hb || a.t <= b.t)) ? double(a.t) : -double(b.t);
-    const Eigen::Vector3d n = nrm.row(i).cast<double>().transpose(), d = t * n;
-    Eigen::Vector3d v = d;
-    if (o.space == BakeSpace::Tangent) {
-      Eigen::Vector3d T = tangentOf(s.face);
-      T -= n * n.dot(T);
-      if (T.norm() < 1e-12) T = n.unitOrthogonal();
-      T.normalize();
-      const Eigen::Vector3d B = n.cross(T);
-      v = Eigen::Vector3d(d.dot(T), d.dot(B), d.dot(n));
-    }
-    const size_t px = size_t(s.y) * size_t(R) + size_t(s.x);
-    for (int k = 0; k < 3; ++k) im.channels[size_t(k)][px] = float(v[k]);
-    im.channels[3][px] = float(t);
-    masks[s.udim][px] = 1.0f;
-    r.minDisp = first ? t : std::min(r.minDisp, t);
-    r.maxDisp = first ? t : std::max(r.maxDisp, t);
-    first = false;
   }
-  r.texels = size_t(N);
-  for (auto& [udim, im] : r.tiles) {
-    io::padGutter(im, masks[udim], o.gutter);
-    im.channelNames.push_back("mask");
-    im.channels.push_back(masks[udim]);
+  if (r.texels == 0) throw ValueError("bake: no texel is covered by a UV triangle of the base");
+  phase("rays and texels");
+  std::vector<size_t> perTile(L.udims.size(), 0);
+  for (size_t j = 0; j < L.bands.size(); ++j)
+    perTile[size_t(std::lower_bound(L.udims.begin(), L.udims.end(), L.bands[j].udim) - L.udims.begin())] +=
+        results[j].texels;
+  for (size_t k = 0; k < L.udims.size(); ++k) {
+    if (!perTile[k]) continue;  // its triangles cover no texel centre: no file
+    io::padGutter(images[k], masks[k], o.gutter);
+    images[k].channelNames.push_back("mask");
+    images[k].channels.push_back(std::move(masks[k]));
+    r.tiles.emplace(L.udims[k], std::move(images[k]));
   }
+  phase("gutter");
   return r;
 }
 
@@ -286,6 +461,13 @@ float sampleMap(const io::ExrImage& im, const std::vector<float>& ch, double u, 
 }
 
 Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrImage>& tiles) {
+  return displaceAlongNormals(m, tiles, vertexNormals(m.vertices, m.faces));
+}
+
+Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrImage>& tiles, const Mat<float>& n) {
+  if (n.rows() != m.vertices.rows() || n.cols() != 3)
+    throw ShapeError("displace: " + std::to_string(n.rows()) + " normals for " + std::to_string(m.vertices.rows()) +
+                     " vertices");
   const bool corners = m.faceTexcoords.rows() == m.faces.rows() && m.texcoords.rows() > 0;
   if (!corners && m.uv.rows() != m.vertices.rows()) throw ValueError("displace: the mesh has no texture coordinates");
   const Index V = m.vertices.rows();
@@ -305,7 +487,6 @@ Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrIm
     uv = m.uv.cast<double>();
     std::fill(has.begin(), has.end(), 1);
   }
-  const Mat<float> n = vertexNormals(m.vertices, m.faces);
   Mat<float> out = m.vertices;
   for (Index v = 0; v < V; ++v) {
     if (!has[size_t(v)]) continue;  // a vertex in no face stays
@@ -317,6 +498,30 @@ Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrIm
     out.row(v) += d * n.row(v);
   }
   return out;
+}
+
+Subdivided subdivideLinear(const io::Mesh& base, int levels) {
+  if (levels < 0 || levels > 8) throw ValueError("subdivide: the levels must be in 0..8");
+  if (base.faces.rows() == 0) throw ValueError("subdivide: the mesh has no faces");
+  const bool corners = base.faceTexcoords.rows() == base.faces.rows() && base.texcoords.rows() > 0;
+  const bool perVertex = !corners && base.uv.rows() == base.vertices.rows() && base.uv.rows() > 0;
+  const Subdivision sub = Subdivision::ofLevels(base.faces, base.vertices.rows(), levels);
+  Subdivided s;
+  s.mesh.vertices = sub.apply(base.vertices);
+  s.mesh.faces = sub.faces;
+  // normals interpolate linearly (midpoints of midpoints are barycentric blends), normalised at the end
+  s.normals = sub.apply(vertexNormals(base.vertices, base.faces));
+  for (Index v = 0; v < s.normals.rows(); ++v) {
+    const float len = s.normals.row(v).norm();
+    if (len > 0) s.normals.row(v) /= len;
+  }
+  if (perVertex) s.mesh.uv = sub.apply(base.uv);
+  if (corners) {  // the corners' own index set, split in the same pattern: seams stay seams
+    const Subdivision tex = Subdivision::ofLevels(base.faceTexcoords, base.texcoords.rows(), levels);
+    s.mesh.texcoords = tex.apply(base.texcoords);
+    s.mesh.faceTexcoords = tex.faces;
+  }
+  return s;
 }
 
 }  // namespace st::pipeline

@@ -85,6 +85,7 @@ struct BakeResult {
   size_t texels = 0, misses = 0;
   double searchDistance = 0;
   double minDisp = 0, maxDisp = 0;  ///< over the hits
+  std::vector<std::pair<std::string, double>> phases;  ///< wall seconds per stage, in order
 };
 
 /// ValueError for a base without UVs or faces, a dense mesh without faces.
@@ -99,5 +100,22 @@ float sampleMap(const io::ExrImage& tile, const std::vector<float>& channel, dou
 /// at a seam): what a renderer does with a scalar displacement map. ValueError
 /// for a mesh without UVs or a UV in a tile that is missing.
 Mat<float> displaceAlongNormals(const io::Mesh& mesh, const std::map<int, io::ExrImage>& tiles);
+/// The same along given unit normals (one per vertex).
+Mat<float> displaceAlongNormals(const io::Mesh& mesh, const std::map<int, io::ExrImage>& tiles,
+                                const Mat<float>& normals);
+
+/// A base mesh subdivided linearly (every triangle into four at its edge
+/// midpoints, `levels` times): the points stay on the base's flat triangles,
+/// UVs (per corner, seams kept, or per vertex) are interpolated the same way,
+/// and `normals` are the base's area-weighted vertex normals interpolated
+/// barycentrically and normalised: exactly the normal that `bake` casts its
+/// rays along at that point. So displacing it by a baked map reproduces the
+/// dense surface up to the texel and triangle resolution.
+struct Subdivided {
+  io::Mesh mesh;
+  Mat<float> normals;
+};
+/// ValueError for levels outside 0..8 or a mesh without faces.
+Subdivided subdivideLinear(const io::Mesh& base, int levels);
 
 }  // namespace st::pipeline

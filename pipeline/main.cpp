@@ -406,15 +406,18 @@ std::vector<Command> commands() {
                }});
   c.push_back({"displace",
                "a mesh with UVs moved along its normals by a baked map's disp channel (checks a bake)",
-               "displace --mesh MESH --maps PREFIX --out OUT.ply",
-               {{"--mesh", "MESH", "the (subdivided) base mesh with UVs", true},
+               "displace --mesh MESH --maps PREFIX --out OUT.ply [--subdivide N]",
+               {{"--mesh", "MESH", "the base mesh with UVs (the one the maps were baked on)", true},
                 {"--maps", "PREFIX", "reads PREFIX.<udim>.exr (bake's or export-offsets' output)", true},
-                {"--out", "OUT.ply", "the displaced mesh", true}},
+                {"--out", "OUT.ply", "the displaced mesh", true},
+                {"--subdivide", "N", "first split every triangle into 4, N times, along the base's interpolated "
+                                     "normals (as bake casts its rays; default 0)", false}},
                [](const auto& a) {
                  pipeline::DisplaceOptions o;
                  o.mesh = get(a, "--mesh");
                  o.maps = get(a, "--maps");
                  o.out = get(a, "--out");
+                 o.subdivide = toLong(a, "--subdivide", 0);
                  pipeline::runDisplace(o);
                }});
   c.push_back({"mask",

@@ -30,9 +30,27 @@ struct Image {
   int width = 0, height = 0;
   std::vector<uint8_t> rgb;
 };
+/// The colour bar's labels: 0 at the bottom, max / 2 in the middle, max and
+/// the units at the top, and a magenta "no hit" key below it (left out when
+/// they would take more than half the image's width).
+struct ColourBar {
+  double max = 1;
+  std::string units = "mm";
+  bool labels = true;
+};
+
 /// An orthographic front view (looking along -z, y up) of the mesh with its
 /// vertex colours interpolated and Lambert-shaded by a headlight, on a dark
-/// background; a colour bar of the ramp along the right edge (bottom = 0).
-Image renderErrorMap(const io::Mesh& mesh, const std::vector<uint8_t>& vertexRgb, int width, int height);
+/// background; a colour bar of the ramp along the right edge (bottom = 0),
+/// labelled in a built-in 5 x 7 pixel font.
+Image renderErrorMap(const io::Mesh& mesh, const std::vector<uint8_t>& vertexRgb, int width, int height,
+                     const ColourBar& bar = {});
+
+/// Text in the built-in font (digits, a-z (capitals drawn as small letters),
+/// space . - + ( ) : / %; other characters as a box), top-left at (x, y),
+/// each font pixel `scale` x `scale` image pixels; clipped to the image.
+void drawText(Image& image, int x, int y, const std::string& text, int scale, const uint8_t rgb[3]);
+/// Its width in image pixels (6 font columns per character, less the last gap).
+int textWidth(const std::string& text, int scale);
 
 }  // namespace st::pipeline

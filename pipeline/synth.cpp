@@ -17,6 +17,7 @@
 #include "io/ply.h"
 #include "model/errors.h"
 #include "model/init.h"
+#include "pipeline/subdivision.h"
 
 namespace st::pipeline {
 
@@ -157,49 +158,6 @@ void runSynthIct(const SynthIctOptions& o) {
 namespace st::pipeline {
 
 namespace {
-
-/// Linear subdivision as a recipe: per level, the new vertices' parent pairs.
-struct Subdivision {
-  std::vector<std::vector<std::pair<int32_t, int32_t>>> levels;
-  io::Faces faces;
-  Index vertices = 0;
-
-  Subdivision(const io::Faces& coarse, Index coarseVertices, Index minVertices)
-      : faces(coarse), vertices(coarseVertices) {
-    while (vertices < minVertices) {
-      std::unordered_map<uint64_t, int32_t> edge;
-      edge.reserve(size_t(faces.rows()) * 2);
-      std::vector<std::pair<int32_t, int32_t>> parents;
-      io::Faces next(faces.rows() * 4, 3);
-      auto mid = [&](int32_t a, int32_t b) {
-        const uint64_t key = uint64_t(uint32_t(std::min(a, b))) << 32 | uint32_t(std::max(a, b));
-        auto [it, fresh] = edge.emplace(key, int32_t(vertices + Index(parents.size())));
-        if (fresh) parents.emplace_back(a, b);
-        return it->second;
-      };
-      for (Index f = 0; f < faces.rows(); ++f) {
-        const int32_t a = faces(f, 0), b = faces(f, 1), c = faces(f, 2);
-        const int32_t ab = mid(a, b), bc = mid(b, c), ca = mid(c, a);
-        next.row(4 * f) << a, ab, ca;
-        next.row(4 * f + 1) << ab, b, bc;
-        next.row(4 * f + 2) << ca, bc, c;
-        next.row(4 * f + 3) << ab, bc, ca;
-      }
-      vertices += Index(parents.size());
-      levels.push_back(std::move(parents));
-      faces = std::move(next);
-    }
-  }
-
-  Mat<float> apply(const Mat<float>& coarse) const {
-    Mat<float> v(vertices, 3);
-    Index n = coarse.rows();
-    v.topRows(n) = coarse;
-    for (const auto& level : levels)
-      for (const auto& [a, b] : level) v.row(n++) = 0.5f * (v.row(a) + v.row(b));
-    return v;
-  }
-};
 
 Mat<float> vertexNormals(const Mat<float>& V, const io::Faces& F) {
   Mat<float> n = Mat<float>::Zero(V.rows(), 3);

@@ -170,53 +170,68 @@ std::vector<ClosestPoint> TriangleScene::closest(const Mat<float>& P, float maxD
 
 std::vector<RayHit> TriangleScene::intersect(const Mat<float>& O, const Mat<float>& D, float tnear,
                                              float tfar) const {
+  if (!(tnear >= 0) || !(tfar >= tnear)) throw ValueError("embree intersect: need 0 <= tnear <= tfar");
+  return intersect(O, D, tnear, std::vector<float>(size_t(O.rows()), tfar));
+}
+
+std::vector<RayHit> TriangleScene::intersect(const Mat<float>& O, const Mat<float>& D, float tnear,
+                                             const std::vector<float>& tfar) const {
   if (O.cols() != 3 || D.cols() != 3 || O.rows() != D.rows())
     throw ShapeError("embree intersect: origins and directions must both be n x 3");
-  if (!(tnear >= 0) || !(tfar >= tnear)) throw ValueError("embree intersect: need 0 <= tnear <= tfar");
-  const Index n = O.rows();
-  std::vector<RayHit> out(static_cast<size_t>(n));
-  tbb::parallel_for(tbb::blocked_range<Index>(0, (n + 15) / 16, 16), [&](const tbb::blocked_range<Index>& r) {
-    RTCIntersectContext ctx;
-    for (Index pk = r.begin(); pk < r.end(); ++pk) {
-      alignas(64) RTCRayHit16 rh;
-      alignas(64) int valid[16];
-      for (int k = 0; k < 16; ++k) {
-        const Index i = pk * 16 + k;
-        valid[k] = i < n ? -1 : 0;
-        const Index j = i < n ? i : n - 1;
-        rh.ray.org_x[k] = O(j, 0);
-        rh.ray.org_y[k] = O(j, 1);
-        rh.ray.org_z[k] = O(j, 2);
-        rh.ray.dir_x[k] = D(j, 0);
-        rh.ray.dir_y[k] = D(j, 1);
-        rh.ray.dir_z[k] = D(j, 2);
-        rh.ray.tnear[k] = tnear;
-        rh.ray.tfar[k] = tfar;
-        rh.ray.time[k] = 0;
-        rh.ray.mask[k] = 0xFFFFFFFFu;
-        rh.ray.id[k] = unsigned(k);
-        rh.ray.flags[k] = 0;
-        rh.hit.geomID[k] = RTC_INVALID_GEOMETRY_ID;
-        rh.hit.primID[k] = RTC_INVALID_GEOMETRY_ID;
-        rh.hit.instID[0][k] = RTC_INVALID_GEOMETRY_ID;
-      }
-      rtcInitIntersectContext(&ctx);
-      rtcIntersect16(valid, scene_, &ctx, &rh);
-      for (int k = 0; k < 16; ++k) {
-        const Index i = pk * 16 + k;
-        if (i >= n || rh.hit.geomID[k] == RTC_INVALID_GEOMETRY_ID) continue;
-        RayHit& h = out[size_t(i)];
-        h.face = int32_t(rh.hit.primID[k]);
-        const float u = rh.hit.u[k], v = rh.hit.v[k];  // Embree: p = (1 - u - v) v0 + u v1 + v v2
-        h.bary[0] = 1.0f - u - v;
-        h.bary[1] = u;
-        h.bary[2] = v;
-        h.t = rh.ray.tfar[k];
-      }
-    }
+  if (tfar.size() != size_t(O.rows())) throw ShapeError("embree intersect: one tfar per ray is needed");
+  if (!(tnear >= 0)) throw ValueError("embree intersect: need 0 <= tnear <= tfar");
+  for (const float t : tfar)
+    if (!(t >= tnear)) throw ValueError("embree intersect: need 0 <= tnear <= tfar");
+  const size_t n = size_t(O.rows());
+  std::vector<RayHit> out(n);
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 256), [&](const tbb::blocked_range<size_t>& r) {
+    intersectSerial(O.data() + 3 * r.begin(), D.data() + 3 * r.begin(), tnear, tfar.data() + r.begin(), r.size(),
+                    out.data() + r.begin());
   });
   device_.check("embree intersect");
   return out;
+}
+
+void TriangleScene::intersectSerial(const float* O, const float* D, float tnear, const float* tfar, size_t n,
+                                    RayHit* out) const {
+  RTCIntersectContext ctx;
+  for (size_t pk = 0; pk < n; pk += 16) {
+    alignas(64) RTCRayHit16 rh;
+    alignas(64) int valid[16];
+    for (size_t k = 0; k < 16; ++k) {
+      const size_t i = pk + k;
+      valid[k] = i < n ? -1 : 0;
+      const size_t j = i < n ? i : n - 1;
+      rh.ray.org_x[k] = O[3 * j];
+      rh.ray.org_y[k] = O[3 * j + 1];
+      rh.ray.org_z[k] = O[3 * j + 2];
+      rh.ray.dir_x[k] = D[3 * j];
+      rh.ray.dir_y[k] = D[3 * j + 1];
+      rh.ray.dir_z[k] = D[3 * j + 2];
+      rh.ray.tnear[k] = tnear;
+      rh.ray.tfar[k] = tfar[j];
+      rh.ray.time[k] = 0;
+      rh.ray.mask[k] = 0xFFFFFFFFu;
+      rh.ray.id[k] = unsigned(k);
+      rh.ray.flags[k] = 0;
+      rh.hit.geomID[k] = RTC_INVALID_GEOMETRY_ID;
+      rh.hit.primID[k] = RTC_INVALID_GEOMETRY_ID;
+      rh.hit.instID[0][k] = RTC_INVALID_GEOMETRY_ID;
+    }
+    rtcInitIntersectContext(&ctx);
+    rtcIntersect16(valid, scene_, &ctx, &rh);
+    for (size_t k = 0; k < 16 && pk + k < n; ++k) {
+      RayHit& h = out[pk + k];
+      h = RayHit{};
+      if (rh.hit.geomID[k] == RTC_INVALID_GEOMETRY_ID) continue;
+      h.face = int32_t(rh.hit.primID[k]);
+      const float u = rh.hit.u[k], v = rh.hit.v[k];  // Embree: p = (1 - u - v) v0 + u v1 + v v2
+      h.bary[0] = 1.0f - u - v;
+      h.bary[1] = u;
+      h.bary[2] = v;
+      h.t = rh.ray.tfar[k];
+    }
+  }
 }
 
 }  // namespace st::io::embree

@@ -68,6 +68,16 @@ class TriangleScene {
   /// n x 3 matrices; directions need not be unit, t is then in their units), in
   /// packets of 16 across threads. Both faces of a triangle are hit.
   std::vector<RayHit> intersect(const Mat<float>& origins, const Mat<float>& dirs, float tnear, float tfar) const;
+  /// The same with a far limit per ray (tfar[i] >= tnear; a ray with tfar[i] == tnear can only
+  /// hit at tnear): a second search bounded by a first one's hits costs little.
+  std::vector<RayHit> intersect(const Mat<float>& origins, const Mat<float>& dirs, float tnear,
+                                const std::vector<float>& tfar) const;
+  /// n rays on the calling thread (row-major n x 3 origins and directions, n far
+  /// limits), for callers that already run in parallel; errors surface at the
+  /// device's next check().
+  void intersectSerial(const float* origins, const float* dirs, float tnear, const float* tfar, size_t n,
+                       RayHit* out) const;
+  const Device& device() const { return device_; }
 
  private:
   const Device& device_;

@@ -152,8 +152,26 @@ TEST(Embree, RayPacketsMatchBruteForce) {
       EXPECT_GT(hits[size_t(i)].t, 1.0f);
     }
   }
+  // a far limit per ray: the odd rays get the short one, the even the long one
+  std::vector<float> far(static_cast<size_t>(n));
+  for (Index i = 0; i < n; ++i) far[size_t(i)] = i % 2 ? 1.0f : 1e6f;
+  const std::vector<RayHit> mixed = scene.intersect(O, D, 0.0f, far);
+  std::vector<RayHit> serial(static_cast<size_t>(n));
+  scene.intersectSerial(O.data(), D.data(), 0.0f, far.data(), size_t(n), serial.data());
+  for (Index i = 0; i < n; ++i) {
+    const RayHit& want = i % 2 ? near[size_t(i)] : hits[size_t(i)];
+    EXPECT_EQ(mixed[size_t(i)].face, want.face) << "ray " << i;
+    if (want.face >= 0) {
+      EXPECT_EQ(mixed[size_t(i)].t, want.t) << "ray " << i;
+    }
+    EXPECT_EQ(serial[size_t(i)].face, mixed[size_t(i)].face) << "ray " << i;
+    EXPECT_EQ(serial[size_t(i)].t, mixed[size_t(i)].t) << "ray " << i;
+  }
   EXPECT_THROW(scene.intersect(O, D.topRows(3), 0.0f, 1.0f), ShapeError);
   EXPECT_THROW(scene.intersect(O, D, 2.0f, 1.0f), ValueError);
+  EXPECT_THROW(scene.intersect(O, D, 0.0f, std::vector<float>(3, 1.0f)), ShapeError);
+  far[7] = -1.0f;
+  EXPECT_THROW(scene.intersect(O, D, 0.0f, far), ValueError);
 }
 
 TEST(Embree, RejectsEmptyAndBadMeshes) {

@@ -228,6 +228,12 @@ expect_error "no texture coordinates" "$tmp/nouv" -- "$st" export-offsets --mode
 # displace the base by the baked map: the round trip lands near the decoded face
 "$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/bake" --out "$tmp/displaced.ply" 2>/dev/null &&
   ok || bad "displace"
+# the same on the base subdivided twice: 16 times the triangles, and the baked seconds reported
+"$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/bake" --out "$tmp/displaced2.ply" --subdivide 2 \
+  2>"$tmp/dsub.err" && grep -q "$((16 * $(grep -c '^f ' "$data/neutral_uv.obj"))) triangles" "$tmp/dsub.err" &&
+  grep -q "bake: seconds: read" "$tmp/bake.err" && ok || bad "displace --subdivide 2"
+expect_error "--subdivide must be in 0..8" "$tmp/dp3" -- "$st" displace --mesh "$data/neutral_uv.obj" \
+  --maps "$tmp/bake" --out "$tmp/dp3.ply" --subdivide 9
 expect_error "no tile found" "$tmp/dp2" -- "$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/nomaps" \
   --out "$tmp/dp2.ply"
 expect_error "has no faces" "$tmp/bk2" -- "$st" bake --base "$data/neutral_uv.obj" \

@@ -2,9 +2,13 @@
 // and the offset maps against the decoder.
 #include <gtest/gtest.h>
 
+#include <tbb/global_control.h>
+
 #include <cmath>
 #include <functional>
+#include <set>
 
+#include "io/mesh_io.h"
 #include "model/errors.h"
 #include "model/init.h"
 #include "pipeline/displacement.h"
@@ -205,8 +209,10 @@ TEST(Bake, RoundTripASubdividedBaseDisplacedByTheMapMatchesTheDenseSurface) {
   o.resolution = 128;
   o.searchDistance = 0.1;
   const BakeResult r = bakeDisplacement(base, dense, o);
-  const io::Mesh fine = grid(40, 0, 1, [](double, double) { return 0.0; });  // the "subdivided base"
-  const Mat<float> moved = displaceAlongNormals(fine, r.tiles);
+  const Subdivided sub = subdivideLinear(base, 3);  // 8 x 8 cells -> 64 x 64
+  const io::Mesh& fine = sub.mesh;
+  ASSERT_EQ(fine.vertices.rows(), 65 * 65);
+  const Mat<float> moved = displaceAlongNormals(fine, r.tiles, sub.normals);
   double sum = 0;
   for (Index v = 0; v < fine.vertices.rows(); ++v)
     sum += std::abs(double(moved(v, 2)) - height(double(fine.vertices(v, 0)), double(fine.vertices(v, 1))));
@@ -215,6 +221,92 @@ TEST(Bake, RoundTripASubdividedBaseDisplacedByTheMapMatchesTheDenseSurface) {
   io::Mesh other = fine;
   other.uv.col(0).array() += 1.0f;
   expectThrowContaining<ValueError>([&] { displaceAlongNormals(other, r.tiles); }, "UDIM tile 1002");
+}
+
+TEST(Subdivide, MidpointsOfPositionsUvsAndNormalsWithSeamsKept) {
+  const io::Mesh base = io::readMesh(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral_uv.obj");
+  ASSERT_EQ(base.faceTexcoords.rows(), base.faces.rows());
+  const Subdivided s = subdivideLinear(base, 1);
+  const Index F = base.faces.rows();
+  ASSERT_EQ(s.mesh.faces.rows(), 4 * F);
+  ASSERT_EQ(s.mesh.faceTexcoords.rows(), 4 * F);
+  // Euler: every edge got one midpoint vertex, and the old vertices stay first, unchanged
+  std::set<std::pair<int32_t, int32_t>> edges, texEdges;
+  for (Index f = 0; f < F; ++f)
+    for (int k = 0; k < 3; ++k) {
+      const int32_t a = base.faces(f, k), b = base.faces(f, (k + 1) % 3);
+      edges.insert({std::min(a, b), std::max(a, b)});
+      const int32_t ta = base.faceTexcoords(f, k), tb = base.faceTexcoords(f, (k + 1) % 3);
+      texEdges.insert({std::min(ta, tb), std::max(ta, tb)});
+    }
+  EXPECT_EQ(s.mesh.vertices.rows(), base.vertices.rows() + Index(edges.size()));
+  EXPECT_EQ(s.mesh.texcoords.rows(), base.texcoords.rows() + Index(texEdges.size()));  // seams: one UV per side
+  EXPECT_EQ(s.mesh.vertices.topRows(base.vertices.rows()), base.vertices);
+  const Mat<float> n0 = vertexNormals(base.vertices, base.faces);
+  double worstPos = 0, worstUv = 0, worstNormal = 0;
+  for (Index f = 0; f < F; f += 7) {
+    // the centre child (corner k is the midpoint of parent edge k, k + 1)
+    for (int k = 0; k < 3; ++k) {
+      const int32_t a = base.faces(f, k), b = base.faces(f, (k + 1) % 3), m = s.mesh.faces(4 * f + 3, k);
+      worstPos = std::max(worstPos, double((s.mesh.vertices.row(m) -
+                                            0.5f * (base.vertices.row(a) + base.vertices.row(b))).norm()));
+      const int32_t ta = base.faceTexcoords(f, k), tb = base.faceTexcoords(f, (k + 1) % 3),
+                    tm = s.mesh.faceTexcoords(4 * f + 3, k);
+      worstUv = std::max(worstUv, double((s.mesh.texcoords.row(tm) -
+                                          0.5f * (base.texcoords.row(ta) + base.texcoords.row(tb))).norm()));
+      const Eigen::RowVector3f want = (n0.row(a) + n0.row(b)).normalized();
+      worstNormal = std::max(worstNormal, double((s.normals.row(m) - want).norm()));
+    }
+  }
+  EXPECT_LT(worstPos, 1e-5);
+  EXPECT_LT(worstUv, 1e-7);
+  EXPECT_LT(worstNormal, 1e-6);
+  EXPECT_THROW(subdivideLinear(base, 9), ValueError);
+  EXPECT_EQ(subdivideLinear(base, 0).mesh.faces, base.faces);
+}
+
+TEST(Bake, TheNearerSurfaceWinsWhicheverSideItIsOn) {
+  const io::Mesh base = grid(4, 0, 1, [](double, double) { return 0.0; });
+  for (const double nearer : {0.01, -0.01}) {
+    // two layers: the nearer one at `nearer`, a farther one on the other side
+    io::Mesh dense = grid(8, -0.1, 1.1, [&](double, double) { return nearer; });
+    const io::Mesh far = grid(8, -0.1, 1.1, [&](double, double) { return -3 * nearer; });
+    const Index V = dense.vertices.rows();
+    dense.vertices.conservativeResize(2 * V, 3);
+    dense.vertices.bottomRows(V) = far.vertices;
+    dense.faces.conservativeResize(2 * far.faces.rows(), 3);
+    dense.faces.bottomRows(far.faces.rows()) = far.faces.array() + int32_t(V);
+    BakeOptions o;
+    o.resolution = 16;
+    o.searchDistance = 0.1;
+    const BakeResult r = bakeDisplacement(base, dense, o);
+    EXPECT_EQ(r.misses, 0u);
+    EXPECT_NEAR(r.minDisp, nearer, 1e-6);
+    EXPECT_NEAR(r.maxDisp, nearer, 1e-6);
+  }
+}
+
+TEST(Bake, OneAndTwoThreadsBakeTheSameMaps) {
+  const auto height = [](double x, double y) { return 0.02 * std::sin(6.283185307 * x) * std::cos(3.0 * y); };
+  const io::Mesh base = grid(8, 0, 1, [](double, double) { return 0.0; });
+  const io::Mesh dense = grid(64, -0.05, 1.05, height);
+  BakeOptions o;
+  o.resolution = 96;
+  o.searchDistance = 0.1;
+  auto bakeWith = [&](int threads) {
+    tbb::global_control limit(tbb::global_control::max_allowed_parallelism, size_t(threads));
+    return bakeDisplacement(base, dense, o);
+  };
+  const BakeResult one = bakeWith(1), two = bakeWith(2);
+  ASSERT_EQ(one.tiles.size(), two.tiles.size());
+  EXPECT_EQ(one.texels, two.texels);
+  EXPECT_EQ(one.misses, two.misses);
+  EXPECT_EQ(one.minDisp, two.minDisp);
+  EXPECT_EQ(one.maxDisp, two.maxDisp);
+  for (const auto& [udim, im] : one.tiles) EXPECT_EQ(im.channels, two.tiles.at(udim).channels) << udim;
+  // and the rasteriser's texels are the bake's: every covered texel is masked
+  const std::vector<TexelSample> texels = rasterizeUv(base, 96);
+  EXPECT_EQ(texels.size(), one.texels);
 }
 
 TEST(Bake, MissesAreMaskedAndCounted) {
@@ -284,10 +376,36 @@ TEST(SurfaceEval, ColoursRenderAndFiles) {
   EXPECT_EQ(c[7], 0);
   const io::Mesh a = grid(4, 0, 1, [](double, double) { return 0.0; });
   std::vector<uint8_t> rgb(size_t(a.vertices.rows()) * 3, 200);
-  const Image im = renderErrorMap(a, rgb, 64, 48);
+  ColourBar plain;
+  plain.labels = false;
+  const Image im = renderErrorMap(a, rgb, 64, 48, plain);
   ASSERT_EQ(im.rgb.size(), size_t(64 * 48 * 3));
   EXPECT_EQ(im.rgb[(size_t(24) * 64 + 20) * 3], 200);  // the plane faces the camera: full shading
   EXPECT_EQ(im.rgb[0], 40);                            // background
+  // with labels: light text appears between the view and the bar, and only there
+  ColourBar labelled;
+  labelled.max = 2.5;
+  const Image withLabels = renderErrorMap(a, rgb, 512, 384, labelled);
+  const int bar = 512 / 24, barX = 512 - bar - bar / 4;
+  size_t ink = 0, inkElsewhere = 0;
+  for (int y = 0; y < 384; ++y)
+    for (int x = 0; x < 512; ++x) {
+      const uint8_t* p = &withLabels.rgb[(size_t(y) * 512 + size_t(x)) * 3];
+      const bool text = p[0] == 230 && p[1] == 230 && p[2] == 230;
+      (x > barX - textWidth("2.5 mm", 1) - 4 && x < barX ? ink : inkElsewhere) += text;
+    }
+  EXPECT_GT(ink, 40u);
+  EXPECT_EQ(inkElsewhere, 0u);
+  // the font: different digits differ, a glyph is 5 pixels wide plus a gap
+  EXPECT_EQ(textWidth("0.5", 2), 2 * 17);
+  Image zero{8, 8, std::vector<uint8_t>(8 * 8 * 3, 0)}, one = zero;
+  const uint8_t white[3] = {255, 255, 255};
+  drawText(zero, 0, 0, "0", 1, white);
+  drawText(one, 0, 0, "1", 1, white);
+  EXPECT_NE(zero.rgb, one.rgb);
+  drawText(one, 6, 6, "88", 1, white);  // clipped at the border, no write outside
+  // no room for the labels: the bar alone, as without them
+  EXPECT_EQ(renderErrorMap(a, rgb, 64, 48, labelled).rgb, im.rgb);
   test::TempDir d;
   io::writePng(d.file("e.png"), im.width, im.height, im.rgb, {{"Comment", "scale"}});
   const std::string png = io::readWholeFile(d.file("e.png"));
