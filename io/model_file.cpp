@@ -142,8 +142,6 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
   }
   if (c.encoderBlocks < 1 || c.decoderBlocks < 1)
     throw FormatError(where + ": encoder_blocks and decoder_blocks must be at least 1");
-  if (c.disentangled())
-    throw FormatError(where + ": the disentangled identity/expression variant is not supported by this build yet");
   return c;
 }
 
@@ -228,6 +226,26 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
     known.insert({"statistics.code_mean", "statistics.code_covariance"});
     m.codeDistribution = std::move(d);
   }
+  if (config.disentangled()) {
+    const auto names = f.metadata.find("expression_names");
+    if (names == f.metadata.end())
+      fail(path, "a disentangled model needs __metadata__[\"expression_names\"] (its blend-weight names)");
+    nlohmann::json j;
+    try {
+      j = nlohmann::json::parse(names->second);
+    } catch (const nlohmann::json::exception&) {
+      fail(path, "__metadata__[\"expression_names\"] is not JSON");
+    }
+    if (!j.is_array() || j.size() != size_t(config.expressionInputs))
+      fail(path, "__metadata__[\"expression_names\"] must be an array of expression_inputs = " +
+                     std::to_string(config.expressionInputs) + " names");
+    std::set<std::string> seen;
+    for (const auto& n : j) {
+      if (!n.is_string() || n.get<std::string>().empty() || !seen.insert(n.get<std::string>()).second)
+        fail(path, "__metadata__[\"expression_names\"] must hold distinct, non-empty strings");
+      m.expressionNames.push_back(n.get<std::string>());
+    }
+  }
   const bool checkpoint = f.metadata.count("training") > 0;
   for (const StTensor& t : f.tensors)
     if (!known.count(t.name) && !(checkpoint && t.name.rfind("training.", 0) == 0))
@@ -241,6 +259,12 @@ SafetensorsFile modelToSafetensors(const Model& m) {
   SafetensorsFile f;
   f.metadata["shape_transformer"] = configToJson(m.config());
   f.metadata["format"] = "pt";  // lets the reference `safetensors` loaders open it as PyTorch tensors
+  if (m.config().disentangled()) {
+    if (m.expressionNames.size() != size_t(m.config().expressionInputs))
+      throw ShapeError("model: " + std::to_string(m.expressionNames.size()) + " expression names for " +
+                       std::to_string(m.config().expressionInputs) + " expression inputs");
+    f.metadata["expression_names"] = nlohmann::json(m.expressionNames).dump();
+  }
   const ParameterLayout& L = *m.params.layout;
   for (const TensorSlot& t : L.tensors())
     f.add(t.name, DType::F32, std::vector<int64_t>(t.shape.begin(), t.shape.end()), m.params.data() + t.offset);

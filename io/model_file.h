@@ -43,6 +43,9 @@ struct Model {
   Mesh canonical;
   std::optional<EncoderSamples> samples;
   std::optional<CodeDistribution> codeDistribution;
+  /// Disentangled models: the blend-weight name of each of the E expression
+  /// inputs, in order (__metadata__["expression_names"], a JSON array of strings).
+  std::vector<std::string> expressionNames;
   const ModelConfig& config() const { return params.config(); }
 };
 

@@ -25,6 +25,8 @@ struct ModelConfig {
 
   int headDim() const { return width / heads; }
   bool disentangled() const { return identityCodeSize > 0 && expressionInputs > 0; }
+  /// The expression part of the code: code_size - identity_code_size (0 when not disentangled).
+  int expressionCodeSize() const { return disentangled() ? codeSize - identityCodeSize : 0; }
 
   /// Throws ValueError naming the first field that is out of range.
   void validate() const {
@@ -45,6 +47,8 @@ struct ModelConfig {
     need(expressionInputs >= 0 && expressionInputs <= 4096, "expression_inputs must be in 0..4096");
     need((identityCodeSize > 0) == (expressionInputs > 0),
          "identity_code_size and expression_inputs must both be zero or both positive");
+    need(identityCodeSize < codeSize || identityCodeSize == 0,
+         "identity_code_size must be below code_size (the rest is the expression part)");
   }
 };
 

@@ -77,6 +77,7 @@ Parameters<float> initializeParameters(std::shared_ptr<const ParameterLayout> la
   for (const BlockSlot& b : L.decBlocks) fillBlock(p, b, c.width, c.heads, 1.0, rng);
   fillNorm(p, L.decNorm);
   fillMlp4(p, L.decOffset, rng);
+  if (c.disentangled()) fillMlp4(p, L.decExpression, rng);
   return p;
 }
 

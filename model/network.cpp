@@ -951,6 +951,123 @@ T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& cod
                       weight, options, *a.arena, loss);
 }
 
+template <class T>
+void encoderGradient(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
+                     const RowVec<T>& dCode, Parameters<T>& grad, T weight, const ChunkOptions& options,
+                     Workspace<T>* workspace) {
+  if (grad.values.size() != params.values.size()) throw ShapeError("encoderGradient: gradient buffer size mismatch");
+  if (dCode.size() != params.config().codeSize)
+    throw ShapeError("encoderGradient: the code gradient has " + std::to_string(dCode.size()) + " entries, the code " +
+                     std::to_string(params.config().codeSize));
+  ArenaFor<T> a(params.config(), workspace);
+  const EncoderRun<T> run = encoderForward(params, positions, offsets, options, true, *a.arena);
+  encoderBackward(params, positions, offsets, run, RowVec<T>(weight * dCode), grad.data(), options, *a.arena);
+}
+
+namespace {
+template <class T>
+void checkExpressionInput(const Parameters<T>& params, const Mat<T>& e, const char* what) {
+  const ModelConfig& c = params.config();
+  if (!c.disentangled()) throw ShapeError(std::string(what) + ": the model is not disentangled (no expression MLP)");
+  if (e.cols() != c.expressionInputs)
+    throw ShapeError(std::string(what) + ": " + std::to_string(e.cols()) + " blend weights per row, the model takes " +
+                     std::to_string(c.expressionInputs));
+  if (!e.allFinite()) throw ValueError(std::string(what) + ": blend weights hold NaN or Inf");
+}
+}  // namespace
+
+template <class T>
+Mat<T> expressionCodes(const Parameters<T>& params, const Mat<T>& e) {
+  checkExpressionInput(params, e, "expression codes");
+  const ParameterLayout& L = *params.layout;
+  const Index K = e.rows();
+  std::array<Mat<T>, 3> a, h;
+  for (int i = 0; i < 3; ++i) {
+    a[size_t(i)].resize(K, L.config().width);
+    h[size_t(i)].resize(K, L.config().width);
+  }
+  Mat<T> out(K, L.config().expressionCodeSize());
+  mlp4Forward(params.data(), L.decExpression, e, K, a, h, out);
+  return out;
+}
+
+template <class T>
+void expressionCodesBackward(const Parameters<T>& params, const Mat<T>& e, const Mat<T>& dCodes, Parameters<T>& grad,
+                             T weight) {
+  checkExpressionInput(params, e, "expression codes backward");
+  const ParameterLayout& L = *params.layout;
+  if (grad.values.size() != params.values.size()) throw ShapeError("expression codes backward: gradient size mismatch");
+  if (dCodes.rows() != e.rows() || dCodes.cols() != L.config().expressionCodeSize())
+    throw ShapeError("expression codes backward: one gradient row of the expression code size per input row");
+  const Index K = e.rows(), w = L.config().width;
+  std::array<Mat<T>, 3> a, h;
+  for (int i = 0; i < 3; ++i) {
+    a[size_t(i)].resize(K, w);
+    h[size_t(i)].resize(K, w);
+  }
+  Mat<T> out(K, L.config().expressionCodeSize()), scratch(K, w);
+  mlp4Forward(params.data(), L.decExpression, e, K, a, h, out);
+  const Mat<T> d = weight * dCodes;
+  mlp4Backward(params.data(), L.decExpression, e, K, a, h, d, GradView<T>{grad.data(), 0}, scratch, nullptr);
+}
+
+template <class T>
+RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identity, const RowVec<T>& e) {
+  const ModelConfig& c = params.config();
+  if (!c.disentangled()) throw ShapeError("disentangled code: the model is not disentangled");
+  if (identity.size() != c.identityCodeSize)
+    throw ShapeError("disentangled code: the identity part has " + std::to_string(identity.size()) +
+                     " entries, the model's " + std::to_string(c.identityCodeSize));
+  RowVec<T> code(c.codeSize);
+  code.head(c.identityCodeSize) = identity;
+  code.tail(c.expressionCodeSize()) = expressionCodes(params, Mat<T>(e)).row(0);
+  return code;
+}
+
+template <class T>
+DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
+                                                const Mat<T>& blendweights, Parameters<T>& grad, T weight,
+                                                T expressionWeight, const ChunkOptions& options,
+                                                Workspace<T>* workspace) {
+  const ModelConfig& c = params.config();
+  const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
+  if (S < 1) throw ShapeError("disentangled loss: no scans");
+  if (blendweights.rows() != S)
+    throw ShapeError("disentangled loss: " + std::to_string(blendweights.rows()) + " rows of blend weights for " +
+                     std::to_string(S) + " scans");
+  if (grad.values.size() != params.values.size()) throw ShapeError("disentangled loss: gradient buffer size mismatch");
+  const Mat<T> X = expressionCodes(params, blendweights);  // checks the model and E
+  Mat<T> Z(S, c.codeSize);
+  for (Index s = 0; s < S; ++s)
+    Z.row(s) = encode(params, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, options, workspace);
+  const RowVec<T> identity = Z.leftCols(Cid).colwise().mean();
+  DisentangledLoss<T> out;
+  Mat<T> dX = Mat<T>::Zero(S, Ce);
+  RowVec<T> dIdentity = RowVec<T>::Zero(Cid);
+  for (Index s = 0; s < S; ++s) {
+    RowVec<T> code(c.codeSize);
+    code.head(Cid) = identity;
+    code.tail(Ce) = X.row(s);
+    std::vector<Mat<T>> cg;
+    out.reconstruction += decoderLossAndGradient(params, DecoderCodes<T>::global(code), scans[size_t(s)].decoderPositions,
+                                                 scans[size_t(s)].decoderOffsets, &grad, &cg, weight, options,
+                                                 workspace);
+    dIdentity += cg[0].row(0).head(Cid);
+    dX.row(s) = cg[0].row(0).tail(Ce);
+  }
+  for (Index s = 0; s < S; ++s) {
+    const RowVec<T> miss = Z.row(s).tail(Ce) - X.row(s);
+    out.expression += expressionWeight * miss.squaredNorm() / T(Ce);
+    RowVec<T> dz(c.codeSize);
+    dz.head(Cid) = dIdentity / T(S);
+    dz.tail(Ce) = (weight * T(2) * expressionWeight / T(Ce)) * miss;
+    encoderGradient(params, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, dz, grad, T(1), options,
+                    workspace);
+  }
+  expressionCodesBackward(params, blendweights, dX, grad, T(1));
+  return out;
+}
+
 namespace {
 double blockFlops(const ModelConfig& c) {
   const double w = c.width, r = c.mlpRatio, dh = c.headDim();
@@ -986,7 +1103,16 @@ double decoderForwardFlops(const ModelConfig& c, Index points) {
                                 Workspace<T>*);                                                                      \
   template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \
                                        Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*,   \
-                                       DecoderLoss);
+                                       DecoderLoss);                                                                 \
+  template void encoderGradient<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const RowVec<T>&,            \
+                                   Parameters<T>&, T, const ChunkOptions&, Workspace<T>*);                          \
+  template Mat<T> expressionCodes<T>(const Parameters<T>&, const Mat<T>&);                                          \
+  template void expressionCodesBackward<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, Parameters<T>&, T);  \
+  template RowVec<T> disentangledCode<T>(const Parameters<T>&, const RowVec<T>&, const RowVec<T>&);              \
+  template struct DisentangledLoss<T>;                                                                               \
+  template DisentangledLoss<T> disentangledLossAndGradient<T>(const Parameters<T>&, const std::vector<ShapeSample<T>>&, \
+                                                              const Mat<T>&, Parameters<T>&, T, T, const ChunkOptions&, \
+                                                              Workspace<T>*);
 ST_INSTANTIATE(float)
 ST_INSTANTIATE(double)
 #undef ST_INSTANTIATE

@@ -106,6 +106,50 @@ T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& cod
                          const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
                          DecoderLoss loss = DecoderLoss::MeanSquared);
 
+/// The encoder's backward pass alone, for losses that combine codes (the
+/// disentangled variant pools identity codes over a subject's scans): adds
+/// weight * dL/dParams to grad, given dCode = dL/d(code of this point set)
+/// (1 x C). Recomputes the encoder's forward pass.
+template <class T>
+void encoderGradient(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
+                     const RowVec<T>& dCode, Parameters<T>& grad, T weight, const ChunkOptions& options = {},
+                     Workspace<T>* workspace = nullptr);
+
+/// Disentangled models (config().disentangled()): the expression part of the
+/// code, decoder.expression(e) = MLP4(E -> C - C_id), for every row of blend
+/// weights (K x E) -> K x (C - C_id). ShapeError for another model or width.
+template <class T>
+Mat<T> expressionCodes(const Parameters<T>& params, const Mat<T>& blendweights);
+/// Adds weight * d(sum(dCodes .* expressionCodes(blendweights)))/dParams to grad.
+template <class T>
+void expressionCodesBackward(const Parameters<T>& params, const Mat<T>& blendweights, const Mat<T>& dCodes,
+                             Parameters<T>& grad, T weight);
+/// The decoder's code of a disentangled model: [identity (1 x C_id) ; decoder.expression(e)].
+template <class T>
+RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identity, const RowVec<T>& blendweights);
+
+/// The disentangled variant's training loss for the scans of one subject
+/// (S >= 1 samples with their S x E blend weights):
+///  - identity = the mean over the scans of the encoder's identity part
+///    (code[0, C_id)): one identity per subject, whatever its expressions;
+///  - reconstruction = sum over the scans of the decoder loss (lossAndGradient's)
+///    with the code [identity ; decoder.expression(e_s)];
+///  - expression = expressionWeight * sum over the scans of the mean squared
+///    difference between the encoder's expression part (code[C_id, C)) and
+///    decoder.expression(e_s), so that encoding a scan also estimates its
+///    expression code; this term's gradient does not reach the expression MLP
+///    (it is the target there).
+/// Adds weight * the gradient of reconstruction + expression to grad.
+template <class T>
+struct DisentangledLoss {
+  T reconstruction = 0, expression = 0;
+};
+template <class T>
+DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
+                                                const Mat<T>& blendweights, Parameters<T>& grad, T weight,
+                                                T expressionWeight, const ChunkOptions& options = {},
+                                                Workspace<T>* workspace = nullptr);
+
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.
 double encoderForwardFlops(const ModelConfig& config, Index points);

@@ -21,6 +21,8 @@ ParameterLayout::ParameterLayout(const ModelConfig& config) : config_(config) {
     decBlocks.push_back(addBlock("decoder.blocks." + std::to_string(b), true));
   decNorm = addNorm("decoder.norm", w);
   decOffset = addMlp4("decoder.offset", w, 3);
+  if (config_.disentangled())
+    decExpression = addMlp4("decoder.expression", config_.expressionInputs, config_.expressionCodeSize());
 }
 
 const TensorSlot* ParameterLayout::find(const std::string& name) const {

@@ -7,6 +7,8 @@
 // block's tensors are contiguous, so one block's gradient is one sub-range.
 // The decoder's shared style MLP (Linear(C->w) ReLU, 3 x (Linear(w->w) ReLU))
 // is stored as `decoder.style.0` to `decoder.style.3`, like MLP4's `.0` to `.3`.
+// The disentangled variant's expression MLP is an MLP4 (E -> C - C_id):
+// `decoder.expression.0` to `.3`, the last tensors of the layout.
 #pragma once
 #include <array>
 #include <memory>
@@ -74,6 +76,8 @@ class ParameterLayout {
   std::vector<BlockSlot> decBlocks;
   NormSlot decNorm;
   Mlp4Slot decOffset;
+  /// Disentangled models only (after everything else): MLP4(E -> C - C_id) from blend weights.
+  Mlp4Slot decExpression;
 
  private:
   Index add(const std::string& name, std::vector<int> shape);

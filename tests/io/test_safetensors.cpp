@@ -73,6 +73,38 @@ TEST(Safetensors, ModelRoundTripIsBitIdentical) {
   EXPECT_EQ(readWholeFile(dir.file("m2.safetensors")), readWholeFile(dir.file("m.safetensors")));
 }
 
+TEST(Safetensors, DisentangledModelKeepsItsExpressionMlpAndNames) {
+  TempDir dir;
+  ModelConfig c = test::tinyConfig();
+  c.identityCodeSize = 3;
+  c.expressionInputs = 2;
+  Model m = smallModel();
+  m.params = initializeParameters(std::make_shared<const ParameterLayout>(c), 4);
+  m.expressionNames = {"jawOpen", "eyeBlink_L"};
+  saveModel(dir.file("d.safetensors"), m);
+  const Model r = loadModel(dir.file("d.safetensors"));
+  EXPECT_TRUE(r.config().disentangled());
+  EXPECT_EQ(r.params.values, m.params.values);
+  EXPECT_EQ(r.expressionNames, m.expressionNames);
+  // the names are required, one per input, distinct
+  SafetensorsFile f = readSafetensors(dir.file("d.safetensors"));
+  auto rejected = [&](const std::string& names, const std::string& needle) {
+    SafetensorsFile g = f;
+    if (names.empty())
+      g.metadata.erase("expression_names");
+    else
+      g.metadata["expression_names"] = names;
+    writeSafetensors(dir.file("bad.safetensors"), g);
+    expectThrowContaining<FormatError>([&] { loadModel(dir.file("bad.safetensors")); }, needle);
+  };
+  rejected("", "needs __metadata__[\"expression_names\"]");
+  rejected("[\"jawOpen\"]", "array of expression_inputs = 2 names");
+  rejected("[\"a\", \"a\"]", "distinct");
+  rejected("{", "not JSON");
+  m.expressionNames.pop_back();
+  EXPECT_THROW(saveModel(dir.file("e.safetensors"), m), ShapeError);
+}
+
 TEST(Safetensors, RejectsMalformedContainers) {
   const std::string good = R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})";
   const std::string data(8, '\0');

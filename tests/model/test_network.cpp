@@ -243,3 +243,113 @@ TEST(Network, WorkspaceReuseGivesTheSameResults) {
 
 }  // namespace
 }  // namespace st
+
+namespace st {
+namespace {
+
+ModelConfig tinyDisentangled() {
+  ModelConfig c = test::tinyConfig();
+  c.codeSize = 6;
+  c.identityCodeSize = 4;
+  c.expressionInputs = 3;
+  return c;
+}
+
+TEST(Disentangled, LayoutHasTheExpressionMlpLastAndConfigChecks) {
+  const ParameterLayout L(tinyDisentangled());
+  const ParameterLayout plain(test::tinyConfig());
+  ASSERT_NE(L.find("decoder.expression.0.weight"), nullptr);
+  EXPECT_EQ(L.find("decoder.expression.0.weight")->shape, (std::vector<int>{8, 3}));
+  EXPECT_EQ(L.find("decoder.expression.3.weight")->shape, (std::vector<int>{2, 8}));
+  EXPECT_EQ(L.tensors().back().name, "decoder.expression.3.bias");
+  EXPECT_EQ(plain.find("decoder.expression.0.weight"), nullptr);
+  ModelConfig bad = tinyDisentangled();
+  bad.identityCodeSize = bad.codeSize;  // no room for the expression part
+  EXPECT_THROW(bad.validate(), ValueError);
+  bad.identityCodeSize = 2;
+  bad.expressionInputs = 0;
+  EXPECT_THROW(bad.validate(), ValueError);
+}
+
+TEST(Disentangled, ExpressionCodesAndTheirGradientMatchFiniteDifferences) {
+  Parameters<double> p = test::randomParameters(tinyDisentangled(), 21);
+  const MatD e = test::randomMat(4, 3, 22), dC = test::randomMat(4, 2, 23);
+  Parameters<double> g(p.layout);
+  expressionCodesBackward(p, e, dC, g, 0.5);
+  auto f = [&] { return 0.5 * expressionCodes(p, e).cwiseProduct(dC).sum(); };
+  const auto num = test::numericGradient(f, p.values.data(), p.values.size());
+  EXPECT_LT(test::relativeError(g.values.data(), num.data(), num.size()), 1e-8);
+  // the decoder's code is [identity ; expression(e)]
+  const RowVec<double> id = test::randomMat(1, 4, 24);
+  const RowVec<double> code = disentangledCode(p, id, RowVec<double>(e.row(1)));
+  EXPECT_EQ(code.head(4), id);
+  EXPECT_LT((code.tail(2) - expressionCodes(p, e).row(1)).norm(), 1e-15);
+  EXPECT_THROW(expressionCodes(p, test::randomMat(1, 2, 25)), ShapeError);
+  const Parameters<double> plain = test::randomParameters(test::tinyConfig(), 26);
+  EXPECT_THROW(expressionCodes(plain, e), ShapeError);
+}
+
+TEST(Disentangled, EncoderGradientEqualsTheFusedLossGradient) {
+  const Parameters<double> p = test::randomParameters(test::tinyConfig(), 27);
+  const ShapeSample<double> s = randomSample(7, 9, 200);
+  ChunkOptions opt;
+  opt.chunk = 3;
+  const RowVec<double> dz = test::randomMat(1, 5, 28);
+  Parameters<double> g(p.layout);
+  encoderGradient(p, s.encoderPositions, s.encoderOffsets, dz, g, 2.0, opt);
+  Parameters<double> q = p;
+  auto f = [&] { return 2.0 * encode(q, s.encoderPositions, s.encoderOffsets, opt).dot(dz); };
+  const auto num = test::numericGradient(f, q.values.data(), q.values.size(), 1e-5);
+  EXPECT_LT(test::relativeError(g.values.data(), num.data(), num.size()), 1e-7);
+  // and it is the encoder's part of lossAndGradient: the decoder's tensors get nothing
+  const Index decBegin = p.layout->decPosition[0].weight;
+  for (size_t i = size_t(decBegin); i < g.values.size(); ++i) ASSERT_EQ(g.values[i], 0.0) << i;
+}
+
+TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
+  Parameters<double> p = test::randomParameters(tinyDisentangled(), 29);
+  const std::vector<ShapeSample<double>> scans = {randomSample(6, 7, 300), randomSample(5, 8, 310),
+                                                  randomSample(7, 6, 320)};
+  const MatD e = test::randomMat(3, 3, 330, 0.7);
+  ChunkOptions opt;
+  opt.chunk = 4;
+  // without the expression term: the whole gradient is the loss's
+  Parameters<double> g(p.layout);
+  disentangledLossAndGradient(p, scans, e, g, 0.5, 0.0, opt);
+  auto f = [&] {
+    Parameters<double> scratch(p.layout);
+    return disentangledLossAndGradient(p, scans, e, scratch, 0.0, 0.0, opt).reconstruction * 0.5;
+  };
+  const auto num = test::numericGradient(f, p.values.data(), p.values.size(), 1e-5);
+  for (const TensorSlot& t : p.layout->tensors())
+    EXPECT_LT(test::relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9), 1e-6)
+        << t.name;
+  // the expression term: its gradient reaches everything but the expression MLP (its target)
+  Parameters<double> g2(p.layout);
+  const auto both = disentangledLossAndGradient(p, scans, e, g2, 0.5, 3.0, opt);
+  EXPECT_GT(both.expression, 0.0);
+  auto f2 = [&] {
+    Parameters<double> scratch(p.layout);
+    const auto l = disentangledLossAndGradient(p, scans, e, scratch, 0.0, 3.0, opt);
+    return 0.5 * (l.reconstruction + l.expression);
+  };
+  const auto num2 = test::numericGradient(f2, p.values.data(), p.values.size(), 1e-5);
+  const Index exprBegin = p.layout->decExpression[0].weight;
+  EXPECT_LT(test::relativeError(g2.values.data(), num2.data(), size_t(exprBegin)), 1e-6);
+  // in the expression MLP: only the reconstruction's part
+  EXPECT_LT(test::relativeError(g2.values.data() + exprBegin, g.values.data() + exprBegin,
+                                g.values.size() - size_t(exprBegin), 1e-12),
+            1e-12);
+  // the identity is shared: permuting the scans changes nothing
+  const std::vector<ShapeSample<double>> swapped = {scans[2], scans[0], scans[1]};
+  MatD eSwapped(3, 3);
+  eSwapped << e.row(2), e.row(0), e.row(1);
+  Parameters<double> g3(p.layout);
+  const auto l3 = disentangledLossAndGradient(p, swapped, eSwapped, g3, 0.5, 3.0, opt);
+  EXPECT_NEAR(l3.reconstruction, both.reconstruction, 1e-12);
+  EXPECT_LT(test::relativeError(g3.values.data(), g2.values.data(), g2.values.size()), 1e-12);
+  EXPECT_THROW(disentangledLossAndGradient(p, scans, MatD(test::randomMat(2, 3, 1)), g, 1.0, 0.0, opt), ShapeError);
+}
+
+}  // namespace
+}  // namespace st
