@@ -1,5 +1,6 @@
 #include "io/code_json.h"
 
+#include <algorithm>
 #include <cmath>
 #include <nlohmann/json.hpp>
 
@@ -68,10 +69,35 @@ std::string numbers(const std::vector<float>& v) {
 }
 }  // namespace
 
-void writeCode(const std::string& path, const std::vector<float>& code) {
+void writeCode(const std::string& path, const std::vector<float>& code, int identitySize) {
+  std::string s = "{\"code\": " + numbers(code);
+  if (identitySize > 0 && size_t(identitySize) < code.size()) {
+    s += ",\n \"identity\": " + numbers(std::vector<float>(code.begin(), code.begin() + identitySize));
+    s += ",\n \"expression\": " + numbers(std::vector<float>(code.begin() + identitySize, code.end()));
+  }
   AtomicFile f(path);
-  f.write("{\"code\": " + numbers(code) + "}\n");
+  f.write(s + "}\n");
   f.commit();
+}
+
+std::vector<float> readBlendweights(const std::string& path, const std::vector<std::string>& names) {
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(readWholeFile(path));
+  } catch (const nlohmann::json::exception& e) {
+    throw FormatError(path + ": not valid JSON (" + e.what() + ")");
+  }
+  if (j.is_object() && j.contains("blendweights")) j = j["blendweights"];
+  if (!j.is_object()) throw FormatError(path + ": blend weights must be a JSON object of name: weight");
+  std::vector<float> out(names.size(), 0.0f);
+  for (auto it = j.begin(); it != j.end(); ++it) {
+    const auto at = std::find(names.begin(), names.end(), it.key());
+    if (at == names.end()) throw FormatError(path + ": blend weight '" + it.key() + "' is not one of the model's");
+    if (!it.value().is_number() || !std::isfinite(it.value().get<double>()))
+      throw FormatError(path + ": blend weight '" + it.key() + "' is not a finite number");
+    out[size_t(at - names.begin())] = float(it.value().get<double>());
+  }
+  return out;
 }
 
 void writeCodes(const std::string& path, const std::vector<NamedCode>& codes) {

@@ -20,8 +20,16 @@ struct NamedCode {
 std::vector<NamedCode> readCodes(const std::string& path, int expectedSize);
 /// Reads a single-code file (or a one-entry "codes" file).
 std::vector<float> readCode(const std::string& path, int expectedSize);
-/// Writes {"code": [...]} atomically, with round-trip float precision.
-void writeCode(const std::string& path, const std::vector<float>& code);
+/// Writes {"code": [...]} atomically, with round-trip float precision; with
+/// identitySize > 0 (a disentangled model) also "identity" (the first
+/// identitySize values) and "expression" (the rest).
+void writeCode(const std::string& path, const std::vector<float>& code, int identitySize = 0);
+
+/// Blend weights by name: {"blendweights": {"jawOpen": 0.3, ...}} (a manifest
+/// row's form) or a bare {"jawOpen": 0.3, ...}; values finite. Returns them in
+/// `names`' order, 0 for names not given; FormatError naming the file for a
+/// name that is not in `names`, a non-number or a malformed file.
+std::vector<float> readBlendweights(const std::string& path, const std::vector<std::string>& names);
 void writeCodes(const std::string& path, const std::vector<NamedCode>& codes);
 
 }  // namespace st::io

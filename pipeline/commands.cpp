@@ -94,7 +94,7 @@ void runEncode(const EncodeOptions& o) {
   const auto t0 = Clock::now();
   const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk);
   if (!z.allFinite()) throw ValueError(o.model + ": the encoder produced a non-finite code");
-  io::writeCode(o.out, std::vector<float>(z.data(), z.data() + z.size()));
+  io::writeCode(o.out, std::vector<float>(z.data(), z.data() + z.size()), m.config().identityCodeSize);
   std::fprintf(stderr, "encode: %ld %s -> %s (%.2f s)\n", long(in.positions.rows()), kind.c_str(), o.out.c_str(),
                secondsSince(t0));
 }
@@ -150,13 +150,19 @@ DecoderCodes<float> decodeCodes(const DecodeOptions& o, const io::Model& m, Inde
 
 void runDecode(const DecodeOptions& o) {
   const io::Model m = io::loadModel(o.model);
-  if (!o.blendweights.empty())
+  if (!o.blendweights.empty() && !m.config().disentangled())
     throw ValueError(o.model + ": --blendweights needs a disentangled model (identity_code_size > 0); this one is not");
   if (o.contextSize < 0) throw ValueError("--context-size must be positive (0: the whole decoded set)");
   if (o.contextSeed < 0) throw ValueError("--context-seed must be non-negative");
   io::Mesh topo = readMesh(o.topology);
   const ChunkOptions opt = chunkOptions(o.chunk, o.memoryBudgetMiB);
   DecoderCodes<float> codes = decodeCodes(o, m, topo.vertices.rows());
+  if (!o.blendweights.empty()) {  // every code keeps its identity part and takes this expression
+    const std::vector<float> e = io::readBlendweights(o.blendweights, m.expressionNames);
+    const RowVec<float> x =
+        expressionCodes(m.params, Mat<float>(Eigen::Map<const RowVec<float>>(e.data(), Index(e.size())))).row(0);
+    for (Mat<float>& t : codes.tables) t.rightCols(x.size()).rowwise() = x;
+  }
   std::optional<io::Mesh> reference;
   if (!o.reference.empty()) {
     reference = readMesh(o.reference);

@@ -14,6 +14,8 @@
 #include "model/network.h"
 #include "pipeline/applications.h"
 #include "pipeline/model_input.h"
+#include "pipeline/synth.h"
+#include "io/linear_model.h"
 
 namespace st::pipeline {
 
@@ -133,6 +135,125 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     if (o.fitIterations > 0) out["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     if (o.contextSize > 0) out["context_size"] = o.contextSize;
     const std::string text = out.dump(1) + "\n";
+    io::AtomicFile f(o.json);
+    f.write(text.data(), text.size());
+    f.commit();
+  }
+  return r;
+}
+
+SwapResult runExpressionSwap(const EvaluateOptions& o) {
+  if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
+    throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
+  if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations || o.contextSize)
+    throw ValueError("--swap-expressions takes the whole encoder set (no --mask, --landmarks, --markers, --points, "
+                     "--fit or --context-size)");
+  const io::Model m = io::loadModel(o.model);
+  if (!m.config().disentangled())
+    throw ValueError(o.model + ": --swap-expressions needs a disentangled model (train --disentangle)");
+  const io::Manifest man = io::readManifest(o.manifest);
+  const std::string facePath = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
+  const io::LinearShapeModel face = io::readLinearShapeModel(facePath);
+  if (face.neutral.rows() != m.canonical.vertices.rows())
+    throw ShapeError(facePath + ": " + std::to_string(face.neutral.rows()) + " vertices, the model's canonical has " +
+                     std::to_string(m.canonical.vertices.rows()));
+  std::vector<const io::ManifestScan*> scans;
+  for (const io::ManifestScan& s : man.scans)
+    if ((o.split == "all" || s.split == o.split)) scans.push_back(&s);
+  if (o.limit > 0 && size_t(o.limit) < scans.size()) {
+    std::vector<const io::ManifestScan*> some;
+    for (size_t i = 0; i < size_t(o.limit); ++i) some.push_back(scans[i * scans.size() / size_t(o.limit)]);
+    scans = some;
+  }
+  if (scans.size() < 2) throw ValueError(o.manifest + ": --swap-expressions needs at least two scans in the split");
+  for (const io::ManifestScan* s : scans)
+    if (s->identityCoefficients.empty())
+      throw ValueError(o.manifest + ": " + s->path + " has no identity_coefficients (synth ict writes them)");
+  const double modelMm = millimetresPerUnit(m.config().units);
+  const double toModel = millimetresPerUnit(face.units) / modelMm;
+  auto generatorBlend = [&](const io::ManifestScan& s) {  // in the face model's order
+    std::vector<double> b(face.expressionNames.size(), 0.0);
+    for (const auto& [name, value] : s.blendweights) {
+      const auto it = std::find(face.expressionNames.begin(), face.expressionNames.end(), name);
+      if (it == face.expressionNames.end())
+        throw ValueError(o.manifest + ": blend weight '" + name + "' of " + s.path + " is not in " + facePath);
+      b[size_t(it - face.expressionNames.begin())] = value;
+    }
+    return b;
+  };
+  auto modelBlend = [&](const io::ManifestScan& s) {
+    RowVec<float> e = RowVec<float>::Zero(m.config().expressionInputs);
+    for (const auto& [name, value] : s.blendweights) {
+      const auto it = std::find(m.expressionNames.begin(), m.expressionNames.end(), name);
+      if (it == m.expressionNames.end())
+        throw ValueError(o.manifest + ": blend weight '" + name + "' of " + s.path + " is not one of the model's");
+      e[Index(it - m.expressionNames.begin())] = float(value);
+    }
+    return e;
+  };
+  // the vertices that no blendshape moves
+  const Index V = face.neutral.rows();
+  std::vector<char> still(size_t(V), 1);
+  for (Index j = 0; j < face.expression.rows(); ++j)
+    for (Index v = 0; v < V; ++v)
+      for (int k = 0; k < 3; ++k)
+        if (face.expression(j, 3 * v + k) != 0.0f) still[size_t(v)] = 0;
+  ChunkOptions chunk;
+  chunk.chunk = o.chunk;
+  Workspace<float> ws;
+  const EncoderSelection all;
+  const int Cid = m.config().identityCodeSize;
+  std::vector<float> errors;
+  double staticSum = 0, staticCount = 0;
+  for (size_t i = 0; i < scans.size(); ++i) {
+    const io::ManifestScan& a = *scans[i];
+    const io::ManifestScan& b = *scans[(i + 1) % scans.size()];
+    io::Mesh mesh = io::readMesh(a.resolved);
+    mesh.vertices *= float(millimetresPerUnit(man.units) / modelMm);
+    // the generator must reproduce scan A from its own coefficients, or the check means nothing
+    const Mat<float> own = face.evaluate(a.identityCoefficients, generatorBlend(a)) * float(toModel);
+    if (own.rows() != mesh.vertices.rows() || (own - mesh.vertices).cwiseAbs().maxCoeff() > 1e-3f / float(modelMm))
+      throw ValueError(a.resolved + ": the manifest's coefficients do not reproduce this scan with " + facePath);
+    const PointSet in = selectEncoderInput(m, mesh.vertices, all, a.resolved);
+    const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
+    const RowVec<float> id = z.head(Cid);
+    const Mat<float> swapped =
+        m.canonical.vertices +
+        decode(m.params, DecoderCodes<float>::global(disentangledCode(m.params, id, modelBlend(b))),
+               m.canonical.vertices, chunk, &ws);
+    const Mat<float> kept =
+        m.canonical.vertices +
+        decode(m.params, DecoderCodes<float>::global(disentangledCode(m.params, id, modelBlend(a))),
+               m.canonical.vertices, chunk, &ws);
+    const Mat<float> truth = face.evaluate(a.identityCoefficients, generatorBlend(b)) * float(toModel);
+    const Eigen::VectorXf e = (swapped - truth).rowwise().norm() * float(modelMm);
+    errors.insert(errors.end(), e.data(), e.data() + e.size());
+    for (Index v = 0; v < V; ++v)
+      if (still[size_t(v)]) {
+        staticSum += double((swapped.row(v) - kept.row(v)).norm()) * modelMm;
+        staticCount += 1;
+      }
+  }
+  SwapResult r;
+  r.pairs = scans.size();
+  double sum = 0;
+  for (float v : errors) sum += v;
+  r.meanMm = sum / double(errors.size());
+  std::sort(errors.begin(), errors.end());
+  r.medianMm = errors[errors.size() / 2];
+  r.p95Mm = errors[std::min(errors.size() - 1, size_t(0.95 * double(errors.size() - 1) + 0.5))];
+  r.staticVertices = size_t(staticCount / double(scans.size()) + 0.5);
+  r.staticMoveMm = staticCount > 0 ? staticSum / staticCount : 0;
+  std::printf("evaluate: expression swap, %zu pairs (%s): identity of A + blend weights of B vs the generator's "
+              "(identity A, expression B): mean %.4f mm, median %.4f mm, p95 %.4f mm\n",
+              r.pairs, o.split.c_str(), r.meanMm, r.medianMm, r.p95Mm);
+  std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap\n",
+              r.staticVertices, r.staticMoveMm);
+  if (!o.json.empty()) {
+    const nlohmann::json j{{"model", o.model}, {"manifest", o.manifest}, {"split", o.split}, {"pairs", r.pairs},
+                           {"swap_mean_mm", r.meanMm}, {"swap_median_mm", r.medianMm}, {"swap_p95_mm", r.p95Mm},
+                           {"static_vertices", r.staticVertices}, {"static_move_mm", r.staticMoveMm}};
+    const std::string text = j.dump(1) + "\n";
     io::AtomicFile f(o.json);
     f.write(text.data(), text.size());
     f.commit();

@@ -21,6 +21,9 @@ struct EvaluateOptions {
   long markers = 0, markerSeed = 0, points = 0, pointsSeed = 0;
   long fitIterations = 0;  ///< > 0: refine each code by fit (global) for this many iterations
   long contextSize = 0;    ///< > 0: decode in random groups of this size (the paper's chunked decoding)
+  /// Disentangled models on a synth manifest: the expression swap check instead (below).
+  bool swapExpressions = false;
+  std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)
 };
 
 struct EvaluateResult {
@@ -32,5 +35,19 @@ struct EvaluateResult {
 };
 
 EvaluateResult runEvaluate(const EvaluateOptions& options);
+
+/// The disentanglement check on data whose true coefficients are known (synth
+/// ict): for every selected scan A and the next one B (cyclically), decode
+/// [A's encoded identity ; decoder.expression(B's blend weights)] and compare it
+/// with the generator's mesh for (A's identity coefficients, B's blend weights).
+/// Also: how far the swap moves the vertices that no blendshape of the face
+/// model moves (should be ~0), against decoding A with its own blend weights.
+struct SwapResult {
+  size_t pairs = 0;
+  double meanMm = 0, medianMm = 0, p95Mm = 0;
+  double staticMoveMm = 0;  ///< mean |swap - own| over the vertices no blendshape moves
+  size_t staticVertices = 0;
+};
+SwapResult runExpressionSwap(const EvaluateOptions& options);
 
 }  // namespace st::pipeline

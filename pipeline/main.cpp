@@ -477,7 +477,9 @@ std::vector<Command> commands() {
                 {"--log-json", "FILE", "one JSON object per step: step, loss, lr, val_mm when validated", false},
                 {"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight)", false},
                 {"--chunk", "N", "tokens per tile of the engine (default 256)", false},
-                {"--disentangle", "", "identity/expression variant (not in this build yet)", false}},
+                {"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
+                                      "from the scans' blend weights (identity_code_size: default half the code)",
+                 false}},
                [](const auto& a) {
                  pipeline::TrainOptions o;
                  o.data = get(a, "--data");
@@ -531,6 +533,9 @@ std::vector<Command> commands() {
                 {"--points-seed", "S", "seed of that subset (default 0)", false},
                 {"--fit", "N", "refine every code by N iterations of fit (reports the time per scan)", false},
                 {"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false},
+                {"--swap-expressions", "", "disentangled models, synth data: identity of each scan + blend weights "
+                                           "of the next vs the generator's mesh", false},
+                {"--face-model", "F", "the generator for --swap-expressions (default: the bundled ICT model)", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
                  pipeline::EvaluateOptions o;
@@ -548,7 +553,12 @@ std::vector<Command> commands() {
                  o.pointsSeed = toLong(a, "--points-seed", 0);
                  o.fitIterations = toLong(a, "--fit", 0);
                  o.contextSize = toLong(a, "--context-size", 0);
-                 pipeline::runEvaluate(o);
+                 o.swapExpressions = a.count("--swap-expressions") > 0;
+                 o.faceModel = get(a, "--face-model");
+                 if (o.swapExpressions)
+                   pipeline::runExpressionSwap(o);
+                 else
+                   pipeline::runEvaluate(o);
                }});
   c.push_back({"prepare",
                "validate scans, build the canonical surface, normalisation and the dataset store",

@@ -4,6 +4,8 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <set>
+#include <map>
 #include <array>
 #include <chrono>
 #include <cmath>
@@ -96,12 +98,20 @@ struct Plan {
   long step = 0;
   std::vector<size_t> scans;
   std::vector<long> visits;
+  std::vector<size_t> groups;  ///< disentangled: consecutive scans per subject (sizes); else empty
 };
 
 struct Batch {
   long step = 0;
   std::vector<ShapeSample<float>> shapes;
+  std::vector<size_t> groups;
+  Mat<float> blendweights;  ///< disentangled: one row per shape
 };
+
+/// Disentangled training: scans of one subject per group, two per subject.
+constexpr size_t kScansPerSubject = 2;
+/// Weight of the encoder's expression-estimate term (engine: disentangledLossAndGradient).
+constexpr float kExpressionWeight = 1.0f;
 
 struct Report {
   long step = 0;  ///< steps completed after this one (1-based)
@@ -149,6 +159,11 @@ class Trainer {
   /// The Gaussian of the codes of up to kDistributionScans training scans (evenly spread).
   std::optional<io::CodeDistribution> codeDistribution();
   double learningRate(long step) const;
+  /// Disentangled: the scan's blend weights in the model's expression order.
+  RowVec<float> blendweightsOf(size_t scan) const;
+  /// The code a scan is decoded with during validation: the encoder's, or for a
+  /// disentangled model [its identity part ; decoder.expression(the scan's blend weights)].
+  RowVec<float> validationCode(size_t scan, const Mat<float>& encoderOffsets);
   void progress(const Report& r);
   void logJson(const Report& r);
 
@@ -158,6 +173,7 @@ class Trainer {
   io::Model model_;
   std::vector<TopologyData> topo_;
   std::vector<size_t> train_, val_, valAll_;
+  std::vector<std::vector<size_t>> subjects_;  // disentangled: training scans by subject
   bool valIsTrain_ = false;
   std::unique_ptr<AdamW<float>> adam_;
   Parameters<float> grad_;
@@ -205,8 +221,8 @@ void Trainer::checkOptions() const {
   if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
   if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
   if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
-  if (o_.disentangle)
-    throw ValueError("--disentangle: the identity/expression variant is not implemented in this build yet");
+  if (o_.disentangle && o_.batch < long(kScansPerSubject))
+    throw ValueError("--disentangle needs --batch of at least 2 (two scans of a subject per group)");
   if (o_.out.empty()) throw ValueError("--out is required");
 }
 
@@ -220,6 +236,23 @@ void Trainer::setUp() {
     if (split == "val") valAll_.push_back(s);
   }
   if (train_.empty()) throw ValueError(o_.data + ": the store has no training scans");
+  std::vector<std::string> expressionNames;
+  if (o_.disentangle) {
+    std::map<std::string, size_t> subjectIndex;
+    for (size_t s : train_) {
+      const io::StoreScan& sc = store_.scans()[s];
+      if (sc.subject.empty())
+        throw ValueError(o_.data + ": --disentangle needs a subject for every training scan; " + sc.path + " has none");
+      const auto [it, fresh] = subjectIndex.emplace(sc.subject, subjects_.size());
+      if (fresh) subjects_.emplace_back();
+      subjects_[it->second].push_back(s);
+    }
+    std::set<std::string> names;
+    for (const io::StoreScan& sc : store_.scans())
+      for (const auto& [name, value] : sc.blendweights) names.insert(name);
+    if (names.empty()) throw ValueError(o_.data + ": --disentangle needs blend weights, and no scan has any");
+    expressionNames.assign(names.begin(), names.end());
+  }
   if (valAll_.empty()) {  // no val split: report the error on (some) training scans
     valIsTrain_ = true;
     valAll_ = train_;
@@ -258,7 +291,19 @@ void Trainer::setUp() {
     defaults.units = store_.units();
     ModelConfig config = defaults;
     if (!o_.config.empty()) config = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, defaults);
+    if (o_.disentangle) {  // the identity part defaults to half the code; the inputs are the store's blend weights
+      const int E = int(expressionNames.size());
+      if (config.expressionInputs != 0 && config.expressionInputs != E)
+        throw ValueError(o_.config + ": expression_inputs " + std::to_string(config.expressionInputs) + ", the store has " +
+                         std::to_string(E) + " blend-weight names");
+      if (config.identityCodeSize == 0) config.identityCodeSize = config.codeSize / 2;
+      config.expressionInputs = E;
+      config.validate();
+    } else if (config.identityCodeSize || config.expressionInputs) {
+      throw ValueError(o_.config + ": identity_code_size / expression_inputs are for train --disentangle");
+    }
     model_.params = initializeParameters(std::make_shared<const ParameterLayout>(config), o_.seed);
+    model_.expressionNames = expressionNames;
     model_.canonical = main.canonical;
     if (main.canonical.faces.rows() == 0)
       throw FormatError(store_.dir() + ": the canonical surface has no triangles (the encoder samples need them)");
@@ -278,6 +323,11 @@ void Trainer::setUp() {
     if (io::configToJson(c) != io::configToJson(model_.config()))
       throw ValueError(o_.config + ": differs from the config of checkpoint " + *checkpoint);
   }
+  if (model_.config().disentangled() != o_.disentangle)
+    throw ValueError(std::string("the checkpoint's model is ") + (o_.disentangle ? "not " : "") +
+                     "disentangled; resume it " + (o_.disentangle ? "without" : "with") + " --disentangle");
+  if (o_.disentangle && model_.expressionNames != expressionNames)
+    throw ValueError(o_.data + ": the store's blend-weight names differ from the checkpoint's");
   grad_ = Parameters<float>(model_.params.layout);
   chunk_.chunk = o_.chunk;
 
@@ -459,6 +509,7 @@ void Trainer::writeCheckpoint(const CheckpointState& s) const {
   std::copy(s.params.begin(), s.params.end(), m.params.data());
   m.canonical = model_.canonical;
   m.samples = model_.samples;
+  m.expressionNames = model_.expressionNames;
   io::SafetensorsFile f = io::modelToSafetensors(m);
   f.metadata["training"] = trainingMeta(s).dump();
   const int64_t P = int64_t(s.params.size());
@@ -488,6 +539,30 @@ bool Trainer::nextPlan(Plan& p) {
   if (o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit) timeUp_ = true;
   if (stopRequested_ || timeUp_ || earlyStopped_ || nextStep_ >= o_.steps) return false;
   p.step = nextStep_++;
+  if (o_.disentangle) {  // subjects in a fresh order per epoch, two of each one's scans per group
+    const size_t n = subjects_.size(), groups = size_t(o_.batch) / kScansPerSubject;
+    for (size_t i = 0; i < groups; ++i) {
+      const uint64_t g = uint64_t(p.step) * groups + i;
+      const long epoch = long(g / n);
+      if (epoch != epochCached_) {
+        epochOrder_.resize(n);
+        std::iota(epochOrder_.begin(), epochOrder_.end(), size_t(0));
+        Rng r(hashMix(o_.seed, 0x5ca7 + uint64_t(epoch)));
+        for (size_t k = n; k > 1; --k) std::swap(epochOrder_[k - 1], epochOrder_[r.next() % k]);
+        epochCached_ = epoch;
+      }
+      std::vector<size_t> own = subjects_[epochOrder_[g % n]];
+      Rng r(hashMix(o_.seed, 0x5b1ec7 + g));
+      const size_t take = std::min(kScansPerSubject, own.size());
+      for (size_t k = 0; k < take; ++k) {  // a partial Fisher-Yates: `take` distinct scans
+        std::swap(own[k], own[k + size_t(r.next() % uint64_t(own.size() - k))]);
+        p.scans.push_back(own[k]);
+        p.visits.push_back(epoch);
+      }
+      p.groups.push_back(take);
+    }
+    return true;
+  }
   const size_t n = train_.size();
   for (long i = 0; i < o_.batch; ++i) {
     const uint64_t g = uint64_t(p.step) * uint64_t(o_.batch) + uint64_t(i);
@@ -547,6 +622,11 @@ void Trainer::encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>*
 Batch Trainer::assemble(const Plan& p) const {
   Batch b;
   b.step = p.step;
+  b.groups = p.groups;
+  if (o_.disentangle) {
+    b.blendweights.resize(Index(p.scans.size()), model_.config().expressionInputs);
+    for (size_t i = 0; i < p.scans.size(); ++i) b.blendweights.row(Index(i)) = blendweightsOf(p.scans[i]);
+  }
   b.shapes.resize(p.scans.size());
   for (size_t i = 0; i < p.scans.size(); ++i) {
     const size_t scan = p.scans[i];
@@ -574,12 +654,33 @@ double Trainer::validate(const std::vector<size_t>& scans) {
     all.resize(d.rows, 3);
     store_.readRows(scan, 0, d.rows, all.data());  // once: the encoder's targets and the reference
     encoderTargets(scan, enc, &all);
-    const RowVec<float> z = encode(model_.params, d.encoderPositions, enc, chunk_, &ws_);
+    const RowVec<float> z = validationCode(scan, enc);
     const Mat<float> dec = decode(model_.params, DecoderCodes<float>::global(z), d.canonicalRows, chunk_, &ws_);
     sum += double((dec - all).rowwise().norm().cast<double>().sum());
     count += double(d.rows);
   }
   return sum / count * millimetresPerUnit(store_.units());
+}
+
+RowVec<float> Trainer::blendweightsOf(size_t scan) const {
+  const std::vector<std::string>& names = model_.expressionNames;
+  RowVec<float> e = RowVec<float>::Zero(Index(names.size()));
+  for (const auto& [name, value] : store_.scans()[scan].blendweights) {
+    const auto it = std::lower_bound(names.begin(), names.end(), name);
+    if (it == names.end() || *it != name)
+      throw ValueError(o_.data + ": " + store_.scans()[scan].path + " has blend weight '" + name +
+                       "', which the model does not know");
+    e[Index(it - names.begin())] = float(value);
+  }
+  return e;
+}
+
+RowVec<float> Trainer::validationCode(size_t scan, const Mat<float>& enc) {
+  const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+  RowVec<float> z = encode(model_.params, d.encoderPositions, enc, chunk_, &ws_);
+  if (!o_.disentangle) return z;
+  const ModelConfig& c = model_.config();
+  return disentangledCode(model_.params, RowVec<float>(z.head(c.identityCodeSize)), blendweightsOf(scan));
 }
 
 std::optional<io::CodeDistribution> Trainer::codeDistribution() {
@@ -608,7 +709,20 @@ Report Trainer::trainStep(Batch&& b) {
   std::fill(grad_.values.begin(), grad_.values.end(), 0.0f);
   double loss = 0;
   const float w = 1.0f / float(b.shapes.size());
-  for (const ShapeSample<float>& s : b.shapes) loss += double(lossAndGradient(model_.params, s, grad_, w, chunk_, &ws_)) * w;
+  if (o_.disentangle) {  // per subject: the shared identity, the blend weights' expression code
+    size_t first = 0;
+    for (const size_t n : b.groups) {
+      const std::vector<ShapeSample<float>> group(b.shapes.begin() + long(first), b.shapes.begin() + long(first + n));
+      const DisentangledLoss<float> l =
+          disentangledLossAndGradient(model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))),
+                                      grad_, w, kExpressionWeight, chunk_, &ws_);
+      loss += double(l.reconstruction) * w;  // reported like plain training's loss
+      first += n;
+    }
+  } else {
+    for (const ShapeSample<float>& s : b.shapes)
+      loss += double(lossAndGradient(model_.params, s, grad_, w, chunk_, &ws_)) * w;
+  }
   if (!std::isfinite(loss) ||
       !std::all_of(grad_.values.begin(), grad_.values.end(), [](float g) { return std::isfinite(g); }))
     throw ValueError("training diverged at step " + std::to_string(r.step) + " (non-finite loss or gradient): lower --lr");

@@ -116,7 +116,32 @@ expect_error "store.json" "$tmp/t2" -- "$st" train --data "$tmp/nostore" --out "
 expect_error "--resume needs --checkpoint-dir" "$tmp/t3" -- "${train[@]}" --out "$tmp/t3.safetensors" --resume
 expect_error "--steps must be at least 1" "$tmp/t4" -- "${train[@]}" --out "$tmp/t4.safetensors" --steps 0
 expect_error "--resume takes no value" "$tmp/t5" -- "${train[@]}" --out "$tmp/t5.safetensors" --resume=yes
-expect_error "not implemented" "$tmp/t6" -- "${train[@]}" --out "$tmp/t6.safetensors" --disentangle
+# the disentangled variant: train, encode (identity and expression beside the code), decode with other blend
+# weights, the swap check; and its failure modes
+"${train[@]}" --out "$tmp/dis.safetensors" --steps 4 --disentangle 2>/dev/null && ok || bad "train --disentangle"
+"$st" encode --model "$tmp/dis.safetensors" --mesh "$(ls "$tmp/ict/scans"/*.ply | head -1)" --out "$tmp/dis.json" \
+  2>/dev/null && grep -q '"identity"' "$tmp/dis.json" && grep -q '"expression"' "$tmp/dis.json" && ok ||
+  bad "encode of a disentangled model: no identity / expression"
+/usr/bin/python3 -c "import json; d = json.load(open('$tmp/dis.json')); assert d['identity'] + d['expression'] == d['code']" &&
+  ok || bad "identity + expression is not the code"
+/usr/bin/python3 -c "
+import json; s = json.load(open('$tmp/ict/manifest.json'))['scans'][1]
+json.dump({'blendweights': s['blendweights']}, open('$tmp/bw.json', 'w'))"
+"$st" decode --model "$tmp/dis.safetensors" --code "$tmp/dis.json" --blendweights "$tmp/bw.json" \
+  --topology "$tmp/ict/neutral.ply" --out "$tmp/dis.ply" 2>/dev/null && [ -s "$tmp/dis.ply" ] && ok ||
+  bad "decode --blendweights"
+"$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+  2>/dev/null | grep -q "expression swap, 4 pairs" && ok || bad "evaluate --swap-expressions"
+echo '{"notAShape": 1}' >"$tmp/bw2.json"
+expect_error "blend weight 'notAShape' is not one of the model's" "$tmp/dd2" -- "$st" decode \
+  --model "$tmp/dis.safetensors" --code "$tmp/dis.json" --blendweights "$tmp/bw2.json" \
+  --topology "$tmp/ict/neutral.ply" --out "$tmp/dd2.ply"
+expect_error "needs a disentangled model" "$tmp/dd3" -- "$st" decode --model "$tmp/t.safetensors" \
+  --code "$tmp/dis.json" --blendweights "$tmp/bw.json" --topology "$tmp/ict/neutral.ply" --out "$tmp/dd3.ply"
+expect_error "needs a disentangled model" "" -- "$st" evaluate --model "$tmp/t.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --swap-expressions
+expect_error "--disentangle needs --batch of at least 2" "$tmp/t6" -- "$st" train --data "$tmp/store" \
+  --out "$tmp/t6.safetensors" --disentangle --batch 1
 expect_error "--split must be" "$tmp/e2" -- "$st" evaluate --model "$tmp/t.safetensors" \
   --manifest "$tmp/ict/manifest.json" --split dev --json "$tmp/e2.json"
 # Ctrl-C: the run stops after the step in progress, checkpoints, writes no model, exits 130; --resume finishes it
