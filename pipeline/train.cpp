@@ -318,16 +318,16 @@ void Trainer::setUp() {
   } else if (!o_.quiet) {
     std::fprintf(stderr, "train: resuming from %s at step %ld\n", checkpoint->c_str(), startStep_);
   }
-  if (!o_.config.empty() && checkpoint) {
-    const ModelConfig c = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, model_.config());
-    if (io::configToJson(c) != io::configToJson(model_.config()))
-      throw ValueError(o_.config + ": differs from the config of checkpoint " + *checkpoint);
-  }
   if (model_.config().disentangled() != o_.disentangle)
     throw ValueError(std::string("the checkpoint's model is ") + (o_.disentangle ? "not " : "") +
                      "disentangled; resume it " + (o_.disentangle ? "without" : "with") + " --disentangle");
   if (o_.disentangle && model_.expressionNames != expressionNames)
     throw ValueError(o_.data + ": the store's blend-weight names differ from the checkpoint's");
+  if (!o_.config.empty() && checkpoint) {
+    const ModelConfig c = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, model_.config());
+    if (io::configToJson(c) != io::configToJson(model_.config()))
+      throw ValueError(o_.config + ": differs from the config of checkpoint " + *checkpoint);
+  }
   grad_ = Parameters<float>(model_.params.layout);
   chunk_.chunk = o_.chunk;
 

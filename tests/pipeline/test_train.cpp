@@ -256,6 +256,46 @@ TEST_F(Train, DeterministicAndIndependentOfTheThreadCount) {
   EXPECT_NE(weights(local.file("a.safetensors")), weights(local.file("d.safetensors")));
 }
 
+TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
+  auto dis = [&](const std::string& out, long steps) {
+    TrainOptions o = options(out, steps);
+    o.disentangle = true;
+    o.batch = 4;  // two subjects, two scans each
+    return o;
+  };
+  TrainOptions straight = dis("s.safetensors", 16);
+  const TrainResult a = runTrain(straight);
+  TrainOptions first = dis("h.safetensors", 8);
+  first.checkpointDir = local.file("ck");
+  runTrain(first);
+  TrainOptions second = dis("r.safetensors", 16);
+  second.checkpointDir = local.file("ck");
+  second.resume = true;
+  runTrain(second);
+  EXPECT_EQ(weights(local.file("s.safetensors")), weights(local.file("r.safetensors")));
+  {
+    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+    runTrain(dis("one.safetensors", 16));
+  }
+  EXPECT_EQ(weights(local.file("s.safetensors")), weights(local.file("one.safetensors")));
+  // the model: half the code is identity, the inputs are the store's blend-weight names, sorted
+  const io::Model m = io::loadModel(local.file("s.safetensors"));
+  EXPECT_EQ(m.config().identityCodeSize, 4);
+  std::set<std::string> names;
+  for (const io::ManifestScan& sc : io::readManifest(dir_->file("ict/manifest.json")).scans)
+    for (const auto& [name, value] : sc.blendweights) names.insert(name);
+  EXPECT_EQ(m.expressionNames, std::vector<std::string>(names.begin(), names.end()));
+  EXPECT_EQ(m.config().expressionInputs, int(names.size()));
+  EXPECT_LT(runTrain(dis("long.safetensors", 120)).finalValMm, runTrain(dis("1.safetensors", 1)).finalValMm);
+  (void)a;
+  // a plain checkpoint does not resume as a disentangled run, nor the reverse
+  TrainOptions mixed = options("x.safetensors", 16);
+  mixed.batch = 4;
+  mixed.checkpointDir = local.file("ck");
+  mixed.resume = true;
+  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "resume it with --disentangle");
+}
+
 TEST_F(Train, LearnsAndLogsValidation) {
   // Four scans and no val split: the error is reported on the training scans,
   // and a tiny model must fit them far below the mean shape's error.
