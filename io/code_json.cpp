@@ -81,9 +81,14 @@ void writeCode(const std::string& path, const std::vector<float>& code, int iden
 }
 
 std::vector<float> readBlendweights(const std::string& path, const std::vector<std::string>& names) {
+  return blendweightsFromJson(readWholeFile(path), names, path);
+}
+
+std::vector<float> blendweightsFromJson(const std::string& text, const std::vector<std::string>& names,
+                                        const std::string& path) {
   nlohmann::json j;
   try {
-    j = nlohmann::json::parse(readWholeFile(path));
+    j = nlohmann::json::parse(text);
   } catch (const nlohmann::json::exception& e) {
     throw FormatError(path + ": not valid JSON (" + e.what() + ")");
   }

@@ -30,6 +30,9 @@ void writeCode(const std::string& path, const std::vector<float>& code, int iden
 /// `names`' order, 0 for names not given; FormatError naming the file for a
 /// name that is not in `names`, a non-number or a malformed file.
 std::vector<float> readBlendweights(const std::string& path, const std::vector<std::string>& names);
+/// The same from JSON text; `where` starts every error message.
+std::vector<float> blendweightsFromJson(const std::string& text, const std::vector<std::string>& names,
+                                        const std::string& where);
 void writeCodes(const std::string& path, const std::vector<NamedCode>& codes);
 
 }  // namespace st::io

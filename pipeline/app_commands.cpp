@@ -67,15 +67,17 @@ class Progress {
 };
 
 std::string indexName(const std::string& prefix, size_t i, size_t count) {
-  const int digits = std::max(3, int(std::to_string(count > 0 ? count - 1 : 0).size()));
-  char buf[64];
-  std::snprintf(buf, sizeof buf, "%0*zu", digits, i);
-  return prefix + buf;
+  const size_t digits = std::max<size_t>(3, std::to_string(count > 0 ? count - 1 : 0).size());
+  std::string n = std::to_string(i);
+  return prefix + std::string(digits > n.size() ? digits - n.size() : 0, '0') + n;
 }
 
 /// Decodes codes[i] on the topology to DIR/names[i].FORMAT (plus DIR/codes.json when asked).
-void writeBatch(const io::Model& m, const std::vector<std::string>& names, const std::vector<RowVec<float>>& codes,
-                const std::string& topologyPath, const BatchOutput& out, bool writeCodesJson, const char* what) {
+/// Decodes dc[i] to OUT/names[i].<format> through the batch graph; `codesJson`
+/// (if not empty: one global code per mesh) goes to OUT/codes.json.
+void writeDecodes(const io::Model& m, const std::vector<std::string>& names, const std::vector<DecoderCodes<float>>& dc,
+                  const std::vector<RowVec<float>>& codesJson, const std::string& topologyPath, const BatchOutput& out,
+                  const char* what) {
   if (out.format != "ply" && out.format != "obj") throw ValueError("--format must be ply or obj");
   if (out.inFlight < 0) throw ValueError("--in-flight must be positive");
   for (const std::string& n : names) checkOutputName(n, what);
@@ -83,12 +85,10 @@ void writeBatch(const io::Model& m, const std::vector<std::string>& names, const
   std::error_code ec;
   fs::create_directories(out.outDir, ec);
   if (ec || !fs::is_directory(out.outDir)) throw IoError(out.outDir + ": cannot create the output folder");
-  std::vector<DecoderCodes<float>> dc;
-  for (const RowVec<float>& c : codes) dc.push_back(DecoderCodes<float>::global(c));
-  if (writeCodesJson) {
+  if (!codesJson.empty()) {
     std::vector<io::NamedCode> named;
-    for (size_t i = 0; i < codes.size(); ++i)
-      named.push_back({names[i], std::vector<float>(codes[i].data(), codes[i].data() + codes[i].size())});
+    for (size_t i = 0; i < codesJson.size(); ++i)
+      named.push_back({names[i], std::vector<float>(codesJson[i].data(), codesJson[i].data() + codesJson[i].size())});
     io::writeCodes((fs::path(out.outDir) / "codes.json").string(), named);
   }
   Progress progress(what);
@@ -107,8 +107,15 @@ void writeBatch(const io::Model& m, const std::vector<std::string>& names, const
       },
       bo);
   progress.done();
-  std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s)\n", what, codes.size(),
+  std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s)\n", what, dc.size(),
                long(topo.vertices.rows()), out.outDir.c_str(), progress.elapsed());
+}
+
+void writeBatch(const io::Model& m, const std::vector<std::string>& names, const std::vector<RowVec<float>>& codes,
+                const std::string& topologyPath, const BatchOutput& out, bool writeCodesJson, const char* what) {
+  std::vector<DecoderCodes<float>> dc;
+  for (const RowVec<float>& c : codes) dc.push_back(DecoderCodes<float>::global(c));
+  writeDecodes(m, names, dc, writeCodesJson ? codes : std::vector<RowVec<float>>{}, topologyPath, out, what);
 }
 
 RowVec<float> codeRow(const std::vector<float>& v) { return Eigen::Map<const RowVec<float>>(v.data(), Index(v.size())); }
@@ -204,12 +211,39 @@ void runFit(const FitCommandOptions& o) {
 
 void runInterpolate(const InterpolateOptions& o) {
   const io::Model m = io::loadModel(o.model);
-  const int C = m.config().codeSize;
-  const std::vector<RowVec<float>> codes =
-      interpolateCodes(codeRow(io::readCode(o.from, C)), codeRow(io::readCode(o.to, C)), o.steps);
+  const ModelConfig& c = m.config();
+  const int C = c.codeSize;
+  if (o.part != "all" && o.part != "identity" && o.part != "expression")
+    throw ValueError("--part must be all, identity or expression");
+  if (o.part != "all" && !c.disentangled())
+    throw ValueError(o.model + ": --part " + o.part + " needs a disentangled model (train --disentangle)");
+  const RowVec<float> from = codeRow(io::readCode(o.from, C)), to = codeRow(io::readCode(o.to, C));
+  RowVec<float> target = from;  // only the chosen part moves
+  if (o.part == "all") target = to;
+  if (o.part == "identity") target.head(c.identityCodeSize) = to.head(c.identityCodeSize);
+  if (o.part == "expression") target.tail(c.expressionCodeSize()) = to.tail(c.expressionCodeSize());
+  const std::vector<RowVec<float>> codes = interpolateCodes(from, target, o.steps);
   std::vector<std::string> names;
   for (size_t i = 0; i < codes.size(); ++i) names.push_back(indexName("interp_", i, codes.size()));
-  writeBatch(m, names, codes, o.topology, o.output, true, "interpolate");
+  if (o.mask.empty()) {
+    writeBatch(m, names, codes, o.topology, o.output, true, "interpolate");
+    return;
+  }
+  // on a vertex subset: the masked vertices take the interpolated code, the others keep --from's
+  const Index V = io::readMesh(o.topology).vertices.rows();
+  const std::vector<char> keep = readVertexMask(o.mask, V);
+  std::vector<DecoderCodes<float>> dc;
+  for (const RowVec<float>& code : codes) {
+    DecoderCodes<float> d;
+    Mat<float> table(2, C);
+    table.row(0) = from;
+    table.row(1) = code;
+    d.tables.push_back(table);
+    d.tokenCode.resize(size_t(V));
+    for (Index v = 0; v < V; ++v) d.tokenCode[size_t(v)] = keep[size_t(v)] ? 1 : 0;
+    dc.push_back(std::move(d));
+  }
+  writeDecodes(m, names, dc, codes, o.topology, o.output, "interpolate");
 }
 
 void runSample(const SampleOptions& o) {
@@ -218,10 +252,76 @@ void runSample(const SampleOptions& o) {
     throw ValueError(o.model + ": the model holds no code distribution (train writes one; for an older model run "
                                "`shape-transformer code-distribution --model M --manifest F`)");
   if (o.seed < 0) throw ValueError("--seed must be non-negative");
-  const std::vector<RowVec<float>> codes = sampleCodes(*m.codeDistribution, o.count, uint64_t(o.seed), o.scale);
+  std::vector<RowVec<float>> codes = sampleCodes(*m.codeDistribution, o.count, uint64_t(o.seed), o.scale);
+  if (!o.blendweights.empty() || !o.expressionOf.empty()) {  // new identities, one fixed expression
+    if (!m.config().disentangled())
+      throw ValueError(o.model + ": --blendweights / --expression-of need a disentangled model (train --disentangle)");
+    if (!o.blendweights.empty() && !o.expressionOf.empty())
+      throw ValueError("--blendweights and --expression-of exclude each other");
+    const int Ce = m.config().expressionCodeSize();
+    RowVec<float> x;
+    if (!o.blendweights.empty()) {
+      const std::vector<float> e = io::readBlendweights(o.blendweights, m.expressionNames);
+      x = expressionCodes(m.params, Mat<float>(codeRow(e))).row(0);
+    } else {
+      x = codeRow(io::readCode(o.expressionOf, m.config().codeSize)).tail(Ce);
+    }
+    for (RowVec<float>& z : codes) z.tail(Ce) = x;
+  }
   std::vector<std::string> names;
   for (size_t i = 0; i < codes.size(); ++i) names.push_back(indexName("sample_", i, codes.size()));
   writeBatch(m, names, codes, o.topology, o.output, true, "sample");
+}
+
+void runRetarget(const RetargetOptions& o) {
+  const io::Model m = io::loadModel(o.model);
+  const ModelConfig& c = m.config();
+  if (!c.disentangled()) throw ValueError(o.model + ": retarget needs a disentangled model (train --disentangle)");
+  if (o.frames.empty() == o.sourceCodes.empty()) throw ValueError("give one of --frames and --source-codes");
+  const int C = c.codeSize, Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
+  // the performance: one expression code per frame
+  std::vector<std::string> frameNames;
+  std::vector<RowVec<float>> frameCodes;
+  if (!o.frames.empty()) {  // {"frames": {"name": {blend weights}, ...}}, as blend weights per frame
+    nlohmann::json j;
+    try {
+      j = nlohmann::json::parse(io::readWholeFile(o.frames));
+    } catch (const nlohmann::json::exception& e) {
+      throw FormatError(o.frames + ": not valid JSON (" + std::string(e.what()) + ")");
+    }
+    if (!j.is_object() || !j.contains("frames") || !j["frames"].is_object() || j["frames"].empty())
+      throw FormatError(o.frames + ": expected {\"frames\": {\"name\": {\"blendshape\": weight, ...}, ...}}");
+    for (auto it = j["frames"].begin(); it != j["frames"].end(); ++it) {
+      frameNames.push_back(it.key());
+      const std::vector<float> e =
+          io::blendweightsFromJson(it.value().dump(), m.expressionNames, o.frames + ": frame '" + it.key() + "'");
+      frameCodes.push_back(expressionCodes(m.params, Mat<float>(codeRow(e))).row(0));
+    }
+  } else {  // the source actor's encoded frames: their expression parts
+    for (const io::NamedCode& n : io::readCodes(o.sourceCodes, C)) {
+      frameNames.push_back(n.name);
+      frameCodes.push_back(codeRow(n.values).tail(Ce));
+    }
+  }
+  std::vector<std::string> names;
+  std::vector<RowVec<float>> codes;
+  std::stringstream ss(o.targets);
+  size_t targets = 0;
+  for (std::string t; std::getline(ss, t, ',');) {
+    const RowVec<float> target = codeRow(io::readCode(t, C));
+    const std::string stem = fs::path(t).stem().string();
+    ++targets;
+    for (size_t f = 0; f < frameCodes.size(); ++f) {
+      RowVec<float> z(C);
+      z.head(Cid) = target.head(Cid);
+      z.tail(Ce) = frameCodes[f];
+      names.push_back(stem + "_" + frameNames[f]);
+      codes.push_back(z);
+    }
+  }
+  if (!targets) throw ValueError("--targets: no target code given");
+  writeBatch(m, names, codes, o.topology, o.output, true, "retarget");
+  std::fprintf(stderr, "retarget: %zu frames onto %zu targets\n", frameCodes.size(), targets);
 }
 
 void runMix(const MixOptions& o) {

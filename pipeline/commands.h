@@ -63,6 +63,8 @@ struct BatchOutput {
 struct InterpolateOptions {
   std::string model, from, to, topology;
   long steps = 5;
+  std::string part = "all";  ///< all, identity or expression (disentangled models)
+  std::string mask;          ///< only these vertices change; the others keep --from
   BatchOutput output;
 };
 void runInterpolate(const InterpolateOptions& o);
@@ -71,9 +73,18 @@ struct SampleOptions {
   std::string model, topology;
   long count = 10, seed = 0;
   double scale = 1;
+  std::string blendweights, expressionOf;  ///< disentangled: new identities with this expression
   BatchOutput output;
 };
 void runSample(const SampleOptions& o);
+
+/// A performance (blend weights per frame, or a source actor's encoded frames)
+/// onto target identities: every (target, frame) decoded.
+struct RetargetOptions {
+  std::string model, frames, sourceCodes, targets, topology;
+  BatchOutput output;
+};
+void runRetarget(const RetargetOptions& o);
 
 struct MixOptions {
   std::string model, blockCodes, topology, out;

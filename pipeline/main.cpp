@@ -220,10 +220,15 @@ std::vector<Command> commands() {
                 {"--steps", "K", "meshes, both ends included (>= 2)", true},
                 {"--topology", "MESH", "canonical positions to decode; faces kept", true},
                 {"--out-dir", "DIR", "DIR/interp_000.ply ... and DIR/codes.json", true},
+                {"--part", "P", "all (default), identity or expression: only that part moves (disentangled models)",
+                 false},
+                {"--mask", "IDS.txt", "only these vertices change; the others keep --from (local codes)", false},
                 {"--format", "EXT", "ply (default) or obj", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
                  pipeline::InterpolateOptions o;
+                 if (a.count("--part")) o.part = get(a, "--part");
+                 o.mask = get(a, "--mask");
                  o.model = get(a, "--model");
                  o.from = get(a, "--from");
                  o.to = get(a, "--to");
@@ -243,10 +248,14 @@ std::vector<Command> commands() {
                 {"--scale", "T", "scale of the deviation from the mean code (default 1)", false},
                 {"--topology", "MESH", "canonical positions to decode; faces kept", true},
                 {"--out-dir", "DIR", "DIR/sample_000.ply ... and DIR/codes.json", true},
+                {"--blendweights", "W.json", "disentangled models: new identities, all with this expression", false},
+                {"--expression-of", "CODE.json", "disentangled models: ... or with this code's expression part", false},
                 {"--format", "EXT", "ply (default) or obj", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
                  pipeline::SampleOptions o;
+                 o.blendweights = get(a, "--blendweights");
+                 o.expressionOf = get(a, "--expression-of");
                  o.model = get(a, "--model");
                  o.count = toLong(a, "--count", 10);
                  o.seed = toLong(a, "--seed", 0);
@@ -256,6 +265,33 @@ std::vector<Command> commands() {
                  if (a.count("--format")) o.output.format = get(a, "--format");
                  o.output.chunk = toLong(a, "--chunk", 256);
                  pipeline::runSample(o);
+               }});
+  c.push_back({"retarget",
+               "a performance onto other identities (disentangled models): every target x frame decoded",
+               "retarget --model M (--frames F.json | --source-codes C.json) --targets A.json,B.json --topology MESH "
+               "--out-dir DIR",
+               {{"--model", "M", "a disentangled model (train --disentangle)", true},
+                {"--frames", "F.json", "{\"frames\": {\"name\": {\"blendshape\": weight, ...}, ...}}", false},
+                {"--source-codes", "C.json", "... or the source actor's encoded frames ({\"codes\": {name: [...]}})",
+                 false},
+                {"--targets", "A.json,...", "the target identities: codes from encode (their identity parts)", true},
+                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
+                {"--out-dir", "DIR", "DIR/<target>_<frame>.ply ... and DIR/codes.json", true},
+                {"--format", "EXT", "ply (default) or obj", false},
+                {"--in-flight", "N", "meshes decoded at once (default: the thread count)", false},
+                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               [](const auto& a) {
+                 pipeline::RetargetOptions o;
+                 o.model = get(a, "--model");
+                 o.frames = get(a, "--frames");
+                 o.sourceCodes = get(a, "--source-codes");
+                 o.targets = get(a, "--targets");
+                 o.topology = get(a, "--topology");
+                 o.output.outDir = get(a, "--out-dir");
+                 if (a.count("--format")) o.output.format = get(a, "--format");
+                 o.output.inFlight = toLong(a, "--in-flight", 0);
+                 o.output.chunk = toLong(a, "--chunk", 256);
+                 pipeline::runRetarget(o);
                }});
   c.push_back({"mix",
                "style mixing: one code per decoder block",

@@ -132,6 +132,39 @@ json.dump({'blendweights': s['blendweights']}, open('$tmp/bw.json', 'w'))"
   bad "decode --blendweights"
 "$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
   2>/dev/null | grep -q "expression swap, 4 pairs" && ok || bad "evaluate --swap-expressions"
+# retarget: a target onto its own encoded frame is its plain decode, byte for byte
+/usr/bin/python3 -c "import json; json.dump({'codes': {'own': json.load(open('$tmp/dis.json'))['code']}}, open('$tmp/src.json', 'w'))"
+"$st" retarget --model "$tmp/dis.safetensors" --source-codes "$tmp/src.json" --targets "$tmp/dis.json" \
+  --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rtg" 2>/dev/null &&
+  "$st" decode --model "$tmp/dis.safetensors" --code "$tmp/dis.json" --topology "$tmp/ict/neutral.ply" \
+    --out "$tmp/dis_own.ply" 2>/dev/null && cmp -s "$tmp/rtg/dis_own.ply" "$tmp/dis_own.ply" && ok ||
+  bad "retarget onto the own frame is not the plain decode"
+# identity-only interpolation ends at [to's identity ; from's expression]; the samples share one expression
+"$st" encode --model "$tmp/dis.safetensors" --mesh "$(ls "$tmp/ict/scans"/*.ply | tail -1)" --out "$tmp/dis2.json" \
+  2>/dev/null
+"$st" interpolate --model "$tmp/dis.safetensors" --from "$tmp/dis.json" --to "$tmp/dis2.json" --steps 3 \
+  --part identity --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/ipi" 2>/dev/null &&
+  /usr/bin/python3 -c "
+import json; a = json.load(open('$tmp/dis.json')); b = json.load(open('$tmp/dis2.json'))
+last = json.load(open('$tmp/ipi/codes.json'))['codes']['interp_002']
+assert all(abs(x - y) < 1e-6 for x, y in zip(last, b['identity'] + a['expression'])), last" && ok ||
+  bad "interpolate --part identity"
+"$st" sample --model "$tmp/dis.safetensors" --count 3 --blendweights "$tmp/bw.json" \
+  --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/smp" 2>/dev/null && /usr/bin/python3 -c "
+import json; c = list(json.load(open('$tmp/smp/codes.json'))['codes'].values())
+assert c[0][4:] == c[1][4:] == c[2][4:] and c[0][:4] != c[1][:4], c" && ok || bad "sample --blendweights"
+"$st" mask --mesh "$tmp/ict/neutral.ply" --keep "x>0" --out "$tmp/half.txt" 2>/dev/null
+"$st" interpolate --model "$tmp/dis.safetensors" --from "$tmp/dis.json" --to "$tmp/dis2.json" --steps 2 \
+  --part expression --mask "$tmp/half.txt" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/ipm" 2>/dev/null &&
+  [ -s "$tmp/ipm/interp_001.ply" ] && ok || bad "interpolate --mask"
+expect_error "needs a disentangled model" "$tmp/ipx" -- "$st" interpolate --model "$tmp/t.safetensors" \
+  --from "$tmp/dis.json" --to "$tmp/dis.json" --steps 2 --part identity --topology "$tmp/ict/neutral.ply" \
+  --out-dir "$tmp/ipx"
+name="$(/usr/bin/python3 -c "import json; print(sorted(json.load(open('$tmp/bw.json'))['blendweights'])[0])")"
+echo "{\"frames\": {\"f0\": {\"$name\": \"wide\"}}}" >"$tmp/frames_bad.json"
+expect_error "frames_bad.json: frame 'f0': blend weight '$name' is not a finite number" "$tmp/rtx" -- \
+  "$st" retarget --model "$tmp/dis.safetensors" --frames "$tmp/frames_bad.json" --targets "$tmp/dis.json" \
+  --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rtx"
 echo '{"notAShape": 1}' >"$tmp/bw2.json"
 expect_error "blend weight 'notAShape' is not one of the model's" "$tmp/dd2" -- "$st" decode \
   --model "$tmp/dis.safetensors" --code "$tmp/dis.json" --blendweights "$tmp/bw2.json" \
