@@ -14,7 +14,10 @@
 #include "model/network.h"
 #include "pipeline/applications.h"
 #include "pipeline/model_input.h"
+#include "pipeline/surface_eval.h"
 #include "pipeline/synth.h"
+#include "io/ply.h"
+#include "io/png.h"
 #include "io/linear_model.h"
 
 namespace st::pipeline {
@@ -47,6 +50,10 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
   Workspace<float> ws;
   std::vector<float> errors;  // mm, every vertex of every scan
+  std::vector<double> vertexSum(static_cast<size_t>(V), 0.0);
+  std::vector<float> worstScan;
+  double worstMean = -1;
+  std::string worstPath;
   nlohmann::json rows = nlohmann::json::array();
   const auto t0 = std::chrono::steady_clock::now();
   for (size_t i = 0; i < scans.size(); ++i) {
@@ -83,8 +90,19 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       worst = std::max(worst, double(errors[k]));
     }
     const double n = double(e.size());
+    for (Index v = 0; v < V; ++v) vertexSum[size_t(v)] += e[v];
+    if (sum / n > worstMean) {
+      worstMean = sum / n;
+      worstScan.assign(e.data(), e.data() + e.size());
+      worstPath = s.path;
+    }
+    std::vector<float> sorted(e.data(), e.data() + e.size());
+    std::sort(sorted.begin(), sorted.end());
+    const auto at = [&](double q) { return double(sorted[std::min(sorted.size() - 1, size_t(q * double(sorted.size() - 1) + 0.5))]); };
     rows.push_back({{"path", s.path}, {"subject", s.subject}, {"expression", s.expression}, {"split", s.split},
-                    {"mean_mm", sum / n}, {"rms_mm", std::sqrt(sq / n)}, {"max_mm", worst}});
+                    {"mean_mm", sum / n}, {"median_mm", at(0.5)}, {"p95_mm", at(0.95)},
+                    {"std_mm", std::sqrt(std::max(0.0, sq / n - (sum / n) * (sum / n)))},
+                    {"rms_mm", std::sqrt(sq / n)}, {"max_mm", worst}});
     if ((i + 1) % 50 == 0 || i + 1 == scans.size()) {
       const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       std::fprintf(stderr, "evaluate: %zu/%zu scans (%.1f scans/s)\n", i + 1, scans.size(), double(i + 1) / el);
@@ -121,6 +139,28 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
                 r.visibleMeanMm, r.hiddenMeanMm);
   if (o.fitIterations > 0)
     std::printf("evaluate: fit of %ld iterations: %.2f s per scan\n", o.fitIterations, r.fitSecondsPerScan);
+  if (!o.errorMap.empty()) {
+    std::vector<float> mean(static_cast<size_t>(V));
+    for (Index v = 0; v < V; ++v) mean[size_t(v)] = float(vertexSum[size_t(v)] / double(scans.size()));
+    std::vector<float> sorted = mean;
+    std::sort(sorted.begin(), sorted.end());
+    const double top = o.maxError > 0 ? o.maxError : std::max(double(sorted[size_t(0.95 * double(V - 1))]), 1e-9);
+    auto write = [&](const std::string& tag, const std::vector<float>& err, const std::string& what) {
+      const std::vector<uint8_t> rgb = errorColours(err, top);
+      const std::string ply = o.errorMap + "." + tag + ".ply", png = o.errorMap + "." + tag + ".png";
+      io::writePly(ply, m.canonical, &rgb);
+      ColourBar bar;
+      bar.max = top;
+      bar.missKey = false;
+      const Image im = renderErrorMap(m.canonical, rgb, 1024, 768, bar);
+      char range[160];
+      std::snprintf(range, sizeof range, "0 .. %.4g mm (bottom .. top of the bar)", top);
+      io::writePng(png, im.width, im.height, im.rgb, {{"Title", what}, {"Comment", range}});
+      std::printf("evaluate: %s -> %s, %s (colour bar %s)\n", what.c_str(), ply.c_str(), png.c_str(), range);
+    };
+    write("mean", mean, "per-vertex error averaged over " + std::to_string(scans.size()) + " scans");
+    write("worst", worstScan, "per-vertex error of the worst scan, " + worstPath);
+  }
   if (!o.json.empty()) {
     const nlohmann::json j{{"model", o.model},       {"manifest", o.manifest}, {"split", o.split},
                            {"scans", r.scans},       {"vertices", r.vertices}, {"mean_mm", r.meanMm},

@@ -22,6 +22,10 @@ struct EvaluateOptions {
   long fitIterations = 0;  ///< > 0: refine each code by fit (global) for this many iterations
   long contextSize = 0;    ///< > 0: decode in random groups of this size (the paper's chunked decoding)
   /// Disentangled models on a synth manifest: the expression swap check instead (below).
+  /// Writes PREFIX.mean.ply / .png (the per-vertex error averaged over the scans) and
+  /// PREFIX.worst.ply / .png (the scan with the largest mean error) on the model's canonical.
+  std::string errorMap;
+  double maxError = -1;  ///< top of the colour scale, mm (default: the p95 of the mean map)
   bool swapExpressions = false;
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)
 };

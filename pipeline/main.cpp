@@ -569,6 +569,10 @@ std::vector<Command> commands() {
                 {"--points-seed", "S", "seed of that subset (default 0)", false},
                 {"--fit", "N", "refine every code by N iterations of fit (reports the time per scan)", false},
                 {"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false},
+                {"--error-map", "PREFIX", "PREFIX.mean.ply/.png and PREFIX.worst.ply/.png: per-vertex error maps",
+                 false},
+                {"--max-error", "E", "top of the error maps' colour scale in mm (default: p95 of the mean map)",
+                 false},
                 {"--swap-expressions", "", "disentangled models, synth data: identity of each scan + blend weights "
                                            "of the next vs the generator's mesh", false},
                 {"--face-model", "F", "the generator for --swap-expressions (default: the bundled ICT model)", false},
@@ -590,6 +594,8 @@ std::vector<Command> commands() {
                  o.fitIterations = toLong(a, "--fit", 0);
                  o.contextSize = toLong(a, "--context-size", 0);
                  o.swapExpressions = a.count("--swap-expressions") > 0;
+                 o.errorMap = get(a, "--error-map");
+                 o.maxError = toDouble(a, "--max-error", -1);
                  o.faceModel = get(a, "--face-model");
                  if (o.swapExpressions)
                    pipeline::runExpressionSwap(o);

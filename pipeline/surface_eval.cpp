@@ -221,10 +221,10 @@ Image renderErrorMap(const io::Mesh& m, const std::vector<uint8_t>& vrgb, int W,
     at("0", by1 - 1);
     // the miss key: a magenta square and its words, under the bar
     const int ky = std::min(H - 8 * fs, by1 + half + 3 * fs), kx = right - textWidth(key, fs) - 10 * fs;
-    for (int y = ky; y < ky + 7 * fs && y < H; ++y)
+    for (int y = ky; cb.missKey && y < ky + 7 * fs && y < H; ++y)
       for (int x = kx; x < kx + 7 * fs; ++x)
         if (x >= 0) std::copy(magenta, magenta + 3, &im.rgb[(size_t(y) * size_t(W) + size_t(x)) * 3]);
-    drawText(im, right - textWidth(key, fs), ky, key, fs, ink);
+    if (cb.missKey) drawText(im, right - textWidth(key, fs), ky, key, fs, ink);
   }
   return im;
 }

@@ -37,6 +37,7 @@ struct ColourBar {
   double max = 1;
   std::string units = "mm";
   bool labels = true;
+  bool missKey = true;  ///< the "no hit" key (for maps that can have misses)
 };
 
 /// An orthographic front view (looking along -z, y up) of the mesh with its

@@ -112,6 +112,14 @@ tail -1 "$tmp/log.jsonl" | grep -q '"val_mm"' && ok || bad "no val_mm at the las
 "$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/e.json" \
   2>/dev/null | grep -q "4 scans (val)" && ok || bad "evaluate"
 grep -q '"median_mm"' "$tmp/e.json" && ok || bad "evaluate --json lacks median_mm"
+# error maps: the mean and the worst scan's, as coloured PLYs of the canonical and PNG renders
+"$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --error-map "$tmp/em" \
+  --json "$tmp/em.json" >/dev/null 2>&1 && [ -s "$tmp/em.mean.png" ] && [ -s "$tmp/em.worst.png" ] &&
+  head -c 300 "$tmp/em.mean.ply" | grep -aq "property uchar red" && ok || bad "evaluate --error-map"
+/usr/bin/python3 -c "
+import json; d = json.load(open('$tmp/em.json'))
+for r in d['per_scan']: assert r['median_mm'] <= r['p95_mm'] <= r['max_mm'] and r['mean_mm'] <= r['rms_mm'], r" &&
+  ok || bad "per-scan statistics out of order"
 expect_error "store.json" "$tmp/t2" -- "$st" train --data "$tmp/nostore" --out "$tmp/t2.safetensors"
 expect_error "--resume needs --checkpoint-dir" "$tmp/t3" -- "${train[@]}" --out "$tmp/t3.safetensors" --resume
 expect_error "--steps must be at least 1" "$tmp/t4" -- "${train[@]}" --out "$tmp/t4.safetensors" --steps 0
