@@ -13,6 +13,7 @@
 #include "model/errors.h"
 #include "model/network.h"
 #include "pipeline/applications.h"
+#include "pipeline/baselines.h"
 #include "pipeline/model_input.h"
 #include "pipeline/surface_eval.h"
 #include "pipeline/synth.h"
@@ -26,9 +27,22 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
     throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
   if (o.chunk < 1) throw ValueError("--chunk must be at least 1");
-  const io::Model m = io::loadModel(o.model);
+  // a transformer, or a linear baseline (baseline pca): the same scans, statistics and maps
+  const bool linear = isLinearModelFile(o.model);
+  io::Model m;
+  io::LinearShapeModel lin;
+  if (linear) {
+    lin = io::readLinearShapeModel(o.model);
+    if (o.markers || o.points || o.fitIterations || o.contextSize)
+      throw ValueError(o.model + ": a linear model fits its coefficients to the (masked or landmark) vertices; "
+                       "--markers, --points, --fit and --context-size are for transformers");
+    m.canonical.vertices = lin.neutral;
+    m.canonical.faces = lin.faces;
+  } else {
+    m = io::loadModel(o.model);
+  }
   const io::Manifest man = io::readManifest(o.manifest);
-  const double modelMm = millimetresPerUnit(m.config().units);
+  const double modelMm = millimetresPerUnit(linear ? lin.units : m.config().units);
   const double toModel = millimetresPerUnit(man.units) / modelMm;  // manifest units -> model units
   std::vector<const io::ManifestScan*> scans;
   for (const io::ManifestScan& s : man.scans)
@@ -60,21 +74,34 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     const io::ManifestScan& s = *scans[i];
     io::Mesh mesh = io::readMesh(s.resolved);
     mesh.vertices *= float(toModel);
-    const PointSet in = selectEncoderInput(m, mesh.vertices, sel, s.resolved);
-    tokens += double(in.positions.rows());
-    RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
-    if (o.fitIterations > 0) {
-      FitOptions fo;
-      fo.iterations = o.fitIterations;
-      fo.chunk = chunk;
-      const FitResult fit = fitCodes(m.params, z, m.canonical.vertices, mesh.vertices - m.canonical.vertices, fo);
-      z = fit.codes.tables[0];
-      fitSeconds += fit.seconds;
+    if (mesh.vertices.rows() != V)
+      throw ShapeError(s.resolved + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
+                       std::to_string(V));
+    Mat<float> off;
+    if (linear) {  // least squares on what the "encoder" would see: the masked or landmark vertices
+      std::vector<char> seen = sel.keep;
+      if (!sel.vertices.empty()) {
+        seen.assign(size_t(V), 0);
+        for (Index v : sel.vertices) seen[size_t(v)] = 1;
+      }
+      tokens += seen.empty() ? double(V) : double(std::count(seen.begin(), seen.end(), 1));
+      off = linearReconstruct(lin, mesh.vertices, seen) - m.canonical.vertices;
+    } else {
+      const PointSet in = selectEncoderInput(m, mesh.vertices, sel, s.resolved);
+      tokens += double(in.positions.rows());
+      RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
+      if (o.fitIterations > 0) {
+        FitOptions fo;
+        fo.iterations = o.fitIterations;
+        fo.chunk = chunk;
+        const FitResult fit = fitCodes(m.params, z, m.canonical.vertices, mesh.vertices - m.canonical.vertices, fo);
+        z = fit.codes.tables[0];
+        fitSeconds += fit.seconds;
+      }
+      const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
+      off = o.contextSize > 0 ? decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i, chunk)
+                              : decode(m.params, codes, m.canonical.vertices, chunk, &ws);
     }
-    const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
-    const Mat<float> off = o.contextSize > 0
-                               ? decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i, chunk)
-                               : decode(m.params, codes, m.canonical.vertices, chunk, &ws);
     if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
     const Eigen::VectorXf e = ((m.canonical.vertices + off - mesh.vertices).rowwise().norm() * float(modelMm));
     for (Index v = 0; !sel.keep.empty() && v < V; ++v) {

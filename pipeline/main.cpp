@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "model/errors.h"
+#include "pipeline/baselines.h"
 #include "pipeline/commands.h"
 #include "pipeline/evaluate.h"
 #include "pipeline/prepare.h"
@@ -620,6 +621,26 @@ std::vector<Command> commands() {
                  o.seed = uint64_t(s);
                  pipeline::runPrepare(o);
                }});
+  c.push_back({"baseline pca",
+               "the PCA baseline (a linear 3DMM) of a store's training scans, by randomized SVD; evaluate reads it",
+               "baseline pca --data STORE --out PCA.safetensors [--components K]",
+               {{"--data", "STORE", "the dataset store (prepare); its training scans of the first topology", true},
+                {"--out", "PCA.safetensors", "a linear shape model: the mean and K modes scaled to N(0, 1) coefficients",
+                 true},
+                {"--components", "K", "modes (default 64, the transformer's code size)", false},
+                {"--oversampling", "P", "extra random directions of the range finder (default 10)", false},
+                {"--power-iterations", "Q", "power iterations of the range finder (default 3)", false},
+                {"--seed", "S", "seed of the random directions (default 0)", false}},
+               [](const auto& a) {
+                 pipeline::PcaOptions o;
+                 o.data = get(a, "--data");
+                 o.out = get(a, "--out");
+                 o.components = toLong(a, "--components", 64);
+                 o.oversampling = toLong(a, "--oversampling", 10);
+                 o.powerIterations = toLong(a, "--power-iterations", 3);
+                 o.seed = toLong(a, "--seed", 0);
+                 pipeline::runBaselinePca(o);
+               }});
   c.push_back({"synth ict",
                "the ICT-bench data set: meshes + manifest with true coefficients (DATA.md)",
                "synth ict --out DIR --count N --seed S [--per-subject K] [--val-count M] [--face-model F]",
@@ -698,7 +719,7 @@ int main(int argc, char** argv) {
   }
   std::string name = argv[1];
   int first = 2;  // the first option's index
-  if (name == "synth" && argc >= 3 && argv[2][0] != '-') {
+  if ((name == "synth" || name == "baseline") && argc >= 3 && argv[2][0] != '-') {
     name += std::string(" ") + argv[2];
     first = 3;
   }

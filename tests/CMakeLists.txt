@@ -16,6 +16,7 @@ add_executable(st_tests
   pipeline/test_prepare.cpp
   pipeline/test_train.cpp
   pipeline/test_displacement.cpp
+  pipeline/test_baselines.cpp
 )
 target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
                       st_warnings)

@@ -112,6 +112,15 @@ tail -1 "$tmp/log.jsonl" | grep -q '"val_mm"' && ok || bad "no val_mm at the las
 "$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/e.json" \
   2>/dev/null | grep -q "4 scans (val)" && ok || bad "evaluate"
 grep -q '"median_mm"' "$tmp/e.json" && ok || bad "evaluate --json lacks median_mm"
+# the PCA baseline through the same evaluate (its modes fitted to the scan by least squares)
+"$st" baseline pca --data "$tmp/store" --out "$tmp/pca.safetensors" --components 4 2>/dev/null && ok ||
+  bad "baseline pca"
+"$st" evaluate --model "$tmp/pca.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/pe.json" \
+  2>/dev/null | grep -q "4 scans (val)" && grep -q '"mean_mm"' "$tmp/pe.json" && ok || bad "evaluate of a PCA model"
+expect_error "are for transformers" "" -- "$st" evaluate --model "$tmp/pca.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --markers 10
+expect_error "--components must be at least 1" "$tmp/pca0" -- "$st" baseline pca --data "$tmp/store" \
+  --out "$tmp/pca0.safetensors" --components 0
 # error maps: the mean and the worst scan's, as coloured PLYs of the canonical and PNG renders
 "$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --error-map "$tmp/em" \
   --json "$tmp/em.json" >/dev/null 2>&1 && [ -s "$tmp/em.mean.png" ] && [ -s "$tmp/em.worst.png" ] &&
