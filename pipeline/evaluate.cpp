@@ -4,6 +4,9 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
+#include <limits>
+#include <numeric>
 #include <nlohmann/json.hpp>
 
 #include "io/atomic_file.h"
@@ -11,6 +14,7 @@
 #include "io/mesh_io.h"
 #include "io/model_file.h"
 #include "model/errors.h"
+#include "model/init.h"
 #include "model/network.h"
 #include "pipeline/applications.h"
 #include "pipeline/baselines.h"
@@ -22,6 +26,43 @@
 #include "io/linear_model.h"
 
 namespace st::pipeline {
+
+namespace {
+
+/// The canonical positions under "scale=S", "rotate=DEG" or "noise=A" (see evaluate.h).
+Mat<float> perturbedCanonical(const io::Model& m, const std::string& spec) {
+  const auto eq = spec.find('=');
+  const std::string kind = spec.substr(0, eq);
+  char* end = nullptr;
+  const double x = eq == std::string::npos ? 0 : std::strtod(spec.c_str() + eq + 1, &end);
+  if (eq == std::string::npos || !end || *end || !std::isfinite(x) ||
+      (kind != "scale" && kind != "rotate" && kind != "noise"))
+    throw ValueError("--perturb: cannot read '" + spec + "' (scale=S, rotate=DEG or noise=A)");
+  if (kind == "scale" && !(x > 0)) throw ValueError("--perturb: the scale must be positive");
+  const ModelConfig& c = m.config();
+  const double* centre = c.positionCenter.data();  // plain doubles: GCC 12 warns on AVX-512 loads of 3-vectors
+  Mat<float> v = m.canonical.vertices;
+  const double pi = 3.14159265358979323846;
+  for (Index i = 0; i < v.rows(); ++i) {
+    const double d[3] = {v(i, 0) - centre[0], v(i, 1) - centre[1], v(i, 2) - centre[2]};
+    if (kind == "scale") {
+      for (int k = 0; k < 3; ++k) v(i, k) = float(centre[k] + x * d[k]);
+    } else if (kind == "rotate") {  // about the vertical (y) axis
+      const double a = x * pi / 180, ca = std::cos(a), sa = std::sin(a);
+      v(i, 0) = float(centre[0] + ca * d[0] + sa * d[2]);
+      v(i, 2) = float(centre[2] - sa * d[0] + ca * d[2]);
+    } else {  // smooth: a few sinusoids with wavelengths of about the model's size
+      const double s = 2 * pi / (2 * c.positionScale);
+      const double px = d[0] * s, py = d[1] * s, pz = d[2] * s;
+      v(i, 0) += float(x * std::sin(1.3 * py + 0.7 * pz + 0.5));
+      v(i, 1) += float(x * std::sin(1.1 * pz + 0.9 * px + 1.7));
+      v(i, 2) += float(x * std::sin(0.8 * px + 1.2 * py + 2.9));
+    }
+  }
+  return v;
+}
+
+}  // namespace
 
 EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
@@ -43,6 +84,11 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   }
   const io::Manifest man = io::readManifest(o.manifest);
   const double modelMm = millimetresPerUnit(linear ? lin.units : m.config().units);
+  if ((o.contextRadius > 0 || !o.perturb.empty()) && linear)
+    throw ValueError("--context-radius and --perturb are experiments on transformers");
+  if (o.contextRadius < 0 || o.probes < 1) throw ValueError("--context-radius must be positive, --probes at least 1");
+  if (o.contextRadius > 0 && o.contextSize > 0) throw ValueError("--context-radius and --context-size exclude each other");
+  if (!o.perturb.empty()) m.canonical.vertices = perturbedCanonical(m, o.perturb);
   const double toModel = millimetresPerUnit(man.units) / modelMm;  // manifest units -> model units
   std::vector<const io::ManifestScan*> scans;
   for (const io::ManifestScan& s : man.scans)
@@ -57,6 +103,24 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     scans = some;
   }
   const Index V = m.canonical.vertices.rows();
+  std::vector<std::pair<Index, std::vector<Index>>> neighbourhoods;  // probe -> its context, for --context-radius
+  double contextPoints = 0;
+  if (o.contextRadius > 0) {
+    Rng rng(0x9b0be);
+    std::vector<Index> order(static_cast<size_t>(V));
+    std::iota(order.begin(), order.end(), Index(0));
+    for (size_t k = order.size(); k > 1; --k) std::swap(order[k - 1], order[rng.next() % k]);
+    const double r2 = o.contextRadius * o.contextRadius;
+    for (Index p = 0; p < std::min<Index>(Index(o.probes), V); ++p) {
+      const Index probe = order[size_t(p)];
+      std::vector<Index> near;
+      for (Index v = 0; v < V; ++v)
+        if ((m.canonical.vertices.row(v) - m.canonical.vertices.row(probe)).squaredNorm() <= r2) near.push_back(v);
+      contextPoints += double(near.size());
+      neighbourhoods.emplace_back(probe, std::move(near));
+    }
+    contextPoints /= double(neighbourhoods.size());
+  }
   const EncoderSelection sel =
       encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
   ChunkOptions chunk;
@@ -99,12 +163,35 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
         fitSeconds += fit.seconds;
       }
       const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
-      off = o.contextSize > 0 ? decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i, chunk)
-                              : decode(m.params, codes, m.canonical.vertices, chunk, &ws);
+      if (o.contextRadius > 0) {  // each probe with only its neighbourhood as context; the rest are not measured
+        off = Mat<float>::Constant(V, 3, std::numeric_limits<float>::quiet_NaN());
+        for (const auto& [probe, near] : neighbourhoods) {
+          Mat<float> P(Index(near.size()), 3);
+          Index at = 0;
+          for (Index k = 0; k < Index(near.size()); ++k) {
+            P.row(k) = m.canonical.vertices.row(near[size_t(k)]);
+            if (near[size_t(k)] == probe) at = k;
+          }
+          off.row(probe) = decode(m.params, codes, P, chunk, &ws).row(at);
+        }
+      } else {
+        off = o.contextSize > 0 ? decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i, chunk)
+                                : decode(m.params, codes, m.canonical.vertices, chunk, &ws);
+      }
     }
-    if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
-    const Eigen::VectorXf e = ((m.canonical.vertices + off - mesh.vertices).rowwise().norm() * float(modelMm));
-    for (Index v = 0; !sel.keep.empty() && v < V; ++v) {
+    Eigen::VectorXf e;
+    if (o.contextRadius > 0) {
+      e.resize(Index(neighbourhoods.size()));
+      Index k = 0;
+      for (const auto& [probe, near] : neighbourhoods) {
+        if (!off.row(probe).allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+        e[k++] = (m.canonical.vertices.row(probe) + off.row(probe) - mesh.vertices.row(probe)).norm() * float(modelMm);
+      }
+    } else {
+      if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+      e = (m.canonical.vertices + off - mesh.vertices).rowwise().norm() * float(modelMm);
+    }
+    for (Index v = 0; !sel.keep.empty() && o.contextRadius <= 0 && v < V; ++v) {
       (sel.keep[size_t(v)] ? visibleSum : hiddenSum) += e[v];
       (sel.keep[size_t(v)] ? visibleCount : hiddenCount) += 1;
     }
@@ -117,7 +204,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       worst = std::max(worst, double(errors[k]));
     }
     const double n = double(e.size());
-    for (Index v = 0; v < V; ++v) vertexSum[size_t(v)] += e[v];
+    for (Index v = 0; o.contextRadius <= 0 && v < V; ++v) vertexSum[size_t(v)] += e[v];
     if (sum / n > worstMean) {
       worstMean = sum / n;
       worstScan.assign(e.data(), e.data() + e.size());
@@ -166,6 +253,11 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
                 r.visibleMeanMm, r.hiddenMeanMm);
   if (o.fitIterations > 0)
     std::printf("evaluate: fit of %ld iterations: %.2f s per scan\n", o.fitIterations, r.fitSecondsPerScan);
+  if (!o.errorMap.empty() && o.contextRadius > 0) throw ValueError("--error-map needs every vertex (not --context-radius)");
+  if (o.contextRadius > 0)
+    std::printf("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
+                "average\n", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
+  if (!o.perturb.empty()) std::printf("evaluate: canonical perturbed by %s\n", o.perturb.c_str());
   if (!o.errorMap.empty()) {
     std::vector<float> mean(static_cast<size_t>(V));
     for (Index v = 0; v < V; ++v) mean[size_t(v)] = float(vertexSum[size_t(v)] / double(scans.size()));
@@ -201,6 +293,12 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     }
     if (o.fitIterations > 0) out["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     if (o.contextSize > 0) out["context_size"] = o.contextSize;
+    if (o.contextRadius > 0) {
+      out["context_radius"] = o.contextRadius;
+      out["probes"] = neighbourhoods.size();
+      out["context_points"] = contextPoints;
+    }
+    if (!o.perturb.empty()) out["perturb"] = o.perturb;
     const std::string text = out.dump(1) + "\n";
     io::AtomicFile f(o.json);
     f.write(text.data(), text.size());

@@ -25,6 +25,16 @@ struct EvaluateOptions {
   /// Writes PREFIX.mean.ply / .png (the per-vertex error averaged over the scans) and
   /// PREFIX.worst.ply / .png (the scan with the largest mean error) on the model's canonical.
   std::string errorMap;
+  /// > 0: the spatial context experiment (paper Fig. 10): `probes` vertices per
+  /// scan, each decoded with only the canonical points within this radius
+  /// (model units) as the decoder's context; the error is over the probes.
+  double contextRadius = 0;
+  long probes = 200;
+  /// Canonical perturbation (paper Fig. 16): "scale=S" (about position_center),
+  /// "rotate=DEG" (about the vertical axis through it), "noise=A" (a smooth
+  /// non-rigid field of amplitude A, model units); the encoder and decoder get
+  /// the perturbed canonical positions, the targets stay the scans.
+  std::string perturb;
   double maxError = -1;  ///< top of the colour scale, mm (default: the p95 of the mean map)
   bool swapExpressions = false;
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)

@@ -570,6 +570,11 @@ std::vector<Command> commands() {
                 {"--points-seed", "S", "seed of that subset (default 0)", false},
                 {"--fit", "N", "refine every code by N iterations of fit (reports the time per scan)", false},
                 {"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false},
+                {"--context-radius", "R", "spatial context experiment: each probe decoded with the points within R",
+                 false},
+                {"--probes", "N", "probe vertices per scan for --context-radius (default 200)", false},
+                {"--perturb", "KIND=X", "perturbed canonical: scale=S, rotate=DEG (about y) or noise=A (smooth)",
+                 false},
                 {"--error-map", "PREFIX", "PREFIX.mean.ply/.png and PREFIX.worst.ply/.png: per-vertex error maps",
                  false},
                 {"--max-error", "E", "top of the error maps' colour scale in mm (default: p95 of the mean map)",
@@ -596,6 +601,9 @@ std::vector<Command> commands() {
                  o.contextSize = toLong(a, "--context-size", 0);
                  o.swapExpressions = a.count("--swap-expressions") > 0;
                  o.errorMap = get(a, "--error-map");
+                 o.contextRadius = toDouble(a, "--context-radius", 0);
+                 o.probes = toLong(a, "--probes", 200);
+                 o.perturb = get(a, "--perturb");
                  o.maxError = toDouble(a, "--max-error", -1);
                  o.faceModel = get(a, "--face-model");
                  if (o.swapExpressions)

@@ -112,6 +112,21 @@ tail -1 "$tmp/log.jsonl" | grep -q '"val_mm"' && ok || bad "no val_mm at the las
 "$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/e.json" \
   2>/dev/null | grep -q "4 scans (val)" && ok || bad "evaluate"
 grep -q '"median_mm"' "$tmp/e.json" && ok || bad "evaluate --json lacks median_mm"
+# experiments: a perturbation of size zero changes nothing; the spatial context runs on probes
+"$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --perturb scale=1 \
+  --json "$tmp/p1.json" >/dev/null 2>&1 &&
+  /usr/bin/python3 -c "import json; a = json.load(open('$tmp/e.json')); b = json.load(open('$tmp/p1.json'))
+assert a['mean_mm'] == b['mean_mm'], (a['mean_mm'], b['mean_mm'])" && ok || bad "--perturb scale=1 changed the error"
+"$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --perturb rotate=5 \
+  --json "$tmp/p2.json" >/dev/null 2>&1 &&
+  /usr/bin/python3 -c "import json; a = json.load(open('$tmp/e.json')); b = json.load(open('$tmp/p2.json'))
+assert a['mean_mm'] != b['mean_mm'] and b['perturb'] == 'rotate=5'" && ok || bad "--perturb rotate=5"
+"$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --context-radius 20 \
+  --probes 7 --json "$tmp/cr.json" 2>/dev/null | grep -q "7 probes per scan" &&
+  /usr/bin/python3 -c "import json; d = json.load(open('$tmp/cr.json')); assert d['vertices'] == 4 * 7 and d['context_points'] > 1" &&
+  ok || bad "--context-radius"
+expect_error "--perturb: cannot read 'twist=3'" "" -- "$st" evaluate --model "$tmp/t.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --perturb twist=3
 # the PCA baseline through the same evaluate (its modes fitted to the scan by least squares)
 "$st" baseline pca --data "$tmp/store" --out "$tmp/pca.safetensors" --components 4 2>/dev/null && ok ||
   bad "baseline pca"
