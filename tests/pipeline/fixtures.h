@@ -7,6 +7,7 @@
 #include "io/atomic_file.h"
 #include "io/manifest.h"
 #include "io/ply.h"
+#include "pipeline/prepare.h"
 #include "pipeline/synth.h"
 
 namespace st::pipeline::test {
@@ -20,6 +21,15 @@ inline void synthIct(const std::string& dir, long count, long perSubject, long v
   s.valCount = valCount;
   s.seed = seed;
   runSynthIct(s);
+}
+
+/// synth ict into DIR/ict, then prepare it into DIR/store (the train, baseline and applications fixtures).
+inline void synthIctStore(const std::string& dir, long count, long perSubject, long valCount, uint64_t seed) {
+  synthIct(dir + "/ict", count, perSubject, valCount, seed);
+  PrepareOptions p;
+  p.manifest = dir + "/ict/manifest.json";
+  p.out = dir + "/store";
+  runPrepare(p);
 }
 
 /// Adds topology "fine" to a synth ict folder: its first `scans` scans (the

@@ -42,15 +42,11 @@ class Applications : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
     dir_ = new TempDir;
-    test::synthIct(dir_->file("ict"), 24, 4, 4, 11);
-    PrepareOptions p;
-    p.manifest = dir_->file("ict/manifest.json");
-    p.out = dir_->file("store");
-    runPrepare(p);
+    test::synthIctStore(dir_->path(), 24, 4, 4, 11);
     std::ofstream(dir_->file("small.json"))
         << R"({"width": 32, "heads": 4, "encoder_blocks": 1, "decoder_blocks": 2, "mlp_ratio": 2, "code_size": 16})";
     TrainOptions o;
-    o.data = p.out;
+    o.data = dir_->file("store");
     o.out = dir_->file("model.safetensors");
     o.config = dir_->file("small.json");
     o.steps = quick() ? 30 : 600;
@@ -63,7 +59,7 @@ class Applications : public ::testing::Test {
     o.quiet = true;
     runTrain(o);
     model_ = new io::Model(io::loadModel(o.out));
-    const io::Manifest man = io::readManifest(p.manifest);
+    const io::Manifest man = io::readManifest(dir_->file("ict/manifest.json"));
     for (const io::ManifestScan& s : man.scans)
       (s.split == "val" ? val_ : train_).push_back(io::readMesh(s.resolved).vertices);
   }

@@ -22,11 +22,7 @@ class Pca : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
     dir_ = new TempDir;
-    test::synthIct(dir_->file("ict"), 24, 4, 2, 5);
-    PrepareOptions p;
-    p.manifest = dir_->file("ict/manifest.json");
-    p.out = dir_->file("store");
-    runPrepare(p);
+    test::synthIctStore(dir_->path(), 24, 4, 2, 5);
   }
   static void TearDownTestSuite() {
     delete dir_;

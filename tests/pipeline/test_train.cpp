@@ -177,11 +177,7 @@ class Train : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
     dir_ = new TempDir;
-    test::synthIct(dir_->file("ict"), 24, 4, 4, 9);
-    PrepareOptions p;
-    p.manifest = dir_->file("ict/manifest.json");
-    p.out = dir_->file("store");
-    runPrepare(p);
+    test::synthIctStore(dir_->path(), 24, 4, 4, 9);
     std::ofstream(dir_->file("tiny.json"))
         << R"({"width": 16, "heads": 2, "encoder_blocks": 1, "decoder_blocks": 1, "mlp_ratio": 2, "code_size": 8})";
   }
