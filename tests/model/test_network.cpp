@@ -307,48 +307,62 @@ TEST(Disentangled, EncoderGradientEqualsTheFusedLossGradient) {
 }
 
 TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
-  Parameters<double> p = test::randomParameters(tinyDisentangled(), 29);
-  const std::vector<ShapeSample<double>> scans = {randomSample(6, 7, 300), randomSample(5, 8, 310),
-                                                  randomSample(7, 6, 320)};
-  const MatD e = test::randomMat(3, 3, 330, 0.7);
+  // a smaller model than tinyConfig: the finite differences evaluate the whole subject loss 4 times per parameter
+  ModelConfig c = tinyDisentangled();
+  c.width = 4;
+  c.encoderBlocks = 1;
+  c.decoderBlocks = 1;
+  c.mlpRatio = 1;
+  c.expressionInputs = 2;
+  Parameters<double> p = test::randomParameters(c, 29);
+  const std::vector<ShapeSample<double>> scans = {randomSample(4, 5, 300), randomSample(3, 4, 310),
+                                                  randomSample(5, 3, 320)};
+  const MatD e = test::randomMat(3, 2, 330, 0.7);
   ChunkOptions opt;
-  opt.chunk = 4;
-  // without the expression term: the whole gradient is the loss's
-  Parameters<double> g(p.layout);
-  disentangledLossAndGradient(p, scans, e, g, 0.5, 0.0, opt);
-  auto f = [&] {
-    Parameters<double> scratch(p.layout);
-    return disentangledLossAndGradient(p, scans, e, scratch, 0.0, 0.0, opt).reconstruction * 0.5;
+  opt.chunk = 2;
+  const double ew = 3.0;
+  // the loss by forward passes only: what disentangledLossAndGradient says it computes
+  auto forward = [&](double expressionWeight) {
+    const Index Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
+    MatD Z(3, c.codeSize);
+    for (Index s = 0; s < 3; ++s) Z.row(s) = encode(p, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, opt);
+    const RowVec<double> id = Z.leftCols(Cid).colwise().mean();
+    const MatD X = expressionCodes(p, e);
+    double loss = 0;
+    for (Index s = 0; s < 3; ++s) {
+      RowVec<double> code(c.codeSize);
+      code << id, X.row(s);
+      const MatD raw = decode(p, DecoderCodes<double>::global(code), scans[size_t(s)].decoderPositions, opt);
+      loss += ((raw - scans[size_t(s)].decoderOffsets) / c.offsetScale).array().square().mean();
+      loss += expressionWeight * (Z.row(s).tail(Ce) - X.row(s)).squaredNorm() / double(Ce);
+    }
+    return 0.5 * loss;
   };
-  const auto num = test::numericGradient(f, p.values.data(), p.values.size(), 1e-5);
-  for (const TensorSlot& t : p.layout->tensors())
+  Parameters<double> g(p.layout);
+  const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5, ew, opt);
+  EXPECT_NEAR(0.5 * (l.reconstruction + l.expression), forward(ew), 1e-12);
+  EXPECT_GT(l.expression, 0.0);
+  // everything before the expression MLP: the gradient of the whole loss
+  const Index exprBegin = p.layout->decExpression[0].weight;
+  const auto num = test::numericGradient([&] { return forward(ew); }, p.values.data(), size_t(exprBegin), 1e-5);
+  for (const TensorSlot& t : p.layout->tensors()) {
+    if (t.offset >= exprBegin) continue;
     EXPECT_LT(test::relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9), 1e-6)
         << t.name;
-  // the expression term: its gradient reaches everything but the expression MLP (its target)
-  Parameters<double> g2(p.layout);
-  const auto both = disentangledLossAndGradient(p, scans, e, g2, 0.5, 3.0, opt);
-  EXPECT_GT(both.expression, 0.0);
-  auto f2 = [&] {
-    Parameters<double> scratch(p.layout);
-    const auto l = disentangledLossAndGradient(p, scans, e, scratch, 0.0, 3.0, opt);
-    return 0.5 * (l.reconstruction + l.expression);
-  };
-  const auto num2 = test::numericGradient(f2, p.values.data(), p.values.size(), 1e-5);
-  const Index exprBegin = p.layout->decExpression[0].weight;
-  EXPECT_LT(test::relativeError(g2.values.data(), num2.data(), size_t(exprBegin)), 1e-6);
-  // in the expression MLP: only the reconstruction's part
-  EXPECT_LT(test::relativeError(g2.values.data() + exprBegin, g.values.data() + exprBegin,
-                                g.values.size() - size_t(exprBegin), 1e-12),
-            1e-12);
+  }
+  // the expression MLP: the reconstruction's gradient only (the expression term's target stops there)
+  const size_t nExpr = g.values.size() - size_t(exprBegin);
+  const auto numExpr = test::numericGradient([&] { return forward(0.0); }, p.values.data() + exprBegin, nExpr, 1e-5);
+  EXPECT_LT(test::relativeError(g.values.data() + exprBegin, numExpr.data(), nExpr), 1e-6);
   // the identity is shared: permuting the scans changes nothing
   const std::vector<ShapeSample<double>> swapped = {scans[2], scans[0], scans[1]};
-  MatD eSwapped(3, 3);
+  MatD eSwapped(3, 2);
   eSwapped << e.row(2), e.row(0), e.row(1);
   Parameters<double> g3(p.layout);
-  const auto l3 = disentangledLossAndGradient(p, swapped, eSwapped, g3, 0.5, 3.0, opt);
-  EXPECT_NEAR(l3.reconstruction, both.reconstruction, 1e-12);
-  EXPECT_LT(test::relativeError(g3.values.data(), g2.values.data(), g2.values.size()), 1e-12);
-  EXPECT_THROW(disentangledLossAndGradient(p, scans, MatD(test::randomMat(2, 3, 1)), g, 1.0, 0.0, opt), ShapeError);
+  const auto l3 = disentangledLossAndGradient(p, swapped, eSwapped, g3, 0.5, ew, opt);
+  EXPECT_NEAR(l3.reconstruction, l.reconstruction, 1e-12);
+  EXPECT_LT(test::relativeError(g3.values.data(), g.values.data(), g.values.size()), 1e-12);
+  EXPECT_THROW(disentangledLossAndGradient(p, scans, MatD(test::randomMat(2, 2, 1)), g, 1.0, 0.0, opt), ShapeError);
 }
 
 }  // namespace
