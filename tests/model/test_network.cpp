@@ -290,10 +290,15 @@ TEST(Disentangled, ExpressionCodesAndTheirGradientMatchFiniteDifferences) {
 }
 
 TEST(Disentangled, EncoderGradientEqualsTheFusedLossGradient) {
-  const Parameters<double> p = test::randomParameters(test::tinyConfig(), 27);
-  const ShapeSample<double> s = randomSample(7, 9, 200);
+  ModelConfig c = test::tinyConfig();  // smaller: finite differences over every parameter
+  c.width = 4;
+  c.encoderBlocks = 2;
+  c.decoderBlocks = 1;
+  c.mlpRatio = 1;
+  const Parameters<double> p = test::randomParameters(c, 27);
+  const ShapeSample<double> s = randomSample(5, 4, 200);
   ChunkOptions opt;
-  opt.chunk = 3;
+  opt.chunk = 2;
   const RowVec<double> dz = test::randomMat(1, 5, 28);
   Parameters<double> g(p.layout);
   encoderGradient(p, s.encoderPositions, s.encoderOffsets, dz, g, 2.0, opt);

@@ -10,6 +10,7 @@
 #include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
+#include <cstdlib>
 #include <set>
 #include <stdexcept>
 #include <thread>
@@ -259,19 +260,20 @@ TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
     o.batch = 4;  // two subjects, two scans each
     return o;
   };
-  TrainOptions straight = dis("s.safetensors", 16);
-  const TrainResult a = runTrain(straight);
-  TrainOptions first = dis("h.safetensors", 8);
+  TrainOptions straight = dis("s.safetensors", 8);
+  runTrain(straight);
+  TrainOptions first = dis("h.safetensors", 4);
   first.checkpointDir = local.file("ck");
+  first.checkpointEvery = 2;
   runTrain(first);
-  TrainOptions second = dis("r.safetensors", 16);
+  TrainOptions second = dis("r.safetensors", 8);
   second.checkpointDir = local.file("ck");
   second.resume = true;
   runTrain(second);
   EXPECT_EQ(weights(local.file("s.safetensors")), weights(local.file("r.safetensors")));
   {
     tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
-    runTrain(dis("one.safetensors", 16));
+    runTrain(dis("one.safetensors", 8));
   }
   EXPECT_EQ(weights(local.file("s.safetensors")), weights(local.file("one.safetensors")));
   // the model: half the code is identity, the inputs are the store's blend-weight names, sorted
@@ -282,10 +284,13 @@ TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
     for (const auto& [name, value] : sc.blendweights) names.insert(name);
   EXPECT_EQ(m.expressionNames, std::vector<std::string>(names.begin(), names.end()));
   EXPECT_EQ(m.config().expressionInputs, int(names.size()));
-  EXPECT_LT(runTrain(dis("long.safetensors", 120)).finalValMm, runTrain(dis("1.safetensors", 1)).finalValMm);
-  (void)a;
+  // it learns (a quality check: skipped under the sanitizers, ST_TEST_QUICK, where it would take a minute)
+  const char* quick = std::getenv("ST_TEST_QUICK");
+  if (!quick || std::string(quick) != "1") {
+    EXPECT_LT(runTrain(dis("long.safetensors", 120)).finalValMm, runTrain(dis("1.safetensors", 1)).finalValMm);
+  }
   // a plain checkpoint does not resume as a disentangled run, nor the reverse
-  TrainOptions mixed = options("x.safetensors", 16);
+  TrainOptions mixed = options("x.safetensors", 8);
   mixed.batch = 4;
   mixed.checkpointDir = local.file("ck");
   mixed.resume = true;
