@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The paper's experiments that evaluate runs, for docs/RESULTS.md: the PCA
 # baseline against the transformer on the same inputs, the spatial context
-# extent (Fig. 10) and canonical perturbations (Fig. 16). Prints markdown.
+# extent (Fig. 10), topology transfer and canonical perturbations (Fig. 16).
+# Prints markdown.
 # Usage:
 #   bench/experiments.sh MODEL STORE MANIFEST [BUILD] [SCANS]
 # MODEL: a trained transformer; STORE: its dataset store (for the PCA
@@ -50,6 +51,17 @@ for r in 5 10 20 40 80 1000000; do
   ev "$model" --limit "$scans" --context-radius "$r" --probes 200
   label="$r mm"; [ "$r" = 1000000 ] && label="all (full context)"
   echo "| $label | $(/usr/bin/python3 -c "import json; print('%.0f' % json.load(open('$tmp/e.json'))['context_points'])") | $(field mean_mm) mm |"
+done
+echo
+echo "### Topology transfer: val scans resampled, then encoded and decoded at their new points ($scans val scans)"
+echo
+echo "| topology | points | mean | median | p95 |"
+echo "|---|---|---|---|---|"
+for t in training subdivide poisson=11248 poisson=3000; do
+  if [ "$t" = training ]; then ev "$model" --limit "$scans"; label="the training topology (vertices)"; else
+    ev "$model" --limit "$scans" --resample "$t"; label="$t"; fi
+  pts="$(/usr/bin/python3 -c "import json; d = json.load(open('$tmp/e.json')); print(d['vertices'] // d['scans'])")"
+  echo "| $label | $pts | $(field mean_mm) mm | $(field median_mm) mm | $(field p95_mm) mm |"
 done
 echo
 echo "### Canonical perturbations: the encoder and decoder get perturbed canonical positions ($scans val scans)"

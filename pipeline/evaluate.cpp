@@ -7,6 +7,7 @@
 #include <cstdlib>
 #include <limits>
 #include <numeric>
+#include <optional>
 #include <nlohmann/json.hpp>
 
 #include "io/atomic_file.h"
@@ -19,7 +20,9 @@
 #include "pipeline/applications.h"
 #include "pipeline/baselines.h"
 #include "pipeline/model_input.h"
+#include "pipeline/subdivision.h"
 #include "pipeline/surface_eval.h"
+#include "pipeline/surface_samples.h"
 #include "pipeline/synth.h"
 #include "io/ply.h"
 #include "io/png.h"
@@ -89,6 +92,27 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (o.contextRadius < 0 || o.probes < 1) throw ValueError("--context-radius must be positive, --probes at least 1");
   if (o.contextRadius > 0 && o.contextSize > 0) throw ValueError("--context-radius and --context-size exclude each other");
   if (!o.perturb.empty()) m.canonical.vertices = perturbedCanonical(m, o.perturb);
+  // topology transfer: the new points as (canonical surface point) -> (the same point on a scan)
+  std::optional<Subdivision> subdivision;
+  std::optional<SurfaceSamples> resampled;
+  if (!o.resample.empty()) {
+    if (linear || !o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations ||
+        o.contextSize || o.contextRadius > 0)
+      throw ValueError("--resample takes a transformer and every new point (no other input or decoding option)");
+    if (o.resample == "subdivide") {
+      subdivision = Subdivision::ofLevels(m.canonical.faces, m.canonical.vertices.rows(), 1);
+    } else if (o.resample.rfind("poisson=", 0) == 0) {
+      char* end = nullptr;
+      const long n = std::strtol(o.resample.c_str() + 8, &end, 10);
+      if (!end || *end || n < 1) throw ValueError("--resample: poisson=N needs a positive count");
+      resampled = poissonDiskSamples(m.canonical.vertices, m.canonical.faces, Index(n), 0x7e5a);
+    } else {
+      throw ValueError("--resample must be subdivide or poisson=N (not '" + o.resample + "')");
+    }
+  }
+  auto resample = [&](const Mat<float>& vertices) {
+    return subdivision ? subdivision->apply(vertices) : samplePositions(vertices, m.canonical.faces, *resampled);
+  };
   const double toModel = millimetresPerUnit(man.units) / modelMm;  // manifest units -> model units
   std::vector<const io::ManifestScan*> scans;
   for (const io::ManifestScan& s : man.scans)
@@ -142,6 +166,19 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       throw ShapeError(s.resolved + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
                        std::to_string(V));
     Mat<float> off;
+    if (subdivision || resampled) {  // another topology: encode all its points, decode them, measure there
+      const Mat<float> Pc = resample(m.canonical.vertices), Pt = resample(mesh.vertices);
+      tokens += double(Pc.rows());
+      const RowVec<float> z = encode(m.params, Pc, Mat<float>(Pt - Pc), chunk, &ws);
+      const Mat<float> d = decode(m.params, DecoderCodes<float>::global(z), Pc, chunk, &ws);
+      if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+      const Eigen::VectorXf er = (Pc + d - Pt).rowwise().norm() * float(modelMm);
+      errors.insert(errors.end(), er.data(), er.data() + er.size());
+      double sum = 0;
+      for (Index k = 0; k < er.size(); ++k) sum += er[k];
+      rows.push_back({{"path", s.path}, {"split", s.split}, {"mean_mm", sum / double(er.size())}});
+      continue;
+    }
     if (linear) {  // least squares on what the "encoder" would see: the masked or landmark vertices
       std::vector<char> seen = sel.keep;
       if (!sel.vertices.empty()) {
@@ -253,11 +290,15 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
                 r.visibleMeanMm, r.hiddenMeanMm);
   if (o.fitIterations > 0)
     std::printf("evaluate: fit of %ld iterations: %.2f s per scan\n", o.fitIterations, r.fitSecondsPerScan);
+  if (!o.errorMap.empty() && !o.resample.empty()) throw ValueError("--error-map needs the canonical vertices (not --resample)");
   if (!o.errorMap.empty() && o.contextRadius > 0) throw ValueError("--error-map needs every vertex (not --context-radius)");
   if (o.contextRadius > 0)
     std::printf("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
                 "average\n", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
   if (!o.perturb.empty()) std::printf("evaluate: canonical perturbed by %s\n", o.perturb.c_str());
+  if (!o.resample.empty())
+    std::printf("evaluate: scans resampled (%s) to %.0f points each, encoded and decoded there\n", o.resample.c_str(),
+                tokens / double(scans.size()));
   if (!o.errorMap.empty()) {
     std::vector<float> mean(static_cast<size_t>(V));
     for (Index v = 0; v < V; ++v) mean[size_t(v)] = float(vertexSum[size_t(v)] / double(scans.size()));
@@ -299,6 +340,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       out["context_points"] = contextPoints;
     }
     if (!o.perturb.empty()) out["perturb"] = o.perturb;
+    if (!o.resample.empty()) out["resample"] = o.resample;
     const std::string text = out.dump(1) + "\n";
     io::AtomicFile f(o.json);
     f.write(text.data(), text.size());

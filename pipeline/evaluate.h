@@ -35,6 +35,11 @@ struct EvaluateOptions {
   /// non-rigid field of amplitude A, model units); the encoder and decoder get
   /// the perturbed canonical positions, the targets stay the scans.
   std::string perturb;
+  /// Topology transfer: the scans resampled to another topology before encoding,
+  /// "subdivide" (every triangle split in four at its edge midpoints) or
+  /// "poisson=N" (N Poisson-disk samples of the canonical surface); the encoder
+  /// sees all the new points, the decoder decodes them, the error is at them.
+  std::string resample;
   double maxError = -1;  ///< top of the colour scale, mm (default: the p95 of the mean map)
   bool swapExpressions = false;
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)

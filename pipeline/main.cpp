@@ -575,6 +575,8 @@ std::vector<Command> commands() {
                 {"--probes", "N", "probe vertices per scan for --context-radius (default 200)", false},
                 {"--perturb", "KIND=X", "perturbed canonical: scale=S, rotate=DEG (about y) or noise=A (smooth)",
                  false},
+                {"--resample", "KIND", "topology transfer: scans resampled by subdivide or poisson=N, then encoded "
+                                       "and decoded at the new points", false},
                 {"--error-map", "PREFIX", "PREFIX.mean.ply/.png and PREFIX.worst.ply/.png: per-vertex error maps",
                  false},
                 {"--max-error", "E", "top of the error maps' colour scale in mm (default: p95 of the mean map)",
@@ -604,6 +606,7 @@ std::vector<Command> commands() {
                  o.contextRadius = toDouble(a, "--context-radius", 0);
                  o.probes = toLong(a, "--probes", 200);
                  o.perturb = get(a, "--perturb");
+                 o.resample = get(a, "--resample");
                  o.maxError = toDouble(a, "--max-error", -1);
                  o.faceModel = get(a, "--face-model");
                  if (o.swapExpressions)

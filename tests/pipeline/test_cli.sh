@@ -125,6 +125,14 @@ assert a['mean_mm'] != b['mean_mm'] and b['perturb'] == 'rotate=5'" && ok || bad
   --probes 7 --json "$tmp/cr.json" 2>/dev/null | grep -q "7 probes per scan" &&
   /usr/bin/python3 -c "import json; d = json.load(open('$tmp/cr.json')); assert d['vertices'] == 4 * 7 and d['context_points'] > 1" &&
   ok || bad "--context-radius"
+"$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --resample poisson=500 \
+  --json "$tmp/rs.json" 2>/dev/null | grep -q "resampled (poisson=500) to 500 points" &&
+  /usr/bin/python3 -c "import json; d = json.load(open('$tmp/rs.json')); assert d['vertices'] == 4 * 500" &&
+  ok || bad "--resample poisson=500"
+"$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --resample subdivide \
+  2>/dev/null | grep -q "resampled (subdivide) to 44786 points" && ok || bad "--resample subdivide"
+expect_error "--resample must be subdivide or poisson=N" "" -- "$st" evaluate --model "$tmp/t.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --resample remesh
 expect_error "--perturb: cannot read 'twist=3'" "" -- "$st" evaluate --model "$tmp/t.safetensors" \
   --manifest "$tmp/ict/manifest.json" --perturb twist=3
 # the PCA baseline through the same evaluate (its modes fitted to the scan by least squares)
