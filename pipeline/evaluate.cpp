@@ -414,7 +414,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   double staticSum = 0, staticCount = 0;
   for (size_t i = 0; i < scans.size(); ++i) {
     const io::ManifestScan& a = *scans[i];
-    const io::ManifestScan& b = *scans[(i + 1) % scans.size()];
+    const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];  // half-way round: another subject
     io::Mesh mesh = io::readMesh(a.resolved);
     mesh.vertices *= float(millimetresPerUnit(man.units) / modelMm);
     // the generator must reproduce scan A from its own coefficients, or the check means nothing

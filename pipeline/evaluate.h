@@ -56,7 +56,8 @@ struct EvaluateResult {
 EvaluateResult runEvaluate(const EvaluateOptions& options);
 
 /// The disentanglement check on data whose true coefficients are known (synth
-/// ict): for every selected scan A and the next one B (cyclically), decode
+/// ict): for every selected scan A and the one half-way round the list from it,
+/// B (in synth's order, another subject), decode
 /// [A's encoded identity ; decoder.expression(B's blend weights)] and compare it
 /// with the generator's mesh for (A's identity coefficients, B's blend weights).
 /// Also: how far the swap moves the vertices that no blendshape of the face
