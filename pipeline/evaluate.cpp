@@ -165,6 +165,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     if (mesh.vertices.rows() != V)
       throw ShapeError(s.resolved + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
                        std::to_string(V));
+    Eigen::VectorXf e;  // this scan's errors (mm): at every vertex, or at the probes or the new points
     Mat<float> off;
     if (subdivision || resampled) {  // another topology: encode all its points, decode them, measure there
       const Mat<float> Pc = resample(m.canonical.vertices), Pt = resample(mesh.vertices);
@@ -172,14 +173,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       const RowVec<float> z = encode(m.params, Pc, Mat<float>(Pt - Pc), chunk, &ws);
       const Mat<float> d = decode(m.params, DecoderCodes<float>::global(z), Pc, chunk, &ws);
       if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
-      const Eigen::VectorXf er = (Pc + d - Pt).rowwise().norm() * float(modelMm);
-      errors.insert(errors.end(), er.data(), er.data() + er.size());
-      double sum = 0;
-      for (Index k = 0; k < er.size(); ++k) sum += er[k];
-      rows.push_back({{"path", s.path}, {"split", s.split}, {"mean_mm", sum / double(er.size())}});
-      continue;
-    }
-    if (linear) {  // least squares on what the "encoder" would see: the masked or landmark vertices
+      e = (Pc + d - Pt).rowwise().norm() * float(modelMm);
+    } else if (linear) {  // least squares on what the "encoder" would see: the masked or landmark vertices
       std::vector<char> seen = sel.keep;
       if (!sel.vertices.empty()) {
         seen.assign(size_t(V), 0);
@@ -216,8 +211,9 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
                                 : decode(m.params, codes, m.canonical.vertices, chunk, &ws);
       }
     }
-    Eigen::VectorXf e;
-    if (o.contextRadius > 0) {
+    if (subdivision || resampled) {
+      // e is the new points' errors, set above
+    } else if (o.contextRadius > 0) {
       e.resize(Index(neighbourhoods.size()));
       Index k = 0;
       for (const auto& [probe, near] : neighbourhoods) {
@@ -228,7 +224,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
       e = (m.canonical.vertices + off - mesh.vertices).rowwise().norm() * float(modelMm);
     }
-    for (Index v = 0; !sel.keep.empty() && o.contextRadius <= 0 && v < V; ++v) {
+    const bool perVertex = o.contextRadius <= 0 && !subdivision && !resampled;  // e holds every vertex
+    for (Index v = 0; !sel.keep.empty() && perVertex && v < V; ++v) {
       (sel.keep[size_t(v)] ? visibleSum : hiddenSum) += e[v];
       (sel.keep[size_t(v)] ? visibleCount : hiddenCount) += 1;
     }
@@ -241,7 +238,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       worst = std::max(worst, double(errors[k]));
     }
     const double n = double(e.size());
-    for (Index v = 0; o.contextRadius <= 0 && v < V; ++v) vertexSum[size_t(v)] += e[v];
+    for (Index v = 0; perVertex && v < V; ++v) vertexSum[size_t(v)] += e[v];
     if (sum / n > worstMean) {
       worstMean = sum / n;
       worstScan.assign(e.data(), e.data() + e.size());
