@@ -385,6 +385,8 @@ Mesh parsePly(std::string_view bytes, const std::string& file) {
     if ((isFace || isStrips) && !isInteger(e.props[size_t(iIdx)].type))
       fail(where + ": vertex indices must be integers");
     if ((isFace || isStrips) && !haveVertices) fail(where + ": comes before the vertex element");
+    // A record without properties holds no bytes: there is nothing to read, however large the count.
+    if (e.props.empty()) continue;
     const int64_t V = mesh.vertices.rows();
     const bool binary = format != Format::Ascii, bigEndian = format == Format::BinaryBE;
     // Fast path: binary vertices (fixed-size records, count already checked against the bytes left).

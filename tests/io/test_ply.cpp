@@ -240,6 +240,21 @@ TEST(Ply, EmptyElements) {
   expectThrowContaining<FormatError>([&] { parsePly(h + std::string(40, '\0'), "e.ply"); }, "trailing bytes");
 }
 
+TEST(Ply, ElementWithoutPropertiesTakesNoTimeWhateverItsCount) {
+  // found by the fuzzer: a property-less element claiming 2^62 records made the parser loop over nothing
+  const std::string h =
+      "ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+      "property float z\nelement junk 4611686018427387904\nelement face 1\n"
+      "property list uchar int vertex_indices\nend_header\n";
+  const std::string body = bin(1.0f) + bin(2.0f) + bin(3.0f) + std::string(1, '\3') + bin(0) + bin(0) + bin(0);
+  const Mesh m = parsePly(h + body, "j.ply");
+  ASSERT_EQ(m.vertices.rows(), 1);
+  EXPECT_EQ(m.vertices(0, 2), 3.0f);
+  ASSERT_EQ(m.faces.rows(), 1);
+  EXPECT_EQ(m.faces(0, 1), 0);
+  expectThrowContaining<FormatError>([&] { parsePly(h + body + "x", "j.ply"); }, "trailing bytes");
+}
+
 TEST(Ply, FailedWriteLeavesNoFile) {
   TempDir d;
   const std::string target = d.file("sub/missing/m.ply");
