@@ -9,13 +9,24 @@
 // shape model file (io/linear_model.h: `neutral` = the mean, `identity` = the
 // K modes scaled by their standard deviations, so that coefficients are about
 // N(0, 1); no expression modes), the format `synth` reads its face model in.
+//
+// The implicit per-point MLP (model/implicit.h, a DeepSDF-style auto-decoder):
+// trained with one free code per training scan (initialised N(0, 1/C), with
+// the prior lambda |z|^2), on random decoder windows of the store like the
+// transformer; a new scan's code is fitted by Adam with the network frozen
+// (fitImplicitCode), which is how `evaluate` measures it. Its file is a
+// safetensors file with `implicit.layers.<l>.weight/bias`, the training codes
+// `implicit.training_codes` [N, C], `canonical.vertices/faces` and
+// `__metadata__["shape_transformer_implicit"]` (format, sizes, normalisation).
 #pragma once
+#include <atomic>
 #include <cstdint>
 #include <string>
 #include <vector>
 
 #include "io/linear_model.h"
 #include "io/mesh.h"
+#include "model/implicit.h"
 
 namespace st::pipeline {
 
@@ -49,5 +60,55 @@ void writeLinearShapeModel(const std::string& path, const io::LinearShapeModel& 
 /// Whether a safetensors file is a linear shape model (a `neutral` tensor and no
 /// shape-transformer metadata) rather than a transformer.
 bool isLinearModelFile(const std::string& path);
+
+struct ImplicitOptions {
+  std::string data, out, logJson;
+  long codeSize = 64, width = 256, layers = 8, skip = 4;
+  long steps = 20000;
+  double timeLimit = 0;  ///< seconds; 0: none
+  long batch = 8, points = 1000;
+  double lr = 5e-4, codeLr = 1e-3;  ///< DeepSDF's rates
+  long warmup = 100, halfLife = 20000;
+  double codeRegularisation = 1e-4;  ///< lambda of the code prior, per scan
+  long seed = 0;
+  bool quiet = false;
+  std::atomic<bool>* stop = nullptr;  ///< set (SIGINT) to stop after the step in progress
+};
+
+struct ImplicitModel {
+  ImplicitNet<float> net;
+  Mat<float> trainingCodes;  ///< one row per training scan, in store order
+  io::Mesh canonical;        ///< the first topology's canonical surface (original vertex order)
+};
+
+struct ImplicitTrainResult {
+  ImplicitModel model{ImplicitNet<float>(ImplicitConfig{}), {}, {}};
+  long steps = 0;
+  double seconds = 0, finalLoss = 0;
+  bool stopped = false;      ///< by the time limit
+  bool interrupted = false;  ///< by a stop request (then runBaselineImplicit writes nothing)
+};
+
+ImplicitTrainResult trainImplicit(const ImplicitOptions& options);
+ImplicitTrainResult runBaselineImplicit(const ImplicitOptions& options);
+void writeImplicitModel(const std::string& path, const ImplicitModel& model);
+/// Reads and checks an implicit model file; FormatError names the file and the problem.
+ImplicitModel readImplicitModel(const std::string& path);
+/// Whether a safetensors file's header says it is an implicit baseline model.
+bool isImplicitModelFile(const std::string& path);
+
+struct ImplicitFitOptions {
+  long iterations = 200;  ///< Adam steps on the code
+  long points = 2000;     ///< a fresh random subset of the given points per step (all when fewer)
+  double lr = 0.02;       ///< falls linearly to a tenth
+  double regularisation = 1e-4;
+  uint64_t seed = 0;
+};
+
+/// The code of a new shape: Adam on the code alone, from the training codes' mean,
+/// on the mean squared normalised offset error at `positions` (canonical, model
+/// units) plus the prior; the network is frozen.
+RowVec<float> fitImplicitCode(const ImplicitModel& model, const Mat<float>& positions, const Mat<float>& offsets,
+                              const ImplicitFitOptions& options = {});
 
 }  // namespace st::pipeline

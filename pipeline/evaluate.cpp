@@ -72,9 +72,11 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
   if (o.chunk < 1) throw ValueError("--chunk must be at least 1");
   // a transformer, or a linear baseline (baseline pca): the same scans, statistics and maps
-  const bool linear = isLinearModelFile(o.model);
+  // the implicit MLP (baseline implicit) fits a code per scan the same way, on the same vertices
+  const bool linear = isLinearModelFile(o.model), implicit = !linear && isImplicitModelFile(o.model);
   io::Model m;
   io::LinearShapeModel lin;
+  std::optional<ImplicitModel> imp;
   if (linear) {
     lin = io::readLinearShapeModel(o.model);
     if (o.markers || o.points || o.fitIterations || o.contextSize)
@@ -82,12 +84,19 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
                        "--markers, --points, --fit and --context-size are for transformers");
     m.canonical.vertices = lin.neutral;
     m.canonical.faces = lin.faces;
+  } else if (implicit) {
+    imp = readImplicitModel(o.model);
+    if (o.markers || o.points || o.contextSize)
+      throw ValueError(o.model + ": the implicit model fits its code to the (masked or landmark) vertices; "
+                       "--markers, --points and --context-size are for transformers (--fit N sets its iterations)");
+    m.canonical = imp->canonical;
   } else {
     m = io::loadModel(o.model);
   }
   const io::Manifest man = io::readManifest(o.manifest);
-  const double modelMm = millimetresPerUnit(linear ? lin.units : m.config().units);
-  if ((o.contextRadius > 0 || !o.perturb.empty()) && linear)
+  const double modelMm =
+      millimetresPerUnit(linear ? lin.units : implicit ? imp->net.config.units : m.config().units);
+  if ((o.contextRadius > 0 || !o.perturb.empty()) && (linear || implicit))
     throw ValueError("--context-radius and --perturb are experiments on transformers");
   if (o.contextRadius < 0 || o.probes < 1) throw ValueError("--context-radius must be positive, --probes at least 1");
   if (o.contextRadius > 0 && o.contextSize > 0) throw ValueError("--context-radius and --context-size exclude each other");
@@ -96,7 +105,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   std::optional<Subdivision> subdivision;
   std::optional<SurfaceSamples> resampled;
   if (!o.resample.empty()) {
-    if (linear || !o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations ||
+    if (linear || implicit || !o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations ||
         o.contextSize || o.contextRadius > 0)
       throw ValueError("--resample takes a transformer and every new point (no other input or decoding option)");
     if (o.resample == "subdivide") {
@@ -182,6 +191,24 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       }
       tokens += seen.empty() ? double(V) : double(std::count(seen.begin(), seen.end(), 1));
       off = linearReconstruct(lin, mesh.vertices, seen) - m.canonical.vertices;
+    } else if (implicit) {  // the code fitted to the seen vertices, then every vertex decoded
+      std::vector<Index> seen = sel.vertices;
+      if (seen.empty())
+        for (Index v = 0; v < V; ++v)
+          if (sel.keep.empty() || sel.keep[size_t(v)]) seen.push_back(v);
+      Mat<float> P(Index(seen.size()), 3), O(Index(seen.size()), 3);
+      for (size_t k = 0; k < seen.size(); ++k) {
+        P.row(Index(k)) = m.canonical.vertices.row(seen[k]);
+        O.row(Index(k)) = mesh.vertices.row(seen[k]) - m.canonical.vertices.row(seen[k]);
+      }
+      tokens += double(seen.size());
+      ImplicitFitOptions fo;
+      if (o.fitIterations > 0) fo.iterations = o.fitIterations;
+      fo.seed = uint64_t(i);
+      const auto f0 = std::chrono::steady_clock::now();
+      const RowVec<float> z = fitImplicitCode(*imp, P, O, fo);
+      fitSeconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - f0).count();
+      off = implicitDecode(imp->net, m.canonical.vertices, z);
     } else {
       const PointSet in = selectEncoderInput(m, mesh.vertices, sel, s.resolved);
       tokens += double(in.positions.rows());
@@ -285,8 +312,9 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (visibleCount > 0)
     std::printf("evaluate: masked-in (visible) vertices mean %.4f mm, the others (completed) %.4f mm\n",
                 r.visibleMeanMm, r.hiddenMeanMm);
-  if (o.fitIterations > 0)
-    std::printf("evaluate: fit of %ld iterations: %.2f s per scan\n", o.fitIterations, r.fitSecondsPerScan);
+  if (o.fitIterations > 0 || implicit)
+    std::printf("evaluate: %sfit of %ld iterations: %.2f s per scan\n", implicit ? "implicit model: code " : "",
+                o.fitIterations > 0 ? o.fitIterations : ImplicitFitOptions{}.iterations, r.fitSecondsPerScan);
   if (!o.errorMap.empty() && !o.resample.empty()) throw ValueError("--error-map needs the canonical vertices (not --resample)");
   if (!o.errorMap.empty() && o.contextRadius > 0) throw ValueError("--error-map needs every vertex (not --context-radius)");
   if (o.contextRadius > 0)
@@ -329,7 +357,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       out["visible_mean_mm"] = r.visibleMeanMm;
       out["hidden_mean_mm"] = r.hiddenMeanMm;
     }
-    if (o.fitIterations > 0) out["fit_seconds_per_scan"] = r.fitSecondsPerScan;
+    if (o.fitIterations > 0 || implicit) out["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     if (o.contextSize > 0) out["context_size"] = o.contextSize;
     if (o.contextRadius > 0) {
       out["context_radius"] = o.contextRadius;

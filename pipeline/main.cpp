@@ -652,6 +652,52 @@ std::vector<Command> commands() {
                  o.seed = toLong(a, "--seed", 0);
                  pipeline::runBaselinePca(o);
                }});
+  c.push_back({"baseline implicit",
+               "the implicit per-point MLP baseline (DeepSDF-style auto-decoder, no attention); evaluate fits its codes",
+               "baseline implicit --data STORE --out IMPLICIT.safetensors [--steps N] [--time-limit SECONDS]",
+               {{"--data", "STORE", "the dataset store (prepare); its training scans, every topology", true},
+                {"--out", "IMPLICIT.safetensors", "the network, the training codes and the canonical surface", true},
+                {"--code-size", "C", "code size (default 64, the transformer's)", false},
+                {"--width", "W", "hidden width (default 256)", false},
+                {"--layers", "L", "Linear layers (default 8)", false},
+                {"--skip", "K", "the layer that takes the input again (default 4; 0: none)", false},
+                {"--steps", "N", "training steps (default 20000)", false},
+                {"--time-limit", "SECONDS", "stop after this long (then write the model)", false},
+                {"--batch", "K", "scans per step (default 8)", false},
+                {"--points", "N", "points per scan per step (default 1000)", false},
+                {"--lr", "RATE", "Adam rate of the network (default 5e-4)", false},
+                {"--code-lr", "RATE", "Adam rate of the training codes (default 1e-3)", false},
+                {"--warmup", "N", "linear warm-up steps (default 100)", false},
+                {"--lr-half-life", "N", "both rates halve every N steps after warm-up (default 20000)", false},
+                {"--code-regularisation", "L", "the code prior lambda |z|^2 per scan (default 1e-4)", false},
+                {"--seed", "S", "seed of the weights, codes and batches (default 0)", false},
+                {"--log-json", "FILE", "one JSON line per step: step, loss, elapsed_s", false}},
+               [](const auto& a) {
+                 pipeline::ImplicitOptions o;
+                 o.data = get(a, "--data");
+                 o.out = get(a, "--out");
+                 o.codeSize = toLong(a, "--code-size", o.codeSize);
+                 o.width = toLong(a, "--width", o.width);
+                 o.layers = toLong(a, "--layers", o.layers);
+                 o.skip = toLong(a, "--skip", o.skip);
+                 o.steps = toLong(a, "--steps", o.steps);
+                 o.timeLimit = toDouble(a, "--time-limit", 0);
+                 o.batch = toLong(a, "--batch", o.batch);
+                 o.points = toLong(a, "--points", o.points);
+                 o.lr = toDouble(a, "--lr", o.lr);
+                 o.codeLr = toDouble(a, "--code-lr", o.codeLr);
+                 o.warmup = toLong(a, "--warmup", o.warmup);
+                 o.halfLife = toLong(a, "--lr-half-life", o.halfLife);
+                 o.codeRegularisation = toDouble(a, "--code-regularisation", o.codeRegularisation);
+                 o.seed = toLong(a, "--seed", 0);
+                 if (o.seed < 0) throw UsageError("--seed must be non-negative");
+                 o.logJson = get(a, "--log-json");
+                 o.stop = &gStop;
+                 std::signal(SIGINT, onInterrupt);
+                 const pipeline::ImplicitTrainResult r = pipeline::runBaselineImplicit(o);
+                 std::signal(SIGINT, SIG_DFL);
+                 if (r.interrupted) throw Interrupted{};
+               }});
   c.push_back({"synth ict",
                "the ICT-bench data set: meshes + manifest with true coefficients (DATA.md)",
                "synth ict --out DIR --count N --seed S [--per-subject K] [--val-count M] [--face-model F]",

@@ -5,6 +5,7 @@ add_executable(st_tests
   model/test_ops.cpp
   model/test_network.cpp
   model/test_adamw.cpp
+  model/test_implicit.cpp
   io/test_safetensors.cpp
   io/test_ply.cpp
   io/test_obj.cpp

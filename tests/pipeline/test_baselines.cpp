@@ -1,14 +1,24 @@
-// The PCA baseline: the streamed randomized SVD against an exact SVD of the
-// same scans, the model file, and least-squares reconstruction.
+// The baselines: PCA (the streamed randomized SVD against an exact SVD of the
+// same scans, the model file, least-squares reconstruction) and the implicit
+// per-point MLP (training, its file, code fitting, evaluate).
 #include <gtest/gtest.h>
 
+#include <tbb/task_arena.h>
+
 #include <Eigen/SVD>
+#include <cstring>
+#include <fstream>
+#include <functional>
+#include <limits>
+#include <nlohmann/json.hpp>
 
 #include "io/dataset_store.h"
 #include "io/linear_model.h"
 #include "io/ply.h"
 #include "model/errors.h"
+#include "io/safetensors.h"
 #include "pipeline/baselines.h"
+#include "pipeline/evaluate.h"
 #include "pipeline/prepare.h"
 #include "tests/io/test_util.h"
 #include "tests/pipeline/fixtures.h"
@@ -18,7 +28,7 @@ namespace {
 
 using st::test::TempDir;
 
-class Pca : public ::testing::Test {
+class Baselines : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
     dir_ = new TempDir;
@@ -44,9 +54,9 @@ class Pca : public ::testing::Test {
   }
   static TempDir* dir_;
 };
-TempDir* Pca::dir_ = nullptr;
+TempDir* Baselines::dir_ = nullptr;
 
-TEST_F(Pca, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
+TEST_F(Baselines, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
   PcaOptions o;
   o.data = dir_->file("store");
   o.components = 5;
@@ -80,7 +90,7 @@ TEST_F(Pca, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
   EXPECT_EQ(back.expression.rows(), 0);
 }
 
-TEST_F(Pca, AllModesReconstructTrainingScansAndMasksFitTheSeenPart) {
+TEST_F(Baselines, AllModesReconstructTrainingScansAndMasksFitTheSeenPart) {
   PcaOptions o;
   o.data = dir_->file("store");
   o.components = 100;  // more than the 23 that 24 scans have: all of them
@@ -107,6 +117,165 @@ TEST_F(Pca, AllModesReconstructTrainingScansAndMasksFitTheSeenPart) {
   EXPECT_THROW(linearReconstruct(small.model, val.topRows(10)), ShapeError);
   o.components = 0;
   EXPECT_THROW(trainPca(o), ValueError);
+}
+
+
+ImplicitOptions smallImplicit(const std::string& store, long steps) {
+  ImplicitOptions o;
+  o.data = store;
+  o.codeSize = 8;
+  o.width = 48;
+  o.layers = 5;
+  o.skip = 2;
+  o.steps = steps;
+  o.batch = 4;
+  o.points = 400;
+  o.lr = 2e-3;
+  o.codeLr = 1e-2;
+  o.warmup = 10;
+  o.seed = 3;
+  o.quiet = true;
+  return o;
+}
+
+/// Mean per-vertex distance (store units) of training scan k decoded with code z.
+double meanError(const ImplicitModel& m, const io::DatasetStore& store, size_t scan, const RowVec<float>& z) {
+  const Mat<float> P = store.canonicalRows(0), O = store.offsets(scan, 0, P.rows());
+  return (implicitDecode(m.net, P, z) - O).rowwise().norm().mean();
+}
+
+TEST_F(Baselines, ImplicitLearnsAndFittedCodesReproduceTrainingScans) {
+  const io::DatasetStore store(dir_->file("store"));
+  const ImplicitTrainResult before = trainImplicit(smallImplicit(dir_->file("store"), 1));
+  const ImplicitTrainResult after = trainImplicit(smallImplicit(dir_->file("store"), 300));
+  ASSERT_EQ(after.steps, 300);
+  ASSERT_EQ(after.model.trainingCodes.rows(), 24);
+  // training scan 0 (store order) with its learned code: much closer than before training
+  const RowVec<float> z0 = after.model.trainingCodes.row(0);
+  const double untrained = meanError(before.model, store, 0, RowVec<float>(before.model.trainingCodes.row(0)));
+  const double trained = meanError(after.model, store, 0, z0);
+  EXPECT_LT(trained, 0.5 * untrained);
+  // a code fitted to that scan's offsets does about as well as the learned one, and better than the prior's mean
+  const Mat<float> P = store.canonicalRows(0), O = store.offsets(0, 0, P.rows());
+  ImplicitFitOptions fo;
+  fo.iterations = 150;
+  fo.points = 1500;
+  const RowVec<float> fitted = fitImplicitCode(after.model, P, O, fo);
+  const double atFit = meanError(after.model, store, 0, fitted);
+  const double atMean = meanError(after.model, store, 0, RowVec<float>(after.model.trainingCodes.colwise().mean()));
+  EXPECT_LT(atFit, 1.25 * trained);
+  EXPECT_LT(atFit, atMean);
+  // seeded: the same options give the same network and codes
+  const ImplicitTrainResult again = trainImplicit(smallImplicit(dir_->file("store"), 300));
+  EXPECT_EQ(again.model.net.values, after.model.net.values);
+  EXPECT_EQ(again.model.trainingCodes, after.model.trainingCodes);
+}
+
+TEST_F(Baselines, ImplicitTrainingIsTheSameOnOneAndTwoThreads) {
+  auto run = [&](int threads) {
+    tbb::task_arena arena(threads);
+    ImplicitTrainResult r;
+    arena.execute([&] { r = trainImplicit(smallImplicit(dir_->file("store"), 12)); });
+    return r;
+  };
+  const ImplicitTrainResult a = run(1), b = run(2);
+  EXPECT_EQ(a.model.net.values, b.model.net.values);
+  EXPECT_EQ(a.model.trainingCodes, b.model.trainingCodes);
+  EXPECT_EQ(a.finalLoss, b.finalLoss);
+}
+
+TEST_F(Baselines, ImplicitFileRoundTripsAndBadFilesAreNamed) {
+  const ImplicitTrainResult r = trainImplicit(smallImplicit(dir_->file("store"), 5));
+  const std::string path = dir_->file("implicit.safetensors");
+  writeImplicitModel(path, r.model);
+  EXPECT_TRUE(isImplicitModelFile(path));
+  EXPECT_FALSE(isLinearModelFile(path));
+  const ImplicitModel back = readImplicitModel(path);
+  EXPECT_EQ(back.net.values, r.model.net.values);
+  EXPECT_EQ(back.trainingCodes, r.model.trainingCodes);
+  EXPECT_EQ(back.canonical.vertices, r.model.canonical.vertices);
+  EXPECT_EQ(back.canonical.faces, r.model.canonical.faces);
+  EXPECT_EQ(back.net.config.skip, 2);
+  EXPECT_EQ(back.net.config.positionScale, r.model.net.config.positionScale);
+  // damaged copies: each read fails with the file's name and the problem
+  auto damaged = [&](const std::string& name, const std::function<void(io::SafetensorsFile&)>& edit,
+                     const std::string& what) {
+    io::SafetensorsFile f = io::readSafetensors(path);
+    edit(f);
+    const std::string p = dir_->file(name);
+    io::writeSafetensors(p, f);
+    st::test::expectThrowContaining<FormatError>([&] { readImplicitModel(p); }, p + ": " + what);
+  };
+  damaged("missing.safetensors", [](io::SafetensorsFile& f) {
+    f.tensors.erase(std::remove_if(f.tensors.begin(), f.tensors.end(),
+                                   [](const io::StTensor& t) { return t.name == "implicit.layers.3.bias"; }),
+                    f.tensors.end());
+  }, "missing tensor implicit.layers.3.bias");
+  damaged("shape.safetensors", [](io::SafetensorsFile& f) {
+    for (io::StTensor& t : f.tensors)
+      if (t.name == "implicit.layers.1.bias") {
+        t.shape = {47};
+        t.bytes.resize(47 * 4);
+      }
+  }, "tensor implicit.layers.1.bias has the wrong shape");
+  damaged("nan.safetensors", [](io::SafetensorsFile& f) {
+    for (io::StTensor& t : f.tensors)
+      if (t.name == "implicit.layers.0.weight") {
+        const float nan = std::numeric_limits<float>::quiet_NaN();
+        std::memcpy(t.bytes.data() + 8, &nan, 4);
+      }
+  }, "tensor implicit.layers.0.weight holds a non-finite value");
+  damaged("format.safetensors", [](io::SafetensorsFile& f) {
+    f.metadata["shape_transformer_implicit"] = R"({"format": "shape-transformer-implicit/9"})";
+  }, "implicit model metadata: unknown or missing format");
+  damaged("sizes.safetensors", [](io::SafetensorsFile& f) {
+    nlohmann::json j = nlohmann::json::parse(f.metadata["shape_transformer_implicit"]);
+    j["width"] = 5;  // narrower than 3 + code
+    f.metadata["shape_transformer_implicit"] = j.dump();
+  }, "implicit model: width must exceed 3 + code_size");
+}
+
+TEST_F(Baselines, EvaluateFitsTheImplicitModelsCodes) {
+  ImplicitTrainResult r = trainImplicit(smallImplicit(dir_->file("store"), 100));
+  const std::string path = dir_->file("implicit-eval.safetensors");
+  writeImplicitModel(path, r.model);
+  EvaluateOptions o;
+  o.model = path;
+  o.manifest = dir_->file("ict/manifest.json");
+  o.split = "train";
+  o.limit = 2;
+  o.fitIterations = 60;
+  o.json = dir_->file("implicit-eval.json");
+  const EvaluateResult e = runEvaluate(o);
+  ASSERT_EQ(e.scans, 2u);
+  EXPECT_TRUE(std::isfinite(e.meanMm));
+  EXPECT_GT(e.meanMm, 0.0);
+  EXPECT_GT(e.fitSecondsPerScan, 0.0);
+  // the fit's error is the mean error of evaluate: the same scan, fitted directly, gives the same number
+  const io::Manifest man = io::readManifest(o.manifest);
+  const io::ManifestScan* first = nullptr;
+  for (const io::ManifestScan& s : man.scans)
+    if (s.split == "train") {
+      first = &s;
+      break;
+    }
+  ASSERT_NE(first, nullptr);
+  const Mat<float> scan = io::readPly(first->resolved).vertices;
+  ImplicitFitOptions fo;
+  fo.iterations = 60;
+  fo.seed = 0;  // evaluate seeds scan i's fit with i
+  const RowVec<float> z = fitImplicitCode(r.model, r.model.canonical.vertices, scan - r.model.canonical.vertices, fo);
+  const double direct = (r.model.canonical.vertices + implicitDecode(r.model.net, r.model.canonical.vertices, z) - scan)
+                            .rowwise()
+                            .norm()
+                            .mean();
+  std::ifstream in(o.json);
+  const nlohmann::json j = nlohmann::json::parse(in);
+  ASSERT_EQ(j["per_scan"].size(), 2u);
+  EXPECT_EQ(j["per_scan"][0]["path"], first->path);
+  EXPECT_NEAR(j["per_scan"][0]["mean_mm"].get<double>(), direct, 1e-4 * direct);
+  o.markers = 10;
+  EXPECT_THROW(runEvaluate(o), ValueError);  // markers are transformer input
 }
 
 }  // namespace

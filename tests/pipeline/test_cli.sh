@@ -144,6 +144,22 @@ expect_error "are for transformers" "" -- "$st" evaluate --model "$tmp/pca.safet
   --manifest "$tmp/ict/manifest.json" --markers 10
 expect_error "--components must be at least 1" "$tmp/pca0" -- "$st" baseline pca --data "$tmp/store" \
   --out "$tmp/pca0.safetensors" --components 0
+# the implicit per-point MLP baseline: trained on the store, its codes fitted by evaluate
+"$st" baseline implicit --data "$tmp/store" --out "$tmp/imp.safetensors" --steps 20 --batch 2 --points 300 \
+  --width 80 --layers 4 --skip 2 --code-size 8 2>"$tmp/imp.err" && grep -q "20 steps" "$tmp/imp.err" && ok ||
+  bad "baseline implicit"
+"$st" evaluate --model "$tmp/imp.safetensors" --manifest "$tmp/ict/manifest.json" --split val --fit 20 \
+  --json "$tmp/ie.json" 2>/dev/null | grep -q "implicit model: code fit of 20 iterations" &&
+  /usr/bin/python3 -c "import json; d = json.load(open('$tmp/ie.json')); assert d['scans'] == 4 and d['mean_mm'] > 0" &&
+  ok || bad "evaluate of an implicit model"
+expect_error "are for transformers" "" -- "$st" evaluate --model "$tmp/imp.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --markers 10
+expect_error "width must exceed 3 + code_size" "$tmp/imp0" -- "$st" baseline implicit --data "$tmp/store" \
+  --out "$tmp/imp0.safetensors" --width 10
+expect_error "store.json" "$tmp/imp1" -- "$st" baseline implicit --data "$tmp/nostore" --out "$tmp/imp1.safetensors"
+head -c 100 "$tmp/imp.safetensors" >"$tmp/impcut.safetensors"
+expect_error "impcut.safetensors" "" -- "$st" evaluate --model "$tmp/impcut.safetensors" \
+  --manifest "$tmp/ict/manifest.json"
 # error maps: the mean and the worst scan's, as coloured PLYs of the canonical and PNG renders
 "$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --error-map "$tmp/em" \
   --json "$tmp/em.json" >/dev/null 2>&1 && [ -s "$tmp/em.mean.png" ] && [ -s "$tmp/em.worst.png" ] &&
