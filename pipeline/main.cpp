@@ -516,6 +516,9 @@ std::vector<Command> commands() {
                 {"--chunk", "N", "tokens per tile of the engine (default 256)", false},
                 {"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
                                       "from the scans' blend weights (identity_code_size: default half the code)",
+                 false},
+                {"--vary-sampling", "", "per scan and step: the encoder on the samples or a vertex window, the "
+                                        "decoder on a vertex window or area-uniform points (other topologies)",
                  false}},
                [](const auto& a) {
                  pipeline::TrainOptions o;
@@ -545,6 +548,7 @@ std::vector<Command> commands() {
                  o.memoryLimitMiB = toDouble(a, "--memory-limit", 0);
                  o.chunk = toLong(a, "--chunk", o.chunk);
                  o.disentangle = a.count("--disentangle") > 0;
+                 o.varySampling = a.count("--vary-sampling") > 0;
                  o.stop = &gStop;
                  std::signal(SIGINT, onInterrupt);
                  const pipeline::TrainResult r = pipeline::runTrain(o);

@@ -79,6 +79,9 @@ struct TopologyData {
   std::vector<Index> needRows;                ///< sorted, unique
   std::vector<std::array<int32_t, 3>> corner; ///< per sample: indices into needRows
   Mat<float> bary;                            ///< S x 3
+  // --vary-sampling: the canonical triangles in store rows, and their area CDF
+  std::vector<std::array<int32_t, 3>> rowFaces;
+  std::vector<double> areaCdf;
 };
 
 struct HistoryRow {
@@ -152,6 +155,12 @@ class Trainer {
   std::shared_ptr<CheckpointState> snapshot() const;
   bool nextPlan(Plan& p);
   Batch assemble(const Plan& p) const;
+  /// Rows of a window of the scan: canonical positions and offsets.
+  void readWindow(size_t scan, const TopologyData& d, const RowWindow& w, Mat<float>& positions,
+                  Mat<float>& offsets) const;
+  /// n area-uniform points of the canonical surface and the scan's offsets there (barycentric).
+  void surfacePoints(size_t scan, const TopologyData& d, Index n, Rng& rng, Mat<float>& positions,
+                     Mat<float>& offsets) const;
   Report trainStep(Batch&& b);
   /// The scan's offsets at the encoder set; `whole` (optional): all its rows, already read.
   void encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole = nullptr) const;
@@ -360,6 +369,28 @@ void Trainer::setUp() {
     } else {
       d.encoderPositions = d.canonicalRows.topRows(std::min<Index>(S, top.vertices));
     }
+    if (o_.varySampling) {
+      if (top.canonical.faces.rows() == 0)
+        throw FormatError(store_.dir() + ": --vary-sampling needs triangles on every topology's canonical surface");
+      std::vector<int32_t> rowOf(size_t(top.vertices));
+      for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = int32_t(r);
+      double total = 0;
+      for (Index f = 0; f < top.canonical.faces.rows(); ++f) {
+        std::array<int32_t, 3> rf{};
+        for (int k = 0; k < 3; ++k) rf[size_t(k)] = rowOf[size_t(top.canonical.faces(f, k))];
+        double e1[3], e2[3];  // plain doubles (GCC 12 warns on AVX-512 loads of 3-vectors)
+        for (int k = 0; k < 3; ++k) {
+          e1[k] = double(d.canonicalRows(rf[1], k)) - double(d.canonicalRows(rf[0], k));
+          e2[k] = double(d.canonicalRows(rf[2], k)) - double(d.canonicalRows(rf[0], k));
+        }
+        const double cx = e1[1] * e2[2] - e1[2] * e2[1], cy = e1[2] * e2[0] - e1[0] * e2[2],
+                     cz = e1[0] * e2[1] - e1[1] * e2[0];
+        total += 0.5 * std::sqrt(cx * cx + cy * cy + cz * cz);
+        d.rowFaces.push_back(rf);
+        d.areaCdf.push_back(total);
+      }
+      if (!(total > 0)) throw FormatError(store_.dir() + ": a canonical surface has no area (--vary-sampling)");
+    }
     topo_.push_back(std::move(d));
   }
 
@@ -426,6 +457,7 @@ Json Trainer::trainingMeta(const CheckpointState& s) const {
               {"warmup", o_.warmup},
               {"lr_half_life", o_.lrHalfLife},
               {"weight_decay", o_.weightDecay},
+              {"vary_sampling", o_.varySampling},
               {"store", storeFingerprint_},
               {"best_val_mm", s.bestVal},
               {"validations_since_best", s.sinceBest}};
@@ -458,6 +490,9 @@ void Trainer::loadCheckpoint(const std::string& path) {
   same("warmup", o_.warmup, "--warmup");
   same("lr_half_life", o_.lrHalfLife, "--lr-half-life");
   same("weight_decay", o_.weightDecay, "--weight-decay");
+  if (j.value("vary_sampling", false) != o_.varySampling)  // absent in checkpoints from before the option: off
+    throw ValueError(path + ": the checkpoint was trained " + (o_.varySampling ? "without" : "with") +
+                     " --vary-sampling (resume with the same options, or start a new --checkpoint-dir)");
   if (j.at("store") != storeFingerprint_)
     throw ValueError(path + ": the checkpoint was trained on a different store than " + o_.data);
   const size_t P = m.params.values.size();
@@ -632,18 +667,58 @@ Batch Trainer::assemble(const Plan& p) const {
     const size_t scan = p.scans[i];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
     ShapeSample<float>& s = b.shapes[i];
-    s.encoderPositions = d.encoderPositions;
-    encoderTargets(scan, s.encoderOffsets);
+    // --vary-sampling: per scan and step, a coin for each of the encoder (the fixed samples, or a
+    // random vertex window: another density) and the decoder (a vertex window, or area-uniform points)
+    Rng coin(hashMix(hashMix(o_.seed, 0x7a51), uint64_t(p.step) * 4096 + i));
+    const bool encoderOnVertices = o_.varySampling && (coin.next() & 1);
+    const bool decoderOnSurface = o_.varySampling && (coin.next() & 1);
+    if (encoderOnVertices) {
+      const RowWindow e = decoderWindow(hashMix(o_.seed, 0xe4c0), scan, p.visits[i], long(d.rows),
+                                        long(d.encoderPositions.rows()));
+      readWindow(scan, d, e, s.encoderPositions, s.encoderOffsets);
+    } else {
+      s.encoderPositions = d.encoderPositions;
+      encoderTargets(scan, s.encoderOffsets);
+    }
+    if (decoderOnSurface) {
+      surfacePoints(scan, d, std::min<Index>(o_.decoderPoints, d.rows), coin, s.decoderPositions, s.decoderOffsets);
+      continue;
+    }
     const RowWindow w = decoderWindow(o_.seed, scan, p.visits[i], long(d.rows), o_.decoderPoints);
-    s.decoderPositions.resize(w.count, 3);
-    s.decoderOffsets.resize(w.count, 3);
-    const Index first = std::min<Index>(w.count, d.rows - w.begin);  // up to the wrap
-    store_.readRows(scan, w.begin, first, s.decoderOffsets.data());
-    if (w.count > first) store_.readRows(scan, 0, w.count - first, s.decoderOffsets.data() + 3 * first);
-    s.decoderPositions.topRows(first) = d.canonicalRows.middleRows(w.begin, first);
-    if (w.count > first) s.decoderPositions.bottomRows(w.count - first) = d.canonicalRows.topRows(w.count - first);
+    readWindow(scan, d, w, s.decoderPositions, s.decoderOffsets);
   }
   return b;
+}
+
+void Trainer::readWindow(size_t scan, const TopologyData& d, const RowWindow& w, Mat<float>& positions,
+                         Mat<float>& offsets) const {
+  positions.resize(w.count, 3);
+  offsets.resize(w.count, 3);
+  const Index first = std::min<Index>(w.count, d.rows - w.begin);  // up to the wrap
+  store_.readRows(scan, w.begin, first, offsets.data());
+  if (w.count > first) store_.readRows(scan, 0, w.count - first, offsets.data() + 3 * first);
+  positions.topRows(first) = d.canonicalRows.middleRows(w.begin, first);
+  if (w.count > first) positions.bottomRows(w.count - first) = d.canonicalRows.topRows(w.count - first);
+}
+
+void Trainer::surfacePoints(size_t scan, const TopologyData& d, Index n, Rng& rng, Mat<float>& positions,
+                            Mat<float>& offsets) const {
+  Mat<float> whole(d.rows, 3);
+  store_.readRows(scan, 0, d.rows, whole.data());
+  positions.resize(n, 3);
+  offsets.resize(n, 3);
+  const double total = d.areaCdf.back();
+  for (Index k = 0; k < n; ++k) {
+    const double u = rng.uniform() * total;
+    const size_t f = std::min(size_t(std::upper_bound(d.areaCdf.begin(), d.areaCdf.end(), u) - d.areaCdf.begin()),
+                              d.areaCdf.size() - 1);
+    // uniform on the triangle: (1 - sqrt(r1), sqrt(r1) (1 - r2), sqrt(r1) r2)
+    const double r1 = std::sqrt(rng.uniform()), r2 = rng.uniform();
+    const float b0 = float(1 - r1), b1 = float(r1 * (1 - r2)), b2 = float(r1 * r2);
+    const auto& c = d.rowFaces[f];
+    positions.row(k) = b0 * d.canonicalRows.row(c[0]) + b1 * d.canonicalRows.row(c[1]) + b2 * d.canonicalRows.row(c[2]);
+    offsets.row(k) = b0 * whole.row(c[0]) + b1 * whole.row(c[1]) + b2 * whole.row(c[2]);
+  }
 }
 
 double Trainer::validate(const std::vector<size_t>& scans) {

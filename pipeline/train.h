@@ -49,6 +49,9 @@ struct TrainOptions {
   double memoryLimitMiB = 0;     ///< 0: no limit (2 batches in flight)
   long chunk = 256;
   bool disentangle = false;
+  /// Per scan and step, the encoder gets the fixed samples or a random vertex window (half and
+  /// half), the decoder a vertex window or area-uniform surface points: robustness to densities.
+  bool varySampling = false;
   bool quiet = false;            ///< no progress lines (tests)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress
 };

@@ -436,6 +436,42 @@ TEST_F(Train, MixedTopologiesTrainTogether) {
   EXPECT_NE(weights(o.out), weights(coarse.out));  // the fine scans took part
 }
 
+TEST_F(Train, VarySamplingChangesTheBatchesResumesExactlyAndIgnoresThreads) {
+  TrainOptions plain = options("plain.safetensors", 12);
+  runTrain(plain);
+  TrainOptions vary = options("vary.safetensors", 12);
+  vary.varySampling = true;
+  vary.checkpointDir = local.file("ckV");
+  vary.checkpointEvery = 6;
+  const TrainResult a = runTrain(vary);
+  EXPECT_TRUE(std::isfinite(a.finalValMm));
+  EXPECT_NE(weights(plain.out), weights(vary.out));  // other encoder and decoder points
+  {
+    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+    TrainOptions single = vary;
+    single.out = local.file("vary1.safetensors");
+    single.checkpointDir = local.file("ckV1");
+    runTrain(single);
+    EXPECT_EQ(weights(vary.out), weights(single.out));
+  }
+  TrainOptions half = vary;
+  half.steps = 6;
+  half.out = local.file("varyhalf.safetensors");
+  half.checkpointDir = local.file("ckV2");
+  runTrain(half);
+  TrainOptions rest = vary;
+  rest.out = local.file("varyrest.safetensors");
+  rest.checkpointDir = local.file("ckV2");
+  rest.resume = true;
+  runTrain(rest);
+  EXPECT_EQ(weights(vary.out), weights(rest.out));
+  // resuming without the option is refused, naming it
+  TrainOptions other = rest;
+  other.varySampling = false;
+  other.out = local.file("varyother.safetensors");
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "--vary-sampling");
+}
+
 TEST_F(Train, EarlyStoppingAfterPatienceValidations) {
   // A rate so small that no weight moves: the validation error never improves.
   TrainOptions o = options("m.safetensors", 50);
