@@ -1,6 +1,7 @@
 #include "io/safetensors.h"
 
 #include <algorithm>
+#include <fstream>
 #include <nlohmann/json.hpp>
 
 #include "io/atomic_file.h"
@@ -188,6 +189,18 @@ void writeSafetensors(const std::string& path, const SafetensorsFile& file) {
   AtomicFile f(path);
   f.write(serializeSafetensors(file));
   f.commit();
+}
+
+std::string readSafetensorsHeaderText(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  unsigned char len[8];
+  if (!in.read(reinterpret_cast<char*>(len), 8)) return {};
+  uint64_t n = 0;
+  for (int i = 7; i >= 0; --i) n = n << 8 | len[i];
+  if (n == 0 || n > (uint64_t(100) << 20)) return {};
+  std::string header(size_t(n), '\0');
+  if (!in.read(header.data(), std::streamsize(n))) return {};
+  return header;
 }
 
 }  // namespace st::io

@@ -49,6 +49,10 @@ struct SafetensorsFile {
 };
 
 SafetensorsFile readSafetensors(const std::string& path);
+/// The JSON header of a safetensors file alone (no tensor bytes are read), for telling
+/// kinds of model file apart; empty when the file cannot be read as one (the caller's
+/// full reader then names the problem).
+std::string readSafetensorsHeaderText(const std::string& path);
 SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& nameForErrors);
 /// Serialises deterministically (tensors in the given order); atomic write.
 void writeSafetensors(const std::string& path, const SafetensorsFile& file);

@@ -145,15 +145,7 @@ ImplicitModel readImplicitModel(const std::string& path) {
 }
 
 bool isImplicitModelFile(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  unsigned char len[8];
-  if (!in.read(reinterpret_cast<char*>(len), 8)) return false;
-  uint64_t n = 0;
-  for (int i = 7; i >= 0; --i) n = n << 8 | len[i];
-  if (n == 0 || n > (uint64_t(100) << 20)) return false;
-  std::string header(size_t(n), '\0');
-  if (!in.read(header.data(), std::streamsize(n))) return false;
-  const nlohmann::json j = nlohmann::json::parse(header, nullptr, false);
+  const nlohmann::json j = nlohmann::json::parse(io::readSafetensorsHeaderText(path), nullptr, false);
   return j.is_object() && j.contains("__metadata__") && j["__metadata__"].is_object() &&
          j["__metadata__"].contains(kImplicitKey);
 }

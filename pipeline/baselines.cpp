@@ -10,7 +10,6 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
-#include <fstream>
 #include <nlohmann/json.hpp>
 
 #include "io/dataset_store.h"
@@ -206,15 +205,7 @@ void writeLinearShapeModel(const std::string& path, const io::LinearShapeModel& 
 bool isLinearModelFile(const std::string& path) {
   // the header only (the caller loads the file next): anything unreadable is "not linear",
   // and the transformer loader then names the problem
-  std::ifstream in(path, std::ios::binary);
-  unsigned char len[8];
-  if (!in.read(reinterpret_cast<char*>(len), 8)) return false;
-  uint64_t n = 0;
-  for (int i = 7; i >= 0; --i) n = n << 8 | len[i];
-  if (n == 0 || n > (uint64_t(100) << 20)) return false;
-  std::string header(size_t(n), '\0');
-  if (!in.read(header.data(), std::streamsize(n))) return false;
-  const nlohmann::json j = nlohmann::json::parse(header, nullptr, false);
+  const nlohmann::json j = nlohmann::json::parse(io::readSafetensorsHeaderText(path), nullptr, false);
   if (!j.is_object()) return false;
   const bool transformer = j.contains("__metadata__") && j["__metadata__"].is_object() &&
                            j["__metadata__"].contains("shape_transformer");
