@@ -4,12 +4,11 @@
 # extent (Fig. 10), topology transfer and canonical perturbations (Fig. 16).
 # Prints markdown.
 # Usage:
-#   bench/experiments.sh MODEL STORE MANIFEST [BUILD] [SCANS] [IMPLICIT]
+#   bench/experiments.sh MODEL STORE MANIFEST [BUILD] [SCANS]
 # MODEL: a trained transformer; STORE: its dataset store (for the PCA
 # baseline); MANIFEST: synth ict's manifest (its val split is used); SCANS:
-# val scans per row (default 40, spread evenly; the first table uses all);
-# IMPLICIT: a trained `baseline implicit` model, compared with the other two
-# on SCANS val scans (its codes are fitted, ~2.5 s a scan).
+# val scans per row (default 40, spread evenly; the first table uses all).
+# The implicit-MLP baseline has its own script (bench/baselines.sh).
 set -euo pipefail
 model="$1"
 store="$2"
@@ -17,7 +16,6 @@ manifest="$3"
 root="$(cd "$(dirname "$0")/.." && pwd)"
 st="${4:-$root/build}/shape-transformer"
 scans="${5:-40}"
-implicit="${6:-}"
 tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
 canonical="$(dirname "$manifest")/neutral.ply"
@@ -45,27 +43,6 @@ for input in "all vertices (encoder samples):" "68 landmarks:--landmarks $root/d
   ev "$tmp/pca.safetensors" $opts
   echo "| $label | $tm mm | $(field mean_mm) mm | $tmed mm | $(field median_mm) mm |"
 done
-if [ -n "$implicit" ]; then
-  echo
-  echo "### The transformer, the implicit per-point MLP and PCA-64 on the same inputs ($scans val scans)"
-  echo
-  echo "| input | transformer | implicit MLP | PCA-64 | implicit / transformer |"
-  echo "|---|---|---|---|---|"
-  for input in "all vertices:" "68 landmarks:--landmarks $root/data/ict-face/landmarks68.txt" \
-    "right half:--mask $tmp/right.txt"; do
-    label="${input%%:*}"
-    opts="${input#*:}"
-    # shellcheck disable=SC2086
-    ev "$model" --limit "$scans" $opts
-    tm="$(field mean_mm)"
-    # shellcheck disable=SC2086
-    ev "$implicit" --limit "$scans" $opts
-    im="$(field mean_mm)"
-    # shellcheck disable=SC2086
-    ev "$tmp/pca.safetensors" --limit "$scans" $opts
-    echo "| $label | $tm mm | $im mm | $(field mean_mm) mm | $(/usr/bin/python3 -c "print('%.2fx' % ($im / $tm))") |"
-  done
-fi
 echo
 echo "### Spatial context: each of 200 probe vertices decoded with only the points within R ($scans val scans)"
 echo
