@@ -165,10 +165,6 @@ TEST_F(Baselines, ImplicitLearnsAndFittedCodesReproduceTrainingScans) {
   const double atMean = meanError(after.model, store, 0, RowVec<float>(after.model.trainingCodes.colwise().mean()));
   EXPECT_LT(atFit, 1.25 * trained);
   EXPECT_LT(atFit, atMean);
-  // seeded: the same options give the same network and codes
-  const ImplicitTrainResult again = trainImplicit(smallImplicit(dir_->file("store"), 300));
-  EXPECT_EQ(again.model.net.values, after.model.net.values);
-  EXPECT_EQ(again.model.trainingCodes, after.model.trainingCodes);
 }
 
 TEST_F(Baselines, ImplicitTrainingIsTheSameOnOneAndTwoThreads) {
@@ -178,10 +174,14 @@ TEST_F(Baselines, ImplicitTrainingIsTheSameOnOneAndTwoThreads) {
     arena.execute([&] { r = trainImplicit(smallImplicit(dir_->file("store"), 12)); });
     return r;
   };
+  // two separate runs, on 1 and 2 threads: seeded and thread-count independent
   const ImplicitTrainResult a = run(1), b = run(2);
   EXPECT_EQ(a.model.net.values, b.model.net.values);
   EXPECT_EQ(a.model.trainingCodes, b.model.trainingCodes);
   EXPECT_EQ(a.finalLoss, b.finalLoss);
+  ImplicitOptions other = smallImplicit(dir_->file("store"), 12);
+  other.seed = 4;
+  EXPECT_NE(trainImplicit(other).model.net.values, a.model.net.values);
 }
 
 TEST_F(Baselines, ImplicitFileRoundTripsAndBadFilesAreNamed) {
