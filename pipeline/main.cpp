@@ -572,7 +572,8 @@ std::vector<Command> commands() {
                 {"--marker-seed", "S", "seed of the marker layout (default 0)", false},
                 {"--points", "N", "a random subset of N encoder points", false},
                 {"--points-seed", "S", "seed of that subset (default 0)", false},
-                {"--fit", "N", "refine every code by N iterations of fit (reports the time per scan)", false},
+                {"--fit", "N", "refine every code by N iterations of fit (reports the time per scan); implicit models: the "
+                                "code fit's iterations (default 200)", false},
                 {"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false},
                 {"--context-radius", "R", "spatial context experiment: each probe decoded with the points within R",
                  false},
