@@ -63,17 +63,13 @@ size_t dartThrow(const CandidateIndex& index, size_t candidates, double radius, 
 
 }  // namespace
 
-SurfaceSamples poissonDiskSamples(const Mat<float>& vertices, const io::Faces& faces, Index count, uint64_t seed,
-                                  int oversample) {
-  if (count < 1) throw ValueError("poisson disk sampling: the sample count must be at least 1");
-  if (oversample < 2) throw ValueError("poisson disk sampling: oversample must be at least 2");
+AreaSampler::AreaSampler(const Mat<float>& vertices, const io::Faces& faces, const std::string& what) {
   const Index F = faces.rows();
-  if (F == 0) throw ValueError("poisson disk sampling: the surface has no triangles");
-  // 1. area-weighted candidates
-  std::vector<double> cdf(static_cast<size_t>(F));
+  if (F == 0) throw ValueError(what + ": the surface has no triangles");
+  cdf_.resize(static_cast<size_t>(F));
   double area = 0;
   for (Index f = 0; f < F; ++f) {
-    double e1[3], e2[3];
+    double e1[3], e2[3];  // plain doubles (GCC 12 warns on AVX-512 loads of 3-vectors)
     for (int k = 0; k < 3; ++k) {
       e1[k] = double(vertices(faces(f, 1), k)) - double(vertices(faces(f, 0), k));
       e2[k] = double(vertices(faces(f, 2), k)) - double(vertices(faces(f, 0), k));
@@ -81,27 +77,43 @@ SurfaceSamples poissonDiskSamples(const Mat<float>& vertices, const io::Faces& f
     const double cx = e1[1] * e2[2] - e1[2] * e2[1], cy = e1[2] * e2[0] - e1[0] * e2[2],
                  cz = e1[0] * e2[1] - e1[1] * e2[0];
     area += 0.5 * std::sqrt(cx * cx + cy * cy + cz * cz);
-    cdf[size_t(f)] = area;
+    cdf_[size_t(f)] = area;
   }
-  if (!(area > 0) || !std::isfinite(area)) throw ValueError("poisson disk sampling: the surface has no area");
+  if (!(area > 0) || !std::isfinite(area)) throw ValueError(what + ": the surface has no area");
+}
+
+void AreaSampler::sample(Rng& rng, int32_t& face, double w[3]) const {
+  const double u = rng.uniform() * area();
+  face = int32_t(std::min(size_t(std::upper_bound(cdf_.begin(), cdf_.end(), u) - cdf_.begin()), cdf_.size() - 1));
+  // uniform in the triangle: (1 - sqrt(r1), sqrt(r1) (1 - r2), sqrt(r1) r2)
+  const double s = std::sqrt(rng.uniform()), r2 = rng.uniform();
+  w[0] = 1 - s;
+  w[1] = s * (1 - r2);
+  w[2] = s * r2;
+}
+
+SurfaceSamples poissonDiskSamples(const Mat<float>& vertices, const io::Faces& faces, Index count, uint64_t seed,
+                                  int oversample) {
+  if (count < 1) throw ValueError("poisson disk sampling: the sample count must be at least 1");
+  if (oversample < 2) throw ValueError("poisson disk sampling: oversample must be at least 2");
+  // 1. area-weighted candidates
+  const AreaSampler sampler(vertices, faces, "poisson disk sampling");
+  const double area = sampler.area();
   const size_t M = size_t(count) * size_t(oversample);
   std::vector<openvdb::Vec3R> pos(M);
   std::vector<int32_t> candFace(M);
   Mat<float> candBary(Index(M), 3);
   Rng rng(seed ^ 0x5eed5a3b1e5ull);
   for (size_t i = 0; i < M; ++i) {
-    const double u = rng.uniform() * area;
-    const Index f = std::min<Index>(Index(std::upper_bound(cdf.begin(), cdf.end(), u) - cdf.begin()), F - 1);
-    // uniform in the triangle: (1 - sqrt(r1), sqrt(r1) (1 - r2), sqrt(r1) r2)
-    const double s = std::sqrt(rng.uniform()), r2 = rng.uniform();
-    const double w0 = 1 - s, w1 = s * (1 - r2), w2 = s * r2;
-    candFace[i] = int32_t(f);
-    candBary.row(Index(i)) << float(w0), float(w1), float(1.0 - double(float(w0)) - double(float(w1)));
+    int32_t f = 0;
+    double w[3];
+    sampler.sample(rng, f, w);
+    candFace[i] = f;
+    candBary.row(Index(i)) << float(w[0]), float(w[1]), float(1.0 - double(float(w[0])) - double(float(w[1])));
     openvdb::Vec3R p(0, 0, 0);
     for (int k = 0; k < 3; ++k) {
-      const double w = k == 0 ? w0 : k == 1 ? w1 : w2;
       const auto v = vertices.row(faces(f, k));
-      p += w * openvdb::Vec3R(v[0], v[1], v[2]);
+      p += w[k] * openvdb::Vec3R(v[0], v[1], v[2]);
     }
     pos[i] = p;
   }

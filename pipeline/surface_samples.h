@@ -15,11 +15,28 @@
 // Deterministic for a seed; independent of the thread count.
 #pragma once
 #include <cstdint>
+#include <string>
 #include <vector>
 
 #include "io/mesh.h"
+#include "model/init.h"
 
 namespace st::pipeline {
+
+/// Uniform random points on a triangulated surface: a triangle by its share of
+/// the area (the cumulative areas, bisected), a point uniformly inside it.
+class AreaSampler {
+ public:
+  /// Throws ValueError "<what>: the surface has no triangles" / "... no area".
+  AreaSampler(const Mat<float>& vertices, const io::Faces& faces, const std::string& what);
+  double area() const { return cdf_.back(); }
+  /// One point: its triangle and barycentric weights (w[0] + w[1] + w[2] = 1).
+  /// Three draws of rng: the triangle, then two for the point.
+  void sample(Rng& rng, int32_t& face, double w[3]) const;
+
+ private:
+  std::vector<double> cdf_;
+};
 
 struct SurfaceSamples {
   std::vector<int32_t> face;  ///< S triangle indices

@@ -79,9 +79,9 @@ struct TopologyData {
   std::vector<Index> needRows;                ///< sorted, unique
   std::vector<std::array<int32_t, 3>> corner; ///< per sample: indices into needRows
   Mat<float> bary;                            ///< S x 3
-  // --vary-sampling: the canonical triangles in store rows, and their area CDF
+  // --vary-sampling: area-uniform points of the canonical surface, its triangles in store rows
+  std::optional<AreaSampler> surface;
   std::vector<std::array<int32_t, 3>> rowFaces;
-  std::vector<double> areaCdf;
 };
 
 struct HistoryRow {
@@ -347,10 +347,10 @@ void Trainer::setUp() {
     TopologyData d;
     d.rows = top.vertices;
     d.canonicalRows = store_.canonicalRows(int(t));
+    std::vector<int32_t> rowOf(size_t(top.vertices));  // vertex -> store row
+    for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = int32_t(r);
     if (t == 0) {
       d.interpolated = true;
-      std::vector<int32_t> rowOf(size_t(top.vertices));
-      for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = int32_t(r);
       std::vector<Index> rows;
       for (int32_t f : model_.samples->face)
         for (int k = 0; k < 3; ++k) rows.push_back(rowOf[size_t(top.canonical.faces(f, k))]);
@@ -370,26 +370,10 @@ void Trainer::setUp() {
       d.encoderPositions = d.canonicalRows.topRows(std::min<Index>(S, top.vertices));
     }
     if (o_.varySampling) {
-      if (top.canonical.faces.rows() == 0)
-        throw FormatError(store_.dir() + ": --vary-sampling needs triangles on every topology's canonical surface");
-      std::vector<int32_t> rowOf(size_t(top.vertices));
-      for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = int32_t(r);
-      double total = 0;
-      for (Index f = 0; f < top.canonical.faces.rows(); ++f) {
-        std::array<int32_t, 3> rf{};
-        for (int k = 0; k < 3; ++k) rf[size_t(k)] = rowOf[size_t(top.canonical.faces(f, k))];
-        double e1[3], e2[3];  // plain doubles (GCC 12 warns on AVX-512 loads of 3-vectors)
-        for (int k = 0; k < 3; ++k) {
-          e1[k] = double(d.canonicalRows(rf[1], k)) - double(d.canonicalRows(rf[0], k));
-          e2[k] = double(d.canonicalRows(rf[2], k)) - double(d.canonicalRows(rf[0], k));
-        }
-        const double cx = e1[1] * e2[2] - e1[2] * e2[1], cy = e1[2] * e2[0] - e1[0] * e2[2],
-                     cz = e1[0] * e2[1] - e1[1] * e2[0];
-        total += 0.5 * std::sqrt(cx * cx + cy * cy + cz * cz);
-        d.rowFaces.push_back(rf);
-        d.areaCdf.push_back(total);
-      }
-      if (!(total > 0)) throw FormatError(store_.dir() + ": a canonical surface has no area (--vary-sampling)");
+      d.surface.emplace(top.canonical.vertices, top.canonical.faces, store_.dir() + ": --vary-sampling");
+      for (Index f = 0; f < top.canonical.faces.rows(); ++f)
+        d.rowFaces.push_back({rowOf[size_t(top.canonical.faces(f, 0))], rowOf[size_t(top.canonical.faces(f, 1))],
+                              rowOf[size_t(top.canonical.faces(f, 2))]});
     }
     topo_.push_back(std::move(d));
   }
@@ -401,7 +385,11 @@ void Trainer::setUp() {
   // block-input budget, and ~32 MiB of program, libraries and model buffers;
   // the estimate came out 5-10 % above the measured peak RSS.
   const ModelConfig& c = model_.config();
-  const double perBatch = double(o_.batch) * double(o_.encoderSamples + o_.decoderPoints) * 6 * 4;
+  Index maxRows = 0;
+  for (const TopologyData& d : topo_) maxRows = std::max(maxRows, d.rows);
+  // a batch's points, and with --vary-sampling the whole scan an area-uniform decoder set is read from
+  const double perBatch = double(o_.batch) * double(o_.encoderSamples + o_.decoderPoints) * 6 * 4 +
+                          (o_.varySampling ? double(maxRows) * 12 : 0.0);
   const double engine = double(o_.encoderSamples + o_.decoderPoints) * double(c.width) * 4 *
                         double(c.encoderBlocks + c.decoderBlocks);
   double fixed = engine + 4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
@@ -707,15 +695,12 @@ void Trainer::surfacePoints(size_t scan, const TopologyData& d, Index n, Rng& rn
   store_.readRows(scan, 0, d.rows, whole.data());
   positions.resize(n, 3);
   offsets.resize(n, 3);
-  const double total = d.areaCdf.back();
   for (Index k = 0; k < n; ++k) {
-    const double u = rng.uniform() * total;
-    const size_t f = std::min(size_t(std::upper_bound(d.areaCdf.begin(), d.areaCdf.end(), u) - d.areaCdf.begin()),
-                              d.areaCdf.size() - 1);
-    // uniform on the triangle: (1 - sqrt(r1), sqrt(r1) (1 - r2), sqrt(r1) r2)
-    const double r1 = std::sqrt(rng.uniform()), r2 = rng.uniform();
-    const float b0 = float(1 - r1), b1 = float(r1 * (1 - r2)), b2 = float(r1 * r2);
-    const auto& c = d.rowFaces[f];
+    int32_t f = 0;
+    double w[3];
+    d.surface->sample(rng, f, w);
+    const auto& c = d.rowFaces[size_t(f)];
+    const float b0 = float(w[0]), b1 = float(w[1]), b2 = float(w[2]);
     positions.row(k) = b0 * d.canonicalRows.row(c[0]) + b1 * d.canonicalRows.row(c[1]) + b2 * d.canonicalRows.row(c[2]);
     offsets.row(k) = b0 * whole.row(c[0]) + b1 * whole.row(c[1]) + b2 * whole.row(c[2]);
   }
