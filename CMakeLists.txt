@@ -49,8 +49,13 @@ if(ST_SANITIZE)
   # UBSan's vptr check is off: oneTBB's flow graph downcasts its own task
   # objects in a way the check misreads ("invalid vptr" inside
   # _flow_graph_impl.h); the project itself has no polymorphic downcasts.
-  add_compile_options(-O1 -UNDEBUG -fsanitize=address,undefined -fno-sanitize=vptr -fno-omit-frame-pointer
-                      -fno-sanitize-recover=undefined)
+  # Its null, alignment and object-size checks are off as well: ASan already
+  # reports a null dereference and an access outside an object, a misaligned
+  # access on x86-64 is only fatal for aligned vector loads (which fault), and
+  # on Eigen-heavy code these three checks double the compile time (measured on tests/pipeline/test_train.cpp:
+  # 37 s of CPU with them, 20 s without, 17 s for ASan alone).
+  add_compile_options(-O1 -UNDEBUG -fsanitize=address,undefined -fno-sanitize=vptr,null,alignment,object-size
+                      -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
   add_link_options(-fsanitize=address,undefined)
 endif()
 

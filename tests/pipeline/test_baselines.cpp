@@ -1,11 +1,11 @@
 // The baselines: PCA (the streamed randomized SVD against an exact SVD of the
-// same scans, the model file, least-squares reconstruction) and the implicit
+// same scans, from the eigenvectors of their small scan-by-scan Gram matrix, the model file, least-squares reconstruction) and the implicit
 // per-point MLP (training, its file, code fitting, evaluate).
 #include <gtest/gtest.h>
 
 #include <tbb/task_arena.h>
 
-#include <Eigen/SVD>
+#include <Eigen/Eigenvalues>
 #include <cstring>
 #include <fstream>
 #include <functional>
@@ -63,23 +63,33 @@ TEST_F(Baselines, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
   const PcaResult r = trainPca(o);
   Eigen::RowVectorXd mean;
   const Eigen::MatrixXd A = centred(mean);
-  const Eigen::BDCSVD<Eigen::MatrixXd> svd(A, Eigen::ComputeThinV);
+  // The exact SVD A = U S V^T in double: A A^T = U S^2 U^T (a scans x scans
+  // matrix, eigenvalues ascending), then V = A^T U S^-1, largest first.
+  const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(A * A.transpose());
+  ASSERT_EQ(eig.info(), Eigen::Success);
+  const Index scans = A.rows();
+  Eigen::VectorXd singular(scans);
+  Eigen::MatrixXd V = Eigen::MatrixXd::Zero(A.cols(), scans);
+  for (Index j = 0; j < scans; ++j) {
+    singular[j] = std::sqrt(std::max(0.0, eig.eigenvalues()[scans - 1 - j]));
+    if (singular[j] > 0) V.col(j) = A.transpose() * eig.eigenvectors().col(scans - 1 - j) / singular[j];
+  }
   ASSERT_EQ(r.scans, size_t(A.rows()));
   ASSERT_EQ(r.model.identity.rows(), 5);
-  for (int j = 0; j < 5; ++j) EXPECT_NEAR(r.singularValues[size_t(j)], svd.singularValues()[j], 1e-6 * svd.singularValues()[0]);
+  for (int j = 0; j < 5; ++j) EXPECT_NEAR(r.singularValues[size_t(j)], singular[j], 1e-6 * singular[0]);
   // the mean, in vertex order
   const Mat<float>& n = r.model.neutral;
   EXPECT_LT((Eigen::Map<const Eigen::RowVectorXf>(n.data(), n.size()).cast<double>() - mean).cwiseAbs().maxCoeff(), 1e-3);
   // each mode is the exact right singular vector (up to sign) times its standard deviation
   for (int j = 0; j < 5; ++j) {
     const Eigen::VectorXd v = r.model.identity.row(j).cast<double>().transpose();
-    const double sd = svd.singularValues()[j] / std::sqrt(double(A.rows() - 1));
-    const double cosine = std::abs(v.dot(svd.matrixV().col(j))) / v.norm();
+    const double sd = singular[j] / std::sqrt(double(A.rows() - 1));
+    const double cosine = std::abs(v.dot(V.col(j))) / v.norm();
     EXPECT_GT(cosine, 1 - 1e-6) << "mode " << j;
     EXPECT_NEAR(v.norm(), sd, 1e-4 * sd) << "mode " << j;
   }
-  const double variance = svd.singularValues().squaredNorm();
-  EXPECT_NEAR(r.explainedFraction, svd.singularValues().head(5).squaredNorm() / variance, 1e-6);
+  const double variance = singular.squaredNorm();
+  EXPECT_NEAR(r.explainedFraction, singular.head(5).squaredNorm() / variance, 1e-6);
   // the file: readLinearShapeModel gives it back
   writeLinearShapeModel(dir_->file("pca.safetensors"), r.model);
   EXPECT_TRUE(isLinearModelFile(dir_->file("pca.safetensors")));
