@@ -52,8 +52,9 @@ if(ST_SANITIZE)
   # Its null, alignment and object-size checks are off as well: ASan already
   # reports a null dereference and an access outside an object, a misaligned
   # access on x86-64 is only fatal for aligned vector loads (which fault), and
-  # on Eigen-heavy code these three checks double the compile time (measured on tests/pipeline/test_train.cpp:
-  # 37 s of CPU with them, 20 s without, 17 s for ASan alone).
+  # on Eigen-heavy code these three checks double the compile time (CPU time
+  # of tests/pipeline/test_train.cpp: 37 s with them, 20 s without, 17 s for
+  # ASan alone).
   add_compile_options(-O1 -UNDEBUG -fsanitize=address,undefined -fno-sanitize=vptr,null,alignment,object-size
                       -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
   add_link_options(-fsanitize=address,undefined)

@@ -1,6 +1,7 @@
 // The baselines: PCA (the streamed randomized SVD against an exact SVD of the
-// same scans, from the eigenvectors of their small scan-by-scan Gram matrix, the model file, least-squares reconstruction) and the implicit
-// per-point MLP (training, its file, code fitting, evaluate).
+// same scans, from their small scan-by-scan Gram matrix; the model file;
+// least-squares reconstruction) and the implicit per-point MLP (training, its
+// file, code fitting, evaluate).
 #include <gtest/gtest.h>
 
 #include <tbb/task_arena.h>
@@ -63,16 +64,17 @@ TEST_F(Baselines, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
   const PcaResult r = trainPca(o);
   Eigen::RowVectorXd mean;
   const Eigen::MatrixXd A = centred(mean);
-  // The exact SVD A = U S V^T in double: A A^T = U S^2 U^T (a scans x scans
-  // matrix, eigenvalues ascending), then V = A^T U S^-1, largest first.
+  // The exact top of the SVD A = U S V^T in double: A A^T = U S^2 U^T (a
+  // scans x scans matrix, eigenvalues ascending), then v_j = A^T u_j / s_j.
   const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(A * A.transpose());
   ASSERT_EQ(eig.info(), Eigen::Success);
-  const Index scans = A.rows();
-  Eigen::VectorXd singular(scans);
-  Eigen::MatrixXd V = Eigen::MatrixXd::Zero(A.cols(), scans);
-  for (Index j = 0; j < scans; ++j) {
-    singular[j] = std::sqrt(std::max(0.0, eig.eigenvalues()[scans - 1 - j]));
-    if (singular[j] > 0) V.col(j) = A.transpose() * eig.eigenvectors().col(scans - 1 - j) / singular[j];
+  ASSERT_GE(A.rows(), 5);
+  Eigen::VectorXd singular(5);
+  Eigen::MatrixXd V(A.cols(), 5);
+  for (Index j = 0; j < 5; ++j) {
+    const Index k = A.rows() - 1 - j;
+    singular[j] = std::sqrt(eig.eigenvalues()[k]);
+    V.col(j) = A.transpose() * eig.eigenvectors().col(k) / singular[j];
   }
   ASSERT_EQ(r.scans, size_t(A.rows()));
   ASSERT_EQ(r.model.identity.rows(), 5);
@@ -88,8 +90,7 @@ TEST_F(Baselines, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
     EXPECT_GT(cosine, 1 - 1e-6) << "mode " << j;
     EXPECT_NEAR(v.norm(), sd, 1e-4 * sd) << "mode " << j;
   }
-  const double variance = singular.squaredNorm();
-  EXPECT_NEAR(r.explainedFraction, singular.head(5).squaredNorm() / variance, 1e-6);
+  EXPECT_NEAR(r.explainedFraction, singular.squaredNorm() / A.squaredNorm(), 1e-6);  // the total: sum of all s^2
   // the file: readLinearShapeModel gives it back
   writeLinearShapeModel(dir_->file("pca.safetensors"), r.model);
   EXPECT_TRUE(isLinearModelFile(dir_->file("pca.safetensors")));
