@@ -927,14 +927,14 @@ Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const M
 
 template <class T>
 T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
-                  const ChunkOptions& options, Workspace<T>* workspace) {
+                  const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss kind) {
   if (grad.values.size() != params.values.size()) throw ShapeError("lossAndGradient: gradient buffer size mismatch");
   ArenaFor<T> a(params.config(), workspace);
   Arena<T>& ar = *a.arena;
   const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
   std::vector<Mat<T>> dcode;
   const T loss = decoderTrain(params, DecoderCodes<T>::global(run.code), sample.decoderPositions, sample.decoderOffsets,
-                              grad.data(), &dcode, weight, options, ar);
+                              grad.data(), &dcode, weight, options, ar, kind);
   encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, RowVec<T>(dcode[0].row(0)), grad.data(),
                   options, ar);
   return loss;
@@ -1028,7 +1028,7 @@ template <class T>
 DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
                                                 const Mat<T>& blendweights, Parameters<T>& grad, T weight,
                                                 T expressionWeight, const ChunkOptions& options,
-                                                Workspace<T>* workspace) {
+                                                Workspace<T>* workspace, DecoderLoss kind) {
   const ModelConfig& c = params.config();
   const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
   if (S < 1) throw ShapeError("disentangled loss: no scans");
@@ -1051,7 +1051,7 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
     std::vector<Mat<T>> cg;
     out.reconstruction += decoderLossAndGradient(params, DecoderCodes<T>::global(code), scans[size_t(s)].decoderPositions,
                                                  scans[size_t(s)].decoderOffsets, &grad, &cg, weight, options,
-                                                 workspace);
+                                                 workspace, kind);
     dIdentity += cg[0].row(0).head(Cid);
     dX.row(s) = cg[0].row(0).tail(Ce);
   }
@@ -1100,7 +1100,7 @@ double decoderForwardFlops(const ModelConfig& c, Index points) {
   template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&,        \
                             Workspace<T>*);                                                                          \
   template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T, const ChunkOptions&, \
-                                Workspace<T>*);                                                                      \
+                                Workspace<T>*, DecoderLoss);                                                         \
   template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \
                                        Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*,   \
                                        DecoderLoss);                                                                 \
@@ -1112,7 +1112,7 @@ double decoderForwardFlops(const ModelConfig& c, Index points) {
   template struct DisentangledLoss<T>;                                                                               \
   template DisentangledLoss<T> disentangledLossAndGradient<T>(const Parameters<T>&, const std::vector<ShapeSample<T>>&, \
                                                               const Mat<T>&, Parameters<T>&, T, T, const ChunkOptions&, \
-                                                              Workspace<T>*);
+                                                              Workspace<T>*, DecoderLoss);
 ST_INSTANTIATE(float)
 ST_INSTANTIATE(double)
 #undef ST_INSTANTIATE

@@ -85,18 +85,19 @@ struct ShapeSample {
   Mat<T> decoderPositions, decoderOffsets;  ///< Nd x 3
 };
 
-/// Reconstruction loss: mean over decoder points and coordinates of the squared
-/// difference of normalised offsets (raw decoder output vs offset / offset_scale).
-/// Adds weight * dLoss/dParams to grad (same layout) and returns the loss.
+/// The losses on normalised offsets r = raw decoder output - offset / offset_scale:
+///  - MeanSquared: mean over points and coordinates of r^2 (the default training loss);
+///  - MeanDistance: mean over points of sqrt(|r|^2 + 1e-12) (times offset_scale: the
+///    mean per-point distance, the error `evaluate` reports; what code fitting minimises).
+enum class DecoderLoss { MeanSquared, MeanDistance };
+
+/// Reconstruction loss of the encoder + decoder on one shape (`loss`, mean
+/// squared by default). Adds weight * dLoss/dParams to grad (same layout) and
+/// returns the loss.
 template <class T>
 T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
-                  const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
-
-/// The decoder-only losses, on normalised offsets r = raw output - offset / offset_scale:
-///  - MeanSquared: mean over points and coordinates of r^2 (the training loss);
-///  - MeanDistance: mean over points of sqrt(|r|^2 + 1e-12) (times offset_scale: the
-///    mean per-point distance; what code fitting minimises).
-enum class DecoderLoss { MeanSquared, MeanDistance };
+                  const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
+                  DecoderLoss loss = DecoderLoss::MeanSquared);
 
 /// The decoder loss with given codes instead of the encoder. Adds weight * gradients
 /// to paramGrad (if not null) and to codeGrad (if not null; resized like codes.tables).
@@ -148,7 +149,8 @@ template <class T>
 DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
                                                 const Mat<T>& blendweights, Parameters<T>& grad, T weight,
                                                 T expressionWeight, const ChunkOptions& options = {},
-                                                Workspace<T>* workspace = nullptr);
+                                                Workspace<T>* workspace = nullptr,
+                                                DecoderLoss loss = DecoderLoss::MeanSquared);
 
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.

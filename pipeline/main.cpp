@@ -502,6 +502,8 @@ std::vector<Command> commands() {
                 {"--warmup", "N", "linear warm-up steps (default 100)", false},
                 {"--lr-half-life", "N", "the rate halves every N steps after warm-up (default 3000)", false},
                 {"--weight-decay", "W", "AdamW decoupled weight decay on matrices (default 0)", false},
+                {"--loss", "squared|distance", "mean squared offset error, or mean per-point distance (default squared)",
+                 false},
                 {"--val-every", "N", "validate every N steps (default 100; also at the first and last)", false},
                 {"--val-scans", "N", "validation scans used during training (default 32; the last step uses all; 0: all)",
                  false},
@@ -540,6 +542,10 @@ std::vector<Command> commands() {
                  o.warmup = toLong(a, "--warmup", o.warmup);
                  o.lrHalfLife = toDouble(a, "--lr-half-life", o.lrHalfLife);
                  o.weightDecay = toDouble(a, "--weight-decay", o.weightDecay);
+                 const std::string loss = a.count("--loss") ? get(a, "--loss") : "squared";
+                 if (loss != "squared" && loss != "distance")
+                   throw UsageError("--loss must be squared or distance, not '" + loss + "'");
+                 o.distanceLoss = loss == "distance";
                  o.valEvery = toLong(a, "--val-every", o.valEvery);
                  o.valScans = toLong(a, "--val-scans", o.valScans);
                  o.patience = toLong(a, "--patience", o.patience);

@@ -18,6 +18,9 @@
 #include <optional>
 #include <sstream>
 
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
 #include "io/atomic_file.h"
 #include "io/dataset_store.h"
 #include "io/model_file.h"
@@ -115,6 +118,9 @@ struct Batch {
 constexpr size_t kScansPerSubject = 2;
 /// Weight of the encoder's expression-estimate term (engine: disentangledLossAndGradient).
 constexpr float kExpressionWeight = 1.0f;
+/// Gradient groups of a step (see Trainer::trainStep): fixed, so that the sum
+/// order, and with it every weight, does not depend on the thread count.
+constexpr size_t kGradientGroups = 8;
 
 struct Report {
   long step = 0;  ///< steps completed after this one (1-based)
@@ -186,8 +192,11 @@ class Trainer {
   bool valIsTrain_ = false;
   std::unique_ptr<AdamW<float>> adam_;
   Parameters<float> grad_;
-  Workspace<float> ws_;
+  Workspace<float> ws_;                      // validation
+  std::vector<Parameters<float>> groupGrad_;  // per gradient group of a step
+  std::vector<Workspace<float>> groupWs_;
   ChunkOptions chunk_;
+  DecoderLoss lossKind_ = DecoderLoss::MeanSquared;
   long startStep_ = 0, done_ = 0;
   double bestVal_ = -1;
   long sinceBest_ = 0;
@@ -339,6 +348,7 @@ void Trainer::setUp() {
   }
   grad_ = Parameters<float>(model_.params.layout);
   chunk_.chunk = o_.chunk;
+  lossKind_ = o_.distanceLoss ? DecoderLoss::MeanDistance : DecoderLoss::MeanSquared;
 
   // Per topology: canonical rows, the encoder set and how to fill it.
   const Index S = Index(model_.samples->face.size());
@@ -390,9 +400,12 @@ void Trainer::setUp() {
   // a batch's points, and with --vary-sampling the whole scan an area-uniform decoder set is read from
   const double perBatch = double(o_.batch) * double(o_.encoderSamples + o_.decoderPoints) * 6 * 4 +
                           (o_.varySampling ? double(maxRows) * 12 : 0.0);
+  // per gradient group of a step: its engine workspace and its gradient buffer
+  const double groups = double(std::min(size_t(std::max(o_.batch, 1L)), kGradientGroups));
   const double engine = double(o_.encoderSamples + o_.decoderPoints) * double(c.width) * 4 *
                         double(c.encoderBlocks + c.decoderBlocks);
-  double fixed = engine + 4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
+  double fixed = groups * (engine + 4.0 * double(model_.params.values.size())) +
+                 4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
   fixed += double(main.canonical.faces.size()) * 4 * 2;
   if (o_.memoryLimitMiB > 0) {
@@ -446,6 +459,7 @@ Json Trainer::trainingMeta(const CheckpointState& s) const {
               {"lr_half_life", o_.lrHalfLife},
               {"weight_decay", o_.weightDecay},
               {"vary_sampling", o_.varySampling},
+              {"loss", o_.distanceLoss ? "distance" : "squared"},
               {"store", storeFingerprint_},
               {"best_val_mm", s.bestVal},
               {"validations_since_best", s.sinceBest}};
@@ -481,6 +495,10 @@ void Trainer::loadCheckpoint(const std::string& path) {
   if (j.value("vary_sampling", false) != o_.varySampling)  // absent in checkpoints from before the option: off
     throw ValueError(path + ": the checkpoint was trained " + (o_.varySampling ? "without" : "with") +
                      " --vary-sampling (resume with the same options, or start a new --checkpoint-dir)");
+  const std::string loss = o_.distanceLoss ? "distance" : "squared";
+  if (j.value("loss", std::string("squared")) != loss)  // absent in checkpoints from before the option: squared
+    throw ValueError(path + ": the checkpoint was trained with --loss " + j.value("loss", std::string("squared")) +
+                     ", not " + loss + " (resume with the same options, or start a new --checkpoint-dir)");
   if (j.at("store") != storeFingerprint_)
     throw ValueError(path + ": the checkpoint was trained on a different store than " + o_.data);
   const size_t P = m.params.values.size();
@@ -766,23 +784,47 @@ Report Trainer::trainStep(Batch&& b) {
     r.skipped = true;  // in flight when the run was told to stop: not trained
     return r;
   }
-  std::fill(grad_.values.begin(), grad_.values.end(), 0.0f);
-  double loss = 0;
+  // The step's units (scans; subjects when disentangled) in kGradientGroups
+  // contiguous groups, each accumulated serially in its own gradient buffer
+  // and workspace, the groups in parallel (a step's scans are mostly too small
+  // for the engine's tiles to spread), then summed in group order: the same
+  // arithmetic whatever the thread count.
   const float w = 1.0f / float(b.shapes.size());
-  if (o_.disentangle) {  // per subject: the shared identity, the blend weights' expression code
-    size_t first = 0;
-    for (const size_t n : b.groups) {
-      const std::vector<ShapeSample<float>> group(b.shapes.begin() + long(first), b.shapes.begin() + long(first + n));
-      const DisentangledLoss<float> l =
-          disentangledLossAndGradient(model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))),
-                                      grad_, w, kExpressionWeight, chunk_, &ws_);
-      loss += double(l.reconstruction) * w;  // reported like plain training's loss
-      first += n;
+  std::vector<size_t> unitFirst{0};  // unit u: shapes [unitFirst[u], unitFirst[u + 1])
+  if (o_.disentangle)
+    for (const size_t n : b.groups) unitFirst.push_back(unitFirst.back() + n);
+  else
+    for (size_t i = 0; i < b.shapes.size(); ++i) unitFirst.push_back(i + 1);
+  const size_t units = unitFirst.size() - 1, groups = std::min(units, kGradientGroups);
+  while (groupGrad_.size() < groups) groupGrad_.emplace_back(model_.params.layout);
+  while (groupWs_.size() < groups) groupWs_.emplace_back();
+  std::vector<double> groupLoss(groups, 0.0);
+  tbb::parallel_for(size_t(0), groups, [&](size_t g) {
+    Parameters<float>& grad = groupGrad_[g];
+    std::fill(grad.values.begin(), grad.values.end(), 0.0f);
+    for (size_t u = g * units / groups; u < (g + 1) * units / groups; ++u) {
+      const size_t first = unitFirst[u], n = unitFirst[u + 1] - first;
+      if (o_.disentangle) {  // per subject: the shared identity, the blend weights' expression code
+        const std::vector<ShapeSample<float>> group(b.shapes.begin() + long(first), b.shapes.begin() + long(first + n));
+        const DisentangledLoss<float> l = disentangledLossAndGradient(
+            model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w,
+            kExpressionWeight, chunk_, &groupWs_[g], lossKind_);
+        groupLoss[g] += double(l.reconstruction) * w;  // reported like plain training's loss
+      } else {
+        groupLoss[g] += double(lossAndGradient(model_.params, b.shapes[first], grad, w, chunk_, &groupWs_[g], lossKind_)) * w;
+      }
     }
-  } else {
-    for (const ShapeSample<float>& s : b.shapes)
-      loss += double(lossAndGradient(model_.params, s, grad_, w, chunk_, &ws_)) * w;
-  }
+  });
+  double loss = 0;
+  for (const double l : groupLoss) loss += l;
+  const size_t P = grad_.values.size();
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, P, 16384), [&](const tbb::blocked_range<size_t>& r) {
+    for (size_t i = r.begin(); i < r.end(); ++i) {
+      float s = groupGrad_[0].values[i];
+      for (size_t g = 1; g < groups; ++g) s += groupGrad_[g].values[i];
+      grad_.values[i] = s;
+    }
+  });
   if (!std::isfinite(loss) ||
       !std::all_of(grad_.values.begin(), grad_.values.end(), [](float g) { return std::isfinite(g); }))
     throw ValueError("training diverged at step " + std::to_string(r.step) + " (non-finite loss or gradient): lower --lr");
@@ -847,10 +889,10 @@ TrainResult Trainer::run() {
   if (!o_.quiet)
     std::fprintf(stderr,
                  "train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
-                 "points) per step, %zu in flight; steps %ld..%ld\n",
+                 "points) per step, %s loss, %zu in flight; steps %ld..%ld\n",
                  train_.size(), val_.size(), valIsTrain_ ? "training (no val split)" : "validation",
-                 store_.topologies().size(), o_.batch, long(model_.samples->face.size()), o_.decoderPoints, inFlight_,
-                 startStep_ + 1, o_.steps);
+                 store_.topologies().size(), o_.batch, long(model_.samples->face.size()), o_.decoderPoints,
+                 o_.distanceLoss ? "mean-distance" : "mean-squared", inFlight_, startStep_ + 1, o_.steps);
   TrainResult res;
   Report last;
   StepGraphStats stats;

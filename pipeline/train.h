@@ -41,6 +41,9 @@ struct TrainOptions {
   long warmup = 100;
   double lrHalfLife = 3000;      ///< steps
   double weightDecay = 0;
+  /// The training loss on normalised offsets: false, the mean squared difference
+  /// per coordinate; true, the mean per-point distance (what `evaluate` reports).
+  bool distanceLoss = false;
   long valEvery = 100;
   long valScans = 32;            ///< validation scans used during training (0: all)
   long checkpointEvery = 100;

@@ -39,19 +39,28 @@ TEST(Network, FullGradientMatchesFiniteDifferences) {
   const ShapeSample<double> s = randomSample(9, 11, 100);
   ChunkOptions opt;
   opt.chunk = 4;  // several tiles in every pass
-  Parameters<double> g(p.layout);
-  lossAndGradient(p, s, g, 1.0, opt);
-  auto f = [&] {
-    Parameters<double> scratch(p.layout);
-    return lossAndGradient(p, s, scratch, 0.0, opt);
-  };
-  // h = 1e-5: with 1e-4 the stencil (+-2h) moves one of the style MLP's ReLUs across its kink
-  const std::vector<double> num = numericGradient(f, p.values.data(), p.values.size(), 1e-5);
-  for (const TensorSlot& t : p.layout->tensors()) {
-    const double e = relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9);
-    EXPECT_LT(e, 1e-6) << t.name;
+  for (DecoderLoss kind : {DecoderLoss::MeanSquared, DecoderLoss::MeanDistance}) {
+    Parameters<double> g(p.layout);
+    lossAndGradient<double>(p, s, g, 1.0, opt, nullptr, kind);
+    auto f = [&] {
+      Parameters<double> scratch(p.layout);
+      return lossAndGradient<double>(p, s, scratch, 0.0, opt, nullptr, kind);
+    };
+    // h = 1e-5: with 1e-4 the stencil (+-2h) moves one of the style MLP's ReLUs across its kink
+    const std::vector<double> num = numericGradient(f, p.values.data(), p.values.size(), 1e-5);
+    for (const TensorSlot& t : p.layout->tensors()) {
+      const double e = relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9);
+      EXPECT_LT(e, 1e-6) << t.name << (kind == DecoderLoss::MeanDistance ? " (distance)" : " (squared)");
+    }
+    EXPECT_LT(relativeError(g.values.data(), num.data(), num.size()), 1e-7);
   }
-  EXPECT_LT(relativeError(g.values.data(), num.data(), num.size()), 1e-7);
+  // the distance loss is the mean per-point distance of the reconstruction, in normalised units
+  Parameters<double> scratch(p.layout);
+  const double dist = lossAndGradient<double>(p, s, scratch, 0.0, opt, nullptr, DecoderLoss::MeanDistance);
+  DecoderCodes<double> codes;
+  codes.tables = {MatD(encode(p, s.encoderPositions, s.encoderOffsets, opt))};
+  const MatD r = (decode(p, codes, s.decoderPositions, opt) - s.decoderOffsets) / p.config().offsetScale;
+  EXPECT_NEAR(dist, r.rowwise().norm().mean(), 1e-9);
 }
 
 TEST(Network, CodeGradientsForGlobalMixedAndLocalCodes) {

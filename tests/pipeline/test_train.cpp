@@ -251,6 +251,25 @@ TEST_F(Train, DeterministicAndIndependentOfTheThreadCount) {
   other.seed = 5;
   runTrain(other);
   EXPECT_NE(weights(local.file("a.safetensors")), weights(local.file("d.safetensors")));
+  // more scans per step than gradient groups (uneven groups), and the distance loss: still thread-independent
+  auto wide = [&](const std::string& out) {
+    TrainOptions o = options(out, 3);
+    o.batch = 11;
+    o.encoderSamples = 40;
+    o.decoderPoints = 60;
+    o.distanceLoss = true;
+    return o;
+  };
+  runTrain(wide("e.safetensors"));
+  {
+    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+    runTrain(wide("f.safetensors"));
+  }
+  EXPECT_EQ(weights(local.file("e.safetensors")), weights(local.file("f.safetensors")));
+  TrainOptions squared = wide("g.safetensors");
+  squared.distanceLoss = false;
+  runTrain(squared);
+  EXPECT_NE(weights(local.file("e.safetensors")), weights(local.file("g.safetensors")));
 }
 
 TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
@@ -496,6 +515,11 @@ TEST_F(Train, RejectsMismatchedResumeAndBadOptions) {
   other.resume = true;
   other.batch = 2;
   expectThrowContaining<ValueError>([&] { runTrain(other); }, "--batch 2 differs from the checkpoint's 3");
+  TrainOptions otherLoss = options("m2.safetensors", 8);
+  otherLoss.checkpointDir = local.file("ck");
+  otherLoss.resume = true;
+  otherLoss.distanceLoss = true;
+  expectThrowContaining<ValueError>([&] { runTrain(otherLoss); }, "trained with --loss squared, not distance");
   TrainOptions tight = options("m3.safetensors", 4);
   tight.memoryLimitMiB = 8;
   expectThrowContaining<ValueError>([&] { runTrain(tight); }, "--memory-limit 8 MiB is below");
