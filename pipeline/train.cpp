@@ -818,15 +818,18 @@ Report Trainer::trainStep(Batch&& b) {
   double loss = 0;
   for (const double l : groupLoss) loss += l;
   const size_t P = grad_.values.size();
+  std::atomic<bool> finite{true};
   tbb::parallel_for(tbb::blocked_range<size_t>(0, P, 16384), [&](const tbb::blocked_range<size_t>& r) {
+    bool ok = true;
     for (size_t i = r.begin(); i < r.end(); ++i) {
       float s = groupGrad_[0].values[i];
       for (size_t g = 1; g < groups; ++g) s += groupGrad_[g].values[i];
       grad_.values[i] = s;
+      ok = ok && std::isfinite(s);
     }
+    if (!ok) finite = false;
   });
-  if (!std::isfinite(loss) ||
-      !std::all_of(grad_.values.begin(), grad_.values.end(), [](float g) { return std::isfinite(g); }))
+  if (!std::isfinite(loss) || !finite)
     throw ValueError("training diverged at step " + std::to_string(r.step) + " (non-finite loss or gradient): lower --lr");
   r.lr = learningRate(b.step);
   adam_->step(model_.params, grad_, r.lr);
