@@ -1,9 +1,6 @@
 // AdamW with bias correction and decoupled weight decay (Loshchilov & Hutter),
 // over a flat parameter buffer. Weight decay applies to matrices only.
 #pragma once
-#include <tbb/blocked_range.h>
-#include <tbb/parallel_for.h>
-
 #include <cmath>
 #include <vector>
 
@@ -41,18 +38,12 @@ class AdamW {
     const T decay = T(rate * options_.weightDecay);
     T* p = params.data();
     const T* g = grad.data();
-    T* m = m_.data();
-    T* v = v_.data();
-    const unsigned char* d = decay_.data();
-    // element-wise, so the same result for any split over threads
-    tbb::parallel_for(tbb::blocked_range<size_t>(0, m_.size(), 32768), [&](const tbb::blocked_range<size_t>& r) {
-      for (size_t i = r.begin(); i < r.end(); ++i) {
-        m[i] = b1 * m[i] + (T(1) - b1) * g[i];
-        v[i] = b2 * v[i] + (T(1) - b2) * g[i] * g[i];
-        if (d[i]) p[i] -= decay * p[i];
-        p[i] -= stepSize * m[i] / (std::sqrt(v[i] * invC2) + eps);
-      }
-    });
+    for (size_t i = 0; i < m_.size(); ++i) {
+      m_[i] = b1 * m_[i] + (T(1) - b1) * g[i];
+      v_[i] = b2 * v_[i] + (T(1) - b2) * g[i] * g[i];
+      if (decay_[i]) p[i] -= decay * p[i];
+      p[i] -= stepSize * m_[i] / (std::sqrt(v_[i] * invC2) + eps);
+    }
   }
 
   long steps() const { return t_; }

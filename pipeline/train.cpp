@@ -811,7 +811,8 @@ Report Trainer::trainStep(Batch&& b) {
             kExpressionWeight, chunk_, &groupWs_[g], lossKind_);
         groupLoss[g] += double(l.reconstruction) * w;  // reported like plain training's loss
       } else {
-        groupLoss[g] += double(lossAndGradient(model_.params, b.shapes[first], grad, w, chunk_, &groupWs_[g], lossKind_)) * w;
+        const float l = lossAndGradient(model_.params, b.shapes[first], grad, w, chunk_, &groupWs_[g], lossKind_);
+        groupLoss[g] += double(l) * w;
       }
     }
   });
