@@ -492,6 +492,8 @@ std::vector<Command> commands() {
                {{"--data", "STORE", "the dataset store written by prepare", true},
                 {"--out", "M.safetensors", "the trained model (and M.curves.svg beside it)", true},
                 {"--config", "C.json", "model architecture (MODEL-SPEC keys; default w 64, 4 + 4 blocks, code 64)", false},
+                {"--init", "M.safetensors", "start from this model's weights (fine-tuning; same canonical surface)",
+                 false},
                 {"--steps", "N", "training steps (default 2000)", false},
                 {"--time-limit", "SECONDS", "stop after this long (then validate and write the model)", false},
                 {"--seed", "S", "seed of the weights, samples and batches (default 0)", false},
@@ -527,6 +529,7 @@ std::vector<Command> commands() {
                  o.data = get(a, "--data");
                  o.out = get(a, "--out");
                  o.config = get(a, "--config");
+                 o.init = get(a, "--init");
                  o.checkpointDir = get(a, "--checkpoint-dir");
                  o.logJson = get(a, "--log-json");
                  o.steps = toLong(a, "--steps", o.steps);

@@ -300,7 +300,35 @@ void Trainer::setUp() {
       std::fprintf(stderr, "train: no checkpoint in %s, starting at step 0\n", o_.checkpointDir.c_str());
   }
   const io::StoreTopology& main = store_.topologies()[0];
-  if (!checkpoint) {
+  if (!checkpoint && !o_.init.empty()) {
+    // Fine-tuning: the model's weights, config, normalisation and canonical surface; a fresh optimizer.
+    if (!o_.config.empty()) throw ValueError("--config and --init exclude each other (the model fixes the architecture)");
+    model_ = io::loadModel(o_.init);
+    if (model_.canonical.vertices.rows() != main.canonical.vertices.rows() ||
+        model_.canonical.faces.rows() != main.canonical.faces.rows())
+      throw ValueError(o_.init + ": its canonical surface (" + std::to_string(model_.canonical.vertices.rows()) +
+                       " vertices, " + std::to_string(model_.canonical.faces.rows()) + " triangles) is not the store's (" +
+                       std::to_string(main.canonical.vertices.rows()) + ", " +
+                       std::to_string(main.canonical.faces.rows()) + ")");
+    const double gap = (model_.canonical.vertices - main.canonical.vertices).cwiseAbs().maxCoeff();
+    const double extent = (main.canonical.vertices.colwise().maxCoeff() - main.canonical.vertices.colwise().minCoeff())
+                              .cwiseAbs()
+                              .maxCoeff();
+    if (!(gap <= 1e-4 * std::max(extent, 1.0)))
+      throw ValueError(o_.init + ": its canonical surface differs from the store's (vertices up to " +
+                       std::to_string(gap) + " " + store_.units() + " apart)");
+    if (!model_.samples || Index(model_.samples->face.size()) != o_.encoderSamples) {
+      const SurfaceSamples s =
+          poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
+      model_.samples = io::EncoderSamples{s.face, s.barycentric};
+    }
+    model_.codeDistribution.reset();
+    adam_ = std::make_unique<AdamW<float>>(*model_.params.layout, AdamWOptions{o_.learningRate, 0.9, 0.999, 1e-8,
+                                                                               o_.weightDecay});
+    if (!o_.quiet)
+      std::fprintf(stderr, "train: starting from the weights of %s (%ld encoder samples)\n", o_.init.c_str(),
+                   long(model_.samples->face.size()));
+  } else if (!checkpoint) {
     ModelConfig defaults;
     const io::StoreNormalisation& n = store_.normalisation();
     for (int k = 0; k < 3; ++k) defaults.positionCenter[size_t(k)] = n.positionCenter[k];
@@ -336,11 +364,12 @@ void Trainer::setUp() {
   } else if (!o_.quiet) {
     std::fprintf(stderr, "train: resuming from %s at step %ld\n", checkpoint->c_str(), startStep_);
   }
+  const std::string source = checkpoint ? *checkpoint : o_.init;  // where the model came from, if not fresh
   if (model_.config().disentangled() != o_.disentangle)
-    throw ValueError(std::string("the checkpoint's model is ") + (o_.disentangle ? "not " : "") +
-                     "disentangled; resume it " + (o_.disentangle ? "without" : "with") + " --disentangle");
+    throw ValueError(source + ": the model is " + (o_.disentangle ? "not " : "") + "disentangled; train it " +
+                     (o_.disentangle ? "without" : "with") + " --disentangle");
   if (o_.disentangle && model_.expressionNames != expressionNames)
-    throw ValueError(o_.data + ": the store's blend-weight names differ from the checkpoint's");
+    throw ValueError(o_.data + ": the store's blend-weight names differ from those of " + source);
   if (!o_.config.empty() && checkpoint) {
     const ModelConfig c = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, model_.config());
     if (io::configToJson(c) != io::configToJson(model_.config()))

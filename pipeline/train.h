@@ -30,6 +30,9 @@ namespace st::pipeline {
 
 struct TrainOptions {
   std::string data, out, config, checkpointDir, logJson;
+  /// Start from this model's weights (fine-tuning) instead of a fresh model; a fresh
+  /// optimizer and step 0. A checkpoint found by --resume takes precedence.
+  std::string init;
   long steps = 2000;
   double timeLimit = 0;  ///< seconds; 0: none
   uint64_t seed = 0;

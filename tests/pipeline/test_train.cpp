@@ -313,7 +313,7 @@ TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
   mixed.batch = 4;
   mixed.checkpointDir = local.file("ck");
   mixed.resume = true;
-  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "resume it with --disentangle");
+  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "the model is disentangled; train it with --disentangle");
 }
 
 TEST_F(Train, LearnsAndLogsValidation) {
@@ -504,6 +504,47 @@ TEST_F(Train, EarlyStoppingAfterPatienceValidations) {
   const std::string log = io::readWholeFile(o.logJson);
   EXPECT_NE(log.find("\"restored_best\":true"), std::string::npos);
   EXPECT_TRUE(fs::exists(o.out));
+}
+
+TEST_F(Train, InitStartsFromTheModelsWeightsAndFineTunes) {
+  const TrainResult base = runTrain(options("base.safetensors", 10));
+  // a vanishing learning rate: the weights stay the model's, bit for bit, and so does its validation error
+  TrainOptions keep = options("kept.safetensors", 1);
+  keep.config.clear();
+  keep.init = local.file("base.safetensors");
+  keep.learningRate = 1e-30;
+  keep.warmup = 0;
+  const TrainResult kept = runTrain(keep);
+  EXPECT_EQ(weights(local.file("base.safetensors")), weights(local.file("kept.safetensors")));
+  EXPECT_EQ(base.finalValMm, kept.finalValMm);
+  EXPECT_EQ(io::loadModel(local.file("base.safetensors")).samples->face,
+            io::loadModel(local.file("kept.safetensors")).samples->face);  // the same sample count: its samples
+  // fine-tuning at the usual rate goes on learning from there
+  TrainOptions tune = options("tuned.safetensors", 10);
+  tune.config.clear();
+  tune.init = local.file("base.safetensors");
+  const TrainResult tuned = runTrain(tune);
+  EXPECT_LT(tuned.finalValMm, base.finalValMm);
+  // another sample count: fresh samples of that count
+  TrainOptions fewer = options("fewer.safetensors", 1);
+  fewer.config.clear();
+  fewer.init = local.file("base.safetensors");
+  fewer.encoderSamples = 100;
+  runTrain(fewer);
+  EXPECT_EQ(io::loadModel(local.file("fewer.safetensors")).samples->face.size(), 100u);
+  // refused: an architecture beside the model's, and a model of another canonical surface
+  TrainOptions both = options("both.safetensors", 1);
+  both.init = local.file("base.safetensors");
+  expectThrowContaining<ValueError>([&] { runTrain(both); }, "--config and --init exclude each other");
+  io::Model moved = io::loadModel(local.file("base.safetensors"));
+  moved.canonical.vertices *= 1.1f;
+  io::saveModel(local.file("moved.safetensors"), moved);
+  TrainOptions other = options("other.safetensors", 1);
+  other.config.clear();
+  other.init = local.file("moved.safetensors");
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "moved.safetensors: its canonical surface differs");
+  EXPECT_FALSE(fs::exists(local.file("both.safetensors")));
+  EXPECT_FALSE(fs::exists(local.file("other.safetensors")));
 }
 
 TEST_F(Train, RejectsMismatchedResumeAndBadOptions) {
