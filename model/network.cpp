@@ -1028,10 +1028,13 @@ template <class T>
 DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
                                                 const Mat<T>& blendweights, Parameters<T>& grad, T weight,
                                                 T expressionWeight, const ChunkOptions& options,
-                                                Workspace<T>* workspace, DecoderLoss kind) {
+                                                Workspace<T>* workspace, DecoderLoss kind,
+                                                const RowVec<T>* tableIdentity, RowVec<T>* tableGrad) {
   const ModelConfig& c = params.config();
   const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
   if (S < 1) throw ShapeError("disentangled loss: no scans");
+  if (bool(tableIdentity) != bool(tableGrad) || (tableIdentity && (tableIdentity->size() != Cid || tableGrad->size() != Cid)))
+    throw ShapeError("disentangled loss: the table identity and its gradient need " + std::to_string(Cid) + " entries");
   if (blendweights.rows() != S)
     throw ShapeError("disentangled loss: " + std::to_string(blendweights.rows()) + " rows of blend weights for " +
                      std::to_string(S) + " scans");
@@ -1040,7 +1043,7 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
   Mat<T> Z(S, c.codeSize);
   for (Index s = 0; s < S; ++s)
     Z.row(s) = encode(params, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, options, workspace);
-  const RowVec<T> identity = Z.leftCols(Cid).colwise().mean();
+  const RowVec<T> identity = tableIdentity ? *tableIdentity : RowVec<T>(Z.leftCols(Cid).colwise().mean());
   DisentangledLoss<T> out;
   Mat<T> dX = Mat<T>::Zero(S, Ce);
   RowVec<T> dIdentity = RowVec<T>::Zero(Cid);
@@ -1059,12 +1062,42 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
     const RowVec<T> miss = Z.row(s).tail(Ce) - X.row(s);
     out.expression += expressionWeight * miss.squaredNorm() / T(Ce);
     RowVec<T> dz(c.codeSize);
-    dz.head(Cid) = dIdentity / T(S);
+    if (tableIdentity) {  // the encoder estimates the table's identity; the decoder's gradient goes to the table
+      const RowVec<T> off = Z.row(s).head(Cid) - identity;
+      out.identity += expressionWeight * off.squaredNorm() / T(Cid);
+      dz.head(Cid) = (weight * T(2) * expressionWeight / T(Cid)) * off;
+    } else {
+      dz.head(Cid) = dIdentity / T(S);
+    }
     dz.tail(Ce) = (weight * T(2) * expressionWeight / T(Ce)) * miss;
     encoderGradient(params, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, dz, grad, T(1), options,
                     workspace);
   }
   expressionCodesBackward(params, blendweights, dX, grad, T(1));
+  if (tableGrad) *tableGrad += dIdentity;
+  return out;
+}
+
+template <class T>
+TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, const RowVec<T>& tableCode,
+                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, T encoderWeight,
+                                  const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss kind) {
+  const Index C = params.config().codeSize;
+  if (grad.values.size() != params.values.size()) throw ShapeError("tableLossAndGradient: gradient buffer size mismatch");
+  if (tableCode.size() != C || tableGrad.size() != C)
+    throw ShapeError("tableLossAndGradient: the table code and its gradient need " + std::to_string(C) + " entries");
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
+  std::vector<Mat<T>> dcode;
+  TableLoss<T> out;
+  out.reconstruction = decoderTrain(params, DecoderCodes<T>::global(tableCode), sample.decoderPositions,
+                                    sample.decoderOffsets, grad.data(), &dcode, weight, options, ar, kind);
+  tableGrad += dcode[0].row(0);
+  const RowVec<T> miss = run.code - tableCode;
+  out.encoder = encoderWeight * miss.squaredNorm() / T(C);
+  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run,
+                  RowVec<T>((weight * T(2) * encoderWeight / T(C)) * miss), grad.data(), options, ar);
   return out;
 }
 
@@ -1112,7 +1145,11 @@ double decoderForwardFlops(const ModelConfig& c, Index points) {
   template struct DisentangledLoss<T>;                                                                               \
   template DisentangledLoss<T> disentangledLossAndGradient<T>(const Parameters<T>&, const std::vector<ShapeSample<T>>&, \
                                                               const Mat<T>&, Parameters<T>&, T, T, const ChunkOptions&, \
-                                                              Workspace<T>*, DecoderLoss);
+                                                              Workspace<T>*, DecoderLoss, const RowVec<T>*,         \
+                                                              RowVec<T>*);                                          \
+  template TableLoss<T> tableLossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, const RowVec<T>&,       \
+                                                Parameters<T>&, RowVec<T>&, T, T, const ChunkOptions&, Workspace<T>*, \
+                                                DecoderLoss);
 ST_INSTANTIATE(float)
 ST_INSTANTIATE(double)
 #undef ST_INSTANTIATE

@@ -141,16 +141,42 @@ RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identit
 ///    expression code; this term's gradient does not reach the expression MLP
 ///    (it is the target there).
 /// Adds weight * the gradient of reconstruction + expression to grad.
+///
+/// With a code table (train --code-table): `tableIdentity` (1 x C_id) is the
+/// subject's learned identity, used instead of the encoders' mean; the
+/// encoders' identity parts are trained towards it with the same weight as
+/// the expression estimate (mean squared difference; the table entry is the
+/// target there), and weight * d(reconstruction)/d(tableIdentity) is added to
+/// *tableGrad. `identity` reports that estimate term.
 template <class T>
 struct DisentangledLoss {
-  T reconstruction = 0, expression = 0;
+  T reconstruction = 0, expression = 0, identity = 0;
 };
 template <class T>
 DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
                                                 const Mat<T>& blendweights, Parameters<T>& grad, T weight,
                                                 T expressionWeight, const ChunkOptions& options = {},
                                                 Workspace<T>* workspace = nullptr,
-                                                DecoderLoss loss = DecoderLoss::MeanSquared);
+                                                DecoderLoss loss = DecoderLoss::MeanSquared,
+                                                const RowVec<T>* tableIdentity = nullptr, RowVec<T>* tableGrad = nullptr);
+
+/// The code-table variant's training loss for one shape (train --code-table):
+/// the decoder is trained on a free, learned code per training scan (an
+/// auto-decoder's), and the encoder to estimate that code:
+///  - reconstruction = the decoder loss (lossAndGradient's) with `tableCode` (1 x C);
+///  - encoder = encoderWeight * mean over the C entries of (encode(sample) - tableCode)^2,
+///    the table entry being the target (this term sends it no gradient).
+/// Adds weight * d(reconstruction + encoder)/dParams to grad and
+/// weight * d(reconstruction)/d(tableCode) to tableGrad (1 x C).
+template <class T>
+struct TableLoss {
+  T reconstruction = 0, encoder = 0;
+};
+template <class T>
+TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, const RowVec<T>& tableCode,
+                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, T encoderWeight,
+                                  const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
+                                  DecoderLoss loss = DecoderLoss::MeanSquared);
 
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.

@@ -523,7 +523,11 @@ std::vector<Command> commands() {
                  false},
                 {"--vary-sampling", "", "per scan and step: the encoder on the samples or a vertex window, the "
                                         "decoder on a vertex window or area-uniform points (other topologies)",
-                 false}},
+                 false},
+                {"--code-table", "", "a learned code per training scan (the identity per subject with "
+                                     "--disentangle) for the decoder, the encoder trained to estimate it",
+                 false},
+                {"--code-lr", "RATE", "Adam rate of the --code-table codes (default 1e-3)", false}},
                [](const auto& a) {
                  pipeline::TrainOptions o;
                  o.data = get(a, "--data");
@@ -558,6 +562,8 @@ std::vector<Command> commands() {
                  o.chunk = toLong(a, "--chunk", o.chunk);
                  o.disentangle = a.count("--disentangle") > 0;
                  o.varySampling = a.count("--vary-sampling") > 0;
+                 o.codeTable = a.count("--code-table") > 0;
+                 o.codeLr = toDouble(a, "--code-lr", o.codeLr);
                  o.stop = &gStop;
                  std::signal(SIGINT, onInterrupt);
                  const pipeline::TrainResult r = pipeline::runTrain(o);

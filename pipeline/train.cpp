@@ -27,6 +27,7 @@
 #include "io/safetensors.h"
 #include "model/adamw.h"
 #include "model/errors.h"
+#include "model/implicit.h"
 #include "model/init.h"
 #include "model/network.h"
 #include "pipeline/applications.h"
@@ -95,6 +96,8 @@ struct CheckpointState {
   long step = 0;  ///< steps completed
   std::vector<float> params, m, v, best;
   long adamSteps = 0;
+  std::vector<float> table, tableM, tableV;  ///< --code-table: the codes and their Adam moments
+  long tableSteps = 0;
   double bestVal = -1;
   long sinceBest = 0;
   std::vector<HistoryRow> history;
@@ -109,6 +112,7 @@ struct Plan {
 
 struct Batch {
   long step = 0;
+  std::vector<size_t> scans;  ///< the store's scan of each shape
   std::vector<ShapeSample<float>> shapes;
   std::vector<size_t> groups;
   Mat<float> blendweights;  ///< disentangled: one row per shape
@@ -118,6 +122,10 @@ struct Batch {
 constexpr size_t kScansPerSubject = 2;
 /// Weight of the encoder's expression-estimate term (engine: disentangledLossAndGradient).
 constexpr float kExpressionWeight = 1.0f;
+/// --code-table: weight of the encoder's estimate of the table code (engine: tableLossAndGradient),
+/// and DeepSDF's prior on the table codes (lambda |z|^2 per visit).
+constexpr float kTableEncoderWeight = 1.0f;
+constexpr float kTablePrior = 1e-4f;
 /// Gradient groups of a step (see Trainer::trainStep): fixed, so that the sum
 /// order, and with it every weight, does not depend on the thread count.
 constexpr size_t kGradientGroups = 8;
@@ -174,6 +182,10 @@ class Trainer {
   /// The Gaussian of the codes of up to kDistributionScans training scans (evenly spread).
   std::optional<io::CodeDistribution> codeDistribution();
   double learningRate(long step) const;
+  /// --code-table: the width of a table row (the code, or its identity part).
+  Index tableColumns() const {
+    return o_.disentangle ? Index(model_.config().identityCodeSize) : Index(model_.config().codeSize);
+  }
   /// Disentangled: the scan's blend weights in the model's expression order.
   RowVec<float> blendweightsOf(size_t scan) const;
   /// The code a scan is decoded with during validation: the encoder's, or for a
@@ -192,6 +204,9 @@ class Trainer {
   bool valIsTrain_ = false;
   std::unique_ptr<AdamW<float>> adam_;
   Parameters<float> grad_;
+  Mat<float> table_;                // --code-table: one row per training scan (subject), row-major
+  FlatAdam<float> tableAdam_;
+  std::vector<long> tableRow_;      // store scan -> its table row (-1: none)
   Workspace<float> ws_;                      // validation
   std::vector<Parameters<float>> groupGrad_;  // per gradient group of a step
   std::vector<Workspace<float>> groupWs_;
@@ -236,6 +251,7 @@ void Trainer::checkOptions() const {
   if (!(o_.learningRate > 0) || !std::isfinite(o_.learningRate)) throw ValueError("--lr must be positive");
   if (!(o_.lrHalfLife > 0)) throw ValueError("--lr-half-life must be positive");
   if (!(o_.weightDecay >= 0)) throw ValueError("--weight-decay must be non-negative");
+  if (!(o_.codeLr > 0) || !std::isfinite(o_.codeLr)) throw ValueError("--code-lr must be positive");
   if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
   if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
   if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
@@ -378,7 +394,6 @@ void Trainer::setUp() {
   grad_ = Parameters<float>(model_.params.layout);
   chunk_.chunk = o_.chunk;
   lossKind_ = o_.distanceLoss ? DecoderLoss::MeanDistance : DecoderLoss::MeanSquared;
-
   // Per topology: canonical rows, the encoder set and how to fill it.
   const Index S = Index(model_.samples->face.size());
   for (size_t t = 0; t < store_.topologies().size(); ++t) {
@@ -417,6 +432,34 @@ void Trainer::setUp() {
     topo_.push_back(std::move(d));
   }
 
+  // --code-table: one row per training scan, or per subject (its identity part). A fresh table
+  // (a checkpoint brings its own) starts at the untrained encoder's codes (a subject: the mean
+  // of its scans' identity parts), so that the decoder and the encoder start from the same codes.
+  tableRow_.assign(store_.scans().size(), -1);
+  if (o_.codeTable) {
+    if (o_.disentangle) {
+      for (size_t u = 0; u < subjects_.size(); ++u)
+        for (size_t scan : subjects_[u]) tableRow_[scan] = long(u);
+    } else {
+      for (size_t i = 0; i < train_.size(); ++i) tableRow_[train_[i]] = long(i);
+    }
+    if (!checkpoint) {
+      const Index rows = Index(o_.disentangle ? subjects_.size() : train_.size()), cols = tableColumns();
+      table_ = Mat<float>::Zero(rows, cols);
+      std::vector<long> members(size_t(rows), 0);
+      Mat<float> enc;
+      for (size_t scan : train_) {
+        encoderTargets(scan, enc);
+        const RowVec<float> z =
+            encode(model_.params, topo_[size_t(store_.scans()[scan].topology)].encoderPositions, enc, chunk_, &ws_);
+        table_.row(tableRow_[scan]) += z.head(cols);
+        ++members[size_t(tableRow_[scan])];
+      }
+      for (Index r = 0; r < rows; ++r) table_.row(r) /= float(std::max(members[size_t(r)], 1L));
+      tableAdam_ = FlatAdam<float>(size_t(table_.size()));
+    }
+  }
+
   // Items in flight from the memory limit. Measured on the dense actor (w 64,
   // 4 + 4 blocks): about 1.8 KB per encoder or decoder token of a step (the
   // engine's stored activations), the canonical surface three times (store,
@@ -437,6 +480,7 @@ void Trainer::setUp() {
                  4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
   fixed += double(main.canonical.faces.size()) * 4 * 2;
+  fixed += double(table_.size()) * 4 * 4;  // --code-table: the codes, their moments and gradient
   if (o_.memoryLimitMiB > 0) {
     const double limit = o_.memoryLimitMiB * 1024 * 1024;
     // validation decodes whole scans: beyond this budget it recomputes block inputs
@@ -491,7 +535,10 @@ Json Trainer::trainingMeta(const CheckpointState& s) const {
               {"loss", o_.distanceLoss ? "distance" : "squared"},
               {"store", storeFingerprint_},
               {"best_val_mm", s.bestVal},
-              {"validations_since_best", s.sinceBest}};
+              {"validations_since_best", s.sinceBest},
+              {"code_table", o_.codeTable},
+              {"code_lr", o_.codeTable ? o_.codeLr : 0.0},
+              {"code_adam_steps", s.tableSteps}};
 }
 
 void Trainer::loadCheckpoint(const std::string& path) {
@@ -548,6 +595,33 @@ void Trainer::loadCheckpoint(const std::string& path) {
     history_.clear();
     for (size_t i = 0; i + 2 < v.size(); i += 3) history_.push_back({v[i], v[i + 1], v[i + 2]});
   }
+  if (j.value("code_table", false) != o_.codeTable)  // absent in checkpoints from before the option: off
+    throw ValueError(path + ": the checkpoint was trained " + (o_.codeTable ? "without" : "with") +
+                     " --code-table (resume with the same options, or start a new --checkpoint-dir)");
+  if (o_.codeTable) {
+    same("code_lr", o_.codeLr, "--code-lr");
+    const Index rows = Index(o_.disentangle ? subjects_.size() : train_.size());
+    const Index cols = o_.disentangle ? Index(m.config().identityCodeSize) : Index(m.config().codeSize);
+    const io::StTensor* t = f.find("training.code_table");
+    if (!t || t->dtype != io::DType::F32 || t->shape != std::vector<int64_t>{rows, cols})
+      throw FormatError(path + ": tensor 'training.code_table' is missing or is not " + std::to_string(rows) + " x " +
+                        std::to_string(cols));
+    std::vector<float> codes, cm, cv;
+    auto moments = [&](const char* name, std::vector<float>& dst) {
+      const io::StTensor* x = f.find(name);
+      if (!x || x->dtype != io::DType::F32 || x->elementCount() != rows * cols)
+        throw FormatError(path + ": tensor '" + name + "' is missing or has the wrong shape");
+      dst = x->as<float>();
+    };
+    codes = t->as<float>();
+    moments("training.code_adam_m", cm);
+    moments("training.code_adam_v", cv);
+    table_ = Eigen::Map<const Mat<float>>(codes.data(), rows, cols);
+    tableAdam_ = FlatAdam<float>(size_t(rows * cols));
+    tableAdam_.m = cm;
+    tableAdam_.v = cv;
+    tableAdam_.steps = j.at("code_adam_steps").get<long>();
+  }
   model_ = std::move(m);
   adam_ = std::make_unique<AdamW<float>>(*model_.params.layout, AdamWOptions{o_.learningRate, 0.9, 0.999, 1e-8,
                                                                              o_.weightDecay});
@@ -566,6 +640,10 @@ std::shared_ptr<CheckpointState> Trainer::snapshot() const {
   s->m = adam_->firstMoment();
   s->v = adam_->secondMoment();
   s->adamSteps = adam_->steps();
+  s->table.assign(table_.data(), table_.data() + table_.size());
+  s->tableM = tableAdam_.m;
+  s->tableV = tableAdam_.v;
+  s->tableSteps = tableAdam_.steps;
   s->best = best_;
   s->bestVal = bestVal_;
   s->sinceBest = sinceBest_;
@@ -586,6 +664,12 @@ void Trainer::writeCheckpoint(const CheckpointState& s) const {
   f.add("training.adam_m", io::DType::F32, {P}, s.m.data());
   f.add("training.adam_v", io::DType::F32, {P}, s.v.data());
   if (!s.best.empty()) f.add("training.best", io::DType::F32, {P}, s.best.data());
+  if (!s.table.empty()) {
+    const int64_t cols = int64_t(tableColumns()), rows = int64_t(s.table.size()) / cols;
+    f.add("training.code_table", io::DType::F32, {rows, cols}, s.table.data());
+    f.add("training.code_adam_m", io::DType::F32, {rows * cols}, s.tableM.data());
+    f.add("training.code_adam_v", io::DType::F32, {rows * cols}, s.tableV.data());
+  }
   std::vector<double> h;
   for (const HistoryRow& r : s.history) h.insert(h.end(), {r.step, r.loss, r.valMm});
   if (!h.empty()) f.add("training.history", io::DType::F64, {int64_t(s.history.size()), 3}, h.data());
@@ -692,6 +776,7 @@ void Trainer::encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>*
 Batch Trainer::assemble(const Plan& p) const {
   Batch b;
   b.step = p.step;
+  b.scans = p.scans;
   b.groups = p.groups;
   if (o_.disentangle) {
     b.blendweights.resize(Index(p.scans.size()), model_.config().expressionInputs);
@@ -828,6 +913,8 @@ Report Trainer::trainStep(Batch&& b) {
   while (groupGrad_.size() < groups) groupGrad_.emplace_back(model_.params.layout);
   while (groupWs_.size() < groups) groupWs_.emplace_back();
   std::vector<double> groupLoss(groups, 0.0);
+  const Index tc = o_.codeTable ? table_.cols() : 0;
+  Mat<float> unitTableGrad = Mat<float>::Zero(o_.codeTable ? Index(units) : 0, tc);  // per unit: d/d(its table row)
   tbb::parallel_for(size_t(0), groups, [&](size_t g) {
     Parameters<float>& grad = groupGrad_[g];
     std::fill(grad.values.begin(), grad.values.end(), 0.0f);
@@ -835,10 +922,24 @@ Report Trainer::trainStep(Batch&& b) {
       const size_t first = unitFirst[u], n = unitFirst[u + 1] - first;
       if (o_.disentangle) {  // per subject: the shared identity, the blend weights' expression code
         const std::vector<ShapeSample<float>> group(b.shapes.begin() + long(first), b.shapes.begin() + long(first + n));
+        RowVec<float> identity, identityGrad;
+        if (o_.codeTable) {
+          identity = table_.row(tableRow_[b.scans[first]]);
+          identityGrad = RowVec<float>::Zero(tc);
+        }
         const DisentangledLoss<float> l = disentangledLossAndGradient(
             model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w,
-            kExpressionWeight, chunk_, &groupWs_[g], lossKind_);
+            kExpressionWeight, chunk_, &groupWs_[g], lossKind_, o_.codeTable ? &identity : nullptr,
+            o_.codeTable ? &identityGrad : nullptr);
         groupLoss[g] += double(l.reconstruction) * w;  // reported like plain training's loss
+        if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
+      } else if (o_.codeTable) {  // the decoder on the scan's table code, the encoder estimating it
+        const RowVec<float> code = table_.row(tableRow_[b.scans[first]]);
+        RowVec<float> codeGrad = RowVec<float>::Zero(tc);
+        const TableLoss<float> l = tableLossAndGradient(model_.params, b.shapes[first], code, grad, codeGrad, w,
+                                                        kTableEncoderWeight, chunk_, &groupWs_[g], lossKind_);
+        groupLoss[g] += double(l.reconstruction) * w;
+        unitTableGrad.row(Index(u)) = codeGrad;
       } else {
         const float l = lossAndGradient(model_.params, b.shapes[first], grad, w, chunk_, &groupWs_[g], lossKind_);
         groupLoss[g] += double(l) * w;
@@ -862,6 +963,17 @@ Report Trainer::trainStep(Batch&& b) {
   if (!std::isfinite(loss) || !finite)
     throw ValueError("training diverged at step " + std::to_string(r.step) + " (non-finite loss or gradient): lower --lr");
   r.lr = learningRate(b.step);
+  if (o_.codeTable) {  // the visited rows' gradients in unit order (a scan may recur across an epoch boundary)
+    Mat<float> tableGrad = Mat<float>::Zero(table_.rows(), tc);
+    for (size_t u = 0; u < units; ++u) {
+      const long row = tableRow_[b.scans[unitFirst[u]]];
+      tableGrad.row(row) += unitTableGrad.row(Index(u)) + (2 * kTablePrior * w) * table_.row(row);
+    }
+    if (!tableGrad.allFinite())
+      throw ValueError("training diverged at step " + std::to_string(r.step) +
+                       " (non-finite code-table gradient): lower --code-lr");
+    tableAdam_.step(table_.data(), tableGrad.data(), r.lr * o_.codeLr / o_.learningRate);
+  }
   adam_->step(model_.params, grad_, r.lr);
   done_ = r.step;
   r.loss = lastLoss_ = loss;
@@ -922,10 +1034,12 @@ TrainResult Trainer::run() {
   if (!o_.quiet)
     std::fprintf(stderr,
                  "train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
-                 "points) per step, %s loss, %zu in flight; steps %ld..%ld\n",
+                 "points) per step, %s loss%s, %zu in flight; steps %ld..%ld\n",
                  train_.size(), val_.size(), valIsTrain_ ? "training (no val split)" : "validation",
                  store_.topologies().size(), o_.batch, long(model_.samples->face.size()), o_.decoderPoints,
-                 o_.distanceLoss ? "mean-distance" : "mean-squared", inFlight_, startStep_ + 1, o_.steps);
+                 o_.distanceLoss ? "mean-distance" : "mean-squared",
+                 o_.codeTable ? (o_.disentangle ? ", identity table" : ", code table") : "", inFlight_,
+                 startStep_ + 1, o_.steps);
   TrainResult res;
   Report last;
   StepGraphStats stats;

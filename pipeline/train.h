@@ -58,6 +58,11 @@ struct TrainOptions {
   /// Per scan and step, the encoder gets the fixed samples or a random vertex window (half and
   /// half), the decoder a vertex window or area-uniform surface points: robustness to densities.
   bool varySampling = false;
+  /// A learned code per training scan (per subject with --disentangle: its identity part),
+  /// as in an auto-decoder: the decoder is trained on the table's codes, the encoder to
+  /// estimate them; validation and every command use the encoder. Checkpoints hold the table.
+  bool codeTable = false;
+  double codeLr = 1e-3;          ///< the table's Adam rate (same warm-up and decay as --lr)
   bool quiet = false;            ///< no progress lines (tests)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress
 };

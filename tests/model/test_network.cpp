@@ -379,5 +379,107 @@ TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
   EXPECT_THROW(disentangledLossAndGradient(p, scans, MatD(test::randomMat(2, 2, 1)), g, 1.0, 0.0, opt), ShapeError);
 }
 
+TEST(CodeTable, TableLossGradientMatchesFiniteDifferences) {
+  ModelConfig c = test::tinyConfig();
+  c.width = 4;
+  c.encoderBlocks = 1;
+  c.decoderBlocks = 1;
+  c.mlpRatio = 1;
+  Parameters<double> p = test::randomParameters(c, 41);
+  const ShapeSample<double> s = randomSample(5, 6, 400);
+  RowVec<double> table = test::randomMat(1, c.codeSize, 42);
+  const RowVec<double> target = table;  // the encoder term's target: no gradient reaches the table through it
+  ChunkOptions opt;
+  opt.chunk = 2;
+  const double ew = 2.0;
+  auto forward = [&](double encoderWeight) {
+    const MatD raw = decode(p, DecoderCodes<double>::global(table), s.decoderPositions, opt);
+    const double rec = ((raw - s.decoderOffsets) / c.offsetScale).array().square().mean();
+    const RowVec<double> z = encode(p, s.encoderPositions, s.encoderOffsets, opt);
+    return 0.5 * (rec + encoderWeight * (z - target).squaredNorm() / double(c.codeSize));
+  };
+  Parameters<double> g(p.layout);
+  RowVec<double> gt = RowVec<double>::Zero(c.codeSize);
+  const TableLoss<double> l = tableLossAndGradient(p, s, table, g, gt, 0.5, ew, opt);
+  EXPECT_NEAR(0.5 * (l.reconstruction + l.encoder), forward(ew), 1e-12);
+  EXPECT_GT(l.encoder, 0.0);
+  const auto num = test::numericGradient([&] { return forward(ew); }, p.values.data(), p.values.size(), 1e-5);
+  for (const TensorSlot& t : p.layout->tensors())
+    EXPECT_LT(test::relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9), 1e-6)
+        << t.name;
+  const auto numTable = test::numericGradient([&] { return forward(ew); }, table.data(), size_t(table.size()), 1e-5);
+  EXPECT_LT(test::relativeError(gt.data(), numTable.data(), numTable.size()), 1e-6);
+  // the encoder's tensors get the estimate term only, the decoder's the reconstruction only: with the
+  // encoder's own code as the table entry the estimate term vanishes and this is lossAndGradient
+  const RowVec<double> own = encode(p, s.encoderPositions, s.encoderOffsets, opt);
+  Parameters<double> g2(p.layout), g3(p.layout);
+  RowVec<double> gt2 = RowVec<double>::Zero(c.codeSize);
+  const TableLoss<double> l2 = tableLossAndGradient(p, s, own, g2, gt2, 1.0, ew, opt);
+  EXPECT_NEAR(l2.encoder, 0.0, 1e-24);
+  EXPECT_NEAR(l2.reconstruction, lossAndGradient(p, s, g3, 1.0, opt), 1e-12);
+  const Index decBegin = p.layout->decPosition[0].weight;
+  for (size_t i = 0; i < size_t(decBegin); ++i) ASSERT_EQ(g2.values[i], 0.0) << i;
+  EXPECT_LT(test::relativeError(g2.values.data() + decBegin, g3.values.data() + decBegin,
+                                g2.values.size() - size_t(decBegin)),
+            1e-12);
+  RowVec<double> wrong = RowVec<double>::Zero(c.codeSize + 1);
+  EXPECT_THROW(tableLossAndGradient(p, s, table, g, wrong, 1.0, ew, opt), ShapeError);
+}
+
+TEST(CodeTable, DisentangledTableIdentityGradientMatchesFiniteDifferences) {
+  ModelConfig c = tinyDisentangled();
+  c.width = 4;
+  c.encoderBlocks = 1;
+  c.decoderBlocks = 1;
+  c.mlpRatio = 1;
+  c.expressionInputs = 2;
+  Parameters<double> p = test::randomParameters(c, 43);
+  const std::vector<ShapeSample<double>> scans = {randomSample(4, 5, 500), randomSample(3, 4, 510)};
+  const MatD e = test::randomMat(2, 2, 520, 0.7);
+  const Index Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
+  RowVec<double> table = test::randomMat(1, Cid, 44, 0.3);
+  const RowVec<double> target = table;
+  ChunkOptions opt;
+  opt.chunk = 2;
+  const double ew = 3.0;
+  auto forward = [&](double expressionWeight) {
+    const MatD X = expressionCodes(p, e);
+    double loss = 0;
+    for (Index s = 0; s < 2; ++s) {
+      const RowVec<double> z = encode(p, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, opt);
+      RowVec<double> code(c.codeSize);
+      code << table, X.row(s);
+      const MatD raw = decode(p, DecoderCodes<double>::global(code), scans[size_t(s)].decoderPositions, opt);
+      loss += ((raw - scans[size_t(s)].decoderOffsets) / c.offsetScale).array().square().mean();
+      loss += expressionWeight * (z.tail(Ce) - X.row(s)).squaredNorm() / double(Ce);
+      loss += expressionWeight * (z.head(Cid) - target).squaredNorm() / double(Cid);
+    }
+    return 0.5 * loss;
+  };
+  Parameters<double> g(p.layout);
+  RowVec<double> gt = RowVec<double>::Zero(Cid);
+  const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5, ew, opt, static_cast<Workspace<double>*>(nullptr), DecoderLoss::MeanSquared, &table, &gt);
+  EXPECT_NEAR(0.5 * (l.reconstruction + l.expression + l.identity), forward(ew), 1e-12);
+  EXPECT_GT(l.identity, 0.0);
+  const Index exprBegin = p.layout->decExpression[0].weight;
+  // steps of 1e-4 and 1e-3 (the 5-point stencil is 4th order): the gradients upstream of the identity are ~1e-6
+  // here, where a 1e-5 step's rounding noise would show
+  const auto num = test::numericGradient([&] { return forward(ew); }, p.values.data(), size_t(exprBegin), 1e-4);
+  const auto coarse = test::numericGradient([&] { return forward(ew); }, p.values.data(), size_t(exprBegin), 1e-3);
+  for (const TensorSlot& t : p.layout->tensors()) {
+    if (t.offset >= exprBegin) continue;
+    const bool upstream = t.name.rfind("decoder.style.", 0) == 0;  // the shared style MLP, fed by the identity
+    EXPECT_LT(test::relativeError(g.values.data() + t.offset, (upstream ? coarse : num).data() + t.offset,
+                                  size_t(t.size()), 1e-9),
+              1e-6)
+        << t.name;
+  }
+  const auto numTable = test::numericGradient([&] { return forward(ew); }, table.data(), size_t(Cid), 1e-3);
+  EXPECT_LT(test::relativeError(gt.data(), numTable.data(), numTable.size()), 1e-6);
+  RowVec<double> wrong = RowVec<double>::Zero(Cid + 1);
+  EXPECT_THROW(disentangledLossAndGradient(p, scans, e, g, 0.5, ew, opt, static_cast<Workspace<double>*>(nullptr), DecoderLoss::MeanSquared, &table, &wrong),
+               ShapeError);
+}
+
 }  // namespace
 }  // namespace st

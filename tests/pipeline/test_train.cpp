@@ -506,6 +506,74 @@ TEST_F(Train, EarlyStoppingAfterPatienceValidations) {
   EXPECT_TRUE(fs::exists(o.out));
 }
 
+TEST_F(Train, CodeTableResumesExactlyIgnoresThreadsAndLearns) {
+  // plain (a code per scan; 24 training scans, 5 per step: steps straddle the epochs' ends, where a
+  // scan can come twice in one step) and disentangled (an identity per subject; 6 subjects, 4 per step)
+  for (const bool disentangle : {false, true}) {
+    SCOPED_TRACE(disentangle ? "disentangled" : "plain");
+    const std::string tag = disentangle ? "d" : "p";
+    auto table = [&](const std::string& out, long steps) {
+      TrainOptions o = options(tag + out, steps);
+      o.codeTable = true;
+      o.codeLr = 1e-2;
+      o.disentangle = disentangle;
+      o.batch = disentangle ? 8 : 5;
+      return o;
+    };
+    const TrainResult straight = runTrain(table("s.safetensors", 12));
+    TrainOptions first = table("h.safetensors", 6);
+    first.checkpointDir = local.file(tag + "ck");
+    first.checkpointEvery = 3;
+    runTrain(first);
+    TrainOptions second = table("r.safetensors", 12);
+    second.checkpointDir = local.file(tag + "ck");
+    second.resume = true;
+    const TrainResult resumed = runTrain(second);
+    EXPECT_EQ(weights(local.file(tag + "s.safetensors")), weights(local.file(tag + "r.safetensors")));
+    EXPECT_EQ(straight.finalValMm, resumed.finalValMm);
+    // the checkpoint holds the table: one row per training scan (subject), the code's (identity's) width
+    const io::SafetensorsFile ck = io::readSafetensors(local.file(tag + "ck/step-00000012.safetensors"));
+    const io::StTensor* t = ck.find("training.code_table");
+    ASSERT_NE(t, nullptr);
+    EXPECT_EQ(t->shape[1], disentangle ? 4 : 8);
+    {
+      tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+      runTrain(table("one.safetensors", 12));
+    }
+    EXPECT_EQ(weights(local.file(tag + "s.safetensors")), weights(local.file(tag + "one.safetensors")));
+    // the table changes the training: not the weights of a run without it
+    TrainOptions without = table("w.safetensors", 12);
+    without.codeTable = false;
+    runTrain(without);
+    EXPECT_NE(weights(local.file(tag + "s.safetensors")), weights(local.file(tag + "w.safetensors")));
+    // the code learning rate is part of the trajectory: a resume must match it, and the option itself
+    TrainOptions otherLr = table("x.safetensors", 14);
+    otherLr.checkpointDir = local.file(tag + "ck");
+    otherLr.resume = true;
+    otherLr.codeLr = 1e-3;
+    expectThrowContaining<ValueError>([&] { runTrain(otherLr); }, "--code-lr 0.001 differs from the checkpoint's 0.01");
+    TrainOptions off = table("x.safetensors", 14);
+    off.checkpointDir = local.file(tag + "ck");
+    off.resume = true;
+    off.codeTable = false;
+    expectThrowContaining<ValueError>([&] { runTrain(off); }, "trained with --code-table");
+  }
+  // the decoder learns on the table's codes: the training loss falls (a quality check, skipped under
+  // the sanitizers, ST_TEST_QUICK). On this tiny store (24 training scans) the encoder does not learn to
+  // reproduce the codes for new faces, so the validation error is not the measure here (docs/RESULTS.md
+  // has the ICT-bench comparison).
+  const char* quick = std::getenv("ST_TEST_QUICK");
+  if (!quick || std::string(quick) != "1") {
+    auto run = [&](const std::string& out, long steps) {
+      TrainOptions o = options(out, steps);
+      o.codeTable = true;
+      o.codeLr = 3e-2;
+      return runTrain(o).finalLoss;
+    };
+    EXPECT_LT(run("longer.safetensors", 300), 0.7 * run("first.safetensors", 1));
+  }
+}
+
 TEST_F(Train, InitStartsFromTheModelsWeightsAndFineTunes) {
   const TrainResult base = runTrain(options("base.safetensors", 10));
   // a vanishing learning rate: the weights stay the model's, bit for bit, and so does its validation error
