@@ -527,7 +527,7 @@ std::vector<Command> commands() {
                 {"--code-table", "", "a learned code per training scan (the identity per subject with "
                                      "--disentangle) for the decoder, the encoder trained to estimate it",
                  false},
-                {"--code-lr", "RATE", "Adam rate of the --code-table codes (default 1e-3)", false}},
+                {"--code-lr", "RATE", "Adam rate of the --code-table codes (default 3e-2)", false}},
                [](const auto& a) {
                  pipeline::TrainOptions o;
                  o.data = get(a, "--data");

@@ -62,7 +62,7 @@ struct TrainOptions {
   /// as in an auto-decoder: the decoder is trained on the table's codes, the encoder to
   /// estimate them; validation and every command use the encoder. Checkpoints hold the table.
   bool codeTable = false;
-  double codeLr = 1e-3;          ///< the table's Adam rate (same warm-up and decay as --lr)
+  double codeLr = 3e-2;          ///< the table's Adam rate (same warm-up and decay as --lr)
   bool quiet = false;            ///< no progress lines (tests)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress
 };
