@@ -527,7 +527,10 @@ std::vector<Command> commands() {
                 {"--code-table", "", "a learned code per training scan (the identity per subject with "
                                      "--disentangle) for the decoder, the encoder trained to estimate it",
                  false},
-                {"--code-lr", "RATE", "Adam rate of the --code-table codes (default 3e-2)", false}},
+                {"--code-lr", "RATE", "Adam rate of the --code-table codes (default 3e-2)", false},
+                {"--augment-blend", "P", "replace each training scan with probability P by its variance-preserving "
+                                         "blend with another (new shapes; default 0)",
+                 false}},
                [](const auto& a) {
                  pipeline::TrainOptions o;
                  o.data = get(a, "--data");
@@ -564,6 +567,7 @@ std::vector<Command> commands() {
                  o.varySampling = a.count("--vary-sampling") > 0;
                  o.codeTable = a.count("--code-table") > 0;
                  o.codeLr = toDouble(a, "--code-lr", o.codeLr);
+                 o.augmentBlend = toDouble(a, "--augment-blend", o.augmentBlend);
                  o.stop = &gStop;
                  std::signal(SIGINT, onInterrupt);
                  const pipeline::TrainResult r = pipeline::runTrain(o);

@@ -86,6 +86,10 @@ struct TopologyData {
   // --vary-sampling: area-uniform points of the canonical surface, its triangles in store rows
   std::optional<AreaSampler> surface;
   std::vector<std::array<int32_t, 3>> rowFaces;
+  // --augment-blend: the training scans of this topology, their mean offsets (store row order) and
+  // the mean at the encoder set
+  std::vector<size_t> trainScans;
+  Mat<float> meanRows, meanEncoder;
 };
 
 struct HistoryRow {
@@ -172,6 +176,10 @@ class Trainer {
   /// Rows of a window of the scan: canonical positions and offsets.
   void readWindow(size_t scan, const TopologyData& d, const RowWindow& w, Mat<float>& positions,
                   Mat<float>& offsets) const;
+  /// --augment-blend: with that probability (a coin per step and batch slot), sample s of `scan`
+  /// becomes the variance-preserving blend with another training scan of its topology.
+  void blend(long step, size_t i, size_t scan, const TopologyData& d, const RowWindow& w,
+             ShapeSample<float>& s) const;
   /// n area-uniform points of the canonical surface and the scan's offsets there (barycentric).
   void surfacePoints(size_t scan, const TopologyData& d, Index n, Rng& rng, Mat<float>& positions,
                      Mat<float>& offsets) const;
@@ -252,6 +260,9 @@ void Trainer::checkOptions() const {
   if (!(o_.lrHalfLife > 0)) throw ValueError("--lr-half-life must be positive");
   if (!(o_.weightDecay >= 0)) throw ValueError("--weight-decay must be non-negative");
   if (!(o_.codeLr > 0) || !std::isfinite(o_.codeLr)) throw ValueError("--code-lr must be positive");
+  if (!(o_.augmentBlend >= 0 && o_.augmentBlend <= 1)) throw ValueError("--augment-blend must be in [0, 1]");
+  if (o_.augmentBlend > 0 && (o_.disentangle || o_.varySampling || o_.codeTable))
+    throw ValueError("--augment-blend does not combine with --disentangle, --vary-sampling or --code-table yet");
   if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
   if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
   if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
@@ -460,6 +471,27 @@ void Trainer::setUp() {
     }
   }
 
+  // --augment-blend: the mean offsets of each topology's training scans (one pass over them).
+  if (o_.augmentBlend > 0) {
+    const auto t0 = Clock::now();
+    for (size_t scan : train_) topo_[size_t(store_.scans()[scan].topology)].trainScans.push_back(scan);
+    Mat<float> all;
+    for (TopologyData& d : topo_) {
+      if (d.trainScans.empty()) continue;
+      Mat<double> sum = Mat<double>::Zero(d.rows, 3);
+      all.resize(d.rows, 3);
+      for (size_t scan : d.trainScans) {
+        store_.readRows(scan, 0, d.rows, all.data());
+        sum += all.cast<double>();
+      }
+      d.meanRows = (sum / double(d.trainScans.size())).cast<float>();
+      encoderTargets(d.trainScans[0], d.meanEncoder, &d.meanRows);
+    }
+    if (!o_.quiet)
+      std::fprintf(stderr, "train: mean offsets of %zu training scans for --augment-blend (%.1f s)\n", train_.size(),
+                   seconds(t0));
+  }
+
   // Items in flight from the memory limit. Measured on the dense actor (w 64,
   // 4 + 4 blocks): about 1.8 KB per encoder or decoder token of a step (the
   // engine's stored activations), the canonical surface three times (store,
@@ -481,6 +513,7 @@ void Trainer::setUp() {
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
   fixed += double(main.canonical.faces.size()) * 4 * 2;
   fixed += double(table_.size()) * 4 * 4;  // --code-table: the codes, their moments and gradient
+  for (const TopologyData& d : topo_) fixed += double(d.meanRows.size() + d.meanEncoder.size()) * 4;
   if (o_.memoryLimitMiB > 0) {
     const double limit = o_.memoryLimitMiB * 1024 * 1024;
     // validation decodes whole scans: beyond this budget it recomputes block inputs
@@ -538,7 +571,8 @@ Json Trainer::trainingMeta(const CheckpointState& s) const {
               {"validations_since_best", s.sinceBest},
               {"code_table", o_.codeTable},
               {"code_lr", o_.codeTable ? o_.codeLr : 0.0},
-              {"code_adam_steps", s.tableSteps}};
+              {"code_adam_steps", s.tableSteps},
+              {"augment_blend", o_.augmentBlend}};
 }
 
 void Trainer::loadCheckpoint(const std::string& path) {
@@ -595,6 +629,10 @@ void Trainer::loadCheckpoint(const std::string& path) {
     history_.clear();
     for (size_t i = 0; i + 2 < v.size(); i += 3) history_.push_back({v[i], v[i + 1], v[i + 2]});
   }
+  if (j.value("augment_blend", 0.0) != o_.augmentBlend)  // absent in checkpoints from before the option: off
+    throw ValueError(path + ": --augment-blend " + Json(o_.augmentBlend).dump() + " differs from the checkpoint's " +
+                     Json(j.value("augment_blend", 0.0)).dump() +
+                     " (resume with the same options, or start a new --checkpoint-dir)");
   if (j.value("code_table", false) != o_.codeTable)  // absent in checkpoints from before the option: off
     throw ValueError(path + ": the checkpoint was trained " + (o_.codeTable ? "without" : "with") +
                      " --code-table (resume with the same options, or start a new --checkpoint-dir)");
@@ -806,8 +844,29 @@ Batch Trainer::assemble(const Plan& p) const {
     }
     const RowWindow w = decoderWindow(o_.seed, scan, p.visits[i], long(d.rows), o_.decoderPoints);
     readWindow(scan, d, w, s.decoderPositions, s.decoderOffsets);
+    if (o_.augmentBlend > 0 && d.trainScans.size() > 1) blend(p.step, i, scan, d, w, s);
   }
   return b;
+}
+
+void Trainer::blend(long step, size_t i, size_t scan, const TopologyData& d, const RowWindow& w,
+                    ShapeSample<float>& s) const {
+  Rng r(hashMix(hashMix(o_.seed, 0xb1e4d), uint64_t(step) * 4096 + i));
+  if (!(r.uniform() < o_.augmentBlend)) return;
+  const size_t n = d.trainScans.size();
+  size_t partner = d.trainScans[size_t(r.next() % uint64_t(n - 1))];
+  if (partner == scan) partner = d.trainScans[n - 1];  // n - 1 draws over the others: never the scan itself
+  const double t = r.uniform() * 1.5707963267948966;
+  const float c = float(std::cos(t)), sn = float(std::sin(t)), m = 1.0f - c - sn;
+  Mat<float> other, positions;
+  encoderTargets(partner, other);
+  s.encoderOffsets = m * d.meanEncoder + c * s.encoderOffsets + sn * other;
+  readWindow(partner, d, w, positions, other);
+  const Index first = std::min<Index>(w.count, d.rows - w.begin);  // the window's mean rows, up to the wrap
+  Mat<float> mean(w.count, 3);
+  mean.topRows(first) = d.meanRows.middleRows(w.begin, first);
+  if (w.count > first) mean.bottomRows(w.count - first) = d.meanRows.topRows(w.count - first);
+  s.decoderOffsets = m * mean + c * s.decoderOffsets + sn * other;
 }
 
 void Trainer::readWindow(size_t scan, const TopologyData& d, const RowWindow& w, Mat<float>& positions,

@@ -62,6 +62,10 @@ struct TrainOptions {
   /// as in an auto-decoder: the decoder is trained on the table's codes, the encoder to
   /// estimate them; validation and every command use the encoder. Checkpoints hold the table.
   bool codeTable = false;
+  /// The probability that a training scan of a step is replaced by a blend of it with another
+  /// training scan of its topology: mean + cos t (a - mean) + sin t (b - mean), t ~ U(0, pi/2), per
+  /// row (the variance-preserving blend: Gaussian shapes stay Gaussian); 0: off.
+  double augmentBlend = 0;
   double codeLr = 3e-2;          ///< the table's Adam rate (same warm-up and decay as --lr)
   bool quiet = false;            ///< no progress lines (tests)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress

@@ -574,6 +574,44 @@ TEST_F(Train, CodeTableResumesExactlyIgnoresThreadsAndLearns) {
   }
 }
 
+TEST_F(Train, AugmentBlendResumesExactlyIgnoresThreadsAndChangesTheBatches) {
+  auto blend = [&](const std::string& out, long steps) {
+    TrainOptions o = options(out, steps);
+    o.augmentBlend = 0.5;
+    return o;
+  };
+  const TrainResult straight = runTrain(blend("s.safetensors", 10));
+  TrainOptions first = blend("h.safetensors", 5);
+  first.checkpointDir = local.file("ck");
+  first.checkpointEvery = 5;
+  runTrain(first);
+  TrainOptions second = blend("r.safetensors", 10);
+  second.checkpointDir = local.file("ck");
+  second.resume = true;
+  EXPECT_EQ(runTrain(second).finalValMm, straight.finalValMm);
+  EXPECT_EQ(weights(local.file("s.safetensors")), weights(local.file("r.safetensors")));
+  {
+    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+    runTrain(blend("one.safetensors", 10));
+  }
+  EXPECT_EQ(weights(local.file("s.safetensors")), weights(local.file("one.safetensors")));
+  TrainOptions off = blend("off.safetensors", 10);
+  off.augmentBlend = 0;
+  runTrain(off);
+  EXPECT_NE(weights(local.file("s.safetensors")), weights(local.file("off.safetensors")));
+  TrainOptions other = blend("x.safetensors", 12);
+  other.checkpointDir = local.file("ck");
+  other.resume = true;
+  other.augmentBlend = 1;
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "--augment-blend 1.0 differs from the checkpoint's 0.5");
+  TrainOptions bad = blend("b.safetensors", 1);
+  bad.augmentBlend = 1.5;
+  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "--augment-blend must be in [0, 1]");
+  TrainOptions mixed = blend("m.safetensors", 1);
+  mixed.varySampling = true;
+  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "does not combine with");
+}
+
 TEST_F(Train, InitStartsFromTheModelsWeightsAndFineTunes) {
   const TrainResult base = runTrain(options("base.safetensors", 10));
   // a vanishing learning rate: the weights stay the model's, bit for bit, and so does its validation error
