@@ -87,9 +87,12 @@ struct TopologyData {
   std::optional<AreaSampler> surface;
   std::vector<std::array<int32_t, 3>> rowFaces;
   // --augment-blend: the training scans of this topology, their mean offsets (store row order) and
-  // the mean at the encoder set
+  // the mean at the encoder set; disentangled: the mean of their blend weights and the subjects
+  // whose training scans all have this topology (the partners of a group)
   std::vector<size_t> trainScans;
   Mat<float> meanRows, meanEncoder;
+  RowVec<float> meanBlendweights;
+  std::vector<size_t> blendSubjects;
 };
 
 struct HistoryRow {
@@ -120,6 +123,8 @@ struct Batch {
   std::vector<ShapeSample<float>> shapes;
   std::vector<size_t> groups;
   Mat<float> blendweights;  ///< disentangled: one row per shape
+  std::vector<long> blendPartner;  ///< --augment-blend: per shape, the partner scan (-1: none)
+  std::vector<double> blendAngle;
 };
 
 /// Disentangled training: scans of one subject per group, two per subject.
@@ -178,8 +183,14 @@ class Trainer {
                   Mat<float>& offsets) const;
   /// --augment-blend: with that probability (a coin per step and batch slot), sample s of `scan`
   /// becomes the variance-preserving blend with another training scan of its topology.
-  void blend(long step, size_t i, size_t scan, const TopologyData& d, const RowWindow& w,
-             ShapeSample<float>& s) const;
+  void blend(long step, size_t i, size_t scan, const TopologyData& d, const RowWindow& w, Batch& b) const;
+  /// --augment-blend with --disentangle: with that probability (a coin per step and group), the
+  /// group's shapes [first, first + n) are blended with scans of one other subject at one angle.
+  void blendGroup(long step, size_t g, size_t first, size_t n, const std::vector<RowWindow>& windows,
+                  Batch& b) const;
+  /// Shape i of b becomes mean + c (itself - mean) + sn (partner - mean), its decoder rows window w;
+  /// disentangled, its blend weights too.
+  void mix(size_t i, size_t partner, double t, const TopologyData& d, const RowWindow& w, Batch& b) const;
   /// n area-uniform points of the canonical surface and the scan's offsets there (barycentric).
   void surfacePoints(size_t scan, const TopologyData& d, Index n, Rng& rng, Mat<float>& positions,
                      Mat<float>& offsets) const;
@@ -209,6 +220,7 @@ class Trainer {
   std::vector<TopologyData> topo_;
   std::vector<size_t> train_, val_, valAll_;
   std::vector<std::vector<size_t>> subjects_;  // disentangled: training scans by subject
+  std::vector<long> subjectOf_;                // disentangled: store scan -> subject (-1: not training)
   bool valIsTrain_ = false;
   std::unique_ptr<AdamW<float>> adam_;
   Parameters<float> grad_;
@@ -261,8 +273,8 @@ void Trainer::checkOptions() const {
   if (!(o_.weightDecay >= 0)) throw ValueError("--weight-decay must be non-negative");
   if (!(o_.codeLr > 0) || !std::isfinite(o_.codeLr)) throw ValueError("--code-lr must be positive");
   if (!(o_.augmentBlend >= 0 && o_.augmentBlend <= 1)) throw ValueError("--augment-blend must be in [0, 1]");
-  if (o_.augmentBlend > 0 && (o_.disentangle || o_.varySampling || o_.codeTable))
-    throw ValueError("--augment-blend does not combine with --disentangle, --vary-sampling or --code-table yet");
+  if (o_.augmentBlend > 0 && (o_.varySampling || o_.codeTable))
+    throw ValueError("--augment-blend does not combine with --vary-sampling or --code-table yet");
   if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
   if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
   if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
@@ -284,6 +296,7 @@ void Trainer::setUp() {
   std::vector<std::string> expressionNames;
   if (o_.disentangle) {
     std::map<std::string, size_t> subjectIndex;
+    subjectOf_.assign(store_.scans().size(), -1);
     for (size_t s : train_) {
       const io::StoreScan& sc = store_.scans()[s];
       if (sc.subject.empty())
@@ -291,6 +304,7 @@ void Trainer::setUp() {
       const auto [it, fresh] = subjectIndex.emplace(sc.subject, subjects_.size());
       if (fresh) subjects_.emplace_back();
       subjects_[it->second].push_back(s);
+      subjectOf_[s] = long(it->second);
     }
     std::set<std::string> names;
     for (const io::StoreScan& sc : store_.scans())
@@ -486,7 +500,19 @@ void Trainer::setUp() {
       }
       d.meanRows = (sum / double(d.trainScans.size())).cast<float>();
       encoderTargets(d.trainScans[0], d.meanEncoder, &d.meanRows);
+      if (o_.disentangle) {  // the same mean of the blend weights keeps a blend's weights consistent with its shape
+        RowVec<double> e = RowVec<double>::Zero(model_.config().expressionInputs);
+        for (size_t scan : d.trainScans) e += blendweightsOf(scan).cast<double>();
+        d.meanBlendweights = (e / double(d.trainScans.size())).cast<float>();
+      }
     }
+    if (o_.disentangle)
+      for (size_t u = 0; u < subjects_.size(); ++u) {
+        const int t = store_.scans()[subjects_[u][0]].topology;
+        if (std::all_of(subjects_[u].begin(), subjects_[u].end(),
+                        [&](size_t scan) { return store_.scans()[scan].topology == t; }))
+          topo_[size_t(t)].blendSubjects.push_back(u);
+      }
     if (!o_.quiet)
       std::fprintf(stderr, "train: mean offsets of %zu training scans for --augment-blend (%.1f s)\n", train_.size(),
                    seconds(t0));
@@ -821,6 +847,9 @@ Batch Trainer::assemble(const Plan& p) const {
     for (size_t i = 0; i < p.scans.size(); ++i) b.blendweights.row(Index(i)) = blendweightsOf(p.scans[i]);
   }
   b.shapes.resize(p.scans.size());
+  b.blendPartner.assign(p.scans.size(), -1);
+  b.blendAngle.assign(p.scans.size(), 0.0);
+  std::vector<RowWindow> windows(p.scans.size());  // the decoder window of each shape
   for (size_t i = 0; i < p.scans.size(); ++i) {
     const size_t scan = p.scans[i];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
@@ -843,20 +872,53 @@ Batch Trainer::assemble(const Plan& p) const {
       continue;
     }
     const RowWindow w = decoderWindow(o_.seed, scan, p.visits[i], long(d.rows), o_.decoderPoints);
+    windows[i] = w;
     readWindow(scan, d, w, s.decoderPositions, s.decoderOffsets);
-    if (o_.augmentBlend > 0 && d.trainScans.size() > 1) blend(p.step, i, scan, d, w, s);
+    if (o_.augmentBlend > 0 && !o_.disentangle && d.trainScans.size() > 1) blend(p.step, i, scan, d, w, b);
   }
+  if (o_.augmentBlend > 0 && o_.disentangle)
+    for (size_t g = 0, first = 0; g < p.groups.size(); first += p.groups[g], ++g)
+      blendGroup(p.step, g, first, p.groups[g], windows, b);
+  if (o_.inspectBatch)
+    o_.inspectBatch(BatchView{b.step, b.scans, b.groups, b.shapes, b.blendweights, b.blendPartner, b.blendAngle});
   return b;
 }
 
-void Trainer::blend(long step, size_t i, size_t scan, const TopologyData& d, const RowWindow& w,
-                    ShapeSample<float>& s) const {
+void Trainer::blend(long step, size_t i, size_t scan, const TopologyData& d, const RowWindow& w, Batch& b) const {
   Rng r(hashMix(hashMix(o_.seed, 0xb1e4d), uint64_t(step) * 4096 + i));
   if (!(r.uniform() < o_.augmentBlend)) return;
   const size_t n = d.trainScans.size();
   size_t partner = d.trainScans[size_t(r.next() % uint64_t(n - 1))];
   if (partner == scan) partner = d.trainScans[n - 1];  // n - 1 draws over the others: never the scan itself
-  const double t = r.uniform() * 1.5707963267948966;
+  mix(i, partner, r.uniform() * 1.5707963267948966, d, w, b);
+}
+
+void Trainer::blendGroup(long step, size_t g, size_t first, size_t n, const std::vector<RowWindow>& windows,
+                         Batch& b) const {
+  Rng r(hashMix(hashMix(o_.seed, 0xb1e4d6), uint64_t(step) * 4096 + g));
+  if (n == 0 || !(r.uniform() < o_.augmentBlend)) return;
+  const int t = store_.scans()[b.scans[first]].topology;
+  for (size_t k = first; k < first + n; ++k)
+    if (store_.scans()[b.scans[k]].topology != t) return;  // a subject across topologies: left as it is
+  const TopologyData& d = topo_[size_t(t)];
+  const std::vector<size_t>& candidates = d.blendSubjects;
+  const long own = subjectOf_[b.scans[first]];
+  const auto at = std::find(candidates.begin(), candidates.end(), size_t(own));
+  const size_t others = candidates.size() - (at != candidates.end() ? 1 : 0);
+  if (others == 0) return;
+  size_t pick = size_t(r.next() % uint64_t(others));  // over the other subjects: never the group's own
+  if (at != candidates.end() && pick >= size_t(at - candidates.begin())) ++pick;
+  std::vector<size_t> partners = subjects_[candidates[pick]];
+  const double angle = r.uniform() * 1.5707963267948966;
+  for (size_t k = 0; k < n; ++k) {  // distinct scans of the partner while it has them (a partial Fisher-Yates)
+    const size_t j = k % partners.size();
+    if (k < partners.size()) std::swap(partners[j], partners[j + size_t(r.next() % uint64_t(partners.size() - j))]);
+    mix(first + k, partners[j], angle, d, windows[first + k], b);
+  }
+}
+
+void Trainer::mix(size_t i, size_t partner, double t, const TopologyData& d, const RowWindow& w, Batch& b) const {
+  ShapeSample<float>& s = b.shapes[i];
   const float c = float(std::cos(t)), sn = float(std::sin(t)), m = 1.0f - c - sn;
   Mat<float> other, positions;
   encoderTargets(partner, other);
@@ -867,6 +929,10 @@ void Trainer::blend(long step, size_t i, size_t scan, const TopologyData& d, con
   mean.topRows(first) = d.meanRows.middleRows(w.begin, first);
   if (w.count > first) mean.bottomRows(w.count - first) = d.meanRows.topRows(w.count - first);
   s.decoderOffsets = m * mean + c * s.decoderOffsets + sn * other;
+  if (o_.disentangle)
+    b.blendweights.row(Index(i)) = m * d.meanBlendweights + c * b.blendweights.row(Index(i)) + sn * blendweightsOf(partner);
+  b.blendPartner[i] = long(partner);
+  b.blendAngle[i] = t;
 }
 
 void Trainer::readWindow(size_t scan, const TopologyData& d, const RowWindow& w, Mat<float>& positions,

@@ -24,9 +24,24 @@
 #pragma once
 #include <atomic>
 #include <cstdint>
+#include <functional>
 #include <string>
+#include <vector>
+
+#include "model/network.h"
 
 namespace st::pipeline {
+
+/// One assembled batch as a test sees it (TrainOptions::inspectBatch).
+struct BatchView {
+  long step = 0;
+  const std::vector<size_t>& scans;            ///< the store's scan of each shape
+  const std::vector<size_t>& groups;           ///< disentangled: shapes per subject group; else empty
+  const std::vector<ShapeSample<float>>& shapes;
+  const Mat<float>& blendweights;              ///< disentangled: the blend weights each shape is trained with
+  const std::vector<long>& blendPartner;       ///< --augment-blend: the partner scan of each shape (-1: not blended)
+  const std::vector<double>& blendAngle;       ///< ... and its angle t
+};
 
 struct TrainOptions {
   std::string data, out, config, checkpointDir, logJson;
@@ -65,10 +80,16 @@ struct TrainOptions {
   /// The probability that a training scan of a step is replaced by a blend of it with another
   /// training scan of its topology: mean + cos t (a - mean) + sin t (b - mean), t ~ U(0, pi/2), per
   /// row (the variance-preserving blend: Gaussian shapes stay Gaussian); 0: off.
+  /// With --disentangle the two scans of a subject group are blended with two scans of one other
+  /// subject at one t, so that they still share an identity, and their blend weights are blended
+  /// the same way (mean + cos t (e_a - mean) + sin t (e_b - mean)).
   double augmentBlend = 0;
   double codeLr = 3e-2;          ///< the table's Adam rate (same warm-up and decay as --lr)
   bool quiet = false;            ///< no progress lines (tests)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress
+  /// Tests: called with every assembled batch, from the batch-assembly node (possibly from
+  /// several threads at once: the callee synchronises).
+  std::function<void(const BatchView&)> inspectBatch;
 };
 
 struct TrainResult {

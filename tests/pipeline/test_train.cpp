@@ -9,6 +9,8 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
+#include <map>
+#include <mutex>
 #include <nlohmann/json.hpp>
 #include <cstdlib>
 #include <set>
@@ -610,6 +612,126 @@ TEST_F(Train, AugmentBlendResumesExactlyIgnoresThreadsAndChangesTheBatches) {
   TrainOptions mixed = blend("m.safetensors", 1);
   mixed.varySampling = true;
   expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "does not combine with");
+}
+
+TEST_F(Train, DisentangledBlendKeepsEachGroupsIdentitySharedAndItsBlendWeightsConsistent) {
+  // --augment-blend 1 with --disentangle: every group of two scans of a subject is blended with two
+  // scans of one other subject at one angle, so that both blends share an identity, and each blend's
+  // weights are blended as its shape is. Checked against the store, read here independently.
+  const io::DatasetStore store(dir_->file("store"));
+  std::vector<size_t> train;
+  for (size_t s = 0; s < store.scans().size(); ++s)
+    if (store.scans()[s].split == "train") train.push_back(s);
+  std::set<std::string> nameSet;
+  for (const io::StoreScan& sc : store.scans())
+    for (const auto& [name, value] : sc.blendweights) nameSet.insert(name);
+  const std::vector<std::string> names(nameSet.begin(), nameSet.end());
+  auto weightsOf = [&](size_t scan) {
+    Eigen::RowVectorXd e = Eigen::RowVectorXd::Zero(Index(names.size()));
+    for (const auto& [name, value] : store.scans()[scan].blendweights)
+      e[Index(std::lower_bound(names.begin(), names.end(), name) - names.begin())] = value;
+    return e;
+  };
+  const Index V = store.topologies()[0].vertices;
+  Eigen::MatrixXd meanRows = Eigen::MatrixXd::Zero(V, 3);
+  Eigen::RowVectorXd meanWeights = Eigen::RowVectorXd::Zero(Index(names.size()));
+  const size_t ids = store.scans()[train[0]].identityCoefficients.size();
+  ASSERT_GT(ids, 0u);
+  Eigen::RowVectorXd meanIdentity = Eigen::RowVectorXd::Zero(Index(ids));
+  auto identityOf = [&](size_t scan) {
+    return Eigen::Map<const Eigen::RowVectorXd>(store.scans()[scan].identityCoefficients.data(), Index(ids));
+  };
+  for (size_t s : train) {
+    meanRows += store.offsets(s, 0, V).cast<double>();
+    meanWeights += weightsOf(s);
+    meanIdentity += identityOf(s);
+  }
+  meanRows /= double(train.size());
+  meanWeights /= double(train.size());
+  meanIdentity /= double(train.size());
+  const Mat<float> canonical = store.canonicalRows(0);
+  std::map<std::array<float, 3>, Index> rowAt;
+  for (Index r = 0; r < V; ++r) rowAt[{canonical(r, 0), canonical(r, 1), canonical(r, 2)}] = r;
+
+  std::mutex mutex;
+  long groupsSeen = 0;
+  std::set<size_t> partnersSeen;
+  TrainOptions o = options("b.safetensors", 6);
+  o.disentangle = true;
+  o.batch = 4;
+  o.augmentBlend = 1;
+  o.inspectBatch = [&](const BatchView& b) {
+    std::lock_guard<std::mutex> lock(mutex);
+    ASSERT_EQ(b.groups, (std::vector<size_t>{2, 2}));
+    for (size_t g = 0; g < b.groups.size(); ++g) {
+      const size_t first = 2 * g;
+      const std::string& subject = store.scans()[b.scans[first]].subject;
+      ASSERT_GE(b.blendPartner[first], 0);
+      const std::string& partnerSubject = store.scans()[size_t(b.blendPartner[first])].subject;
+      EXPECT_NE(partnerSubject, subject);
+      EXPECT_NE(b.blendPartner[first], b.blendPartner[first + 1]);  // two scans of the partner: it has four
+      Eigen::RowVectorXd sharedIdentity;
+      for (size_t i = first; i < first + 2; ++i) {
+        const size_t scan = b.scans[i], partner = size_t(b.blendPartner[i]);
+        EXPECT_EQ(store.scans()[partner].subject, partnerSubject);
+        EXPECT_EQ(b.blendAngle[i], b.blendAngle[first]);
+        const double t = b.blendAngle[i], c = std::cos(t), sn = std::sin(t), m = 1 - c - sn;
+        EXPECT_GE(t, 0.0);
+        EXPECT_LE(t, 1.5707963267948966);
+        // the blend weights: blended like the shape, with the training mean
+        const Eigen::RowVectorXd want = m * meanWeights + c * weightsOf(scan) + sn * weightsOf(partner);
+        EXPECT_LT((b.blendweights.row(Index(i)).cast<double>() - want).cwiseAbs().maxCoeff(), 1e-5);
+        // the decoder targets, row by row
+        const ShapeSample<float>& s = b.shapes[i];
+        const Mat<float> own = store.offsets(scan, 0, V), theirs = store.offsets(partner, 0, V);
+        double worst = 0;
+        for (Index k = 0; k < s.decoderPositions.rows(); ++k) {
+          const Index r = rowAt.at({s.decoderPositions(k, 0), s.decoderPositions(k, 1), s.decoderPositions(k, 2)});
+          const Eigen::RowVector3d expect = m * meanRows.row(r) + c * own.row(r).cast<double>() +
+                                            sn * theirs.row(r).cast<double>();
+          worst = std::max(worst, (s.decoderOffsets.row(k).cast<double>() - expect).cwiseAbs().maxCoeff());
+        }
+        EXPECT_LT(worst, 1e-4 * std::max(1.0, meanRows.cwiseAbs().maxCoeff()));
+        // the generator's identity of the blend: the same for both shapes of the group
+        const Eigen::RowVectorXd identity = m * meanIdentity + c * identityOf(scan) + sn * identityOf(partner);
+        if (i == first)
+          sharedIdentity = identity;
+        else
+          EXPECT_LT((identity - sharedIdentity).cwiseAbs().maxCoeff(), 1e-9);
+        partnersSeen.insert(partner);
+      }
+      ++groupsSeen;
+    }
+  };
+  runTrain(o);
+  EXPECT_EQ(groupsSeen, 6 * 2);        // 6 steps of 2 groups
+  EXPECT_GT(partnersSeen.size(), 4u);  // the partners vary
+  // exact resume and the same weights on one thread
+  o.inspectBatch = nullptr;
+  TrainOptions first = o;
+  first.out = local.file("h.safetensors");
+  first.steps = 3;
+  first.checkpointDir = local.file("ck");
+  first.checkpointEvery = 3;
+  runTrain(first);
+  TrainOptions second = o;
+  second.out = local.file("r.safetensors");
+  second.checkpointDir = local.file("ck");
+  second.resume = true;
+  runTrain(second);
+  EXPECT_EQ(weights(local.file("b.safetensors")), weights(local.file("r.safetensors")));
+  {
+    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+    TrainOptions single = o;
+    single.out = local.file("one.safetensors");
+    runTrain(single);
+  }
+  EXPECT_EQ(weights(local.file("b.safetensors")), weights(local.file("one.safetensors")));
+  TrainOptions off = o;
+  off.out = local.file("off.safetensors");
+  off.augmentBlend = 0;
+  runTrain(off);
+  EXPECT_NE(weights(local.file("b.safetensors")), weights(local.file("off.safetensors")));
 }
 
 TEST_F(Train, InitStartsFromTheModelsWeightsAndFineTunes) {
