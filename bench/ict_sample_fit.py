@@ -39,14 +39,14 @@ def main():
     for s in range(S):
         for k in range(3):
             A[s, faces[sf[s], k]] += sb[s, k]
-    I = gen["identity"].astype(np.float64)
-    E = gen["expression"].astype(np.float64)
+    I = gen["identity"].astype(np.float64).reshape(len(gen["identity"]), -1)
+    E = gen["expression"].astype(np.float64).reshape(len(gen["expression"]), -1)
     rng = np.random.default_rng(2)
 
     def draw(n):
         a = np.clip(rng.standard_normal((n, len(I))), -3, 3)
         b = (rng.random((n, len(E))) < 0.1) * rng.random((n, len(E)))
-        return a, b, (np.einsum("nk,kvc->nvc", a, I) + np.einsum("nk,kvc->nvc", b, E)).reshape(n, -1)
+        return a, b, a @ I + b @ E
 
     atr, btr, Xtr = draw(2000)
     _, _, Xva = draw(200)
@@ -57,7 +57,8 @@ def main():
         return np.linalg.norm((R - Xva).reshape(len(Xva), V, 3), axis=2).mean()
 
     def sampled(X):  # rows of 3V -> rows of 3S
-        return np.einsum("sv,nvc->nsc", A, X.reshape(len(X), V, 3)).reshape(len(X), -1)
+        X = X.reshape(len(X), V, 3).transpose(1, 0, 2).reshape(V, -1)
+        return (A @ X).reshape(S, len(X[0]) // 3, 3).transpose(1, 0, 2).reshape(-1, 3 * S)
 
     print(f"{S} encoder samples of {sys.argv[1]}; 200 fresh faces")
     print("| fit | mean error |")
@@ -68,7 +69,7 @@ def main():
     for ridge in (1e-6, 1e-3):
         c = np.linalg.solve(G + ridge * np.trace(G) / 64 * np.eye(64), Ps @ (Ys - ms).T).T
         print(f"| PCA-64 on the {S} samples (ridge {ridge:g} x mean eigenvalue) | {error(mu + c @ P):.3f} mm |")
-    B = np.concatenate([I, E]).reshape(len(I) + len(E), -1)
+    B = np.concatenate([I, E])
     Bs = sampled(B)
     cov = np.diag(np.r_[atr.var(0), btr.var(0)])
     m0 = np.r_[atr.mean(0), btr.mean(0)]
