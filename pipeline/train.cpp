@@ -929,8 +929,10 @@ void Trainer::mix(size_t i, size_t partner, double t, const TopologyData& d, con
   mean.topRows(first) = d.meanRows.middleRows(w.begin, first);
   if (w.count > first) mean.bottomRows(w.count - first) = d.meanRows.topRows(w.count - first);
   s.decoderOffsets = m * mean + c * s.decoderOffsets + sn * other;
-  if (o_.disentangle)
-    b.blendweights.row(Index(i)) = m * d.meanBlendweights + c * b.blendweights.row(Index(i)) + sn * blendweightsOf(partner);
+  if (o_.disentangle) {
+    const RowVec<float> own = b.blendweights.row(Index(i));
+    b.blendweights.row(Index(i)) = m * d.meanBlendweights + c * own + sn * blendweightsOf(partner);
+  }
   b.blendPartner[i] = long(partner);
   b.blendAngle[i] = t;
 }
