@@ -12,21 +12,11 @@ its N fixed surface samples only. This fits, on fresh ICT-bench faces:
 
 Usage: bench/ict_sample_fit.py MODEL.safetensors [data/ict-face/ict-face-model.safetensors]
 """
-import json
-import struct
 import sys
 
 import numpy as np
 
-
-def load(path):
-    with open(path, "rb") as f:
-        (n,) = struct.unpack("<Q", f.read(8))
-        header = json.loads(f.read(n))
-        blob = f.read()
-    kinds = {"F16": np.float16, "F32": np.float32, "I32": np.int32}
-    return {k: np.frombuffer(blob[t["data_offsets"][0]:t["data_offsets"][1]], dtype=kinds[t["dtype"]]).reshape(t["shape"])
-            for k, t in header.items() if k != "__metadata__"}
+from ict_bounds import load  # the safetensors reader (same folder)
 
 
 def main():

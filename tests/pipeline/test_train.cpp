@@ -206,6 +206,20 @@ class Train : public ::testing::Test {
     return o;
   }
   static std::vector<float> weights(const std::string& path) { return io::loadModel(path).params.values; }
+  /// o run for `first` steps (a checkpoint at the end, in TAG-ck), then resumed to o.steps: the weights.
+  std::vector<float> resumedWeights(TrainOptions o, long first, const std::string& tag) const {
+    const long steps = o.steps;
+    o.out = local.file(tag + "-half.safetensors");
+    o.steps = first;
+    o.checkpointDir = local.file(tag + "-ck");
+    o.checkpointEvery = first;
+    runTrain(o);
+    o.out = local.file(tag + "-rest.safetensors");
+    o.steps = steps;
+    o.resume = true;
+    runTrain(o);
+    return weights(o.out);
+  }
 
   static TempDir* dir_;
   TempDir local;
@@ -475,19 +489,11 @@ TEST_F(Train, VarySamplingChangesTheBatchesResumesExactlyAndIgnoresThreads) {
     runTrain(single);
     EXPECT_EQ(weights(vary.out), weights(single.out));
   }
-  TrainOptions half = vary;
-  half.steps = 6;
-  half.out = local.file("varyhalf.safetensors");
-  half.checkpointDir = local.file("ckV2");
-  runTrain(half);
-  TrainOptions rest = vary;
-  rest.out = local.file("varyrest.safetensors");
-  rest.checkpointDir = local.file("ckV2");
-  rest.resume = true;
-  runTrain(rest);
-  EXPECT_EQ(weights(vary.out), weights(rest.out));
+  EXPECT_EQ(weights(vary.out), resumedWeights(vary, 6, "varyR"));
   // resuming without the option is refused, naming it
-  TrainOptions other = rest;
+  TrainOptions other = vary;
+  other.checkpointDir = local.file("varyR-ck");
+  other.resume = true;
   other.varySampling = false;
   other.out = local.file("varyother.safetensors");
   expectThrowContaining<ValueError>([&] { runTrain(other); }, "--vary-sampling");
@@ -708,18 +714,7 @@ TEST_F(Train, DisentangledBlendKeepsEachGroupsIdentitySharedAndItsBlendWeightsCo
   EXPECT_GT(partnersSeen.size(), 4u);  // the partners vary
   // exact resume and the same weights on one thread
   o.inspectBatch = nullptr;
-  TrainOptions first = o;
-  first.out = local.file("h.safetensors");
-  first.steps = 3;
-  first.checkpointDir = local.file("ck");
-  first.checkpointEvery = 3;
-  runTrain(first);
-  TrainOptions second = o;
-  second.out = local.file("r.safetensors");
-  second.checkpointDir = local.file("ck");
-  second.resume = true;
-  runTrain(second);
-  EXPECT_EQ(weights(local.file("b.safetensors")), weights(local.file("r.safetensors")));
+  EXPECT_EQ(weights(local.file("b.safetensors")), resumedWeights(o, 3, "resumed"));
   {
     tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
     TrainOptions single = o;
