@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The transformer against both baselines on the same val scans and inputs,
 # for docs/RESULTS.md: the implicit per-point MLP (`baseline implicit`, its
-# codes fitted per scan) and PCA-64 (trained here from the store, ~7 s).
+# codes fitted per scan) and PCA-64 (trained here from the store, ~7 s), each
+# fitted on the vertices and on the transformer's encoder samples.
 # Prints markdown.
 # Usage:
 #   bench/baselines.sh MODEL IMPLICIT STORE MANIFEST [BUILD] [SCANS]
@@ -31,8 +32,11 @@ echo
 label="$scans val scans"; [ "$scans" = 0 ] && label="all val scans"
 echo "### The transformer, the implicit per-point MLP and PCA-64 on the same inputs ($label)"
 echo
-echo "| input | transformer | implicit MLP | PCA-64 | implicit / transformer |"
-echo "|---|---|---|---|---|"
+echo "The baselines are fitted on the vertices, and on the transformer's own input: its encoder samples"
+echo "(\\`evaluate --encoder-set MODEL\\`; the landmarks are every model's input as they are)."
+echo
+echo "| input | transformer | implicit MLP: vertices | implicit MLP: encoder samples | PCA-64: vertices | PCA-64: encoder samples | implicit / transformer, same input |"
+echo "|---|---|---|---|---|---|---|"
 for input in "all vertices:" "68 landmarks:--landmarks $root/data/ict-face/landmarks68.txt" \
   "right half:--mask $tmp/right.txt"; do
   name="${input%%:*}"
@@ -40,11 +44,24 @@ for input in "all vertices:" "68 landmarks:--landmarks $root/data/ict-face/landm
   # shellcheck disable=SC2086
   ev "$model" $opts
   tm="$(field mean_mm)"
+  tokens="$(field encoder_points)"
   # shellcheck disable=SC2086
   ev "$implicit" $opts
   im="$(field mean_mm)"
   fit="$(field fit_seconds_per_scan)"
   # shellcheck disable=SC2086
   ev "$tmp/pca.safetensors" $opts
-  echo "| $name | $tm mm | $im mm (fit $fit s/scan) | $(field mean_mm) mm | $(/usr/bin/python3 -c "print('%.2fx' % ($im / $tm))") |"
+  pm="$(field mean_mm)"
+  if [ "$name" = "68 landmarks" ]; then
+    ims="(the landmarks)"; pms="(the landmarks)"; same="$im"
+  else
+    # shellcheck disable=SC2086
+    ev "$implicit" $opts --encoder-set "$model"
+    same="$(field mean_mm)"
+    ims="$same mm (fit $(field fit_seconds_per_scan) s/scan)"
+    # shellcheck disable=SC2086
+    ev "$tmp/pca.safetensors" $opts --encoder-set "$model"
+    pms="$(field mean_mm) mm"
+  fi
+  echo "| $name ($tokens points) | $tm mm | $im mm (fit $fit s/scan) | $ims | $pm mm | $pms | $(/usr/bin/python3 -c "print('%.2fx' % ($same / $tm))") |"
 done

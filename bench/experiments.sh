@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The paper's experiments that evaluate runs, for docs/RESULTS.md: the PCA
-# baseline against the transformer on the same inputs, the spatial context
+# baseline against the transformer on the same inputs (PCA fitted at the
+# transformer's encoder samples, and on the vertices), the spatial context
 # extent (Fig. 10), topology transfer and canonical perturbations (Fig. 16).
 # Prints markdown.
 # Usage:
@@ -30,18 +31,26 @@ echo
 echo "$(cat "$tmp/pca.err")"
 echo
 "$st" mask --mesh "$canonical" --keep "x>0" --out "$tmp/right.txt" 2>/dev/null
-echo "| input | transformer mean | PCA-64 mean | transformer median | PCA-64 median |"
-echo "|---|---|---|---|---|"
-for input in "all vertices (encoder samples):" "68 landmarks:--landmarks $root/data/ict-face/landmarks68.txt" \
+echo "PCA-64 is fitted on the transformer's input (its encoder samples: \\`evaluate --encoder-set MODEL\\`;"
+echo "the landmarks are the input of both) and, beside it, on the vertices."
+echo
+echo "| input | transformer mean | PCA-64 mean, same input | PCA-64 mean, vertices | transformer median | PCA-64 median, same input |"
+echo "|---|---|---|---|---|---|"
+for input in "everything the encoder sees:" "68 landmarks:--landmarks $root/data/ict-face/landmarks68.txt" \
   "right half:--mask $tmp/right.txt"; do
   label="${input%%:*}"
   opts="${input#*:}"
   # shellcheck disable=SC2086
   ev "$model" $opts
-  tm="$(field mean_mm)"; tmed="$(field median_mm)"
+  tm="$(field mean_mm)"; tmed="$(field median_mm)"; tokens="$(field encoder_points)"
   # shellcheck disable=SC2086
   ev "$tmp/pca.safetensors" $opts
-  echo "| $label | $tm mm | $(field mean_mm) mm | $tmed mm | $(field median_mm) mm |"
+  pv="$(field mean_mm)"
+  if [ "$label" != "68 landmarks" ]; then
+    # shellcheck disable=SC2086
+    ev "$tmp/pca.safetensors" $opts --encoder-set "$model"
+  fi
+  echo "| $label ($tokens points) | $tm mm | $(field mean_mm) mm | $pv mm | $tmed mm | $(field median_mm) mm |"
 done
 echo
 echo "### Spatial context: each of 200 probe vertices decoded with only the points within R ($scans val scans)"

@@ -161,21 +161,38 @@ void runBaselinePca(const PcaOptions& o) {
 }
 
 Mat<float> linearReconstruct(const io::LinearShapeModel& m, const Mat<float>& target, const std::vector<char>& keep) {
+  const Index V = m.neutral.rows();
+  if (!keep.empty() && Index(keep.size()) != V) throw ShapeError("linear model: the mask does not match the vertices");
+  std::vector<SurfacePoint> points;
+  for (Index v = 0; v < V; ++v)
+    if (keep.empty() || keep[size_t(v)]) points.push_back({{v, v, v}, {1.0f, 0.0f, 0.0f}});
+  return linearReconstructAt(m, target, points);
+}
+
+Mat<float> linearReconstructAt(const io::LinearShapeModel& m, const Mat<float>& target,
+                               const std::vector<SurfacePoint>& points) {
   const Index V = m.neutral.rows(), K = m.identity.rows() + m.expression.rows();
   if (target.rows() != V || target.cols() != 3)
     throw ShapeError("linear model: the target has " + std::to_string(target.rows()) + " vertices, the model " +
                      std::to_string(V));
-  if (!keep.empty() && Index(keep.size()) != V) throw ShapeError("linear model: the mask does not match the vertices");
+  for (const SurfacePoint& p : points)
+    for (Index c : p.corner)
+      if (c < 0 || c >= V) throw ShapeError("linear model: a surface point's corner is not one of its vertices");
   MatX U(K, 3 * V);
   U.topRows(m.identity.rows()) = m.identity.cast<double>();
   U.bottomRows(m.expression.rows()) = m.expression.cast<double>();
   MatX G = MatX::Zero(K, K);
   Eigen::VectorXd rhs = Eigen::VectorXd::Zero(K);
-  for (Index v = 0; v < V; ++v) {
-    if (!keep.empty() && !keep[size_t(v)]) continue;
-    const auto cols = U.middleCols(3 * v, 3);
+  MatX cols(K, 3);
+  for (const SurfacePoint& p : points) {
+    cols.setZero();
+    Eigen::Vector3d r = Eigen::Vector3d::Zero();
+    for (int k = 0; k < 3; ++k) {
+      if (p.weight[k] == 0) continue;
+      cols.noalias() += double(p.weight[k]) * U.middleCols(3 * p.corner[k], 3);
+      r += double(p.weight[k]) * (target.row(p.corner[k]) - m.neutral.row(p.corner[k])).cast<double>().transpose();
+    }
     G.noalias() += cols * cols.transpose();
-    const Eigen::Vector3d r = (target.row(v) - m.neutral.row(v)).cast<double>().transpose();
     rhs.noalias() += cols * r;
   }
   // a ridge of 1e-6 of the mean diagonal (coefficients are ~N(0, 1)): harmless on full data, keeps sparse input posed

@@ -27,6 +27,7 @@
 #include "io/linear_model.h"
 #include "io/mesh.h"
 #include "model/implicit.h"
+#include "pipeline/model_input.h"
 
 namespace st::pipeline {
 
@@ -54,6 +55,12 @@ void runBaselinePca(const PcaOptions& options);
 /// sparse input stays well posed; returns the reconstruction at every vertex.
 Mat<float> linearReconstruct(const io::LinearShapeModel& model, const Mat<float>& target,
                              const std::vector<char>& keep = {});
+
+/// The same fitted at surface points (the model and the target interpolated
+/// barycentrically there), such as a transformer's encoder samples, so that the
+/// baseline sees what that encoder sees.
+Mat<float> linearReconstructAt(const io::LinearShapeModel& model, const Mat<float>& target,
+                               const std::vector<SurfacePoint>& points);
 
 void writeLinearShapeModel(const std::string& path, const io::LinearShapeModel& model);
 

@@ -156,6 +156,23 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   }
   const EncoderSelection sel =
       encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
+  // --encoder-set: a baseline fitted where a transformer's encoder looks (its samples, within the mask)
+  std::optional<std::vector<SurfacePoint>> setPoints;
+  if (!o.encoderSet.empty()) {
+    if (!linear && !implicit)
+      throw ValueError("--encoder-set is for the baselines (a transformer always sees its own encoder set)");
+    if (!o.landmarks.empty() || o.markers || o.points || !o.resample.empty())
+      throw ValueError("--encoder-set replaces the vertices the baseline sees; it takes --mask only (not --landmarks, "
+                       "--markers, --points or --resample)");
+    const io::Model set = io::loadModel(o.encoderSet);
+    if (set.canonical.vertices.rows() != V || set.canonical.faces.rows() != m.canonical.faces.rows() ||
+        set.canonical.faces != m.canonical.faces)
+      throw ShapeError(o.encoderSet + ": its canonical (" + std::to_string(set.canonical.vertices.rows()) +
+                       " vertices, " + std::to_string(set.canonical.faces.rows()) +
+                       " triangles) is not the topology of " + o.model + " (" + std::to_string(V) + " vertices, " +
+                       std::to_string(m.canonical.faces.rows()) + " triangles)");
+    setPoints = encoderPoints(set, sel.keep.empty() ? nullptr : &sel.keep, o.encoderSet);
+  }
   ChunkOptions chunk;
   chunk.chunk = o.chunk;
   double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
@@ -183,6 +200,9 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       const Mat<float> d = decode(m.params, DecoderCodes<float>::global(z), Pc, chunk, &ws);
       if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
       e = (Pc + d - Pt).rowwise().norm() * float(modelMm);
+    } else if (linear && setPoints) {  // least squares at the transformer's encoder samples
+      tokens += double(setPoints->size());
+      off = linearReconstructAt(lin, mesh.vertices, *setPoints) - m.canonical.vertices;
     } else if (linear) {  // least squares on what the "encoder" would see: the masked or landmark vertices
       std::vector<char> seen = sel.keep;
       if (!sel.vertices.empty()) {
@@ -192,15 +212,18 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       tokens += seen.empty() ? double(V) : double(std::count(seen.begin(), seen.end(), 1));
       off = linearReconstruct(lin, mesh.vertices, seen) - m.canonical.vertices;
     } else if (implicit) {  // the code fitted to the seen vertices, then every vertex decoded
-      std::vector<Index> seen = sel.vertices;
-      if (seen.empty())
-        for (Index v = 0; v < V; ++v)
-          if (sel.keep.empty() || sel.keep[size_t(v)]) seen.push_back(v);
-      Mat<float> P(Index(seen.size()), 3), O(Index(seen.size()), 3);
-      for (size_t k = 0; k < seen.size(); ++k) {
-        P.row(Index(k)) = m.canonical.vertices.row(seen[k]);
-        O.row(Index(k)) = mesh.vertices.row(seen[k]) - m.canonical.vertices.row(seen[k]);
+      std::vector<SurfacePoint> seen;  // the transformer's encoder samples, or vertices
+      if (setPoints) {
+        seen = *setPoints;
+      } else {
+        std::vector<Index> vs = sel.vertices;
+        if (vs.empty())
+          for (Index v = 0; v < V; ++v)
+            if (sel.keep.empty() || sel.keep[size_t(v)]) vs.push_back(v);
+        for (Index v : vs) seen.push_back({{v, v, v}, {1.0f, 0.0f, 0.0f}});
       }
+      const Mat<float> P = interpolateAt(m.canonical.vertices, seen),
+                       O = interpolateAt(Mat<float>(mesh.vertices - m.canonical.vertices), seen);
       tokens += double(seen.size());
       ImplicitFitOptions fo;
       if (o.fitIterations > 0) fo.iterations = o.fitIterations;
@@ -321,6 +344,9 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     std::printf("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
                 "average\n", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
   if (!o.perturb.empty()) std::printf("evaluate: canonical perturbed by %s\n", o.perturb.c_str());
+  if (setPoints)
+    std::printf("evaluate: the baseline fitted at the %zu encoder points of %s\n", setPoints->size(),
+                o.encoderSet.c_str());
   if (!o.resample.empty())
     std::printf("evaluate: scans resampled (%s) to %.0f points each, encoded and decoded there\n", o.resample.c_str(),
                 tokens / double(scans.size()));
@@ -366,6 +392,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     }
     if (!o.perturb.empty()) out["perturb"] = o.perturb;
     if (!o.resample.empty()) out["resample"] = o.resample;
+    if (!o.encoderSet.empty()) out["encoder_set"] = o.encoderSet;
     const std::string text = out.dump(1) + "\n";
     io::AtomicFile f(o.json);
     f.write(text.data(), text.size());
@@ -377,9 +404,10 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
 SwapResult runExpressionSwap(const EvaluateOptions& o) {
   if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
     throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
-  if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations || o.contextSize)
+  if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations || o.contextSize ||
+      !o.encoderSet.empty())
     throw ValueError("--swap-expressions takes the whole encoder set (no --mask, --landmarks, --markers, --points, "
-                     "--fit or --context-size)");
+                     "--fit, --context-size or --encoder-set)");
   const io::Model m = io::loadModel(o.model);
   if (!m.config().disentangled())
     throw ValueError(o.model + ": --swap-expressions needs a disentangled model (train --disentangle)");

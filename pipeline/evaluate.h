@@ -40,6 +40,10 @@ struct EvaluateOptions {
   /// "poisson=N" (N Poisson-disk samples of the canonical surface); the encoder
   /// sees all the new points, the decoder decodes them, the error is at them.
   std::string resample;
+  /// Baselines only: a transformer model file whose encoder set (its fixed
+  /// surface samples, within --mask) the baseline is fitted on instead of the
+  /// vertices, so that both see the same input.
+  std::string encoderSet;
   double maxError = -1;  ///< top of the colour scale, mm (default: the p95 of the mean map)
   bool swapExpressions = false;
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)

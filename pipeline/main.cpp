@@ -577,7 +577,8 @@ std::vector<Command> commands() {
   c.push_back({"evaluate",
                "per-vertex reconstruction error of a model on a manifest's scans, in mm",
                "evaluate --model M --manifest F [--split train|val|test|all] [--json OUT] [--limit N] "
-               "[--mask IDS.txt] [--landmarks IDS.txt | --markers N] [--points N] [--fit N] [--context-size N]",
+               "[--mask IDS.txt] [--landmarks IDS.txt | --markers N] [--points N] [--fit N] [--context-size N] "
+               "[--encoder-set T]",
                {{"--model", "M", "model file", true},
                 {"--manifest", "F", "scans in the model's canonical topology", true},
                 {"--split", "NAME", "train, val, test or all (default all)", false},
@@ -601,6 +602,8 @@ std::vector<Command> commands() {
                  false},
                 {"--resample", "KIND", "topology transfer: scans resampled by subdivide or poisson=N, then encoded "
                                        "and decoded at the new points", false},
+                {"--encoder-set", "T", "baselines: fitted at transformer T's encoder samples (within --mask) "
+                                       "instead of the vertices, the transformer's input", false},
                 {"--error-map", "PREFIX", "PREFIX.mean.ply/.png and PREFIX.worst.ply/.png: per-vertex error maps",
                  false},
                 {"--max-error", "E", "top of the error maps' colour scale in mm (default: p95 of the mean map)",
@@ -631,6 +634,7 @@ std::vector<Command> commands() {
                  o.probes = toLong(a, "--probes", 200);
                  o.perturb = get(a, "--perturb");
                  o.resample = get(a, "--resample");
+                 o.encoderSet = get(a, "--encoder-set");
                  o.maxError = toDouble(a, "--max-error", -1);
                  o.faceModel = get(a, "--face-model");
                  if (o.swapExpressions)

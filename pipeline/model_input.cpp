@@ -4,47 +4,46 @@
 
 namespace st::pipeline {
 
+std::vector<SurfacePoint> encoderPoints(const io::Model& m, const std::vector<char>* keep, const std::string& what) {
+  const Index V = m.canonical.vertices.rows();
+  if (keep && Index(keep->size()) != V) throw ShapeError(what + ": the mask does not match the vertex count");
+  auto kept = [&](Index v) { return !keep || (*keep)[size_t(v)]; };
+  std::vector<SurfacePoint> out;
+  if (!m.samples) {
+    for (Index v = 0; v < V; ++v)
+      if (kept(v)) out.push_back({{v, v, v}, {1.0f, 0.0f, 0.0f}});
+    if (out.empty()) throw ValueError(what + ": the mask selects no vertex");
+    return out;
+  }
+  for (size_t s = 0; s < m.samples->face.size(); ++s) {
+    const auto f = m.canonical.faces.row(m.samples->face[s]);
+    if (!kept(f[0]) || !kept(f[1]) || !kept(f[2])) continue;
+    const auto b = m.samples->barycentric.row(Index(s));
+    out.push_back({{Index(f[0]), Index(f[1]), Index(f[2])}, {b[0], b[1], b[2]}});
+  }
+  if (out.empty()) throw ValueError(what + ": the mask leaves no encoder sample (no triangle fully inside it)");
+  return out;
+}
+
+Mat<float> interpolateAt(const Mat<float>& values, const std::vector<SurfacePoint>& points) {
+  Mat<float> out(Index(points.size()), values.cols());
+  for (size_t r = 0; r < points.size(); ++r) {
+    const SurfacePoint& p = points[r];
+    for (Index c = 0; c < values.cols(); ++c)
+      out(Index(r), c) = p.weight[0] * values(p.corner[0], c) + p.weight[1] * values(p.corner[1], c) +
+                         p.weight[2] * values(p.corner[2], c);
+  }
+  return out;
+}
+
 PointSet encoderInputFromOffsets(const io::Model& m, const Mat<float>& offsets, const std::vector<char>* keep,
                                  const std::string& what) {
   const Index V = m.canonical.vertices.rows();
   if (offsets.rows() != V)
     throw ShapeError(what + ": " + std::to_string(offsets.rows()) + " vertices, the model's canonical has " +
                      std::to_string(V) + " (map other topologies onto the canonical first)");
-  if (keep && Index(keep->size()) != V) throw ShapeError(what + ": the mask does not match the vertex count");
-  auto kept = [&](Index v) { return !keep || (*keep)[size_t(v)]; };
-  PointSet out;
-  if (!m.samples) {
-    Index n = 0;
-    for (Index i = 0; i < V; ++i) n += kept(i) ? 1 : 0;
-    out.positions.resize(n, 3);
-    out.offsets.resize(n, 3);
-    for (Index i = 0, r = 0; i < V; ++i)
-      if (kept(i)) {
-        out.positions.row(r) = m.canonical.vertices.row(i);
-        out.offsets.row(r++) = offsets.row(i);
-      }
-    if (n == 0) throw ValueError(what + ": the mask selects no vertex");
-    return out;
-  }
-  std::vector<Index> use;
-  for (size_t s = 0; s < m.samples->face.size(); ++s) {
-    const auto f = m.canonical.faces.row(m.samples->face[s]);
-    if (kept(f[0]) && kept(f[1]) && kept(f[2])) use.push_back(Index(s));
-  }
-  if (use.empty()) throw ValueError(what + ": the mask leaves no encoder sample (no triangle fully inside it)");
-  out.positions.resize(Index(use.size()), 3);
-  out.offsets.resize(Index(use.size()), 3);
-  for (size_t r = 0; r < use.size(); ++r) {
-    const Index s = use[r];
-    const auto f = m.canonical.faces.row(m.samples->face[size_t(s)]);
-    const auto b = m.samples->barycentric.row(s);
-    for (int c = 0; c < 3; ++c) {
-      out.positions(Index(r), c) = b[0] * m.canonical.vertices(f[0], c) + b[1] * m.canonical.vertices(f[1], c) +
-                                   b[2] * m.canonical.vertices(f[2], c);
-      out.offsets(Index(r), c) = b[0] * offsets(f[0], c) + b[1] * offsets(f[1], c) + b[2] * offsets(f[2], c);
-    }
-  }
-  return out;
+  const std::vector<SurfacePoint> points = encoderPoints(m, keep, what);
+  return {interpolateAt(m.canonical.vertices, points), interpolateAt(offsets, points)};
 }
 
 PointSet encoderInput(const io::Model& m, const Mat<float>& vertices, const std::vector<char>* keep,

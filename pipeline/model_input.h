@@ -13,6 +13,22 @@ struct PointSet {
   Mat<float> positions, offsets;  ///< N x 3 canonical positions and mesh - canonical
 };
 
+/// A point of a mesh's surface: the corners of its triangle and their
+/// barycentric weights (a vertex is itself three times, weights 1, 0, 0).
+struct SurfacePoint {
+  Index corner[3];
+  float weight[3];
+};
+
+/// Where the model's encoder looks: its fixed surface samples, or every vertex
+/// when it has none; with `keep` (V entries), the kept vertices and the
+/// samples whose three corners are kept. Throws ShapeError / ValueError
+/// (nothing left) naming `what`.
+std::vector<SurfacePoint> encoderPoints(const io::Model& model, const std::vector<char>* keep, const std::string& what);
+
+/// values (V x 3, one row per vertex) at the points, by barycentric interpolation.
+Mat<float> interpolateAt(const Mat<float>& values, const std::vector<SurfacePoint>& points);
+
 /// vertices: V x 3 in the canonical's vertex order. keep (optional, V entries):
 /// the vertices the encoder may use; a surface sample is used when all three
 /// corners of its triangle are kept. Throws ShapeError / ValueError naming `what`.

@@ -18,10 +18,13 @@
 #include "io/ply.h"
 #include "model/errors.h"
 #include "io/safetensors.h"
+#include "model/init.h"
 #include "pipeline/baselines.h"
 #include "pipeline/evaluate.h"
 #include "pipeline/prepare.h"
+#include "pipeline/surface_samples.h"
 #include "tests/io/test_util.h"
+#include "tests/model/test_util.h"
 #include "tests/pipeline/fixtures.h"
 
 namespace st::pipeline {
@@ -130,6 +133,72 @@ TEST_F(Baselines, AllModesReconstructTrainingScansAndMasksFitTheSeenPart) {
   EXPECT_THROW(trainPca(o), ValueError);
 }
 
+
+/// Points spread over the triangles of a mesh, with unequal weights, like encoder samples.
+std::vector<SurfacePoint> spreadPoints(const io::Faces& faces, size_t count) {
+  std::vector<SurfacePoint> out;
+  for (size_t k = 0; k < count; ++k) {
+    const Index f = Index((k * 7919) % size_t(faces.rows()));
+    const float a = 0.1f + 0.5f * float(k % 5) / 5, b = 0.1f + 0.15f * float(k % 3);
+    out.push_back({{Index(faces(f, 0)), Index(faces(f, 1)), Index(faces(f, 2))}, {a, b, 1 - a - b}});
+  }
+  return out;
+}
+
+TEST_F(Baselines, LinearFitAtSurfacePointsIsTheLeastSquaresThere) {
+  PcaOptions o;
+  o.data = dir_->file("store");
+  o.components = 6;
+  const io::LinearShapeModel m = trainPca(o).model;
+  const io::Manifest man = io::readManifest(dir_->file("ict/manifest.json"));
+  const Mat<float> val = io::readPly(man.scans.back().resolved).vertices;
+  const Index V = val.rows(), K = m.identity.rows();
+  // at the vertices themselves (weights 1, 0, 0): exactly the vertex fit
+  std::vector<char> keep(size_t(V), 0);
+  std::vector<SurfacePoint> vertices;
+  for (Index v = 0; v < V; v += 3) {
+    keep[size_t(v)] = 1;
+    vertices.push_back({{v, v, v}, {1.0f, 0.0f, 0.0f}});
+  }
+  EXPECT_EQ(linearReconstructAt(m, val, vertices), linearReconstruct(m, val, keep));
+  // at interpolated points: the least squares of the interpolated modes against the interpolated
+  // scan, solved here by a QR of the 3S x K design matrix, in double
+  const std::vector<SurfacePoint> pts = spreadPoints(m.faces, 40);
+  Eigen::MatrixXd A(3 * Index(pts.size()), K);
+  Eigen::VectorXd b(3 * Index(pts.size()));
+  for (size_t s = 0; s < pts.size(); ++s)
+    for (int c = 0; c < 3; ++c) {
+      const Index row = 3 * Index(s) + c;
+      b[row] = 0;
+      for (int j = 0; j < 3; ++j) {
+        const Index v = pts[s].corner[j];
+        b[row] += double(pts[s].weight[j]) * (double(val(v, c)) - double(m.neutral(v, c)));
+      }
+      for (Index k = 0; k < K; ++k) {
+        A(row, k) = 0;
+        for (int j = 0; j < 3; ++j)
+          A(row, k) += double(pts[s].weight[j]) * double(m.identity(k, 3 * pts[s].corner[j] + c));
+      }
+    }
+  const Eigen::VectorXd coef = A.colPivHouseholderQr().solve(b);
+  const Mat<float> fitted = linearReconstructAt(m, val, pts);
+  double worst = 0, scale = 0;
+  for (Index v = 0; v < V; ++v)
+    for (int c = 0; c < 3; ++c) {
+      double want = m.neutral(v, c);
+      for (Index k = 0; k < K; ++k) want += coef[k] * double(m.identity(k, 3 * v + c));
+      worst = std::max(worst, std::abs(want - double(fitted(v, c))));
+      scale = std::max(scale, std::abs(want - double(m.neutral(v, c))));
+    }
+  EXPECT_LT(worst, 1e-4 * scale);
+  // and not the fit at the points' first corners only (the weights matter)
+  std::vector<SurfacePoint> firstCorners = pts;
+  for (SurfacePoint& p : firstCorners) p = {{p.corner[0], p.corner[0], p.corner[0]}, {1.0f, 0.0f, 0.0f}};
+  EXPECT_GT((linearReconstructAt(m, val, firstCorners) - fitted).cwiseAbs().maxCoeff(), 100 * worst);
+  std::vector<SurfacePoint> bad = pts;
+  bad[0].corner[1] = V;
+  EXPECT_THROW(linearReconstructAt(m, val, bad), ShapeError);
+}
 
 ImplicitOptions smallImplicit(const std::string& store, long steps) {
   ImplicitOptions o;
@@ -287,6 +356,104 @@ TEST_F(Baselines, EvaluateFitsTheImplicitModelsCodes) {
   EXPECT_NEAR(j["per_scan"][0]["mean_mm"].get<double>(), direct, 1e-4 * direct);
   o.markers = 10;
   EXPECT_THROW(runEvaluate(o), ValueError);  // markers are transformer input
+}
+
+TEST_F(Baselines, EvaluateFitsBaselinesAtATransformersEncoderSamples) {
+  PcaOptions po;
+  po.data = dir_->file("store");
+  po.components = 5;
+  const io::LinearShapeModel pca = trainPca(po).model;
+  const std::string pcaPath = dir_->file("pca-set.safetensors");
+  writeLinearShapeModel(pcaPath, pca);
+  const ImplicitTrainResult imp = trainImplicit(smallImplicit(dir_->file("store"), 40));
+  const std::string impPath = dir_->file("implicit-set.safetensors");
+  writeImplicitModel(impPath, imp.model);
+  // a transformer on the same topology with 30 dart-thrown encoder samples (its weights do not matter here)
+  io::Model t;
+  t.params = initializeParameters(std::make_shared<const ParameterLayout>(st::test::tinyConfig()), 1);
+  t.canonical.vertices = imp.model.canonical.vertices;
+  t.canonical.faces = imp.model.canonical.faces;
+  const SurfaceSamples ss = poissonDiskSamples(t.canonical.vertices, t.canonical.faces, 30, 5);
+  t.samples = io::EncoderSamples{ss.face, ss.barycentric};
+  const std::string tPath = dir_->file("transformer-set.safetensors");
+  io::saveModel(tPath, t);
+  std::vector<SurfacePoint> pts;
+  for (size_t s = 0; s < ss.face.size(); ++s) {
+    const auto f = t.canonical.faces.row(ss.face[s]);
+    pts.push_back({{Index(f[0]), Index(f[1]), Index(f[2])},
+                   {ss.barycentric(Index(s), 0), ss.barycentric(Index(s), 1), ss.barycentric(Index(s), 2)}});
+  }
+  const io::Manifest man = io::readManifest(dir_->file("ict/manifest.json"));
+  const io::ManifestScan* first = nullptr;
+  for (const io::ManifestScan& s : man.scans)
+    if (s.split == "val") {
+      first = &s;
+      break;
+    }
+  ASSERT_NE(first, nullptr);
+  const Mat<float> scan = io::readPly(first->resolved).vertices;
+  EvaluateOptions o;
+  o.manifest = dir_->file("ict/manifest.json");
+  o.split = "val";
+  o.limit = 2;
+  o.encoderSet = tPath;
+  o.json = dir_->file("set.json");
+  auto firstScanMean = [&] {
+    std::ifstream in(o.json);
+    const nlohmann::json j = nlohmann::json::parse(in);
+    EXPECT_EQ(j["encoder_set"], tPath);
+    EXPECT_EQ(j["per_scan"][0]["path"], first->path);
+    return j["per_scan"][0]["mean_mm"].get<double>();
+  };
+  // PCA: the fit at the 30 samples, measured at every vertex
+  o.model = pcaPath;
+  const EvaluateResult lin = runEvaluate(o);
+  EXPECT_EQ(lin.encoderPoints, 30.0);
+  const double linDirect = (linearReconstructAt(pca, scan, pts) - scan).rowwise().norm().mean();
+  EXPECT_NEAR(firstScanMean(), linDirect, 1e-5 * linDirect);
+  o.encoderSet.clear();
+  EXPECT_EQ(runEvaluate(o).encoderPoints, double(scan.rows()));  // without it, every vertex
+  o.encoderSet = tPath;
+  // the implicit model: its code fitted at the samples (positions and offsets interpolated there)
+  o.model = impPath;
+  o.fitIterations = 30;
+  runEvaluate(o);
+  ImplicitFitOptions fo;
+  fo.iterations = 30;
+  fo.seed = 0;
+  const Mat<float>& C = imp.model.canonical.vertices;
+  const RowVec<float> z =
+      fitImplicitCode(imp.model, interpolateAt(C, pts), interpolateAt(Mat<float>(scan - C), pts), fo);
+  const double impDirect = (C + implicitDecode(imp.model.net, C, z) - scan).rowwise().norm().mean();
+  EXPECT_NEAR(firstScanMean(), impDirect, 1e-4 * impDirect);
+  o.fitIterations = 0;
+  // with a mask: the samples whose triangle is inside it, as the transformer's encoder
+  std::vector<char> keep(size_t(C.rows()));
+  std::ofstream mask(dir_->file("set-mask.txt"));
+  for (Index v = 0; v < C.rows(); ++v)
+    if ((keep[size_t(v)] = C(v, 0) > 0)) mask << v << "\n";
+  mask.close();
+  size_t inside = 0;
+  for (const SurfacePoint& p : pts)
+    inside += keep[size_t(p.corner[0])] && keep[size_t(p.corner[1])] && keep[size_t(p.corner[2])];
+  ASSERT_GT(inside, 0u);
+  ASSERT_LT(inside, pts.size());
+  o.model = pcaPath;
+  o.mask = dir_->file("set-mask.txt");
+  EXPECT_EQ(runEvaluate(o).encoderPoints, double(inside));
+  o.mask.clear();
+  // what it refuses: a transformer as the model, vertex selections, another topology
+  o.model = tPath;
+  st::test::expectThrowContaining<ValueError>([&] { runEvaluate(o); }, "--encoder-set is for the baselines");
+  o.model = pcaPath;
+  o.landmarks = dir_->file("set-mask.txt");
+  st::test::expectThrowContaining<ValueError>([&] { runEvaluate(o); }, "it takes --mask only");
+  o.landmarks.clear();
+  io::Model other = t;
+  other.canonical.faces.row(0) = other.canonical.faces.row(1);
+  io::saveModel(dir_->file("other-set.safetensors"), other);
+  o.encoderSet = dir_->file("other-set.safetensors");
+  st::test::expectThrowContaining<ShapeError>([&] { runEvaluate(o); }, "is not the topology of " + pcaPath);
 }
 
 }  // namespace

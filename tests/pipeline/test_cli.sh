@@ -142,6 +142,16 @@ expect_error "--perturb: cannot read 'twist=3'" "" -- "$st" evaluate --model "$t
   2>/dev/null | grep -q "4 scans (val)" && grep -q '"mean_mm"' "$tmp/pe.json" && ok || bad "evaluate of a PCA model"
 expect_error "are for transformers" "" -- "$st" evaluate --model "$tmp/pca.safetensors" \
   --manifest "$tmp/ict/manifest.json" --markers 10
+# the PCA baseline at the transformer's 200 encoder samples: its input, one JSON key, no transformer model
+"$st" evaluate --model "$tmp/pca.safetensors" --manifest "$tmp/ict/manifest.json" --split val \
+  --encoder-set "$tmp/t.safetensors" --json "$tmp/pes.json" 2>/dev/null | grep -q "200 encoder points" &&
+  /usr/bin/python3 -c "import json; a = json.load(open('$tmp/pe.json')); b = json.load(open('$tmp/pes.json'))
+assert b['encoder_set'].endswith('t.safetensors') and a['encoder_points'] > 200 and a['mean_mm'] != b['mean_mm']" &&
+  ok || bad "evaluate --encoder-set"
+expect_error "--encoder-set is for the baselines" "$tmp/es.json" -- "$st" evaluate --model "$tmp/t.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --encoder-set "$tmp/t.safetensors" --json "$tmp/es.json"
+expect_error "nothere.safetensors" "$tmp/es.json" -- "$st" evaluate --model "$tmp/pca.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --encoder-set "$tmp/nothere.safetensors" --json "$tmp/es.json"
 expect_error "--components must be at least 1" "$tmp/pca0" -- "$st" baseline pca --data "$tmp/store" \
   --out "$tmp/pca0.safetensors" --components 0
 # the implicit per-point MLP baseline: trained on the store, its codes fitted by evaluate
