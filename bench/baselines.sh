@@ -33,7 +33,7 @@ label="$scans val scans"; [ "$scans" = 0 ] && label="all val scans"
 echo "### The transformer, the implicit per-point MLP and PCA-64 on the same inputs ($label)"
 echo
 echo "The baselines are fitted on the vertices, and on the transformer's own input: its encoder samples"
-echo "(\\`evaluate --encoder-set MODEL\\`; the landmarks are every model's input as they are)."
+echo "(\`evaluate --encoder-set MODEL\`; the landmarks are every model's input as they are)."
 echo
 echo "| input | transformer | implicit MLP: vertices | implicit MLP: encoder samples | PCA-64: vertices | PCA-64: encoder samples | implicit / transformer, same input |"
 echo "|---|---|---|---|---|---|---|"
@@ -44,7 +44,7 @@ for input in "all vertices:" "68 landmarks:--landmarks $root/data/ict-face/landm
   # shellcheck disable=SC2086
   ev "$model" $opts
   tm="$(field mean_mm)"
-  tokens="$(field encoder_points)"
+  tokens="$(/usr/bin/python3 -c "import json; print('%.0f' % json.load(open('$tmp/e.json'))['encoder_points'])")"
   # shellcheck disable=SC2086
   ev "$implicit" $opts
   im="$(field mean_mm)"

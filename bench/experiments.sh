@@ -31,7 +31,7 @@ echo
 echo "$(cat "$tmp/pca.err")"
 echo
 "$st" mask --mesh "$canonical" --keep "x>0" --out "$tmp/right.txt" 2>/dev/null
-echo "PCA-64 is fitted on the transformer's input (its encoder samples: \\`evaluate --encoder-set MODEL\\`;"
+echo "PCA-64 is fitted on the transformer's input (its encoder samples: \`evaluate --encoder-set MODEL\`;"
 echo "the landmarks are the input of both) and, beside it, on the vertices."
 echo
 echo "| input | transformer mean | PCA-64 mean, same input | PCA-64 mean, vertices | transformer median | PCA-64 median, same input |"
@@ -42,7 +42,7 @@ for input in "everything the encoder sees:" "68 landmarks:--landmarks $root/data
   opts="${input#*:}"
   # shellcheck disable=SC2086
   ev "$model" $opts
-  tm="$(field mean_mm)"; tmed="$(field median_mm)"; tokens="$(field encoder_points)"
+  tm="$(field mean_mm)"; tmed="$(field median_mm)"; tokens="$(/usr/bin/python3 -c "import json; print('%.0f' % json.load(open('$tmp/e.json'))['encoder_points'])")"
   # shellcheck disable=SC2086
   ev "$tmp/pca.safetensors" $opts
   pv="$(field mean_mm)"

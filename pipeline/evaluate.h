@@ -6,7 +6,9 @@
 // The encoder input can be partial (--mask: then the error is also split into
 // the visible and the hidden vertices), sparse (--landmarks, --markers) or a
 // subset (--points); codes can be refined by fitting (--fit) and decoding can
-// use the paper's fixed-size groups (--context-size).
+// use the paper's fixed-size groups (--context-size). The baselines (PCA, the
+// implicit MLP) are fitted on the vertices, or with --encoder-set at a
+// transformer's encoder samples: the same input as that transformer.
 #pragma once
 #include <string>
 
