@@ -37,7 +37,7 @@ echo "(\`evaluate --encoder-set MODEL\`; the landmarks are every model's input a
 echo
 echo "| input | transformer | implicit MLP: vertices | implicit MLP: encoder samples | PCA-64: vertices | PCA-64: encoder samples | implicit / transformer, same input |"
 echo "|---|---|---|---|---|---|---|"
-for input in "all vertices:" "68 landmarks:--landmarks $root/data/ict-face/landmarks68.txt" \
+for input in "everything the encoder sees:" "68 landmarks:--landmarks $root/data/ict-face/landmarks68.txt" \
   "right half:--mask $tmp/right.txt"; do
   name="${input%%:*}"
   opts="${input#*:}"
