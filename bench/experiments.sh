@@ -28,7 +28,7 @@ echo
 "$st" baseline pca --data "$store" --out "$tmp/pca.safetensors" --components 64 2>"$tmp/pca.err"
 echo "### The transformer and PCA-64 on the same inputs (all val scans)"
 echo
-echo "$(cat "$tmp/pca.err")"
+cat "$tmp/pca.err"
 echo
 "$st" mask --mesh "$canonical" --keep "x>0" --out "$tmp/right.txt" 2>/dev/null
 echo "PCA-64 is fitted on the transformer's input (its encoder samples: \`evaluate --encoder-set MODEL\`;"
