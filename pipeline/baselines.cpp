@@ -165,7 +165,7 @@ Mat<float> linearReconstruct(const io::LinearShapeModel& m, const Mat<float>& ta
   if (!keep.empty() && Index(keep.size()) != V) throw ShapeError("linear model: the mask does not match the vertices");
   std::vector<SurfacePoint> points;
   for (Index v = 0; v < V; ++v)
-    if (keep.empty() || keep[size_t(v)]) points.push_back({{v, v, v}, {1.0f, 0.0f, 0.0f}});
+    if (keep.empty() || keep[size_t(v)]) points.push_back(SurfacePoint::atVertex(v));
   return linearReconstructAt(m, target, points);
 }
 

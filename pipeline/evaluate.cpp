@@ -156,8 +156,9 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   }
   const EncoderSelection sel =
       encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
-  // --encoder-set: a baseline fitted where a transformer's encoder looks (its samples, within the mask)
-  std::optional<std::vector<SurfacePoint>> setPoints;
+  // where a baseline is fitted: the seen vertices (masked, landmarks), or with --encoder-set
+  // where a transformer's encoder looks (its samples, within the mask)
+  std::vector<SurfacePoint> baselinePoints;
   if (!o.encoderSet.empty()) {
     if (!linear && !implicit)
       throw ValueError("--encoder-set is for the baselines (a transformer always sees its own encoder set)");
@@ -171,8 +172,13 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
                        " vertices, " + std::to_string(set.canonical.faces.rows()) +
                        " triangles) is not the topology of " + o.model + " (" + std::to_string(V) + " vertices, " +
                        std::to_string(m.canonical.faces.rows()) + " triangles)");
-    setPoints = encoderPoints(set, sel.keep.empty() ? nullptr : &sel.keep, o.encoderSet);
+    baselinePoints = encoderPoints(set, sel.keep.empty() ? nullptr : &sel.keep, o.encoderSet);
+  } else if (linear || implicit) {
+    for (Index v : sel.vertices) baselinePoints.push_back(SurfacePoint::atVertex(v));
+    for (Index v = 0; sel.vertices.empty() && v < V; ++v)
+      if (sel.keep.empty() || sel.keep[size_t(v)]) baselinePoints.push_back(SurfacePoint::atVertex(v));
   }
+  const Mat<float> baselinePositions = interpolateAt(m.canonical.vertices, baselinePoints);  // the implicit's input
   ChunkOptions chunk;
   chunk.chunk = o.chunk;
   double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
@@ -200,36 +206,17 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       const Mat<float> d = decode(m.params, DecoderCodes<float>::global(z), Pc, chunk, &ws);
       if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
       e = (Pc + d - Pt).rowwise().norm() * float(modelMm);
-    } else if (linear && setPoints) {  // least squares at the transformer's encoder samples
-      tokens += double(setPoints->size());
-      off = linearReconstructAt(lin, mesh.vertices, *setPoints) - m.canonical.vertices;
-    } else if (linear) {  // least squares on what the "encoder" would see: the masked or landmark vertices
-      std::vector<char> seen = sel.keep;
-      if (!sel.vertices.empty()) {
-        seen.assign(size_t(V), 0);
-        for (Index v : sel.vertices) seen[size_t(v)] = 1;
-      }
-      tokens += seen.empty() ? double(V) : double(std::count(seen.begin(), seen.end(), 1));
-      off = linearReconstruct(lin, mesh.vertices, seen) - m.canonical.vertices;
-    } else if (implicit) {  // the code fitted to the seen vertices, then every vertex decoded
-      std::vector<SurfacePoint> seen;  // the transformer's encoder samples, or vertices
-      if (setPoints) {
-        seen = *setPoints;
-      } else {
-        std::vector<Index> vs = sel.vertices;
-        if (vs.empty())
-          for (Index v = 0; v < V; ++v)
-            if (sel.keep.empty() || sel.keep[size_t(v)]) vs.push_back(v);
-        for (Index v : vs) seen.push_back({{v, v, v}, {1.0f, 0.0f, 0.0f}});
-      }
-      const Mat<float> P = interpolateAt(m.canonical.vertices, seen),
-                       O = interpolateAt(Mat<float>(mesh.vertices - m.canonical.vertices), seen);
-      tokens += double(seen.size());
+    } else if (linear) {  // least squares at the points it sees
+      tokens += double(baselinePoints.size());
+      off = linearReconstructAt(lin, mesh.vertices, baselinePoints) - m.canonical.vertices;
+    } else if (implicit) {  // the code fitted at the points it sees, then every vertex decoded
+      const Mat<float> O = interpolateAt(Mat<float>(mesh.vertices - m.canonical.vertices), baselinePoints);
+      tokens += double(baselinePoints.size());
       ImplicitFitOptions fo;
       if (o.fitIterations > 0) fo.iterations = o.fitIterations;
       fo.seed = uint64_t(i);
       const auto f0 = std::chrono::steady_clock::now();
-      const RowVec<float> z = fitImplicitCode(*imp, P, O, fo);
+      const RowVec<float> z = fitImplicitCode(*imp, baselinePositions, O, fo);
       fitSeconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - f0).count();
       off = implicitDecode(imp->net, m.canonical.vertices, z);
     } else {
@@ -344,8 +331,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     std::printf("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
                 "average\n", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
   if (!o.perturb.empty()) std::printf("evaluate: canonical perturbed by %s\n", o.perturb.c_str());
-  if (setPoints)
-    std::printf("evaluate: the baseline fitted at the %zu encoder points of %s\n", setPoints->size(),
+  if (!o.encoderSet.empty())
+    std::printf("evaluate: the baseline fitted at the %zu encoder points of %s\n", baselinePoints.size(),
                 o.encoderSet.c_str());
   if (!o.resample.empty())
     std::printf("evaluate: scans resampled (%s) to %.0f points each, encoded and decoded there\n", o.resample.c_str(),

@@ -11,7 +11,7 @@ std::vector<SurfacePoint> encoderPoints(const io::Model& m, const std::vector<ch
   std::vector<SurfacePoint> out;
   if (!m.samples) {
     for (Index v = 0; v < V; ++v)
-      if (kept(v)) out.push_back({{v, v, v}, {1.0f, 0.0f, 0.0f}});
+      if (kept(v)) out.push_back(SurfacePoint::atVertex(v));
     if (out.empty()) throw ValueError(what + ": the mask selects no vertex");
     return out;
   }

@@ -18,6 +18,7 @@ struct PointSet {
 struct SurfacePoint {
   Index corner[3];
   float weight[3];
+  static SurfacePoint atVertex(Index v) { return {{v, v, v}, {1.0f, 0.0f, 0.0f}}; }
 };
 
 /// Where the model's encoder looks: its fixed surface samples, or every vertex

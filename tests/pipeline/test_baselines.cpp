@@ -158,7 +158,7 @@ TEST_F(Baselines, LinearFitAtSurfacePointsIsTheLeastSquaresThere) {
   std::vector<SurfacePoint> vertices;
   for (Index v = 0; v < V; v += 3) {
     keep[size_t(v)] = 1;
-    vertices.push_back({{v, v, v}, {1.0f, 0.0f, 0.0f}});
+    vertices.push_back(SurfacePoint::atVertex(v));
   }
   EXPECT_EQ(linearReconstructAt(m, val, vertices), linearReconstruct(m, val, keep));
   // at interpolated points: the least squares of the interpolated modes against the interpolated
@@ -193,7 +193,7 @@ TEST_F(Baselines, LinearFitAtSurfacePointsIsTheLeastSquaresThere) {
   EXPECT_LT(worst, 1e-4 * scale);
   // and not the fit at the points' first corners only (the weights matter)
   std::vector<SurfacePoint> firstCorners = pts;
-  for (SurfacePoint& p : firstCorners) p = {{p.corner[0], p.corner[0], p.corner[0]}, {1.0f, 0.0f, 0.0f}};
+  for (SurfacePoint& p : firstCorners) p = SurfacePoint::atVertex(p.corner[0]);
   EXPECT_GT((linearReconstructAt(m, val, firstCorners) - fitted).cwiseAbs().maxCoeff(), 100 * worst);
   std::vector<SurfacePoint> bad = pts;
   bad[0].corner[1] = V;
@@ -315,6 +315,14 @@ TEST_F(Baselines, ImplicitFileRoundTripsAndBadFilesAreNamed) {
   }, "implicit model: width must exceed 3 + code_size");
 }
 
+/// The manifest's first scan of a split (a test failure when there is none).
+const io::ManifestScan& firstOfSplit(const io::Manifest& man, const std::string& split) {
+  for (const io::ManifestScan& s : man.scans)
+    if (s.split == split) return s;
+  ADD_FAILURE() << "no scan in split " << split;
+  return man.scans.front();
+}
+
 TEST_F(Baselines, EvaluateFitsTheImplicitModelsCodes) {
   ImplicitTrainResult r = trainImplicit(smallImplicit(dir_->file("store"), 100));
   const std::string path = dir_->file("implicit-eval.safetensors");
@@ -333,13 +341,7 @@ TEST_F(Baselines, EvaluateFitsTheImplicitModelsCodes) {
   EXPECT_GT(e.fitSecondsPerScan, 0.0);
   // the fit's error is the mean error of evaluate: the same scan, fitted directly, gives the same number
   const io::Manifest man = io::readManifest(o.manifest);
-  const io::ManifestScan* first = nullptr;
-  for (const io::ManifestScan& s : man.scans)
-    if (s.split == "train") {
-      first = &s;
-      break;
-    }
-  ASSERT_NE(first, nullptr);
+  const io::ManifestScan* first = &firstOfSplit(man, "train");
   const Mat<float> scan = io::readPly(first->resolved).vertices;
   ImplicitFitOptions fo;
   fo.iterations = 60;
@@ -384,13 +386,7 @@ TEST_F(Baselines, EvaluateFitsBaselinesAtATransformersEncoderSamples) {
                    {ss.barycentric(Index(s), 0), ss.barycentric(Index(s), 1), ss.barycentric(Index(s), 2)}});
   }
   const io::Manifest man = io::readManifest(dir_->file("ict/manifest.json"));
-  const io::ManifestScan* first = nullptr;
-  for (const io::ManifestScan& s : man.scans)
-    if (s.split == "val") {
-      first = &s;
-      break;
-    }
-  ASSERT_NE(first, nullptr);
+  const io::ManifestScan* first = &firstOfSplit(man, "val");
   const Mat<float> scan = io::readPly(first->resolved).vertices;
   EvaluateOptions o;
   o.manifest = dir_->file("ict/manifest.json");
