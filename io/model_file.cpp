@@ -80,7 +80,7 @@ std::string configToJson(const ModelConfig& c) {
 }
 
 ModelConfig configFromJson(const std::string& text, const std::string& where, bool requireAll,
-                           const ModelConfig& defaults) {
+                           const ModelConfig& defaults, bool validate) {
   nlohmann::json j;
   try {
     j = nlohmann::json::parse(text);
@@ -135,11 +135,11 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
     if (!j["units"].is_string()) throw FormatError(where + ": config key 'units' must be a string");
     c.units = j["units"].get<std::string>();
   }
-  try {
-    c.validate();
-  } catch (const ValueError& e) {
-    throw FormatError(where + ": " + e.what());
-  }
+  if (validate) try {
+      c.validate();
+    } catch (const ValueError& e) {
+      throw FormatError(where + ": " + e.what());
+    }
   if (c.encoderBlocks < 1 || c.decoderBlocks < 1)
     throw FormatError(where + ": encoder_blocks and decoder_blocks must be at least 1");
   return c;

@@ -62,8 +62,10 @@ Model modelFromSafetensors(const SafetensorsFile& file, const std::string& path)
 /// The config object of MODEL-SPEC.md. `where` names the source in errors.
 std::string configToJson(const ModelConfig& config);
 /// Strict: every architecture key is required in model metadata
-/// (requireAll); unknown keys are rejected.
+/// (requireAll); unknown keys are rejected. Without `validate` the caller
+/// completes the config and calls validate() itself (train --disentangle
+/// fills in the identity split and the store's blend-weight count).
 ModelConfig configFromJson(const std::string& json, const std::string& where, bool requireAll,
-                           const ModelConfig& defaults = {});
+                           const ModelConfig& defaults = {}, bool validate = true);
 
 }  // namespace st::io

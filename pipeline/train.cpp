@@ -377,15 +377,23 @@ void Trainer::setUp() {
     defaults.offsetScale = n.offsetScale;
     defaults.units = store_.units();
     ModelConfig config = defaults;
-    if (!o_.config.empty()) config = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, defaults);
-    if (o_.disentangle) {  // the identity part defaults to half the code; the inputs are the store's blend weights
+    // --disentangle completes the config before it is validated: the identity part defaults to half
+    // the code, and the inputs are the store's blend weights
+    if (!o_.config.empty())
+      config = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, defaults, !o_.disentangle);
+    if (o_.disentangle) {
       const int E = int(expressionNames.size());
+      const std::string where = o_.config.empty() ? std::string("the model config") : o_.config;
       if (config.expressionInputs != 0 && config.expressionInputs != E)
-        throw ValueError(o_.config + ": expression_inputs " + std::to_string(config.expressionInputs) + ", the store has " +
+        throw ValueError(where + ": expression_inputs " + std::to_string(config.expressionInputs) + ", the store has " +
                          std::to_string(E) + " blend-weight names");
       if (config.identityCodeSize == 0) config.identityCodeSize = config.codeSize / 2;
       config.expressionInputs = E;
-      config.validate();
+      try {
+        config.validate();
+      } catch (const ValueError& e) {
+        throw ValueError(where + ": " + e.what());
+      }
     } else if (config.identityCodeSize || config.expressionInputs) {
       throw ValueError(o_.config + ": identity_code_size / expression_inputs are for train --disentangle");
     }

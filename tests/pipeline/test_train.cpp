@@ -332,6 +332,34 @@ TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
   expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "the model is disentangled; train it with --disentangle");
 }
 
+TEST_F(Train, DisentangledConfigSetsTheIdentitySplit) {
+  // --config with only identity_code_size: train fills in the store's blend-weight count before it
+  // validates; a wrong count, an identity as large as the code, or the split without --disentangle
+  // are errors naming the config file
+  auto run = [&](const std::string& json, bool disentangle) {
+    const std::string config = local.file("split.json");
+    std::ofstream(config) << json;
+    TrainOptions o = options("split.safetensors", 1);
+    o.config = config;
+    o.disentangle = disentangle;
+    o.batch = 4;
+    runTrain(o);
+    return io::loadModel(o.out);
+  };
+  const io::Model m = run(R"({"width": 16, "heads": 2, "code_size": 8, "identity_code_size": 6})", true);
+  EXPECT_EQ(m.config().identityCodeSize, 6);
+  EXPECT_EQ(m.config().expressionCodeSize(), 2);
+  EXPECT_EQ(m.config().expressionInputs, int(m.expressionNames.size()));
+  EXPECT_GT(m.config().expressionInputs, 0);
+  const std::string file = local.file("split.json");
+  expectThrowContaining<ValueError>([&] { run(R"({"code_size": 8, "identity_code_size": 8})", true); },
+                                    file + ": model config: identity_code_size must be below code_size");
+  expectThrowContaining<ValueError>([&] { run(R"({"code_size": 8, "expression_inputs": 1000})", true); },
+                                    file + ": expression_inputs 1000, the store has");
+  expectThrowContaining<FormatError>([&] { run(R"({"code_size": 8, "identity_code_size": 4})", false); },
+                                     file + ": model config: identity_code_size and expression_inputs must both be");
+}
+
 TEST_F(Train, LearnsAndLogsValidation) {
   // Four scans and no val split: the error is reported on the training scans,
   // and a tiny model must fit them far below the mean shape's error.
