@@ -3,6 +3,8 @@
 add_library(st_model
   parameters.cpp
   network.cpp
+  network_float.cpp
+  network_double.cpp
   init.cpp
   implicit.cpp
 )

@@ -1,0 +1,1135 @@
+// The network's template definitions, included by network_float.cpp and
+// network_double.cpp only: each instantiates them for one scalar type
+// (ST_INSTANTIATE), so that the two, the heaviest code in the build, compile
+// in parallel. Everything else includes model/network.h.
+#pragma once
+
+#include "model/network.h"
+
+#include <tbb/enumerable_thread_specific.h>
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <cmath>
+#include <map>
+#include <optional>
+#include <string>
+#include <type_traits>
+
+#include "model/errors.h"
+#include "model/ops.h"
+
+namespace st {
+
+namespace network_internal {
+
+using ops::XcaAttention;
+using ops::XcaBackwardSums;
+
+// ------------------------------------------------------------------ tiling
+/// Fixed tiles of `chunk` tokens, grouped into a fixed number of slabs. Each
+/// slab is one sequential task with its own accumulators; slabs are reduced
+/// in order, so results do not depend on how many threads ran them.
+struct TilePlan {
+  static constexpr Index kMaxSlabs = 8;
+  Index n = 0, chunk = 1, tiles = 0, slabs = 0;
+  TilePlan(Index count, Index chunkSize) : n(count) {
+    chunk = std::max<Index>(1, std::min<Index>(chunkSize, std::max<Index>(count, 1)));
+    tiles = (n + chunk - 1) / chunk;
+    slabs = std::min(tiles, kMaxSlabs);
+  }
+  Index begin(Index t) const { return t * chunk; }
+  Index end(Index t) const { return std::min(n, (t + 1) * chunk); }
+  Index slabFirst(Index s) const { return tiles * s / slabs; }
+  Index slabLast(Index s) const { return tiles * (s + 1) / slabs; }
+};
+
+/// Calls f(slab, tileBegin, tileEnd) for every tile; slabs run in parallel.
+template <class F>
+void forTiles(const TilePlan& plan, F&& f) {
+  tbb::parallel_for(Index(0), plan.slabs, [&](Index s) {
+    for (Index t = plan.slabFirst(s); t < plan.slabLast(s); ++t) f(s, plan.begin(t), plan.end(t));
+  });
+}
+
+// ------------------------------------------------------------------ views
+template <class T>
+struct GradView {  ///< a (sub-)range of a gradient buffer, addressed by layout offsets
+  T* data;
+  Index begin;
+  MatMap<T> W(const LinearSlot& s) const { return MatMap<T>(data + s.weight - begin, s.out, s.in); }
+  VecMap<T> b(const LinearSlot& s) const { return VecMap<T>(data + s.bias - begin, s.out); }
+  VecMap<T> v(Index offset, Index n) const { return VecMap<T>(data + offset - begin, n); }
+};
+
+/// Per-thread tile buffers, sized for `rows` tokens.
+template <class T>
+struct Work {
+  Index rows = -1;
+  Mat<T> xin, xh1, y1, v, o, z, x1, xh3, y3, a3, h3, u3, x2, xh2, y2, a2, h2, u2, out;
+  Mat<T> qk, dqkv, dq, dk, d, du, dy, dhid;
+  RowVec<T> rs1, rs2, rs3;
+  std::array<Mat<T>, 3> ma, mh;  // MLP4 pre-activations and activations
+  std::array<Mat<T>, 3> na, nh;  // a second MLP4 (encoder offset branch)
+  Mat<T> in3, cat, e1, e2, head, dhead, dcat;
+
+  void ensure(Index n, const ModelConfig& c) {
+    if (rows >= n) return;
+    rows = n;
+    const Index w = c.width, r = Index(c.mlpRatio) * w;
+    for (Mat<T>* m : {&xin, &xh1, &y1, &v,  &o,   &z,  &x1, &xh3, &y3, &a3, &h3, &u3,
+                      &x2,  &xh2, &y2, &u2, &out, &dq, &dk, &d,   &du, &dy, &e1, &e2})
+      m->resize(n, w);
+    a2.resize(n, r);
+    h2.resize(n, r);
+    dhid.resize(n, std::max(r, 2 * w));
+    qk.resize(n, 2 * w);
+    dqkv.resize(n, 3 * w);
+    cat.resize(n, 2 * w);
+    dcat.resize(n, 2 * w);
+    in3.resize(n, 3);
+    head.resize(n, 3);
+    dhead.resize(n, 3);
+    for (auto* arr : {&ma, &mh, &na, &nh})
+      for (auto& m : *arr) m.resize(n, w);
+    rs1.resize(n);
+    rs2.resize(n);
+    rs3.resize(n);
+  }
+};
+
+template <class T>
+class WorkPool {
+ public:
+  explicit WorkPool(const ModelConfig& c) : config_(c) {}
+  Work<T>& get(Index rows) {
+    Work<T>& w = local_.local();
+    w.ensure(rows, config_);
+    return w;
+  }
+
+ private:
+  const ModelConfig& config_;
+  tbb::enumerable_thread_specific<Work<T>> local_;
+};
+
+/// Buffers reused across calls (training loops call the engine thousands of
+/// times; fresh N x w buffers each time would page-fault on every step).
+/// Matrices only grow; callers use the rows they need.
+template <class T>
+struct Arena {
+  explicit Arena(const ModelConfig& c) : config(c), pool(config) {}
+  ModelConfig config;
+  WorkPool<T> pool;
+  std::map<std::string, Mat<T>> mats;
+  std::map<std::string, std::vector<T>> vecs;
+
+  Mat<T>& mat(const std::string& key, Index rows, Index cols) {
+    Mat<T>& m = mats[key];
+    if (m.rows() < rows || m.cols() != cols) m.resize(std::max(rows, m.cols() == cols ? m.rows() : Index(0)), cols);
+    return m;
+  }
+  /// n zeros (the vector keeps its capacity).
+  T* zeros(const std::string& key, size_t n) {
+    std::vector<T>& v = vecs[key];
+    v.assign(n, T(0));
+    return v.data();
+  }
+};
+
+/// XCA sums of one block over a token set, one accumulator per slab (double).
+struct XcaSums {
+  std::vector<Mat<double>> G;
+  std::vector<RowVec<double>> qsq, ksq;
+  XcaSums(Index slabs, Index w, Index dh)
+      : G(size_t(slabs), Mat<double>::Zero(w, dh)),
+        qsq(size_t(slabs), RowVec<double>::Zero(w)),
+        ksq(size_t(slabs), RowVec<double>::Zero(w)) {}
+  /// Reduces the slabs in order and forms the attention.
+  template <class T>
+  XcaAttention<T> attention(const RowVec<T>& tau) {
+    for (size_t s = 1; s < G.size(); ++s) {
+      G[0] += G[s];
+      qsq[0] += qsq[s];
+      ksq[0] += ksq[s];
+    }
+    return ops::xcaAttention<T>(G[0], qsq[0], ksq[0], tau);
+  }
+};
+
+// ------------------------------------------------------------------ MLP4
+/// x (n x in) -> out (n x outDim); caches pre-activations a and activations h.
+template <class T>
+void mlp4Forward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>> x, Index n, std::array<Mat<T>, 3>& a,
+                 std::array<Mat<T>, 3>& h, std::type_identity_t<MatRef<T>> out) {
+  for (int i = 0; i < 3; ++i) {
+    auto ai = a[i].topRows(n);
+    if (i == 0)
+      ops::linearForward<T>(x, weightOf(P, m[0]), biasOf(P, m[0]), ai);
+    else
+      ops::linearForward<T>(h[i - 1].topRows(n), weightOf(P, m[i]), biasOf(P, m[i]), ai);
+    ops::geluForward<T>(ai, h[i].topRows(n));
+  }
+  ops::linearForward<T>(h[2].topRows(n), weightOf(P, m[3]), biasOf(P, m[3]), out);
+}
+
+/// Backward of mlp4Forward; accumulates parameter gradients; dx (if given) = dL/dx.
+/// Uses `scratch` (n x w) and destroys the cached pre-activations.
+template <class T>
+void mlp4Backward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>> x, Index n, std::array<Mat<T>, 3>& a,
+                  std::array<Mat<T>, 3>& h, std::type_identity_t<CMatRef<T>> dout, const GradView<T>& G,
+                  Mat<T>& scratch, std::type_identity_t<MatRef<T>>* dx) {
+  ops::linearBackwardParams<T>(h[2].topRows(n), dout, G.W(m[3]), G.b(m[3]));
+  auto dcur = scratch.topRows(n);
+  ops::linearBackwardInput<T>(dout, weightOf(P, m[3]), dcur);
+  for (int i = 2; i >= 0; --i) {
+    auto ai = a[i].topRows(n);
+    ops::geluBackward<T>(ai, dcur, ai);  // ai now holds dL/da_i
+    if (i > 0)
+      ops::linearBackwardParams<T>(h[i - 1].topRows(n), ai, G.W(m[i]), G.b(m[i]));
+    else
+      ops::linearBackwardParams<T>(x, ai, G.W(m[0]), G.b(m[0]));
+    if (i > 0)
+      ops::linearBackwardInput<T>(ai, weightOf(P, m[i]), dcur);
+    else if (dx)
+      ops::linearBackwardInput<T>(ai, weightOf(P, m[0]), *dx);
+  }
+}
+
+// ------------------------------------------------------------------ modulation
+/// Per-token style modulation of a decoder block's input: X * m[code(n)].
+template <class T>
+struct Modulation {
+  const Mat<T>* table = nullptr;                ///< K x w, nullptr: none (encoder)
+  const std::vector<int32_t>* index = nullptr;  ///< per token, or empty/null: row 0
+  bool perToken() const { return index && !index->empty(); }
+  auto row(Index n) const { return table->row(perToken() ? (*index)[n] : 0); }
+};
+
+/// xin = X[srcRow, srcRow + n) (* the modulation of tokens [globalRow, globalRow + n)).
+template <class T>
+void gatherInput(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod, Mat<T>& xin) {
+  if (!mod.table) {
+    xin.topRows(n) = X.middleRows(srcRow, n);
+  } else if (!mod.perToken()) {
+    xin.topRows(n) = X.middleRows(srcRow, n).array().rowwise() * mod.table->row(0).array();
+  } else {
+    for (Index i = 0; i < n; ++i) xin.row(i) = X.row(srcRow + i).cwiseProduct(mod.row(globalRow + i));
+  }
+}
+
+// ------------------------------------------------------------------ XCiT block
+template <class T>
+class Block {
+ public:
+  Block(const T* P, const BlockSlot& s, const ModelConfig& c) : P_(P), s_(s), c_(c) {}
+
+  /// Pass 1: XCA sums of LN1(xin) over all tokens -> attention.
+  XcaAttention<T> attention(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan, Arena<T>& ar) const {
+    XcaSums sums(plan.slabs, c_.width, c_.headDim());
+    forTiles(plan, [&](Index slab, Index b, Index e) {
+      statsTile(X, b, b, e - b, mod, ar.pool.get(plan.chunk), sums, slab);
+    });
+    return sums.attention<T>(temperature());
+  }
+
+  /// Pass 2: Xout[rows] = block(xin[rows]) for rows < activeRows. Xout may be X.
+  void apply(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>& att, const TilePlan& plan,
+             Index activeRows, Mat<T>& Xout, Arena<T>& ar) const {
+    forTiles(plan, [&](Index, Index b, Index e) {
+      e = std::min(e, activeRows);
+      if (e <= b) return;
+      const Index n = e - b;
+      Work<T>& W = ar.pool.get(plan.chunk);
+      applyTile(X, b, b, n, mod, att, W);
+      Xout.middleRows(b, n) = W.out.topRows(n);
+    });
+  }
+
+  /// Adds the XCA sums of tokens [globalRow, globalRow + n), read from X rows [srcRow, srcRow + n).
+  void statsTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod, Work<T>& W,
+                 XcaSums& sums, Index slab) const {
+    const Index w = c_.width;
+    const size_t s = size_t(slab);
+    gatherInput(X, srcRow, globalRow, n, mod, W.xin);
+    norm1QK(W, n);
+    ops::xcaAccumulateStats<T>(W.qk.topRows(n).leftCols(w), W.qk.topRows(n).rightCols(w), c_.heads, sums.G[s],
+                               sums.qsq[s], sums.ksq[s]);
+  }
+
+  RowVec<T> temperature() const { return vecOf(P_, s_.temperature, c_.heads); }
+
+  /// The block on tokens [globalRow, globalRow + n) read from X rows [srcRow, ...) -> W.out.
+  void applyTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod,
+                 const XcaAttention<T>& att, Work<T>& W) const {
+    gatherInput(X, srcRow, globalRow, n, mod, W.xin);
+    forwardTile(W, n, att);
+  }
+
+  /// Backward. dX: in dL/dXout, out dL/dX (block input, before modulation).
+  /// Rows >= activeRows of dXout must be zero. Adds parameter gradients to
+  /// gradBlock (the block's range of the gradient buffer) and, when modulated,
+  /// modulation gradients to dmod (K x w).
+  /// wantParams false: only the input and modulation gradients (code fitting); the
+  /// weight-gradient GEMMs, half the arithmetic, are skipped.
+  void backward(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>& att, const TilePlan& plan,
+                Index activeRows, Mat<T>& dX, T* gradBlock, Mat<T>* dmod, Mat<T>& dXres, Mat<T>& dV,
+                Arena<T>& ar, bool wantParams = true) const {
+    const Index w = c_.width, dh = c_.headDim(), blockSize = s_.end - s_.begin;
+    T* slabGrad = ar.zeros("block.grad", size_t(plan.slabs * blockSize));
+    std::vector<Mat<T>> dP(plan.slabs, Mat<T>::Zero(w, dh));
+    // Pass A: MLP, LPI and projection backward per tile; dP sums; dV per token.
+    forTiles(plan, [&](Index slab, Index b, Index e) {
+      const Index eA = std::min(e, activeRows);
+      if (eA < e) {
+        dXres.middleRows(std::max(b, eA), e - std::max(b, eA)).setZero();
+        dV.middleRows(std::max(b, eA), e - std::max(b, eA)).setZero();
+      }
+      if (eA <= b) return;
+      const Index n = eA - b;
+      Work<T>& W = ar.pool.get(plan.chunk);
+      GradView<T> G{slabGrad + slab * blockSize, s_.begin};
+      gatherInput(X, b, b, n, mod, W.xin);
+      forwardTile(W, n, att);
+      auto d = W.d.topRows(n);
+      d = dX.middleRows(b, n);
+      residualBranchBackward(W, n, d, W.u2, W.xh2, W.rs2, W.a2, W.h2, W.y2, s_.gamma2, s_.mlp0, s_.mlp1, s_.norm2, G,
+                             wantParams);
+      residualBranchBackward(W, n, d, W.u3, W.xh3, W.rs3, W.a3, W.h3, W.y3, s_.gamma3, s_.lpi0, s_.lpi1, s_.norm3, G,
+                             wantParams);
+      // attention: x1 = xin + gamma1 * (O Wp^T + bp)
+      ops::addColumnDots(G.v(s_.gamma1, w), d, W.z.topRows(n));
+      auto dz = W.du.topRows(n);
+      dz = d.array().rowwise() * vecOf(P_, s_.gamma1, w).array();
+      if (wantParams) ops::linearBackwardParams<T>(W.o.topRows(n), dz, G.W(s_.proj), G.b(s_.proj));
+      auto dO = W.dy.topRows(n);
+      ops::linearBackwardInput<T>(dz, weightOf(P_, s_.proj), dO);
+      ops::xcaBackwardTile<T>(dO, W.v.topRows(n), att.A, dP[slab], dV.middleRows(b, n));
+      dXres.middleRows(b, n) = d;
+    });
+    for (Index s = 1; s < plan.slabs; ++s) dP[0] += dP[s];
+    const XcaBackwardSums<T> sums = ops::xcaBackwardReduce(att, dP[0]);
+    const bool perToken = mod.perToken();
+    std::vector<RowVec<T>> dm(plan.slabs, RowVec<T>::Zero(w));
+    // Pass B: dQ, dK, the qkv layer and LN1 per tile; the input gradient.
+    forTiles(plan, [&](Index slab, Index b, Index e) {
+      const Index n = e - b;
+      Work<T>& W = ar.pool.get(plan.chunk);
+      GradView<T> G{slabGrad + slab * blockSize, s_.begin};
+      gatherInput(X, b, b, n, mod, W.xin);
+      norm1QK(W, n);
+      auto dqkv = W.dqkv.topRows(n);
+      ops::xcaBackwardQK<T>(W.qk.topRows(n).leftCols(w), W.qk.topRows(n).rightCols(w), att, sums, W.dq.topRows(n),
+                            W.dk.topRows(n));
+      dqkv.leftCols(w) = W.dq.topRows(n);
+      dqkv.middleCols(w, w) = W.dk.topRows(n);
+      dqkv.rightCols(w) = dV.middleRows(b, n);
+      if (wantParams) ops::linearBackwardParams<T>(W.y1.topRows(n), dqkv, G.W(s_.qkv), G.b(s_.qkv));
+      auto dy1 = W.dy.topRows(n);
+      ops::linearBackwardInput<T>(dqkv, weightOf(P_, s_.qkv), dy1);
+      auto g1 = G.v(s_.norm1.weight, w);
+      auto b1 = G.v(s_.norm1.bias, w);
+      ops::layerNormBackward<T>(W.xh1.topRows(n), W.rs1.head(n), vecOf(P_, s_.norm1.weight, w), dy1, g1, b1, dy1);
+      auto dxin = W.d.topRows(n);
+      dxin = dXres.middleRows(b, n) + dy1;
+      if (!mod.table) {
+        dX.middleRows(b, n) = dxin;
+      } else if (!perToken) {
+        ops::addColumnDots(dm[slab], dxin, X.middleRows(b, n));
+        dX.middleRows(b, n) = dxin.array().rowwise() * mod.table->row(0).array();
+      } else {
+        // per-token contributions go to dXres (consumed above), scattered in order below
+        dXres.middleRows(b, n) = dxin.cwiseProduct(X.middleRows(b, n));
+        for (Index i = 0; i < n; ++i) dX.row(b + i) = dxin.row(i).cwiseProduct(mod.row(b + i));
+      }
+    });
+    for (Index s = 1; s < plan.slabs; ++s) {
+      for (Index i = 0; i < blockSize; ++i) slabGrad[i] += slabGrad[s * blockSize + i];
+      dm[0] += dm[s];
+    }
+    for (Index i = 0; i < blockSize; ++i) gradBlock[i] += slabGrad[i];
+    // temperature: dtau = sum dS * Ghat
+    for (int h = 0; h < c_.heads; ++h) gradBlock[s_.temperature - s_.begin + h] += sums.dtau[h];
+    if (mod.table && dmod) {
+      if (!perToken)
+        dmod->row(0) += dm[0];
+      else
+        for (Index t = 0; t < plan.n; ++t) dmod->row((*mod.index)[t]) += dXres.row(t);
+    }
+  }
+
+ private:
+  /// W.y1 = LN1(W.xin), W.qk = [Q K] of the tile.
+  void norm1QK(Work<T>& W, Index n) const {
+    const Index w = c_.width;
+    ops::layerNormForward<T>(W.xin.topRows(n), vecOf(P_, s_.norm1.weight, w), vecOf(P_, s_.norm1.bias, w),
+                             T(c_.layerNormEps), W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
+    auto Wqk = weightOf(P_, s_.qkv).topRows(2 * w);
+    auto bqk = biasOf(P_, s_.qkv).head(2 * w);
+    ops::linearForward<T>(W.y1.topRows(n), Wqk, bqk, W.qk.topRows(n));
+  }
+
+  /// The whole block on W.xin (n rows) -> W.out, keeping what backward needs.
+  void forwardTile(Work<T>& W, Index n, const XcaAttention<T>& att) const {
+    const Index w = c_.width;
+    const T eps = T(c_.layerNormEps);
+    ops::layerNormForward<T>(W.xin.topRows(n), vecOf(P_, s_.norm1.weight, w), vecOf(P_, s_.norm1.bias, w), eps,
+                             W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
+    ops::linearForward<T>(W.y1.topRows(n), weightOf(P_, s_.qkv).bottomRows(w), biasOf(P_, s_.qkv).tail(w),
+                          W.v.topRows(n));
+    ops::xcaApply<T>(W.v.topRows(n), att.A, W.o.topRows(n));
+    ops::linearForward<T>(W.o.topRows(n), weightOf(P_, s_.proj), biasOf(P_, s_.proj), W.z.topRows(n));
+    W.x1.topRows(n) = W.xin.topRows(n) + (W.z.topRows(n).array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
+    residualBranch(n, W.x1, W.xh3, W.rs3, W.y3, W.a3, W.h3, W.u3, W.x2, s_.norm3, s_.lpi0, s_.lpi1, s_.gamma3);
+    residualBranch(n, W.x2, W.xh2, W.rs2, W.y2, W.a2, W.h2, W.u2, W.out, s_.norm2, s_.mlp0, s_.mlp1, s_.gamma2);
+  }
+
+  /// xout = xin + gamma * L1(GELU(L0(LN(xin))))
+  void residualBranch(Index n, const Mat<T>& xin, Mat<T>& xh, RowVec<T>& rs, Mat<T>& y, Mat<T>& a, Mat<T>& h, Mat<T>& u,
+                      Mat<T>& xout, const NormSlot& norm, const LinearSlot& l0, const LinearSlot& l1,
+                      Index gamma) const {
+    const Index w = c_.width;
+    ops::layerNormForward<T>(xin.topRows(n), vecOf(P_, norm.weight, w), vecOf(P_, norm.bias, w), T(c_.layerNormEps),
+                             xh.topRows(n), rs.head(n), y.topRows(n));
+    ops::linearForward<T>(y.topRows(n), weightOf(P_, l0), biasOf(P_, l0), a.topRows(n));
+    ops::geluForward<T>(a.topRows(n), h.topRows(n));
+    ops::linearForward<T>(h.topRows(n), weightOf(P_, l1), biasOf(P_, l1), u.topRows(n));
+    xout.topRows(n) = xin.topRows(n) + (u.topRows(n).array().rowwise() * vecOf(P_, gamma, w).array()).matrix();
+  }
+
+  /// d: in dL/dxout, out dL/dxin of residualBranch. Destroys a (pre-activations).
+  void residualBranchBackward(Work<T>& W, Index n, Eigen::Ref<Mat<T>> d, const Mat<T>& u, const Mat<T>& xh,
+                              const RowVec<T>& rs, Mat<T>& a, const Mat<T>& h, const Mat<T>& y, Index gamma,
+                              const LinearSlot& l0, const LinearSlot& l1, const NormSlot& norm,
+                              const GradView<T>& G, bool wantParams) const {
+    const Index w = c_.width, hid = l0.out;
+    ops::addColumnDots(G.v(gamma, w), d, u.topRows(n));
+    auto du = W.du.topRows(n);
+    du = d.array().rowwise() * vecOf(P_, gamma, w).array();
+    if (wantParams) ops::linearBackwardParams<T>(h.topRows(n), du, G.W(l1), G.b(l1));
+    auto dh = W.dhid.topRows(n).leftCols(hid);
+    ops::linearBackwardInput<T>(du, weightOf(P_, l1), dh);
+    auto da = a.topRows(n);
+    ops::geluBackward<T>(da, dh, da);
+    if (wantParams) ops::linearBackwardParams<T>(y.topRows(n), da, G.W(l0), G.b(l0));
+    auto dy = W.dy.topRows(n);
+    ops::linearBackwardInput<T>(da, weightOf(P_, l0), dy);
+    auto gg = G.v(norm.weight, w);
+    auto gb = G.v(norm.bias, w);
+    ops::layerNormBackward<T>(xh.topRows(n), rs.head(n), vecOf(P_, norm.weight, w), dy, gg, gb, dy);
+    d += dy;
+  }
+
+  const T* P_;
+  const BlockSlot& s_;
+  const ModelConfig& c_;
+};
+
+// ------------------------------------------------------------------ style
+/// s = ReLU-MLP(table) with cached pre-activations; m_b = style_b(s).
+template <class T>
+struct StyleForward {
+  std::array<Mat<T>, 4> pre;  // K x w pre-activations of the 4 layers
+  Mat<T> s;                   // K x w
+};
+
+template <class T>
+StyleForward<T> styleForward(const T* P, const ParameterLayout& L, const Mat<T>& table) {
+  StyleForward<T> f;
+  Mat<T> cur = table;
+  for (int i = 0; i < 4; ++i) {
+    f.pre[i].resize(table.rows(), L.config().width);
+    ops::linearForward<T>(cur, weightOf(P, L.decStyle[i]), biasOf(P, L.decStyle[i]), f.pre[i]);
+    cur = f.pre[i].array().max(T(0));
+  }
+  f.s = cur;
+  return f;
+}
+
+/// ds -> parameter gradients (optional) and dtable.
+template <class T>
+Mat<T> styleBackward(const T* P, const ParameterLayout& L, const Mat<T>& table, const StyleForward<T>& f,
+                     const Mat<T>& ds, const GradView<T>* G) {
+  Mat<T> d = ds;
+  for (int i = 3; i >= 0; --i) {
+    Mat<T> da = (f.pre[i].array() > T(0)).select(d.array(), T(0));
+    const Mat<T> in = i == 0 ? table : Mat<T>(f.pre[i - 1].array().max(T(0)));
+    if (G) ops::linearBackwardParams<T>(in, da, G->W(L.decStyle[i]), G->b(L.decStyle[i]));
+    d.resize(da.rows(), L.decStyle[i].in);
+    ops::linearBackwardInput<T>(da, weightOf(P, L.decStyle[i]), d);
+  }
+  return d;
+}
+
+// ------------------------------------------------------------------ encoder
+template <class T>
+struct EncoderRun {
+  std::vector<Mat<T>*> X;  // block inputs X[0..L-1] (+ X[L] row 0 holds the final query token), in the arena
+  std::vector<XcaAttention<T>> att;
+  RowVec<T> xhat;  // final LN of the query token
+  T rstd = 0;
+  RowVec<T> code;
+};
+
+template <class T>
+void checkSet(const Mat<T>& positions, const Mat<T>& offsets, const char* what) {
+  if (positions.cols() != 3 || offsets.cols() != 3 || positions.rows() != offsets.rows())
+    throw ShapeError(std::string(what) + ": positions and offsets must both be N x 3 (got " +
+                     std::to_string(positions.rows()) + " x " + std::to_string(positions.cols()) + " and " +
+                     std::to_string(offsets.rows()) + " x " + std::to_string(offsets.cols()) + ")");
+  if (positions.rows() < 1) throw ShapeError(std::string(what) + ": the point set is empty");
+}
+
+/// Embedding tile: rows [b, e) of the N input points -> e1 (position), e2 (offset), cat, merged (n x w).
+template <class T>
+void encoderEmbedTile(const T* P, const ParameterLayout& L, const Mat<T>& pos, const Mat<T>& off, Index b, Index n,
+                      Work<T>& W) {
+  const ModelConfig& c = L.config();
+  const T s = T(1) / T(c.positionScale), os = T(1) / T(c.offsetScale);
+  for (int k = 0; k < 3; ++k) W.in3.col(k).head(n) = (pos.col(k).segment(b, n).array() - T(c.positionCenter[k])) * s;
+  mlp4Forward(P, L.encPosition, W.in3.topRows(n), n, W.ma, W.mh, W.e1.topRows(n));
+  W.in3.topRows(n) = off.middleRows(b, n) * os;
+  mlp4Forward(P, L.encOffset, W.in3.topRows(n), n, W.na, W.nh, W.e2.topRows(n));
+  W.cat.topRows(n).leftCols(c.width) = W.e1.topRows(n);
+  W.cat.topRows(n).rightCols(c.width) = W.e2.topRows(n);
+}
+
+template <class T>
+EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const ChunkOptions& opt,
+                             bool keepAll, Arena<T>& ar) {
+  checkSet(pos, off, "encode");
+  const ParameterLayout& L = *params.layout;
+  const ModelConfig& c = L.config();
+  const T* P = params.data();
+  const Index N = pos.rows(), w = c.width, nb = c.encoderBlocks;
+  EncoderRun<T> run;
+  for (Index k = 0; k < (keepAll ? nb + 1 : 1); ++k) run.X.push_back(&ar.mat("enc.X" + std::to_string(k), N + 1, w));
+  Mat<T>& X0 = *run.X[0];
+  X0.row(0) = vecOf(P, L.encQuery, w);
+  TilePlan ep(N, opt.chunk);
+  forTiles(ep, [&](Index, Index b, Index e) {
+    const Index n = e - b;
+    Work<T>& W = ar.pool.get(ep.chunk);
+    encoderEmbedTile(P, L, pos, off, b, n, W);
+    auto out = X0.middleRows(b + 1, n);
+    ops::linearForward<T>(W.cat.topRows(n), weightOf(P, L.encMerge), biasOf(P, L.encMerge), out);
+  });
+  TilePlan plan(N + 1, opt.chunk);
+  Modulation<T> none;
+  for (Index bi = 0; bi < nb; ++bi) {
+    Block<T> blk(P, L.encBlocks[size_t(bi)], c);
+    const Mat<T>& Xin = keepAll ? *run.X[size_t(bi)] : *run.X[0];
+    run.att.push_back(blk.attention(Xin, none, plan, ar));
+    // Only the query token is read after the last block.
+    const Index active = bi + 1 == nb ? 1 : N + 1;
+    if (keepAll) {
+      blk.apply(Xin, none, run.att.back(), plan, active, *run.X[size_t(bi) + 1], ar);
+    } else {
+      blk.apply(*run.X[0], none, run.att.back(), plan, active, *run.X[0], ar);
+    }
+  }
+  const RowVec<T> q = run.X.back()->row(0);
+  const T mean = q.sum() / T(w);
+  const T var = (q.array() - mean).square().sum() / T(w);
+  run.rstd = T(1) / std::sqrt(var + T(c.layerNormEps));
+  run.xhat = (q.array() - mean) * run.rstd;
+  RowVec<T> y = run.xhat.cwiseProduct(vecOf(P, L.encNorm.weight, w)) + vecOf(P, L.encNorm.bias, w);
+  run.code = y * weightOf(P, L.encCode).transpose() + biasOf(P, L.encCode);
+  return run;
+}
+
+template <class T>
+void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const EncoderRun<T>& run,
+                     const RowVec<T>& dcode, T* grad, const ChunkOptions& opt, Arena<T>& ar) {
+  const ParameterLayout& L = *params.layout;
+  const ModelConfig& c = L.config();
+  const T* P = params.data();
+  const Index N = pos.rows(), w = c.width, nb = c.encoderBlocks;
+  GradView<T> G{grad, 0};
+  RowVec<T> y = run.xhat.cwiseProduct(vecOf(P, L.encNorm.weight, w)) + vecOf(P, L.encNorm.bias, w);
+  G.W(L.encCode).noalias() += dcode.transpose() * y;
+  G.b(L.encCode) += dcode;
+  RowVec<T> dy = dcode * weightOf(P, L.encCode);
+  G.v(L.encNorm.weight, w) += dy.cwiseProduct(run.xhat);
+  G.v(L.encNorm.bias, w) += dy;
+  RowVec<T> g = dy.cwiseProduct(vecOf(P, L.encNorm.weight, w));
+  const T mg = g.sum() / T(w), mgx = g.dot(run.xhat) / T(w);
+  Mat<T>& dX = ar.mat("dX", N + 1, w);
+  dX.topRows(N + 1).setZero();
+  dX.row(0) = (g.array() - mg - run.xhat.array() * mgx) * run.rstd;
+  TilePlan plan(N + 1, opt.chunk);
+  Mat<T>& dXres = ar.mat("dXres", N + 1, w);
+  Mat<T>& dV = ar.mat("dV", N + 1, w);
+  Modulation<T> none;
+  for (Index bi = nb - 1; bi >= 0; --bi) {
+    const BlockSlot& s = L.encBlocks[size_t(bi)];
+    Block<T> blk(P, s, c);
+    const Index active = bi + 1 == nb ? 1 : N + 1;
+    blk.backward(*run.X[size_t(bi)], none, run.att[size_t(bi)], plan, active, dX, grad + s.begin, nullptr, dXres, dV,
+                 ar);
+  }
+  G.v(L.encQuery, w) += dX.row(0);
+  TilePlan ep(N, opt.chunk);
+  // The embedding's parameters precede the blocks in the layout: accumulate per slab over that prefix only.
+  const Index prefix = L.encQuery;
+  T* slabGrad = ar.zeros("embed.grad", size_t(ep.slabs * prefix));
+  forTiles(ep, [&](Index slab, Index b, Index e) {
+    const Index n = e - b;
+    Work<T>& W = ar.pool.get(ep.chunk);
+    GradView<T> SG{slabGrad + slab * prefix, 0};
+    encoderEmbedTile(P, L, pos, off, b, n, W);
+    auto dm = dX.middleRows(b + 1, n);
+    ops::linearBackwardParams<T>(W.cat.topRows(n), dm, SG.W(L.encMerge), SG.b(L.encMerge));
+    auto dcat = W.dcat.topRows(n);
+    ops::linearBackwardInput<T>(dm, weightOf(P, L.encMerge), dcat);
+    // offset branch, then position branch (W.in3 holds each branch's normalised input in turn)
+    const T s = T(1) / T(c.positionScale), os = T(1) / T(c.offsetScale);
+    W.in3.topRows(n) = off.middleRows(b, n) * os;
+    mlp4Backward(P, L.encOffset, W.in3.topRows(n), n, W.na, W.nh, dcat.rightCols(w), SG, W.e2, nullptr);
+    for (int k = 0; k < 3; ++k) W.in3.col(k).head(n) = (pos.col(k).segment(b, n).array() - T(c.positionCenter[k])) * s;
+    mlp4Backward(P, L.encPosition, W.in3.topRows(n), n, W.ma, W.mh, dcat.leftCols(w), SG, W.e1, nullptr);
+  });
+  for (Index sl = 0; sl < ep.slabs; ++sl)
+    for (Index i = 0; i < prefix; ++i) grad[i] += slabGrad[sl * prefix + i];
+}
+
+// ------------------------------------------------------------------ decoder
+template <class T>
+struct DecoderStyle {
+  std::vector<StyleForward<T>> perTable;  // one per code table
+  std::vector<Mat<T>> mod;                // per block: K x w modulation table
+};
+
+template <class T>
+DecoderStyle<T> decoderStyle(const Parameters<T>& params, const DecoderCodes<T>& codes) {
+  const ParameterLayout& L = *params.layout;
+  const T* P = params.data();
+  DecoderStyle<T> st;
+  for (const Mat<T>& t : codes.tables) st.perTable.push_back(styleForward(P, L, t));
+  for (size_t b = 0; b < L.decBlocks.size(); ++b) {
+    const StyleForward<T>& f = st.perTable[codes.tables.size() == 1 ? 0 : b];
+    Mat<T> m(f.s.rows(), L.config().width);
+    ops::linearForward<T>(f.s, weightOf(P, L.decBlocks[b].style), biasOf(P, L.decBlocks[b].style), m);
+    st.mod.push_back(std::move(m));
+  }
+  return st;
+}
+
+template <class T>
+void decoderPositionTile(const T* P, const ParameterLayout& L, const Mat<T>& pos, Index b, Index n, Work<T>& W) {
+  const ModelConfig& c = L.config();
+  const T s = T(1) / T(c.positionScale);
+  for (int k = 0; k < 3; ++k) W.in3.col(k).head(n) = (pos.col(k).segment(b, n).array() - T(c.positionCenter[k])) * s;
+  mlp4Forward(P, L.decPosition, W.in3.topRows(n), n, W.ma, W.mh, W.e1.topRows(n));
+}
+
+/// Head on rows [b, b+n) of X: LN -> MLP4 -> W.head (raw, normalised offsets).
+template <class T>
+void decoderHeadTile(const T* P, const ParameterLayout& L, const Mat<T>& X, Index b, Index n, Work<T>& W) {
+  const ModelConfig& c = L.config();
+  const Index w = c.width;
+  ops::layerNormForward<T>(X.middleRows(b, n), vecOf(P, L.decNorm.weight, w), vecOf(P, L.decNorm.bias, w),
+                           T(c.layerNormEps), W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
+  mlp4Forward(P, L.decOffset, W.y1.topRows(n), n, W.ma, W.mh, W.head.topRows(n));
+}
+
+template <class T>
+void checkDecodeInput(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions) {
+  if (positions.cols() != 3)
+    throw ShapeError("decode: positions must be N x 3 (got " + std::to_string(positions.cols()) + " columns)");
+  codes.validate(params.config(), positions.rows());
+}
+
+template <class T>
+Modulation<T> modulationOf(const DecoderStyle<T>& st, const DecoderCodes<T>& codes, size_t block) {
+  Modulation<T> m;
+  m.table = &st.mod[block];
+  m.index = &codes.tokenCode;
+  return m;
+}
+
+/// The streaming decoder: block inputs are recomputed per tile instead of stored.
+template <class T>
+Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
+                       const ChunkOptions& opt, Arena<T>& ar) {
+  const ParameterLayout& L = *params.layout;
+  const ModelConfig& c = L.config();
+  const T* P = params.data();
+  const Index N = pos.rows(), w = c.width, nb = c.decoderBlocks;
+  const DecoderStyle<T> st = decoderStyle(params, codes);
+  TilePlan plan(N, opt.chunk);
+  std::vector<XcaAttention<T>> att;
+  Mat<T> out(N, 3);
+  // Stage k: recompute the input of block k tile by tile (blocks < k applied with
+  // their known attention), then gather block k's sums; the last stage decodes.
+  for (Index k = 0; k <= nb; ++k) {
+    XcaSums sums(plan.slabs, w, c.headDim());
+    forTiles(plan, [&](Index slab, Index b, Index e) {
+      const Index n = e - b;
+      Work<T>& W = ar.pool.get(plan.chunk);
+      Mat<T>& tileX = W.e2;  // the tile's tokens, rows [0, n)
+      decoderPositionTile(P, L, pos, b, n, W);
+      tileX.topRows(n) = W.e1.topRows(n);
+      for (Index j = 0; j < k; ++j) {
+        Block<T> blk(P, L.decBlocks[size_t(j)], c);
+        blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, size_t(j)), att[size_t(j)], W);
+        tileX.topRows(n) = W.out.topRows(n);
+      }
+      if (k < nb) {
+        Block<T> blk(P, L.decBlocks[size_t(k)], c);
+        blk.statsTile(tileX, 0, b, n, modulationOf(st, codes, size_t(k)), W, sums, slab);
+      } else {
+        decoderHeadTile(P, L, tileX, 0, n, W);
+        out.middleRows(b, n) = W.head.topRows(n) * T(c.offsetScale);
+      }
+    });
+    if (k < nb) att.push_back(sums.attention<T>(Block<T>(P, L.decBlocks[size_t(k)], c).temperature()));
+  }
+  return out;
+}
+
+/// Decoding with the block inputs kept in one N x w buffer (updated in place).
+template <class T>
+Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
+                    const ChunkOptions& opt, Arena<T>& ar) {
+  const ParameterLayout& L = *params.layout;
+  const ModelConfig& c = L.config();
+  const T* P = params.data();
+  const Index N = pos.rows(), w = c.width;
+  const DecoderStyle<T> st = decoderStyle(params, codes);
+  TilePlan plan(N, opt.chunk);
+  Mat<T>& X = ar.mat("X", N, w);
+  Mat<T> out(N, 3);
+  forTiles(plan, [&](Index, Index b, Index e) {
+    Work<T>& W = ar.pool.get(plan.chunk);
+    decoderPositionTile(P, L, pos, b, e - b, W);
+    X.middleRows(b, e - b) = W.e1.topRows(e - b);
+  });
+  for (size_t bi = 0; bi < L.decBlocks.size(); ++bi) {
+    Block<T> blk(P, L.decBlocks[bi], c);
+    const Modulation<T> mod = modulationOf(st, codes, bi);
+    const XcaAttention<T> att = blk.attention(X, mod, plan, ar);
+    blk.apply(X, mod, att, plan, N, X, ar);
+  }
+  forTiles(plan, [&](Index, Index b, Index e) {
+    Work<T>& W = ar.pool.get(plan.chunk);
+    decoderHeadTile(P, L, X, b, e - b, W);
+    out.middleRows(b, e - b) = W.head.topRows(e - b) * T(c.offsetScale);
+  });
+  return out;
+}
+
+/// Decoder forward, loss, and (when asked) backward.
+template <class T>
+T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos, const Mat<T>& target,
+               T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, Arena<T>& ar,
+               DecoderLoss kind = DecoderLoss::MeanSquared) {
+  checkDecodeInput(params, codes, pos);
+  if (target.rows() != pos.rows() || target.cols() != 3)
+    throw ShapeError("decoder loss: target offsets must be " + std::to_string(pos.rows()) + " x 3 (got " +
+                     std::to_string(target.rows()) + " x " + std::to_string(target.cols()) + ")");
+  if (pos.rows() < 1) throw ShapeError("decoder loss: the point set is empty");
+  const ParameterLayout& L = *params.layout;
+  const ModelConfig& c = L.config();
+  const T* P = params.data();
+  const Index N = pos.rows(), w = c.width, nb = c.decoderBlocks;
+  const bool backward = paramGrad || codeGrad;
+  const DecoderStyle<T> st = decoderStyle(params, codes);
+  TilePlan plan(N, opt.chunk);
+  std::vector<Mat<T>*> Xp;
+  for (Index k = 0; k <= nb; ++k) Xp.push_back(&ar.mat("dec.X" + std::to_string(k), N, w));
+  auto X = [&](size_t k) -> Mat<T>& { return *Xp[k]; };
+  std::vector<XcaAttention<T>> att;
+  forTiles(plan, [&](Index, Index b, Index e) {
+    Work<T>& W = ar.pool.get(plan.chunk);
+    decoderPositionTile(P, L, pos, b, e - b, W);
+    X(0).middleRows(b, e - b) = W.e1.topRows(e - b);
+  });
+  for (size_t bi = 0; bi < size_t(nb); ++bi) {
+    Block<T> blk(P, L.decBlocks[bi], c);
+    const Modulation<T> mod = modulationOf(st, codes, bi);
+    att.push_back(blk.attention(X(bi), mod, plan, ar));
+    blk.apply(X(bi), mod, att.back(), plan, N, X(bi + 1), ar);
+  }
+  const bool wantParams = paramGrad != nullptr;  // false: code gradients only (fitting)
+  std::vector<T> ownGrad;
+  if (backward && !paramGrad) {
+    ownGrad.assign(size_t(L.size()), T(0));
+    paramGrad = ownGrad.data();
+  }
+  // Head, loss and head backward, per tile.
+  const Index headBegin = L.decNorm.weight, headEnd = L.size();
+  std::vector<double> slabLoss(size_t(plan.slabs), 0.0);
+  const Index headSize = headEnd - headBegin;
+  T* slabGrad = backward ? ar.zeros("head.grad", size_t(plan.slabs * headSize)) : nullptr;
+  Mat<T>& dX = ar.mat("dX", backward ? N : 0, w);
+  const bool distance = kind == DecoderLoss::MeanDistance;
+  const T invScale = T(1) / T(c.offsetScale), seed = distance ? weight / T(N) : T(2) * weight / T(3 * N);
+  forTiles(plan, [&](Index slab, Index b, Index e) {
+    const Index n = e - b;
+    Work<T>& W = ar.pool.get(plan.chunk);
+    decoderHeadTile(P, L, X(size_t(nb)), b, n, W);
+    auto r = W.dhead.topRows(n);
+    r = W.head.topRows(n) - target.middleRows(b, n) * invScale;
+    if (distance) {
+      for (Index i = 0; i < n; ++i) {
+        const T d = std::sqrt(r.row(i).squaredNorm() + T(1e-12));
+        slabLoss[size_t(slab)] += double(d);
+        if (backward) r.row(i) *= seed / d;  // d|r|/dr = r / |r|
+      }
+      if (!backward) return;
+    } else {
+      slabLoss[size_t(slab)] += double(r.squaredNorm());
+      if (!backward) return;
+      r *= seed;
+    }
+    GradView<T> G{slabGrad + slab * headSize, headBegin};
+    auto dy = W.dy.topRows(n);
+    MatRef<T> dyRef(dy);
+    mlp4Backward(P, L.decOffset, W.y1.topRows(n), n, W.ma, W.mh, r, G, W.e2, &dyRef);
+    auto gg = G.v(L.decNorm.weight, w);
+    auto gb = G.v(L.decNorm.bias, w);
+    ops::layerNormBackward<T>(W.xh1.topRows(n), W.rs1.head(n), vecOf(P, L.decNorm.weight, w), dy, gg, gb, dy);
+    dX.middleRows(b, n) = dy;
+  });
+  double loss = 0;
+  for (double l : slabLoss) loss += l;
+  loss /= distance ? double(N) : double(3 * N);
+  if (!backward) return T(loss);
+  for (Index s = 0; s < plan.slabs; ++s)
+    for (Index i = 0; i < headSize; ++i) paramGrad[headBegin + i] += slabGrad[s * headSize + i];
+  // Blocks, last to first.
+  Mat<T>& dXres = ar.mat("dXres", N, w);
+  Mat<T>& dV = ar.mat("dV", N, w);
+  std::vector<Mat<T>> dmod(static_cast<size_t>(nb));
+  for (Index bi = nb - 1; bi >= 0; --bi) {
+    const BlockSlot& s = L.decBlocks[size_t(bi)];
+    Block<T> blk(P, s, c);
+    dmod[size_t(bi)] = Mat<T>::Zero(st.mod[size_t(bi)].rows(), w);
+    blk.backward(X(size_t(bi)), modulationOf(st, codes, size_t(bi)), att[size_t(bi)], plan, N, dX, paramGrad + s.begin,
+                 &dmod[size_t(bi)], dXres, dV, ar, wantParams);
+  }
+  // Position MLP (its gradient only feeds its own parameters).
+  if (wantParams) {
+    const Index pBegin = L.decPosition[0].weight, pEnd = L.decStyle[0].weight;
+    const Index pSize = pEnd - pBegin;
+    T* pg = ar.zeros("position.grad", size_t(plan.slabs * pSize));
+    forTiles(plan, [&](Index slab, Index b, Index e) {
+      const Index n = e - b;
+      Work<T>& W = ar.pool.get(plan.chunk);
+      decoderPositionTile(P, L, pos, b, n, W);
+      GradView<T> G{pg + slab * pSize, pBegin};
+      mlp4Backward(P, L.decPosition, W.in3.topRows(n), n, W.ma, W.mh, dX.middleRows(b, n), G, W.e2, nullptr);
+    });
+    for (Index s = 0; s < plan.slabs; ++s)
+      for (Index i = 0; i < pSize; ++i) paramGrad[pBegin + i] += pg[s * pSize + i];
+  }
+  // Style layers and the shared style MLP, down to the codes.
+  GradView<T> G{paramGrad, 0};
+  std::vector<Mat<T>> ds(st.perTable.size());
+  for (size_t t = 0; t < ds.size(); ++t) ds[t] = Mat<T>::Zero(st.perTable[t].s.rows(), w);
+  for (size_t bi = 0; bi < size_t(nb); ++bi) {
+    const size_t t = codes.tables.size() == 1 ? 0 : bi;
+    const LinearSlot& sl = L.decBlocks[bi].style;
+    ops::linearBackwardParams<T>(st.perTable[t].s, dmod[bi], G.W(sl), G.b(sl));
+    ds[t].noalias() += dmod[bi] * weightOf(P, sl);
+  }
+  if (codeGrad) codeGrad->resize(codes.tables.size());
+  for (size_t t = 0; t < ds.size(); ++t) {
+    Mat<T> dtable = styleBackward(P, L, codes.tables[t], st.perTable[t], ds[t], &G);
+    if (codeGrad) {
+      Mat<T>& cg = (*codeGrad)[t];
+      if (cg.rows() != dtable.rows() || cg.cols() != dtable.cols()) cg = Mat<T>::Zero(dtable.rows(), dtable.cols());
+      cg += dtable;
+    }
+  }
+  return T(loss);
+}
+
+}  // namespace network_internal
+
+using namespace network_internal;
+
+template <class T>
+struct Workspace<T>::Impl : Arena<T> {
+  using Arena<T>::Arena;
+};
+template <class T>
+Workspace<T>::Workspace() = default;
+template <class T>
+Workspace<T>::~Workspace() = default;
+template <class T>
+Workspace<T>::Workspace(Workspace&&) noexcept = default;
+template <class T>
+Workspace<T>& Workspace<T>::operator=(Workspace&&) noexcept = default;
+template <class T>
+typename Workspace<T>::Impl& Workspace<T>::impl(const ModelConfig& c) {
+  const auto same = [](const ModelConfig& a, const ModelConfig& b) {
+    return a.width == b.width && a.heads == b.heads && a.mlpRatio == b.mlpRatio && a.codeSize == b.codeSize;
+  };
+  if (!impl_ || !same(impl_->config, c)) impl_ = std::make_unique<Impl>(c);
+  return *impl_;
+}
+
+namespace {
+/// The caller's workspace, or a call-local one.
+template <class T>
+struct ArenaFor {
+  ArenaFor(const ModelConfig& c, Workspace<T>* ws) {
+    if (!ws) {
+      local.emplace();
+      ws = &*local;
+    }
+    arena = &ws->impl(c);
+  }
+  std::optional<Workspace<T>> local;
+  Arena<T>* arena;
+};
+}  // namespace
+
+template <class T>
+void DecoderCodes<T>::validate(const ModelConfig& config, Index points) const {
+  if (tables.empty()) throw ShapeError("decoder codes: no code given");
+  if (tables.size() != 1 && tables.size() != size_t(config.decoderBlocks))
+    throw ShapeError("decoder codes: " + std::to_string(tables.size()) + " code tables for " +
+                     std::to_string(config.decoderBlocks) + " decoder blocks (give 1 or one per block)");
+  const Index K = tables[0].rows();
+  for (const Mat<T>& t : tables) {
+    if (t.cols() != config.codeSize)
+      throw ShapeError("decoder codes: code size " + std::to_string(t.cols()) + ", the model expects " +
+                       std::to_string(config.codeSize));
+    if (t.rows() != K || K < 1) throw ShapeError("decoder codes: every table must have the same, positive row count");
+    if (!t.allFinite()) throw ValueError("decoder codes: a code holds NaN or Inf");
+  }
+  if (tokenCode.empty()) {
+    if (K != 1) throw ShapeError("decoder codes: " + std::to_string(K) + " codes per table but no per-point index");
+    return;
+  }
+  if (Index(tokenCode.size()) != points)
+    throw ShapeError("decoder codes: " + std::to_string(tokenCode.size()) + " per-point code indices for " +
+                     std::to_string(points) + " points");
+  for (int32_t i : tokenCode)
+    if (i < 0 || i >= K) throw ShapeError("decoder codes: per-point code index " + std::to_string(i) + " out of range");
+}
+
+template <class T>
+RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
+                 const ChunkOptions& options, Workspace<T>* workspace) {
+  ArenaFor<T> a(params.config(), workspace);
+  return encoderForward(params, positions, offsets, options, false, *a.arena).code;
+}
+
+template <class T>
+Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+              const ChunkOptions& options, Workspace<T>* workspace) {
+  checkDecodeInput(params, codes, positions);
+  if (positions.rows() == 0) return Mat<T>(0, 3);
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  const double stored = double(positions.rows()) * params.config().width * sizeof(T);
+  if (stored <= double(options.memoryBudget)) return decodeStored(params, codes, positions, options, ar);
+  return decodeRecompute(params, codes, positions, options, ar);
+}
+
+template <class T>
+T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
+                  const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss kind) {
+  if (grad.values.size() != params.values.size()) throw ShapeError("lossAndGradient: gradient buffer size mismatch");
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
+  std::vector<Mat<T>> dcode;
+  const T loss = decoderTrain(params, DecoderCodes<T>::global(run.code), sample.decoderPositions, sample.decoderOffsets,
+                              grad.data(), &dcode, weight, options, ar, kind);
+  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, RowVec<T>(dcode[0].row(0)), grad.data(),
+                  options, ar);
+  return loss;
+}
+
+template <class T>
+T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+                         const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad, T weight,
+                         const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss loss) {
+  if (paramGrad && paramGrad->values.size() != params.values.size())
+    throw ShapeError("decoderLossAndGradient: gradient buffer size mismatch");
+  ArenaFor<T> a(params.config(), workspace);
+  return decoderTrain(params, codes, positions, targetOffsets, paramGrad ? paramGrad->data() : nullptr, codeGrad,
+                      weight, options, *a.arena, loss);
+}
+
+template <class T>
+void encoderGradient(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
+                     const RowVec<T>& dCode, Parameters<T>& grad, T weight, const ChunkOptions& options,
+                     Workspace<T>* workspace) {
+  if (grad.values.size() != params.values.size()) throw ShapeError("encoderGradient: gradient buffer size mismatch");
+  if (dCode.size() != params.config().codeSize)
+    throw ShapeError("encoderGradient: the code gradient has " + std::to_string(dCode.size()) + " entries, the code " +
+                     std::to_string(params.config().codeSize));
+  ArenaFor<T> a(params.config(), workspace);
+  const EncoderRun<T> run = encoderForward(params, positions, offsets, options, true, *a.arena);
+  encoderBackward(params, positions, offsets, run, RowVec<T>(weight * dCode), grad.data(), options, *a.arena);
+}
+
+namespace {
+template <class T>
+void checkExpressionInput(const Parameters<T>& params, const Mat<T>& e, const char* what) {
+  const ModelConfig& c = params.config();
+  if (!c.disentangled()) throw ShapeError(std::string(what) + ": the model is not disentangled (no expression MLP)");
+  if (e.cols() != c.expressionInputs)
+    throw ShapeError(std::string(what) + ": " + std::to_string(e.cols()) + " blend weights per row, the model takes " +
+                     std::to_string(c.expressionInputs));
+  if (!e.allFinite()) throw ValueError(std::string(what) + ": blend weights hold NaN or Inf");
+}
+}  // namespace
+
+template <class T>
+Mat<T> expressionCodes(const Parameters<T>& params, const Mat<T>& e) {
+  checkExpressionInput(params, e, "expression codes");
+  const ParameterLayout& L = *params.layout;
+  const Index K = e.rows();
+  std::array<Mat<T>, 3> a, h;
+  for (int i = 0; i < 3; ++i) {
+    a[size_t(i)].resize(K, L.config().width);
+    h[size_t(i)].resize(K, L.config().width);
+  }
+  Mat<T> out(K, L.config().expressionCodeSize());
+  mlp4Forward(params.data(), L.decExpression, e, K, a, h, out);
+  return out;
+}
+
+template <class T>
+void expressionCodesBackward(const Parameters<T>& params, const Mat<T>& e, const Mat<T>& dCodes, Parameters<T>& grad,
+                             T weight) {
+  checkExpressionInput(params, e, "expression codes backward");
+  const ParameterLayout& L = *params.layout;
+  if (grad.values.size() != params.values.size()) throw ShapeError("expression codes backward: gradient size mismatch");
+  if (dCodes.rows() != e.rows() || dCodes.cols() != L.config().expressionCodeSize())
+    throw ShapeError("expression codes backward: one gradient row of the expression code size per input row");
+  const Index K = e.rows(), w = L.config().width;
+  std::array<Mat<T>, 3> a, h;
+  for (int i = 0; i < 3; ++i) {
+    a[size_t(i)].resize(K, w);
+    h[size_t(i)].resize(K, w);
+  }
+  Mat<T> out(K, L.config().expressionCodeSize()), scratch(K, w);
+  mlp4Forward(params.data(), L.decExpression, e, K, a, h, out);
+  const Mat<T> d = weight * dCodes;
+  mlp4Backward(params.data(), L.decExpression, e, K, a, h, d, GradView<T>{grad.data(), 0}, scratch, nullptr);
+}
+
+template <class T>
+RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identity, const RowVec<T>& e) {
+  const ModelConfig& c = params.config();
+  if (!c.disentangled()) throw ShapeError("disentangled code: the model is not disentangled");
+  if (identity.size() != c.identityCodeSize)
+    throw ShapeError("disentangled code: the identity part has " + std::to_string(identity.size()) +
+                     " entries, the model's " + std::to_string(c.identityCodeSize));
+  RowVec<T> code(c.codeSize);
+  code.head(c.identityCodeSize) = identity;
+  code.tail(c.expressionCodeSize()) = expressionCodes(params, Mat<T>(e)).row(0);
+  return code;
+}
+
+template <class T>
+DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
+                                                const Mat<T>& blendweights, Parameters<T>& grad, T weight,
+                                                T expressionWeight, const ChunkOptions& options,
+                                                Workspace<T>* workspace, DecoderLoss kind,
+                                                const RowVec<T>* tableIdentity, RowVec<T>* tableGrad) {
+  const ModelConfig& c = params.config();
+  const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
+  if (S < 1) throw ShapeError("disentangled loss: no scans");
+  if (bool(tableIdentity) != bool(tableGrad) || (tableIdentity && (tableIdentity->size() != Cid || tableGrad->size() != Cid)))
+    throw ShapeError("disentangled loss: the table identity and its gradient need " + std::to_string(Cid) + " entries");
+  if (blendweights.rows() != S)
+    throw ShapeError("disentangled loss: " + std::to_string(blendweights.rows()) + " rows of blend weights for " +
+                     std::to_string(S) + " scans");
+  if (grad.values.size() != params.values.size()) throw ShapeError("disentangled loss: gradient buffer size mismatch");
+  const Mat<T> X = expressionCodes(params, blendweights);  // checks the model and E
+  Mat<T> Z(S, c.codeSize);
+  for (Index s = 0; s < S; ++s)
+    Z.row(s) = encode(params, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, options, workspace);
+  const RowVec<T> identity = tableIdentity ? *tableIdentity : RowVec<T>(Z.leftCols(Cid).colwise().mean());
+  DisentangledLoss<T> out;
+  Mat<T> dX = Mat<T>::Zero(S, Ce);
+  RowVec<T> dIdentity = RowVec<T>::Zero(Cid);
+  for (Index s = 0; s < S; ++s) {
+    RowVec<T> code(c.codeSize);
+    code.head(Cid) = identity;
+    code.tail(Ce) = X.row(s);
+    std::vector<Mat<T>> cg;
+    out.reconstruction += decoderLossAndGradient(params, DecoderCodes<T>::global(code), scans[size_t(s)].decoderPositions,
+                                                 scans[size_t(s)].decoderOffsets, &grad, &cg, weight, options,
+                                                 workspace, kind);
+    dIdentity += cg[0].row(0).head(Cid);
+    dX.row(s) = cg[0].row(0).tail(Ce);
+  }
+  for (Index s = 0; s < S; ++s) {
+    const RowVec<T> miss = Z.row(s).tail(Ce) - X.row(s);
+    out.expression += expressionWeight * miss.squaredNorm() / T(Ce);
+    RowVec<T> dz(c.codeSize);
+    if (tableIdentity) {  // the encoder estimates the table's identity; the decoder's gradient goes to the table
+      const RowVec<T> off = Z.row(s).head(Cid) - identity;
+      out.identity += expressionWeight * off.squaredNorm() / T(Cid);
+      dz.head(Cid) = (weight * T(2) * expressionWeight / T(Cid)) * off;
+    } else {
+      dz.head(Cid) = dIdentity / T(S);
+    }
+    dz.tail(Ce) = (weight * T(2) * expressionWeight / T(Ce)) * miss;
+    encoderGradient(params, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, dz, grad, T(1), options,
+                    workspace);
+  }
+  expressionCodesBackward(params, blendweights, dX, grad, T(1));
+  if (tableGrad) *tableGrad += dIdentity;
+  return out;
+}
+
+template <class T>
+TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, const RowVec<T>& tableCode,
+                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, T encoderWeight,
+                                  const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss kind) {
+  const Index C = params.config().codeSize;
+  if (grad.values.size() != params.values.size()) throw ShapeError("tableLossAndGradient: gradient buffer size mismatch");
+  if (tableCode.size() != C || tableGrad.size() != C)
+    throw ShapeError("tableLossAndGradient: the table code and its gradient need " + std::to_string(C) + " entries");
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
+  std::vector<Mat<T>> dcode;
+  TableLoss<T> out;
+  out.reconstruction = decoderTrain(params, DecoderCodes<T>::global(tableCode), sample.decoderPositions,
+                                    sample.decoderOffsets, grad.data(), &dcode, weight, options, ar, kind);
+  tableGrad += dcode[0].row(0);
+  const RowVec<T> miss = run.code - tableCode;
+  out.encoder = encoderWeight * miss.squaredNorm() / T(C);
+  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run,
+                  RowVec<T>((weight * T(2) * encoderWeight / T(C)) * miss), grad.data(), options, ar);
+  return out;
+}
+
+#define ST_INSTANTIATE(T)                                                                                            \
+  template struct DecoderCodes<T>;                                                                                   \
+  template class Workspace<T>;                                                                                       \
+  template RowVec<T> encode<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const ChunkOptions&,              \
+                               Workspace<T>*);                                                                       \
+  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&,        \
+                            Workspace<T>*);                                                                          \
+  template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T, const ChunkOptions&, \
+                                Workspace<T>*, DecoderLoss);                                                         \
+  template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \
+                                       Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*,   \
+                                       DecoderLoss);                                                                 \
+  template void encoderGradient<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const RowVec<T>&,            \
+                                   Parameters<T>&, T, const ChunkOptions&, Workspace<T>*);                          \
+  template Mat<T> expressionCodes<T>(const Parameters<T>&, const Mat<T>&);                                          \
+  template void expressionCodesBackward<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, Parameters<T>&, T);  \
+  template RowVec<T> disentangledCode<T>(const Parameters<T>&, const RowVec<T>&, const RowVec<T>&);              \
+  template struct DisentangledLoss<T>;                                                                               \
+  template DisentangledLoss<T> disentangledLossAndGradient<T>(const Parameters<T>&, const std::vector<ShapeSample<T>>&, \
+                                                              const Mat<T>&, Parameters<T>&, T, T, const ChunkOptions&, \
+                                                              Workspace<T>*, DecoderLoss, const RowVec<T>*,         \
+                                                              RowVec<T>*);                                          \
+  template TableLoss<T> tableLossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, const RowVec<T>&,       \
+                                                Parameters<T>&, RowVec<T>&, T, T, const ChunkOptions&, Workspace<T>*, \
+                                                DecoderLoss);
+}  // namespace st
