@@ -11,7 +11,11 @@
 namespace st {
 namespace {
 
+using test::checkedEntries;
+using test::checkedParameters;
+using test::gather;
 using test::numericGradient;
+using test::numericGradientAt;
 using test::randomMat;
 using test::randomParameters;
 using test::relativeError;
@@ -47,12 +51,17 @@ TEST(Network, FullGradientMatchesFiniteDifferences) {
       return lossAndGradient<double>(p, s, scratch, 0.0, opt, nullptr, kind);
     };
     // h = 1e-5: with 1e-4 the stencil (+-2h) moves one of the style MLP's ReLUs across its kink
-    const std::vector<double> num = numericGradient(f, p.values.data(), p.values.size(), 1e-5);
+    std::vector<double> analytic, numeric;  // over all checked entries
     for (const TensorSlot& t : p.layout->tensors()) {
-      const double e = relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9);
-      EXPECT_LT(e, 1e-6) << t.name << (kind == DecoderLoss::MeanDistance ? " (distance)" : " (squared)");
+      const std::vector<size_t> at = checkedEntries(size_t(t.offset), size_t(t.offset + t.size()));
+      const std::vector<double> num = numericGradientAt(f, p.values.data(), at, 1e-5);
+      const std::vector<double> ana = gather(g.values.data(), at);
+      EXPECT_LT(relativeError(ana.data(), num.data(), at.size(), 1e-9), 1e-6)
+          << t.name << (kind == DecoderLoss::MeanDistance ? " (distance)" : " (squared)");
+      analytic.insert(analytic.end(), ana.begin(), ana.end());
+      numeric.insert(numeric.end(), num.begin(), num.end());
     }
-    EXPECT_LT(relativeError(g.values.data(), num.data(), num.size()), 1e-7);
+    EXPECT_LT(relativeError(analytic.data(), numeric.data(), numeric.size()), 1e-7);
   }
   // the distance loss is the mean per-point distance of the reconstruction, in normalised units
   Parameters<double> scratch(p.layout);
@@ -93,9 +102,9 @@ TEST(Network, CodeGradientsForGlobalMixedAndLocalCodes) {
         EXPECT_LT(relativeError(cg[t].data(), num.data(), num.size()), 1e-6) << "table " << t;
       }
       // and the decoder's own parameters (style layers in particular)
-      const auto num = numericGradient(f, p.values.data(), p.values.size());
-      const Index dBegin = p.layout->decPosition[0].weight;
-      EXPECT_LT(relativeError(pg.values.data() + dBegin, num.data() + dBegin, num.size() - size_t(dBegin)), 1e-6);
+      const std::vector<size_t> at = checkedParameters(*p.layout, size_t(p.layout->decPosition[0].weight));
+      const std::vector<double> num = numericGradientAt(f, p.values.data(), at);
+      EXPECT_LT(relativeError(gather(pg.values.data(), at).data(), num.data(), at.size()), 1e-6);
     }
   // the mean distance is what it says, in normalised units
   const auto codes = variants[0];

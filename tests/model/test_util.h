@@ -2,8 +2,11 @@
 #pragma once
 #include <gtest/gtest.h>
 
+#include <cstdlib>
 #include <functional>
 #include <random>
+#include <string>
+#include <vector>
 
 #include "model/init.h"
 #include "model/parameters.h"
@@ -18,21 +21,73 @@ inline MatD randomMat(Index r, Index c, uint64_t seed, double scale = 1.0) {
   return m;
 }
 
-/// Fourth-order central differences of f at x (in place, restored), step h:
-/// truncation O(h^4), rounding O(eps / h).
-inline std::vector<double> numericGradient(const std::function<double()>& f, double* x, size_t n, double h = 1e-4) {
-  std::vector<double> g(n);
-  for (size_t i = 0; i < n; ++i) {
+/// True under ST_TEST_QUICK=1: the ASan/UBSan pass of scripts/test, where an
+/// instrumented forward pass is about 20x slower than in Release.
+inline bool quickTests() {
+  const char* q = std::getenv("ST_TEST_QUICK");
+  return q && std::string(q) == "1";
+}
+
+/// Fourth-order central differences of f at the entries `at` of x (each moved in
+/// place and restored), step h: truncation O(h^4), rounding O(eps / h).
+inline std::vector<double> numericGradientAt(const std::function<double()>& f, double* x,
+                                             const std::vector<size_t>& at, double h = 1e-4) {
+  std::vector<double> g;
+  g.reserve(at.size());
+  for (const size_t i : at) {
     const double old = x[i];
-    auto at = [&](double d) {
+    auto value = [&](double d) {
       x[i] = old + d;
       return f();
     };
-    const double f2 = at(2 * h), f1 = at(h), m1 = at(-h), m2 = at(-2 * h);
+    const double f2 = value(2 * h), f1 = value(h), m1 = value(-h), m2 = value(-2 * h);
     x[i] = old;
-    g[i] = (-f2 + 8 * f1 - 8 * m1 + m2) / (12 * h);
+    g.push_back((-f2 + 8 * f1 - 8 * m1 + m2) / (12 * h));
   }
   return g;
+}
+
+/// The entries begin..end-1.
+inline std::vector<size_t> entryRange(size_t begin, size_t end) {
+  std::vector<size_t> at;
+  for (size_t i = begin; i < end; ++i) at.push_back(i);
+  return at;
+}
+
+/// Finite differences of f at every entry of x[0, n).
+inline std::vector<double> numericGradient(const std::function<double()>& f, double* x, size_t n, double h = 1e-4) {
+  return numericGradientAt(f, x, entryRange(0, n), h);
+}
+
+/// The entries of [begin, end) that a finite-difference check perturbs: all of
+/// them, or under quickTests() at most `quick`, spread evenly with the first and
+/// the last included. The quick pass runs the same code paths (what the
+/// sanitizers check); the Release pass checks every entry.
+inline std::vector<size_t> checkedEntries(size_t begin, size_t end, size_t quick = 3) {
+  const size_t n = end - begin;
+  if (!quickTests() || n <= quick) return entryRange(begin, end);
+  std::vector<size_t> at;
+  for (size_t k = 0; k < quick; ++k) at.push_back(begin + k * (n - 1) / (quick - 1));
+  return at;
+}
+
+/// checkedEntries() of every tensor that starts at or after `from`.
+inline std::vector<size_t> checkedParameters(const ParameterLayout& layout, size_t from = 0) {
+  std::vector<size_t> at;
+  for (const TensorSlot& t : layout.tensors())
+    if (size_t(t.offset) >= from) {
+      const std::vector<size_t> e = checkedEntries(size_t(t.offset), size_t(t.offset + t.size()));
+      at.insert(at.end(), e.begin(), e.end());
+    }
+  return at;
+}
+
+/// v at the entries `at`.
+inline std::vector<double> gather(const double* v, const std::vector<size_t>& at) {
+  std::vector<double> out;
+  out.reserve(at.size());
+  for (const size_t i : at) out.push_back(v[i]);
+  return out;
 }
 
 /// ||a - b|| / max(||b||, floor).
