@@ -125,6 +125,12 @@ struct Batch {
   Mat<float> blendweights;  ///< disentangled: one row per shape
   std::vector<long> blendPartner;  ///< --augment-blend: per shape, the partner scan (-1: none)
   std::vector<double> blendAngle;
+  // where each shape's points were read, so that a blend partner and the mean are read at the same
+  // points: the encoder's fixed samples or (--vary-sampling) a vertex window; the decoder's vertex
+  // window or (--vary-sampling) area-uniform surface points, their corners in store rows
+  std::vector<std::optional<RowWindow>> encoderWindow;
+  std::vector<RowWindow> decoderWindow;
+  std::vector<std::vector<SurfacePoint>> decoderSurface;  ///< non-empty: the decoder's points
 };
 
 /// Disentangled training: scans of one subject per group, two per subject.
@@ -181,19 +187,17 @@ class Trainer {
   /// Rows of a window of the scan: canonical positions and offsets.
   void readWindow(size_t scan, const TopologyData& d, const RowWindow& w, Mat<float>& positions,
                   Mat<float>& offsets) const;
-  /// --augment-blend: with that probability (a coin per step and batch slot), sample s of `scan`
+  /// --augment-blend: with that probability (a coin per step and batch slot), shape i of `scan`
   /// becomes the variance-preserving blend with another training scan of its topology.
-  void blend(long step, size_t i, size_t scan, const TopologyData& d, const RowWindow& w, Batch& b) const;
+  void blend(long step, size_t i, size_t scan, const TopologyData& d, Batch& b) const;
   /// --augment-blend with --disentangle: with that probability (a coin per step and group), the
   /// group's shapes [first, first + n) are blended with scans of one other subject at one angle.
-  void blendGroup(long step, size_t g, size_t first, size_t n, const std::vector<RowWindow>& windows,
-                  Batch& b) const;
-  /// Shape i of b becomes mean + c (itself - mean) + sn (partner - mean), its decoder rows window w;
+  void blendGroup(long step, size_t g, size_t first, size_t n, Batch& b) const;
+  /// Shape i of b becomes mean + c (itself - mean) + sn (partner - mean) at its own points;
   /// disentangled, its blend weights too.
-  void mix(size_t i, size_t partner, double t, const TopologyData& d, const RowWindow& w, Batch& b) const;
-  /// n area-uniform points of the canonical surface and the scan's offsets there (barycentric).
-  void surfacePoints(size_t scan, const TopologyData& d, Index n, Rng& rng, Mat<float>& positions,
-                     Mat<float>& offsets) const;
+  void mix(size_t i, size_t partner, double t, const TopologyData& d, Batch& b) const;
+  /// n area-uniform points of the canonical surface (a triangle by area, a uniform barycentric point).
+  std::vector<SurfacePoint> surfacePoints(const TopologyData& d, Index n, Rng& rng) const;
   Report trainStep(Batch&& b);
   /// The scan's offsets at the encoder set; `whole` (optional): all its rows, already read.
   void encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole = nullptr) const;
@@ -273,8 +277,7 @@ void Trainer::checkOptions() const {
   if (!(o_.weightDecay >= 0)) throw ValueError("--weight-decay must be non-negative");
   if (!(o_.codeLr > 0) || !std::isfinite(o_.codeLr)) throw ValueError("--code-lr must be positive");
   if (!(o_.augmentBlend >= 0 && o_.augmentBlend <= 1)) throw ValueError("--augment-blend must be in [0, 1]");
-  if (o_.augmentBlend > 0 && (o_.varySampling || o_.codeTable))
-    throw ValueError("--augment-blend does not combine with --vary-sampling or --code-table yet");
+  if (o_.augmentBlend > 0 && o_.codeTable) throw ValueError("--augment-blend does not combine with --code-table yet");
   if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
   if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
   if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
@@ -536,8 +539,9 @@ void Trainer::setUp() {
   Index maxRows = 0;
   for (const TopologyData& d : topo_) maxRows = std::max(maxRows, d.rows);
   // a batch's points, and with --vary-sampling the whole scan an area-uniform decoder set is read from
+  // (with --augment-blend, the partner's as well)
   const double perBatch = double(o_.batch) * double(o_.encoderSamples + o_.decoderPoints) * 6 * 4 +
-                          (o_.varySampling ? double(maxRows) * 12 : 0.0);
+                          (o_.varySampling ? double(maxRows) * 12 * (o_.augmentBlend > 0 ? 2 : 1) : 0.0);
   // per gradient group of a step: its engine workspace and its gradient buffer
   const double groups = double(std::min(size_t(std::max(o_.batch, 1L)), kGradientGroups));
   const double engine = double(o_.encoderSamples + o_.decoderPoints) * double(c.width) * 4 *
@@ -857,7 +861,9 @@ Batch Trainer::assemble(const Plan& p) const {
   b.shapes.resize(p.scans.size());
   b.blendPartner.assign(p.scans.size(), -1);
   b.blendAngle.assign(p.scans.size(), 0.0);
-  std::vector<RowWindow> windows(p.scans.size());  // the decoder window of each shape
+  b.encoderWindow.assign(p.scans.size(), std::nullopt);
+  b.decoderWindow.assign(p.scans.size(), RowWindow{});
+  b.decoderSurface.assign(p.scans.size(), {});
   for (size_t i = 0; i < p.scans.size(); ++i) {
     const size_t scan = p.scans[i];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
@@ -868,41 +874,45 @@ Batch Trainer::assemble(const Plan& p) const {
     const bool encoderOnVertices = o_.varySampling && (coin.next() & 1);
     const bool decoderOnSurface = o_.varySampling && (coin.next() & 1);
     if (encoderOnVertices) {
-      const RowWindow e = decoderWindow(hashMix(o_.seed, 0xe4c0), scan, p.visits[i], long(d.rows),
-                                        long(d.encoderPositions.rows()));
-      readWindow(scan, d, e, s.encoderPositions, s.encoderOffsets);
+      b.encoderWindow[i] = decoderWindow(hashMix(o_.seed, 0xe4c0), scan, p.visits[i], long(d.rows),
+                                         long(d.encoderPositions.rows()));
+      readWindow(scan, d, *b.encoderWindow[i], s.encoderPositions, s.encoderOffsets);
     } else {
       s.encoderPositions = d.encoderPositions;
       encoderTargets(scan, s.encoderOffsets);
     }
-    if (decoderOnSurface) {
-      surfacePoints(scan, d, std::min<Index>(o_.decoderPoints, d.rows), coin, s.decoderPositions, s.decoderOffsets);
-      continue;
+    if (decoderOnSurface) {  // the scan read whole, interpolated at the points
+      const std::vector<SurfacePoint>& pts = b.decoderSurface[i] =
+          surfacePoints(d, std::min<Index>(o_.decoderPoints, d.rows), coin);
+      Mat<float> whole(d.rows, 3);
+      store_.readRows(scan, 0, d.rows, whole.data());
+      s.decoderPositions = interpolateAt(d.canonicalRows, pts);
+      s.decoderOffsets = interpolateAt(whole, pts);
+    } else {
+      b.decoderWindow[i] = decoderWindow(o_.seed, scan, p.visits[i], long(d.rows), o_.decoderPoints);
+      readWindow(scan, d, b.decoderWindow[i], s.decoderPositions, s.decoderOffsets);
     }
-    const RowWindow w = decoderWindow(o_.seed, scan, p.visits[i], long(d.rows), o_.decoderPoints);
-    windows[i] = w;
-    readWindow(scan, d, w, s.decoderPositions, s.decoderOffsets);
-    if (o_.augmentBlend > 0 && !o_.disentangle && d.trainScans.size() > 1) blend(p.step, i, scan, d, w, b);
+    if (o_.augmentBlend > 0 && !o_.disentangle && d.trainScans.size() > 1) blend(p.step, i, scan, d, b);
   }
   if (o_.augmentBlend > 0 && o_.disentangle)
     for (size_t g = 0, first = 0; g < p.groups.size(); first += p.groups[g], ++g)
-      blendGroup(p.step, g, first, p.groups[g], windows, b);
+      blendGroup(p.step, g, first, p.groups[g], b);
   if (o_.inspectBatch)
-    o_.inspectBatch(BatchView{b.step, b.scans, b.groups, b.shapes, b.blendweights, b.blendPartner, b.blendAngle});
+    o_.inspectBatch(
+        BatchView{b.step, b.scans, b.groups, b.shapes, b.blendweights, b.blendPartner, b.blendAngle, b.decoderSurface});
   return b;
 }
 
-void Trainer::blend(long step, size_t i, size_t scan, const TopologyData& d, const RowWindow& w, Batch& b) const {
+void Trainer::blend(long step, size_t i, size_t scan, const TopologyData& d, Batch& b) const {
   Rng r(hashMix(hashMix(o_.seed, 0xb1e4d), uint64_t(step) * 4096 + i));
   if (!(r.uniform() < o_.augmentBlend)) return;
   const size_t n = d.trainScans.size();
   size_t partner = d.trainScans[size_t(r.next() % uint64_t(n - 1))];
   if (partner == scan) partner = d.trainScans[n - 1];  // n - 1 draws over the others: never the scan itself
-  mix(i, partner, r.uniform() * 1.5707963267948966, d, w, b);
+  mix(i, partner, r.uniform() * 1.5707963267948966, d, b);
 }
 
-void Trainer::blendGroup(long step, size_t g, size_t first, size_t n, const std::vector<RowWindow>& windows,
-                         Batch& b) const {
+void Trainer::blendGroup(long step, size_t g, size_t first, size_t n, Batch& b) const {
   Rng r(hashMix(hashMix(o_.seed, 0xb1e4d6), uint64_t(step) * 4096 + g));
   if (n == 0 || !(r.uniform() < o_.augmentBlend)) return;
   const int t = store_.scans()[b.scans[first]].topology;
@@ -921,22 +931,40 @@ void Trainer::blendGroup(long step, size_t g, size_t first, size_t n, const std:
   for (size_t k = 0; k < n; ++k) {  // distinct scans of the partner while it has them (a partial Fisher-Yates)
     const size_t j = k % partners.size();
     if (k < partners.size()) std::swap(partners[j], partners[j + size_t(r.next() % uint64_t(partners.size() - j))]);
-    mix(first + k, partners[j], angle, d, windows[first + k], b);
+    mix(first + k, partners[j], angle, d, b);
   }
 }
 
-void Trainer::mix(size_t i, size_t partner, double t, const TopologyData& d, const RowWindow& w, Batch& b) const {
+namespace {
+/// The rows of a window (it wraps around the end) of a row-ordered matrix.
+Mat<float> windowRows(const Mat<float>& rows, const RowWindow& w) {
+  const Index first = std::min<Index>(w.count, rows.rows() - w.begin);  // up to the wrap
+  Mat<float> out(w.count, rows.cols());
+  out.topRows(first) = rows.middleRows(w.begin, first);
+  if (w.count > first) out.bottomRows(w.count - first) = rows.topRows(w.count - first);
+  return out;
+}
+}  // namespace
+
+void Trainer::mix(size_t i, size_t partner, double t, const TopologyData& d, Batch& b) const {
   ShapeSample<float>& s = b.shapes[i];
   const float c = float(std::cos(t)), sn = float(std::sin(t)), m = 1.0f - c - sn;
   Mat<float> other, positions;
-  encoderTargets(partner, other);
-  s.encoderOffsets = m * d.meanEncoder + c * s.encoderOffsets + sn * other;
-  readWindow(partner, d, w, positions, other);
-  const Index first = std::min<Index>(w.count, d.rows - w.begin);  // the window's mean rows, up to the wrap
-  Mat<float> mean(w.count, 3);
-  mean.topRows(first) = d.meanRows.middleRows(w.begin, first);
-  if (w.count > first) mean.bottomRows(w.count - first) = d.meanRows.topRows(w.count - first);
-  s.decoderOffsets = m * mean + c * s.decoderOffsets + sn * other;
+  if (const std::optional<RowWindow>& e = b.encoderWindow[i]) {
+    readWindow(partner, d, *e, positions, other);
+    s.encoderOffsets = m * windowRows(d.meanRows, *e) + c * s.encoderOffsets + sn * other;
+  } else {
+    encoderTargets(partner, other);
+    s.encoderOffsets = m * d.meanEncoder + c * s.encoderOffsets + sn * other;
+  }
+  if (const std::vector<SurfacePoint>& pts = b.decoderSurface[i]; !pts.empty()) {
+    Mat<float> whole(d.rows, 3);
+    store_.readRows(partner, 0, d.rows, whole.data());
+    s.decoderOffsets = m * interpolateAt(d.meanRows, pts) + c * s.decoderOffsets + sn * interpolateAt(whole, pts);
+  } else {
+    readWindow(partner, d, b.decoderWindow[i], positions, other);
+    s.decoderOffsets = m * windowRows(d.meanRows, b.decoderWindow[i]) + c * s.decoderOffsets + sn * other;
+  }
   if (o_.disentangle) {
     const RowVec<float> own = b.blendweights.row(Index(i));
     b.blendweights.row(Index(i)) = m * d.meanBlendweights + c * own + sn * blendweightsOf(partner);
@@ -947,30 +975,23 @@ void Trainer::mix(size_t i, size_t partner, double t, const TopologyData& d, con
 
 void Trainer::readWindow(size_t scan, const TopologyData& d, const RowWindow& w, Mat<float>& positions,
                          Mat<float>& offsets) const {
-  positions.resize(w.count, 3);
   offsets.resize(w.count, 3);
   const Index first = std::min<Index>(w.count, d.rows - w.begin);  // up to the wrap
   store_.readRows(scan, w.begin, first, offsets.data());
   if (w.count > first) store_.readRows(scan, 0, w.count - first, offsets.data() + 3 * first);
-  positions.topRows(first) = d.canonicalRows.middleRows(w.begin, first);
-  if (w.count > first) positions.bottomRows(w.count - first) = d.canonicalRows.topRows(w.count - first);
+  positions = windowRows(d.canonicalRows, w);
 }
 
-void Trainer::surfacePoints(size_t scan, const TopologyData& d, Index n, Rng& rng, Mat<float>& positions,
-                            Mat<float>& offsets) const {
-  Mat<float> whole(d.rows, 3);
-  store_.readRows(scan, 0, d.rows, whole.data());
-  positions.resize(n, 3);
-  offsets.resize(n, 3);
-  for (Index k = 0; k < n; ++k) {
+std::vector<SurfacePoint> Trainer::surfacePoints(const TopologyData& d, Index n, Rng& rng) const {
+  std::vector<SurfacePoint> points(static_cast<size_t>(n));
+  for (SurfacePoint& p : points) {
     int32_t f = 0;
     double w[3];
     d.surface->sample(rng, f, w);
     const auto& c = d.rowFaces[size_t(f)];
-    const float b0 = float(w[0]), b1 = float(w[1]), b2 = float(w[2]);
-    positions.row(k) = b0 * d.canonicalRows.row(c[0]) + b1 * d.canonicalRows.row(c[1]) + b2 * d.canonicalRows.row(c[2]);
-    offsets.row(k) = b0 * whole.row(c[0]) + b1 * whole.row(c[1]) + b2 * whole.row(c[2]);
+    p = {{c[0], c[1], c[2]}, {float(w[0]), float(w[1]), float(w[2])}};
   }
+  return points;
 }
 
 double Trainer::validate(const std::vector<size_t>& scans) {

@@ -29,6 +29,7 @@
 #include <vector>
 
 #include "model/network.h"
+#include "pipeline/model_input.h"
 
 namespace st::pipeline {
 
@@ -41,6 +42,9 @@ struct BatchView {
   const Mat<float>& blendweights;              ///< disentangled: the blend weights each shape is trained with
   const std::vector<long>& blendPartner;       ///< --augment-blend: the partner scan of each shape (-1: not blended)
   const std::vector<double>& blendAngle;       ///< ... and its angle t
+  /// --vary-sampling: the area-uniform decoder points of each shape (corners in store rows; empty:
+  /// a vertex window)
+  const std::vector<std::vector<SurfacePoint>>& decoderSurface;
 };
 
 struct TrainOptions {

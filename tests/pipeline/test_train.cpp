@@ -644,8 +644,115 @@ TEST_F(Train, AugmentBlendResumesExactlyIgnoresThreadsAndChangesTheBatches) {
   bad.augmentBlend = 1.5;
   expectThrowContaining<ValueError>([&] { runTrain(bad); }, "--augment-blend must be in [0, 1]");
   TrainOptions mixed = blend("m.safetensors", 1);
-  mixed.varySampling = true;
-  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "does not combine with");
+  mixed.codeTable = true;
+  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "does not combine with --code-table");
+}
+
+TEST_F(Train, VarySamplingBlendsEachShapeAtItsOwnPoints) {
+  // --augment-blend 1 with --vary-sampling: whatever points a shape's encoder and decoder got (the
+  // fixed samples or a vertex window; a vertex window or area-uniform surface points), the partner
+  // and the training mean are read at the same points. Checked against the store, read here.
+  const io::DatasetStore store(dir_->file("store"));
+  std::vector<size_t> train;
+  for (size_t s = 0; s < store.scans().size(); ++s)
+    if (store.scans()[s].split == "train") train.push_back(s);
+  const Index V = store.topologies()[0].vertices;
+  Eigen::MatrixXd meanRows = Eigen::MatrixXd::Zero(V, 3);
+  for (size_t s : train) meanRows += store.offsets(s, 0, V).cast<double>();
+  meanRows /= double(train.size());
+  const Mat<float> canonical = store.canonicalRows(0);
+  std::map<std::array<float, 3>, Index> rowAt;
+  for (Index r = 0; r < V; ++r) rowAt[{canonical(r, 0), canonical(r, 1), canonical(r, 2)}] = r;
+  const double tolerance = 1e-4 * std::max(1.0, meanRows.cwiseAbs().maxCoeff());
+
+  std::mutex mutex;
+  long encoderWindows = 0, encoderSamples = 0, surfaces = 0, windows = 0;
+  TrainOptions o = options("vb.safetensors", 6);
+  o.varySampling = true;
+  o.augmentBlend = 1;
+  o.inspectBatch = [&](const BatchView& b) {
+    std::lock_guard<std::mutex> lock(mutex);
+    for (size_t i = 0; i < b.shapes.size(); ++i) {
+      const ShapeSample<float>& s = b.shapes[i];
+      ASSERT_GE(b.blendPartner[i], 0);
+      const size_t scan = b.scans[i], partner = size_t(b.blendPartner[i]);
+      EXPECT_NE(partner, scan);
+      const double t = b.blendAngle[i], c = std::cos(t), sn = std::sin(t), m = 1 - c - sn;
+      const Eigen::MatrixXd own = store.offsets(scan, 0, V).cast<double>(),
+                            theirs = store.offsets(partner, 0, V).cast<double>();
+      const Eigen::MatrixXd blended = m * meanRows + c * own + sn * theirs;
+      // rows found by their canonical position: a vertex window's points (-1: not a vertex)
+      auto rowsOf = [&](const Mat<float>& positions) {
+        std::vector<Index> rows;
+        for (Index k = 0; k < positions.rows(); ++k) {
+          const auto it = rowAt.find({positions(k, 0), positions(k, 1), positions(k, 2)});
+          rows.push_back(it == rowAt.end() ? -1 : it->second);
+        }
+        return rows;
+      };
+      auto worstAtRows = [&](const std::vector<Index>& rows, const Mat<float>& offsets) {
+        double worst = 0;
+        for (size_t k = 0; k < rows.size(); ++k)
+          worst = std::max(worst, (offsets.row(Index(k)).cast<double>() - blended.row(rows[k])).cwiseAbs().maxCoeff());
+        return worst;
+      };
+      const std::vector<Index> encRows = rowsOf(s.encoderPositions);
+      if (std::count(encRows.begin(), encRows.end(), -1) == 0) {
+        ++encoderWindows;
+        EXPECT_LT(worstAtRows(encRows, s.encoderOffsets), tolerance);
+      } else {
+        ++encoderSamples;  // the fixed samples: interpolated, checked by the plain blend tests
+      }
+      const std::vector<SurfacePoint>& pts = b.decoderSurface[i];
+      if (pts.empty()) {
+        ++windows;
+        const std::vector<Index> decRows = rowsOf(s.decoderPositions);
+        ASSERT_EQ(std::count(decRows.begin(), decRows.end(), -1), 0);
+        EXPECT_LT(worstAtRows(decRows, s.decoderOffsets), tolerance);
+        continue;
+      }
+      ++surfaces;
+      ASSERT_EQ(Index(pts.size()), s.decoderPositions.rows());
+      double worstPosition = 0, worstOffset = 0;
+      for (size_t k = 0; k < pts.size(); ++k) {
+        const SurfacePoint& p = pts[k];
+        EXPECT_NEAR(p.weight[0] + p.weight[1] + p.weight[2], 1.0f, 1e-5f);
+        Eigen::RowVector3d position = Eigen::RowVector3d::Zero(), offset = Eigen::RowVector3d::Zero();
+        for (int j = 0; j < 3; ++j) {
+          position += double(p.weight[j]) * canonical.row(p.corner[j]).cast<double>();
+          offset += double(p.weight[j]) * blended.row(p.corner[j]);
+        }
+        worstPosition =
+            std::max(worstPosition, (s.decoderPositions.row(Index(k)).cast<double>() - position).cwiseAbs().maxCoeff());
+        worstOffset = std::max(worstOffset, (s.decoderOffsets.row(Index(k)).cast<double>() - offset).cwiseAbs().maxCoeff());
+      }
+      EXPECT_LT(worstPosition, 1e-4 * std::max(1.0, double(canonical.cwiseAbs().maxCoeff())));
+      EXPECT_LT(worstOffset, tolerance);
+    }
+  };
+  runTrain(o);
+  // 6 steps of 3 shapes, two coins each: every kind of point set came up
+  EXPECT_EQ(encoderWindows + encoderSamples, 18);
+  EXPECT_EQ(surfaces + windows, 18);
+  EXPECT_GT(encoderWindows, 0);
+  EXPECT_GT(encoderSamples, 0);
+  EXPECT_GT(surfaces, 0);
+  EXPECT_GT(windows, 0);
+  // exact resume, the same weights on one thread, and blending changes them
+  o.inspectBatch = nullptr;
+  EXPECT_EQ(weights(local.file("vb.safetensors")), resumedWeights(o, 3, "resumed"));
+  {
+    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+    TrainOptions single = o;
+    single.out = local.file("one.safetensors");
+    runTrain(single);
+  }
+  EXPECT_EQ(weights(local.file("vb.safetensors")), weights(local.file("one.safetensors")));
+  TrainOptions off = o;
+  off.out = local.file("off.safetensors");
+  off.augmentBlend = 0;
+  runTrain(off);
+  EXPECT_NE(weights(local.file("vb.safetensors")), weights(local.file("off.safetensors")));
 }
 
 TEST_F(Train, DisentangledBlendKeepsEachGroupsIdentitySharedAndItsBlendWeightsConsistent) {
