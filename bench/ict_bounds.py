@@ -13,7 +13,10 @@ mean per-vertex Euclidean error in mm over fresh faces:
     other 64 - k (an oracle no model can beat with a linear identity code);
   - the share of faces with at least m active expressions: with m code
     dimensions for the expression, those faces' expressions cannot all be
-    recovered exactly (an m-sparse vector needs more than m numbers).
+    recovered exactly (an m-sparse vector needs more than m numbers);
+  - for train --disentangle, whose decoder is given the true blend weights:
+    the floor of the expression swap for each identity_code_size (the
+    identity alone at that rank; the expression's own error only adds to it).
 
 Usage: bench/ict_bounds.py [data/ict-face/ict-face-model.safetensors] [faces]
 """
@@ -79,6 +82,12 @@ def main():
     for k in (64, 60, 58, 56, 52, 48, 44, 40):
         left = 64 - k
         print(f"| {k} | {error(residual(Yi, Wi, k)):.3f} mm | {left} | {(active >= left).mean():.0%} |")
+    print()
+    # train --disentangle: the decoder gets the true blend weights, so only the identity is coded
+    print("| identity_code_size (train --disentangle) | floor of the expression swap (identity alone at that rank) |")
+    print("|---|---|")
+    for k in (16, 24, 32, 40, 48, 64, 80):
+        print(f"| {k} | {error(residual(Yi, Wi, k)):.3f} mm |")
 
 
 if __name__ == "__main__":
