@@ -44,7 +44,3 @@ add_executable(st_reference_case pipeline/make_reference_case.cpp)
 target_link_libraries(st_reference_case PRIVATE st_io st_model st_warnings)
 add_test(NAME spec.pytorch_reference
   COMMAND bash -c "d=$(mktemp -d) && $<TARGET_FILE:st_reference_case> $d && /usr/bin/python3 ${PROJECT_SOURCE_DIR}/scripts/torch_reference.py compare $d; rc=$?; rm -rf $d; exit $rc")
-
-# The two longest tests start first, so that the short ones fill the other
-# cores around them instead of leaving them idle at the end.
-set_tests_properties(cli.contract applications PROPERTIES COST 10000)
