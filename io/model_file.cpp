@@ -135,11 +135,13 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
     if (!j["units"].is_string()) throw FormatError(where + ": config key 'units' must be a string");
     c.units = j["units"].get<std::string>();
   }
-  if (validate) try {
+  if (validate) {
+    try {
       c.validate();
     } catch (const ValueError& e) {
       throw FormatError(where + ": " + e.what());
     }
+  }
   if (c.encoderBlocks < 1 || c.decoderBlocks < 1)
     throw FormatError(where + ": encoder_blocks and decoder_blocks must be at least 1");
   return c;

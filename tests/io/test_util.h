@@ -2,11 +2,20 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <string>
 
 namespace st::test {
+
+/// True under ST_TEST_QUICK=1: the ASan/UBSan pass of scripts/test, where an
+/// instrumented forward pass is about 20x slower than in Release. Quality checks
+/// that need long training and exhaustive finite differences shrink or skip there.
+inline bool quickTests() {
+  const char* q = std::getenv("ST_TEST_QUICK");
+  return q && std::string(q) == "1";
+}
 
 /// A fresh temporary directory per test, removed afterwards.
 class TempDir {

@@ -2,7 +2,6 @@
 #pragma once
 #include <gtest/gtest.h>
 
-#include <cstdlib>
 #include <functional>
 #include <random>
 #include <string>
@@ -11,6 +10,7 @@
 #include "model/init.h"
 #include "model/parameters.h"
 #include "model/tensor.h"
+#include "tests/io/test_util.h"
 
 namespace st::test {
 
@@ -19,13 +19,6 @@ inline MatD randomMat(Index r, Index c, uint64_t seed, double scale = 1.0) {
   MatD m(r, c);
   for (Index i = 0; i < m.size(); ++i) m.data()[i] = rng.normal() * scale;
   return m;
-}
-
-/// True under ST_TEST_QUICK=1: the ASan/UBSan pass of scripts/test, where an
-/// instrumented forward pass is about 20x slower than in Release.
-inline bool quickTests() {
-  const char* q = std::getenv("ST_TEST_QUICK");
-  return q && std::string(q) == "1";
 }
 
 /// Fourth-order central differences of f at the entries `at` of x (each moved in

@@ -27,15 +27,11 @@ namespace {
 using st::test::expectThrowContaining;
 using st::test::TempDir;
 
-/// ST_TEST_QUICK=1 (the ASan/UBSan pass of scripts/test): the fixture trains a
-/// few steps only and the checks of what a well-trained model achieves are
-/// skipped (the Release pass runs them); everything else runs.
-bool quick() {
-  const char* q = std::getenv("ST_TEST_QUICK");
-  return q && std::string(q) == "1";
-}
+// Under ST_TEST_QUICK (test::quickTests) the fixture trains a few steps only and
+// the checks of what a well-trained model achieves are skipped (the Release pass
+// runs them); everything else runs.
 #define ST_NEEDS_TRAINED_MODEL() \
-  if (quick()) GTEST_SKIP() << "a quality check: needs the fully trained fixture (ST_TEST_QUICK is set)"
+  if (st::test::quickTests()) GTEST_SKIP() << "a quality check: needs the fully trained fixture (ST_TEST_QUICK is set)"
 
 /// One small model trained on a small ICT-bench set, shared by every test here.
 class Applications : public ::testing::Test {
@@ -49,7 +45,7 @@ class Applications : public ::testing::Test {
     o.data = dir_->file("store");
     o.out = dir_->file("model.safetensors");
     o.config = dir_->file("small.json");
-    o.steps = quick() ? 30 : 600;
+    o.steps = st::test::quickTests() ? 30 : 600;
     o.batch = 4;
     o.encoderSamples = 400;
     o.decoderPoints = 600;

@@ -221,6 +221,26 @@ class Train : public ::testing::Test {
     return weights(o.out);
   }
 
+  /// o (run already, its weights in o.out) is a function of its options: resumed after `first`
+  /// steps and on one thread it ends with the same weights, and without blending with others.
+  void expectExactAndChangedByBlending(TrainOptions o, long first) const {
+    o.inspectBatch = nullptr;
+    const std::vector<float> ran = weights(o.out);
+    EXPECT_EQ(ran, resumedWeights(o, first, "resumed"));
+    {
+      tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+      TrainOptions single = o;
+      single.out = local.file("one.safetensors");
+      runTrain(single);
+      EXPECT_EQ(ran, weights(single.out));
+    }
+    TrainOptions off = o;
+    off.out = local.file("off.safetensors");
+    off.augmentBlend = 0;
+    runTrain(off);
+    EXPECT_NE(ran, weights(off.out));
+  }
+
   static TempDir* dir_;
   TempDir local;
 };
@@ -320,8 +340,7 @@ TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
   EXPECT_EQ(m.expressionNames, std::vector<std::string>(names.begin(), names.end()));
   EXPECT_EQ(m.config().expressionInputs, int(names.size()));
   // it learns (a quality check: skipped under the sanitizers, ST_TEST_QUICK, where it would take a minute)
-  const char* quick = std::getenv("ST_TEST_QUICK");
-  if (!quick || std::string(quick) != "1") {
+  if (!st::test::quickTests()) {
     EXPECT_LT(runTrain(dis("long.safetensors", 120)).finalValMm, runTrain(dis("1.safetensors", 1)).finalValMm);
   }
   // a plain checkpoint does not resume as a disentangled run, nor the reverse
@@ -598,8 +617,7 @@ TEST_F(Train, CodeTableResumesExactlyIgnoresThreadsAndLearns) {
   // the sanitizers, ST_TEST_QUICK). On this tiny store (24 training scans) the encoder does not learn to
   // reproduce the codes for new faces, so the validation error is not the measure here (docs/RESULTS.md
   // has the ICT-bench comparison).
-  const char* quick = std::getenv("ST_TEST_QUICK");
-  if (!quick || std::string(quick) != "1") {
+  if (!st::test::quickTests()) {
     auto run = [&](const std::string& out, long steps) {
       TrainOptions o = options(out, steps);
       o.codeTable = true;
@@ -739,20 +757,7 @@ TEST_F(Train, VarySamplingBlendsEachShapeAtItsOwnPoints) {
   EXPECT_GT(surfaces, 0);
   EXPECT_GT(windows, 0);
   // exact resume, the same weights on one thread, and blending changes them
-  o.inspectBatch = nullptr;
-  EXPECT_EQ(weights(local.file("vb.safetensors")), resumedWeights(o, 3, "resumed"));
-  {
-    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
-    TrainOptions single = o;
-    single.out = local.file("one.safetensors");
-    runTrain(single);
-  }
-  EXPECT_EQ(weights(local.file("vb.safetensors")), weights(local.file("one.safetensors")));
-  TrainOptions off = o;
-  off.out = local.file("off.safetensors");
-  off.augmentBlend = 0;
-  runTrain(off);
-  EXPECT_NE(weights(local.file("vb.safetensors")), weights(local.file("off.safetensors")));
+  expectExactAndChangedByBlending(o, 3);
 }
 
 TEST_F(Train, DisentangledBlendKeepsEachGroupsIdentitySharedAndItsBlendWeightsConsistent) {
@@ -847,21 +852,8 @@ TEST_F(Train, DisentangledBlendKeepsEachGroupsIdentitySharedAndItsBlendWeightsCo
   runTrain(o);
   EXPECT_EQ(groupsSeen, 6 * 2);        // 6 steps of 2 groups
   EXPECT_GT(partnersSeen.size(), 4u);  // the partners vary
-  // exact resume and the same weights on one thread
-  o.inspectBatch = nullptr;
-  EXPECT_EQ(weights(local.file("b.safetensors")), resumedWeights(o, 3, "resumed"));
-  {
-    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
-    TrainOptions single = o;
-    single.out = local.file("one.safetensors");
-    runTrain(single);
-  }
-  EXPECT_EQ(weights(local.file("b.safetensors")), weights(local.file("one.safetensors")));
-  TrainOptions off = o;
-  off.out = local.file("off.safetensors");
-  off.augmentBlend = 0;
-  runTrain(off);
-  EXPECT_NE(weights(local.file("b.safetensors")), weights(local.file("off.safetensors")));
+  // exact resume, the same weights on one thread, and blending changes them
+  expectExactAndChangedByBlending(o, 3);
 }
 
 TEST_F(Train, InitStartsFromTheModelsWeightsAndFineTunes) {
