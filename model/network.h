@@ -148,9 +148,18 @@ RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identit
 /// the expression estimate (mean squared difference; the table entry is the
 /// target there), and weight * d(reconstruction)/d(tableIdentity) is added to
 /// *tableGrad. `identity` reports that estimate term.
+///
+/// With deltaWeight > 0 (train --expression-delta; S >= 2 scans decoded at the
+/// same points, the mean-squared loss): delta = deltaWeight / (S - 1) * the sum
+/// over the pairs s < t of the mean squared difference between the decoded
+/// change (D_s - D_t) and the targets' change (Y_s - Y_t), in normalised
+/// offsets: the part of the error that the expression changes, which is zero
+/// wherever the subject's scans agree (where no blendshape moves). Its
+/// gradient is added with the reconstruction's; ShapeError when the scans'
+/// decoder points differ or the loss is another.
 template <class T>
 struct DisentangledLoss {
-  T reconstruction = 0, expression = 0, identity = 0;
+  T reconstruction = 0, expression = 0, identity = 0, delta = 0;
 };
 template <class T>
 DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
@@ -158,7 +167,8 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
                                                 T expressionWeight, const ChunkOptions& options = {},
                                                 Workspace<T>* workspace = nullptr,
                                                 DecoderLoss loss = DecoderLoss::MeanSquared,
-                                                const RowVec<T>* tableIdentity = nullptr, RowVec<T>* tableGrad = nullptr);
+                                                const RowVec<T>* tableIdentity = nullptr, RowVec<T>* tableGrad = nullptr,
+                                                T deltaWeight = T(0));
 
 /// The code-table variant's training loss for one shape (train --code-table):
 /// the decoder is trained on a free, learned code per training scan (an

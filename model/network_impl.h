@@ -1035,7 +1035,8 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
                                                 const Mat<T>& blendweights, Parameters<T>& grad, T weight,
                                                 T expressionWeight, const ChunkOptions& options,
                                                 Workspace<T>* workspace, DecoderLoss kind,
-                                                const RowVec<T>* tableIdentity, RowVec<T>* tableGrad) {
+                                                const RowVec<T>* tableIdentity, RowVec<T>* tableGrad,
+                                                T deltaWeight) {
   const ModelConfig& c = params.config();
   const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
   if (S < 1) throw ShapeError("disentangled loss: no scans");
@@ -1045,6 +1046,17 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
     throw ShapeError("disentangled loss: " + std::to_string(blendweights.rows()) + " rows of blend weights for " +
                      std::to_string(S) + " scans");
   if (grad.values.size() != params.values.size()) throw ShapeError("disentangled loss: gradient buffer size mismatch");
+  if (!(deltaWeight >= T(0)) || !std::isfinite(double(deltaWeight)))
+    throw ShapeError("disentangled loss: the expression-delta weight must be finite and >= 0");
+  const bool delta = deltaWeight > T(0) && S > 1;
+  if (delta) {
+    if (kind != DecoderLoss::MeanSquared)
+      throw ShapeError("disentangled loss: the expression-delta term needs the mean-squared loss");
+    for (Index s = 1; s < S; ++s)
+      if (scans[size_t(s)].decoderPositions.rows() != scans[0].decoderPositions.rows() ||
+          scans[size_t(s)].decoderPositions != scans[0].decoderPositions)
+        throw ShapeError("disentangled loss: the expression-delta term needs every scan decoded at the same points");
+  }
   const Mat<T> X = expressionCodes(params, blendweights);  // checks the model and E
   Mat<T> Z(S, c.codeSize);
   for (Index s = 0; s < S; ++s)
@@ -1053,14 +1065,43 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
   DisentangledLoss<T> out;
   Mat<T> dX = Mat<T>::Zero(S, Ce);
   RowVec<T> dIdentity = RowVec<T>::Zero(Cid);
+  Mat<T> codes(S, c.codeSize);
   for (Index s = 0; s < S; ++s) {
-    RowVec<T> code(c.codeSize);
-    code.head(Cid) = identity;
-    code.tail(Ce) = X.row(s);
+    codes.row(s).head(Cid) = identity;
+    codes.row(s).tail(Ce) = X.row(s);
+  }
+  // The delta term's gradient with respect to D_s is (1 + w) r_s - w / (S - 1) sum_{t != s} r_t
+  // (r: the residuals, w: deltaWeight): the decoder loss of scan s, weighted 1 + w, against its
+  // target moved by w / ((1 + w)(S - 1)) sum_{t != s} r_t, which is fixed at this point.
+  std::vector<Mat<T>> residual;  // with the delta term: D_s - Y_s, raw offsets
+  Mat<T> residualSum;
+  if (delta) {
+    const T scale = T(1) / T(c.offsetScale);
+    for (Index s = 0; s < S; ++s) {
+      residual.push_back(decode(params, DecoderCodes<T>::global(RowVec<T>(codes.row(s))),
+                                scans[size_t(s)].decoderPositions, options, workspace) -
+                         scans[size_t(s)].decoderOffsets);
+      residualSum = s == 0 ? residual[0] : Mat<T>(residualSum + residual.back());
+      out.reconstruction += (residual.back() * scale).array().square().mean();
+    }
+    for (Index s = 0; s < S; ++s)
+      for (Index t = s + 1; t < S; ++t)
+        out.delta += deltaWeight / T(S - 1) *
+                     ((residual[size_t(s)] - residual[size_t(t)]) * scale).array().square().mean();
+  }
+  for (Index s = 0; s < S; ++s) {
     std::vector<Mat<T>> cg;
-    out.reconstruction += decoderLossAndGradient(params, DecoderCodes<T>::global(code), scans[size_t(s)].decoderPositions,
-                                                 scans[size_t(s)].decoderOffsets, &grad, &cg, weight, options,
-                                                 workspace, kind);
+    const ShapeSample<T>& sc = scans[size_t(s)];
+    const DecoderCodes<T> code = DecoderCodes<T>::global(RowVec<T>(codes.row(s)));
+    if (delta) {
+      const T shift = deltaWeight / ((T(1) + deltaWeight) * T(S - 1));
+      const Mat<T> target = sc.decoderOffsets + shift * (residualSum - residual[size_t(s)]);
+      decoderLossAndGradient(params, code, sc.decoderPositions, target, &grad, &cg, weight * (T(1) + deltaWeight),
+                             options, workspace, kind);
+    } else {
+      out.reconstruction += decoderLossAndGradient(params, code, sc.decoderPositions, sc.decoderOffsets, &grad, &cg,
+                                                   weight, options, workspace, kind);
+    }
     dIdentity += cg[0].row(0).head(Cid);
     dX.row(s) = cg[0].row(0).tail(Ce);
   }
@@ -1128,7 +1169,7 @@ TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample
   template DisentangledLoss<T> disentangledLossAndGradient<T>(const Parameters<T>&, const std::vector<ShapeSample<T>>&, \
                                                               const Mat<T>&, Parameters<T>&, T, T, const ChunkOptions&, \
                                                               Workspace<T>*, DecoderLoss, const RowVec<T>*,         \
-                                                              RowVec<T>*);                                          \
+                                                              RowVec<T>*, T);                                       \
   template TableLoss<T> tableLossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, const RowVec<T>&,       \
                                                 Parameters<T>&, RowVec<T>&, T, T, const ChunkOptions&, Workspace<T>*, \
                                                 DecoderLoss);

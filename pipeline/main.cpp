@@ -530,6 +530,9 @@ std::vector<Command> commands() {
                 {"--code-lr", "RATE", "Adam rate of the --code-table codes (default 3e-2)", false},
                 {"--augment-blend", "P", "replace each training scan with probability P by its variance-preserving "
                                          "blend with another (new shapes; default 0)",
+                 false},
+                {"--expression-delta", "W", "with --disentangle: weight W of matching the decoded change between a "
+                                            "subject's two scans to their change (default 0)",
                  false}},
                [](const auto& a) {
                  pipeline::TrainOptions o;
@@ -568,6 +571,7 @@ std::vector<Command> commands() {
                  o.codeTable = a.count("--code-table") > 0;
                  o.codeLr = toDouble(a, "--code-lr", o.codeLr);
                  o.augmentBlend = toDouble(a, "--augment-blend", o.augmentBlend);
+                 o.expressionDelta = toDouble(a, "--expression-delta", o.expressionDelta);
                  o.stop = &gStop;
                  std::signal(SIGINT, onInterrupt);
                  const pipeline::TrainResult r = pipeline::runTrain(o);

@@ -278,6 +278,11 @@ void Trainer::checkOptions() const {
   if (!(o_.codeLr > 0) || !std::isfinite(o_.codeLr)) throw ValueError("--code-lr must be positive");
   if (!(o_.augmentBlend >= 0 && o_.augmentBlend <= 1)) throw ValueError("--augment-blend must be in [0, 1]");
   if (o_.augmentBlend > 0 && o_.codeTable) throw ValueError("--augment-blend does not combine with --code-table yet");
+  if (!(o_.expressionDelta >= 0) || !std::isfinite(o_.expressionDelta))
+    throw ValueError("--expression-delta must be non-negative");
+  if (o_.expressionDelta > 0 && !o_.disentangle) throw ValueError("--expression-delta needs --disentangle");
+  if (o_.expressionDelta > 0 && o_.distanceLoss)
+    throw ValueError("--expression-delta needs --loss squared (it is a squared difference of changes)");
   if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
   if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
   if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
@@ -540,11 +545,13 @@ void Trainer::setUp() {
   for (const TopologyData& d : topo_) maxRows = std::max(maxRows, d.rows);
   // a batch's points, and with --vary-sampling the whole scan an area-uniform decoder set is read from
   // (with --augment-blend, the partner's as well)
-  const double perBatch = double(o_.batch) * double(o_.encoderSamples + o_.decoderPoints) * 6 * 4 +
+  // (--expression-delta: a subject's scans are decoded at the union of their points)
+  const double decoderPoints = double(o_.decoderPoints) * (o_.expressionDelta > 0 ? double(kScansPerSubject) : 1.0);
+  const double perBatch = double(o_.batch) * (double(o_.encoderSamples) + decoderPoints) * 6 * 4 +
                           (o_.varySampling ? double(maxRows) * 12 * (o_.augmentBlend > 0 ? 2 : 1) : 0.0);
   // per gradient group of a step: its engine workspace and its gradient buffer
   const double groups = double(std::min(size_t(std::max(o_.batch, 1L)), kGradientGroups));
-  const double engine = double(o_.encoderSamples + o_.decoderPoints) * double(c.width) * 4 *
+  const double engine = (double(o_.encoderSamples) + decoderPoints) * double(c.width) * 4 *
                         double(c.encoderBlocks + c.decoderBlocks);
   double fixed = groups * (engine + 4.0 * double(model_.params.values.size())) +
                  4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
@@ -610,7 +617,8 @@ Json Trainer::trainingMeta(const CheckpointState& s) const {
               {"code_table", o_.codeTable},
               {"code_lr", o_.codeTable ? o_.codeLr : 0.0},
               {"code_adam_steps", s.tableSteps},
-              {"augment_blend", o_.augmentBlend}};
+              {"augment_blend", o_.augmentBlend},
+              {"expression_delta", o_.expressionDelta}};
 }
 
 void Trainer::loadCheckpoint(const std::string& path) {
@@ -670,6 +678,10 @@ void Trainer::loadCheckpoint(const std::string& path) {
   if (j.value("augment_blend", 0.0) != o_.augmentBlend)  // absent in checkpoints from before the option: off
     throw ValueError(path + ": --augment-blend " + Json(o_.augmentBlend).dump() + " differs from the checkpoint's " +
                      Json(j.value("augment_blend", 0.0)).dump() +
+                     " (resume with the same options, or start a new --checkpoint-dir)");
+  if (j.value("expression_delta", 0.0) != o_.expressionDelta)  // absent in checkpoints from before the option: off
+    throw ValueError(path + ": --expression-delta " + Json(o_.expressionDelta).dump() + " differs from the checkpoint's " +
+                     Json(j.value("expression_delta", 0.0)).dump() +
                      " (resume with the same options, or start a new --checkpoint-dir)");
   if (j.value("code_table", false) != o_.codeTable)  // absent in checkpoints from before the option: off
     throw ValueError(path + ": the checkpoint was trained " + (o_.codeTable ? "without" : "with") +
@@ -864,6 +876,20 @@ Batch Trainer::assemble(const Plan& p) const {
   b.encoderWindow.assign(p.scans.size(), std::nullopt);
   b.decoderWindow.assign(p.scans.size(), RowWindow{});
   b.decoderSurface.assign(p.scans.size(), {});
+  // --expression-delta: the term compares the decoded change between a subject's scans point by
+  // point, so a group's scans of one topology share their decoder points: the first one draws
+  // --decoder-points for each of them (as many distinct points per subject as without the term),
+  // and every one of them is decoded at all of these
+  std::vector<size_t> pointsOf(p.scans.size());
+  std::iota(pointsOf.begin(), pointsOf.end(), size_t(0));
+  std::vector<long> sharers(p.scans.size(), 1);
+  if (o_.disentangle && o_.expressionDelta > 0)
+    for (size_t g = 0, first = 0; g < p.groups.size(); first += p.groups[g], ++g)
+      for (size_t k = first + 1; k < first + p.groups[g]; ++k)
+        if (store_.scans()[p.scans[k]].topology == store_.scans()[p.scans[first]].topology) {
+          pointsOf[k] = first;
+          ++sharers[first];
+        }
   for (size_t i = 0; i < p.scans.size(); ++i) {
     const size_t scan = p.scans[i];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
@@ -881,15 +907,19 @@ Batch Trainer::assemble(const Plan& p) const {
       s.encoderPositions = d.encoderPositions;
       encoderTargets(scan, s.encoderOffsets);
     }
-    if (decoderOnSurface) {  // the scan read whole, interpolated at the points
+    const size_t from = pointsOf[i];
+    if (from != i ? !b.decoderSurface[from].empty() : decoderOnSurface) {  // the scan read whole, interpolated
       const std::vector<SurfacePoint>& pts = b.decoderSurface[i] =
-          surfacePoints(d, std::min<Index>(o_.decoderPoints, d.rows), coin);
+          from != i ? b.decoderSurface[from]
+                    : surfacePoints(d, std::min<Index>(o_.decoderPoints * sharers[i], d.rows), coin);
       Mat<float> whole(d.rows, 3);
       store_.readRows(scan, 0, d.rows, whole.data());
       s.decoderPositions = interpolateAt(d.canonicalRows, pts);
       s.decoderOffsets = interpolateAt(whole, pts);
     } else {
-      b.decoderWindow[i] = decoderWindow(o_.seed, scan, p.visits[i], long(d.rows), o_.decoderPoints);
+      b.decoderWindow[i] = from != i ? b.decoderWindow[from]
+                                     : decoderWindow(o_.seed, scan, p.visits[i], long(d.rows),
+                                                     o_.decoderPoints * sharers[i]);
       readWindow(scan, d, b.decoderWindow[i], s.decoderPositions, s.decoderOffsets);
     }
     if (o_.augmentBlend > 0 && !o_.disentangle && d.trainScans.size() > 1) blend(p.step, i, scan, d, b);
@@ -1083,10 +1113,13 @@ Report Trainer::trainStep(Batch&& b) {
           identity = table_.row(tableRow_[b.scans[first]]);
           identityGrad = RowVec<float>::Zero(tc);
         }
+        bool oneTopology = true;  // assemble() gave such a group shared decoder points
+        for (size_t k = first + 1; k < first + n; ++k)
+          oneTopology = oneTopology && store_.scans()[b.scans[k]].topology == store_.scans()[b.scans[first]].topology;
         const DisentangledLoss<float> l = disentangledLossAndGradient(
             model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w,
             kExpressionWeight, chunk_, &groupWs_[g], lossKind_, o_.codeTable ? &identity : nullptr,
-            o_.codeTable ? &identityGrad : nullptr);
+            o_.codeTable ? &identityGrad : nullptr, oneTopology ? float(o_.expressionDelta) : 0.0f);
         groupLoss[g] += double(l.reconstruction) * w;  // reported like plain training's loss
         if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
       } else if (o_.codeTable) {  // the decoder on the scan's table code, the encoder estimating it
@@ -1187,14 +1220,19 @@ void Trainer::logJson(const Report& r) {
 
 TrainResult Trainer::run() {
   start_ = Clock::now();
+  char delta[128] = "";
+  if (o_.expressionDelta > 0)
+    std::snprintf(delta, sizeof delta, ", expression delta %g (a subject's scans share %ld points)",
+                  o_.expressionDelta, o_.decoderPoints * long(kScansPerSubject));
   if (!o_.quiet)
     std::fprintf(stderr,
                  "train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
-                 "points) per step, %s loss%s, %zu in flight; steps %ld..%ld\n",
+                 "points) per step, %s loss%s%s, %zu in flight; steps %ld..%ld\n",
                  train_.size(), val_.size(), valIsTrain_ ? "training (no val split)" : "validation",
                  store_.topologies().size(), o_.batch, long(model_.samples->face.size()), o_.decoderPoints,
                  o_.distanceLoss ? "mean-distance" : "mean-squared",
-                 o_.codeTable ? (o_.disentangle ? ", identity table" : ", code table") : "", inFlight_,
+                 o_.codeTable ? (o_.disentangle ? ", identity table" : ", code table") : "",
+                 delta, inFlight_,
                  startStep_ + 1, o_.steps);
   TrainResult res;
   Report last;

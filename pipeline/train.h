@@ -88,6 +88,10 @@ struct TrainOptions {
   /// subject at one t, so that they still share an identity, and their blend weights are blended
   /// the same way (mean + cos t (e_a - mean) + sin t (e_b - mean)).
   double augmentBlend = 0;
+  /// --disentangle: the weight of the expression-delta term (engine: disentangledLossAndGradient):
+  /// the two scans of a subject group are decoded at the same points, and the decoded change
+  /// between them is trained towards the change between their targets; 0: off.
+  double expressionDelta = 0;
   double codeLr = 3e-2;          ///< the table's Adam rate (same warm-up and decay as --lr)
   bool quiet = false;            ///< no progress lines (tests)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress

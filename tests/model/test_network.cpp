@@ -388,6 +388,80 @@ TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
   EXPECT_THROW(disentangledLossAndGradient(p, scans, MatD(test::randomMat(2, 2, 1)), g, 1.0, 0.0, opt), ShapeError);
 }
 
+TEST(Disentangled, ExpressionDeltaGradientMatchesFiniteDifferences) {
+  ModelConfig c = tinyDisentangled();
+  c.width = 4;
+  c.encoderBlocks = 1;
+  c.decoderBlocks = 1;
+  c.mlpRatio = 1;
+  c.expressionInputs = 2;
+  c.offsetScale = 0.8;  // the term is in normalised offsets
+  Parameters<double> p = test::randomParameters(c, 31);
+  // three scans of one subject at the same decoder points, each with its own targets and encoder input
+  std::vector<ShapeSample<double>> scans = {randomSample(4, 5, 500), randomSample(3, 5, 510), randomSample(5, 5, 520)};
+  for (ShapeSample<double>& s : scans) s.decoderPositions = scans[0].decoderPositions;
+  const MatD e = test::randomMat(3, 2, 530, 0.7);
+  ChunkOptions opt;
+  opt.chunk = 2;
+  const double ew = 1.5, dw = 2.5;
+  auto forward = [&](double expressionWeight, double deltaWeight) {
+    const Index Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
+    MatD Z(3, c.codeSize);
+    for (Index s = 0; s < 3; ++s) Z.row(s) = encode(p, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, opt);
+    const RowVec<double> id = Z.leftCols(Cid).colwise().mean();
+    const MatD X = expressionCodes(p, e);
+    std::vector<MatD> r;
+    double loss = 0;
+    for (Index s = 0; s < 3; ++s) {
+      RowVec<double> code(c.codeSize);
+      code << id, X.row(s);
+      const MatD raw = decode(p, DecoderCodes<double>::global(code), scans[size_t(s)].decoderPositions, opt);
+      r.push_back((raw - scans[size_t(s)].decoderOffsets) / c.offsetScale);
+      loss += r.back().array().square().mean();
+      loss += expressionWeight * (Z.row(s).tail(Ce) - X.row(s)).squaredNorm() / double(Ce);
+    }
+    for (size_t s = 0; s < 3; ++s)  // the decoded changes against the targets' changes, over the pairs
+      for (size_t t = s + 1; t < 3; ++t) loss += deltaWeight / 2.0 * (r[s] - r[t]).array().square().mean();
+    return 0.5 * loss;
+  };
+  Parameters<double> g(p.layout);
+  const auto l = disentangledLossAndGradient<double>(p, scans, e, g, 0.5, ew, opt, nullptr, DecoderLoss::MeanSquared, nullptr,
+                                             nullptr, dw);
+  EXPECT_NEAR(0.5 * (l.reconstruction + l.expression + l.delta), forward(ew, dw), 1e-12);
+  EXPECT_GT(l.delta, 1e-3);
+  // without the term: the same reconstruction, no delta
+  Parameters<double> g0(p.layout);
+  const auto l0 = disentangledLossAndGradient(p, scans, e, g0, 0.5, ew, opt);
+  EXPECT_NEAR(l0.reconstruction, l.reconstruction, 1e-12);
+  EXPECT_EQ(l0.delta, 0.0);
+  const Index exprBegin = p.layout->decExpression[0].weight;
+  const auto num = test::numericGradient([&] { return forward(ew, dw); }, p.values.data(), size_t(exprBegin), 1e-5);
+  for (const TensorSlot& t : p.layout->tensors()) {
+    if (t.offset >= exprBegin) continue;
+    EXPECT_LT(test::relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9), 1e-6)
+        << t.name;
+  }
+  const size_t nExpr = g.values.size() - size_t(exprBegin);
+  const auto numExpr =
+      test::numericGradient([&] { return forward(0.0, dw); }, p.values.data() + exprBegin, nExpr, 1e-5);
+  EXPECT_LT(test::relativeError(g.values.data() + exprBegin, numExpr.data(), nExpr), 1e-6);
+  // the term changes the gradient
+  EXPECT_GT(test::relativeError(g.values.data(), g0.values.data(), g.values.size()), 1e-3);
+  // refused: points that differ, the distance loss, a negative weight
+  std::vector<ShapeSample<double>> moved = scans;
+  moved[1].decoderPositions(2, 1) += 1e-3;
+  EXPECT_THROW(disentangledLossAndGradient<double>(p, moved, e, g, 1.0, ew, opt, nullptr, DecoderLoss::MeanSquared, nullptr,
+                                           nullptr, dw),
+               ShapeError);
+  EXPECT_NO_THROW(disentangledLossAndGradient(p, moved, e, g, 1.0, ew, opt));  // no term: any points
+  EXPECT_THROW(disentangledLossAndGradient<double>(p, scans, e, g, 1.0, ew, opt, nullptr, DecoderLoss::MeanDistance, nullptr,
+                                           nullptr, dw),
+               ShapeError);
+  EXPECT_THROW(disentangledLossAndGradient<double>(p, scans, e, g, 1.0, ew, opt, nullptr, DecoderLoss::MeanSquared, nullptr,
+                                           nullptr, -1.0),
+               ShapeError);
+}
+
 TEST(CodeTable, TableLossGradientMatchesFiniteDifferences) {
   ModelConfig c = test::tinyConfig();
   c.width = 4;

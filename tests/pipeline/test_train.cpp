@@ -9,6 +9,7 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <map>
 #include <mutex>
 #include <nlohmann/json.hpp>
@@ -222,8 +223,9 @@ class Train : public ::testing::Test {
   }
 
   /// o (run already, its weights in o.out) is a function of its options: resumed after `first`
-  /// steps and on one thread it ends with the same weights, and without blending with others.
-  void expectExactAndChangedByBlending(TrainOptions o, long first) const {
+  /// steps and on one thread it ends with the same weights, and with `switchOff` applied (an
+  /// option turned off) with others.
+  void expectExactAndChangedBy(TrainOptions o, long first, const std::function<void(TrainOptions&)>& switchOff) const {
     o.inspectBatch = nullptr;
     const std::vector<float> ran = weights(o.out);
     EXPECT_EQ(ran, resumedWeights(o, first, "resumed"));
@@ -236,9 +238,12 @@ class Train : public ::testing::Test {
     }
     TrainOptions off = o;
     off.out = local.file("off.safetensors");
-    off.augmentBlend = 0;
+    switchOff(off);
     runTrain(off);
     EXPECT_NE(ran, weights(off.out));
+  }
+  void expectExactAndChangedByBlending(const TrainOptions& o, long first) const {
+    expectExactAndChangedBy(o, first, [](TrainOptions& off) { off.augmentBlend = 0; });
   }
 
   static TempDir* dir_;
@@ -854,6 +859,75 @@ TEST_F(Train, DisentangledBlendKeepsEachGroupsIdentitySharedAndItsBlendWeightsCo
   EXPECT_GT(partnersSeen.size(), 4u);  // the partners vary
   // exact resume, the same weights on one thread, and blending changes them
   expectExactAndChangedByBlending(o, 3);
+}
+
+TEST_F(Train, ExpressionDeltaDecodesEachGroupAtSharedPointsResumesExactlyAndChangesTraining) {
+  // --expression-delta: the two scans of a subject group are decoded at the first one's points (a
+  // vertex window, or area-uniform surface points under --vary-sampling), each with its own targets
+  const io::DatasetStore store(dir_->file("store"));
+  const Index V = store.topologies()[0].vertices;
+  const Mat<float> canonical = store.canonicalRows(0);
+  std::map<std::array<float, 3>, Index> rowAt;
+  for (Index r = 0; r < V; ++r) rowAt[{canonical(r, 0), canonical(r, 1), canonical(r, 2)}] = r;
+  std::mutex mutex;
+  long windows = 0, surfaces = 0;
+  TrainOptions o = options("d.safetensors", 6);
+  o.disentangle = true;
+  o.batch = 4;
+  o.decoderPoints = 40;
+  o.varySampling = true;
+  o.expressionDelta = 2;
+  o.inspectBatch = [&](const BatchView& b) {
+    std::lock_guard<std::mutex> lock(mutex);
+    ASSERT_EQ(b.groups, (std::vector<size_t>{2, 2}));
+    for (size_t first = 0; first < 4; first += 2) {
+      const ShapeSample<float>&a = b.shapes[first], &f = b.shapes[first + 1];
+      EXPECT_EQ(store.scans()[b.scans[first]].subject, store.scans()[b.scans[first + 1]].subject);
+      ASSERT_EQ(f.decoderPositions.rows(), 80);  // --decoder-points for each of the two
+      EXPECT_EQ(f.decoderPositions, a.decoderPositions);
+      EXPECT_NE(f.decoderOffsets, a.decoderOffsets);  // two expressions
+      if (!b.decoderSurface[first].empty()) {
+        ++surfaces;
+        ASSERT_EQ(b.decoderSurface[first + 1].size(), b.decoderSurface[first].size());
+        for (size_t k = 0; k < b.decoderSurface[first].size(); ++k)
+          for (int j = 0; j < 3; ++j) {
+            EXPECT_EQ(b.decoderSurface[first + 1][k].corner[j], b.decoderSurface[first][k].corner[j]);
+            EXPECT_EQ(b.decoderSurface[first + 1][k].weight[j], b.decoderSurface[first][k].weight[j]);
+          }
+        continue;
+      }
+      ++windows;
+      EXPECT_TRUE(b.decoderSurface[first + 1].empty());
+      const Mat<float> own = store.offsets(b.scans[first + 1], 0, V);  // the follower's own targets
+      for (Index k = 0; k < f.decoderPositions.rows(); ++k) {
+        const Index r = rowAt.at({f.decoderPositions(k, 0), f.decoderPositions(k, 1), f.decoderPositions(k, 2)});
+        ASSERT_EQ(f.decoderOffsets.row(k), own.row(r)) << k;
+      }
+    }
+  };
+  runTrain(o);
+  EXPECT_GT(windows, 0);
+  EXPECT_GT(surfaces, 0);
+  // exact resume, the same weights on one thread, and the term changes them
+  expectExactAndChangedBy(o, 3, [](TrainOptions& off) { off.expressionDelta = 0; });
+  TrainOptions other = o;
+  other.inspectBatch = nullptr;
+  other.out = local.file("x.safetensors");
+  other.steps = 8;
+  other.checkpointDir = local.file("resumed-ck");
+  other.resume = true;
+  other.expressionDelta = 1;
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "--expression-delta 1.0 differs from the checkpoint's 2.0");
+  TrainOptions plain = options("p.safetensors", 1);
+  plain.expressionDelta = 1;
+  expectThrowContaining<ValueError>([&] { runTrain(plain); }, "--expression-delta needs --disentangle");
+  TrainOptions distance = other;
+  distance.resume = false;
+  distance.distanceLoss = true;
+  expectThrowContaining<ValueError>([&] { runTrain(distance); }, "--expression-delta needs --loss squared");
+  distance.distanceLoss = false;
+  distance.expressionDelta = -1;
+  expectThrowContaining<ValueError>([&] { runTrain(distance); }, "--expression-delta must be non-negative");
 }
 
 TEST_F(Train, InitStartsFromTheModelsWeightsAndFineTunes) {
