@@ -122,6 +122,8 @@ struct Batch {
   std::vector<size_t> scans;  ///< the store's scan of each shape
   std::vector<ShapeSample<float>> shapes;
   std::vector<size_t> groups;
+  /// --expression-delta: per group, whether its scans share their decoder points (one topology)
+  std::vector<char> sharedPoints;
   Mat<float> blendweights;  ///< disentangled: one row per shape
   std::vector<long> blendPartner;  ///< --augment-blend: per shape, the partner scan (-1: none)
   std::vector<double> blendAngle;
@@ -883,13 +885,18 @@ Batch Trainer::assemble(const Plan& p) const {
   std::vector<size_t> pointsOf(p.scans.size());
   std::iota(pointsOf.begin(), pointsOf.end(), size_t(0));
   std::vector<long> sharers(p.scans.size(), 1);
+  b.sharedPoints.assign(p.groups.size(), 0);
   if (o_.disentangle && o_.expressionDelta > 0)
-    for (size_t g = 0, first = 0; g < p.groups.size(); first += p.groups[g], ++g)
-      for (size_t k = first + 1; k < first + p.groups[g]; ++k)
-        if (store_.scans()[p.scans[k]].topology == store_.scans()[p.scans[first]].topology) {
-          pointsOf[k] = first;
-          ++sharers[first];
-        }
+    for (size_t g = 0, first = 0; g < p.groups.size(); first += p.groups[g], ++g) {
+      const size_t end = first + p.groups[g];
+      const int t = store_.scans()[p.scans[first]].topology;
+      if (!std::all_of(p.scans.begin() + long(first), p.scans.begin() + long(end),
+                       [&](size_t scan) { return store_.scans()[scan].topology == t; }))
+        continue;
+      b.sharedPoints[g] = 1;
+      for (size_t k = first + 1; k < end; ++k) pointsOf[k] = first;
+      sharers[first] = long(p.groups[g]);
+    }
   for (size_t i = 0; i < p.scans.size(); ++i) {
     const size_t scan = p.scans[i];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
@@ -1113,13 +1120,10 @@ Report Trainer::trainStep(Batch&& b) {
           identity = table_.row(tableRow_[b.scans[first]]);
           identityGrad = RowVec<float>::Zero(tc);
         }
-        bool oneTopology = true;  // assemble() gave such a group shared decoder points
-        for (size_t k = first + 1; k < first + n; ++k)
-          oneTopology = oneTopology && store_.scans()[b.scans[k]].topology == store_.scans()[b.scans[first]].topology;
         const DisentangledLoss<float> l = disentangledLossAndGradient(
             model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w,
             kExpressionWeight, chunk_, &groupWs_[g], lossKind_, o_.codeTable ? &identity : nullptr,
-            o_.codeTable ? &identityGrad : nullptr, oneTopology ? float(o_.expressionDelta) : 0.0f);
+            o_.codeTable ? &identityGrad : nullptr, b.sharedPoints[u] ? float(o_.expressionDelta) : 0.0f);
         groupLoss[g] += double(l.reconstruction) * w;  // reported like plain training's loss
         if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
       } else if (o_.codeTable) {  // the decoder on the scan's table code, the encoder estimating it

@@ -329,14 +329,49 @@ TEST(Disentangled, EncoderGradientEqualsTheFusedLossGradient) {
   for (size_t i = size_t(decBegin); i < g.values.size(); ++i) ASSERT_EQ(g.values[i], 0.0) << i;
 }
 
-TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
-  // a smaller model than tinyConfig: the finite differences evaluate the whole subject loss 4 times per parameter
+/// A smaller disentangled model than tinyConfig's: the subject-loss tests' finite differences
+/// evaluate the whole loss 4 times per parameter.
+ModelConfig smallDisentangled() {
   ModelConfig c = tinyDisentangled();
   c.width = 4;
   c.encoderBlocks = 1;
   c.decoderBlocks = 1;
   c.mlpRatio = 1;
   c.expressionInputs = 2;
+  return c;
+}
+
+/// What disentangledLossAndGradient says it computes, by forward passes only, times 0.5 (the
+/// tests' weight): the pooled identity, each scan decoded with its expression code, the encoders'
+/// expression estimate and, over the pairs, the decoded changes against the targets' changes.
+double subjectLossByForwardPasses(const Parameters<double>& p, const std::vector<ShapeSample<double>>& scans,
+                                  const MatD& e, const ChunkOptions& opt, double expressionWeight,
+                                  double deltaWeight) {
+  const ModelConfig& c = p.config();
+  const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
+  MatD Z(S, c.codeSize);
+  for (Index s = 0; s < S; ++s) Z.row(s) = encode(p, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, opt);
+  const RowVec<double> id = Z.leftCols(Cid).colwise().mean();
+  const MatD X = expressionCodes(p, e);
+  std::vector<MatD> r;
+  double loss = 0;
+  for (Index s = 0; s < S; ++s) {
+    RowVec<double> code(c.codeSize);
+    code << id, X.row(s);
+    const MatD raw = decode(p, DecoderCodes<double>::global(code), scans[size_t(s)].decoderPositions, opt);
+    r.push_back((raw - scans[size_t(s)].decoderOffsets) / c.offsetScale);
+    loss += r.back().array().square().mean();
+    loss += expressionWeight * (Z.row(s).tail(Ce) - X.row(s)).squaredNorm() / double(Ce);
+  }
+  if (deltaWeight != 0.0)
+    for (size_t s = 0; s < size_t(S); ++s)
+      for (size_t t = s + 1; t < size_t(S); ++t)
+        loss += deltaWeight / double(S - 1) * (r[s] - r[t]).array().square().mean();
+  return 0.5 * loss;
+}
+
+TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
+  const ModelConfig c = smallDisentangled();
   Parameters<double> p = test::randomParameters(c, 29);
   const std::vector<ShapeSample<double>> scans = {randomSample(4, 5, 300), randomSample(3, 4, 310),
                                                   randomSample(5, 3, 320)};
@@ -344,22 +379,8 @@ TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
   ChunkOptions opt;
   opt.chunk = 2;
   const double ew = 3.0;
-  // the loss by forward passes only: what disentangledLossAndGradient says it computes
   auto forward = [&](double expressionWeight) {
-    const Index Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
-    MatD Z(3, c.codeSize);
-    for (Index s = 0; s < 3; ++s) Z.row(s) = encode(p, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, opt);
-    const RowVec<double> id = Z.leftCols(Cid).colwise().mean();
-    const MatD X = expressionCodes(p, e);
-    double loss = 0;
-    for (Index s = 0; s < 3; ++s) {
-      RowVec<double> code(c.codeSize);
-      code << id, X.row(s);
-      const MatD raw = decode(p, DecoderCodes<double>::global(code), scans[size_t(s)].decoderPositions, opt);
-      loss += ((raw - scans[size_t(s)].decoderOffsets) / c.offsetScale).array().square().mean();
-      loss += expressionWeight * (Z.row(s).tail(Ce) - X.row(s)).squaredNorm() / double(Ce);
-    }
-    return 0.5 * loss;
+    return subjectLossByForwardPasses(p, scans, e, opt, expressionWeight, 0.0);
   };
   Parameters<double> g(p.layout);
   const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5, ew, opt);
@@ -389,12 +410,7 @@ TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
 }
 
 TEST(Disentangled, ExpressionDeltaGradientMatchesFiniteDifferences) {
-  ModelConfig c = tinyDisentangled();
-  c.width = 4;
-  c.encoderBlocks = 1;
-  c.decoderBlocks = 1;
-  c.mlpRatio = 1;
-  c.expressionInputs = 2;
+  ModelConfig c = smallDisentangled();
   c.offsetScale = 0.8;  // the term is in normalised offsets
   Parameters<double> p = test::randomParameters(c, 31);
   // three scans of one subject at the same decoder points, each with its own targets and encoder input
@@ -405,24 +421,7 @@ TEST(Disentangled, ExpressionDeltaGradientMatchesFiniteDifferences) {
   opt.chunk = 2;
   const double ew = 1.5, dw = 2.5;
   auto forward = [&](double expressionWeight, double deltaWeight) {
-    const Index Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
-    MatD Z(3, c.codeSize);
-    for (Index s = 0; s < 3; ++s) Z.row(s) = encode(p, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, opt);
-    const RowVec<double> id = Z.leftCols(Cid).colwise().mean();
-    const MatD X = expressionCodes(p, e);
-    std::vector<MatD> r;
-    double loss = 0;
-    for (Index s = 0; s < 3; ++s) {
-      RowVec<double> code(c.codeSize);
-      code << id, X.row(s);
-      const MatD raw = decode(p, DecoderCodes<double>::global(code), scans[size_t(s)].decoderPositions, opt);
-      r.push_back((raw - scans[size_t(s)].decoderOffsets) / c.offsetScale);
-      loss += r.back().array().square().mean();
-      loss += expressionWeight * (Z.row(s).tail(Ce) - X.row(s)).squaredNorm() / double(Ce);
-    }
-    for (size_t s = 0; s < 3; ++s)  // the decoded changes against the targets' changes, over the pairs
-      for (size_t t = s + 1; t < 3; ++t) loss += deltaWeight / 2.0 * (r[s] - r[t]).array().square().mean();
-    return 0.5 * loss;
+    return subjectLossByForwardPasses(p, scans, e, opt, expressionWeight, deltaWeight);
   };
   Parameters<double> g(p.layout);
   const auto l = disentangledLossAndGradient<double>(p, scans, e, g, 0.5, ew, opt, nullptr, DecoderLoss::MeanSquared, nullptr,

@@ -251,6 +251,14 @@ class Train : public ::testing::Test {
 };
 TempDir* Train::dir_ = nullptr;
 
+/// The store row of each canonical position of topology 0: where a batch's vertex point was read.
+std::map<std::array<float, 3>, Index> rowsByPosition(const io::DatasetStore& store) {
+  const Mat<float> canonical = store.canonicalRows(0);
+  std::map<std::array<float, 3>, Index> rowAt;
+  for (Index r = 0; r < canonical.rows(); ++r) rowAt[{canonical(r, 0), canonical(r, 1), canonical(r, 2)}] = r;
+  return rowAt;
+}
+
 TEST_F(Train, ResumeContinuesExactly) {
   // the check: 30 steps + resume to 60 ends with the weights of 60 straight steps
   TrainOptions straight = options("straight.safetensors", 60);
@@ -684,8 +692,7 @@ TEST_F(Train, VarySamplingBlendsEachShapeAtItsOwnPoints) {
   for (size_t s : train) meanRows += store.offsets(s, 0, V).cast<double>();
   meanRows /= double(train.size());
   const Mat<float> canonical = store.canonicalRows(0);
-  std::map<std::array<float, 3>, Index> rowAt;
-  for (Index r = 0; r < V; ++r) rowAt[{canonical(r, 0), canonical(r, 1), canonical(r, 2)}] = r;
+  const std::map<std::array<float, 3>, Index> rowAt = rowsByPosition(store);
   const double tolerance = 1e-4 * std::max(1.0, meanRows.cwiseAbs().maxCoeff());
 
   std::mutex mutex;
@@ -800,9 +807,7 @@ TEST_F(Train, DisentangledBlendKeepsEachGroupsIdentitySharedAndItsBlendWeightsCo
   meanRows /= double(train.size());
   meanWeights /= double(train.size());
   meanIdentity /= double(train.size());
-  const Mat<float> canonical = store.canonicalRows(0);
-  std::map<std::array<float, 3>, Index> rowAt;
-  for (Index r = 0; r < V; ++r) rowAt[{canonical(r, 0), canonical(r, 1), canonical(r, 2)}] = r;
+  const std::map<std::array<float, 3>, Index> rowAt = rowsByPosition(store);
 
   std::mutex mutex;
   long groupsSeen = 0;
@@ -866,9 +871,7 @@ TEST_F(Train, ExpressionDeltaDecodesEachGroupAtSharedPointsResumesExactlyAndChan
   // vertex window, or area-uniform surface points under --vary-sampling), each with its own targets
   const io::DatasetStore store(dir_->file("store"));
   const Index V = store.topologies()[0].vertices;
-  const Mat<float> canonical = store.canonicalRows(0);
-  std::map<std::array<float, 3>, Index> rowAt;
-  for (Index r = 0; r < V; ++r) rowAt[{canonical(r, 0), canonical(r, 1), canonical(r, 2)}] = r;
+  const std::map<std::array<float, 3>, Index> rowAt = rowsByPosition(store);
   std::mutex mutex;
   long windows = 0, surfaces = 0;
   TrainOptions o = options("d.safetensors", 6);
