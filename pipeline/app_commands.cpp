@@ -143,6 +143,13 @@ void runFit(const FitCommandOptions& o) {
   std::optional<Regions> regions;
   if (!o.regions.empty()) regions = readRegions(o.regions, topo.vertices.rows());
   const Mat<float> offsets = target.vertices - topo.vertices;
+  const int Cid = m.config().identityCodeSize;
+  std::vector<float> known;  // --blendweights, in the model's order
+  if (!o.blendweights.empty()) {
+    if (!m.config().disentangled())
+      throw ValueError(o.model + ": --blendweights needs a disentangled model (train --disentangle)");
+    known = io::readBlendweights(o.blendweights, m.expressionNames);
+  }
   RowVec<float> initial;
   if (o.init == "encoder") {
     const PointSet in = o.topology.empty() ? encoderInput(m, target.vertices, nullptr, o.target)
@@ -154,6 +161,10 @@ void runFit(const FitCommandOptions& o) {
     initial = codeRow(io::readCode(o.init, C));
   }
   FitOptions fo;
+  if (!o.blendweights.empty()) {  // the expression is known: fit the identity part only
+    initial = disentangledCode(m.params, RowVec<float>(initial.head(Cid)), codeRow(known));
+    fo.fixedTail = C - Cid;
+  }
   fo.iterations = o.iterations;
   fo.timeLimit = o.timeLimit;
   fo.tolerance = o.tolerance;
@@ -183,7 +194,7 @@ void runFit(const FitCommandOptions& o) {
   // outputs: the codes, then the decoded mesh
   const Mat<float>& table = r.codes.tables[0];
   if (table.rows() == 1) {
-    io::writeCode(o.out, std::vector<float>(table.data(), table.data() + C));
+    io::writeCode(o.out, std::vector<float>(table.data(), table.data() + C), Cid);
   } else {
     std::vector<io::NamedCode> named;
     for (Index k = 0; k < table.rows(); ++k) {

@@ -271,6 +271,8 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
     if (o.progress) o.progress(name, it, st.error.back());
     if (last) break;
     st.iterations = it + 1;
+    if (o.fixedTail > 0)
+      for (Mat<float>& g : grad) g.rightCols(o.fixedTail).setZero();
     const double t = double(it + 1);
     const double lr = rate * std::sqrt(1 - std::pow(b2, t)) / (1 - std::pow(b1, t));
     for (size_t k = 0; k < codes.tables.size(); ++k) {
@@ -305,6 +307,8 @@ FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial
   if (o.iterations < 0) throw ValueError("fit: --iterations must be non-negative");
   if (!(o.learningRate > 0) || !(o.localLearningRate > 0)) throw ValueError("fit: --lr and --local-lr must be positive");
   if (!(o.tolerance >= 0)) throw ValueError("fit: --tolerance must be non-negative");
+  if (o.fixedTail < 0 || o.fixedTail >= C)
+    throw ShapeError("fit: " + std::to_string(o.fixedTail) + " fixed code entries of " + std::to_string(C));
   if (pointRegion && perPoint) throw ValueError("fit: per-region and per-vertex codes exclude each other");
   if (pointRegion && Index(pointRegion->size()) != N)
     throw ShapeError("fit: " + std::to_string(pointRegion->size()) + " region labels for " + std::to_string(N) +

@@ -88,6 +88,9 @@ struct FitOptions {
   double tolerance = 1e-4;   ///< stop when the loss improved by less than this fraction over 20 iterations
   double learningRate = 0.03;       ///< Adam step of the global code
   double localLearningRate = 0.1;   ///< of per-region and per-vertex codes (each sees only its points' gradient)
+  /// The last `fixedTail` entries of every code stay as given (a disentangled
+  /// model's expression part, when the blend weights are known): only the rest is fitted.
+  Index fixedTail = 0;
   ChunkOptions chunk;
   /// Called after each iteration with (stage, iteration, mean distance in model units).
   std::function<void(const std::string&, long, double)> progress;

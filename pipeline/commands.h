@@ -46,6 +46,8 @@ void runMapTopology(const MapTopologyOptions& o);
 
 struct FitCommandOptions {
   std::string model, target, topology, out, decoded, init = "encoder", regions, logJson;
+  /// Disentangled models: the target's expression, held fixed; only the identity is fitted.
+  std::string blendweights;
   bool perVertex = false;
   long iterations = 300;
   double timeLimit = 0, tolerance = 1e-4, learningRate = 0.03, localLearningRate = 0.1;

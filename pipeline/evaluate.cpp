@@ -391,10 +391,10 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
 SwapResult runExpressionSwap(const EvaluateOptions& o) {
   if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
     throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
-  if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations || o.contextSize ||
-      !o.encoderSet.empty())
+  if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.contextSize || !o.encoderSet.empty())
     throw ValueError("--swap-expressions takes the whole encoder set (no --mask, --landmarks, --markers, --points, "
-                     "--fit, --context-size or --encoder-set)");
+                     "--context-size or --encoder-set)");
+  if (o.fitIterations < 0 || o.limit < 0) throw ValueError("--fit and --limit must be non-negative");
   const io::Model m = io::loadModel(o.model);
   if (!m.config().disentangled())
     throw ValueError(o.model + ": --swap-expressions needs a disentangled model (train --disentangle)");
@@ -451,7 +451,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   const EncoderSelection all;
   const int Cid = m.config().identityCodeSize;
   std::vector<float> errors;
-  double staticSum = 0, staticCount = 0;
+  double staticSum = 0, staticCount = 0, ownSum = 0, fitSeconds = 0;
   for (size_t i = 0; i < scans.size(); ++i) {
     const io::ManifestScan& a = *scans[i];
     const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];  // half-way round: another subject
@@ -463,7 +463,17 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
       throw ValueError(a.resolved + ": the manifest's coefficients do not reproduce this scan with " + facePath);
     const PointSet in = selectEncoderInput(m, mesh.vertices, all, a.resolved);
     const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
-    const RowVec<float> id = z.head(Cid);
+    RowVec<float> id = z.head(Cid);
+    if (o.fitIterations > 0) {  // refine the identity on A's vertices, A's expression held at its blend weights
+      FitOptions fo;
+      fo.iterations = o.fitIterations;
+      fo.chunk = chunk;
+      fo.fixedTail = m.config().codeSize - Cid;
+      const FitResult fit = fitCodes(m.params, disentangledCode(m.params, id, modelBlend(a)), m.canonical.vertices,
+                                     mesh.vertices - m.canonical.vertices, fo);
+      id = fit.codes.tables[0].row(0).head(Cid);
+      fitSeconds += fit.seconds;
+    }
     const Mat<float> swapped =
         m.canonical.vertices +
         decode(m.params, DecoderCodes<float>::global(disentangledCode(m.params, id, modelBlend(b))),
@@ -475,6 +485,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     const Mat<float> truth = face.evaluate(a.identityCoefficients, generatorBlend(b)) * float(toModel);
     const Eigen::VectorXf e = (swapped - truth).rowwise().norm() * float(modelMm);
     errors.insert(errors.end(), e.data(), e.data() + e.size());
+    ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * modelMm;
     for (Index v = 0; v < V; ++v)
       if (still[size_t(v)]) {
         staticSum += double((swapped.row(v) - kept.row(v)).norm()) * modelMm;
@@ -491,15 +502,24 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   r.p95Mm = errors[std::min(errors.size() - 1, size_t(0.95 * double(errors.size() - 1) + 0.5))];
   r.staticVertices = size_t(staticCount / double(scans.size()) + 0.5);
   r.staticMoveMm = staticCount > 0 ? staticSum / staticCount : 0;
-  std::printf("evaluate: expression swap, %zu pairs (%s): identity of A + blend weights of B vs the generator's "
+  r.ownMeanMm = ownSum / double(scans.size());
+  r.fitSecondsPerScan = fitSeconds / double(scans.size());
+  const std::string how =
+      o.fitIterations > 0 ? "identity fitted to A (" + std::to_string(o.fitIterations) + " iterations)" : "identity of A";
+  std::printf("evaluate: expression swap, %zu pairs (%s): %s + blend weights of B vs the generator's "
               "(identity A, expression B): mean %.4f mm, median %.4f mm, p95 %.4f mm\n",
-              r.pairs, o.split.c_str(), r.meanMm, r.medianMm, r.p95Mm);
+              r.pairs, o.split.c_str(), how.c_str(), r.meanMm, r.medianMm, r.p95Mm);
+  std::printf("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan%s\n",
+              r.ownMeanMm,
+              o.fitIterations > 0 ? (", fit " + std::to_string(r.fitSecondsPerScan) + " s per scan").c_str() : "");
   std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap\n",
               r.staticVertices, r.staticMoveMm);
   if (!o.json.empty()) {
-    const nlohmann::json j{{"model", o.model}, {"manifest", o.manifest}, {"split", o.split}, {"pairs", r.pairs},
+    nlohmann::json j{{"model", o.model}, {"manifest", o.manifest}, {"split", o.split}, {"pairs", r.pairs},
                            {"swap_mean_mm", r.meanMm}, {"swap_median_mm", r.medianMm}, {"swap_p95_mm", r.p95Mm},
-                           {"static_vertices", r.staticVertices}, {"static_move_mm", r.staticMoveMm}};
+                           {"static_vertices", r.staticVertices}, {"static_move_mm", r.staticMoveMm},
+                           {"own_mean_mm", r.ownMeanMm}, {"fit_iterations", o.fitIterations}};
+    if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     const std::string text = j.dump(1) + "\n";
     io::AtomicFile f(o.json);
     f.write(text.data(), text.size());

@@ -73,6 +73,8 @@ struct SwapResult {
   double meanMm = 0, medianMm = 0, p95Mm = 0;
   double staticMoveMm = 0;  ///< mean |swap - own| over the vertices no blendshape moves
   size_t staticVertices = 0;
+  double ownMeanMm = 0;           ///< mean error of A decoded with its own blend weights against its scan
+  double fitSecondsPerScan = 0;   ///< with --fit
 };
 SwapResult runExpressionSwap(const EvaluateOptions& options);
 

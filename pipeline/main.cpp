@@ -177,7 +177,7 @@ std::vector<Command> commands() {
   c.push_back({"fit",
                "optimise a code (global, per region or per vertex) against a target mesh, through the decoder",
                "fit --model M --target MESH --out CODE.json [--decoded OUT.ply] [--iterations N] "
-               "[--per-vertex | --regions R.json] [--init encoder|zero|CODE.json] [--topology MESH]",
+               "[--per-vertex | --regions R.json] [--init encoder|zero|CODE.json] [--blendweights W.json] [--topology MESH]",
                {{"--model", "M", "model file", true},
                 {"--target", "MESH", "the target, in the canonical topology (or --topology's)", true},
                 {"--out", "CODE.json", "the fitted code(s)", true},
@@ -191,6 +191,8 @@ std::vector<Command> commands() {
                 {"--local-lr", "RATE", "Adam step on per-region / per-vertex codes (default 0.1)", false},
                 {"--regions", "R.json", "then one code per region ({\"regions\": {name: [vertex ids]}})", false},
                 {"--per-vertex", "", "then one code per vertex", false},
+                {"--blendweights", "W.json", "disentangled models: the target's expression; fit the identity only",
+                 false},
                 {"--log-json", "FILE", "one JSON line per iteration: stage, iteration, mean_error", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
@@ -208,6 +210,7 @@ std::vector<Command> commands() {
                  o.localLearningRate = toDouble(a, "--local-lr", 0.1);
                  o.regions = get(a, "--regions");
                  o.perVertex = a.count("--per-vertex") > 0;
+                 o.blendweights = get(a, "--blendweights");
                  o.logJson = get(a, "--log-json");
                  o.chunk = toLong(a, "--chunk", 256);
                  pipeline::runFit(o);
@@ -597,7 +600,8 @@ std::vector<Command> commands() {
                 {"--points", "N", "a random subset of N encoder points", false},
                 {"--points-seed", "S", "seed of that subset (default 0)", false},
                 {"--fit", "N", "refine every code by N iterations of fit (reports the time per scan); implicit models: the "
-                                "code fit's iterations (default 200)", false},
+                                "code fit's iterations (default 200); --swap-expressions: A's identity, at its "
+                                "own blend weights", false},
                 {"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false},
                 {"--context-radius", "R", "spatial context experiment: each probe decoded with the points within R",
                  false},
@@ -613,7 +617,7 @@ std::vector<Command> commands() {
                 {"--max-error", "E", "top of the error maps' colour scale in mm (default: p95 of the mean map)",
                  false},
                 {"--swap-expressions", "", "disentangled models, synth data: identity of each scan + blend weights "
-                                           "of the next vs the generator's mesh", false},
+                                           "of another subject's vs the generator's mesh", false},
                 {"--face-model", "F", "the generator for --swap-expressions (default: the bundled ICT model)", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {

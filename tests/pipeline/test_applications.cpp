@@ -291,6 +291,37 @@ TEST_F(Applications, FitStopsOnToleranceAndTimeAndStartsFromZero) {
                                     "NaN");
 }
 
+TEST_F(Applications, FitWithAFixedTailChangesOnlyTheRestOfTheCodeAndStillImproves) {
+  // a disentangled model's known expression: the last entries stay as given, in every stage
+  ST_NEEDS_TRAINED_MODEL();
+  const Mat<float>& target = train_[2];
+  const Mat<float> offsets = target - canonical();
+  const Index C = model().config().codeSize, tail = C / 2;
+  RowVec<float> start = encodeFull(target);
+  start.tail(tail) = encodeFull(train_[0]).tail(tail);  // another scan's tail: the head must make up for it
+  FitOptions o;
+  o.iterations = 40;
+  o.tolerance = 0;
+  o.fixedTail = tail;
+  const FitResult r = fitCodes(model().params, start, canonical(), offsets, o, nullptr, true);
+  ASSERT_EQ(r.stages.size(), 2u);
+  for (Index k = 0; k < r.codes.tables[0].rows(); ++k)
+    ASSERT_EQ(RowVec<float>(r.codes.tables[0].row(k).tail(tail)), RowVec<float>(start.tail(tail))) << "row " << k;
+  EXPECT_GT((r.codes.tables[0].row(0).head(C - tail) - start.head(C - tail)).cwiseAbs().maxCoeff(), 1e-4f);
+  const FitStage& global = r.stages[0];
+  EXPECT_LT(*std::min_element(global.error.begin(), global.error.end()), 0.99 * global.error.front());
+  // without it the same fit moves the tail too
+  FitOptions free = o;
+  free.fixedTail = 0;
+  const FitResult all = fitCodes(model().params, start, canonical(), offsets, free);
+  EXPECT_GT((all.codes.tables[0].row(0).tail(tail) - start.tail(tail)).cwiseAbs().maxCoeff(), 1e-4f);
+  for (const Index bad : {C, Index(-1)}) {
+    o.fixedTail = bad;
+    expectThrowContaining<ShapeError>([&] { fitCodes(model().params, start, canonical(), offsets, o); },
+                                      "fixed code entries");
+  }
+}
+
 TEST_F(Applications, PartialEncodingOfTheVisibleHalfStaysWithinTwiceTheFullEncoding) {
   ST_NEEDS_TRAINED_MODEL();
   EncoderSelection half;

@@ -198,6 +198,14 @@ json.dump({'blendweights': s['blendweights']}, open('$tmp/bw.json', 'w'))"
   bad "decode --blendweights"
 "$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
   2>/dev/null | grep -q "expression swap, 4 pairs" && ok || bad "evaluate --swap-expressions"
+# the identity fitted to A first: A's own decode can only get closer to A (the fit keeps its best code)
+"$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+  --json "$tmp/sw0.json" >/dev/null 2>&1 &&
+  "$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+    --fit 3 --json "$tmp/sw3.json" 2>/dev/null | grep -q "identity fitted to A (3 iterations)" && /usr/bin/python3 -c "
+import json; a = json.load(open('$tmp/sw0.json')); b = json.load(open('$tmp/sw3.json'))
+assert b['fit_iterations'] == 3 and b['own_mean_mm'] <= a['own_mean_mm'] + 1e-9 and b['swap_mean_mm'] != a['swap_mean_mm'], (a, b)" &&
+  ok || bad "evaluate --swap-expressions --fit"
 # retarget: a target onto its own encoded frame is its plain decode, byte for byte
 /usr/bin/python3 -c "import json; json.dump({'codes': {'own': json.load(open('$tmp/dis.json'))['code']}}, open('$tmp/src.json', 'w'))"
 "$st" retarget --model "$tmp/dis.safetensors" --source-codes "$tmp/src.json" --targets "$tmp/dis.json" \
@@ -219,6 +227,13 @@ assert all(abs(x - y) < 1e-6 for x, y in zip(last, b['identity'] + a['expression
   --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/smp" 2>/dev/null && /usr/bin/python3 -c "
 import json; c = list(json.load(open('$tmp/smp/codes.json'))['codes'].values())
 assert c[0][4:] == c[1][4:] == c[2][4:] and c[0][:4] != c[1][:4], c" && ok || bad "sample --blendweights"
+# fit --blendweights: the identity alone is fitted, the expression is the one these weights give (as sample's)
+"$st" fit --model "$tmp/dis.safetensors" --target "$(ls "$tmp/ict/scans"/*.ply | head -1)" --blendweights "$tmp/bw.json" \
+  --iterations 3 --out "$tmp/fitid.json" 2>/dev/null && /usr/bin/python3 -c "
+import json; f = json.load(open('$tmp/fitid.json')); e = json.load(open('$tmp/dis.json'))
+s = list(json.load(open('$tmp/smp/codes.json'))['codes'].values())[0]
+assert f['expression'] == s[4:] and f['identity'] + f['expression'] == f['code'] and f['identity'] != e['identity'], f" &&
+  ok || bad "fit --blendweights"
 "$st" mask --mesh "$tmp/ict/neutral.ply" --keep "x>0" --out "$tmp/half.txt" 2>/dev/null
 "$st" interpolate --model "$tmp/dis.safetensors" --from "$tmp/dis.json" --to "$tmp/dis2.json" --steps 2 \
   --part expression --mask "$tmp/half.txt" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/ipm" 2>/dev/null &&
@@ -239,6 +254,8 @@ expect_error "needs a disentangled model" "$tmp/dd3" -- "$st" decode --model "$t
   --code "$tmp/dis.json" --blendweights "$tmp/bw.json" --topology "$tmp/ict/neutral.ply" --out "$tmp/dd3.ply"
 expect_error "needs a disentangled model" "" -- "$st" evaluate --model "$tmp/t.safetensors" \
   --manifest "$tmp/ict/manifest.json" --swap-expressions
+expect_error "needs a disentangled model" "$tmp/fx.json" -- "$st" fit --model "$tmp/t.safetensors" \
+  --target "$(ls "$tmp/ict/scans"/*.ply | head -1)" --blendweights "$tmp/bw.json" --out "$tmp/fx.json"
 expect_error "--disentangle needs --batch of at least 2" "$tmp/t6" -- "$st" train --data "$tmp/store" \
   --out "$tmp/t6.safetensors" --disentangle --batch 1
 expect_error "--split must be" "$tmp/e2" -- "$st" evaluate --model "$tmp/t.safetensors" \
