@@ -451,7 +451,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   const EncoderSelection all;
   const int Cid = m.config().identityCodeSize;
   std::vector<float> errors;
-  double staticSum = 0, staticCount = 0, ownSum = 0, fitSeconds = 0;
+  double staticSum = 0, staticCount = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0;
   for (size_t i = 0; i < scans.size(); ++i) {
     const io::ManifestScan& a = *scans[i];
     const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];  // half-way round: another subject
@@ -486,11 +486,16 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     const Eigen::VectorXf e = (swapped - truth).rowwise().norm() * float(modelMm);
     errors.insert(errors.end(), e.data(), e.data() + e.size());
     ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * modelMm;
+    Eigen::RowVector3d shift = Eigen::RowVector3d::Zero();  // the static vertices' common translation
+    double stillCount = 0;
     for (Index v = 0; v < V; ++v)
       if (still[size_t(v)]) {
         staticSum += double((swapped.row(v) - kept.row(v)).norm()) * modelMm;
+        shift += (swapped.row(v) - kept.row(v)).cast<double>();
         staticCount += 1;
+        stillCount += 1;
       }
+    if (stillCount > 0) shiftSum += (shift / stillCount).norm() * modelMm;
   }
   SwapResult r;
   r.pairs = scans.size();
@@ -502,6 +507,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   r.p95Mm = errors[std::min(errors.size() - 1, size_t(0.95 * double(errors.size() - 1) + 0.5))];
   r.staticVertices = size_t(staticCount / double(scans.size()) + 0.5);
   r.staticMoveMm = staticCount > 0 ? staticSum / staticCount : 0;
+  r.staticShiftMm = shiftSum / double(scans.size());
   r.ownMeanMm = ownSum / double(scans.size());
   r.fitSecondsPerScan = fitSeconds / double(scans.size());
   const std::string how =
@@ -512,13 +518,14 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   std::printf("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan%s\n",
               r.ownMeanMm,
               o.fitIterations > 0 ? (", fit " + std::to_string(r.fitSecondsPerScan) + " s per scan").c_str() : "");
-  std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap\n",
-              r.staticVertices, r.staticMoveMm);
+  std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
+              "common translation: %.4f mm)\n",
+              r.staticVertices, r.staticMoveMm, r.staticShiftMm);
   if (!o.json.empty()) {
     nlohmann::json j{{"model", o.model}, {"manifest", o.manifest}, {"split", o.split}, {"pairs", r.pairs},
                            {"swap_mean_mm", r.meanMm}, {"swap_median_mm", r.medianMm}, {"swap_p95_mm", r.p95Mm},
                            {"static_vertices", r.staticVertices}, {"static_move_mm", r.staticMoveMm},
-                           {"own_mean_mm", r.ownMeanMm}, {"fit_iterations", o.fitIterations}};
+                           {"static_shift_mm", r.staticShiftMm}, {"own_mean_mm", r.ownMeanMm}, {"fit_iterations", o.fitIterations}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     const std::string text = j.dump(1) + "\n";
     io::AtomicFile f(o.json);

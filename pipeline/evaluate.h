@@ -72,6 +72,7 @@ struct SwapResult {
   size_t pairs = 0;
   double meanMm = 0, medianMm = 0, p95Mm = 0;
   double staticMoveMm = 0;  ///< mean |swap - own| over the vertices no blendshape moves
+  double staticShiftMm = 0; ///< mean over pairs of |mean of (swap - own)| there: the part that is a translation
   size_t staticVertices = 0;
   double ownMeanMm = 0;           ///< mean error of A decoded with its own blend weights against its scan
   double fitSecondsPerScan = 0;   ///< with --fit
