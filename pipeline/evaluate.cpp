@@ -515,17 +515,25 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   std::printf("evaluate: expression swap, %zu pairs (%s): %s + blend weights of B vs the generator's "
               "(identity A, expression B): mean %.4f mm, median %.4f mm, p95 %.4f mm\n",
               r.pairs, o.split.c_str(), how.c_str(), r.meanMm, r.medianMm, r.p95Mm);
-  std::printf("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan%s\n",
-              r.ownMeanMm,
-              o.fitIterations > 0 ? (", fit " + std::to_string(r.fitSecondsPerScan) + " s per scan").c_str() : "");
+  std::printf("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan\n",
+              r.ownMeanMm);
+  if (o.fitIterations > 0) std::printf("evaluate: the identity fit took %.2f s per scan\n", r.fitSecondsPerScan);
   std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
               "common translation: %.4f mm)\n",
               r.staticVertices, r.staticMoveMm, r.staticShiftMm);
   if (!o.json.empty()) {
-    nlohmann::json j{{"model", o.model}, {"manifest", o.manifest}, {"split", o.split}, {"pairs", r.pairs},
-                           {"swap_mean_mm", r.meanMm}, {"swap_median_mm", r.medianMm}, {"swap_p95_mm", r.p95Mm},
-                           {"static_vertices", r.staticVertices}, {"static_move_mm", r.staticMoveMm},
-                           {"static_shift_mm", r.staticShiftMm}, {"own_mean_mm", r.ownMeanMm}, {"fit_iterations", o.fitIterations}};
+    nlohmann::json j{{"model", o.model},
+                     {"manifest", o.manifest},
+                     {"split", o.split},
+                     {"pairs", r.pairs},
+                     {"swap_mean_mm", r.meanMm},
+                     {"swap_median_mm", r.medianMm},
+                     {"swap_p95_mm", r.p95Mm},
+                     {"static_vertices", r.staticVertices},
+                     {"static_move_mm", r.staticMoveMm},
+                     {"static_shift_mm", r.staticShiftMm},
+                     {"own_mean_mm", r.ownMeanMm},
+                     {"fit_iterations", o.fitIterations}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     const std::string text = j.dump(1) + "\n";
     io::AtomicFile f(o.json);
