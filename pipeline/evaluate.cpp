@@ -451,7 +451,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   const EncoderSelection all;
   const int Cid = m.config().identityCodeSize;
   std::vector<float> errors;
-  double staticSum = 0, staticCount = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0;
+  const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
+  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0;
   for (size_t i = 0; i < scans.size(); ++i) {
     const io::ManifestScan& a = *scans[i];
     const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];  // half-way round: another subject
@@ -487,13 +488,10 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     errors.insert(errors.end(), e.data(), e.data() + e.size());
     ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * modelMm;
     Eigen::RowVector3d shift = Eigen::RowVector3d::Zero();  // the static vertices' common translation
-    double stillCount = 0;
     for (Index v = 0; v < V; ++v)
       if (still[size_t(v)]) {
         staticSum += double((swapped.row(v) - kept.row(v)).norm()) * modelMm;
         shift += (swapped.row(v) - kept.row(v)).cast<double>();
-        staticCount += 1;
-        stillCount += 1;
       }
     if (stillCount > 0) shiftSum += (shift / stillCount).norm() * modelMm;
   }
@@ -505,8 +503,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   std::sort(errors.begin(), errors.end());
   r.medianMm = errors[errors.size() / 2];
   r.p95Mm = errors[std::min(errors.size() - 1, size_t(0.95 * double(errors.size() - 1) + 0.5))];
-  r.staticVertices = size_t(staticCount / double(scans.size()) + 0.5);
-  r.staticMoveMm = staticCount > 0 ? staticSum / staticCount : 0;
+  r.staticVertices = size_t(stillCount);
+  r.staticMoveMm = stillCount > 0 ? staticSum / (stillCount * double(scans.size())) : 0;
   r.staticShiftMm = shiftSum / double(scans.size());
   r.ownMeanMm = ownSum / double(scans.size());
   r.fitSecondsPerScan = fitSeconds / double(scans.size());
