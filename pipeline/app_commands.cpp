@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
+#include <functional>
 #include <map>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -77,7 +78,7 @@ std::string indexName(const std::string& prefix, size_t i, size_t count) {
 /// (if not empty: one global code per mesh) goes to OUT/codes.json.
 void writeDecodes(const io::Model& m, const std::vector<std::string>& names, const std::vector<DecoderCodes<float>>& dc,
                   const std::vector<RowVec<float>>& codesJson, const std::string& topologyPath, const BatchOutput& out,
-                  const char* what) {
+                  const char* what, const std::function<void(size_t, io::Mesh&)>& adjust = {}) {
   if (out.format != "ply" && out.format != "obj") throw ValueError("--format must be ply or obj");
   if (out.inFlight < 0) throw ValueError("--in-flight must be positive");
   for (const std::string& n : names) checkOutputName(n, what);
@@ -103,7 +104,11 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
   decodeBatch(
       m.params, dc, topo,
       [&](size_t i, const io::Mesh& mesh) {
-        io::writeMesh((fs::path(out.outDir) / (names[i] + "." + out.format)).string(), mesh);
+        const std::string path = (fs::path(out.outDir) / (names[i] + "." + out.format)).string();
+        if (!adjust) return io::writeMesh(path, mesh);
+        io::Mesh changed = mesh;
+        adjust(i, changed);
+        io::writeMesh(path, changed);
       },
       bo);
   progress.done();
@@ -112,10 +117,11 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
 }
 
 void writeBatch(const io::Model& m, const std::vector<std::string>& names, const std::vector<RowVec<float>>& codes,
-                const std::string& topologyPath, const BatchOutput& out, bool writeCodesJson, const char* what) {
+                const std::string& topologyPath, const BatchOutput& out, bool writeCodesJson, const char* what,
+                const std::function<void(size_t, io::Mesh&)>& adjust = {}) {
   std::vector<DecoderCodes<float>> dc;
   for (const RowVec<float>& c : codes) dc.push_back(DecoderCodes<float>::global(c));
-  writeDecodes(m, names, dc, writeCodesJson ? codes : std::vector<RowVec<float>>{}, topologyPath, out, what);
+  writeDecodes(m, names, dc, writeCodesJson ? codes : std::vector<RowVec<float>>{}, topologyPath, out, what, adjust);
 }
 
 RowVec<float> codeRow(const std::vector<float>& v) { return Eigen::Map<const RowVec<float>>(v.data(), Index(v.size())); }
@@ -315,11 +321,12 @@ void runRetarget(const RetargetOptions& o) {
     }
   }
   std::vector<std::string> names;
-  std::vector<RowVec<float>> codes;
+  std::vector<RowVec<float>> codes, targetCodes;
   std::stringstream ss(o.targets);
   size_t targets = 0;
   for (std::string t; std::getline(ss, t, ',');) {
     const RowVec<float> target = codeRow(io::readCode(t, C));
+    targetCodes.push_back(target);
     const std::string stem = fs::path(t).stem().string();
     ++targets;
     for (size_t f = 0; f < frameCodes.size(); ++f) {
@@ -331,7 +338,30 @@ void runRetarget(const RetargetOptions& o) {
     }
   }
   if (!targets) throw ValueError("--targets: no target code given");
-  writeBatch(m, names, codes, o.topology, o.output, true, "retarget");
+  if (o.scans.empty()) {
+    writeBatch(m, names, codes, o.topology, o.output, true, "retarget");
+  } else {  // onto the targets' scans: scan + decode(frame) - decode(target's own code)
+    std::vector<std::string> scanPaths;
+    std::stringstream sp(o.scans);
+    for (std::string p; std::getline(sp, p, ',');) scanPaths.push_back(p);
+    if (scanPaths.size() != targets)
+      throw ShapeError("--scans: " + std::to_string(scanPaths.size()) + " scans for " + std::to_string(targets) +
+                       " targets (one per target, in the same order)");
+    const io::Mesh topo = io::readMesh(o.topology);
+    std::vector<Mat<float>> residual;  // what the decoder misses of each target's scan
+    for (size_t t = 0; t < targets; ++t) {
+      const io::Mesh scan = io::readMesh(scanPaths[t]);
+      if (scan.vertices.rows() != topo.vertices.rows())
+        throw ShapeError(scanPaths[t] + ": " + std::to_string(scan.vertices.rows()) + " vertices, the topology " +
+                         o.topology + " has " + std::to_string(topo.vertices.rows()));
+      residual.push_back(scan.vertices - topo.vertices -
+                         decode(m.params, DecoderCodes<float>::global(targetCodes[t]), topo.vertices,
+                                chunkOptions(o.output.chunk)));
+    }
+    const size_t perTarget = frameCodes.size();
+    writeBatch(m, names, codes, o.topology, o.output, true, "retarget",
+               [&](size_t i, io::Mesh& mesh) { mesh.vertices += residual[i / perTarget]; });
+  }
   std::fprintf(stderr, "retarget: %zu frames onto %zu targets\n", frameCodes.size(), targets);
 }
 

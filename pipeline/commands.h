@@ -84,6 +84,9 @@ void runSample(const SampleOptions& o);
 /// onto target identities: every (target, frame) decoded.
 struct RetargetOptions {
   std::string model, frames, sourceCodes, targets, topology;
+  /// The targets' scans (comma-separated, one per target, in the topology's vertex order): each output is the
+  /// scan plus the decoded change from the target code's own expression to the frame's.
+  std::string scans;
   BatchOutput output;
 };
 void runRetarget(const RetargetOptions& o);

@@ -450,7 +450,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   Workspace<float> ws;
   const EncoderSelection all;
   const int Cid = m.config().identityCodeSize;
-  std::vector<float> errors;
+  std::vector<float> errors, transferErrors;
   const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
   double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0;
   for (size_t i = 0; i < scans.size(); ++i) {
@@ -486,6 +486,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     const Mat<float> truth = face.evaluate(a.identityCoefficients, generatorBlend(b)) * float(toModel);
     const Eigen::VectorXf e = (swapped - truth).rowwise().norm() * float(modelMm);
     errors.insert(errors.end(), e.data(), e.data() + e.size());
+    const Eigen::VectorXf et = (mesh.vertices + (swapped - kept) - truth).rowwise().norm() * float(modelMm);
+    transferErrors.insert(transferErrors.end(), et.data(), et.data() + et.size());
     ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * modelMm;
     Eigen::RowVector3d shift = Eigen::RowVector3d::Zero();  // the static vertices' common translation
     for (Index v = 0; v < V; ++v)
@@ -497,12 +499,16 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   }
   SwapResult r;
   r.pairs = scans.size();
-  double sum = 0;
-  for (float v : errors) sum += v;
-  r.meanMm = sum / double(errors.size());
-  std::sort(errors.begin(), errors.end());
-  r.medianMm = errors[errors.size() / 2];
-  r.p95Mm = errors[std::min(errors.size() - 1, size_t(0.95 * double(errors.size() - 1) + 0.5))];
+  const auto summarise = [](std::vector<float>& v, double& mean, double& median, double& p95) {
+    double sum = 0;
+    for (float x : v) sum += x;
+    mean = sum / double(v.size());
+    std::sort(v.begin(), v.end());
+    median = v[v.size() / 2];
+    p95 = v[std::min(v.size() - 1, size_t(0.95 * double(v.size() - 1) + 0.5))];
+  };
+  summarise(errors, r.meanMm, r.medianMm, r.p95Mm);
+  summarise(transferErrors, r.transferMeanMm, r.transferMedianMm, r.transferP95Mm);
   r.staticVertices = size_t(stillCount);
   r.staticMoveMm = stillCount > 0 ? staticSum / (stillCount * double(scans.size())) : 0;
   r.staticShiftMm = shiftSum / double(scans.size());
@@ -515,6 +521,9 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
               r.pairs, o.split.c_str(), how.c_str(), r.meanMm, r.medianMm, r.p95Mm);
   std::printf("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan\n",
               r.ownMeanMm);
+  std::printf("evaluate: transferred onto A's scan (A + the decoded change from A's blend weights to B's): mean %.4f "
+              "mm, median %.4f mm, p95 %.4f mm\n",
+              r.transferMeanMm, r.transferMedianMm, r.transferP95Mm);
   if (o.fitIterations > 0) std::printf("evaluate: the identity fit took %.2f s per scan\n", r.fitSecondsPerScan);
   std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
               "common translation: %.4f mm)\n",
@@ -531,6 +540,9 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                      {"static_move_mm", r.staticMoveMm},
                      {"static_shift_mm", r.staticShiftMm},
                      {"own_mean_mm", r.ownMeanMm},
+                     {"transfer_mean_mm", r.transferMeanMm},
+                     {"transfer_median_mm", r.transferMedianMm},
+                     {"transfer_p95_mm", r.transferP95Mm},
                      {"fit_iterations", o.fitIterations}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     const std::string text = j.dump(1) + "\n";

@@ -75,6 +75,9 @@ struct SwapResult {
   double staticShiftMm = 0; ///< mean over pairs of |mean of (swap - own)| there: the part that is a translation
   size_t staticVertices = 0;
   double ownMeanMm = 0;           ///< mean error of A decoded with its own blend weights against its scan
+  /// Transfer onto A's scan: A + (swap - own), i.e. only the decoded change of expression, against the
+  /// generator's (identity A, expression B)
+  double transferMeanMm = 0, transferMedianMm = 0, transferP95Mm = 0;
   double fitSecondsPerScan = 0;   ///< with --fit
 };
 SwapResult runExpressionSwap(const EvaluateOptions& options);

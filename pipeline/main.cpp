@@ -273,7 +273,7 @@ std::vector<Command> commands() {
   c.push_back({"retarget",
                "a performance onto other identities (disentangled models): every target x frame decoded",
                "retarget --model M (--frames F.json | --source-codes C.json) --targets A.json,B.json --topology MESH "
-               "--out-dir DIR",
+               "--out-dir DIR [--scans A.ply,B.ply]",
                {{"--model", "M", "a disentangled model (train --disentangle)", true},
                 {"--frames", "F.json", "{\"frames\": {\"name\": {\"blendshape\": weight, ...}, ...}}", false},
                 {"--source-codes", "C.json", "... or the source actor's encoded frames ({\"codes\": {name: [...]}})",
@@ -281,6 +281,10 @@ std::vector<Command> commands() {
                 {"--targets", "A.json,...", "the target identities: codes from encode (their identity parts)", true},
                 {"--topology", "MESH", "canonical positions to decode; faces kept", true},
                 {"--out-dir", "DIR", "DIR/<target>_<frame>.ply ... and DIR/codes.json", true},
+                {"--scans", "A.ply,...",
+                 "the targets' scans (one per target, the topology's vertex order): write each scan plus the decoded "
+                 "change from the target code's expression to the frame's",
+                 false},
                 {"--format", "EXT", "ply (default) or obj", false},
                 {"--in-flight", "N", "meshes decoded at once (default: the thread count)", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
@@ -290,6 +294,7 @@ std::vector<Command> commands() {
                  o.frames = get(a, "--frames");
                  o.sourceCodes = get(a, "--source-codes");
                  o.targets = get(a, "--targets");
+                 o.scans = get(a, "--scans");
                  o.topology = get(a, "--topology");
                  o.output.outDir = get(a, "--out-dir");
                  if (a.count("--format")) o.output.format = get(a, "--format");

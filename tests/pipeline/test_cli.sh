@@ -205,7 +205,8 @@ json.dump({'blendweights': s['blendweights']}, open('$tmp/bw.json', 'w'))"
     --fit 3 --json "$tmp/sw3.json" 2>/dev/null | grep -q "identity fitted to A (3 iterations)" && /usr/bin/python3 -c "
 import json; a = json.load(open('$tmp/sw0.json')); b = json.load(open('$tmp/sw3.json'))
 assert b['fit_iterations'] == 3 and b['own_mean_mm'] <= a['own_mean_mm'] + 1e-9 and b['swap_mean_mm'] != a['swap_mean_mm'], (a, b)
-assert 0 < a['static_shift_mm'] <= a['static_move_mm'] * (1 + 1e-6), a" &&
+assert 0 < a['static_shift_mm'] <= a['static_move_mm'] * (1 + 1e-6), a
+assert 0 < a['transfer_median_mm'] <= a['transfer_p95_mm'] and a['transfer_mean_mm'] > 0, a" &&
   ok || bad "evaluate --swap-expressions --fit"
 # retarget: a target onto its own encoded frame is its plain decode, byte for byte
 /usr/bin/python3 -c "import json; json.dump({'codes': {'own': json.load(open('$tmp/dis.json'))['code']}}, open('$tmp/src.json', 'w'))"
@@ -235,6 +236,37 @@ import json; f = json.load(open('$tmp/fitid.json')); e = json.load(open('$tmp/di
 s = list(json.load(open('$tmp/smp/codes.json'))['codes'].values())[0]
 assert f['expression'] == s[4:] and f['identity'] + f['expression'] == f['code'] and f['identity'] != e['identity'], f" &&
   ok || bad "fit --blendweights"
+# retarget --scans: the target's own expression gives back its scan, another frame moves the scan by the decoded
+# change (the difference of the plain retargets)
+scan1="$(ls "$tmp/ict/scans"/*.ply | head -1)"
+/usr/bin/python3 -c "
+import json; w = json.load(open('$tmp/bw.json'))['blendweights']
+o = json.load(open('$tmp/ict/manifest.json'))['scans'][2]['blendweights']
+json.dump({'frames': {'own': w, 'other': o}}, open('$tmp/frames2.json', 'w'))"
+"$st" retarget --model "$tmp/dis.safetensors" --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" \
+  --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rts" --scans "$scan1" 2>/dev/null &&
+  "$st" retarget --model "$tmp/dis.safetensors" --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" \
+    --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rtp" 2>/dev/null &&
+  /usr/bin/python3 - "$scan1" "$tmp" <<'PY3' && ok || bad "retarget --scans"
+import struct, sys
+def verts(path):
+    d = open(path, 'rb').read()
+    e = d.index(b'end_header\n') + 11
+    n = int([l for l in d[:e].decode().splitlines() if l.startswith('element vertex')][0].split()[2])
+    return struct.unpack('<%df' % (3 * n), d[e:e + 12 * n])
+t = sys.argv[2]
+scan, own, other = verts(sys.argv[1]), verts(t + '/rts/fitid_own.ply'), verts(t + '/rts/fitid_other.ply')
+p_own, p_other = verts(t + '/rtp/fitid_own.ply'), verts(t + '/rtp/fitid_other.ply')
+assert max(abs(a - b) for a, b in zip(own, scan)) < 1e-3
+assert max(abs((a - s) - (b - c)) for a, s, b, c in zip(other, scan, p_other, p_own)) < 1e-3
+assert max(abs(a - s) for a, s in zip(other, scan)) > 1e-3
+PY3
+expect_error "--scans: 2 scans for 1 targets" "$tmp/rt2" -- "$st" retarget --model "$tmp/dis.safetensors" \
+  --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rt2" \
+  --scans "$scan1,$scan1"
+expect_error "triangle.ply: 3 vertices, the topology" "$tmp/rt3" -- "$st" retarget --model "$tmp/dis.safetensors" \
+  --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rt3" \
+  --scans "$root/tests/assets/triangle.ply"
 "$st" mask --mesh "$tmp/ict/neutral.ply" --keep "x>0" --out "$tmp/half.txt" 2>/dev/null
 "$st" interpolate --model "$tmp/dis.safetensors" --from "$tmp/dis.json" --to "$tmp/dis2.json" --steps 2 \
   --part expression --mask "$tmp/half.txt" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/ipm" 2>/dev/null &&
