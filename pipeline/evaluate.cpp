@@ -452,7 +452,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   const int Cid = m.config().identityCodeSize;
   std::vector<float> errors, transferErrors;
   const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
-  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0;
+  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0;
   for (size_t i = 0; i < scans.size(); ++i) {
     const io::ManifestScan& a = *scans[i];
     const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];  // half-way round: another subject
@@ -489,6 +489,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     const Eigen::VectorXf et = (mesh.vertices + (swapped - kept) - truth).rowwise().norm() * float(modelMm);
     transferErrors.insert(transferErrors.end(), et.data(), et.data() + et.size());
     ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * modelMm;
+    changeSum += double((truth - mesh.vertices).rowwise().norm().mean()) * modelMm;
     Eigen::RowVector3d shift = Eigen::RowVector3d::Zero();  // the static vertices' common translation
     for (Index v = 0; v < V; ++v)
       if (still[size_t(v)]) {
@@ -513,6 +514,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   r.staticMoveMm = stillCount > 0 ? staticSum / (stillCount * double(scans.size())) : 0;
   r.staticShiftMm = shiftSum / double(scans.size());
   r.ownMeanMm = ownSum / double(scans.size());
+  r.changeMeanMm = changeSum / double(scans.size());
   r.fitSecondsPerScan = fitSeconds / double(scans.size());
   const std::string how =
       o.fitIterations > 0 ? "identity fitted to A (" + std::to_string(o.fitIterations) + " iterations)" : "identity of A";
@@ -522,8 +524,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   std::printf("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan\n",
               r.ownMeanMm);
   std::printf("evaluate: transferred onto A's scan (A + the decoded change from A's blend weights to B's): mean %.4f "
-              "mm, median %.4f mm, p95 %.4f mm\n",
-              r.transferMeanMm, r.transferMedianMm, r.transferP95Mm);
+              "mm, median %.4f mm, p95 %.4f mm (the generator moves A by %.4f mm on average)\n",
+              r.transferMeanMm, r.transferMedianMm, r.transferP95Mm, r.changeMeanMm);
   if (o.fitIterations > 0) std::printf("evaluate: the identity fit took %.2f s per scan\n", r.fitSecondsPerScan);
   std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
               "common translation: %.4f mm)\n",
@@ -543,6 +545,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                      {"transfer_mean_mm", r.transferMeanMm},
                      {"transfer_median_mm", r.transferMedianMm},
                      {"transfer_p95_mm", r.transferP95Mm},
+                     {"change_mean_mm", r.changeMeanMm},
                      {"fit_iterations", o.fitIterations}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     const std::string text = j.dump(1) + "\n";
