@@ -452,7 +452,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   const int Cid = m.config().identityCodeSize;
   std::vector<float> errors, transferErrors;
   const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
-  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0;
+  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0, transferEncodedSum = 0;
   for (size_t i = 0; i < scans.size(); ++i) {
     const io::ManifestScan& a = *scans[i];
     const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];  // half-way round: another subject
@@ -488,6 +488,14 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     errors.insert(errors.end(), e.data(), e.data() + e.size());
     const Eigen::VectorXf et = (mesh.vertices + (swapped - kept) - truth).rowwise().norm() * float(modelMm);
     transferErrors.insert(transferErrors.end(), et.data(), et.data() + et.size());
+    {  // A's weights unknown: its own decode from the encoder's expression estimate
+      RowVec<float> zk = z;
+      zk.head(Cid) = id;
+      const Mat<float> keptEncoded = m.canonical.vertices + decode(m.params, DecoderCodes<float>::global(zk),
+                                                                   m.canonical.vertices, chunk, &ws);
+      transferEncodedSum +=
+          double((mesh.vertices + (swapped - keptEncoded) - truth).rowwise().norm().mean()) * modelMm;
+    }
     ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * modelMm;
     changeSum += double((truth - mesh.vertices).rowwise().norm().mean()) * modelMm;
     Eigen::RowVector3d shift = Eigen::RowVector3d::Zero();  // the static vertices' common translation
@@ -515,6 +523,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   r.staticShiftMm = shiftSum / double(scans.size());
   r.ownMeanMm = ownSum / double(scans.size());
   r.changeMeanMm = changeSum / double(scans.size());
+  r.transferEncodedMeanMm = transferEncodedSum / double(scans.size());
   r.fitSecondsPerScan = fitSeconds / double(scans.size());
   const std::string how =
       o.fitIterations > 0 ? "identity fitted to A (" + std::to_string(o.fitIterations) + " iterations)" : "identity of A";
@@ -526,6 +535,9 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   std::printf("evaluate: transferred onto A's scan (A + the decoded change from A's blend weights to B's): mean %.4f "
               "mm, median %.4f mm, p95 %.4f mm (the generator moves A by %.4f mm on average)\n",
               r.transferMeanMm, r.transferMedianMm, r.transferP95Mm, r.changeMeanMm);
+  std::printf("evaluate: the same with A's blend weights unknown (A's own decode from the encoder's expression "
+              "part): mean %.4f mm\n",
+              r.transferEncodedMeanMm);
   if (o.fitIterations > 0) std::printf("evaluate: the identity fit took %.2f s per scan\n", r.fitSecondsPerScan);
   std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
               "common translation: %.4f mm)\n",
@@ -545,6 +557,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                      {"transfer_mean_mm", r.transferMeanMm},
                      {"transfer_median_mm", r.transferMedianMm},
                      {"transfer_p95_mm", r.transferP95Mm},
+                     {"transfer_encoded_mean_mm", r.transferEncodedMeanMm},
                      {"change_mean_mm", r.changeMeanMm},
                      {"fit_iterations", o.fitIterations}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;

@@ -78,6 +78,8 @@ struct SwapResult {
   /// Transfer onto A's scan: A + (swap - own), i.e. only the decoded change of expression, against the
   /// generator's (identity A, expression B)
   double transferMeanMm = 0, transferMedianMm = 0, transferP95Mm = 0;
+  /// The same transfer when A's blend weights are not known: A's own decode takes the encoder's expression part
+  double transferEncodedMeanMm = 0;
   double changeMeanMm = 0;  ///< mean |generator (identity A, expression B) - A's scan|: how far the swap must move
   double fitSecondsPerScan = 0;   ///< with --fit
 };

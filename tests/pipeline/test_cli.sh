@@ -206,7 +206,8 @@ json.dump({'blendweights': s['blendweights']}, open('$tmp/bw.json', 'w'))"
 import json; a = json.load(open('$tmp/sw0.json')); b = json.load(open('$tmp/sw3.json'))
 assert b['fit_iterations'] == 3 and b['own_mean_mm'] <= a['own_mean_mm'] + 1e-9 and b['swap_mean_mm'] != a['swap_mean_mm'], (a, b)
 assert 0 < a['static_shift_mm'] <= a['static_move_mm'] * (1 + 1e-6), a
-assert 0 < a['transfer_median_mm'] <= a['transfer_p95_mm'] and a['transfer_mean_mm'] > 0 < a['change_mean_mm'], a" &&
+assert 0 < a['transfer_median_mm'] <= a['transfer_p95_mm'] and a['transfer_mean_mm'] > 0 < a['change_mean_mm'], a
+assert a['transfer_encoded_mean_mm'] > 0, a" &&
   ok || bad "evaluate --swap-expressions --fit"
 # retarget: a target onto its own encoded frame is its plain decode, byte for byte
 /usr/bin/python3 -c "import json; json.dump({'codes': {'own': json.load(open('$tmp/dis.json'))['code']}}, open('$tmp/src.json', 'w'))"
