@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
-"""Expression swap and static-vertex movement against the training step, for
+"""Expression swap, static-vertex movement (and, where evaluate reports it, the
+transfer onto A's scan) against the training step, for
 disentangled runs: `evaluate --swap-expressions` on every checkpoint of each
-run whose step is a multiple of --every, then one SVG with two panels and a
+run whose step is a multiple of --every, then one SVG with two or three panels and a
 table on stdout (markdown).
 
   bench/swap_curves.py --st build/shape-transformer --manifest ictb2/manifest.json \
@@ -83,16 +84,20 @@ def main():
         for step, path in found:
             j = evaluate(a.st, a.manifest, path, a.split)
             points.append({"step": step, "swap": j["swap_mean_mm"], "median": j["swap_median_mm"],
-                           "static": j["static_move_mm"]})
+                           "static": j["static_move_mm"], "transfer": j.get("transfer_mean_mm")})
             print(f"swap_curves: {label} step {step}: swap {j['swap_mean_mm']:.3f} mm, "
                   f"static {j['static_move_mm']:.3f} mm", file=sys.stderr)
         runs.append({"label": label, "points": points})
     steps_max = max(p["step"] for r in runs for p in r["points"])
-    W, H = 900, 380
+    # the transfer onto A's scan (A + the decoded change) when every evaluation reports it
+    transfer = all(p["transfer"] is not None for r in runs for p in r["points"])
+    W, H = (1340 if transfer else 900), 380
     svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif">',
            f'<rect width="{W}" height="{H}" fill="white"/>']
     svg += panel(70, 40, 340, 260, "expression swap vs the generator (mean, mm)", runs, "swap", steps_max)
     svg += panel(530, 40, 340, 260, "vertices no blendshape moves: moved (mm)", runs, "static", steps_max)
+    if transfer:
+        svg += panel(970, 40, 340, 260, "transferred onto A's scan (mean, mm)", runs, "transfer", steps_max)
     svg.append(f'<text x="{W / 2}" y="{330}" text-anchor="middle" font-size="12">training step</text>')
     for i, r in enumerate(runs):
         x = 70 + 200 * i
@@ -105,13 +110,15 @@ def main():
         f.write("\n".join(svg) + "\n")
     os.replace(tmp, a.out)
     steps = sorted({p["step"] for r in runs for p in r["points"]})
-    print("| step | " + " | ".join(f"{r['label']}: swap (median) / static" for r in runs) + " |")
+    what = "swap (median) / static" + (" / transfer" if transfer else "")
+    print("| step | " + " | ".join(f"{r['label']}: {what}" for r in runs) + " |")
     print("|---|" + "---|" * len(runs))
     for s in steps:
         cells = []
         for r in runs:
             p = next((p for p in r["points"] if p["step"] == s), None)
-            cells.append(f"{p['swap']:.2f} ({p['median']:.2f}) / {p['static']:.2f} mm" if p else "")
+            tail = f" / {p['transfer']:.2f}" if p and transfer else ""
+            cells.append(f"{p['swap']:.2f} ({p['median']:.2f}) / {p['static']:.2f}{tail} mm" if p else "")
         print(f"| {s:,} | " + " | ".join(cells) + " |")
 
 
