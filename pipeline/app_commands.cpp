@@ -67,6 +67,14 @@ class Progress {
   bool pending_ = false;
 };
 
+/// "a,b,c" -> {"a", "b", "c"} (a file list option).
+std::vector<std::string> commaList(const std::string& text) {
+  std::vector<std::string> out;
+  std::stringstream ss(text);
+  for (std::string item; std::getline(ss, item, ',');) out.push_back(item);
+  return out;
+}
+
 std::string indexName(const std::string& prefix, size_t i, size_t count) {
   const size_t digits = std::max<size_t>(3, std::to_string(count > 0 ? count - 1 : 0).size());
   std::string n = std::to_string(i);
@@ -105,10 +113,13 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
       m.params, dc, topo,
       [&](size_t i, const io::Mesh& mesh) {
         const std::string path = (fs::path(out.outDir) / (names[i] + "." + out.format)).string();
-        if (!adjust) return io::writeMesh(path, mesh);
-        io::Mesh changed = mesh;
-        adjust(i, changed);
-        io::writeMesh(path, changed);
+        if (adjust) {
+          io::Mesh changed = mesh;
+          adjust(i, changed);
+          io::writeMesh(path, changed);
+        } else {
+          io::writeMesh(path, mesh);
+        }
       },
       bo);
   progress.done();
@@ -341,9 +352,7 @@ void runRetarget(const RetargetOptions& o) {
   if (o.scans.empty()) {
     writeBatch(m, names, codes, o.topology, o.output, true, "retarget");
   } else {  // onto the targets' scans: scan + decode(frame) - decode(target's own code)
-    std::vector<std::string> scanPaths;
-    std::stringstream sp(o.scans);
-    for (std::string p; std::getline(sp, p, ',');) scanPaths.push_back(p);
+    const std::vector<std::string> scanPaths = commaList(o.scans);
     if (scanPaths.size() != targets)
       throw ShapeError("--scans: " + std::to_string(scanPaths.size()) + " scans for " + std::to_string(targets) +
                        " targets (one per target, in the same order)");
@@ -368,9 +377,7 @@ void runRetarget(const RetargetOptions& o) {
 void runMix(const MixOptions& o) {
   const io::Model m = io::loadModel(o.model);
   const int C = m.config().codeSize, blocks = m.config().decoderBlocks;
-  std::vector<std::string> files;
-  std::stringstream ss(o.blockCodes);
-  for (std::string f; std::getline(ss, f, ',');) files.push_back(f);
+  const std::vector<std::string> files = commaList(o.blockCodes);
   if (int(files.size()) != blocks)
     throw ValueError("--block-codes: " + std::to_string(files.size()) + " codes for " + std::to_string(blocks) +
                      " decoder blocks (give one code file per block, comma-separated)");
