@@ -67,14 +67,6 @@ class Progress {
   bool pending_ = false;
 };
 
-/// "a,b,c" -> {"a", "b", "c"} (a file list option).
-std::vector<std::string> commaList(const std::string& text) {
-  std::vector<std::string> out;
-  std::stringstream ss(text);
-  for (std::string item; std::getline(ss, item, ',');) out.push_back(item);
-  return out;
-}
-
 std::string indexName(const std::string& prefix, size_t i, size_t count) {
   const size_t digits = std::max<size_t>(3, std::to_string(count > 0 ? count - 1 : 0).size());
   std::string n = std::to_string(i);

@@ -1,5 +1,6 @@
 #include "pipeline/commands.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -33,6 +34,12 @@ ChunkOptions chunkOptions(long chunk, double budgetMiB) {
   return c;
 }
 
+std::vector<std::string> commaList(const std::string& text) {
+  std::vector<std::string> out;
+  std::stringstream ss(text);
+  for (std::string item; std::getline(ss, item, ',');) out.push_back(item);
+  return out;
+}
 
 namespace {
 
@@ -64,39 +71,72 @@ void runInit(const InitOptions& o) {
 
 void runEncode(const EncodeOptions& o) {
   const io::Model m = io::loadModel(o.model);
-  const io::Mesh mesh = readMesh(o.mesh);
   const ChunkOptions chunk = chunkOptions(o.chunk);
   if (o.markers < 0 || o.points < 0) throw ValueError("--markers and --points must be positive");
   if (o.markerSeed < 0 || o.pointsSeed < 0) throw ValueError("seeds must be non-negative");
-  PointSet in;
-  std::string kind;
+  const std::vector<std::string> paths = commaList(o.mesh);
+  if (paths.empty() || std::find(paths.begin(), paths.end(), std::string()) != paths.end())
+    throw ValueError("--mesh: an empty file name in '" + o.mesh + "'");
+  const int Cid = m.config().identityCodeSize;
+  if (paths.size() > 1 && !m.config().disentangled())
+    throw ValueError(o.model + ": several --mesh files pool an identity, which needs a disentangled model "
+                     "(train --disentangle)");
+  // Every mesh is read and checked before anything is encoded or written.
+  std::vector<io::Mesh> meshes;
+  for (const std::string& path : paths) meshes.push_back(readMesh(path));
+  std::optional<io::Mesh> topo;
+  std::vector<char> topoKeep;
   if (!o.topology.empty()) {
     if (!o.landmarks.empty() || o.markers > 0)
       throw ValueError("--topology takes every (masked) vertex of the mesh; --landmarks and --markers need the "
                        "canonical topology");
-    const io::Mesh topo = readMesh(o.topology);
-    const std::vector<char> keep = o.mask.empty() ? std::vector<char>() : readVertexMask(o.mask, topo.vertices.rows());
-    in = randomSubset(topologyEncoderInput(topo.vertices, mesh.vertices, keep, o.mesh), o.points, uint64_t(o.pointsSeed));
-    kind = "vertices of " + o.topology;
-  } else {
+    topo = readMesh(o.topology);
+    if (!o.mask.empty()) topoKeep = readVertexMask(o.mask, topo->vertices.rows());
+  }
+  std::vector<PointSet> inputs;
+  std::string kind;
+  for (size_t i = 0; i < meshes.size(); ++i) {
+    if (topo) {
+      inputs.push_back(randomSubset(topologyEncoderInput(topo->vertices, meshes[i].vertices, topoKeep, paths[i]),
+                                    o.points, uint64_t(o.pointsSeed)));
+      kind = "vertices of " + o.topology;
+      continue;
+    }
     const Index V = m.canonical.vertices.rows();
-    if (mesh.vertices.rows() != V)
-      throw ShapeError(o.mesh + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
-                       std::to_string(V) + " (map other topologies with map-topology and pass --topology)");
+    if (meshes[i].vertices.rows() != V)
+      throw ShapeError(paths[i] + ": " + std::to_string(meshes[i].vertices.rows()) +
+                       " vertices, the model's canonical has " + std::to_string(V) +
+                       " (map other topologies with map-topology and pass --topology)");
     const EncoderSelection sel =
         encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
-    in = selectEncoderInput(m, mesh.vertices, sel, o.mask.empty() ? o.mesh : o.mask);
+    inputs.push_back(selectEncoderInput(m, meshes[i].vertices, sel, o.mask.empty() ? paths[i] : o.mask));
     kind = !o.landmarks.empty() ? "landmark vertices"
            : o.markers > 0      ? "markers"
            : m.samples          ? "encoder samples"
                                 : "vertices";
   }
   const auto t0 = Clock::now();
-  const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk);
-  if (!z.allFinite()) throw ValueError(o.model + ": the encoder produced a non-finite code");
-  io::writeCode(o.out, std::vector<float>(z.data(), z.data() + z.size()), m.config().identityCodeSize);
-  std::fprintf(stderr, "encode: %ld %s -> %s (%.2f s)\n", long(in.positions.rows()), kind.c_str(), o.out.c_str(),
-               secondsSince(t0));
+  RowVec<float> z, identity;
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    const RowVec<float> zi = encode(m.params, inputs[i].positions, inputs[i].offsets, chunk);
+    if (!zi.allFinite()) throw ValueError(o.model + ": the encoder produced a non-finite code for " + paths[i]);
+    if (i == 0) {
+      z = zi;
+      identity = zi.head(Cid);
+    } else {
+      identity += zi.head(Cid);
+    }
+  }
+  // Several meshes of one subject: the identity part is their mean, as training pools a
+  // subject's scans; the expression part stays the first mesh's.
+  z.head(Cid) = identity / float(inputs.size());
+  io::writeCode(o.out, std::vector<float>(z.data(), z.data() + z.size()), Cid);
+  if (inputs.size() == 1)
+    std::fprintf(stderr, "encode: %ld %s -> %s (%.2f s)\n", long(inputs[0].positions.rows()), kind.c_str(),
+                 o.out.c_str(), secondsSince(t0));
+  else
+    std::fprintf(stderr, "encode: %zu meshes (%ld %s each) -> the identity pooled over them, %s (%.2f s)\n",
+                 inputs.size(), long(inputs[0].positions.rows()), kind.c_str(), o.out.c_str(), secondsSince(t0));
 }
 
 namespace {

@@ -151,4 +151,7 @@ const char* version();
 /// --chunk and --memory-budget checked and turned into engine options (ValueError when out of range).
 ChunkOptions chunkOptions(long chunk, double budgetMiB = 512);
 
+/// "a,b,c" -> {"a", "b", "c"} (a file list option).
+std::vector<std::string> commaList(const std::string& text);
+
 }  // namespace st::pipeline

@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <limits>
+#include <map>
 #include <numeric>
 #include <optional>
 #include <nlohmann/json.hpp>
@@ -452,19 +453,41 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   const int Cid = m.config().identityCodeSize;
   std::vector<float> errors, transferErrors;
   const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
-  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0, transferEncodedSum = 0;
+  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0, transferEncodedSum = 0, poolSum = 0;
+  auto readScan = [&](const io::ManifestScan& s) {  // in model units
+    io::Mesh mesh = io::readMesh(s.resolved);
+    mesh.vertices *= float(millimetresPerUnit(man.units) / modelMm);
+    return mesh;
+  };
+  auto subjectOf = [](const io::ManifestScan& s) { return s.subject.empty() ? s.resolved : s.subject; };
+  // --pool-identity: the mean identity part over each subject's scans in the split (not only --limit's)
+  std::map<std::string, std::pair<RowVec<float>, size_t>> pooled;
+  if (o.poolIdentity) {
+    for (const io::ManifestScan& s : man.scans) {
+      if (o.split != "all" && s.split != o.split) continue;
+      const io::Mesh mesh = readScan(s);
+      const PointSet in = selectEncoderInput(m, mesh.vertices, all, s.resolved);
+      const RowVec<float> id = encode(m.params, in.positions, in.offsets, chunk, &ws).head(Cid);
+      auto [it, fresh] = pooled.try_emplace(subjectOf(s), id, size_t(1));
+      if (!fresh) {
+        it->second.first += id;
+        ++it->second.second;
+      }
+    }
+    for (auto& [subject, sum] : pooled) sum.first /= float(sum.second);
+  }
   for (size_t i = 0; i < scans.size(); ++i) {
     const io::ManifestScan& a = *scans[i];
     const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];  // half-way round: another subject
-    io::Mesh mesh = io::readMesh(a.resolved);
-    mesh.vertices *= float(millimetresPerUnit(man.units) / modelMm);
+    const io::Mesh mesh = readScan(a);
     // the generator must reproduce scan A from its own coefficients, or the check means nothing
     const Mat<float> own = face.evaluate(a.identityCoefficients, generatorBlend(a)) * float(toModel);
     if (own.rows() != mesh.vertices.rows() || (own - mesh.vertices).cwiseAbs().maxCoeff() > 1e-3f / float(modelMm))
       throw ValueError(a.resolved + ": the manifest's coefficients do not reproduce this scan with " + facePath);
     const PointSet in = selectEncoderInput(m, mesh.vertices, all, a.resolved);
     const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
-    RowVec<float> id = z.head(Cid);
+    RowVec<float> id = o.poolIdentity ? pooled.at(subjectOf(a)).first : RowVec<float>(z.head(Cid));
+    poolSum += o.poolIdentity ? double(pooled.at(subjectOf(a)).second) : 1.0;
     if (o.fitIterations > 0) {  // refine the identity on A's vertices, A's expression held at its blend weights
       FitOptions fo;
       fo.iterations = o.fitIterations;
@@ -525,8 +548,14 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   r.changeMeanMm = changeSum / double(scans.size());
   r.transferEncodedMeanMm = transferEncodedSum / double(scans.size());
   r.fitSecondsPerScan = fitSeconds / double(scans.size());
-  const std::string how =
-      o.fitIterations > 0 ? "identity fitted to A (" + std::to_string(o.fitIterations) + " iterations)" : "identity of A";
+  r.pooledScans = poolSum / double(scans.size());
+  char pooledText[96];
+  std::snprintf(pooledText, sizeof pooledText, "identity of A pooled over its subject's scans (%.1f on average)",
+                r.pooledScans);
+  const std::string fitted = "fitted to A (" + std::to_string(o.fitIterations) + " iterations)";
+  const std::string how = o.poolIdentity ? std::string(pooledText) + (o.fitIterations > 0 ? ", then " + fitted : "")
+                          : o.fitIterations > 0 ? "identity " + fitted
+                                                : "identity of A";
   std::printf("evaluate: expression swap, %zu pairs (%s): %s + blend weights of B vs the generator's "
               "(identity A, expression B): mean %.4f mm, median %.4f mm, p95 %.4f mm\n",
               r.pairs, o.split.c_str(), how.c_str(), r.meanMm, r.medianMm, r.p95Mm);
@@ -558,6 +587,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                      {"transfer_median_mm", r.transferMedianMm},
                      {"transfer_p95_mm", r.transferP95Mm},
                      {"transfer_encoded_mean_mm", r.transferEncodedMeanMm},
+                     {"pooled_scans", r.pooledScans},
                      {"change_mean_mm", r.changeMeanMm},
                      {"fit_iterations", o.fitIterations}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;

@@ -48,6 +48,9 @@ struct EvaluateOptions {
   std::string encoderSet;
   double maxError = -1;  ///< top of the colour scale, mm (default: the p95 of the mean map)
   bool swapExpressions = false;
+  /// --swap-expressions: A's identity is the mean of the encoder's identity parts
+  /// over every scan of A's subject in the split, as training pools a subject's scans.
+  bool poolIdentity = false;
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)
 };
 
@@ -80,6 +83,7 @@ struct SwapResult {
   double transferMeanMm = 0, transferMedianMm = 0, transferP95Mm = 0;
   /// The same transfer when A's blend weights are not known: A's own decode takes the encoder's expression part
   double transferEncodedMeanMm = 0;
+  double pooledScans = 1;  ///< the mean number of scans A's identity is pooled over (1 without --pool-identity)
   double changeMeanMm = 0;  ///< mean |generator (identity A, expression B) - A's scan|: how far the swap must move
   double fitSecondsPerScan = 0;   ///< with --fit
 };

@@ -104,7 +104,9 @@ std::vector<Command> commands() {
                "encode --model M --mesh MESH --out CODE.json [--mask IDS.txt] [--landmarks IDS.txt | --markers N] "
                "[--points N] [--topology MAPPED.ply]",
                {{"--model", "M", "model file", true},
-                {"--mesh", "MESH", "mesh in the canonical topology (or in --topology's)", true},
+                {"--mesh", "MESH", "mesh in the canonical topology (or in --topology's); disentangled models: "
+                                   "A.ply,B.ply,... of one subject pool the identity (their mean; the expression "
+                                   "part is the first's)", true},
                 {"--out", "CODE.json", "code file to write", true},
                 {"--mask", "IDS.txt", "partial input: only these vertex indices (one per line) are seen", false},
                 {"--landmarks", "IDS.txt", "sparse input: exactly these vertices, e.g. data/ict-face/landmarks68.txt",
@@ -623,6 +625,8 @@ std::vector<Command> commands() {
                  false},
                 {"--swap-expressions", "", "disentangled models, synth data: identity of each scan + blend weights "
                                            "of another subject's vs the generator's mesh", false},
+                {"--pool-identity", "", "--swap-expressions: A's identity pooled (averaged) over all its subject's "
+                                        "scans in the split, as training pools them", false},
                 {"--face-model", "F", "the generator for --swap-expressions (default: the bundled ICT model)", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
@@ -642,6 +646,7 @@ std::vector<Command> commands() {
                  o.fitIterations = toLong(a, "--fit", 0);
                  o.contextSize = toLong(a, "--context-size", 0);
                  o.swapExpressions = a.count("--swap-expressions") > 0;
+                 o.poolIdentity = a.count("--pool-identity") > 0;
                  o.errorMap = get(a, "--error-map");
                  o.contextRadius = toDouble(a, "--context-radius", 0);
                  o.probes = toLong(a, "--probes", 200);
@@ -650,6 +655,8 @@ std::vector<Command> commands() {
                  o.encoderSet = get(a, "--encoder-set");
                  o.maxError = toDouble(a, "--max-error", -1);
                  o.faceModel = get(a, "--face-model");
+                 if (o.poolIdentity && !o.swapExpressions)
+                   throw ValueError("--pool-identity goes with --swap-expressions");
                  if (o.swapExpressions)
                    pipeline::runExpressionSwap(o);
                  else

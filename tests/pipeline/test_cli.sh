@@ -209,6 +209,30 @@ assert 0 < a['static_shift_mm'] <= a['static_move_mm'] * (1 + 1e-6), a
 assert 0 < a['transfer_median_mm'] <= a['transfer_p95_mm'] and a['transfer_mean_mm'] > 0 < a['change_mean_mm'], a
 assert a['transfer_encoded_mean_mm'] > 0, a" &&
   ok || bad "evaluate --swap-expressions --fit"
+# --pool-identity: A's identity is the mean over its subject's val scans (synth ict's 4 val scans are one subject)
+"$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+  --pool-identity --json "$tmp/swp.json" 2>/dev/null | grep -q "pooled over its subject's scans (4.0 on average)" &&
+  /usr/bin/python3 -c "
+import json; a = json.load(open('$tmp/sw0.json')); p = json.load(open('$tmp/swp.json'))
+assert a['pooled_scans'] == 1 and p['pooled_scans'] == 4 and p['swap_mean_mm'] != a['swap_mean_mm'], (a, p)" &&
+  ok || bad "evaluate --swap-expressions --pool-identity"
+expect_error "--pool-identity goes with --swap-expressions" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --pool-identity
+# encode of several scans of one subject: the identity is the mean of their identities, the expression the first's
+scansA=($(ls "$tmp/ict/scans"/*.ply | head -3))
+"$st" encode --model "$tmp/dis.safetensors" --mesh "${scansA[1]}" --out "$tmp/pool1.json" 2>/dev/null &&
+  "$st" encode --model "$tmp/dis.safetensors" --mesh "${scansA[2]}" --out "$tmp/pool2.json" 2>/dev/null &&
+  "$st" encode --model "$tmp/dis.safetensors" --mesh "${scansA[0]},${scansA[1]},${scansA[2]}" --out "$tmp/pool012.json" \
+    2>/dev/null && /usr/bin/python3 -c "
+import json; l = lambda n: json.load(open('$tmp/' + n + '.json'))
+d, a, b, c = l('dis'), l('pool1'), l('pool2'), l('pool012')
+assert c['expression'] == d['expression'] and c['identity'] + c['expression'] == c['code'], c
+assert all(abs(x - (u + v + w) / 3) < 1e-5 for x, u, v, w in zip(c['identity'], d['identity'], a['identity'], b['identity']))
+assert c['identity'] != d['identity'], c" && ok || bad "encode --mesh A,B,C: the pooled identity"
+expect_error "needs a disentangled model" "$tmp/pool3.json" -- "$st" encode --model "$tmp/t.safetensors" \
+  --mesh "${scansA[0]},${scansA[1]}" --out "$tmp/pool3.json"
+expect_error "$tmp/none.ply" "$tmp/pool4.json" -- "$st" encode --model "$tmp/dis.safetensors" \
+  --mesh "${scansA[0]},$tmp/none.ply" --out "$tmp/pool4.json"
 # retarget: a target onto its own encoded frame is its plain decode, byte for byte
 /usr/bin/python3 -c "import json; json.dump({'codes': {'own': json.load(open('$tmp/dis.json'))['code']}}, open('$tmp/src.json', 'w'))"
 "$st" retarget --model "$tmp/dis.safetensors" --source-codes "$tmp/src.json" --targets "$tmp/dis.json" \
