@@ -478,7 +478,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   }
   for (size_t i = 0; i < scans.size(); ++i) {
     const io::ManifestScan& a = *scans[i];
-    const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];  // half-way round: another subject
+    // half-way round the split: in synth's order another subject, when the split holds several
+    const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];
     const io::Mesh mesh = readScan(a);
     // the generator must reproduce scan A from its own coefficients, or the check means nothing
     const Mat<float> own = face.evaluate(a.identityCoefficients, generatorBlend(a)) * float(toModel);
