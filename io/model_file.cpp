@@ -248,6 +248,14 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
       m.expressionNames.push_back(n.get<std::string>());
     }
   }
+  if (f.find("statistics.expression_support")) {
+    if (!config.disentangled())
+      fail(path, "tensor 'statistics.expression_support' belongs to disentangled models; this one is not");
+    m.expressionSupport = finiteFloats(require(f, path, "statistics.expression_support", DType::F32, {V}), path);
+    for (float x : m.expressionSupport)
+      if (x < 0) fail(path, "tensor 'statistics.expression_support' holds a negative extent");
+    known.insert("statistics.expression_support");
+  }
   const bool checkpoint = f.metadata.count("training") > 0;
   for (const StTensor& t : f.tensors)
     if (!known.count(t.name) && !(checkpoint && t.name.rfind("training.", 0) == 0))
@@ -286,6 +294,13 @@ SafetensorsFile modelToSafetensors(const Model& m) {
       throw ShapeError("model: the code distribution does not match the code size " + std::to_string(C));
     f.add("statistics.code_mean", DType::F32, {C}, mu.data());
     f.add("statistics.code_covariance", DType::F32, {C, C}, cov.data());
+  }
+  if (!m.expressionSupport.empty()) {
+    if (!m.config().disentangled()) throw ShapeError("model: an expression support needs a disentangled model");
+    if (Index(m.expressionSupport.size()) != V)
+      throw ShapeError("model: " + std::to_string(m.expressionSupport.size()) + " expression support values for " +
+                       std::to_string(V) + " canonical vertices");
+    f.add("statistics.expression_support", DType::F32, {V}, m.expressionSupport.data());
   }
   return f;
 }

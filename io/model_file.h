@@ -5,8 +5,11 @@
 // encoder sample set (`encoder.samples.face` I32 [S], `encoder.samples.barycentric`
 // F32 [S, 3]), the optional Gaussian of the training codes that `sample` draws
 // from (`statistics.code_mean` F32 [C], `statistics.code_covariance` F32 [C, C];
-// written by train, this project's addition to MODEL-SPEC) and the config as
-// JSON in __metadata__["shape_transformer"].
+// written by train, this project's addition to MODEL-SPEC), the optional
+// expression support of a disentangled model (`statistics.expression_support`
+// F32 [V]: per canonical vertex, how far the training subjects' own scans move
+// it, in model units; also this project's addition) and the config as JSON in
+// __metadata__["shape_transformer"].
 //
 // The reader rejects, naming the tensor: a missing or unknown tensor, a wrong
 // shape or dtype, non-finite values, face or sample indices out of range,
@@ -46,6 +49,11 @@ struct Model {
   /// Disentangled models: the blend-weight name of each of the E expression
   /// inputs, in order (__metadata__["expression_names"], a JSON array of strings).
   std::vector<std::string> expressionNames;
+  /// Disentangled models (optional): per canonical vertex, the largest extent of
+  /// any training subject's scans there (the diagonal of the box of its
+  /// positions), in model units. Zero where no expression ever moved it; empty
+  /// when the model has none (pipeline/applications.h, expressionSupport).
+  std::vector<float> expressionSupport;
   const ModelConfig& config() const { return params.config(); }
 };
 

@@ -341,27 +341,43 @@ void runRetarget(const RetargetOptions& o) {
     }
   }
   if (!targets) throw ValueError("--targets: no target code given");
-  if (o.scans.empty()) {
+  if (o.scans.empty() && !o.holdStatic) {
     writeBatch(m, names, codes, o.topology, o.output, true, "retarget");
-  } else {  // onto the targets' scans: scan + decode(frame) - decode(target's own code)
-    const std::vector<std::string> scanPaths = commaList(o.scans);
-    if (scanPaths.size() != targets)
-      throw ShapeError("--scans: " + std::to_string(scanPaths.size()) + " scans for " + std::to_string(targets) +
-                       " targets (one per target, in the same order)");
+  } else {
+    // each output: base + w * (decode(frame) - decode(target's own code)), base the target's scan
+    // (--scans) or its own decode, w the expression support's weights (--hold-static) or 1
     const io::Mesh topo = io::readMesh(o.topology);
-    std::vector<Mat<float>> residual;  // what the decoder misses of each target's scan
+    std::vector<std::string> scanPaths;
+    if (!o.scans.empty()) {
+      scanPaths = commaList(o.scans);
+      if (scanPaths.size() != targets)
+        throw ShapeError("--scans: " + std::to_string(scanPaths.size()) + " scans for " + std::to_string(targets) +
+                         " targets (one per target, in the same order)");
+    }
+    Eigen::VectorXf w;
+    if (o.holdStatic)
+      w = holdWeights(m, topo.vertices, &topo.faces,
+                      o.staticThreshold > 0 ? o.staticThreshold : defaultStaticThreshold(m), o.model);
+    std::vector<Mat<float>> own, base;  // each target's own decode, and what its change is added to
     for (size_t t = 0; t < targets; ++t) {
+      own.push_back(topo.vertices + decode(m.params, DecoderCodes<float>::global(targetCodes[t]), topo.vertices,
+                                           chunkOptions(o.output.chunk)));
+      if (scanPaths.empty()) {
+        base.push_back(own.back());
+        continue;
+      }
       const io::Mesh scan = io::readMesh(scanPaths[t]);
       if (scan.vertices.rows() != topo.vertices.rows())
         throw ShapeError(scanPaths[t] + ": " + std::to_string(scan.vertices.rows()) + " vertices, the topology " +
                          o.topology + " has " + std::to_string(topo.vertices.rows()));
-      residual.push_back(scan.vertices - topo.vertices -
-                         decode(m.params, DecoderCodes<float>::global(targetCodes[t]), topo.vertices,
-                                chunkOptions(o.output.chunk)));
+      base.push_back(scan.vertices);
     }
     const size_t perTarget = frameCodes.size();
-    writeBatch(m, names, codes, o.topology, o.output, true, "retarget",
-               [&](size_t i, io::Mesh& mesh) { mesh.vertices += residual[i / perTarget]; });
+    writeBatch(m, names, codes, o.topology, o.output, true, "retarget", [&](size_t i, io::Mesh& mesh) {
+      const size_t t = i / perTarget;
+      mesh.vertices = o.holdStatic ? holdStatic(base[t], base[t] + (mesh.vertices - own[t]), w)
+                                   : Mat<float>(base[t] + (mesh.vertices - own[t]));
+    });
   }
   std::fprintf(stderr, "retarget: %zu frames onto %zu targets\n", frameCodes.size(), targets);
 }
@@ -421,6 +437,83 @@ void runCodeDistribution(const CodeDistributionOptions& o) {
   const std::string out = o.out.empty() ? o.model : o.out;
   io::saveModel(out, m);
   std::fprintf(stderr, "code-distribution: the Gaussian of %zu codes -> %s\n", n, out.c_str());
+}
+
+void runExpressionSupport(const ExpressionSupportOptions& o) {
+  io::Model m = io::loadModel(o.model);
+  if (!m.config().disentangled())
+    throw ValueError(o.model + ": expression-support needs a disentangled model (train --disentangle)");
+  const io::Manifest man = io::readManifest(o.manifest);
+  if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
+    throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
+  std::map<std::string, std::vector<const io::ManifestScan*>> bySubject;
+  for (const io::ManifestScan& s : man.scans)
+    if (o.split == "all" || s.split == o.split) {
+      if (s.subject.empty())
+        throw ValueError(o.manifest + ": " + s.path + " has no subject (the support compares a subject's own scans)");
+      bySubject[s.subject].push_back(&s);
+    }
+  std::vector<std::vector<const io::ManifestScan*>> groups;
+  std::vector<size_t> sizes;
+  size_t scans = 0;
+  for (auto& [subject, own] : bySubject) {
+    groups.push_back(own);
+    sizes.push_back(own.size());
+    if (own.size() > 1) scans += own.size();
+  }
+  const double toModel = millimetresPerUnit(man.units) / millimetresPerUnit(m.config().units);
+  const Index V = m.canonical.vertices.rows();
+  Progress progress("expression-support");
+  size_t done = 0;
+  m.expressionSupport = expressionSupport(
+      sizes,
+      [&](size_t g, size_t k) {
+        const io::ManifestScan& s = *groups[g][k];
+        io::Mesh mesh = io::readMesh(s.resolved);
+        if (mesh.vertices.rows() != V)
+          throw ShapeError(s.resolved + ": " + std::to_string(mesh.vertices.rows()) +
+                           " vertices, the model's canonical has " + std::to_string(V));
+        if (!mesh.vertices.allFinite()) throw ValueError(s.resolved + ": NaN or infinite vertex positions");
+        ++done;
+        progress.line(done == scans, "%zu / %zu scans read", done, scans);
+        return Mat<float>(mesh.vertices * float(toModel));
+      },
+      V, o.manifest);
+  progress.done();
+  if (m.expressionSupport.empty())
+    throw ValueError(o.manifest + ": no subject has two scans in split '" + o.split + "'");
+  const Eigen::Map<const Eigen::VectorXf> s(m.expressionSupport.data(), V);
+  const double threshold = defaultStaticThreshold(m);
+  const long held = long((s.array() < float(threshold)).count());
+  const std::string out = o.out.empty() ? o.model : o.out;
+  io::saveModel(out, m);
+  if (!o.map.empty()) {  // the weight that --hold-static gives each vertex, blue (held) to red (free)
+    const Eigen::VectorXf w = holdWeights(m, m.canonical.vertices, &m.canonical.faces, threshold, out);
+    const std::vector<float> values(w.data(), w.data() + w.size());
+    const std::vector<uint8_t> rgb = errorColours(values, 1.0);
+    io::writePly(o.map + ".ply", m.canonical, &rgb);
+    ColourBar bar;
+    bar.max = 1;
+    bar.units = "w";
+    bar.missKey = false;
+    char what[160];
+    std::snprintf(what, sizeof what, "--hold-static weight min(1, support / %.4g %s): 0 held, 1 free", threshold,
+                  m.config().units.c_str());
+    const Image front = renderErrorMap(m.canonical, rgb, 1024, 768, bar);
+    io::writePng(o.map + ".png", front.width, front.height, front.rgb, {{"Title", what}, {"Comment", "front"}});
+    io::Mesh turned = m.canonical;  // half a turn about y: the back of the head
+    turned.vertices.col(0) *= -1.0f;
+    turned.vertices.col(2) *= -1.0f;
+    const Image back = renderErrorMap(turned, rgb, 1024, 768, bar);
+    io::writePng(o.map + ".back.png", back.width, back.height, back.rgb, {{"Title", what}, {"Comment", "back"}});
+    std::fprintf(stderr, "expression-support: %s -> %s.ply, %s.png, %s.back.png\n", what, o.map.c_str(),
+                 o.map.c_str(), o.map.c_str());
+  }
+  std::fprintf(stderr,
+               "expression-support: %zu subjects, %zu scans; %ld of %ld vertices move less than %.4g %s (held by "
+               "--hold-static), the most %.4g %s -> %s\n",
+               bySubject.size(), scans, held, long(V), threshold, m.config().units.c_str(), double(s.maxCoeff()),
+               m.config().units.c_str(), out.c_str());
 }
 
 namespace {

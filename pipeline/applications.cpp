@@ -13,6 +13,7 @@
 #include <sstream>
 
 #include "io/atomic_file.h"
+#include "io/embree/scene.h"
 #include "model/errors.h"
 #include "pipeline/step_graph.h"
 #include "pipeline/surface_samples.h"
@@ -507,6 +508,81 @@ void decodeBatch(const Parameters<float>& params, const std::vector<DecoderCodes
       {[&](const size_t& n) {
         if (o.progress) o.progress(n, codes.size());
       }});
+}
+
+// ---------------------------------------------------------------- expression support
+
+std::vector<float> expressionSupport(const std::vector<size_t>& groupSizes,
+                                     const std::function<Mat<float>(size_t, size_t)>& scan, Index vertices,
+                                     const std::string& what) {
+  std::vector<float> support(size_t(vertices), 0.0f);
+  bool any = false;
+  Mat<float> lo, hi;
+  for (size_t g = 0; g < groupSizes.size(); ++g) {
+    if (groupSizes[g] < 2) continue;
+    any = true;
+    for (size_t k = 0; k < groupSizes[g]; ++k) {
+      const Mat<float> x = scan(g, k);
+      if (x.rows() != vertices || x.cols() != 3)
+        throw ShapeError(what + ": a scan of " + std::to_string(x.rows()) + " vertices, expected " +
+                         std::to_string(vertices));
+      if (!x.allFinite()) throw ValueError(what + ": a scan holds NaN or infinite values");
+      if (k == 0) {
+        lo = x;
+        hi = x;
+      } else {
+        lo = lo.cwiseMin(x);
+        hi = hi.cwiseMax(x);
+      }
+    }
+    const Eigen::VectorXf extent = (hi - lo).rowwise().norm();
+    for (Index v = 0; v < vertices; ++v) support[size_t(v)] = std::max(support[size_t(v)], extent[v]);
+  }
+  if (!any) support.clear();
+  return support;
+}
+
+double defaultStaticThreshold(const io::Model& model) { return 1e-3 * model.config().positionScale; }
+
+Eigen::VectorXf holdWeights(const io::Model& model, const Mat<float>& points, const io::Faces* faces, double threshold,
+                            const std::string& modelPath) {
+  if (model.expressionSupport.empty())
+    throw ValueError(modelPath +
+                     ": the model has no expression support (train --disentangle writes one; for an older model "
+                     "run expression-support)");
+  if (!(threshold > 0) || !std::isfinite(threshold)) throw ValueError("--static-threshold must be positive");
+  const Mat<float>& C = model.canonical.vertices;
+  const Eigen::Map<const Eigen::VectorXf> s(model.expressionSupport.data(), Index(model.expressionSupport.size()));
+  Eigen::VectorXf at(points.rows());
+  const double extent = (C.colwise().maxCoeff() - C.colwise().minCoeff()).cwiseAbs().maxCoeff();
+  const bool sameTopology = points.rows() == C.rows() && faces && faces->rows() == model.canonical.faces.rows() &&
+                            *faces == model.canonical.faces;
+  if (points.rows() == C.rows() &&
+      (sameTopology || (points - C).cwiseAbs().maxCoeff() <= 1e-5 * std::max(extent, 1.0))) {
+    at = s;  // the canonical topology: vertex by vertex
+  } else {
+    io::embree::Device device;
+    const io::embree::TriangleScene scene(device, C, model.canonical.faces);
+    const float limit = float(0.1 * model.config().positionScale);
+    const std::vector<io::embree::ClosestPoint> hits = scene.closest(points, limit);
+    for (Index i = 0; i < points.rows(); ++i) {
+      const io::embree::ClosestPoint& h = hits[size_t(i)];
+      if (h.face < 0)
+        throw ValueError(modelPath + ": decoded point " + std::to_string(i) + " is farther than " +
+                         std::to_string(limit) + " " + model.config().units +
+                         " from the canonical surface (is the topology in canonical space?)");
+      const auto f = model.canonical.faces.row(h.face);
+      at[i] = h.bary[0] * s[f[0]] + h.bary[1] * s[f[1]] + h.bary[2] * s[f[2]];
+    }
+  }
+  return (at / float(threshold)).cwiseMin(1.0f).cwiseMax(0.0f);
+}
+
+Mat<float> holdStatic(const Mat<float>& reference, const Mat<float>& changed, const Eigen::VectorXf& weights) {
+  if (reference.rows() != changed.rows() || reference.rows() != weights.size() || reference.cols() != changed.cols())
+    throw ShapeError("holdStatic: " + std::to_string(reference.rows()) + ", " + std::to_string(changed.rows()) +
+                     " and " + std::to_string(weights.size()) + " rows");
+  return reference + Mat<float>((changed - reference).array().colwise() * weights.array());
 }
 
 }  // namespace st::pipeline

@@ -157,6 +157,35 @@ void decodeBatch(const Parameters<float>& params, const std::vector<DecoderCodes
                  const io::Mesh& topology, const std::function<void(size_t, const io::Mesh&)>& write,
                  const BatchOptions& options);
 
+// ---------------------------------------------------------------- expression support
+
+/// Per vertex (V), the largest extent over the groups (a subject's scans each)
+/// of the box that holds the group's positions there: zero where no group's
+/// scans differ. `scan(g, k)` returns the k-th scan of group g, V x 3 (offsets
+/// or positions: only differences count). Groups of fewer than two scans add
+/// nothing. Returns an empty vector when no group has two scans.
+/// ShapeError naming `what` when a scan has another size; ValueError on NaN.
+std::vector<float> expressionSupport(const std::vector<size_t>& groupSizes,
+                                     const std::function<Mat<float>(size_t, size_t)>& scan, Index vertices,
+                                     const std::string& what);
+
+/// The default threshold for holdWeights: 1e-3 of the model's position_scale.
+double defaultStaticThreshold(const io::Model& model);
+
+/// How far an expression change may move each of `points` (N x 3 canonical
+/// positions): min(1, support / threshold), 0 where no training subject's
+/// expression moved the surface. Points of the canonical topology (`faces`
+/// given and equal to the canonical's, or the points are the canonical
+/// vertices) take their vertex's support as stored; any other points that of
+/// their closest canonical-surface point, interpolated barycentrically.
+/// ValueError naming the model when it has no expression support, or a point
+/// lies farther than 10 % of position_scale from the canonical surface.
+Eigen::VectorXf holdWeights(const io::Model& model, const Mat<float>& points, const io::Faces* faces, double threshold,
+                            const std::string& modelPath);
+
+/// reference + weights * (changed - reference), row by row: the change held to the expression support.
+Mat<float> holdStatic(const Mat<float>& reference, const Mat<float>& changed, const Eigen::VectorXf& weights);
+
 /// A code name usable as a file name: non-empty, no '/', '\\', NUL, not "." or "..". ValueError naming `what`.
 void checkOutputName(const std::string& name, const std::string& what);
 

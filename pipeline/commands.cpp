@@ -197,6 +197,9 @@ void runDecode(const DecodeOptions& o) {
   io::Mesh topo = readMesh(o.topology);
   const ChunkOptions opt = chunkOptions(o.chunk, o.memoryBudgetMiB);
   DecoderCodes<float> codes = decodeCodes(o, m, topo.vertices.rows());
+  if (o.holdStatic && o.blendweights.empty())
+    throw ValueError("--hold-static holds what --blendweights changes; give --blendweights");
+  const DecoderCodes<float> asGiven = codes;  // --hold-static: the codes with their own expression
   if (!o.blendweights.empty()) {  // every code keeps its identity part and takes this expression
     const std::vector<float> e = io::readBlendweights(o.blendweights, m.expressionNames);
     const RowVec<float> x =
@@ -210,8 +213,17 @@ void runDecode(const DecodeOptions& o) {
       throw ShapeError(o.reference + ": " + std::to_string(reference->vertices.rows()) +
                        " vertices, the topology has " + std::to_string(topo.vertices.rows()));
   }
+  // --hold-static's weights, on the whole topology (its vertices match the canonical's when its faces do)
+  const double threshold = o.staticThreshold > 0 ? o.staticThreshold : defaultStaticThreshold(m);
+  Eigen::VectorXf w = o.holdStatic ? holdWeights(m, topo.vertices, &topo.faces, threshold, o.model) : Eigen::VectorXf();
   if (!o.mask.empty()) {  // decode a subset: the kept vertices (and their per-vertex codes) only
     const std::vector<char> keep = readVertexMask(o.mask, topo.vertices.rows());
+    if (w.size()) {
+      Eigen::VectorXf sub(std::count(keep.begin(), keep.end(), char(1)));
+      for (size_t i = 0, j = 0; i < keep.size(); ++i)
+        if (keep[i]) sub[Index(j++)] = w[Index(i)];
+      w = sub;
+    }
     if (!codes.tokenCode.empty()) {
       std::vector<int32_t> sub;
       for (size_t i = 0; i < keep.size(); ++i)
@@ -222,9 +234,20 @@ void runDecode(const DecodeOptions& o) {
     topo = subMesh(topo, keep);
   }
   const auto t0 = Clock::now();
-  const Mat<float> off = o.contextSize > 0
-                             ? decodeInGroups(m.params, codes, topo.vertices, o.contextSize, uint64_t(o.contextSeed), opt)
-                             : decode(m.params, codes, topo.vertices, opt);
+  auto decodeWith = [&](const DecoderCodes<float>& c) {
+    return o.contextSize > 0 ? decodeInGroups(m.params, c, topo.vertices, o.contextSize, uint64_t(o.contextSeed), opt)
+                             : decode(m.params, c, topo.vertices, opt);
+  };
+  Mat<float> off = decodeWith(codes);
+  if (o.holdStatic) {  // the change from the codes' own expression, held to the expression support
+    DecoderCodes<float> own = asGiven;
+    own.tokenCode = codes.tokenCode;  // the same points (after --mask) select the same table rows
+    off = holdStatic(decodeWith(own), off, w);
+    std::fprintf(stderr,
+                 "decode: --hold-static: %ld of %ld points move less than %.4g %s in the training scans: their "
+                 "change is scaled down, to nothing where no expression moved them\n",
+                 long((w.array() < 1.0f).count()), long(w.size()), threshold, m.config().units.c_str());
+  }
   const double secs = secondsSince(t0);
   if (!off.allFinite()) throw ValueError(o.model + ": the decoder produced non-finite offsets");
   io::Mesh out = topo;

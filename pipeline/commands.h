@@ -28,6 +28,8 @@ void runEncode(const EncodeOptions& o);
 struct DecodeOptions {
   std::string model, code, topology, out, blendweights, reference;
   std::string mask;                  ///< decode only these vertices (the faces among them are kept)
+  bool holdStatic = false;           ///< --blendweights: the change held to the model's expression support
+  double staticThreshold = 0;        ///< support at which a point moves freely (<= 0: the model's default)
   std::string localCode, localMask;  ///< a second code for the vertices of localMask
   std::string regions;               ///< per-region codes: CODE.json holds one code per region name
   bool perVertex = false;            ///< CODE.json holds one code per vertex ("0", "1", ...)
@@ -87,6 +89,8 @@ struct RetargetOptions {
   /// The targets' scans (comma-separated, one per target, in the topology's vertex order): each output is the
   /// scan plus the decoded change from the target code's own expression to the frame's.
   std::string scans;
+  bool holdStatic = false;     ///< the change from each target's own expression held to the expression support
+  double staticThreshold = 0;  ///< <= 0: the model's default
   BatchOutput output;
 };
 void runRetarget(const RetargetOptions& o);
@@ -108,6 +112,14 @@ struct CodeDistributionOptions {
   long limit = 1024;
 };
 void runCodeDistribution(const CodeDistributionOptions& o);
+
+struct ExpressionSupportOptions {
+  std::string model, manifest, split = "train", out;
+  std::string map;  ///< PREFIX.ply / PREFIX.png: --hold-static's weight on the canonical, as a picture
+};
+/// Stores where a manifest's subjects' expressions move the canonical topology in a disentangled
+/// model (io::Model::expressionSupport; train --disentangle does this itself from its store).
+void runExpressionSupport(const ExpressionSupportOptions& o);
 
 struct ExportOffsetsOptions {
   std::string model, code, uvMesh, out, compression = "zip";

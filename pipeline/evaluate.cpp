@@ -451,7 +451,15 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   Workspace<float> ws;
   const EncoderSelection all;
   const int Cid = m.config().identityCodeSize;
-  std::vector<float> errors, transferErrors;
+  std::vector<float> errors, transferErrors, heldErrors;
+  // --hold-static's weights at the canonical vertices, when the model has an expression support
+  const double threshold = o.staticThreshold > 0 ? o.staticThreshold : defaultStaticThreshold(m);
+  if (o.staticThreshold > 0 && m.expressionSupport.empty())
+    throw ValueError(o.model + ": --static-threshold: the model has no expression support (expression-support adds one)");
+  const Eigen::VectorXf holdW = m.expressionSupport.empty()
+                                    ? Eigen::VectorXf()
+                                    : holdWeights(m, m.canonical.vertices, &m.canonical.faces, threshold, o.model);
+  double heldStaticSum = 0, heldTransferSum = 0;
   const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
   double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0, transferEncodedSum = 0, poolSum = 0;
   auto readScan = [&](const io::ManifestScan& s) {  // in model units
@@ -529,6 +537,14 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
         shift += (swapped.row(v) - kept.row(v)).cast<double>();
       }
     if (stillCount > 0) shiftSum += (shift / stillCount).norm() * modelMm;
+    if (holdW.size()) {
+      const Mat<float> held = holdStatic(kept, swapped, holdW);
+      const Eigen::VectorXf eh = (held - truth).rowwise().norm() * float(modelMm);
+      heldErrors.insert(heldErrors.end(), eh.data(), eh.data() + eh.size());
+      heldTransferSum += double((mesh.vertices + (held - kept) - truth).rowwise().norm().mean()) * modelMm;
+      for (Index v = 0; v < V; ++v)
+        if (still[size_t(v)]) heldStaticSum += double((held.row(v) - kept.row(v)).norm()) * modelMm;
+    }
   }
   SwapResult r;
   r.pairs = scans.size();
@@ -542,6 +558,12 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   };
   summarise(errors, r.meanMm, r.medianMm, r.p95Mm);
   summarise(transferErrors, r.transferMeanMm, r.transferMedianMm, r.transferP95Mm);
+  if (holdW.size()) {
+    r.held = true;
+    summarise(heldErrors, r.heldMeanMm, r.heldMedianMm, r.heldP95Mm);
+    r.heldStaticMoveMm = stillCount > 0 ? heldStaticSum / (stillCount * double(scans.size())) : 0;
+    r.heldTransferMeanMm = heldTransferSum / double(scans.size());
+  }
   r.staticVertices = size_t(stillCount);
   r.staticMoveMm = stillCount > 0 ? staticSum / (stillCount * double(scans.size())) : 0;
   r.staticShiftMm = shiftSum / double(scans.size());
@@ -572,6 +594,12 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
               "common translation: %.4f mm)\n",
               r.staticVertices, r.staticMoveMm, r.staticShiftMm);
+  if (r.held)
+    std::printf("evaluate: held to the model's expression support (--hold-static, threshold %.4g %s): swap mean "
+                "%.4f mm, median %.4f mm, p95 %.4f mm; transfer onto A's scan %.4f mm; the static vertices moved "
+                "%.4f mm\n",
+                threshold, m.config().units.c_str(), r.heldMeanMm, r.heldMedianMm, r.heldP95Mm,
+                r.heldTransferMeanMm, r.heldStaticMoveMm);
   if (!o.json.empty()) {
     nlohmann::json j{{"model", o.model},
                      {"manifest", o.manifest},
@@ -592,6 +620,14 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                      {"change_mean_mm", r.changeMeanMm},
                      {"fit_iterations", o.fitIterations}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
+    if (r.held) {
+      j["held_swap_mean_mm"] = r.heldMeanMm;
+      j["held_swap_median_mm"] = r.heldMedianMm;
+      j["held_swap_p95_mm"] = r.heldP95Mm;
+      j["held_static_move_mm"] = r.heldStaticMoveMm;
+      j["held_transfer_mean_mm"] = r.heldTransferMeanMm;
+      j["static_threshold"] = threshold;
+    }
     const std::string text = j.dump(1) + "\n";
     io::AtomicFile f(o.json);
     f.write(text.data(), text.size());

@@ -51,6 +51,7 @@ struct EvaluateOptions {
   /// --swap-expressions: A's identity is the mean of the encoder's identity parts
   /// over every scan of A's subject in the split, as training pools a subject's scans.
   bool poolIdentity = false;
+  double staticThreshold = 0;  ///< --swap-expressions' held scores (<= 0: the model's default)
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)
 };
 
@@ -86,6 +87,10 @@ struct SwapResult {
   double pooledScans = 1;  ///< the mean number of scans A's identity is pooled over (1 without --pool-identity)
   double changeMeanMm = 0;  ///< mean |generator (identity A, expression B) - A's scan|: how far the swap must move
   double fitSecondsPerScan = 0;   ///< with --fit
+  /// With the model's expression support (decode --hold-static at the default threshold): the swap as
+  /// own + w (swap - own), its static vertices' movement and the transfer onto A's scan, A + w (swap - own)
+  bool held = false;
+  double heldMeanMm = 0, heldMedianMm = 0, heldP95Mm = 0, heldStaticMoveMm = 0, heldTransferMeanMm = 0;
 };
 SwapResult runExpressionSwap(const EvaluateOptions& options);
 

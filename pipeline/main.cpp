@@ -6,6 +6,7 @@
 #include <cerrno>
 #include <csignal>
 #include <cstdio>
+#include <cmath>
 #include <cstdlib>
 #include <functional>
 #include <map>
@@ -80,6 +81,17 @@ std::string get(const std::map<std::string, std::string>& a, const std::string& 
   return it == a.end() ? std::string() : it->second;
 }
 
+/// --hold-static and --static-threshold (decode, retarget): a threshold is positive and needs the flag.
+void holdStaticOptions(const std::map<std::string, std::string>& a, bool& hold, double& threshold) {
+  hold = a.count("--hold-static") > 0;
+  threshold = 0;
+  if (!a.count("--static-threshold")) return;
+  if (!hold) throw UsageError("--static-threshold is for --hold-static");
+  threshold = toDouble(a, "--static-threshold", 0);
+  if (!(threshold > 0) || !std::isfinite(threshold))
+    throw UsageError("--static-threshold: must be positive, not '" + get(a, "--static-threshold") + "'");
+}
+
 std::vector<Command> commands() {
   std::vector<Command> c;
   c.push_back({"init",
@@ -136,7 +148,8 @@ std::vector<Command> commands() {
   c.push_back({"decode",
                "shape code -> mesh on any topology",
                "decode --model M --code CODE.json --topology MESH --out OUT.ply [--mask IDS.txt] [--context-size N] "
-               "[--local-code B.json --local-mask IDS.txt | --regions R.json | --per-vertex] [--reference MESH]",
+               "[--local-code B.json --local-mask IDS.txt | --regions R.json | --per-vertex] [--blendweights W.json "
+               "[--hold-static]] [--reference MESH]",
                {{"--model", "M", "model file", true},
                 {"--code", "CODE.json", "code file ({\"code\": [...]}; per region / vertex: {\"codes\": {...}})", true},
                 {"--topology", "MESH", "its vertices are the canonical positions to decode; its faces are kept", true},
@@ -156,9 +169,17 @@ std::vector<Command> commands() {
                 {"--memory-budget", "MIB",
                  "keep block inputs in memory up to this size, else recompute them (default 512)", false},
                 {"--blendweights", "W.json", "expression blend weights (disentangled models only)", false},
+                {"--hold-static", "",
+                 "with --blendweights: scale the change from the code's own expression by the model's expression "
+                 "support, so what no training expression moved stays where it was",
+                 false},
+                {"--static-threshold", "T",
+                 "--hold-static: support (model units) from which a point moves freely (default 1e-3 position_scale)",
+                 false},
                 {"--reference", "MESH", "print the per-vertex error against this mesh (same vertex count)", false}},
                [](const auto& a) {
                  pipeline::DecodeOptions o;
+                 holdStaticOptions(a, o.holdStatic, o.staticThreshold);
                  o.model = get(a, "--model");
                  o.code = get(a, "--code");
                  o.topology = get(a, "--topology");
@@ -275,7 +296,7 @@ std::vector<Command> commands() {
   c.push_back({"retarget",
                "a performance onto other identities (disentangled models): every target x frame decoded",
                "retarget --model M (--frames F.json | --source-codes C.json) --targets A.json,B.json --topology MESH "
-               "--out-dir DIR [--scans A.ply,B.ply]",
+               "--out-dir DIR [--scans A.ply,B.ply] [--hold-static [--static-threshold T]]",
                {{"--model", "M", "a disentangled model (train --disentangle)", true},
                 {"--frames", "F.json", "{\"frames\": {\"name\": {\"blendshape\": weight, ...}, ...}}", false},
                 {"--source-codes", "C.json", "... or the source actor's encoded frames ({\"codes\": {name: [...]}})",
@@ -287,11 +308,19 @@ std::vector<Command> commands() {
                  "the targets' scans (one per target, the topology's vertex order): write each scan plus the decoded "
                  "change from the target code's expression to the frame's",
                  false},
+                {"--hold-static", "",
+                 "scale the change from each target's own expression by the model's expression support, so what no "
+                 "training expression moved stays where it was",
+                 false},
+                {"--static-threshold", "T",
+                 "--hold-static: support (model units) from which a point moves freely (default 1e-3 position_scale)",
+                 false},
                 {"--format", "EXT", "ply (default) or obj", false},
                 {"--in-flight", "N", "meshes decoded at once (default: the thread count)", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
                  pipeline::RetargetOptions o;
+                 holdStaticOptions(a, o.holdStatic, o.staticThreshold);
                  o.model = get(a, "--model");
                  o.frames = get(a, "--frames");
                  o.sourceCodes = get(a, "--source-codes");
@@ -358,6 +387,27 @@ std::vector<Command> commands() {
                  o.limit = toLong(a, "--limit", 1024);
                  o.out = get(a, "--out");
                  pipeline::runCodeDistribution(o);
+               }});
+  c.push_back({"expression-support",
+               "store where a manifest's subjects' expressions move the surface in a disentangled model (for "
+               "--hold-static; train --disentangle does this itself)",
+               "expression-support --model M --manifest F [--split NAME] [--out M2] [--map PREFIX]",
+               {{"--model", "M", "a disentangled model file", true},
+                {"--manifest", "F", "scans with subjects, in the canonical topology (two or more per subject)", true},
+                {"--split", "NAME", "train (default), val, test or all", false},
+                {"--out", "M2", "write the model here (default: replace M)", false},
+                {"--map", "PREFIX",
+                 "also write --hold-static's weight per vertex as PREFIX.ply (coloured canonical), PREFIX.png (front) and "
+                 "PREFIX.back.png",
+                 false}},
+               [](const auto& a) {
+                 pipeline::ExpressionSupportOptions o;
+                 o.model = get(a, "--model");
+                 o.manifest = get(a, "--manifest");
+                 if (a.count("--split")) o.split = get(a, "--split");
+                 o.out = get(a, "--out");
+                 o.map = get(a, "--map");
+                 pipeline::runExpressionSupport(o);
                }});
   c.push_back({"export-offsets",
                "decoded offsets rasterised over a UV layout as displacement EXRs (PREFIX.<udim>.exr, no rays)",
@@ -627,6 +677,10 @@ std::vector<Command> commands() {
                                            "of another subject's vs the generator's mesh", false},
                 {"--pool-identity", "", "--swap-expressions: A's identity pooled (averaged) over all its subject's "
                                         "scans in the split, as training pools them", false},
+                {"--static-threshold", "T",
+                 "--swap-expressions: the threshold of the held scores (as decode --hold-static's; default 1e-3 "
+                 "position_scale)",
+                 false},
                 {"--face-model", "F", "the generator for --swap-expressions (default: the bundled ICT model)", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
@@ -657,6 +711,13 @@ std::vector<Command> commands() {
                  o.faceModel = get(a, "--face-model");
                  if (o.poolIdentity && !o.swapExpressions)
                    throw ValueError("--pool-identity goes with --swap-expressions");
+                 if (a.count("--static-threshold")) {
+                   if (!o.swapExpressions) throw ValueError("--static-threshold goes with --swap-expressions");
+                   o.staticThreshold = toDouble(a, "--static-threshold", 0);
+                   if (!(o.staticThreshold > 0) || !std::isfinite(o.staticThreshold))
+                     throw UsageError("--static-threshold: must be positive, not '" + get(a, "--static-threshold") +
+                                      "'");
+                 }
                  if (o.swapExpressions)
                    pipeline::runExpressionSwap(o);
                  else

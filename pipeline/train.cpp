@@ -1312,6 +1312,26 @@ TrainResult Trainer::run() {
       std::fprintf(stderr, "train: code distribution of %ld training scans for `sample` (%.1f s)\n",
                    model_.codeDistribution->count, seconds(t0));
   }
+  if (o_.disentangle) {  // where the training subjects' expressions move the canonical topology
+    const auto t0 = Clock::now();
+    const io::StoreTopology& main = store_.topologies()[0];
+    std::vector<std::vector<size_t>> groups;
+    for (const std::vector<size_t>& own : subjects_) {
+      groups.emplace_back();
+      for (size_t scan : own)
+        if (store_.scans()[scan].topology == 0) groups.back().push_back(scan);
+    }
+    std::vector<size_t> sizes;
+    for (const auto& g : groups) sizes.push_back(g.size());
+    const std::vector<float> rows = expressionSupport(
+        sizes, [&](size_t g, size_t k) { return store_.offsets(groups[g][k], 0, main.vertices); }, main.vertices,
+        store_.dir());
+    model_.expressionSupport.assign(rows.size(), 0.0f);
+    for (size_t r = 0; r < rows.size(); ++r) model_.expressionSupport[size_t(main.permutation[r])] = rows[r];
+    if (!o_.quiet)
+      std::fprintf(stderr, "train: expression support of %zu subjects' scans for --hold-static (%.1f s)%s\n",
+                   groups.size(), seconds(t0), rows.empty() ? ": none, no subject has two scans" : "");
+  }
   io::saveModel(o_.out, model_);
   // The curves, as a picture beside the model.
   std::vector<double> steps, losses, vsteps, vals;

@@ -5,6 +5,7 @@
 #include <tbb/global_control.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
@@ -15,6 +16,7 @@
 #include "io/mesh_io.h"
 #include "io/model_file.h"
 #include "model/errors.h"
+#include "model/init.h"
 #include "pipeline/applications.h"
 #include "pipeline/prepare.h"
 #include "pipeline/train.h"
@@ -499,6 +501,119 @@ TEST_F(Applications, SubMeshKeepsTheFacesInsideAndReindexes) {
   EXPECT_EQ(s.vertices.row(0), m.vertices.row(1));
   ASSERT_EQ(s.faces.rows(), 2);
   EXPECT_EQ(s.faces.row(0), (Eigen::Matrix<int32_t, 1, 3>() << 0, 2, 3).finished());
+}
+
+// ---------------------------------------------------------------- expression support and --hold-static
+
+/// The fixture's model with a disentangled config (fresh weights): the canonical surface is what counts here.
+io::Model disentangledLike(const io::Model& plain) {
+  ModelConfig c = plain.config();
+  c.identityCodeSize = c.codeSize / 2;
+  c.expressionInputs = 2;
+  io::Model m;
+  m.params = initializeParameters(std::make_shared<const ParameterLayout>(c), 3);
+  m.canonical = plain.canonical;
+  m.expressionNames = {"a", "b"};
+  return m;
+}
+
+TEST(ExpressionSupport, IsTheLargestBoxOfASubjectsScansPerVertex) {
+  // 3 vertices; subject 0: two scans, subject 1: three scans, subject 2: one scan (adds nothing)
+  std::vector<std::vector<Mat<float>>> groups(3);
+  auto scan = [](std::initializer_list<float> v) {
+    Mat<float> m(3, 3);
+    std::copy(v.begin(), v.end(), m.data());
+    return m;
+  };
+  groups[0] = {scan({0, 0, 0, 1, 1, 1, 5, 5, 5}), scan({0, 0, 0, 1, 1, 4, 5, 5, 5})};
+  groups[1] = {scan({9, 9, 9, 0, 0, 0, 2, 2, 2}), scan({9, 9, 9, 1, 0, 0, 2, 2, 2}),
+               scan({9, 9, 9, 0, 2, 0, 2, 2, 2})};
+  groups[2] = {scan({100, 0, 0, 0, 0, 0, 0, 0, 0})};
+  const std::vector<size_t> sizes{2, 3, 1};
+  const std::vector<float> s =
+      expressionSupport(sizes, [&](size_t g, size_t k) { return groups[g][k]; }, 3, "test");
+  ASSERT_EQ(s.size(), 3u);
+  EXPECT_EQ(s[0], 0.0f);                           // no subject's scans differ there
+  EXPECT_FLOAT_EQ(s[1], 3.0f);                     // subject 0's z range (subject 1's box: |(1, 2, 0)| = 2.24)
+  EXPECT_EQ(s[2], 0.0f);                           // subject 2's lone scan differs, but counts for nothing
+  // subject 1 alone: its box is [0, 1] x [0, 2] x [0, 0]
+  const std::vector<float> one =
+      expressionSupport({0, 3}, [&](size_t, size_t k) { return groups[1][k]; }, 3, "test");
+  EXPECT_FLOAT_EQ(one[1], std::sqrt(5.0f));
+  // no subject with two scans: no support; a scan of the wrong size or with NaN: errors naming the source
+  EXPECT_TRUE(expressionSupport({1, 1}, [&](size_t g, size_t) { return groups[2][g * 0]; }, 3, "t").empty());
+  expectThrowContaining<ShapeError>(
+      [&] { expressionSupport({2}, [&](size_t, size_t) { return Mat<float>(Mat<float>::Zero(2, 3)); }, 3, "src"); },
+      "src: a scan of 2 vertices, expected 3");
+  Mat<float> nan = groups[0][0];
+  nan(1, 1) = std::nanf("");
+  expectThrowContaining<ValueError>([&] { expressionSupport({2}, [&](size_t, size_t) { return nan; }, 3, "src"); },
+                                    "src: a scan holds NaN");
+}
+
+TEST_F(Applications, HoldWeightsFollowTheSupportOnAndBetweenTheCanonicalVertices) {
+  io::Model m = disentangledLike(model());
+  const Index V = m.canonical.vertices.rows();
+  m.expressionSupport.resize(size_t(V));
+  for (Index v = 0; v < V; ++v) m.expressionSupport[size_t(v)] = float(v % 7) * 0.1f;  // 0 .. 0.6
+  const double threshold = 0.4;
+  const Eigen::VectorXf w = holdWeights(m, m.canonical.vertices, nullptr, threshold, "m.st");
+  ASSERT_EQ(w.size(), V);
+  for (Index v = 0; v < V; v += 97)
+    EXPECT_NEAR(w[v], std::min(1.0, double(v % 7) * 0.1 / threshold), 1e-6) << "vertex " << v;
+  // the canonical topology elsewhere (a template's neutral, say): vertex by vertex, as its faces match
+  Mat<float> moved = m.canonical.vertices;
+  moved.col(0).array() += float(0.01 * m.config().positionScale);
+  EXPECT_EQ(holdWeights(m, moved, &m.canonical.faces, threshold, "m.st"), w);
+  // between the vertices (triangle centroids, another topology): the support interpolated, then the weight
+  const Index F = std::min<Index>(m.canonical.faces.rows(), 500);
+  Mat<float> centroids(F, 3);
+  Eigen::VectorXf expected(F);
+  for (Index f = 0; f < F; ++f) {
+    const auto t = m.canonical.faces.row(f);
+    centroids.row(f) = (m.canonical.vertices.row(t[0]) + m.canonical.vertices.row(t[1]) +
+                        m.canonical.vertices.row(t[2])) / 3.0f;
+    const double s = (m.expressionSupport[size_t(t[0])] + m.expressionSupport[size_t(t[1])] +
+                      m.expressionSupport[size_t(t[2])]) / 3.0;
+    expected[f] = float(std::min(1.0, s / threshold));
+  }
+  EXPECT_LT((holdWeights(m, centroids, nullptr, threshold, "m.st") - expected).cwiseAbs().maxCoeff(), 1e-4f);
+  // holdStatic: weight 0 gives the reference, 1 the change, between them the mix
+  const Mat<float> ref = Mat<float>::Random(3, 3), changed = Mat<float>::Random(3, 3);
+  const Mat<float> h = holdStatic(ref, changed, Eigen::Vector3f(0.0f, 1.0f, 0.25f));
+  EXPECT_EQ(h.row(0), ref.row(0));
+  EXPECT_EQ(h.row(1), changed.row(1));
+  EXPECT_LT((h.row(2) - (0.75f * ref.row(2) + 0.25f * changed.row(2))).cwiseAbs().maxCoeff(), 1e-6f);
+  // errors: no support, a point far from the canonical surface, a bad threshold
+  Mat<float> far = centroids.topRows(2);
+  far(1, 0) += float(m.config().positionScale);
+  expectThrowContaining<ValueError>([&] { holdWeights(m, far, nullptr, threshold, "m.st"); },
+                                    "m.st: decoded point 1 is farther than");
+  expectThrowContaining<ValueError>([&] { holdWeights(m, centroids, nullptr, 0.0, "m.st"); }, "must be positive");
+  m.expressionSupport.clear();
+  expectThrowContaining<ValueError>([&] { holdWeights(m, centroids, nullptr, threshold, "m.st"); },
+                                    "m.st: the model has no expression support");
+}
+
+TEST_F(Applications, TheModelFileKeepsTheExpressionSupportAndChecksIt) {
+  io::Model m = disentangledLike(model());
+  const Index V = m.canonical.vertices.rows();
+  m.expressionSupport.assign(size_t(V), 0.5f);
+  m.expressionSupport[3] = 0.0f;
+  const io::Model back = io::modelFromBytes(io::serializeSafetensors(io::modelToSafetensors(m)), "m.st");
+  EXPECT_EQ(back.expressionSupport, m.expressionSupport);
+  m.expressionSupport[3] = -1.0f;
+  expectThrowContaining<FormatError>(
+      [&] { io::modelFromBytes(io::serializeSafetensors(io::modelToSafetensors(m)), "m.st"); },
+      "m.st: tensor 'statistics.expression_support' holds a negative extent");
+  m.expressionSupport.pop_back();
+  expectThrowContaining<ShapeError>([&] { io::modelToSafetensors(m); }, "expression support values for");
+  // a plain model has none, and a file that gives it one is refused
+  io::SafetensorsFile f = io::modelToSafetensors(model());
+  std::vector<float> s(size_t(V), 1.0f);
+  f.add("statistics.expression_support", io::DType::F32, {V}, s.data());
+  expectThrowContaining<FormatError>([&] { io::modelFromBytes(io::serializeSafetensors(f), "p.st"); },
+                                     "p.st: tensor 'statistics.expression_support' belongs to disentangled models");
 }
 
 }  // namespace

@@ -292,6 +292,91 @@ expect_error "--scans: 2 scans for 1 targets" "$tmp/rt2" -- "$st" retarget --mod
 expect_error "triangle.ply: 3 vertices, the topology" "$tmp/rt3" -- "$st" retarget --model "$tmp/dis.safetensors" \
   --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rt3" \
   --scans "$root/tests/assets/triangle.ply"
+# the expression support: train --disentangle stores one (from its store), expression-support recomputes it from
+# the manifest's meshes; --hold-static scales each vertex's change by min(1, support / threshold)
+"$st" expression-support --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" \
+  --out "$tmp/dis_es.safetensors" --map "$tmp/esmap" 2>/dev/null && [ -s "$tmp/esmap.png" ] && [ -s "$tmp/esmap.back.png" ] &&
+  head -c 300 "$tmp/esmap.ply" | grep -aq "property uchar red" && ok || bad "expression-support"
+"$st" decode --model "$tmp/dis.safetensors" --code "$tmp/dis.json" --blendweights "$tmp/bw.json" --hold-static \
+  --topology "$tmp/ict/neutral.ply" --out "$tmp/dis_held.ply" 2>/dev/null &&
+  "$st" retarget --model "$tmp/dis.safetensors" --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" \
+    --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rth" --scans "$scan1" --hold-static 2>/dev/null &&
+  "$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+    --json "$tmp/swh.json" 2>/dev/null | grep -q "held to the model's expression support" &&
+  /usr/bin/python3 - "$tmp" "$scan1" <<'PY3' && ok || bad "--hold-static"
+import json, struct, sys
+t = sys.argv[1]
+def tensor(path, name):
+    d = open(path, 'rb').read()
+    n = struct.unpack('<Q', d[:8])[0]
+    h = json.loads(d[8:8 + n])
+    a, b = h[name]['data_offsets']
+    return struct.unpack('<%df' % ((b - a) // 4), d[8 + n + a:8 + n + b]), json.loads(h['__metadata__']['shape_transformer'])
+def verts(path):
+    d = open(path, 'rb').read()
+    e = d.index(b'end_header\n') + 11
+    n = int([l for l in d[:e].decode().splitlines() if l.startswith('element vertex')][0].split()[2])
+    v = struct.unpack('<%df' % (3 * n), d[e:e + 12 * n])
+    return [v[3 * i:3 * i + 3] for i in range(n)]
+s, cfg = tensor(t + '/dis.safetensors', 'statistics.expression_support')
+s2, _ = tensor(t + '/dis_es.safetensors', 'statistics.expression_support')
+assert max(abs(a - b) for a, b in zip(s, s2)) < 1e-3 and max(s) > 1, max(s)
+tau = 1e-3 * cfg['position_scale']
+w = [min(1.0, x / tau) for x in s]
+still = [i for i, x in enumerate(s) if x == 0]
+assert len(still) > 100 and any(x >= tau for x in s), len(still)
+own, bw, held = verts(t + '/dis_own.ply'), verts(t + '/dis.ply'), verts(t + '/dis_held.ply')
+for i in range(len(s)):
+    for k in range(3):
+        assert abs(held[i][k] - (own[i][k] + w[i] * (bw[i][k] - own[i][k]))) < 1e-3, (i, held[i], own[i], bw[i])
+assert max(abs(held[i][k] - own[i][k]) for i in still for k in range(3)) == 0
+assert max(abs(bw[i][k] - own[i][k]) for i in still for k in range(3)) > 1e-4
+# retarget --scans --hold-static: where nothing moves the scan stays, elsewhere it is the plain transfer
+scan, plain, rh = verts(sys.argv[2]), verts(t + '/rts/fitid_other.ply'), verts(t + '/rth/fitid_other.ply')
+assert max(abs(rh[i][k] - scan[i][k]) for i in still for k in range(3)) < 1e-5
+free = [i for i in range(len(s)) if w[i] == 1]
+assert len(free) > 100 and max(abs(rh[i][k] - plain[i][k]) for i in free for k in range(3)) < 1e-3
+j = json.load(open(t + '/swh.json'))
+assert j['static_move_mm'] > 1e-4 and j['held_static_move_mm'] < 1e-6 and j['held_swap_mean_mm'] > 0, j
+assert abs(j['static_threshold'] - tau) < 1e-9, j
+PY3
+/usr/bin/python3 - "$tmp/dis.safetensors" "$tmp/dis_nos.safetensors" <<'PY3'
+import json, struct, sys
+d = open(sys.argv[1], 'rb').read()
+n = struct.unpack('<Q', d[:8])[0]
+h = json.loads(d[8:8 + n])
+del h['statistics.expression_support']
+data, at = b'', 0
+for k in sorted((k for k in h if k != '__metadata__'), key=lambda k: h[k]['data_offsets'][0]):
+    a, b = h[k]['data_offsets']
+    data += d[8 + n + a:8 + n + b]
+    h[k]['data_offsets'] = [at, at + b - a]
+    at += b - a
+head = json.dumps(h).encode()
+head += b' ' * (-len(head) % 8)
+open(sys.argv[2], 'wb').write(struct.pack('<Q', len(head)) + head + data)
+PY3
+expect_error "has no expression support" "$tmp/hs1" -- "$st" decode --model "$tmp/dis_nos.safetensors" \
+  --code "$tmp/dis.json" --blendweights "$tmp/bw.json" --hold-static --topology "$tmp/ict/neutral.ply" \
+  --out "$tmp/hs1.ply"
+expect_error "--hold-static holds what --blendweights changes" "$tmp/hs2" -- "$st" decode \
+  --model "$tmp/dis.safetensors" --code "$tmp/dis.json" --hold-static --topology "$tmp/ict/neutral.ply" \
+  --out "$tmp/hs2.ply"
+expect_error "--static-threshold is for --hold-static" "$tmp/hs3" -- "$st" decode --model "$tmp/dis.safetensors" \
+  --code "$tmp/dis.json" --blendweights "$tmp/bw.json" --static-threshold 1 --topology "$tmp/ict/neutral.ply" \
+  --out "$tmp/hs3.ply"
+expect_error "--static-threshold: must be positive" "$tmp/hs4" -- "$st" retarget --model "$tmp/dis.safetensors" \
+  --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/hs4" \
+  --hold-static --static-threshold -1
+expect_error "--static-threshold goes with --swap-expressions" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --static-threshold 1
+expect_error "--static-threshold: the model has no expression support" "$tmp/hs7" -- "$st" evaluate \
+  --model "$tmp/dis_nos.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+  --static-threshold 1 --json "$tmp/hs7.json"
+expect_error "expression-support needs a disentangled model" "$tmp/hs5" -- "$st" expression-support \
+  --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --out "$tmp/hs5.safetensors"
+expect_error "no subject has two scans in split 'test'" "$tmp/hs6" -- "$st" expression-support \
+  --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split test --out "$tmp/hs6.safetensors"
 "$st" mask --mesh "$tmp/ict/neutral.ply" --keep "x>0" --out "$tmp/half.txt" 2>/dev/null
 "$st" interpolate --model "$tmp/dis.safetensors" --from "$tmp/dis.json" --to "$tmp/dis2.json" --steps 2 \
   --part expression --mask "$tmp/half.txt" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/ipm" 2>/dev/null &&

@@ -20,10 +20,13 @@
 
 #include "io/atomic_file.h"
 #include "io/dataset_store.h"
+#include "io/linear_model.h"
 #include "io/manifest.h"
+#include "io/mesh_io.h"
 #include "io/model_file.h"
 #include "io/ply.h"
 #include "model/errors.h"
+#include "pipeline/applications.h"
 #include "pipeline/evaluate.h"
 #include "pipeline/prepare.h"
 #include "pipeline/step_graph.h"
@@ -352,6 +355,39 @@ TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
     for (const auto& [name, value] : sc.blendweights) names.insert(name);
   EXPECT_EQ(m.expressionNames, std::vector<std::string>(names.begin(), names.end()));
   EXPECT_EQ(m.config().expressionInputs, int(names.size()));
+  // its expression support, from the store's offsets, is the one expressionSupport finds in the training
+  // meshes themselves (per subject, the box of its scans), and zero exactly where no blendshape of the
+  // generator moves a vertex
+  {
+    const Index V = m.canonical.vertices.rows();
+    ASSERT_EQ(m.expressionSupport.size(), size_t(V));
+    std::map<std::string, std::vector<Mat<float>>> bySubject;
+    for (const io::ManifestScan& sc : io::readManifest(dir_->file("ict/manifest.json")).scans)
+      if (sc.split == "train") bySubject[sc.subject].push_back(io::readMesh(sc.resolved).vertices);
+    std::vector<std::vector<Mat<float>>> groups;
+    std::vector<size_t> sizes;
+    for (auto& [subject, own] : bySubject) {
+      groups.push_back(own);
+      sizes.push_back(own.size());
+    }
+    const std::vector<float> fromMeshes =
+        expressionSupport(sizes, [&](size_t g, size_t k) { return groups[g][k]; }, V, "meshes");
+    ASSERT_EQ(fromMeshes.size(), size_t(V));
+    const io::LinearShapeModel face =
+        io::readLinearShapeModel(std::string(ST_SOURCE_DIR) + "/data/ict-face/ict-face-model.safetensors");
+    ASSERT_EQ(face.neutral.rows(), V);
+    long still = 0;
+    for (Index v = 0; v < V; ++v) {
+      EXPECT_NEAR(m.expressionSupport[size_t(v)], fromMeshes[size_t(v)], 1e-3f) << "vertex " << v;
+      const bool moves = (face.expression.middleCols(3 * v, 3).array() != 0.0f).any();
+      if (!moves) {
+        ++still;
+        EXPECT_LT(m.expressionSupport[size_t(v)], 1e-4f) << "vertex " << v;
+      }
+    }
+    EXPECT_GT(still, 100);
+    EXPECT_GT(*std::max_element(fromMeshes.begin(), fromMeshes.end()), 1.0f);  // mm: the expressions do move it
+  }
   // it learns (a quality check: skipped under the sanitizers, ST_TEST_QUICK, where it would take a minute)
   if (!st::test::quickTests()) {
     EXPECT_LT(runTrain(dis("long.safetensors", 120)).finalValMm, runTrain(dis("1.safetensors", 1)).finalValMm);
