@@ -9,6 +9,7 @@
 #include <functional>
 #include <map>
 #include <memory>
+#include <numeric>
 #include <nlohmann/json.hpp>
 #include <sstream>
 
@@ -298,7 +299,7 @@ void runRetarget(const RetargetOptions& o) {
   const ModelConfig& c = m.config();
   if (!c.disentangled()) throw ValueError(o.model + ": retarget needs a disentangled model (train --disentangle)");
   if (o.frames.empty() == o.sourceCodes.empty()) throw ValueError("give one of --frames and --source-codes");
-  const int C = c.codeSize, Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
+  const int C = c.codeSize, Ce = c.expressionCodeSize();
   // the performance: one expression code per frame
   std::vector<std::string> frameNames;
   std::vector<RowVec<float>> frameCodes;
@@ -323,30 +324,64 @@ void runRetarget(const RetargetOptions& o) {
       frameCodes.push_back(codeRow(n.values).tail(Ce));
     }
   }
+  // the targets: a code each ({"code": ...}), or one per vertex of the topology ({"codes": {"0": ..., ...}},
+  // as fit --per-vertex writes them); only their identity parts are used
+  const io::Mesh topo = io::readMesh(o.topology);
+  const Index V = topo.vertices.rows();
   std::vector<std::string> names;
-  std::vector<RowVec<float>> codes, targetCodes;
-  std::stringstream ss(o.targets);
+  std::vector<DecoderCodes<float>> codes, targetCodes;
+  std::vector<RowVec<float>> globalCodes;  // DIR/codes.json, when every target is one code
+  bool allGlobal = true;
   size_t targets = 0;
-  for (std::string t; std::getline(ss, t, ',');) {
-    const RowVec<float> target = codeRow(io::readCode(t, C));
-    targetCodes.push_back(target);
+  for (const std::string& t : commaList(o.targets)) {
+    nlohmann::json j;
+    try {
+      j = nlohmann::json::parse(io::readWholeFile(t));
+    } catch (const nlohmann::json::exception& e) {
+      throw FormatError(t + ": not valid JSON (" + std::string(e.what()) + ")");
+    }
+    DecoderCodes<float> target;
+    if (j.is_object() && j.contains("codes")) {  // per vertex
+      const std::vector<io::NamedCode> named = io::readCodes(t, C);
+      if (Index(named.size()) != V)
+        throw ShapeError(t + ": " + std::to_string(named.size()) + " codes; a per-vertex target needs one per vertex of " +
+                         o.topology + " (" + std::to_string(V) + ")");
+      Mat<float> table(V, C);
+      std::vector<char> seen(size_t(V), 0);
+      for (const io::NamedCode& n : named) {
+        char* endp = nullptr;
+        const long v = std::strtol(n.name.c_str(), &endp, 10);
+        if (n.name.empty() || *endp || v < 0 || v >= long(V) || seen[size_t(v)])
+          throw FormatError(t + ": code '" + n.name + "' is not a vertex index of " + o.topology +
+                            " (a per-vertex target names its codes \"0\" .. \"" + std::to_string(V - 1) + "\")");
+        seen[size_t(v)] = 1;
+        table.row(v) = codeRow(n.values);
+      }
+      target.tables.push_back(std::move(table));
+      target.tokenCode.resize(size_t(V));
+      std::iota(target.tokenCode.begin(), target.tokenCode.end(), int32_t(0));
+      allGlobal = false;
+    } else {
+      target = DecoderCodes<float>::global(codeRow(io::readCode(t, C)));
+    }
     const std::string stem = fs::path(t).stem().string();
     ++targets;
     for (size_t f = 0; f < frameCodes.size(); ++f) {
-      RowVec<float> z(C);
-      z.head(Cid) = target.head(Cid);
-      z.tail(Ce) = frameCodes[f];
+      DecoderCodes<float> z = target;
+      for (Mat<float>& table : z.tables) table.rightCols(Ce).rowwise() = frameCodes[f];
       names.push_back(stem + "_" + frameNames[f]);
-      codes.push_back(z);
+      if (z.tokenCode.empty()) globalCodes.push_back(z.tables[0].row(0));
+      codes.push_back(std::move(z));
     }
+    targetCodes.push_back(std::move(target));
   }
   if (!targets) throw ValueError("--targets: no target code given");
+  if (!allGlobal) globalCodes.clear();
   if (o.scans.empty() && !o.holdStatic) {
-    writeBatch(m, names, codes, o.topology, o.output, true, "retarget");
+    writeDecodes(m, names, codes, globalCodes, o.topology, o.output, "retarget");
   } else {
     // each output: base + w * (decode(frame) - decode(target's own code)), base the target's scan
     // (--scans) or its own decode, w the expression support's weights (--hold-static) or 1
-    const io::Mesh topo = io::readMesh(o.topology);
     std::vector<std::string> scanPaths;
     if (!o.scans.empty()) {
       scanPaths = commaList(o.scans);
@@ -360,20 +395,19 @@ void runRetarget(const RetargetOptions& o) {
                       o.staticThreshold > 0 ? o.staticThreshold : defaultStaticThreshold(m), o.model);
     std::vector<Mat<float>> own, base;  // each target's own decode, and what its change is added to
     for (size_t t = 0; t < targets; ++t) {
-      own.push_back(topo.vertices + decode(m.params, DecoderCodes<float>::global(targetCodes[t]), topo.vertices,
-                                           chunkOptions(o.output.chunk)));
+      own.push_back(topo.vertices + decode(m.params, targetCodes[t], topo.vertices, chunkOptions(o.output.chunk)));
       if (scanPaths.empty()) {
         base.push_back(own.back());
         continue;
       }
       const io::Mesh scan = io::readMesh(scanPaths[t]);
-      if (scan.vertices.rows() != topo.vertices.rows())
+      if (scan.vertices.rows() != V)
         throw ShapeError(scanPaths[t] + ": " + std::to_string(scan.vertices.rows()) + " vertices, the topology " +
-                         o.topology + " has " + std::to_string(topo.vertices.rows()));
+                         o.topology + " has " + std::to_string(V));
       base.push_back(scan.vertices);
     }
     const size_t perTarget = frameCodes.size();
-    writeBatch(m, names, codes, o.topology, o.output, true, "retarget", [&](size_t i, io::Mesh& mesh) {
+    writeDecodes(m, names, codes, globalCodes, o.topology, o.output, "retarget", [&](size_t i, io::Mesh& mesh) {
       const size_t t = i / perTarget;
       mesh.vertices = o.holdStatic ? holdStatic(base[t], base[t] + (mesh.vertices - own[t]), w)
                                    : Mat<float>(base[t] + (mesh.vertices - own[t]));

@@ -495,36 +495,40 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
       throw ValueError(a.resolved + ": the manifest's coefficients do not reproduce this scan with " + facePath);
     const PointSet in = selectEncoderInput(m, mesh.vertices, all, a.resolved);
     const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
-    RowVec<float> id = o.poolIdentity ? pooled.at(subjectOf(a)).first : RowVec<float>(z.head(Cid));
+    const RowVec<float> id0 = o.poolIdentity ? pooled.at(subjectOf(a)).first : RowVec<float>(z.head(Cid));
     poolSum += o.poolIdentity ? double(pooled.at(subjectOf(a)).second) : 1.0;
+    // A's codes with A's expression: one global code, or (--fit-per-vertex) one per vertex
+    DecoderCodes<float> codesA = DecoderCodes<float>::global(disentangledCode(m.params, id0, modelBlend(a)));
     if (o.fitIterations > 0) {  // refine the identity on A's vertices, A's expression held at its blend weights
       FitOptions fo;
       fo.iterations = o.fitIterations;
       fo.chunk = chunk;
       fo.fixedTail = m.config().codeSize - Cid;
-      const FitResult fit = fitCodes(m.params, disentangledCode(m.params, id, modelBlend(a)), m.canonical.vertices,
-                                     mesh.vertices - m.canonical.vertices, fo);
-      id = fit.codes.tables[0].row(0).head(Cid);
+      FitResult fit = fitCodes(m.params, codesA.tables[0].row(0), m.canonical.vertices,
+                               mesh.vertices - m.canonical.vertices, fo, nullptr, o.fitPerVertex);
+      codesA = std::move(fit.codes);
       fitSeconds += fit.seconds;
     }
+    // the same codes with another expression part
+    auto withExpression = [&](RowVec<float> expression) {
+      DecoderCodes<float> c = codesA;
+      for (Mat<float>& t : c.tables) t.rightCols(expression.size()).rowwise() = expression;
+      return c;
+    };
     const Mat<float> swapped =
-        m.canonical.vertices +
-        decode(m.params, DecoderCodes<float>::global(disentangledCode(m.params, id, modelBlend(b))),
-               m.canonical.vertices, chunk, &ws);
-    const Mat<float> kept =
-        m.canonical.vertices +
-        decode(m.params, DecoderCodes<float>::global(disentangledCode(m.params, id, modelBlend(a))),
-               m.canonical.vertices, chunk, &ws);
+        m.canonical.vertices + decode(m.params, withExpression(disentangledCode(m.params, id0, modelBlend(b)).tail(
+                                                    m.config().codeSize - Cid)),
+                                      m.canonical.vertices, chunk, &ws);
+    const Mat<float> kept = m.canonical.vertices + decode(m.params, codesA, m.canonical.vertices, chunk, &ws);
     const Mat<float> truth = face.evaluate(a.identityCoefficients, generatorBlend(b)) * float(toModel);
     const Eigen::VectorXf e = (swapped - truth).rowwise().norm() * float(modelMm);
     errors.insert(errors.end(), e.data(), e.data() + e.size());
     const Eigen::VectorXf et = (mesh.vertices + (swapped - kept) - truth).rowwise().norm() * float(modelMm);
     transferErrors.insert(transferErrors.end(), et.data(), et.data() + et.size());
     {  // A's weights unknown: its own decode from the encoder's expression estimate
-      RowVec<float> zk = z;
-      zk.head(Cid) = id;
-      const Mat<float> keptEncoded = m.canonical.vertices + decode(m.params, DecoderCodes<float>::global(zk),
-                                                                   m.canonical.vertices, chunk, &ws);
+      const Mat<float> keptEncoded =
+          m.canonical.vertices +
+          decode(m.params, withExpression(z.tail(m.config().codeSize - Cid)), m.canonical.vertices, chunk, &ws);
       transferEncodedSum +=
           double((mesh.vertices + (swapped - keptEncoded) - truth).rowwise().norm().mean()) * modelMm;
     }
@@ -575,7 +579,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   char pooledText[96];
   std::snprintf(pooledText, sizeof pooledText, "identity of A pooled over its subject's scans (%.1f on average)",
                 r.pooledScans);
-  const std::string fitted = "fitted to A (" + std::to_string(o.fitIterations) + " iterations)";
+  const std::string fitted = "fitted to A (" + std::to_string(o.fitIterations) + " iterations" +
+                             (o.fitPerVertex ? ", then per vertex" : "") + ")";
   const std::string how = o.poolIdentity ? std::string(pooledText) + (o.fitIterations > 0 ? ", then " + fitted : "")
                           : o.fitIterations > 0 ? "identity " + fitted
                                                 : "identity of A";
@@ -618,7 +623,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                      {"transfer_encoded_mean_mm", r.transferEncodedMeanMm},
                      {"pooled_scans", r.pooledScans},
                      {"change_mean_mm", r.changeMeanMm},
-                     {"fit_iterations", o.fitIterations}};
+                     {"fit_iterations", o.fitIterations},
+                     {"fit_per_vertex", o.fitPerVertex}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     if (r.held) {
       j["held_swap_mean_mm"] = r.heldMeanMm;

@@ -51,6 +51,9 @@ struct EvaluateOptions {
   /// --swap-expressions: A's identity is the mean of the encoder's identity parts
   /// over every scan of A's subject in the split, as training pools a subject's scans.
   bool poolIdentity = false;
+  /// --swap-expressions --fit N: after the global identity fit, N iterations of per-vertex identity codes
+  /// (A's expression held); the swap then gives every vertex's code B's expression part
+  bool fitPerVertex = false;
   double staticThreshold = 0;  ///< --swap-expressions' held scores (<= 0: the model's default)
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)
 };

@@ -677,6 +677,10 @@ std::vector<Command> commands() {
                                            "of another subject's vs the generator's mesh", false},
                 {"--pool-identity", "", "--swap-expressions: A's identity pooled (averaged) over all its subject's "
                                         "scans in the split, as training pools them", false},
+                {"--fit-per-vertex", "",
+                 "--swap-expressions --fit N: then N iterations of per-vertex identity codes; the swap gives each "
+                 "vertex's code B's expression",
+                 false},
                 {"--static-threshold", "T",
                  "--swap-expressions: the threshold of the held scores (as decode --hold-static's; default 1e-3 "
                  "position_scale)",
@@ -711,6 +715,9 @@ std::vector<Command> commands() {
                  o.faceModel = get(a, "--face-model");
                  if (o.poolIdentity && !o.swapExpressions)
                    throw ValueError("--pool-identity goes with --swap-expressions");
+                 o.fitPerVertex = a.count("--fit-per-vertex") > 0;
+                 if (o.fitPerVertex && (!o.swapExpressions || o.fitIterations <= 0))
+                   throw ValueError("--fit-per-vertex goes with --swap-expressions and --fit N");
                  if (a.count("--static-threshold")) {
                    if (!o.swapExpressions) throw ValueError("--static-threshold goes with --swap-expressions");
                    o.staticThreshold = toDouble(a, "--static-threshold", 0);

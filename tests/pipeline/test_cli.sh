@@ -209,6 +209,16 @@ assert 0 < a['static_shift_mm'] <= a['static_move_mm'] * (1 + 1e-6), a
 assert 0 < a['transfer_median_mm'] <= a['transfer_p95_mm'] and a['transfer_mean_mm'] > 0 < a['change_mean_mm'], a
 assert a['transfer_encoded_mean_mm'] > 0, a" &&
   ok || bad "evaluate --swap-expressions --fit"
+# --fit-per-vertex: per-vertex identity codes after the same global fit: A's own decode only gets closer
+"$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+  --fit 3 --fit-per-vertex --json "$tmp/sw3v.json" 2>/dev/null | grep -q "fitted to A (3 iterations, then per vertex)" &&
+  /usr/bin/python3 -c "
+import json; g = json.load(open('$tmp/sw3.json')); v = json.load(open('$tmp/sw3v.json'))
+assert v['fit_per_vertex'] and not g['fit_per_vertex'], (g, v)
+assert v['own_mean_mm'] <= g['own_mean_mm'] + 1e-9 and v['swap_mean_mm'] != g['swap_mean_mm'], (g, v)" &&
+  ok || bad "evaluate --swap-expressions --fit --fit-per-vertex"
+expect_error "--fit-per-vertex goes with --swap-expressions and --fit N" "" -- "$st" evaluate \
+  --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --swap-expressions --fit-per-vertex
 # --pool-identity: A's identity is the mean over its subject's val scans (synth ict's 4 val scans are one subject)
 "$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
   --pool-identity --json "$tmp/swp.json" 2>/dev/null | grep -q "pooled over its subject's scans (4.0 on average)" &&
@@ -292,6 +302,23 @@ expect_error "--scans: 2 scans for 1 targets" "$tmp/rt2" -- "$st" retarget --mod
 expect_error "triangle.ply: 3 vertices, the topology" "$tmp/rt3" -- "$st" retarget --model "$tmp/dis.safetensors" \
   --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rt3" \
   --scans "$root/tests/assets/triangle.ply"
+# a per-vertex target (fit --per-vertex --blendweights): retarget decodes each vertex's identity code with the
+# frame's expression, as decode --per-vertex --blendweights does; no codes.json (no one code per mesh)
+/usr/bin/python3 -c "
+import json; o = json.load(open('$tmp/ict/manifest.json'))['scans'][2]['blendweights']
+json.dump({'blendweights': o}, open('$tmp/bwo.json', 'w'))
+json.dump({'codes': {'0': [0] * 8, '1': [0] * 8}}, open('$tmp/pv2.json', 'w'))"
+"$st" fit --model "$tmp/dis.safetensors" --target "$scan1" --blendweights "$tmp/bw.json" --per-vertex \
+  --iterations 2 --out "$tmp/pvid.json" 2>/dev/null &&
+  "$st" retarget --model "$tmp/dis.safetensors" --frames "$tmp/frames2.json" --targets "$tmp/pvid.json" \
+    --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rtv" 2>/dev/null &&
+  "$st" decode --model "$tmp/dis.safetensors" --code "$tmp/pvid.json" --per-vertex --blendweights "$tmp/bwo.json" \
+    --topology "$tmp/ict/neutral.ply" --out "$tmp/pvid_other.ply" 2>/dev/null &&
+  cmp -s "$tmp/rtv/pvid_other.ply" "$tmp/pvid_other.ply" && [ ! -e "$tmp/rtv/codes.json" ] && ok ||
+  bad "retarget onto a per-vertex target"
+expect_error "pv2.json: 2 codes; a per-vertex target needs one per vertex" "$tmp/rtv2" -- "$st" retarget \
+  --model "$tmp/dis.safetensors" --frames "$tmp/frames2.json" --targets "$tmp/pv2.json" \
+  --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rtv2"
 # the expression support: train --disentangle stores one (from its store), expression-support recomputes it from
 # the manifest's meshes; --hold-static scales each vertex's change by min(1, support / threshold)
 "$st" expression-support --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" \
