@@ -330,6 +330,11 @@ expect_error "pv2.json: 2 codes; a per-vertex target needs one per vertex" "$tmp
     --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rth" --scans "$scan1" --hold-static 2>/dev/null &&
   "$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
     --json "$tmp/swh.json" 2>/dev/null | grep -q "held to the model's expression support" &&
+  "$st" mask --mesh "$tmp/ict/neutral.ply" --keep "x>0" --out "$tmp/halfh.txt" 2>/dev/null &&
+  "$st" decode --model "$tmp/dis.safetensors" --code "$tmp/dis.json" --mask "$tmp/halfh.txt" \
+    --topology "$tmp/ict/neutral.ply" --out "$tmp/dis_own_half.ply" 2>/dev/null &&
+  "$st" decode --model "$tmp/dis.safetensors" --code "$tmp/dis.json" --blendweights "$tmp/bw.json" --hold-static \
+    --mask "$tmp/halfh.txt" --topology "$tmp/ict/neutral.ply" --out "$tmp/dis_held_half.ply" 2>/dev/null &&
   /usr/bin/python3 - "$tmp" "$scan1" <<'PY3' && ok || bad "--hold-static"
 import json, struct, sys
 t = sys.argv[1]
@@ -358,6 +363,13 @@ for i in range(len(s)):
         assert abs(held[i][k] - (own[i][k] + w[i] * (bw[i][k] - own[i][k]))) < 1e-3, (i, held[i], own[i], bw[i])
 assert max(abs(held[i][k] - own[i][k]) for i in still for k in range(3)) == 0
 assert max(abs(bw[i][k] - own[i][k]) for i in still for k in range(3)) > 1e-4
+# with --mask: the kept vertices that nothing moves are the masked own decode's
+kept = [int(l) for l in open(t + '/halfh.txt') if l.strip() and not l.startswith('#')]
+oh, hh = verts(t + '/dis_own_half.ply'), verts(t + '/dis_held_half.ply')
+stillset = set(still)
+pairs = [(j, v) for j, v in enumerate(kept) if v in stillset]
+assert len(pairs) > 10 and max(abs(hh[j][k] - oh[j][k]) for j, v in pairs for k in range(3)) == 0, len(pairs)
+assert max(abs(hh[j][k] - oh[j][k]) for j in range(len(kept)) for k in range(3)) > 1e-4
 # retarget --scans --hold-static: where nothing moves the scan stays, elsewhere it is the plain transfer
 scan, plain, rh = verts(sys.argv[2]), verts(t + '/rts/fitid_other.ply'), verts(t + '/rth/fitid_other.ply')
 assert max(abs(rh[i][k] - scan[i][k]) for i in still for k in range(3)) < 1e-5
