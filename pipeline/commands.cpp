@@ -199,7 +199,8 @@ void runDecode(const DecodeOptions& o) {
   DecoderCodes<float> codes = decodeCodes(o, m, topo.vertices.rows());
   if (o.holdStatic && o.blendweights.empty())
     throw ValueError("--hold-static holds what --blendweights changes; give --blendweights");
-  const DecoderCodes<float> asGiven = codes;  // --hold-static: the codes with their own expression
+  // --hold-static: the codes with their own expression (a copy only when it is needed)
+  const DecoderCodes<float> asGiven = o.holdStatic ? codes : DecoderCodes<float>{};
   if (!o.blendweights.empty()) {  // every code keeps its identity part and takes this expression
     const std::vector<float> e = io::readBlendweights(o.blendweights, m.expressionNames);
     const RowVec<float> x =
