@@ -9,7 +9,6 @@
 #include <functional>
 #include <map>
 #include <memory>
-#include <numeric>
 #include <nlohmann/json.hpp>
 #include <sstream>
 
@@ -342,24 +341,7 @@ void runRetarget(const RetargetOptions& o) {
     }
     DecoderCodes<float> target;
     if (j.is_object() && j.contains("codes")) {  // per vertex
-      const std::vector<io::NamedCode> named = io::readCodes(t, C);
-      if (Index(named.size()) != V)
-        throw ShapeError(t + ": " + std::to_string(named.size()) + " codes; a per-vertex target needs one per vertex of " +
-                         o.topology + " (" + std::to_string(V) + ")");
-      Mat<float> table(V, C);
-      std::vector<char> seen(size_t(V), 0);
-      for (const io::NamedCode& n : named) {
-        char* endp = nullptr;
-        const long v = std::strtol(n.name.c_str(), &endp, 10);
-        if (n.name.empty() || *endp || v < 0 || v >= long(V) || seen[size_t(v)])
-          throw FormatError(t + ": code '" + n.name + "' is not a vertex index of " + o.topology +
-                            " (a per-vertex target names its codes \"0\" .. \"" + std::to_string(V - 1) + "\")");
-        seen[size_t(v)] = 1;
-        table.row(v) = codeRow(n.values);
-      }
-      target.tables.push_back(std::move(table));
-      target.tokenCode.resize(size_t(V));
-      std::iota(target.tokenCode.begin(), target.tokenCode.end(), int32_t(0));
+      target = readPerVertexCodes(t, C, V);
       allGlobal = false;
     } else {
       target = DecoderCodes<float>::global(codeRow(io::readCode(t, C)));

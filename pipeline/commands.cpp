@@ -139,6 +139,26 @@ void runEncode(const EncodeOptions& o) {
                  inputs.size(), long(inputs[0].positions.rows()), kind.c_str(), o.out.c_str(), secondsSince(t0));
 }
 
+DecoderCodes<float> readPerVertexCodes(const std::string& path, int codeSize, Index points) {
+  const std::vector<io::NamedCode> named = io::readCodes(path, codeSize);
+  if (Index(named.size()) < points)
+    throw ShapeError(path + ": " + std::to_string(named.size()) + " codes; per-vertex codes need one per vertex (" +
+                     std::to_string(points) + ")");
+  std::map<std::string, size_t> byName;
+  for (size_t i = 0; i < named.size(); ++i) byName[named[i].name] = i;
+  DecoderCodes<float> c;
+  Mat<float> table(points, codeSize);
+  c.tokenCode.resize(size_t(points));
+  for (Index i = 0; i < points; ++i) {
+    auto it = byName.find(std::to_string(i));
+    if (it == byName.end()) throw ValueError(path + ": no code named '" + std::to_string(i) + "'");
+    table.row(i) = Eigen::Map<const RowVec<float>>(named[it->second].values.data(), codeSize);
+    c.tokenCode[size_t(i)] = int32_t(i);
+  }
+  c.tables.push_back(std::move(table));
+  return c;
+}
+
 namespace {
 
 /// The codes of a decode: one global code, per-region or per-vertex codes, or a local code on a subset.
@@ -147,21 +167,15 @@ DecoderCodes<float> decodeCodes(const DecodeOptions& o, const io::Model& m, Inde
   const int modes = int(!o.regions.empty()) + int(o.perVertex) + int(!o.localCode.empty());
   if (modes > 1) throw ValueError("--regions, --per-vertex and --local-code exclude each other");
   if (o.localCode.empty() != o.localMask.empty()) throw ValueError("--local-code and --local-mask come together");
-  if (!o.regions.empty() || o.perVertex) {
+  if (o.perVertex) return readPerVertexCodes(o.code, C, points);
+  if (!o.regions.empty()) {
     const std::vector<io::NamedCode> named = io::readCodes(o.code, C);
     std::map<std::string, size_t> byName;
     for (size_t i = 0; i < named.size(); ++i) byName[named[i].name] = i;
     DecoderCodes<float> c;
-    c.tokenCode.resize(size_t(points));
-    std::vector<std::string> names;
-    if (o.perVertex) {
-      for (Index i = 0; i < points; ++i) names.push_back(std::to_string(i));
-      for (Index i = 0; i < points; ++i) c.tokenCode[size_t(i)] = int32_t(i);
-    } else {
-      const Regions r = readRegions(o.regions, points);
-      names = r.names;
-      c.tokenCode = r.ofVertex;
-    }
+    const Regions r = readRegions(o.regions, points);
+    const std::vector<std::string>& names = r.names;
+    c.tokenCode = r.ofVertex;
     Mat<float> table(Index(names.size()), C);
     for (size_t k = 0; k < names.size(); ++k) {
       auto it = byName.find(names[k]);

@@ -316,7 +316,7 @@ json.dump({'codes': {'0': [0] * 8, '1': [0] * 8}}, open('$tmp/pv2.json', 'w'))"
     --topology "$tmp/ict/neutral.ply" --out "$tmp/pvid_other.ply" 2>/dev/null &&
   cmp -s "$tmp/rtv/pvid_other.ply" "$tmp/pvid_other.ply" && [ ! -e "$tmp/rtv/codes.json" ] && ok ||
   bad "retarget onto a per-vertex target"
-expect_error "pv2.json: 2 codes; a per-vertex target needs one per vertex" "$tmp/rtv2" -- "$st" retarget \
+expect_error "pv2.json: 2 codes; per-vertex codes need one per vertex" "$tmp/rtv2" -- "$st" retarget \
   --model "$tmp/dis.safetensors" --frames "$tmp/frames2.json" --targets "$tmp/pv2.json" \
   --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rtv2"
 # the expression support: train --disentangle stores one (from its store), expression-support recomputes it from
