@@ -179,6 +179,9 @@ void runFit(const FitCommandOptions& o) {
   fo.tolerance = o.tolerance;
   fo.learningRate = o.learningRate;
   fo.localLearningRate = o.localLearningRate;
+  fo.localPrior = o.localPrior;
+  if (o.localPrior > 0 && o.regions.empty() && !o.perVertex)
+    throw ValueError("--local-prior goes with --per-vertex or --regions");
   fo.chunk = chunkOptions(o.chunk);
   if (o.timeLimit < 0) throw ValueError("--time-limit must be non-negative");
   const std::string& units = m.config().units;

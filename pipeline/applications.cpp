@@ -241,7 +241,7 @@ namespace {
 /// Adam on code tables: one fit stage.
 FitStage fitStage(const std::string& name, const Parameters<float>& params, DecoderCodes<float>& codes,
                   const Mat<float>& positions, const Mat<float>& target, const FitOptions& o, double rate,
-                  Workspace<float>& ws, Clock::time_point start) {
+                  Workspace<float>& ws, Clock::time_point start, const RowVec<float>* anchor = nullptr) {
   constexpr double b1 = 0.9, b2 = 0.999, eps = 1e-8;
   const double scale = params.config().offsetScale;
   FitStage st;
@@ -260,11 +260,26 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
   for (long it = 0; it <= o.iterations; ++it) {
     const bool last = it == o.iterations || stopping;
     for (Mat<float>& g : grad) g.setZero();
-    const double loss = decoderLossAndGradient<float>(params, codes, positions, target, nullptr, last ? nullptr : &grad,
-                                               1.0f, o.chunk, &ws, DecoderLoss::MeanDistance);
+    const double distance = decoderLossAndGradient<float>(params, codes, positions, target, nullptr,
+                                                          last ? nullptr : &grad, 1.0f, o.chunk, &ws,
+                                                          DecoderLoss::MeanDistance);
+    double loss = distance;
+    if (anchor && o.localPrior > 0) {  // localPrior / K sum_k |c_k - anchor|^2, over all tables' rows
+      Index K = 0;
+      for (const Mat<float>& t : codes.tables) K += t.rows();
+      const double w = o.localPrior / double(K);
+      double prior = 0;
+      for (size_t k = 0; k < codes.tables.size(); ++k) {
+        const Mat<double> d = codes.tables[k].cast<double>().rowwise() - anchor->cast<double>();
+        prior += w * d.squaredNorm();
+        if (!last) grad[k] += (2 * w * d).cast<float>();
+      }
+      st.prior.push_back(prior);
+      loss += prior;
+    }
     if (!std::isfinite(loss)) throw ValueError("fit: the loss became non-finite (lower --lr)");
     losses.push_back(loss);
-    st.error.push_back(scale * loss);
+    st.error.push_back(scale * distance);
     if (loss < bestLoss) {
       bestLoss = loss;
       best = codes.tables;
@@ -308,6 +323,8 @@ FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial
   if (o.iterations < 0) throw ValueError("fit: --iterations must be non-negative");
   if (!(o.learningRate > 0) || !(o.localLearningRate > 0)) throw ValueError("fit: --lr and --local-lr must be positive");
   if (!(o.tolerance >= 0)) throw ValueError("fit: --tolerance must be non-negative");
+  if (!(o.localPrior >= 0) || !std::isfinite(o.localPrior))
+    throw ValueError("fit: --local-prior must be non-negative and finite");
   if (o.fixedTail < 0 || o.fixedTail >= C)
     throw ShapeError("fit: " + std::to_string(o.fixedTail) + " fixed code entries of " + std::to_string(C));
   if (pointRegion && perPoint) throw ValueError("fit: per-region and per-vertex codes exclude each other");
@@ -332,7 +349,7 @@ FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial
     r.codes.tables[0] = global.replicate(K, 1);
     r.stages.push_back(
         fitStage(perPoint ? "per-vertex" : "regions", params, r.codes, positions, targetOffsets, o,
-                 o.localLearningRate, ws, start));
+                 o.localLearningRate, ws, start, &global));
   }
   r.seconds = secondsSince(start);
   return r;

@@ -88,6 +88,12 @@ struct FitOptions {
   double tolerance = 1e-4;   ///< stop when the loss improved by less than this fraction over 20 iterations
   double learningRate = 0.03;       ///< Adam step of the global code
   double localLearningRate = 0.1;   ///< of per-region and per-vertex codes (each sees only its points' gradient)
+  /// Per-region and per-vertex stages minimise the distance plus
+  /// localPrior x the mean over the K codes of |code - global code|^2: each code
+  /// is pulled toward the global fit it started from (0: free). The codes then
+  /// keep more of what one code decodes well (an expression change), at some cost
+  /// in fit. The stages' `error` stays the distance alone.
+  double localPrior = 0;
   /// The last `fixedTail` entries of every code stay as given (a disentangled
   /// model's expression part, when the blend weights are known): only the rest is fitted.
   Index fixedTail = 0;
@@ -99,6 +105,8 @@ struct FitOptions {
 struct FitStage {
   std::string name;             ///< "global", "regions" or "per-vertex"
   std::vector<double> error;    ///< per iteration: the mean per-point distance, model units
+  /// per iteration: the local prior's term (FitOptions::localPrior x mean squared code distance); empty when off
+  std::vector<double> prior;
   long iterations = 0;
   std::string stopReason;       ///< "iterations", "tolerance" or "time limit"
   double seconds = 0;

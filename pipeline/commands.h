@@ -53,6 +53,7 @@ struct FitCommandOptions {
   bool perVertex = false;
   long iterations = 300;
   double timeLimit = 0, tolerance = 1e-4, learningRate = 0.03, localLearningRate = 0.1;
+  double localPrior = 0;  ///< --local-prior: per-region / per-vertex codes pulled toward the global fit
   long chunk = 256;
 };
 void runFit(const FitCommandOptions& o);

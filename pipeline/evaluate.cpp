@@ -504,6 +504,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
       fo.iterations = o.fitIterations;
       fo.chunk = chunk;
       fo.fixedTail = m.config().codeSize - Cid;
+      fo.localPrior = o.localPrior;
       FitResult fit = fitCodes(m.params, codesA.tables[0].row(0), m.canonical.vertices,
                                mesh.vertices - m.canonical.vertices, fo, nullptr, o.fitPerVertex);
       codesA = std::move(fit.codes);
@@ -579,8 +580,11 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   char pooledText[96];
   std::snprintf(pooledText, sizeof pooledText, "identity of A pooled over its subject's scans (%.1f on average)",
                 r.pooledScans);
+  char priorText[48];
+  std::snprintf(priorText, sizeof priorText, ", local prior %g", o.localPrior);
   const std::string fitted = "fitted to A (" + std::to_string(o.fitIterations) + " iterations" +
-                             (o.fitPerVertex ? ", then per vertex" : "") + ")";
+                             (o.fitPerVertex ? ", then per vertex" : "") +
+                             (o.localPrior > 0 ? priorText : "") + ")";
   const std::string how = o.poolIdentity ? std::string(pooledText) + (o.fitIterations > 0 ? ", then " + fitted : "")
                           : o.fitIterations > 0 ? "identity " + fitted
                                                 : "identity of A";
@@ -624,7 +628,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                      {"pooled_scans", r.pooledScans},
                      {"change_mean_mm", r.changeMeanMm},
                      {"fit_iterations", o.fitIterations},
-                     {"fit_per_vertex", o.fitPerVertex}};
+                     {"fit_per_vertex", o.fitPerVertex},
+                     {"local_prior", o.localPrior}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     if (r.held) {
       j["held_swap_mean_mm"] = r.heldMeanMm;

@@ -54,6 +54,7 @@ struct EvaluateOptions {
   /// --swap-expressions --fit N: after the global identity fit, N iterations of per-vertex identity codes
   /// (A's expression held); the swap then gives every vertex's code B's expression part
   bool fitPerVertex = false;
+  double localPrior = 0;  ///< --fit-per-vertex: FitOptions::localPrior
   double staticThreshold = 0;  ///< --swap-expressions' held scores (<= 0: the model's default)
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)
 };

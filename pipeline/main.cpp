@@ -212,6 +212,8 @@ std::vector<Command> commands() {
                 {"--tolerance", "T", "stop when 20 iterations improve the loss by less than T (default 1e-4)", false},
                 {"--lr", "RATE", "Adam step on the global code (default 0.03)", false},
                 {"--local-lr", "RATE", "Adam step on per-region / per-vertex codes (default 0.1)", false},
+                {"--local-prior", "W", "pull per-region / per-vertex codes toward the global fit: W x mean "
+                                       "|code - global|^2 is added to the loss (default 0)", false},
                 {"--regions", "R.json", "then one code per region ({\"regions\": {name: [vertex ids]}})", false},
                 {"--per-vertex", "", "then one code per vertex", false},
                 {"--blendweights", "W.json", "disentangled models: the target's expression; fit the identity only",
@@ -231,6 +233,7 @@ std::vector<Command> commands() {
                  o.tolerance = toDouble(a, "--tolerance", 1e-4);
                  o.learningRate = toDouble(a, "--lr", 0.03);
                  o.localLearningRate = toDouble(a, "--local-lr", 0.1);
+                 o.localPrior = toDouble(a, "--local-prior", 0);
                  o.regions = get(a, "--regions");
                  o.perVertex = a.count("--per-vertex") > 0;
                  o.blendweights = get(a, "--blendweights");
@@ -681,6 +684,8 @@ std::vector<Command> commands() {
                  "--swap-expressions --fit N: then N iterations of per-vertex identity codes; the swap gives each "
                  "vertex's code B's expression",
                  false},
+                {"--local-prior", "W", "--fit-per-vertex: pull the per-vertex codes toward the global fit "
+                                       "(as fit --local-prior; default 0)", false},
                 {"--static-threshold", "T",
                  "--swap-expressions: the threshold of the held scores (as decode --hold-static's; default 1e-3 "
                  "position_scale)",
@@ -718,6 +723,12 @@ std::vector<Command> commands() {
                  o.fitPerVertex = a.count("--fit-per-vertex") > 0;
                  if (o.fitPerVertex && (!o.swapExpressions || o.fitIterations <= 0))
                    throw ValueError("--fit-per-vertex goes with --swap-expressions and --fit N");
+                 if (a.count("--local-prior")) {
+                   if (!o.fitPerVertex) throw ValueError("--local-prior goes with --fit-per-vertex");
+                   o.localPrior = toDouble(a, "--local-prior", 0);
+                   if (!(o.localPrior >= 0) || !std::isfinite(o.localPrior))
+                     throw UsageError("--local-prior: must be non-negative, not '" + get(a, "--local-prior") + "'");
+                 }
                  if (a.count("--static-threshold")) {
                    if (!o.swapExpressions) throw ValueError("--static-threshold goes with --swap-expressions");
                    o.staticThreshold = toDouble(a, "--static-threshold", 0);

@@ -264,6 +264,57 @@ TEST_F(Applications, FitImprovesOnTheEncoderAndPerVertexCodesHalveTheGlobalError
   EXPECT_LE(meanError(decode(model().params, regions.codes, canonical()), target), globalError * 1.0001);
 }
 
+TEST_F(Applications, ALocalPriorKeepsPerVertexCodesNearTheGlobalFitAtSomeCostInFit) {
+  ST_NEEDS_TRAINED_MODEL();
+  const Mat<float>& target = train_[3];
+  const Mat<float> offsets = target - canonical();
+  const RowVec<float> z = encodeFull(target);
+  const double scale = model().config().offsetScale;
+  FitOptions o;
+  o.iterations = 30;
+  o.tolerance = 0;
+  // the anchor is the global stage's result: the same fit without the per-vertex stage reproduces it
+  const RowVec<float> global = fitCodes(model().params, z, canonical(), offsets, o).codes.tables[0].row(0);
+  // mean over the codes of |code - global|^2, and the mean error, of a per-vertex fit with prior weight w
+  struct Fit {
+    double spread, error;
+  };
+  const auto fitWith = [&](double w) {
+    FitOptions p = o;
+    p.localPrior = w;
+    const FitResult r = fitCodes(model().params, z, canonical(), offsets, p, nullptr, true);
+    EXPECT_EQ(r.stages.size(), 2u);
+    const Mat<double> d = r.codes.tables[0].cast<double>().rowwise() - global.cast<double>();
+    const double spread = d.squaredNorm() / double(d.rows());
+    const double error = meanError(decode(model().params, r.codes, canonical()), target);
+    const FitStage& pv = r.stages.back();
+    if (w > 0) {
+      // the prior's term is logged per iteration: zero at the start (every code is the global one), and the
+      // codes returned are those of the lowest distance + prior, whose term matches them
+      EXPECT_EQ(pv.prior.size(), pv.error.size());
+      EXPECT_EQ(pv.prior.front(), 0.0);
+      size_t best = 0;
+      for (size_t i = 1; i < pv.error.size(); ++i)
+        if (pv.error[i] / scale + pv.prior[i] < pv.error[best] / scale + pv.prior[best]) best = i;
+      EXPECT_NEAR(pv.prior[best], w * spread, 1e-3 * w * spread + 1e-12);
+      EXPECT_NEAR(pv.error[best], error, 1e-3 * error);
+    } else {
+      EXPECT_TRUE(pv.prior.empty());
+    }
+    return Fit{spread, error};
+  };
+  const Fit free = fitWith(0), some = fitWith(0.1), strong = fitWith(1e4);
+  EXPECT_GT(free.spread, 0.0);
+  EXPECT_LT(some.spread, free.spread);
+  EXPECT_LT(strong.spread, 1e-2 * some.spread);
+  EXPECT_LE(free.error, some.error);
+  EXPECT_LE(some.error, strong.error * 1.0001);
+  FitOptions bad;
+  bad.localPrior = -1;
+  expectThrowContaining<ValueError>([&] { fitCodes(model().params, z, canonical(), offsets, bad, nullptr, true); },
+                                    "--local-prior must be non-negative");
+}
+
 TEST_F(Applications, FitStopsOnToleranceAndTimeAndStartsFromZero) {
   const Mat<float> offsets = val_[0] - canonical();
   FitOptions o;

@@ -217,6 +217,18 @@ import json; g = json.load(open('$tmp/sw3.json')); v = json.load(open('$tmp/sw3v
 assert v['fit_per_vertex'] and not g['fit_per_vertex'], (g, v)
 assert v['own_mean_mm'] <= g['own_mean_mm'] + 1e-9 and v['swap_mean_mm'] != g['swap_mean_mm'], (g, v)" &&
   ok || bad "evaluate --swap-expressions --fit --fit-per-vertex"
+# --local-prior 1e6 holds the per-vertex codes at the global fit: the swap returns to the global fit's
+"$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+  --fit 3 --fit-per-vertex --local-prior 1e6 --json "$tmp/sw3p.json" 2>/dev/null |
+  grep -q "fitted to A (3 iterations, then per vertex, local prior 1e+06)" && /usr/bin/python3 -c "
+import json; g, v, p = (json.load(open('$tmp/sw3%s.json' % k)) for k in ('', 'v', 'p'))
+assert p['local_prior'] == 1e6 and v['local_prior'] == 0, (v, p)
+assert abs(p['swap_mean_mm'] - g['swap_mean_mm']) < abs(v['swap_mean_mm'] - g['swap_mean_mm']), (g, v, p)" &&
+  ok || bad "evaluate --fit-per-vertex --local-prior"
+expect_error "--local-prior goes with --fit-per-vertex" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --swap-expressions --fit 3 --local-prior 1
+expect_error "--local-prior: must be non-negative" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --swap-expressions --fit 3 --fit-per-vertex --local-prior -2
 expect_error "--fit-per-vertex goes with --swap-expressions and --fit N" "" -- "$st" evaluate \
   --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --swap-expressions --fit-per-vertex
 # --pool-identity: A's identity is the mean over its subject's val scans (synth ict's 4 val scans are one subject)
@@ -316,6 +328,20 @@ json.dump({'codes': {'0': [0] * 8, '1': [0] * 8}}, open('$tmp/pv2.json', 'w'))"
     --topology "$tmp/ict/neutral.ply" --out "$tmp/pvid_other.ply" 2>/dev/null &&
   cmp -s "$tmp/rtv/pvid_other.ply" "$tmp/pvid_other.ply" && [ ! -e "$tmp/rtv/codes.json" ] && ok ||
   bad "retarget onto a per-vertex target"
+# --local-prior: a strong pull keeps the per-vertex codes at the global fit (they hardly spread, where the free
+# fit's spread); it needs a per-vertex or per-region stage
+"$st" fit --model "$tmp/dis.safetensors" --target "$scan1" --blendweights "$tmp/bw.json" --per-vertex \
+  --iterations 2 --local-prior 1e6 --out "$tmp/pvprior.json" 2>/dev/null && /usr/bin/python3 -c "
+import json
+def spread(p):
+    c = list(json.load(open(p))['codes'].values()); n = len(c); m = [sum(r[i] for r in c) / n for i in range(len(c[0]))]
+    return sum((r[i] - m[i]) ** 2 for r in c for i in range(len(m))) / n
+free, held = spread('$tmp/pvid.json'), spread('$tmp/pvprior.json')
+assert free > 0 and held < 1e-2 * free, (free, held)" && ok || bad "fit --per-vertex --local-prior"
+expect_error "--local-prior goes with --per-vertex or --regions" "$tmp/pvp2.json" -- "$st" fit \
+  --model "$tmp/dis.safetensors" --target "$scan1" --local-prior 1 --out "$tmp/pvp2.json"
+expect_error "--local-prior must be non-negative" "$tmp/pvp3.json" -- "$st" fit --model "$tmp/dis.safetensors" \
+  --target "$scan1" --per-vertex --local-prior -1 --out "$tmp/pvp3.json"
 expect_error "pv2.json: 2 codes; per-vertex codes need one per vertex" "$tmp/rtv2" -- "$st" retarget \
   --model "$tmp/dis.safetensors" --frames "$tmp/frames2.json" --targets "$tmp/pv2.json" \
   --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rtv2"
