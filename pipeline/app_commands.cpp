@@ -133,37 +133,55 @@ RowVec<float> codeRow(const std::vector<float>& v) { return Eigen::Map<const Row
 
 void runFit(const FitCommandOptions& o) {
   const io::Model m = io::loadModel(o.model);
-  const io::Mesh target = io::readMesh(o.target);
+  // several targets (A1.ply,A2.ply: scans of one subject) share one identity, each at its own blend weights
+  const std::vector<std::string> targetPaths = commaList(o.target);
+  const std::vector<std::string> weightPaths = o.blendweights.empty() ? std::vector<std::string>{}
+                                                                      : commaList(o.blendweights);
+  if (targetPaths.empty()) throw ValueError("--target: no mesh given");
+  if (targetPaths.size() > 1 && weightPaths.size() != targetPaths.size())
+    throw ValueError("--target: " + std::to_string(targetPaths.size()) + " meshes need as many --blendweights files "
+                     "(one identity, each scan at its own expression), not " + std::to_string(weightPaths.size()));
+  if (targetPaths.size() == 1 && weightPaths.size() > 1)
+    throw ValueError("--blendweights: " + std::to_string(weightPaths.size()) + " files for one --target mesh");
+  std::vector<io::Mesh> targets;
+  for (const std::string& path : targetPaths) targets.push_back(io::readMesh(path));
   const int C = m.config().codeSize;
   io::Mesh topo;
-  if (o.topology.empty()) {
-    topo = m.canonical;
-    if (target.vertices.rows() != topo.vertices.rows())
-      throw ShapeError(o.target + ": " + std::to_string(target.vertices.rows()) +
-                       " vertices, the model's canonical has " + std::to_string(topo.vertices.rows()) +
+  if (!o.topology.empty()) topo = io::readMesh(o.topology);
+  for (size_t t = 0; t < targets.size(); ++t) {
+    const Index n = targets[t].vertices.rows();
+    if (o.topology.empty() && n != m.canonical.vertices.rows())
+      throw ShapeError(targetPaths[t] + ": " + std::to_string(n) + " vertices, the model's canonical has " +
+                       std::to_string(m.canonical.vertices.rows()) +
                        " (give --topology for a target in another topology)");
-  } else {
-    topo = io::readMesh(o.topology);
-    if (target.vertices.rows() != topo.vertices.rows())
-      throw ShapeError(o.target + ": " + std::to_string(target.vertices.rows()) + " vertices, the topology " +
-                       o.topology + " has " + std::to_string(topo.vertices.rows()));
+    if (!o.topology.empty() && n != topo.vertices.rows())
+      throw ShapeError(targetPaths[t] + ": " + std::to_string(n) + " vertices, the topology " + o.topology +
+                       " has " + std::to_string(topo.vertices.rows()));
   }
+  if (o.topology.empty()) topo = m.canonical;
   if (o.perVertex && !o.regions.empty()) throw ValueError("--per-vertex and --regions exclude each other");
   std::optional<Regions> regions;
   if (!o.regions.empty()) regions = readRegions(o.regions, topo.vertices.rows());
-  const Mat<float> offsets = target.vertices - topo.vertices;
+  std::vector<Mat<float>> offsetsOf;
+  for (const io::Mesh& t : targets) offsetsOf.push_back(t.vertices - topo.vertices);
+  const Mat<float>& offsets = offsetsOf[0];
   const int Cid = m.config().identityCodeSize;
-  std::vector<float> known;  // --blendweights, in the model's order
+  std::vector<std::vector<float>> knownOf;  // --blendweights, in the model's order, one per target
   if (!o.blendweights.empty()) {
     if (!m.config().disentangled())
       throw ValueError(o.model + ": --blendweights needs a disentangled model (train --disentangle)");
-    known = io::readBlendweights(o.blendweights, m.expressionNames);
+    for (const std::string& path : weightPaths) knownOf.push_back(io::readBlendweights(path, m.expressionNames));
   }
+  const std::vector<float> known = knownOf.empty() ? std::vector<float>{} : knownOf[0];
   RowVec<float> initial;
-  if (o.init == "encoder") {
-    const PointSet in = o.topology.empty() ? encoderInput(m, target.vertices, nullptr, o.target)
-                                           : topologyEncoderInput(topo.vertices, target.vertices, {}, o.target);
-    initial = encode(m.params, in.positions, in.offsets, chunkOptions(o.chunk));
+  if (o.init == "encoder") {  // several targets: the mean of their codes (their identities pooled)
+    initial = RowVec<float>::Zero(C);
+    for (size_t t = 0; t < targets.size(); ++t) {
+      const PointSet in = o.topology.empty()
+                              ? encoderInput(m, targets[t].vertices, nullptr, targetPaths[t])
+                              : topologyEncoderInput(topo.vertices, targets[t].vertices, {}, targetPaths[t]);
+      initial += encode(m.params, in.positions, in.offsets, chunkOptions(o.chunk)) / float(targets.size());
+    }
   } else if (o.init == "zero") {
     initial = RowVec<float>::Zero(C);
   } else {
@@ -191,13 +209,28 @@ void runFit(const FitCommandOptions& o) {
     progress.line(false, "%s iteration %ld: mean error %.4f %s", stage.c_str(), it, err, units.c_str());
     if (!o.logJson.empty()) log.push_back({{"stage", stage}, {"iteration", it}, {"mean_error", err}});
   };
-  const auto meanError = [&](const DecoderCodes<float>& codes) {
-    const Mat<float> off = decode(m.params, codes, topo.vertices, fo.chunk);
-    return double((off - offsets).rowwise().norm().mean());
+  // the expression part of each target (several targets only)
+  std::vector<RowVec<float>> tails;
+  for (const std::vector<float>& w : knownOf)
+    tails.push_back(disentangledCode(m.params, RowVec<float>(initial.head(Cid)), codeRow(w)).tail(C - Cid));
+  const auto meanError = [&](const DecoderCodes<float>& codes) {  // over the targets, each at its expression
+    double sum = 0;
+    for (size_t t = 0; t < targets.size(); ++t) {
+      DecoderCodes<float> c = codes;
+      if (targets.size() > 1)
+        for (Mat<float>& table : c.tables) table.rightCols(C - Cid).rowwise() = tails[t];
+      const Mat<float> off = decode(m.params, c, topo.vertices, fo.chunk);
+      sum += double((off - offsetsOf[t]).rowwise().norm().mean());
+    }
+    return sum / double(targets.size());
   };
   const double before = meanError(DecoderCodes<float>::global(initial));
-  const FitResult r = fitCodes(m.params, initial, topo.vertices, offsets, fo, regions ? &regions->ofVertex : nullptr,
-                               o.perVertex);
+  const FitResult r =
+      targets.size() > 1
+          ? fitCodesJointly(m.params, initial, topo.vertices, offsetsOf, tails, fo,
+                            regions ? &regions->ofVertex : nullptr, o.perVertex)
+          : fitCodes(m.params, initial, topo.vertices, offsets, fo, regions ? &regions->ofVertex : nullptr,
+                     o.perVertex);
   progress.done();
   const double after = meanError(r.codes);
   for (const FitStage& s : r.stages)

@@ -240,8 +240,9 @@ namespace {
 
 /// Adam on code tables: one fit stage.
 FitStage fitStage(const std::string& name, const Parameters<float>& params, DecoderCodes<float>& codes,
-                  const Mat<float>& positions, const Mat<float>& target, const FitOptions& o, double rate,
-                  Workspace<float>& ws, Clock::time_point start, const RowVec<float>* anchor = nullptr) {
+                  const Mat<float>& positions, const std::vector<const Mat<float>*>& targets,
+                  const std::vector<RowVec<float>>& tails, const FitOptions& o, double rate, Workspace<float>& ws,
+                  Clock::time_point start, const RowVec<float>* anchor = nullptr) {
   constexpr double b1 = 0.9, b2 = 0.999, eps = 1e-8;
   const double scale = params.config().offsetScale;
   FitStage st;
@@ -260,9 +261,19 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
   for (long it = 0; it <= o.iterations; ++it) {
     const bool last = it == o.iterations || stopping;
     for (Mat<float>& g : grad) g.setZero();
-    const double distance = decoderLossAndGradient<float>(params, codes, positions, target, nullptr,
-                                                          last ? nullptr : &grad, 1.0f, o.chunk, &ws,
-                                                          DecoderLoss::MeanDistance);
+    // the mean over the targets of their mean distance; with tails, target s decodes the codes with tail s
+    double distance = 0;
+    const float share = 1.0f / float(targets.size());
+    for (size_t s = 0; s < targets.size(); ++s) {
+      DecoderCodes<float> withTail;
+      if (!tails.empty()) {
+        withTail = codes;
+        for (Mat<float>& t : withTail.tables) t.rightCols(tails[s].size()).rowwise() = tails[s];
+      }
+      distance += double(share) * decoderLossAndGradient<float>(params, tails.empty() ? codes : withTail, positions,
+                                                               *targets[s], nullptr, last ? nullptr : &grad, share,
+                                                               o.chunk, &ws, DecoderLoss::MeanDistance);
+    }
     double loss = distance;
     if (anchor && o.localPrior > 0) {  // localPrior / K sum_k |c_k - anchor|^2, over all tables' rows
       Index K = 0;
@@ -310,16 +321,21 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
 
 }  // namespace
 
-FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial, const Mat<float>& positions,
-                   const Mat<float>& targetOffsets, const FitOptions& o, const std::vector<int32_t>* pointRegion,
-                   bool perPoint) {
+namespace {
+
+FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initial, const Mat<float>& positions,
+                     const std::vector<const Mat<float>*>& targets, const std::vector<RowVec<float>>& tails,
+                     const FitOptions& o, const std::vector<int32_t>* pointRegion, bool perPoint) {
   const Index N = positions.rows(), C = params.config().codeSize;
   if (initial.size() != C)
     throw ShapeError("fit: the initial code has " + std::to_string(initial.size()) + " values, the model expects " +
                      std::to_string(C));
-  if (positions.cols() != 3 || targetOffsets.rows() != N || targetOffsets.cols() != 3 || N < 1)
-    throw ShapeError("fit: positions and target offsets must both be N x 3 with N >= 1");
-  if (!targetOffsets.allFinite()) throw ValueError("fit: the target holds NaN or Inf");
+  if (targets.empty()) throw ValueError("fit: no target");
+  for (const Mat<float>* t : targets) {
+    if (positions.cols() != 3 || t->rows() != N || t->cols() != 3 || N < 1)
+      throw ShapeError("fit: positions and target offsets must both be N x 3 with N >= 1");
+    if (!t->allFinite()) throw ValueError("fit: the target holds NaN or Inf");
+  }
   if (o.iterations < 0) throw ValueError("fit: --iterations must be non-negative");
   if (!(o.learningRate > 0) || !(o.localLearningRate > 0)) throw ValueError("fit: --lr and --local-lr must be positive");
   if (!(o.tolerance >= 0)) throw ValueError("fit: --tolerance must be non-negative");
@@ -335,7 +351,7 @@ FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial
   Workspace<float> ws;
   FitResult r;
   r.codes = DecoderCodes<float>::global(initial);
-  r.stages.push_back(fitStage("global", params, r.codes, positions, targetOffsets, o, o.learningRate, ws, start));
+  r.stages.push_back(fitStage("global", params, r.codes, positions, targets, tails, o, o.learningRate, ws, start));
   if (pointRegion || perPoint) {
     const RowVec<float> global = r.codes.tables[0];
     Index K = 0;
@@ -348,11 +364,36 @@ FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial
     }
     r.codes.tables[0] = global.replicate(K, 1);
     r.stages.push_back(
-        fitStage(perPoint ? "per-vertex" : "regions", params, r.codes, positions, targetOffsets, o,
+        fitStage(perPoint ? "per-vertex" : "regions", params, r.codes, positions, targets, tails, o,
                  o.localLearningRate, ws, start, &global));
   }
   r.seconds = secondsSince(start);
   return r;
+}
+
+}  // namespace
+
+FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial, const Mat<float>& positions,
+                   const Mat<float>& targetOffsets, const FitOptions& o, const std::vector<int32_t>* pointRegion,
+                   bool perPoint) {
+  return fitTargets(params, initial, positions, {&targetOffsets}, {}, o, pointRegion, perPoint);
+}
+
+FitResult fitCodesJointly(const Parameters<float>& params, const RowVec<float>& initial, const Mat<float>& positions,
+                          const std::vector<Mat<float>>& targetOffsets, const std::vector<RowVec<float>>& tails,
+                          const FitOptions& o, const std::vector<int32_t>* pointRegion, bool perPoint) {
+  if (targetOffsets.empty() || tails.size() != targetOffsets.size())
+    throw ShapeError("fit: " + std::to_string(targetOffsets.size()) + " targets and " + std::to_string(tails.size()) +
+                     " expression parts; a joint fit needs one each, at least one");
+  for (const RowVec<float>& t : tails)
+    if (t.size() != o.fixedTail || o.fixedTail < 1)
+      throw ShapeError("fit: an expression part of " + std::to_string(t.size()) + " values for " +
+                       std::to_string(o.fixedTail) + " fixed code entries");
+  std::vector<const Mat<float>*> targets;
+  for (const Mat<float>& t : targetOffsets) targets.push_back(&t);
+  RowVec<float> start = initial;
+  if (start.size() >= o.fixedTail) start.tail(o.fixedTail) = tails[0];
+  return fitTargets(params, start, positions, targets, tails, o, pointRegion, perPoint);
 }
 
 // ---------------------------------------------------------------- code arithmetic

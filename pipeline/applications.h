@@ -128,6 +128,18 @@ FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial
                    const Mat<float>& targetOffsets, const FitOptions& options,
                    const std::vector<int32_t>* pointRegion = nullptr, bool perPoint = false);
 
+/// One identity fitted to several scans of a subject at once: target s (N x 3
+/// offsets at `positions`) is decoded with every code's last
+/// options.fixedTail entries set to tails[s] (its known expression part), the
+/// rest of the codes is shared and fitted, and the loss is the mean over the
+/// targets of their mean distance. The stages are fitCodes'; the codes
+/// returned carry tails[0]. ShapeError unless there is one tail per target,
+/// each of fixedTail (>= 1) values.
+FitResult fitCodesJointly(const Parameters<float>& params, const RowVec<float>& initial, const Mat<float>& positions,
+                          const std::vector<Mat<float>>& targetOffsets, const std::vector<RowVec<float>>& tails,
+                          const FitOptions& options, const std::vector<int32_t>* pointRegion = nullptr,
+                          bool perPoint = false);
+
 // ---------------------------------------------------------------- code arithmetic
 
 /// K >= 2 codes from a to b: code k = a + (b - a) k / (K - 1).

@@ -461,6 +461,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                                     : holdWeights(m, m.canonical.vertices, &m.canonical.faces, threshold, o.model);
   double heldStaticSum = 0, heldTransferSum = 0;
   const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
+  double subjectScanSum = 0;
   double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0, transferEncodedSum = 0, poolSum = 0;
   auto readScan = [&](const io::ManifestScan& s) {  // in model units
     io::Mesh mesh = io::readMesh(s.resolved);
@@ -505,8 +506,24 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
       fo.chunk = chunk;
       fo.fixedTail = m.config().codeSize - Cid;
       fo.localPrior = o.localPrior;
-      FitResult fit = fitCodes(m.params, codesA.tables[0].row(0), m.canonical.vertices,
-                               mesh.vertices - m.canonical.vertices, fo, nullptr, o.fitPerVertex);
+      FitResult fit;
+      if (o.fitSubject) {  // jointly to every scan of A's subject in the split, A first, each at its own weights
+        std::vector<Mat<float>> targets{mesh.vertices - m.canonical.vertices};
+        std::vector<RowVec<float>> tails{codesA.tables[0].row(0).tail(fo.fixedTail)};
+        for (const io::ManifestScan& s : man.scans) {
+          if ((o.split != "all" && s.split != o.split) || &s == &a || subjectOf(s) != subjectOf(a)) continue;
+          if (s.blendweights.empty())
+            throw ValueError(o.manifest + ": " + s.path + " has no blend weights (--fit-subject fits at them)");
+          targets.push_back(readScan(s).vertices - m.canonical.vertices);
+          tails.push_back(disentangledCode(m.params, id0, modelBlend(s)).tail(fo.fixedTail));
+        }
+        subjectScanSum += double(targets.size());
+        fit = fitCodesJointly(m.params, codesA.tables[0].row(0), m.canonical.vertices, targets, tails, fo, nullptr,
+                              o.fitPerVertex);
+      } else {
+        fit = fitCodes(m.params, codesA.tables[0].row(0), m.canonical.vertices, mesh.vertices - m.canonical.vertices,
+                       fo, nullptr, o.fitPerVertex);
+      }
       codesA = std::move(fit.codes);
       fitSeconds += fit.seconds;
     }
@@ -580,11 +597,14 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   char pooledText[96];
   std::snprintf(pooledText, sizeof pooledText, "identity of A pooled over its subject's scans (%.1f on average)",
                 r.pooledScans);
+  char subjectText[96];
+  std::snprintf(subjectText, sizeof subjectText, ", jointly to its subject's %.1f scans on average",
+                subjectScanSum / double(scans.size()));
   char priorText[48];
   std::snprintf(priorText, sizeof priorText, ", local prior %g", o.localPrior);
   const std::string fitted = "fitted to A (" + std::to_string(o.fitIterations) + " iterations" +
                              (o.fitPerVertex ? ", then per vertex" : "") +
-                             (o.localPrior > 0 ? priorText : "") + ")";
+                             (o.localPrior > 0 ? priorText : "") + (o.fitSubject ? subjectText : "") + ")";
   const std::string how = o.poolIdentity ? std::string(pooledText) + (o.fitIterations > 0 ? ", then " + fitted : "")
                           : o.fitIterations > 0 ? "identity " + fitted
                                                 : "identity of A";
@@ -629,7 +649,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
                      {"change_mean_mm", r.changeMeanMm},
                      {"fit_iterations", o.fitIterations},
                      {"fit_per_vertex", o.fitPerVertex},
-                     {"local_prior", o.localPrior}};
+                     {"local_prior", o.localPrior},
+                     {"fit_subject_scans", o.fitSubject ? subjectScanSum / double(scans.size()) : 1.0}};
     if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     if (r.held) {
       j["held_swap_mean_mm"] = r.heldMeanMm;

@@ -55,6 +55,9 @@ struct EvaluateOptions {
   /// (A's expression held); the swap then gives every vertex's code B's expression part
   bool fitPerVertex = false;
   double localPrior = 0;  ///< --fit-per-vertex: FitOptions::localPrior
+  /// --swap-expressions --fit N: A's identity fitted jointly to every scan of A's subject in the split, each at its
+  /// own blend weights (fitCodesJointly), instead of to A alone
+  bool fitSubject = false;
   double staticThreshold = 0;  ///< --swap-expressions' held scores (<= 0: the model's default)
   std::string faceModel;  ///< the generator (default: the bundled ICT-FaceKit model)
 };

@@ -684,6 +684,8 @@ std::vector<Command> commands() {
                  "--swap-expressions --fit N: then N iterations of per-vertex identity codes; the swap gives each "
                  "vertex's code B's expression",
                  false},
+                {"--fit-subject", "", "--swap-expressions --fit N: fit A's identity jointly to all its subject's "
+                                      "scans in the split, each at its own blend weights", false},
                 {"--local-prior", "W", "--fit-per-vertex: pull the per-vertex codes toward the global fit "
                                        "(as fit --local-prior; default 0)", false},
                 {"--static-threshold", "T",
@@ -723,6 +725,9 @@ std::vector<Command> commands() {
                  o.fitPerVertex = a.count("--fit-per-vertex") > 0;
                  if (o.fitPerVertex && (!o.swapExpressions || o.fitIterations <= 0))
                    throw ValueError("--fit-per-vertex goes with --swap-expressions and --fit N");
+                 o.fitSubject = a.count("--fit-subject") > 0;
+                 if (o.fitSubject && (!o.swapExpressions || o.fitIterations <= 0))
+                   throw ValueError("--fit-subject goes with --swap-expressions and --fit N");
                  if (a.count("--local-prior")) {
                    if (!o.fitPerVertex) throw ValueError("--local-prior goes with --fit-per-vertex");
                    o.localPrior = toDouble(a, "--local-prior", 0);

@@ -375,6 +375,49 @@ TEST_F(Applications, FitWithAFixedTailChangesOnlyTheRestOfTheCodeAndStillImprove
   }
 }
 
+TEST_F(Applications, AJointFitSharesTheHeadAcrossScansEachAtItsOwnTail) {
+  // several scans of one subject, each with its known expression part (the tail): one shared identity
+  ST_NEEDS_TRAINED_MODEL();
+  const Index C = model().config().codeSize, tail = C / 2;
+  const Mat<float> off0 = train_[2] - canonical(), off1 = train_[0] - canonical();
+  const RowVec<float> tail0 = encodeFull(train_[2]).tail(tail), tail1 = encodeFull(train_[0]).tail(tail);
+  const RowVec<float> start = encodeFull(train_[2]);
+  FitOptions o;
+  o.iterations = 15;
+  o.tolerance = 0;
+  o.fixedTail = tail;
+  // one target: the joint fit is fitCodes, bit for bit; the same target twice (the mean of two equal losses) too
+  const FitResult single = fitCodes(model().params, start, canonical(), off0, o, nullptr, true);
+  const FitResult one = fitCodesJointly(model().params, start, canonical(), {off0}, {tail0}, o, nullptr, true);
+  const FitResult twice =
+      fitCodesJointly(model().params, start, canonical(), {off0, off0}, {tail0, tail0}, o, nullptr, true);
+  ASSERT_EQ(one.codes.tables[0].rows(), canonical().rows());
+  EXPECT_EQ(one.codes.tables[0], single.codes.tables[0]);
+  EXPECT_EQ(twice.codes.tables[0], single.codes.tables[0]);
+  EXPECT_EQ(one.stages.back().error, single.stages.back().error);
+  // two scans at their own tails: the loss is the mean of the two scans' errors, each decoded at its tail
+  o.iterations = 40;
+  const FitResult alone = fitCodes(model().params, start, canonical(), off0, o);
+  const FitResult joint = fitCodesJointly(model().params, start, canonical(), {off0, off1}, {tail0, tail1}, o);
+  ASSERT_EQ(joint.codes.tables[0].rows(), 1);
+  EXPECT_EQ(RowVec<float>(joint.codes.tables[0].row(0).tail(tail)), tail0);  // the codes carry the first tail
+  const auto errorAt = [&](const FitResult& r, const RowVec<float>& t, const Mat<float>& target) {
+    RowVec<float> code = r.codes.tables[0].row(0);
+    code.tail(tail) = t;
+    return meanError(decodeGlobal(code), target);
+  };
+  const double e0 = errorAt(joint, tail0, train_[2]), e1 = errorAt(joint, tail1, train_[0]);
+  const std::vector<double>& err = joint.stages[0].error;
+  EXPECT_NEAR(*std::min_element(err.begin(), err.end()), 0.5 * (e0 + e1), 1e-3 * (e0 + e1));
+  // the second scan constrains the shared part: the joint code fits it better than the code fitted to the first alone
+  EXPECT_LT(e1, errorAt(alone, tail1, train_[0]));
+  expectThrowContaining<ShapeError>(
+      [&] { fitCodesJointly(model().params, start, canonical(), {off0, off1}, {tail0}, o); }, "2 targets and 1");
+  expectThrowContaining<ShapeError>(
+      [&] { fitCodesJointly(model().params, start, canonical(), {off0}, {RowVec<float>(start.head(2))}, o); },
+      "an expression part of 2 values");
+}
+
 TEST_F(Applications, PartialEncodingOfTheVisibleHalfStaysWithinTwiceTheFullEncoding) {
   ST_NEEDS_TRAINED_MODEL();
   EncoderSelection half;

@@ -229,6 +229,15 @@ expect_error "--local-prior goes with --fit-per-vertex" "" -- "$st" evaluate --m
   --manifest "$tmp/ict/manifest.json" --swap-expressions --fit 3 --local-prior 1
 expect_error "--local-prior: must be non-negative" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \
   --manifest "$tmp/ict/manifest.json" --swap-expressions --fit 3 --fit-per-vertex --local-prior -2
+# --fit-subject: A's identity fitted to all its subject's val scans (synth's 4 are one subject), each at its weights
+"$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
+  --fit 3 --fit-subject --json "$tmp/sw3s.json" 2>/dev/null | grep -q "jointly to its subject's 4.0 scans on average" &&
+  /usr/bin/python3 -c "
+import json; g = json.load(open('$tmp/sw3.json')); s = json.load(open('$tmp/sw3s.json'))
+assert s['fit_subject_scans'] == 4 and g['fit_subject_scans'] == 1 and s['swap_mean_mm'] != g['swap_mean_mm'], (g, s)" &&
+  ok || bad "evaluate --swap-expressions --fit --fit-subject"
+expect_error "--fit-subject goes with --swap-expressions and --fit N" "" -- "$st" evaluate \
+  --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --swap-expressions --fit-subject
 expect_error "--fit-per-vertex goes with --swap-expressions and --fit N" "" -- "$st" evaluate \
   --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --swap-expressions --fit-per-vertex
 # --pool-identity: A's identity is the mean over its subject's val scans (synth ict's 4 val scans are one subject)
@@ -342,6 +351,25 @@ expect_error "--local-prior goes with --per-vertex or --regions" "$tmp/pvp2.json
   --model "$tmp/dis.safetensors" --target "$scan1" --local-prior 1 --out "$tmp/pvp2.json"
 expect_error "--local-prior must be non-negative" "$tmp/pvp3.json" -- "$st" fit --model "$tmp/dis.safetensors" \
   --target "$scan1" --per-vertex --local-prior -1 --out "$tmp/pvp3.json"
+# several scans of one subject (fit --target A1,A2 --blendweights W1,W2): one identity, each scan at its own
+# expression; one scan listed twice is its single fit, byte for byte, and the code carries the first expression
+scan2="$(/usr/bin/python3 -c "
+import json, os; m = '$tmp/ict/manifest.json'; print(os.path.join(os.path.dirname(m), json.load(open(m))['scans'][2]['path']))")"
+"$st" fit --model "$tmp/dis.safetensors" --target "$scan1" --blendweights "$tmp/bw.json" --iterations 3 \
+  --out "$tmp/fj1.json" >/dev/null 2>&1 &&
+  "$st" fit --model "$tmp/dis.safetensors" --target "$scan1,$scan1" --blendweights "$tmp/bw.json,$tmp/bw.json" \
+    --iterations 3 --out "$tmp/fj11.json" >/dev/null 2>&1 && cmp -s "$tmp/fj1.json" "$tmp/fj11.json" && ok ||
+  bad "fit of one scan listed twice is not its single fit"
+"$st" fit --model "$tmp/dis.safetensors" --target "$scan1,$scan2" --blendweights "$tmp/bw.json,$tmp/bwo.json" \
+  --iterations 3 --out "$tmp/fj12.json" --decoded "$tmp/fj12.ply" >/dev/null 2>&1 && [ -s "$tmp/fj12.ply" ] &&
+  /usr/bin/python3 -c "
+import json; a = json.load(open('$tmp/fj1.json')); b = json.load(open('$tmp/fj12.json'))
+assert b['expression'] == a['expression'] and b['identity'] != a['identity'], (a, b)" && ok ||
+  bad "fit --target A1,A2 --blendweights W1,W2"
+expect_error "2 meshes need as many --blendweights files" "$tmp/fj3.json" -- "$st" fit --model "$tmp/dis.safetensors" \
+  --target "$scan1,$scan2" --blendweights "$tmp/bw.json" --out "$tmp/fj3.json"
+expect_error "2 files for one --target mesh" "$tmp/fj4.json" -- "$st" fit --model "$tmp/dis.safetensors" \
+  --target "$scan1" --blendweights "$tmp/bw.json,$tmp/bwo.json" --out "$tmp/fj4.json"
 expect_error "pv2.json: 2 codes; per-vertex codes need one per vertex" "$tmp/rtv2" -- "$st" retarget \
   --model "$tmp/dis.safetensors" --frames "$tmp/frames2.json" --targets "$tmp/pv2.json" \
   --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/rtv2"
