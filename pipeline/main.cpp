@@ -199,10 +199,11 @@ std::vector<Command> commands() {
                }});
   c.push_back({"fit",
                "optimise a code (global, per region or per vertex) against a target mesh, through the decoder",
-               "fit --model M --target MESH --out CODE.json [--decoded OUT.ply] [--iterations N] "
+               "fit --model M --target MESH[,MESH...] --out CODE.json [--decoded OUT.ply] [--iterations N] "
                "[--per-vertex | --regions R.json] [--init encoder|zero|CODE.json] [--blendweights W.json] [--topology MESH]",
                {{"--model", "M", "model file", true},
-                {"--target", "MESH", "the target, in the canonical topology (or --topology's)", true},
+                {"--target", "MESH", "the target, in the canonical topology (or --topology's); A1,A2,...: scans of "
+                                     "one subject, one identity (with as many --blendweights)", true},
                 {"--out", "CODE.json", "the fitted code(s)", true},
                 {"--decoded", "OUT.ply", "the decoded fit", false},
                 {"--topology", "MESH", "the target's topology mapped onto the canonical (map-topology)", false},
@@ -216,7 +217,8 @@ std::vector<Command> commands() {
                                        "|code - global|^2 is added to the loss (default 0)", false},
                 {"--regions", "R.json", "then one code per region ({\"regions\": {name: [vertex ids]}})", false},
                 {"--per-vertex", "", "then one code per vertex", false},
-                {"--blendweights", "W.json", "disentangled models: the target's expression; fit the identity only",
+                {"--blendweights", "W.json", "disentangled models: the target's expression; fit the identity only "
+                                             "(W1,W2,...: one per --target scan)",
                  false},
                 {"--log-json", "FILE", "one JSON line per iteration: stage, iteration, mean_error", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
