@@ -1,6 +1,7 @@
 // shape-transformer: the command-line tool. Parses options, calls one
 // function per command (commands.h), turns errors into one line + exit 2.
 #include <tbb/global_control.h>
+#include <unistd.h>
 
 #include <atomic>
 #include <cerrno>
@@ -8,9 +9,11 @@
 #include <cstdio>
 #include <cmath>
 #include <cstdlib>
+#include <filesystem>
 #include <functional>
 #include <map>
 #include <memory>
+#include <set>
 #include <string>
 #include <vector>
 
@@ -875,6 +878,28 @@ std::vector<Command> commands() {
   return c;
 }
 
+/// Output files are checked before any work is done: a missing or read-only
+/// folder would otherwise show only when the result is written, which for
+/// train, fit or evaluate comes after minutes or hours. Folder outputs (DIR,
+/// STORE) are created by their commands and are not checked here.
+void checkOutputFolders(const Command& c, const std::map<std::string, std::string>& args) {
+  namespace fs = std::filesystem;
+  static const std::set<std::string> kFileOutputs = {"--out", "--out-ply", "--decoded", "--json", "--log-json"};
+  for (const Flag& f : c.flags) {
+    if (!kFileOutputs.count(f.name) || f.metavar == "DIR" || f.metavar == "STORE") continue;
+    const auto it = args.find(f.name);
+    if (it == args.end() || it->second.empty()) continue;
+    const fs::path path(it->second);
+    const fs::path folder = path.parent_path().empty() ? fs::path(".") : path.parent_path();
+    std::error_code ec;
+    if (!fs::is_directory(folder, ec))
+      throw IoError(it->second + ": cannot create file (no folder '" + folder.string() + "')");
+    if (::access(folder.c_str(), W_OK) != 0)
+      throw IoError(it->second + ": cannot create file (folder '" + folder.string() + "' is not writable)");
+    if (f.metavar != "PREFIX" && fs::is_directory(path, ec)) throw IoError(it->second + ": cannot create file (it is a folder)");
+  }
+}
+
 void printHelp(const Command& c) {
   std::printf("usage: shape-transformer %s\n\n%s\n\noptions:\n", c.usage.c_str(), c.summary.c_str());
   auto show = [](const Flag& f) {
@@ -959,6 +984,7 @@ int main(int argc, char** argv) {
       if (n < 1 || n > 4096) throw UsageError("--threads must be in 1..4096");
       threads = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(n));
     }
+    checkOutputFolders(*cmd, args);
     cmd->run(args);
     return 0;
   } catch (const Interrupted&) {

@@ -182,6 +182,14 @@ expect_error "store.json" "$tmp/t2" -- "$st" train --data "$tmp/nostore" --out "
 expect_error "--resume needs --checkpoint-dir" "$tmp/t3" -- "${train[@]}" --out "$tmp/t3.safetensors" --resume
 expect_error "--steps must be at least 1" "$tmp/t4" -- "${train[@]}" --out "$tmp/t4.safetensors" --steps 0
 expect_error "--resume takes no value" "$tmp/t5" -- "${train[@]}" --out "$tmp/t5.safetensors" --resume=yes
+# output folders are checked before any work: one line, no training output, no checkpoint folder
+expect_error "no folder '$tmp/nodir'" "$tmp/nodir" -- "${train[@]}" --out "$tmp/nodir/t.safetensors" --steps 2 \
+  --checkpoint-dir "$tmp/ckx"
+[ ! -e "$tmp/ckx" ] && ok || bad "train with a missing --out folder made its checkpoint folder"
+expect_error "no folder '$tmp/nodir'" "$tmp/t8" -- "${train[@]}" --out "$tmp/t8.safetensors" --steps 2 \
+  --log-json "$tmp/nodir/log.jsonl"
+expect_error "$tmp: cannot create file (it is a folder)" "" -- "$st" evaluate --model "$tmp/t.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --split val --json "$tmp"
 # the disentangled variant: train, encode (identity and expression beside the code), decode with other blend
 # weights, the swap check; and its failure modes
 "${train[@]}" --out "$tmp/dis.safetensors" --steps 4 --disentangle 2>/dev/null && ok || bad "train --disentangle"
