@@ -213,18 +213,24 @@ void runFit(const FitCommandOptions& o) {
   std::vector<RowVec<float>> tails;
   for (const std::vector<float>& w : knownOf)
     tails.push_back(disentangledCode(m.params, RowVec<float>(initial.head(Cid)), codeRow(w)).tail(C - Cid));
-  const auto meanError = [&](const DecoderCodes<float>& codes) {  // over the targets, each at its expression
-    double sum = 0;
+  const auto targetErrors = [&](const DecoderCodes<float>& codes) {  // each target at its own expression
+    std::vector<double> errors;
     for (size_t t = 0; t < targets.size(); ++t) {
       DecoderCodes<float> c = codes;
       if (targets.size() > 1)
         for (Mat<float>& table : c.tables) table.rightCols(C - Cid).rowwise() = tails[t];
       const Mat<float> off = decode(m.params, c, topo.vertices, fo.chunk);
-      sum += double((off - offsetsOf[t]).rowwise().norm().mean());
+      errors.push_back(double((off - offsetsOf[t]).rowwise().norm().mean()));
     }
-    return sum / double(targets.size());
+    return errors;
   };
-  const double before = meanError(DecoderCodes<float>::global(initial));
+  const auto mean = [](const std::vector<double>& v) {
+    double sum = 0;
+    for (double x : v) sum += x;
+    return sum / double(v.size());
+  };
+  const std::vector<double> errorsBefore = targetErrors(DecoderCodes<float>::global(initial));
+  const double before = mean(errorsBefore);
   const FitResult r =
       targets.size() > 1
           ? fitCodesJointly(m.params, initial, topo.vertices, offsetsOf, tails, fo,
@@ -232,10 +238,15 @@ void runFit(const FitCommandOptions& o) {
           : fitCodes(m.params, initial, topo.vertices, offsets, fo, regions ? &regions->ofVertex : nullptr,
                      o.perVertex);
   progress.done();
-  const double after = meanError(r.codes);
+  const std::vector<double> errorsAfter = targetErrors(r.codes);
+  const double after = mean(errorsAfter);
   for (const FitStage& s : r.stages)
     std::fprintf(stderr, "fit: %s: %ld iterations (%s), mean error %.4f -> %.4f %s, %.2f s\n", s.name.c_str(),
                  s.iterations, s.stopReason.c_str(), s.error.front(), s.error.back(), units.c_str(), s.seconds);
+  if (targets.size() > 1)  // the mean hides a scan the shared identity fits badly
+    for (size_t t = 0; t < targets.size(); ++t)
+      std::fprintf(stderr, "fit: %s (at %s): mean error %.4f -> %.4f %s\n", targetPaths[t].c_str(),
+                   weightPaths[t].c_str(), errorsBefore[t], errorsAfter[t], units.c_str());
   // outputs: the codes, then the decoded mesh
   const Mat<float>& table = r.codes.tables[0];
   if (table.rows() == 1) {

@@ -369,11 +369,18 @@ import json, os; m = '$tmp/ict/manifest.json'; print(os.path.join(os.path.dirnam
     --iterations 3 --out "$tmp/fj11.json" >/dev/null 2>&1 && cmp -s "$tmp/fj1.json" "$tmp/fj11.json" && ok ||
   bad "fit of one scan listed twice is not its single fit"
 "$st" fit --model "$tmp/dis.safetensors" --target "$scan1,$scan2" --blendweights "$tmp/bw.json,$tmp/bwo.json" \
-  --iterations 3 --out "$tmp/fj12.json" --decoded "$tmp/fj12.ply" >/dev/null 2>&1 && [ -s "$tmp/fj12.ply" ] &&
+  --iterations 3 --out "$tmp/fj12.json" --decoded "$tmp/fj12.ply" >"$tmp/fj12.txt" 2>&1 && [ -s "$tmp/fj12.ply" ] &&
   /usr/bin/python3 -c "
 import json; a = json.load(open('$tmp/fj1.json')); b = json.load(open('$tmp/fj12.json'))
 assert b['expression'] == a['expression'] and b['identity'] != a['identity'], (a, b)" && ok ||
   bad "fit --target A1,A2 --blendweights W1,W2"
+# ... and it reports each scan's error, whose mean is the error it reports overall
+/usr/bin/python3 -c "
+import re; t = open('$tmp/fj12.txt').read()
+each = [float(x) for x in re.findall(r'fit: \S+ \(at \S+\): mean error \S+ -> (\S+)', t)]
+overall = float(re.search(r'fit: mean error \S+ \S+ \(encoder code\) -> (\S+)', t).group(1))
+assert len(each) == 2 and abs(sum(each) / 2 - overall) < 2e-4, (each, overall)" && ok ||
+  bad "fit --target A1,A2: each scan's error"
 expect_error "2 meshes need as many --blendweights files" "$tmp/fj3.json" -- "$st" fit --model "$tmp/dis.safetensors" \
   --target "$scan1,$scan2" --blendweights "$tmp/bw.json" --out "$tmp/fj3.json"
 expect_error "2 files for one --target mesh" "$tmp/fj4.json" -- "$st" fit --model "$tmp/dis.safetensors" \
