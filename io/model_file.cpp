@@ -56,13 +56,14 @@ const std::set<std::string> kConfigKeys = {"format",
                                            "offset_scale",
                                            "units",
                                            "identity_code_size",
-                                           "expression_inputs"};
+                                           "expression_inputs",
+                                           "linear_code_size"};
 
 }  // namespace
 
 std::string configToJson(const ModelConfig& c) {
   nlohmann::ordered_json j;
-  j["format"] = kModelFormat;
+  j["format"] = c.linearCodeSize > 0 ? kModelFormatLinear : kModelFormat;
   j["width"] = c.width;
   j["heads"] = c.heads;
   j["encoder_blocks"] = c.encoderBlocks;
@@ -76,6 +77,7 @@ std::string configToJson(const ModelConfig& c) {
   j["units"] = c.units;
   j["identity_code_size"] = c.identityCodeSize;
   j["expression_inputs"] = c.expressionInputs;
+  if (c.linearCodeSize > 0) j["linear_code_size"] = c.linearCodeSize;
   return j.dump();
 }
 
@@ -90,14 +92,22 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
   if (!j.is_object()) throw FormatError(where + ": config is not a JSON object");
   for (auto it = j.begin(); it != j.end(); ++it)
     if (!kConfigKeys.count(it.key())) throw FormatError(where + ": unknown config key '" + it.key() + "'");
+  // format 1 has no linear basis (its files never hold the key); format 2 requires it
+  bool linearFormat = false;
+  if (j.contains("format")) {
+    const bool known = j["format"].is_string() && (j["format"].get<std::string>() == kModelFormat ||
+                                                   j["format"].get<std::string>() == kModelFormatLinear);
+    if (!known)
+      throw FormatError(where + ": unknown format " + j["format"].dump() + " (this build reads '" + kModelFormat +
+                        "' and '" + kModelFormatLinear + "')");
+    linearFormat = j["format"].get<std::string>() == kModelFormatLinear;
+    if (!linearFormat && j.contains("linear_code_size"))
+      throw FormatError(where + ": config key 'linear_code_size' belongs to format '" + kModelFormatLinear + "'");
+  }
   if (requireAll)
     for (const std::string& k : kConfigKeys)
-      if (!j.contains(k)) throw FormatError(where + ": config key '" + k + "' is missing");
-  if (j.contains("format")) {
-    if (!j["format"].is_string() || j["format"].get<std::string>() != kModelFormat)
-      throw FormatError(where + ": unknown format " + j["format"].dump() + " (this build reads '" + kModelFormat +
-                        "')");
-  }
+      if (!j.contains(k) && (k != "linear_code_size" || linearFormat))
+        throw FormatError(where + ": config key '" + k + "' is missing");
   ModelConfig c = defaults;
   auto getInt = [&](const char* key, int& dst) {
     if (!j.contains(key)) return;
@@ -119,6 +129,7 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
   getInt("code_size", c.codeSize);
   getInt("identity_code_size", c.identityCodeSize);
   getInt("expression_inputs", c.expressionInputs);
+  getInt("linear_code_size", c.linearCodeSize);
   getNum("layer_norm_eps", c.layerNormEps);
   getNum("position_scale", c.positionScale);
   getNum("offset_scale", c.offsetScale);
@@ -144,6 +155,8 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
   }
   if (c.encoderBlocks < 1 || c.decoderBlocks < 1)
     throw FormatError(where + ": encoder_blocks and decoder_blocks must be at least 1");
+  if (linearFormat && c.linearCodeSize < 1)
+    throw FormatError(where + ": format '" + std::string(kModelFormatLinear) + "' needs linear_code_size >= 1");
   return c;
 }
 
@@ -256,6 +269,19 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
       if (x < 0) fail(path, "tensor 'statistics.expression_support' holds a negative extent");
     known.insert("statistics.expression_support");
   }
+  const bool hasLinearMean = f.find("linear.mean"), hasLinearBasis = f.find("linear.basis");
+  if (config.linearCodeSize > 0) {
+    const int64_t L = config.linearCodeSize;
+    const std::vector<float> mean = finiteFloats(require(f, path, "linear.mean", DType::F32, {V, 3}), path);
+    const std::vector<float> basis = finiteFloats(require(f, path, "linear.basis", DType::F32, {L, V, 3}), path);
+    known.insert({"linear.mean", "linear.basis"});
+    m.linear = LinearBasis<float>::fromModeMajor(Eigen::Map<const Mat<float>>(mean.data(), V, 3),
+                                                 Eigen::Map<const Mat<float>>(basis.data(), L, 3 * V));
+  } else if (hasLinearMean || hasLinearBasis) {
+    fail(path, "tensor '" + std::string(hasLinearMean ? "linear.mean" : "linear.basis") + "' belongs to format '" +
+                   kModelFormatLinear + "' models (linear_code_size > 0); this one has none");
+  }
+  if (const auto recipe = f.metadata.find("training_recipe"); recipe != f.metadata.end()) m.recipe = recipe->second;
   const bool checkpoint = f.metadata.count("training") > 0;
   for (const StTensor& t : f.tensors)
     if (!known.count(t.name) && !(checkpoint && t.name.rfind("training.", 0) == 0))
@@ -269,6 +295,7 @@ SafetensorsFile modelToSafetensors(const Model& m) {
   SafetensorsFile f;
   f.metadata["shape_transformer"] = configToJson(m.config());
   f.metadata["format"] = "pt";  // lets the reference `safetensors` loaders open it as PyTorch tensors
+  if (!m.recipe.empty()) f.metadata["training_recipe"] = m.recipe;
   if (m.config().disentangled()) {
     if (m.expressionNames.size() != size_t(m.config().expressionInputs))
       throw ShapeError("model: " + std::to_string(m.expressionNames.size()) + " expression names for " +
@@ -301,6 +328,20 @@ SafetensorsFile modelToSafetensors(const Model& m) {
       throw ShapeError("model: " + std::to_string(m.expressionSupport.size()) + " expression support values for " +
                        std::to_string(V) + " canonical vertices");
     f.add("statistics.expression_support", DType::F32, {V}, m.expressionSupport.data());
+  }
+  const int64_t modes = m.config().linearCodeSize;
+  if (modes > 0) {
+    if (!m.linear) throw ShapeError("model: linear_code_size " + std::to_string(modes) + " but no linear basis");
+    m.linear->validate();
+    if (m.linear->vertices() != V || m.linear->size() != modes)
+      throw ShapeError("model: the linear basis (" + std::to_string(m.linear->vertices()) + " vertices, " +
+                       std::to_string(m.linear->size()) + " modes) does not match the canonical surface (" +
+                       std::to_string(V) + ") and linear_code_size (" + std::to_string(modes) + ")");
+    f.add("linear.mean", DType::F32, {V, 3}, m.linear->mean.data());
+    const Mat<float> modeMajor = m.linear->modeMajor();
+    f.add("linear.basis", DType::F32, {modes, V, 3}, modeMajor.data());
+  } else if (m.linear) {
+    throw ShapeError("model: a linear basis needs linear_code_size > 0 in the config");
   }
   return f;
 }

@@ -11,6 +11,11 @@
 // it, in model units; also this project's addition) and the config as JSON in
 // __metadata__["shape_transformer"].
 //
+// Format 2 (MODEL-SPEC.md, "Linear basis"): a config with linear_code_size L > 0
+// and the tensors `linear.mean` F32 [V, 3] and `linear.basis` F32 [L, V, 3]
+// (model/linear_basis.h). Models without a basis are written as format 1,
+// byte for byte as before; both formats are read.
+//
 // The reader rejects, naming the tensor: a missing or unknown tensor, a wrong
 // shape or dtype, non-finite values, face or sample indices out of range,
 // barycentric weights that do not sum to 1, an unknown `format`, and config
@@ -23,11 +28,14 @@
 #include "io/mesh.h"
 #include "io/safetensors.h"
 #include "model/config.h"
+#include "model/linear_basis.h"
 #include "model/parameters.h"
 
 namespace st::io {
 
 inline constexpr const char* kModelFormat = "shape-transformer/1";
+/// The format of models with a linear basis (config linear_code_size > 0).
+inline constexpr const char* kModelFormatLinear = "shape-transformer/2";
 
 struct EncoderSamples {
   std::vector<int32_t> face;  ///< S canonical triangle indices
@@ -54,6 +62,10 @@ struct Model {
   /// positions), in model units. Zero where no expression ever moved it; empty
   /// when the model has none (pipeline/applications.h, expressionSupport).
   std::vector<float> expressionSupport;
+  /// Format 2 (config().linearCodeSize > 0): the linear basis at the canonical vertices.
+  std::optional<LinearBasis<float>> linear;
+  /// How `train` made the model (__metadata__["training_recipe"], JSON; empty: not recorded).
+  std::string recipe;
   const ModelConfig& config() const { return params.config(); }
 };
 

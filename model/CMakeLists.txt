@@ -7,6 +7,7 @@ add_library(st_model
   network_double.cpp
   init.cpp
   implicit.cpp
+  linear_basis.cpp
 )
 target_include_directories(st_model PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(st_model PUBLIC Eigen3::Eigen TBB::tbb PRIVATE st_warnings)

@@ -22,6 +22,9 @@ struct ModelConfig {
   std::string units = "mm";
   int identityCodeSize = 0;  ///< >0 with expressionInputs>0: disentangled variant
   int expressionInputs = 0;
+  /// L > 0: the code's first L entries are the coefficients of the model's linear
+  /// basis (model/linear_basis.h; format 2 of MODEL-SPEC.md); 0: none (format 1).
+  int linearCodeSize = 0;
 
   int headDim() const { return width / heads; }
   bool disentangled() const { return identityCodeSize > 0 && expressionInputs > 0; }
@@ -49,6 +52,9 @@ struct ModelConfig {
          "identity_code_size and expression_inputs must both be zero or both positive");
     need(identityCodeSize < codeSize || identityCodeSize == 0,
          "identity_code_size must be below code_size (the rest is the expression part)");
+    need(linearCodeSize >= 0 && linearCodeSize <= codeSize, "linear_code_size must be in 0..code_size");
+    need(linearCodeSize == 0 || !disentangled(),
+         "linear_code_size does not combine with the disentangled variant (identity_code_size) yet");
   }
 };
 

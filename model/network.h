@@ -93,19 +93,24 @@ enum class DecoderLoss { MeanSquared, MeanDistance };
 
 /// Reconstruction loss of the encoder + decoder on one shape (`loss`, mean
 /// squared by default). Adds weight * dLoss/dParams to grad (same layout) and
-/// returns the loss.
+/// returns the loss. With `fixedHead` (1 x L, L <= C) the decoder's code is
+/// [fixedHead ; the encoder's code[L, C)]: a format-2 model's linear coefficients,
+/// fitted outside the network (model/linear_basis.h); no gradient reaches the
+/// encoder through the first L entries.
 template <class T>
 T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
                   const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
-                  DecoderLoss loss = DecoderLoss::MeanSquared);
+                  DecoderLoss loss = DecoderLoss::MeanSquared, const RowVec<T>* fixedHead = nullptr);
 
 /// The decoder loss with given codes instead of the encoder. Adds weight * gradients
 /// to paramGrad (if not null) and to codeGrad (if not null; resized like codes.tables).
+/// outputGrad (if not null) receives weight * dLoss/d(decoded offsets), N x 3 in model
+/// units: what a term added to the offsets outside the network (a linear basis) needs.
 template <class T>
 T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
                          const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad, T weight,
                          const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
-                         DecoderLoss loss = DecoderLoss::MeanSquared);
+                         DecoderLoss loss = DecoderLoss::MeanSquared, Mat<T>* outputGrad = nullptr);
 
 /// The encoder's backward pass alone, for losses that combine codes (the
 /// disentangled variant pools identity codes over a subject's scans): adds

@@ -723,7 +723,7 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, c
 template <class T>
 T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos, const Mat<T>& target,
                T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, Arena<T>& ar,
-               DecoderLoss kind = DecoderLoss::MeanSquared) {
+               DecoderLoss kind = DecoderLoss::MeanSquared, Mat<T>* outputGrad = nullptr) {
   checkDecodeInput(params, codes, pos);
   if (target.rows() != pos.rows() || target.cols() != 3)
     throw ShapeError("decoder loss: target offsets must be " + std::to_string(pos.rows()) + " x 3 (got " +
@@ -733,7 +733,8 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   const ModelConfig& c = L.config();
   const T* P = params.data();
   const Index N = pos.rows(), w = c.width, nb = c.decoderBlocks;
-  const bool backward = paramGrad || codeGrad;
+  const bool backward = paramGrad || codeGrad || outputGrad;
+  if (outputGrad) outputGrad->resize(N, 3);
   const DecoderStyle<T> st = decoderStyle(params, codes);
   TilePlan plan(N, opt.chunk);
   std::vector<Mat<T>*> Xp;
@@ -783,6 +784,7 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
       if (!backward) return;
       r *= seed;
     }
+    if (outputGrad) outputGrad->middleRows(b, n) = r * invScale;  // the head's output is offset / offset_scale
     GradView<T> G{slabGrad + slab * headSize, headBegin};
     auto dy = W.dy.topRows(n);
     MatRef<T> dyRef(dy);
@@ -933,28 +935,36 @@ Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const M
 
 template <class T>
 T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Parameters<T>& grad, T weight,
-                  const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss kind) {
+                  const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss kind, const RowVec<T>* fixedHead) {
   if (grad.values.size() != params.values.size()) throw ShapeError("lossAndGradient: gradient buffer size mismatch");
+  const Index C = params.config().codeSize, L = fixedHead ? fixedHead->size() : 0;
+  if (L > C)
+    throw ShapeError("lossAndGradient: a fixed code head of " + std::to_string(L) + " entries for a code of " +
+                     std::to_string(C));
   ArenaFor<T> a(params.config(), workspace);
   Arena<T>& ar = *a.arena;
   const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
+  RowVec<T> code = run.code;
+  if (L > 0) code.head(L) = *fixedHead;
   std::vector<Mat<T>> dcode;
-  const T loss = decoderTrain(params, DecoderCodes<T>::global(run.code), sample.decoderPositions, sample.decoderOffsets,
+  const T loss = decoderTrain(params, DecoderCodes<T>::global(code), sample.decoderPositions, sample.decoderOffsets,
                               grad.data(), &dcode, weight, options, ar, kind);
-  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, RowVec<T>(dcode[0].row(0)), grad.data(),
-                  options, ar);
+  RowVec<T> dz = dcode[0].row(0);
+  if (L > 0) dz.head(L).setZero();
+  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, dz, grad.data(), options, ar);
   return loss;
 }
 
 template <class T>
 T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
                          const Mat<T>& targetOffsets, Parameters<T>* paramGrad, std::vector<Mat<T>>* codeGrad, T weight,
-                         const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss loss) {
+                         const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss loss,
+                         Mat<T>* outputGrad) {
   if (paramGrad && paramGrad->values.size() != params.values.size())
     throw ShapeError("decoderLossAndGradient: gradient buffer size mismatch");
   ArenaFor<T> a(params.config(), workspace);
   return decoderTrain(params, codes, positions, targetOffsets, paramGrad ? paramGrad->data() : nullptr, codeGrad,
-                      weight, options, *a.arena, loss);
+                      weight, options, *a.arena, loss, outputGrad);
 }
 
 template <class T>
@@ -1156,10 +1166,10 @@ TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample
   template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&,        \
                             Workspace<T>*);                                                                          \
   template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T, const ChunkOptions&, \
-                                Workspace<T>*, DecoderLoss);                                                         \
+                                Workspace<T>*, DecoderLoss, const RowVec<T>*);                                       \
   template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \
                                        Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*,   \
-                                       DecoderLoss);                                                                 \
+                                       DecoderLoss, Mat<T>*);                                                        \
   template void encoderGradient<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const RowVec<T>&,            \
                                    Parameters<T>&, T, const ChunkOptions&, Workspace<T>*);                          \
   template Mat<T> expressionCodes<T>(const Parameters<T>&, const Mat<T>&);                                          \

@@ -12,7 +12,7 @@ LayerNorm eps, the softmax axis, the query token first.
   torch_reference.py bench [--steps N] [--decode-points N]
                                      time the spec's training step and decoding
                                      (the peer numbers in docs/PERFORMANCE.md)
-  torch_reference.py encode MODEL MESH.ply   print the code of a mesh (all vertices)
+  torch_reference.py encode MODEL MESH.ply   print the code of a mesh (all vertices; format 1)
 """
 import argparse
 import json
@@ -169,18 +169,47 @@ class ShapeTransformer(nn.Module):
         return ((raw - do / self.oscale) ** 2).mean()
 
 
+NOT_WEIGHTS = ("canonical.", "encoder.samples.", "statistics.", "linear.")
+
+
 def load_model(path):
+    """The network (format 1 or 2) and every tensor of the file; a format-2 model's
+    linear basis stays in the tensors (linear.mean [V, 3], linear.basis [L, V, 3])."""
     tensors, meta = load_safetensors(path)
     config = json.loads(meta["shape_transformer"])
-    assert config["format"] == "shape-transformer/1", config["format"]
+    if config["format"] not in ("shape-transformer/1", "shape-transformer/2"):
+        raise SystemExit(f"{path}: unknown format {config['format']}")
     model = ShapeTransformer(config)
-    weights = {k: torch.from_numpy(v) for k, v in tensors.items()
-               if not k.startswith("canonical.") and not k.startswith("encoder.samples.")}
+    weights = {k: torch.from_numpy(v) for k, v in tensors.items() if not k.startswith(NOT_WEIGHTS)}
     missing, unexpected = model.load_state_dict(weights, strict=False)
     missing = [m for m in missing if m != "center"]
     if missing or unexpected:
         raise SystemExit(f"{path}: missing tensors {missing}, unexpected tensors {unexpected}")
     return model, tensors
+
+
+def basis_at(basis, corners, weights):
+    """MODEL-SPEC "Linear basis": the modes (L, V, 3) interpolated at surface points
+    (corners N x 3 vertex indices, weights N x 3) -> (N, 3, L)."""
+    b = torch.from_numpy(basis).permute(1, 2, 0)  # V, 3, L
+    return sum(weights[:, k, None, None] * b[corners[:, k]] for k in range(3))
+
+
+def linear_fit(tensors, corners, weights, offsets):
+    """The linear coefficients: ridge least squares of the offsets at the points (ridge 1e-6
+    of the mean diagonal of the normal matrix), in double."""
+    mean = torch.from_numpy(tensors["linear.mean"]).double()
+    B = basis_at(tensors["linear.basis"].astype(np.float64), corners, weights.double())  # N, 3, L
+    r = offsets.double() - sum(weights[:, k, None].double() * mean[corners[:, k]] for k in range(3))
+    G = torch.einsum("nci,ncj->ij", B, B)
+    G = G + 1e-6 * torch.trace(G) / G.shape[0] * torch.eye(G.shape[0], dtype=G.dtype)
+    return torch.linalg.solve(G, torch.einsum("nci,nc->i", B, r)).float()
+
+
+def linear_offsets(tensors, corners, weights, a):
+    mean = torch.from_numpy(tensors["linear.mean"])
+    B = basis_at(tensors["linear.basis"], corners, weights)
+    return sum(weights[:, k, None] * mean[corners[:, k]] for k in range(3)) + torch.einsum("nci,i->nc", B, a)
 
 
 def read_f32(path, cols):
@@ -204,8 +233,32 @@ def cmd_compare(d):
     print(f"code: relative difference {ez:.3g}; offsets: relative difference {eoff:.3g} "
           f"({ep.shape[0]} encoded, {dp.shape[0]} decoded points)")
     ok = ez <= 1e-4 and eoff <= 1e-4
-    print("1 passed, 0 failed" if ok else "0 passed, 1 failed")
-    return 0 if ok else 1
+    passed = [ok]
+    lin = os.path.join(d, "linear")
+    if os.path.isdir(lin):  # a format-2 model: the basis fitted to a mesh, the network on the residual
+        model, t = load_model(os.path.join(lin, "model.safetensors"))
+        L = model.config["linear_code_size"]
+        canon = torch.from_numpy(t["canonical.vertices"])
+        V = canon.shape[0]
+        vid = torch.arange(V)[:, None].repeat(1, 3)
+        ones = torch.tensor([[1.0, 0.0, 0.0]]).repeat(V, 1)
+        mesh_off = read_f32(os.path.join(lin, "mesh.f32"), 3) - canon
+        corners = torch.from_numpy(np.fromfile(os.path.join(lin, "corners.i32"), dtype="<i4").reshape(-1, 3)).long()
+        weights = read_f32(os.path.join(lin, "weights.f32"), 3)
+        cpp_code = read_f32(os.path.join(lin, "code.f32"), model.config["code_size"])[0]
+        cpp_off = read_f32(os.path.join(lin, "offsets.f32"), 3)
+        with torch.no_grad():
+            a = linear_fit(t, vid, ones, mesh_off)
+            rest = model.encode(canon, mesh_off - linear_offsets(t, vid, ones, a))[L:]
+            z = torch.cat([a, rest])
+            pts = sum(weights[:, k, None] * canon[corners[:, k]] for k in range(3))
+            off = model.decode(cpp_code, pts) + linear_offsets(t, corners, weights, cpp_code[:L])
+        lz, loff = rel(cpp_code, z), rel(cpp_off, off)
+        print(f"format 2: code: relative difference {lz:.3g}; offsets: relative difference {loff:.3g} "
+              f"({L} linear of {model.config['code_size']} code entries, {V} vertices, {pts.shape[0]} points)")
+        passed.append(lz <= 1e-4 and loff <= 1e-4)
+    print(f"{sum(passed)} passed, {len(passed) - sum(passed)} failed")
+    return 0 if all(passed) else 1
 
 
 def cmd_bench(args):

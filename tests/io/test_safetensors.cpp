@@ -105,6 +105,93 @@ TEST(Safetensors, DisentangledModelKeepsItsExpressionMlpAndNames) {
   EXPECT_THROW(saveModel(dir.file("e.safetensors"), m), ShapeError);
 }
 
+Model linearModel() {  // format 2: the tiny config (code 5) with a 3-mode basis
+  ModelConfig c = test::tinyConfig();
+  c.linearCodeSize = 3;
+  Model m = smallModel();
+  m.params = initializeParameters(std::make_shared<const ParameterLayout>(c), 4);
+  m.linear = LinearBasis<float>{test::randomMat(4, 3, 7).cast<float>(), test::randomMat(12, 3, 8).cast<float>()};
+  return m;
+}
+
+TEST(Safetensors, LinearModelIsFormatTwoAndRoundTrips) {
+  TempDir dir;
+  const Model m = linearModel();
+  saveModel(dir.file("l.safetensors"), m);
+  const SafetensorsFile f = readSafetensors(dir.file("l.safetensors"));
+  EXPECT_NE(f.metadata.at("shape_transformer").find("\"format\":\"shape-transformer/2\""), std::string::npos);
+  EXPECT_NE(f.metadata.at("shape_transformer").find("\"linear_code_size\":3"), std::string::npos);
+  // the basis is stored mode-major [L, V, 3]: mode 1 at vertex 2, coordinate 0
+  ASSERT_NE(f.find("linear.basis"), nullptr);
+  EXPECT_EQ(f.find("linear.basis")->shape, (std::vector<int64_t>{3, 4, 3}));
+  EXPECT_EQ(f.find("linear.basis")->as<float>()[size_t(1 * 12 + 2 * 3 + 0)], m.linear->modes(3 * 2 + 0, 1));
+  const Model r = loadModel(dir.file("l.safetensors"));
+  EXPECT_EQ(r.config().linearCodeSize, 3);
+  ASSERT_TRUE(r.linear);
+  EXPECT_EQ(r.linear->mean, m.linear->mean);
+  EXPECT_EQ(r.linear->modes, m.linear->modes);
+  saveModel(dir.file("l2.safetensors"), r);
+  EXPECT_EQ(readWholeFile(dir.file("l2.safetensors")), readWholeFile(dir.file("l.safetensors")));
+  // a format-1 model keeps its exact format-1 header
+  saveModel(dir.file("p.safetensors"), smallModel());
+  const std::string plain = readSafetensors(dir.file("p.safetensors")).metadata.at("shape_transformer");
+  EXPECT_NE(plain.find("shape-transformer/1"), std::string::npos);
+  EXPECT_EQ(plain.find("linear"), std::string::npos);
+  // writing refuses a basis that does not fit the config
+  Model wrong = linearModel();
+  wrong.linear->modes.conservativeResize(12, 2);
+  EXPECT_THROW(saveModel(dir.file("w.safetensors"), wrong), ShapeError);
+  Model none = linearModel();
+  none.linear.reset();
+  EXPECT_THROW(saveModel(dir.file("w.safetensors"), none), ShapeError);
+  Model extra = smallModel();
+  extra.linear = linearModel().linear;
+  EXPECT_THROW(saveModel(dir.file("w.safetensors"), extra), ShapeError);
+}
+
+TEST(Safetensors, RejectsABrokenLinearModel) {
+  TempDir dir;
+  saveModel(dir.file("l.safetensors"), linearModel());
+  const SafetensorsFile good = readSafetensors(dir.file("l.safetensors"));
+  saveModel(dir.file("p.safetensors"), smallModel());
+  const SafetensorsFile plain = readSafetensors(dir.file("p.safetensors"));
+  auto rejected = [&](SafetensorsFile f, const std::string& needle) {
+    writeSafetensors(dir.file("bad.safetensors"), f);
+    expectThrowContaining<FormatError>([&] { loadModel(dir.file("bad.safetensors")); }, needle);
+  };
+  auto edited = [](SafetensorsFile f, const std::string& from, const std::string& to) {
+    std::string& meta = f.metadata["shape_transformer"];
+    const auto at = meta.find(from);
+    EXPECT_NE(at, std::string::npos) << meta;
+    if (at != std::string::npos) meta.replace(at, from.size(), to);
+    return f;
+  };
+  auto without = [](SafetensorsFile f, const std::string& name) {
+    for (size_t i = 0; i < f.tensors.size(); ++i)
+      if (f.tensors[i].name == name) f.tensors.erase(f.tensors.begin() + long(i));
+    return f;
+  };
+  rejected(without(good, "linear.basis"), "missing tensor 'linear.basis'");
+  rejected(without(good, "linear.mean"), "missing tensor 'linear.mean'");
+  rejected(edited(good, ",\"linear_code_size\":3", ""), "config key 'linear_code_size' is missing");
+  rejected(edited(good, "\"linear_code_size\":3", "\"linear_code_size\":2"), "'linear.basis' has shape [3, 4, 3]");
+  rejected(edited(good, "\"linear_code_size\":3", "\"linear_code_size\":0"), "needs linear_code_size >= 1");
+  rejected(edited(good, "\"linear_code_size\":3", "\"linear_code_size\":6"), "linear_code_size must be in 0..code_size");
+  // format 1 knows no basis: neither the key nor the tensors
+  rejected(edited(good, "shape-transformer/2", "shape-transformer/1"), "belongs to format 'shape-transformer/2'");
+  SafetensorsFile tensors = plain;
+  for (const StTensor& t : good.tensors)
+    if (t.name.rfind("linear.", 0) == 0) tensors.tensors.push_back(t);
+  rejected(tensors, "belongs to format 'shape-transformer/2' models");
+  SafetensorsFile nan = good;
+  for (StTensor& t : nan.tensors)
+    if (t.name == "linear.basis") {
+      const float x = std::nanf("");
+      std::memcpy(t.bytes.data(), &x, 4);
+    }
+  rejected(nan, "tensor 'linear.basis' holds NaN or Inf");
+}
+
 TEST(Safetensors, RejectsMalformedContainers) {
   const std::string good = R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})";
   const std::string data(8, '\0');

@@ -2,11 +2,13 @@
 // default size with every tensor perturbed away from its initial value, a
 // non-trivial normalisation, inputs, and this engine's code and offsets.
 #include <cstdio>
+#include <cstdlib>
 #include <fstream>
 #include <string>
 
 #include "io/model_file.h"
 #include "model/init.h"
+#include "model/linear_basis.h"
 #include "model/network.h"
 
 using namespace st;
@@ -57,5 +59,54 @@ int main(int argc, char** argv) {
   writeF32(dir + "/dec_positions.f32", dp);
   writeF32(dir + "/code.f32", z);
   writeF32(dir + "/offsets.f32", off);
+
+  // A format-2 model (MODEL-SPEC "Linear basis"): 40 of the 64 code entries drive a basis on a
+  // 30-vertex canonical; its code of a mesh (the fit at every vertex, the network on the
+  // residual) and its offsets at points inside the canonical's triangles.
+  {
+    ModelConfig lc = c;
+    lc.linearCodeSize = 40;
+    io::Model l;
+    l.params = initializeParameters(std::make_shared<const ParameterLayout>(lc), 2025);
+    for (float& v : l.params.values) v += float(0.05 * rng.normal());
+    const Index V = 30;
+    l.canonical.vertices = randomMat(V, 3, rng, 50.0);
+    l.canonical.faces.resize(V - 2, 3);
+    for (Index f = 0; f < V - 2; ++f) l.canonical.faces.row(f) << int32_t(f), int32_t(f + 1), int32_t(f + 2);
+    l.linear = LinearBasis<float>{randomMat(V, 3, rng, 0.5), randomMat(3 * V, 40, rng, 2.0)};
+    const std::string ld = dir + "/linear";
+    std::string cmd = "mkdir -p '" + ld + "'";
+    if (std::system(cmd.c_str()) != 0) return 1;
+    io::saveModel(ld + "/model.safetensors", l);
+    const Mat<float> mesh = l.canonical.vertices + randomMat(V, 3, rng, 3.0);
+    const std::vector<SurfacePoint> all = vertexPoints(V);
+    const Mat<float> offsets = mesh - l.canonical.vertices;
+    // encodeCode's arithmetic (pipeline/model_codes.cpp), spelled out on the engine's functions
+    const RowVec<float> a = fitLinearCoefficients(*l.linear, all, offsets);
+    RowVec<float> lz = encode(l.params, l.canonical.vertices,
+                              Mat<float>(offsets - linearOffsets(*l.linear, all, Mat<float>(a))), opt);
+    lz.head(40) = a;
+    std::vector<SurfacePoint> pts;
+    Mat<int32_t> corners(50, 3);
+    Mat<float> weights(50, 3);
+    for (Index i = 0; i < 50; ++i) {
+      const Index f = Index(rng.next() % uint64_t(V - 2));
+      const float u = float(rng.uniform()), v = float(rng.uniform()) * (1 - u);
+      pts.push_back({{f, f + 1, f + 2}, {u, v, 1 - u - v}});
+      corners.row(i) << int32_t(f), int32_t(f + 1), int32_t(f + 2);
+      weights.row(i) << u, v, 1 - u - v;
+    }
+    Mat<float> P = Mat<float>::Zero(50, 3);
+    for (Index i = 0; i < 50; ++i)
+      for (int k = 0; k < 3; ++k) P.row(i) += weights(i, k) * l.canonical.vertices.row(corners(i, k));
+    const Mat<float> loff = decode(l.params, DecoderCodes<float>::global(lz), P, opt) +
+                            linearOffsets(*l.linear, pts, Mat<float>(lz.head(40)));
+    writeF32(ld + "/mesh.f32", mesh);
+    writeF32(ld + "/code.f32", lz);
+    writeF32(ld + "/offsets.f32", loff);
+    writeF32(ld + "/weights.f32", weights);
+    std::ofstream cf(ld + "/corners.i32", std::ios::binary);
+    cf.write(reinterpret_cast<const char*>(corners.data()), std::streamsize(corners.size() * sizeof(int32_t)));
+  }
   return 0;
 }

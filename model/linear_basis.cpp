@@ -1,0 +1,145 @@
+#include "model/linear_basis.h"
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
+#include <Eigen/Cholesky>
+
+#include "model/errors.h"
+
+namespace st {
+
+namespace {
+
+template <class T>
+void checkPoints(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points) {
+  b.validate();
+  const Index V = b.vertices();
+  for (const SurfacePoint& p : points)
+    for (Index c : p.corner)
+      if (c < 0 || c >= V)
+        throw ShapeError("linear basis: a point's corner " + std::to_string(c) + " is not one of its " +
+                         std::to_string(V) + " vertices");
+}
+
+void checkCodes(const std::vector<int32_t>& codeOf, size_t points, Index codes) {
+  if (codeOf.empty()) return;
+  if (codeOf.size() != points)
+    throw ShapeError("linear basis: " + std::to_string(codeOf.size()) + " code indices for " + std::to_string(points) +
+                     " points");
+  for (int32_t k : codeOf)
+    if (k < 0 || k >= codes) throw ShapeError("linear basis: code index " + std::to_string(k) + " out of range");
+}
+
+}  // namespace
+
+template <class T>
+void LinearBasis<T>::validate() const {
+  if (mean.rows() < 1 || mean.cols() != 3)
+    throw ShapeError("linear basis: the mean must be V x 3 (got " + std::to_string(mean.rows()) + " x " +
+                     std::to_string(mean.cols()) + ")");
+  if (modes.rows() != 3 * mean.rows() || modes.cols() < 1)
+    throw ShapeError("linear basis: the modes must be " + std::to_string(3 * mean.rows()) + " x L (got " +
+                     std::to_string(modes.rows()) + " x " + std::to_string(modes.cols()) + ")");
+}
+
+template <class T>
+Mat<T> linearOffsets(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points, const Mat<T>& coefficients,
+                     const std::vector<int32_t>& codeOf) {
+  checkPoints(b, points);
+  if (coefficients.cols() != b.size() || coefficients.rows() < 1)
+    throw ShapeError("linear basis: coefficients must be K x " + std::to_string(b.size()) + " (got " +
+                     std::to_string(coefficients.rows()) + " x " + std::to_string(coefficients.cols()) + ")");
+  checkCodes(codeOf, points.size(), coefficients.rows());
+  const Index N = Index(points.size());
+  Mat<T> out(N, 3);
+  tbb::parallel_for(tbb::blocked_range<Index>(0, N, 1024), [&](const tbb::blocked_range<Index>& r) {
+    for (Index i = r.begin(); i < r.end(); ++i) {
+      const SurfacePoint& p = points[size_t(i)];
+      const auto a = coefficients.row(codeOf.empty() ? 0 : codeOf[size_t(i)]);
+      Eigen::Matrix<T, 1, 3> o = Eigen::Matrix<T, 1, 3>::Zero();
+      for (int k = 0; k < 3; ++k) {
+        if (p.weight[k] == 0) continue;
+        const T w = T(p.weight[k]);
+        const Index v = p.corner[k];
+        o += w * b.mean.row(v);
+        o += w * (b.modes.middleRows(3 * v, 3) * a.transpose()).transpose();
+      }
+      out.row(i) = o;
+    }
+  });
+  return out;
+}
+
+template <class T>
+void linearOffsetsBackward(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points, const Mat<T>& dOffsets,
+                           const std::vector<int32_t>& codeOf, Mat<T>& dCoefficients) {
+  checkPoints(b, points);
+  if (dOffsets.rows() != Index(points.size()) || dOffsets.cols() != 3)
+    throw ShapeError("linear basis: the offset gradient must be " + std::to_string(points.size()) + " x 3");
+  Index K = 1;
+  for (int32_t k : codeOf) K = std::max<Index>(K, Index(k) + 1);
+  if (dCoefficients.size() == 0) dCoefficients = Mat<T>::Zero(K, b.size());
+  if (dCoefficients.cols() != b.size()) throw ShapeError("linear basis: the coefficient gradient is not L wide");
+  checkCodes(codeOf, points.size(), dCoefficients.rows());
+  // serial over points: a code's row collects many points, in a fixed order
+  for (size_t i = 0; i < points.size(); ++i) {
+    const SurfacePoint& p = points[i];
+    auto d = dCoefficients.row(codeOf.empty() ? 0 : codeOf[i]);
+    for (int k = 0; k < 3; ++k) {
+      if (p.weight[k] == 0) continue;
+      d.noalias() += T(p.weight[k]) * dOffsets.row(Index(i)) * b.modes.middleRows(3 * p.corner[k], 3);
+    }
+  }
+}
+
+template <class T>
+RowVec<T> fitLinearCoefficients(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points,
+                                const Mat<T>& offsets) {
+  checkPoints(b, points);
+  if (points.empty()) throw ShapeError("linear basis: no points to fit the coefficients to");
+  if (offsets.rows() != Index(points.size()) || offsets.cols() != 3)
+    throw ShapeError("linear basis: " + std::to_string(offsets.rows()) + " offsets for " +
+                     std::to_string(points.size()) + " points");
+  using MatX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
+  const Index L = b.size();
+  MatX G = MatX::Zero(L, L);
+  Eigen::VectorXd rhs = Eigen::VectorXd::Zero(L);
+  MatX cols(3, L);
+  for (size_t i = 0; i < points.size(); ++i) {
+    const SurfacePoint& p = points[i];
+    cols.setZero();
+    Eigen::Vector3d r = offsets.row(Index(i)).template cast<double>().transpose();
+    for (int k = 0; k < 3; ++k) {
+      if (p.weight[k] == 0) continue;
+      const double w = double(p.weight[k]);
+      cols.noalias() += w * b.modes.middleRows(3 * p.corner[k], 3).template cast<double>();
+      r -= w * b.mean.row(p.corner[k]).template cast<double>().transpose();
+    }
+    G.noalias() += cols.transpose() * cols;
+    rhs.noalias() += cols.transpose() * r;
+  }
+  const double ridge = 1e-6 * std::max(G.trace() / double(L), 1e-30);
+  G.diagonal().array() += ridge;
+  return G.ldlt().solve(rhs).transpose().cast<T>();
+}
+
+std::vector<SurfacePoint> vertexPoints(Index vertices) {
+  std::vector<SurfacePoint> p;
+  p.reserve(size_t(vertices));
+  for (Index v = 0; v < vertices; ++v) p.push_back(SurfacePoint::atVertex(v));
+  return p;
+}
+
+#define ST_LINEAR_INSTANTIATE(T)                                                                                      \
+  template struct LinearBasis<T>;                                                                                     \
+  template Mat<T> linearOffsets(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,               \
+                                const std::vector<int32_t>&);                                                         \
+  template void linearOffsetsBackward(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,         \
+                                      const std::vector<int32_t>&, Mat<T>&);                                          \
+  template RowVec<T> fitLinearCoefficients(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&);
+ST_LINEAR_INSTANTIATE(float)
+ST_LINEAR_INSTANTIATE(double)
+#undef ST_LINEAR_INSTANTIATE
+
+}  // namespace st

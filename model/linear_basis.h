@@ -1,0 +1,70 @@
+// The linear basis of a format-2 model (MODEL-SPEC.md, "Linear basis"): with
+// linear_code_size L > 0 the decoder's offset at a canonical point p is
+//
+//     offset(p) = mean(p) + sum_{k < L} a_k B_k(p) + the network's offset(z, p),   a = z[0, L)
+//
+// where mean and the modes B_k are given at the canonical vertices and
+// interpolated barycentrically on the canonical triangles. On the encoder side
+// a is the ridge least-squares fit of the input offsets at the input points
+// (the same fit the PCA baseline makes), and the network's encoder sees what
+// the basis leaves (the residual offsets).
+//
+// Shapes: V canonical vertices, L modes, N points, K codes.
+#pragma once
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "model/surface_point.h"
+#include "model/tensor.h"
+
+namespace st {
+
+template <class T>
+struct LinearBasis {
+  /// V x 3: the linear part's offset at a = 0, model units (zero when the canonical is the training mean).
+  Mat<T> mean;
+  /// 3V x L: row 3 v + c holds coordinate c of every mode at vertex v, model units per unit coefficient.
+  Mat<T> modes;
+
+  Index vertices() const { return mean.rows(); }
+  Index size() const { return modes.cols(); }
+  /// The modes as the weight file stores them: L x 3V (mode-major, then vertex, then coordinate).
+  Mat<T> modeMajor() const { return modes.transpose(); }
+  static LinearBasis fromModeMajor(Mat<T> mean, const Mat<T>& modeMajor) {
+    return LinearBasis{std::move(mean), modeMajor.transpose()};
+  }
+  template <class U>
+  LinearBasis<U> cast() const {
+    return LinearBasis<U>{mean.template cast<U>(), modes.template cast<U>()};
+  }
+  /// Throws ShapeError unless mean is V x 3 and modes is 3V x L with V >= 1, L >= 1.
+  void validate() const;
+};
+
+/// Rows i = mean(p_i) + B(p_i) a, with a the row codeOf[i] of `coefficients`
+/// (K x L; codeOf empty: every point takes row 0). N x 3.
+/// ShapeError for a corner outside [0, V), a code index outside [0, K) or a
+/// coefficient row that is not L wide.
+template <class T>
+Mat<T> linearOffsets(const LinearBasis<T>& basis, const std::vector<SurfacePoint>& points, const Mat<T>& coefficients,
+                     const std::vector<int32_t>& codeOf = {});
+
+/// The backward pass of linearOffsets: adds d/d(coefficients) = sum_i B(p_i)^T dOffsets_i
+/// (into row codeOf[i]) to dCoefficients (K x L, resized and zeroed when empty).
+template <class T>
+void linearOffsetsBackward(const LinearBasis<T>& basis, const std::vector<SurfacePoint>& points, const Mat<T>& dOffsets,
+                           const std::vector<int32_t>& codeOf, Mat<T>& dCoefficients);
+
+/// The coefficients (1 x L) that minimise sum_i |offsets_i - mean(p_i) - B(p_i) a|^2 + lambda |a|^2,
+/// lambda = 1e-6 x the mean diagonal of sum_i B(p_i)^T B(p_i) (the PCA baseline's ridge:
+/// negligible with many points, and it keeps a sparse input well posed). Solved in double.
+/// ShapeError when points and offsets differ in count or there are none.
+template <class T>
+RowVec<T> fitLinearCoefficients(const LinearBasis<T>& basis, const std::vector<SurfacePoint>& points,
+                                const Mat<T>& offsets);
+
+/// The canonical vertices as surface points (0 .. V - 1).
+std::vector<SurfacePoint> vertexPoints(Index vertices);
+
+}  // namespace st
