@@ -19,6 +19,7 @@
 #include "io/model_file.h"
 #include "model/errors.h"
 #include "pipeline/applications.h"
+#include "pipeline/model_codes.h"
 #include "pipeline/commands.h"
 #include "pipeline/displacement.h"
 #include "pipeline/surface_eval.h"
@@ -96,6 +97,10 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
   BatchOptions bo;
   bo.chunk = chunkOptions(out.chunk);
   bo.inFlight = out.inFlight;
+  if (m.linear) {
+    bo.linear = &*m.linear;
+    bo.linearAt = canonicalLocations(m, topo.vertices, &topo.faces, topologyPath + ": vertex");
+  }
   bo.progress = [&](size_t done, size_t total) {
     const double el = progress.elapsed(), rate = double(done) / std::max(el, 1e-9);
     progress.line(done == total, "%zu / %zu meshes (%.1f meshes/s, ETA %.0f s)", done, total, rate,
@@ -177,10 +182,14 @@ void runFit(const FitCommandOptions& o) {
   if (o.init == "encoder") {  // several targets: the mean of their codes (their identities pooled)
     initial = RowVec<float>::Zero(C);
     for (size_t t = 0; t < targets.size(); ++t) {
-      const PointSet in = o.topology.empty()
-                              ? encoderInput(m, targets[t].vertices, nullptr, targetPaths[t])
-                              : topologyEncoderInput(topo.vertices, targets[t].vertices, {}, targetPaths[t]);
-      initial += encode(m.params, in.positions, in.offsets, chunkOptions(o.chunk)) / float(targets.size());
+      if (o.topology.empty()) {
+        initial += encodeMesh(m, targets[t].vertices, EncoderSelection{}, targetPaths[t], chunkOptions(o.chunk)) /
+                   float(targets.size());
+        continue;
+      }
+      PointSet in = topologyEncoderInput(topo.vertices, targets[t].vertices, {}, targetPaths[t]);
+      if (m.linear) in.at = canonicalLocations(m, in.positions, nullptr, o.topology + ": vertex");
+      initial += encodeCode(m, in, nullptr, chunkOptions(o.chunk)) / float(targets.size());
     }
   } else if (o.init == "zero") {
     initial = RowVec<float>::Zero(C);
@@ -201,6 +210,10 @@ void runFit(const FitCommandOptions& o) {
   if (o.localPrior > 0 && o.regions.empty() && !o.perVertex)
     throw ValueError("--local-prior goes with --per-vertex or --regions");
   fo.chunk = chunkOptions(o.chunk);
+  if (m.linear) {  // format 2: the basis at the topology's points
+    fo.linear = &*m.linear;
+    fo.linearAt = canonicalLocations(m, topo.vertices, &topo.faces, (o.topology.empty() ? o.model : o.topology) + ": vertex");
+  }
   if (o.timeLimit < 0) throw ValueError("--time-limit must be non-negative");
   const std::string& units = m.config().units;
   Progress progress("fit");
@@ -219,7 +232,7 @@ void runFit(const FitCommandOptions& o) {
       DecoderCodes<float> c = codes;
       if (targets.size() > 1)
         for (Mat<float>& table : c.tables) table.rightCols(C - Cid).rowwise() = tails[t];
-      const Mat<float> off = decode(m.params, c, topo.vertices, fo.chunk);
+      const Mat<float> off = decodeOffsets(m, c, topo.vertices, fo.chunk, nullptr, &fo.linearAt);
       errors.push_back(double((off - offsetsOf[t]).rowwise().norm().mean()));
     }
     return errors;
@@ -262,7 +275,7 @@ void runFit(const FitCommandOptions& o) {
   }
   if (!o.decoded.empty()) {
     io::Mesh out = topo;
-    out.vertices = topo.vertices + decode(m.params, r.codes, topo.vertices, fo.chunk);
+    out.vertices = topo.vertices + decodeOffsets(m, r.codes, topo.vertices, fo.chunk, nullptr, &fo.linearAt);
     io::writeMesh(o.decoded, out);
   }
   if (!o.logJson.empty()) {
@@ -456,7 +469,7 @@ void runMix(const MixOptions& o) {
   for (const std::string& f : files) codes.tables.push_back(codeRow(io::readCode(f, C)));
   const io::Mesh topo = io::readMesh(o.topology);
   io::Mesh out = topo;
-  out.vertices = topo.vertices + decode(m.params, codes, topo.vertices, chunkOptions(o.chunk));
+  out.vertices = topo.vertices + decodeOffsets(m, codes, topo.vertices, chunkOptions(o.chunk));
   if (!out.vertices.allFinite()) throw ValueError(o.model + ": the decoder produced non-finite offsets");
   io::writeMesh(o.out, out);
   std::fprintf(stderr, "mix: %d block codes, %ld points -> %s\n", blocks, long(topo.vertices.rows()), o.out.c_str());
@@ -491,8 +504,7 @@ void runCodeDistribution(const CodeDistributionOptions& o) {
     const io::ManifestScan& s = *scans[i * scans.size() / n];
     io::Mesh mesh = io::readMesh(s.resolved);
     mesh.vertices *= float(toModel);
-    const PointSet in = encoderInput(m, mesh.vertices, nullptr, s.resolved);
-    codes.row(Index(i)) = encode(m.params, in.positions, in.offsets, ChunkOptions{}, &ws).cast<double>();
+    codes.row(Index(i)) = encodeMesh(m, mesh.vertices, EncoderSelection{}, s.resolved, ChunkOptions{}, &ws).cast<double>();
     progress.line(i + 1 == n, "%zu / %zu scans encoded", i + 1, n);
   }
   progress.done();
@@ -630,7 +642,7 @@ void runBake(const BakeCommandOptions& o) {
   if (!o.model.empty()) {  // the dense surface decoded on the fly: --dense is the topology
     const io::Model m = io::loadModel(o.model);
     const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
-    dense.vertices += decode(m.params, DecoderCodes<float>::global(codeRow(code)), dense.vertices, chunkOptions(o.chunk));
+    dense.vertices += decodeOffsets(m, DecoderCodes<float>::global(codeRow(code)), dense.vertices, chunkOptions(o.chunk));
     if (!dense.vertices.allFinite()) throw ValueError(o.model + ": the decoder produced non-finite offsets");
     source = o.code + " decoded by " + o.model + " on " + o.dense;
     units = m.config().units;
@@ -695,6 +707,7 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   mo.resolution = int(o.resolution);
   mo.gutter = int(o.gutter);
   mo.chunk = chunkOptions(o.chunk);
+  mo.linear = m.linear ? &*m.linear : nullptr;
   const auto t0 = Clock::now();
   std::map<int, io::ExrImage> maps;
   try {

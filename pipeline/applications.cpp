@@ -15,6 +15,7 @@
 #include "io/atomic_file.h"
 #include "io/embree/scene.h"
 #include "model/errors.h"
+#include "pipeline/model_codes.h"
 #include "pipeline/step_graph.h"
 #include "pipeline/surface_samples.h"
 
@@ -33,6 +34,7 @@ PointSet interpolateAt(const io::Mesh& canonical, const Mat<float>& offsets, con
   for (Index r = 0; r < S; ++r) {
     const auto f = canonical.faces.row(s.face[size_t(r)]);
     const auto b = s.barycentric.row(r);
+    out.at.push_back({{Index(f[0]), Index(f[1]), Index(f[2])}, {b[0], b[1], b[2]}});
     for (int c = 0; c < 3; ++c) {
       out.positions(r, c) = b[0] * canonical.vertices(f[0], c) + b[1] * canonical.vertices(f[1], c) +
                             b[2] * canonical.vertices(f[2], c);
@@ -84,6 +86,7 @@ PointSet randomSubset(const PointSet& points, long count, uint64_t seed) {
   for (Index r = 0; r < Index(count); ++r) {
     out.positions.row(r) = points.positions.row(order[size_t(r)]);
     out.offsets.row(r) = points.offsets.row(order[size_t(r)]);
+    if (!points.at.empty()) out.at.push_back(points.at[size_t(order[size_t(r)])]);
   }
   return out;
 }
@@ -123,6 +126,7 @@ PointSet selectEncoderInput(const io::Model& m, const Mat<float>& vertices, cons
       if (v < 0 || v >= V) throw ShapeError(what + ": vertex index " + std::to_string(v) + " out of range");
       in.positions.row(r) = m.canonical.vertices.row(v);
       in.offsets.row(r) = offsets.row(v);
+      in.at.push_back(SurfacePoint::atVertex(v));
     }
   } else if (sel.markers > 0) {
     in = interpolateAt(m.canonical, offsets, markerLayout(m.canonical, sel.markers, sel.markerSeed, sel.keep));
@@ -270,9 +274,25 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
         withTail = codes;
         for (Mat<float>& t : withTail.tables) t.rightCols(tails[s].size()).rowwise() = tails[s];
       }
-      distance += double(share) * decoderLossAndGradient<float>(params, tails.empty() ? codes : withTail, positions,
-                                                               *targets[s], nullptr, last ? nullptr : &grad, share,
-                                                               o.chunk, &ws, DecoderLoss::MeanDistance);
+      const DecoderCodes<float>& c = tails.empty() ? codes : withTail;
+      if (!o.linear) {
+        distance += double(share) * decoderLossAndGradient<float>(params, c, positions, *targets[s], nullptr,
+                                                                 last ? nullptr : &grad, share, o.chunk, &ws,
+                                                                 DecoderLoss::MeanDistance);
+        continue;
+      }
+      // format 2: the network fits what the codes' linear part leaves; that part's gradient is B^T dLoss/d(offsets)
+      const Index L = o.linear->size();
+      const Mat<float> target = *targets[s] - linearOffsets(*o.linear, o.linearAt,
+                                                            Mat<float>(c.tables[0].leftCols(L)), c.tokenCode);
+      Mat<float> dOffsets;
+      distance += double(share) * decoderLossAndGradient<float>(params, c, positions, target, nullptr,
+                                                               last ? nullptr : &grad, share, o.chunk, &ws,
+                                                               DecoderLoss::MeanDistance, last ? nullptr : &dOffsets);
+      if (last) continue;
+      Mat<float> dLinear = Mat<float>::Zero(c.tables[0].rows(), L);
+      linearOffsetsBackward(*o.linear, o.linearAt, dOffsets, c.tokenCode, dLinear);
+      grad[0].leftCols(L) += dLinear;
     }
     double loss = distance;
     if (anchor && o.localPrior > 0) {  // localPrior / K sum_k |c_k - anchor|^2, over all tables' rows
@@ -344,6 +364,9 @@ FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initi
   if (o.fixedTail < 0 || o.fixedTail >= C)
     throw ShapeError("fit: " + std::to_string(o.fixedTail) + " fixed code entries of " + std::to_string(C));
   if (pointRegion && perPoint) throw ValueError("fit: per-region and per-vertex codes exclude each other");
+  if (o.linear && (o.linear->size() > C || Index(o.linearAt.size()) != N))
+    throw ShapeError("fit: the linear basis needs " + std::to_string(N) + " point locations and at most " +
+                     std::to_string(C) + " modes");
   if (pointRegion && Index(pointRegion->size()) != N)
     throw ShapeError("fit: " + std::to_string(pointRegion->size()) + " region labels for " + std::to_string(N) +
                      " points");
@@ -513,6 +536,9 @@ void decodeBatch(const Parameters<float>& params, const std::vector<DecoderCodes
                  const io::Mesh& topology, const std::function<void(size_t, const io::Mesh&)>& write,
                  const BatchOptions& o) {
   for (const DecoderCodes<float>& c : codes) c.validate(params.config(), topology.vertices.rows());
+  if (o.linear && (Index(o.linearAt.size()) != topology.vertices.rows() || o.linear->size() > params.config().codeSize))
+    throw ShapeError("decode-batch: the linear basis needs a location for each of the topology's " +
+                     std::to_string(topology.vertices.rows()) + " vertices");
   const size_t threads =
       std::max<size_t>(1, tbb::global_control::active_value(tbb::global_control::max_allowed_parallelism));
   StepGraphOptions g;
@@ -546,7 +572,10 @@ void decodeBatch(const Parameters<float>& params, const std::vector<DecoderCodes
         if (!ws) ws = std::make_unique<Workspace<float>>();
         Decoded d;
         d.index = i;
-        const Mat<float> off = decode(params, codes[i], topology.vertices, o.chunk, ws.get());
+        Mat<float> off = decode(params, codes[i], topology.vertices, o.chunk, ws.get());
+        if (o.linear)
+          off += linearOffsets(*o.linear, o.linearAt,
+                               Mat<float>(codes[i].tables[0].leftCols(o.linear->size())), codes[i].tokenCode);
         {
           std::lock_guard<std::mutex> lock(poolMutex);
           pool.push_back(std::move(ws));
@@ -609,29 +638,12 @@ Eigen::VectorXf holdWeights(const io::Model& model, const Mat<float>& points, co
                      ": the model has no expression support (train --disentangle writes one; for an older model "
                      "run expression-support)");
   if (!(threshold > 0) || !std::isfinite(threshold)) throw ValueError("--static-threshold must be positive");
-  const Mat<float>& C = model.canonical.vertices;
   const Eigen::Map<const Eigen::VectorXf> s(model.expressionSupport.data(), Index(model.expressionSupport.size()));
+  const std::vector<SurfacePoint> located = canonicalLocations(model, points, faces, modelPath + ": decoded point");
   Eigen::VectorXf at(points.rows());
-  const double extent = (C.colwise().maxCoeff() - C.colwise().minCoeff()).cwiseAbs().maxCoeff();
-  const bool sameTopology = points.rows() == C.rows() && faces && faces->rows() == model.canonical.faces.rows() &&
-                            *faces == model.canonical.faces;
-  if (points.rows() == C.rows() &&
-      (sameTopology || (points - C).cwiseAbs().maxCoeff() <= 1e-5 * std::max(extent, 1.0))) {
-    at = s;  // the canonical topology: vertex by vertex
-  } else {
-    io::embree::Device device;
-    const io::embree::TriangleScene scene(device, C, model.canonical.faces);
-    const float limit = float(0.1 * model.config().positionScale);
-    const std::vector<io::embree::ClosestPoint> hits = scene.closest(points, limit);
-    for (Index i = 0; i < points.rows(); ++i) {
-      const io::embree::ClosestPoint& h = hits[size_t(i)];
-      if (h.face < 0)
-        throw ValueError(modelPath + ": decoded point " + std::to_string(i) + " is farther than " +
-                         std::to_string(limit) + " " + model.config().units +
-                         " from the canonical surface (is the topology in canonical space?)");
-      const auto f = model.canonical.faces.row(h.face);
-      at[i] = h.bary[0] * s[f[0]] + h.bary[1] * s[f[1]] + h.bary[2] * s[f[2]];
-    }
+  for (Index i = 0; i < points.rows(); ++i) {
+    const SurfacePoint& p = located[size_t(i)];
+    at[i] = p.weight[0] * s[p.corner[0]] + p.weight[1] * s[p.corner[1]] + p.weight[2] * s[p.corner[2]];
   }
   return (at / float(threshold)).cwiseMin(1.0f).cwiseMax(0.0f);
 }

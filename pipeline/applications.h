@@ -19,6 +19,7 @@
 
 #include "io/code_json.h"
 #include "io/model_file.h"
+#include "model/linear_basis.h"
 #include "model/network.h"
 #include "pipeline/model_input.h"
 
@@ -97,6 +98,11 @@ struct FitOptions {
   /// The last `fixedTail` entries of every code stay as given (a disentangled
   /// model's expression part, when the blend weights are known): only the rest is fitted.
   Index fixedTail = 0;
+  /// A format-2 model's linear basis (model/linear_basis.h) and where each fitted point
+  /// lies on the canonical surface: the decoded offsets are the network's plus the basis
+  /// at the code's first L entries, and the fit's gradient takes both paths.
+  const LinearBasis<float>* linear = nullptr;
+  std::vector<SurfacePoint> linearAt;
   ChunkOptions chunk;
   /// Called after each iteration with (stage, iteration, mean distance in model units).
   std::function<void(const std::string&, long, double)> progress;
@@ -163,6 +169,11 @@ io::Mesh subMesh(const io::Mesh& mesh, const std::vector<char>& keep);
 
 struct BatchOptions {
   ChunkOptions chunk;
+  /// A format-2 model's linear basis and where the topology's vertices lie on the
+  /// canonical surface (model_codes.h: canonicalLocations): its linear part is added
+  /// to every decode, as decodeOffsets does.
+  const LinearBasis<float>* linear = nullptr;
+  std::vector<SurfacePoint> linearAt;
   long inFlight = 0;  ///< meshes in flight (0: 2 x threads); bounds memory
   std::function<void(size_t done, size_t total)> progress;
 };

@@ -34,6 +34,10 @@ class ScanStream {
   }
   size_t size() const { return scans_.size(); }
   Index dim() const { return 3 * rows_; }
+  /// Directions (dim x s, orthonormal columns) projected out of every centred scan from now on.
+  void deflate(Eigen::MatrixXd directions) { deflate_ = std::move(directions); }
+  /// A weight per row (vertex) that every centred, deflated scan is multiplied by (empty: none).
+  void weigh(Eigen::VectorXd rowWeights) { weights_ = std::move(rowWeights); }
   /// f(batch (b x dim, float), index of its first scan), over all scans in order.
   template <class F>
   void forEachBatch(const Eigen::VectorXd* mean, F&& f) const {
@@ -44,6 +48,12 @@ class ScanStream {
       tbb::parallel_for(size_t(0), n, [&](size_t i) {
         store_.readRows(scans_[first + i], 0, rows_, b.row(Index(i)).data());
         if (mean) b.row(Index(i)) -= mean->transpose().cast<float>();
+        if (mean && deflate_.cols() > 0) {
+          const Eigen::RowVectorXd x = b.row(Index(i)).cast<double>();
+          b.row(Index(i)) = (x - (x * deflate_) * deflate_.transpose()).cast<float>();
+        }
+        if (mean && weights_.size() > 0)
+          for (Index v = 0; v < rows_; ++v) b.row(Index(i)).segment(3 * v, 3) *= float(weights_[v]);
       });
       f(b, first);
     }
@@ -54,7 +64,23 @@ class ScanStream {
   std::vector<size_t> scans_;
   Index rows_;
   size_t batch_ = 1;
+  Eigen::MatrixXd deflate_;
+  Eigen::VectorXd weights_;
 };
+
+/// PcaOptions::similarity's directions in store row order (dim x 6, orthonormal columns).
+MatX similarityDirections(const Mat<float>& canonicalRows) {
+  const Index V = canonicalRows.rows();
+  const Eigen::RowVector3d centre = canonicalRows.cast<double>().colwise().mean();
+  MatX S = MatX::Zero(3 * V, 6);
+  for (Index r = 0; r < V; ++r)
+    for (int c = 0; c < 3; ++c) {
+      S(3 * r + c, c) = 1;                                          // translation along axis c
+      S(3 * r + c, 3 + c) = double(canonicalRows(r, c)) - centre[c];  // scaling of axis c
+    }
+  Eigen::HouseholderQR<MatX> qr(S);
+  return qr.householderQ() * MatX::Identity(3 * V, 6);
+}
 
 /// Orthonormal basis of the columns of Y (thin Householder QR).
 MatX orthonormal(const MatX& Y) {
@@ -88,19 +114,122 @@ MatX times(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Z) {
 
 }  // namespace
 
+namespace {
+
+struct Principal {
+  MatX directions;          ///< dim x K, orthonormal columns (descending variance)
+  std::vector<double> s;    ///< K singular values of the stream's (centred, deflated, weighted) data
+};
+
+/// The top K principal directions of the stream's data by randomized SVD (Halko et al.).
+Principal principal(const ScanStream& stream, const Eigen::VectorXd& mean, Index K, const PcaOptions& o, uint64_t salt) {
+  const Index n = Index(stream.size()), d = stream.dim();
+  const Index k = std::min<Index>(K + o.oversampling, std::min(n, d));
+  // the range finder: Y = A Omega, then power iterations Y = A (A^T Y), re-orthonormalised
+  Rng rng(uint64_t(o.seed) * 0x9E3779B97F4A7C15ull + 0x9ca + salt);
+  MatX omega(d, k);
+  for (Index i = 0; i < omega.size(); ++i) omega.data()[i] = rng.normal();
+  MatX Y = times(stream, mean, omega);
+  for (long q = 0; q < o.powerIterations; ++q)
+    Y = times(stream, mean, orthonormal(timesTransposed(stream, mean, orthonormal(Y))));
+  const MatX Q = orthonormal(Y);                                 // n x k
+  const MatX Bt = timesTransposed(stream, mean, Q);              // dim x k = (Q^T A)^T
+  Eigen::SelfAdjointEigenSolver<MatX> eig(Bt.transpose() * Bt);  // B B^T = U S^2 U^T (ascending)
+  Principal p;
+  p.directions.resize(d, K);
+  for (Index j = 0; j < K; ++j) {
+    const Index col = k - 1 - j;  // descending
+    const double sv = std::sqrt(std::max(0.0, eig.eigenvalues()[col]));
+    p.s.push_back(sv);
+    // right singular vector v = B^T u / s
+    p.directions.col(j) = sv > 0 ? Eigen::VectorXd(Bt * eig.eigenvectors().col(col) / sv) : Eigen::VectorXd::Zero(d);
+  }
+  return p;
+}
+
+/// PcaOptions::regions' partition of unity over the canonical rows (V x R): k-means of the
+/// positions (seeded), then hard labels or Gaussian weights of width softness x scale.
+Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double scale, long seed) {
+  const Index V = P.rows();
+  const Mat<double> X = P.cast<double>();
+  Mat<double> c(R, 3);
+  Rng rng(uint64_t(seed) * 0x9E3779B97F4A7C15ull + 0x4e9);
+  c.row(0) = X.row(Index(rng.next() % uint64_t(V)));
+  Eigen::VectorXd best = (X.rowwise() - c.row(0)).rowwise().squaredNorm();
+  for (long r = 1; r < R; ++r) {  // k-means++ seeding: the next centre drawn by squared distance
+    const double u = rng.uniform() * best.sum();
+    double acc = 0;
+    Index pick = V - 1;
+    for (Index v = 0; v < V; ++v)
+      if ((acc += best[v]) >= u) {
+        pick = v;
+        break;
+      }
+    c.row(r) = X.row(pick);
+    best = best.cwiseMin((X.rowwise() - c.row(r)).rowwise().squaredNorm());
+  }
+  std::vector<Index> label(size_t(V), 0);
+  for (int it = 0; it < 50; ++it) {
+    for (Index v = 0; v < V; ++v) {
+      Index arg = 0;
+      double dmin = INFINITY;
+      for (long r = 0; r < R; ++r) {
+        const double dd = (X.row(v) - c.row(r)).squaredNorm();
+        if (dd < dmin) dmin = dd, arg = r;
+      }
+      label[size_t(v)] = arg;
+    }
+    Mat<double> sum = Mat<double>::Zero(R, 3);
+    Eigen::VectorXd count = Eigen::VectorXd::Zero(R);
+    for (Index v = 0; v < V; ++v) {
+      sum.row(label[size_t(v)]) += X.row(v);
+      count[label[size_t(v)]] += 1;
+    }
+    for (long r = 0; r < R; ++r)
+      if (count[r] > 0) c.row(r) = sum.row(r) / count[r];
+  }
+  Mat<double> w = Mat<double>::Zero(V, R);
+  for (Index v = 0; v < V; ++v) {
+    if (softness <= 0) {
+      w(v, label[size_t(v)]) = 1;
+      continue;
+    }
+    const double sigma = softness * scale;
+    double total = 0;
+    for (long r = 0; r < R; ++r) total += w(v, r) = std::exp(-(X.row(v) - c.row(r)).squaredNorm() / (sigma * sigma));
+    if (total > 0) w.row(v) /= total;
+    else w(v, label[size_t(v)]) = 1;  // far from every centre: its own region
+  }
+  return w;
+}
+
+}  // namespace
+
 PcaResult trainPca(const PcaOptions& o) {
   if (o.components < 1) throw ValueError("--components must be at least 1");
   if (o.oversampling < 0 || o.powerIterations < 0) throw ValueError("--oversampling and --power-iterations must be >= 0");
+  if (o.regions < 1) throw ValueError("--regions must be at least 1");
+  if (!(o.regionSoftness >= 0) || !std::isfinite(o.regionSoftness))
+    throw ValueError("--region-softness must be non-negative");
   const io::DatasetStore store(o.data);
   const io::StoreTopology& top = store.topologies()[0];
-  std::vector<size_t> train;
-  for (size_t s = 0; s < store.scans().size(); ++s)
-    if (store.scans()[s].split == "train" && store.scans()[s].topology == 0) train.push_back(s);
+  std::vector<size_t> train = o.scans;
+  if (train.empty()) {
+    for (size_t s = 0; s < store.scans().size(); ++s)
+      if (store.scans()[s].split == "train" && store.scans()[s].topology == 0) train.push_back(s);
+  } else {
+    for (size_t s : train)
+      if (s >= store.scans().size() || store.scans()[s].topology != 0)
+        throw ValueError(o.data + ": PCA takes scans of the first topology");
+  }
   if (train.size() < 2) throw ValueError(o.data + ": PCA needs at least 2 training scans of the first topology");
-  const ScanStream stream(store, train, top.vertices);
+  ScanStream stream(store, train, top.vertices);
   const Index n = Index(train.size()), d = stream.dim();
-  const Index K = std::min<Index>(o.components, std::min<Index>(n - 1, d));
-  const Index k = std::min<Index>(K + o.oversampling, std::min(n, d));
+  const Index S = o.similarity ? 6 : 0;
+  if (o.similarity && o.components <= S)
+    throw ValueError("--similarity needs more than 6 components (6 are the similarity directions)");
+  if (o.regions > o.components - S)
+    throw ValueError("--regions " + std::to_string(o.regions) + " needs at least one component per region");
   // pass 1: the mean offset; pass 2: the total variance
   Eigen::VectorXd mean = Eigen::VectorXd::Zero(d);
   stream.forEachBatch(nullptr, [&](const Mat<float>& b, size_t) {
@@ -109,43 +238,101 @@ PcaResult trainPca(const PcaOptions& o) {
   mean /= double(n);
   double total = 0;
   stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) { total += b.cast<double>().squaredNorm(); });
-  // the range finder: Y = A Omega, then power iterations Y = A (A^T Y), re-orthonormalised
-  Rng rng(uint64_t(o.seed) * 0x9E3779B97F4A7C15ull + 0x9ca);
-  MatX omega(d, k);
-  for (Index i = 0; i < omega.size(); ++i) omega.data()[i] = rng.normal();
-  MatX Y = times(stream, mean, omega);
-  for (long q = 0; q < o.powerIterations; ++q) Y = times(stream, mean, orthonormal(timesTransposed(stream, mean, orthonormal(Y))));
-  const MatX Q = orthonormal(Y);                              // n x k
-  const MatX Bt = timesTransposed(stream, mean, Q);           // dim x k = (Q^T A)^T
-  Eigen::SelfAdjointEigenSolver<MatX> eig(Bt.transpose() * Bt);  // B B^T = U S^2 U^T (ascending)
   PcaResult r;
   r.scans = train.size();
   io::LinearShapeModel& m = r.model;
   const Index V = top.vertices;
   const Mat<float> canonical = store.canonicalRows(0);
   m.neutral.resize(V, 3);
-  m.identity.resize(K, 3 * V);
   m.expression.resize(0, 3 * V);
   m.faces = top.canonical.faces;
   m.units = store.units();
   for (Index rr = 0; rr < V; ++rr)
     for (int c = 0; c < 3; ++c)
       m.neutral(top.permutation[size_t(rr)], c) = canonical(rr, c) + float(mean[3 * rr + c]);
-  double explained = 0;
-  for (Index j = 0; j < K; ++j) {
-    const Index col = k - 1 - j;  // descending
-    const double s2 = std::max(0.0, eig.eigenvalues()[col]), s = std::sqrt(s2);
-    r.singularValues.push_back(s);
-    explained += s2;
-    // right singular vector v = B^T u / s, scaled by the standard deviation s / sqrt(n - 1)
-    const Eigen::VectorXd v = s > 0 ? Eigen::VectorXd(Bt * eig.eigenvectors().col(col) / s) : Eigen::VectorXd::Zero(d);
-    const double sd = s / std::sqrt(double(n - 1));
-    for (Index rr = 0; rr < V; ++rr)
-      for (int c = 0; c < 3; ++c) m.identity(j, 3 * top.permutation[size_t(rr)] + c) = float(v[3 * rr + c] * sd);
-    m.identityNames.push_back("pc" + std::to_string(j));
+  // the modes in store row order (columns, scaled to the data's standard deviation along them)
+  std::vector<Eigen::VectorXd> modes;
+  auto addMode = [&](const Eigen::VectorXd& v, double sd, const std::string& name) {
+    modes.push_back(v * sd);
+    m.identityNames.push_back(name);
+  };
+  // the similarity directions first: the data's spread along them, then the rest without them
+  if (S > 0) {
+    const MatX similar = similarityDirections(canonical);
+    Eigen::VectorXd sq = Eigen::VectorXd::Zero(S);
+    stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
+      sq += (b.cast<double>() * similar).colwise().squaredNorm().transpose();
+    });
+    const char* names[6] = {"translate_x", "translate_y", "translate_z", "scale_x", "scale_y", "scale_z"};
+    for (Index j = 0; j < S; ++j) addMode(similar.col(j), std::sqrt(sq[j] / double(n - 1)), names[j]);
+    stream.deflate(similar);
   }
-  r.explainedFraction = total > 0 ? explained / total : 0;
+  // then the principal modes of each region (one region: of the whole surface)
+  const Index rest = o.components - S;
+  const Mat<double> weights =
+      o.regions > 1 ? regionWeights(canonical, o.regions, o.regionSoftness, store.normalisation().positionScale, o.seed)
+                    : Mat<double>();
+  for (long reg = 0; reg < o.regions; ++reg) {
+    const Index share = rest / o.regions + (reg < rest % o.regions ? 1 : 0);
+    const Index K = std::min<Index>(share, std::min<Index>(n - 1, d));
+    if (o.regions > 1) stream.weigh(Eigen::VectorXd(weights.col(reg)));
+    const Principal p = principal(stream, mean, K, o, uint64_t(reg));
+    for (Index j = 0; j < K; ++j) {
+      r.singularValues.push_back(p.s[size_t(j)]);
+      addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(n - 1)),
+              o.regions > 1 ? "r" + std::to_string(reg) + "pc" + std::to_string(j) : "pc" + std::to_string(j));
+    }
+  }
+  m.identity.resize(Index(modes.size()), 3 * V);
+  for (size_t j = 0; j < modes.size(); ++j)
+    for (Index rr = 0; rr < V; ++rr)
+      for (int c = 0; c < 3; ++c) m.identity(Index(j), 3 * top.permutation[size_t(rr)] + c) = float(modes[j][3 * rr + c]);
+  // the variance the modes explain: the least-squares projection of every scan onto them
+  MatX Bm(d, Index(modes.size()));
+  for (size_t j = 0; j < modes.size(); ++j) Bm.col(Index(j)) = modes[j];
+  const Eigen::LDLT<MatX> G(Bm.transpose() * Bm + 1e-12 * MatX::Identity(Bm.cols(), Bm.cols()));
+  double residual = 0;
+  stream.deflate(Eigen::MatrixXd());
+  stream.weigh(Eigen::VectorXd());
+  stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
+    const MatX x = b.cast<double>();
+    const MatX a = G.solve(Bm.transpose() * x.transpose());
+    residual += (x - (Bm * a).transpose()).squaredNorm();
+  });
+  r.explainedFraction = total > 0 ? std::max(0.0, 1 - residual / total) : 0;
   return r;
+}
+
+double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel& m, const std::vector<size_t>& scans) {
+  const io::StoreTopology& top = store.topologies()[0];
+  const Index V = top.vertices, K = m.identity.rows();
+  if (m.neutral.rows() != V || m.identity.cols() != 3 * V)
+    throw ShapeError("linear fit error: the model does not match the store's " + std::to_string(V) + " vertices");
+  if (scans.empty()) throw ValueError("linear fit error: no scans");
+  // one factorisation for every scan: all vertices are seen, so G is the same (the ridge of linearReconstructAt)
+  const MatX U = m.identity.cast<double>();
+  MatX G = U * U.transpose();
+  G.diagonal().array() += 1e-6 * std::max(G.trace() / double(std::max<Index>(K, 1)), 1e-30);
+  const Eigen::LDLT<MatX> solver(G);
+  const Mat<float> canonical = store.canonicalRows(0);
+  std::vector<double> perScan(scans.size(), 0.0);
+  tbb::parallel_for(size_t(0), scans.size(), [&](size_t i) {
+    if (store.scans()[scans[i]].topology != 0) throw ValueError("linear fit error: a scan of another topology");
+    Mat<float> rows(V, 3);
+    store.readRows(scans[i], 0, V, rows.data());
+    Eigen::VectorXd r(3 * V);  // target - neutral, in vertex order
+    for (Index rr = 0; rr < V; ++rr) {
+      const Index v = top.permutation[size_t(rr)];
+      for (int c = 0; c < 3; ++c) r[3 * v + c] = double(canonical(rr, c)) + double(rows(rr, c)) - double(m.neutral(v, c));
+    }
+    const Eigen::VectorXd left = r - U.transpose() * solver.solve(U * r);
+    double sum = 0;
+    for (Index v = 0; v < V; ++v) sum += left.segment<3>(3 * v).norm();
+    perScan[i] = sum / double(V);
+  });
+  double total = 0;
+  for (double e : perScan) total += e;
+  return total / double(scans.size());
 }
 
 void runBaselinePca(const PcaOptions& o) {

@@ -24,6 +24,7 @@
 #include <string>
 #include <vector>
 
+#include "io/dataset_store.h"
 #include "io/linear_model.h"
 #include "io/mesh.h"
 #include "model/implicit.h"
@@ -37,6 +38,23 @@ struct PcaOptions {
   long oversampling = 10;
   long powerIterations = 3;
   long seed = 0;
+  /// The first 6 of the components are the similarity directions (a translation
+  /// along each axis and a scaling of each axis about the canonical's centre,
+  /// orthonormalised), scaled by the data's standard deviation along them; the
+  /// principal directions of what those leave fill the rest. Placement and
+  /// proportions then need no modes of their own (posed bodies of several heights).
+  bool similarity = false;
+  /// R > 1: a local basis. The canonical surface is split into R regions (k-means of its
+  /// positions, seeded) with a partition of unity over them: hard labels, or with
+  /// regionSoftness > 0 Gaussian weights of width regionSoftness x position_scale. The
+  /// components (after the similarity directions) are shared out evenly, and each region's
+  /// are the principal directions of the scans multiplied by its weights, so each region
+  /// combines its modes freely: where the training scans are few (a per-actor set of 24),
+  /// local expressions recombine in ways the scans never showed as a whole.
+  long regions = 1;
+  double regionSoftness = 0.2;
+  /// The store scans to fit (empty: its training scans of the first topology).
+  std::vector<size_t> scans;
 };
 
 struct PcaResult {
@@ -48,6 +66,12 @@ struct PcaResult {
 
 /// PCA of the store's training scans of topology 0 (in original vertex order).
 PcaResult trainPca(const PcaOptions& options);
+
+/// The mean per-vertex error (model units) of the least-squares fit of `model` (a PCA of
+/// the same store) to each of the store's `scans` at every vertex: how well a basis
+/// fitted to some scans generalises to others.
+double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel& model,
+                      const std::vector<size_t>& scans);
 void runBaselinePca(const PcaOptions& options);
 
 /// Least-squares coefficients of `target` (V x 3) over the model's modes, fitted

@@ -19,6 +19,7 @@
 #include "model/init.h"
 #include "model/network.h"
 #include "pipeline/applications.h"
+#include "pipeline/model_codes.h"
 #include "pipeline/model_input.h"
 
 namespace st::pipeline {
@@ -93,12 +94,16 @@ void runEncode(const EncodeOptions& o) {
     topo = readMesh(o.topology);
     if (!o.mask.empty()) topoKeep = readVertexMask(o.mask, topo->vertices.rows());
   }
-  std::vector<PointSet> inputs;
+  // the encoder's tokens, and a format-2 model's linear fit (empty: the tokens)
+  std::vector<PointSet> inputs, fits;
+  const bool linear = m.config().linearCodeSize > 0;
   std::string kind;
   for (size_t i = 0; i < meshes.size(); ++i) {
     if (topo) {
-      inputs.push_back(randomSubset(topologyEncoderInput(topo->vertices, meshes[i].vertices, topoKeep, paths[i]),
-                                    o.points, uint64_t(o.pointsSeed)));
+      PointSet in = topologyEncoderInput(topo->vertices, meshes[i].vertices, topoKeep, paths[i]);
+      if (linear) in.at = canonicalLocations(m, in.positions, nullptr, o.topology + ": vertex");
+      inputs.push_back(randomSubset(in, o.points, uint64_t(o.pointsSeed)));
+      fits.emplace_back();
       kind = "vertices of " + o.topology;
       continue;
     }
@@ -110,6 +115,7 @@ void runEncode(const EncodeOptions& o) {
     const EncoderSelection sel =
         encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
     inputs.push_back(selectEncoderInput(m, meshes[i].vertices, sel, o.mask.empty() ? paths[i] : o.mask));
+    fits.push_back(linear ? linearFitInput(m, meshes[i].vertices, sel) : PointSet{});
     kind = !o.landmarks.empty() ? "landmark vertices"
            : o.markers > 0      ? "markers"
            : m.samples          ? "encoder samples"
@@ -118,7 +124,7 @@ void runEncode(const EncodeOptions& o) {
   const auto t0 = Clock::now();
   RowVec<float> z, identity;
   for (size_t i = 0; i < inputs.size(); ++i) {
-    const RowVec<float> zi = encode(m.params, inputs[i].positions, inputs[i].offsets, chunk);
+    const RowVec<float> zi = encodeCode(m, inputs[i], fits[i].at.empty() ? nullptr : &fits[i], chunk);
     if (!zi.allFinite()) throw ValueError(o.model + ": the encoder produced a non-finite code for " + paths[i]);
     if (i == 0) {
       z = zi;
@@ -249,9 +255,15 @@ void runDecode(const DecodeOptions& o) {
     topo = subMesh(topo, keep);
   }
   const auto t0 = Clock::now();
+  // a format-2 model's basis is read where the topology's points lie on the canonical surface
+  const std::vector<SurfacePoint> at = m.config().linearCodeSize > 0
+                                           ? canonicalLocations(m, topo.vertices, &topo.faces, o.topology + ": vertex")
+                                           : std::vector<SurfacePoint>{};
   auto decodeWith = [&](const DecoderCodes<float>& c) {
-    return o.contextSize > 0 ? decodeInGroups(m.params, c, topo.vertices, o.contextSize, uint64_t(o.contextSeed), opt)
-                             : decode(m.params, c, topo.vertices, opt);
+    if (o.contextSize <= 0) return decodeOffsets(m, c, topo.vertices, opt, nullptr, &at);
+    Mat<float> off = decodeInGroups(m.params, c, topo.vertices, o.contextSize, uint64_t(o.contextSeed), opt);
+    if (!at.empty()) off += linearPart(m, c, at);
+    return off;
   };
   Mat<float> off = decodeWith(codes);
   if (o.holdStatic) {  // the change from the codes' own expression, held to the expression support

@@ -275,7 +275,16 @@ std::map<int, io::ExrImage> offsetMaps(const Parameters<float>& params, const De
   const Mat<float> normals = vertexNormals(canonical, uvMesh.faces);
   Mat<float> P, nrm;
   texelPoints(samples, canonical, uvMesh.faces, normals, P, nrm);
-  const Mat<float> off = decode(params, codes, P, o.chunk);
+  Mat<float> off = decode(params, codes, P, o.chunk);
+  if (o.linear) {
+    std::vector<SurfacePoint> at;
+    at.reserve(samples.size());
+    for (const TexelSample& s : samples) {
+      const auto f = uvMesh.faces.row(s.face);
+      at.push_back({{Index(f[0]), Index(f[1]), Index(f[2])}, {s.bary[0], s.bary[1], s.bary[2]}});
+    }
+    off += linearOffsets(*o.linear, at, Mat<float>(codes.tables[0].leftCols(o.linear->size())), codes.tokenCode);
+  }
   if (!off.allFinite()) throw ValueError("offset maps: the decoder produced non-finite offsets");
   const int R = o.resolution;
   TileSet tiles = tilesFor(samples, R);

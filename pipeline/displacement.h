@@ -20,6 +20,7 @@
 #include "io/embree/scene.h"
 #include "io/exr.h"
 #include "io/mesh.h"
+#include "model/linear_basis.h"
 #include "model/network.h"
 
 namespace st::pipeline {
@@ -51,6 +52,9 @@ struct OffsetMapOptions {
   int resolution = 1024;
   int gutter = 4;
   ChunkOptions chunk;
+  /// A format-2 model's linear basis (on the canonical's vertices, which the UV mesh's
+  /// faces index): its part is added at every texel, as decode adds it.
+  const LinearBasis<float>* linear = nullptr;
 };
 
 /// The offset maps of `codes` (global) over `uvMesh`'s layout, whose faces

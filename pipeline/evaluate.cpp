@@ -19,6 +19,7 @@
 #include "model/init.h"
 #include "model/network.h"
 #include "pipeline/applications.h"
+#include "pipeline/model_codes.h"
 #include "pipeline/baselines.h"
 #include "pipeline/model_input.h"
 #include "pipeline/subdivision.h"
@@ -182,6 +183,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   const Mat<float> baselinePositions = interpolateAt(m.canonical.vertices, baselinePoints);  // the implicit's input
   ChunkOptions chunk;
   chunk.chunk = o.chunk;
+  // a format-2 model's basis at the canonical vertices (what every scan is decoded on)
+  const std::vector<SurfacePoint> canonicalAt = vertexPoints(V);
   double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
   Workspace<float> ws;
   std::vector<float> errors;  // mm, every vertex of every scan
@@ -203,8 +206,10 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     if (subdivision || resampled) {  // another topology: encode all its points, decode them, measure there
       const Mat<float> Pc = resample(m.canonical.vertices), Pt = resample(mesh.vertices);
       tokens += double(Pc.rows());
-      const RowVec<float> z = encode(m.params, Pc, Mat<float>(Pt - Pc), chunk, &ws);
-      const Mat<float> d = decode(m.params, DecoderCodes<float>::global(z), Pc, chunk, &ws);
+      PointSet in{Pc, Mat<float>(Pt - Pc), {}};
+      if (m.linear) in.at = canonicalLocations(m, Pc, nullptr, s.resolved + ": resampled point");
+      const RowVec<float> z = encodeCode(m, in, nullptr, chunk, &ws);
+      const Mat<float> d = decodeOffsets(m, DecoderCodes<float>::global(z), Pc, chunk, &ws, &in.at);
       if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
       e = (Pc + d - Pt).rowwise().norm() * float(modelMm);
     } else if (linear) {  // least squares at the points it sees
@@ -223,11 +228,16 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     } else {
       const PointSet in = selectEncoderInput(m, mesh.vertices, sel, s.resolved);
       tokens += double(in.positions.rows());
-      RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
+      const PointSet fitIn = m.linear ? linearFitInput(m, mesh.vertices, sel) : PointSet{};
+      RowVec<float> z = encodeCode(m, in, m.linear ? &fitIn : nullptr, chunk, &ws);
       if (o.fitIterations > 0) {
         FitOptions fo;
         fo.iterations = o.fitIterations;
         fo.chunk = chunk;
+        if (m.linear) {
+          fo.linear = &*m.linear;
+          fo.linearAt = canonicalAt;
+        }
         const FitResult fit = fitCodes(m.params, z, m.canonical.vertices, mesh.vertices - m.canonical.vertices, fo);
         z = fit.codes.tables[0];
         fitSeconds += fit.seconds;
@@ -237,16 +247,20 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
         off = Mat<float>::Constant(V, 3, std::numeric_limits<float>::quiet_NaN());
         for (const auto& [probe, near] : neighbourhoods) {
           Mat<float> P(Index(near.size()), 3);
+          std::vector<SurfacePoint> nearAt;
           Index at = 0;
           for (Index k = 0; k < Index(near.size()); ++k) {
             P.row(k) = m.canonical.vertices.row(near[size_t(k)]);
+            nearAt.push_back(SurfacePoint::atVertex(near[size_t(k)]));
             if (near[size_t(k)] == probe) at = k;
           }
-          off.row(probe) = decode(m.params, codes, P, chunk, &ws).row(at);
+          off.row(probe) = decodeOffsets(m, codes, P, chunk, &ws, &nearAt).row(at);
         }
       } else {
-        off = o.contextSize > 0 ? decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i, chunk)
-                                : decode(m.params, codes, m.canonical.vertices, chunk, &ws);
+        off = o.contextSize > 0 ? Mat<float>(decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i,
+                                                            chunk) +
+                                             linearPart(m, codes, canonicalAt))
+                                : decodeOffsets(m, codes, m.canonical.vertices, chunk, &ws, &canonicalAt);
       }
     }
     if (subdivision || resampled) {

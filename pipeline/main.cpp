@@ -601,9 +601,32 @@ std::vector<Command> commands() {
                  false},
                 {"--expression-delta", "W", "with --disentangle: weight W of matching the decoded change between a "
                                             "subject's two scans to their change (default 0)",
+                 false},
+                {"--linear", "L", "a residual over a linear basis (format 2): the code's first L entries are the "
+                                  "coefficients of the training scans' principal modes, the network learns what they "
+                                  "leave (default 0: none)",
+                 false},
+                {"--linear-similarity", "", "with --linear: the basis' first 6 modes are the similarity directions "
+                                            "(baseline pca --similarity)",
+                 false},
+                {"--linear-regions", "R", "with --linear: a local basis of R regions (baseline pca --regions)", false},
+                {"--linear-softness", "S", "with --linear-regions: the regions' blend width (baseline pca "
+                                           "--region-softness; default 0.2)",
                  false}},
                [](const auto& a) {
                  pipeline::TrainOptions o;
+                 // no recipe flag at all: train chooses one from the store (and prints it)
+                 static const char* recipeFlags[] = {
+                     "--config", "--init", "--steps", "--batch", "--encoder-samples", "--decoder-points", "--lr",
+                     "--warmup", "--lr-half-life", "--weight-decay", "--loss", "--disentangle", "--vary-sampling",
+                     "--code-table", "--code-lr", "--augment-blend", "--expression-delta", "--linear",
+                     "--linear-similarity", "--linear-regions", "--linear-softness", "--resume"};
+                 o.autoRecipe = std::none_of(std::begin(recipeFlags), std::end(recipeFlags),
+                                             [&](const char* f) { return a.count(f) > 0; });
+                 o.linear = toLong(a, "--linear", o.linear);
+                 o.linearSimilarity = a.count("--linear-similarity") > 0;
+                 o.linearRegions = toLong(a, "--linear-regions", o.linearRegions);
+                 o.linearSoftness = toDouble(a, "--linear-softness", o.linearSoftness);
                  o.data = get(a, "--data");
                  o.out = get(a, "--out");
                  o.config = get(a, "--config");
@@ -778,9 +801,21 @@ std::vector<Command> commands() {
                 {"--components", "K", "modes (default 64, the transformer's code size)", false},
                 {"--oversampling", "P", "extra random directions of the range finder (default 10)", false},
                 {"--power-iterations", "Q", "power iterations of the range finder (default 3)", false},
-                {"--seed", "S", "seed of the random directions (default 0)", false}},
+                {"--seed", "S", "seed of the random directions (default 0)", false},
+                {"--similarity", "", "the first 6 modes: a translation along and a scaling of each axis (posed "
+                                     "bodies of several heights)",
+                 false},
+                {"--regions", "R", "a local basis: R regions of the canonical (k-means), each with its share of the "
+                                   "modes (default 1)",
+                 false},
+                {"--region-softness", "S", "width of the regions' Gaussian blend, x position_scale (default 0.2; "
+                                           "0: hard regions)",
+                 false}},
                [](const auto& a) {
                  pipeline::PcaOptions o;
+                 o.similarity = a.count("--similarity") > 0;
+                 o.regions = toLong(a, "--regions", o.regions);
+                 o.regionSoftness = toDouble(a, "--region-softness", o.regionSoftness);
                  o.data = get(a, "--data");
                  o.out = get(a, "--out");
                  o.components = toLong(a, "--components", 64);

@@ -43,7 +43,7 @@ PointSet encoderInputFromOffsets(const io::Model& m, const Mat<float>& offsets, 
     throw ShapeError(what + ": " + std::to_string(offsets.rows()) + " vertices, the model's canonical has " +
                      std::to_string(V) + " (map other topologies onto the canonical first)");
   const std::vector<SurfacePoint> points = encoderPoints(m, keep, what);
-  return {interpolateAt(m.canonical.vertices, points), interpolateAt(offsets, points)};
+  return {interpolateAt(m.canonical.vertices, points), interpolateAt(offsets, points), points};
 }
 
 PointSet encoderInput(const io::Model& m, const Mat<float>& vertices, const std::vector<char>* keep,

@@ -6,20 +6,20 @@
 #include <vector>
 
 #include "io/model_file.h"
+#include "model/surface_point.h"
 
 namespace st::pipeline {
 
+/// model/surface_point.h: the corners of a triangle and their barycentric weights.
+using st::SurfacePoint;
+
 struct PointSet {
   Mat<float> positions, offsets;  ///< N x 3 canonical positions and mesh - canonical
+  /// Where each point lies on the canonical surface (a format-2 model's linear
+  /// basis is read there); empty when the set is not on the canonical's triangles.
+  std::vector<SurfacePoint> at;
 };
 
-/// A point of a mesh's surface: the corners of its triangle and their
-/// barycentric weights (a vertex is itself three times, weights 1, 0, 0).
-struct SurfacePoint {
-  Index corner[3];
-  float weight[3];
-  static SurfacePoint atVertex(Index v) { return {{v, v, v}, {1.0f, 0.0f, 0.0f}}; }
-};
 
 /// Where the model's encoder looks: its fixed surface samples, or every vertex
 /// when it has none; with `keep` (V entries), the kept vertices and the

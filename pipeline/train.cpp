@@ -29,8 +29,10 @@
 #include "model/errors.h"
 #include "model/implicit.h"
 #include "model/init.h"
+#include "model/linear_basis.h"
 #include "model/network.h"
 #include "pipeline/applications.h"
+#include "pipeline/baselines.h"
 #include "pipeline/model_input.h"
 #include "pipeline/plot.h"
 #include "pipeline/step_graph.h"
@@ -91,6 +93,8 @@ struct TopologyData {
   // whose training scans all have this topology (the partners of a group)
   std::vector<size_t> trainScans;
   Mat<float> meanRows, meanEncoder;
+  // format 2 (topology 0 only): the encoder samples and every row as points of the rows
+  std::vector<SurfacePoint> encoderAt, rowAt;
   RowVec<float> meanBlendweights;
   std::vector<size_t> blendSubjects;
 };
@@ -127,6 +131,8 @@ struct Batch {
   Mat<float> blendweights;  ///< disentangled: one row per shape
   std::vector<long> blendPartner;  ///< --augment-blend: per shape, the partner scan (-1: none)
   std::vector<double> blendAngle;
+  /// format 2: per shape, the linear coefficients it is trained with (a blend's are the blend's)
+  std::vector<RowVec<float>> linear;
   // where each shape's points were read, so that a blend partner and the mean are read at the same
   // points: the encoder's fixed samples or (--vary-sampling) a vertex window; the decoder's vertex
   // window or (--vary-sampling) area-uniform surface points, their corners in store rows
@@ -233,6 +239,16 @@ class Trainer {
   Mat<float> table_;                // --code-table: one row per training scan (subject), row-major
   FlatAdam<float> tableAdam_;
   std::vector<long> tableRow_;      // store scan -> its table row (-1: none)
+  // format 2: the linear basis in store row order, each training scan's coefficients and those of
+  // the training mean (--augment-blend)
+  std::optional<LinearBasis<float>> linRows_;
+  std::vector<RowVec<float>> linCode_;
+  RowVec<float> linMeanCode_;
+  /// format 2: the basis in store row order, each training scan's coefficients; returns the RMS
+  /// per coordinate of what the basis leaves of the training scans (the network's offset_scale)
+  double setUpLinear(const LinearBasis<float>& basis);
+  /// format 2: the code of a scan whose rows (all of them) and encoder targets are given
+  RowVec<float> linearCode(size_t scan, const Mat<float>& rows, const Mat<float>& encoderOffsets);
   Workspace<float> ws_;                      // validation
   std::vector<Parameters<float>> groupGrad_;  // per gradient group of a step
   std::vector<Workspace<float>> groupWs_;
@@ -263,7 +279,7 @@ void Trainer::checkOptions() const {
   auto atLeast = [](long v, long lo, const char* name) {
     if (v < lo) throw ValueError(std::string(name) + " must be at least " + std::to_string(lo));
   };
-  atLeast(o_.steps, 1, "--steps");
+  atLeast(o_.steps, o_.linear > 0 ? 0 : 1, "--steps");  // 0 steps: the linear basis alone
   atLeast(o_.batch, 1, "--batch");
   atLeast(o_.encoderSamples, 1, "--encoder-samples");
   atLeast(o_.decoderPoints, 1, "--decoder-points");
@@ -288,6 +304,14 @@ void Trainer::checkOptions() const {
   if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
   if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
   if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
+  if (o_.linear < 0) throw ValueError("--linear must be non-negative");
+  if (o_.linearSimilarity && o_.linear == 0) throw ValueError("--linear-similarity needs --linear");
+  if (o_.linearRegions < 1) throw ValueError("--linear-regions must be at least 1");
+  if (o_.linearRegions > 1 && o_.linear == 0) throw ValueError("--linear-regions needs --linear");
+  if (!(o_.linearSoftness >= 0) || !std::isfinite(o_.linearSoftness))
+    throw ValueError("--linear-softness must be non-negative");
+  if (o_.linear > 0 && o_.disentangle) throw ValueError("--linear does not combine with --disentangle yet");
+  if (o_.linear > 0 && o_.codeTable) throw ValueError("--linear does not combine with --code-table yet");
   if (o_.disentangle && o_.batch < long(kScansPerSubject))
     throw ValueError("--disentangle needs --batch of at least 2 (two scans of a subject per group)");
   if (o_.out.empty()) throw ValueError("--out is required");
@@ -407,7 +431,46 @@ void Trainer::setUp() {
     } else if (config.identityCodeSize || config.expressionInputs) {
       throw ValueError(o_.config + ": identity_code_size / expression_inputs are for train --disentangle");
     }
+    if (config.linearCodeSize > 0 && o_.linear == 0)
+      throw ValueError(o_.config + ": linear_code_size is set by train --linear (the basis is fitted to the store)");
+    if (o_.linear > 0) {  // the basis of the training scans, before the network: its residual sets offset_scale
+      if (o_.linear > config.codeSize)
+        throw ValueError("--linear " + std::to_string(o_.linear) + " is above the code size " +
+                         std::to_string(config.codeSize));
+      if (store_.topologies().size() > 1)
+        throw ValueError(o_.data + ": --linear needs a store of one topology (the basis lives on its vertices)");
+      const auto t0 = Clock::now();
+      PcaOptions po;
+      po.data = o_.data;
+      po.components = o_.linear;
+      po.similarity = o_.linearSimilarity;
+      po.regions = o_.linearRegions;
+      po.regionSoftness = o_.linearSoftness;
+      po.seed = long(o_.seed);
+      const PcaResult pca = trainPca(po);
+      LinearBasis<float> basis;
+      basis.mean = pca.model.neutral - main.canonical.vertices;
+      basis.modes = pca.model.identity.transpose();
+      config.linearCodeSize = int(basis.size());
+      const double rms = setUpLinear(basis);
+      config.offsetScale = rms > 0 ? rms : config.offsetScale;
+      model_.linear = std::move(basis);
+      if (!o_.quiet)
+        std::fprintf(stderr,
+                     "train: a linear basis of %d modes (%sprincipal modes of %zu training scans%s, %.2f %% of the "
+                     "variance); the network's offsets over it start at zero (its residual RMS %.4g %s) (%.1f s)\n",
+                     config.linearCodeSize, o_.linearSimilarity ? "6 similarity directions and " : "", pca.scans,
+                     o_.linearRegions > 1 ? (" in " + std::to_string(o_.linearRegions) + " regions").c_str() : "",
+                     100 * pca.explainedFraction, config.offsetScale, store_.units().c_str(), seconds(t0));
+    }
     model_.params = initializeParameters(std::make_shared<const ParameterLayout>(config), o_.seed);
+    if (config.linearCodeSize > 0) {  // the network's offsets start at zero: step 0 decodes the linear model
+      const ParameterLayout& lay = *model_.params.layout;
+      const LinearSlot& head = lay.decOffset[3];
+      std::fill(model_.params.data() + head.weight, model_.params.data() + head.weight + Index(head.in) * head.out,
+                0.0f);
+      std::fill(model_.params.data() + head.bias, model_.params.data() + head.bias + head.out, 0.0f);
+    }
     model_.expressionNames = expressionNames;
     model_.canonical = main.canonical;
     if (main.canonical.faces.rows() == 0)
@@ -433,6 +496,15 @@ void Trainer::setUp() {
     const ModelConfig c = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, model_.config());
     if (io::configToJson(c) != io::configToJson(model_.config()))
       throw ValueError(o_.config + ": differs from the config of checkpoint " + *checkpoint);
+  }
+  if (model_.config().linearCodeSize > 0 && !linRows_) {  // an --init model's or a checkpoint's basis
+    if (o_.disentangle || o_.codeTable)
+      throw ValueError(source + ": a model with a linear basis does not train with --disentangle or --code-table yet");
+    if (store_.topologies().size() > 1)
+      throw ValueError(o_.data + ": a model with a linear basis needs a store of one topology");
+    setUpLinear(*model_.linear);
+  } else if (o_.linear > 0 && model_.config().linearCodeSize == 0) {
+    throw ValueError(source + ": the model has no linear basis; --linear starts a new model (without --init)");
   }
   grad_ = Parameters<float>(model_.params.layout);
   chunk_.chunk = o_.chunk;
@@ -461,6 +533,17 @@ void Trainer::setUp() {
           d.corner[size_t(s)][size_t(k)] = int32_t(std::lower_bound(rows.begin(), rows.end(), r) - rows.begin());
         }
       d.bary = model_.samples->barycentric;
+      if (linRows_) {
+        d.rowAt = vertexPoints(d.rows);
+        for (Index s = 0; s < S; ++s) {
+          SurfacePoint p;
+          for (int k = 0; k < 3; ++k) {
+            p.corner[k] = d.needRows[size_t(d.corner[size_t(s)][size_t(k)])];
+            p.weight[k] = d.bary(s, k);
+          }
+          d.encoderAt.push_back(p);
+        }
+      }
       d.encoderPositions = samplePositions(top.canonical.vertices, top.canonical.faces,
                                            SurfaceSamples{model_.samples->face, model_.samples->barycentric, 0, 0});
     } else {
@@ -518,6 +601,7 @@ void Trainer::setUp() {
       }
       d.meanRows = (sum / double(d.trainScans.size())).cast<float>();
       encoderTargets(d.trainScans[0], d.meanEncoder, &d.meanRows);
+      if (linRows_) linMeanCode_ = fitLinearCoefficients(*linRows_, d.rowAt, d.meanRows);
       if (o_.disentangle) {  // the same mean of the blend weights keeps a blend's weights consistent with its shape
         RowVec<double> e = RowVec<double>::Zero(model_.config().expressionInputs);
         for (size_t scan : d.trainScans) e += blendweightsOf(scan).cast<double>();
@@ -597,6 +681,44 @@ void Trainer::setUp() {
     fs::create_directories(o_.checkpointDir, ec);
     if (ec) throw IoError(o_.checkpointDir + ": cannot create the checkpoint folder (" + ec.message() + ")");
   }
+}
+
+double Trainer::setUpLinear(const LinearBasis<float>& basis) {
+  const io::StoreTopology& top = store_.topologies()[0];
+  const Index V = top.vertices, L = basis.size();
+  if (basis.vertices() != V)
+    throw ValueError(o_.data + ": the linear basis has " + std::to_string(basis.vertices()) + " vertices, the store " +
+                     std::to_string(V));
+  LinearBasis<float> rows{Mat<float>(V, 3), Mat<float>(3 * V, L)};
+  for (Index r = 0; r < V; ++r) {
+    const Index v = top.permutation[size_t(r)];
+    rows.mean.row(r) = basis.mean.row(v);
+    rows.modes.middleRows(3 * r, 3) = basis.modes.middleRows(3 * v, 3);
+  }
+  linRows_ = std::move(rows);
+  // every training scan's coefficients, fitted to all its rows, and the RMS of what they leave
+  const std::vector<SurfacePoint> at = vertexPoints(V);
+  linCode_.assign(store_.scans().size(), RowVec<float>());
+  double sumSq = 0, count = 0;
+  Mat<float> all(V, 3);
+  for (size_t scan : train_) {
+    store_.readRows(scan, 0, V, all.data());
+    linCode_[scan] = fitLinearCoefficients(*linRows_, at, all);
+    sumSq += double((all - linearOffsets(*linRows_, at, Mat<float>(linCode_[scan]))).cast<double>().squaredNorm());
+    count += double(3 * V);
+  }
+  return count > 0 ? std::sqrt(sumSq / count) : 0.0;
+}
+
+RowVec<float> Trainer::linearCode(size_t scan, const Mat<float>& rows, const Mat<float>& enc) {
+  const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+  const Index L = model_.config().linearCodeSize, C = model_.config().codeSize;
+  const RowVec<float> a = fitLinearCoefficients(*linRows_, d.rowAt, rows);
+  if (L == C) return a;
+  const Mat<float> residual = enc - linearOffsets(*linRows_, d.encoderAt, Mat<float>(a));
+  RowVec<float> z = encode(model_.params, d.encoderPositions, residual, chunk_, &ws_);
+  z.head(L) = a;
+  return z;
 }
 
 Json Trainer::trainingMeta(const CheckpointState& s) const {
@@ -748,6 +870,7 @@ void Trainer::writeCheckpoint(const CheckpointState& s) const {
   m.canonical = model_.canonical;
   m.samples = model_.samples;
   m.expressionNames = model_.expressionNames;
+  m.linear = model_.linear;
   io::SafetensorsFile f = io::modelToSafetensors(m);
   f.metadata["training"] = trainingMeta(s).dump();
   const int64_t P = int64_t(s.params.size());
@@ -878,6 +1001,8 @@ Batch Trainer::assemble(const Plan& p) const {
   b.encoderWindow.assign(p.scans.size(), std::nullopt);
   b.decoderWindow.assign(p.scans.size(), RowWindow{});
   b.decoderSurface.assign(p.scans.size(), {});
+  if (linRows_)
+    for (size_t scan : p.scans) b.linear.push_back(linCode_[scan]);
   // --expression-delta: the term compares the decoded change between a subject's scans point by
   // point, so a group's scans of one topology share their decoder points: the first one draws
   // --decoder-points for each of them (as many distinct points per subject as without the term),
@@ -934,6 +1059,21 @@ Batch Trainer::assemble(const Plan& p) const {
   if (o_.augmentBlend > 0 && o_.disentangle)
     for (size_t g = 0, first = 0; g < p.groups.size(); first += p.groups[g], ++g)
       blendGroup(p.step, g, first, p.groups[g], b);
+  if (linRows_)  // format 2: the network learns what the shape's linear part leaves
+    for (size_t i = 0; i < p.scans.size(); ++i) {
+      const TopologyData& d = topo_[size_t(store_.scans()[p.scans[i]].topology)];
+      ShapeSample<float>& s = b.shapes[i];
+      const Mat<float> a = b.linear[i];
+      auto windowAt = [](const RowWindow& w, Index rows) {
+        std::vector<SurfacePoint> at;
+        for (Index k = 0; k < w.count; ++k) at.push_back(SurfacePoint::atVertex((w.begin + k) % rows));
+        return at;
+      };
+      s.encoderOffsets -= linearOffsets(
+          *linRows_, b.encoderWindow[i] ? windowAt(*b.encoderWindow[i], d.rows) : d.encoderAt, a);
+      s.decoderOffsets -= linearOffsets(
+          *linRows_, !b.decoderSurface[i].empty() ? b.decoderSurface[i] : windowAt(b.decoderWindow[i], d.rows), a);
+    }
   if (o_.inspectBatch)
     o_.inspectBatch(
         BatchView{b.step, b.scans, b.groups, b.shapes, b.blendweights, b.blendPartner, b.blendAngle, b.decoderSurface});
@@ -1006,6 +1146,7 @@ void Trainer::mix(size_t i, size_t partner, double t, const TopologyData& d, Bat
     const RowVec<float> own = b.blendweights.row(Index(i));
     b.blendweights.row(Index(i)) = m * d.meanBlendweights + c * own + sn * blendweightsOf(partner);
   }
+  if (linRows_) b.linear[i] = m * linMeanCode_ + c * b.linear[i] + sn * linCode_[partner];  // the fit is linear
   b.blendPartner[i] = long(partner);
   b.blendAngle[i] = t;
 }
@@ -1039,8 +1180,10 @@ double Trainer::validate(const std::vector<size_t>& scans) {
     all.resize(d.rows, 3);
     store_.readRows(scan, 0, d.rows, all.data());  // once: the encoder's targets and the reference
     encoderTargets(scan, enc, &all);
-    const RowVec<float> z = validationCode(scan, enc);
-    const Mat<float> dec = decode(model_.params, DecoderCodes<float>::global(z), d.canonicalRows, chunk_, &ws_);
+    const RowVec<float> z = linRows_ ? linearCode(scan, all, enc) : validationCode(scan, enc);
+    Mat<float> dec = decode(model_.params, DecoderCodes<float>::global(z), d.canonicalRows, chunk_, &ws_);
+    if (linRows_)
+      dec += linearOffsets(*linRows_, d.rowAt, Mat<float>(z.head(model_.config().linearCodeSize)));
     sum += double((dec - all).rowwise().norm().cast<double>().sum());
     count += double(d.rows);
   }
@@ -1077,6 +1220,13 @@ std::optional<io::CodeDistribution> Trainer::codeDistribution() {
   for (size_t i = 0; i < n; ++i) {
     const size_t scan = train_[i * train_.size() / n];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+    if (linRows_) {
+      Mat<float> all(d.rows, 3);
+      store_.readRows(scan, 0, d.rows, all.data());
+      encoderTargets(scan, enc, &all);
+      codes.row(Index(i)) = linearCode(scan, all, enc).cast<double>();
+      continue;
+    }
     encoderTargets(scan, enc);
     codes.row(Index(i)) = encode(model_.params, d.encoderPositions, enc, chunk_, &ws_).cast<double>();
   }
@@ -1133,8 +1283,17 @@ Report Trainer::trainStep(Batch&& b) {
                                                         kTableEncoderWeight, chunk_, &groupWs_[g], lossKind_);
         groupLoss[g] += double(l.reconstruction) * w;
         unitTableGrad.row(Index(u)) = codeGrad;
+      } else if (linRows_ && model_.config().linearCodeSize == model_.config().codeSize) {
+        // the code is the linear coefficients: the decoder alone learns the residual
+        const ShapeSample<float>& sh = b.shapes[first];
+        const float l = decoderLossAndGradient(model_.params, DecoderCodes<float>::global(b.linear[first]),
+                                               sh.decoderPositions, sh.decoderOffsets, &grad,
+                                               static_cast<std::vector<Mat<float>>*>(nullptr), w, chunk_,
+                                               &groupWs_[g], lossKind_);
+        groupLoss[g] += double(l) * w;
       } else {
-        const float l = lossAndGradient(model_.params, b.shapes[first], grad, w, chunk_, &groupWs_[g], lossKind_);
+        const float l = lossAndGradient(model_.params, b.shapes[first], grad, w, chunk_, &groupWs_[g], lossKind_,
+                                        linRows_ ? &b.linear[first] : nullptr);
         groupLoss[g] += double(l) * w;
       }
     }
@@ -1228,7 +1387,10 @@ TrainResult Trainer::run() {
   if (o_.expressionDelta > 0)
     std::snprintf(delta, sizeof delta, ", expression delta %g (a subject's scans share %ld points)",
                   o_.expressionDelta, o_.decoderPoints * long(kScansPerSubject));
-  if (!o_.quiet)
+  if (!o_.quiet && o_.steps == 0)
+    std::fprintf(stderr, "train: no network steps: the model is its linear basis (%zu %s scans to validate)\n",
+                 valAll_.size(), valIsTrain_ ? "training" : "validation");
+  else if (!o_.quiet)
     std::fprintf(stderr,
                  "train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
                  "points) per step, %s loss%s%s, %zu in flight; steps %ld..%ld\n",
@@ -1332,6 +1494,21 @@ TrainResult Trainer::run() {
       std::fprintf(stderr, "train: expression support of %zu subjects' scans for --hold-static (%.1f s)%s\n",
                    groups.size(), seconds(t0), rows.empty() ? ": none, no subject has two scans" : "");
   }
+  model_.recipe = Json{{"batch", o_.batch},
+                       {"encoder_samples", o_.encoderSamples},
+                       {"decoder_points", o_.decoderPoints},
+                       {"lr", o_.learningRate},
+                       {"warmup", o_.warmup},
+                       {"lr_half_life", o_.lrHalfLife},
+                       {"steps", done_},
+                       {"time_limit_s", o_.timeLimit},
+                       {"augment_blend", o_.augmentBlend},
+                       {"linear", model_.config().linearCodeSize},
+                       {"linear_similarity", o_.linearSimilarity},
+                       {"linear_regions", o_.linearRegions},
+                       {"chosen_by_train", !o_.recipeNotes.empty()},
+                       {"why", o_.recipeNotes}}
+                      .dump();
   io::saveModel(o_.out, model_);
   // The curves, as a picture beside the model.
   std::vector<double> steps, losses, vsteps, vals;
@@ -1367,8 +1544,91 @@ RowWindow decoderWindow(uint64_t seed, size_t scan, long visit, long rows, long 
   return {(phase + j * points) % rows, points};
 }
 
+TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& why) {
+  TrainOptions o = given;
+  o.autoRecipe = false;
+  const io::DatasetStore store(given.data);
+  std::vector<size_t> train;
+  std::map<std::string, std::vector<size_t>> bySubject;
+  for (size_t s = 0; s < store.scans().size(); ++s) {
+    const io::StoreScan& sc = store.scans()[s];
+    if (sc.split != "train") continue;
+    train.push_back(s);
+    bySubject[sc.subject.empty() ? sc.path : sc.subject].push_back(s);
+  }
+  const long n = long(train.size()), C = ModelConfig{}.codeSize;
+  const io::StoreTopology& top = store.topologies()[0];
+  char line[320];
+  if (store.topologies().size() > 1 || n < 3) {  // no basis: the network alone, the README's recipe
+    o.steps = given.timeLimit > 0 ? 1000000 : given.steps;
+    o.batch = 16;
+    o.encoderSamples = 64;
+    o.decoderPoints = 64;
+    o.lrHalfLife = 50000;
+    o.augmentBlend = 1;
+    o.valEvery = 1000;
+    std::snprintf(line, sizeof line,
+                  "%s: the network alone (a linear basis needs one topology and 3 training scans), 16 scans x "
+                  "(64 + 64) points per step, blended training shapes",
+                  store.topologies().size() > 1 ? "several topologies" : "fewer than 3 training scans");
+    why.push_back(line);
+    return o;
+  }
+  o.linear = C;
+  o.steps = 0;
+  o.encoderSamples = 64;
+  std::snprintf(line, sizeof line, "%ld training scans of %ld vertices, %zu subject%s: a linear basis of %ld modes",
+                n, long(top.vertices), bySubject.size(), bySubject.size() == 1 ? "" : "s", C);
+  why.push_back(line);
+  if (n - 1 < C) {  // the scans span n - 1 modes: regions recombine them locally
+    o.linearRegions = (C + n - 2) / (n - 1);
+    std::snprintf(line, sizeof line,
+                  "%ld scans span %ld modes of the %ld-entry code: a local basis of %ld regions of about %ld modes",
+                  n, n - 1, C, o.linearRegions, C / o.linearRegions);
+    why.push_back(line);
+  } else if (bySubject.size() >= 2) {
+    // the similarity directions, if they generalise: fit on half the subjects, measure on the other half
+    std::vector<size_t> half[2];
+    size_t k = 0;
+    for (const auto& [subject, scans] : bySubject) {
+      half[k % 2].insert(half[k % 2].end(), scans.begin(), scans.end());
+      ++k;
+    }
+    double error[2] = {0, 0};
+    for (int similarity = 0; similarity < 2; ++similarity)
+      for (int h = 0; h < 2; ++h) {
+        PcaOptions po;
+        po.data = given.data;
+        po.components = C;
+        po.similarity = similarity == 1;
+        po.scans = half[h];
+        po.seed = long(given.seed);
+        error[similarity] += 0.5 * linearFitError(store, trainPca(po).model, half[1 - h]);
+      }
+    o.linearSimilarity = error[1] < error[0];
+    const double mm = millimetresPerUnit(store.units());
+    std::snprintf(line, sizeof line,
+                  "similarity directions %s: fitted to half the subjects, the other half's error is %.4g mm with "
+                  "them, %.4g mm without",
+                  o.linearSimilarity ? "taken" : "left out", error[1] * mm, error[0] * mm);
+    why.push_back(line);
+  }
+  why.push_back("the network's corrective over the basis is not trained: on the project's benchmarks it fits the "
+                "training scans' residual and raises held-out error (docs/RESULTS.md); recipe flags train it");
+  return o;
+}
+
 TrainResult runTrain(const TrainOptions& options) {
-  Trainer t(options);
+  if (!options.autoRecipe) {
+    Trainer t(options);
+    return t.run();
+  }
+  std::vector<std::string> why;
+  TrainOptions o = chooseRecipe(options, why);
+  for (const std::string& w : why)
+    if (!o.quiet) std::fprintf(stderr, "train: recipe: %s\n", w.c_str());
+  o.recipeNotes = why;
+  Trainer t(o);
   return t.run();
 }
 

@@ -93,6 +93,19 @@ struct TrainOptions {
   /// between them is trained towards the change between their targets; 0: off.
   double expressionDelta = 0;
   double codeLr = 3e-2;          ///< the table's Adam rate (same warm-up and decay as --lr)
+  /// A fresh model of format 2 (MODEL-SPEC "Linear basis"): the code's first `linear` entries
+  /// are the coefficients of the principal modes of the training scans (baseline pca's, with
+  /// `linearSimilarity` its --similarity), fitted to each scan's offsets; the network learns
+  /// the residual, from a decoder head that starts at zero (step 0 decodes the linear model
+  /// exactly). 0: a format-1 model. The basis of an --init model or a checkpoint is kept.
+  long linear = 0;
+  bool linearSimilarity = false;
+  long linearRegions = 1;          ///< baseline pca --regions: a local basis
+  double linearSoftness = 0.2;     ///< baseline pca --region-softness
+  /// No recipe flags were given: choose them from the store (chooseRecipe) and say so.
+  bool autoRecipe = false;
+  /// Why the recipe is what it is (chooseRecipe's lines), recorded in the model with the options.
+  std::vector<std::string> recipeNotes;
   bool quiet = false;            ///< no progress lines (tests)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress
   /// Tests: called with every assembled batch, from the batch-assembly node (possibly from
@@ -111,6 +124,17 @@ struct TrainResult {
 };
 
 TrainResult runTrain(const TrainOptions& options);
+
+/// The recipe `train` uses when it is given none (TrainOptions::autoRecipe), from the
+/// store: one topology gets a linear basis of code-size modes (format 2) and no network
+/// steps (on the project's benchmarks the network's corrective over the basis only
+/// overfits: docs/RESULTS.md); the basis is split into regions when the training scans
+/// are too few to fill the code (ceil(C / (scans - 1)) regions), and it takes the
+/// similarity directions when a held-out check over the training subjects (half
+/// against half, both ways) says they generalise better. Several topologies train the
+/// network alone with the README's recipe. Returns the options and, in `why`, one line
+/// per choice.
+TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& why);
 
 /// The first row and the row count of scan `scan`'s decoder window on its
 /// `visit`-th visit (rows wrap around modulo V). Exposed for the coverage test.

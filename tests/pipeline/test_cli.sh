@@ -154,6 +154,59 @@ expect_error "nothere.safetensors" "$tmp/es.json" -- "$st" evaluate --model "$tm
   --manifest "$tmp/ict/manifest.json" --encoder-set "$tmp/nothere.safetensors" --json "$tmp/es.json"
 expect_error "--components must be at least 1" "$tmp/pca0" -- "$st" baseline pca --data "$tmp/store" \
   --out "$tmp/pca0.safetensors" --components 0
+# a residual over a linear basis (format 2): with no network steps the model is the PCA baseline of the
+# same store exactly (the same modes, the same fit), through every command that encodes or decodes
+"$st" baseline pca --data "$tmp/store" --out "$tmp/pca6.safetensors" --components 6 2>/dev/null && ok ||
+  bad "baseline pca --components 6"
+"$st" evaluate --model "$tmp/pca6.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/pe6.json" \
+  >/dev/null 2>&1 && ok || bad "evaluate of PCA-6"
+"${train[@]}" --out "$tmp/lin.safetensors" --linear 6 --steps 0 2>"$tmp/lin.err" && ok || bad "train --linear 6 --steps 0"
+grep -q "no network steps" "$tmp/lin.err" && ok || bad "train --steps 0 does not say the model is its basis"
+head -c 2000 "$tmp/lin.safetensors" | grep -aq 'shape-transformer/2' && ok || bad "a linear model is not format 2"
+"$st" evaluate --model "$tmp/lin.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/le.json" \
+  >/dev/null 2>&1 && /usr/bin/python3 -c "import json; a = json.load(open('$tmp/pe6.json')); b = json.load(open('$tmp/le.json'))
+assert abs(a['mean_mm'] - b['mean_mm']) <= 1e-5 * a['mean_mm'], (a['mean_mm'], b['mean_mm'])" && ok ||
+  bad "a format-2 model at step 0 is not its PCA basis"
+# encode -> decode of a val scan is the evaluate's reconstruction; other topologies are located on the canonical
+vscan="$(grep -o '"path": *"[^"]*"' "$tmp/ict/manifest.json" | tail -1 | sed 's/.*"\([^"]*\)"$/\1/')"
+"$st" encode --model "$tmp/lin.safetensors" --mesh "$tmp/ict/$vscan" --out "$tmp/lc.json" 2>/dev/null &&
+  "$st" decode --model "$tmp/lin.safetensors" --code "$tmp/lc.json" --topology "$tmp/store/canonical.0.ply" \
+    --out "$tmp/ld.ply" --reference "$tmp/ict/$vscan" 2>/dev/null >"$tmp/ld.txt" && ok || bad "format 2 encode/decode"
+/usr/bin/python3 -c "
+import json, re; e = json.load(open('$tmp/le.json'))
+row = [r for r in e['per_scan'] if r['path'].endswith('$(basename "$vscan")')][0]
+got = float(re.search(r'mean ([0-9.e+-]+)', open('$tmp/ld.txt').read()).group(1))
+assert abs(got - row['mean_mm']) <= 1e-4 * row['mean_mm'], (got, row['mean_mm'])" && ok ||
+  bad "format 2: decode of the encoded scan differs from evaluate's"
+"$st" evaluate --model "$tmp/lin.safetensors" --manifest "$tmp/ict/manifest.json" --split val --resample subdivide \
+  --json "$tmp/lrs.json" >/dev/null 2>&1 && /usr/bin/python3 -c "import json
+a = json.load(open('$tmp/le.json')); b = json.load(open('$tmp/lrs.json')); assert b['mean_mm'] < 1.1 * a['mean_mm'], (a, b)" &&
+  ok || bad "format 2 on a subdivided topology"
+"$st" fit --model "$tmp/lin.safetensors" --target "$tmp/ict/$vscan" --out "$tmp/lf.json" --iterations 4 \
+  --decoded "$tmp/lf.ply" 2>/dev/null | grep -q "fit: mean error" && [ -s "$tmp/lf.ply" ] && ok || bad "format 2 fit"
+"$st" sample --model "$tmp/lin.safetensors" --count 2 --topology "$data/neutral.ply" --out-dir "$tmp/ls" \
+  2>/dev/null && [ -s "$tmp/ls/sample_001.ply" ] && ok || bad "format 2 sample"
+"$st" export-offsets --model "$tmp/lin.safetensors" --code "$tmp/lc.json" --uv-mesh "$data/neutral_uv.obj" \
+  --out "$tmp/ldisp" --resolution 16 >/dev/null 2>&1 && [ -s "$tmp/ldisp.1001.exr" ] && ok || bad "format 2 export-offsets"
+# no recipe flags: train chooses (and says) a recipe for the store, and records it in the model
+"$st" train --data "$tmp/store" --out "$tmp/auto.safetensors" 2>"$tmp/auto.err" && ok || bad "train with no recipe"
+grep -q "train: recipe: 12 training scans of 11248 vertices, 3 subjects: a linear basis of 64 modes" "$tmp/auto.err" &&
+  grep -q "local basis of 6 regions" "$tmp/auto.err" && ok || bad "train's recipe lines: $(head -3 "$tmp/auto.err")"
+head -c 4000 "$tmp/auto.safetensors" | grep -aq '"training_recipe"' && ok || bad "the recipe is not in the model"
+"$st" evaluate --model "$tmp/auto.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/ae.json" \
+  >/dev/null 2>&1 && /usr/bin/python3 -c "import json
+a = json.load(open('$tmp/pe6.json')); b = json.load(open('$tmp/ae.json')); assert b['mean_mm'] < a['mean_mm'], (a, b)" &&
+  ok || bad "the chosen recipe is not below PCA-6"
+expect_error "--linear does not combine with --disentangle" "$tmp/lx1" -- "${train[@]}" --out "$tmp/lx1.safetensors" \
+  --linear 4 --disentangle --steps 1
+expect_error "--linear-similarity needs --linear" "$tmp/lx2" -- "${train[@]}" --out "$tmp/lx2.safetensors" \
+  --linear-similarity --steps 1
+expect_error "--linear 9 is above the code size 8" "$tmp/lx3" -- "${train[@]}" --out "$tmp/lx3.safetensors" \
+  --linear 9 --steps 1
+expect_error "--linear-regions must be at least 1" "$tmp/lx4" -- "${train[@]}" --out "$tmp/lx4.safetensors" \
+  --linear 4 --linear-regions 0 --steps 1
+expect_error "--regions 7 needs at least one component per region" "$tmp/pr7" -- "$st" baseline pca \
+  --data "$tmp/store" --out "$tmp/pr7.safetensors" --components 6 --regions 7
 # the implicit per-point MLP baseline: trained on the store, its codes fitted by evaluate
 "$st" baseline implicit --data "$tmp/store" --out "$tmp/imp.safetensors" --steps 20 --batch 2 --points 300 \
   --width 80 --layers 4 --skip 2 --code-size 8 2>"$tmp/imp.err" && grep -q "20 steps" "$tmp/imp.err" && ok ||

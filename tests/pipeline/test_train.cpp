@@ -27,6 +27,7 @@
 #include "io/ply.h"
 #include "model/errors.h"
 #include "pipeline/applications.h"
+#include "pipeline/baselines.h"
 #include "pipeline/evaluate.h"
 #include "pipeline/prepare.h"
 #include "pipeline/step_graph.h"
@@ -288,6 +289,99 @@ TEST_F(Train, ResumeContinuesExactly) {
   size_t files = 0;
   for (const auto& e : fs::directory_iterator(local.file("ckA"))) files += e.path().extension() == ".safetensors";
   EXPECT_EQ(files, 3u);
+}
+
+TEST_F(Train, LinearBasisStartsAtItsPcaAndTrainsTheResidualExactly) {
+  const io::DatasetStore store(dir_->file("store"));
+  std::vector<size_t> val;
+  for (size_t s = 0; s < store.scans().size(); ++s)
+    if (store.scans()[s].split == "val") val.push_back(s);
+  // no steps: the model is the PCA baseline of the store (its modes, its fit at every vertex)
+  TrainOptions o = options("lin0.safetensors", 0);
+  o.linear = 6;
+  o.valScans = 0;
+  const TrainResult r0 = runTrain(o);
+  PcaOptions po;
+  po.data = dir_->file("store");
+  po.components = 6;
+  const double pcaMm = linearFitError(store, trainPca(po).model, val);  // the store is in mm
+  EXPECT_NEAR(r0.finalValMm, pcaMm, 1e-5 * pcaMm);
+  const io::Model m = io::loadModel(o.out);
+  EXPECT_EQ(m.config().linearCodeSize, 6);
+  ASSERT_TRUE(m.linear);
+  EXPECT_EQ(m.linear->size(), 6);
+  const LinearSlot& head = m.params.layout->decOffset[3];  // the network's offsets start at zero
+  EXPECT_EQ(Eigen::Map<const RowVec<float>>(m.params.data() + head.weight, head.in * head.out).cwiseAbs().maxCoeff(),
+            0.0f);
+  // with steps the network learns the residual: exact on resume and on one thread, and not the plain model
+  TrainOptions t = options("lin.safetensors", 10);
+  t.linear = 6;
+  runTrain(t);
+  expectExactAndChangedBy(t, 5, [](TrainOptions& off) { off.linear = 0; });
+  // the network's offsets have left zero, and its scale is that of what the basis leaves
+  const io::Model trained = io::loadModel(t.out);
+  EXPECT_GT(Eigen::Map<const RowVec<float>>(trained.params.data() + head.weight, head.in * head.out).cwiseAbs().maxCoeff(),
+            0.0f);
+  EXPECT_LT(trained.config().offsetScale, 0.5 * store.normalisation().offsetScale);
+  TrainOptions plain = options("plain.safetensors", 2);
+  runTrain(plain);
+  // as many modes as the code: the decoder alone trains, the encoder keeps its initial weights
+  TrainOptions full = options("full.safetensors", 0);
+  full.linear = 8;
+  runTrain(full);
+  full.out = local.file("full10.safetensors");
+  full.steps = 10;
+  runTrain(full);
+  const io::Model a = io::loadModel(local.file("full.safetensors")), b = io::loadModel(full.out);
+  const Index encoderEnd = a.params.layout->decPosition[0].weight;
+  EXPECT_TRUE(std::equal(a.params.data(), a.params.data() + encoderEnd, b.params.data()));
+  EXPECT_NE(a.params.values, b.params.values);
+  // the similarity directions and regions change the basis, not its size
+  TrainOptions sim = options("sim.safetensors", 0);
+  sim.linear = 8;
+  sim.linearSimilarity = true;
+  sim.linearRegions = 2;
+  runTrain(sim);
+  const io::Model c = io::loadModel(sim.out);
+  EXPECT_EQ(c.linear->size(), 8);
+  EXPECT_GT((c.linear->modes - a.linear->modes).cwiseAbs().maxCoeff(), 1e-3f);
+  // refusals
+  TrainOptions bad = options("bad.safetensors", 1);
+  bad.linear = 9;
+  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "--linear 9 is above the code size 8");
+  bad.linear = 4;
+  bad.disentangle = true;
+  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "--linear does not combine with --disentangle");
+  TrainOptions init = options("init.safetensors", 1);
+  init.config.clear();
+  init.init = local.file("plain.safetensors");
+  init.linear = 4;
+  expectThrowContaining<ValueError>([&] { runTrain(init); }, "the model has no linear basis");
+}
+
+TEST_F(Train, ChosenRecipeSaysWhyAndFillsTheCode) {
+  TrainOptions o;
+  o.data = dir_->file("store");
+  o.out = local.file("auto.safetensors");
+  o.autoRecipe = true;
+  std::vector<std::string> why;
+  const TrainOptions r = chooseRecipe(o, why);
+  // 24 training scans of 6 subjects span 23 modes: 3 regions fill the 64-entry code, no network steps
+  EXPECT_EQ(r.linear, 64);
+  EXPECT_EQ(r.linearRegions, 3);
+  EXPECT_EQ(r.steps, 0);
+  ASSERT_GE(why.size(), 3u);
+  EXPECT_NE(why[0].find("24 training scans of 11248 vertices, 6 subjects"), std::string::npos) << why[0];
+  EXPECT_NE(why[1].find("local basis of 3 regions"), std::string::npos) << why[1];
+  o.quiet = true;
+  const TrainResult t = runTrain(o);
+  EXPECT_EQ(t.steps, 0);
+  const io::Model m = io::loadModel(o.out);
+  EXPECT_EQ(m.config().linearCodeSize, 64);
+  const nlohmann::json recipe = nlohmann::json::parse(m.recipe);
+  EXPECT_TRUE(recipe.at("chosen_by_train").get<bool>());
+  EXPECT_EQ(recipe.at("linear_regions").get<long>(), 3);
+  EXPECT_EQ(recipe.at("why").size(), why.size());
 }
 
 TEST_F(Train, DeterministicAndIndependentOfTheThreadCount) {
