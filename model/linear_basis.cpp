@@ -57,15 +57,15 @@ Mat<T> linearOffsets(const LinearBasis<T>& b, const std::vector<SurfacePoint>& p
     for (Index i = r.begin(); i < r.end(); ++i) {
       const SurfacePoint& p = points[size_t(i)];
       const auto a = coefficients.row(codeOf.empty() ? 0 : codeOf[size_t(i)]);
-      Eigen::Matrix<T, 1, 3> o = Eigen::Matrix<T, 1, 3>::Zero();
-      for (int k = 0; k < 3; ++k) {
-        if (p.weight[k] == 0) continue;
-        const T w = T(p.weight[k]);
-        const Index v = p.corner[k];
-        o += w * b.mean.row(v);
-        o += w * (b.modes.middleRows(3 * v, 3) * a.transpose()).transpose();
+      for (int c = 0; c < 3; ++c) {
+        T o = 0;
+        for (int k = 0; k < 3; ++k) {
+          if (p.weight[k] == 0) continue;
+          const Index v = p.corner[k];
+          o += T(p.weight[k]) * (b.mean(v, c) + b.modes.row(3 * v + c).dot(a));
+        }
+        out(i, c) = o;
       }
-      out.row(i) = o;
     }
   });
   return out;

@@ -279,8 +279,9 @@ PcaResult trainPca(const PcaOptions& o) {
     const Principal p = principal(stream, mean, K, o, uint64_t(reg));
     for (Index j = 0; j < K; ++j) {
       r.singularValues.push_back(p.s[size_t(j)]);
-      addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(n - 1)),
-              o.regions > 1 ? "r" + std::to_string(reg) + "pc" + std::to_string(j) : "pc" + std::to_string(j));
+      std::string name = o.regions > 1 ? std::string("r").append(std::to_string(reg)) : std::string();
+      name.append("pc").append(std::to_string(j));
+      addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(n - 1)), name);
     }
   }
   m.identity.resize(Index(modes.size()), 3 * V);
