@@ -644,6 +644,9 @@ void Trainer::setUp() {
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
   fixed += double(main.canonical.faces.size()) * 4 * 2;
   fixed += double(table_.size()) * 4 * 4;  // --code-table: the codes, their moments and gradient
+  if (linRows_)  // format 2: the basis in row order and the model's copy, the training scans' coefficients
+    fixed += double(linRows_->modes.size() + linRows_->mean.size()) * 4 * 2 +
+             double(train_.size() * size_t(linRows_->size())) * 4;
   for (const TopologyData& d : topo_) fixed += double(d.meanRows.size() + d.meanEncoder.size()) * 4;
   if (o_.memoryLimitMiB > 0) {
     const double limit = o_.memoryLimitMiB * 1024 * 1024;

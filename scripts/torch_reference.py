@@ -12,7 +12,11 @@ LayerNorm eps, the softmax axis, the query token first.
   torch_reference.py bench [--steps N] [--decode-points N]
                                      time the spec's training step and decoding
                                      (the peer numbers in docs/PERFORMANCE.md)
-  torch_reference.py encode MODEL MESH.ply   print the code of a mesh (all vertices; format 1)
+  torch_reference.py encode MODEL MESH.ply   print the code of a mesh in the canonical topology
+                                             (the model's encoder samples, or every vertex)
+
+Needs numpy and PyTorch: Debian's /usr/bin/python3 with python3-numpy and
+python3-torch (scripts/setup installs them); run it with that interpreter.
 """
 import argparse
 import json
@@ -300,10 +304,31 @@ def read_ply_vertices(path):
 
 
 def cmd_encode(model_path, mesh):
-    model, tensors = load_model(model_path)
-    canon = torch.from_numpy(tensors["canonical.vertices"])
+    """MODEL-SPEC "Encoding a mesh": the encoder's tokens are the model's fixed surface samples
+    when it has them (offsets interpolated barycentrically), else every vertex; a format-2
+    model fits its basis at every vertex first and encodes what it leaves."""
+    model, t = load_model(model_path)
+    canon = torch.from_numpy(t["canonical.vertices"])
+    off = read_ply_vertices(mesh) - canon
+    V = canon.shape[0]
+    if off.shape[0] != V:
+        raise SystemExit(f"{mesh}: {off.shape[0]} vertices, the model's canonical has {V}")
+    if "encoder.samples.face" in t:
+        faces = torch.from_numpy(t["canonical.faces"]).long()
+        corners = faces[torch.from_numpy(t["encoder.samples.face"]).long()]
+        weights = torch.from_numpy(t["encoder.samples.barycentric"])
+    else:
+        corners, weights = torch.arange(V)[:, None].repeat(1, 3), torch.tensor([[1.0, 0.0, 0.0]]).repeat(V, 1)
+    at = lambda x: sum(weights[:, k, None] * x[corners[:, k]] for k in range(3))
     with torch.no_grad():
-        z = model.encode(canon, read_ply_vertices(mesh) - canon)
+        L = model.config.get("linear_code_size", 0)
+        if L == 0:
+            z = model.encode(at(canon), at(off))
+        else:
+            vid, ones = torch.arange(V)[:, None].repeat(1, 3), torch.tensor([[1.0, 0.0, 0.0]]).repeat(V, 1)
+            a = linear_fit(t, vid, ones, off)
+            z = a if L == model.config["code_size"] else torch.cat(
+                [a, model.encode(at(canon), at(off) - linear_offsets(t, corners, weights, a))[L:]])
     print(json.dumps({"code": z.tolist()}))
 
 

@@ -188,6 +188,15 @@ a = json.load(open('$tmp/le.json')); b = json.load(open('$tmp/lrs.json')); asser
   2>/dev/null && [ -s "$tmp/ls/sample_001.ply" ] && ok || bad "format 2 sample"
 "$st" export-offsets --model "$tmp/lin.safetensors" --code "$tmp/lc.json" --uv-mesh "$data/neutral_uv.obj" \
   --out "$tmp/ldisp" --resolution 16 >/dev/null 2>&1 && [ -s "$tmp/ldisp.1001.exr" ] && ok || bad "format 2 export-offsets"
+# the PyTorch reference encodes what train wrote (encoder samples, statistics, format 2) as encode does
+for mm in t lin; do
+  "$st" encode --model "$tmp/$mm.safetensors" --mesh "$tmp/ict/$vscan" --out "$tmp/$mm.enc.json" 2>/dev/null &&
+    /usr/bin/python3 "$root/scripts/torch_reference.py" encode "$tmp/$mm.safetensors" "$tmp/ict/$vscan" \
+      >"$tmp/$mm.torch.json" 2>/dev/null && /usr/bin/python3 -c "import json
+a = json.load(open('$tmp/$mm.enc.json'))['code']; b = json.load(open('$tmp/$mm.torch.json'))['code']
+assert len(a) == len(b) and max(abs(x - y) for x, y in zip(a, b)) <= 1e-5 * max(1, max(abs(x) for x in a)), (a, b)" &&
+    ok || bad "torch_reference encode of $mm.safetensors differs from encode"
+done
 # no recipe flags: train chooses (and says) a recipe for the store, and records it in the model
 "$st" train --data "$tmp/store" --out "$tmp/auto.safetensors" 2>"$tmp/auto.err" && ok || bad "train with no recipe"
 grep -q "train: recipe: 12 training scans of 11248 vertices, 3 subjects: a linear basis of 64 modes" "$tmp/auto.err" &&
