@@ -78,6 +78,34 @@ template <class T>
 Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
               const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
+/// A decoding context (MODEL-SPEC "Decoding against a context", this project's
+/// addition): every decoder block's attention over a context point set. Tokens
+/// meet only through XCA's attention, so points decoded against a context get
+/// the offsets they would get as members of that set, whatever else is decoded
+/// with them: a map, a mesh, a crop and a chunk of one code agree at every
+/// canonical point. `attention[b]` is block b's w x dh matrix (rows h*dh.. hold
+/// head h's softmax_rows(tau_h Qhat_h^T Khat_h)).
+template <class T>
+struct DecoderContext {
+  std::vector<Mat<T>> attention;
+  Index points = 0;  ///< the context set's size
+};
+
+/// The context of `positions` (N >= 1) decoded with `codes`: the attention that
+/// decode(params, codes, positions) applies in each block.
+template <class T>
+DecoderContext<T> decoderContext(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+                                 const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
+
+/// Offsets at `positions` decoded against `context` instead of their own set.
+/// Equal (bit for bit, same chunk) to decode(params, codes, positions) when the
+/// context is decoderContext(params, codes, positions); each point's offset
+/// depends on that point and the context only. Working memory O(chunk).
+/// ShapeError for a context of another model shape.
+template <class T>
+Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+              const DecoderContext<T>& context, const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
+
 /// One training shape: the encoder's input set and the decoder's target set.
 template <class T>
 struct ShapeSample {

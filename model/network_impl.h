@@ -648,26 +648,53 @@ Modulation<T> modulationOf(const DecoderStyle<T>& st, const DecoderCodes<T>& cod
   return m;
 }
 
-/// The streaming decoder: block inputs are recomputed per tile instead of stored.
+/// Offsets of `pos` with every block's attention given: per tile, the blocks
+/// applied in turn to the tile's tokens, then the head. No sums, O(chunk) memory.
 template <class T>
-Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
-                       const ChunkOptions& opt, Arena<T>& ar) {
+Mat<T> decodeWithAttention(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
+                           const std::vector<XcaAttention<T>>& att, const ChunkOptions& opt, Arena<T>& ar) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
-  const Index N = pos.rows(), w = c.width, nb = c.decoderBlocks;
   const DecoderStyle<T> st = decoderStyle(params, codes);
-  TilePlan plan(N, opt.chunk);
+  TilePlan plan(pos.rows(), opt.chunk);
+  Mat<T> out(pos.rows(), 3);
+  forTiles(plan, [&](Index, Index b, Index e) {
+    const Index n = e - b;
+    Work<T>& W = ar.pool.get(plan.chunk);
+    Mat<T>& tileX = W.e2;  // the tile's tokens, rows [0, n)
+    decoderPositionTile(P, L, pos, b, n, W);
+    tileX.topRows(n) = W.e1.topRows(n);
+    for (size_t j = 0; j < att.size(); ++j) {
+      Block<T> blk(P, L.decBlocks[j], c);
+      blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, j), att[j], W);
+      tileX.topRows(n) = W.out.topRows(n);
+    }
+    decoderHeadTile(P, L, tileX, 0, n, W);
+    out.middleRows(b, n) = W.head.topRows(n) * T(c.offsetScale);
+  });
+  return out;
+}
+
+/// Every decoder block's attention over `pos`, with block inputs recomputed per
+/// tile instead of stored: stage k recomputes block k's input tile by tile (the
+/// blocks before it applied with their known attention) and gathers its sums.
+template <class T>
+std::vector<XcaAttention<T>> attentionRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes,
+                                                const Mat<T>& pos, const ChunkOptions& opt, Arena<T>& ar) {
+  const ParameterLayout& L = *params.layout;
+  const ModelConfig& c = L.config();
+  const T* P = params.data();
+  const Index w = c.width, nb = c.decoderBlocks;
+  const DecoderStyle<T> st = decoderStyle(params, codes);
+  TilePlan plan(pos.rows(), opt.chunk);
   std::vector<XcaAttention<T>> att;
-  Mat<T> out(N, 3);
-  // Stage k: recompute the input of block k tile by tile (blocks < k applied with
-  // their known attention), then gather block k's sums; the last stage decodes.
-  for (Index k = 0; k <= nb; ++k) {
+  for (Index k = 0; k < nb; ++k) {
     XcaSums sums(plan.slabs, w, c.headDim());
     forTiles(plan, [&](Index slab, Index b, Index e) {
       const Index n = e - b;
       Work<T>& W = ar.pool.get(plan.chunk);
-      Mat<T>& tileX = W.e2;  // the tile's tokens, rows [0, n)
+      Mat<T>& tileX = W.e2;
       decoderPositionTile(P, L, pos, b, n, W);
       tileX.topRows(n) = W.e1.topRows(n);
       for (Index j = 0; j < k; ++j) {
@@ -675,23 +702,26 @@ Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes
         blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, size_t(j)), att[size_t(j)], W);
         tileX.topRows(n) = W.out.topRows(n);
       }
-      if (k < nb) {
-        Block<T> blk(P, L.decBlocks[size_t(k)], c);
-        blk.statsTile(tileX, 0, b, n, modulationOf(st, codes, size_t(k)), W, sums, slab);
-      } else {
-        decoderHeadTile(P, L, tileX, 0, n, W);
-        out.middleRows(b, n) = W.head.topRows(n) * T(c.offsetScale);
-      }
+      Block<T>(P, L.decBlocks[size_t(k)], c).statsTile(tileX, 0, b, n, modulationOf(st, codes, size_t(k)), W, sums,
+                                                       slab);
     });
-    if (k < nb) att.push_back(sums.attention<T>(Block<T>(P, L.decBlocks[size_t(k)], c).temperature()));
+    att.push_back(sums.attention<T>(Block<T>(P, L.decBlocks[size_t(k)], c).temperature()));
   }
-  return out;
+  return att;
+}
+
+/// The streaming decoder: block inputs are recomputed per tile instead of stored.
+template <class T>
+Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
+                       const ChunkOptions& opt, Arena<T>& ar) {
+  return decodeWithAttention(params, codes, pos, attentionRecompute(params, codes, pos, opt, ar), opt, ar);
 }
 
 /// Decoding with the block inputs kept in one N x w buffer (updated in place).
+/// (attentions: when not null, receives every block's attention)
 template <class T>
 Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
-                    const ChunkOptions& opt, Arena<T>& ar) {
+                    const ChunkOptions& opt, Arena<T>& ar, std::vector<XcaAttention<T>>* attentions = nullptr) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
@@ -709,6 +739,10 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, c
     Block<T> blk(P, L.decBlocks[bi], c);
     const Modulation<T> mod = modulationOf(st, codes, bi);
     const XcaAttention<T> att = blk.attention(X, mod, plan, ar);
+    if (attentions) {
+      attentions->push_back(att);
+      if (bi + 1 == L.decBlocks.size()) return out;  // the context needs no last apply or head
+    }
     blk.apply(X, mod, att, plan, N, X, ar);
   }
   forTiles(plan, [&](Index, Index b, Index e) {
@@ -931,6 +965,48 @@ Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const M
   const double stored = double(positions.rows()) * params.config().width * sizeof(T);
   if (stored <= double(options.memoryBudget)) return decodeStored(params, codes, positions, options, ar);
   return decodeRecompute(params, codes, positions, options, ar);
+}
+
+template <class T>
+DecoderContext<T> decoderContext(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+                                 const ChunkOptions& options, Workspace<T>* workspace) {
+  checkDecodeInput(params, codes, positions);
+  if (positions.rows() == 0) throw ShapeError("decoder context: the context point set is empty");
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  std::vector<XcaAttention<T>> att;
+  const double stored = double(positions.rows()) * params.config().width * sizeof(T);
+  if (stored <= double(options.memoryBudget))
+    decodeStored(params, codes, positions, options, ar, &att);
+  else
+    att = attentionRecompute(params, codes, positions, options, ar);
+  DecoderContext<T> ctx;
+  ctx.points = positions.rows();
+  for (XcaAttention<T>& x : att) ctx.attention.push_back(std::move(x.A));
+  return ctx;
+}
+
+template <class T>
+Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+              const DecoderContext<T>& context, const ChunkOptions& options, Workspace<T>* workspace) {
+  checkDecodeInput(params, codes, positions);
+  const ModelConfig& c = params.config();
+  if (context.attention.size() != size_t(c.decoderBlocks))
+    throw ShapeError("decode: the context holds " + std::to_string(context.attention.size()) +
+                     " block attentions, the model has " + std::to_string(c.decoderBlocks) + " decoder blocks");
+  std::vector<XcaAttention<T>> att(context.attention.size());
+  for (size_t b = 0; b < att.size(); ++b) {
+    const Mat<T>& A = context.attention[b];
+    if (A.rows() != c.width || A.cols() != c.headDim())
+      throw ShapeError("decode: a context attention of " + std::to_string(A.rows()) + " x " +
+                       std::to_string(A.cols()) + ", the model's is " + std::to_string(c.width) + " x " +
+                       std::to_string(c.headDim()));
+    if (!A.allFinite()) throw ValueError("decode: the context's attention holds NaN or Inf");
+    att[b].A = A;
+  }
+  if (positions.rows() == 0) return Mat<T>(0, 3);
+  ArenaFor<T> a(c, workspace);
+  return decodeWithAttention(params, codes, positions, att, options, *a.arena);
 }
 
 template <class T>
@@ -1165,6 +1241,11 @@ TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample
                                Workspace<T>*);                                                                       \
   template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&,        \
                             Workspace<T>*);                                                                          \
+  template struct DecoderContext<T>;                                                                                 \
+  template DecoderContext<T> decoderContext<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&,          \
+                                               const ChunkOptions&, Workspace<T>*);                                  \
+  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const DecoderContext<T>&,   \
+                            const ChunkOptions&, Workspace<T>*);                                                     \
   template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T, const ChunkOptions&, \
                                 Workspace<T>*, DecoderLoss, const RowVec<T>*);                                       \
   template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \

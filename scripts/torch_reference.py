@@ -74,14 +74,16 @@ class XCA(nn.Module):
         self.temperature = nn.Parameter(torch.ones(heads))
         self.proj = nn.Linear(width, width)
 
-    def forward(self, x):  # x: (N, w)
+    def forward(self, x, attn=None):  # x: (N, w); attn: a context's (H, dh, dh), else the set's own
         n, w = x.shape
         qkv = self.qkv(x).reshape(n, 3, self.heads, w // self.heads).permute(1, 2, 3, 0)  # 3, H, dh, N
         q, k, v = qkv[0], qkv[1], qkv[2]
-        q = F.normalize(q, dim=-1)  # over tokens, max(norm, 1e-12)
-        k = F.normalize(k, dim=-1)
-        attn = (q @ k.transpose(-2, -1)) * self.temperature.view(-1, 1, 1)  # H, dh, dh
-        attn = attn.softmax(dim=-1)
+        if attn is None:
+            q = F.normalize(q, dim=-1)  # over tokens, max(norm, 1e-12)
+            k = F.normalize(k, dim=-1)
+            attn = (q @ k.transpose(-2, -1)) * self.temperature.view(-1, 1, 1)  # H, dh, dh
+            attn = attn.softmax(dim=-1)
+        self.last_attn = attn
         out = (attn @ v).permute(2, 0, 1).reshape(n, w)  # O[n, i] = sum_j A[i, j] V[n, j]
         return self.proj(out)
 
@@ -101,8 +103,8 @@ class XCiTBlock(nn.Module):
         if style:
             self.style = nn.Linear(width, width)
 
-    def forward(self, x):
-        x = x + self.gamma1 * self.attn(self.norm1(x))
+    def forward(self, x, attn=None):
+        x = x + self.gamma1 * self.attn(self.norm1(x), attn)
         x = x + self.gamma3 * self.lpi[1](F.gelu(self.lpi[0](self.norm3(x)), approximate="tanh"))
         x = x + self.gamma2 * self.mlp[1](F.gelu(self.mlp[0](self.norm2(x)), approximate="tanh"))
         return x
@@ -140,15 +142,21 @@ class Decoder(nn.Module):
         self.norm = nn.LayerNorm(w, eps=c["layer_norm_eps"])
         self.offset = MLP4(w, w, 3)
 
-    def forward(self, z, p):
+    def forward(self, z, p, context=None):
+        """context: every block's attention from decoding a context set (MODEL-SPEC
+        "Decoding against a context"); None: the points are their own context."""
         s = z
         for layer in self.style:
             s = F.relu(layer(s))
         t = self.position(p)
-        for b in self.blocks:
+        for i, b in enumerate(self.blocks):
             t = t * b.style(s)
-            t = b(t)
+            t = b(t, None if context is None else context[i])
         return self.offset(self.norm(t))
+
+    def context(self, z, p):
+        self.forward(z, p)
+        return [b.attn.last_attn for b in self.blocks]
 
 
 class ShapeTransformer(nn.Module):
@@ -164,8 +172,11 @@ class ShapeTransformer(nn.Module):
     def encode(self, positions, offsets):
         return self.encoder((positions - self.center) / self.pscale, offsets / self.oscale)
 
-    def decode(self, code, positions):
-        return self.oscale * self.decoder(code, (positions - self.center) / self.pscale)
+    def decode(self, code, positions, context=None):
+        return self.oscale * self.decoder(code, (positions - self.center) / self.pscale, context)
+
+    def decoder_context(self, code, positions):
+        return self.decoder.context(code, (positions - self.center) / self.pscale)
 
     def loss(self, ep, eo, dp, do):
         z = self.encode(ep, eo)
@@ -238,6 +249,13 @@ def cmd_compare(d):
           f"({ep.shape[0]} encoded, {dp.shape[0]} decoded points)")
     ok = ez <= 1e-4 and eoff <= 1e-4
     passed = [ok]
+    qp = read_f32(os.path.join(d, "context_queries.f32"), 3)
+    with torch.no_grad():
+        qoff = model.decode(cpp_code, qp, model.decoder_context(cpp_code, dp))
+    ec = rel(read_f32(os.path.join(d, "context_offsets.f32"), 3), qoff)
+    print(f"decoding against a context: offsets: relative difference {ec:.3g} "
+          f"({qp.shape[0]} points against {dp.shape[0]})")
+    passed.append(ec <= 1e-4)
     lin = os.path.join(d, "linear")
     if os.path.isdir(lin):  # a format-2 model: the basis fitted to a mesh, the network on the residual
         model, t = load_model(os.path.join(lin, "model.safetensors"))

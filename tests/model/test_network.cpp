@@ -221,6 +221,52 @@ TEST(Network, DecodedSetIsTheContext) {
   EXPECT_GT(maxRel(half, MatD(all.topRows(15))), 1e-6);
 }
 
+TEST(Network, DecodingAgainstItsOwnContextIsTheDecode) {
+  // MODEL-SPEC "Decoding against a context": the set's own context gives decode's
+  // result bit for bit (the same tiles and arithmetic), from the stored and the
+  // recomputed paths alike.
+  const Parameters<float> p = randomParameters(tinyConfig(), 15).cast<float>();
+  const Mat<float> pos = randomMat(300, 3, 80).cast<float>();
+  DecoderCodes<float> mixed;
+  mixed.tables = {randomMat(1, 5, 81).cast<float>(), randomMat(1, 5, 82).cast<float>()};
+  for (const DecoderCodes<float>& codes : {DecoderCodes<float>::global(randomMat(1, 5, 83).cast<float>()), mixed}) {
+    ChunkOptions stored, streamed;
+    stored.chunk = streamed.chunk = 64;
+    streamed.memoryBudget = 0;
+    const Mat<float> ref = decode(p, codes, pos, stored);
+    const DecoderContext<float> a = decoderContext(p, codes, pos, stored), b = decoderContext(p, codes, pos, streamed);
+    ASSERT_EQ(a.attention.size(), 2u);
+    EXPECT_EQ(a.points, 300);
+    for (size_t k = 0; k < 2; ++k) EXPECT_EQ((a.attention[k] - b.attention[k]).cwiseAbs().maxCoeff(), 0.0f);
+    EXPECT_EQ((decode(p, codes, pos, a, stored) - ref).cwiseAbs().maxCoeff(), 0.0f);
+  }
+}
+
+TEST(Network, PointsDecodedAgainstAContextGetTheirOffsetInThatSet) {
+  // a subset (a crop, a chunk, a map's texels at the vertices) decoded against the
+  // full set's context gives the full decode's rows, whatever else is decoded with it
+  const Parameters<double> p = randomParameters(tinyConfig(), 16);
+  const MatD pos = randomMat(60, 3, 90);
+  const auto codes = DecoderCodes<double>::global(randomMat(1, 5, 91));
+  const MatD all = decode(p, codes, pos);
+  const DecoderContext<double> ctx = decoderContext(p, codes, pos);
+  const MatD crop = decode(p, codes, MatD(pos.middleRows(10, 20)), ctx);
+  EXPECT_LT(maxRel(crop, MatD(all.middleRows(10, 20))), 1e-13);
+  MatD withOthers(25, 3);
+  withOthers << pos.middleRows(10, 20), randomMat(5, 3, 92);
+  EXPECT_LT(maxRel(MatD(decode(p, codes, withOthers, ctx).topRows(20)), MatD(all.middleRows(10, 20))), 1e-13);
+  // without the context, the crop is its own set and differs
+  EXPECT_GT(maxRel(decode(p, codes, MatD(pos.middleRows(10, 20))), MatD(all.middleRows(10, 20))), 1e-6);
+  // a context of another model shape is refused
+  DecoderContext<double> bad = ctx;
+  bad.attention.pop_back();
+  EXPECT_THROW(decode(p, codes, pos, bad), ShapeError);
+  bad = ctx;
+  bad.attention[0].resize(3, 3);
+  EXPECT_THROW(decode(p, codes, pos, bad), ShapeError);
+  EXPECT_THROW(decoderContext(p, codes, MatD(0, 3)), ShapeError);
+}
+
 TEST(Network, RejectsMismatchedShapes) {
   const Parameters<double> p = randomParameters(tinyConfig(), 13);
   EXPECT_THROW(encode(p, randomMat(5, 3, 1), randomMat(4, 3, 2)), ShapeError);

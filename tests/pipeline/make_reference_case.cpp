@@ -59,6 +59,12 @@ int main(int argc, char** argv) {
   writeF32(dir + "/dec_positions.f32", dp);
   writeF32(dir + "/code.f32", z);
   writeF32(dir + "/offsets.f32", off);
+  // MODEL-SPEC "Decoding against a context": 300 other points decoded against the
+  // context of the 700 decoder points
+  const Mat<float> qp = randomMat(300, 3, rng, 60.0, 10.0);
+  const DecoderCodes<float> zc = DecoderCodes<float>::global(z);
+  writeF32(dir + "/context_queries.f32", qp);
+  writeF32(dir + "/context_offsets.f32", decode(m.params, zc, qp, decoderContext(m.params, zc, dp, opt), opt));
 
   // A format-2 model (MODEL-SPEC "Linear basis"): 40 of the 64 code entries drive a basis on a
   // 30-vertex canonical; its code of a mesh (the fit at every vertex, the network on the
