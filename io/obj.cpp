@@ -170,7 +170,7 @@ Mesh readObj(const std::string& path) {
   return parseObj(f.bytes(), path);
 }
 
-void writeObj(const std::string& path, const Mesh& m) {
+std::string formatObj(const Mesh& m) {
   const bool corner = m.faceTexcoords.rows() == m.faces.rows() && m.faces.rows() > 0 && m.texcoords.rows() > 0;
   const bool perVertex = !corner && m.uv.rows() == m.vertices.rows() && m.uv.rows() > 0;
   std::string s = "# written by shape-transformer\n";
@@ -200,6 +200,11 @@ void writeObj(const std::string& path, const Mesh& m) {
     }
     s += "\n";
   }
+  return s;
+}
+
+void writeObj(const std::string& path, const Mesh& m) {
+  const std::string s = formatObj(m);
   AtomicFile out(path);
   out.write(s);
   out.commit();

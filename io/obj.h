@@ -27,5 +27,7 @@ Mesh readObj(const std::string& path);
 Mesh parseObj(std::string_view text, const std::string& nameForErrors);
 /// v, vt (when the mesh has per-corner texcoords, or per-vertex uv), f. Atomic.
 void writeObj(const std::string& path, const Mesh& mesh);
+/// The text writeObj writes (for callers that commit several files together).
+std::string formatObj(const Mesh& mesh);
 
 }  // namespace st::io

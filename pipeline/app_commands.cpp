@@ -2,6 +2,7 @@
 // code-distribution, mask (the library functions are in applications.h).
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -17,6 +18,7 @@
 #include "io/manifest.h"
 #include "io/mesh_io.h"
 #include "io/model_file.h"
+#include "io/obj.h"
 #include "model/errors.h"
 #include "pipeline/applications.h"
 #include "pipeline/model_codes.h"
@@ -604,6 +606,28 @@ io::ExrWriteOptions exrOptions(const std::string& compression, bool tiled) {
   return wo;
 }
 
+/// `target` relative to the folder of the output prefix (what a header records:
+/// no absolute path of the machine that wrote it).
+std::string relativeToPrefix(const std::string& target, const std::string& prefix) {
+  std::error_code ec;
+  const fs::path dir = fs::absolute(fs::path(prefix)).parent_path();
+  const fs::path rel = fs::relative(fs::absolute(fs::path(target)), dir, ec);
+  return ec || rel.empty() ? fs::path(target).filename().string() : rel.generic_string();
+}
+
+/// The midlevel a map's header records (0 when none), for readers of the maps.
+double midlevelOf(const io::ExrImage& im, const std::string& path) {
+  const auto it = im.attributes.find("shapeTransformer:midlevel");
+  if (it == im.attributes.end()) return 0.0;
+  try {
+    size_t used = 0;
+    const double v = std::stod(it->second, &used);
+    if (used == it->second.size() && std::isfinite(v)) return v;
+  } catch (const std::exception&) {
+  }
+  throw FormatError(path + ": the shapeTransformer:midlevel attribute '" + it->second + "' is not a number");
+}
+
 /// Every tile encoded before any is written; then each file atomically. Prints the paths.
 void writeTiles(std::map<int, io::ExrImage>& tiles, const std::string& prefix, const io::ExrWriteOptions& wo) {
   std::vector<std::pair<std::string, std::unique_ptr<io::AtomicFile>>> files;
@@ -637,14 +661,14 @@ void runBake(const BakeCommandOptions& o) {
   if (dense.faces.rows() == 0)
     throw ValueError(o.dense + ": the dense mesh has no faces (give --dense-faces for a vertices-only scan)");
   const auto t0 = Clock::now();
-  std::string source = o.dense;
+  std::string source = relativeToPrefix(o.dense, o.out);
   std::string units = o.units;
   if (!o.model.empty()) {  // the dense surface decoded on the fly: --dense is the topology
     const io::Model m = io::loadModel(o.model);
     const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
     dense.vertices += decodeOffsets(m, DecoderCodes<float>::global(codeRow(code)), dense.vertices, chunkOptions(o.chunk));
     if (!dense.vertices.allFinite()) throw ValueError(o.model + ": the decoder produced non-finite offsets");
-    source = o.code + " decoded by " + o.model + " on " + o.dense;
+    source = relativeToPrefix(o.code, o.out) + " decoded by " + relativeToPrefix(o.model, o.out) + " on " + source;
     units = m.config().units;
   }
   const MeshDiagnostics diag = diagnose(base);
@@ -669,13 +693,15 @@ void runBake(const BakeCommandOptions& o) {
     throw ValueError(o.dense + ": no ray from the base hit it within " + std::to_string(r.searchDistance) +
                      " (are the meshes aligned? raise --search-distance)");
   for (auto& [udim, im] : r.tiles)
-    im.attributes = {{"space", o.space == "object" ? "R, G, B: object-space vector; disp: along the base normal"
-                                                   : "R, G, B: tangent space (T = dP/du orthogonalised, B = N x T, "
-                                                     "N = interpolated normal); disp: along N"},
-                     {"units", units},
-                     {"sign", "disp > 0 along the base's normal (counter-clockwise triangles)"},
-                     {"source", "shape-transformer " + std::string(version()) + " bake: " + source},
-                     {"base", o.base}};
+    im.attributes = {{"shapeTransformer:space",
+                      o.space == "object" ? "R, G, B: object-space vector; disp: along the base normal"
+                                          : "R, G, B: tangent space (T = dP/du orthogonalised, B = N x T, "
+                                            "N = interpolated normal); disp: along N"},
+                     {"shapeTransformer:units", units},
+                     {"shapeTransformer:sign", "disp > 0 along the base's normal (counter-clockwise triangles)"},
+                     {"shapeTransformer:source", "shape-transformer " + std::string(version()) + " bake"},
+                     {"shapeTransformer:dense", source},
+                     {"shapeTransformer:base", relativeToPrefix(o.base, o.out)}};
   const auto tWrite = Clock::now();
   writeTiles(r.tiles, o.out, wo);
   std::string phases = "read " + fixed(secondsBetween(tRead, t0), 2);
@@ -683,22 +709,35 @@ void runBake(const BakeCommandOptions& o) {
   phases += ", encode + write " + fixed(secondsSince(tWrite), 2);
   std::fprintf(stderr, "bake: seconds: %s\n", phases.c_str());
   std::fprintf(stderr,
-               "bake: %zu texels in %zu tile(s) at %ld^2, %.2f %% missed (search distance %.4g), displacement "
-               "%.4g .. %.4g %s (%.2f s)\n",
+               "bake: %zu texels in %zu tile(s) at %ld^2, %.2f %% missed (search distance %.4g), %.2f %% from a "
+               "sheet facing away (no facing one in reach), displacement %.4g .. %.4g %s (%.2f s)\n",
                r.texels, r.tiles.size(), o.resolution, 100.0 * double(r.misses) / double(r.texels), r.searchDistance,
-               r.minDisp, r.maxDisp, units.c_str(), secondsSince(t0));
+               100.0 * double(r.backFacing) / double(r.texels), r.minDisp, r.maxDisp, units.c_str(), secondsSince(t0));
 }
 
 void runExportOffsets(const ExportOffsetsOptions& o) {
+  if (o.resolution < 1 || o.resolution > 16384) throw ValueError("--resolution must be in 1..16384");
+  if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
+  if (!std::isfinite(o.midlevel)) throw ValueError("--midlevel must be a finite number");
+  if (o.texelContext && !o.contextMesh.empty()) throw ValueError("--texel-context and --context-mesh exclude each other");
+  const io::ExrWriteOptions wo = exrOptions(o.compression, o.tiled);
   const io::Model m = io::loadModel(o.model);
   const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
   const io::Mesh uv = io::readMesh(o.uvMesh);
   if (uv.vertices.rows() != m.canonical.vertices.rows())
     throw ShapeError(o.uvMesh + ": " + std::to_string(uv.vertices.rows()) + " vertices, the model's canonical has " +
                      std::to_string(m.canonical.vertices.rows()) + " (the UV mesh must be in the canonical topology)");
-  if (o.resolution < 1 || o.resolution > 16384) throw ValueError("--resolution must be in 1..16384");
-  if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
-  const io::ExrWriteOptions wo = exrOptions(o.compression, o.tiled);
+  Mat<float> context = m.canonical.vertices;
+  std::string contextName = "the canonical's vertices";
+  if (!o.contextMesh.empty()) {
+    const io::Mesh cm = io::readMesh(o.contextMesh);
+    if (cm.vertices.rows() == 0) throw ValueError(o.contextMesh + ": the context mesh has no vertices");
+    if (!cm.vertices.allFinite()) throw ValueError(o.contextMesh + ": the context mesh holds NaN or Inf");
+    context = cm.vertices;
+    contextName = "the vertices of " + relativeToPrefix(o.contextMesh, o.out);
+  } else if (o.texelContext) {
+    contextName = "the texels (their own set)";
+  }
   const MeshDiagnostics diag = diagnose(uv);
   if (diag.degenerateUvTriangles)
     std::fprintf(stderr, "export-offsets: warning: %s: %zu triangles have zero area in UV and get no texels\n",
@@ -708,6 +747,7 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   mo.gutter = int(o.gutter);
   mo.chunk = chunkOptions(o.chunk);
   mo.linear = m.linear ? &*m.linear : nullptr;
+  mo.context = o.texelContext ? nullptr : &context;
   const auto t0 = Clock::now();
   std::map<int, io::ExrImage> maps;
   try {
@@ -715,19 +755,62 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   } catch (const ValueError& e) {
     throw ValueError(o.uvMesh + ": " + e.what());
   }
+  const std::string basePath = o.out + ".base.obj";
+  const float mid = float(o.midlevel);
+  std::map<std::string, std::string> attributes = {
+      {"shapeTransformer:units", m.config().units},
+      {"shapeTransformer:sign", "offset = decoded - base (PREFIX.base.obj); disp > 0 along the base's "
+                                "area-weighted vertex normal (counter-clockwise triangles)"},
+      {"shapeTransformer:midlevel", fixed(o.midlevel, 9)},
+      {"shapeTransformer:context", contextName},
+      {"shapeTransformer:base", relativeToPrefix(basePath, o.out)},
+      {"shapeTransformer:model", relativeToPrefix(o.model, o.out)},
+      {"shapeTransformer:code", relativeToPrefix(o.code, o.out)},
+      {"shapeTransformer:source", "shape-transformer " + std::string(version()) + " export-offsets"},
+      {"shapeTransformer:colorSpace", "data (non-colour): read as raw values"}};
+  std::map<int, io::ExrImage> vectors, scalars;
   size_t covered = 0;
   for (auto& [udim, im] : maps) {
-    im.attributes = {{"space", "R, G, B: object-space offset; disp: along the canonical's unit normal"},
-                     {"units", m.config().units},
-                     {"sign", "offset = decoded - canonical; disp > 0 along the normal of counter-clockwise triangles"},
-                     {"source", "shape-transformer " + std::string(version()) + " export-offsets"},
-                     {"model", o.model},
-                     {"code", o.code}};
-    for (float v : im.channel("mask", o.out)) covered += v > 0 ? 1 : 0;
+    io::ExrImage v, y;
+    v.width = y.width = im.width;
+    v.height = y.height = im.height;
+    v.channelNames = {"R", "G", "B", "A"};
+    for (const char* ch : {"R", "G", "B"}) {
+      std::vector<float> plane = im.channel(ch, o.out);
+      for (float& x : plane) x += mid;
+      v.channels.push_back(std::move(plane));
+    }
+    v.channels.push_back(im.channel("mask", o.out));
+    y.channelNames = {"Y"};
+    y.channels.push_back(im.channel("disp", o.out));
+    for (float& x : y.channels[0]) x += mid;
+    v.attributes = y.attributes = attributes;
+    v.attributes["shapeTransformer:space"] = "R, G, B: the offset in object space (+ midlevel); A: 1 where a UV "
+                                             "triangle covers the texel, 0 in the gutter";
+    y.attributes["shapeTransformer:space"] = "Y: the offset along the base's unit normal (+ midlevel)";
+    for (float a : v.channels[3]) covered += a > 0 ? 1 : 0;
+    vectors.emplace(udim, std::move(v));
+    scalars.emplace(udim, std::move(y));
   }
-  writeTiles(maps, o.out, wo);
-  std::fprintf(stderr, "export-offsets: %zu texels decoded -> %zu tile(s) %s.<udim>.exr at %ld^2 (%.2f s)\n", covered,
-               maps.size(), o.out.c_str(), o.resolution, secondsSince(t0));
+  io::Mesh base = uv;
+  base.vertices = m.canonical.vertices;
+  // every file encoded first, then all committed: none appears unless all do
+  std::vector<std::pair<std::string, std::unique_ptr<io::AtomicFile>>> files;
+  for (auto* set : {&vectors, &scalars})
+    for (auto& [udim, im] : *set) {
+      const std::string path = io::udimPath(set == &vectors ? o.out : o.out + ".disp", udim);
+      files.emplace_back(path, std::make_unique<io::AtomicFile>(path));
+      io::encodeExr(im, wo, *files.back().second, path);
+    }
+  files.emplace_back(basePath, std::make_unique<io::AtomicFile>(basePath));
+  files.back().second->write(io::formatObj(base));
+  for (auto& f : files) f.second->commit();
+  for (const auto& f : files) std::printf("%s\n", f.first.c_str());
+  std::fprintf(stderr,
+               "export-offsets: %zu texels decoded against %s -> %zu tile(s) %s.<udim>.exr (R, G, B, A) and "
+               "%s.disp.<udim>.exr (Y) at %ld^2, midlevel %g, base %s (%.2f s)\n",
+               covered, contextName.c_str(), vectors.size(), o.out.c_str(), o.out.c_str(), o.resolution, o.midlevel,
+               basePath.c_str(), secondsSince(t0));
 }
 
 void runEvaluateSurface(const EvaluateSurfaceOptions& o) {
@@ -788,21 +871,51 @@ void runEvaluateSurface(const EvaluateSurfaceOptions& o) {
 }
 
 void runDisplace(const DisplaceOptions& o) {
+  if (o.subdivide < 0 || o.subdivide > 8) throw ValueError("--subdivide must be in 0..8");
+  if (o.vector && o.subdivide > 0) throw ValueError("--vector and --subdivide exclude each other");
   io::Mesh mesh = io::readMesh(o.mesh);
   if (mesh.faces.rows() == 0) throw ValueError(o.mesh + ": the mesh has no faces");
   std::map<int, io::ExrImage> tiles;
+  auto channelIndex = [](const io::ExrImage& im, const char* name) {
+    const auto it = std::find(im.channelNames.begin(), im.channelNames.end(), name);
+    return it == im.channelNames.end() ? -1 : int(it - im.channelNames.begin());
+  };
   for (int udim = 1001; udim < 1101; ++udim) {
     const std::string path = io::udimPath(o.maps, udim);
-    if (std::FILE* f = std::fopen(path.c_str(), "rb")) {
-      std::fclose(f);
-      tiles[udim] = io::readExr(path);
-      tiles[udim].channel("disp", path);  // checked here, so that the error names the file
+    if (!fs::exists(path)) continue;
+    io::ExrImage& im = tiles[udim] = io::readExr(path);
+    const double mid = midlevelOf(im, path);
+    if (o.vector) {
+      const auto space = im.attributes.find("shapeTransformer:space");
+      if (space != im.attributes.end() && space->second.find("tangent space") != std::string::npos)
+        throw ValueError(path + ": R, G, B are in tangent space (bake --space tangent); --vector reads object space");
+      for (const char* ch : {"R", "G", "B"}) {
+        im.channel(ch, path);  // checked here, so that the error names the file
+        for (float& x : im.channels[size_t(channelIndex(im, ch))]) x -= float(mid);
+      }
+      continue;
     }
+    if (channelIndex(im, "disp") >= 0) {  // bake's layout: the scalar beside the vector
+      for (float& x : im.channels[size_t(channelIndex(im, "disp"))]) x -= float(mid);
+      continue;
+    }
+    // export-offsets' layout: the scalar in PREFIX.disp.<udim>.exr's Y
+    const std::string sp = io::udimPath(o.maps + ".disp", udim);
+    if (!fs::exists(sp)) throw IoError(path + ": no disp channel, and " + sp + " (the scalar map beside it) is missing");
+    const io::ExrImage y = io::readExr(sp);
+    if (y.width != im.width || y.height != im.height)
+      throw FormatError(sp + ": " + std::to_string(y.width) + " x " + std::to_string(y.height) + ", " + path + " is " +
+                        std::to_string(im.width) + " x " + std::to_string(im.height));
+    const double ymid = midlevelOf(y, sp);
+    im.channelNames.push_back("disp");
+    im.channels.push_back(y.channel("Y", sp));
+    for (float& x : im.channels.back()) x -= float(ymid);
   }
   if (tiles.empty()) throw IoError(o.maps + ".<udim>.exr: no tile found (1001 .. 1100)");
-  if (o.subdivide < 0 || o.subdivide > 8) throw ValueError("--subdivide must be in 0..8");
   try {
-    if (o.subdivide > 0) {
+    if (o.vector) {
+      mesh.vertices = displaceByVectors(mesh, tiles);
+    } else if (o.subdivide > 0) {
       Subdivided s = subdivideLinear(mesh, int(o.subdivide));
       s.mesh.vertices = displaceAlongNormals(s.mesh, tiles, s.normals);
       mesh = std::move(s.mesh);
@@ -813,8 +926,9 @@ void runDisplace(const DisplaceOptions& o) {
     throw ValueError(o.mesh + ": " + e.what());
   }
   io::writeMesh(o.out, mesh);
-  std::fprintf(stderr, "displace: %ld vertices, %ld triangles moved by %zu tile(s) of %s -> %s\n",
-               long(mesh.vertices.rows()), long(mesh.faces.rows()), tiles.size(), o.maps.c_str(), o.out.c_str());
+  std::fprintf(stderr, "displace: %ld vertices, %ld triangles moved %s by %zu tile(s) of %s -> %s\n",
+               long(mesh.vertices.rows()), long(mesh.faces.rows()), o.vector ? "by R, G, B" : "along the normals",
+               tiles.size(), o.maps.c_str(), o.out.c_str());
 }
 
 void runMask(const MaskOptions& o) {

@@ -214,9 +214,19 @@ void runDecode(const DecodeOptions& o) {
     throw ValueError(o.model + ": --blendweights needs a disentangled model (identity_code_size > 0); this one is not");
   if (o.contextSize < 0) throw ValueError("--context-size must be positive (0: the whole decoded set)");
   if (o.contextSeed < 0) throw ValueError("--context-seed must be non-negative");
+  if (!o.contextMesh.empty() && o.contextSize > 0) throw ValueError("--context-mesh and --context-size exclude each other");
   io::Mesh topo = readMesh(o.topology);
   const ChunkOptions opt = chunkOptions(o.chunk, o.memoryBudgetMiB);
   DecoderCodes<float> codes = decodeCodes(o, m, topo.vertices.rows());
+  Mat<float> contextPoints;
+  if (!o.contextMesh.empty()) {
+    if (!codes.tokenCode.empty())
+      throw ValueError("--context-mesh decodes against one global code; it does not combine with --local-code, "
+                       "--regions or --per-vertex");
+    contextPoints = readMesh(o.contextMesh).vertices;
+    if (contextPoints.rows() == 0) throw ValueError(o.contextMesh + ": the context mesh has no vertices");
+    if (!contextPoints.allFinite()) throw ValueError(o.contextMesh + ": the context mesh holds NaN or Inf");
+  }
   if (o.holdStatic && o.blendweights.empty())
     throw ValueError("--hold-static holds what --blendweights changes; give --blendweights");
   // --hold-static: the codes with their own expression (a copy only when it is needed)
@@ -260,6 +270,11 @@ void runDecode(const DecodeOptions& o) {
                                            ? canonicalLocations(m, topo.vertices, &topo.faces, o.topology + ": vertex")
                                            : std::vector<SurfacePoint>{};
   auto decodeWith = [&](const DecoderCodes<float>& c) {
+    if (contextPoints.rows() > 0) {  // against the context mesh's vertices (MODEL-SPEC "Decoding against a context")
+      Mat<float> off = decode(m.params, c, topo.vertices, decoderContext(m.params, c, contextPoints, opt), opt);
+      if (!at.empty()) off += linearPart(m, c, at);
+      return off;
+    }
     if (o.contextSize <= 0) return decodeOffsets(m, c, topo.vertices, opt, nullptr, &at);
     Mat<float> off = decodeInGroups(m.params, c, topo.vertices, o.contextSize, uint64_t(o.contextSeed), opt);
     if (!at.empty()) off += linearPart(m, c, at);

@@ -35,6 +35,7 @@ struct DecodeOptions {
   bool perVertex = false;            ///< CODE.json holds one code per vertex ("0", "1", ...)
   long contextSize = 0;              ///< > 0: the paper's decoding in random groups of this size
   long contextSeed = 0;
+  std::string contextMesh;           ///< decode against this mesh's vertices (one global code)
   long chunk = 256;
   double memoryBudgetMiB = 512;
 };
@@ -123,11 +124,17 @@ struct ExpressionSupportOptions {
 void runExpressionSupport(const ExpressionSupportOptions& o);
 
 struct ExportOffsetsOptions {
-  std::string model, code, uvMesh, out, compression = "zip";
+  std::string model, code, uvMesh, out, compression = "zip", contextMesh;
   long resolution = 1024, gutter = 4, chunk = 256;
-  bool tiled = false;
+  double midlevel = 0;
+  bool tiled = false, texelContext = false;
 };
-/// Decoded offsets rasterised over a UV layout: PREFIX.<udim>.exr (pipeline/displacement.h).
+/// Decoded offsets rasterised over a UV layout (pipeline/displacement.h), decoded
+/// against the canonical's vertices (or --context-mesh's, or the texels alone), in
+/// the layout DCC tools read: PREFIX.<udim>.exr (R, G, B: the object-space offset,
+/// A: coverage), PREFIX.disp.<udim>.exr (Y: the offset along the normal), both
+/// + midlevel, and PREFIX.base.obj (the canonical surface with the UV mesh's UVs:
+/// what the offsets are relative to). All files appear together or none.
 void runExportOffsets(const ExportOffsetsOptions& o);
 
 struct BakeCommandOptions {
@@ -150,8 +157,11 @@ void runEvaluateSurface(const EvaluateSurfaceOptions& o);
 struct DisplaceOptions {
   std::string mesh, maps, out;
   long subdivide = 0;
+  bool vector = false;
 };
-/// A mesh with UVs moved along its normals by the `disp` channel of PREFIX.<udim>.exr.
+/// A mesh with UVs moved along its normals by the scalar map (bake's `disp` channel,
+/// or export-offsets' PREFIX.disp.<udim>.exr), or with `vector` by the object-space
+/// R, G, B of PREFIX.<udim>.exr; the header's midlevel is taken off first.
 void runDisplace(const DisplaceOptions& o);
 
 struct MaskOptions {

@@ -275,7 +275,8 @@ std::map<int, io::ExrImage> offsetMaps(const Parameters<float>& params, const De
   const Mat<float> normals = vertexNormals(canonical, uvMesh.faces);
   Mat<float> P, nrm;
   texelPoints(samples, canonical, uvMesh.faces, normals, P, nrm);
-  Mat<float> off = decode(params, codes, P, o.chunk);
+  Mat<float> off = o.context ? decode(params, codes, P, decoderContext(params, codes, *o.context, o.chunk), o.chunk)
+                             : decode(params, codes, P, o.chunk);
   if (o.linear) {
     std::vector<SurfacePoint> at;
     at.reserve(samples.size());
@@ -330,6 +331,43 @@ BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const B
   phase("layout");
   io::embree::Device device;
   const io::embree::TriangleScene scene(device, dense.vertices, dense.faces);
+  // the dense triangles' unit normals: a hit on a sheet that faces away from the
+  // base's normal is another sheet of a fold (the other lip, an eyelid's far side)
+  Mat<float> faceNormal(dense.faces.rows(), 3);
+  tbb::parallel_for(tbb::blocked_range<Index>(0, dense.faces.rows(), 4096), [&](const tbb::blocked_range<Index>& rr) {
+    for (Index f = rr.begin(); f < rr.end(); ++f) {
+      // element by element: Eigen 3-vectors here trip GCC 12's AVX-512 array-bounds warning
+      double e1[3], e2[3];
+      for (int k = 0; k < 3; ++k) {
+        e1[k] = double(dense.vertices(dense.faces(f, 1), k)) - double(dense.vertices(dense.faces(f, 0), k));
+        e2[k] = double(dense.vertices(dense.faces(f, 2), k)) - double(dense.vertices(dense.faces(f, 0), k));
+      }
+      const double n[3] = {e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]};
+      const double len = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+      for (int k = 0; k < 3; ++k) faceNormal(f, k) = len > 0 ? float(n[k] / len) : 0.0f;
+    }
+  });
+  // which way the dense surface is wound relative to the base: the majority over
+  // rays from (up to 4096 of) the base's vertices, nearest hit either way
+  float orient = 1.0f;
+  {
+    const Index V = base.vertices.rows(), step = std::max<Index>(1, V / 4096);
+    long votes = 0;
+    for (Index v = 0; v < V; v += step) {
+      float p[3], up[3], down[3], far = float(r.searchDistance);
+      for (int k = 0; k < 3; ++k) {
+        p[k] = base.vertices(v, k);
+        up[k] = normals(v, k);
+        down[k] = -normals(v, k);
+      }
+      io::embree::RayHit a, b;
+      scene.intersectSerial(p, up, 0.0f, &far, 1, &a);
+      scene.intersectSerial(p, down, 0.0f, &far, 1, &b);
+      const io::embree::RayHit* h = a.face >= 0 && (b.face < 0 || a.t <= b.t) ? &a : (b.face >= 0 ? &b : nullptr);
+      if (h) votes += faceNormal.row(h->face).dot(normals.row(v)) >= 0 ? 1 : -1;
+    }
+    if (votes < 0) orient = -1.0f;
+  }
   phase("scene");
   // per-face tangent frames from the UV derivatives
   auto tangentOf = [&](int32_t f) {
@@ -348,14 +386,14 @@ BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const B
   // points, rays (outwards, then inwards only as far as the outward hit: a
   // nearer one is all that can win), then the texels of the tile.
   struct BandResult {
-    size_t texels = 0, misses = 0;
+    size_t texels = 0, misses = 0, backFacing = 0;
     double minDisp = std::numeric_limits<double>::infinity(), maxDisp = -std::numeric_limits<double>::infinity();
   };
   struct Scratch {
     std::vector<TexelSample> samples;
     std::vector<int32_t> own;
     std::vector<float> weights, points, up, down, far;
-    std::vector<io::embree::RayHit> out, in;
+    std::vector<io::embree::RayHit> out, in, anyOut, anyIn;
   };
   std::vector<BandResult> results(L.bands.size());
   const float D = float(r.searchDistance);
@@ -388,10 +426,52 @@ BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const B
           w.down[3 * i + size_t(k)] = -nn[k];
         }
       }
+      // A hit on a sheet facing away is stepped over (up to 4 times per ray) to the
+      // next one: at a fold the sheet this texel's point lies on is the one that
+      // faces the base's way. The ray's nearest hit of any facing is kept for the
+      // texels whose rays meet no facing sheet.
+      auto facing = [&](const io::embree::RayHit& h, const float* nn) {
+        return orient * (faceNormal(h.face, 0) * nn[0] + faceNormal(h.face, 1) * nn[1] +
+                         faceNormal(h.face, 2) * nn[2]) > 0.0f;
+      };
+      auto stepOver = [&](size_t i, const float* dir, io::embree::RayHit& h, float limit) {
+        const float* nn = &w.up[3 * i];
+        const io::embree::RayHit first = h;
+        for (int tries = 0; tries < 4 && h.face >= 0 && !facing(h, nn); ++tries) {
+          const float t0 = h.t + 1e-5f * D + 1e-6f;
+          float o[3], far = limit - t0;
+          if (far <= 0) {
+            h.face = -1;
+            break;
+          }
+          for (int k = 0; k < 3; ++k) o[k] = w.points[3 * i + size_t(k)] + t0 * dir[k];
+          io::embree::RayHit next;
+          scene.intersectSerial(o, dir, 0.0f, &far, 1, &next);
+          if (next.face >= 0) next.t += t0;
+          h = next;
+        }
+        if (h.face >= 0 && !facing(h, nn)) h.face = -1;
+        return first;
+      };
+      std::vector<io::embree::RayHit>& anyOut = w.anyOut;
+      std::vector<io::embree::RayHit>& anyIn = w.anyIn;
+      anyOut.resize(n);
+      anyIn.resize(n);
       scene.intersectSerial(w.points.data(), w.up.data(), 0.0f, w.far.data(), n, w.out.data());
-      for (size_t i = 0; i < n; ++i)
+      for (size_t i = 0; i < n; ++i) {
+        anyOut[i] = w.out[i].face >= 0 ? stepOver(i, &w.up[3 * i], w.out[i], D) : w.out[i];
         if (w.out[i].face >= 0) w.far[i] = std::min(D, w.out[i].t);
+      }
       scene.intersectSerial(w.points.data(), w.down.data(), 0.0f, w.far.data(), n, w.in.data());
+      for (size_t i = 0; i < n; ++i) {
+        anyIn[i] = w.in[i];
+        if (w.in[i].face >= 0) anyIn[i] = stepOver(i, &w.down[3 * i], w.in[i], w.far[i]);
+        if (w.out[i].face < 0 && w.in[i].face < 0) {  // no facing sheet: the nearest hit of any facing
+          w.out[i] = anyOut[i];
+          w.in[i] = anyIn[i];
+          if (anyOut[i].face >= 0 || anyIn[i].face >= 0) ++results[j].backFacing;
+        }
+      }
       const size_t k = size_t(std::lower_bound(L.udims.begin(), L.udims.end(), band.udim) - L.udims.begin());
       io::ExrImage& im = images[k];
       std::vector<float>& mask = masks[k];
@@ -432,6 +512,7 @@ BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const B
   for (const BandResult& b : results) {
     r.texels += b.texels;
     r.misses += b.misses;
+    r.backFacing += b.backFacing;
     if (b.texels > b.misses) {
       r.minDisp = hits ? std::min(r.minDisp, b.minDisp) : b.minDisp;
       r.maxDisp = hits ? std::max(r.maxDisp, b.maxDisp) : b.maxDisp;
@@ -473,15 +554,14 @@ Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrIm
   return displaceAlongNormals(m, tiles, vertexNormals(m.vertices, m.faces));
 }
 
-Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrImage>& tiles, const Mat<float>& n) {
-  if (n.rows() != m.vertices.rows() || n.cols() != 3)
-    throw ShapeError("displace: " + std::to_string(n.rows()) + " normals for " + std::to_string(m.vertices.rows()) +
-                     " vertices");
+namespace {
+/// Each vertex's UV (the first corner's at a seam) and whether some face uses it.
+void vertexUvs(const io::Mesh& m, Mat<double>& uv, std::vector<char>& has) {
   const bool corners = m.faceTexcoords.rows() == m.faces.rows() && m.texcoords.rows() > 0;
   if (!corners && m.uv.rows() != m.vertices.rows()) throw ValueError("displace: the mesh has no texture coordinates");
   const Index V = m.vertices.rows();
-  Mat<double> uv(V, 2);
-  std::vector<char> has(size_t(V), 0);
+  uv.resize(V, 2);
+  has.assign(size_t(V), 0);
   if (corners) {
     for (Index f = 0; f < m.faces.rows(); ++f)
       for (int c = 0; c < 3; ++c) {
@@ -494,17 +574,46 @@ Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrIm
       }
   } else {
     uv = m.uv.cast<double>();
-    std::fill(has.begin(), has.end(), 1);
+    std::fill(has.begin(), has.end(), char(1));
   }
+}
+
+const io::ExrImage& tileAt(const std::map<int, io::ExrImage>& tiles, double u, double v, Index vertex) {
+  const int udim = io::udimOf(u, v);
+  auto it = tiles.find(udim);
+  if (it == tiles.end())
+    throw ValueError("displace: vertex " + std::to_string(vertex) + " is in UDIM tile " + std::to_string(udim) +
+                     ", which was not given");
+  return it->second;
+}
+}  // namespace
+
+Mat<float> displaceAlongNormals(const io::Mesh& m, const std::map<int, io::ExrImage>& tiles, const Mat<float>& n) {
+  if (n.rows() != m.vertices.rows() || n.cols() != 3)
+    throw ShapeError("displace: " + std::to_string(n.rows()) + " normals for " + std::to_string(m.vertices.rows()) +
+                     " vertices");
+  Mat<double> uv;
+  std::vector<char> has;
+  vertexUvs(m, uv, has);
   Mat<float> out = m.vertices;
-  for (Index v = 0; v < V; ++v) {
+  for (Index v = 0; v < m.vertices.rows(); ++v) {
     if (!has[size_t(v)]) continue;  // a vertex in no face stays
-    const int udim = io::udimOf(uv(v, 0), uv(v, 1));
-    auto it = tiles.find(udim);
-    if (it == tiles.end()) throw ValueError("displace: vertex " + std::to_string(v) + " is in UDIM tile " +
-                                            std::to_string(udim) + ", which was not given");
-    const float d = sampleMap(it->second, it->second.channel("disp", "displace"), uv(v, 0), uv(v, 1));
-    out.row(v) += d * n.row(v);
+    const io::ExrImage& t = tileAt(tiles, uv(v, 0), uv(v, 1), v);
+    out.row(v) += sampleMap(t, t.channel("disp", "displace"), uv(v, 0), uv(v, 1)) * n.row(v);
+  }
+  return out;
+}
+
+Mat<float> displaceByVectors(const io::Mesh& m, const std::map<int, io::ExrImage>& tiles) {
+  Mat<double> uv;
+  std::vector<char> has;
+  vertexUvs(m, uv, has);
+  Mat<float> out = m.vertices;
+  for (Index v = 0; v < m.vertices.rows(); ++v) {
+    if (!has[size_t(v)]) continue;
+    const io::ExrImage& t = tileAt(tiles, uv(v, 0), uv(v, 1), v);
+    for (int k = 0; k < 3; ++k)
+      out(v, k) += sampleMap(t, t.channel(std::string(1, "RGB"[k]), "displace"), uv(v, 0), uv(v, 1));
   }
   return out;
 }

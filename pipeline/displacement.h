@@ -2,9 +2,11 @@
 //
 // Direct offset export ("decoded offsets as displacement EXRs", no rays): every
 // texel whose centre lies in a UV triangle becomes a canonical surface point
-// (the barycentric blend of the triangle's canonical vertices); all of them are
-// decoded together (the texels are the decoding context, exact full-context)
-// and written per UDIM tile as PREFIX.<udim>.exr with channels
+// (the barycentric blend of the triangle's canonical vertices), decoded against
+// a context point set (MODEL-SPEC "Decoding against a context"; export-offsets
+// gives the canonical's vertices, so the map holds what decode of the mesh
+// gives at its vertices) or, without one, as their own set; one image per UDIM
+// tile with channels
 //   R, G, B  the offset in object space (model units),
 //   disp     the offset along the canonical's interpolated unit normal
 //            (area-weighted vertex normals; positive along the normal of
@@ -55,6 +57,9 @@ struct OffsetMapOptions {
   /// A format-2 model's linear basis (on the canonical's vertices, which the UV mesh's
   /// faces index): its part is added at every texel, as decode adds it.
   const LinearBasis<float>* linear = nullptr;
+  /// Canonical points to decode the texels against (N x 3, decoded with the same
+  /// codes); null: the texels are their own context.
+  const Mat<float>* context = nullptr;
 };
 
 /// The offset maps of `codes` (global) over `uvMesh`'s layout, whose faces
@@ -68,7 +73,11 @@ std::map<int, io::ExrImage> offsetMaps(const Parameters<float>& params, const De
 /// Baking a dense surface onto a base mesh's UV layout by ray casting: from
 /// each covered texel's point p on the base, along the interpolated unit
 /// normal n, both ways within the search distance, the nearest hit h on the
-/// dense surface. Channels:
+/// dense surface among the triangles that face the base's way (the dense
+/// mesh's winding relative to the base is taken from the majority of rays from
+/// the base's vertices). Hits on sheets facing away, the other side of a fold
+/// (lips, eyelids, ears), are stepped over; a texel whose rays meet only such
+/// sheets keeps the nearest of them (counted in backFacing). Channels:
 ///   disp     the signed distance t (h = p + t n; positive along n),
 ///   R, G, B  the vector h - p, in object space or in the base triangle's
 ///            tangent frame (T along dP/du made orthogonal to n, B = n x T,
@@ -87,6 +96,7 @@ struct BakeOptions {
 struct BakeResult {
   std::map<int, io::ExrImage> tiles;
   size_t texels = 0, misses = 0;
+  size_t backFacing = 0;  ///< hits kept although their sheet faces away (no facing sheet in reach)
   double searchDistance = 0;
   double minDisp = 0, maxDisp = 0;  ///< over the hits
   std::vector<std::pair<std::string, double>> phases;  ///< wall seconds per stage, in order
@@ -107,6 +117,11 @@ Mat<float> displaceAlongNormals(const io::Mesh& mesh, const std::map<int, io::Ex
 /// The same along given unit normals (one per vertex).
 Mat<float> displaceAlongNormals(const io::Mesh& mesh, const std::map<int, io::ExrImage>& tiles,
                                 const Mat<float>& normals);
+
+/// The mesh moved by the object-space vector in R, G, B at each vertex's UV (the
+/// first corner's at a seam): export-offsets' map or an object-space bake applied
+/// as a DCC tool's vector displacement does. ValueError as above.
+Mat<float> displaceByVectors(const io::Mesh& mesh, const std::map<int, io::ExrImage>& tiles);
 
 /// A base mesh subdivided linearly (every triangle into four at its edge
 /// midpoints, `levels` times): the points stay on the base's flat triangles,

@@ -150,7 +150,8 @@ std::vector<Command> commands() {
                }});
   c.push_back({"decode",
                "shape code -> mesh on any topology",
-               "decode --model M --code CODE.json --topology MESH --out OUT.ply [--mask IDS.txt] [--context-size N] "
+               "decode --model M --code CODE.json --topology MESH --out OUT.ply [--mask IDS.txt] [--context-size N | "
+               "--context-mesh MESH] "
                "[--local-code B.json --local-mask IDS.txt | --regions R.json | --per-vertex] [--blendweights W.json "
                "[--hold-static]] [--reference MESH]",
                {{"--model", "M", "model file", true},
@@ -163,6 +164,10 @@ std::vector<Command> commands() {
                  "the whole set, exact)",
                  false},
                 {"--context-seed", "S", "seed of those groups (default 0)", false},
+                {"--context-mesh", "MESH",
+                 "decode against this mesh's vertices instead (e.g. the full topology for a --mask crop): every "
+                 "point gets the offset it has in that set (global codes only)",
+                 false},
                 {"--local-code", "B.json", "a second code for the vertices of --local-mask", false},
                 {"--local-mask", "IDS.txt", "the vertices that use --local-code", false},
                 {"--regions", "R.json", "per-region codes ({\"regions\": {name: [ids]}}, as fit --regions wrote them)",
@@ -196,6 +201,7 @@ std::vector<Command> commands() {
                  o.perVertex = a.count("--per-vertex") > 0;
                  o.contextSize = toLong(a, "--context-size", 0);
                  o.contextSeed = toLong(a, "--context-seed", 0);
+                 o.contextMesh = get(a, "--context-mesh");
                  o.chunk = toLong(a, "--chunk", 256);
                  o.memoryBudgetMiB = toDouble(a, "--memory-budget", 512);
                  pipeline::runDecode(o);
@@ -420,11 +426,18 @@ std::vector<Command> commands() {
   c.push_back({"export-offsets",
                "decoded offsets rasterised over a UV layout as displacement EXRs (PREFIX.<udim>.exr, no rays)",
                "export-offsets --model M --code CODE.json --uv-mesh MESH --out PREFIX [--resolution R] [--gutter G] "
-               "[--compression zip|piz] [--tiled]",
+               "[--midlevel M] [--context-mesh MESH | --texel-context] [--compression zip|piz] [--tiled]",
                {{"--model", "M", "model file", true},
                 {"--code", "CODE.json", "the shape code to decode", true},
                 {"--uv-mesh", "MESH", "the canonical topology with UVs (e.g. data/ict-face/neutral_uv.obj)", true},
-                {"--out", "PREFIX", "writes PREFIX.<udim>.exr for every UDIM tile the layout touches", true},
+                {"--out", "PREFIX",
+                 "writes PREFIX.<udim>.exr (R, G, B offset, A coverage) and PREFIX.disp.<udim>.exr (Y, along the "
+                 "normal) for every UDIM tile the layout touches, and PREFIX.base.obj (the surface they displace)",
+                 true},
+                {"--midlevel", "M", "added to every stored value, for hosts that clamp negatives (default 0)", false},
+                {"--context-mesh", "MESH",
+                 "decode the texels against these canonical points (default: the canonical's vertices)", false},
+                {"--texel-context", "", "decode the texels as their own set (no context)", false},
                 {"--resolution", "R", "texels per tile side (default 1024)", false},
                 {"--gutter", "G", "rings of gutter padding (default 4)", false},
                 {"--compression", "zip|piz", "lossless EXR compression (default zip)", false},
@@ -441,6 +454,9 @@ std::vector<Command> commands() {
                  if (a.count("--compression")) o.compression = get(a, "--compression");
                  o.tiled = a.count("--tiled") > 0;
                  o.chunk = toLong(a, "--chunk", 256);
+                 o.midlevel = toDouble(a, "--midlevel", 0.0);
+                 if (a.count("--context-mesh")) o.contextMesh = get(a, "--context-mesh");
+                 o.texelContext = a.count("--texel-context") > 0;
                  pipeline::runExportOffsets(o);
                }});
   c.push_back({"bake",
@@ -510,19 +526,25 @@ std::vector<Command> commands() {
                  pipeline::runEvaluateSurface(o);
                }});
   c.push_back({"displace",
-               "a mesh with UVs moved along its normals by a baked map's disp channel (checks a bake)",
-               "displace --mesh MESH --maps PREFIX --out OUT.ply [--subdivide N]",
+               "a mesh with UVs moved by displacement maps: along its normals by the scalar map, or by the "
+               "object-space vector (checks a bake or an export)",
+               "displace --mesh MESH --maps PREFIX --out OUT.ply [--subdivide N | --vector]",
                {{"--mesh", "MESH", "the base mesh with UVs (the one the maps were baked on)", true},
                 {"--maps", "PREFIX", "reads PREFIX.<udim>.exr (bake's or export-offsets' output)", true},
                 {"--out", "OUT.ply", "the displaced mesh", true},
                 {"--subdivide", "N", "first split every triangle into 4, N times, along the base's interpolated "
-                                     "normals (as bake casts its rays; default 0)", false}},
+                                     "normals (as bake casts its rays; default 0)", false},
+                {"--vector", "",
+                 "move each vertex by R, G, B (object space: export-offsets' map, bake --space object) instead of "
+                 "along its normal",
+                 false}},
                [](const auto& a) {
                  pipeline::DisplaceOptions o;
                  o.mesh = get(a, "--mesh");
                  o.maps = get(a, "--maps");
                  o.out = get(a, "--out");
                  o.subdivide = toLong(a, "--subdivide", 0);
+                 o.vector = a.count("--vector") > 0;
                  pipeline::runDisplace(o);
                }});
   c.push_back({"mask",

@@ -668,6 +668,45 @@ grep -q '"visible_mean_mm"' "$tmp/ev.json" && grep -q '"fit_seconds_per_scan"' "
 "$st" export-offsets --model "$tm" --code "$tmp/a.json" --uv-mesh "$data/neutral_uv.obj" --out "$tmp/disp" \
   --resolution 32 2>/dev/null >/dev/null && ok || bad "export-offsets"
 [ -s "$tmp/disp.1001.exr" ] && [ -s "$tmp/disp.1002.exr" ] && ok || bad "export-offsets: UDIM files missing"
+# the map set: the scalar map (Y) beside the vector one (R, G, B, A), the base they displace; its header
+# has the namespaced attributes and no absolute path
+[ -s "$tmp/disp.disp.1001.exr" ] && [ -s "$tmp/disp.disp.1002.exr" ] && [ -s "$tmp/disp.base.obj" ] &&
+  grep -aq "shapeTransformer:midlevel" "$tmp/disp.1001.exr" && ! grep -aq "$tmp" "$tmp/disp.1001.exr" && ok ||
+  bad "export-offsets: the scalar maps, the base or the header"
+# the vector map applied to the base (displace --vector, as a DCC's vector displacement) is decode on the base,
+# with a midlevel taken off again; the texels decoded as their own set are farther from it
+"$st" decode --model "$tm" --code "$tmp/a.json" --topology "$tmp/disp.base.obj" --out "$tmp/dbase.obj" 2>/dev/null &&
+  "$st" export-offsets --model "$tm" --code "$tmp/a.json" --uv-mesh "$data/neutral_uv.obj" --out "$tmp/dm" \
+    --resolution 256 --midlevel 40 >/dev/null 2>&1 &&
+  "$st" export-offsets --model "$tm" --code "$tmp/a.json" --uv-mesh "$data/neutral_uv.obj" --out "$tmp/dmt" \
+    --resolution 256 --texel-context >/dev/null 2>&1 &&
+  "$st" displace --mesh "$tmp/dm.base.obj" --maps "$tmp/dm" --vector --out "$tmp/dmv.obj" 2>/dev/null &&
+  "$st" displace --mesh "$tmp/dm.base.obj" --maps "$tmp/dmt" --vector --out "$tmp/dmtv.obj" 2>/dev/null &&
+  "$st" displace --mesh "$tmp/dm.base.obj" --maps "$tmp/dm" --out "$tmp/dmn.obj" 2>/dev/null &&
+  /usr/bin/python3 -c "import numpy as np
+v = lambda p: np.array([[float(x) for x in l.split()[1:4]] for l in open(p) if l.startswith('v ')])
+d, base = v('$tmp/dbase.obj'), v('$tmp/dm.base.obj')
+e, et = (np.linalg.norm(v(f) - d, axis=1).mean() for f in ('$tmp/dmv.obj', '$tmp/dmtv.obj'))
+scale = np.linalg.norm(d - base, axis=1).mean()
+n = np.linalg.norm(v('$tmp/dmn.obj') - base, axis=1).mean()  # the scalar map moves the base too
+assert e < 0.02 * scale and e < 0.5 * et and n > 0.1 * scale, (e, et, scale, n)" && ok ||
+  bad "export-offsets: the map applied to its base is not decode on it"
+expect_error "exclude each other" "$tmp/dmx" -- "$st" export-offsets --model "$tm" --code "$tmp/a.json" \
+  --uv-mesh "$data/neutral_uv.obj" --out "$tmp/dmx" --texel-context --context-mesh "$data/neutral.ply"
+expect_error "--midlevel must be a finite number" "$tmp/dmy" -- "$st" export-offsets --model "$tm" \
+  --code "$tmp/a.json" --uv-mesh "$data/neutral_uv.obj" --out "$tmp/dmy" --midlevel nan
+# decode --context-mesh: a crop decoded against the whole topology keeps the whole decode's offsets
+"$st" mask --mesh "$data/neutral.ply" --keep "x>0" --out "$tmp/crop.txt" 2>/dev/null &&
+  "$st" decode --model "$tm" --code "$tmp/a.json" --topology "$data/neutral.ply" --out "$tmp/full.obj" 2>/dev/null &&
+  "$st" decode --model "$tm" --code "$tmp/a.json" --topology "$data/neutral.ply" --mask "$tmp/crop.txt" \
+    --context-mesh "$data/neutral.ply" --out "$tmp/cropc.obj" 2>/dev/null &&
+  "$st" decode --model "$tm" --code "$tmp/a.json" --topology "$data/neutral.ply" --mask "$tmp/crop.txt" \
+    --out "$tmp/crop.obj" 2>/dev/null && /usr/bin/python3 -c "import numpy as np
+v = lambda p: np.array([[float(x) for x in l.split()[1:4]] for l in open(p) if l.startswith('v ')])
+keep = [int(l) for l in open('$tmp/crop.txt') if l.strip() and not l.startswith('#')]
+full = v('$tmp/full.obj')[keep]
+a, b = (np.abs(v(f) - full).max() for f in ('$tmp/cropc.obj', '$tmp/crop.obj'))
+assert a < 1e-4 and b > 10 * a, (a, b)" && ok || bad "decode --context-mesh on a crop"
 expect_error "DWA is lossy" "$tmp/dwa" -- "$st" export-offsets --model "$tm" --code "$tmp/a.json" \
   --uv-mesh "$data/neutral_uv.obj" --out "$tmp/dwa" --compression dwa
 expect_error "the UV mesh must be in the canonical topology" "$tmp/tri" -- "$st" export-offsets --model "$tm" \

@@ -130,6 +130,56 @@ TEST(OffsetMaps, TexelsHoldTheDecodedOffsetsAndTheNormalComponent) {
   EXPECT_GT(padded, 0u);
 }
 
+TEST(OffsetMaps, AMapDecodedAgainstTheVerticesHoldsTheMeshDecodeAtThem) {
+  // a 6 x 6 grid whose vertices sit at texel centres: the map sampled at the
+  // vertices' UVs is decode on the mesh, when the texels are decoded against the
+  // vertices (the default of export-offsets); as their own set they are not
+  ModelConfig c;
+  c.width = 16;
+  c.heads = 2;
+  c.encoderBlocks = c.decoderBlocks = 2;
+  c.mlpRatio = 2;
+  c.codeSize = 8;
+  const Parameters<float> p = initializeParameters(std::make_shared<const ParameterLayout>(c), 4);
+  RowVec<float> z(8);
+  for (int i = 0; i < 8; ++i) z[i] = 0.25f * float(i) - 0.9f;
+  const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
+  constexpr int R = 32, n = 6;
+  std::vector<std::array<float, 2>> uv;
+  std::vector<std::array<int32_t, 3>> tris;
+  for (int j = 0; j < n; ++j)
+    for (int i = 0; i < n; ++i) uv.push_back({(4.0f * float(i) + 2.5f) / R, (4.0f * float(j) + 2.5f) / R});
+  for (int j = 0; j + 1 < n; ++j)
+    for (int i = 0; i + 1 < n; ++i) {
+      const int32_t a = j * n + i;
+      tris.push_back({a, a + 1, a + n + 1});
+      tris.push_back({a, a + n + 1, a + n});
+    }
+  io::Mesh m = uvMesh(uv, tris);
+  for (Index v = 0; v < m.vertices.rows(); ++v) m.vertices(v, 2) = 0.3f * std::sin(4.0f * m.vertices(v, 0));
+  const Mat<float> mesh = decode(p, codes, m.vertices);
+  OffsetMapOptions o;
+  o.resolution = R;
+  o.gutter = 1;
+  o.context = &m.vertices;
+  const io::ExrImage withContext = offsetMaps(p, codes, m.vertices, m, o).at(1001);
+  o.context = nullptr;
+  const io::ExrImage alone = offsetMaps(p, codes, m.vertices, m, o).at(1001);
+  double worstContext = 0, worstAlone = 0;
+  for (Index v = 0; v < m.vertices.rows(); ++v)
+    for (int k = 0; k < 3; ++k) {
+      const std::string ch(1, "RGB"[k]);
+      const double d = mesh(v, k);
+      worstContext = std::max(worstContext, std::abs(sampleMap(withContext, withContext.channel(ch, "t"), m.uv(v, 0),
+                                                               m.uv(v, 1)) - d));
+      worstAlone = std::max(worstAlone, std::abs(sampleMap(alone, alone.channel(ch, "t"), m.uv(v, 0), m.uv(v, 1)) - d));
+    }
+  const double scale = mesh.cwiseAbs().maxCoeff();
+  ASSERT_GT(scale, 1e-3);
+  EXPECT_LT(worstContext, 1e-5 * scale);
+  EXPECT_GT(worstAlone, 1e-3 * scale);  // the texels' own set is another context
+}
+
 TEST(OffsetMaps, VertexNormalsAreAreaWeightedUnitVectors) {
   const io::Mesh m = uvMesh({{0, 0}, {1, 0}, {0, 1}}, {{0, 1, 2}});
   const Mat<float> n = vertexNormals(m.vertices, m.faces);
@@ -263,6 +313,102 @@ TEST(Subdivide, MidpointsOfPositionsUvsAndNormalsWithSeamsKept) {
   EXPECT_LT(worstNormal, 1e-6);
   EXPECT_THROW(subdivideLinear(base, 9), ValueError);
   EXPECT_EQ(subdivideLinear(base, 0).mesh.faces, base.faces);
+}
+
+TEST(Bake, AKnownDisplacementOfTheFaceBakesBackAtFoldsToo) {
+  // The bundled face subdivided twice and moved along its normals by a known h in
+  // [-0.5, 0.5] mm: the covered texels of every tile bake back to h at their point
+  // (lips, eyelids and ears, where a ray from one sheet meets another, included),
+  // all but 0.1 %, and at most 0.1 % are missed
+  const io::Mesh base = io::readMesh(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral_uv.obj");
+  auto h = [](const Eigen::RowVector3f& p) {
+    return 0.5 * std::sin(0.5 * p.x() + 0.3 * p.y()) * std::cos(0.17 * p.z());  // wavelengths >= 11 mm
+  };
+  Subdivided s = subdivideLinear(base, 2);
+  for (Index v = 0; v < s.mesh.vertices.rows(); ++v)
+    s.mesh.vertices.row(v) += float(h(s.mesh.vertices.row(v))) * s.normals.row(v);
+  BakeOptions o;
+  o.resolution = 512;
+  o.space = BakeSpace::Object;
+  const BakeResult r = bakeDisplacement(base, s.mesh, o);
+  const std::vector<TexelSample> texels = rasterizeUv(base, o.resolution);
+  std::map<int, std::array<size_t, 3>> perTile;  // covered, beyond 0.6 mm, missed
+  for (const TexelSample& t : texels) {
+    Eigen::RowVector3f p = Eigen::RowVector3f::Zero();
+    for (int k = 0; k < 3; ++k) p += t.bary[k] * base.vertices.row(base.faces(t.face, k));
+    const io::ExrImage& im = r.tiles.at(t.udim);
+    const size_t px = size_t(t.y) * size_t(o.resolution) + size_t(t.x);
+    auto& c = perTile[t.udim];
+    ++c[0];
+    if (im.channel("mask", "t")[px] == 0.0f)
+      ++c[2];
+    else if (std::abs(double(im.channel("disp", "t")[px]) - h(p)) > 0.6)
+      ++c[1];
+  }
+  ASSERT_EQ(perTile.size(), 2u);
+  for (const auto& [udim, c] : perTile) {
+    EXPECT_LE(double(c[1]), 1e-3 * double(c[0])) << "tile " << udim << ": " << c[1] << " of " << c[0] << " beyond 0.6 mm";
+    EXPECT_LE(double(c[2]), 1e-3 * double(c[0])) << "tile " << udim << ": " << c[2] << " of " << c[0] << " missed";
+  }
+}
+
+/// Two grids as one mesh; `flipSecond`: the second wound the other way round.
+io::Mesh twoSheets(const io::Mesh& a, const io::Mesh& b, bool flipSecond) {
+  io::Mesh m = a;
+  const Index V = a.vertices.rows(), F = a.faces.rows();
+  m.vertices.conservativeResize(V + b.vertices.rows(), 3);
+  m.vertices.bottomRows(b.vertices.rows()) = b.vertices;
+  io::Faces fb = b.faces;
+  if (flipSecond) fb.col(1).swap(fb.col(2));
+  m.faces.conservativeResize(F + fb.rows(), 3);
+  m.faces.bottomRows(fb.rows()) = fb.array() + int32_t(V);
+  return m;
+}
+
+TEST(Bake, AtAFoldTheSheetFacingTheBasesWayWinsOverANearerOneFacingAway) {
+  // lips: the base's own sheet lies 0.3 below it, wound like the base; over x > 0.7
+  // the other lip lies 0.2 above it, wound the other way (facing the base): the
+  // nearer hit there is the other lip's, the answer -0.3 everywhere
+  const io::Mesh base = grid(4, 0, 1, [](double, double) { return 0.0; });
+  for (const bool flipAll : {false, true}) {  // a dense mesh wound the other way round throughout: the same
+    io::Mesh dense = twoSheets(grid(8, -0.1, 1.1, [](double, double) { return -0.3; }),
+                               grid(4, 0.7, 1.1, [](double, double) { return 0.2; }), true);
+    if (flipAll) dense.faces.col(1).swap(dense.faces.col(2));
+    BakeOptions o;
+    o.resolution = 16;
+    o.searchDistance = 1;
+    const BakeResult r = bakeDisplacement(base, dense, o);
+    const std::vector<float>& d = r.tiles.at(1001).channel("disp", "t");
+    const std::vector<float>& mask = r.tiles.at(1001).channel("mask", "t");
+    size_t covered = 0;
+    for (size_t t = 0; t < d.size(); ++t)
+      if (mask[t] > 0) {
+        ++covered;
+        EXPECT_NEAR(d[t], -0.3f, 1e-5f) << "texel " << t << (flipAll ? " (wound the other way)" : "");
+      }
+    EXPECT_GT(covered, 100u);
+    EXPECT_EQ(r.backFacing, 0u);
+  }
+  // where only a sheet facing away is in reach (the own sheet ends at x = 0.6), its
+  // hit is kept and counted
+  const io::Mesh holed = twoSheets(grid(8, -0.1, 0.6, [](double, double) { return -0.3; }),
+                                   grid(4, 0.7, 1.1, [](double, double) { return 0.2; }), true);
+  BakeOptions o;
+  o.resolution = 16;
+  o.searchDistance = 1;
+  const BakeResult r = bakeDisplacement(base, holed, o);
+  const std::vector<float>& d = r.tiles.at(1001).channel("disp", "t");
+  const std::vector<float>& mask = r.tiles.at(1001).channel("mask", "t");
+  size_t own = 0, away = 0;
+  for (size_t t = 0; t < d.size(); ++t) {
+    if (mask[t] == 0) continue;
+    own += std::abs(d[t] + 0.3f) < 1e-5f;
+    away += std::abs(d[t] - 0.2f) < 1e-5f;
+  }
+  EXPECT_GT(own, 50u);
+  EXPECT_GT(away, 20u);
+  EXPECT_EQ(own + away, r.texels - r.misses);
+  EXPECT_EQ(r.backFacing, away);
 }
 
 TEST(Bake, TheNearerSurfaceWinsWhicheverSideItIsOn) {
