@@ -628,16 +628,57 @@ double midlevelOf(const io::ExrImage& im, const std::string& path) {
   throw FormatError(path + ": the shapeTransformer:midlevel attribute '" + it->second + "' is not a number");
 }
 
-/// Every tile encoded before any is written; then each file atomically. Prints the paths.
-void writeTiles(std::map<int, io::ExrImage>& tiles, const std::string& prefix, const io::ExrWriteOptions& wo) {
+/// A map set in the layout DCC tools read, from tiles with channels R, G, B, disp
+/// and mask: PREFIX.<udim>.exr (R, G, B), PREFIX.disp.<udim>.exr (Y: disp) and
+/// PREFIX.mask.<udim>.exr (Y: mask); `midlevel` added to R, G, B and disp. Plain
+/// channels without alpha, which hosts would premultiply (Blender treats an EXR's
+/// alpha as premultiplied and divides it out when it samples). `space` describes
+/// R, G, B and disp in the headers. Every file (and `extra`: path, contents) is
+/// encoded before any is committed, so all appear or none; the paths are printed.
+/// Returns the covered texels.
+size_t writeMapSet(const std::map<int, io::ExrImage>& tiles, const std::string& prefix, double midlevel,
+                   std::map<std::string, std::string> attributes, const std::string& vectorSpace,
+                   const std::string& scalarSpace, const io::ExrWriteOptions& wo,
+                   const std::vector<std::pair<std::string, std::string>>& extra = {}) {
+  const float mid = float(midlevel);
+  attributes["shapeTransformer:colorSpace"] = "data (non-colour): read as raw values";
   std::vector<std::pair<std::string, std::unique_ptr<io::AtomicFile>>> files;
-  for (auto& [udim, im] : tiles) {
-    const std::string path = io::udimPath(prefix, udim);
+  auto add = [&](const std::string& path, const io::ExrImage& im) {
     files.emplace_back(path, std::make_unique<io::AtomicFile>(path));
     io::encodeExr(im, wo, *files.back().second, path);
+  };
+  size_t covered = 0;
+  for (const auto& [udim, im] : tiles) {
+    io::ExrImage v, y, a;
+    v.width = y.width = a.width = im.width;
+    v.height = y.height = a.height = im.height;
+    v.channelNames = {"R", "G", "B"};
+    for (const char* ch : {"R", "G", "B"}) {
+      std::vector<float> plane = im.channel(ch, prefix);
+      for (float& x : plane) x += mid;
+      v.channels.push_back(std::move(plane));
+    }
+    y.channelNames = a.channelNames = {"Y"};
+    y.channels.push_back(im.channel("disp", prefix));
+    for (float& x : y.channels[0]) x += mid;
+    a.channels.push_back(im.channel("mask", prefix));
+    for (float x : a.channels[0]) covered += x > 0 ? 1 : 0;
+    v.attributes = y.attributes = a.attributes = attributes;
+    v.attributes["shapeTransformer:midlevel"] = y.attributes["shapeTransformer:midlevel"] = fixed(midlevel, 9);
+    v.attributes["shapeTransformer:space"] = vectorSpace + " (+ midlevel)";
+    y.attributes["shapeTransformer:space"] = scalarSpace + " (+ midlevel)";
+    a.attributes["shapeTransformer:space"] = "Y: 1 where the texel holds a value, 0 in the gutter and outside";
+    add(io::udimPath(prefix, udim), v);
+    add(io::udimPath(prefix + ".disp", udim), y);
+    add(io::udimPath(prefix + ".mask", udim), a);
+  }
+  for (const auto& [path, text] : extra) {
+    files.emplace_back(path, std::make_unique<io::AtomicFile>(path));
+    files.back().second->write(text);
   }
   for (auto& f : files) f.second->commit();
   for (const auto& f : files) std::printf("%s\n", f.first.c_str());
+  return covered;
 }
 }  // namespace
 
@@ -646,6 +687,7 @@ void runBake(const BakeCommandOptions& o) {
   if (o.resolution < 1 || o.resolution > 16384) throw ValueError("--resolution must be in 1..16384");
   if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
   if (o.space != "tangent" && o.space != "object") throw ValueError("--space must be tangent or object");
+  if (!std::isfinite(o.midlevel)) throw ValueError("--midlevel must be a finite number");
   if (o.model.empty() != o.code.empty()) throw ValueError("--model and --code come together");
   const auto tRead = Clock::now();
   const io::Mesh base = io::readMesh(o.base);
@@ -692,18 +734,18 @@ void runBake(const BakeCommandOptions& o) {
   if (r.misses == r.texels)
     throw ValueError(o.dense + ": no ray from the base hit it within " + std::to_string(r.searchDistance) +
                      " (are the meshes aligned? raise --search-distance)");
-  for (auto& [udim, im] : r.tiles)
-    im.attributes = {{"shapeTransformer:space",
-                      o.space == "object" ? "R, G, B: object-space vector; disp: along the base normal"
-                                          : "R, G, B: tangent space (T = dP/du orthogonalised, B = N x T, "
-                                            "N = interpolated normal); disp: along N"},
-                     {"shapeTransformer:units", units},
-                     {"shapeTransformer:sign", "disp > 0 along the base's normal (counter-clockwise triangles)"},
-                     {"shapeTransformer:source", "shape-transformer " + std::string(version()) + " bake"},
-                     {"shapeTransformer:dense", source},
-                     {"shapeTransformer:base", relativeToPrefix(o.base, o.out)}};
+  const std::map<std::string, std::string> attributes = {
+      {"shapeTransformer:units", units},
+      {"shapeTransformer:sign", "disp > 0 along the base's normal (counter-clockwise triangles)"},
+      {"shapeTransformer:source", "shape-transformer " + std::string(version()) + " bake"},
+      {"shapeTransformer:dense", source},
+      {"shapeTransformer:base", relativeToPrefix(o.base, o.out)}};
   const auto tWrite = Clock::now();
-  writeTiles(r.tiles, o.out, wo);
+  writeMapSet(r.tiles, o.out, o.midlevel, attributes,
+              o.space == "object" ? "R, G, B: the vector to the dense surface in object space"
+                                  : "R, G, B: the vector to the dense surface in tangent space (T = dP/du "
+                                    "orthogonalised, B = N x T, N = interpolated normal)",
+              "Y: the distance to the dense surface along the base's interpolated normal", wo);
   std::string phases = "read " + fixed(secondsBetween(tRead, t0), 2);
   for (const auto& [name, s] : r.phases) phases += ", " + name + " " + fixed(s, 2);
   phases += ", encode + write " + fixed(secondsSince(tWrite), 2);
@@ -756,61 +798,25 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
     throw ValueError(o.uvMesh + ": " + e.what());
   }
   const std::string basePath = o.out + ".base.obj";
-  const float mid = float(o.midlevel);
-  std::map<std::string, std::string> attributes = {
+  const std::map<std::string, std::string> attributes = {
       {"shapeTransformer:units", m.config().units},
       {"shapeTransformer:sign", "offset = decoded - base (PREFIX.base.obj); disp > 0 along the base's "
                                 "area-weighted vertex normal (counter-clockwise triangles)"},
-      {"shapeTransformer:midlevel", fixed(o.midlevel, 9)},
       {"shapeTransformer:context", contextName},
       {"shapeTransformer:base", relativeToPrefix(basePath, o.out)},
       {"shapeTransformer:model", relativeToPrefix(o.model, o.out)},
       {"shapeTransformer:code", relativeToPrefix(o.code, o.out)},
-      {"shapeTransformer:source", "shape-transformer " + std::string(version()) + " export-offsets"},
-      {"shapeTransformer:colorSpace", "data (non-colour): read as raw values"}};
-  std::map<int, io::ExrImage> vectors, scalars;
-  size_t covered = 0;
-  for (auto& [udim, im] : maps) {
-    io::ExrImage v, y;
-    v.width = y.width = im.width;
-    v.height = y.height = im.height;
-    v.channelNames = {"R", "G", "B", "A"};
-    for (const char* ch : {"R", "G", "B"}) {
-      std::vector<float> plane = im.channel(ch, o.out);
-      for (float& x : plane) x += mid;
-      v.channels.push_back(std::move(plane));
-    }
-    v.channels.push_back(im.channel("mask", o.out));
-    y.channelNames = {"Y"};
-    y.channels.push_back(im.channel("disp", o.out));
-    for (float& x : y.channels[0]) x += mid;
-    v.attributes = y.attributes = attributes;
-    v.attributes["shapeTransformer:space"] = "R, G, B: the offset in object space (+ midlevel); A: 1 where a UV "
-                                             "triangle covers the texel, 0 in the gutter";
-    y.attributes["shapeTransformer:space"] = "Y: the offset along the base's unit normal (+ midlevel)";
-    for (float a : v.channels[3]) covered += a > 0 ? 1 : 0;
-    vectors.emplace(udim, std::move(v));
-    scalars.emplace(udim, std::move(y));
-  }
-  io::Mesh base = uv;
+      {"shapeTransformer:source", "shape-transformer " + std::string(version()) + " export-offsets"}};
+  io::Mesh base = uv;  // the surface the offsets are relative to, with the UV mesh's UVs
   base.vertices = m.canonical.vertices;
-  // every file encoded first, then all committed: none appears unless all do
-  std::vector<std::pair<std::string, std::unique_ptr<io::AtomicFile>>> files;
-  for (auto* set : {&vectors, &scalars})
-    for (auto& [udim, im] : *set) {
-      const std::string path = io::udimPath(set == &vectors ? o.out : o.out + ".disp", udim);
-      files.emplace_back(path, std::make_unique<io::AtomicFile>(path));
-      io::encodeExr(im, wo, *files.back().second, path);
-    }
-  files.emplace_back(basePath, std::make_unique<io::AtomicFile>(basePath));
-  files.back().second->write(io::formatObj(base));
-  for (auto& f : files) f.second->commit();
-  for (const auto& f : files) std::printf("%s\n", f.first.c_str());
+  const size_t covered = writeMapSet(maps, o.out, o.midlevel, attributes, "R, G, B: the offset in object space",
+                                     "Y: the offset along the base's unit normal", wo,
+                                     {{basePath, io::formatObj(base)}});
   std::fprintf(stderr,
-               "export-offsets: %zu texels decoded against %s -> %zu tile(s) %s.<udim>.exr (R, G, B, A) and "
-               "%s.disp.<udim>.exr (Y) at %ld^2, midlevel %g, base %s (%.2f s)\n",
-               covered, contextName.c_str(), vectors.size(), o.out.c_str(), o.out.c_str(), o.resolution, o.midlevel,
-               basePath.c_str(), secondsSince(t0));
+               "export-offsets: %zu texels decoded against %s -> %zu tile(s) of %s.<udim>.exr (R, G, B), "
+               "%s.disp.<udim>.exr (Y) and %s.mask.<udim>.exr (Y) at %ld^2, midlevel %g, base %s (%.2f s)\n",
+               covered, contextName.c_str(), maps.size(), o.out.c_str(), o.out.c_str(), o.out.c_str(), o.resolution,
+               o.midlevel, basePath.c_str(), secondsSince(t0));
 }
 
 void runEvaluateSurface(const EvaluateSurfaceOptions& o) {

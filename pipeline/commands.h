@@ -131,16 +131,16 @@ struct ExportOffsetsOptions {
 };
 /// Decoded offsets rasterised over a UV layout (pipeline/displacement.h), decoded
 /// against the canonical's vertices (or --context-mesh's, or the texels alone), in
-/// the layout DCC tools read: PREFIX.<udim>.exr (R, G, B: the object-space offset,
-/// A: coverage), PREFIX.disp.<udim>.exr (Y: the offset along the normal), both
-/// + midlevel, and PREFIX.base.obj (the canonical surface with the UV mesh's UVs:
+/// the layout DCC tools read: PREFIX.<udim>.exr (R, G, B: the object-space offset),
+/// PREFIX.disp.<udim>.exr (Y: the offset along the normal), both + midlevel,
+/// PREFIX.mask.<udim>.exr (Y: coverage), and PREFIX.base.obj (the canonical surface with the UV mesh's UVs:
 /// what the offsets are relative to). All files appear together or none.
 void runExportOffsets(const ExportOffsetsOptions& o);
 
 struct BakeCommandOptions {
   std::string base, dense, denseFaces, out, space = "tangent", compression = "zip", model, code, units = "mm";
   long resolution = 1024, gutter = 4, chunk = 256;
-  double searchDistance = -1;
+  double searchDistance = -1, midlevel = 0;
   bool tiled = false;
 };
 /// Displacement EXRs of a dense surface (a mesh, or decoded from a model) on a base mesh's UVs, by ray casting.

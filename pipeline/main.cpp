@@ -431,8 +431,9 @@ std::vector<Command> commands() {
                 {"--code", "CODE.json", "the shape code to decode", true},
                 {"--uv-mesh", "MESH", "the canonical topology with UVs (e.g. data/ict-face/neutral_uv.obj)", true},
                 {"--out", "PREFIX",
-                 "writes PREFIX.<udim>.exr (R, G, B offset, A coverage) and PREFIX.disp.<udim>.exr (Y, along the "
-                 "normal) for every UDIM tile the layout touches, and PREFIX.base.obj (the surface they displace)",
+                 "writes PREFIX.<udim>.exr (R, G, B: the offset), PREFIX.disp.<udim>.exr (Y: along the normal) and "
+                 "PREFIX.mask.<udim>.exr (Y: coverage) for every UDIM tile the layout touches, and PREFIX.base.obj "
+                 "(the surface they displace)",
                  true},
                 {"--midlevel", "M", "added to every stored value, for hosts that clamp negatives (default 0)", false},
                 {"--context-mesh", "MESH",
@@ -462,7 +463,7 @@ std::vector<Command> commands() {
   c.push_back({"bake",
                "displacement EXRs of a dense surface on a base mesh's UVs, by Embree ray casting (PREFIX.<udim>.exr)",
                "bake --base LOW.obj --dense HIGH.ply --out PREFIX [--resolution R] [--search-distance D] "
-               "[--space tangent|object] [--model M --code CODE.json]",
+               "[--space tangent|object] [--midlevel M] [--model M --code CODE.json]",
                {{"--base", "LOW.obj", "the base mesh with UVs (per corner or per vertex)", true},
                 {"--dense", "HIGH.ply", "the dense surface (any topology); with --model: the topology to decode", true},
                 {"--dense-faces", "MESH", "faces for a vertices-only --dense (same vertex count)", false},
@@ -471,6 +472,8 @@ std::vector<Command> commands() {
                 {"--search-distance", "D", "ray length each way (default 5 % of the base's bounding-box diagonal)",
                  false},
                 {"--space", "SPACE", "vector displacement in tangent (default) or object space", false},
+                {"--midlevel", "M", "added to every stored R, G, B and disp value, for hosts that clamp negatives "
+                                    "(default 0)", false},
                 {"--gutter", "G", "rings of gutter padding (default 4)", false},
                 {"--compression", "zip|piz", "lossless EXR compression (default zip)", false},
                 {"--tiled", "", "tiled instead of scanline EXR", false},
@@ -486,6 +489,7 @@ std::vector<Command> commands() {
                  o.out = get(a, "--out");
                  o.resolution = toLong(a, "--resolution", 1024);
                  o.searchDistance = toDouble(a, "--search-distance", -1);
+                 o.midlevel = toDouble(a, "--midlevel", 0.0);
                  if (a.count("--space")) o.space = get(a, "--space");
                  o.gutter = toLong(a, "--gutter", 4);
                  if (a.count("--compression")) o.compression = get(a, "--compression");

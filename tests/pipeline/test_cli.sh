@@ -668,10 +668,10 @@ grep -q '"visible_mean_mm"' "$tmp/ev.json" && grep -q '"fit_seconds_per_scan"' "
 "$st" export-offsets --model "$tm" --code "$tmp/a.json" --uv-mesh "$data/neutral_uv.obj" --out "$tmp/disp" \
   --resolution 32 2>/dev/null >/dev/null && ok || bad "export-offsets"
 [ -s "$tmp/disp.1001.exr" ] && [ -s "$tmp/disp.1002.exr" ] && ok || bad "export-offsets: UDIM files missing"
-# the map set: the scalar map (Y) beside the vector one (R, G, B, A), the base they displace; its header
-# has the namespaced attributes and no absolute path
-[ -s "$tmp/disp.disp.1001.exr" ] && [ -s "$tmp/disp.disp.1002.exr" ] && [ -s "$tmp/disp.base.obj" ] &&
-  grep -aq "shapeTransformer:midlevel" "$tmp/disp.1001.exr" && ! grep -aq "$tmp" "$tmp/disp.1001.exr" && ok ||
+# the map set: the scalar map (Y) and the coverage (Y) beside the vector one (R, G, B), the base they
+# displace; the header has the namespaced attributes and no absolute path
+[ -s "$tmp/disp.disp.1001.exr" ] && [ -s "$tmp/disp.disp.1002.exr" ] && [ -s "$tmp/disp.mask.1001.exr" ] &&
+  [ -s "$tmp/disp.base.obj" ] && grep -aq "shapeTransformer:midlevel" "$tmp/disp.1001.exr" && ! grep -aq "$tmp" "$tmp/disp.1001.exr" && ok ||
   bad "export-offsets: the scalar maps, the base or the header"
 # the vector map applied to the base (displace --vector, as a DCC's vector displacement) is decode on the base,
 # with a midlevel taken off again; the texels decoded as their own set are farther from it
@@ -718,6 +718,20 @@ expect_error "no texture coordinates" "$tmp/nouv" -- "$st" export-offsets --mode
   --out "$tmp/bake" --resolution 32 --space object 2>"$tmp/bake.err" >/dev/null && ok || bad "bake"
 [ -s "$tmp/bake.1001.exr" ] && [ -s "$tmp/bake.1002.exr" ] && grep -q "missed" "$tmp/bake.err" && ok ||
   bad "bake: files or summary missing"
+# the bake's set: R, G, B, the scalar (Y) and the coverage (Y); a midlevel is taken off again by displace
+[ -s "$tmp/bake.disp.1001.exr" ] && [ -s "$tmp/bake.mask.1002.exr" ] &&
+  "$st" bake --base "$data/neutral_uv.obj" --dense "$data/neutral.ply" --model "$tm" --code "$tmp/a.json" \
+    --out "$tmp/bakem" --resolution 32 --space object --midlevel 25 >/dev/null 2>&1 &&
+  "$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/bake" --vector --out "$tmp/bv.obj" 2>/dev/null &&
+  "$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/bakem" --vector --out "$tmp/bvm.obj" 2>/dev/null &&
+  /usr/bin/python3 -c "import numpy as np
+v = lambda p: np.array([[float(x) for x in l.split()[1:4]] for l in open(p) if l.startswith('v ')])
+a, b, base = v('$tmp/bv.obj'), v('$tmp/bvm.obj'), v('$data/neutral_uv.obj')
+assert np.abs(a - b).max() < 1e-4 and np.abs(a - base).max() > 1e-3, (np.abs(a - b).max(), np.abs(a - base).max())" &&
+  ok || bad "bake: the map set or --midlevel"
+"$st" bake --base "$data/neutral_uv.obj" --dense "$data/neutral.ply" --out "$tmp/bt" --resolution 16 >/dev/null 2>&1
+expect_error "reads object space" "$tmp/bvt" -- "$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/bt" \
+  --vector --out "$tmp/bvt.obj"
 # displace the base by the baked map: the round trip lands near the decoded face
 "$st" displace --mesh "$data/neutral_uv.obj" --maps "$tmp/bake" --out "$tmp/displaced.ply" 2>/dev/null &&
   ok || bad "displace"
