@@ -95,10 +95,36 @@ void encodeExr(const ExrImage& im, const ExrWriteOptions& o, AtomicFile& file, c
     }
     AtomicOStream out(file);
     if (o.tiled) {
-      header.setTileDescription(Imf::TileDescription(unsigned(o.tileSize), unsigned(o.tileSize), Imf::ONE_LEVEL));
+      header.setTileDescription(Imf::TileDescription(unsigned(o.tileSize), unsigned(o.tileSize),
+                                                     o.mipmaps ? Imf::MIPMAP_LEVELS : Imf::ONE_LEVEL,
+                                                     Imf::ROUND_DOWN));
       Imf::TiledOutputFile exr(out, header, threads);
       exr.setFrameBuffer(fb);
-      exr.writeTiles(0, exr.numXTiles() - 1, 0, exr.numYTiles() - 1);
+      exr.writeTiles(0, exr.numXTiles(0) - 1, 0, exr.numYTiles(0) - 1, 0);
+      // mip levels: each the 2 x 2 box mean of the one above (sizes rounded down)
+      std::vector<std::vector<float>> level = im.channels;
+      int w = im.width, h = im.height;
+      for (int l = 1; o.mipmaps && l < exr.numLevels(); ++l) {
+        const int lw = exr.levelWidth(l), lh = exr.levelHeight(l);
+        for (std::vector<float>& plane : level) {
+          std::vector<float> next(size_t(lw) * size_t(lh));
+          for (int y = 0; y < lh; ++y)
+            for (int x = 0; x < lw; ++x) {
+              const size_t a = size_t(2 * y) * size_t(w) + size_t(2 * x), b = a + size_t(w);
+              next[size_t(y) * size_t(lw) + size_t(x)] = 0.25f * (plane[a] + plane[a + 1] + plane[b] + plane[b + 1]);
+            }
+          plane = std::move(next);
+        }
+        w = lw;
+        h = lh;
+        Imf::FrameBuffer lfb;
+        for (size_t c = 0; c < level.size(); ++c)
+          lfb.insert(im.channelNames[c], Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(level[c].data()), sizeof(float),
+                                                    sizeof(float) * size_t(w)));
+        exr.setFrameBuffer(lfb);
+        exr.writeTiles(0, exr.numXTiles(l) - 1, 0, exr.numYTiles(l) - 1, l);
+      }
+      (void)h;
     } else {
       Imf::OutputFile exr(out, header, threads);
       exr.setFrameBuffer(fb);

@@ -2,8 +2,8 @@
 //
 // Writing: FLOAT (32-bit) channels only, lossless compression only (ZIP or
 // PIZ; never DWA, which is lossy on R, G, B even for float data), scanline or
-// tiled, string attributes (space, units, sign convention, source), written
-// to memory and then atomically to disk. Reading: every channel as float and
+// tiled (with mip-maps), string attributes (space, units, sign convention,
+// source), written to memory and then atomically to disk. Reading: every channel as float and
 // every string attribute; errors name the file.
 //
 // Texture space: u to the right, v up; row 0 of an image is its top (v = 1),
@@ -35,6 +35,9 @@ struct ExrWriteOptions {
   ExrCompression compression = ExrCompression::Zip;
   bool tiled = false;
   int tileSize = 64;
+  /// Tiled files: mip-map levels down to 1 x 1, each the 2 x 2 box mean of the
+  /// level above (sizes rounded down), for renderers that filter textures.
+  bool mipmaps = true;
 };
 
 /// Writes atomically (nothing is left behind on error). ValueError for an

@@ -201,6 +201,22 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
     m.canonical.uv = Eigen::Map<const Mat<float>>(u.data(), V, 2);
     known.insert("canonical.uv");
   }
+  const bool hasTc = f.find("canonical.texcoords"), hasFtc = f.find("canonical.face_texcoords");
+  if (hasTc != hasFtc) fail(path, "canonical.texcoords and canonical.face_texcoords must come together");
+  if (hasTc) {  // per-corner UVs (seams): texcoords indexed per face corner
+    const StTensor& tc = require(f, path, "canonical.texcoords", DType::F32, {-1, 2});
+    const StTensor& ftc = require(f, path, "canonical.face_texcoords", DType::I32, {F, 3});
+    known.insert({"canonical.texcoords", "canonical.face_texcoords"});
+    const int64_t T = tc.shape[0];
+    const std::vector<float> t = finiteFloats(tc, path);
+    const std::vector<int32_t> idx = ftc.as<int32_t>();
+    for (int32_t i : idx)
+      if (i < 0 || i >= T)
+        fail(path, "tensor 'canonical.face_texcoords' holds texcoord index " + std::to_string(i) + " outside [0, " +
+                       std::to_string(T) + ")");
+    m.canonical.texcoords = Eigen::Map<const Mat<float>>(t.data(), T, 2);
+    m.canonical.faceTexcoords = Eigen::Map<const Faces>(idx.data(), F, 3);
+  }
   const bool hasFace = f.find("encoder.samples.face"), hasBary = f.find("encoder.samples.barycentric");
   if (hasFace != hasBary) fail(path, "encoder.samples.face and encoder.samples.barycentric must come together");
   if (hasFace) {
@@ -309,6 +325,10 @@ SafetensorsFile modelToSafetensors(const Model& m) {
   f.add("canonical.vertices", DType::F32, {V, 3}, m.canonical.vertices.data());
   f.add("canonical.faces", DType::I32, {m.canonical.faces.rows(), 3}, m.canonical.faces.data());
   if (m.canonical.uv.size()) f.add("canonical.uv", DType::F32, {V, 2}, m.canonical.uv.data());
+  if (m.canonical.texcoords.rows() > 0 && m.canonical.faceTexcoords.rows() == m.canonical.faces.rows()) {
+    f.add("canonical.texcoords", DType::F32, {m.canonical.texcoords.rows(), 2}, m.canonical.texcoords.data());
+    f.add("canonical.face_texcoords", DType::I32, {m.canonical.faces.rows(), 3}, m.canonical.faceTexcoords.data());
+  }
   if (m.samples) {
     f.add("encoder.samples.face", DType::I32, {int64_t(m.samples->face.size())}, m.samples->face.data());
     f.add("encoder.samples.barycentric", DType::F32, {m.samples->barycentric.rows(), 3}, m.samples->barycentric.data());

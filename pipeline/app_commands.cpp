@@ -688,6 +688,8 @@ void runBake(const BakeCommandOptions& o) {
   if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
   if (o.space != "tangent" && o.space != "object") throw ValueError("--space must be tangent or object");
   if (!std::isfinite(o.midlevel)) throw ValueError("--midlevel must be a finite number");
+  if (o.tangentOrder != "tbn" && o.tangentOrder != "tnb") throw ValueError("--tangent-order must be tbn or tnb");
+  if (o.tangentOrder != "tbn" && o.space != "tangent") throw ValueError("--tangent-order needs --space tangent");
   if (o.model.empty() != o.code.empty()) throw ValueError("--model and --code come together");
   const auto tRead = Clock::now();
   const io::Mesh base = io::readMesh(o.base);
@@ -725,6 +727,7 @@ void runBake(const BakeCommandOptions& o) {
   bo.gutter = int(o.gutter);
   bo.searchDistance = o.searchDistance;
   bo.space = o.space == "object" ? BakeSpace::Object : BakeSpace::Tangent;
+  bo.tangentOrder = o.tangentOrder == "tnb" ? TangentOrder::TNB : TangentOrder::TBN;
   BakeResult r;
   try {
     r = bakeDisplacement(base, dense, bo);
@@ -743,8 +746,9 @@ void runBake(const BakeCommandOptions& o) {
   const auto tWrite = Clock::now();
   writeMapSet(r.tiles, o.out, o.midlevel, attributes,
               o.space == "object" ? "R, G, B: the vector to the dense surface in object space"
-                                  : "R, G, B: the vector to the dense surface in tangent space (T = dP/du "
-                                    "orthogonalised, B = N x T, N = interpolated normal)",
+                                  : std::string("R, G, B: the vector to the dense surface in tangent space, ") +
+                                        (o.tangentOrder == "tnb" ? "components T, N, B" : "components T, B, N") +
+                                        " (T = dP/du orthogonalised, B = N x T, N = interpolated normal)",
               "Y: the distance to the dense surface along the base's interpolated normal", wo);
   std::string phases = "read " + fixed(secondsBetween(tRead, t0), 2);
   for (const auto& [name, s] : r.phases) phases += ", " + name + " " + fixed(s, 2);
@@ -765,10 +769,14 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   const io::ExrWriteOptions wo = exrOptions(o.compression, o.tiled);
   const io::Model m = io::loadModel(o.model);
   const std::vector<float> code = io::readCode(o.code, m.config().codeSize);
-  const io::Mesh uv = io::readMesh(o.uvMesh);
-  if (uv.vertices.rows() != m.canonical.vertices.rows())
-    throw ShapeError(o.uvMesh + ": " + std::to_string(uv.vertices.rows()) + " vertices, the model's canonical has " +
-                     std::to_string(m.canonical.vertices.rows()) + " (the UV mesh must be in the canonical topology)");
+  const bool ownUvs = m.canonical.uv.rows() == m.canonical.vertices.rows() ||
+                      (m.canonical.texcoords.rows() > 0 && m.canonical.faceTexcoords.rows() == m.canonical.faces.rows());
+  if (o.uvMesh.empty() && !ownUvs)
+    throw ValueError(o.model + ": the model has no UVs; give --uv-mesh (or store them: train --uv-mesh, "
+                     "init --canonical MESH.obj)");
+  const std::string uvName = o.uvMesh.empty() ? o.model + " (its canonical's UVs)" : o.uvMesh;
+  io::Mesh uv = m.canonical;  // the canonical with the UVs (its own, or --uv-mesh's: same vertices and faces)
+  if (!o.uvMesh.empty()) attachUvs(uv, io::readMesh(o.uvMesh), o.uvMesh);
   Mat<float> context = m.canonical.vertices;
   std::string contextName = "the canonical's vertices";
   if (!o.contextMesh.empty()) {
@@ -783,7 +791,7 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   const MeshDiagnostics diag = diagnose(uv);
   if (diag.degenerateUvTriangles)
     std::fprintf(stderr, "export-offsets: warning: %s: %zu triangles have zero area in UV and get no texels\n",
-                 o.uvMesh.c_str(), diag.degenerateUvTriangles);
+                 uvName.c_str(), diag.degenerateUvTriangles);
   OffsetMapOptions mo;
   mo.resolution = int(o.resolution);
   mo.gutter = int(o.gutter);
@@ -795,7 +803,7 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   try {
     maps = offsetMaps(m.params, DecoderCodes<float>::global(codeRow(code)), m.canonical.vertices, uv, mo);
   } catch (const ValueError& e) {
-    throw ValueError(o.uvMesh + ": " + e.what());
+    throw ValueError(uvName + ": " + e.what());
   }
   const std::string basePath = o.out + ".base.obj";
   const std::map<std::string, std::string> attributes = {
@@ -807,8 +815,7 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
       {"shapeTransformer:model", relativeToPrefix(o.model, o.out)},
       {"shapeTransformer:code", relativeToPrefix(o.code, o.out)},
       {"shapeTransformer:source", "shape-transformer " + std::string(version()) + " export-offsets"}};
-  io::Mesh base = uv;  // the surface the offsets are relative to, with the UV mesh's UVs
-  base.vertices = m.canonical.vertices;
+  const io::Mesh& base = uv;  // the surface the offsets are relative to, with the UVs
   const size_t covered = writeMapSet(maps, o.out, o.midlevel, attributes, "R, G, B: the offset in object space",
                                      "Y: the offset along the base's unit normal", wo,
                                      {{basePath, io::formatObj(base)}});

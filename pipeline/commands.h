@@ -139,6 +139,7 @@ void runExportOffsets(const ExportOffsetsOptions& o);
 
 struct BakeCommandOptions {
   std::string base, dense, denseFaces, out, space = "tangent", compression = "zip", model, code, units = "mm";
+  std::string tangentOrder = "tbn";  ///< tbn or tnb (Blender's Vector Displacement node)
   long resolution = 1024, gutter = 4, chunk = 256;
   double searchDistance = -1, midlevel = 0;
   bool tiled = false;

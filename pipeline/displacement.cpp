@@ -496,7 +496,8 @@ BakeResult bakeDisplacement(const io::Mesh& base, const io::Mesh& dense, const B
           if (T.norm() < 1e-12) T = nrm.unitOrthogonal();
           T.normalize();
           const Eigen::Vector3d B = nrm.cross(T);
-          v = Eigen::Vector3d(d.dot(T), d.dot(B), d.dot(nrm));
+          v = o.tangentOrder == TangentOrder::TNB ? Eigen::Vector3d(d.dot(T), d.dot(nrm), d.dot(B))
+                                                  : Eigen::Vector3d(d.dot(T), d.dot(B), d.dot(nrm));
         }
         const size_t px = size_t(s.y) * size_t(R) + size_t(s.x);
         for (int c = 0; c < 3; ++c) im.channels[size_t(c)][px] = float(v[c]);

@@ -84,13 +84,20 @@ std::map<int, io::ExrImage> offsetMaps(const Parameters<float>& params, const De
 ///            N = n: R = T component, G = B component, B = N component),
 ///   mask     1 where a ray hit (0: a miss or outside the layout),
 /// gutter-padded like the offset maps.
+/// The vector h - p lies along n (the rays are cast along it), so in tangent space
+/// its T and B components are zero whatever tangent frame is chosen (MikkTSpace's
+/// or the per-triangle one here): only the channel order and the host's normal
+/// decide where a host puts it. TBN: R, G, B = T, B, N (Mudbox-style); TNB: R, G, B
+/// = T, N, B (Blender's Vector Displacement node in tangent space).
 enum class BakeSpace { Tangent, Object };
+enum class TangentOrder { TBN, TNB };
 
 struct BakeOptions {
   int resolution = 1024;
   int gutter = 4;
   double searchDistance = -1;  ///< < 0: 5 % of the base's bounding-box diagonal
   BakeSpace space = BakeSpace::Tangent;
+  TangentOrder tangentOrder = TangentOrder::TBN;
 };
 
 struct BakeResult {

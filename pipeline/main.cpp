@@ -425,11 +425,13 @@ std::vector<Command> commands() {
                }});
   c.push_back({"export-offsets",
                "decoded offsets rasterised over a UV layout as displacement EXRs (PREFIX.<udim>.exr, no rays)",
-               "export-offsets --model M --code CODE.json --uv-mesh MESH --out PREFIX [--resolution R] [--gutter G] "
+               "export-offsets --model M --code CODE.json [--uv-mesh MESH] --out PREFIX [--resolution R] [--gutter G] "
                "[--midlevel M] [--context-mesh MESH | --texel-context] [--compression zip|piz] [--tiled]",
                {{"--model", "M", "model file", true},
                 {"--code", "CODE.json", "the shape code to decode", true},
-                {"--uv-mesh", "MESH", "the canonical topology with UVs (e.g. data/ict-face/neutral_uv.obj)", true},
+                {"--uv-mesh", "MESH",
+                 "the canonical topology with UVs (e.g. data/ict-face/neutral_uv.obj; default: the model's own UVs)",
+                 false},
                 {"--out", "PREFIX",
                  "writes PREFIX.<udim>.exr (R, G, B: the offset), PREFIX.disp.<udim>.exr (Y: along the normal) and "
                  "PREFIX.mask.<udim>.exr (Y: coverage) for every UDIM tile the layout touches, and PREFIX.base.obj "
@@ -463,7 +465,7 @@ std::vector<Command> commands() {
   c.push_back({"bake",
                "displacement EXRs of a dense surface on a base mesh's UVs, by Embree ray casting (PREFIX.<udim>.exr)",
                "bake --base LOW.obj --dense HIGH.ply --out PREFIX [--resolution R] [--search-distance D] "
-               "[--space tangent|object] [--midlevel M] [--model M --code CODE.json]",
+               "[--space tangent|object [--tangent-order tbn|tnb]] [--midlevel M] [--model M --code CODE.json]",
                {{"--base", "LOW.obj", "the base mesh with UVs (per corner or per vertex)", true},
                 {"--dense", "HIGH.ply", "the dense surface (any topology); with --model: the topology to decode", true},
                 {"--dense-faces", "MESH", "faces for a vertices-only --dense (same vertex count)", false},
@@ -472,6 +474,10 @@ std::vector<Command> commands() {
                 {"--search-distance", "D", "ray length each way (default 5 % of the base's bounding-box diagonal)",
                  false},
                 {"--space", "SPACE", "vector displacement in tangent (default) or object space", false},
+                {"--tangent-order", "tbn|tnb",
+                 "tangent space's channel order: R, G, B = T, B, N (default) or T, N, B (Blender's Vector "
+                 "Displacement node)",
+                 false},
                 {"--midlevel", "M", "added to every stored R, G, B and disp value, for hosts that clamp negatives "
                                     "(default 0)", false},
                 {"--gutter", "G", "rings of gutter padding (default 4)", false},
@@ -491,6 +497,7 @@ std::vector<Command> commands() {
                  o.searchDistance = toDouble(a, "--search-distance", -1);
                  o.midlevel = toDouble(a, "--midlevel", 0.0);
                  if (a.count("--space")) o.space = get(a, "--space");
+                 if (a.count("--tangent-order")) o.tangentOrder = get(a, "--tangent-order");
                  o.gutter = toLong(a, "--gutter", 4);
                  if (a.count("--compression")) o.compression = get(a, "--compression");
                  o.tiled = a.count("--tiled") > 0;
@@ -610,6 +617,9 @@ std::vector<Command> commands() {
                 {"--keep", "K", "checkpoints kept (default 3)", false},
                 {"--resume", "", "continue from the newest checkpoint in --checkpoint-dir", false},
                 {"--log-json", "FILE", "one JSON object per step: step, loss, lr, val_mm when validated", false},
+                {"--uv-mesh", "MESH",
+                 "the canonical topology with UVs: stored in the model (export-offsets then needs no --uv-mesh)",
+                 false},
                 {"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight)", false},
                 {"--chunk", "N", "tokens per tile of the engine (default 256)", false},
                 {"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
@@ -658,6 +668,7 @@ std::vector<Command> commands() {
                  o.config = get(a, "--config");
                  o.init = get(a, "--init");
                  o.checkpointDir = get(a, "--checkpoint-dir");
+                 o.uvMesh = get(a, "--uv-mesh");
                  o.logJson = get(a, "--log-json");
                  o.steps = toLong(a, "--steps", o.steps);
                  o.timeLimit = toDouble(a, "--time-limit", 0);

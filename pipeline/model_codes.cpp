@@ -92,4 +92,20 @@ Mat<float> decodeOffsets(const io::Model& m, const DecoderCodes<float>& codes, c
   return out;
 }
 
+void attachUvs(io::Mesh& canonical, const io::Mesh& uv, const std::string& what) {
+  if (uv.vertices.rows() != canonical.vertices.rows())
+    throw ShapeError(what + ": " + std::to_string(uv.vertices.rows()) + " vertices, the canonical has " +
+                     std::to_string(canonical.vertices.rows()) + " (the UV mesh must be in the canonical topology)");
+  if (uv.faces.rows() != canonical.faces.rows() || uv.faces != canonical.faces)
+    throw ShapeError(what + ": its faces are not the canonical's (" + std::to_string(uv.faces.rows()) + " against " +
+                     std::to_string(canonical.faces.rows()) + "; the UV mesh must be in the canonical topology)");
+  const bool corners = uv.faceTexcoords.rows() == uv.faces.rows() && uv.texcoords.rows() > 0;
+  if (!corners && uv.uv.rows() != uv.vertices.rows())
+    throw ValueError(what + ": the mesh has no texture coordinates (per corner or per vertex)");
+  if (!(corners ? uv.texcoords : uv.uv).allFinite()) throw ValueError(what + ": its UVs hold NaN or Inf");
+  canonical.uv = corners ? Mat<float>() : uv.uv;
+  canonical.texcoords = corners ? uv.texcoords : Mat<float>();
+  canonical.faceTexcoords = corners ? uv.faceTexcoords : io::Faces();
+}
+
 }  // namespace st::pipeline

@@ -62,4 +62,9 @@ Mat<float> decodeOffsets(const io::Model& model, const DecoderCodes<float>& code
 /// network's part to the engine themselves (training, fitting).
 Mat<float> linearPart(const io::Model& model, const DecoderCodes<float>& codes, const std::vector<SurfacePoint>& at);
 
+/// Copies the UVs of `uvMesh` (per vertex, or per corner with seams) onto `canonical`,
+/// which it must match vertex for vertex and face for face; ShapeError naming `what`
+/// otherwise, ValueError for a mesh without UVs.
+void attachUvs(io::Mesh& canonical, const io::Mesh& uvMesh, const std::string& what);
+
 }  // namespace st::pipeline

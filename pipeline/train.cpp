@@ -24,6 +24,7 @@
 #include "io/atomic_file.h"
 #include "io/dataset_store.h"
 #include "io/model_file.h"
+#include "io/mesh_io.h"
 #include "io/safetensors.h"
 #include "model/adamw.h"
 #include "model/errors.h"
@@ -33,6 +34,7 @@
 #include "model/network.h"
 #include "pipeline/applications.h"
 #include "pipeline/baselines.h"
+#include "pipeline/model_codes.h"
 #include "pipeline/model_input.h"
 #include "pipeline/plot.h"
 #include "pipeline/step_graph.h"
@@ -319,6 +321,12 @@ void Trainer::checkOptions() const {
 
 void Trainer::setUp() {
   checkOptions();
+  std::optional<io::Mesh> uvs;  // checked against the store's canonical before any work, attached at the end
+  if (!o_.uvMesh.empty()) {
+    uvs = io::readMesh(o_.uvMesh);
+    io::Mesh probe = store_.topologies()[0].canonical;
+    attachUvs(probe, *uvs, o_.uvMesh);
+  }
   const std::string header = io::readWholeFile((fs::path(o_.data) / "store.json").string());
   storeFingerprint_ = hex64(io::fnv1a64(header.data(), header.size()));
   for (size_t s = 0; s < store_.scans().size(); ++s) {
@@ -659,6 +667,7 @@ void Trainer::setUp() {
                        " MiB: the engine, the canonical surface and two batches); lower --batch or the point counts");
     inFlight_ = size_t(std::clamp((limit - fixed) / perBatch - 1, 1.0, 3.0));
   }
+  if (uvs) attachUvs(model_.canonical, *uvs, o_.uvMesh);
   tty_ = ::isatty(2) && !o_.quiet;
   if (!o_.logJson.empty()) {
     // On resume the log continues from the checkpoint's step: lines of steps

@@ -49,6 +49,8 @@ struct BatchView {
 
 struct TrainOptions {
   std::string data, out, config, checkpointDir, logJson;
+  /// The canonical topology with UVs: the model carries them (export-offsets then needs no --uv-mesh).
+  std::string uvMesh;
   /// Start from this model's weights (fine-tuning) instead of a fresh model; a fresh
   /// optimizer and step 0. A checkpoint found by --resume takes precedence.
   std::string init;

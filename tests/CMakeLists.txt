@@ -21,7 +21,7 @@ add_executable(st_tests
   pipeline/test_baselines.cpp
 )
 target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
-                      st_warnings)
+                      OpenEXR::OpenEXR st_warnings)  # OpenEXR: test_exr reads mip levels directly
 target_include_directories(st_tests PRIVATE ${PROJECT_SOURCE_DIR})
 target_compile_definitions(st_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(st_tests DISCOVERY_TIMEOUT 60)

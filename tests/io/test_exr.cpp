@@ -3,6 +3,9 @@
 #include <cmath>
 #include <filesystem>
 
+#include <ImfFrameBuffer.h>
+#include <ImfTiledInputFile.h>
+
 #include "io/atomic_file.h"
 #include "io/exr.h"
 #include "model/errors.h"
@@ -54,6 +57,34 @@ TEST(Exr, RoundTripIsLosslessForZipPizScanlineAndTiled) {
       EXPECT_EQ(back.attributes.at("units"), "mm");
       EXPECT_EQ(back.attributes.at("sign"), "outward positive");
     }
+}
+
+TEST(Exr, TiledFilesCarryMipLevelsOfBoxMeans) {
+  TempDir d;
+  const ExrImage im = sampleImage(67, 45);
+  ExrWriteOptions o;
+  o.tiled = true;
+  o.tileSize = 16;
+  writeExr(d.file("m.exr"), im, o);
+  Imf::TiledInputFile f(d.file("m.exr").c_str());
+  ASSERT_EQ(f.levelMode(), Imf::MIPMAP_LEVELS);
+  ASSERT_EQ(f.numLevels(), 7);  // 67 x 45 -> 33 x 22 -> ... -> 1 x 1 (rounded down)
+  ASSERT_EQ(f.levelWidth(1), 33);
+  ASSERT_EQ(f.levelHeight(1), 22);
+  std::vector<float> g(33 * 22);
+  Imf::FrameBuffer fb;
+  fb.insert("G", Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(g.data()), sizeof(float), sizeof(float) * 33));
+  f.setFrameBuffer(fb);
+  f.readTiles(0, f.numXTiles(1) - 1, 0, f.numYTiles(1) - 1, 1);
+  const std::vector<float>& g0 = im.channel("G", "t");
+  for (int y = 0; y < 22; ++y)
+    for (int x = 0; x < 33; ++x) {
+      const size_t a = size_t(2 * y) * 67 + size_t(2 * x);
+      EXPECT_EQ(g[size_t(y) * 33 + size_t(x)], 0.25f * (g0[a] + g0[a + 1] + g0[a + 67] + g0[a + 68]));
+    }
+  o.mipmaps = false;
+  writeExr(d.file("one.exr"), im, o);
+  EXPECT_EQ(Imf::TiledInputFile(d.file("one.exr").c_str()).numLevels(), 1);
 }
 
 TEST(Exr, BadImagesAndFilesNameTheProblem) {

@@ -1,5 +1,8 @@
 #include <gtest/gtest.h>
 
+#include <algorithm>
+#include <cstring>
+
 #include "io/atomic_file.h"
 #include "io/model_file.h"
 #include "io/safetensors.h"
@@ -71,6 +74,39 @@ TEST(Safetensors, ModelRoundTripIsBitIdentical) {
   EXPECT_EQ(r.config().positionCenter, m.config().positionCenter);
   saveModel(dir.file("m2.safetensors"), r);
   EXPECT_EQ(readWholeFile(dir.file("m2.safetensors")), readWholeFile(dir.file("m.safetensors")));
+}
+
+TEST(Safetensors, ModelKeepsItsCanonicalsUvsPerVertexOrPerCorner) {
+  TempDir dir;
+  Model m = smallModel();
+  m.canonical.uv = Mat<float>::Random(m.canonical.vertices.rows(), 2).cwiseAbs();
+  saveModel(dir.file("v.safetensors"), m);
+  EXPECT_EQ(loadModel(dir.file("v.safetensors")).canonical.uv, m.canonical.uv);
+  // seams: per-corner texcoords (one more UV than vertices), as an OBJ with vt gives them
+  m.canonical.uv.resize(0, 2);
+  m.canonical.texcoords = Mat<float>::Random(m.canonical.vertices.rows() + 1, 2).cwiseAbs();
+  m.canonical.faceTexcoords = m.canonical.faces;
+  m.canonical.faceTexcoords(0, 0) = int32_t(m.canonical.vertices.rows());
+  saveModel(dir.file("c.safetensors"), m);
+  const Model r = loadModel(dir.file("c.safetensors"));
+  EXPECT_EQ(r.canonical.texcoords, m.canonical.texcoords);
+  EXPECT_EQ(r.canonical.faceTexcoords, m.canonical.faceTexcoords);
+  EXPECT_EQ(r.canonical.uv.rows(), 0);
+  // an index past the texcoords, or one tensor without the other, is refused
+  SafetensorsFile f = readSafetensors(dir.file("c.safetensors"));
+  for (StTensor& t : f.tensors)
+    if (t.name == "canonical.face_texcoords") {
+      const int32_t big = 99;
+      std::memcpy(t.bytes.data(), &big, 4);
+    }
+  writeSafetensors(dir.file("bad.safetensors"), f);
+  expectThrowContaining<FormatError>([&] { loadModel(dir.file("bad.safetensors")); },
+                                     "canonical.face_texcoords' holds texcoord index 99");
+  f = readSafetensors(dir.file("c.safetensors"));
+  f.tensors.erase(std::find_if(f.tensors.begin(), f.tensors.end(),
+                               [](const StTensor& t) { return t.name == "canonical.texcoords"; }));
+  writeSafetensors(dir.file("bad2.safetensors"), f);
+  expectThrowContaining<FormatError>([&] { loadModel(dir.file("bad2.safetensors")); }, "must come together");
 }
 
 TEST(Safetensors, DisentangledModelKeepsItsExpressionMlpAndNames) {

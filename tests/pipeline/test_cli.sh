@@ -188,6 +188,17 @@ a = json.load(open('$tmp/le.json')); b = json.load(open('$tmp/lrs.json')); asser
   2>/dev/null && [ -s "$tmp/ls/sample_001.ply" ] && ok || bad "format 2 sample"
 "$st" export-offsets --model "$tmp/lin.safetensors" --code "$tmp/lc.json" --uv-mesh "$data/neutral_uv.obj" \
   --out "$tmp/ldisp" --resolution 16 >/dev/null 2>&1 && [ -s "$tmp/ldisp.1001.exr" ] && ok || bad "format 2 export-offsets"
+# train --uv-mesh: the model carries the canonical's UVs (per corner, with seams), so export-offsets needs no --uv-mesh
+"${train[@]}" --out "$tmp/linuv.safetensors" --linear 6 --steps 0 --uv-mesh "$data/neutral_uv.obj" 2>/dev/null &&
+  "$st" export-offsets --model "$tmp/linuv.safetensors" --code "$tmp/lc.json" --out "$tmp/luv" --resolution 16 \
+    >/dev/null 2>&1 && cmp -s "$tmp/luv.base.obj" "$tmp/ldisp.base.obj" &&
+  "$st" displace --mesh "$tmp/luv.base.obj" --maps "$tmp/luv" --vector --out "$tmp/luv.v.obj" 2>/dev/null &&
+  "$st" displace --mesh "$tmp/luv.base.obj" --maps "$tmp/ldisp" --vector --out "$tmp/ldisp.v.obj" 2>/dev/null &&
+  cmp -s "$tmp/luv.v.obj" "$tmp/ldisp.v.obj" && ok || bad "train --uv-mesh, then export-offsets with the model's own UVs"
+expect_error "the model has no UVs; give --uv-mesh" "$tmp/nouvm" -- "$st" export-offsets \
+  --model "$tmp/lin.safetensors" --code "$tmp/lc.json" --out "$tmp/nouvm"
+expect_error "the UV mesh must be in the canonical topology" "$tmp/badu" -- "${train[@]}" --out "$tmp/badu.safetensors" \
+  --linear 6 --steps 0 --uv-mesh "$root/tests/assets/triangle.ply"
 # the PyTorch reference encodes what train wrote (encoder samples, statistics, format 2) as encode does
 for mm in t lin; do
   "$st" encode --model "$tmp/$mm.safetensors" --mesh "$tmp/ict/$vscan" --out "$tmp/$mm.enc.json" 2>/dev/null &&
@@ -711,6 +722,14 @@ expect_error "DWA is lossy" "$tmp/dwa" -- "$st" export-offsets --model "$tm" --c
   --uv-mesh "$data/neutral_uv.obj" --out "$tmp/dwa" --compression dwa
 expect_error "the UV mesh must be in the canonical topology" "$tmp/tri" -- "$st" export-offsets --model "$tm" \
   --code "$tmp/a.json" --uv-mesh "$root/tests/assets/triangle.ply" --out "$tmp/tri"
+/usr/bin/python3 -c "import sys
+lines = open('$data/neutral_uv.obj').read().splitlines()
+i = next(k for k, l in enumerate(lines) if l.startswith('f '))
+c = lines[i].split()
+lines[i] = ' '.join(c[:3] + ['7/' + c[3].split('/')[1]])  # the first face's last corner on another vertex
+open('$tmp/otherfaces.obj', 'w').write(chr(10).join(lines) + chr(10))"
+expect_error "its faces are not the canonical's" "$tmp/of" -- "$st" export-offsets --model "$tm" --code "$tmp/a.json" \
+  --uv-mesh "$tmp/otherfaces.obj" --out "$tmp/of"
 expect_error "no texture coordinates" "$tmp/nouv" -- "$st" export-offsets --model "$tm" --code "$tmp/a.json" \
   --uv-mesh "$data/neutral.ply" --out "$tmp/nouv"
 # bake: a decoded face (the model and a code on the neutral's vertices) onto the bundled UV layout
@@ -747,6 +766,10 @@ expect_error "has no faces" "$tmp/bk2" -- "$st" bake --base "$data/neutral_uv.ob
   --dense "$data/identity/identity003.ply" --out "$tmp/bk2"
 expect_error "no ray from the base hit it" "$tmp/bk3" -- "$st" bake --base "$data/neutral_uv.obj" \
   --dense "$tmp/shifted.ply" --out "$tmp/bk3" --resolution 16 --search-distance 1
+expect_error "--tangent-order must be tbn or tnb" "$tmp/bk5" -- "$st" bake --base "$data/neutral_uv.obj" \
+  --dense "$data/neutral.ply" --out "$tmp/bk5" --tangent-order nbt
+expect_error "--tangent-order needs --space tangent" "$tmp/bk6" -- "$st" bake --base "$data/neutral_uv.obj" \
+  --dense "$data/neutral.ply" --out "$tmp/bk6" --space object --tangent-order tnb
 expect_error "--space must be tangent or object" "$tmp/bk4" -- "$st" bake --base "$data/neutral_uv.obj" \
   --dense "$data/neutral.ply" --out "$tmp/bk4" --space world
 # evaluate-surface: a decode against a (vertices-only) scan given its faces, both ways, with pictures

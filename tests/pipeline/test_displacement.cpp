@@ -248,6 +248,42 @@ TEST(Bake, ADisplacedPlaneBakesToItsHeightInBothSpaces) {
   o.space = BakeSpace::Object;
   const BakeResult object = bakeDisplacement(base, dense, o);
   EXPECT_EQ(object.tiles.at(1001).channel("B", "t"), im.channel("B", "t"));
+  // Blender's order (T, N, B): the normal component moves to G
+  o.space = BakeSpace::Tangent;
+  o.tangentOrder = TangentOrder::TNB;
+  const BakeResult tnbBake = bakeDisplacement(base, dense, o);
+  const io::ExrImage& tnb = tnbBake.tiles.at(1001);
+  EXPECT_EQ(tnb.channel("G", "t"), im.channel("B", "t"));
+  EXPECT_EQ(tnb.channel("B", "t"), im.channel("G", "t"));
+  EXPECT_EQ(tnb.channel("R", "t"), im.channel("R", "t"));
+}
+
+TEST(Bake, OnACurvedBaseTheTangentVectorIsAlongTheNormalInEitherOrder) {
+  // rays run along the interpolated normal, so the tangent-space vector has no T or B
+  // component on any base: the tangent frame cannot change it, only the order can
+  const io::Mesh base = io::readMesh(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral_uv.obj");
+  Subdivided s = subdivideLinear(base, 1);
+  for (Index v = 0; v < s.mesh.vertices.rows(); ++v) s.mesh.vertices.row(v) += 0.4f * s.normals.row(v);
+  BakeOptions o;
+  o.resolution = 64;
+  for (const TangentOrder order : {TangentOrder::TBN, TangentOrder::TNB}) {
+    o.tangentOrder = order;
+    const BakeResult r = bakeDisplacement(base, s.mesh, o);
+    size_t checked = 0;
+    for (const auto& [udim, im] : r.tiles) {
+      const std::vector<float>& mask = im.channel("mask", "t");
+      const std::vector<float>& n = im.channel(order == TangentOrder::TBN ? "B" : "G", "t");
+      const std::vector<float>& other = im.channel(order == TangentOrder::TBN ? "G" : "B", "t");
+      for (size_t t = 0; t < mask.size(); ++t) {
+        if (mask[t] == 0) continue;
+        ++checked;
+        EXPECT_NEAR(im.channel("R", "t")[t], 0.0f, 1e-5f);
+        EXPECT_NEAR(other[t], 0.0f, 1e-5f);
+        EXPECT_NEAR(n[t], im.channel("disp", "t")[t], 1e-6f);
+      }
+    }
+    EXPECT_GT(checked, 1000u);
+  }
 }
 
 TEST(Bake, RoundTripASubdividedBaseDisplacedByTheMapMatchesTheDenseSurface) {
