@@ -82,17 +82,27 @@ TEST(UvRaster, SharedEdgesAreCoveredOnce) {
   EXPECT_EQ(s.size(), size_t(37 * 37));
 }
 
-TEST(OffsetMaps, TexelsHoldTheDecodedOffsetsAndTheNormalComponent) {
+/// A small initialised model (width 16, 2 heads, 8-d codes) and a global code of it.
+struct SmallModel {
+  Parameters<float> params;
+  DecoderCodes<float> codes;
+};
+SmallModel smallModel(int blocks, uint64_t seed, float step, float first) {
   ModelConfig c;
   c.width = 16;
   c.heads = 2;
-  c.encoderBlocks = c.decoderBlocks = 1;
+  c.encoderBlocks = c.decoderBlocks = blocks;
   c.mlpRatio = 2;
   c.codeSize = 8;
-  const Parameters<float> p = initializeParameters(std::make_shared<const ParameterLayout>(c), 3);
   RowVec<float> z(8);
-  for (int i = 0; i < 8; ++i) z[i] = 0.3f * float(i) - 1.0f;
-  const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
+  for (int i = 0; i < 8; ++i) z[i] = step * float(i) + first;
+  return {initializeParameters(std::make_shared<const ParameterLayout>(c), seed), DecoderCodes<float>::global(z)};
+}
+
+TEST(OffsetMaps, TexelsHoldTheDecodedOffsetsAndTheNormalComponent) {
+  const SmallModel sm = smallModel(1, 3, 0.3f, -1.0f);
+  const Parameters<float>& p = sm.params;
+  const DecoderCodes<float>& codes = sm.codes;
   const io::Mesh m = uvMesh({{0.1f, 0.1f}, {0.9f, 0.1f}, {0.9f, 0.9f}, {0.1f, 0.9f}, {1.2f, 0.2f}, {1.8f, 0.2f},
                              {1.5f, 0.8f}},
                             {{0, 1, 2}, {0, 2, 3}, {4, 5, 6}});
@@ -134,16 +144,9 @@ TEST(OffsetMaps, AMapDecodedAgainstTheVerticesHoldsTheMeshDecodeAtThem) {
   // a 6 x 6 grid whose vertices sit at texel centres: the map sampled at the
   // vertices' UVs is decode on the mesh, when the texels are decoded against the
   // vertices (the default of export-offsets); as their own set they are not
-  ModelConfig c;
-  c.width = 16;
-  c.heads = 2;
-  c.encoderBlocks = c.decoderBlocks = 2;
-  c.mlpRatio = 2;
-  c.codeSize = 8;
-  const Parameters<float> p = initializeParameters(std::make_shared<const ParameterLayout>(c), 4);
-  RowVec<float> z(8);
-  for (int i = 0; i < 8; ++i) z[i] = 0.25f * float(i) - 0.9f;
-  const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
+  const SmallModel sm = smallModel(2, 4, 0.25f, -0.9f);
+  const Parameters<float>& p = sm.params;
+  const DecoderCodes<float>& codes = sm.codes;
   constexpr int R = 32, n = 6;
   std::vector<std::array<float, 2>> uv;
   std::vector<std::array<int32_t, 3>> tris;
