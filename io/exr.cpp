@@ -101,7 +101,8 @@ void encodeExr(const ExrImage& im, const ExrWriteOptions& o, AtomicFile& file, c
       Imf::TiledOutputFile exr(out, header, threads);
       exr.setFrameBuffer(fb);
       exr.writeTiles(0, exr.numXTiles(0) - 1, 0, exr.numYTiles(0) - 1, 0);
-      // mip levels: each the 2 x 2 box mean of the one above (sizes rounded down)
+      // mip levels: each the 2 x 2 box mean of the one above (sizes rounded down; a
+      // side already at 1 texel stays, and its pair is the texel itself)
       std::vector<std::vector<float>> level = im.channels;
       int w = im.width, h = im.height;
       for (int l = 1; o.mipmaps && l < exr.numLevels(); ++l) {
@@ -110,8 +111,10 @@ void encodeExr(const ExrImage& im, const ExrWriteOptions& o, AtomicFile& file, c
           std::vector<float> next(size_t(lw) * size_t(lh));
           for (int y = 0; y < lh; ++y)
             for (int x = 0; x < lw; ++x) {
-              const size_t a = size_t(2 * y) * size_t(w) + size_t(2 * x), b = a + size_t(w);
-              next[size_t(y) * size_t(lw) + size_t(x)] = 0.25f * (plane[a] + plane[a + 1] + plane[b] + plane[b + 1]);
+              const size_t x0 = size_t(2 * x), x1 = size_t(std::min(2 * x + 1, w - 1));
+              const size_t r0 = size_t(2 * y) * size_t(w), r1 = size_t(std::min(2 * y + 1, h - 1)) * size_t(w);
+              next[size_t(y) * size_t(lw) + size_t(x)] =
+                  0.25f * (plane[r0 + x0] + plane[r0 + x1] + plane[r1 + x0] + plane[r1 + x1]);
             }
           plane = std::move(next);
         }
@@ -124,7 +127,6 @@ void encodeExr(const ExrImage& im, const ExrWriteOptions& o, AtomicFile& file, c
         exr.setFrameBuffer(lfb);
         exr.writeTiles(0, exr.numXTiles(l) - 1, 0, exr.numYTiles(l) - 1, l);
       }
-      (void)h;
     } else {
       Imf::OutputFile exr(out, header, threads);
       exr.setFrameBuffer(fb);

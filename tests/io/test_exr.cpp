@@ -82,6 +82,20 @@ TEST(Exr, TiledFilesCarryMipLevelsOfBoxMeans) {
       const size_t a = size_t(2 * y) * 67 + size_t(2 * x);
       EXPECT_EQ(g[size_t(y) * 33 + size_t(x)], 0.25f * (g0[a] + g0[a + 1] + g0[a + 67] + g0[a + 68]));
     }
+  // every level of a constant image holds the constant, down to the 2 x 1 and 1 x 1 levels
+  ExrImage flat = im;
+  for (float& x : flat.channels[1]) x = 3.5f;
+  writeExr(d.file("flat.exr"), flat, o);
+  Imf::TiledInputFile ff(d.file("flat.exr").c_str());
+  for (int l = 0; l < ff.numLevels(); ++l) {
+    const int w = ff.levelWidth(l), h = ff.levelHeight(l);
+    std::vector<float> g2(size_t(w) * size_t(h), 0.0f);
+    Imf::FrameBuffer fl;
+    fl.insert("G", Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(g2.data()), sizeof(float), sizeof(float) * size_t(w)));
+    ff.setFrameBuffer(fl);
+    ff.readTiles(0, ff.numXTiles(l) - 1, 0, ff.numYTiles(l) - 1, l);
+    for (float x : g2) ASSERT_EQ(x, 3.5f) << "level " << l << " (" << w << " x " << h << ")";
+  }
   o.mipmaps = false;
   writeExr(d.file("one.exr"), im, o);
   EXPECT_EQ(Imf::TiledInputFile(d.file("one.exr").c_str()).numLevels(), 1);
