@@ -632,8 +632,8 @@ double midlevelOf(const io::ExrImage& im, const std::string& path) {
 /// and mask: PREFIX.<udim>.exr (R, G, B), PREFIX.disp.<udim>.exr (Y: disp) and
 /// PREFIX.mask.<udim>.exr (Y: mask); `midlevel` added to R, G, B and disp. Plain
 /// channels without alpha, which hosts would premultiply (Blender treats an EXR's
-/// alpha as premultiplied and divides it out when it samples). `space` describes
-/// R, G, B and disp in the headers. Every file (and `extra`: path, contents) is
+/// alpha as premultiplied and divides it out when it samples). `vectorSpace` and
+/// `scalarSpace` describe R, G, B and disp in the headers. Every file (and `extra`: path, contents) is
 /// encoded before any is committed, so all appear or none; the paths are printed.
 /// Returns the covered texels.
 size_t writeMapSet(const std::map<int, io::ExrImage>& tiles, const std::string& prefix, double midlevel,
