@@ -1,4 +1,4 @@
-#!/usr/bin/env python3
+#!/usr/bin/python3
 """An independent PyTorch implementation of MODEL-SPEC.md that loads the
 project's model.safetensors files.
 
@@ -25,10 +25,15 @@ import struct
 import sys
 import time
 
-import numpy as np
-import torch
-import torch.nn as nn
-import torch.nn.functional as F
+try:
+    import numpy as np
+    import torch
+    import torch.nn as nn
+    import torch.nn.functional as F
+except ImportError as e:  # another python3 first on PATH, without Debian's packages
+    print(f"torch_reference.py: {e.name} is missing from {sys.executable}; run it with /usr/bin/python3 "
+          "(python3-numpy, python3-torch: scripts/setup installs them)", file=sys.stderr)
+    sys.exit(2)
 
 DTYPES = {"F32": np.float32, "F64": np.float64, "I32": np.int32, "I64": np.int64, "F16": np.float16,
           "U8": np.uint8, "I8": np.int8, "I16": np.int16, "U16": np.uint16, "U32": np.uint32,
