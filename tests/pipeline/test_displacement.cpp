@@ -409,14 +409,17 @@ TEST(Bake, AtAFoldTheSheetFacingTheBasesWayWinsOverANearerOneFacingAway) {
   // the other lip lies 0.2 above it, wound the other way (facing the base): the
   // nearer hit there is the other lip's, the answer -0.3 everywhere
   const io::Mesh base = grid(4, 0, 1, [](double, double) { return 0.0; });
+  auto bake = [&](const io::Mesh& dense) {
+    BakeOptions o;
+    o.resolution = 16;
+    o.searchDistance = 1;
+    return bakeDisplacement(base, dense, o);
+  };
   for (const bool flipAll : {false, true}) {  // a dense mesh wound the other way round throughout: the same
     io::Mesh dense = twoSheets(grid(8, -0.1, 1.1, [](double, double) { return -0.3; }),
                                grid(4, 0.7, 1.1, [](double, double) { return 0.2; }), true);
     if (flipAll) dense.faces.col(1).swap(dense.faces.col(2));
-    BakeOptions o;
-    o.resolution = 16;
-    o.searchDistance = 1;
-    const BakeResult r = bakeDisplacement(base, dense, o);
+    const BakeResult r = bake(dense);
     const std::vector<float>& d = r.tiles.at(1001).channel("disp", "t");
     const std::vector<float>& mask = r.tiles.at(1001).channel("mask", "t");
     size_t covered = 0;
@@ -430,12 +433,8 @@ TEST(Bake, AtAFoldTheSheetFacingTheBasesWayWinsOverANearerOneFacingAway) {
   }
   // where only a sheet facing away is in reach (the own sheet ends at x = 0.6), its
   // hit is kept and counted
-  const io::Mesh holed = twoSheets(grid(8, -0.1, 0.6, [](double, double) { return -0.3; }),
-                                   grid(4, 0.7, 1.1, [](double, double) { return 0.2; }), true);
-  BakeOptions o;
-  o.resolution = 16;
-  o.searchDistance = 1;
-  const BakeResult r = bakeDisplacement(base, holed, o);
+  const BakeResult r = bake(twoSheets(grid(8, -0.1, 0.6, [](double, double) { return -0.3; }),
+                                     grid(4, 0.7, 1.1, [](double, double) { return 0.2; }), true));
   const std::vector<float>& d = r.tiles.at(1001).channel("disp", "t");
   const std::vector<float>& mask = r.tiles.at(1001).channel("mask", "t");
   size_t own = 0, away = 0;
