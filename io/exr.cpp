@@ -15,6 +15,7 @@
 #include <tbb/parallel_for.h>
 
 #include <algorithm>
+#include <utility>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -75,6 +76,14 @@ const std::vector<float>& ExrImage::channel(const std::string& name, const std::
   for (size_t c = 0; c < channelNames.size(); ++c)
     if (channelNames[c] == name) return channels[c];
   throw FormatError(what + ": no channel '" + name + "'");
+}
+
+std::vector<float>& ExrImage::channel(const std::string& name, const std::string& what) {
+  return const_cast<std::vector<float>&>(std::as_const(*this).channel(name, what));
+}
+
+bool ExrImage::hasChannel(const std::string& name) const {
+  return std::find(channelNames.begin(), channelNames.end(), name) != channelNames.end();
 }
 
 void encodeExr(const ExrImage& im, const ExrWriteOptions& o, AtomicFile& file, const std::string& what) {

@@ -29,6 +29,8 @@ struct ExrImage {
 
   /// The plane of a channel by name; FormatError naming `what` when it is missing.
   const std::vector<float>& channel(const std::string& name, const std::string& what) const;
+  std::vector<float>& channel(const std::string& name, const std::string& what);
+  bool hasChannel(const std::string& name) const;
 };
 
 struct ExrWriteOptions {

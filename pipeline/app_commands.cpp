@@ -889,10 +889,6 @@ void runDisplace(const DisplaceOptions& o) {
   io::Mesh mesh = io::readMesh(o.mesh);
   if (mesh.faces.rows() == 0) throw ValueError(o.mesh + ": the mesh has no faces");
   std::map<int, io::ExrImage> tiles;
-  auto channelIndex = [](const io::ExrImage& im, const char* name) {
-    const auto it = std::find(im.channelNames.begin(), im.channelNames.end(), name);
-    return it == im.channelNames.end() ? -1 : int(it - im.channelNames.begin());
-  };
   for (int udim = 1001; udim < 1101; ++udim) {
     const std::string path = io::udimPath(o.maps, udim);
     if (!fs::exists(path)) continue;
@@ -902,14 +898,12 @@ void runDisplace(const DisplaceOptions& o) {
       const auto space = im.attributes.find("shapeTransformer:space");
       if (space != im.attributes.end() && space->second.find("tangent space") != std::string::npos)
         throw ValueError(path + ": R, G, B are in tangent space (bake --space tangent); --vector reads object space");
-      for (const char* ch : {"R", "G", "B"}) {
-        im.channel(ch, path);  // checked here, so that the error names the file
-        for (float& x : im.channels[size_t(channelIndex(im, ch))]) x -= float(mid);
-      }
+      for (const char* ch : {"R", "G", "B"})
+        for (float& x : im.channel(ch, path)) x -= float(mid);  // the error names the file
       continue;
     }
-    if (channelIndex(im, "disp") >= 0) {  // bake's layout: the scalar beside the vector
-      for (float& x : im.channels[size_t(channelIndex(im, "disp"))]) x -= float(mid);
+    if (im.hasChannel("disp")) {  // earlier releases' layout: the scalar beside the vector
+      for (float& x : im.channel("disp", path)) x -= float(mid);
       continue;
     }
     // export-offsets' layout: the scalar in PREFIX.disp.<udim>.exr's Y
