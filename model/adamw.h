@@ -1,6 +1,8 @@
 // AdamW with bias correction and decoupled weight decay (Loshchilov & Hutter),
 // over a flat parameter buffer. Weight decay applies to matrices only.
 #pragma once
+#include <tbb/parallel_for.h>
+
 #include <cmath>
 #include <vector>
 
@@ -38,12 +40,18 @@ class AdamW {
     const T decay = T(rate * options_.weightDecay);
     T* p = params.data();
     const T* g = grad.data();
-    for (size_t i = 0; i < m_.size(); ++i) {
-      m_[i] = b1 * m_[i] + (T(1) - b1) * g[i];
-      v_[i] = b2 * v_[i] + (T(1) - b2) * g[i] * g[i];
-      if (decay_[i]) p[i] -= decay * p[i];
-      p[i] -= stepSize * m_[i] / (std::sqrt(v_[i] * invC2) + eps);
-    }
+    T* m = m_.data();
+    T* v = v_.data();
+    const unsigned char* dk = decay_.data();
+    // elementwise, so the result is the same however the range is split
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, m_.size(), 16384), [&](const tbb::blocked_range<size_t>& r) {
+      for (size_t i = r.begin(); i < r.end(); ++i) {
+        m[i] = b1 * m[i] + (T(1) - b1) * g[i];
+        v[i] = b2 * v[i] + (T(1) - b2) * g[i] * g[i];
+        if (dk[i]) p[i] -= decay * p[i];
+        p[i] -= stepSize * m[i] / (std::sqrt(v[i] * invC2) + eps);
+      }
+    });
   }
 
   long steps() const { return t_; }

@@ -2,6 +2,8 @@
 // network_impl.h, instantiated by network_float.cpp and network_double.cpp.
 #include "model/network.h"
 
+#include <algorithm>
+
 namespace st {
 
 namespace {
@@ -12,6 +14,15 @@ double blockFlops(const ModelConfig& c) {
 }
 double mlp4Flops(double in, double w, double out) { return 2 * (in * w + 2 * w * w + w * out); }
 }  // namespace
+
+Index batchChunk(Index tokens, Index chunk) {
+  // A multiple of 4 tiles (at least 4) of equal size, rows rounded up to 16:
+  // the tiles spread evenly over 2 or 4 threads, and a small batch still has
+  // tiles for every core without 8 slabs' gradient buffers to sum.
+  chunk = std::max<Index>(1, chunk);
+  const Index tiles = (std::max<Index>(4, (tokens + chunk - 1) / chunk) + 3) / 4 * 4;
+  return std::max<Index>(1, ((tokens + tiles - 1) / tiles + 15) / 16 * 16);
+}
 
 double encoderForwardFlops(const ModelConfig& c, Index points) {
   const double w = c.width, dh = c.headDim();

@@ -130,6 +130,25 @@ T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Par
                   const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
                   DecoderLoss loss = DecoderLoss::MeanSquared, const RowVec<T>* fixedHead = nullptr);
 
+/// The summed reconstruction loss of a batch of shapes (each shape's loss as
+/// lossAndGradient's), evaluated at once: every per-token layer runs over all
+/// shapes' tokens in shared tiles, attention stays per shape. Adds
+/// weight * the gradient of the sum to grad and returns the sum. Equal to the
+/// sum of lossAndGradient over the shapes up to float rounding (summation order);
+/// independent of the thread count. With `fixedHeads` (one 1 x L_s row per shape)
+/// shape s decodes with [fixedHeads[s] ; its encoder's code[L_s, C)]; when every
+/// head is the whole code the encoder is not run.
+template <class T>
+T batchLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& shapes, Parameters<T>& grad,
+                       T weight, const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
+                       DecoderLoss loss = DecoderLoss::MeanSquared,
+                       const std::vector<RowVec<T>>* fixedHeads = nullptr);
+
+/// The tile size batchLossAndGradient uses for `tokens` tokens and the options'
+/// chunk: a multiple of 4 equal tiles (at least 4) of about `chunk` rows or
+/// fewer, rows rounded up to 16; independent of the thread count.
+Index batchChunk(Index tokens, Index chunk);
+
 /// The decoder loss with given codes instead of the encoder. Adds weight * gradients
 /// to paramGrad (if not null) and to codeGrad (if not null; resized like codes.tables).
 /// outputGrad (if not null) receives weight * dLoss/d(decoded offsets), N x 3 in model

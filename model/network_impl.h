@@ -52,6 +52,28 @@ void forTiles(const TilePlan& plan, F&& f) {
   });
 }
 
+/// The per-slab gradient accumulators (slab k at slabs + k * size) into dst,
+/// elementwise in parallel, each element's sum in a fixed order:
+///  - SlabsFirst: dst[i] += ((s_0[i] + s_1[i]) + ...) + s_last[i];
+///  - InTurn:     dst[i] = ((dst[i] + s_0[i]) + s_1[i]) + ...
+enum class SlabOrder { SlabsFirst, InTurn };
+template <class T>
+void reduceSlabs(T* dst, T* slabs, Index count, Index size, SlabOrder order) {
+  tbb::parallel_for(tbb::blocked_range<Index>(0, size, 8192), [&](const tbb::blocked_range<Index>& r) {
+    for (Index i = r.begin(); i < r.end(); ++i) {
+      if (order == SlabOrder::SlabsFirst) {
+        T acc = slabs[i];
+        for (Index k = 1; k < count; ++k) acc += slabs[k * size + i];
+        dst[i] += acc;
+      } else {
+        T acc = dst[i];
+        for (Index k = 0; k < count; ++k) acc += slabs[k * size + i];
+        dst[i] = acc;
+      }
+    }
+  });
+}
+
 // ------------------------------------------------------------------ views
 template <class T>
 struct GradView {  ///< a (sub-)range of a gradient buffer, addressed by layout offsets
@@ -132,28 +154,78 @@ struct Arena {
   /// n zeros (the vector keeps its capacity).
   T* zeros(const std::string& key, size_t n) {
     std::vector<T>& v = vecs[key];
-    v.assign(n, T(0));
-    return v.data();
+    v.resize(n);
+    T* d = v.data();
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 32768), [&](const tbb::blocked_range<size_t>& r) {
+      std::fill(d + r.begin(), d + r.end(), T(0));
+    });
+    return d;
   }
 };
 
-/// XCA sums of one block over a token set, one accumulator per slab (double).
-struct XcaSums {
-  std::vector<Mat<double>> G;
-  std::vector<RowVec<double>> qsq, ksq;
-  XcaSums(Index slabs, Index w, Index dh)
-      : G(size_t(slabs), Mat<double>::Zero(w, dh)),
-        qsq(size_t(slabs), RowVec<double>::Zero(w)),
-        ksq(size_t(slabs), RowVec<double>::Zero(w)) {}
-  /// Reduces the slabs in order and forms the attention.
-  template <class T>
-  XcaAttention<T> attention(const RowVec<T>& tau) {
-    for (size_t s = 1; s < G.size(); ++s) {
-      G[0] += G[s];
-      qsq[0] += qsq[s];
-      ksq[0] += ksq[s];
+/// Which token set each token belongs to, when several sets are evaluated at
+/// once (a training batch): per-token work runs over every set's tokens in
+/// shared tiles, attention is per set. Without a map there is one set.
+struct Segments {
+  const std::vector<int32_t>* of = nullptr;  ///< per token, in [0, count); null: one set
+  Index count = 1;
+  int32_t at(Index r) const { return of ? (*of)[size_t(r)] : 0; }
+  /// f(b, e, set) for the maximal runs of rows in [b, e) of one set.
+  template <class F>
+  void runs(Index b, Index e, F&& f) const {
+    if (!of) {
+      if (b < e) f(b, e, 0);
+      return;
     }
-    return ops::xcaAttention<T>(G[0], qsq[0], ksq[0], tau);
+    while (b < e) {
+      const int32_t s = at(b);
+      Index r = b + 1;
+      while (r < e && at(r) == s) ++r;
+      f(b, r, s);
+      b = r;
+    }
+  }
+};
+
+/// XCA sums of one block over each token set, one accumulator per slab and set
+/// (double), created when a slab first meets the set.
+struct XcaSums {
+  Index sets, w, dh;
+  std::vector<Mat<double>> G;  // [slab * sets + set]; empty: not met
+  std::vector<RowVec<double>> qsq, ksq;
+  XcaSums(Index slabs, Index w_, Index dh_, Index sets_ = 1)
+      : sets(sets_), w(w_), dh(dh_), G(size_t(slabs * sets_)), qsq(G.size()), ksq(G.size()) {}
+  size_t at(Index slab, Index set) {
+    const size_t i = size_t(slab * sets + set);
+    if (G[i].size() == 0) {
+      G[i] = Mat<double>::Zero(w, dh);
+      qsq[i] = RowVec<double>::Zero(w);
+      ksq[i] = RowVec<double>::Zero(w);
+    }
+    return i;
+  }
+  /// Per set: the slabs reduced in order, the attention formed.
+  template <class T>
+  std::vector<XcaAttention<T>> attention(const RowVec<T>& tau) {
+    std::vector<XcaAttention<T>> out;
+    const size_t slabs = G.size() / size_t(sets);
+    for (Index s = 0; s < sets; ++s) {
+      size_t first = G.size();
+      for (size_t k = 0; k < slabs; ++k) {
+        const size_t i = k * size_t(sets) + size_t(s);
+        if (G[i].size() == 0) continue;
+        if (first == G.size()) {
+          first = i;
+          continue;
+        }
+        G[first] += G[i];
+        qsq[first] += qsq[i];
+        ksq[first] += ksq[i];
+      }
+      if (first == G.size()) throw ShapeError("attention: a token set is empty");
+      out.push_back(ops::xcaAttention<T>(G[first], qsq[first], ksq[first], tau));
+    }
+    return out;
   }
 };
 
@@ -219,22 +291,29 @@ void gatherInput(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const 
 }
 
 // ------------------------------------------------------------------ XCiT block
+/// One XCiT block over a token set, or over several sets at once (`segs`): the
+/// attention arguments are then one XcaAttention per set, in set order.
 template <class T>
 class Block {
  public:
-  Block(const T* P, const BlockSlot& s, const ModelConfig& c) : P_(P), s_(s), c_(c) {}
+  Block(const T* P, const BlockSlot& s, const ModelConfig& c, const Segments* segs = nullptr)
+      : P_(P), s_(s), c_(c), segs_(segs ? *segs : Segments{}) {}
 
-  /// Pass 1: XCA sums of LN1(xin) over all tokens -> attention.
-  XcaAttention<T> attention(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan, Arena<T>& ar) const {
-    XcaSums sums(plan.slabs, c_.width, c_.headDim());
+  /// Pass 1: XCA sums of LN1(xin) over each set's tokens -> one attention per set.
+  std::vector<XcaAttention<T>> attentionSets(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan,
+                                             Arena<T>& ar) const {
+    XcaSums sums(plan.slabs, c_.width, c_.headDim(), segs_.count);
     forTiles(plan, [&](Index slab, Index b, Index e) {
       statsTile(X, b, b, e - b, mod, ar.pool.get(plan.chunk), sums, slab);
     });
     return sums.attention<T>(temperature());
   }
+  XcaAttention<T> attention(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan, Arena<T>& ar) const {
+    return std::move(attentionSets(X, mod, plan, ar)[0]);
+  }
 
   /// Pass 2: Xout[rows] = block(xin[rows]) for rows < activeRows. Xout may be X.
-  void apply(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>& att, const TilePlan& plan,
+  void apply(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>* att, const TilePlan& plan,
              Index activeRows, Mat<T>& Xout, Arena<T>& ar) const {
     forTiles(plan, [&](Index, Index b, Index e) {
       e = std::min(e, activeRows);
@@ -250,20 +329,23 @@ class Block {
   void statsTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod, Work<T>& W,
                  XcaSums& sums, Index slab) const {
     const Index w = c_.width;
-    const size_t s = size_t(slab);
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
     norm1QK(W, n);
-    ops::xcaAccumulateStats<T>(W.qk.topRows(n).leftCols(w), W.qk.topRows(n).rightCols(w), c_.heads, sums.G[s],
-                               sums.qsq[s], sums.ksq[s]);
+    segs_.runs(globalRow, globalRow + n, [&](Index rb, Index re, int32_t set) {
+      const size_t i = sums.at(slab, set);
+      const Index r = rb - globalRow, m = re - rb;
+      ops::xcaAccumulateStats<T>(W.qk.middleRows(r, m).leftCols(w), W.qk.middleRows(r, m).rightCols(w), c_.heads,
+                                 sums.G[i], sums.qsq[i], sums.ksq[i]);
+    });
   }
 
   RowVec<T> temperature() const { return vecOf(P_, s_.temperature, c_.heads); }
 
   /// The block on tokens [globalRow, globalRow + n) read from X rows [srcRow, ...) -> W.out.
   void applyTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod,
-                 const XcaAttention<T>& att, Work<T>& W) const {
+                 const XcaAttention<T>* att, Work<T>& W) const {
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
-    forwardTile(W, n, att);
+    forwardTile(W, globalRow, n, att);
   }
 
   /// Backward. dX: in dL/dXout, out dL/dX (block input, before modulation).
@@ -272,12 +354,12 @@ class Block {
   /// modulation gradients to dmod (K x w).
   /// wantParams false: only the input and modulation gradients (code fitting); the
   /// weight-gradient GEMMs, half the arithmetic, are skipped.
-  void backward(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>& att, const TilePlan& plan,
+  void backward(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>* att, const TilePlan& plan,
                 Index activeRows, Mat<T>& dX, T* gradBlock, Mat<T>* dmod, Mat<T>& dXres, Mat<T>& dV,
                 Arena<T>& ar, bool wantParams = true) const {
-    const Index w = c_.width, dh = c_.headDim(), blockSize = s_.end - s_.begin;
+    const Index w = c_.width, dh = c_.headDim(), blockSize = s_.end - s_.begin, sets = segs_.count;
     T* slabGrad = ar.zeros("block.grad", size_t(plan.slabs * blockSize));
-    std::vector<Mat<T>> dP(plan.slabs, Mat<T>::Zero(w, dh));
+    std::vector<Mat<T>> dP(size_t(plan.slabs * sets));  // [slab * sets + set], zero when first met
     // Pass A: MLP, LPI and projection backward per tile; dP sums; dV per token.
     forTiles(plan, [&](Index slab, Index b, Index e) {
       const Index eA = std::min(e, activeRows);
@@ -290,7 +372,7 @@ class Block {
       Work<T>& W = ar.pool.get(plan.chunk);
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
-      forwardTile(W, n, att);
+      forwardTile(W, b, n, att);
       auto d = W.d.topRows(n);
       d = dX.middleRows(b, n);
       residualBranchBackward(W, n, d, W.u2, W.xh2, W.rs2, W.a2, W.h2, W.y2, s_.gamma2, s_.mlp0, s_.mlp1, s_.norm2, G,
@@ -304,11 +386,29 @@ class Block {
       if (wantParams) ops::linearBackwardParams<T>(W.o.topRows(n), dz, G.W(s_.proj), G.b(s_.proj));
       auto dO = W.dy.topRows(n);
       ops::linearBackwardInput<T>(dz, weightOf(P_, s_.proj), dO);
-      ops::xcaBackwardTile<T>(dO, W.v.topRows(n), att.A, dP[slab], dV.middleRows(b, n));
+      segs_.runs(b, eA, [&](Index rb, Index re, int32_t set) {
+        Mat<T>& p = dP[size_t(slab * sets + set)];
+        if (p.size() == 0) p = Mat<T>::Zero(w, dh);
+        ops::xcaBackwardTile<T>(dO.middleRows(rb - b, re - rb), W.v.middleRows(rb - b, re - rb), att[set].A, p,
+                                dV.middleRows(rb, re - rb));
+      });
       dXres.middleRows(b, n) = d;
     });
-    for (Index s = 1; s < plan.slabs; ++s) dP[0] += dP[s];
-    const XcaBackwardSums<T> sums = ops::xcaBackwardReduce(att, dP[0]);
+    std::vector<XcaBackwardSums<T>> sums;
+    for (Index set = 0; set < sets; ++set) {
+      Mat<T> total = Mat<T>::Zero(w, dh);  // a set whose tokens are all inactive gets no attention gradient
+      bool first = true;
+      for (Index sl = 0; sl < plan.slabs; ++sl) {
+        const Mat<T>& p = dP[size_t(sl * sets + set)];
+        if (p.size() == 0) continue;
+        if (first)
+          total = p;
+        else
+          total += p;
+        first = false;
+      }
+      sums.push_back(ops::xcaBackwardReduce(att[set], total));
+    }
     const bool perToken = mod.perToken();
     std::vector<RowVec<T>> dm(plan.slabs, RowVec<T>::Zero(w));
     // Pass B: dQ, dK, the qkv layer and LN1 per tile; the input gradient.
@@ -319,8 +419,11 @@ class Block {
       gatherInput(X, b, b, n, mod, W.xin);
       norm1QK(W, n);
       auto dqkv = W.dqkv.topRows(n);
-      ops::xcaBackwardQK<T>(W.qk.topRows(n).leftCols(w), W.qk.topRows(n).rightCols(w), att, sums, W.dq.topRows(n),
-                            W.dk.topRows(n));
+      segs_.runs(b, e, [&](Index rb, Index re, int32_t set) {
+        const Index r = rb - b, m = re - rb;
+        ops::xcaBackwardQK<T>(W.qk.middleRows(r, m).leftCols(w), W.qk.middleRows(r, m).rightCols(w), att[set],
+                              sums[size_t(set)], W.dq.middleRows(r, m), W.dk.middleRows(r, m));
+      });
       dqkv.leftCols(w) = W.dq.topRows(n);
       dqkv.middleCols(w, w) = W.dk.topRows(n);
       dqkv.rightCols(w) = dV.middleRows(b, n);
@@ -343,13 +446,11 @@ class Block {
         for (Index i = 0; i < n; ++i) dX.row(b + i) = dxin.row(i).cwiseProduct(mod.row(b + i));
       }
     });
-    for (Index s = 1; s < plan.slabs; ++s) {
-      for (Index i = 0; i < blockSize; ++i) slabGrad[i] += slabGrad[s * blockSize + i];
-      dm[0] += dm[s];
-    }
-    for (Index i = 0; i < blockSize; ++i) gradBlock[i] += slabGrad[i];
-    // temperature: dtau = sum dS * Ghat
-    for (int h = 0; h < c_.heads; ++h) gradBlock[s_.temperature - s_.begin + h] += sums.dtau[h];
+    for (Index s = 1; s < plan.slabs; ++s) dm[0] += dm[s];
+    reduceSlabs(gradBlock, slabGrad, plan.slabs, blockSize, SlabOrder::SlabsFirst);
+    // temperature: dtau = sum dS * Ghat (over the sets in order)
+    for (const XcaBackwardSums<T>& sm : sums)
+      for (int h = 0; h < c_.heads; ++h) gradBlock[s_.temperature - s_.begin + h] += sm.dtau[h];
     if (mod.table && dmod) {
       if (!perToken)
         dmod->row(0) += dm[0];
@@ -370,14 +471,16 @@ class Block {
   }
 
   /// The whole block on W.xin (n rows) -> W.out, keeping what backward needs.
-  void forwardTile(Work<T>& W, Index n, const XcaAttention<T>& att) const {
+  void forwardTile(Work<T>& W, Index globalRow, Index n, const XcaAttention<T>* att) const {
     const Index w = c_.width;
     const T eps = T(c_.layerNormEps);
     ops::layerNormForward<T>(W.xin.topRows(n), vecOf(P_, s_.norm1.weight, w), vecOf(P_, s_.norm1.bias, w), eps,
                              W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
     ops::linearForward<T>(W.y1.topRows(n), weightOf(P_, s_.qkv).bottomRows(w), biasOf(P_, s_.qkv).tail(w),
                           W.v.topRows(n));
-    ops::xcaApply<T>(W.v.topRows(n), att.A, W.o.topRows(n));
+    segs_.runs(globalRow, globalRow + n, [&](Index rb, Index re, int32_t set) {
+      ops::xcaApply<T>(W.v.middleRows(rb - globalRow, re - rb), att[set].A, W.o.middleRows(rb - globalRow, re - rb));
+    });
     ops::linearForward<T>(W.o.topRows(n), weightOf(P_, s_.proj), biasOf(P_, s_.proj), W.z.topRows(n));
     W.x1.topRows(n) = W.xin.topRows(n) + (W.z.topRows(n).array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
     residualBranch(n, W.x1, W.xh3, W.rs3, W.y3, W.a3, W.h3, W.u3, W.x2, s_.norm3, s_.lpi0, s_.lpi1, s_.gamma3);
@@ -423,6 +526,7 @@ class Block {
   const T* P_;
   const BlockSlot& s_;
   const ModelConfig& c_;
+  Segments segs_;
 };
 
 // ------------------------------------------------------------------ style
@@ -462,13 +566,22 @@ Mat<T> styleBackward(const T* P, const ParameterLayout& L, const Mat<T>& table, 
 }
 
 // ------------------------------------------------------------------ encoder
+/// Several token sets in one token array (a training batch): the set of each
+/// token, and each set's size. A single set needs none.
+struct SetLayout {
+  std::vector<int32_t> of;   ///< per token
+  std::vector<Index> size;   ///< per set
+  Segments segments() const { return Segments{&of, Index(size.size())}; }
+};
+
 template <class T>
 struct EncoderRun {
-  std::vector<Mat<T>*> X;  // block inputs X[0..L-1] (+ X[L] row 0 holds the final query token), in the arena
-  std::vector<XcaAttention<T>> att;
-  RowVec<T> xhat;  // final LN of the query token
-  T rstd = 0;
-  RowVec<T> code;
+  std::vector<Mat<T>*> X;  // block inputs X[0..L-1] (+ X[L] rows [0, S) hold the final query tokens), in the arena
+  std::vector<std::vector<XcaAttention<T>>> att;  // per block, per set
+  Mat<T> xhat;             // S x w: final LN of the query tokens
+  std::vector<T> rstd;
+  Mat<T> code;             // S x C
+  std::optional<SetLayout> sets;  // S > 1: rows [0, S) are the queries, then each set's points in order
 };
 
 template <class T>
@@ -494,81 +607,103 @@ void encoderEmbedTile(const T* P, const ParameterLayout& L, const Mat<T>& pos, c
   W.cat.topRows(n).rightCols(c.width) = W.e2.topRows(n);
 }
 
+/// The encoder over S point sets at once: `counts` (empty: one set) splits the
+/// N input points into consecutive sets. Token rows: the S query tokens, then
+/// each set's points in order (for one set: the query, then its points).
 template <class T>
 EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const ChunkOptions& opt,
-                             bool keepAll, Arena<T>& ar) {
+                             bool keepAll, Arena<T>& ar, const std::vector<Index>& counts = {}) {
   checkSet(pos, off, "encode");
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
-  const Index N = pos.rows(), w = c.width, nb = c.encoderBlocks;
+  const Index N = pos.rows(), w = c.width, nb = c.encoderBlocks, S = counts.empty() ? 1 : Index(counts.size());
   EncoderRun<T> run;
-  for (Index k = 0; k < (keepAll ? nb + 1 : 1); ++k) run.X.push_back(&ar.mat("enc.X" + std::to_string(k), N + 1, w));
+  if (S > 1) {
+    SetLayout& sl = run.sets.emplace();
+    sl.size = counts;
+    sl.of.reserve(size_t(N + S));
+    for (Index k = 0; k < S; ++k) sl.of.push_back(int32_t(k));
+    for (Index k = 0; k < S; ++k) sl.of.insert(sl.of.end(), size_t(counts[size_t(k)]), int32_t(k));
+    if (Index(sl.of.size()) != N + S) throw ShapeError("encode: the set sizes do not add up to the point count");
+  }
+  const Segments segs = S > 1 ? run.sets->segments() : Segments{};
+  for (Index k = 0; k < (keepAll ? nb + 1 : 1); ++k) run.X.push_back(&ar.mat("enc.X" + std::to_string(k), N + S, w));
   Mat<T>& X0 = *run.X[0];
-  X0.row(0) = vecOf(P, L.encQuery, w);
+  for (Index k = 0; k < S; ++k) X0.row(k) = vecOf(P, L.encQuery, w);
   TilePlan ep(N, opt.chunk);
   forTiles(ep, [&](Index, Index b, Index e) {
     const Index n = e - b;
     Work<T>& W = ar.pool.get(ep.chunk);
     encoderEmbedTile(P, L, pos, off, b, n, W);
-    auto out = X0.middleRows(b + 1, n);
+    auto out = X0.middleRows(b + S, n);
     ops::linearForward<T>(W.cat.topRows(n), weightOf(P, L.encMerge), biasOf(P, L.encMerge), out);
   });
-  TilePlan plan(N + 1, opt.chunk);
+  TilePlan plan(N + S, opt.chunk);
   Modulation<T> none;
   for (Index bi = 0; bi < nb; ++bi) {
-    Block<T> blk(P, L.encBlocks[size_t(bi)], c);
+    Block<T> blk(P, L.encBlocks[size_t(bi)], c, &segs);
     const Mat<T>& Xin = keepAll ? *run.X[size_t(bi)] : *run.X[0];
-    run.att.push_back(blk.attention(Xin, none, plan, ar));
-    // Only the query token is read after the last block.
-    const Index active = bi + 1 == nb ? 1 : N + 1;
+    run.att.push_back(blk.attentionSets(Xin, none, plan, ar));
+    // Only the query tokens are read after the last block.
+    const Index active = bi + 1 == nb ? S : N + S;
     if (keepAll) {
-      blk.apply(Xin, none, run.att.back(), plan, active, *run.X[size_t(bi) + 1], ar);
+      blk.apply(Xin, none, run.att.back().data(), plan, active, *run.X[size_t(bi) + 1], ar);
     } else {
-      blk.apply(*run.X[0], none, run.att.back(), plan, active, *run.X[0], ar);
+      blk.apply(*run.X[0], none, run.att.back().data(), plan, active, *run.X[0], ar);
     }
   }
-  const RowVec<T> q = run.X.back()->row(0);
-  const T mean = q.sum() / T(w);
-  const T var = (q.array() - mean).square().sum() / T(w);
-  run.rstd = T(1) / std::sqrt(var + T(c.layerNormEps));
-  run.xhat = (q.array() - mean) * run.rstd;
-  RowVec<T> y = run.xhat.cwiseProduct(vecOf(P, L.encNorm.weight, w)) + vecOf(P, L.encNorm.bias, w);
-  run.code = y * weightOf(P, L.encCode).transpose() + biasOf(P, L.encCode);
+  run.xhat.resize(S, w);
+  run.code.resize(S, c.codeSize);
+  for (Index k = 0; k < S; ++k) {
+    const RowVec<T> q = run.X.back()->row(k);
+    const T mean = q.sum() / T(w);
+    const T var = (q.array() - mean).square().sum() / T(w);
+    run.rstd.push_back(T(1) / std::sqrt(var + T(c.layerNormEps)));
+    const RowVec<T> xhat = (q.array() - mean) * run.rstd.back();
+    run.xhat.row(k) = xhat;
+    RowVec<T> y = xhat.cwiseProduct(vecOf(P, L.encNorm.weight, w)) + vecOf(P, L.encNorm.bias, w);
+    run.code.row(k) = y * weightOf(P, L.encCode).transpose() + biasOf(P, L.encCode);
+  }
   return run;
 }
 
+/// Backward of encoderForward given dcode (S x C, one row per set).
 template <class T>
 void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const EncoderRun<T>& run,
-                     const RowVec<T>& dcode, T* grad, const ChunkOptions& opt, Arena<T>& ar) {
+                     const Mat<T>& dcode, T* grad, const ChunkOptions& opt, Arena<T>& ar) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
-  const Index N = pos.rows(), w = c.width, nb = c.encoderBlocks;
+  const Index N = pos.rows(), w = c.width, nb = c.encoderBlocks, S = run.xhat.rows();
   GradView<T> G{grad, 0};
-  RowVec<T> y = run.xhat.cwiseProduct(vecOf(P, L.encNorm.weight, w)) + vecOf(P, L.encNorm.bias, w);
-  G.W(L.encCode).noalias() += dcode.transpose() * y;
-  G.b(L.encCode) += dcode;
-  RowVec<T> dy = dcode * weightOf(P, L.encCode);
-  G.v(L.encNorm.weight, w) += dy.cwiseProduct(run.xhat);
-  G.v(L.encNorm.bias, w) += dy;
-  RowVec<T> g = dy.cwiseProduct(vecOf(P, L.encNorm.weight, w));
-  const T mg = g.sum() / T(w), mgx = g.dot(run.xhat) / T(w);
-  Mat<T>& dX = ar.mat("dX", N + 1, w);
-  dX.topRows(N + 1).setZero();
-  dX.row(0) = (g.array() - mg - run.xhat.array() * mgx) * run.rstd;
-  TilePlan plan(N + 1, opt.chunk);
-  Mat<T>& dXres = ar.mat("dXres", N + 1, w);
-  Mat<T>& dV = ar.mat("dV", N + 1, w);
+  Mat<T>& dX = ar.mat("dX", N + S, w);
+  dX.topRows(N + S).setZero();
+  for (Index k = 0; k < S; ++k) {
+    const RowVec<T> xhat = run.xhat.row(k), dk = dcode.row(k);
+    RowVec<T> y = xhat.cwiseProduct(vecOf(P, L.encNorm.weight, w)) + vecOf(P, L.encNorm.bias, w);
+    G.W(L.encCode).noalias() += dk.transpose() * y;
+    G.b(L.encCode) += dk;
+    RowVec<T> dy = dk * weightOf(P, L.encCode);
+    G.v(L.encNorm.weight, w) += dy.cwiseProduct(xhat);
+    G.v(L.encNorm.bias, w) += dy;
+    RowVec<T> g = dy.cwiseProduct(vecOf(P, L.encNorm.weight, w));
+    const T mg = g.sum() / T(w), mgx = g.dot(xhat) / T(w);
+    dX.row(k) = (g.array() - mg - xhat.array() * mgx) * run.rstd[size_t(k)];
+  }
+  const Segments segs = run.sets ? run.sets->segments() : Segments{};
+  TilePlan plan(N + S, opt.chunk);
+  Mat<T>& dXres = ar.mat("dXres", N + S, w);
+  Mat<T>& dV = ar.mat("dV", N + S, w);
   Modulation<T> none;
   for (Index bi = nb - 1; bi >= 0; --bi) {
     const BlockSlot& s = L.encBlocks[size_t(bi)];
-    Block<T> blk(P, s, c);
-    const Index active = bi + 1 == nb ? 1 : N + 1;
-    blk.backward(*run.X[size_t(bi)], none, run.att[size_t(bi)], plan, active, dX, grad + s.begin, nullptr, dXres, dV,
-                 ar);
+    Block<T> blk(P, s, c, &segs);
+    const Index active = bi + 1 == nb ? S : N + S;
+    blk.backward(*run.X[size_t(bi)], none, run.att[size_t(bi)].data(), plan, active, dX, grad + s.begin, nullptr,
+                 dXres, dV, ar);
   }
-  G.v(L.encQuery, w) += dX.row(0);
+  for (Index k = 0; k < S; ++k) G.v(L.encQuery, w) += dX.row(k);
   TilePlan ep(N, opt.chunk);
   // The embedding's parameters precede the blocks in the layout: accumulate per slab over that prefix only.
   const Index prefix = L.encQuery;
@@ -578,7 +713,7 @@ void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T
     Work<T>& W = ar.pool.get(ep.chunk);
     GradView<T> SG{slabGrad + slab * prefix, 0};
     encoderEmbedTile(P, L, pos, off, b, n, W);
-    auto dm = dX.middleRows(b + 1, n);
+    auto dm = dX.middleRows(b + S, n);
     ops::linearBackwardParams<T>(W.cat.topRows(n), dm, SG.W(L.encMerge), SG.b(L.encMerge));
     auto dcat = W.dcat.topRows(n);
     ops::linearBackwardInput<T>(dm, weightOf(P, L.encMerge), dcat);
@@ -589,8 +724,7 @@ void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T
     for (int k = 0; k < 3; ++k) W.in3.col(k).head(n) = (pos.col(k).segment(b, n).array() - T(c.positionCenter[k])) * s;
     mlp4Backward(P, L.encPosition, W.in3.topRows(n), n, W.ma, W.mh, dcat.leftCols(w), SG, W.e1, nullptr);
   });
-  for (Index sl = 0; sl < ep.slabs; ++sl)
-    for (Index i = 0; i < prefix; ++i) grad[i] += slabGrad[sl * prefix + i];
+  reduceSlabs(grad, slabGrad, ep.slabs, prefix, SlabOrder::InTurn);
 }
 
 // ------------------------------------------------------------------ decoder
@@ -667,7 +801,7 @@ Mat<T> decodeWithAttention(const Parameters<T>& params, const DecoderCodes<T>& c
     tileX.topRows(n) = W.e1.topRows(n);
     for (size_t j = 0; j < att.size(); ++j) {
       Block<T> blk(P, L.decBlocks[j], c);
-      blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, j), att[j], W);
+      blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, j), &att[j], W);
       tileX.topRows(n) = W.out.topRows(n);
     }
     decoderHeadTile(P, L, tileX, 0, n, W);
@@ -699,13 +833,13 @@ std::vector<XcaAttention<T>> attentionRecompute(const Parameters<T>& params, con
       tileX.topRows(n) = W.e1.topRows(n);
       for (Index j = 0; j < k; ++j) {
         Block<T> blk(P, L.decBlocks[size_t(j)], c);
-        blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, size_t(j)), att[size_t(j)], W);
+        blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, size_t(j)), &att[size_t(j)], W);
         tileX.topRows(n) = W.out.topRows(n);
       }
       Block<T>(P, L.decBlocks[size_t(k)], c).statsTile(tileX, 0, b, n, modulationOf(st, codes, size_t(k)), W, sums,
                                                        slab);
     });
-    att.push_back(sums.attention<T>(Block<T>(P, L.decBlocks[size_t(k)], c).temperature()));
+    att.push_back(std::move(sums.attention<T>(Block<T>(P, L.decBlocks[size_t(k)], c).temperature())[0]));
   }
   return att;
 }
@@ -743,7 +877,7 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, c
       attentions->push_back(att);
       if (bi + 1 == L.decBlocks.size()) return out;  // the context needs no last apply or head
     }
-    blk.apply(X, mod, att, plan, N, X, ar);
+    blk.apply(X, mod, &att, plan, N, X, ar);
   }
   forTiles(plan, [&](Index, Index b, Index e) {
     Work<T>& W = ar.pool.get(plan.chunk);
@@ -755,9 +889,12 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, c
 
 /// Decoder forward, loss, and (when asked) backward.
 template <class T>
+/// With `sets` (several point sets decoded at once, codes.tokenCode the set of
+/// each point): attention per set, and the sum over the sets of each one's loss.
 T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos, const Mat<T>& target,
                T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, Arena<T>& ar,
-               DecoderLoss kind = DecoderLoss::MeanSquared, Mat<T>* outputGrad = nullptr) {
+               DecoderLoss kind = DecoderLoss::MeanSquared, Mat<T>* outputGrad = nullptr,
+               const SetLayout* sets = nullptr) {
   checkDecodeInput(params, codes, pos);
   if (target.rows() != pos.rows() || target.cols() != 3)
     throw ShapeError("decoder loss: target offsets must be " + std::to_string(pos.rows()) + " x 3 (got " +
@@ -771,20 +908,22 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   if (outputGrad) outputGrad->resize(N, 3);
   const DecoderStyle<T> st = decoderStyle(params, codes);
   TilePlan plan(N, opt.chunk);
+  const Segments segs = sets ? sets->segments() : Segments{};
+  const Index S = segs.count;
   std::vector<Mat<T>*> Xp;
   for (Index k = 0; k <= nb; ++k) Xp.push_back(&ar.mat("dec.X" + std::to_string(k), N, w));
   auto X = [&](size_t k) -> Mat<T>& { return *Xp[k]; };
-  std::vector<XcaAttention<T>> att;
+  std::vector<std::vector<XcaAttention<T>>> att;  // per block, per set
   forTiles(plan, [&](Index, Index b, Index e) {
     Work<T>& W = ar.pool.get(plan.chunk);
     decoderPositionTile(P, L, pos, b, e - b, W);
     X(0).middleRows(b, e - b) = W.e1.topRows(e - b);
   });
   for (size_t bi = 0; bi < size_t(nb); ++bi) {
-    Block<T> blk(P, L.decBlocks[bi], c);
+    Block<T> blk(P, L.decBlocks[bi], c, &segs);
     const Modulation<T> mod = modulationOf(st, codes, bi);
-    att.push_back(blk.attention(X(bi), mod, plan, ar));
-    blk.apply(X(bi), mod, att.back(), plan, N, X(bi + 1), ar);
+    att.push_back(blk.attentionSets(X(bi), mod, plan, ar));
+    blk.apply(X(bi), mod, att.back().data(), plan, N, X(bi + 1), ar);
   }
   const bool wantParams = paramGrad != nullptr;  // false: code gradients only (fitting)
   std::vector<T> ownGrad;
@@ -794,7 +933,7 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   }
   // Head, loss and head backward, per tile.
   const Index headBegin = L.decNorm.weight, headEnd = L.size();
-  std::vector<double> slabLoss(size_t(plan.slabs), 0.0);
+  std::vector<double> slabLoss(size_t(plan.slabs * S), 0.0);  // [slab * S + set]
   const Index headSize = headEnd - headBegin;
   T* slabGrad = backward ? ar.zeros("head.grad", size_t(plan.slabs * headSize)) : nullptr;
   Mat<T>& dX = ar.mat("dX", backward ? N : 0, w);
@@ -806,18 +945,24 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     decoderHeadTile(P, L, X(size_t(nb)), b, n, W);
     auto r = W.dhead.topRows(n);
     r = W.head.topRows(n) - target.middleRows(b, n) * invScale;
-    if (distance) {
-      for (Index i = 0; i < n; ++i) {
-        const T d = std::sqrt(r.row(i).squaredNorm() + T(1e-12));
-        slabLoss[size_t(slab)] += double(d);
-        if (backward) r.row(i) *= seed / d;  // d|r|/dr = r / |r|
+    segs.runs(b, e, [&](Index rb, Index re, int32_t set) {
+      auto rr = r.middleRows(rb - b, re - rb);
+      double& acc = slabLoss[size_t(slab * S + set)];
+      // a set's loss is the mean over its own points
+      const T sd = sets ? (distance ? weight / T(sets->size[size_t(set)]) : T(2) * weight / T(3 * sets->size[size_t(set)]))
+                        : seed;
+      if (distance) {
+        for (Index i = 0; i < rr.rows(); ++i) {
+          const T d = std::sqrt(rr.row(i).squaredNorm() + T(1e-12));
+          acc += double(d);
+          if (backward) rr.row(i) *= sd / d;  // d|r|/dr = r / |r|
+        }
+      } else {
+        acc += double(rr.squaredNorm());
+        if (backward) rr *= sd;
       }
-      if (!backward) return;
-    } else {
-      slabLoss[size_t(slab)] += double(r.squaredNorm());
-      if (!backward) return;
-      r *= seed;
-    }
+    });
+    if (!backward) return;
     if (outputGrad) outputGrad->middleRows(b, n) = r * invScale;  // the head's output is offset / offset_scale
     GradView<T> G{slabGrad + slab * headSize, headBegin};
     auto dy = W.dy.topRows(n);
@@ -829,20 +974,27 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     dX.middleRows(b, n) = dy;
   });
   double loss = 0;
-  for (double l : slabLoss) loss += l;
-  loss /= distance ? double(N) : double(3 * N);
+  if (!sets) {
+    for (double l : slabLoss) loss += l;
+    loss /= distance ? double(N) : double(3 * N);
+  } else {
+    for (Index set = 0; set < S; ++set) {
+      double l = 0;
+      for (Index sl = 0; sl < plan.slabs; ++sl) l += slabLoss[size_t(sl * S + set)];
+      loss += l / (distance ? double(sets->size[size_t(set)]) : double(3 * sets->size[size_t(set)]));
+    }
+  }
   if (!backward) return T(loss);
-  for (Index s = 0; s < plan.slabs; ++s)
-    for (Index i = 0; i < headSize; ++i) paramGrad[headBegin + i] += slabGrad[s * headSize + i];
+  reduceSlabs(paramGrad + headBegin, slabGrad, plan.slabs, headSize, SlabOrder::InTurn);
   // Blocks, last to first.
   Mat<T>& dXres = ar.mat("dXres", N, w);
   Mat<T>& dV = ar.mat("dV", N, w);
   std::vector<Mat<T>> dmod(static_cast<size_t>(nb));
   for (Index bi = nb - 1; bi >= 0; --bi) {
     const BlockSlot& s = L.decBlocks[size_t(bi)];
-    Block<T> blk(P, s, c);
+    Block<T> blk(P, s, c, &segs);
     dmod[size_t(bi)] = Mat<T>::Zero(st.mod[size_t(bi)].rows(), w);
-    blk.backward(X(size_t(bi)), modulationOf(st, codes, size_t(bi)), att[size_t(bi)], plan, N, dX, paramGrad + s.begin,
+    blk.backward(X(size_t(bi)), modulationOf(st, codes, size_t(bi)), att[size_t(bi)].data(), plan, N, dX, paramGrad + s.begin,
                  &dmod[size_t(bi)], dXres, dV, ar, wantParams);
   }
   // Position MLP (its gradient only feeds its own parameters).
@@ -857,8 +1009,7 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
       GradView<T> G{pg + slab * pSize, pBegin};
       mlp4Backward(P, L.decPosition, W.in3.topRows(n), n, W.ma, W.mh, dX.middleRows(b, n), G, W.e2, nullptr);
     });
-    for (Index s = 0; s < plan.slabs; ++s)
-      for (Index i = 0; i < pSize; ++i) paramGrad[pBegin + i] += pg[s * pSize + i];
+    reduceSlabs(paramGrad + pBegin, pg, plan.slabs, pSize, SlabOrder::InTurn);
   }
   // Style layers and the shared style MLP, down to the codes.
   GradView<T> G{paramGrad, 0};
@@ -952,7 +1103,7 @@ template <class T>
 RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
                  const ChunkOptions& options, Workspace<T>* workspace) {
   ArenaFor<T> a(params.config(), workspace);
-  return encoderForward(params, positions, offsets, options, false, *a.arena).code;
+  return encoderForward(params, positions, offsets, options, false, *a.arena).code.row(0);
 }
 
 template <class T>
@@ -1020,14 +1171,91 @@ T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Par
   ArenaFor<T> a(params.config(), workspace);
   Arena<T>& ar = *a.arena;
   const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
-  RowVec<T> code = run.code;
+  RowVec<T> code = run.code.row(0);
   if (L > 0) code.head(L) = *fixedHead;
   std::vector<Mat<T>> dcode;
   const T loss = decoderTrain(params, DecoderCodes<T>::global(code), sample.decoderPositions, sample.decoderOffsets,
                               grad.data(), &dcode, weight, options, ar, kind);
-  RowVec<T> dz = dcode[0].row(0);
-  if (L > 0) dz.head(L).setZero();
+  Mat<T> dz = dcode[0].row(0);
+  if (L > 0) dz.leftCols(L).setZero();
   encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, dz, grad.data(), options, ar);
+  return loss;
+}
+
+template <class T>
+T batchLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& shapes, Parameters<T>& grad,
+                       T weight, const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss kind,
+                       const std::vector<RowVec<T>>* fixedHeads) {
+  const Index S = Index(shapes.size()), C = params.config().codeSize;
+  if (S < 1) throw ShapeError("batchLossAndGradient: no shapes");
+  if (grad.values.size() != params.values.size()) throw ShapeError("batchLossAndGradient: gradient buffer size mismatch");
+  if (fixedHeads && Index(fixedHeads->size()) != S)
+    throw ShapeError("batchLossAndGradient: " + std::to_string(fixedHeads->size()) + " fixed code heads for " +
+                     std::to_string(S) + " shapes");
+  bool decoderOnly = fixedHeads != nullptr;
+  if (fixedHeads)
+    for (const RowVec<T>& h : *fixedHeads) {
+      if (h.size() > C)
+        throw ShapeError("batchLossAndGradient: a fixed code head of " + std::to_string(h.size()) +
+                         " entries for a code of " + std::to_string(C));
+      decoderOnly = decoderOnly && h.size() == C;
+    }
+  Index ne = 0, nd = 0;
+  for (const ShapeSample<T>& sh : shapes) {
+    if (!decoderOnly) checkSet(sh.encoderPositions, sh.encoderOffsets, "batchLossAndGradient (encoder)");
+    checkSet(sh.decoderPositions, sh.decoderOffsets, "batchLossAndGradient (decoder)");
+    ne += sh.encoderPositions.rows();
+    nd += sh.decoderPositions.rows();
+  }
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  // the shapes' points, concatenated
+  SetLayout dec;
+  Mat<T> dpos(nd, 3), dtarget(nd, 3), epos(decoderOnly ? 0 : ne, 3), eoff(decoderOnly ? 0 : ne, 3);
+  std::vector<Index> encCounts;
+  for (Index s = 0, rd = 0, re = 0; s < S; ++s) {
+    const ShapeSample<T>& sh = shapes[size_t(s)];
+    const Index n = sh.decoderPositions.rows();
+    dpos.middleRows(rd, n) = sh.decoderPositions;
+    dtarget.middleRows(rd, n) = sh.decoderOffsets;
+    dec.size.push_back(n);
+    dec.of.insert(dec.of.end(), size_t(n), int32_t(s));
+    rd += n;
+    if (!decoderOnly) {
+      const Index m = sh.encoderPositions.rows();
+      epos.middleRows(re, m) = sh.encoderPositions;
+      eoff.middleRows(re, m) = sh.encoderOffsets;
+      encCounts.push_back(m);
+      re += m;
+    }
+  }
+  ChunkOptions eo = options, dopt = options;
+  eo.chunk = batchChunk(ne + S, options.chunk);
+  dopt.chunk = batchChunk(nd, options.chunk);
+  DecoderCodes<T> codes;
+  std::optional<EncoderRun<T>> run;
+  if (decoderOnly) {
+    codes.tables.emplace_back(S, C);
+    for (Index s = 0; s < S; ++s) codes.tables[0].row(s) = (*fixedHeads)[size_t(s)];
+  } else {
+    run.emplace(encoderForward(params, epos, eoff, eo, true, ar, encCounts));
+    codes.tables.push_back(run->code);
+    if (fixedHeads)
+      for (Index s = 0; s < S; ++s) {
+        const RowVec<T>& h = (*fixedHeads)[size_t(s)];
+        codes.tables[0].row(s).head(h.size()) = h;
+      }
+  }
+  codes.tokenCode = dec.of;
+  std::vector<Mat<T>> dcode;
+  const T loss = decoderTrain(params, codes, dpos, dtarget, grad.data(), &dcode, weight, dopt, ar, kind,
+                              static_cast<Mat<T>*>(nullptr),
+                              S > 1 ? &dec : nullptr);
+  if (run) {
+    if (fixedHeads)
+      for (Index s = 0; s < S; ++s) dcode[0].row(s).head((*fixedHeads)[size_t(s)].size()).setZero();
+    encoderBackward(params, epos, eoff, *run, dcode[0], grad.data(), eo, ar);
+  }
   return loss;
 }
 
@@ -1053,7 +1281,7 @@ void encoderGradient(const Parameters<T>& params, const Mat<T>& positions, const
                      std::to_string(params.config().codeSize));
   ArenaFor<T> a(params.config(), workspace);
   const EncoderRun<T> run = encoderForward(params, positions, offsets, options, true, *a.arena);
-  encoderBackward(params, positions, offsets, run, RowVec<T>(weight * dCode), grad.data(), options, *a.arena);
+  encoderBackward(params, positions, offsets, run, Mat<T>(weight * dCode), grad.data(), options, *a.arena);
 }
 
 namespace {
@@ -1227,10 +1455,10 @@ TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample
   out.reconstruction = decoderTrain(params, DecoderCodes<T>::global(tableCode), sample.decoderPositions,
                                     sample.decoderOffsets, grad.data(), &dcode, weight, options, ar, kind);
   tableGrad += dcode[0].row(0);
-  const RowVec<T> miss = run.code - tableCode;
+  const RowVec<T> miss = run.code.row(0) - tableCode;
   out.encoder = encoderWeight * miss.squaredNorm() / T(C);
   encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run,
-                  RowVec<T>((weight * T(2) * encoderWeight / T(C)) * miss), grad.data(), options, ar);
+                  Mat<T>((weight * T(2) * encoderWeight / T(C)) * miss), grad.data(), options, ar);
   return out;
 }
 
@@ -1248,6 +1476,8 @@ TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample
                             const ChunkOptions&, Workspace<T>*);                                                     \
   template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T, const ChunkOptions&, \
                                 Workspace<T>*, DecoderLoss, const RowVec<T>*);                                       \
+  template T batchLossAndGradient<T>(const Parameters<T>&, const std::vector<ShapeSample<T>>&, Parameters<T>&, T,   \
+                                      const ChunkOptions&, Workspace<T>*, DecoderLoss, const std::vector<RowVec<T>>*); \
   template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \
                                        Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*,   \
                                        DecoderLoss, Mat<T>*);                                                        \

@@ -267,6 +267,119 @@ TEST(Network, PointsDecodedAgainstAContextGetTheirOffsetInThatSet) {
   EXPECT_THROW(decoderContext(p, codes, MatD(0, 3)), ShapeError);
 }
 
+// ---------------------------------------------------------------- batches
+std::vector<ShapeSample<double>> randomBatch(uint64_t seed) {
+  // sets of different sizes, so that tiles hold several sets and cut through some
+  return {randomSample(5, 7, seed), randomSample(9, 4, seed + 10), randomSample(17, 12, seed + 20),
+          randomSample(1, 1, seed + 30)};
+}
+
+TEST(Batch, EqualsTheSumOfItsShapesLosses) {
+  const Parameters<double> p = randomParameters(tinyConfig(), 21);
+  const std::vector<ShapeSample<double>> shapes = randomBatch(400);
+  const Index C = p.config().codeSize;
+  std::vector<RowVec<double>> partial, whole;
+  for (size_t s = 0; s < shapes.size(); ++s) {
+    partial.push_back(randomMat(1, 3, 500 + s));
+    whole.push_back(randomMat(1, C, 600 + s));
+  }
+  for (Index chunk : {3, 8, 256})
+    for (DecoderLoss kind : {DecoderLoss::MeanSquared, DecoderLoss::MeanDistance})
+      for (const std::vector<RowVec<double>>* heads :
+           std::vector<const std::vector<RowVec<double>>*>{nullptr, &partial, &whole}) {
+        ChunkOptions o;
+        o.chunk = chunk;
+        Parameters<double> gb(p.layout), gs(p.layout);
+        const double lb = batchLossAndGradient<double>(p, shapes, gb, 0.25, o, nullptr, kind, heads);
+        double ls = 0;
+        for (size_t s = 0; s < shapes.size(); ++s) {
+          if (heads && (*heads)[s].size() == C) {  // the code is the head: the decoder alone
+            ls += decoderLossAndGradient<double>(p, DecoderCodes<double>::global((*heads)[s]), shapes[s].decoderPositions,
+                                         shapes[s].decoderOffsets, &gs, static_cast<std::vector<MatD>*>(nullptr),
+                                         0.25, o, nullptr, kind);
+          } else {
+            ls += lossAndGradient<double>(p, shapes[s], gs, 0.25, o, nullptr, kind, heads ? &(*heads)[s] : nullptr);
+          }
+        }
+        const std::string what = "chunk " + std::to_string(chunk) + (kind == DecoderLoss::MeanDistance ? " distance" : "") +
+                                 (heads == &partial ? " partial heads" : heads == &whole ? " whole heads" : "");
+        EXPECT_NEAR(lb, ls, 1e-12 * std::abs(ls)) << what;
+        EXPECT_LT(relativeError(gb.values.data(), gs.values.data(), gs.values.size()), 1e-11) << what;
+        if (heads == &whole) {  // the encoder is not run: its gradient is exactly zero
+          for (Index i = 0; i < p.layout->decPosition[0].weight; ++i) ASSERT_EQ(gb.values[size_t(i)], 0.0) << what;
+        }
+      }
+}
+
+TEST(Batch, GradientMatchesFiniteDifferences) {
+  const Parameters<double> p = randomParameters(tinyConfig(), 22);
+  const std::vector<ShapeSample<double>> shapes = randomBatch(700);
+  ChunkOptions o;
+  o.chunk = 8;
+  Parameters<double> g(p.layout);
+  batchLossAndGradient<double>(p, shapes, g, 1.0, o);
+  Parameters<double> q = p;
+  auto f = [&] {
+    Parameters<double> scratch(q.layout);
+    return batchLossAndGradient<double>(q, shapes, scratch, 0.0, o);
+  };
+  for (const TensorSlot& t : p.layout->tensors()) {
+    const std::vector<size_t> at = checkedEntries(size_t(t.offset), size_t(t.offset + t.size()));
+    const std::vector<double> num = numericGradientAt(f, q.values.data(), at, 1e-5);
+    const std::vector<double> ana = gather(g.values.data(), at);
+    EXPECT_LT(relativeError(ana.data(), num.data(), at.size(), 1e-9), 1e-6) << t.name;
+  }
+}
+
+TEST(Batch, FloatAgreesWithSumAndThreadCountDoesNotMatter) {
+  const Parameters<float> p = randomParameters(tinyConfig(), 23).cast<float>();
+  std::vector<ShapeSample<float>> shapes;
+  for (uint64_t s = 0; s < 6; ++s) shapes.push_back(castSample<float>(randomSample(40 + Index(s) * 7, 90 - Index(s) * 5, 800 + 10 * s)));
+  auto run = [&](int threads) {
+    tbb::task_arena arena(threads);
+    Parameters<float> g(p.layout);
+    float loss = 0;
+    arena.execute([&] { loss = batchLossAndGradient<float>(p, shapes, g, 1.0f); });
+    g.values.push_back(loss);
+    return g.values;
+  };
+  const auto a = run(1), b = run(2);
+  ASSERT_EQ(a, b);  // fixed tiles and slabs: bit-identical
+  Parameters<float> gs(p.layout);
+  float ls = 0;
+  for (const ShapeSample<float>& s : shapes) ls += lossAndGradient(p, s, gs, 1.0f);
+  EXPECT_NEAR(a.back(), ls, 1e-5f * ls);
+  const std::vector<double> ad(a.begin(), a.end() - 1), sd(gs.values.begin(), gs.values.end());
+  EXPECT_LT(relativeError(ad.data(), sd.data(), sd.size()), 1e-5);
+}
+
+TEST(Batch, RejectsBadBatches) {
+  const Parameters<double> p = randomParameters(tinyConfig(), 24);
+  Parameters<double> g(p.layout);
+  EXPECT_THROW(batchLossAndGradient<double>(p, {}, g, 1.0), ShapeError);
+  std::vector<ShapeSample<double>> shapes = randomBatch(900);
+  const std::vector<RowVec<double>> heads(2, RowVec<double>::Zero(3));
+  EXPECT_THROW(batchLossAndGradient<double>(p, shapes, g, 1.0, {}, nullptr, DecoderLoss::MeanSquared, &heads),
+               ShapeError);
+  shapes[1].decoderOffsets = MatD::Zero(3, 3);
+  EXPECT_THROW(batchLossAndGradient<double>(p, shapes, g, 1.0), ShapeError);
+  shapes[1].decoderOffsets = MatD::Zero(0, 3);
+  shapes[1].decoderPositions = MatD::Zero(0, 3);
+  EXPECT_THROW(batchLossAndGradient<double>(p, shapes, g, 1.0), ShapeError);
+}
+
+TEST(Batch, ChunkSpreadsSmallBatchesOverEqualTiles) {
+  EXPECT_EQ(batchChunk(1040, 256), 144);  // 5 tiles of 256 would be uneven: 8 tiles (7 x 144 + 32)
+  EXPECT_EQ(batchChunk(1024, 256), 256);
+  EXPECT_EQ(batchChunk(16, 256), 16);  // tiles of 16 rows: one used
+  EXPECT_EQ(batchChunk(20000, 256), 256);
+  for (Index n : {1, 5, 100, 1040, 3024, 20000}) {
+    const Index c = batchChunk(n, 256);
+    EXPECT_EQ(c % 16, 0) << n;
+    EXPECT_LE((n + c - 1) / c, std::max<Index>(4, (n + 255) / 256 + 3)) << n;
+  }
+}
+
 TEST(Network, RejectsMismatchedShapes) {
   const Parameters<double> p = randomParameters(tinyConfig(), 13);
   EXPECT_THROW(encode(p, randomMat(5, 3, 1), randomMat(4, 3, 2)), ShapeError);
