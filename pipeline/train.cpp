@@ -643,10 +643,12 @@ void Trainer::setUp() {
   const double decoderPoints = double(o_.decoderPoints) * (o_.expressionDelta > 0 ? double(kScansPerSubject) : 1.0);
   const double perBatch = double(o_.batch) * (double(o_.encoderSamples) + decoderPoints) * 6 * 4 +
                           (o_.varySampling ? double(maxRows) * 12 * (o_.augmentBlend > 0 ? 2 : 1) : 0.0);
-  // per gradient group of a step: its engine workspace and its gradient buffer
-  const double groups = double(std::min(size_t(std::max(o_.batch, 1L)), kGradientGroups));
+  // per gradient group of a step: its engine workspace and its gradient buffer; a batched
+  // step (plain and linear-basis training) is one group holding every scan's tokens
+  const bool batched = !o_.disentangle && !o_.codeTable;
+  const double groups = batched ? 1.0 : double(std::min(size_t(std::max(o_.batch, 1L)), kGradientGroups));
   const double engine = (double(o_.encoderSamples) + decoderPoints) * double(c.width) * 4 *
-                        double(c.encoderBlocks + c.decoderBlocks);
+                        double(c.encoderBlocks + c.decoderBlocks) * (batched ? double(std::max(o_.batch, 1L)) : 1.0);
   double fixed = groups * (engine + 4.0 * double(model_.params.values.size())) +
                  4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
@@ -1253,24 +1255,34 @@ Report Trainer::trainStep(Batch&& b) {
     r.skipped = true;  // in flight when the run was told to stop: not trained
     return r;
   }
-  // The step's units (scans; subjects when disentangled) in kGradientGroups
-  // contiguous groups, each accumulated serially in its own gradient buffer
-  // and workspace, the groups in parallel (a step's scans are mostly too small
-  // for the engine's tiles to spread), then summed in group order: the same
-  // arithmetic whatever the thread count.
+  // Plain and linear-basis steps are one batched engine call. The disentangled
+  // and code-table losses take the step's units (scans; subjects when
+  // disentangled) in kGradientGroups contiguous groups, each accumulated
+  // serially in its own gradient buffer and workspace, the groups in parallel,
+  // then summed in group order. Either way the arithmetic is the same whatever
+  // the thread count.
   const float w = 1.0f / float(b.shapes.size());
   std::vector<size_t> unitFirst{0};  // unit u: shapes [unitFirst[u], unitFirst[u + 1])
   if (o_.disentangle)
     for (const size_t n : b.groups) unitFirst.push_back(unitFirst.back() + n);
   else
     for (size_t i = 0; i < b.shapes.size(); ++i) unitFirst.push_back(i + 1);
-  const size_t units = unitFirst.size() - 1, groups = std::min(units, kGradientGroups);
+  const size_t units = unitFirst.size() - 1;
+  // per-token layers over every scan's tokens at once, attention per scan
+  const bool batched = !o_.disentangle && !o_.codeTable;
+  const size_t groups = batched ? 1 : std::min(units, kGradientGroups);
   while (groupGrad_.size() < groups) groupGrad_.emplace_back(model_.params.layout);
   while (groupWs_.size() < groups) groupWs_.emplace_back();
   std::vector<double> groupLoss(groups, 0.0);
   const Index tc = o_.codeTable ? table_.cols() : 0;
   Mat<float> unitTableGrad = Mat<float>::Zero(o_.codeTable ? Index(units) : 0, tc);  // per unit: d/d(its table row)
-  tbb::parallel_for(size_t(0), groups, [&](size_t g) {
+  if (batched) {
+    Parameters<float>& grad = groupGrad_[0];
+    std::fill(grad.values.begin(), grad.values.end(), 0.0f);
+    groupLoss[0] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk_, &groupWs_[0], lossKind_,
+                                               linRows_ ? &b.linear : nullptr)) *
+                   double(w);
+  } else tbb::parallel_for(size_t(0), groups, [&](size_t g) {
     Parameters<float>& grad = groupGrad_[g];
     std::fill(grad.values.begin(), grad.values.end(), 0.0f);
     for (size_t u = g * units / groups; u < (g + 1) * units / groups; ++u) {
@@ -1288,25 +1300,13 @@ Report Trainer::trainStep(Batch&& b) {
             o_.codeTable ? &identityGrad : nullptr, b.sharedPoints[u] ? float(o_.expressionDelta) : 0.0f);
         groupLoss[g] += double(l.reconstruction) * w;  // reported like plain training's loss
         if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
-      } else if (o_.codeTable) {  // the decoder on the scan's table code, the encoder estimating it
+      } else {  // code table: the decoder on the scan's table code, the encoder estimating it
         const RowVec<float> code = table_.row(tableRow_[b.scans[first]]);
         RowVec<float> codeGrad = RowVec<float>::Zero(tc);
         const TableLoss<float> l = tableLossAndGradient(model_.params, b.shapes[first], code, grad, codeGrad, w,
                                                         kTableEncoderWeight, chunk_, &groupWs_[g], lossKind_);
         groupLoss[g] += double(l.reconstruction) * w;
         unitTableGrad.row(Index(u)) = codeGrad;
-      } else if (linRows_ && model_.config().linearCodeSize == model_.config().codeSize) {
-        // the code is the linear coefficients: the decoder alone learns the residual
-        const ShapeSample<float>& sh = b.shapes[first];
-        const float l = decoderLossAndGradient(model_.params, DecoderCodes<float>::global(b.linear[first]),
-                                               sh.decoderPositions, sh.decoderOffsets, &grad,
-                                               static_cast<std::vector<Mat<float>>*>(nullptr), w, chunk_,
-                                               &groupWs_[g], lossKind_);
-        groupLoss[g] += double(l) * w;
-      } else {
-        const float l = lossAndGradient(model_.params, b.shapes[first], grad, w, chunk_, &groupWs_[g], lossKind_,
-                                        linRows_ ? &b.linear[first] : nullptr);
-        groupLoss[g] += double(l) * w;
       }
     }
   });
