@@ -8,6 +8,12 @@
 // recomputation inside the engine is not counted, so it is a rate of useful work.
 #include <benchmark/benchmark.h>
 #include <sys/resource.h>
+#include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
+
+#include <atomic>
+#include <chrono>
+#include <map>
 
 #include "model/adamw.h"
 #include "model/init.h"
@@ -28,6 +34,53 @@ Parameters<float> defaultModel() {
   return initializeParameters(std::make_shared<const ParameterLayout>(ModelConfig{}), 1);
 }
 
+/// The machine's limit for the engine's arithmetic: an in-cache GEMM of the
+/// engine's tile shape (256 x 64 tokens by a 64 -> 256 layer, Eigen, as the
+/// engine calls it), run by every thread on its own buffers at once. Measured
+/// once per process (0.5 s) and reported beside the other benchmarks.
+double ceilingGflops(int threads) {
+  static std::map<int, double> cache;
+  if (cache.count(threads)) return cache[threads];
+  const Index n = 256, in = 64, out = 256;
+  std::atomic<double> flops{0};
+  const auto t0 = std::chrono::steady_clock::now();
+  tbb::task_arena arena(threads);
+  arena.execute([&] {
+    tbb::parallel_for(0, threads, [&](int) {
+      Mat<float> X = Mat<float>::Random(n, in), W = Mat<float>::Random(out, in), Y(n, out);
+      long reps = 0;
+      while (std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 0.5) {
+        for (int k = 0; k < 50; ++k) Y.noalias() = X * W.transpose();
+        reps += 50;
+      }
+      benchmark::DoNotOptimize(Y.data());
+      double expected = flops.load();
+      while (!flops.compare_exchange_weak(expected, expected + 2.0 * double(n * in * out) * double(reps))) {
+      }
+    }, tbb::static_partitioner());
+  });
+  const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return cache[threads] = flops.load() / seconds * 1e-9;
+}
+
+/// Adds the ceiling (all threads) and the run's fraction of it to a benchmark
+/// that reports "GFLOP/s" as an iteration-invariant rate of `flops` per iteration.
+void reportCeiling(benchmark::State& state, double flops) {
+  const double ceiling = ceilingGflops(tbb::this_task_arena::max_concurrency());
+  state.counters["ceiling_GFLOP/s"] = ceiling;
+  state.counters["of_ceiling"] =
+      benchmark::Counter(flops * 1e-9 / ceiling, benchmark::Counter::kIsIterationInvariantRate);
+}
+
+void BM_GemmCeiling(benchmark::State& state) {
+  const int threads = int(state.range(0));
+  double g = 0;
+  for (auto _ : state) g = ceilingGflops(threads);
+  state.counters["GFLOP/s"] = g;
+  state.counters["threads"] = threads;
+}
+BENCHMARK(BM_GemmCeiling)->ArgNames({"threads"})->Arg(1)->Arg(2)->Iterations(1)->Unit(benchmark::kMillisecond);
+
 void BM_TrainStep(benchmark::State& state) {
   const Index n = state.range(0);
   Parameters<float> p = defaultModel();
@@ -45,10 +98,55 @@ void BM_TrainStep(benchmark::State& state) {
   }
   const double flops = 3 * (encoderForwardFlops(p.config(), n) + decoderForwardFlops(p.config(), n));
   state.counters["GFLOP/s"] = benchmark::Counter(flops * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
+  reportCeiling(state, flops);
   state.counters["encoder_tokens"] = double(n);
   state.counters["decoder_tokens"] = double(n);
 }
 BENCHMARK(BM_TrainStep)->ArgNames({"tokens", "chunk"})->Args({20000, 256})->Args({20000, 128})->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
+
+/// A training step of the README recipes' shape: S scans x (Ne + Nd) points,
+/// summed as the trainer does (fixed gradient groups, one workspace each).
+void BM_TrainSmall(benchmark::State& state) {
+  const size_t S = size_t(state.range(0));
+  const Index ne = state.range(1), nd = state.range(2);
+  Parameters<float> p = defaultModel();
+  std::vector<ShapeSample<float>> shapes;
+  for (size_t i = 0; i < S; ++i)
+    shapes.push_back({randomPoints(ne, 11 + 4 * i, 1.0), randomPoints(ne, 12 + 4 * i, 0.1),
+                      randomPoints(nd, 13 + 4 * i, 1.0), randomPoints(nd, 14 + 4 * i, 0.1)});
+  const size_t groups = std::min<size_t>(S, 8);
+  std::vector<Parameters<float>> gg;
+  std::vector<Workspace<float>> ws(groups);
+  for (size_t g = 0; g < groups; ++g) gg.emplace_back(p.layout);
+  Parameters<float> g(p.layout);
+  AdamW<float> opt(*p.layout);
+  const bool batched = state.range(3) == 1;
+  Workspace<float> bws;
+  for (auto _ : state) {
+    if (batched) {
+      std::fill(g.values.begin(), g.values.end(), 0.0f);
+      benchmark::DoNotOptimize(batchLossAndGradient(p, shapes, g, 1.0f / float(S), {}, &bws));
+      opt.step(p, g);
+      continue;
+    }
+    tbb::parallel_for(size_t(0), groups, [&](size_t k) {
+      std::fill(gg[k].values.begin(), gg[k].values.end(), 0.0f);
+      for (size_t u = k * S / groups; u < (k + 1) * S / groups; ++u)
+        lossAndGradient(p, shapes[u], gg[k], 1.0f / float(S), {}, &ws[k]);
+    });
+    for (size_t i = 0; i < g.values.size(); ++i) {
+      float s = gg[0].values[i];
+      for (size_t k = 1; k < groups; ++k) s += gg[k].values[i];
+      g.values[i] = s;
+    }
+    opt.step(p, g);
+  }
+  const double flops = 3 * double(S) * (encoderForwardFlops(p.config(), ne) + decoderForwardFlops(p.config(), nd));
+  state.counters["GFLOP/s"] = benchmark::Counter(flops * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
+  reportCeiling(state, flops);
+  state.counters["steps_per_s"] = benchmark::Counter(1.0, benchmark::Counter::kIsIterationInvariantRate);
+}
+BENCHMARK(BM_TrainSmall)->ArgNames({"scans", "enc", "dec", "batched"})->Args({16, 64, 64, 0})->Args({16, 64, 64, 1})->Args({16, 64, 128, 0})->Args({16, 64, 128, 1})->Args({24, 125, 375, 0})->Args({24, 125, 375, 1})->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
 
 void BM_Decode(benchmark::State& state) {
   const Index n = state.range(0);
@@ -62,6 +160,7 @@ void BM_Decode(benchmark::State& state) {
   state.counters["points_per_second"] = benchmark::Counter(double(n), benchmark::Counter::kIsIterationInvariantRate);
   state.counters["GFLOP/s"] =
       benchmark::Counter(decoderForwardFlops(p.config(), n) * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
+  reportCeiling(state, decoderForwardFlops(p.config(), n));
 }
 BENCHMARK(BM_Decode)
     ->ArgNames({"points", "chunk", "stored"})
@@ -80,6 +179,32 @@ void BM_Encode(benchmark::State& state) {
       benchmark::Counter(encoderForwardFlops(p.config(), n) * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
 }
 BENCHMARK(BM_Encode)->Arg(20000)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+/// One iteration of `fit` on an ICT-size face (11,248 points, full-set context):
+/// the decoder's forward pass and the gradient with respect to the code only
+/// (mean-distance loss), against a decode of the same points measured alongside.
+void BM_FitIteration(benchmark::State& state) {
+  const Index n = state.range(0);
+  const Parameters<float> p = defaultModel();
+  const Mat<float> pos = randomPoints(n, 15, 1.0), target = randomPoints(n, 16, 0.1);
+  const auto codes = DecoderCodes<float>::global(randomPoints(22, 17, 1.0).reshaped<Eigen::RowMajor>().head(64).transpose());
+  Workspace<float> ws;
+  std::vector<Mat<float>> cg;
+  auto decodeSeconds = [&] {
+    const auto t0 = std::chrono::steady_clock::now();
+    for (int k = 0; k < 5; ++k) benchmark::DoNotOptimize(decode(p, codes, pos, {}, &ws).data());
+    return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / 5;
+  };
+  decodeSeconds();  // warm the workspace
+  const double dec = decodeSeconds();
+  for (auto _ : state)
+    benchmark::DoNotOptimize(decoderLossAndGradient<float>(p, codes, pos, target, nullptr, &cg, 1.0f, {}, &ws,
+                                                    DecoderLoss::MeanDistance));
+  state.counters["decode_ms"] = dec * 1e3;
+  state.counters["decodes_per_iteration"] =
+      benchmark::Counter(dec, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
+}
+BENCHMARK(BM_FitIteration)->ArgName("points")->Arg(11248)->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
 
 /// 4M points in bounded memory: block inputs are recomputed, never stored.
 /// Reports the process's peak resident set (includes everything before it).
