@@ -247,20 +247,23 @@ void mlp4Forward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>>
 
 /// Backward of mlp4Forward; accumulates parameter gradients; dx (if given) = dL/dx.
 /// Uses `scratch` (n x w) and destroys the cached pre-activations.
+/// wantParams false: the input gradient only (no parameter GEMMs).
 template <class T>
 void mlp4Backward(const T* P, const Mlp4Slot& m, std::type_identity_t<CMatRef<T>> x, Index n, std::array<Mat<T>, 3>& a,
                   std::array<Mat<T>, 3>& h, std::type_identity_t<CMatRef<T>> dout, const GradView<T>& G,
-                  Mat<T>& scratch, std::type_identity_t<MatRef<T>>* dx) {
-  ops::linearBackwardParams<T>(h[2].topRows(n), dout, G.W(m[3]), G.b(m[3]));
+                  Mat<T>& scratch, std::type_identity_t<MatRef<T>>* dx, bool wantParams = true) {
+  if (wantParams) ops::linearBackwardParams<T>(h[2].topRows(n), dout, G.W(m[3]), G.b(m[3]));
   auto dcur = scratch.topRows(n);
   ops::linearBackwardInput<T>(dout, weightOf(P, m[3]), dcur);
   for (int i = 2; i >= 0; --i) {
     auto ai = a[i].topRows(n);
     ops::geluBackward<T>(ai, dcur, ai);  // ai now holds dL/da_i
-    if (i > 0)
-      ops::linearBackwardParams<T>(h[i - 1].topRows(n), ai, G.W(m[i]), G.b(m[i]));
-    else
-      ops::linearBackwardParams<T>(x, ai, G.W(m[0]), G.b(m[0]));
+    if (wantParams) {
+      if (i > 0)
+        ops::linearBackwardParams<T>(h[i - 1].topRows(n), ai, G.W(m[i]), G.b(m[i]));
+      else
+        ops::linearBackwardParams<T>(x, ai, G.W(m[0]), G.b(m[0]));
+    }
     if (i > 0)
       ops::linearBackwardInput<T>(ai, weightOf(P, m[i]), dcur);
     else if (dx)
@@ -926,11 +929,8 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     blk.apply(X(bi), mod, att.back().data(), plan, N, X(bi + 1), ar);
   }
   const bool wantParams = paramGrad != nullptr;  // false: code gradients only (fitting)
-  std::vector<T> ownGrad;
-  if (backward && !paramGrad) {
-    ownGrad.assign(size_t(L.size()), T(0));
-    paramGrad = ownGrad.data();
-  }
+  if (backward && !paramGrad)  // the parameter terms still computed on this path land in a scratch buffer
+    paramGrad = ar.zeros("scratch.grad", size_t(L.size()));
   // Head, loss and head backward, per tile.
   const Index headBegin = L.decNorm.weight, headEnd = L.size();
   std::vector<double> slabLoss(size_t(plan.slabs * S), 0.0);  // [slab * S + set]
@@ -967,7 +967,7 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     GradView<T> G{slabGrad + slab * headSize, headBegin};
     auto dy = W.dy.topRows(n);
     MatRef<T> dyRef(dy);
-    mlp4Backward(P, L.decOffset, W.y1.topRows(n), n, W.ma, W.mh, r, G, W.e2, &dyRef);
+    mlp4Backward(P, L.decOffset, W.y1.topRows(n), n, W.ma, W.mh, r, G, W.e2, &dyRef, wantParams);
     auto gg = G.v(L.decNorm.weight, w);
     auto gb = G.v(L.decNorm.bias, w);
     ops::layerNormBackward<T>(W.xh1.topRows(n), W.rs1.head(n), vecOf(P, L.decNorm.weight, w), dy, gg, gb, dy);
@@ -1018,12 +1018,12 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   for (size_t bi = 0; bi < size_t(nb); ++bi) {
     const size_t t = codes.tables.size() == 1 ? 0 : bi;
     const LinearSlot& sl = L.decBlocks[bi].style;
-    ops::linearBackwardParams<T>(st.perTable[t].s, dmod[bi], G.W(sl), G.b(sl));
+    if (wantParams) ops::linearBackwardParams<T>(st.perTable[t].s, dmod[bi], G.W(sl), G.b(sl));
     ds[t].noalias() += dmod[bi] * weightOf(P, sl);
   }
   if (codeGrad) codeGrad->resize(codes.tables.size());
   for (size_t t = 0; t < ds.size(); ++t) {
-    Mat<T> dtable = styleBackward(P, L, codes.tables[t], st.perTable[t], ds[t], &G);
+    Mat<T> dtable = styleBackward(P, L, codes.tables[t], st.perTable[t], ds[t], wantParams ? &G : nullptr);
     if (codeGrad) {
       Mat<T>& cg = (*codeGrad)[t];
       if (cg.rows() != dtable.rows() || cg.cols() != dtable.cols()) cg = Mat<T>::Zero(dtable.rows(), dtable.cols());

@@ -107,11 +107,21 @@ void layerNormBackward(CMatRef<T> Xhat, const Eigen::Ref<const RowVec<T>>& rstd,
   const Index w = Xhat.cols();
   addColumnDots(dgamma, dY, Xhat);
   addColumnSums(dbeta, dY);
-  for (Index i = 0; i < Xhat.rows(); ++i) {
-    RowVec<T> g = dY.row(i).cwiseProduct(gamma);
-    const T mg = g.sum() / T(w);
-    const T mgx = g.dot(Xhat.row(i)) / T(w);
-    dX.row(i) = (g.array() - mg - Xhat.row(i).array() * mgx) * rstd[i];
+  const auto rows = [&](auto& g) {
+    for (Index i = 0; i < Xhat.rows(); ++i) {
+      g = dY.row(i).cwiseProduct(gamma);
+      const T mg = g.sum() / T(w);
+      const T mgx = g.dot(Xhat.row(i)) / T(w);
+      dX.row(i) = (g.array() - mg - Xhat.row(i).array() * mgx) * rstd[i];
+    }
+  };
+  // one row buffer, on the stack up to 1024 channels (a heap vector per row cost more than the row's arithmetic)
+  if (w <= 1024) {
+    Eigen::Matrix<T, 1, Eigen::Dynamic, Eigen::RowMajor, 1, 1024> g(w);
+    rows(g);
+  } else {
+    RowVec<T> g(w);
+    rows(g);
   }
 }
 
