@@ -139,6 +139,7 @@ RowVec<float> codeRow(const std::vector<float>& v) { return Eigen::Map<const Row
 }  // namespace
 
 void runFit(const FitCommandOptions& o) {
+  if (o.points < 0) throw ValueError("--points must be non-negative");
   const io::Model m = io::loadModel(o.model);
   // several targets (A1.ply,A2.ply: scans of one subject) share one identity, each at its own blend weights
   const std::vector<std::string> targetPaths = commaList(o.target);
@@ -209,6 +210,8 @@ void runFit(const FitCommandOptions& o) {
   fo.learningRate = o.learningRate;
   fo.localLearningRate = o.localLearningRate;
   fo.localPrior = o.localPrior;
+  fo.points = o.points;
+  fo.pointsSeed = uint64_t(o.pointsSeed);
   if (o.localPrior > 0 && o.regions.empty() && !o.perVertex)
     throw ValueError("--local-prior goes with --per-vertex or --regions");
   fo.chunk = chunkOptions(o.chunk);

@@ -68,11 +68,10 @@ io::EncoderSamples markerLayout(const io::Mesh& canonical, long count, uint64_t 
   return out;
 }
 
-PointSet randomSubset(const PointSet& points, long count, uint64_t seed) {
-  const Index N = points.positions.rows();
-  if (count <= 0 || count >= N) return points;
+std::vector<Index> randomRows(Index N, long count, uint64_t seed) {
   std::vector<Index> order(static_cast<size_t>(N));
   std::iota(order.begin(), order.end(), Index(0));
+  if (count <= 0 || count >= N) return order;
   std::mt19937_64 rng(seed ^ 0x5eed5eedULL);
   for (Index i = 0; i < Index(count); ++i) {  // partial Fisher-Yates
     std::uniform_int_distribution<Index> pick(i, N - 1);
@@ -80,6 +79,13 @@ PointSet randomSubset(const PointSet& points, long count, uint64_t seed) {
   }
   order.resize(size_t(count));
   std::sort(order.begin(), order.end());
+  return order;
+}
+
+PointSet randomSubset(const PointSet& points, long count, uint64_t seed) {
+  const Index N = points.positions.rows();
+  if (count <= 0 || count >= N) return points;
+  const std::vector<Index> order = randomRows(N, count, seed);
   PointSet out;
   out.positions.resize(Index(count), 3);
   out.offsets.resize(Index(count), 3);
@@ -357,6 +363,7 @@ FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initi
     if (!t->allFinite()) throw ValueError("fit: the target holds NaN or Inf");
   }
   if (o.iterations < 0) throw ValueError("fit: --iterations must be non-negative");
+  if (o.points < 0) throw ValueError("fit: --points must be non-negative");
   if (!(o.learningRate > 0) || !(o.localLearningRate > 0)) throw ValueError("fit: --lr and --local-lr must be positive");
   if (!(o.tolerance >= 0)) throw ValueError("fit: --tolerance must be non-negative");
   if (!(o.localPrior >= 0) || !std::isfinite(o.localPrior))
@@ -374,7 +381,25 @@ FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initi
   Workspace<float> ws;
   FitResult r;
   r.codes = DecoderCodes<float>::global(initial);
-  r.stages.push_back(fitStage("global", params, r.codes, positions, targets, tails, o, o.learningRate, ws, start));
+  if (o.points > 0 && o.points < N) {  // the global code from a fixed random subset: its own decoding context
+    const std::vector<Index> rows = randomRows(N, o.points, o.pointsSeed);
+    const Index M = Index(rows.size());
+    Mat<float> subPositions(M, 3);
+    std::vector<Mat<float>> subTargets(targets.size(), Mat<float>(M, 3));
+    FitOptions so = o;
+    so.linearAt.clear();
+    for (Index k = 0; k < M; ++k) {
+      const Index i = rows[size_t(k)];
+      subPositions.row(k) = positions.row(i);
+      for (size_t t = 0; t < targets.size(); ++t) subTargets[t].row(k) = targets[t]->row(i);
+      if (o.linear) so.linearAt.push_back(o.linearAt[size_t(i)]);
+    }
+    std::vector<const Mat<float>*> sub;
+    for (const Mat<float>& t : subTargets) sub.push_back(&t);
+    r.stages.push_back(fitStage("global", params, r.codes, subPositions, sub, tails, so, o.learningRate, ws, start));
+  } else {
+    r.stages.push_back(fitStage("global", params, r.codes, positions, targets, tails, o, o.learningRate, ws, start));
+  }
   if (pointRegion || perPoint) {
     const RowVec<float> global = r.codes.tables[0];
     Index K = 0;

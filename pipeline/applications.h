@@ -65,6 +65,8 @@ io::EncoderSamples markerLayout(const io::Mesh& canonical, long count, uint64_t 
 
 /// A random subset of `count` rows of `points` (all when count <= 0 or >= N), in the original order.
 PointSet randomSubset(const PointSet& points, long count, uint64_t seed);
+/// The row indices of that subset of N rows, ascending.
+std::vector<Index> randomRows(Index N, long count, uint64_t seed);
 
 // ---------------------------------------------------------------- masks and regions
 
@@ -103,6 +105,12 @@ struct FitOptions {
   /// at the code's first L entries, and the fit's gradient takes both paths.
   const LinearBasis<float>* linear = nullptr;
   std::vector<SurfacePoint> linearAt;
+  /// The global stage fits on a fixed random subset of this many points (0 or >= N: all),
+  /// which is also its decoding context: an iteration costs about points / N of a full
+  /// one. The per-region and per-vertex stages, and the caller's final decode, use every
+  /// point. `error` of that stage is the subset's.
+  long points = 0;
+  uint64_t pointsSeed = 0;
   ChunkOptions chunk;
   /// Called after each iteration with (stage, iteration, mean distance in model units).
   std::function<void(const std::string&, long, double)> progress;

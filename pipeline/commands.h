@@ -55,6 +55,7 @@ struct FitCommandOptions {
   long iterations = 300;
   double timeLimit = 0, tolerance = 1e-4, learningRate = 0.03, localLearningRate = 0.1;
   double localPrior = 0;  ///< --local-prior: per-region / per-vertex codes pulled toward the global fit
+  long points = 4096, pointsSeed = 0;  ///< --points: the global stage on a random subset of the vertices (0: all)
   long chunk = 256;
 };
 void runFit(const FitCommandOptions& o);

@@ -229,6 +229,9 @@ std::vector<Command> commands() {
                 {"--blendweights", "W.json", "disentangled models: the target's expression; fit the identity only "
                                              "(W1,W2,...: one per --target scan)",
                  false},
+                {"--points", "N", "fit the global code on a random subset of N vertices, its own context "
+                                  "(default 4096; 0: all)", false},
+                {"--points-seed", "S", "seed of that subset (default 0)", false},
                 {"--log-json", "FILE", "one JSON line per iteration: stage, iteration, mean_error", false},
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
@@ -249,6 +252,8 @@ std::vector<Command> commands() {
                  o.perVertex = a.count("--per-vertex") > 0;
                  o.blendweights = get(a, "--blendweights");
                  o.logJson = get(a, "--log-json");
+                 o.points = toLong(a, "--points", 4096);
+                 o.pointsSeed = toLong(a, "--points-seed", 0);
                  o.chunk = toLong(a, "--chunk", 256);
                  pipeline::runFit(o);
                }});

@@ -184,6 +184,17 @@ a = json.load(open('$tmp/le.json')); b = json.load(open('$tmp/lrs.json')); asser
   ok || bad "format 2 on a subdivided topology"
 "$st" fit --model "$tmp/lin.safetensors" --target "$tmp/ict/$vscan" --out "$tmp/lf.json" --iterations 4 \
   --decoded "$tmp/lf.ply" 2>/dev/null | grep -q "fit: mean error" && [ -s "$tmp/lf.ply" ] && ok || bad "format 2 fit"
+# fit --points: the global stage on a random vertex subset; a subset as large as the mesh is the whole fit (0)
+"$st" fit --model "$tmp/lin.safetensors" --target "$tmp/ict/$vscan" --out "$tmp/lfa.json" --iterations 4 \
+  --points 0 2>/dev/null &&
+  "$st" fit --model "$tmp/lin.safetensors" --target "$tmp/ict/$vscan" --out "$tmp/lfb.json" --iterations 4 \
+    --points 100000000 2>/dev/null && cmp -s "$tmp/lfa.json" "$tmp/lfb.json" &&
+  "$st" fit --model "$tmp/lin.safetensors" --target "$tmp/ict/$vscan" --out "$tmp/lfc.json" --iterations 4 \
+    --points 200 2>/dev/null && ! cmp -s "$tmp/lfa.json" "$tmp/lfc.json" &&
+  "$st" fit --model "$tmp/lin.safetensors" --target "$tmp/ict/$vscan" --out "$tmp/lfd.json" --iterations 4 \
+    --points 200 2>/dev/null && cmp -s "$tmp/lfc.json" "$tmp/lfd.json" && ok || bad "fit --points"
+expect_error "--points must be non-negative" "$tmp/lfe.json" -- "$st" fit --model "$tmp/lin.safetensors" \
+  --target "$tmp/ict/$vscan" --out "$tmp/lfe.json" --points -1
 "$st" sample --model "$tmp/lin.safetensors" --count 2 --topology "$data/neutral.ply" --out-dir "$tmp/ls" \
   2>/dev/null && [ -s "$tmp/ls/sample_001.ply" ] && ok || bad "format 2 sample"
 "$st" export-offsets --model "$tmp/lin.safetensors" --code "$tmp/lc.json" --uv-mesh "$data/neutral_uv.obj" \
