@@ -63,12 +63,27 @@ void geluForward(CMatRef<T> X, MatRef<T> Y) {
 }
 
 /// dX = dY * gelu'(X) where X is the pre-activation; dX may alias dY.
+/// tanh is evaluated once per element, into a row buffer (written as one
+/// expression, Eigen evaluated it for each of its three uses: 3.4x the time).
 template <class T>
 void geluBackward(CMatRef<T> X, CMatRef<T> dY, MatRef<T> dX) {
-  auto x = X.array();
-  auto t = (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh();
-  auto d = T(0.5) * (T(1) + t) + T(0.5) * x * (T(1) - t * t) * kGeluC<T> * (T(1) + T(3) * kGeluA<T> * x * x);
-  dX.array() = dY.array() * d;
+  const auto rows = [&](auto& t) {
+    for (Index i = 0; i < X.rows(); ++i) {
+      auto x = X.row(i).array();
+      t.array() = (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh();
+      auto th = t.array();
+      dX.row(i).array() =
+          dY.row(i).array() *
+          (T(0.5) * (T(1) + th) + T(0.5) * x * (T(1) - th * th) * kGeluC<T> * (T(1) + T(3) * kGeluA<T> * x * x));
+    }
+  };
+  if (X.cols() <= 4096) {
+    Eigen::Matrix<T, 1, Eigen::Dynamic, Eigen::RowMajor, 1, 4096> t(X.cols());
+    rows(t);
+  } else {
+    RowVec<T> t(X.cols());
+    rows(t);
+  }
 }
 
 // ---------------------------------------------------------------- ReLU
