@@ -38,18 +38,19 @@ class AdamW {
     const T b1 = T(options_.beta1), b2 = T(options_.beta2);
     const T stepSize = T(rate / c1), invC2 = T(1.0 / c2), eps = T(options_.epsilon);
     const T decay = T(rate * options_.weightDecay);
-    T* p = params.data();
-    const T* g = grad.data();
-    T* m = m_.data();
-    T* v = v_.data();
-    const unsigned char* dk = decay_.data();
-    // elementwise, so the result is the same however the range is split
+    T* __restrict p = params.data();
+    const T* __restrict g = grad.data();
+    T* __restrict m = m_.data();
+    T* __restrict v = v_.data();
+    const unsigned char* __restrict dk = decay_.data();
+    // elementwise, so the result is the same however the range is split; branch-free
+    // (p - 0 * p is p) so that the loop vectorises
     tbb::parallel_for(tbb::blocked_range<size_t>(0, m_.size(), 16384), [&](const tbb::blocked_range<size_t>& r) {
       for (size_t i = r.begin(); i < r.end(); ++i) {
         m[i] = b1 * m[i] + (T(1) - b1) * g[i];
         v[i] = b2 * v[i] + (T(1) - b2) * g[i] * g[i];
-        if (dk[i]) p[i] -= decay * p[i];
-        p[i] -= stepSize * m[i] / (std::sqrt(v[i] * invC2) + eps);
+        const T pi = p[i] - (dk[i] ? decay : T(0)) * p[i];
+        p[i] = pi - stepSize * m[i] / (std::sqrt(v[i] * invC2) + eps);
       }
     });
   }
