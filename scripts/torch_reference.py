@@ -9,7 +9,7 @@ the spec's details: tensor names and layouts, normalisation, the GELU form,
 LayerNorm eps, the softmax axis, the query token first.
 
   torch_reference.py compare DIR     check a case written by st_reference_case
-  torch_reference.py bench [--steps N] [--decode-points N]
+  torch_reference.py bench [--steps N] [--decode-points N] [--small SxNExND,...]
                                      time the spec's training step and decoding
                                      (the peer numbers in docs/PERFORMANCE.md)
   torch_reference.py encode MODEL MESH.ply   print the code of a mesh in the canonical topology
@@ -307,6 +307,20 @@ def cmd_bench(args):
         if i:
             times.append(time.perf_counter() - t0)
     step = float(np.median(times))
+    small = {}
+    for shape in filter(None, args.small.split(",")):  # S shapes x (NE + ND) points, their losses summed
+        S, ne, nd = (int(v) for v in shape.split("x"))
+        sets = [tuple(torch.randn(k, 3) for k in (ne, ne, nd, nd)) for _ in range(S)]
+        times = []
+        for i in range(args.steps + 1):
+            t0 = time.perf_counter()
+            opt.zero_grad()
+            loss = sum(model.loss(*x) for x in sets) / S
+            loss.backward()
+            opt.step()
+            if i:
+                times.append(time.perf_counter() - t0)
+        small[shape] = float(np.median(times))
     with torch.no_grad():
         z = torch.randn(64)
         pts = torch.randn(args.decode_points, 3)
@@ -315,6 +329,7 @@ def cmd_bench(args):
         model.decode(z, pts)
         dec = time.perf_counter() - t0
     print(json.dumps({"torch": torch.__version__, "threads": args.threads, "train_step_s": step,
+                      "small_step_s": small,
                       "decode_points": args.decode_points, "decode_points_per_s": args.decode_points / dec}))
 
 
@@ -364,6 +379,8 @@ def main():
     b.add_argument("--steps", type=int, default=3)
     b.add_argument("--decode-points", type=int, default=200000)
     b.add_argument("--threads", type=int, default=os.cpu_count())
+    b.add_argument("--small", default="16x64x64,24x125x375",
+                   help="training steps of S shapes x (NE + ND) points (README recipes), comma-separated")
     e = sub.add_parser("encode")
     e.add_argument("model")
     e.add_argument("mesh")
