@@ -20,6 +20,7 @@
 #include "model/network.h"
 #include "pipeline/applications.h"
 #include "pipeline/model_codes.h"
+#include "pipeline/statistics.h"
 #include "pipeline/baselines.h"
 #include "pipeline/model_input.h"
 #include "pipeline/subdivision.h"
@@ -296,9 +297,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       worstScan.assign(e.data(), e.data() + e.size());
       worstPath = s.path;
     }
-    std::vector<float> sorted(e.data(), e.data() + e.size());
-    std::sort(sorted.begin(), sorted.end());
-    const auto at = [&](double q) { return double(sorted[std::min(sorted.size() - 1, size_t(q * double(sorted.size() - 1) + 0.5))]); };
+    std::vector<float> values(e.data(), e.data() + e.size());
+    const auto at = [&](double q) { return quantile(values, q); };
     rows.push_back({{"path", s.path}, {"subject", s.subject}, {"expression", s.expression}, {"split", s.split},
                     {"mean_mm", sum / n}, {"median_mm", at(0.5)}, {"p95_mm", at(0.95)},
                     {"std_mm", std::sqrt(std::max(0.0, sq / n - (sum / n) * (sum / n)))},
@@ -319,13 +319,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   const double n = double(errors.size());
   r.meanMm = sum / n;
   r.stdMm = std::sqrt(std::max(0.0, sq / n - r.meanMm * r.meanMm));
-  auto quantile = [&](double q) {
-    const size_t k = std::min(errors.size() - 1, size_t(q * double(errors.size() - 1) + 0.5));
-    std::nth_element(errors.begin(), errors.begin() + long(k), errors.end());
-    return double(errors[k]);
-  };
-  r.medianMm = quantile(0.5);
-  r.p95Mm = quantile(0.95);
+  r.medianMm = quantile(errors, 0.5);
+  r.p95Mm = quantile(errors, 0.95);
   r.maxMm = double(*std::max_element(errors.begin(), errors.end()));
   r.encoderPoints = tokens / double(scans.size());
   r.fitSecondsPerScan = fitSeconds / double(scans.size());
@@ -355,9 +350,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (!o.errorMap.empty()) {
     std::vector<float> mean(static_cast<size_t>(V));
     for (Index v = 0; v < V; ++v) mean[size_t(v)] = float(vertexSum[size_t(v)] / double(scans.size()));
-    std::vector<float> sorted = mean;
-    std::sort(sorted.begin(), sorted.end());
-    const double top = o.maxError > 0 ? o.maxError : std::max(double(sorted[size_t(0.95 * double(V - 1))]), 1e-9);
+    std::vector<float> values = mean;
+    const double top = o.maxError > 0 ? o.maxError : std::max(quantile(values, 0.95), 1e-9);
     auto write = [&](const std::string& tag, const std::vector<float>& err, const std::string& what) {
       const std::vector<uint8_t> rgb = errorColours(err, top);
       const std::string ply = o.errorMap + "." + tag + ".ply", png = o.errorMap + "." + tag + ".png";
@@ -588,9 +582,8 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     double sum = 0;
     for (float x : v) sum += x;
     mean = sum / double(v.size());
-    std::sort(v.begin(), v.end());
-    median = v[v.size() / 2];
-    p95 = v[std::min(v.size() - 1, size_t(0.95 * double(v.size() - 1) + 0.5))];
+    median = quantile(v, 0.5);
+    p95 = quantile(v, 0.95);
   };
   summarise(errors, r.meanMm, r.medianMm, r.p95Mm);
   summarise(transferErrors, r.transferMeanMm, r.transferMedianMm, r.transferP95Mm);

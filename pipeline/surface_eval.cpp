@@ -8,6 +8,7 @@
 #include "io/embree/scene.h"
 #include "model/errors.h"
 #include "pipeline/displacement.h"
+#include "pipeline/statistics.h"
 
 namespace st::pipeline {
 
@@ -44,13 +45,8 @@ DistanceStats distanceStats(const std::vector<float>& d) {
   double sum = 0;
   for (float v : hits) sum += v;
   s.mean = sum / double(hits.size());
-  auto q = [&](double f) {
-    const size_t k = std::min(hits.size() - 1, size_t(f * double(hits.size() - 1) + 0.5));
-    std::nth_element(hits.begin(), hits.begin() + long(k), hits.end());
-    return double(hits[k]);
-  };
-  s.median = q(0.5);
-  s.p95 = q(0.95);
+  s.median = quantile(hits, 0.5);
+  s.p95 = quantile(hits, 0.95);
   s.max = double(*std::max_element(hits.begin(), hits.end()));
   return s;
 }

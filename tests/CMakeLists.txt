@@ -14,14 +14,17 @@ add_executable(st_tests
   io/test_embree.cpp
   io/test_code_json.cpp
   io/test_exr.cpp
+  io/test_atomic_file.cpp
+  io/test_png.cpp
   pipeline/test_synth.cpp
   pipeline/test_prepare.cpp
   pipeline/test_train.cpp
   pipeline/test_displacement.cpp
   pipeline/test_baselines.cpp
+  pipeline/test_statistics.cpp
 )
 target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
-                      OpenEXR::OpenEXR st_warnings)  # OpenEXR: test_exr reads mip levels directly
+                      OpenEXR::OpenEXR ZLIB::ZLIB st_warnings)  # OpenEXR: test_exr reads mip levels; zlib: test_png inflates
 target_include_directories(st_tests PRIVATE ${PROJECT_SOURCE_DIR})
 target_compile_definitions(st_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(st_tests DISCOVERY_TIMEOUT 60)
