@@ -35,8 +35,13 @@ done
 m="$tmp/m.safetensors"
 "$st" init --canonical "$data/neutral.ply" --out "$m" --seed 3 2>/dev/null && ok || bad "init"
 "$st" encode --model "$m" --mesh "$data/identity/identity001.ply" --out "$tmp/c.json" 2>/dev/null && ok || bad "encode"
+# chunked encoding gives the one-shot code (float summation order only)
 "$st" encode --model "$m" --mesh "$data/identity/identity001.ply" --out "$tmp/c7.json" --chunk 7 2>/dev/null &&
-  ok || bad "encode --chunk 7"
+  /usr/bin/python3 -c "import json, math
+a = json.load(open('$tmp/c.json'))['code']; b = json.load(open('$tmp/c7.json'))['code']
+assert len(a) == len(b) and a != [0] * len(a)
+d = math.sqrt(sum((x - y) ** 2 for x, y in zip(a, b))); n = math.sqrt(sum(x * x for x in a))
+assert d <= 1e-5 * n, (d, n)" && ok || bad "encode --chunk 7 equals the one-shot code"
 "$st" decode --model "$m" --code "$tmp/c.json" --topology "$data/neutral.ply" --out "$tmp/d.ply" 2>/dev/null &&
   ok || bad "decode"
 # chunked decoding gives the one-shot result (here: chunk 13 vs the default, compared as meshes)
