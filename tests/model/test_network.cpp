@@ -327,7 +327,9 @@ TEST(Batch, GradientMatchesFiniteDifferences) {
     const std::vector<size_t> at = checkedEntries(size_t(t.offset), size_t(t.offset + t.size()));
     const std::vector<double> num = numericGradientAt(f, q.values.data(), at, 1e-5);
     const std::vector<double> ana = gather(g.values.data(), at);
-    EXPECT_LT(relativeError(ana.data(), num.data(), at.size(), 1e-9), 1e-6) << t.name;
+    // floor 1e-4: where a tensor's checked entries have no gradient (a style ReLU off for
+    // every shape's code: 0 analytic, ~1e-11 of stencil rounding), the check is absolute
+    EXPECT_LT(relativeError(ana.data(), num.data(), at.size(), 1e-4), 1e-6) << t.name;
   }
 }
 
