@@ -177,6 +177,7 @@ void BM_Encode(benchmark::State& state) {
   state.counters["points_per_second"] = benchmark::Counter(double(n), benchmark::Counter::kIsIterationInvariantRate);
   state.counters["GFLOP/s"] =
       benchmark::Counter(encoderForwardFlops(p.config(), n) * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
+  reportCeiling(state, encoderForwardFlops(p.config(), n));
 }
 BENCHMARK(BM_Encode)->Arg(20000)->Unit(benchmark::kMillisecond)->UseRealTime();
 
