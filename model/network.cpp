@@ -16,7 +16,7 @@ double mlp4Flops(double in, double w, double out) { return 2 * (in * w + 2 * w *
 }  // namespace
 
 Index batchChunk(Index tokens, Index chunk) {
-  // A multiple of 4 tiles (at least 4) of equal size, rows rounded up to 16:
+  // A multiple of 4 tiles (at least 4), equal but for the last, rows rounded up to 16:
   // the tiles spread evenly over 2 or 4 threads, and a small batch still has
   // tiles for every core without 8 slabs' gradient buffers to sum.
   chunk = std::max<Index>(1, chunk);

@@ -145,8 +145,9 @@ T batchLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSampl
                        const std::vector<RowVec<T>>* fixedHeads = nullptr);
 
 /// The tile size batchLossAndGradient uses for `tokens` tokens and the options'
-/// chunk: a multiple of 4 equal tiles (at least 4) of about `chunk` rows or
-/// fewer, rows rounded up to 16; independent of the thread count.
+/// chunk: the tokens split into a multiple of 4 tiles (at least 4) of at most
+/// about `chunk` rows, equal but for the last, rows rounded up to 16;
+/// independent of the thread count.
 Index batchChunk(Index tokens, Index chunk);
 
 /// The decoder loss with given codes instead of the encoder. Adds weight * gradients
