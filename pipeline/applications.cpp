@@ -381,25 +381,28 @@ FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initi
   Workspace<float> ws;
   FitResult r;
   r.codes = DecoderCodes<float>::global(initial);
-  if (o.points > 0 && o.points < N) {  // the global code from a fixed random subset: its own decoding context
+  // the global code from a fixed random subset (its own decoding context), or from every point
+  Mat<float> subPositions;
+  std::vector<Mat<float>> subTargets;
+  std::vector<const Mat<float>*> globalTargets = targets;
+  FitOptions go = o;
+  if (o.points > 0 && o.points < N) {
     const std::vector<Index> rows = randomRows(N, o.points, o.pointsSeed);
     const Index M = Index(rows.size());
-    Mat<float> subPositions(M, 3);
-    std::vector<Mat<float>> subTargets(targets.size(), Mat<float>(M, 3));
-    FitOptions so = o;
-    so.linearAt.clear();
+    subPositions.resize(M, 3);
+    subTargets.assign(targets.size(), Mat<float>(M, 3));
+    go.linearAt.clear();
     for (Index k = 0; k < M; ++k) {
       const Index i = rows[size_t(k)];
       subPositions.row(k) = positions.row(i);
       for (size_t t = 0; t < targets.size(); ++t) subTargets[t].row(k) = targets[t]->row(i);
-      if (o.linear) so.linearAt.push_back(o.linearAt[size_t(i)]);
+      if (o.linear) go.linearAt.push_back(o.linearAt[size_t(i)]);
     }
-    std::vector<const Mat<float>*> sub;
-    for (const Mat<float>& t : subTargets) sub.push_back(&t);
-    r.stages.push_back(fitStage("global", params, r.codes, subPositions, sub, tails, so, o.learningRate, ws, start));
-  } else {
-    r.stages.push_back(fitStage("global", params, r.codes, positions, targets, tails, o, o.learningRate, ws, start));
+    for (size_t t = 0; t < targets.size(); ++t) globalTargets[t] = &subTargets[t];
   }
+  const Mat<float>& globalPositions = subTargets.empty() ? positions : subPositions;
+  r.stages.push_back(
+      fitStage("global", params, r.codes, globalPositions, globalTargets, tails, go, o.learningRate, ws, start));
   if (pointRegion || perPoint) {
     const RowVec<float> global = r.codes.tables[0];
     Index K = 0;

@@ -186,6 +186,9 @@ class Trainer {
   TrainResult run();
 
  private:
+  /// Plain and linear-basis steps run as one batched engine call (batchLossAndGradient);
+  /// the disentangled and code-table losses in kGradientGroups groups of per-unit calls.
+  bool batchedSteps() const { return !o_.disentangle && !o_.codeTable; }
   void setUp();
   void checkOptions() const;
   Json trainingMeta(const CheckpointState& s) const;
@@ -645,7 +648,7 @@ void Trainer::setUp() {
                           (o_.varySampling ? double(maxRows) * 12 * (o_.augmentBlend > 0 ? 2 : 1) : 0.0);
   // per gradient group of a step: its engine workspace and its gradient buffer; a batched
   // step (plain and linear-basis training) is one group holding every scan's tokens
-  const bool batched = !o_.disentangle && !o_.codeTable;
+  const bool batched = batchedSteps();
   const double groups = batched ? 1.0 : double(std::min(size_t(std::max(o_.batch, 1L)), kGradientGroups));
   const double engine = (double(o_.encoderSamples) + decoderPoints) * double(c.width) * 4 *
                         double(c.encoderBlocks + c.decoderBlocks) * (batched ? double(std::max(o_.batch, 1L)) : 1.0);
@@ -1269,7 +1272,7 @@ Report Trainer::trainStep(Batch&& b) {
     for (size_t i = 0; i < b.shapes.size(); ++i) unitFirst.push_back(i + 1);
   const size_t units = unitFirst.size() - 1;
   // per-token layers over every scan's tokens at once, attention per scan
-  const bool batched = !o_.disentangle && !o_.codeTable;
+  const bool batched = batchedSteps();
   const size_t groups = batched ? 1 : std::min(units, kGradientGroups);
   while (groupGrad_.size() < groups) groupGrad_.emplace_back(model_.params.layout);
   while (groupWs_.size() < groups) groupWs_.emplace_back();
