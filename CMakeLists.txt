@@ -13,6 +13,10 @@ option(ST_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" 
 option(ST_NATIVE "Optimise for the building machine's CPU (-march=native)" ON)
 option(ST_BUILD_TESTS "Build the GoogleTest suite" ON)
 option(ST_BUILD_BENCH "Build the Google Benchmark binaries" ON)
+# The Python module (python/, docs/PYTHON.md), when pybind11 and Python's headers
+# are found. Not with the sanitizers: an instrumented extension needs the
+# interpreter started with the ASan runtime preloaded.
+option(ST_BUILD_PYTHON "Build the Python module (pybind11)" ON)
 
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(TBB REQUIRED)
@@ -60,10 +64,29 @@ if(ST_SANITIZE)
   add_link_options(-fsanitize=address,undefined)
 endif()
 
+if(ST_BUILD_PYTHON AND NOT ST_SANITIZE)
+  # Debian's interpreter (with numpy, pybind11 and torch from apt), not another
+  # python3 that comes first on PATH.
+  if(NOT DEFINED Python_EXECUTABLE AND EXISTS /usr/bin/python3)
+    set(Python_EXECUTABLE /usr/bin/python3)
+  endif()
+  set(PYBIND11_FINDPYTHON ON)
+  find_package(pybind11 2.6 CONFIG QUIET)
+  if(pybind11_FOUND)
+    # the libraries are linked into the extension module as well as the executable
+    set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+  else()
+    message(STATUS "pybind11 not found: the Python module is skipped")
+  endif()
+endif()
+
 add_subdirectory(model)
 add_subdirectory(io)
 add_subdirectory(io/embree)
 add_subdirectory(pipeline)
+if(ST_BUILD_PYTHON AND NOT ST_SANITIZE AND pybind11_FOUND)
+  add_subdirectory(python)
+endif()
 
 if(ST_BUILD_TESTS)
   enable_testing()

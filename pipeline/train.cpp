@@ -1425,6 +1425,19 @@ TrainResult Trainer::run() {
     std::vector<std::function<void(const Report&)>> sinks;
     sinks.push_back([this](const Report& r) { progress(r); });
     sinks.push_back([this](const Report& r) { logJson(r); });
+    if (o_.onStep)
+      sinks.push_back([this](const Report& r) {
+        if (r.skipped) return;
+        TrainProgress p;
+        p.step = r.step;
+        p.steps = o_.steps;
+        p.loss = r.loss;
+        p.lr = r.lr;
+        p.valMm = r.valMm;
+        p.elapsed = r.elapsed;
+        p.stepsPerSecond = r.stepsPerSecond;
+        o_.onStep(p);
+      });
     if (!o_.checkpointDir.empty())
       sinks.push_back([this](const Report& r) {
         if (!r.skipped && r.checkpoint) writeCheckpoint(*r.checkpoint);

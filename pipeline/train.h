@@ -47,6 +47,14 @@ struct BatchView {
   const std::vector<std::vector<SurfacePoint>>& decoderSurface;
 };
 
+/// One step's report, as train prints it (TrainOptions::onStep).
+struct TrainProgress {
+  long step = 0, steps = 0;  ///< steps completed (1-based) and the run's step limit
+  double loss = 0, lr = 0;
+  double valMm = -1;         ///< this step's validation error in mm; -1 when it did not validate
+  double elapsed = 0, stepsPerSecond = 0;
+};
+
 struct TrainOptions {
   std::string data, out, config, checkpointDir, logJson;
   /// The canonical topology with UVs: the model carries them (export-offsets then needs no --uv-mesh).
@@ -110,6 +118,9 @@ struct TrainOptions {
   std::vector<std::string> recipeNotes;
   bool quiet = false;            ///< no progress lines (tests)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress
+  /// Called after every step from the step graph's serial reporting node (one call at a
+  /// time, in step order; not from the calling thread). It must not throw.
+  std::function<void(const TrainProgress&)> onStep;
   /// Tests: called with every assembled batch, from the batch-assembly node (possibly from
   /// several threads at once: the callee synchronises).
   std::function<void(const BatchView&)> inspectBatch;

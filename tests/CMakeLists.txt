@@ -48,3 +48,11 @@ add_executable(st_reference_case pipeline/make_reference_case.cpp)
 target_link_libraries(st_reference_case PRIVATE st_io st_model st_warnings)
 add_test(NAME spec.pytorch_reference
   COMMAND bash -c "d=$(mktemp -d) && $<TARGET_FILE:st_reference_case> $d && /usr/bin/python3 ${PROJECT_SOURCE_DIR}/scripts/torch_reference.py compare $d; rc=$?; rm -rf $d; exit $rc")
+
+# The Python module (python/) against the command line on the same inputs.
+if(TARGET _core)
+  add_test(NAME python.module
+    COMMAND ${Python_EXECUTABLE} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/python)
+  set_tests_properties(python.module PROPERTIES ENVIRONMENT
+    "PYTHONPATH=${PROJECT_BINARY_DIR}/python;ST_CLI=$<TARGET_FILE:shape-transformer>;ST_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
+endif()
