@@ -56,3 +56,8 @@ if(TARGET _core)
   set_tests_properties(python.module PROPERTIES ENVIRONMENT
     "PYTHONPATH=${PROJECT_BINARY_DIR}/python;ST_CLI=$<TARGET_FILE:shape-transformer>;ST_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
 endif()
+# ... and installed by `cmake --install` into a fresh prefix, imported from there.
+if(TARGET _core)
+  add_test(NAME python.install
+    COMMAND bash -c "d=$(mktemp -d) && ${CMAKE_COMMAND} --install ${PROJECT_BINARY_DIR} --prefix $d >/dev/null && PYTHONPATH=$d/${ST_PYTHON_INSTALL_DIR} ${Python_EXECUTABLE} -c \"import shape_transformer as st, sys; f = st.__file__; sys.exit(0 if f.startswith('$d') else 'imported ' + f)\"; rc=$?; rm -rf $d; exit $rc")
+endif()

@@ -5,6 +5,7 @@ shape-transformer binary; by hand:
   PYTHONPATH=build/python ST_CLI=build/shape-transformer /usr/bin/python3 -m pytest -q tests/python
 """
 import json
+import re
 import os
 import subprocess
 import sys
@@ -350,3 +351,27 @@ def test_a_four_million_point_decode_stays_in_bounded_memory(work):
     assert int(n) == 4_000_000 and finite == "1"
     # the input's engine copy and the output (2 x 46 MiB) plus tiles, well under the stored inputs
     assert float(grown_mib) < 200, f"peak grew by {grown_mib} MiB"
+
+
+# ---------------------------------------------------------------- the examples
+
+EXAMPLES = os.path.join(os.environ.get("ST_SOURCE_DIR", "."), "examples/python")
+
+
+def test_the_quickstart_example_runs(work, tmp_path):
+    out = subprocess.run([sys.executable, os.path.join(EXAMPLES, "quickstart.py"), work["dir"] / "f1.safetensors",
+                          work["scans"][0], tmp_path], capture_output=True, text=True, env=os.environ)
+    assert out.returncode == 0, out.stderr
+    assert "decoded 50000 points on another topology" in out.stdout
+    assert len(st.read_mesh(tmp_path / "dense_points.ply").vertices) == 50000
+
+
+def test_the_pytorch_fine_tuning_example_lowers_the_training_error(work, tmp_path):
+    out = subprocess.run([sys.executable, os.path.join(EXAMPLES, "finetune_torch.py"), work["dir"] / "f1.safetensors",
+                          work["dir"] / "store", tmp_path / "ft.safetensors", "--steps", "60", "--lr", "1e-3"],
+                         capture_output=True, text=True, env=os.environ)
+    assert out.returncode == 0, out.stderr
+    before, after = map(float, re.search(r"mean error: ([0-9.]+) -> ([0-9.]+)", out.stdout).groups())
+    assert after < before
+    # the tuned model works with the command line too
+    run("encode", "--model", tmp_path / "ft.safetensors", "--mesh", work["scans"][0], "--out", tmp_path / "c.json")
