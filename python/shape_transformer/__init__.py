@@ -135,11 +135,29 @@ class Model:
         subset: the global stage fits on this many random points (0: all). progress is called
         with (stage, iteration, mean distance) after each iteration; Ctrl-C stops the fit.
         """
+        if blendweights is not None:
+            blendweights = self._weights(blendweights)
         r = self._fit(target, points, faces, init, regions, per_vertex, blendweights, iterations, time_limit,
                       tolerance, lr, local_lr, local_prior, subset, subset_seed, chunk, progress)
         stages = [FitStage(s["name"], s["iterations"], s["stop_reason"], s["seconds"], s["error"])
                   for s in r["stages"]]
         return FitResult(r["codes"], r["code_of_point"], stages, r["seconds"])
+
+    def _weights(self, blendweights):
+        """Blend weights as an array in expression_names' order, from a dict {name: weight}
+        (missing names are 0) or an array of that order."""
+        if not isinstance(blendweights, dict):
+            return blendweights
+        names = self.expression_names
+        unknown = sorted(set(blendweights) - set(names))
+        if unknown:
+            raise ValueError(f"blendweights: {unknown[0]!r} is not one of the model's expression names")
+        return np.array([blendweights.get(n, 0.0) for n in names], dtype=np.float32)
+
+    def expression_code(self, identity, blendweights):
+        """A disentangled model's code: `identity` (identity_code_size,) with the expression
+        that `blendweights` (a dict by name, or an array in expression_names' order) give."""
+        return self._m.expression_code(identity, self._weights(blendweights))
 
     def split_code(self, code):
         """A disentangled model's code as (identity, expression) views."""

@@ -7,6 +7,7 @@ shape-transformer binary; by hand:
 import json
 import re
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -375,3 +376,60 @@ def test_the_pytorch_fine_tuning_example_lowers_the_training_error(work, tmp_pat
     assert after < before
     # the tuned model works with the command line too
     run("encode", "--model", tmp_path / "ft.safetensors", "--mesh", work["scans"][0], "--out", tmp_path / "c.json")
+
+
+# ---------------------------------------------------------------- the disentangled variant
+
+def test_a_disentangled_models_codes_equal_the_cli(work, tmp_path):
+    d = work["dir"]
+    path = d / "dis.safetensors"
+    run("train", "--data", d / "store", "--config", d / "tiny.json", "--batch", 2, "--encoder-samples", 200,
+        "--decoder-points", 300, "--steps", 4, "--disentangle", "--out", path)
+    m = st.Model.load(path)
+    scan = work["scans"][0]
+    run("encode", "--model", path, "--mesh", scan, "--out", tmp_path / "c.json")
+    c = json.load(open(tmp_path / "c.json"))
+    code = m.encode_mesh(st.read_mesh(scan).vertices)
+    identity, expression = m.split_code(code)
+    close(identity, c["identity"])
+    close(expression, c["expression"])
+    weights = json.load(open(d / "ict/manifest.json"))["scans"][1]["blendweights"]
+    (tmp_path / "bw.json").write_text(json.dumps({"blendweights": weights}))
+    run("decode", "--model", path, "--code", tmp_path / "c.json", "--blendweights", tmp_path / "bw.json",
+        "--topology", d / "canonical.ply", "--out", tmp_path / "d.ply")
+    p = m.canonical_vertices
+    swapped = m.expression_code(identity, weights)
+    close(swapped[: m.identity_code_size], identity, 0)
+    close(p + m.decode(swapped, p), st.read_mesh(tmp_path / "d.ply").vertices)
+    # the identity fitted with the expression known
+    run("fit", "--model", path, "--target", scan, "--blendweights", tmp_path / "bw.json", "--iterations", 6,
+        "--out", tmp_path / "f.json")
+    close(m.fit(st.read_mesh(scan).vertices, blendweights=weights, iterations=6).codes, code_file(tmp_path / "f.json"))
+    with pytest.raises(ValueError, match="not one of the model's expression names"):
+        m.expression_code(identity, {"noSuchShape": 1.0})
+
+
+# ---------------------------------------------------------------- Ctrl-C
+
+def test_ctrl_c_stops_train_with_keyboard_interrupt_and_writes_nothing(work, tmp_path):
+    d = work["dir"]
+    script = textwrap.dedent(f"""
+        import sys, shape_transformer as st
+        def progress(p):
+            if p["step"] == 1:
+                print("started", flush=True)
+        try:
+            st.train({str(d / "store")!r}, {str(tmp_path / "int.safetensors")!r}, config={str(d / "tiny.json")!r},
+                     batch=2, encoder_samples=200, decoder_points=300, steps=100000, quiet=True, progress=progress)
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+            sys.exit(3)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=os.environ)
+    assert proc.stdout.readline().strip() == "started"
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 3, err
+    assert "interrupted" in out
+    assert not (tmp_path / "int.safetensors").exists()
