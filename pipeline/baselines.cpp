@@ -7,12 +7,14 @@
 #include <Eigen/Eigenvalues>
 #include <Eigen/QR>
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <nlohmann/json.hpp>
 
 #include "io/dataset_store.h"
+#include "io/embree/scene.h"
 #include "io/safetensors.h"
 #include "model/errors.h"
 #include "model/init.h"
@@ -32,22 +34,49 @@ class ScanStream {
     const size_t perScan = size_t(3 * rows) * sizeof(float);
     batch_ = std::max<size_t>(1, (size_t(64) << 20) / std::max<size_t>(perScan, 1));
   }
-  size_t size() const { return scans_.size(); }
+  /// The rows of the data: the scans, and with mirror() each scan's image after it.
+  size_t size() const { return entries(); }
   Index dim() const { return 3 * rows_; }
   /// Directions (dim x s, orthonormal columns) projected out of every centred scan from now on.
   void deflate(Eigen::MatrixXd directions) { deflate_ = std::move(directions); }
   /// A weight per row (vertex) that every centred, deflated scan is multiplied by (empty: none).
   void weigh(Eigen::VectorXd rowWeights) { weights_ = std::move(rowWeights); }
+  /// PcaOptions::mirror: every scan is followed by its mirror image (rows in store order:
+  /// row r takes rows source[r][k] with weights weight[r][k], the axis component negated);
+  /// the image of a centred scan is the mirror of its centred offsets. nullptr: none.
+  struct RowMirror {
+    std::vector<std::array<Index, 3>> source;
+    std::vector<std::array<float, 3>> weight;
+    int axis = 0;
+  };
+  void mirror(const RowMirror* m) { mirror_ = m; }
+  size_t entries() const { return scans_.size() * (mirror_ ? 2 : 1); }
   /// f(batch (b x dim, float), index of its first scan), over all scans in order.
   template <class F>
   void forEachBatch(const Eigen::VectorXd* mean, F&& f) const {
     Mat<float> b;
-    for (size_t first = 0; first < scans_.size(); first += batch_) {
-      const size_t n = std::min(batch_, scans_.size() - first);
+    const size_t total = entries(), per = mirror_ ? 2 : 1;
+    for (size_t first = 0; first < total; first += batch_) {
+      const size_t n = std::min(batch_, total - first);
       b.resize(Index(n), dim());
       tbb::parallel_for(size_t(0), n, [&](size_t i) {
-        store_.readRows(scans_[first + i], 0, rows_, b.row(Index(i)).data());
-        if (mean) b.row(Index(i)) -= mean->transpose().cast<float>();
+        const size_t entry = first + i;
+        if (entry % per == 0) {
+          store_.readRows(scans_[entry / per], 0, rows_, b.row(Index(i)).data());
+          if (mean) b.row(Index(i)) -= mean->transpose().cast<float>();
+        } else {  // the image of the scan's centred offsets
+          RowVec<float> x(dim());
+          store_.readRows(scans_[entry / per], 0, rows_, x.data());
+          if (mean) x -= mean->transpose().cast<float>();
+          for (Index r = 0; r < rows_; ++r) {
+            const auto& src = mirror_->source[size_t(r)];
+            const auto& w = mirror_->weight[size_t(r)];
+            for (int c = 0; c < 3; ++c) {
+              const float v = w[0] * x[3 * src[0] + c] + w[1] * x[3 * src[1] + c] + w[2] * x[3 * src[2] + c];
+              b(Index(i), 3 * r + c) = c == mirror_->axis ? -v : v;
+            }
+          }
+        }
         if (mean && deflate_.cols() > 0) {
           const Eigen::RowVectorXd x = b.row(Index(i)).cast<double>();
           b.row(Index(i)) = (x - (x * deflate_) * deflate_.transpose()).cast<float>();
@@ -66,6 +95,7 @@ class ScanStream {
   size_t batch_ = 1;
   Eigen::MatrixXd deflate_;
   Eigen::VectorXd weights_;
+  const RowMirror* mirror_ = nullptr;
 };
 
 /// PcaOptions::similarity's directions in store row order (dim x 6, orthonormal columns).
@@ -205,6 +235,53 @@ Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double s
 
 }  // namespace
 
+MirrorSymmetry mirrorSymmetry(const io::Mesh& canonical) {
+  const Mat<float>& P = canonical.vertices;
+  if (P.rows() == 0 || canonical.faces.rows() == 0) throw ValueError("mirror symmetry: the canonical has no triangles");
+  const Eigen::RowVector3f lo = P.colwise().minCoeff(), hi = P.colwise().maxCoeff();
+  io::embree::Device device;
+  const io::embree::TriangleScene scene(device, P, canonical.faces);
+  MirrorSymmetry best;
+  best.scale = std::max(0.5 * double((hi - lo).maxCoeff()), 1e-12);
+  bool found = false;
+  for (int axis = 0; axis < 3; ++axis) {
+    const float plane = 0.5f * (lo[axis] + hi[axis]);
+    Mat<float> Q = P;
+    Q.col(axis) = (2 * plane - Q.col(axis).array()).matrix();
+    const std::vector<io::embree::ClosestPoint> hits = scene.closest(Q);
+    MirrorSymmetry m;
+    m.axis = axis;
+    m.plane = plane;
+    m.scale = best.scale;
+    m.image.resize(hits.size());
+    double sum = 0;
+    for (size_t i = 0; i < hits.size(); ++i) {
+      const io::embree::ClosestPoint& h = hits[i];
+      const auto f = canonical.faces.row(h.face);
+      m.image[i] = {{Index(f[0]), Index(f[1]), Index(f[2])}, {h.bary[0], h.bary[1], h.bary[2]}};
+      sum += h.distance;
+      m.maxDistance = std::max(m.maxDistance, double(h.distance));
+    }
+    m.meanDistance = sum / double(hits.size());
+    if (!found || m.meanDistance < best.meanDistance) best = std::move(m), found = true;
+  }
+  return best;
+}
+
+Mat<float> mirrorOffsets(const MirrorSymmetry& m, const Mat<float>& offsets) {
+  if (size_t(offsets.rows()) != m.image.size() || offsets.cols() != 3)
+    throw ShapeError("mirror: " + std::to_string(offsets.rows()) + " offsets for " + std::to_string(m.image.size()) +
+                     " vertices");
+  Mat<float> out(offsets.rows(), 3);
+  for (Index v = 0; v < offsets.rows(); ++v) {
+    const SurfacePoint& p = m.image[size_t(v)];
+    out.row(v) = p.weight[0] * offsets.row(p.corner[0]) + p.weight[1] * offsets.row(p.corner[1]) +
+                 p.weight[2] * offsets.row(p.corner[2]);
+    out(v, m.axis) = -out(v, m.axis);
+  }
+  return out;
+}
+
 PcaResult trainPca(const PcaOptions& o) {
   if (o.components < 1) throw ValueError("--components must be at least 1");
   if (o.oversampling < 0 || o.powerIterations < 0) throw ValueError("--oversampling and --power-iterations must be >= 0");
@@ -225,6 +302,27 @@ PcaResult trainPca(const PcaOptions& o) {
   if (train.size() < 2) throw ValueError(o.data + ": PCA needs at least 2 training scans of the first topology");
   ScanStream stream(store, train, top.vertices);
   const Index n = Index(train.size()), d = stream.dim();
+  // PcaOptions::mirror: the canonical's symmetry in store row order
+  ScanStream::RowMirror rowMirror;
+  if (o.mirror) {
+    const MirrorSymmetry sym = mirrorSymmetry(top.canonical);
+    if (!sym.symmetric())
+      throw ValueError(o.data + ": --mirror needs a mirror-symmetric canonical; the best plane (axis " +
+                       std::string(1, char('x' + sym.axis)) + ") maps its vertices " + std::to_string(sym.meanDistance) +
+                       " " + store.units() + " from its surface on average, at most " + std::to_string(sym.maxDistance));
+    std::vector<Index> rowOf(size_t(top.vertices));
+    for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = r;
+    rowMirror.axis = sym.axis;
+    rowMirror.source.resize(size_t(top.vertices));
+    rowMirror.weight.resize(size_t(top.vertices));
+    for (Index r = 0; r < top.vertices; ++r) {
+      const SurfacePoint& p = sym.image[size_t(top.permutation[size_t(r)])];
+      for (int k = 0; k < 3; ++k) {
+        rowMirror.source[size_t(r)][size_t(k)] = rowOf[size_t(p.corner[k])];
+        rowMirror.weight[size_t(r)][size_t(k)] = p.weight[k];
+      }
+    }
+  }
   const Index S = o.similarity ? 6 : 0;
   if (o.similarity && o.components <= S)
     throw ValueError("--similarity needs more than 6 components (6 are the similarity directions)");
@@ -238,6 +336,10 @@ PcaResult trainPca(const PcaOptions& o) {
   mean /= double(n);
   double total = 0;
   stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) { total += b.cast<double>().squaredNorm(); });
+  // the mirror images join the data after the mean and the variance (both of the scans themselves)
+  if (o.mirror) stream.mirror(&rowMirror);
+  const Index rows = Index(stream.size());  // the data's rows: the scans, and their images
+  const Index span = o.mirror ? 2 * (n - 1) : n - 1;
   PcaResult r;
   r.scans = train.size();
   io::LinearShapeModel& m = r.model;
@@ -264,7 +366,7 @@ PcaResult trainPca(const PcaOptions& o) {
       sq += (b.cast<double>() * similar).colwise().squaredNorm().transpose();
     });
     const char* names[6] = {"translate_x", "translate_y", "translate_z", "scale_x", "scale_y", "scale_z"};
-    for (Index j = 0; j < S; ++j) addMode(similar.col(j), std::sqrt(sq[j] / double(n - 1)), names[j]);
+    for (Index j = 0; j < S; ++j) addMode(similar.col(j), std::sqrt(sq[j] / double(rows - 1)), names[j]);
     stream.deflate(similar);
   }
   // then the principal modes of each region (one region: of the whole surface)
@@ -274,14 +376,14 @@ PcaResult trainPca(const PcaOptions& o) {
                     : Mat<double>();
   for (long reg = 0; reg < o.regions; ++reg) {
     const Index share = rest / o.regions + (reg < rest % o.regions ? 1 : 0);
-    const Index K = std::min<Index>(share, std::min<Index>(n - 1, d));
+    const Index K = std::min<Index>(share, std::min<Index>(span, d));
     if (o.regions > 1) stream.weigh(Eigen::VectorXd(weights.col(reg)));
     const Principal p = principal(stream, mean, K, o, uint64_t(reg));
     for (Index j = 0; j < K; ++j) {
       r.singularValues.push_back(p.s[size_t(j)]);
       std::string name = o.regions > 1 ? std::string("r").append(std::to_string(reg)) : std::string();
       name.append("pc").append(std::to_string(j));
-      addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(n - 1)), name);
+      addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(rows - 1)), name);
     }
   }
   m.identity.resize(Index(modes.size()), 3 * V);
@@ -295,6 +397,7 @@ PcaResult trainPca(const PcaOptions& o) {
   double residual = 0;
   stream.deflate(Eigen::MatrixXd());
   stream.weigh(Eigen::VectorXd());
+  stream.mirror(nullptr);
   stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
     const MatX x = b.cast<double>();
     const MatX a = G.solve(Bm.transpose() * x.transpose());
@@ -342,9 +445,9 @@ void runBaselinePca(const PcaOptions& o) {
   const PcaResult r = trainPca(o);
   writeLinearShapeModel(o.out, r.model);
   std::fprintf(stderr,
-               "baseline pca: %zu training scans, %ld components (%.2f %% of the variance) by randomized SVD "
+               "baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) by randomized SVD "
                "(oversampling %ld, %ld power iterations) -> %s (%.1f s)\n",
-               r.scans, long(r.model.identity.rows()), 100 * r.explainedFraction, o.oversampling, o.powerIterations,
+               r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()), 100 * r.explainedFraction, o.oversampling, o.powerIterations,
                o.out.c_str(), std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
 }
 

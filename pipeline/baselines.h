@@ -53,9 +53,33 @@ struct PcaOptions {
   /// local expressions recombine in ways the scans never showed as a whole.
   long regions = 1;
   double regionSoftness = 0.2;
+  /// The training scans and their mirror images: every scan's offsets from the mean,
+  /// reflected across the canonical's plane of symmetry (mirrorSymmetry), join the data
+  /// as further scans. A face's left and right expressions then teach each other: where
+  /// the scans are few (a per-actor set), an expression the scans show on one side only
+  /// is in the basis on both. ValueError when the canonical is not mirror-symmetric.
+  bool mirror = false;
   /// The store scans to fit (empty: its training scans of the first topology).
   std::vector<size_t> scans;
 };
+
+/// A canonical surface's mirror symmetry: the plane x_axis = plane (through the
+/// bounding box's centre) across which it maps best onto itself, and where each
+/// vertex's mirror image lies on it (the closest surface point, Embree).
+struct MirrorSymmetry {
+  int axis = 0;
+  double plane = 0;
+  double meanDistance = 0, maxDistance = 0;  ///< of the mirrored vertices from the surface, model units
+  double scale = 1;                          ///< half the bounding box's largest extent
+  std::vector<SurfacePoint> image;           ///< per vertex (the mesh's order)
+  /// Symmetric enough to mirror: mean distance <= 0.1 % and max <= 2 % of `scale`.
+  bool symmetric() const { return meanDistance <= 1e-3 * scale && maxDistance <= 2e-2 * scale; }
+};
+MirrorSymmetry mirrorSymmetry(const io::Mesh& canonical);
+
+/// Offsets (V x 3, the mesh's vertex order) reflected by the symmetry: at vertex v, the
+/// offsets interpolated at v's mirror image, with the axis component negated.
+Mat<float> mirrorOffsets(const MirrorSymmetry& m, const Mat<float>& offsets);
 
 struct PcaResult {
   io::LinearShapeModel model;

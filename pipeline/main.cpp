@@ -651,6 +651,10 @@ std::vector<Command> commands() {
                                             "(baseline pca --similarity)",
                  false},
                 {"--linear-regions", "R", "with --linear: a local basis of R regions (baseline pca --regions)", false},
+                {"--linear-mirror", "", "with --linear: the scans' mirror images join them (baseline pca --mirror)",
+                 false},
+                {"--linear-region-seed", "S", "with --linear-regions: the regions' k-means seed (default: --seed)",
+                 false},
                 {"--linear-softness", "S", "with --linear-regions: the regions' blend width (baseline pca "
                                            "--region-softness; default 0.2)",
                  false}},
@@ -661,11 +665,15 @@ std::vector<Command> commands() {
                      "--config", "--init", "--steps", "--batch", "--encoder-samples", "--decoder-points", "--lr",
                      "--warmup", "--lr-half-life", "--weight-decay", "--loss", "--disentangle", "--vary-sampling",
                      "--code-table", "--code-lr", "--augment-blend", "--expression-delta", "--linear",
-                     "--linear-similarity", "--linear-regions", "--linear-softness", "--resume"};
+                     "--linear-similarity", "--linear-regions", "--linear-softness", "--linear-mirror", "--linear-region-seed", "--resume"};
                  o.autoRecipe = std::none_of(std::begin(recipeFlags), std::end(recipeFlags),
                                              [&](const char* f) { return a.count(f) > 0; });
                  o.linear = toLong(a, "--linear", o.linear);
                  o.linearSimilarity = a.count("--linear-similarity") > 0;
+                 o.linearMirror = a.count("--linear-mirror") > 0;
+                 o.linearRegionSeed = toLong(a, "--linear-region-seed", -1);
+                 if (a.count("--linear-region-seed") && o.linearRegionSeed < 0)
+                   throw UsageError("--linear-region-seed must be non-negative");
                  o.linearRegions = toLong(a, "--linear-regions", o.linearRegions);
                  o.linearSoftness = toDouble(a, "--linear-softness", o.linearSoftness);
                  o.data = get(a, "--data");
@@ -852,10 +860,14 @@ std::vector<Command> commands() {
                  false},
                 {"--region-softness", "S", "width of the regions' Gaussian blend, x position_scale (default 0.2; "
                                            "0: hard regions)",
+                 false},
+                {"--mirror", "", "the scans' mirror images join them (the canonical must be mirror-symmetric): "
+                                 "an expression seen on one side is learnt on both",
                  false}},
                [](const auto& a) {
                  pipeline::PcaOptions o;
                  o.similarity = a.count("--similarity") > 0;
+                 o.mirror = a.count("--mirror") > 0;
                  o.regions = toLong(a, "--regions", o.regions);
                  o.regionSoftness = toDouble(a, "--region-softness", o.regionSoftness);
                  o.data = get(a, "--data");

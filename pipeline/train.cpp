@@ -313,6 +313,9 @@ void Trainer::checkOptions() const {
   if (o_.linearSimilarity && o_.linear == 0) throw ValueError("--linear-similarity needs --linear");
   if (o_.linearRegions < 1) throw ValueError("--linear-regions must be at least 1");
   if (o_.linearRegions > 1 && o_.linear == 0) throw ValueError("--linear-regions needs --linear");
+  if (o_.linearMirror && o_.linear == 0) throw ValueError("--linear-mirror needs --linear");
+  if (o_.linearRegionSeed >= 0 && o_.linearRegions < 2)
+    throw ValueError("--linear-region-seed needs --linear-regions of at least 2");
   if (!(o_.linearSoftness >= 0) || !std::isfinite(o_.linearSoftness))
     throw ValueError("--linear-softness must be non-negative");
   if (o_.linear > 0 && o_.disentangle) throw ValueError("--linear does not combine with --disentangle yet");
@@ -457,7 +460,8 @@ void Trainer::setUp() {
       po.similarity = o_.linearSimilarity;
       po.regions = o_.linearRegions;
       po.regionSoftness = o_.linearSoftness;
-      po.seed = long(o_.seed);
+      po.mirror = o_.linearMirror;
+      po.seed = o_.linearRegionSeed >= 0 ? o_.linearRegionSeed : long(o_.seed);
       const PcaResult pca = trainPca(po);
       LinearBasis<float> basis;
       basis.mean = pca.model.neutral - main.canonical.vertices;
@@ -468,10 +472,10 @@ void Trainer::setUp() {
       model_.linear = std::move(basis);
       if (!o_.quiet)
         std::fprintf(stderr,
-                     "train: a linear basis of %d modes (%sprincipal modes of %zu training scans%s, %.2f %% of the "
+                     "train: a linear basis of %d modes (%sprincipal modes of %zu training scans%s%s, %.2f %% of the "
                      "variance); the network's offsets over it start at zero (its residual RMS %.4g %s) (%.1f s)\n",
                      config.linearCodeSize, o_.linearSimilarity ? "6 similarity directions and " : "", pca.scans,
-                     o_.linearRegions > 1 ? (" in " + std::to_string(o_.linearRegions) + " regions").c_str() : "",
+                     o_.linearMirror ? " and their mirror images" : "", o_.linearRegions > 1 ? (" in " + std::to_string(o_.linearRegions) + " regions").c_str() : "",
                      100 * pca.explainedFraction, config.offsetScale, store_.units().c_str(), seconds(t0));
     }
     model_.params = initializeParameters(std::make_shared<const ParameterLayout>(config), o_.seed);
@@ -1534,6 +1538,8 @@ TrainResult Trainer::run() {
                        {"linear", model_.config().linearCodeSize},
                        {"linear_similarity", o_.linearSimilarity},
                        {"linear_regions", o_.linearRegions},
+                       {"linear_mirror", o_.linearMirror},
+                       {"linear_region_seed", o_.linearRegionSeed >= 0 ? o_.linearRegionSeed : long(o_.seed)},
                        {"chosen_by_train", !o_.recipeNotes.empty()},
                        {"why", o_.recipeNotes}}
                       .dump();
@@ -1572,6 +1578,9 @@ RowWindow decoderWindow(uint64_t seed, size_t scan, long visit, long rows, long 
   return {(phase + j * points) % rows, points};
 }
 
+/// chooseRecipe: the k-means seeds whose regions the held-out check compares.
+constexpr long kRegionSeeds = 6;
+
 TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& why) {
   TrainOptions o = given;
   o.autoRecipe = false;
@@ -1608,12 +1617,86 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
   std::snprintf(line, sizeof line, "%ld training scans of %ld vertices, %zu subject%s: a linear basis of %ld modes",
                 n, long(top.vertices), bySubject.size(), bySubject.size() == 1 ? "" : "s", C);
   why.push_back(line);
+  const double mm = millimetresPerUnit(store.units());
   if (n - 1 < C) {  // the scans span n - 1 modes: regions recombine them locally
-    o.linearRegions = (C + n - 2) / (n - 1);
+    // Two halves of the training scans (whole subjects when there are several) for the
+    // checks below: a basis fitted to one half, its mean error on the other, both ways.
+    std::vector<size_t> half[2];
+    if (bySubject.size() >= 2) {
+      size_t k = 0;
+      for (const auto& [subject, scans] : bySubject) {
+        half[k % 2].insert(half[k % 2].end(), scans.begin(), scans.end());
+        ++k;
+      }
+    } else {
+      for (size_t i = 0; i < train.size(); ++i) half[i % 2].push_back(train[i]);
+    }
+    const bool checks = half[0].size() >= 3 && half[1].size() >= 3;
+    auto crossError = [&](const PcaOptions& base) {
+      double e = 0;
+      for (int h = 0; h < 2; ++h) {
+        PcaOptions po = base;
+        po.data = given.data;
+        po.components = C;
+        po.scans = half[h];
+        e += 0.5 * linearFitError(store, trainPca(po).model, half[1 - h]);
+      }
+      return e;
+    };
+    // The scans' mirror images, when the canonical is symmetric and they generalise.
+    const MirrorSymmetry sym = mirrorSymmetry(top.canonical);
+    if (!sym.symmetric()) {
+      std::snprintf(line, sizeof line,
+                    "no mirror images: the canonical is not mirror-symmetric (its best plane maps the vertices "
+                    "%.3g mm from its surface on average; a symmetric template as the canonical, prepare "
+                    "--canonical manifest, allows them)",
+                    sym.meanDistance * mm);
+      why.push_back(line);
+    } else if (checks) {
+      PcaOptions plain, mirrored;
+      mirrored.mirror = true;
+      plain.seed = mirrored.seed = long(given.seed);
+      const double without = crossError(plain), with = crossError(mirrored);
+      o.linearMirror = with < without;
+      std::snprintf(line, sizeof line,
+                    "mirror images %s: a basis of half the scans%s fits the other half to %.4g mm, %.4g mm without",
+                    o.linearMirror ? "taken" : "left out", o.linearMirror ? " and their images" : " and their images",
+                    with * mm, without * mm);
+      why.push_back(line);
+    }
+    const long span = o.linearMirror ? 2 * (n - 1) : n - 1;
+    o.linearRegions = (C + span - 1) / span;
     std::snprintf(line, sizeof line,
-                  "%ld scans span %ld modes of the %ld-entry code: a local basis of %ld regions of about %ld modes",
-                  n, n - 1, C, o.linearRegions, C / o.linearRegions);
+                  "%ld scans%s span %ld modes of the %ld-entry code: a local basis of %ld regions of about %ld modes",
+                  n, o.linearMirror ? " and their mirror images" : "", span, C, o.linearRegions,
+                  C / o.linearRegions);
     why.push_back(line);
+    // The regions' partition (k-means of the canonical from a seed): the one whose basis of
+    // half the scans fits the other half best. Partitions differ by up to 0.2 mm on the dense
+    // actor's held-out scans (docs/notebook/2026-12-17-fidelity.md, sections 5 and 6).
+    if (o.linearRegions > 1 && checks) {
+      double best = INFINITY;
+      long bestSeed = 0;
+      std::string tried;
+      for (long seed = 0; seed < kRegionSeeds; ++seed) {
+        PcaOptions po;
+        po.mirror = o.linearMirror;
+        po.regions = o.linearRegions;
+        po.regionSoftness = o.linearSoftness;
+        po.seed = seed;
+        const double e = crossError(po);
+        char item[32];
+        std::snprintf(item, sizeof item, "%s%.4g", seed ? ", " : "", e * mm);
+        tried += item;
+        if (e < best) best = e, bestSeed = seed;
+      }
+      o.linearRegionSeed = bestSeed;
+      std::snprintf(line, sizeof line,
+                    "the regions of k-means seed %ld: of seeds 0-%ld, its basis of half the scans fits the other "
+                    "half best (mm: %s)",
+                    bestSeed, kRegionSeeds - 1, tried.c_str());
+      why.push_back(line);
+    }
   } else if (bySubject.size() >= 2) {
     // the similarity directions, if they generalise: fit on half the subjects, measure on the other half
     std::vector<size_t> half[2];
@@ -1634,7 +1717,6 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
         error[similarity] += 0.5 * linearFitError(store, trainPca(po).model, half[1 - h]);
       }
     o.linearSimilarity = error[1] < error[0];
-    const double mm = millimetresPerUnit(store.units());
     std::snprintf(line, sizeof line,
                   "similarity directions %s: fitted to half the subjects, the other half's error is %.4g mm with "
                   "them, %.4g mm without",

@@ -112,6 +112,8 @@ struct TrainOptions {
   bool linearSimilarity = false;
   long linearRegions = 1;          ///< baseline pca --regions: a local basis
   double linearSoftness = 0.2;     ///< baseline pca --region-softness
+  bool linearMirror = false;       ///< baseline pca --mirror: the scans' mirror images join them
+  long linearRegionSeed = -1;      ///< the regions' k-means seed (baseline pca --seed); -1: --seed
   /// No recipe flags were given: choose them from the store (chooseRecipe) and say so.
   bool autoRecipe = false;
   /// Why the recipe is what it is (chooseRecipe's lines), recorded in the model with the options.

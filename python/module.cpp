@@ -851,6 +851,8 @@ PYBIND11_MODULE(_core, mod) {
       .def_readwrite("linear_similarity", &pipeline::TrainOptions::linearSimilarity)
       .def_readwrite("linear_regions", &pipeline::TrainOptions::linearRegions)
       .def_readwrite("linear_softness", &pipeline::TrainOptions::linearSoftness)
+      .def_readwrite("linear_mirror", &pipeline::TrainOptions::linearMirror)
+      .def_readwrite("linear_region_seed", &pipeline::TrainOptions::linearRegionSeed)
       .def_readwrite("auto_recipe", &pipeline::TrainOptions::autoRecipe)
       .def_readwrite("quiet", &pipeline::TrainOptions::quiet);
   mod.def("_train", &trainImpl, py::arg("options"), py::arg("progress"));

@@ -193,7 +193,7 @@ def from_torch_state_dict(model: Model, state_dict: dict) -> Model:
 _RECIPE_OPTIONS = {"config", "init", "steps", "batch", "encoder_samples", "decoder_points", "lr", "warmup",
                    "lr_half_life", "weight_decay", "loss", "disentangle", "vary_sampling", "code_table", "code_lr",
                    "augment_blend", "expression_delta", "linear", "linear_similarity", "linear_regions",
-                   "linear_softness", "resume"}
+                   "linear_softness", "linear_mirror", "linear_region_seed", "resume"}
 
 
 def train(data, out, *, progress: Optional[Callable[[dict], None]] = None, **options) -> dict:

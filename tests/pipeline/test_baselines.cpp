@@ -104,6 +104,85 @@ TEST_F(Baselines, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
   EXPECT_EQ(back.expression.rows(), 0);
 }
 
+TEST_F(Baselines, TheIctFaceIsMirrorSymmetricAndALopsidedOneIsNot) {
+  const io::Mesh face = io::readPly(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral.ply");
+  const MirrorSymmetry sym = mirrorSymmetry(face);
+  EXPECT_EQ(sym.axis, 0);
+  EXPECT_NEAR(sym.plane, 0.0, 1e-3);
+  EXPECT_TRUE(sym.symmetric());
+  EXPECT_LT(sym.meanDistance, 1e-4 * sym.scale);
+  // the mirror is an involution, and it reflects a symmetric field into itself
+  Mat<float> odd(face.vertices.rows(), 3);
+  for (Index v = 0; v < odd.rows(); ++v) {
+    const float x = face.vertices(v, 0), y = face.vertices(v, 1);
+    odd.row(v) << 0.01f * x * y, std::sin(0.02f * y) + 0.001f * x * x, 0.3f;
+  }
+  const Mat<float> once = mirrorOffsets(sym, odd), twice = mirrorOffsets(sym, once);
+  EXPECT_LT((twice - odd).cwiseAbs().maxCoeff(), 2e-3 * odd.cwiseAbs().maxCoeff());
+  EXPECT_LT((once - odd).cwiseAbs().maxCoeff(), 2e-3 * odd.cwiseAbs().maxCoeff());
+  // a translation across the plane changes sign, one along it does not
+  Mat<float> shift = Mat<float>::Zero(face.vertices.rows(), 3);
+  shift.col(0).setConstant(1.0f);
+  shift.col(1).setConstant(2.0f);
+  const Mat<float> shifted = mirrorOffsets(sym, shift);
+  EXPECT_LT((shifted.col(0).array() + 1.0f).abs().maxCoeff(), 1e-5);
+  EXPECT_LT((shifted.col(1).array() - 2.0f).abs().maxCoeff(), 1e-5);
+  // one cheek pushed out by 5 % of the size: not symmetric any more
+  io::Mesh lopsided = face;
+  for (Index v = 0; v < lopsided.vertices.rows(); ++v)
+    if (lopsided.vertices(v, 0) > 20) lopsided.vertices(v, 2) += float(0.05 * sym.scale);
+  EXPECT_FALSE(mirrorSymmetry(lopsided).symmetric());
+}
+
+TEST_F(Baselines, MirroredPcaIsTheSvdOfTheScansAndTheirImages) {
+  // the store's canonical is the scans' mean by default, which is not symmetric: refused
+  PcaOptions o;
+  o.data = dir_->file("store");
+  o.mirror = true;
+  EXPECT_THROW(trainPca(o), ValueError);
+  // with the manifest's (symmetric) canonical
+  PrepareOptions p;
+  p.manifest = dir_->file("ict/manifest.json");
+  p.out = dir_->file("store-sym");
+  p.canonical = "manifest";
+  runPrepare(p);
+  o.data = dir_->file("store-sym");
+  o.components = 8;
+  o.mirror = true;
+  const PcaResult r = trainPca(o);
+  Eigen::RowVectorXd mean;
+  Eigen::MatrixXd A = centred(mean);
+  const io::Mesh canonical = io::readPly(dir_->file("ict/neutral.ply"));
+  const MirrorSymmetry sym = mirrorSymmetry(canonical);
+  ASSERT_TRUE(sym.symmetric());
+  Eigen::MatrixXd B(2 * A.rows(), A.cols());
+  for (Index i = 0; i < A.rows(); ++i) {
+    B.row(2 * i) = A.row(i);
+    const Eigen::RowVectorXd row = A.row(i);  // (A is column-major)
+    const Mat<float> off = Eigen::Map<const Mat<double>>(row.data(), A.cols() / 3, 3).cast<float>();
+    const Mat<double> img = mirrorOffsets(sym, off).cast<double>();
+    B.row(2 * i + 1) = Eigen::Map<const Eigen::RowVectorXd>(img.data(), img.size());
+  }
+  const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(B * B.transpose());
+  ASSERT_EQ(r.model.identity.rows(), 8);
+  // the mean is the scans' own
+  const Mat<float>& n = r.model.neutral;
+  EXPECT_LT((Eigen::Map<const Eigen::RowVectorXf>(n.data(), n.size()).cast<double>() - mean).cwiseAbs().maxCoeff(), 1e-3);
+  for (Index j = 0; j < 8; ++j) {
+    const Index k = B.rows() - 1 - j;
+    const double s = std::sqrt(eig.eigenvalues()[k]);
+    EXPECT_NEAR(r.singularValues[size_t(j)], s, 1e-5 * std::sqrt(eig.eigenvalues()[B.rows() - 1])) << "mode " << j;
+    const Eigen::VectorXd v = B.transpose() * eig.eigenvectors().col(k) / s;
+    const Eigen::VectorXd m = r.model.identity.row(j).cast<double>().transpose();
+    EXPECT_GT(std::abs(m.dot(v)) / m.norm(), 1 - 1e-5) << "mode " << j;
+  }
+  // more modes than the scans alone span (n - 1), up to the 2 (n - 1) of scans and images
+  o.components = 2 * A.rows();
+  EXPECT_EQ(trainPca(o).model.identity.rows(), 2 * (A.rows() - 1));
+  o.mirror = false;
+  EXPECT_EQ(trainPca(o).model.identity.rows(), A.rows() - 1);
+}
+
 TEST_F(Baselines, AllModesReconstructTrainingScansAndMasksFitTheSeenPart) {
   PcaOptions o;
   o.data = dir_->file("store");

@@ -243,6 +243,19 @@ expect_error "--linear-regions must be at least 1" "$tmp/lx4" -- "${train[@]}" -
   --linear 4 --linear-regions 0 --steps 1
 expect_error "--regions 7 needs at least one component per region" "$tmp/pr7" -- "$st" baseline pca \
   --data "$tmp/store" --out "$tmp/pr7.safetensors" --components 6 --regions 7
+# mirror images: refused for the store's default canonical (the scans' mean, not symmetric); with the
+# manifest's symmetric neutral as the canonical they double the modes the scans span
+expect_error "--mirror needs a mirror-symmetric canonical" "$tmp/pm1" -- "$st" baseline pca \
+  --data "$tmp/store" --out "$tmp/pm1.safetensors" --components 30 --mirror
+"$st" prepare --manifest "$tmp/ict/manifest.json" --out "$tmp/store-sym" --canonical manifest 2>/dev/null &&
+  "$st" baseline pca --data "$tmp/store-sym" --out "$tmp/pm.safetensors" --components 30 --mirror 2>&1 |
+  grep -q "12 training scans and their mirror images, 22 components" && ok || bad "baseline pca --mirror: 12 scans and their images span 22 modes"
+expect_error "--linear-region-seed needs --linear-regions" "$tmp/lx5" -- "${train[@]}" --out "$tmp/lx5.safetensors" \
+  --linear 4 --linear-region-seed 2 --steps 1
+"$st" train --data "$tmp/store-sym" --out "$tmp/auto-sym.safetensors" 2>"$tmp/autosym.err" &&
+  grep -Eq "train: recipe: mirror images (taken|left out): a basis of half the scans" "$tmp/autosym.err" &&
+  grep -q "train: recipe: the regions of k-means seed" "$tmp/autosym.err" && ok ||
+  bad "train's recipe for a symmetric canonical: $(grep recipe "$tmp/autosym.err")"
 # the implicit per-point MLP baseline: trained on the store, its codes fitted by evaluate
 "$st" baseline implicit --data "$tmp/store" --out "$tmp/imp.safetensors" --steps 20 --batch 2 --points 300 \
   --width 80 --layers 4 --skip 2 --code-size 8 2>"$tmp/imp.err" && grep -q "20 steps" "$tmp/imp.err" && ok ||

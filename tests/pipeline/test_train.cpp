@@ -370,9 +370,29 @@ TEST_F(Train, ChosenRecipeSaysWhyAndFillsTheCode) {
   EXPECT_EQ(r.linear, 64);
   EXPECT_EQ(r.linearRegions, 3);
   EXPECT_EQ(r.steps, 0);
-  ASSERT_GE(why.size(), 3u);
+  ASSERT_GE(why.size(), 4u);
+  const auto line = [&](const std::string& text) {
+    for (const std::string& w : why)
+      if (w.find(text) != std::string::npos) return w;
+    return std::string();
+  };
   EXPECT_NE(why[0].find("24 training scans of 11248 vertices, 6 subjects"), std::string::npos) << why[0];
-  EXPECT_NE(why[1].find("local basis of 3 regions"), std::string::npos) << why[1];
+  // the store's canonical is the scans' mean, which is not symmetric: no mirror images
+  EXPECT_FALSE(r.linearMirror);
+  EXPECT_NE(line("no mirror images: the canonical is not mirror-symmetric"), "");
+  EXPECT_NE(line("local basis of 3 regions"), "");
+  // the regions' seed is the one of the lowest half-against-half error it prints
+  const std::string seeds = line("the regions of k-means seed");
+  ASSERT_NE(seeds, "");
+  std::vector<double> errors;
+  for (size_t at = seeds.find("(mm: ") + 5; at < seeds.size() && seeds[at] != ')';) {
+    size_t used = 0;
+    errors.push_back(std::stod(seeds.substr(at), &used));
+    at += used;
+    while (at < seeds.size() && (seeds[at] == ',' || seeds[at] == ' ')) ++at;
+  }
+  ASSERT_EQ(errors.size(), 6u) << seeds;
+  EXPECT_EQ(r.linearRegionSeed, long(std::min_element(errors.begin(), errors.end()) - errors.begin())) << seeds;
   o.quiet = true;
   const TrainResult t = runTrain(o);
   EXPECT_EQ(t.steps, 0);
@@ -381,7 +401,34 @@ TEST_F(Train, ChosenRecipeSaysWhyAndFillsTheCode) {
   const nlohmann::json recipe = nlohmann::json::parse(m.recipe);
   EXPECT_TRUE(recipe.at("chosen_by_train").get<bool>());
   EXPECT_EQ(recipe.at("linear_regions").get<long>(), 3);
+  EXPECT_EQ(recipe.at("linear_region_seed").get<long>(), r.linearRegionSeed);
   EXPECT_EQ(recipe.at("why").size(), why.size());
+}
+
+TEST_F(Train, ChosenRecipeTakesMirrorImagesOfASymmetricCanonicalWhenTheyGeneralise) {
+  PrepareOptions p;
+  p.manifest = dir_->file("ict/manifest.json");
+  p.out = local.file("store-sym");
+  p.canonical = "manifest";  // the ICT neutral: mirror-symmetric
+  runPrepare(p);
+  TrainOptions o;
+  o.data = local.file("store-sym");
+  o.autoRecipe = true;
+  std::vector<std::string> why;
+  const TrainOptions r = chooseRecipe(o, why);
+  std::string mirror;
+  for (const std::string& w : why)
+    if (w.rfind("mirror images ", 0) == 0) mirror = w;
+  ASSERT_NE(mirror, "");
+  // the decision is the lower of the two half-against-half errors it prints
+  const size_t to = mirror.find(" to "), without = mirror.find(" mm, ");
+  ASSERT_NE(to, std::string::npos);
+  ASSERT_NE(without, std::string::npos);
+  const double with = std::stod(mirror.substr(to + 4)), plain = std::stod(mirror.substr(without + 5));
+  EXPECT_EQ(r.linearMirror, with < plain) << mirror;
+  EXPECT_EQ(mirror.find(r.linearMirror ? "mirror images taken" : "mirror images left out"), 0u) << mirror;
+  // scans and images span 2 x 23 modes: 2 regions fill the code (3 without the images)
+  EXPECT_EQ(r.linearRegions, r.linearMirror ? 2 : 3);
 }
 
 TEST_F(Train, DeterministicAndIndependentOfTheThreadCount) {
