@@ -193,6 +193,20 @@ def test_fit_per_region_equals_the_cli(work, model, tmp_path):
     close(decoded, st.read_mesh(tmp_path / "r.ply").vertices)
 
 
+def test_fit_per_vertex_equals_the_cli(work, model, tmp_path):
+    path, m = model
+    scan = work["scans"][8]
+    run("fit", "--model", path, "--target", scan, "--iterations", 5, "--per-vertex", "--out", tmp_path / "v.json",
+        "--decoded", tmp_path / "v.ply")
+    r = m.fit(st.read_mesh(scan).vertices, iterations=5, per_vertex=True)
+    V = len(m.canonical_vertices)
+    assert r.codes.shape == (V, m.code_size) and np.array_equal(r.code_of_point, np.arange(V))
+    want = codes_file(tmp_path / "v.json")
+    close(r.codes, np.stack([want[str(i)] for i in range(V)]))
+    decoded = m.canonical_vertices + m.decode(r.codes, m.canonical_vertices, code_of_point=r.code_of_point)
+    close(decoded, st.read_mesh(tmp_path / "v.ply").vertices)
+
+
 def test_sample_and_interpolate_equal_the_cli(work, model, tmp_path):
     path, m = model
     run("sample", "--model", path, "--count", 3, "--seed", 5, "--topology", work["dir"] / "canonical.ply",
