@@ -1431,16 +1431,7 @@ TrainResult Trainer::run() {
     sinks.push_back([this](const Report& r) { logJson(r); });
     if (o_.onStep)
       sinks.push_back([this](const Report& r) {
-        if (r.skipped) return;
-        TrainProgress p;
-        p.step = r.step;
-        p.steps = o_.steps;
-        p.loss = r.loss;
-        p.lr = r.lr;
-        p.valMm = r.valMm;
-        p.elapsed = r.elapsed;
-        p.stepsPerSecond = r.stepsPerSecond;
-        o_.onStep(p);
+        if (!r.skipped) o_.onStep({r.step, o_.steps, r.loss, r.lr, r.valMm, r.elapsed, r.stepsPerSecond});
       });
     if (!o_.checkpointDir.empty())
       sinks.push_back([this](const Report& r) {
