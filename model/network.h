@@ -15,6 +15,7 @@
 #pragma once
 #include <cstdint>
 #include <memory>
+#include <type_traits>
 #include <vector>
 
 #include "model/parameters.h"
@@ -29,6 +30,12 @@ struct ChunkOptions {
   /// bytes; above it, recompute them per tile (exact, ~2x the arithmetic, O(chunk) memory).
   size_t memoryBudget = size_t(512) << 20;
 };
+
+/// Canonical positions to decode (N x 3, row-major): a Mat, or a Map of a caller's
+/// buffer (the Python module's arrays), read in place. A non-deduced parameter type,
+/// so that the scalar comes from the parameters.
+template <class T>
+using PointsRef = std::type_identity_t<Eigen::Ref<const Mat<T>>>;
 
 /// Buffers kept between calls with one model (training loops, batch decoding):
 /// large N x w buffers are allocated once instead of page-faulted on every
@@ -75,7 +82,7 @@ RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat
 /// Offsets (N x 3, model units) at canonical positions (N x 3), with the full
 /// decoded set as context.
 template <class T>
-Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
               const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// A decoding context (MODEL-SPEC "Decoding against a context", this project's
@@ -94,7 +101,7 @@ struct DecoderContext {
 /// The context of `positions` (N >= 1) decoded with `codes`: the attention that
 /// decode(params, codes, positions) applies in each block.
 template <class T>
-DecoderContext<T> decoderContext(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+DecoderContext<T> decoderContext(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
                                  const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// Offsets at `positions` decoded against `context` instead of their own set.
@@ -103,7 +110,7 @@ DecoderContext<T> decoderContext(const Parameters<T>& params, const DecoderCodes
 /// depends on that point and the context only. Working memory O(chunk).
 /// ShapeError for a context of another model shape.
 template <class T>
-Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
               const DecoderContext<T>& context, const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// One training shape: the encoder's input set and the decoder's target set.

@@ -753,7 +753,7 @@ DecoderStyle<T> decoderStyle(const Parameters<T>& params, const DecoderCodes<T>&
 }
 
 template <class T>
-void decoderPositionTile(const T* P, const ParameterLayout& L, const Mat<T>& pos, Index b, Index n, Work<T>& W) {
+void decoderPositionTile(const T* P, const ParameterLayout& L, PointsRef<T> pos, Index b, Index n, Work<T>& W) {
   const ModelConfig& c = L.config();
   const T s = T(1) / T(c.positionScale);
   for (int k = 0; k < 3; ++k) W.in3.col(k).head(n) = (pos.col(k).segment(b, n).array() - T(c.positionCenter[k])) * s;
@@ -771,7 +771,7 @@ void decoderHeadTile(const T* P, const ParameterLayout& L, const Mat<T>& X, Inde
 }
 
 template <class T>
-void checkDecodeInput(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions) {
+void checkDecodeInput(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions) {
   if (positions.cols() != 3)
     throw ShapeError("decode: positions must be N x 3 (got " + std::to_string(positions.cols()) + " columns)");
   codes.validate(params.config(), positions.rows());
@@ -788,7 +788,7 @@ Modulation<T> modulationOf(const DecoderStyle<T>& st, const DecoderCodes<T>& cod
 /// Offsets of `pos` with every block's attention given: per tile, the blocks
 /// applied in turn to the tile's tokens, then the head. No sums, O(chunk) memory.
 template <class T>
-Mat<T> decodeWithAttention(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
+Mat<T> decodeWithAttention(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> pos,
                            const std::vector<XcaAttention<T>>& att, const ChunkOptions& opt, Arena<T>& ar) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
@@ -818,7 +818,7 @@ Mat<T> decodeWithAttention(const Parameters<T>& params, const DecoderCodes<T>& c
 /// blocks before it applied with their known attention) and gathers its sums.
 template <class T>
 std::vector<XcaAttention<T>> attentionRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes,
-                                                const Mat<T>& pos, const ChunkOptions& opt, Arena<T>& ar) {
+                                                PointsRef<T> pos, const ChunkOptions& opt, Arena<T>& ar) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
@@ -849,7 +849,7 @@ std::vector<XcaAttention<T>> attentionRecompute(const Parameters<T>& params, con
 
 /// The streaming decoder: block inputs are recomputed per tile instead of stored.
 template <class T>
-Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
+Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> pos,
                        const ChunkOptions& opt, Arena<T>& ar) {
   return decodeWithAttention(params, codes, pos, attentionRecompute(params, codes, pos, opt, ar), opt, ar);
 }
@@ -857,7 +857,7 @@ Mat<T> decodeRecompute(const Parameters<T>& params, const DecoderCodes<T>& codes
 /// Decoding with the block inputs kept in one N x w buffer (updated in place).
 /// (attentions: when not null, receives every block's attention)
 template <class T>
-Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos,
+Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> pos,
                     const ChunkOptions& opt, Arena<T>& ar, std::vector<XcaAttention<T>>* attentions = nullptr) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
@@ -1107,7 +1107,7 @@ RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat
 }
 
 template <class T>
-Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
               const ChunkOptions& options, Workspace<T>* workspace) {
   checkDecodeInput(params, codes, positions);
   if (positions.rows() == 0) return Mat<T>(0, 3);
@@ -1119,7 +1119,7 @@ Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const M
 }
 
 template <class T>
-DecoderContext<T> decoderContext(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+DecoderContext<T> decoderContext(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
                                  const ChunkOptions& options, Workspace<T>* workspace) {
   checkDecodeInput(params, codes, positions);
   if (positions.rows() == 0) throw ShapeError("decoder context: the context point set is empty");
@@ -1138,7 +1138,7 @@ DecoderContext<T> decoderContext(const Parameters<T>& params, const DecoderCodes
 }
 
 template <class T>
-Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& positions,
+Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
               const DecoderContext<T>& context, const ChunkOptions& options, Workspace<T>* workspace) {
   checkDecodeInput(params, codes, positions);
   const ModelConfig& c = params.config();
@@ -1467,12 +1467,12 @@ TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample
   template class Workspace<T>;                                                                                       \
   template RowVec<T> encode<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const ChunkOptions&,              \
                                Workspace<T>*);                                                                       \
-  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const ChunkOptions&,        \
+  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, PointsRef<T>, const ChunkOptions&,        \
                             Workspace<T>*);                                                                          \
   template struct DecoderContext<T>;                                                                                 \
-  template DecoderContext<T> decoderContext<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&,          \
+  template DecoderContext<T> decoderContext<T>(const Parameters<T>&, const DecoderCodes<T>&, PointsRef<T>,          \
                                                const ChunkOptions&, Workspace<T>*);                                  \
-  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const DecoderContext<T>&,   \
+  template Mat<T> decode<T>(const Parameters<T>&, const DecoderCodes<T>&, PointsRef<T>, const DecoderContext<T>&,   \
                             const ChunkOptions&, Workspace<T>*);                                                     \
   template T lossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, Parameters<T>&, T, const ChunkOptions&, \
                                 Workspace<T>*, DecoderLoss, const RowVec<T>*);                                       \

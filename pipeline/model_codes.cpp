@@ -5,7 +5,7 @@
 
 namespace st::pipeline {
 
-std::vector<SurfacePoint> canonicalLocations(const io::Model& model, const Mat<float>& points, const io::Faces* faces,
+std::vector<SurfacePoint> canonicalLocations(const io::Model& model, PointsRef<float> points, const io::Faces* faces,
                                              const std::string& what) {
   const Mat<float>& C = model.canonical.vertices;
   const double extent = (C.colwise().maxCoeff() - C.colwise().minCoeff()).cwiseAbs().maxCoeff();
@@ -17,7 +17,7 @@ std::vector<SurfacePoint> canonicalLocations(const io::Model& model, const Mat<f
   io::embree::Device device;
   const io::embree::TriangleScene scene(device, C, model.canonical.faces);
   const float limit = float(0.1 * model.config().positionScale);
-  const std::vector<io::embree::ClosestPoint> hits = scene.closest(points, limit);
+  const std::vector<io::embree::ClosestPoint> hits = scene.closest(Mat<float>(points), limit);
   std::vector<SurfacePoint> out(hits.size());
   for (size_t i = 0; i < hits.size(); ++i) {
     const io::embree::ClosestPoint& h = hits[i];
@@ -78,7 +78,7 @@ Mat<float> linearPart(const io::Model& m, const DecoderCodes<float>& codes, cons
   return linearOffsets(*m.linear, at, Mat<float>(codes.tables[0].leftCols(L)), codes.tokenCode);
 }
 
-Mat<float> decodeOffsets(const io::Model& m, const DecoderCodes<float>& codes, const Mat<float>& points,
+Mat<float> decodeOffsets(const io::Model& m, const DecoderCodes<float>& codes, PointsRef<float> points,
                          const ChunkOptions& options, Workspace<float>* ws, const std::vector<SurfacePoint>* located) {
   Mat<float> out = decode(m.params, codes, points, options, ws);
   if (m.config().linearCodeSize == 0) return out;

@@ -29,7 +29,7 @@ namespace st::pipeline {
 /// each point's closest point on the canonical triangles (Embree). ValueError
 /// "`what` I is farther than ..." when point I lies farther than 10 % of
 /// position_scale (`what` names the file and the kind of point: "a.ply: vertex").
-std::vector<SurfacePoint> canonicalLocations(const io::Model& model, const Mat<float>& points, const io::Faces* faces,
+std::vector<SurfacePoint> canonicalLocations(const io::Model& model, PointsRef<float> points, const io::Faces* faces,
                                              const std::string& what);
 
 /// The code of a scan: `tokens` is the network encoder's input; `fit` (format 2)
@@ -54,7 +54,7 @@ RowVec<float> encodeMesh(const io::Model& model, const Mat<float>& vertices, con
 /// table's rows; style mixing drives the basis with block 0's code). `located`:
 /// canonicalLocations(points) when the caller has them (format 2 only; computed
 /// when null).
-Mat<float> decodeOffsets(const io::Model& model, const DecoderCodes<float>& codes, const Mat<float>& points,
+Mat<float> decodeOffsets(const io::Model& model, const DecoderCodes<float>& codes, PointsRef<float> points,
                          const ChunkOptions& options = {}, Workspace<float>* workspace = nullptr,
                          const std::vector<SurfacePoint>* located = nullptr);
 

@@ -84,6 +84,22 @@ Mat<float> matrixArg(py::handle h, const std::string& name, Index cols) {
   return Eigen::Map<const Mat<float>>(a.data(), n, cols);
 }
 
+/// Points read in place: the array (float32 C-contiguous: the caller's own buffer when it
+/// was one, else one converted copy) and the engine's view of it.
+struct PointsArg {
+  py::array_t<float, py::array::c_style> array;
+  Eigen::Map<const Mat<float>> map;
+};
+PointsArg pointsArg(py::handle h, const std::string& name) {
+  auto a = floatArray(h, name);
+  if (a.ndim() != 2 || a.shape(1) != 3)
+    throw py::value_error(name + ": shape " + shapeText(a) + ", expected (N, 3)");
+  const Index n = a.shape(0);
+  checkFinite(a.data(), size_t(n * 3), name, 3);
+  const float* data = a.data();
+  return PointsArg{std::move(a), Eigen::Map<const Mat<float>>(data, n, 3)};
+}
+
 /// Codes: (C,) is one code, (B, C) several; ValueError for another code size.
 Mat<float> codesArg(py::handle h, const std::string& name, int C, bool* single) {
   auto a = floatArray(h, name);
@@ -208,7 +224,7 @@ struct PyModel {
     return c;
   }
   /// Where points lie on the canonical surface (format 2 only; empty otherwise).
-  std::vector<SurfacePoint> located(const Mat<float>& points, const io::Faces* faces, const std::string& what) const {
+  std::vector<SurfacePoint> located(PointsRef<float> points, const io::Faces* faces, const std::string& what) const {
     if (m.config().linearCodeSize == 0) return {};
     return pipeline::canonicalLocations(m, points, faces, what);
   }
@@ -292,15 +308,16 @@ py::array decodeImpl(PyModel& self, py::handle codes, py::handle points, py::han
                      py::handle faces, long chunk, double memoryBudget) {
   bool single = false;
   const Mat<float> table = codesArg(codes, "codes", self.C(), &single);
-  const Mat<float> p = matrixArg(points, "points", 3);
+  const PointsArg pa = pointsArg(points, "points");  // read in place, not copied
+  const Eigen::Map<const Mat<float>>& p = pa.map;
   if (p.rows() == 0) throw py::value_error("points: no points");
   const ChunkOptions opt = self.chunkOf(chunk, memoryBudget);
   std::optional<io::Faces> f;
   if (!faces.is_none()) f = facesArg(faces, "faces", p.rows());
-  Mat<float> ctx;
+  std::optional<PointsArg> ctx;
   if (!context.is_none()) {
-    ctx = matrixArg(context, "context", 3);
-    if (ctx.rows() == 0) throw py::value_error("context: no points");
+    ctx.emplace(pointsArg(context, "context"));
+    if (ctx->map.rows() == 0) throw py::value_error("context: no points");
   }
   std::vector<DecoderCodes<float>> list;
   if (!codeOfPoint.is_none()) {  // one decode: a code per point from the table (regions, per-vertex fits)
@@ -331,8 +348,8 @@ py::array decodeImpl(PyModel& self, py::handle codes, py::handle points, py::han
     Workspace<float>* ws = lock.owns_lock() ? &self.workspace : &own;
     for (size_t b = 0; b < list.size(); ++b) {
       Mat<float> off;
-      if (ctx.rows() > 0) {
-        off = decode(self.m.params, list[b], p, decoderContext(self.m.params, list[b], ctx, opt, ws), opt, ws);
+      if (ctx) {
+        off = decode(self.m.params, list[b], p, decoderContext(self.m.params, list[b], ctx->map, opt, ws), opt, ws);
         if (!at.empty()) off += pipeline::linearPart(self.m, list[b], at);
       } else {
         off = pipeline::decodeOffsets(self.m, list[b], p, opt, ws, &at);

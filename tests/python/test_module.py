@@ -344,28 +344,31 @@ def test_train_reports_progress_and_a_raising_callback_stops_it(work, tmp_path):
 
 # ---------------------------------------------------------------- bounded memory
 
-def test_a_four_million_point_decode_stays_in_bounded_memory(work):
-    """In a fresh interpreter: the peak resident size of a 4M-point decode beyond the
-    input and output arrays (48 MB each) stays far below the 4M x width x blocks of
-    stored block inputs."""
+def test_a_four_million_point_decode_stays_in_bounded_memory_and_reads_its_points_in_place(work):
+    """In a fresh interpreter: the peak resident size of a 4M-point decode grows by its
+    output (46 MiB) and the engine's tiles; a copy of the input would add 46 MiB more,
+    and the decoder's stored block inputs 4M x width x 4 bytes per block."""
+    # VmHWM (this process's own peak) and not ru_maxrss, which keeps the forking parent's peak across exec
     script = textwrap.dedent(f"""
-        import resource, numpy as np, shape_transformer as st
+        import numpy as np, shape_transformer as st
+        def peak_kib():
+            return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))
         m = st.Model.load({str(work["dir"] / "f1.safetensors")!r})
         rng = np.random.default_rng(0)
-        rows = rng.integers(0, len(m.canonical_vertices), 4_000_000)
-        p = np.ascontiguousarray(m.canonical_vertices[rows])
+        p = np.empty((4_000_000, 3), np.float32)
+        for a in range(0, len(p), 100_000):  # no large temporaries before the measurement
+            p[a:a + 100_000] = m.canonical_vertices[rng.integers(0, len(m.canonical_vertices), 100_000)]
         code = m.sample(1, seed=1)[0]
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        before = peak_kib()
         off = m.decode(code, p, memory_budget=16 << 20)
-        after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        after = peak_kib()
         print((after - before) / 1024, int(np.isfinite(off).all()), off.shape[0])
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=os.environ)
     assert out.returncode == 0, out.stderr
     grown_mib, finite, n = out.stdout.split()
     assert int(n) == 4_000_000 and finite == "1"
-    # the input's engine copy and the output (2 x 46 MiB) plus tiles, well under the stored inputs
-    assert float(grown_mib) < 200, f"peak grew by {grown_mib} MiB"
+    assert 40 < float(grown_mib) < 70, f"peak grew by {grown_mib} MiB"
 
 
 # ---------------------------------------------------------------- the examples
