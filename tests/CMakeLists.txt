@@ -16,6 +16,7 @@ add_executable(st_tests
   io/test_exr.cpp
   io/test_atomic_file.cpp
   io/test_png.cpp
+  io/test_dataset_store.cpp
   pipeline/test_synth.cpp
   pipeline/test_prepare.cpp
   pipeline/test_train.cpp
