@@ -55,34 +55,32 @@ class ScanStream {
   template <class F>
   void forEachBatch(const Eigen::VectorXd* mean, F&& f) const {
     Mat<float> b;
-    const size_t total = entries(), per = mirror_ ? 2 : 1;
-    for (size_t first = 0; first < total; first += batch_) {
-      const size_t n = std::min(batch_, total - first);
+    // with mirror images a batch holds whole (scan, image) pairs: each scan is read once
+    const size_t total = entries(), per = mirror_ ? 2 : 1, step = std::max(per, batch_ / per * per);
+    for (size_t first = 0; first < total; first += step) {
+      const size_t n = std::min(step, total - first);
       b.resize(Index(n), dim());
-      tbb::parallel_for(size_t(0), n, [&](size_t i) {
-        const size_t entry = first + i;
-        if (entry % per == 0) {
-          store_.readRows(scans_[entry / per], 0, rows_, b.row(Index(i)).data());
-          if (mean) b.row(Index(i)) -= mean->transpose().cast<float>();
-        } else {  // the image of the scan's centred offsets
-          RowVec<float> x(dim());
-          store_.readRows(scans_[entry / per], 0, rows_, x.data());
-          if (mean) x -= mean->transpose().cast<float>();
+      tbb::parallel_for(size_t(0), n / per, [&](size_t k) {
+        const Index i = Index(k * per);
+        store_.readRows(scans_[(first + size_t(i)) / per], 0, rows_, b.row(i).data());
+        if (mean) b.row(i) -= mean->transpose().cast<float>();
+        if (mirror_)  // the image of the scan's centred offsets
           for (Index r = 0; r < rows_; ++r) {
             const auto& src = mirror_->source[size_t(r)];
             const auto& w = mirror_->weight[size_t(r)];
             for (int c = 0; c < 3; ++c) {
-              const float v = w[0] * x[3 * src[0] + c] + w[1] * x[3 * src[1] + c] + w[2] * x[3 * src[2] + c];
-              b(Index(i), 3 * r + c) = c == mirror_->axis ? -v : v;
+              const float v = w[0] * b(i, 3 * src[0] + c) + w[1] * b(i, 3 * src[1] + c) + w[2] * b(i, 3 * src[2] + c);
+              b(i + 1, 3 * r + c) = c == mirror_->axis ? -v : v;
             }
           }
+        for (Index e = i; e < i + Index(per); ++e) {
+          if (mean && deflate_.cols() > 0) {
+            const Eigen::RowVectorXd x = b.row(e).cast<double>();
+            b.row(e) = (x - (x * deflate_) * deflate_.transpose()).cast<float>();
+          }
+          if (mean && weights_.size() > 0)
+            for (Index v = 0; v < rows_; ++v) b.row(e).segment(3 * v, 3) *= float(weights_[v]);
         }
-        if (mean && deflate_.cols() > 0) {
-          const Eigen::RowVectorXd x = b.row(Index(i)).cast<double>();
-          b.row(Index(i)) = (x - (x * deflate_) * deflate_.transpose()).cast<float>();
-        }
-        if (mean && weights_.size() > 0)
-          for (Index v = 0; v < rows_; ++v) b.row(Index(i)).segment(3 * v, 3) *= float(weights_[v]);
       });
       f(b, first);
     }
@@ -447,7 +445,8 @@ void runBaselinePca(const PcaOptions& o) {
   std::fprintf(stderr,
                "baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) by randomized SVD "
                "(oversampling %ld, %ld power iterations) -> %s (%.1f s)\n",
-               r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()), 100 * r.explainedFraction, o.oversampling, o.powerIterations,
+               r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()),
+               100 * r.explainedFraction, o.oversampling, o.powerIterations,
                o.out.c_str(), std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
 }
 
