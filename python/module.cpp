@@ -379,9 +379,10 @@ py::dict fitImpl(PyModel& self, py::handle target, py::handle points, py::handle
     throw py::value_error("target: " + std::to_string(t.rows()) + " rows, " +
                           (canonical ? std::string("the model's canonical has ") : std::string("points has ")) +
                           std::to_string(pos.rows()) + (canonical ? " vertices (give points= for another topology)" : ""));
-  std::optional<io::Faces> f;
+  if (canonical && !faces.is_none())
+    throw py::value_error("faces: the target is in the canonical topology (faces go with points=)");
+  std::optional<io::Faces> f = canonical ? std::optional<io::Faces>(m.canonical.faces) : std::nullopt;
   if (!faces.is_none()) f = facesArg(faces, "faces", pos.rows());
-  if (canonical) f = m.canonical.faces;
   if (iterations < 0) throw py::value_error("iterations must be non-negative");
   if (!(timeLimit >= 0)) throw py::value_error("time_limit must be non-negative");
   if (subset < 0 || subsetSeed < 0) throw py::value_error("subset and subset_seed must be non-negative");

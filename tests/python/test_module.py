@@ -283,6 +283,8 @@ def test_bad_arrays_are_type_and_value_errors(model):
         m.decode(np.zeros((2, m.code_size), np.float32), p, code_of_point=np.full(len(p), 2))
     with pytest.raises(ValueError, match="init"):
         m.fit(p, init="random")
+    with pytest.raises(ValueError, match="faces go with points"):
+        m.fit(p, faces=m.canonical_faces)
 
 
 # ---------------------------------------------------------------- PyTorch
