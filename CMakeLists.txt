@@ -17,6 +17,9 @@ option(ST_BUILD_BENCH "Build the Google Benchmark binaries" ON)
 # are found. Not with the sanitizers: an instrumented extension needs the
 # interpreter started with the ASan runtime preloaded.
 option(ST_BUILD_PYTHON "Build the Python module (pybind11)" ON)
+# Training and batch decoding across processes (docs/CLUSTER.md), when an MPI
+# library is found (Debian: libopenmpi-dev).
+option(ST_WITH_MPI "Build with MPI when it is found" ON)
 
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(TBB REQUIRED)
@@ -24,6 +27,12 @@ find_package(nlohmann_json 3.9 REQUIRED)
 find_package(embree 3 REQUIRED)
 find_package(OpenEXR 3 CONFIG REQUIRED)
 find_package(ZLIB REQUIRED)
+if(ST_WITH_MPI)
+  find_package(MPI COMPONENTS CXX QUIET)
+  if(NOT MPI_CXX_FOUND)
+    message(STATUS "MPI not found: train and decode-batch run in one process only")
+  endif()
+endif()
 # OpenVDB (Debian's libopenvdb-dev ships no CMake config of its own): only
 # pipeline/surface_samples.cpp includes it.
 find_path(OPENVDB_INCLUDE_DIR openvdb/openvdb.h REQUIRED)

@@ -23,6 +23,7 @@
 #include "pipeline/applications.h"
 #include "pipeline/model_codes.h"
 #include "pipeline/commands.h"
+#include "pipeline/distributed.h"
 #include "pipeline/displacement.h"
 #include "pipeline/surface_eval.h"
 #include "io/png.h"
@@ -89,7 +90,10 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
   std::error_code ec;
   fs::create_directories(out.outDir, ec);
   if (ec || !fs::is_directory(out.outDir)) throw IoError(out.outDir + ": cannot create the output folder");
-  if (!codesJson.empty()) {
+  // under mpirun each rank decodes and writes a consecutive share of the codes (docs/CLUSTER.md)
+  const dist::Share mine = dist::myShare(dc.size());
+  const bool lead = dist::rank() == 0;
+  if (!codesJson.empty() && lead) {
     std::vector<io::NamedCode> named;
     for (size_t i = 0; i < codesJson.size(); ++i)
       named.push_back({names[i], std::vector<float>(codesJson[i].data(), codesJson[i].data() + codesJson[i].size())});
@@ -103,14 +107,22 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
     bo.linear = &*m.linear;
     bo.linearAt = canonicalLocations(m, topo.vertices, &topo.faces, topologyPath + ": vertex");
   }
+  const int ranks = dist::size();
   bo.progress = [&](size_t done, size_t total) {
+    if (!lead) return;
     const double el = progress.elapsed(), rate = double(done) / std::max(el, 1e-9);
-    progress.line(done == total, "%zu / %zu meshes (%.1f meshes/s, ETA %.0f s)", done, total, rate,
-                  double(total - done) / std::max(rate, 1e-9));
+    if (ranks > 1)
+      progress.line(done == total, "%zu / %zu meshes of rank 0's share (%.1f meshes/s, ETA %.0f s)", done, total,
+                    rate, double(total - done) / std::max(rate, 1e-9));
+    else
+      progress.line(done == total, "%zu / %zu meshes (%.1f meshes/s, ETA %.0f s)", done, total, rate,
+                    double(total - done) / std::max(rate, 1e-9));
   };
+  const std::vector<DecoderCodes<float>> share(dc.begin() + long(mine.begin), dc.begin() + long(mine.end));
   decodeBatch(
-      m.params, dc, topo,
-      [&](size_t i, const io::Mesh& mesh) {
+      m.params, share, topo,
+      [&](size_t k, const io::Mesh& mesh) {
+        const size_t i = mine.begin + k;
         const std::string path = (fs::path(out.outDir) / (names[i] + "." + out.format)).string();
         if (adjust) {
           io::Mesh changed = mesh;
@@ -121,9 +133,14 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
         }
       },
       bo);
-  progress.done();
-  std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s)\n", what, dc.size(),
-               long(topo.vertices.rows()), out.outDir.c_str(), progress.elapsed());
+  if (lead) progress.done();
+  dist::barrier();  // every rank's meshes are written
+  if (lead && ranks > 1)
+    std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s, %d ranks)\n", what, dc.size(),
+                 long(topo.vertices.rows()), out.outDir.c_str(), progress.elapsed(), ranks);
+  else if (lead)
+    std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s)\n", what, dc.size(),
+                 long(topo.vertices.rows()), out.outDir.c_str(), progress.elapsed());
 }
 
 void writeBatch(const io::Model& m, const std::vector<std::string>& names, const std::vector<RowVec<float>>& codes,

@@ -20,6 +20,7 @@
 #include "model/errors.h"
 #include "pipeline/baselines.h"
 #include "pipeline/commands.h"
+#include "pipeline/distributed.h"
 #include "pipeline/evaluate.h"
 #include "pipeline/prepare.h"
 #include "pipeline/synth.h"
@@ -625,7 +626,13 @@ std::vector<Command> commands() {
                 {"--uv-mesh", "MESH",
                  "the canonical topology with UVs: stored in the model (export-offsets then needs no --uv-mesh)",
                  false},
-                {"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight)", false},
+                {"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight; per rank under "
+                                          "mpirun)",
+                 false},
+                {"--gradient-groups", "G", "sum each step's gradient over G fixed groups of its scans: the same "
+                                           "weights for any thread or MPI rank count up to G (default: one "
+                                           "batched step; 8 under mpirun)",
+                 false},
                 {"--chunk", "N", "tokens per tile of the engine (default 256)", false},
                 {"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
                                       "from the scans' blend weights (identity_code_size: default half the code)",
@@ -706,6 +713,9 @@ std::vector<Command> commands() {
                  o.checkpointEvery = toLong(a, "--checkpoint-every", o.checkpointEvery);
                  o.keep = toLong(a, "--keep", o.keep);
                  o.memoryLimitMiB = toDouble(a, "--memory-limit", 0);
+                 o.gradientGroups = toLong(a, "--gradient-groups", 0);
+                 if (a.count("--gradient-groups") && o.gradientGroups < 1)
+                   throw UsageError("--gradient-groups must be at least 1");
                  o.chunk = toLong(a, "--chunk", o.chunk);
                  o.disentangle = a.count("--disentangle") > 0;
                  o.varySampling = a.count("--vary-sampling") > 0;
@@ -1012,7 +1022,25 @@ void printMainHelp(const std::vector<Command>& cs) {
 
 }  // namespace
 
+int runMain(int argc, char** argv);
+
+// Under an MPI launcher (docs/CLUSTER.md): MPI is started before the command and
+// finished after it. An error on any rank ends every rank of the job (MPI_Abort):
+// the others would otherwise wait for it in the next collective.
 int main(int argc, char** argv) {
+  try {
+    pipeline::dist::init(&argc, &argv);
+  } catch (const st::Error& e) {
+    std::fprintf(stderr, "shape-transformer: error: %s\n", e.what());
+    return 2;
+  }
+  const int code = runMain(argc, argv);
+  if (code != 0 && code != 130 && pipeline::dist::size() > 1) pipeline::dist::abort(code);
+  pipeline::dist::finalize();
+  return code;
+}
+
+int runMain(int argc, char** argv) {
   const std::vector<Command> cs = commands();
   if (argc < 2 || std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h" || std::string(argv[1]) == "help") {
     printMainHelp(cs);
@@ -1036,7 +1064,12 @@ int main(int argc, char** argv) {
                  name.c_str());
     return 2;
   }
+  const std::string who = "shape-transformer " + pipeline::dist::rankPrefix() + name;
   try {
+    if (pipeline::dist::size() > 1 && name != "train" && name != "decode-batch" && name != "sample" &&
+        name != "interpolate")
+      throw UsageError("runs in one process: under mpirun only train, decode-batch, sample and interpolate "
+                       "share their work between ranks");
     std::map<std::string, std::string> args;
     for (int i = first; i < argc; ++i) {
       std::string a = argv[i];
@@ -1079,13 +1112,13 @@ int main(int argc, char** argv) {
   } catch (const Interrupted&) {
     return 130;
   } catch (const st::Error& e) {
-    std::fprintf(stderr, "shape-transformer %s: error: %s\n", name.c_str(), e.what());
+    std::fprintf(stderr, "%s: error: %s\n", who.c_str(), e.what());
     return 2;
   } catch (const std::bad_alloc&) {
-    std::fprintf(stderr, "shape-transformer %s: error: out of memory\n", name.c_str());
+    std::fprintf(stderr, "%s: error: out of memory\n", who.c_str());
     return 2;
   } catch (const std::exception& e) {
-    std::fprintf(stderr, "shape-transformer %s: internal error: %s\n", name.c_str(), e.what());
+    std::fprintf(stderr, "%s: internal error: %s\n", who.c_str(), e.what());
     return 1;
   }
 }

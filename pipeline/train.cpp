@@ -34,6 +34,7 @@
 #include "model/network.h"
 #include "pipeline/applications.h"
 #include "pipeline/baselines.h"
+#include "pipeline/distributed.h"
 #include "pipeline/model_codes.h"
 #include "pipeline/model_input.h"
 #include "pipeline/plot.h"
@@ -151,9 +152,21 @@ constexpr float kExpressionWeight = 1.0f;
 /// and DeepSDF's prior on the table codes (lambda |z|^2 per visit).
 constexpr float kTableEncoderWeight = 1.0f;
 constexpr float kTablePrior = 1e-4f;
-/// Gradient groups of a step (see Trainer::trainStep): fixed, so that the sum
-/// order, and with it every weight, does not depend on the thread count.
+/// Gradient groups of a step (see Trainer::trainStep) unless --gradient-groups says: fixed, so
+/// that the sum order, and with it every weight, does not depend on the thread or rank count.
 constexpr size_t kGradientGroups = 8;
+
+/// How a step's shapes fall into units (a scan; a subject's scans when disentangled), the
+/// units into gradient groups, and the groups onto ranks.
+struct StepLayout {
+  std::vector<size_t> unitFirst;  ///< unit u: shapes [unitFirst[u], unitFirst[u + 1])
+  size_t units = 0, groups = 0;
+  dist::Share mine;                ///< this rank's groups
+  size_t unitBegin(size_t g) const { return g * units / groups; }
+  size_t shapeBegin(size_t g) const { return unitFirst[unitBegin(g)]; }
+  /// this rank's shapes
+  dist::Share shapes() const { return {shapeBegin(mine.begin), shapeBegin(mine.end)}; }
+};
 
 struct Report {
   long step = 0;  ///< steps completed after this one (1-based)
@@ -182,13 +195,28 @@ std::vector<std::pair<long, std::string>> listCheckpoints(const std::string& dir
 
 class Trainer {
  public:
-  explicit Trainer(const TrainOptions& o) : o_(o), store_(o.data) { setUp(); }
+  explicit Trainer(const TrainOptions& o)
+      : o_(o), store_(o.data), rank_(dist::rank()), ranks_(dist::size()) {
+    if (rank_ > 0) o_.quiet = true;
+    setUp();
+  }
   TrainResult run();
 
  private:
-  /// Plain and linear-basis steps run as one batched engine call (batchLossAndGradient);
-  /// the disentangled and code-table losses in kGradientGroups groups of per-unit calls.
+  /// Plain and linear-basis steps run their shapes through batched engine calls
+  /// (batchLossAndGradient); the disentangled and code-table losses per-unit calls.
   bool batchedSteps() const { return !o_.disentangle && !o_.codeTable; }
+  /// Whether a step is split into gradient groups; otherwise (plain and linear-basis training,
+  /// one process, no --gradient-groups) it is one batched call over all its shapes.
+  bool groupedSteps() const { return !batchedSteps() || dist::initialised() || o_.gradientGroups > 0; }
+  size_t gradientGroups() const { return o_.gradientGroups > 0 ? size_t(o_.gradientGroups) : kGradientGroups; }
+  /// The layout of a step of `shapes` shapes in subject groups `subjectGroups` (disentangled).
+  StepLayout layout(const std::vector<size_t>& subjectGroups, size_t shapes) const;
+  /// Before a step: whether the run stops here (a stop request, the time limit, an early
+  /// stop); under MPI decided by all ranks together, so that they stop at the same step.
+  bool stopBeforeStep();
+  /// Under MPI: refuse to go on unless every rank set up the same run (weights, step, store).
+  void checkRanksAgree() const;
   void setUp();
   void checkOptions() const;
   Json trainingMeta(const CheckpointState& s) const;
@@ -232,6 +260,8 @@ class Trainer {
 
   TrainOptions o_;
   io::DatasetStore store_;
+  int rank_ = 0, ranks_ = 1;
+  std::atomic<bool> collectiveStop_{false};  // under MPI: the ranks decided to stop (set by the trainer)
   std::string storeFingerprint_;
   io::Model model_;
   std::vector<TopologyData> topo_;
@@ -323,6 +353,18 @@ void Trainer::checkOptions() const {
   if (o_.disentangle && o_.batch < long(kScansPerSubject))
     throw ValueError("--disentangle needs --batch of at least 2 (two scans of a subject per group)");
   if (o_.out.empty()) throw ValueError("--out is required");
+  if (o_.gradientGroups < 0) throw ValueError("--gradient-groups must be non-negative");
+  if (ranks_ > 1) {
+    const size_t units = o_.disentangle ? size_t(o_.batch) / kScansPerSubject : size_t(o_.batch);
+    if (units < size_t(ranks_))
+      throw ValueError("--batch " + std::to_string(o_.batch) + " gives a step " + std::to_string(units) +
+                       (o_.disentangle ? " subjects" : " scans") + " for " + std::to_string(ranks_) +
+                       " ranks: raise --batch or start fewer ranks");
+    if (gradientGroups() < size_t(ranks_))
+      throw ValueError(std::to_string(ranks_) + " ranks but " + std::to_string(gradientGroups()) +
+                       " gradient groups per step: give --gradient-groups " + std::to_string(ranks_) +
+                       " or more (any rank count up to it gives the same weights)");
+  }
 }
 
 void Trainer::setUp() {
@@ -652,10 +694,14 @@ void Trainer::setUp() {
                           (o_.varySampling ? double(maxRows) * 12 * (o_.augmentBlend > 0 ? 2 : 1) : 0.0);
   // per gradient group of a step: its engine workspace and its gradient buffer; a batched
   // step (plain and linear-basis training) is one group holding every scan's tokens
+  // (per rank under MPI: its share of the groups)
   const bool batched = batchedSteps();
-  const double groups = batched ? 1.0 : double(std::min(size_t(std::max(o_.batch, 1L)), kGradientGroups));
+  const double allGroups =
+      groupedSteps() ? double(std::min(size_t(std::max(o_.batch, 1L)), gradientGroups())) : 1.0;
+  const double groups = std::ceil(allGroups / double(ranks_));
   const double engine = (double(o_.encoderSamples) + decoderPoints) * double(c.width) * 4 *
-                        double(c.encoderBlocks + c.decoderBlocks) * (batched ? double(std::max(o_.batch, 1L)) : 1.0);
+                        double(c.encoderBlocks + c.decoderBlocks) *
+                        (batched ? std::ceil(double(std::max(o_.batch, 1L)) / allGroups) : 1.0);
   double fixed = groups * (engine + 4.0 * double(model_.params.values.size())) +
                  4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
@@ -678,7 +724,7 @@ void Trainer::setUp() {
   }
   if (uvs) attachUvs(model_.canonical, *uvs, o_.uvMesh);
   tty_ = ::isatty(2) && !o_.quiet;
-  if (!o_.logJson.empty()) {
+  if (!o_.logJson.empty() && rank_ == 0) {
     // On resume the log continues from the checkpoint's step: lines of steps
     // after it (a crash between checkpoints) and earlier summaries are dropped.
     std::string kept;
@@ -702,6 +748,53 @@ void Trainer::setUp() {
     fs::create_directories(o_.checkpointDir, ec);
     if (ec) throw IoError(o_.checkpointDir + ": cannot create the checkpoint folder (" + ec.message() + ")");
   }
+  if (ranks_ > 1) checkRanksAgree();
+}
+
+void Trainer::checkRanksAgree() const {
+  // what every rank must share: the store, the step it starts at, the weights, the AdamW moments
+  // and the linear basis and codes (all of which it derived on its own)
+  uint64_t h = io::fnv1a64(storeFingerprint_.data(), storeFingerprint_.size());
+  h = io::fnv1a64(&startStep_, sizeof startStep_, h);
+  h = io::fnv1a64(model_.params.data(), model_.params.values.size() * sizeof(float), h);
+  h = io::fnv1a64(adam_->firstMoment().data(), adam_->firstMoment().size() * sizeof(float), h);
+  h = io::fnv1a64(adam_->secondMoment().data(), adam_->secondMoment().size() * sizeof(float), h);
+  h = io::fnv1a64(table_.data(), size_t(table_.size()) * sizeof(float), h);
+  if (linRows_) {
+    h = io::fnv1a64(linRows_->modes.data(), size_t(linRows_->modes.size()) * sizeof(float), h);
+    for (const RowVec<float>& c : linCode_) h = io::fnv1a64(c.data(), size_t(c.size()) * sizeof(float), h);
+  }
+  const std::vector<uint64_t> all = dist::allgather(h);
+  for (size_t r = 1; r < all.size(); ++r)
+    if (all[r] != all[0])
+      throw ValueError("rank " + std::to_string(r) + " set up another run than rank 0 (store, checkpoint step, " +
+                       "weights or linear basis differ): every rank must see the same --data and --checkpoint-dir");
+}
+
+StepLayout Trainer::layout(const std::vector<size_t>& subjectGroups, size_t shapes) const {
+  StepLayout l;
+  l.unitFirst.push_back(0);
+  if (o_.disentangle)
+    for (const size_t n : subjectGroups) l.unitFirst.push_back(l.unitFirst.back() + n);
+  else
+    for (size_t i = 0; i < shapes; ++i) l.unitFirst.push_back(i + 1);
+  l.units = l.unitFirst.size() - 1;
+  l.groups = groupedSteps() ? std::min(l.units, gradientGroups()) : 1;
+  l.mine = dist::shareOf(l.groups, rank_, ranks_);
+  return l;
+}
+
+bool Trainer::stopBeforeStep() {
+  const bool timeUp = o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit;
+  const bool asked = o_.stop && o_.stop->load();
+  if (ranks_ == 1) return asked || timeUp || earlyStopped_;
+  if (collectiveStop_ || earlyStopped_) return true;
+  const uint32_t bits = dist::anyBits((asked ? 1u : 0u) | (timeUp ? 2u : 0u));
+  if (bits == 0) return false;
+  stopRequested_ = (bits & 1u) != 0;
+  timeUp_ = (bits & 2u) != 0;
+  collectiveStop_ = true;
+  return true;
 }
 
 double Trainer::setUpLinear(const LinearBasis<float>& basis) {
@@ -923,9 +1016,13 @@ double Trainer::learningRate(long step) const {
 }
 
 bool Trainer::nextPlan(Plan& p) {
-  if (o_.stop && o_.stop->load()) stopRequested_ = true;
-  if (o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit) timeUp_ = true;
-  if (stopRequested_ || timeUp_ || earlyStopped_ || nextStep_ >= o_.steps) return false;
+  if (ranks_ > 1) {  // the ranks stop together, at a step the trainer decides (stopBeforeStep)
+    if (collectiveStop_ || earlyStopped_ || nextStep_ >= o_.steps) return false;
+  } else {
+    if (o_.stop && o_.stop->load()) stopRequested_ = true;
+    if (o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit) timeUp_ = true;
+    if (stopRequested_ || timeUp_ || earlyStopped_ || nextStep_ >= o_.steps) return false;
+  }
   p.step = nextStep_++;
   if (o_.disentangle) {  // subjects in a fresh order per epoch, two of each one's scans per group
     const size_t n = subjects_.size(), groups = size_t(o_.batch) / kScansPerSubject;
@@ -1043,7 +1140,9 @@ Batch Trainer::assemble(const Plan& p) const {
       for (size_t k = first + 1; k < end; ++k) pointsOf[k] = first;
       sharers[first] = long(p.groups[g]);
     }
-  for (size_t i = 0; i < p.scans.size(); ++i) {
+  // under MPI this rank reads only its own gradient groups' shapes; the others stay empty
+  const dist::Share own = layout(p.groups, p.scans.size()).shapes();
+  for (size_t i = own.begin; i < own.end; ++i) {
     const size_t scan = p.scans[i];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
     ShapeSample<float>& s = b.shapes[i];
@@ -1079,9 +1178,9 @@ Batch Trainer::assemble(const Plan& p) const {
   }
   if (o_.augmentBlend > 0 && o_.disentangle)
     for (size_t g = 0, first = 0; g < p.groups.size(); first += p.groups[g], ++g)
-      blendGroup(p.step, g, first, p.groups[g], b);
+      if (first >= own.begin && first < own.end) blendGroup(p.step, g, first, p.groups[g], b);
   if (linRows_)  // format 2: the network learns what the shape's linear part leaves
-    for (size_t i = 0; i < p.scans.size(); ++i) {
+    for (size_t i = own.begin; i < own.end; ++i) {
       const TopologyData& d = topo_[size_t(store_.scans()[p.scans[i]].topology)];
       ShapeSample<float>& s = b.shapes[i];
       const Mat<float> a = b.linear[i];
@@ -1194,9 +1293,13 @@ std::vector<SurfacePoint> Trainer::surfacePoints(const TopologyData& d, Index n,
 }
 
 double Trainer::validate(const std::vector<size_t>& scans) {
-  double sum = 0, count = 0;
+  // Per scan: the sum of its per-vertex distances and its vertex count. Under MPI each rank
+  // takes a consecutive share of the scans; the sums are added in scan order either way.
+  std::vector<double> part;
   Mat<float> enc, all;
-  for (size_t scan : scans) {
+  const dist::Share mine = dist::shareOf(scans.size(), rank_, ranks_);
+  for (size_t k = mine.begin; k < mine.end; ++k) {
+    const size_t scan = scans[k];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
     all.resize(d.rows, 3);
     store_.readRows(scan, 0, d.rows, all.data());  // once: the encoder's targets and the reference
@@ -1205,8 +1308,14 @@ double Trainer::validate(const std::vector<size_t>& scans) {
     Mat<float> dec = decode(model_.params, DecoderCodes<float>::global(z), d.canonicalRows, chunk_, &ws_);
     if (linRows_)
       dec += linearOffsets(*linRows_, d.rowAt, Mat<float>(z.head(model_.config().linearCodeSize)));
-    sum += double((dec - all).rowwise().norm().cast<double>().sum());
-    count += double(d.rows);
+    part.push_back(double((dec - all).rowwise().norm().cast<double>().sum()));
+    part.push_back(double(d.rows));
+  }
+  if (ranks_ > 1) part = dist::allgatherv(part);
+  double sum = 0, count = 0;
+  for (size_t k = 0; k + 1 < part.size(); k += 2) {
+    sum += part[k];
+    count += part[k + 1];
   }
   return sum / count * millimetresPerUnit(store_.units());
 }
@@ -1258,41 +1367,51 @@ std::optional<io::CodeDistribution> Trainer::codeDistribution() {
 Report Trainer::trainStep(Batch&& b) {
   Report r;
   r.step = b.step + 1;
-  if ((o_.stop && o_.stop->load()) || (o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit) || earlyStopped_) {
+  if (stopBeforeStep()) {
     r.skipped = true;  // in flight when the run was told to stop: not trained
     return r;
   }
-  // Plain and linear-basis steps are one batched engine call. The disentangled
-  // and code-table losses take the step's units (scans; subjects when
-  // disentangled) in kGradientGroups contiguous groups, each accumulated
-  // serially in its own gradient buffer and workspace, the groups in parallel,
-  // then summed in group order. Either way the arithmetic is the same whatever
-  // the thread count.
+  // A step's units (scans; subjects when disentangled) fall into gradient groups
+  // of consecutive units. Each group's gradient is accumulated serially in its own
+  // buffer and workspace (plain and linear-basis training: one batched engine call
+  // over the group's shapes, per-token layers over all their tokens at once,
+  // attention per scan), the groups in parallel, and the groups' gradients are
+  // summed in group order. Under MPI each rank computes its own run of groups and
+  // the sum keeps that order (dist::sumInGroupOrder). Either way the arithmetic is
+  // the same whatever the thread or rank count. Plain and linear-basis training in
+  // one process without --gradient-groups is one group: one call over every shape.
   const float w = 1.0f / float(b.shapes.size());
-  std::vector<size_t> unitFirst{0};  // unit u: shapes [unitFirst[u], unitFirst[u + 1])
-  if (o_.disentangle)
-    for (const size_t n : b.groups) unitFirst.push_back(unitFirst.back() + n);
-  else
-    for (size_t i = 0; i < b.shapes.size(); ++i) unitFirst.push_back(i + 1);
-  const size_t units = unitFirst.size() - 1;
-  // per-token layers over every scan's tokens at once, attention per scan
+  const StepLayout lay = layout(b.groups, b.shapes.size());
+  const std::vector<size_t>& unitFirst = lay.unitFirst;
+  const size_t units = lay.units, local = lay.mine.end - lay.mine.begin;
   const bool batched = batchedSteps();
-  const size_t groups = batched ? 1 : std::min(units, kGradientGroups);
-  while (groupGrad_.size() < groups) groupGrad_.emplace_back(model_.params.layout);
-  while (groupWs_.size() < groups) groupWs_.emplace_back();
-  std::vector<double> groupLoss(groups, 0.0);
+  while (groupGrad_.size() < local) groupGrad_.emplace_back(model_.params.layout);
+  while (groupWs_.size() < local) groupWs_.emplace_back();
+  std::vector<double> groupLoss(local, 0.0);
   const Index tc = o_.codeTable ? table_.cols() : 0;
   Mat<float> unitTableGrad = Mat<float>::Zero(o_.codeTable ? Index(units) : 0, tc);  // per unit: d/d(its table row)
-  if (batched) {
-    Parameters<float>& grad = groupGrad_[0];
+  tbb::parallel_for(size_t(0), local, [&](size_t k) {
+    const size_t g = lay.mine.begin + k;
+    Parameters<float>& grad = groupGrad_[k];
     std::fill(grad.values.begin(), grad.values.end(), 0.0f);
-    groupLoss[0] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk_, &groupWs_[0], lossKind_,
-                                               linRows_ ? &b.linear : nullptr)) *
-                   double(w);
-  } else tbb::parallel_for(size_t(0), groups, [&](size_t g) {
-    Parameters<float>& grad = groupGrad_[g];
-    std::fill(grad.values.begin(), grad.values.end(), 0.0f);
-    for (size_t u = g * units / groups; u < (g + 1) * units / groups; ++u) {
+    if (batched) {
+      const size_t first = lay.shapeBegin(g), end = lay.shapeBegin(g + 1);
+      if (first == 0 && end == b.shapes.size()) {  // one group: every shape, as it is
+        groupLoss[k] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk_, &groupWs_[k], lossKind_,
+                                                   linRows_ ? &b.linear : nullptr)) *
+                       double(w);
+        return;
+      }
+      std::vector<ShapeSample<float>> part(std::make_move_iterator(b.shapes.begin() + long(first)),
+                                           std::make_move_iterator(b.shapes.begin() + long(end)));
+      std::vector<RowVec<float>> lin;
+      if (linRows_) lin.assign(b.linear.begin() + long(first), b.linear.begin() + long(end));
+      groupLoss[k] = double(batchLossAndGradient(model_.params, part, grad, w, chunk_, &groupWs_[k], lossKind_,
+                                                 linRows_ ? &lin : nullptr)) *
+                     double(w);
+      return;
+    }
+    for (size_t u = lay.unitBegin(g); u < lay.unitBegin(g + 1); ++u) {
       const size_t first = unitFirst[u], n = unitFirst[u + 1] - first;
       if (o_.disentangle) {  // per subject: the shared identity, the blend weights' expression code
         const std::vector<ShapeSample<float>> group(b.shapes.begin() + long(first), b.shapes.begin() + long(first + n));
@@ -1303,34 +1422,57 @@ Report Trainer::trainStep(Batch&& b) {
         }
         const DisentangledLoss<float> l = disentangledLossAndGradient(
             model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w,
-            kExpressionWeight, chunk_, &groupWs_[g], lossKind_, o_.codeTable ? &identity : nullptr,
+            kExpressionWeight, chunk_, &groupWs_[k], lossKind_, o_.codeTable ? &identity : nullptr,
             o_.codeTable ? &identityGrad : nullptr, b.sharedPoints[u] ? float(o_.expressionDelta) : 0.0f);
-        groupLoss[g] += double(l.reconstruction) * w;  // reported like plain training's loss
+        groupLoss[k] += double(l.reconstruction) * w;  // reported like plain training's loss
         if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
       } else {  // code table: the decoder on the scan's table code, the encoder estimating it
         const RowVec<float> code = table_.row(tableRow_[b.scans[first]]);
         RowVec<float> codeGrad = RowVec<float>::Zero(tc);
         const TableLoss<float> l = tableLossAndGradient(model_.params, b.shapes[first], code, grad, codeGrad, w,
-                                                        kTableEncoderWeight, chunk_, &groupWs_[g], lossKind_);
-        groupLoss[g] += double(l.reconstruction) * w;
+                                                        kTableEncoderWeight, chunk_, &groupWs_[k], lossKind_);
+        groupLoss[k] += double(l.reconstruction) * w;
         unitTableGrad.row(Index(u)) = codeGrad;
       }
     }
   });
   double loss = 0;
-  for (const double l : groupLoss) loss += l;
   const size_t P = grad_.values.size();
   std::atomic<bool> finite{true};
-  tbb::parallel_for(tbb::blocked_range<size_t>(0, P, 16384), [&](const tbb::blocked_range<size_t>& r) {
-    bool ok = true;
-    for (size_t i = r.begin(); i < r.end(); ++i) {
-      float s = groupGrad_[0].values[i];
-      for (size_t g = 1; g < groups; ++g) s += groupGrad_[g].values[i];
-      grad_.values[i] = s;
-      ok = ok && std::isfinite(s);
+  if (ranks_ > 1) {  // every rank's groups, summed in group order
+    for (const double l : dist::allgatherv(groupLoss)) loss += l;
+    std::vector<const float*> mine;
+    for (size_t k = 0; k < local; ++k) mine.push_back(groupGrad_[k].values.data());
+    std::vector<long> groupsOf;
+    for (int q = 0; q < ranks_; ++q) {
+      const dist::Share sh = dist::shareOf(lay.groups, q, ranks_);
+      groupsOf.push_back(long(sh.end - sh.begin));
     }
-    if (!ok) finite = false;
-  });
+    dist::sumInGroupOrder(mine, P, groupsOf, grad_.values.data());
+    finite = std::all_of(grad_.values.begin(), grad_.values.end(), [](float v) { return std::isfinite(v); });
+    if (o_.codeTable) {  // the table rows' gradients of every rank's units, in unit order
+      const size_t u0 = lay.unitBegin(lay.mine.begin), u1 = lay.unitBegin(lay.mine.end);
+      std::vector<float> own(size_t(tc) * (u1 - u0));
+      for (size_t u = u0; u < u1; ++u)
+        for (Index j = 0; j < tc; ++j) own[(u - u0) * size_t(tc) + size_t(j)] = unitTableGrad(Index(u), j);
+      const std::vector<float> all = dist::allgatherv(own);
+      for (size_t u = 0; u < units; ++u)
+        for (Index j = 0; j < tc; ++j) unitTableGrad(Index(u), j) = all[u * size_t(tc) + size_t(j)];
+    }
+  } else {
+    const size_t groups = local;
+    for (const double l : groupLoss) loss += l;
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, P, 16384), [&](const tbb::blocked_range<size_t>& r) {
+      bool ok = true;
+      for (size_t i = r.begin(); i < r.end(); ++i) {
+        float s = groupGrad_[0].values[i];
+        for (size_t g = 1; g < groups; ++g) s += groupGrad_[g].values[i];
+        grad_.values[i] = s;
+        ok = ok && std::isfinite(s);
+      }
+      if (!ok) finite = false;
+    });
+  }
   if (!std::isfinite(loss) || !finite)
     throw ValueError("training diverged at step " + std::to_string(r.step) + " (non-finite loss or gradient): lower --lr");
   r.lr = learningRate(b.step);
@@ -1364,7 +1506,8 @@ Report Trainer::trainStep(Batch&& b) {
   history_.push_back({double(r.step), r.loss, validation ? r.valMm : std::nan("")});
   r.elapsed = seconds(start_);
   r.stepsPerSecond = double(r.step - startStep_) / std::max(r.elapsed, 1e-9);
-  if (!o_.checkpointDir.empty() && (r.step % o_.checkpointEvery == 0 || r.step == o_.steps || earlyStopped_))
+  if (!o_.checkpointDir.empty() && rank_ == 0 &&
+      (r.step % o_.checkpointEvery == 0 || r.step == o_.steps || earlyStopped_))
     r.checkpoint = snapshot();
   return r;
 }
@@ -1406,18 +1549,24 @@ TrainResult Trainer::run() {
   if (o_.expressionDelta > 0)
     std::snprintf(delta, sizeof delta, ", expression delta %g (a subject's scans share %ld points)",
                   o_.expressionDelta, o_.decoderPoints * long(kScansPerSubject));
+  std::string groupsNote;
+  if (groupedSteps() && o_.steps > 0) {
+    const size_t units = o_.disentangle ? size_t(o_.batch) / kScansPerSubject : size_t(o_.batch);
+    groupsNote = ", " + std::to_string(std::min(units, gradientGroups())) + " gradient groups";
+    if (ranks_ > 1) groupsNote += " over " + std::to_string(ranks_) + " ranks";
+  }
   if (!o_.quiet && o_.steps == 0)
     std::fprintf(stderr, "train: no network steps: the model is its linear basis (%zu %s scans to validate)\n",
                  valAll_.size(), valIsTrain_ ? "training" : "validation");
   else if (!o_.quiet)
     std::fprintf(stderr,
                  "train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
-                 "points) per step, %s loss%s%s, %zu in flight; steps %ld..%ld\n",
+                 "points) per step, %s loss%s%s, %zu in flight%s; steps %ld..%ld\n",
                  train_.size(), val_.size(), valIsTrain_ ? "training (no val split)" : "validation",
                  store_.topologies().size(), o_.batch, long(model_.samples->face.size()), o_.decoderPoints,
                  o_.distanceLoss ? "mean-distance" : "mean-squared",
                  o_.codeTable ? (o_.disentangle ? ", identity table" : ", code table") : "",
-                 delta, inFlight_,
+                 delta, inFlight_, groupsNote.c_str(),
                  startStep_ + 1, o_.steps);
   TrainResult res;
   Report last;
@@ -1433,7 +1582,7 @@ TrainResult Trainer::run() {
       sinks.push_back([this](const Report& r) {
         if (!r.skipped) o_.onStep({r.step, o_.steps, r.loss, r.lr, r.valMm, r.elapsed, r.stepsPerSecond});
       });
-    if (!o_.checkpointDir.empty())
+    if (!o_.checkpointDir.empty() && rank_ == 0)
       sinks.push_back([this](const Report& r) {
         if (!r.skipped && r.checkpoint) writeCheckpoint(*r.checkpoint);
       });
@@ -1447,9 +1596,11 @@ TrainResult Trainer::run() {
   res.dataWaitFraction = stats.dataWaitFraction();
   res.maxInFlight = stats.maxInFlight;
   res.earlyStopped = earlyStopped_;
-  if (stopRequested_ || (o_.stop && o_.stop->load())) {
+  bool interrupted = stopRequested_ || (o_.stop && o_.stop->load());
+  if (ranks_ > 1) interrupted = dist::anyBits(interrupted ? 1u : 0u) != 0;  // all ranks, or none
+  if (interrupted) {
     res.interrupted = true;
-    if (!o_.checkpointDir.empty() && done_ > startStep_ && (last.step != done_ || !last.checkpoint))
+    if (rank_ == 0 && !o_.checkpointDir.empty() && done_ > startStep_ && (last.step != done_ || !last.checkpoint))
       writeCheckpoint(*snapshot());
     if (!o_.quiet)
       std::fprintf(stderr, "\ntrain: interrupted after step %ld%s\n", done_,
@@ -1488,6 +1639,7 @@ TrainResult Trainer::run() {
     *log_ << j.dump() << '\n';
     log_->flush();
   }
+  if (rank_ > 0) return res;  // rank 0 writes the checkpoint and the model
   if (!o_.checkpointDir.empty() && (last.step != done_ || !last.checkpoint) && done_ > startStep_)
     writeCheckpoint(*snapshot());
   {
@@ -1531,6 +1683,7 @@ TrainResult Trainer::run() {
                        {"linear_regions", o_.linearRegions},
                        {"linear_mirror", o_.linearMirror},
                        {"linear_region_seed", o_.linearRegionSeed >= 0 ? o_.linearRegionSeed : long(o_.seed)},
+                       {"gradient_groups", groupedSteps() ? long(gradientGroups()) : 0L},
                        {"chosen_by_train", !o_.recipeNotes.empty()},
                        {"why", o_.recipeNotes}}
                       .dump();
@@ -1726,6 +1879,7 @@ TrainResult runTrain(const TrainOptions& options) {
   }
   std::vector<std::string> why;
   TrainOptions o = chooseRecipe(options, why);
+  if (dist::rank() > 0) o.quiet = true;
   for (const std::string& w : why)
     if (!o.quiet) std::fprintf(stderr, "train: recipe: %s\n", w.c_str());
   o.recipeNotes = why;

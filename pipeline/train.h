@@ -83,6 +83,12 @@ struct TrainOptions {
   long patience = 0;             ///< stop after this many validations without improvement (0: never)
   double memoryLimitMiB = 0;     ///< 0: no limit (2 batches in flight)
   long chunk = 256;
+  /// The step's fixed reduction units: its scans (subjects when disentangled) are split into this
+  /// many consecutive groups, each group's gradient is computed on its own and the groups' gradients
+  /// are summed in group order, so that the weights do not depend on how the groups are spread over
+  /// threads or MPI ranks (docs/CLUSTER.md). 0: one batched engine call per step for plain and
+  /// linear-basis training, 8 groups for the others; under mpirun, 8 groups always.
+  long gradientGroups = 0;
   bool disentangle = false;
   /// Per scan and step, the encoder gets the fixed samples or a random vertex window (half and
   /// half), the decoder a vertex window or area-uniform surface points: robustness to densities.
