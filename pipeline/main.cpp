@@ -724,9 +724,11 @@ std::vector<Command> commands() {
                  o.augmentBlend = toDouble(a, "--augment-blend", o.augmentBlend);
                  o.expressionDelta = toDouble(a, "--expression-delta", o.expressionDelta);
                  o.stop = &gStop;
-                 std::signal(SIGINT, onInterrupt);
+                 // Ctrl-C, and the signals a batch system sends before it ends a job (SIGTERM;
+                 // SIGUSR1, which mpirun forwards to every rank): stop after the step, checkpoint
+                 for (const int sig : {SIGINT, SIGTERM, SIGUSR1}) std::signal(sig, onInterrupt);
                  const pipeline::TrainResult r = pipeline::runTrain(o);
-                 std::signal(SIGINT, SIG_DFL);
+                 for (const int sig : {SIGINT, SIGTERM, SIGUSR1}) std::signal(sig, SIG_DFL);
                  if (r.interrupted) throw Interrupted{};
                }});
   c.push_back({"evaluate",
@@ -1023,6 +1025,9 @@ void printMainHelp(const std::vector<Command>& cs) {
 }  // namespace
 
 int runMain(int argc, char** argv);
+/// Set when the error is one every rank meets alike (the command line): the ranks then
+/// end together, rank 0 printing it, instead of aborting the job.
+bool gSameOnEveryRank = false;
 
 // Under an MPI launcher (docs/CLUSTER.md): MPI is started before the command and
 // finished after it. An error on any rank ends every rank of the job (MPI_Abort):
@@ -1035,7 +1040,7 @@ int main(int argc, char** argv) {
     return 2;
   }
   const int code = runMain(argc, argv);
-  if (code != 0 && code != 130 && pipeline::dist::size() > 1) pipeline::dist::abort(code);
+  if (code != 0 && code != 130 && !gSameOnEveryRank && pipeline::dist::size() > 1) pipeline::dist::abort(code);
   pipeline::dist::finalize();
   return code;
 }
@@ -1111,6 +1116,11 @@ int runMain(int argc, char** argv) {
     return 0;
   } catch (const Interrupted&) {
     return 130;
+  } catch (const UsageError& e) {
+    gSameOnEveryRank = true;
+    if (pipeline::dist::rank() == 0)
+      std::fprintf(stderr, "shape-transformer %s: error: %s\n", name.c_str(), e.what());
+    return 2;
   } catch (const st::Error& e) {
     std::fprintf(stderr, "%s: error: %s\n", who.c_str(), e.what());
     return 2;

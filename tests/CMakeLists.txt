@@ -43,6 +43,12 @@ add_test(NAME applications COMMAND st_app_tests)
 add_test(NAME cli.contract
   COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/test_cli.sh $<TARGET_FILE:shape-transformer> ${PROJECT_SOURCE_DIR})
 
+# train, decode-batch and sample across 1-4 MPI ranks on this machine (docs/CLUSTER.md).
+if(MPI_CXX_FOUND AND MPIEXEC_EXECUTABLE)
+  add_test(NAME cli.mpi
+    COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/test_mpi.sh $<TARGET_FILE:shape-transformer> ${MPIEXEC_EXECUTABLE})
+endif()
+
 # An independent implementation of MODEL-SPEC (PyTorch) loads our weight file
 # and must produce the same codes and offsets.
 add_executable(st_reference_case pipeline/make_reference_case.cpp)

@@ -235,6 +235,8 @@ a = json.load(open('$tmp/pe6.json')); b = json.load(open('$tmp/ae.json')); asser
   ok || bad "the chosen recipe is not below PCA-6"
 expect_error "--linear does not combine with --disentangle" "$tmp/lx1" -- "${train[@]}" --out "$tmp/lx1.safetensors" \
   --linear 4 --disentangle --steps 1
+expect_error "--gradient-groups must be at least 1" "$tmp/gg" -- "${train[@]}" --out "$tmp/gg.safetensors" \
+  --gradient-groups 0
 expect_error "--linear-similarity needs --linear" "$tmp/lx2" -- "${train[@]}" --out "$tmp/lx2.safetensors" \
   --linear-similarity --steps 1
 expect_error "--linear 9 is above the code size 8" "$tmp/lx3" -- "${train[@]}" --out "$tmp/lx3.safetensors" \

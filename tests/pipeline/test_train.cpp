@@ -33,6 +33,7 @@
 #include "pipeline/step_graph.h"
 #include "pipeline/surface_samples.h"
 #include "pipeline/synth.h"
+#include "pipeline/distributed.h"
 #include "pipeline/train.h"
 #include "tests/io/test_util.h"
 #include "tests/pipeline/fixtures.h"
@@ -463,6 +464,63 @@ TEST_F(Train, DeterministicAndIndependentOfTheThreadCount) {
   squared.distanceLoss = false;
   runTrain(squared);
   EXPECT_NE(weights(local.file("e.safetensors")), weights(local.file("g.safetensors")));
+}
+
+TEST_F(Train, GradientGroupsAreThreadIndependentResumeExactlyAndAgreeWithTheBatchedStep) {
+  // --gradient-groups (what every MPI rank count reproduces): G fixed groups of a step's scans,
+  // 5 over 4 groups (uneven), summed in group order
+  auto grouped = [&](const std::string& out) {
+    TrainOptions o = options(out, 6);
+    o.batch = 5;
+    o.gradientGroups = 4;
+    return o;
+  };
+  const TrainOptions g = grouped("g.safetensors");
+  runTrain(g);
+  expectExactAndChangedBy(g, 3, [](TrainOptions& off) { off.gradientGroups = 2; });
+  // one batched call over every scan: the same sums in another order, to float rounding
+  TrainOptions batched = grouped("batched.safetensors");
+  batched.gradientGroups = 0;
+  runTrain(batched);
+  const std::vector<float> a = weights(g.out), b = weights(batched.out);
+  ASSERT_EQ(a.size(), b.size());
+  double worst = 0, scale = 0;
+  for (size_t i = 0; i < a.size(); ++i) {
+    worst = std::max(worst, std::abs(double(a[i]) - double(b[i])));
+    scale = std::max(scale, std::abs(double(b[i])));
+  }
+  EXPECT_GT(worst, 0.0);  // they are different arithmetic
+  EXPECT_LT(worst, 1e-5 * scale);
+  TrainOptions bad = grouped("bad.safetensors");
+  bad.gradientGroups = -1;
+  EXPECT_THROW(runTrain(bad), ValueError);
+}
+
+TEST(Distributed, OneProcessSharesAndFoldsInGroupOrder) {
+  EXPECT_FALSE(dist::initialised());
+  EXPECT_EQ(dist::rank(), 0);
+  EXPECT_EQ(dist::size(), 1);
+  for (size_t n : {0, 1, 7, 8, 100})
+    for (int ranks : {1, 2, 3, 4}) {
+      size_t next = 0;
+      for (int r = 0; r < ranks; ++r) {  // consecutive, covering, at most one apart in size
+        const dist::Share s = dist::shareOf(n, r, ranks);
+        EXPECT_EQ(s.begin, next);
+        EXPECT_LE(s.end - s.begin, n / size_t(ranks) + 1);
+        EXPECT_GE(s.end - s.begin, n / size_t(ranks));
+        next = s.end;
+      }
+      EXPECT_EQ(next, n);
+    }
+  // the fold is ((g0 + g1) + g2), element by element: values where the order changes the float sum
+  const std::vector<float> g0{1e8f, 1.0f, 3.0f}, g1{-1e8f, 1e-8f, 4.0f}, g2{0.5f, -1.0f, 5.0f};
+  std::vector<float> out(3);
+  dist::sumInGroupOrder({g0.data(), g1.data(), g2.data()}, 3, {3}, out.data());
+  for (size_t i = 0; i < 3; ++i) EXPECT_EQ(out[i], (g0[i] + g1[i]) + g2[i]);
+  EXPECT_NE((g0[0] + g1[0]) + g2[0], g0[0] + (g1[0] + g2[0]));  // the case above tells the orders apart
+  EXPECT_THROW(dist::sumInGroupOrder({g0.data()}, 3, {2}, out.data()), ValueError);
+  EXPECT_EQ(dist::allgatherv(std::vector<double>{1, 2}), (std::vector<double>{1, 2}));
+  EXPECT_EQ(dist::anyBits(5u), 5u);
 }
 
 TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
