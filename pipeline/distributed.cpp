@@ -207,36 +207,47 @@ void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const 
   const int me = rank();
   std::vector<Share> slice(static_cast<size_t>(N));
   for (int s = 0; s < N; ++s) slice[size_t(s)] = shareOf(count, s, N);
-  // to rank s: the slice s of each of my groups, group after group
-  std::vector<int> sendCounts(static_cast<size_t>(N)), sendDispls(static_cast<size_t>(N)), recvCounts(static_cast<size_t>(N)), recvDispls(static_cast<size_t>(N));
-  size_t sendTotal = 0, recvTotal = 0;
-  const size_t myLen = slice[size_t(me)].end - slice[size_t(me)].begin;
-  for (int s = 0; s < N; ++s) {
-    const size_t len = slice[size_t(s)].end - slice[size_t(s)].begin;
-    sendCounts[size_t(s)] = asCount(mine.size() * len, "alltoallv");
-    sendDispls[size_t(s)] = asCount(sendTotal, "alltoallv");
-    sendTotal += mine.size() * len;
-    recvCounts[size_t(s)] = asCount(size_t(groupsOf[size_t(s)]) * myLen, "alltoallv");
-    recvDispls[size_t(s)] = asCount(recvTotal, "alltoallv");
-    recvTotal += size_t(groupsOf[size_t(s)]) * myLen;
-  }
-  std::vector<float> send(sendTotal), recv(recvTotal);
-  for (int s = 0; s < N; ++s) {
+  const Share own = slice[size_t(me)];
+  const size_t myLen = own.end - own.begin;
+  // Rank s receives slice s of every group: one message per (group, rank), sent straight
+  // from the group's buffer (no packing), tagged with the group. The buffers persist
+  // between steps: freshly faulted-in pages cost more than the transfer.
+  std::vector<long> firstOf(static_cast<size_t>(N) + 1, 0L);
+  for (int s = 0; s < N; ++s) firstOf[size_t(s) + 1] = firstOf[size_t(s)] + groupsOf[size_t(s)];
+  const long myFirst = firstOf[size_t(me)];
+  static std::vector<float> recv, folded;
+  recv.resize(size_t(G) * myLen);
+  folded.resize(myLen);
+  std::vector<MPI_Request> requests;
+  std::vector<const float*> from(static_cast<size_t>(G));  // my slice of each group, in group order
+  for (int s = 0; s < N; ++s)
+    for (long g = firstOf[size_t(s)]; g < firstOf[size_t(s) + 1]; ++g) {
+      if (s == me) {
+        from[size_t(g)] = mine[size_t(g - myFirst)] + own.begin;
+        continue;
+      }
+      float* at = recv.data() + size_t(g) * myLen;
+      from[size_t(g)] = at;
+      requests.emplace_back();
+      check(MPI_Irecv(at, asCount(myLen, "receive"), MPI_FLOAT, s, int(g), MPI_COMM_WORLD, &requests.back()),
+            "MPI_Irecv");
+    }
+  for (int k = 1; k < N; ++k) {  // rank me + k first: every rank starts with another peer
+    const int s = (me + k) % N;
     const Share sl = slice[size_t(s)];
-    float* to = send.data() + sendDispls[size_t(s)];
-    for (const float* g : mine) {
-      std::memcpy(to, g + sl.begin, (sl.end - sl.begin) * sizeof(float));
-      to += sl.end - sl.begin;
+    for (size_t j = 0; j < mine.size(); ++j) {
+      requests.emplace_back();
+      check(MPI_Isend(mine[j] + sl.begin, asCount(sl.end - sl.begin, "send"), MPI_FLOAT, s, int(myFirst + long(j)),
+                      MPI_COMM_WORLD, &requests.back()),
+            "MPI_Isend");
     }
   }
-  check(MPI_Alltoallv(send.data(), sendCounts.data(), sendDispls.data(), MPI_FLOAT, recv.data(), recvCounts.data(),
-                      recvDispls.data(), MPI_FLOAT, MPI_COMM_WORLD),
-        "MPI_Alltoallv");
-  // the received groups are in rank order, so in group order: fold them
-  std::vector<float> folded(recv.begin(), recv.begin() + long(myLen));
+  check(MPI_Waitall(int(requests.size()), requests.data(), MPI_STATUSES_IGNORE), "MPI_Waitall");
+  // the fold of my slice over the groups in group order
+  std::memcpy(folded.data(), from[0], myLen * sizeof(float));
   for (long g = 1; g < G; ++g) {
-    const float* from = recv.data() + size_t(g) * myLen;
-    for (size_t i = 0; i < myLen; ++i) folded[i] += from[i];
+    const float* f = from[size_t(g)];
+    for (size_t i = 0; i < myLen; ++i) folded[i] += f[i];
   }
   std::vector<int> counts(static_cast<size_t>(N)), displs(static_cast<size_t>(N));
   for (int s = 0; s < N; ++s) {

@@ -54,11 +54,13 @@ void barrier();
 /// rank holds the consecutive groups `mine` (each `count` floats), the ranks hold
 /// consecutive runs of groups in rank order, `groupsOf[r]` of them on rank r.
 /// The parameters are split into one slice per rank; every rank sends each of its
-/// groups' slice s to rank s (MPI_Alltoallv), rank s folds its slice over all G
-/// groups in order, and the folded slices are gathered on every rank
-/// (MPI_Allgatherv). Because every element is folded in the same order whatever the
-/// split, the sum is bit for bit that of one process folding the G groups.
-/// Sends about (G / N + 1) x count floats per rank.
+/// groups' slice s to rank s (one nonblocking message per group and rank, straight
+/// from the group's buffer), rank s folds its slice over all G groups in order, and
+/// the folded slices are gathered on every rank (MPI_Allgatherv). Because every
+/// element is folded in the same order whatever the split, the sum is bit for bit
+/// that of one process folding the G groups. Sends (G_r + 1) (N - 1) / N x count
+/// floats from rank r (G_r: its groups), against 2 (N - 1) / N x count for a ring
+/// allreduce, whose order of additions depends on N.
 void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,
                      float* out);
 
