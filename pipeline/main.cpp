@@ -1111,7 +1111,8 @@ int runMain(int argc, char** argv) {
       if (n < 1 || n > 4096) throw UsageError("--threads must be in 1..4096");
       threads = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(n));
     }
-    checkOutputFolders(*cmd, args);
+    // under mpirun, train's outputs are rank 0's (the other ranks' nodes need not have the folders)
+    if (pipeline::dist::rank() == 0 || name != "train") checkOutputFolders(*cmd, args);
     cmd->run(args);
     return 0;
   } catch (const Interrupted&) {

@@ -167,6 +167,15 @@ on 2 "$st" decode-batch --model "$tmp/missing.safetensors" --codes "$tmp/s1/code
   --topology "$tmp/store/canonical.0.ply" --out-dir "$tmp/dx" 2>"$tmp/e4.err"
 [ $? = 2 ] && grep -q "rank [01]: decode-batch: error: .*missing.safetensors" "$tmp/e4.err" ||
   bad "a missing model under mpirun: $(grep -m1 error "$tmp/e4.err")"
+# ranks that set up different runs (here another store on rank 1, by mpirun's MPMD form) are refused
+"$st" synth ict --out "$tmp/ict2" --count 16 --per-subject 4 --val-count 4 --seed 2 2>/dev/null &&
+  "$st" prepare --manifest "$tmp/ict2/manifest.json" --out "$tmp/store2" 2>/dev/null || bad "second store"
+tail=(--config "$tmp/tiny.json" --encoder-samples 200 --decoder-points 300 --seed 3 --batch 8 --steps 2
+  --out "$tmp/x.safetensors")
+"${mpi[@]}" -np 1 "$st" train --data "$tmp/store" "${tail[@]}" : -np 1 "$st" train --data "$tmp/store2" "${tail[@]}" \
+  2>"$tmp/e5.err"
+[ $? = 2 ] && grep -q "rank 1 set up another run than rank 0" "$tmp/e5.err" ||
+  bad "ranks with different stores: $(grep -m1 error "$tmp/e5.err")"
 [ -f "$tmp/x.safetensors" ] && bad "a failed run wrote its model"
 
 if [ "$fails" -ne 0 ]; then
