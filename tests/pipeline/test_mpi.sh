@@ -6,6 +6,10 @@
 set -uo pipefail
 st="$1"
 mpiexec="$2"
+# Under ASan (scripts/test's second pass) memory errors are still caught, but not leaks:
+# Open MPI's plug-ins leave allocations at MPI_Finalize that LeakSanitizer reports from
+# unloaded modules (no name to suppress). The rest of the suite checks the project's leaks.
+export ASAN_OPTIONS="${ASAN_OPTIONS:+$ASAN_OPTIONS:}detect_leaks=0"
 tmp="$(mktemp -d)"
 trap '[ -n "${KEEP:-}" ] || rm -rf "$tmp"' EXIT; echo "tmp $tmp"
 fails=0
