@@ -31,6 +31,14 @@ class AdamW {
 
   /// One update of params with grad; lr overrides the options' rate when > 0.
   void step(Parameters<T>& params, const Parameters<T>& grad, double lr = -1) {
+    step(params, grad, lr, 0, m_.size());
+  }
+
+  /// The same update of the elements [begin, end) only (parameters and moments); the
+  /// step count advances as for a whole step. The update is elementwise, so the steps of
+  /// a partition of the elements give the whole step's values bit for bit (a sharded
+  /// optimizer: each MPI rank updates its slice).
+  void step(Parameters<T>& params, const Parameters<T>& grad, double lr, size_t begin, size_t end) {
     ++t_;
     const double rate = lr > 0 ? lr : options_.learningRate;
     const double c1 = 1.0 - std::pow(options_.beta1, double(t_));
@@ -45,7 +53,7 @@ class AdamW {
     const unsigned char* __restrict dk = decay_.data();
     // elementwise, so the result is the same however the range is split; branch-free
     // (p - 0 * p is p) so that the loop vectorises
-    tbb::parallel_for(tbb::blocked_range<size_t>(0, m_.size(), 16384), [&](const tbb::blocked_range<size_t>& r) {
+    tbb::parallel_for(tbb::blocked_range<size_t>(begin, end, 16384), [&](const tbb::blocked_range<size_t>& r) {
       for (size_t i = r.begin(); i < r.end(); ++i) {
         m[i] = b1 * m[i] + (T(1) - b1) * g[i];
         v[i] = b2 * v[i] + (T(1) - b2) * g[i] * g[i];

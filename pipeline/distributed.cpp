@@ -186,38 +186,35 @@ Share shareOf(size_t n, int rank, int ranks) {
 
 std::string rankPrefix() { return size() > 1 ? "rank " + std::to_string(rank()) + ": " : std::string(); }
 
-void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,
-                     float* out) {
+Share foldInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,
+                       float* out) {
   const int N = size();
   if (groupsOf.size() != size_t(N) || size_t(groupsOf[size_t(rank())]) != mine.size())
-    throw ValueError("sumInGroupOrder: the group counts do not match the ranks");
+    throw ValueError("foldInGroupOrder: the group counts do not match the ranks");
   long G = 0;
   for (long g : groupsOf) G += g;
+  const Share own = shareOf(count, rank(), N);
   if (G == 0) {
-    std::memset(out, 0, count * sizeof(float));
-    return;
+    std::memset(out + own.begin, 0, (own.end - own.begin) * sizeof(float));
+    return own;
   }
   if (N == 1) {  // the fold in place: out = g0, out += g1, ...
     std::memcpy(out, mine[0], count * sizeof(float));
     for (size_t g = 1; g < mine.size(); ++g)
       for (size_t i = 0; i < count; ++i) out[i] += mine[g][i];
-    return;
+    return own;
   }
 #ifdef ST_HAVE_MPI
   const int me = rank();
-  std::vector<Share> slice(static_cast<size_t>(N));
-  for (int s = 0; s < N; ++s) slice[size_t(s)] = shareOf(count, s, N);
-  const Share own = slice[size_t(me)];
   const size_t myLen = own.end - own.begin;
   // Rank s receives slice s of every group: one message per (group, rank), sent straight
-  // from the group's buffer (no packing), tagged with the group. The buffers persist
-  // between steps: freshly faulted-in pages cost more than the transfer.
+  // from the group's buffer (no packing), tagged with the group. The receive buffer
+  // persists between steps: freshly faulted-in pages cost more than the transfer.
   std::vector<long> firstOf(static_cast<size_t>(N) + 1, 0L);
   for (int s = 0; s < N; ++s) firstOf[size_t(s) + 1] = firstOf[size_t(s)] + groupsOf[size_t(s)];
   const long myFirst = firstOf[size_t(me)];
-  static std::vector<float> recv, folded;
+  static std::vector<float> recv;
   recv.resize(size_t(G) * myLen);
-  folded.resize(myLen);
   std::vector<MPI_Request> requests;
   std::vector<const float*> from(static_cast<size_t>(G));  // my slice of each group, in group order
   for (int s = 0; s < N; ++s)
@@ -234,7 +231,7 @@ void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const 
     }
   for (int k = 1; k < N; ++k) {  // rank me + k first: every rank starts with another peer
     const int s = (me + k) % N;
-    const Share sl = slice[size_t(s)];
+    const Share sl = shareOf(count, s, N);
     for (size_t j = 0; j < mine.size(); ++j) {
       requests.emplace_back();
       check(MPI_Isend(mine[j] + sl.begin, asCount(sl.end - sl.begin, "send"), MPI_FLOAT, s, int(myFirst + long(j)),
@@ -243,24 +240,42 @@ void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const 
     }
   }
   check(MPI_Waitall(int(requests.size()), requests.data(), MPI_STATUSES_IGNORE), "MPI_Waitall");
-  // the fold of my slice over the groups in group order
-  std::memcpy(folded.data(), from[0], myLen * sizeof(float));
+  // the fold of my slice over the groups in group order (my own groups' slices may alias `out`
+  // only if the caller passes one of them: it does not)
+  float* folded = out + own.begin;
+  std::memcpy(folded, from[0], myLen * sizeof(float));
   for (long g = 1; g < G; ++g) {
     const float* f = from[size_t(g)];
     for (size_t i = 0; i < myLen; ++i) folded[i] += f[i];
   }
+  return own;
+#else
+  throw ValueError("foldInGroupOrder: several ranks in a build without MPI");
+#endif
+}
+
+void allgatherSlices(float* data, size_t count) {
+  const int N = size();
+  if (N == 1) return;
+#ifdef ST_HAVE_MPI
   std::vector<int> counts(static_cast<size_t>(N)), displs(static_cast<size_t>(N));
   for (int s = 0; s < N; ++s) {
-    counts[size_t(s)] = asCount(slice[size_t(s)].end - slice[size_t(s)].begin, "allgatherv");
-    displs[size_t(s)] = asCount(slice[size_t(s)].begin, "allgatherv");
+    const Share sl = shareOf(count, s, N);
+    counts[size_t(s)] = asCount(sl.end - sl.begin, "allgatherv");
+    displs[size_t(s)] = asCount(sl.begin, "allgatherv");
   }
-  check(MPI_Allgatherv(folded.data(), counts[size_t(me)], MPI_FLOAT, out, counts.data(), displs.data(), MPI_FLOAT,
-                       MPI_COMM_WORLD),
+  check(MPI_Allgatherv(MPI_IN_PLACE, 0, MPI_FLOAT, data, counts.data(), displs.data(), MPI_FLOAT, MPI_COMM_WORLD),
         "MPI_Allgatherv");
 #else
-  (void)out;
-  throw ValueError("sumInGroupOrder: several ranks in a build without MPI");
+  (void)data;
+  (void)count;
 #endif
+}
+
+void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,
+                     float* out) {
+  foldInGroupOrder(mine, count, groupsOf, out);
+  allgatherSlices(out, count);
 }
 
 }  // namespace st::pipeline::dist

@@ -40,6 +40,14 @@ bool available();
 /// Ends every rank of the job (MPI_Abort) with `code`; std::exit(code) without MPI.
 [[noreturn]] void abort(int code);
 
+/// The range [begin, end) of `n` items, split in consecutive runs by rank: rank r takes
+/// [r n / N, (r + 1) n / N).
+struct Share {
+  size_t begin = 0, end = 0;
+};
+Share shareOf(size_t n, int rank, int ranks);
+inline Share myShare(size_t n) { return shareOf(n, rank(), size()); }
+
 /// Every rank's value, in rank order.
 std::vector<uint64_t> allgather(uint64_t value);
 /// The bitwise OR over the ranks.
@@ -63,14 +71,13 @@ void barrier();
 /// allreduce, whose order of additions depends on N.
 void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,
                      float* out);
+/// The first half of sumInGroupOrder: this rank's slice of the sum (returned) written into
+/// `out` at its place; the rest of `out` is left as it was.
+Share foldInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,
+                       float* out);
+/// The second half: every rank's slice of `data` (count floats) from that rank, in place.
+void allgatherSlices(float* data, size_t count);
 
-/// The range [begin, end) of `n` items, split in consecutive runs by rank: rank r takes
-/// [r n / N, (r + 1) n / N).
-struct Share {
-  size_t begin = 0, end = 0;
-};
-Share shareOf(size_t n, int rank, int ranks);
-inline Share myShare(size_t n) { return shareOf(n, rank(), size()); }
 
 /// "rank R: " under mpirun with several ranks, else empty (error message prefix).
 std::string rankPrefix();

@@ -217,6 +217,9 @@ class Trainer {
   bool stopBeforeStep();
   /// Under MPI: refuse to go on unless every rank set up the same run (weights, step, store).
   void checkRanksAgree() const;
+  /// Under MPI each rank's AdamW updates its slice of the parameters (and keeps that slice's
+  /// moments): this gathers the whole moments on every rank, before a checkpoint.
+  void gatherMoments();
   void setUp();
   void checkOptions() const;
   Json trainingMeta(const CheckpointState& s) const;
@@ -788,13 +791,15 @@ bool Trainer::stopBeforeStep() {
   const bool timeUp = o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit;
   const bool asked = o_.stop && o_.stop->load();
   if (ranks_ == 1) return asked || timeUp || earlyStopped_;
-  if (collectiveStop_ || earlyStopped_) return true;
-  const uint32_t bits = dist::anyBits((asked ? 1u : 0u) | (timeUp ? 2u : 0u));
-  if (bits == 0) return false;
-  stopRequested_ = (bits & 1u) != 0;
-  timeUp_ = (bits & 2u) != 0;
-  collectiveStop_ = true;
-  return true;
+  // under MPI the ranks exchange their stop requests and time limits with each step's
+  // losses (trainStep): a request seen during step k stops every rank before step k + 1
+  return collectiveStop_ || earlyStopped_;
+}
+
+void Trainer::gatherMoments() {
+  if (ranks_ == 1) return;
+  dist::allgatherSlices(adam_->firstMoment().data(), adam_->firstMoment().size());
+  dist::allgatherSlices(adam_->secondMoment().data(), adam_->secondMoment().size());
 }
 
 double Trainer::setUpLinear(const LinearBasis<float>& basis) {
@@ -1377,7 +1382,7 @@ Report Trainer::trainStep(Batch&& b) {
   // over the group's shapes, per-token layers over all their tokens at once,
   // attention per scan), the groups in parallel, and the groups' gradients are
   // summed in group order. Under MPI each rank computes its own run of groups and
-  // the sum keeps that order (dist::sumInGroupOrder). Either way the arithmetic is
+  // the sum keeps that order (dist::foldInGroupOrder). Either way the arithmetic is
   // the same whatever the thread or rank count. Plain and linear-basis training in
   // one process without --gradient-groups is one group: one call over every shape.
   const float w = 1.0f / float(b.shapes.size());
@@ -1439,8 +1444,9 @@ Report Trainer::trainStep(Batch&& b) {
   double loss = 0;
   const size_t P = grad_.values.size();
   std::atomic<bool> finite{true};
-  if (ranks_ > 1) {  // every rank's groups, summed in group order
-    for (const double l : dist::allgatherv(groupLoss)) loss += l;
+  dist::Share slice{0, P};     // the parameters this rank updates
+  uint32_t stopBits = 0;       // under MPI: any rank's stop request (1) or time limit (2)
+  if (ranks_ > 1) {  // every rank's groups, summed in group order; this rank gets its slice
     std::vector<const float*> mine;
     for (size_t k = 0; k < local; ++k) mine.push_back(groupGrad_[k].values.data());
     std::vector<long> groupsOf;
@@ -1448,8 +1454,24 @@ Report Trainer::trainStep(Batch&& b) {
       const dist::Share sh = dist::shareOf(lay.groups, q, ranks_);
       groupsOf.push_back(long(sh.end - sh.begin));
     }
-    dist::sumInGroupOrder(mine, P, groupsOf, grad_.values.data());
-    finite = std::all_of(grad_.values.begin(), grad_.values.end(), [](float v) { return std::isfinite(v); });
+    slice = dist::foldInGroupOrder(mine, P, groupsOf, grad_.values.data());
+    const bool sliceFinite = std::all_of(grad_.values.begin() + long(slice.begin),
+                                         grad_.values.begin() + long(slice.end),
+                                         [](float v) { return std::isfinite(v); });
+    // one gather: each rank's group losses, then its flags (a non-finite slice, a stop
+    // request, the time limit), so that every rank takes the same decisions
+    std::vector<double> sent = groupLoss;
+    sent.push_back(double((sliceFinite ? 0u : 4u) | (o_.stop && o_.stop->load() ? 1u : 0u) |
+                          (o_.timeLimit > 0 && seconds(start_) >= o_.timeLimit ? 2u : 0u)));
+    const std::vector<double> got = dist::allgatherv(sent);
+    size_t at = 0;
+    uint32_t flags = 0;
+    for (int q = 0; q < ranks_; ++q) {
+      for (long g = 0; g < groupsOf[size_t(q)]; ++g) loss += got[at++];
+      flags |= uint32_t(got[at++]);
+    }
+    finite = (flags & 4u) == 0;
+    stopBits = flags & 3u;
     if (o_.codeTable) {  // the table rows' gradients of every rank's units, in unit order
       const size_t u0 = lay.unitBegin(lay.mine.begin), u1 = lay.unitBegin(lay.mine.end);
       std::vector<float> own(size_t(tc) * (u1 - u0));
@@ -1487,7 +1509,12 @@ Report Trainer::trainStep(Batch&& b) {
                        " (non-finite code-table gradient): lower --code-lr");
     tableAdam_.step(table_.data(), tableGrad.data(), r.lr * o_.codeLr / o_.learningRate);
   }
-  adam_->step(model_.params, grad_, r.lr);
+  if (ranks_ > 1) {  // a sharded AdamW: this rank's slice, then every rank's weights
+    adam_->step(model_.params, grad_, r.lr, slice.begin, slice.end);
+    dist::allgatherSlices(model_.params.data(), P);
+  } else {
+    adam_->step(model_.params, grad_, r.lr);
+  }
   done_ = r.step;
   r.loss = lastLoss_ = loss;
   const bool validation = r.step == startStep_ + 1 || r.step % o_.valEvery == 0 || r.step == o_.steps;
@@ -1506,9 +1533,15 @@ Report Trainer::trainStep(Batch&& b) {
   history_.push_back({double(r.step), r.loss, validation ? r.valMm : std::nan("")});
   r.elapsed = seconds(start_);
   r.stepsPerSecond = double(r.step - startStep_) / std::max(r.elapsed, 1e-9);
-  if (!o_.checkpointDir.empty() && rank_ == 0 &&
-      (r.step % o_.checkpointEvery == 0 || r.step == o_.steps || earlyStopped_))
-    r.checkpoint = snapshot();
+  if (!o_.checkpointDir.empty() && (r.step % o_.checkpointEvery == 0 || r.step == o_.steps || earlyStopped_)) {
+    gatherMoments();  // all ranks
+    if (rank_ == 0) r.checkpoint = snapshot();
+  }
+  if (stopBits != 0) {  // every rank saw the same bits: all stop before the next step
+    stopRequested_ = (stopBits & 1u) != 0;
+    timeUp_ = (stopBits & 2u) != 0;
+    collectiveStop_ = true;
+  }
   return r;
 }
 
@@ -1597,7 +1630,10 @@ TrainResult Trainer::run() {
   res.maxInFlight = stats.maxInFlight;
   res.earlyStopped = earlyStopped_;
   bool interrupted = stopRequested_ || (o_.stop && o_.stop->load());
-  if (ranks_ > 1) interrupted = dist::anyBits(interrupted ? 1u : 0u) != 0;  // all ranks, or none
+  if (ranks_ > 1) {
+    interrupted = dist::anyBits(interrupted ? 1u : 0u) != 0;  // all ranks, or none
+    gatherMoments();  // for the last checkpoint
+  }
   if (interrupted) {
     res.interrupted = true;
     if (rank_ == 0 && !o_.checkpointDir.empty() && done_ > startStep_ && (last.step != done_ || !last.checkpoint))

@@ -17,6 +17,7 @@ add_executable(st_tests
   io/test_atomic_file.cpp
   io/test_png.cpp
   io/test_dataset_store.cpp
+  io/test_linear_model.cpp
   pipeline/test_synth.cpp
   pipeline/test_prepare.cpp
   pipeline/test_train.cpp
@@ -38,15 +39,19 @@ target_link_libraries(st_app_tests PRIVATE st_pipeline st_embree st_io st_model 
 target_include_directories(st_app_tests PRIVATE ${PROJECT_SOURCE_DIR})
 target_compile_definitions(st_app_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_test(NAME applications COMMAND st_app_tests)
+set_tests_properties(applications PROPERTIES COST 900)  # the longest tests start first (ctest -j)
 
 # Command-line behaviour: exit codes, one-line errors, no half-written outputs.
 add_test(NAME cli.contract
   COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/test_cli.sh $<TARGET_FILE:shape-transformer> ${PROJECT_SOURCE_DIR})
+set_tests_properties(cli.contract PROPERTIES COST 800)
 
 # train, decode-batch and sample across 1-4 MPI ranks on this machine (docs/CLUSTER.md).
 if(MPI_CXX_FOUND AND MPIEXEC_EXECUTABLE)
   add_test(NAME cli.mpi
     COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/test_mpi.sh $<TARGET_FILE:shape-transformer> ${MPIEXEC_EXECUTABLE})
+  # one of the longest tests: started first, so that it does not run alone at the end
+  set_tests_properties(cli.mpi PROPERTIES COST 1000)
 endif()
 
 # An independent implementation of MODEL-SPEC (PyTorch) loads our weight file

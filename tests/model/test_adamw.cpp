@@ -35,6 +35,40 @@ TEST(AdamW, MatchesReferenceUpdate) {
   EXPECT_EQ(opt.steps(), 3);
 }
 
+TEST(AdamW, StepsOfAPartitionEqualTheWholeStep) {
+  // the sharded optimizer of training across MPI ranks: each rank updates a slice
+  ModelConfig c = test::tinyConfig();
+  auto layout = std::make_shared<const ParameterLayout>(c);
+  Parameters<float> whole(layout), g(layout);
+  Rng rng(5);
+  for (float& v : whole.values) v = float(rng.normal());
+  Parameters<float> parts = whole;
+  AdamWOptions o;
+  o.weightDecay = 0.05;
+  AdamW<float> a(*layout, o), b(*layout, o);
+  const size_t P = whole.values.size(), cut1 = P / 3, cut2 = 2 * P / 3 + 1;
+  for (int t = 0; t < 4; ++t) {
+    for (float& x : g.values) x = float(rng.normal());
+    a.step(whole, g, 1e-2);
+    b.step(parts, g, 1e-2, 0, cut1);
+    b.setSteps(b.steps() - 1);  // one step, in three calls
+    b.step(parts, g, 1e-2, cut1, cut2);
+    b.setSteps(b.steps() - 1);
+    b.step(parts, g, 1e-2, cut2, P);
+  }
+  EXPECT_EQ(whole.values, parts.values);
+  EXPECT_EQ(a.firstMoment(), b.firstMoment());
+  EXPECT_EQ(a.secondMoment(), b.secondMoment());
+  EXPECT_EQ(a.steps(), b.steps());
+  // a slice's update leaves the rest alone
+  Parameters<float> before = parts;
+  b.step(parts, g, 1e-2, 0, cut1);
+  EXPECT_NE(std::vector<float>(parts.values.begin(), parts.values.begin() + long(cut1)),
+            std::vector<float>(before.values.begin(), before.values.begin() + long(cut1)));
+  EXPECT_EQ(std::vector<float>(parts.values.begin() + long(cut1), parts.values.end()),
+            std::vector<float>(before.values.begin() + long(cut1), before.values.end()));
+}
+
 TEST(AdamW, FirstStepMovesEachWeightByAboutTheLearningRate) {
   ModelConfig c = test::tinyConfig();
   auto layout = std::make_shared<const ParameterLayout>(c);

@@ -56,12 +56,20 @@ same_weights() {  # same_weights NAME RANKS... -- TRAIN OPTIONS
     cmp -s "$tmp/$name.1p.safetensors" "$tmp/$name.$n.safetensors" || bad "$name: $n ranks give other weights"
   done
 }
-same_weights plain 1 2 3 4 -- --batch 8 --steps 8 --gradient-groups 4
-same_weights linear 2 3 -- --batch 6 --steps 6 --gradient-groups 6 --linear 4
-same_weights sampling 2 3 -- --batch 6 --steps 6 --gradient-groups 3 --vary-sampling --augment-blend 0.5
-# the disentangled and code-table steps use 8 groups in one process already: mpirun needs no flag
-same_weights disentangled 2 3 -- --batch 8 --steps 6 --disentangle --expression-delta 0.5 --augment-blend 0.5
-same_weights table 2 4 -- --batch 8 --steps 6 --code-table
+# (ST_TEST_QUICK, scripts/test's sanitizer pass: one uneven split per kind of step)
+if [ -n "${ST_TEST_QUICK:-}" ]; then
+  same_weights plain 3 -- --batch 8 --steps 8 --gradient-groups 4
+  same_weights linear 2 -- --batch 6 --steps 6 --gradient-groups 6 --linear 4
+  same_weights disentangled 3 -- --batch 8 --steps 6 --disentangle --expression-delta 0.5 --augment-blend 0.5
+  same_weights table 3 -- --batch 8 --steps 6 --code-table
+else
+  same_weights plain 1 2 3 4 -- --batch 8 --steps 8 --gradient-groups 4
+  same_weights linear 2 3 -- --batch 6 --steps 6 --gradient-groups 6 --linear 4
+  same_weights sampling 2 3 -- --batch 6 --steps 6 --gradient-groups 3 --vary-sampling --augment-blend 0.5
+  # the disentangled and code-table steps use 8 groups in one process already: mpirun needs no flag
+  same_weights disentangled 2 3 -- --batch 8 --steps 6 --disentangle --expression-delta 0.5 --augment-blend 0.5
+  same_weights table 2 4 -- --batch 8 --steps 6 --code-table
+fi
 # under mpirun the default is 8 groups, whatever the rank count
 "$st" "${train[@]}" --batch 8 --steps 6 --gradient-groups 8 --out "$tmp/g8.safetensors" 2>/dev/null || bad "g8"
 on 2 "$st" "${train[@]}" --batch 8 --steps 6 --out "$tmp/default.2.safetensors" 2>"$tmp/default.err" ||

@@ -12,7 +12,6 @@
 #include "io/linear_model.h"
 #include "io/manifest.h"
 #include "io/ply.h"
-#include "io/safetensors.h"
 #include "model/errors.h"
 #include "pipeline/synth.h"
 #include "tests/io/test_util.h"
@@ -116,43 +115,6 @@ TEST_F(SynthIct, MeshesAreTheLinearModelAtTheTrueCoefficients) {
     const io::Mesh m = io::readPly(dir_->file(s["path"].get<std::string>()));
     EXPECT_EQ(m.vertices, ref) << s["path"];
   }
-}
-
-TEST(SynthIctModel, Float16ModesMatchTheFullPrecisionMeshes) {
-  const io::LinearShapeModel m = io::readLinearShapeModel(bundledFaceModel());
-  EXPECT_EQ(m.identity.rows(), 100);
-  EXPECT_EQ(m.expression.rows(), 57);
-  const io::Mesh neutral = io::readPly(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral.ply");
-  EXPECT_EQ(m.neutral, neutral.vertices);
-  EXPECT_EQ(m.faces, neutral.faces);
-  std::vector<double> a(100, 0.0);
-  a[3] = 1.0;
-  const io::Mesh id3 = io::readPly(std::string(ST_SOURCE_DIR) + "/data/ict-face/identity/identity003.ply");
-  EXPECT_LT((m.evaluate(a, {}) - id3.vertices).cwiseAbs().maxCoeff(), 0.005f);  // float16 rounding
-}
-
-TEST(SynthIctModel, RejectsBadModelFiles) {
-  test::TempDir d;
-  io::SafetensorsFile f;
-  const std::vector<float> v(9, 0.0f);
-  f.add("neutral", io::DType::F32, {3, 3}, v.data());
-  io::writeSafetensors(d.file("m.safetensors"), f);
-  test::expectThrowContaining<FormatError>([&] { io::readLinearShapeModel(d.file("m.safetensors")); },
-                                           "missing tensor 'faces'");
-  const std::vector<int32_t> faces = {0, 1, 7};
-  f.add("faces", io::DType::I32, {1, 3}, faces.data());
-  io::writeSafetensors(d.file("m.safetensors"), f);
-  test::expectThrowContaining<FormatError>([&] { io::readLinearShapeModel(d.file("m.safetensors")); },
-                                           "vertex index 7 out of range");
-}
-
-TEST(SynthIctModel, HalfToFloat) {
-  EXPECT_EQ(io::halfToFloat(0x3c00), 1.0f);
-  EXPECT_EQ(io::halfToFloat(0xc000), -2.0f);
-  EXPECT_EQ(io::halfToFloat(0x0001), std::ldexp(1.0f, -24));  // smallest subnormal
-  EXPECT_EQ(io::halfToFloat(0x7bff), 65504.0f);
-  EXPECT_TRUE(std::isinf(io::halfToFloat(0x7c00)));
-  EXPECT_TRUE(std::isnan(io::halfToFloat(0x7e00)));
 }
 
 TEST(SynthDenseActor, CorrespondenceDetailAndDeterminism) {
