@@ -8,11 +8,11 @@
 // - BM_Allreduce: one MPI_Allreduce (sum) of the flat gradient, the conventional
 //   exchange, for comparison.
 // - BM_GradientExchange: the trainer's exchange: the step's G gradient groups
-//   summed in group order (dist::sumInGroupOrder: MPI_Alltoallv of the groups'
-//   slices, the fold, MPI_Allgatherv), the groups split over the ranks.
+//   summed in group order (dist::sumInGroupOrder: one message per group slice and
+//   rank, the fold, MPI_Allgatherv), the groups split over the ranks.
 // - BM_StepCompute / BM_Step: the README recipe's step (16 scans x (64 + 64)
 //   points, 8 gradient groups, this rank's share) without and with the exchange
-//   and the AdamW update, the data pipeline left out: steps/s for a given rank x
+//   and the sharded AdamW update, the data pipeline left out: steps/s for a given rank x
 //   thread split, and the fraction of the GEMM ceiling (bench_model.cpp) it reaches.
 //
 // Every benchmark has a fixed iteration count: all ranks must run the same
@@ -141,8 +141,10 @@ void step(benchmark::State& state, bool exchange) {
     if (!exchange) continue;
     std::vector<const float*> ptrs;
     for (const auto& g : gg) ptrs.push_back(g.values.data());
-    pipeline::dist::sumInGroupOrder(ptrs, P, groupsOf, grad.values.data());
-    opt.step(p, grad);
+    // as the trainer does: this rank's slice of the sum, its slice of the AdamW update, the weights gathered
+    const pipeline::dist::Share slice = pipeline::dist::foldInGroupOrder(ptrs, P, groupsOf, grad.values.data());
+    opt.step(p, grad, -1, slice.begin, slice.end);
+    pipeline::dist::allgatherSlices(p.values.data(), P);
   }
   const double flops = 3 * double(S) * (encoderForwardFlops(p.config(), ne) + decoderForwardFlops(p.config(), nd));
   state.counters["GFLOP/s"] = benchmark::Counter(flops * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
