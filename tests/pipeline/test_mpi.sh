@@ -99,13 +99,19 @@ grep -q "resuming from .*step-00000010" "$tmp/resume.err" || bad "3 ranks did no
 cmp -s "$tmp/straight.safetensors" "$tmp/resumed.safetensors" || bad "2 ranks + resume on 3 differs from one run"
 
 # --- a rank that dies ends the job, naming it; the last checkpoint resumes
-long=(train --data "$tmp/store" --config "$tmp/tiny.json" --encoder-samples 200 --decoder-points 300 --seed 3 --batch 8 --gradient-groups 8 --checkpoint-every 20 --val-every 1000)
-"${mpi[@]}" -np 2 "$st" "${long[@]}" --steps 1000000 --checkpoint-dir "$tmp/ckf" --out "$tmp/never.safetensors" 2>"$tmp/fault.err" &
-job=$!
-for _ in $(seq 300); do
-  compgen -G "$tmp/ckf/step-*.safetensors" >/dev/null && break
-  sleep 0.1
-done
+long=(train --data "$tmp/store" --config "$tmp/tiny.json" --encoder-samples 200 --decoder-points 300 --seed 3
+  --batch 8 --gradient-groups 8 --checkpoint-every 20 --val-every 1000)
+start_long() {  # start_long NAME: an endless run on 2 ranks in the background (mpirun's pid in $job),
+  # returning once it wrote its first checkpoint (or after 30 s)
+  "${mpi[@]}" -np 2 "$st" "${long[@]}" --steps 1000000 --checkpoint-dir "$tmp/ck-$1" --out "$tmp/$1.safetensors" \
+    2>"$tmp/$1.err" &
+  job=$!
+  for _ in $(seq 300); do
+    compgen -G "$tmp/ck-$1/step-*.safetensors" >/dev/null && break
+    sleep 0.1
+  done
+}
+start_long fault
 victim=""
 for c in $(pgrep -P "$job"); do
   tr '\0' '\n' <"/proc/$c/environ" 2>/dev/null | grep -qx 'OMPI_COMM_WORLD_RANK=1' && victim=$c
@@ -122,9 +128,9 @@ if [ -n "$victim" ]; then
   fi
   wait "$job" && bad "the job exited 0 after a rank died"
   grep -q "rank 1 .*exited on signal 9" "$tmp/fault.err" || bad "the message does not name rank 1: $(tail -3 "$tmp/fault.err")"
-  [ -f "$tmp/never.safetensors" ] && bad "a model was written by a job that failed"
-  last=$(ls "$tmp/ckf" | tail -1)
-  on 3 "$st" "${long[@]}" --steps $((10#${last:5:8} + 3)) --checkpoint-dir "$tmp/ckf" --resume \
+  [ -f "$tmp/fault.safetensors" ] && bad "a model was written by a job that failed"
+  last=$(ls "$tmp/ck-fault" | tail -1)
+  on 3 "$st" "${long[@]}" --steps $((10#${last:5:8} + 3)) --checkpoint-dir "$tmp/ck-fault" --resume \
     --out "$tmp/recovered.safetensors" 2>"$tmp/recover.err" || bad "resume after the fault"
   grep -q "resuming from .*$last" "$tmp/recover.err" || bad "the resume did not start from $last"
 else
@@ -135,20 +141,15 @@ fi
 
 # --- SIGUSR1 (forwarded by mpirun; what a batch system sends before the end of a job): the
 # ranks stop after the same step, rank 0 checkpoints, exit status 130, no model
-"${mpi[@]}" -np 2 "$st" "${long[@]}" --steps 1000000 --checkpoint-dir "$tmp/cks" --out "$tmp/stopped.safetensors" 2>"$tmp/stop.err" &
-job=$!
-for _ in $(seq 300); do
-  compgen -G "$tmp/cks/step-*.safetensors" >/dev/null && break
-  sleep 0.1
-done
+start_long stop
 kill -USR1 "$job"
 wait "$job"
 rc=$?
 [ "$rc" = 130 ] || bad "SIGUSR1: exit status $rc, not 130"
 grep -q "interrupted after step" "$tmp/stop.err" || bad "SIGUSR1: no interruption line"
 n=$(grep -o "interrupted after step [0-9]*" "$tmp/stop.err" | grep -o "[0-9]*$")
-[ -n "$n" ] && [ -f "$tmp/cks/step-$(printf %08d "$n").safetensors" ] || bad "SIGUSR1: no checkpoint of step $n"
-[ -f "$tmp/stopped.safetensors" ] && bad "SIGUSR1: a model was written"
+[ -n "$n" ] && [ -f "$tmp/ck-stop/step-$(printf %08d "$n").safetensors" ] || bad "SIGUSR1: no checkpoint of step $n"
+[ -f "$tmp/stop.safetensors" ] && bad "SIGUSR1: a model was written"
 
 # --- batch decoding: the codes split over the ranks, the same files as one process
 "$st" sample --model "$tmp/g8.safetensors" --count 7 --seed 2 --topology "$tmp/store/canonical.0.ply" \
