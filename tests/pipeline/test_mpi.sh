@@ -98,6 +98,9 @@ grep -q "resuming from .*step-00000010" "$tmp/resume.err" || bad "3 ranks did no
 "$st" "${train[@]}" "${ck[@]}" --steps 20 --out "$tmp/straight.safetensors" 2>/dev/null
 cmp -s "$tmp/straight.safetensors" "$tmp/resumed.safetensors" || bad "2 ranks + resume on 3 differs from one run"
 
+# (not in the sanitizer pass, ST_TEST_QUICK: the two runs below wait on endless runs, slow to
+# start when instrumented; the Release pass runs them)
+if [ -z "${ST_TEST_QUICK:-}" ]; then
 # --- a rank that dies ends the job, naming it; the last checkpoint resumes
 long=(train --data "$tmp/store" --config "$tmp/tiny.json" --encoder-samples 200 --decoder-points 300 --seed 3
   --batch 8 --gradient-groups 8 --checkpoint-every 20 --val-every 1000)
@@ -150,6 +153,7 @@ grep -q "interrupted after step" "$tmp/stop.err" || bad "SIGUSR1: no interruptio
 n=$(grep -o "interrupted after step [0-9]*" "$tmp/stop.err" | grep -o "[0-9]*$")
 [ -n "$n" ] && [ -f "$tmp/ck-stop/step-$(printf %08d "$n").safetensors" ] || bad "SIGUSR1: no checkpoint of step $n"
 [ -f "$tmp/stop.safetensors" ] && bad "SIGUSR1: a model was written"
+fi
 
 # --- batch decoding: the codes split over the ranks, the same files as one process
 "$st" sample --model "$tmp/g8.safetensors" --count 7 --seed 2 --topology "$tmp/store/canonical.0.ply" \
