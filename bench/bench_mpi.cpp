@@ -90,16 +90,11 @@ void BM_GradientExchange(benchmark::State& state) {
   const size_t G = size_t(state.range(0));
   const Parameters<float> p = defaultModel();
   const size_t P = p.values.size();
-  const int N = pipeline::dist::size();
   const pipeline::dist::Share mine = pipeline::dist::myShare(G);
   std::vector<std::vector<float>> groups(mine.end - mine.begin, std::vector<float>(P, 0.5f));
   std::vector<const float*> ptrs;
   for (const auto& g : groups) ptrs.push_back(g.data());
-  std::vector<long> groupsOf;
-  for (int r = 0; r < N; ++r) {
-    const pipeline::dist::Share s = pipeline::dist::shareOf(G, r, N);
-    groupsOf.push_back(long(s.end - s.begin));
-  }
+  const std::vector<long> groupsOf = pipeline::dist::shareSizes(G);
   std::vector<float> out(P);
   for (auto _ : state) pipeline::dist::sumInGroupOrder(ptrs, P, groupsOf, out.data());
   addCommon(state, exchangeBytes(P, G));
@@ -114,7 +109,6 @@ void step(benchmark::State& state, bool exchange) {
   constexpr Index ne = 64, nd = 64;
   Parameters<float> p = defaultModel();
   const size_t P = p.values.size();
-  const int N = pipeline::dist::size();
   std::vector<ShapeSample<float>> shapes;
   for (size_t i = 0; i < S; ++i)
     shapes.push_back({randomPoints(ne, 11 + 4 * i, 1.0), randomPoints(ne, 12 + 4 * i, 0.1),
@@ -124,11 +118,7 @@ void step(benchmark::State& state, bool exchange) {
   std::vector<Parameters<float>> gg;
   std::vector<Workspace<float>> ws(local);
   for (size_t k = 0; k < local; ++k) gg.emplace_back(p.layout);
-  std::vector<long> groupsOf;
-  for (int r = 0; r < N; ++r) {
-    const pipeline::dist::Share s = pipeline::dist::shareOf(G, r, N);
-    groupsOf.push_back(long(s.end - s.begin));
-  }
+  const std::vector<long> groupsOf = pipeline::dist::shareSizes(G);
   Parameters<float> grad(p.layout);
   AdamW<float> opt(*p.layout);
   for (auto _ : state) {

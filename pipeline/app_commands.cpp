@@ -111,12 +111,8 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
   bo.progress = [&](size_t done, size_t total) {
     if (!lead) return;
     const double el = progress.elapsed(), rate = double(done) / std::max(el, 1e-9);
-    if (ranks > 1)
-      progress.line(done == total, "%zu / %zu meshes of rank 0's share (%.1f meshes/s, ETA %.0f s)", done, total,
-                    rate, double(total - done) / std::max(rate, 1e-9));
-    else
-      progress.line(done == total, "%zu / %zu meshes (%.1f meshes/s, ETA %.0f s)", done, total, rate,
-                    double(total - done) / std::max(rate, 1e-9));
+    progress.line(done == total, "%zu / %zu meshes%s (%.1f meshes/s, ETA %.0f s)", done, total,
+                  ranks > 1 ? " of rank 0's share" : "", rate, double(total - done) / std::max(rate, 1e-9));
   };
   const std::vector<DecoderCodes<float>> share(dc.begin() + long(mine.begin), dc.begin() + long(mine.end));
   decodeBatch(
@@ -135,12 +131,10 @@ void writeDecodes(const io::Model& m, const std::vector<std::string>& names, con
       bo);
   if (lead) progress.done();
   dist::barrier();  // every rank's meshes are written
-  if (lead && ranks > 1)
-    std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s, %d ranks)\n", what, dc.size(),
-                 long(topo.vertices.rows()), out.outDir.c_str(), progress.elapsed(), ranks);
-  else if (lead)
-    std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s)\n", what, dc.size(),
-                 long(topo.vertices.rows()), out.outDir.c_str(), progress.elapsed());
+  if (lead)
+    std::fprintf(stderr, "%s: %zu meshes of %ld vertices -> %s/ (%.2f s%s)\n", what, dc.size(),
+                 long(topo.vertices.rows()), out.outDir.c_str(), progress.elapsed(),
+                 ranks > 1 ? (", " + std::to_string(ranks) + " ranks").c_str() : "");
 }
 
 void writeBatch(const io::Model& m, const std::vector<std::string>& names, const std::vector<RowVec<float>>& codes,

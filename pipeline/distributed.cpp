@@ -184,6 +184,15 @@ Share shareOf(size_t n, int rank, int ranks) {
   return {n * size_t(rank) / size_t(ranks), n * size_t(rank + 1) / size_t(ranks)};
 }
 
+std::vector<long> shareSizes(size_t n) {
+  std::vector<long> sizes;
+  for (int r = 0; r < size(); ++r) {
+    const Share s = shareOf(n, r, size());
+    sizes.push_back(long(s.end - s.begin));
+  }
+  return sizes;
+}
+
 std::string rankPrefix() { return size() > 1 ? "rank " + std::to_string(rank()) + ": " : std::string(); }
 
 Share foldInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,

@@ -47,6 +47,8 @@ struct Share {
 };
 Share shareOf(size_t n, int rank, int ranks);
 inline Share myShare(size_t n) { return shareOf(n, rank(), size()); }
+/// The size of every rank's share of `n` items, in rank order.
+std::vector<long> shareSizes(size_t n);
 
 /// Every rank's value, in rank order.
 std::vector<uint64_t> allgather(uint64_t value);

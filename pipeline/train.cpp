@@ -210,6 +210,8 @@ class Trainer {
   /// one process, no --gradient-groups) it is one batched call over all its shapes.
   bool groupedSteps() const { return !batchedSteps() || dist::initialised() || o_.gradientGroups > 0; }
   size_t gradientGroups() const { return o_.gradientGroups > 0 ? size_t(o_.gradientGroups) : kGradientGroups; }
+  /// A step's units: its scans, or its subjects when disentangled.
+  size_t stepUnits() const { return o_.disentangle ? size_t(o_.batch) / kScansPerSubject : size_t(o_.batch); }
   /// The layout of a step of `shapes` shapes in subject groups `subjectGroups` (disentangled).
   StepLayout layout(const std::vector<size_t>& subjectGroups, size_t shapes) const;
   /// Before a step: whether the run stops here (a stop request, the time limit, an early
@@ -358,7 +360,7 @@ void Trainer::checkOptions() const {
   if (o_.out.empty()) throw ValueError("--out is required");
   if (o_.gradientGroups < 0) throw ValueError("--gradient-groups must be non-negative");
   if (ranks_ > 1) {
-    const size_t units = o_.disentangle ? size_t(o_.batch) / kScansPerSubject : size_t(o_.batch);
+    const size_t units = stepUnits();
     if (units < size_t(ranks_))
       throw ValueError("--batch " + std::to_string(o_.batch) + " gives a step " + std::to_string(units) +
                        (o_.disentangle ? " subjects" : " scans") + " for " + std::to_string(ranks_) +
@@ -1449,11 +1451,7 @@ Report Trainer::trainStep(Batch&& b) {
   if (ranks_ > 1) {  // every rank's groups, summed in group order; this rank gets its slice
     std::vector<const float*> mine;
     for (size_t k = 0; k < local; ++k) mine.push_back(groupGrad_[k].values.data());
-    std::vector<long> groupsOf;
-    for (int q = 0; q < ranks_; ++q) {
-      const dist::Share sh = dist::shareOf(lay.groups, q, ranks_);
-      groupsOf.push_back(long(sh.end - sh.begin));
-    }
+    const std::vector<long> groupsOf = dist::shareSizes(lay.groups);
     slice = dist::foldInGroupOrder(mine, P, groupsOf, grad_.values.data());
     const bool sliceFinite = std::all_of(grad_.values.begin() + long(slice.begin),
                                          grad_.values.begin() + long(slice.end),
@@ -1472,14 +1470,11 @@ Report Trainer::trainStep(Batch&& b) {
     }
     finite = (flags & 4u) == 0;
     stopBits = flags & 3u;
-    if (o_.codeTable) {  // the table rows' gradients of every rank's units, in unit order
+    if (o_.codeTable) {  // the table rows' gradients of every rank's units, in unit order (rows are contiguous)
       const size_t u0 = lay.unitBegin(lay.mine.begin), u1 = lay.unitBegin(lay.mine.end);
-      std::vector<float> own(size_t(tc) * (u1 - u0));
-      for (size_t u = u0; u < u1; ++u)
-        for (Index j = 0; j < tc; ++j) own[(u - u0) * size_t(tc) + size_t(j)] = unitTableGrad(Index(u), j);
-      const std::vector<float> all = dist::allgatherv(own);
-      for (size_t u = 0; u < units; ++u)
-        for (Index j = 0; j < tc; ++j) unitTableGrad(Index(u), j) = all[u * size_t(tc) + size_t(j)];
+      const std::vector<float> all = dist::allgatherv(
+          std::vector<float>(unitTableGrad.data() + u0 * size_t(tc), unitTableGrad.data() + u1 * size_t(tc)));
+      std::copy(all.begin(), all.end(), unitTableGrad.data());
     }
   } else {
     const size_t groups = local;
@@ -1584,8 +1579,7 @@ TrainResult Trainer::run() {
                   o_.expressionDelta, o_.decoderPoints * long(kScansPerSubject));
   std::string groupsNote;
   if (groupedSteps() && o_.steps > 0) {
-    const size_t units = o_.disentangle ? size_t(o_.batch) / kScansPerSubject : size_t(o_.batch);
-    groupsNote = ", " + std::to_string(std::min(units, gradientGroups())) + " gradient groups";
+    groupsNote = ", " + std::to_string(std::min(stepUnits(), gradientGroups())) + " gradient groups";
     if (ranks_ > 1) groupsNote += " over " + std::to_string(ranks_) + " ranks";
   }
   if (!o_.quiet && o_.steps == 0)
