@@ -21,6 +21,8 @@ option(ST_BUILD_PYTHON "Build the Python module (pybind11)" ON)
 # library is found (Debian: libopenmpi-dev).
 option(ST_WITH_MPI "Build with MPI when it is found" ON)
 
+include(GNUInstallDirs)
+
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(TBB REQUIRED)
 find_package(nlohmann_json 3.9 REQUIRED)
@@ -34,7 +36,7 @@ if(ST_WITH_MPI)
   endif()
 endif()
 # OpenVDB (Debian's libopenvdb-dev ships no CMake config of its own): only
-# pipeline/surface_samples.cpp includes it.
+# geometry/surface_samples.cpp includes it.
 find_path(OPENVDB_INCLUDE_DIR openvdb/openvdb.h REQUIRED)
 find_library(OPENVDB_LIBRARY openvdb REQUIRED)
 add_library(st_openvdb INTERFACE)
@@ -66,7 +68,7 @@ if(ST_SANITIZE)
   # reports a null dereference and an access outside an object, a misaligned
   # access on x86-64 is only fatal for aligned vector loads (which fault), and
   # on Eigen-heavy code these three checks double the compile time (CPU time
-  # of tests/pipeline/test_train.cpp: 37 s with them, 20 s without, 17 s for
+  # of tests/pipeline/train/test_train.cpp: 37 s with them, 20 s without, 17 s for
   # ASan alone).
   add_compile_options(-O1 -UNDEBUG -fsanitize=address,undefined -fno-sanitize=vptr,null,alignment,object-size
                       -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
@@ -92,7 +94,45 @@ endif()
 add_subdirectory(model)
 add_subdirectory(io)
 add_subdirectory(io/embree)
+add_subdirectory(geometry)
 add_subdirectory(pipeline)
+# The bundled data (data/), where the binaries find it at run time
+# (pipeline/data/bundled.h): BUILD/share/shape-transformer in a build tree,
+# PREFIX/share/shape-transformer once installed.
+file(GLOB_RECURSE st_data_files RELATIVE ${PROJECT_SOURCE_DIR}/data CONFIGURE_DEPENDS ${PROJECT_SOURCE_DIR}/data/*)
+foreach(f ${st_data_files})
+  configure_file(data/${f} ${PROJECT_BINARY_DIR}/share/shape-transformer/${f} COPYONLY)
+endforeach()
+install(DIRECTORY data/ DESTINATION ${CMAKE_INSTALL_DATADIR}/shape-transformer)
+
+# The CMake package (docs/LIBRARY.md): `cmake --install` puts the executable in
+# PREFIX/bin, the static libraries in PREFIX/lib, their headers in
+# PREFIX/include/shape-transformer (included as "model/...", "pipeline/train/...")
+# and ShapeTransformerConfig.cmake in PREFIX/lib/cmake/ShapeTransformer.
+install(TARGETS shape-transformer RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+set(ST_INCLUDE_INSTALL_DIR ${CMAKE_INSTALL_INCLUDEDIR}/shape-transformer)
+set(ST_DATA_INSTALL_DIR ${CMAKE_INSTALL_DATADIR}/shape-transformer)
+foreach(t model io embree geometry pipeline)
+  set_target_properties(st_${t} PROPERTIES EXPORT_NAME ${t})
+endforeach()
+# st_warnings and st_openvdb are link-only dependencies of the static libraries.
+set_target_properties(st_warnings PROPERTIES EXPORT_NAME detail_warnings)
+set_target_properties(st_openvdb PROPERTIES EXPORT_NAME detail_openvdb)
+install(TARGETS st_model st_io st_embree st_geometry st_pipeline st_warnings st_openvdb
+        EXPORT ShapeTransformerTargets ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
+install(DIRECTORY model io geometry pipeline DESTINATION ${ST_INCLUDE_INSTALL_DIR}
+        FILES_MATCHING PATTERN "*.h" PATTERN "cli" EXCLUDE)
+install(EXPORT ShapeTransformerTargets NAMESPACE ShapeTransformer::
+        DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/ShapeTransformer)
+include(CMakePackageConfigHelpers)
+configure_package_config_file(cmake/ShapeTransformerConfig.cmake.in
+  ${PROJECT_BINARY_DIR}/ShapeTransformerConfig.cmake
+  INSTALL_DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/ShapeTransformer PATH_VARS ST_DATA_INSTALL_DIR)
+write_basic_package_version_file(${PROJECT_BINARY_DIR}/ShapeTransformerConfigVersion.cmake
+  COMPATIBILITY SameMinorVersion)
+install(FILES ${PROJECT_BINARY_DIR}/ShapeTransformerConfig.cmake ${PROJECT_BINARY_DIR}/ShapeTransformerConfigVersion.cmake
+        DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/ShapeTransformer)
+
 if(ST_BUILD_PYTHON AND NOT ST_SANITIZE AND pybind11_FOUND)
   add_subdirectory(python)
 endif()

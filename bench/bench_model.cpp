@@ -18,7 +18,7 @@
 #include "model/adamw.h"
 #include "model/init.h"
 #include "model/network.h"
-#include "pipeline/applications.h"
+#include "pipeline/apps/applications.h"
 
 namespace st {
 namespace {

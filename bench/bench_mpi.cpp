@@ -32,7 +32,7 @@
 #include "model/adamw.h"
 #include "model/init.h"
 #include "model/network.h"
-#include "pipeline/distributed.h"
+#include "pipeline/train/distributed.h"
 
 namespace st {
 namespace {

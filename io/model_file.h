@@ -60,7 +60,7 @@ struct Model {
   /// Disentangled models (optional): per canonical vertex, the largest extent of
   /// any training subject's scans there (the diagonal of the box of its
   /// positions), in model units. Zero where no expression ever moved it; empty
-  /// when the model has none (pipeline/applications.h, expressionSupport).
+  /// when the model has none (pipeline/apps/applications.h, expressionSupport).
   std::vector<float> expressionSupport;
   /// Format 2 (config().linearCodeSize > 0): the linear basis at the canonical vertices.
   std::optional<LinearBasis<float>> linear;

@@ -9,5 +9,13 @@ add_library(st_model
   implicit.cpp
   linear_basis.cpp
 )
-target_include_directories(st_model PUBLIC ${PROJECT_SOURCE_DIR})
+target_include_directories(st_model PUBLIC $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}>
+                           $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/shape-transformer>)
+# Code that includes these headers must see the same vector ISA and Eigen
+# settings: Eigen's heap alignment (EIGEN_MAX_ALIGN_BYTES) follows -march, and
+# a matrix allocated on one side of the library boundary is freed on the other.
+target_compile_definitions(st_model PUBLIC EIGEN_DONT_PARALLELIZE)
+if(ST_NATIVE)
+  target_compile_options(st_model PUBLIC -march=native)
+endif()
 target_link_libraries(st_model PUBLIC Eigen3::Eigen TBB::tbb PRIVATE st_warnings)

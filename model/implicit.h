@@ -9,7 +9,7 @@
 // layer's output concatenated with the input again ([h ; x0]), so the layer
 // before it is narrower by 3 + C (DeepSDF's latent skip). Codes are free
 // per-scan parameters during training and fitted by gradient descent for new
-// scans (pipeline/baselines.h); the loss is the transformer's training loss, the
+// scans (pipeline/baselines/baselines.h); the loss is the transformer's training loss, the
 // mean over points and coordinates of the squared normalised offset error.
 //
 // Parameters live in one flat buffer, layer by layer, each weight [out, in]

@@ -1,14 +1,24 @@
-# Commands and the `shape-transformer` executable (a thin CLI over commands.cpp).
-add_library(st_pipeline commands.cpp app_commands.cpp applications.cpp displacement.cpp surface_eval.cpp model_input.cpp model_codes.cpp plot.cpp synth.cpp prepare.cpp surface_samples.cpp train.cpp evaluate.cpp baselines.cpp baseline_implicit.cpp distributed.cpp)
-target_link_libraries(st_pipeline PUBLIC st_io st_embree st_model TBB::tbb PRIVATE nlohmann_json::nlohmann_json st_openvdb st_warnings)
-target_compile_definitions(st_pipeline PRIVATE ST_VERSION="${PROJECT_VERSION}" ST_DATA_DIR="${PROJECT_SOURCE_DIR}/data")
+# The pipeline library, one folder per stage (docs/DESIGN.md "Source layout"),
+# and the `shape-transformer` executable: a thin command line over it (cli/).
+add_library(st_pipeline
+  version.cpp
+  data/bundled.cpp data/synth.cpp data/prepare.cpp
+  train/train.cpp train/distributed.cpp
+  apps/applications.cpp apps/model_input.cpp apps/model_codes.cpp
+  eval/evaluate.cpp eval/surface_eval.cpp eval/plot.cpp
+  export/displacement.cpp
+  baselines/pca.cpp baselines/implicit.cpp
+)
+target_link_libraries(st_pipeline PUBLIC st_geometry st_io st_embree st_model TBB::tbb
+                      PRIVATE nlohmann_json::nlohmann_json st_warnings)
+target_compile_definitions(st_pipeline PRIVATE ST_VERSION="${PROJECT_VERSION}"
+                           ST_INSTALL_DATADIR="${CMAKE_INSTALL_FULL_DATADIR}/shape-transformer")
 # MPI (docs/CLUSTER.md): the same binary runs alone or under mpirun/srun.
 if(MPI_CXX_FOUND)
   target_link_libraries(st_pipeline PRIVATE MPI::MPI_CXX)
   target_compile_definitions(st_pipeline PRIVATE ST_HAVE_MPI)
 endif()
 
-add_executable(shape-transformer main.cpp)
-target_link_libraries(shape-transformer PRIVATE st_pipeline st_warnings)
+add_executable(shape-transformer cli/main.cpp cli/commands.cpp cli/app_commands.cpp)
+target_link_libraries(shape-transformer PRIVATE st_pipeline nlohmann_json::nlohmann_json st_warnings)
 set_target_properties(shape-transformer PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR})
-install(TARGETS shape-transformer RUNTIME DESTINATION bin)

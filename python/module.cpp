@@ -34,11 +34,11 @@
 #include "io/model_file.h"
 #include "model/errors.h"
 #include "model/network.h"
-#include "pipeline/applications.h"
-#include "pipeline/commands.h"
-#include "pipeline/model_codes.h"
-#include "pipeline/model_input.h"
-#include "pipeline/train.h"
+#include "pipeline/apps/applications.h"
+#include "pipeline/apps/model_codes.h"
+#include "pipeline/apps/model_input.h"
+#include "pipeline/train/train.h"
+#include "pipeline/version.h"
 
 namespace py = pybind11;
 using namespace st;

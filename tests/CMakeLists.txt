@@ -18,12 +18,12 @@ add_executable(st_tests
   io/test_png.cpp
   io/test_dataset_store.cpp
   io/test_linear_model.cpp
-  pipeline/test_synth.cpp
-  pipeline/test_prepare.cpp
-  pipeline/test_train.cpp
-  pipeline/test_displacement.cpp
-  pipeline/test_baselines.cpp
-  pipeline/test_statistics.cpp
+  pipeline/data/test_synth.cpp
+  pipeline/data/test_prepare.cpp
+  pipeline/train/test_train.cpp
+  pipeline/export/test_displacement.cpp
+  pipeline/baselines/test_baselines.cpp
+  pipeline/eval/test_statistics.cpp
 )
 target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
                       OpenEXR::OpenEXR ZLIB::ZLIB st_warnings)  # OpenEXR: test_exr reads mip levels; zlib: test_png inflates
@@ -33,7 +33,7 @@ gtest_discover_tests(st_tests DISCOVERY_TIMEOUT 60)
 
 # The applications share one small trained model (trained once in the suite's
 # set-up), so they run as one process instead of one per test.
-add_executable(st_app_tests pipeline/test_applications.cpp)
+add_executable(st_app_tests pipeline/apps/test_applications.cpp)
 target_link_libraries(st_app_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json
                       GTest::gtest_main st_warnings)
 target_include_directories(st_app_tests PRIVATE ${PROJECT_SOURCE_DIR})
@@ -43,20 +43,29 @@ set_tests_properties(applications PROPERTIES COST 900)  # the longest tests star
 
 # Command-line behaviour: exit codes, one-line errors, no half-written outputs.
 add_test(NAME cli.contract
-  COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/test_cli.sh $<TARGET_FILE:shape-transformer> ${PROJECT_SOURCE_DIR})
+  COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/cli/test_cli.sh $<TARGET_FILE:shape-transformer> ${PROJECT_SOURCE_DIR})
 set_tests_properties(cli.contract PROPERTIES COST 800)
 
 # train, decode-batch and sample across 1-4 MPI ranks on this machine (docs/CLUSTER.md).
 if(MPI_CXX_FOUND AND MPIEXEC_EXECUTABLE)
   add_test(NAME cli.mpi
-    COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/test_mpi.sh $<TARGET_FILE:shape-transformer> ${MPIEXEC_EXECUTABLE})
+    COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/pipeline/cli/test_mpi.sh $<TARGET_FILE:shape-transformer> ${MPIEXEC_EXECUTABLE})
   # one of the longest tests: started first, so that it does not run alone at the end
   set_tests_properties(cli.mpi PROPERTIES COST 1000)
 endif()
 
+# The installed CMake package used from a separate project, and the installed
+# executable finding its data (docs/LIBRARY.md). Not under the sanitizers: the
+# instrumented libraries would need the consumer built with them as well.
+if(NOT ST_SANITIZE)
+  add_test(NAME package.install
+    COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/package/test_package.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})
+  set_tests_properties(package.install PROPERTIES COST 700)
+endif()
+
 # An independent implementation of MODEL-SPEC (PyTorch) loads our weight file
 # and must produce the same codes and offsets.
-add_executable(st_reference_case pipeline/make_reference_case.cpp)
+add_executable(st_reference_case model/make_reference_case.cpp)
 target_link_libraries(st_reference_case PRIVATE st_io st_model st_warnings)
 add_test(NAME spec.pytorch_reference
   COMMAND bash -c "d=$(mktemp -d) && $<TARGET_FILE:st_reference_case> $d && /usr/bin/python3 ${PROJECT_SOURCE_DIR}/scripts/torch_reference.py compare $d; rc=$?; rm -rf $d; exit $rc")

@@ -2,7 +2,7 @@
 
 #include "io/code_json.h"
 #include "model/errors.h"
-#include "tests/io/test_util.h"
+#include "tests/common/temp_dir.h"
 
 namespace st::io {
 namespace {

@@ -13,7 +13,7 @@
 #include "io/dataset_store.h"
 #include "io/ply.h"
 #include "model/errors.h"
-#include "tests/io/test_util.h"
+#include "tests/common/temp_dir.h"
 
 namespace st::io {
 namespace {

@@ -2,7 +2,7 @@
 
 #include "io/manifest.h"
 #include "model/errors.h"
-#include "tests/io/test_util.h"
+#include "tests/common/temp_dir.h"
 
 namespace st::io {
 namespace {

@@ -4,7 +4,7 @@
 #include "io/mesh_io.h"
 #include "io/obj.h"
 #include "model/errors.h"
-#include "tests/io/test_util.h"
+#include "tests/common/temp_dir.h"
 
 namespace st::io {
 namespace {

@@ -7,7 +7,7 @@
 #include "io/atomic_file.h"
 #include "io/ply.h"
 #include "model/errors.h"
-#include "tests/io/test_util.h"
+#include "tests/common/temp_dir.h"
 
 namespace st::io {
 namespace {

@@ -8,8 +8,8 @@
 #include "io/safetensors.h"
 #include "model/errors.h"
 #include "model/init.h"
-#include "tests/io/test_util.h"
-#include "tests/model/test_util.h"
+#include "tests/common/numeric.h"
+#include "tests/common/temp_dir.h"
 
 namespace st::io {
 namespace {

@@ -1,7 +1,7 @@
 #include <gtest/gtest.h>
 
 #include "model/adamw.h"
-#include "tests/model/test_util.h"
+#include "tests/common/numeric.h"
 
 namespace st {
 namespace {

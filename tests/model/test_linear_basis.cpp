@@ -10,7 +10,7 @@
 #include "model/errors.h"
 #include "model/linear_basis.h"
 #include "model/network.h"
-#include "tests/model/test_util.h"
+#include "tests/common/numeric.h"
 
 namespace st {
 namespace {

@@ -6,7 +6,7 @@
 #include <tbb/task_arena.h>
 
 #include "model/network.h"
-#include "tests/model/test_util.h"
+#include "tests/common/numeric.h"
 
 namespace st {
 namespace {

@@ -2,7 +2,7 @@
 #include <gtest/gtest.h>
 
 #include "model/ops.h"
-#include "tests/model/test_util.h"
+#include "tests/common/numeric.h"
 
 namespace st {
 namespace {

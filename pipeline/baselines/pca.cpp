@@ -1,0 +1,522 @@
+#include "pipeline/baselines/baselines.h"
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
+#include <Eigen/Cholesky>
+#include <Eigen/Eigenvalues>
+#include <Eigen/QR>
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <nlohmann/json.hpp>
+
+#include "io/dataset_store.h"
+#include "io/embree/scene.h"
+#include "io/safetensors.h"
+#include "model/errors.h"
+#include "model/init.h"
+
+namespace st::pipeline {
+
+namespace {
+
+using MatX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
+
+/// The training scans of topology 0, streamed from the store in batches of
+/// rows (scan-major, centred by `mean` when given), for the passes of the SVD.
+class ScanStream {
+ public:
+  ScanStream(const io::DatasetStore& store, std::vector<size_t> scans, Index rows)
+      : store_(store), scans_(std::move(scans)), rows_(rows) {
+    const size_t perScan = size_t(3 * rows) * sizeof(float);
+    batch_ = std::max<size_t>(1, (size_t(64) << 20) / std::max<size_t>(perScan, 1));
+  }
+  /// The rows of the data: the scans, and with mirror() each scan's image after it.
+  size_t size() const { return entries(); }
+  Index dim() const { return 3 * rows_; }
+  /// Directions (dim x s, orthonormal columns) projected out of every centred scan from now on.
+  void deflate(Eigen::MatrixXd directions) { deflate_ = std::move(directions); }
+  /// A weight per row (vertex) that every centred, deflated scan is multiplied by (empty: none).
+  void weigh(Eigen::VectorXd rowWeights) { weights_ = std::move(rowWeights); }
+  /// PcaOptions::mirror: every scan is followed by its mirror image (rows in store order:
+  /// row r takes rows source[r][k] with weights weight[r][k], the axis component negated);
+  /// the image of a centred scan is the mirror of its centred offsets. nullptr: none.
+  struct RowMirror {
+    std::vector<std::array<Index, 3>> source;
+    std::vector<std::array<float, 3>> weight;
+    int axis = 0;
+  };
+  void mirror(const RowMirror* m) { mirror_ = m; }
+  size_t entries() const { return scans_.size() * (mirror_ ? 2 : 1); }
+  /// f(batch (b x dim, float), index of its first scan), over all scans in order.
+  template <class F>
+  void forEachBatch(const Eigen::VectorXd* mean, F&& f) const {
+    Mat<float> b;
+    // with mirror images a batch holds whole (scan, image) pairs: each scan is read once
+    const size_t total = entries(), per = mirror_ ? 2 : 1, step = std::max(per, batch_ / per * per);
+    for (size_t first = 0; first < total; first += step) {
+      const size_t n = std::min(step, total - first);
+      b.resize(Index(n), dim());
+      tbb::parallel_for(size_t(0), n / per, [&](size_t k) {
+        const Index i = Index(k * per);
+        store_.readRows(scans_[(first + size_t(i)) / per], 0, rows_, b.row(i).data());
+        if (mean) b.row(i) -= mean->transpose().cast<float>();
+        if (mirror_)  // the image of the scan's centred offsets
+          for (Index r = 0; r < rows_; ++r) {
+            const auto& src = mirror_->source[size_t(r)];
+            const auto& w = mirror_->weight[size_t(r)];
+            for (int c = 0; c < 3; ++c) {
+              const float v = w[0] * b(i, 3 * src[0] + c) + w[1] * b(i, 3 * src[1] + c) + w[2] * b(i, 3 * src[2] + c);
+              b(i + 1, 3 * r + c) = c == mirror_->axis ? -v : v;
+            }
+          }
+        for (Index e = i; e < i + Index(per); ++e) {
+          if (mean && deflate_.cols() > 0) {
+            const Eigen::RowVectorXd x = b.row(e).cast<double>();
+            b.row(e) = (x - (x * deflate_) * deflate_.transpose()).cast<float>();
+          }
+          if (mean && weights_.size() > 0)
+            for (Index v = 0; v < rows_; ++v) b.row(e).segment(3 * v, 3) *= float(weights_[v]);
+        }
+      });
+      f(b, first);
+    }
+  }
+
+ private:
+  const io::DatasetStore& store_;
+  std::vector<size_t> scans_;
+  Index rows_;
+  size_t batch_ = 1;
+  Eigen::MatrixXd deflate_;
+  Eigen::VectorXd weights_;
+  const RowMirror* mirror_ = nullptr;
+};
+
+/// PcaOptions::similarity's directions in store row order (dim x 6, orthonormal columns).
+MatX similarityDirections(const Mat<float>& canonicalRows) {
+  const Index V = canonicalRows.rows();
+  const Eigen::RowVector3d centre = canonicalRows.cast<double>().colwise().mean();
+  MatX S = MatX::Zero(3 * V, 6);
+  for (Index r = 0; r < V; ++r)
+    for (int c = 0; c < 3; ++c) {
+      S(3 * r + c, c) = 1;                                          // translation along axis c
+      S(3 * r + c, 3 + c) = double(canonicalRows(r, c)) - centre[c];  // scaling of axis c
+    }
+  Eigen::HouseholderQR<MatX> qr(S);
+  return qr.householderQ() * MatX::Identity(3 * V, 6);
+}
+
+/// Orthonormal basis of the columns of Y (thin Householder QR).
+MatX orthonormal(const MatX& Y) {
+  Eigen::HouseholderQR<MatX> qr(Y);
+  return qr.householderQ() * MatX::Identity(Y.rows(), Y.cols());
+}
+
+/// Z (dim x k) = A^T Y (A: the centred scans, n x dim; Y: n x k), in parallel over row blocks of Z.
+MatX timesTransposed(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Y) {
+  MatX Z = MatX::Zero(s.dim(), Y.cols());
+  s.forEachBatch(&mean, [&](const Mat<float>& b, size_t first) {
+    const MatX Yb = Y.middleRows(Index(first), b.rows());
+    tbb::parallel_for(tbb::blocked_range<Index>(0, s.dim(), 2048), [&](const tbb::blocked_range<Index>& r) {
+      Z.middleRows(r.begin(), Index(r.size())).noalias() +=
+          b.middleCols(r.begin(), Index(r.size())).cast<double>().transpose() * Yb;
+    });
+  });
+  return Z;
+}
+
+/// Y (n x k) = A Z (Z: dim x k).
+MatX times(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Z) {
+  MatX Y(Index(s.size()), Z.cols());
+  s.forEachBatch(&mean, [&](const Mat<float>& b, size_t first) {
+    tbb::parallel_for(Index(0), b.rows(), [&](Index i) {
+      Y.row(Index(first) + i) = b.row(i).cast<double>() * Z;
+    });
+  });
+  return Y;
+}
+
+}  // namespace
+
+namespace {
+
+struct Principal {
+  MatX directions;          ///< dim x K, orthonormal columns (descending variance)
+  std::vector<double> s;    ///< K singular values of the stream's (centred, deflated, weighted) data
+};
+
+/// The top K principal directions of the stream's data by randomized SVD (Halko et al.).
+Principal principal(const ScanStream& stream, const Eigen::VectorXd& mean, Index K, const PcaOptions& o, uint64_t salt) {
+  const Index n = Index(stream.size()), d = stream.dim();
+  const Index k = std::min<Index>(K + o.oversampling, std::min(n, d));
+  // the range finder: Y = A Omega, then power iterations Y = A (A^T Y), re-orthonormalised
+  Rng rng(uint64_t(o.seed) * 0x9E3779B97F4A7C15ull + 0x9ca + salt);
+  MatX omega(d, k);
+  for (Index i = 0; i < omega.size(); ++i) omega.data()[i] = rng.normal();
+  MatX Y = times(stream, mean, omega);
+  for (long q = 0; q < o.powerIterations; ++q)
+    Y = times(stream, mean, orthonormal(timesTransposed(stream, mean, orthonormal(Y))));
+  const MatX Q = orthonormal(Y);                                 // n x k
+  const MatX Bt = timesTransposed(stream, mean, Q);              // dim x k = (Q^T A)^T
+  Eigen::SelfAdjointEigenSolver<MatX> eig(Bt.transpose() * Bt);  // B B^T = U S^2 U^T (ascending)
+  Principal p;
+  p.directions.resize(d, K);
+  for (Index j = 0; j < K; ++j) {
+    const Index col = k - 1 - j;  // descending
+    const double sv = std::sqrt(std::max(0.0, eig.eigenvalues()[col]));
+    p.s.push_back(sv);
+    // right singular vector v = B^T u / s
+    p.directions.col(j) = sv > 0 ? Eigen::VectorXd(Bt * eig.eigenvectors().col(col) / sv) : Eigen::VectorXd::Zero(d);
+  }
+  return p;
+}
+
+/// PcaOptions::regions' partition of unity over the canonical rows (V x R): k-means of the
+/// positions (seeded), then hard labels or Gaussian weights of width softness x scale.
+Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double scale, long seed) {
+  const Index V = P.rows();
+  const Mat<double> X = P.cast<double>();
+  Mat<double> c(R, 3);
+  Rng rng(uint64_t(seed) * 0x9E3779B97F4A7C15ull + 0x4e9);
+  c.row(0) = X.row(Index(rng.next() % uint64_t(V)));
+  Eigen::VectorXd best = (X.rowwise() - c.row(0)).rowwise().squaredNorm();
+  for (long r = 1; r < R; ++r) {  // k-means++ seeding: the next centre drawn by squared distance
+    const double u = rng.uniform() * best.sum();
+    double acc = 0;
+    Index pick = V - 1;
+    for (Index v = 0; v < V; ++v)
+      if ((acc += best[v]) >= u) {
+        pick = v;
+        break;
+      }
+    c.row(r) = X.row(pick);
+    best = best.cwiseMin((X.rowwise() - c.row(r)).rowwise().squaredNorm());
+  }
+  std::vector<Index> label(size_t(V), 0);
+  for (int it = 0; it < 50; ++it) {
+    for (Index v = 0; v < V; ++v) {
+      Index arg = 0;
+      double dmin = INFINITY;
+      for (long r = 0; r < R; ++r) {
+        const double dd = (X.row(v) - c.row(r)).squaredNorm();
+        if (dd < dmin) dmin = dd, arg = r;
+      }
+      label[size_t(v)] = arg;
+    }
+    Mat<double> sum = Mat<double>::Zero(R, 3);
+    Eigen::VectorXd count = Eigen::VectorXd::Zero(R);
+    for (Index v = 0; v < V; ++v) {
+      sum.row(label[size_t(v)]) += X.row(v);
+      count[label[size_t(v)]] += 1;
+    }
+    for (long r = 0; r < R; ++r)
+      if (count[r] > 0) c.row(r) = sum.row(r) / count[r];
+  }
+  Mat<double> w = Mat<double>::Zero(V, R);
+  for (Index v = 0; v < V; ++v) {
+    if (softness <= 0) {
+      w(v, label[size_t(v)]) = 1;
+      continue;
+    }
+    const double sigma = softness * scale;
+    double total = 0;
+    for (long r = 0; r < R; ++r) total += w(v, r) = std::exp(-(X.row(v) - c.row(r)).squaredNorm() / (sigma * sigma));
+    if (total > 0) w.row(v) /= total;
+    else w(v, label[size_t(v)]) = 1;  // far from every centre: its own region
+  }
+  return w;
+}
+
+}  // namespace
+
+MirrorSymmetry mirrorSymmetry(const io::Mesh& canonical) {
+  const Mat<float>& P = canonical.vertices;
+  if (P.rows() == 0 || canonical.faces.rows() == 0) throw ValueError("mirror symmetry: the canonical has no triangles");
+  const Eigen::RowVector3f lo = P.colwise().minCoeff(), hi = P.colwise().maxCoeff();
+  io::embree::Device device;
+  const io::embree::TriangleScene scene(device, P, canonical.faces);
+  MirrorSymmetry best;
+  best.scale = std::max(0.5 * double((hi - lo).maxCoeff()), 1e-12);
+  bool found = false;
+  for (int axis = 0; axis < 3; ++axis) {
+    const float plane = 0.5f * (lo[axis] + hi[axis]);
+    Mat<float> Q = P;
+    Q.col(axis) = (2 * plane - Q.col(axis).array()).matrix();
+    const std::vector<io::embree::ClosestPoint> hits = scene.closest(Q);
+    MirrorSymmetry m;
+    m.axis = axis;
+    m.plane = plane;
+    m.scale = best.scale;
+    m.image.resize(hits.size());
+    double sum = 0;
+    for (size_t i = 0; i < hits.size(); ++i) {
+      const io::embree::ClosestPoint& h = hits[i];
+      const auto f = canonical.faces.row(h.face);
+      m.image[i] = {{Index(f[0]), Index(f[1]), Index(f[2])}, {h.bary[0], h.bary[1], h.bary[2]}};
+      sum += h.distance;
+      m.maxDistance = std::max(m.maxDistance, double(h.distance));
+    }
+    m.meanDistance = sum / double(hits.size());
+    if (!found || m.meanDistance < best.meanDistance) best = std::move(m), found = true;
+  }
+  return best;
+}
+
+Mat<float> mirrorOffsets(const MirrorSymmetry& m, const Mat<float>& offsets) {
+  if (size_t(offsets.rows()) != m.image.size() || offsets.cols() != 3)
+    throw ShapeError("mirror: " + std::to_string(offsets.rows()) + " offsets for " + std::to_string(m.image.size()) +
+                     " vertices");
+  Mat<float> out(offsets.rows(), 3);
+  for (Index v = 0; v < offsets.rows(); ++v) {
+    const SurfacePoint& p = m.image[size_t(v)];
+    out.row(v) = p.weight[0] * offsets.row(p.corner[0]) + p.weight[1] * offsets.row(p.corner[1]) +
+                 p.weight[2] * offsets.row(p.corner[2]);
+    out(v, m.axis) = -out(v, m.axis);
+  }
+  return out;
+}
+
+PcaResult trainPca(const PcaOptions& o) {
+  if (o.components < 1) throw ValueError("--components must be at least 1");
+  if (o.oversampling < 0 || o.powerIterations < 0) throw ValueError("--oversampling and --power-iterations must be >= 0");
+  if (o.regions < 1) throw ValueError("--regions must be at least 1");
+  if (!(o.regionSoftness >= 0) || !std::isfinite(o.regionSoftness))
+    throw ValueError("--region-softness must be non-negative");
+  const io::DatasetStore store(o.data);
+  const io::StoreTopology& top = store.topologies()[0];
+  std::vector<size_t> train = o.scans;
+  if (train.empty()) {
+    for (size_t s = 0; s < store.scans().size(); ++s)
+      if (store.scans()[s].split == "train" && store.scans()[s].topology == 0) train.push_back(s);
+  } else {
+    for (size_t s : train)
+      if (s >= store.scans().size() || store.scans()[s].topology != 0)
+        throw ValueError(o.data + ": PCA takes scans of the first topology");
+  }
+  if (train.size() < 2) throw ValueError(o.data + ": PCA needs at least 2 training scans of the first topology");
+  ScanStream stream(store, train, top.vertices);
+  const Index n = Index(train.size()), d = stream.dim();
+  // PcaOptions::mirror: the canonical's symmetry in store row order
+  ScanStream::RowMirror rowMirror;
+  if (o.mirror) {
+    const MirrorSymmetry sym = mirrorSymmetry(top.canonical);
+    if (!sym.symmetric())
+      throw ValueError(o.data + ": --mirror needs a mirror-symmetric canonical; the best plane (axis " +
+                       std::string(1, char('x' + sym.axis)) + ") maps its vertices " + std::to_string(sym.meanDistance) +
+                       " " + store.units() + " from its surface on average, at most " + std::to_string(sym.maxDistance));
+    std::vector<Index> rowOf(size_t(top.vertices));
+    for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = r;
+    rowMirror.axis = sym.axis;
+    rowMirror.source.resize(size_t(top.vertices));
+    rowMirror.weight.resize(size_t(top.vertices));
+    for (Index r = 0; r < top.vertices; ++r) {
+      const SurfacePoint& p = sym.image[size_t(top.permutation[size_t(r)])];
+      for (int k = 0; k < 3; ++k) {
+        rowMirror.source[size_t(r)][size_t(k)] = rowOf[size_t(p.corner[k])];
+        rowMirror.weight[size_t(r)][size_t(k)] = p.weight[k];
+      }
+    }
+  }
+  const Index S = o.similarity ? 6 : 0;
+  if (o.similarity && o.components <= S)
+    throw ValueError("--similarity needs more than 6 components (6 are the similarity directions)");
+  if (o.regions > o.components - S)
+    throw ValueError("--regions " + std::to_string(o.regions) + " needs at least one component per region");
+  // pass 1: the mean offset; pass 2: the total variance
+  Eigen::VectorXd mean = Eigen::VectorXd::Zero(d);
+  stream.forEachBatch(nullptr, [&](const Mat<float>& b, size_t) {
+    mean += b.cast<double>().colwise().sum().transpose();
+  });
+  mean /= double(n);
+  double total = 0;
+  stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) { total += b.cast<double>().squaredNorm(); });
+  // the mirror images join the data after the mean and the variance (both of the scans themselves)
+  if (o.mirror) stream.mirror(&rowMirror);
+  const Index rows = Index(stream.size());  // the data's rows: the scans, and their images
+  const Index span = o.mirror ? 2 * (n - 1) : n - 1;
+  PcaResult r;
+  r.scans = train.size();
+  io::LinearShapeModel& m = r.model;
+  const Index V = top.vertices;
+  const Mat<float> canonical = store.canonicalRows(0);
+  m.neutral.resize(V, 3);
+  m.expression.resize(0, 3 * V);
+  m.faces = top.canonical.faces;
+  m.units = store.units();
+  for (Index rr = 0; rr < V; ++rr)
+    for (int c = 0; c < 3; ++c)
+      m.neutral(top.permutation[size_t(rr)], c) = canonical(rr, c) + float(mean[3 * rr + c]);
+  // the modes in store row order (columns, scaled to the data's standard deviation along them)
+  std::vector<Eigen::VectorXd> modes;
+  auto addMode = [&](const Eigen::VectorXd& v, double sd, const std::string& name) {
+    modes.push_back(v * sd);
+    m.identityNames.push_back(name);
+  };
+  // the similarity directions first: the data's spread along them, then the rest without them
+  if (S > 0) {
+    const MatX similar = similarityDirections(canonical);
+    Eigen::VectorXd sq = Eigen::VectorXd::Zero(S);
+    stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
+      sq += (b.cast<double>() * similar).colwise().squaredNorm().transpose();
+    });
+    const char* names[6] = {"translate_x", "translate_y", "translate_z", "scale_x", "scale_y", "scale_z"};
+    for (Index j = 0; j < S; ++j) addMode(similar.col(j), std::sqrt(sq[j] / double(rows - 1)), names[j]);
+    stream.deflate(similar);
+  }
+  // then the principal modes of each region (one region: of the whole surface)
+  const Index rest = o.components - S;
+  const Mat<double> weights =
+      o.regions > 1 ? regionWeights(canonical, o.regions, o.regionSoftness, store.normalisation().positionScale, o.seed)
+                    : Mat<double>();
+  for (long reg = 0; reg < o.regions; ++reg) {
+    const Index share = rest / o.regions + (reg < rest % o.regions ? 1 : 0);
+    const Index K = std::min<Index>(share, std::min<Index>(span, d));
+    if (o.regions > 1) stream.weigh(Eigen::VectorXd(weights.col(reg)));
+    const Principal p = principal(stream, mean, K, o, uint64_t(reg));
+    for (Index j = 0; j < K; ++j) {
+      r.singularValues.push_back(p.s[size_t(j)]);
+      std::string name = o.regions > 1 ? std::string("r").append(std::to_string(reg)) : std::string();
+      name.append("pc").append(std::to_string(j));
+      addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(rows - 1)), name);
+    }
+  }
+  m.identity.resize(Index(modes.size()), 3 * V);
+  for (size_t j = 0; j < modes.size(); ++j)
+    for (Index rr = 0; rr < V; ++rr)
+      for (int c = 0; c < 3; ++c) m.identity(Index(j), 3 * top.permutation[size_t(rr)] + c) = float(modes[j][3 * rr + c]);
+  // the variance the modes explain: the least-squares projection of every scan onto them
+  MatX Bm(d, Index(modes.size()));
+  for (size_t j = 0; j < modes.size(); ++j) Bm.col(Index(j)) = modes[j];
+  const Eigen::LDLT<MatX> G(Bm.transpose() * Bm + 1e-12 * MatX::Identity(Bm.cols(), Bm.cols()));
+  double residual = 0;
+  stream.deflate(Eigen::MatrixXd());
+  stream.weigh(Eigen::VectorXd());
+  stream.mirror(nullptr);
+  stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
+    const MatX x = b.cast<double>();
+    const MatX a = G.solve(Bm.transpose() * x.transpose());
+    residual += (x - (Bm * a).transpose()).squaredNorm();
+  });
+  r.explainedFraction = total > 0 ? std::max(0.0, 1 - residual / total) : 0;
+  return r;
+}
+
+double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel& m, const std::vector<size_t>& scans) {
+  const io::StoreTopology& top = store.topologies()[0];
+  const Index V = top.vertices, K = m.identity.rows();
+  if (m.neutral.rows() != V || m.identity.cols() != 3 * V)
+    throw ShapeError("linear fit error: the model does not match the store's " + std::to_string(V) + " vertices");
+  if (scans.empty()) throw ValueError("linear fit error: no scans");
+  // one factorisation for every scan: all vertices are seen, so G is the same (the ridge of linearReconstructAt)
+  const MatX U = m.identity.cast<double>();
+  MatX G = U * U.transpose();
+  G.diagonal().array() += 1e-6 * std::max(G.trace() / double(std::max<Index>(K, 1)), 1e-30);
+  const Eigen::LDLT<MatX> solver(G);
+  const Mat<float> canonical = store.canonicalRows(0);
+  std::vector<double> perScan(scans.size(), 0.0);
+  tbb::parallel_for(size_t(0), scans.size(), [&](size_t i) {
+    if (store.scans()[scans[i]].topology != 0) throw ValueError("linear fit error: a scan of another topology");
+    Mat<float> rows(V, 3);
+    store.readRows(scans[i], 0, V, rows.data());
+    Eigen::VectorXd r(3 * V);  // target - neutral, in vertex order
+    for (Index rr = 0; rr < V; ++rr) {
+      const Index v = top.permutation[size_t(rr)];
+      for (int c = 0; c < 3; ++c) r[3 * v + c] = double(canonical(rr, c)) + double(rows(rr, c)) - double(m.neutral(v, c));
+    }
+    const Eigen::VectorXd left = r - U.transpose() * solver.solve(U * r);
+    double sum = 0;
+    for (Index v = 0; v < V; ++v) sum += left.segment<3>(3 * v).norm();
+    perScan[i] = sum / double(V);
+  });
+  double total = 0;
+  for (double e : perScan) total += e;
+  return total / double(scans.size());
+}
+
+void runBaselinePca(const PcaOptions& o) {
+  if (o.out.empty()) throw ValueError("--out is required");
+  const auto t0 = std::chrono::steady_clock::now();
+  const PcaResult r = trainPca(o);
+  writeLinearShapeModel(o.out, r.model);
+  std::fprintf(stderr,
+               "baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) by randomized SVD "
+               "(oversampling %ld, %ld power iterations) -> %s (%.1f s)\n",
+               r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()),
+               100 * r.explainedFraction, o.oversampling, o.powerIterations,
+               o.out.c_str(), std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+}
+
+Mat<float> linearReconstruct(const io::LinearShapeModel& m, const Mat<float>& target, const std::vector<char>& keep) {
+  const Index V = m.neutral.rows();
+  if (!keep.empty() && Index(keep.size()) != V) throw ShapeError("linear model: the mask does not match the vertices");
+  std::vector<SurfacePoint> points;
+  for (Index v = 0; v < V; ++v)
+    if (keep.empty() || keep[size_t(v)]) points.push_back(SurfacePoint::atVertex(v));
+  return linearReconstructAt(m, target, points);
+}
+
+Mat<float> linearReconstructAt(const io::LinearShapeModel& m, const Mat<float>& target,
+                               const std::vector<SurfacePoint>& points) {
+  const Index V = m.neutral.rows(), K = m.identity.rows() + m.expression.rows();
+  if (target.rows() != V || target.cols() != 3)
+    throw ShapeError("linear model: the target has " + std::to_string(target.rows()) + " vertices, the model " +
+                     std::to_string(V));
+  for (const SurfacePoint& p : points)
+    for (Index c : p.corner)
+      if (c < 0 || c >= V) throw ShapeError("linear model: a surface point's corner is not one of its vertices");
+  MatX U(K, 3 * V);
+  U.topRows(m.identity.rows()) = m.identity.cast<double>();
+  U.bottomRows(m.expression.rows()) = m.expression.cast<double>();
+  MatX G = MatX::Zero(K, K);
+  Eigen::VectorXd rhs = Eigen::VectorXd::Zero(K);
+  MatX cols(K, 3);
+  for (const SurfacePoint& p : points) {
+    cols.setZero();
+    Eigen::Vector3d r = Eigen::Vector3d::Zero();
+    for (int k = 0; k < 3; ++k) {
+      if (p.weight[k] == 0) continue;
+      cols.noalias() += double(p.weight[k]) * U.middleCols(3 * p.corner[k], 3);
+      r += double(p.weight[k]) * (target.row(p.corner[k]) - m.neutral.row(p.corner[k])).cast<double>().transpose();
+    }
+    G.noalias() += cols * cols.transpose();
+    rhs.noalias() += cols * r;
+  }
+  // a ridge of 1e-6 of the mean diagonal (coefficients are ~N(0, 1)): harmless on full data, keeps sparse input posed
+  const double ridge = 1e-6 * std::max(G.trace() / double(std::max<Index>(K, 1)), 1e-30);
+  G.diagonal().array() += ridge;
+  const Eigen::VectorXd a = G.ldlt().solve(rhs);
+  Mat<float> out = m.neutral;
+  const Eigen::RowVectorXd flat = a.transpose() * U;
+  for (Index v = 0; v < V; ++v)
+    for (int c = 0; c < 3; ++c) out(v, c) += float(flat[3 * v + c]);
+  return out;
+}
+
+void writeLinearShapeModel(const std::string& path, const io::LinearShapeModel& m) {
+  io::SafetensorsFile f;
+  const int64_t V = m.neutral.rows();
+  f.add("neutral", io::DType::F32, {V, 3}, m.neutral.data());
+  f.add("faces", io::DType::I32, {m.faces.rows(), 3}, m.faces.data());
+  f.add("identity", io::DType::F32, {m.identity.rows(), V, 3}, m.identity.data());
+  f.add("expression", io::DType::F32, {m.expression.rows(), V, 3}, m.expression.data());
+  f.metadata["units"] = m.units;
+  f.metadata["identity_names"] = nlohmann::json(m.identityNames).dump();
+  f.metadata["expression_names"] = nlohmann::json(m.expressionNames).dump();
+  io::writeSafetensors(path, f);
+}
+
+bool isLinearModelFile(const std::string& path) {
+  // the header only (the caller loads the file next): anything unreadable is "not linear",
+  // and the transformer loader then names the problem
+  const nlohmann::json j = nlohmann::json::parse(io::readSafetensorsHeaderText(path), nullptr, false);
+  if (!j.is_object()) return false;
+  const bool transformer = j.contains("__metadata__") && j["__metadata__"].is_object() &&
+                           j["__metadata__"].contains("shape_transformer");
+  return !transformer && j.contains("neutral");
+}
+
+}  // namespace st::pipeline

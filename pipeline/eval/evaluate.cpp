@@ -1,0 +1,679 @@
+#include "pipeline/eval/evaluate.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <limits>
+#include <map>
+#include <numeric>
+#include <optional>
+#include <nlohmann/json.hpp>
+
+#include "geometry/subdivision.h"
+#include "geometry/surface_samples.h"
+#include "io/atomic_file.h"
+#include "io/linear_model.h"
+#include "io/manifest.h"
+#include "io/mesh_io.h"
+#include "io/model_file.h"
+#include "io/ply.h"
+#include "io/png.h"
+#include "model/errors.h"
+#include "model/init.h"
+#include "model/network.h"
+#include "pipeline/apps/applications.h"
+#include "pipeline/apps/model_codes.h"
+#include "pipeline/apps/model_input.h"
+#include "pipeline/baselines/baselines.h"
+#include "pipeline/data/bundled.h"
+#include "pipeline/data/synth.h"
+#include "pipeline/eval/statistics.h"
+#include "pipeline/eval/surface_eval.h"
+
+namespace st::pipeline {
+
+namespace {
+
+/// The canonical positions under "scale=S", "rotate=DEG" or "noise=A" (see evaluate.h).
+Mat<float> perturbedCanonical(const io::Model& m, const std::string& spec) {
+  const auto eq = spec.find('=');
+  const std::string kind = spec.substr(0, eq);
+  char* end = nullptr;
+  const double x = eq == std::string::npos ? 0 : std::strtod(spec.c_str() + eq + 1, &end);
+  if (eq == std::string::npos || !end || *end || !std::isfinite(x) ||
+      (kind != "scale" && kind != "rotate" && kind != "noise"))
+    throw ValueError("--perturb: cannot read '" + spec + "' (scale=S, rotate=DEG or noise=A)");
+  if (kind == "scale" && !(x > 0)) throw ValueError("--perturb: the scale must be positive");
+  const ModelConfig& c = m.config();
+  const double* centre = c.positionCenter.data();  // plain doubles: GCC 12 warns on AVX-512 loads of 3-vectors
+  Mat<float> v = m.canonical.vertices;
+  const double pi = 3.14159265358979323846;
+  for (Index i = 0; i < v.rows(); ++i) {
+    const double d[3] = {v(i, 0) - centre[0], v(i, 1) - centre[1], v(i, 2) - centre[2]};
+    if (kind == "scale") {
+      for (int k = 0; k < 3; ++k) v(i, k) = float(centre[k] + x * d[k]);
+    } else if (kind == "rotate") {  // about the vertical (y) axis
+      const double a = x * pi / 180, ca = std::cos(a), sa = std::sin(a);
+      v(i, 0) = float(centre[0] + ca * d[0] + sa * d[2]);
+      v(i, 2) = float(centre[2] - sa * d[0] + ca * d[2]);
+    } else {  // smooth: a few sinusoids with wavelengths of about the model's size
+      const double s = 2 * pi / (2 * c.positionScale);
+      const double px = d[0] * s, py = d[1] * s, pz = d[2] * s;
+      v(i, 0) += float(x * std::sin(1.3 * py + 0.7 * pz + 0.5));
+      v(i, 1) += float(x * std::sin(1.1 * pz + 0.9 * px + 1.7));
+      v(i, 2) += float(x * std::sin(0.8 * px + 1.2 * py + 2.9));
+    }
+  }
+  return v;
+}
+
+}  // namespace
+
+EvaluateResult runEvaluate(const EvaluateOptions& o) {
+  if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
+    throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
+  if (o.chunk < 1) throw ValueError("--chunk must be at least 1");
+  // a transformer, or a linear baseline (baseline pca): the same scans, statistics and maps
+  // the implicit MLP (baseline implicit) fits a code per scan the same way, on the same vertices
+  const bool linear = isLinearModelFile(o.model), implicit = !linear && isImplicitModelFile(o.model);
+  io::Model m;
+  io::LinearShapeModel lin;
+  std::optional<ImplicitModel> imp;
+  if (linear) {
+    lin = io::readLinearShapeModel(o.model);
+    if (o.markers || o.points || o.fitIterations || o.contextSize)
+      throw ValueError(o.model + ": a linear model fits its coefficients to the (masked or landmark) vertices; "
+                       "--markers, --points, --fit and --context-size are for transformers");
+    m.canonical.vertices = lin.neutral;
+    m.canonical.faces = lin.faces;
+  } else if (implicit) {
+    imp = readImplicitModel(o.model);
+    if (o.markers || o.points || o.contextSize)
+      throw ValueError(o.model + ": the implicit model fits its code to the (masked or landmark) vertices; "
+                       "--markers, --points and --context-size are for transformers (--fit N sets its iterations)");
+    m.canonical = imp->canonical;
+  } else {
+    m = io::loadModel(o.model);
+  }
+  const io::Manifest man = io::readManifest(o.manifest);
+  const double modelMm =
+      millimetresPerUnit(linear ? lin.units : implicit ? imp->net.config.units : m.config().units);
+  if ((o.contextRadius > 0 || !o.perturb.empty()) && (linear || implicit))
+    throw ValueError("--context-radius and --perturb are experiments on transformers");
+  if (o.contextRadius < 0 || o.probes < 1) throw ValueError("--context-radius must be positive, --probes at least 1");
+  if (o.contextRadius > 0 && o.contextSize > 0) throw ValueError("--context-radius and --context-size exclude each other");
+  if (!o.perturb.empty()) m.canonical.vertices = perturbedCanonical(m, o.perturb);
+  // topology transfer: the new points as (canonical surface point) -> (the same point on a scan)
+  std::optional<geometry::Subdivision> subdivision;
+  std::optional<geometry::SurfaceSamples> resampled;
+  if (!o.resample.empty()) {
+    if (linear || implicit || !o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations ||
+        o.contextSize || o.contextRadius > 0)
+      throw ValueError("--resample takes a transformer and every new point (no other input or decoding option)");
+    if (o.resample == "subdivide") {
+      subdivision = geometry::Subdivision::ofLevels(m.canonical.faces, m.canonical.vertices.rows(), 1);
+    } else if (o.resample.rfind("poisson=", 0) == 0) {
+      char* end = nullptr;
+      const long n = std::strtol(o.resample.c_str() + 8, &end, 10);
+      if (!end || *end || n < 1) throw ValueError("--resample: poisson=N needs a positive count");
+      resampled = geometry::poissonDiskSamples(m.canonical.vertices, m.canonical.faces, Index(n), 0x7e5a);
+    } else {
+      throw ValueError("--resample must be subdivide or poisson=N (not '" + o.resample + "')");
+    }
+  }
+  auto resample = [&](const Mat<float>& vertices) {
+    return subdivision ? subdivision->apply(vertices) : geometry::samplePositions(vertices, m.canonical.faces, *resampled);
+  };
+  const double toModel = millimetresPerUnit(man.units) / modelMm;  // manifest units -> model units
+  std::vector<const io::ManifestScan*> scans;
+  for (const io::ManifestScan& s : man.scans)
+    if (o.split == "all" || s.split == o.split) scans.push_back(&s);
+  if (scans.empty()) throw ValueError(o.manifest + ": no scans in split '" + o.split + "'");
+  if (o.limit < 0 || o.fitIterations < 0 || o.contextSize < 0 || o.markers < 0 || o.points < 0)
+    throw ValueError("--limit, --fit, --context-size, --markers and --points must be non-negative");
+  if (o.markerSeed < 0 || o.pointsSeed < 0) throw ValueError("seeds must be non-negative");
+  if (o.limit > 0 && size_t(o.limit) < scans.size()) {
+    std::vector<const io::ManifestScan*> some;
+    for (size_t i = 0; i < size_t(o.limit); ++i) some.push_back(scans[i * scans.size() / size_t(o.limit)]);
+    scans = some;
+  }
+  const Index V = m.canonical.vertices.rows();
+  std::vector<std::pair<Index, std::vector<Index>>> neighbourhoods;  // probe -> its context, for --context-radius
+  double contextPoints = 0;
+  if (o.contextRadius > 0) {
+    Rng rng(0x9b0be);
+    std::vector<Index> order(static_cast<size_t>(V));
+    std::iota(order.begin(), order.end(), Index(0));
+    for (size_t k = order.size(); k > 1; --k) std::swap(order[k - 1], order[rng.next() % k]);
+    const double r2 = o.contextRadius * o.contextRadius;
+    for (Index p = 0; p < std::min<Index>(Index(o.probes), V); ++p) {
+      const Index probe = order[size_t(p)];
+      std::vector<Index> near;
+      for (Index v = 0; v < V; ++v)
+        if ((m.canonical.vertices.row(v) - m.canonical.vertices.row(probe)).squaredNorm() <= r2) near.push_back(v);
+      contextPoints += double(near.size());
+      neighbourhoods.emplace_back(probe, std::move(near));
+    }
+    contextPoints /= double(neighbourhoods.size());
+  }
+  const EncoderSelection sel =
+      encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
+  // where a baseline is fitted: the seen vertices (masked, landmarks), or with --encoder-set
+  // where a transformer's encoder looks (its samples, within the mask)
+  std::vector<SurfacePoint> baselinePoints;
+  if (!o.encoderSet.empty()) {
+    if (!linear && !implicit)
+      throw ValueError("--encoder-set is for the baselines (a transformer always sees its own encoder set)");
+    if (!o.landmarks.empty() || o.markers || o.points || !o.resample.empty())
+      throw ValueError("--encoder-set replaces the vertices the baseline sees; it takes --mask only (not --landmarks, "
+                       "--markers, --points or --resample)");
+    const io::Model set = io::loadModel(o.encoderSet);
+    if (set.canonical.vertices.rows() != V || set.canonical.faces.rows() != m.canonical.faces.rows() ||
+        set.canonical.faces != m.canonical.faces)
+      throw ShapeError(o.encoderSet + ": its canonical (" + std::to_string(set.canonical.vertices.rows()) +
+                       " vertices, " + std::to_string(set.canonical.faces.rows()) +
+                       " triangles) is not the topology of " + o.model + " (" + std::to_string(V) + " vertices, " +
+                       std::to_string(m.canonical.faces.rows()) + " triangles)");
+    baselinePoints = encoderPoints(set, sel.keep.empty() ? nullptr : &sel.keep, o.encoderSet);
+  } else if (linear || implicit) {
+    for (Index v : sel.vertices) baselinePoints.push_back(SurfacePoint::atVertex(v));
+    for (Index v = 0; sel.vertices.empty() && v < V; ++v)
+      if (sel.keep.empty() || sel.keep[size_t(v)]) baselinePoints.push_back(SurfacePoint::atVertex(v));
+  }
+  const Mat<float> baselinePositions = interpolateAt(m.canonical.vertices, baselinePoints);  // the implicit's input
+  ChunkOptions chunk;
+  chunk.chunk = o.chunk;
+  // a format-2 model's basis at the canonical vertices (what every scan is decoded on)
+  const std::vector<SurfacePoint> canonicalAt = vertexPoints(V);
+  double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
+  Workspace<float> ws;
+  std::vector<float> errors;  // mm, every vertex of every scan
+  std::vector<double> vertexSum(static_cast<size_t>(V), 0.0);
+  std::vector<float> worstScan;
+  double worstMean = -1;
+  std::string worstPath;
+  nlohmann::json rows = nlohmann::json::array();
+  const auto t0 = std::chrono::steady_clock::now();
+  for (size_t i = 0; i < scans.size(); ++i) {
+    const io::ManifestScan& s = *scans[i];
+    io::Mesh mesh = io::readMesh(s.resolved);
+    mesh.vertices *= float(toModel);
+    if (mesh.vertices.rows() != V)
+      throw ShapeError(s.resolved + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
+                       std::to_string(V));
+    Eigen::VectorXf e;  // this scan's errors (mm): at every vertex, or at the probes or the new points
+    Mat<float> off;
+    if (subdivision || resampled) {  // another topology: encode all its points, decode them, measure there
+      const Mat<float> Pc = resample(m.canonical.vertices), Pt = resample(mesh.vertices);
+      tokens += double(Pc.rows());
+      PointSet in{Pc, Mat<float>(Pt - Pc), {}};
+      if (m.linear) in.at = canonicalLocations(m, Pc, nullptr, s.resolved + ": resampled point");
+      const RowVec<float> z = encodeCode(m, in, nullptr, chunk, &ws);
+      const Mat<float> d = decodeOffsets(m, DecoderCodes<float>::global(z), Pc, chunk, &ws, &in.at);
+      if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+      e = (Pc + d - Pt).rowwise().norm() * float(modelMm);
+    } else if (linear) {  // least squares at the points it sees
+      tokens += double(baselinePoints.size());
+      off = linearReconstructAt(lin, mesh.vertices, baselinePoints) - m.canonical.vertices;
+    } else if (implicit) {  // the code fitted at the points it sees, then every vertex decoded
+      const Mat<float> O = interpolateAt(Mat<float>(mesh.vertices - m.canonical.vertices), baselinePoints);
+      tokens += double(baselinePoints.size());
+      ImplicitFitOptions fo;
+      if (o.fitIterations > 0) fo.iterations = o.fitIterations;
+      fo.seed = uint64_t(i);
+      const auto f0 = std::chrono::steady_clock::now();
+      const RowVec<float> z = fitImplicitCode(*imp, baselinePositions, O, fo);
+      fitSeconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - f0).count();
+      off = implicitDecode(imp->net, m.canonical.vertices, z);
+    } else {
+      const PointSet in = selectEncoderInput(m, mesh.vertices, sel, s.resolved);
+      tokens += double(in.positions.rows());
+      const PointSet fitIn = m.linear ? linearFitInput(m, mesh.vertices, sel) : PointSet{};
+      RowVec<float> z = encodeCode(m, in, m.linear ? &fitIn : nullptr, chunk, &ws);
+      if (o.fitIterations > 0) {
+        FitOptions fo;
+        fo.iterations = o.fitIterations;
+        fo.chunk = chunk;
+        if (m.linear) {
+          fo.linear = &*m.linear;
+          fo.linearAt = canonicalAt;
+        }
+        const FitResult fit = fitCodes(m.params, z, m.canonical.vertices, mesh.vertices - m.canonical.vertices, fo);
+        z = fit.codes.tables[0];
+        fitSeconds += fit.seconds;
+      }
+      const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
+      if (o.contextRadius > 0) {  // each probe with only its neighbourhood as context; the rest are not measured
+        off = Mat<float>::Constant(V, 3, std::numeric_limits<float>::quiet_NaN());
+        for (const auto& [probe, near] : neighbourhoods) {
+          Mat<float> P(Index(near.size()), 3);
+          std::vector<SurfacePoint> nearAt;
+          Index at = 0;
+          for (Index k = 0; k < Index(near.size()); ++k) {
+            P.row(k) = m.canonical.vertices.row(near[size_t(k)]);
+            nearAt.push_back(SurfacePoint::atVertex(near[size_t(k)]));
+            if (near[size_t(k)] == probe) at = k;
+          }
+          off.row(probe) = decodeOffsets(m, codes, P, chunk, &ws, &nearAt).row(at);
+        }
+      } else {
+        off = o.contextSize > 0 ? Mat<float>(decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i,
+                                                            chunk) +
+                                             linearPart(m, codes, canonicalAt))
+                                : decodeOffsets(m, codes, m.canonical.vertices, chunk, &ws, &canonicalAt);
+      }
+    }
+    if (subdivision || resampled) {
+      // e is the new points' errors, set above
+    } else if (o.contextRadius > 0) {
+      e.resize(Index(neighbourhoods.size()));
+      Index k = 0;
+      for (const auto& [probe, near] : neighbourhoods) {
+        if (!off.row(probe).allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+        e[k++] = (m.canonical.vertices.row(probe) + off.row(probe) - mesh.vertices.row(probe)).norm() * float(modelMm);
+      }
+    } else {
+      if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+      e = (m.canonical.vertices + off - mesh.vertices).rowwise().norm() * float(modelMm);
+    }
+    const bool perVertex = o.contextRadius <= 0 && !subdivision && !resampled;  // e holds every vertex
+    for (Index v = 0; !sel.keep.empty() && perVertex && v < V; ++v) {
+      (sel.keep[size_t(v)] ? visibleSum : hiddenSum) += e[v];
+      (sel.keep[size_t(v)] ? visibleCount : hiddenCount) += 1;
+    }
+    const size_t first = errors.size();
+    errors.insert(errors.end(), e.data(), e.data() + e.size());
+    double sum = 0, sq = 0, worst = 0;
+    for (size_t k = first; k < errors.size(); ++k) {
+      sum += errors[k];
+      sq += double(errors[k]) * errors[k];
+      worst = std::max(worst, double(errors[k]));
+    }
+    const double n = double(e.size());
+    for (Index v = 0; perVertex && v < V; ++v) vertexSum[size_t(v)] += e[v];
+    if (sum / n > worstMean) {
+      worstMean = sum / n;
+      worstScan.assign(e.data(), e.data() + e.size());
+      worstPath = s.path;
+    }
+    std::vector<float> values(e.data(), e.data() + e.size());
+    const auto at = [&](double q) { return quantile(values, q); };
+    rows.push_back({{"path", s.path}, {"subject", s.subject}, {"expression", s.expression}, {"split", s.split},
+                    {"mean_mm", sum / n}, {"median_mm", at(0.5)}, {"p95_mm", at(0.95)},
+                    {"std_mm", std::sqrt(std::max(0.0, sq / n - (sum / n) * (sum / n)))},
+                    {"rms_mm", std::sqrt(sq / n)}, {"max_mm", worst}});
+    if ((i + 1) % 50 == 0 || i + 1 == scans.size()) {
+      const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      std::fprintf(stderr, "evaluate: %zu/%zu scans (%.1f scans/s)\n", i + 1, scans.size(), double(i + 1) / el);
+    }
+  }
+  EvaluateResult r;
+  r.scans = scans.size();
+  r.vertices = errors.size();
+  double sum = 0, sq = 0;
+  for (float v : errors) {
+    sum += v;
+    sq += double(v) * v;
+  }
+  const double n = double(errors.size());
+  r.meanMm = sum / n;
+  r.stdMm = std::sqrt(std::max(0.0, sq / n - r.meanMm * r.meanMm));
+  r.medianMm = quantile(errors, 0.5);
+  r.p95Mm = quantile(errors, 0.95);
+  r.maxMm = double(*std::max_element(errors.begin(), errors.end()));
+  r.encoderPoints = tokens / double(scans.size());
+  r.fitSecondsPerScan = fitSeconds / double(scans.size());
+  if (visibleCount > 0) r.visibleMeanMm = visibleSum / visibleCount;
+  if (hiddenCount > 0) r.hiddenMeanMm = hiddenSum / hiddenCount;
+  std::printf("evaluate: %zu scans (%s), %zu vertices: mean %.4f mm, median %.4f mm, std %.4f mm, p95 %.4f mm, "
+              "max %.4f mm; %.0f encoder points\n",
+              r.scans, o.split.c_str(), r.vertices, r.meanMm, r.medianMm, r.stdMm, r.p95Mm, r.maxMm, r.encoderPoints);
+  if (visibleCount > 0)
+    std::printf("evaluate: masked-in (visible) vertices mean %.4f mm, the others (completed) %.4f mm\n",
+                r.visibleMeanMm, r.hiddenMeanMm);
+  if (o.fitIterations > 0 || implicit)
+    std::printf("evaluate: %sfit of %ld iterations: %.2f s per scan\n", implicit ? "implicit model: code " : "",
+                o.fitIterations > 0 ? o.fitIterations : ImplicitFitOptions{}.iterations, r.fitSecondsPerScan);
+  if (!o.errorMap.empty() && !o.resample.empty()) throw ValueError("--error-map needs the canonical vertices (not --resample)");
+  if (!o.errorMap.empty() && o.contextRadius > 0) throw ValueError("--error-map needs every vertex (not --context-radius)");
+  if (o.contextRadius > 0)
+    std::printf("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
+                "average\n", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
+  if (!o.perturb.empty()) std::printf("evaluate: canonical perturbed by %s\n", o.perturb.c_str());
+  if (!o.encoderSet.empty())
+    std::printf("evaluate: the baseline fitted at the %zu encoder points of %s\n", baselinePoints.size(),
+                o.encoderSet.c_str());
+  if (!o.resample.empty())
+    std::printf("evaluate: scans resampled (%s) to %.0f points each, encoded and decoded there\n", o.resample.c_str(),
+                tokens / double(scans.size()));
+  if (!o.errorMap.empty()) {
+    std::vector<float> mean(static_cast<size_t>(V));
+    for (Index v = 0; v < V; ++v) mean[size_t(v)] = float(vertexSum[size_t(v)] / double(scans.size()));
+    std::vector<float> values = mean;
+    const double top = o.maxError > 0 ? o.maxError : std::max(quantile(values, 0.95), 1e-9);
+    auto write = [&](const std::string& tag, const std::vector<float>& err, const std::string& what) {
+      const std::vector<uint8_t> rgb = errorColours(err, top);
+      const std::string ply = o.errorMap + "." + tag + ".ply", png = o.errorMap + "." + tag + ".png";
+      io::writePly(ply, m.canonical, &rgb);
+      ColourBar bar;
+      bar.max = top;
+      bar.missKey = false;
+      const Image im = renderErrorMap(m.canonical, rgb, 1024, 768, bar);
+      char range[160];
+      std::snprintf(range, sizeof range, "0 .. %.4g mm (bottom .. top of the bar)", top);
+      io::writePng(png, im.width, im.height, im.rgb, {{"Title", what}, {"Comment", range}});
+      std::printf("evaluate: %s -> %s, %s (colour bar %s)\n", what.c_str(), ply.c_str(), png.c_str(), range);
+    };
+    write("mean", mean, "per-vertex error averaged over " + std::to_string(scans.size()) + " scans");
+    write("worst", worstScan, "per-vertex error of the worst scan, " + worstPath);
+  }
+  if (!o.json.empty()) {
+    const nlohmann::json j{{"model", o.model},       {"manifest", o.manifest}, {"split", o.split},
+                           {"scans", r.scans},       {"vertices", r.vertices}, {"mean_mm", r.meanMm},
+                           {"median_mm", r.medianMm}, {"std_mm", r.stdMm},      {"p95_mm", r.p95Mm},
+                           {"max_mm", r.maxMm},       {"encoder_points", r.encoderPoints},
+                           {"per_scan", rows}};
+    nlohmann::json out = j;
+    if (visibleCount > 0) {
+      out["visible_mean_mm"] = r.visibleMeanMm;
+      out["hidden_mean_mm"] = r.hiddenMeanMm;
+    }
+    if (o.fitIterations > 0 || implicit) out["fit_seconds_per_scan"] = r.fitSecondsPerScan;
+    if (o.contextSize > 0) out["context_size"] = o.contextSize;
+    if (o.contextRadius > 0) {
+      out["context_radius"] = o.contextRadius;
+      out["probes"] = neighbourhoods.size();
+      out["context_points"] = contextPoints;
+    }
+    if (!o.perturb.empty()) out["perturb"] = o.perturb;
+    if (!o.resample.empty()) out["resample"] = o.resample;
+    if (!o.encoderSet.empty()) out["encoder_set"] = o.encoderSet;
+    const std::string text = out.dump(1) + "\n";
+    io::AtomicFile f(o.json);
+    f.write(text.data(), text.size());
+    f.commit();
+  }
+  return r;
+}
+
+SwapResult runExpressionSwap(const EvaluateOptions& o) {
+  if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
+    throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
+  if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.contextSize || !o.encoderSet.empty())
+    throw ValueError("--swap-expressions takes the whole encoder set (no --mask, --landmarks, --markers, --points, "
+                     "--context-size or --encoder-set)");
+  if (o.fitIterations < 0 || o.limit < 0) throw ValueError("--fit and --limit must be non-negative");
+  const io::Model m = io::loadModel(o.model);
+  if (!m.config().disentangled())
+    throw ValueError(o.model + ": --swap-expressions needs a disentangled model (train --disentangle)");
+  const io::Manifest man = io::readManifest(o.manifest);
+  const std::string facePath = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
+  const io::LinearShapeModel face = io::readLinearShapeModel(facePath);
+  if (face.neutral.rows() != m.canonical.vertices.rows())
+    throw ShapeError(facePath + ": " + std::to_string(face.neutral.rows()) + " vertices, the model's canonical has " +
+                     std::to_string(m.canonical.vertices.rows()));
+  std::vector<const io::ManifestScan*> scans;
+  for (const io::ManifestScan& s : man.scans)
+    if ((o.split == "all" || s.split == o.split)) scans.push_back(&s);
+  if (o.limit > 0 && size_t(o.limit) < scans.size()) {
+    std::vector<const io::ManifestScan*> some;
+    for (size_t i = 0; i < size_t(o.limit); ++i) some.push_back(scans[i * scans.size() / size_t(o.limit)]);
+    scans = some;
+  }
+  if (scans.size() < 2) throw ValueError(o.manifest + ": --swap-expressions needs at least two scans in the split");
+  for (const io::ManifestScan* s : scans)
+    if (s->identityCoefficients.empty())
+      throw ValueError(o.manifest + ": " + s->path + " has no identity_coefficients (synth ict writes them)");
+  const double modelMm = millimetresPerUnit(m.config().units);
+  const double toModel = millimetresPerUnit(face.units) / modelMm;
+  auto generatorBlend = [&](const io::ManifestScan& s) {  // in the face model's order
+    std::vector<double> b(face.expressionNames.size(), 0.0);
+    for (const auto& [name, value] : s.blendweights) {
+      const auto it = std::find(face.expressionNames.begin(), face.expressionNames.end(), name);
+      if (it == face.expressionNames.end())
+        throw ValueError(o.manifest + ": blend weight '" + name + "' of " + s.path + " is not in " + facePath);
+      b[size_t(it - face.expressionNames.begin())] = value;
+    }
+    return b;
+  };
+  auto modelBlend = [&](const io::ManifestScan& s) {
+    RowVec<float> e = RowVec<float>::Zero(m.config().expressionInputs);
+    for (const auto& [name, value] : s.blendweights) {
+      const auto it = std::find(m.expressionNames.begin(), m.expressionNames.end(), name);
+      if (it == m.expressionNames.end())
+        throw ValueError(o.manifest + ": blend weight '" + name + "' of " + s.path + " is not one of the model's");
+      e[Index(it - m.expressionNames.begin())] = float(value);
+    }
+    return e;
+  };
+  // the vertices that no blendshape moves
+  const Index V = face.neutral.rows();
+  std::vector<char> still(size_t(V), 1);
+  for (Index j = 0; j < face.expression.rows(); ++j)
+    for (Index v = 0; v < V; ++v)
+      for (int k = 0; k < 3; ++k)
+        if (face.expression(j, 3 * v + k) != 0.0f) still[size_t(v)] = 0;
+  ChunkOptions chunk;
+  chunk.chunk = o.chunk;
+  Workspace<float> ws;
+  const EncoderSelection all;
+  const int Cid = m.config().identityCodeSize;
+  std::vector<float> errors, transferErrors, heldErrors;
+  // --hold-static's weights at the canonical vertices, when the model has an expression support
+  const double threshold = o.staticThreshold > 0 ? o.staticThreshold : defaultStaticThreshold(m);
+  if (o.staticThreshold > 0 && m.expressionSupport.empty())
+    throw ValueError(o.model + ": --static-threshold: the model has no expression support (expression-support adds one)");
+  const Eigen::VectorXf holdW = m.expressionSupport.empty()
+                                    ? Eigen::VectorXf()
+                                    : holdWeights(m, m.canonical.vertices, &m.canonical.faces, threshold, o.model);
+  double heldStaticSum = 0, heldTransferSum = 0;
+  const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
+  double subjectScanSum = 0;
+  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0, transferEncodedSum = 0, poolSum = 0;
+  auto readScan = [&](const io::ManifestScan& s) {  // in model units
+    io::Mesh mesh = io::readMesh(s.resolved);
+    mesh.vertices *= float(millimetresPerUnit(man.units) / modelMm);
+    return mesh;
+  };
+  auto subjectOf = [](const io::ManifestScan& s) { return s.subject.empty() ? s.resolved : s.subject; };
+  // --pool-identity: the mean identity part over each subject's scans in the split (not only --limit's)
+  std::map<std::string, std::pair<RowVec<float>, size_t>> pooled;
+  if (o.poolIdentity) {
+    for (const io::ManifestScan& s : man.scans) {
+      if (o.split != "all" && s.split != o.split) continue;
+      const io::Mesh mesh = readScan(s);
+      const PointSet in = selectEncoderInput(m, mesh.vertices, all, s.resolved);
+      const RowVec<float> id = encode(m.params, in.positions, in.offsets, chunk, &ws).head(Cid);
+      auto [it, fresh] = pooled.try_emplace(subjectOf(s), id, size_t(1));
+      if (!fresh) {
+        it->second.first += id;
+        ++it->second.second;
+      }
+    }
+    for (auto& [subject, sum] : pooled) sum.first /= float(sum.second);
+  }
+  for (size_t i = 0; i < scans.size(); ++i) {
+    const io::ManifestScan& a = *scans[i];
+    // half-way round the split: in synth's order another subject, when the split holds several
+    const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];
+    const io::Mesh mesh = readScan(a);
+    // the generator must reproduce scan A from its own coefficients, or the check means nothing
+    const Mat<float> own = face.evaluate(a.identityCoefficients, generatorBlend(a)) * float(toModel);
+    if (own.rows() != mesh.vertices.rows() || (own - mesh.vertices).cwiseAbs().maxCoeff() > 1e-3f / float(modelMm))
+      throw ValueError(a.resolved + ": the manifest's coefficients do not reproduce this scan with " + facePath);
+    const PointSet in = selectEncoderInput(m, mesh.vertices, all, a.resolved);
+    const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
+    const RowVec<float> id0 = o.poolIdentity ? pooled.at(subjectOf(a)).first : RowVec<float>(z.head(Cid));
+    poolSum += o.poolIdentity ? double(pooled.at(subjectOf(a)).second) : 1.0;
+    // A's codes with A's expression: one global code, or (--fit-per-vertex) one per vertex
+    DecoderCodes<float> codesA = DecoderCodes<float>::global(disentangledCode(m.params, id0, modelBlend(a)));
+    if (o.fitIterations > 0) {  // refine the identity on A's vertices, A's expression held at its blend weights
+      FitOptions fo;
+      fo.iterations = o.fitIterations;
+      fo.chunk = chunk;
+      fo.fixedTail = m.config().codeSize - Cid;
+      fo.localPrior = o.localPrior;
+      FitResult fit;
+      if (o.fitSubject) {  // jointly to every scan of A's subject in the split, A first, each at its own weights
+        std::vector<Mat<float>> targets{mesh.vertices - m.canonical.vertices};
+        std::vector<RowVec<float>> tails{codesA.tables[0].row(0).tail(fo.fixedTail)};
+        for (const io::ManifestScan& s : man.scans) {
+          if ((o.split != "all" && s.split != o.split) || &s == &a || subjectOf(s) != subjectOf(a)) continue;
+          if (s.blendweights.empty())
+            throw ValueError(o.manifest + ": " + s.path + " has no blend weights (--fit-subject fits at them)");
+          targets.push_back(readScan(s).vertices - m.canonical.vertices);
+          tails.push_back(disentangledCode(m.params, id0, modelBlend(s)).tail(fo.fixedTail));
+        }
+        subjectScanSum += double(targets.size());
+        fit = fitCodesJointly(m.params, codesA.tables[0].row(0), m.canonical.vertices, targets, tails, fo, nullptr,
+                              o.fitPerVertex);
+      } else {
+        fit = fitCodes(m.params, codesA.tables[0].row(0), m.canonical.vertices, mesh.vertices - m.canonical.vertices,
+                       fo, nullptr, o.fitPerVertex);
+      }
+      codesA = std::move(fit.codes);
+      fitSeconds += fit.seconds;
+    }
+    // the same codes with another expression part
+    auto withExpression = [&](RowVec<float> expression) {
+      DecoderCodes<float> c = codesA;
+      for (Mat<float>& t : c.tables) t.rightCols(expression.size()).rowwise() = expression;
+      return c;
+    };
+    const Mat<float> swapped =
+        m.canonical.vertices + decode(m.params, withExpression(disentangledCode(m.params, id0, modelBlend(b)).tail(
+                                                    m.config().codeSize - Cid)),
+                                      m.canonical.vertices, chunk, &ws);
+    const Mat<float> kept = m.canonical.vertices + decode(m.params, codesA, m.canonical.vertices, chunk, &ws);
+    const Mat<float> truth = face.evaluate(a.identityCoefficients, generatorBlend(b)) * float(toModel);
+    const Eigen::VectorXf e = (swapped - truth).rowwise().norm() * float(modelMm);
+    errors.insert(errors.end(), e.data(), e.data() + e.size());
+    const Eigen::VectorXf et = (mesh.vertices + (swapped - kept) - truth).rowwise().norm() * float(modelMm);
+    transferErrors.insert(transferErrors.end(), et.data(), et.data() + et.size());
+    {  // A's weights unknown: its own decode from the encoder's expression estimate
+      const Mat<float> keptEncoded =
+          m.canonical.vertices +
+          decode(m.params, withExpression(z.tail(m.config().codeSize - Cid)), m.canonical.vertices, chunk, &ws);
+      transferEncodedSum +=
+          double((mesh.vertices + (swapped - keptEncoded) - truth).rowwise().norm().mean()) * modelMm;
+    }
+    ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * modelMm;
+    changeSum += double((truth - mesh.vertices).rowwise().norm().mean()) * modelMm;
+    Eigen::RowVector3d shift = Eigen::RowVector3d::Zero();  // the static vertices' common translation
+    for (Index v = 0; v < V; ++v)
+      if (still[size_t(v)]) {
+        staticSum += double((swapped.row(v) - kept.row(v)).norm()) * modelMm;
+        shift += (swapped.row(v) - kept.row(v)).cast<double>();
+      }
+    if (stillCount > 0) shiftSum += (shift / stillCount).norm() * modelMm;
+    if (holdW.size()) {
+      const Mat<float> held = holdStatic(kept, swapped, holdW);
+      const Eigen::VectorXf eh = (held - truth).rowwise().norm() * float(modelMm);
+      heldErrors.insert(heldErrors.end(), eh.data(), eh.data() + eh.size());
+      heldTransferSum += double((mesh.vertices + (held - kept) - truth).rowwise().norm().mean()) * modelMm;
+      for (Index v = 0; v < V; ++v)
+        if (still[size_t(v)]) heldStaticSum += double((held.row(v) - kept.row(v)).norm()) * modelMm;
+    }
+  }
+  SwapResult r;
+  r.pairs = scans.size();
+  const auto summarise = [](std::vector<float>& v, double& mean, double& median, double& p95) {
+    double sum = 0;
+    for (float x : v) sum += x;
+    mean = sum / double(v.size());
+    median = quantile(v, 0.5);
+    p95 = quantile(v, 0.95);
+  };
+  summarise(errors, r.meanMm, r.medianMm, r.p95Mm);
+  summarise(transferErrors, r.transferMeanMm, r.transferMedianMm, r.transferP95Mm);
+  if (holdW.size()) {
+    r.held = true;
+    summarise(heldErrors, r.heldMeanMm, r.heldMedianMm, r.heldP95Mm);
+    r.heldStaticMoveMm = stillCount > 0 ? heldStaticSum / (stillCount * double(scans.size())) : 0;
+    r.heldTransferMeanMm = heldTransferSum / double(scans.size());
+  }
+  r.staticVertices = size_t(stillCount);
+  r.staticMoveMm = stillCount > 0 ? staticSum / (stillCount * double(scans.size())) : 0;
+  r.staticShiftMm = shiftSum / double(scans.size());
+  r.ownMeanMm = ownSum / double(scans.size());
+  r.changeMeanMm = changeSum / double(scans.size());
+  r.transferEncodedMeanMm = transferEncodedSum / double(scans.size());
+  r.fitSecondsPerScan = fitSeconds / double(scans.size());
+  r.pooledScans = poolSum / double(scans.size());
+  char pooledText[96];
+  std::snprintf(pooledText, sizeof pooledText, "identity of A pooled over its subject's scans (%.1f on average)",
+                r.pooledScans);
+  char subjectText[96];
+  std::snprintf(subjectText, sizeof subjectText, ", jointly to its subject's %.1f scans on average",
+                subjectScanSum / double(scans.size()));
+  char priorText[48];
+  std::snprintf(priorText, sizeof priorText, ", local prior %g", o.localPrior);
+  const std::string fitted = "fitted to A (" + std::to_string(o.fitIterations) + " iterations" +
+                             (o.fitPerVertex ? ", then per vertex" : "") +
+                             (o.localPrior > 0 ? priorText : "") + (o.fitSubject ? subjectText : "") + ")";
+  const std::string how = o.poolIdentity ? std::string(pooledText) + (o.fitIterations > 0 ? ", then " + fitted : "")
+                          : o.fitIterations > 0 ? "identity " + fitted
+                                                : "identity of A";
+  std::printf("evaluate: expression swap, %zu pairs (%s): %s + blend weights of B vs the generator's "
+              "(identity A, expression B): mean %.4f mm, median %.4f mm, p95 %.4f mm\n",
+              r.pairs, o.split.c_str(), how.c_str(), r.meanMm, r.medianMm, r.p95Mm);
+  std::printf("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan\n",
+              r.ownMeanMm);
+  std::printf("evaluate: transferred onto A's scan (A + the decoded change from A's blend weights to B's): mean %.4f "
+              "mm, median %.4f mm, p95 %.4f mm (the generator moves A by %.4f mm on average)\n",
+              r.transferMeanMm, r.transferMedianMm, r.transferP95Mm, r.changeMeanMm);
+  std::printf("evaluate: the same with A's blend weights unknown (A's own decode from the encoder's expression "
+              "part): mean %.4f mm\n",
+              r.transferEncodedMeanMm);
+  if (o.fitIterations > 0) std::printf("evaluate: the identity fit took %.2f s per scan\n", r.fitSecondsPerScan);
+  std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
+              "common translation: %.4f mm)\n",
+              r.staticVertices, r.staticMoveMm, r.staticShiftMm);
+  if (r.held)
+    std::printf("evaluate: held to the model's expression support (--hold-static, threshold %.4g %s): swap mean "
+                "%.4f mm, median %.4f mm, p95 %.4f mm; transfer onto A's scan %.4f mm; the static vertices moved "
+                "%.4f mm\n",
+                threshold, m.config().units.c_str(), r.heldMeanMm, r.heldMedianMm, r.heldP95Mm,
+                r.heldTransferMeanMm, r.heldStaticMoveMm);
+  if (!o.json.empty()) {
+    nlohmann::json j{{"model", o.model},
+                     {"manifest", o.manifest},
+                     {"split", o.split},
+                     {"pairs", r.pairs},
+                     {"swap_mean_mm", r.meanMm},
+                     {"swap_median_mm", r.medianMm},
+                     {"swap_p95_mm", r.p95Mm},
+                     {"static_vertices", r.staticVertices},
+                     {"static_move_mm", r.staticMoveMm},
+                     {"static_shift_mm", r.staticShiftMm},
+                     {"own_mean_mm", r.ownMeanMm},
+                     {"transfer_mean_mm", r.transferMeanMm},
+                     {"transfer_median_mm", r.transferMedianMm},
+                     {"transfer_p95_mm", r.transferP95Mm},
+                     {"transfer_encoded_mean_mm", r.transferEncodedMeanMm},
+                     {"pooled_scans", r.pooledScans},
+                     {"change_mean_mm", r.changeMeanMm},
+                     {"fit_iterations", o.fitIterations},
+                     {"fit_per_vertex", o.fitPerVertex},
+                     {"local_prior", o.localPrior},
+                     {"fit_subject_scans", o.fitSubject ? subjectScanSum / double(scans.size()) : 1.0}};
+    if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
+    if (r.held) {
+      j["held_swap_mean_mm"] = r.heldMeanMm;
+      j["held_swap_median_mm"] = r.heldMedianMm;
+      j["held_swap_p95_mm"] = r.heldP95Mm;
+      j["held_static_move_mm"] = r.heldStaticMoveMm;
+      j["held_transfer_mean_mm"] = r.heldTransferMeanMm;
+      j["static_threshold"] = threshold;
+    }
+    const std::string text = j.dump(1) + "\n";
+    io::AtomicFile f(o.json);
+    f.write(text.data(), text.size());
+    f.commit();
+  }
+  return r;
+}
+
+}  // namespace st::pipeline
