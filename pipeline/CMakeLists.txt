@@ -19,6 +19,7 @@ if(MPI_CXX_FOUND)
   target_compile_definitions(st_pipeline PRIVATE ST_HAVE_MPI)
 endif()
 
-add_executable(shape-transformer cli/main.cpp cli/commands.cpp cli/app_commands.cpp)
+add_executable(shape-transformer cli/main.cpp cli/flags.cpp cli/group_model.cpp cli/group_apps.cpp cli/group_export.cpp
+               cli/group_data.cpp cli/group_train.cpp cli/group_eval.cpp cli/commands.cpp cli/app_commands.cpp)
 target_link_libraries(shape-transformer PRIVATE st_pipeline nlohmann_json::nlohmann_json st_warnings)
 set_target_properties(shape-transformer PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR})

@@ -294,6 +294,16 @@ expect_error "no folder '$tmp/nodir'" "$tmp/t8" -- "${train[@]}" --out "$tmp/t8.
   --log-json "$tmp/nodir/log.jsonl"
 expect_error "$tmp: cannot create file (it is a folder)" "" -- "$st" evaluate --model "$tmp/t.safetensors" \
   --manifest "$tmp/ict/manifest.json" --split val --json "$tmp"
+# every output kind of the flag table is checked before the work: a PREFIX, a picture, an output folder
+expect_error "no folder '$tmp/nodir'" "" -- "$st" evaluate --model "$tmp/t.safetensors" \
+  --manifest "$tmp/ict/manifest.json" --split val --error-map "$tmp/nodir/em"
+touch "$tmp/afile"
+expect_error "$tmp/afile: cannot create folder (a file of that name exists)" "" -- "$st" prepare \
+  --manifest "$tmp/ict/manifest.json" --out "$tmp/afile"
+expect_error "cannot create folder ('$tmp/afile' is a file)" "" -- "$st" synth ict --out "$tmp/afile/sub" --count 2
+expect_error "$tmp/afile: cannot create folder" "" -- "${train[@]}" --out "$tmp/t9.safetensors" --steps 2 \
+  --checkpoint-dir "$tmp/afile"
+[ ! -e "$tmp/t9.safetensors" ] && ok || bad "train with a bad --checkpoint-dir wrote a model"
 # the disentangled variant: train, encode (identity and expression beside the code), decode with other blend
 # weights, the swap check; and its failure modes
 "${train[@]}" --out "$tmp/dis.safetensors" --steps 4 --disentangle 2>/dev/null && ok || bad "train --disentangle"
@@ -814,5 +824,9 @@ expect_error "give --reference-faces" "$tmp/es2" -- "$st" evaluate-surface --mes
 expect_error "--format must be ply or obj" "$tmp/batch3" -- "$st" decode-batch --model "$tm" \
   --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch3" --format stl
 
+# docs/CLI.md is the flag table's Markdown
+if "$st" help --markdown | diff -q - "$root/docs/CLI.md" >/dev/null; then ok; else
+  bad "docs/CLI.md differs from 'shape-transformer help --markdown' (regenerate it: build/shape-transformer help --markdown > docs/CLI.md)"
+fi
 echo "$pass passed, $fail failed"
 [ $fail -eq 0 ]

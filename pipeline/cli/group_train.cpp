@@ -1,0 +1,364 @@
+// The command line, train: a model from a dataset store.
+#include <csignal>
+#include <string>
+#include <vector>
+
+#include "model/errors.h"
+#include "pipeline/cli/flags.h"
+#include "pipeline/train/train.h"
+
+namespace st::cli {
+
+void addTrainCommands(std::vector<Command>& c) {
+  c.push_back({"train",
+               "train a model on a dataset store (the TBB training graph)",
+               "train --data STORE --out M.safetensors [--config C.json] [--steps N] [--time-limit SECONDS] [--seed S] "
+               "[--checkpoint-dir D] [--resume] [--log-json FILE] ...",
+               {{"--data", "STORE", "the dataset store written by prepare", true},
+                {"--out", "M.safetensors", "the trained model (and M.curves.svg beside it)", true, Kind::OutFile},
+                {"--config", "C.json", "model architecture (MODEL-SPEC keys; default w 64, 4 + 4 blocks, code 64)", false},
+                {"--init", "M.safetensors", "start from this model's weights (fine-tuning; same canonical surface)",
+                 false},
+                {"--steps", "N", "training steps (default 2000)", false},
+                {"--time-limit", "SECONDS", "stop after this long (then validate and write the model)", false},
+                {"--seed", "S", "seed of the weights, samples and batches (default 0)", false},
+                {"--batch", "K", "scans per step (default 8)", false},
+                {"--encoder-samples", "N", "dart-thrown encoder samples on the canonical surface (default 20000)", false},
+                {"--decoder-points", "N", "decoder points per scan per step (default 20000; all when fewer)", false},
+                {"--lr", "RATE", "AdamW learning rate (default 3e-4; 1e-3 stalls the default model)", false},
+                {"--warmup", "N", "linear warm-up steps (default 100)", false},
+                {"--lr-half-life", "N", "the rate halves every N steps after warm-up (default 3000)", false},
+                {"--weight-decay", "W", "AdamW decoupled weight decay on matrices (default 0)", false},
+                {"--loss", "squared|distance", "mean squared offset error, or mean per-point distance (default squared)",
+                 false},
+                {"--val-every", "N", "validate every N steps (default 100; also at the first and last)", false},
+                {"--val-scans", "N", "validation scans used during training (default 32; the last step uses all; 0: all)",
+                 false},
+                {"--patience", "N", "early stop after N validations without improvement, best weights kept (default off)",
+                 false},
+                {"--checkpoint-dir", "D", "write checkpoints there (atomically)", false, Kind::OutFolder},
+                {"--checkpoint-every", "N", "steps between checkpoints (default 100)", false},
+                {"--keep", "K", "checkpoints kept (default 3)", false},
+                {"--resume", "", "continue from the newest checkpoint in --checkpoint-dir", false},
+                {"--log-json", "FILE", "one JSON object per step: step, loss, lr, val_mm when validated", false, Kind::OutFile},
+                {"--uv-mesh", "MESH",
+                 "the canonical topology with UVs: stored in the model (export-offsets then needs no --uv-mesh)",
+                 false},
+                {"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight; per rank under "
+                                          "mpirun)",
+                 false},
+                {"--gradient-groups", "G", "sum each step's gradient over G fixed groups of its scans: the same "
+                                           "weights for any thread or MPI rank count up to G (default: one "
+                                           "batched step; 8 under mpirun)",
+                 false},
+                {"--chunk", "N", "tokens per tile of the engine (default 256)", false},
+                {"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
+                                      "from the scans' blend weights (identity_code_size: default half the code)",
+                 false},
+                {"--vary-sampling", "", "per scan and step: the encoder on the samples or a vertex window, the "
+                                        "decoder on a vertex window or area-uniform points (other topologies)",
+                 false},
+                {"--code-table", "", "a learned code per training scan (the identity per subject with "
+                                     "--disentangle) for the decoder, the encoder trained to estimate it",
+                 false},
+                {"--code-lr", "RATE", "Adam rate of the --code-table codes (default 3e-2)", false},
+                {"--augment-blend", "P", "replace each training scan with probability P by its variance-preserving "
+                                         "blend with another (new shapes; default 0)",
+                 false},
+                {"--expression-delta", "W", "with --disentangle: weight W of matching the decoded change between a "
+                                            "subject's two scans to their change (default 0)",
+                 false},
+                {"--linear", "L", "a residual over a linear basis (format 2): the code's first L entries are the "
+                                  "coefficients of the training scans' principal modes, the network learns what they "
+                                  "leave (default 0: none)",
+                 false},
+                {"--linear-similarity", "", "with --linear: the basis' first 6 modes are the similarity directions "
+                                            "(baseline pca --similarity)",
+                 false},
+                {"--linear-regions", "R", "with --linear: a local basis of R regions (baseline pca --regions)", false},
+                {"--linear-mirror", "", "with --linear: the scans' mirror images join them (baseline pca --mirror)",
+                 false},
+                {"--linear-region-seed", "S", "with --linear-regions: the regions' k-means seed (default: --seed)",
+                 false},
+                {"--linear-softness", "S", "with --linear-regions: the regions' blend width (baseline pca "
+                                           "--region-softness; default 0.2)",
+                 false}},
+               [](const auto& a) {
+                 pipeline::TrainOptions o;
+                 // no recipe flag at all: train chooses one from the store (and prints it)
+                 static const char* recipeFlags[] = {
+                     "--config", "--init", "--steps", "--batch", "--encoder-samples", "--decoder-points", "--lr",
+                     "--warmup", "--lr-half-life", "--weight-decay", "--loss", "--disentangle", "--vary-sampling",
+                     "--code-table", "--code-lr", "--augment-blend", "--expression-delta", "--linear",
+                     "--linear-similarity", "--linear-regions", "--linear-softness", "--linear-mirror", "--linear-region-seed", "--resume"};
+                 o.autoRecipe = std::none_of(std::begin(recipeFlags), std::end(recipeFlags),
+                                             [&](const char* f) { return a.count(f) > 0; });
+                 o.linear = toLong(a, "--linear", o.linear);
+                 o.linearSimilarity = a.count("--linear-similarity") > 0;
+                 o.linearMirror = a.count("--linear-mirror") > 0;
+                 o.linearRegionSeed = toLong(a, "--linear-region-seed", -1);
+                 if (a.count("--linear-region-seed") && o.linearRegionSeed < 0)
+                   throw UsageError("--linear-region-seed must be non-negative");
+                 o.linearRegions = toLong(a, "--linear-regions", o.linearRegions);
+                 o.linearSoftness = toDouble(a, "--linear-softness", o.linearSoftness);
+                 o.data = get(a, "--data");
+                 o.out = get(a, "--out");
+                 o.config = get(a, "--config");
+                 o.init = get(a, "--init");
+                 o.checkpointDir = get(a, "--checkpoint-dir");
+                 o.uvMesh = get(a, "--uv-mesh");
+                 o.logJson = get(a, "--log-json");
+                 o.steps = toLong(a, "--steps", o.steps);
+                 o.timeLimit = toDouble(a, "--time-limit", 0);
+                 const long s = toLong(a, "--seed", 0);
+                 if (s < 0) throw UsageError("--seed must be non-negative");
+                 o.seed = uint64_t(s);
+                 o.resume = a.count("--resume") > 0;
+                 o.batch = toLong(a, "--batch", o.batch);
+                 o.encoderSamples = toLong(a, "--encoder-samples", o.encoderSamples);
+                 o.decoderPoints = toLong(a, "--decoder-points", o.decoderPoints);
+                 o.learningRate = toDouble(a, "--lr", o.learningRate);
+                 o.warmup = toLong(a, "--warmup", o.warmup);
+                 o.lrHalfLife = toDouble(a, "--lr-half-life", o.lrHalfLife);
+                 o.weightDecay = toDouble(a, "--weight-decay", o.weightDecay);
+                 const std::string loss = a.count("--loss") ? get(a, "--loss") : "squared";
+                 if (loss != "squared" && loss != "distance")
+                   throw UsageError("--loss must be squared or distance, not '" + loss + "'");
+                 o.distanceLoss = loss == "distance";
+                 o.valEvery = toLong(a, "--val-every", o.valEvery);
+                 o.valScans = toLong(a, "--val-scans", o.valScans);
+                 o.patience = toLong(a, "--patience", o.patience);
+                 o.checkpointEvery = toLong(a, "--checkpoint-every", o.checkpointEvery);
+                 o.keep = toLong(a, "--keep", o.keep);
+                 o.memoryLimitMiB = toDouble(a, "--memory-limit", 0);
+                 o.gradientGroups = toLong(a, "--gradient-groups", 0);
+                 if (a.count("--gradient-groups") && o.gradientGroups < 1)
+                   throw UsageError("--gradient-groups must be at least 1");
+                 o.chunk = toLong(a, "--chunk", o.chunk);
+                 o.disentangle = a.count("--disentangle") > 0;
+                 o.varySampling = a.count("--vary-sampling") > 0;
+                 o.codeTable = a.count("--code-table") > 0;
+                 o.codeLr = toDouble(a, "--code-lr", o.codeLr);
+                 o.augmentBlend = toDouble(a, "--augment-blend", o.augmentBlend);
+                 o.expressionDelta = toDouble(a, "--expression-delta", o.expressionDelta);
+                 o.stop = &gStop;
+                 // Ctrl-C, and the signals a batch system sends before it ends a job (SIGTERM;
+                 // SIGUSR1, which mpirun forwards to every rank): stop after the step, checkpoint
+                 for (const int sig : {SIGINT, SIGTERM, SIGUSR1}) std::signal(sig, onInterrupt);
+                 const pipeline::TrainResult r = pipeline::runTrain(o);
+                 for (const int sig : {SIGINT, SIGTERM, SIGUSR1}) std::signal(sig, SIG_DFL);
+                 if (r.interrupted) throw Interrupted{};
+               }});
+  c.back().doc = R"md(**With no recipe flag** (none of `--config`, `--init`, `--steps`, `--batch`,
+the point counts, the rate options, `--loss`, the variants, `--linear*`,
+`--resume`), `train` picks the recipe for the store, prints one
+`train: recipe:` line per choice and records the options and those lines in
+the model (`__metadata__["training_recipe"]`). For a store of one topology
+with 3 or more training scans: a linear basis of 64 modes (format 2, below).
+When the training scans span fewer modes than the code (scans - 1 < 64), the
+checks below fit a basis to half the training scans (alternate scans, or
+whole subjects when there are several) and measure it on the other half,
+both ways round: the scans' mirror images are taken when the canonical is
+mirror-symmetric and the check says they generalise (the scans and their
+images then span 2 (scans - 1) modes); the basis is split into
+`ceil(64 / span)` regions (the dense actor's 24 scans with their images: 2;
+without: 3); and the regions' partition is the k-means seed (of 0-5) whose
+basis fits the other half best. With more scans than that: the
+similarity directions when they fit half the training subjects' scans
+better after fitting the other half (both ways round). Always: no network
+steps, because on every benchmark of the project the network's corrective
+over the basis raised the held-out error (docs/RESULTS.md). Several
+topologies train the network alone with 16 scans x (64 + 64) points per
+step and `--augment-blend 1`. `--time-limit` bounds the run either way.
+
+**A residual over a linear basis** (`--linear L`): the fresh model is of
+format 2 (MODEL-SPEC "Linear basis"). Its basis is `baseline pca` of the
+store's training scans with L components (`--linear-similarity`:
+`--similarity`; `--linear-regions R`, `--linear-softness S`: `--regions`,
+`--region-softness`; `--linear-region-seed S`: the regions' `--seed`, default
+`--seed`; `--linear-mirror`: `--mirror`); every scan's coefficients are fitted at all its
+vertices, the network is trained on what they leave (its `offset_scale` is
+that residual's RMS) with the code `[coefficients ; encoder code[L, C)]`,
+and its output head starts at zero, so `--steps 0` writes the linear model
+itself. With L equal to the code size the encoder is not trained. Needs a
+store of one topology; not with `--disentangle` or `--code-table`. An
+`--init` or resumed model keeps its own basis.
+
+Trains a model on a store written by `prepare`, through a oneTBB flow graph
+(`pipeline/train/step_graph.h`): a source of step plans, a `limiter_node` that
+admits a bounded number of batches, batch assembly (positioned reads of just
+the rows a batch needs, so resident memory does not grow with the store), a
+`sequencer_node` that restores step order, the trainer, and the progress,
+`--log-json` and checkpoint sinks, which run beside the trainer.
+
+- **Model.** A fresh model for the store's canonical surface and
+  normalisation (`--config` sets the architecture; MODEL-SPEC keys), seeded.
+- **Fine-tuning** (`--init M0.safetensors`). Starts from that model's
+  weights, architecture, normalisation and canonical surface instead of a
+  fresh model: a per-actor model from a general face model, or a second
+  schedule on a trained one. The store's canonical surface must be the
+  model's (same vertices and triangles; refused otherwise, and with
+  `--config`). The optimizer starts afresh at step 0 with this run's
+  learning-rate options; the model's encoder samples are kept when
+  `--encoder-samples` gives their count, and dart-thrown anew otherwise.
+  With `--resume`, a checkpoint in `--checkpoint-dir` takes precedence, so a
+  fine-tuning run is resumed like any other.
+- **Encoder set.** `--encoder-samples` (default 20,000) Poisson-disk samples
+  on the canonical surface, dart-thrown over area-weighted candidates with an
+  OpenVDB `PointIndexGrid` for the radius queries, the radius bisected and
+  the surplus eliminated (closest pair first) to hit the count exactly;
+  stored in the model as `encoder.samples.*`. A scan's targets there are the
+  barycentric interpolation of its offsets. Scans of another topology use a
+  fixed random subset of their own (mapped) vertices.
+- **Decoder batches.** Per step and per scan, `--decoder-points` (default
+  20,000; all points when the scan has fewer) consecutive rows of the
+  store's random vertex order: one contiguous read. Over `ceil(V / points)`
+  visits of a scan its windows cover every vertex; each such cycle starts at
+  a new random phase. Each step takes `--batch` scans (default 8); every
+  training scan is visited once per epoch, in a fresh order per epoch.
+- **Varied sampling** (`--vary-sampling`). The fixed encoder set is
+  area-uniform and the decoder windows follow the vertex density, so a model
+  trained that way meets one sampling on each side only. With this option a
+  seeded coin per scan and step gives the encoder either the fixed samples or
+  a random window of as many store rows (the vertex density), and a second
+  coin gives the decoder either its vertex window or as many area-uniform
+  points of the canonical surface (a random triangle by area, a uniform
+  barycentric point; the target is the barycentric interpolation of the
+  scan's offsets, read whole for that scan). For models that will meet other
+  topologies and densities (`evaluate --resample`); recorded in checkpoints
+  (a resume must match).
+- **Optimisation.** Gradients of all scans of a step are accumulated with the
+  engine's exact chunked backward, then one AdamW step (`--lr`, default
+  3e-4; 1e-3 stalls the default model on ICT-bench; linear warm-up over
+  `--warmup` steps, default 100; the rate halves
+  every `--lr-half-life` steps, independently of `--steps`, so a resumed run
+  follows the same schedule). A non-finite loss or gradient stops the run
+  with an error naming the step. The scans of a step (the subjects, with
+  `--disentangle`) are split into eight fixed groups that run in parallel,
+  each into its own gradient buffer, summed in group order: a step of many
+  small scans uses every core, and the sum is the same for any thread count.
+- **Code table** (`--code-table`). The auto-decoder's way of training a
+  decoder: every training scan (every subject with `--disentangle`: its
+  identity part) gets a learned code in a table, the decoder is trained on
+  the table's codes, and the encoder to estimate them (the mean squared
+  difference, weight 1; the table entry is the target there). The table
+  starts at the untrained encoder's codes (a subject's: the mean of its
+  scans'), has its own Adam rate (`--code-lr`, default 3e-2, with the
+  warm-up and decay of `--lr`: a code moves only when its scan is in a
+  step, and DeepSDF's 1e-3 left the codes far behind on ICT-bench) and
+  DeepSDF's prior (1e-4 |z|^2 per visit),
+  and lives in checkpoints (`training.code_table`, a resume must match).
+  Validation and every command use the encoder, as without it. Measured
+  on ICT-bench it learns more slowly than training through the encoder,
+  and the per-subject identity table is no better than pooling
+  (docs/RESULTS.md), so it is off by default.
+- **Blended shapes** (`--augment-blend P`). With probability P (a seeded
+  coin per scan and step) a training scan is replaced by its blend with
+  another training scan of its topology, drawn uniformly:
+  `mean + cos t (a - mean) + sin t (b - mean)` per row, `t ~ U(0, pi/2)`,
+  where `mean` is the mean offset of the topology's training scans (one
+  pass over them at the start). The blend preserves the variance, so
+  Gaussian shapes stay Gaussian, and the model meets new shapes instead
+  of the same training set again and again: the remedy for a model that
+  memorises a fixed set of faces (docs/RESULTS.md). With `--disentangle` the coin is per subject group:
+  both scans of the group are blended with two scans of one other subject
+  (drawn among the subjects whose training scans all have the group's
+  topology; a group whose scans differ in topology stays unblended) at
+  one `t`, so that the two blends still share an identity,
+  and their blend weights are blended the same way, with the training
+  scans' mean weights (for a linear face model such as ICT's, the blend is
+  then exactly the face of the blended identity and expression
+  coefficients; the weights may leave [0, 1] a little; docs/RESULTS.md
+  measures its effect on the expression swap). With
+  `--vary-sampling` the partner and the mean are read at the shape's own
+  points (its vertex windows, or the same area-uniform surface points).
+  Recorded in checkpoints (a resume must match); not combined with
+  `--code-table` yet.
+- **Loss.** `--loss squared` (default): the mean squared error of the
+  normalised offsets, per coordinate. `--loss distance`: the mean per-point
+  distance, the quantity `evaluate` reports (docs/RESULTS.md compares the two). Recorded in
+  checkpoints (a resume must match).
+- **Validation.** Mean per-vertex error in mm over every vertex of the val
+  split's scans (the training scans, marked as such, when the store has no
+  val split): after the first step, every `--val-every` steps on
+  `--val-scans` scans (default 32) spread evenly over the split, and at the
+  end on all of the val split (on the same `--val-scans` training scans when
+  there is no val split). `--patience N` stops after N validations without improvement and
+  keeps the best weights.
+- **Stopping.** `--steps` (default 2000), `--time-limit` (then the run
+  validates and writes the model), or Ctrl-C: the run finishes the step in
+  progress, writes a checkpoint, writes no model and exits with status 130;
+  a second Ctrl-C kills it.
+- **Checkpoints.** With `--checkpoint-dir D`: every `--checkpoint-every`
+  steps (default 100) and at the end, `D/step-NNNNNNNN.safetensors`, written
+  atomically (temporary name, then rename), the newest `--keep` (default 3)
+  kept. A checkpoint is a model file (any command loads it) plus
+  `training.adam_m`, `training.adam_v`, `training.history` and training
+  metadata. `--resume` continues from the newest checkpoint that loads
+  (an unreadable one is reported and skipped) and must be given the same
+  seed, batch, point counts and learning-rate options (checked, by name);
+  every batch is a function of (seed, step), so 30 steps + resume to 60 ends
+  with the same weights as 60 straight steps (tested bit for bit).
+- **Determinism.** The same options give the same weights, for any thread
+  count. `--gradient-groups G` sums each step's gradient over G fixed groups
+  of its scans in group order: the same weights for one process and for any
+  number of MPI ranks up to G (`mpirun -np N shape-transformer train ...`,
+  where G defaults to 8; docs/CLUSTER.md). Without it, plain and
+  linear-basis steps are one batched engine call over all their scans.
+- **Across machines.** Under `mpirun` or `srun` each rank assembles and
+  computes its own groups' scans, the gradients are summed in group order,
+  rank 0 writes the log, checkpoints and model; `--resume` works with
+  another rank count; `SIGUSR1` or `SIGTERM` stops every rank after the same
+  step with a checkpoint (docs/CLUSTER.md).
+- **Memory.** `--memory-limit MIB` sets how many batches may be in flight
+  (1 to 3) from an estimate of what a batch and the engine take, and refuses
+  a limit below what one step needs. Under `mpirun` it holds per rank.
+- **Output.** `M.safetensors` and `M.curves.svg` (training loss, log scale,
+  and validation error against the step). Progress on stderr: one updating
+  line on a terminal (step, loss, validation mm, learning rate, steps/s,
+  ETA), plain lines every 10 s otherwise. `--log-json FILE`: one JSON object
+  per step (`step`, `loss`, `lr`, `elapsed_s`; `val_mm` and `val_scans` when
+  validation ran), then a summary object (`"final": true`, the final
+  `val_mm`, `data_wait_fraction`: the share of the trainer's time spent
+  waiting for batches, `max_in_flight`, `peak_rss_mib`). On resume the log
+  is cut back to the checkpoint's step and continued.
+- **Disentangled variant** (`--disentangle`): the code splits into an
+  identity part (`identity_code_size`, default half of `code_size`; set it
+  in `--config`, e.g. `{"code_size": 96, "identity_code_size": 64}`; too
+  small an identity part limits the expression swap, docs/RESULTS.md) and an expression part computed from blend weights by
+  `decoder.expression` (docs/ENGINE.md). Every training scan needs a subject
+  and the store's blend weights (`synth ict` writes both); the model's
+  inputs are the sorted names of all blend weights in the store. A step
+  takes `--batch / 2` subjects, in a fresh order per epoch, and two of each
+  one's scans; their identity is the mean of their encoders' identity
+  parts, and each is decoded with `[identity ; decoder.expression(its blend
+  weights)]`. The encoder's expression part is trained to estimate the
+  expression code of the scan it sees (weight 1), so `encode` writes
+  `"identity"` and `"expression"` beside `"code"`. Validation decodes each
+  val scan with its own encoded identity and its blend weights.
+  `evaluate --swap-expressions` measures the disentanglement. At the
+  end the model gets its expression support from the training subjects'
+  scans of the canonical topology (for `decode --hold-static`). Since a
+  step sees two scans of each person, many people with few expressions
+  each generalise better than few people with many (docs/RESULTS.md).
+- **Expression deltas** (`--expression-delta W`, with `--disentangle`,
+  default 0: off). Adds W times the mean squared difference between the
+  decoded change from one of a subject's scans to the other and the change
+  between their targets (docs/ENGINE.md): the error that a change of
+  expression brings, which must be zero where the scans agree, such as the
+  back of the head that no blendshape moves. For that, a subject group's
+  scans of one topology are decoded at the same points: the first scan
+  draws `--decoder-points` for each scan of the group (a vertex window, or
+  area-uniform points with `--vary-sampling`) and every scan is decoded at
+  all of them, so a subject gets as many distinct points as without the
+  term and each scan twice as many (slower steps: docs/PERFORMANCE.md).
+  The term reduces the movement of the static vertices under the
+  expression swap, and it trains the decoded change itself, so for
+  `retarget --scans` a larger W (16, then 128) is better, while for plain
+  decodes of a cast of known actors a small one (W = 1) is:
+  docs/RESULTS.md has the figures.
+  Recorded in checkpoints (a resume must match); needs `--loss squared`.
+)md";
+}
+
+}  // namespace st::cli
