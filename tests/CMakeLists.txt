@@ -18,6 +18,13 @@ add_executable(st_tests
   io/test_png.cpp
   io/test_dataset_store.cpp
   io/test_linear_model.cpp
+  geometry/test_normals.cpp
+  geometry/test_subdivision.cpp
+  geometry/test_submesh.cpp
+  geometry/test_uv_raster.cpp
+  geometry/test_surface_samples.cpp
+  geometry/test_projection.cpp
+  pipeline/data/test_bundled.cpp
   pipeline/data/test_synth.cpp
   pipeline/data/test_prepare.cpp
   pipeline/train/test_train.cpp

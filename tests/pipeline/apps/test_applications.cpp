@@ -586,18 +586,6 @@ TEST_F(Applications, MasksListsAndRegionFilesNameTheirErrors) {
   checkOutputName("frame_0001", "codes.json");
 }
 
-TEST_F(Applications, SubMeshKeepsTheFacesInsideAndReindexes) {
-  io::Mesh m;
-  m.vertices = Mat<float>::Random(5, 3);
-  m.faces.resize(3, 3);
-  m.faces << 0, 1, 2, 1, 3, 4, 2, 3, 4;
-  const io::Mesh s = geometry::subMesh(m, {0, 1, 1, 1, 1});
-  ASSERT_EQ(s.vertices.rows(), 4);
-  EXPECT_EQ(s.vertices.row(0), m.vertices.row(1));
-  ASSERT_EQ(s.faces.rows(), 2);
-  EXPECT_EQ(s.faces.row(0), (Eigen::Matrix<int32_t, 1, 3>() << 0, 2, 3).finished());
-}
-
 // ---------------------------------------------------------------- expression support and --hold-static
 
 /// The fixture's model with a disentangled config (fresh weights): the canonical surface is what counts here.

@@ -1,5 +1,5 @@
-// Direct offset export: UV rasterisation (coverage, UDIM tiles, the V flip)
-// and the offset maps against the decoder.
+// Direct offset export (the offset maps against the decoder), baking,
+// displacing, and the mesh diagnostics.
 #include <gtest/gtest.h>
 
 #include <tbb/global_control.h>
@@ -15,59 +15,14 @@
 #include "model/errors.h"
 #include "model/init.h"
 #include "pipeline/export/displacement.h"
+#include "tests/common/meshes.h"
 #include "tests/common/temp_dir.h"
 
 namespace st::pipeline {
 namespace {
 
 using st::test::expectThrowContaining;
-
-/// Triangles with per-vertex UVs; positions are the UVs lifted to z = 0.1 u v.
-io::Mesh uvMesh(const std::vector<std::array<float, 2>>& uv, const std::vector<std::array<int32_t, 3>>& tris) {
-  io::Mesh m;
-  m.vertices.resize(Index(uv.size()), 3);
-  m.uv.resize(Index(uv.size()), 2);
-  for (size_t i = 0; i < uv.size(); ++i) {
-    m.uv.row(Index(i)) << uv[i][0], uv[i][1];
-    m.vertices.row(Index(i)) << uv[i][0], uv[i][1], 0.1f * uv[i][0] * uv[i][1];
-  }
-  m.faces.resize(Index(tris.size()), 3);
-  for (size_t f = 0; f < tris.size(); ++f) m.faces.row(Index(f)) << tris[f][0], tris[f][1], tris[f][2];
-  return m;
-}
-
-TEST(UvRaster, CoversTexelCentresInsideTrianglesWithTheVFlip) {
-  // the lower-left half of tile 1001: texel (x, y) is inside when x <= y (row 0 at v = 1)
-  const io::Mesh m = uvMesh({{0, 0}, {1, 0}, {0, 1}}, {{0, 1, 2}});
-  const std::vector<geometry::TexelSample> s = geometry::rasterizeUv(m, 64);
-  EXPECT_EQ(s.size(), size_t(64 * 65 / 2));
-  for (const geometry::TexelSample& t : s) {
-    EXPECT_EQ(t.udim, 1001);
-    EXPECT_LE(t.x, t.y);
-    // the blend of the corners' UVs is the texel centre
-    double u, v;
-    io::texelCentre({t.udim, t.x, t.y}, 64, 64, u, v);
-    const double bu = t.bary[1] * 1.0, bv = t.bary[2] * 1.0;
-    EXPECT_NEAR(bu, u, 1e-6);
-    EXPECT_NEAR(bv, v, 1e-6);
-    EXPECT_NEAR(t.bary[0] + t.bary[1] + t.bary[2], 1.0f, 1e-6f);
-  }
-  // a sliver at the top of tile 1002 lands in its first rows; a degenerate triangle covers nothing
-  const io::Mesh two = uvMesh({{1.1f, 0.95f}, {1.9f, 0.95f}, {1.5f, 0.999f}, {0.2f, 0.2f}, {0.4f, 0.4f}, {0.6f, 0.6f}},
-                              {{0, 1, 2}, {3, 4, 5}});
-  const std::vector<geometry::TexelSample> top = geometry::rasterizeUv(two, 100);
-  ASSERT_FALSE(top.empty());
-  for (const geometry::TexelSample& t : top) {
-    EXPECT_EQ(t.udim, 1002);
-    EXPECT_LT(t.y, 5);
-    EXPECT_EQ(t.face, 0);
-  }
-  io::Mesh none = m;
-  none.uv.resize(0, 2);
-  expectThrowContaining<ValueError>([&] { geometry::rasterizeUv(none, 8); }, "no texture coordinates");
-  io::Mesh outside = uvMesh({{-1, 0}, {-0.5f, 0}, {-1, 0.5f}}, {{0, 1, 2}});
-  expectThrowContaining<ValueError>([&] { geometry::rasterizeUv(outside, 8); }, "outside");
-}
+using st::test::uvMesh;
 
 TEST(UvRaster, DiagnosticsCountDegenerateUvsAndNonManifoldEdges) {
   io::Mesh m = uvMesh({{0, 0}, {1, 0}, {0, 1}, {0.5f, 0.5f}, {0.2f, 0.2f}}, {{0, 1, 2}, {0, 1, 3}, {0, 1, 4}, {2, 3, 4}});
@@ -76,13 +31,6 @@ TEST(UvRaster, DiagnosticsCountDegenerateUvsAndNonManifoldEdges) {
   const MeshDiagnostics d = diagnose(m);
   EXPECT_EQ(d.nonManifoldEdges, 1u);  // edge 0-1 in three triangles
   EXPECT_EQ(d.degenerateUvTriangles, 1u);
-}
-
-TEST(UvRaster, SharedEdgesAreCoveredOnce) {
-  // two triangles tiling the unit square: every texel exactly once
-  const io::Mesh quad = uvMesh({{0, 0}, {1, 0}, {1, 1}, {0, 1}}, {{0, 1, 2}, {0, 2, 3}});
-  const std::vector<geometry::TexelSample> s = geometry::rasterizeUv(quad, 37);
-  EXPECT_EQ(s.size(), size_t(37 * 37));
 }
 
 /// A small initialised model (width 16, 2 heads, 8-d codes) and a global code of it.
@@ -184,13 +132,6 @@ TEST(OffsetMaps, AMapDecodedAgainstTheVerticesHoldsTheMeshDecodeAtThem) {
   ASSERT_GT(scale, 1e-3);
   EXPECT_LT(worstContext, 1e-5 * scale);
   EXPECT_GT(worstAlone, 1e-3 * scale);  // the texels' own set is another context
-}
-
-TEST(OffsetMaps, VertexNormalsAreAreaWeightedUnitVectors) {
-  const io::Mesh m = uvMesh({{0, 0}, {1, 0}, {0, 1}}, {{0, 1, 2}});
-  const Mat<float> n = geometry::vertexNormals(m.vertices, m.faces);
-  for (Index i = 0; i < 3; ++i) EXPECT_NEAR(n.row(i).norm(), 1.0f, 1e-6f);
-  EXPECT_GT(n(0, 2), 0.9f);  // counter-clockwise in the xy plane: +z
 }
 
 }  // namespace
@@ -313,48 +254,6 @@ TEST(Bake, RoundTripASubdividedBaseDisplacedByTheMapMatchesTheDenseSurface) {
   io::Mesh other = fine;
   other.uv.col(0).array() += 1.0f;
   expectThrowContaining<ValueError>([&] { displaceAlongNormals(other, r.tiles); }, "UDIM tile 1002");
-}
-
-TEST(Subdivide, MidpointsOfPositionsUvsAndNormalsWithSeamsKept) {
-  const io::Mesh base = io::readMesh(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral_uv.obj");
-  ASSERT_EQ(base.faceTexcoords.rows(), base.faces.rows());
-  const geometry::Subdivided s = geometry::subdivideLinear(base, 1);
-  const Index F = base.faces.rows();
-  ASSERT_EQ(s.mesh.faces.rows(), 4 * F);
-  ASSERT_EQ(s.mesh.faceTexcoords.rows(), 4 * F);
-  // Euler: every edge got one midpoint vertex, and the old vertices stay first, unchanged
-  std::set<std::pair<int32_t, int32_t>> edges, texEdges;
-  for (Index f = 0; f < F; ++f)
-    for (int k = 0; k < 3; ++k) {
-      const int32_t a = base.faces(f, k), b = base.faces(f, (k + 1) % 3);
-      edges.insert({std::min(a, b), std::max(a, b)});
-      const int32_t ta = base.faceTexcoords(f, k), tb = base.faceTexcoords(f, (k + 1) % 3);
-      texEdges.insert({std::min(ta, tb), std::max(ta, tb)});
-    }
-  EXPECT_EQ(s.mesh.vertices.rows(), base.vertices.rows() + Index(edges.size()));
-  EXPECT_EQ(s.mesh.texcoords.rows(), base.texcoords.rows() + Index(texEdges.size()));  // seams: one UV per side
-  EXPECT_EQ(s.mesh.vertices.topRows(base.vertices.rows()), base.vertices);
-  const Mat<float> n0 = geometry::vertexNormals(base.vertices, base.faces);
-  double worstPos = 0, worstUv = 0, worstNormal = 0;
-  for (Index f = 0; f < F; f += 7) {
-    // the centre child (corner k is the midpoint of parent edge k, k + 1)
-    for (int k = 0; k < 3; ++k) {
-      const int32_t a = base.faces(f, k), b = base.faces(f, (k + 1) % 3), m = s.mesh.faces(4 * f + 3, k);
-      worstPos = std::max(worstPos, double((s.mesh.vertices.row(m) -
-                                            0.5f * (base.vertices.row(a) + base.vertices.row(b))).norm()));
-      const int32_t ta = base.faceTexcoords(f, k), tb = base.faceTexcoords(f, (k + 1) % 3),
-                    tm = s.mesh.faceTexcoords(4 * f + 3, k);
-      worstUv = std::max(worstUv, double((s.mesh.texcoords.row(tm) -
-                                          0.5f * (base.texcoords.row(ta) + base.texcoords.row(tb))).norm()));
-      const Eigen::RowVector3f want = (n0.row(a) + n0.row(b)).normalized();
-      worstNormal = std::max(worstNormal, double((s.normals.row(m) - want).norm()));
-    }
-  }
-  EXPECT_LT(worstPos, 1e-5);
-  EXPECT_LT(worstUv, 1e-7);
-  EXPECT_LT(worstNormal, 1e-6);
-  EXPECT_THROW(geometry::subdivideLinear(base, 9), ValueError);
-  EXPECT_EQ(geometry::subdivideLinear(base, 0).mesh.faces, base.faces);
 }
 
 TEST(Bake, AKnownDisplacementOfTheFaceBakesBackAtFoldsToo) {
