@@ -1,5 +1,10 @@
-// AdamW with bias correction and decoupled weight decay (Loshchilov & Hutter),
-// over a flat parameter buffer. Weight decay applies to matrices only.
+// The optimisers: Adam (Kingma & Ba) with bias correction over any flat
+// buffer (codes, a code table, the implicit baseline's weights), and AdamW
+// with decoupled weight decay (Loshchilov & Hutter) over a network's
+// parameters, where weight decay applies to matrices only. Both update
+//   m = b1 m + (1 - b1) g,  v = b2 v + (1 - b2) g^2,
+//   p = p - lr / (1 - b1^t) * m / (sqrt(v / (1 - b2^t)) + eps)
+// elementwise with the same arithmetic, so AdamW without decay is Adam.
 #pragma once
 #include <tbb/parallel_for.h>
 
@@ -14,6 +19,27 @@ struct AdamWOptions {
   double learningRate = 1e-4;
   double beta1 = 0.9, beta2 = 0.999, epsilon = 1e-8;
   double weightDecay = 0.0;
+};
+
+/// Adam over a flat buffer of n values (its moments m, v and step count are public: checkpoints hold them).
+template <class T>
+struct Adam {
+  std::vector<T> m, v;
+  long steps = 0;
+  double beta1 = 0.9, beta2 = 0.999, epsilon = 1e-8;
+  explicit Adam(size_t n = 0) : m(n, T(0)), v(n, T(0)) {}
+
+  /// One update of params[0..n) with grad at rate lr.
+  void step(T* params, const T* grad, double lr) {
+    ++steps;
+    const double c1 = 1.0 - std::pow(beta1, double(steps)), c2 = 1.0 - std::pow(beta2, double(steps));
+    const T b1 = T(beta1), b2 = T(beta2), stepSize = T(lr / c1), invC2 = T(1.0 / c2), eps = T(epsilon);
+    for (size_t i = 0; i < m.size(); ++i) {
+      m[i] = b1 * m[i] + (T(1) - b1) * grad[i];
+      v[i] = b2 * v[i] + (T(1) - b2) * grad[i] * grad[i];
+      params[i] -= stepSize * m[i] / (std::sqrt(v[i] * invC2) + eps);
+    }
+  }
 };
 
 template <class T>

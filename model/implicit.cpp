@@ -194,22 +194,8 @@ T implicitLossAndGradient(const ImplicitNet<T>& net, const Mat<T>& positions, co
   return T(total / double(3 * N));
 }
 
-template <class T>
-void FlatAdam<T>::step(T* params, const T* grad, double lr) {
-  ++steps;
-  const double c1 = 1.0 - std::pow(beta1, double(steps)), c2 = 1.0 - std::pow(beta2, double(steps));
-  const T b1 = T(beta1), b2 = T(beta2), stepSize = T(lr / c1), invC2 = T(1.0 / c2), eps = T(epsilon);
-  for (size_t i = 0; i < m.size(); ++i) {
-    m[i] = b1 * m[i] + (T(1) - b1) * grad[i];
-    v[i] = b2 * v[i] + (T(1) - b2) * grad[i] * grad[i];
-    params[i] -= stepSize * m[i] / (std::sqrt(v[i] * invC2) + eps);
-  }
-}
-
 template struct ImplicitNet<float>;
 template struct ImplicitNet<double>;
-template struct FlatAdam<float>;
-template struct FlatAdam<double>;
 template Mat<float> implicitDecode(const ImplicitNet<float>&, const Mat<float>&, const RowVec<float>&);
 template Mat<double> implicitDecode(const ImplicitNet<double>&, const Mat<double>&, const RowVec<double>&);
 template float implicitLossAndGradient(const ImplicitNet<float>&, const Mat<float>&, const Mat<float>&,

@@ -76,15 +76,4 @@ template <class T>
 T implicitLossAndGradient(const ImplicitNet<T>& net, const Mat<T>& positions, const Mat<T>& offsets,
                           const RowVec<T>& code, std::type_identity_t<std::vector<T>>* paramGrad,
                           std::type_identity_t<RowVec<T>>* codeGrad, std::type_identity_t<T> weight);
-
-/// Adam (bias-corrected, no weight decay) over a flat buffer.
-template <class T>
-struct FlatAdam {
-  std::vector<T> m, v;
-  long steps = 0;
-  double beta1 = 0.9, beta2 = 0.999, epsilon = 1e-8;
-  explicit FlatAdam(size_t n = 0) : m(n, T(0)), v(n, T(0)) {}
-  void step(T* params, const T* grad, double lr);
-};
-
 }  // namespace st

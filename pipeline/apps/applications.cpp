@@ -15,6 +15,7 @@
 #include "geometry/surface_samples.h"
 #include "io/atomic_file.h"
 #include "io/embree/scene.h"
+#include "model/adamw.h"
 #include "model/errors.h"
 #include "pipeline/apps/model_codes.h"
 #include "pipeline/train/step_graph.h"
@@ -253,16 +254,13 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
                   const Mat<float>& positions, const std::vector<const Mat<float>*>& targets,
                   const std::vector<RowVec<float>>& tails, const FitOptions& o, double rate, Workspace<float>& ws,
                   Clock::time_point start, const RowVec<float>* anchor = nullptr) {
-  constexpr double b1 = 0.9, b2 = 0.999, eps = 1e-8;
   const double scale = params.config().offsetScale;
   FitStage st;
   st.name = name;
   const auto t0 = Clock::now();
-  std::vector<Mat<float>> m, v, grad;
-  for (const Mat<float>& t : codes.tables) {
-    m.push_back(Mat<float>::Zero(t.rows(), t.cols()));
-    v.push_back(Mat<float>::Zero(t.rows(), t.cols()));
-  }
+  std::vector<Mat<float>> grad;
+  std::vector<Adam<float>> adam;
+  for (const Mat<float>& t : codes.tables) adam.emplace_back(size_t(t.size()));
   std::vector<Mat<float>> best = codes.tables;
   double bestLoss = INFINITY;
   std::vector<double> losses;
@@ -326,13 +324,7 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
     st.iterations = it + 1;
     if (o.fixedTail > 0)
       for (Mat<float>& g : grad) g.rightCols(o.fixedTail).setZero();
-    const double t = double(it + 1);
-    const double lr = rate * std::sqrt(1 - std::pow(b2, t)) / (1 - std::pow(b1, t));
-    for (size_t k = 0; k < codes.tables.size(); ++k) {
-      m[k] = float(b1) * m[k] + float(1 - b1) * grad[k];
-      v[k] = float(b2) * v[k] + float(1 - b2) * grad[k].cwiseProduct(grad[k]);
-      codes.tables[k].array() -= float(lr) * m[k].array() / (v[k].array().sqrt() + float(eps));
-    }
+    for (size_t k = 0; k < codes.tables.size(); ++k) adam[k].step(codes.tables[k].data(), grad[k].data(), rate);
     // an early stop evaluates the updated codes once more (the loop's next pass), then ends
     if (o.tolerance > 0 && it >= 20 && losses[size_t(it - 20)] - loss < o.tolerance * losses[size_t(it - 20)])
       st.stopReason = "tolerance";

@@ -10,6 +10,7 @@
 #include <nlohmann/json.hpp>
 #include <numeric>
 
+#include "model/adamw.h"
 #include "io/atomic_file.h"
 #include "io/dataset_store.h"
 #include "io/safetensors.h"
@@ -185,7 +186,7 @@ ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
     for (Index i = 0; i < m.trainingCodes.size(); ++i)
       m.trainingCodes.data()[i] = float(r.normal() / std::sqrt(double(C)));
   }
-  FlatAdam<float> adam(m.net.size()), codeAdam(size_t(m.trainingCodes.size()));
+  Adam<float> adam(m.net.size()), codeAdam(size_t(m.trainingCodes.size()));
   std::vector<float> grad(m.net.size()), codeGrad(size_t(m.trainingCodes.size()));
   std::vector<size_t> order(train.size());
   long cachedEpoch = -1;
@@ -293,7 +294,7 @@ RowVec<float> fitImplicitCode(const ImplicitModel& m, const Mat<float>& position
   const Index C = m.net.config.codeSize, N = positions.rows(), n = std::min<Index>(N, Index(o.points));
   // start at the training codes' mean (the prior's centre)
   RowVec<float> z = m.trainingCodes.rows() ? RowVec<float>(m.trainingCodes.colwise().mean()) : RowVec<float>::Zero(C);
-  FlatAdam<float> adam(static_cast<size_t>(C));
+  Adam<float> adam(static_cast<size_t>(C));
   Rng r(mix(o.seed, 0xf17));
   std::vector<Index> pick(static_cast<size_t>(N));
   std::iota(pick.begin(), pick.end(), Index(0));

@@ -275,9 +275,14 @@ class Trainer {
   std::vector<long> subjectOf_;                // disentangled: store scan -> subject (-1: not training)
   bool valIsTrain_ = false;
   std::unique_ptr<AdamW<float>> adam_;
+  /// A fresh AdamW (zero moments) over the model's parameters with the run's rate and decay.
+  void newOptimiser() {
+    adam_ = std::make_unique<AdamW<float>>(*model_.params.layout,
+                                           AdamWOptions{o_.learningRate, 0.9, 0.999, 1e-8, o_.weightDecay});
+  }
   Parameters<float> grad_;
   Mat<float> table_;                // --code-table: one row per training scan (subject), row-major
-  FlatAdam<float> tableAdam_;
+  Adam<float> tableAdam_;
   std::vector<long> tableRow_;      // store scan -> its table row (-1: none)
   // format 2: the linear basis in store row order, each training scan's coefficients and those of
   // the training mean (--augment-blend)
@@ -459,8 +464,7 @@ void Trainer::setUp() {
       model_.samples = io::EncoderSamples{s.face, s.barycentric};
     }
     model_.codeDistribution.reset();
-    adam_ = std::make_unique<AdamW<float>>(*model_.params.layout, AdamWOptions{o_.learningRate, 0.9, 0.999, 1e-8,
-                                                                               o_.weightDecay});
+    newOptimiser();
     if (!o_.quiet)
       std::fprintf(stderr, "train: starting from the weights of %s (%ld encoder samples)\n", o_.init.c_str(),
                    long(model_.samples->face.size()));
@@ -543,8 +547,7 @@ void Trainer::setUp() {
     if (!o_.quiet)
       std::fprintf(stderr, "train: %ld encoder samples on the canonical surface (Poisson disk, radius %.4g %s)\n",
                    o_.encoderSamples, s.radius, store_.units().c_str());
-    adam_ = std::make_unique<AdamW<float>>(*model_.params.layout, AdamWOptions{o_.learningRate, 0.9, 0.999, 1e-8,
-                                                                               o_.weightDecay});
+    newOptimiser();
   } else if (!o_.quiet) {
     std::fprintf(stderr, "train: resuming from %s at step %ld\n", checkpoint->c_str(), startStep_);
   }
@@ -644,7 +647,7 @@ void Trainer::setUp() {
         ++members[size_t(tableRow_[scan])];
       }
       for (Index r = 0; r < rows; ++r) table_.row(r) /= float(std::max(members[size_t(r)], 1L));
-      tableAdam_ = FlatAdam<float>(size_t(table_.size()));
+      tableAdam_ = Adam<float>(size_t(table_.size()));
     }
   }
 
@@ -950,14 +953,13 @@ void Trainer::loadCheckpoint(const std::string& path) {
     moments("training.code_adam_m", cm);
     moments("training.code_adam_v", cv);
     table_ = Eigen::Map<const Mat<float>>(codes.data(), rows, cols);
-    tableAdam_ = FlatAdam<float>(size_t(rows * cols));
+    tableAdam_ = Adam<float>(size_t(rows * cols));
     tableAdam_.m = cm;
     tableAdam_.v = cv;
     tableAdam_.steps = j.at("code_adam_steps").get<long>();
   }
   model_ = std::move(m);
-  adam_ = std::make_unique<AdamW<float>>(*model_.params.layout, AdamWOptions{o_.learningRate, 0.9, 0.999, 1e-8,
-                                                                             o_.weightDecay});
+  newOptimiser();
   adam_->firstMoment() = mm;
   adam_->secondMoment() = vv;
   adam_->setSteps(j.at("adam_steps").get<long>());

@@ -6,6 +6,37 @@
 namespace st {
 namespace {
 
+TEST(Adam, FirstStepMovesAgainstTheGradientByTheRate) {
+  Adam<double> adam(2);
+  std::vector<double> p{1.0, -1.0};
+  const std::vector<double> g{0.5, -2.0};
+  adam.step(p.data(), g.data(), 0.1);
+  // the first bias-corrected step is lr * sign(g) (up to epsilon)
+  EXPECT_NEAR(p[0], 0.9, 1e-7);
+  EXPECT_NEAR(p[1], -0.9, 1e-7);
+}
+
+TEST(Adam, EqualsAdamWWithoutDecayBitForBit) {
+  ModelConfig c = test::tinyConfig();
+  auto layout = std::make_shared<const ParameterLayout>(c);
+  Parameters<float> p(layout), g(layout);
+  Rng rng(5);
+  for (float& v : p.values) v = float(rng.normal());
+  std::vector<float> q = p.values;
+  AdamWOptions o;
+  o.learningRate = 0.02;
+  AdamW<float> adamw(*layout, o);
+  Adam<float> adam(q.size());
+  for (int t = 0; t < 4; ++t) {
+    for (float& x : g.values) x = float(rng.normal());
+    adamw.step(p, g);
+    adam.step(q.data(), g.values.data(), 0.02);
+  }
+  EXPECT_EQ(p.values, q);
+  EXPECT_EQ(adam.m, adamw.firstMoment());
+  EXPECT_EQ(adam.v, adamw.secondMoment());
+}
+
 TEST(AdamW, MatchesReferenceUpdate) {
   ModelConfig c = test::tinyConfig();
   auto layout = std::make_shared<const ParameterLayout>(c);

@@ -152,15 +152,5 @@ TEST(Implicit, InitialisedOffsetsStartSmall) {
   EXPECT_NE(initializeImplicit(c, 2).values, net.values);
 }
 
-TEST(Implicit, AdamMovesAgainstTheGradient) {
-  FlatAdam<double> adam(2);
-  std::vector<double> p{1.0, -1.0};
-  const std::vector<double> g{0.5, -2.0};
-  adam.step(p.data(), g.data(), 0.1);
-  // the first bias-corrected step is lr * sign(g) (up to epsilon)
-  EXPECT_NEAR(p[0], 0.9, 1e-7);
-  EXPECT_NEAR(p[1], -0.9, 1e-7);
-}
-
 }  // namespace
 }  // namespace st
