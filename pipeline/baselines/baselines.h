@@ -29,11 +29,13 @@
 #include "io/mesh.h"
 #include "model/implicit.h"
 #include "pipeline/apps/model_input.h"
+#include "pipeline/report.h"
 
 namespace st::pipeline {
 
 struct PcaOptions {
   std::string data, out;
+  Report report;  ///< the summary line
   long components = 64;
   long oversampling = 10;
   long powerIterations = 3;
@@ -128,6 +130,7 @@ struct ImplicitOptions {
   long seed = 0;
   bool quiet = false;
   std::atomic<bool>* stop = nullptr;  ///< set (SIGINT) to stop after the step in progress
+  Report report;                      ///< progress and the summary line
 };
 
 struct ImplicitModel {

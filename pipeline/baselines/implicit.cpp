@@ -10,10 +10,10 @@
 #include <nlohmann/json.hpp>
 #include <numeric>
 
-#include "model/adamw.h"
 #include "io/atomic_file.h"
 #include "io/dataset_store.h"
 #include "io/safetensors.h"
+#include "model/adamw.h"
 #include "model/errors.h"
 #include "model/init.h"
 #include "pipeline/baselines/baselines.h"
@@ -193,7 +193,7 @@ ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
   const auto t0 = std::chrono::steady_clock::now();
   ImplicitTrainResult res;
   double lastPrint = -1e9, lossSum = 0, lossCount = 0;
-  const bool tty = isatty(STDERR_FILENO) != 0;
+  const bool tty = o.report.live;
   std::unique_ptr<std::ofstream> log;
   if (!o.logJson.empty()) {
     log = std::make_unique<std::ofstream>(o.logJson, std::ios::trunc);
@@ -252,20 +252,18 @@ ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
     lossCount += 1;
     const double el = since(t0);
     if (log) *log << nlohmann::json{{"step", step + 1}, {"loss", loss}, {"elapsed_s", el}}.dump() << "\n";
-    if (!o.quiet && (el - lastPrint >= (tty ? 1.0 : 10.0) || step + 1 == o.steps)) {
+    if (!o.quiet && o.report && (el - lastPrint >= (tty ? 1.0 : 10.0) || step + 1 == o.steps)) {
       lastPrint = el;
       const double rate = double(step + 1) / std::max(el, 1e-9);
       double eta = double(o.steps - step - 1) / std::max(rate, 1e-9);
       if (o.timeLimit > 0) eta = std::min(eta, std::max(0.0, o.timeLimit - el));
       // the RMS point error over the steps since the last line, in the store's units
       const double rms = c.offsetScale * std::sqrt(3 * lossSum / std::max(lossCount, 1.0));
-      std::fprintf(stderr, "%sbaseline implicit: step %ld/%ld  loss %.5f  rms %.3f %s  %.2f steps/s  ETA %s%s",
-                   tty ? "\r" : "", step + 1, o.steps, loss, rms, c.units.c_str(), rate, clock(eta).c_str(),
-                   tty ? "" : "\n");
+      o.report.show(step + 1 == o.steps, "baseline implicit: step %ld/%ld  loss %.5f  rms %.3f %s  %.2f steps/s  ETA %s",
+                    step + 1, o.steps, loss, rms, c.units.c_str(), rate, clock(eta).c_str());
       lossSum = lossCount = 0;
     }
   }
-  if (tty && !o.quiet) std::fprintf(stderr, "\n");
   res.seconds = since(t0);
   res.model = std::move(m);
   return res;
@@ -275,12 +273,11 @@ ImplicitTrainResult runBaselineImplicit(const ImplicitOptions& o) {
   if (o.out.empty()) throw ValueError("--out is required");
   ImplicitTrainResult r = trainImplicit(o);
   if (r.interrupted) {
-    std::fprintf(stderr, "baseline implicit: interrupted after %ld steps; nothing written\n", r.steps);
+    o.report.say("baseline implicit: interrupted after %ld steps; nothing written", r.steps);
     return r;
   }
   writeImplicitModel(o.out, r.model);
-  std::fprintf(stderr,
-               "baseline implicit: %ld steps in %s%s, last loss %.5f; %ld training codes; %zu parameters -> %s\n",
+  o.report.say("baseline implicit: %ld steps in %s%s, last loss %.5f; %ld training codes; %zu parameters -> %s",
                r.steps, clock(r.seconds).c_str(), r.stopped ? " (stopped)" : "", r.finalLoss,
                long(r.model.trainingCodes.rows()), r.model.net.size(), o.out.c_str());
   return r;

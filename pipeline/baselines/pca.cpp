@@ -442,9 +442,8 @@ void runBaselinePca(const PcaOptions& o) {
   const auto t0 = std::chrono::steady_clock::now();
   const PcaResult r = trainPca(o);
   writeLinearShapeModel(o.out, r.model);
-  std::fprintf(stderr,
-               "baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) by randomized SVD "
-               "(oversampling %ld, %ld power iterations) -> %s (%.1f s)\n",
+  o.report.say("baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) by randomized SVD "
+               "(oversampling %ld, %ld power iterations) -> %s (%.1f s)",
                r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()),
                100 * r.explainedFraction, o.oversampling, o.powerIterations,
                o.out.c_str(), std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());

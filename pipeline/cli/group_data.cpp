@@ -5,6 +5,7 @@
 #include "pipeline/cli/flags.h"
 #include "pipeline/data/prepare.h"
 #include "pipeline/data/synth.h"
+#include "pipeline/report.h"
 
 namespace st::cli {
 
@@ -20,6 +21,7 @@ void addDataCommands(std::vector<Command>& c) {
                 {"--face-model", "F", "linear face model (default: the bundled ICT-FaceKit model)", false}},
                [](const auto& a) {
                  pipeline::SynthIctOptions o;
+                 o.report = pipeline::stderrReport();
                  o.out = get(a, "--out");
                  o.count = toLong(a, "--count", 2000);
                  const long s = toLong(a, "--seed", 0);
@@ -52,6 +54,7 @@ the same files for any thread count.
                 {"--face-model", "F", "linear face model (default: the bundled ICT-FaceKit model)", false}},
                [](const auto& a) {
                  pipeline::SynthDenseActorOptions o;
+                 o.report = pipeline::stderrReport();
                  o.out = get(a, "--out");
                  const long s = toLong(a, "--seed", 0);
                  if (s < 0) throw UsageError("--seed must be non-negative");
@@ -84,6 +87,7 @@ does not grow with the number of scans (docs/PERFORMANCE.md).
                 {"--seed", "S", "seed of the stored vertex order (default 0)", false}},
                [](const auto& a) {
                  pipeline::PrepareOptions o;
+                 o.report = pipeline::stderrReport();
                  o.manifest = get(a, "--manifest");
                  o.out = get(a, "--out");
                  if (a.count("--canonical")) o.canonical = get(a, "--canonical");

@@ -7,6 +7,7 @@
 #include "pipeline/baselines/baselines.h"
 #include "pipeline/cli/flags.h"
 #include "pipeline/eval/evaluate.h"
+#include "pipeline/report.h"
 
 namespace st::cli {
 
@@ -66,6 +67,8 @@ void addEvalCommands(std::vector<Command>& c) {
                 {"--chunk", "N", "tokens per tile (default 256)", false}},
                [](const auto& a) {
                  pipeline::EvaluateOptions o;
+                 o.report = pipeline::stderrReport();
+                 o.summary = pipeline::stdoutReport();
                  o.model = get(a, "--model");
                  o.manifest = get(a, "--manifest");
                  if (a.count("--split")) o.split = get(a, "--split");
@@ -237,6 +240,7 @@ times the change; `--static-threshold T` sets the threshold), with
                  false}},
                [](const auto& a) {
                  pipeline::PcaOptions o;
+                 o.report = pipeline::stderrReport();
                  o.similarity = a.count("--similarity") > 0;
                  o.mirror = a.count("--mirror") > 0;
                  o.regions = toLong(a, "--regions", o.regions);
@@ -308,6 +312,7 @@ learned models'.
                 {"--log-json", "FILE", "one JSON line per step: step, loss, elapsed_s", false, Kind::OutFile}},
                [](const auto& a) {
                  pipeline::ImplicitOptions o;
+                 o.report = pipeline::stderrReport();
                  o.data = get(a, "--data");
                  o.out = get(a, "--out");
                  o.codeSize = toLong(a, "--code-size", o.codeSize);

@@ -5,6 +5,7 @@
 
 #include "model/errors.h"
 #include "pipeline/cli/flags.h"
+#include "pipeline/report.h"
 #include "pipeline/train/train.h"
 
 namespace st::cli {
@@ -85,6 +86,7 @@ void addTrainCommands(std::vector<Command>& c) {
                  false}},
                [](const auto& a) {
                  pipeline::TrainOptions o;
+                 o.report = pipeline::stderrReport();
                  // no recipe flag at all: train chooses one from the store (and prints it)
                  static const char* recipeFlags[] = {
                      "--config", "--init", "--steps", "--batch", "--encoder-samples", "--decoder-points", "--lr",

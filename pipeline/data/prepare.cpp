@@ -39,19 +39,16 @@ struct TempDirGuard {
 };
 
 struct Progress {
+  const Report& report;
   const char* what;
   size_t total;
   std::atomic<size_t> done{0};
-  bool tty = ::isatty(2);
   std::chrono::steady_clock::time_point t0 = std::chrono::steady_clock::now();
   void tick() {
     const size_t n = ++done;
     if (n % 250 && n != total) return;
     const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    std::fprintf(stderr,
-                 tty ? "\rprepare: %s %zu / %zu scans (%.0f scans/s)" : "prepare: %s %zu / %zu scans (%.0f scans/s)\n",
-                 what, n, total, double(n) / std::max(s, 1e-9));
-    if (tty && n == total) std::fprintf(stderr, "\n");
+    report.show(n == total, "prepare: %s %zu / %zu scans (%.0f scans/s)", what, n, total, double(n) / std::max(s, 1e-9));
   }
 };
 
@@ -119,7 +116,7 @@ void runPrepare(const PrepareOptions& o) {
   std::vector<Eigen::MatrixXd> sums(tops.size());
   std::vector<long> trainCount(tops.size(), 0);
   for (size_t t = 0; t < tops.size(); ++t) sums[t] = Eigen::MatrixXd::Zero(tops[t].vertices, 3);
-  Progress p1{"checking", man.scans.size()};
+  Progress p1{o.report, "checking", man.scans.size()};
   const size_t inFlight = size_t(2 * tbb::this_task_arena::max_concurrency());
   streamScans(
       man.scans.size(), inFlight,
@@ -183,7 +180,7 @@ void runPrepare(const PrepareOptions& o) {
         throw ValueError(man.file + ": topology '" + tops[t].name + "' lies up to " + std::to_string(projection[t]) +
                          " " + man.units + " from the canonical surface of '" + tops[main].name +
                          "': are its scans aligned with the others?");
-      std::fprintf(stderr, "prepare: topology '%s' projected onto '%s' (max distance %.4g %s)\n", tops[t].name.c_str(),
+      o.report.say("prepare: topology '%s' projected onto '%s' (max distance %.4g %s)", tops[t].name.c_str(),
                    tops[main].name.c_str(), projection[t], man.units.c_str());
     }
   }
@@ -201,7 +198,7 @@ void runPrepare(const PrepareOptions& o) {
   uint64_t written = 0;
   double sumSq = 0;
   long sumN = 0;
-  Progress p2{"writing", man.scans.size()};
+  Progress p2{o.report, "writing", man.scans.size()};
   streamScans(
       man.scans.size(), inFlight,
       [&](size_t i) {
@@ -266,7 +263,7 @@ void runPrepare(const PrepareOptions& o) {
   }
   guard.keep = true;
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  std::fprintf(stderr, "prepare: %zu scans, %zu topolog%s, %.1f MB of offsets -> %s in %.1f s (offset_scale %.4g %s)\n",
+  o.report.say("prepare: %zu scans, %zu topolog%s, %.1f MB of offsets -> %s in %.1f s (offset_scale %.4g %s)",
                scans.size(), tops.size(), tops.size() == 1 ? "y" : "ies", double(written) / 1e6, o.out.c_str(), secs,
                norm.offsetScale, man.units.c_str());
 }

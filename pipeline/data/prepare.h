@@ -23,11 +23,14 @@
 #include <cstdint>
 #include <string>
 
+#include "pipeline/report.h"
+
 namespace st::pipeline {
 
 struct PrepareOptions {
   std::string manifest, out, canonical = "mean";
   uint64_t seed = 0;
+  Report report;  ///< progress and the summary line
 };
 void runPrepare(const PrepareOptions& o);
 

@@ -103,7 +103,6 @@ void runSynthIct(const SynthIctOptions& o) {
   std::vector<Draw> draws(n);
   std::vector<std::string> names(n), subjects(n);
   std::atomic<long> done{0};
-  const bool tty = ::isatty(2);
   tbb::parallel_for(long(0), total, [&](long i) {
     const bool isVal = i >= o.count;
     const long subject = isVal ? trainSubjects + (i - o.count) / o.perSubject : i / o.perSubject;
@@ -123,9 +122,8 @@ void runSynthIct(const SynthIctOptions& o) {
     io::writePly((fs::path(o.out) / "scans" / (names[size_t(i)] + ".ply")).string(), mesh);
     const long finished = ++done;
     if (finished % 500 == 0 || finished == total)
-      std::fprintf(stderr, tty ? "\rsynth ict: %ld / %ld meshes" : "synth ict: %ld / %ld meshes\n", finished, total);
+      o.report.show(finished == total, "synth ict: %ld / %ld meshes", finished, total);
   });
-  if (tty) std::fprintf(stderr, "\n");
   io::Mesh canonical;
   canonical.vertices = m.neutral;
   canonical.faces = m.faces;
@@ -148,7 +146,7 @@ void runSynthIct(const SynthIctOptions& o) {
   man["scans"] = scans;
   writeManifest(o.out, man);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  std::fprintf(stderr, "synth ict: %ld train + %ld val meshes (%ld + %ld subjects) in %s, %.1f s\n", o.count, val,
+  o.report.say("synth ict: %ld train + %ld val meshes (%ld + %ld subjects) in %s, %.1f s", o.count, val,
                trainSubjects, (val + o.perSubject - 1) / o.perSubject, o.out.c_str(), secs);
 }
 
@@ -242,7 +240,6 @@ void runSynthDenseActor(const SynthDenseActorOptions& o) {
   const int brows[4] = {index("browInnerUp_L"), index("browInnerUp_R"), index("browOuterUp_L"), index("browOuterUp_R")};
   const int squintL = index("eyeSquint_L"), squintR = index("eyeSquint_R");
   std::vector<std::vector<double>> weights(static_cast<size_t>(o.scans));
-  const bool tty = ::isatty(2);
   std::atomic<long> done{0};
   tbb::parallel_for(long(0), o.scans, [&](long s) {
     Rng rex(mix(o.seed, uint64_t(s) + 1));
@@ -262,10 +259,8 @@ void runSynthDenseActor(const SynthDenseActorOptions& o) {
     std::snprintf(name, sizeof name, "dense_%02ld.ply", s);
     io::writePly((fs::path(o.out) / "scans" / name).string(), mesh);
     const long n = ++done;
-    std::fprintf(stderr, tty ? "\rsynth dense-actor: %ld / %ld scans" : "synth dense-actor: %ld / %ld scans\n", n,
-                 o.scans);
+    o.report.show(n == o.scans, "synth dense-actor: %ld / %ld scans", n, o.scans);
   });
-  if (tty) std::fprintf(stderr, "\n");
   io::Mesh rest;
   rest.vertices = canonical;
   rest.faces = sub.faces;
@@ -289,8 +284,7 @@ void runSynthDenseActor(const SynthDenseActorOptions& o) {
   man["scans"] = scans;
   writeManifest(o.out, man);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  std::fprintf(stderr,
-               "synth dense-actor: %ld scans of %ld vertices / %ld triangles (%zu subdivision levels) in %s, %.1f s\n",
+  o.report.say("synth dense-actor: %ld scans of %ld vertices / %ld triangles (%zu subdivision levels) in %s, %.1f s",
                o.scans, long(sub.vertices), long(sub.faces.rows()), sub.levels.size(), o.out.c_str(), secs);
 }
 

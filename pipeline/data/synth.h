@@ -18,6 +18,7 @@
 #include <string>
 
 #include "io/mesh.h"
+#include "pipeline/report.h"
 
 namespace st::pipeline {
 
@@ -26,6 +27,7 @@ struct SynthIctOptions {
   long count = 2000, perSubject = 10, valCount = -1;  ///< valCount < 0: count / 10
   uint64_t seed = 0;
   double activeProbability = 0.1;
+  Report report;  ///< progress and the summary line
 };
 void runSynthIct(const SynthIctOptions& o);
 
@@ -49,6 +51,7 @@ struct SynthDenseActorOptions {
   std::string out, faceModel;
   long scans = 24, vertices = 500000;
   uint64_t seed = 0;
+  Report report;  ///< progress and the summary line
 };
 void runSynthDenseActor(const SynthDenseActorOptions& o);
 

@@ -306,7 +306,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
                     {"rms_mm", std::sqrt(sq / n)}, {"max_mm", worst}});
     if ((i + 1) % 50 == 0 || i + 1 == scans.size()) {
       const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-      std::fprintf(stderr, "evaluate: %zu/%zu scans (%.1f scans/s)\n", i + 1, scans.size(), double(i + 1) / el);
+      o.report.say("evaluate: %zu/%zu scans (%.1f scans/s)", i + 1, scans.size(), double(i + 1) / el);
     }
   }
   EvaluateResult r;
@@ -327,26 +327,26 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   r.fitSecondsPerScan = fitSeconds / double(scans.size());
   if (visibleCount > 0) r.visibleMeanMm = visibleSum / visibleCount;
   if (hiddenCount > 0) r.hiddenMeanMm = hiddenSum / hiddenCount;
-  std::printf("evaluate: %zu scans (%s), %zu vertices: mean %.4f mm, median %.4f mm, std %.4f mm, p95 %.4f mm, "
-              "max %.4f mm; %.0f encoder points\n",
+  o.summary.say("evaluate: %zu scans (%s), %zu vertices: mean %.4f mm, median %.4f mm, std %.4f mm, p95 %.4f mm, "
+              "max %.4f mm; %.0f encoder points",
               r.scans, o.split.c_str(), r.vertices, r.meanMm, r.medianMm, r.stdMm, r.p95Mm, r.maxMm, r.encoderPoints);
   if (visibleCount > 0)
-    std::printf("evaluate: masked-in (visible) vertices mean %.4f mm, the others (completed) %.4f mm\n",
+    o.summary.say("evaluate: masked-in (visible) vertices mean %.4f mm, the others (completed) %.4f mm",
                 r.visibleMeanMm, r.hiddenMeanMm);
   if (o.fitIterations > 0 || implicit)
-    std::printf("evaluate: %sfit of %ld iterations: %.2f s per scan\n", implicit ? "implicit model: code " : "",
+    o.summary.say("evaluate: %sfit of %ld iterations: %.2f s per scan", implicit ? "implicit model: code " : "",
                 o.fitIterations > 0 ? o.fitIterations : ImplicitFitOptions{}.iterations, r.fitSecondsPerScan);
   if (!o.errorMap.empty() && !o.resample.empty()) throw ValueError("--error-map needs the canonical vertices (not --resample)");
   if (!o.errorMap.empty() && o.contextRadius > 0) throw ValueError("--error-map needs every vertex (not --context-radius)");
   if (o.contextRadius > 0)
-    std::printf("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
-                "average\n", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
-  if (!o.perturb.empty()) std::printf("evaluate: canonical perturbed by %s\n", o.perturb.c_str());
+    o.summary.say("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
+                "average", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
+  if (!o.perturb.empty()) o.summary.say("evaluate: canonical perturbed by %s", o.perturb.c_str());
   if (!o.encoderSet.empty())
-    std::printf("evaluate: the baseline fitted at the %zu encoder points of %s\n", baselinePoints.size(),
+    o.summary.say("evaluate: the baseline fitted at the %zu encoder points of %s", baselinePoints.size(),
                 o.encoderSet.c_str());
   if (!o.resample.empty())
-    std::printf("evaluate: scans resampled (%s) to %.0f points each, encoded and decoded there\n", o.resample.c_str(),
+    o.summary.say("evaluate: scans resampled (%s) to %.0f points each, encoded and decoded there", o.resample.c_str(),
                 tokens / double(scans.size()));
   if (!o.errorMap.empty()) {
     std::vector<float> mean(static_cast<size_t>(V));
@@ -364,7 +364,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       char range[160];
       std::snprintf(range, sizeof range, "0 .. %.4g mm (bottom .. top of the bar)", top);
       io::writePng(png, im.width, im.height, im.rgb, {{"Title", what}, {"Comment", range}});
-      std::printf("evaluate: %s -> %s, %s (colour bar %s)\n", what.c_str(), ply.c_str(), png.c_str(), range);
+      o.summary.say("evaluate: %s -> %s, %s (colour bar %s)", what.c_str(), ply.c_str(), png.c_str(), range);
     };
     write("mean", mean, "per-vertex error averaged over " + std::to_string(scans.size()) + " scans");
     write("worst", worstScan, "per-vertex error of the worst scan, " + worstPath);
@@ -616,25 +616,25 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   const std::string how = o.poolIdentity ? std::string(pooledText) + (o.fitIterations > 0 ? ", then " + fitted : "")
                           : o.fitIterations > 0 ? "identity " + fitted
                                                 : "identity of A";
-  std::printf("evaluate: expression swap, %zu pairs (%s): %s + blend weights of B vs the generator's "
-              "(identity A, expression B): mean %.4f mm, median %.4f mm, p95 %.4f mm\n",
+  o.summary.say("evaluate: expression swap, %zu pairs (%s): %s + blend weights of B vs the generator's "
+              "(identity A, expression B): mean %.4f mm, median %.4f mm, p95 %.4f mm",
               r.pairs, o.split.c_str(), how.c_str(), r.meanMm, r.medianMm, r.p95Mm);
-  std::printf("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan\n",
+  o.summary.say("evaluate: A itself (its identity + its own blend weights) is decoded within %.4f mm of its scan",
               r.ownMeanMm);
-  std::printf("evaluate: transferred onto A's scan (A + the decoded change from A's blend weights to B's): mean %.4f "
-              "mm, median %.4f mm, p95 %.4f mm (the generator moves A by %.4f mm on average)\n",
+  o.summary.say("evaluate: transferred onto A's scan (A + the decoded change from A's blend weights to B's): mean %.4f "
+              "mm, median %.4f mm, p95 %.4f mm (the generator moves A by %.4f mm on average)",
               r.transferMeanMm, r.transferMedianMm, r.transferP95Mm, r.changeMeanMm);
-  std::printf("evaluate: the same with A's blend weights unknown (A's own decode from the encoder's expression "
-              "part): mean %.4f mm\n",
+  o.summary.say("evaluate: the same with A's blend weights unknown (A's own decode from the encoder's expression "
+              "part): mean %.4f mm",
               r.transferEncodedMeanMm);
-  if (o.fitIterations > 0) std::printf("evaluate: the identity fit took %.2f s per scan\n", r.fitSecondsPerScan);
-  std::printf("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
-              "common translation: %.4f mm)\n",
+  if (o.fitIterations > 0) o.summary.say("evaluate: the identity fit took %.2f s per scan", r.fitSecondsPerScan);
+  o.summary.say("evaluate: the %zu vertices no blendshape moves moved %.4f mm on average under the swap (their "
+              "common translation: %.4f mm)",
               r.staticVertices, r.staticMoveMm, r.staticShiftMm);
   if (r.held)
-    std::printf("evaluate: held to the model's expression support (--hold-static, threshold %.4g %s): swap mean "
+    o.summary.say("evaluate: held to the model's expression support (--hold-static, threshold %.4g %s): swap mean "
                 "%.4f mm, median %.4f mm, p95 %.4f mm; transfer onto A's scan %.4f mm; the static vertices moved "
-                "%.4f mm\n",
+                "%.4f mm",
                 threshold, m.config().units.c_str(), r.heldMeanMm, r.heldMedianMm, r.heldP95Mm,
                 r.heldTransferMeanMm, r.heldStaticMoveMm);
   if (!o.json.empty()) {

@@ -12,10 +12,14 @@
 #pragma once
 #include <string>
 
+#include "pipeline/report.h"
+
 namespace st::pipeline {
 
 struct EvaluateOptions {
   std::string model, manifest, split = "all", json;
+  Report report;   ///< progress
+  Report summary;  ///< the results, one line each (the command line prints them on stdout)
   long chunk = 256;
   long limit = 0;  ///< at most this many scans, evenly spread (0: all)
   // What the encoder sees (as for encode; applications.h's EncoderSelection)

@@ -168,7 +168,7 @@ struct StepLayout {
   dist::Share shapes() const { return {shapeBegin(mine.begin), shapeBegin(mine.end)}; }
 };
 
-struct Report {
+struct StepReport {
   long step = 0;  ///< steps completed after this one (1-based)
   bool skipped = false;
   double loss = 0, lr = 0, valMm = -1, elapsed = 0, stepsPerSecond = 0;
@@ -244,7 +244,7 @@ class Trainer {
   void mix(size_t i, size_t partner, double t, const TopologyData& d, Batch& b) const;
   /// n area-uniform points of the canonical surface (a triangle by area, a uniform barycentric point).
   std::vector<SurfacePoint> surfacePoints(const TopologyData& d, Index n, Rng& rng) const;
-  Report trainStep(Batch&& b);
+  StepReport trainStep(Batch&& b);
   /// The scan's offsets at the encoder set; `whole` (optional): all its rows, already read.
   void encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole = nullptr) const;
   double validate(const std::vector<size_t>& scans);
@@ -260,8 +260,8 @@ class Trainer {
   /// The code a scan is decoded with during validation: the encoder's, or for a
   /// disentangled model [its identity part ; decoder.expression(the scan's blend weights)].
   RowVec<float> validationCode(size_t scan, const Mat<float>& encoderOffsets);
-  void progress(const Report& r);
-  void logJson(const Report& r);
+  void progress(const StepReport& r);
+  void logJson(const StepReport& r);
 
   TrainOptions o_;
   io::DatasetStore store_;
@@ -432,13 +432,13 @@ void Trainer::setUp() {
         checkpoint = path;
         break;
       } catch (const FormatError& e) {
-        std::fprintf(stderr, "train: skipping unreadable checkpoint %s (%s)\n", path.c_str(), e.what());
+        o_.report.say("train: skipping unreadable checkpoint %s (%s)", path.c_str(), e.what());
       } catch (const IoError& e) {
-        std::fprintf(stderr, "train: skipping unreadable checkpoint %s (%s)\n", path.c_str(), e.what());
+        o_.report.say("train: skipping unreadable checkpoint %s (%s)", path.c_str(), e.what());
       }
     }
     if (!checkpoint && !o_.quiet)
-      std::fprintf(stderr, "train: no checkpoint in %s, starting at step 0\n", o_.checkpointDir.c_str());
+      o_.report.say("train: no checkpoint in %s, starting at step 0", o_.checkpointDir.c_str());
   }
   const io::StoreTopology& main = store_.topologies()[0];
   if (!checkpoint && !o_.init.empty()) {
@@ -466,7 +466,7 @@ void Trainer::setUp() {
     model_.codeDistribution.reset();
     newOptimiser();
     if (!o_.quiet)
-      std::fprintf(stderr, "train: starting from the weights of %s (%ld encoder samples)\n", o_.init.c_str(),
+      o_.report.say("train: starting from the weights of %s (%ld encoder samples)", o_.init.c_str(),
                    long(model_.samples->face.size()));
   } else if (!checkpoint) {
     ModelConfig defaults;
@@ -522,9 +522,8 @@ void Trainer::setUp() {
       config.offsetScale = rms > 0 ? rms : config.offsetScale;
       model_.linear = std::move(basis);
       if (!o_.quiet)
-        std::fprintf(stderr,
-                     "train: a linear basis of %d modes (%sprincipal modes of %zu training scans%s%s, %.2f %% of the "
-                     "variance); the network's offsets over it start at zero (its residual RMS %.4g %s) (%.1f s)\n",
+        o_.report.say("train: a linear basis of %d modes (%sprincipal modes of %zu training scans%s%s, %.2f %% of the "
+                     "variance); the network's offsets over it start at zero (its residual RMS %.4g %s) (%.1f s)",
                      config.linearCodeSize, o_.linearSimilarity ? "6 similarity directions and " : "", pca.scans,
                      o_.linearMirror ? " and their mirror images" : "", o_.linearRegions > 1 ? (" in " + std::to_string(o_.linearRegions) + " regions").c_str() : "",
                      100 * pca.explainedFraction, config.offsetScale, store_.units().c_str(), seconds(t0));
@@ -545,11 +544,11 @@ void Trainer::setUp() {
         geometry::poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
     model_.samples = io::EncoderSamples{s.face, s.barycentric};
     if (!o_.quiet)
-      std::fprintf(stderr, "train: %ld encoder samples on the canonical surface (Poisson disk, radius %.4g %s)\n",
+      o_.report.say("train: %ld encoder samples on the canonical surface (Poisson disk, radius %.4g %s)",
                    o_.encoderSamples, s.radius, store_.units().c_str());
     newOptimiser();
   } else if (!o_.quiet) {
-    std::fprintf(stderr, "train: resuming from %s at step %ld\n", checkpoint->c_str(), startStep_);
+    o_.report.say("train: resuming from %s at step %ld", checkpoint->c_str(), startStep_);
   }
   const std::string source = checkpoint ? *checkpoint : o_.init;  // where the model came from, if not fresh
   if (model_.config().disentangled() != o_.disentangle)
@@ -681,7 +680,7 @@ void Trainer::setUp() {
           topo_[size_t(t)].blendSubjects.push_back(u);
       }
     if (!o_.quiet)
-      std::fprintf(stderr, "train: mean offsets of %zu training scans for --augment-blend (%.1f s)\n", train_.size(),
+      o_.report.say("train: mean offsets of %zu training scans for --augment-blend (%.1f s)", train_.size(),
                    seconds(t0));
   }
 
@@ -731,7 +730,7 @@ void Trainer::setUp() {
     inFlight_ = size_t(std::clamp((limit - fixed) / perBatch - 1, 1.0, 3.0));
   }
   if (uvs) attachUvs(model_.canonical, *uvs, o_.uvMesh);
-  tty_ = ::isatty(2) && !o_.quiet;
+  tty_ = o_.report.live && !o_.quiet;
   if (!o_.logJson.empty() && rank_ == 0) {
     // On resume the log continues from the checkpoint's step: lines of steps
     // after it (a crash between checkpoints) and earlier summaries are dropped.
@@ -1373,8 +1372,8 @@ std::optional<io::CodeDistribution> Trainer::codeDistribution() {
   return fitCodeDistribution(codes);
 }
 
-Report Trainer::trainStep(Batch&& b) {
-  Report r;
+StepReport Trainer::trainStep(Batch&& b) {
+  StepReport r;
   r.step = b.step + 1;
   if (stopBeforeStep()) {
     r.skipped = true;  // in flight when the run was told to stop: not trained
@@ -1542,7 +1541,7 @@ Report Trainer::trainStep(Batch&& b) {
   return r;
 }
 
-void Trainer::progress(const Report& r) {
+void Trainer::progress(const StepReport& r) {
   if (r.skipped || o_.quiet) return;
   if (r.valMm >= 0) lastVal_ = r.valMm;
   const bool important = r.valMm >= 0 || r.step == o_.steps;
@@ -1555,13 +1554,10 @@ void Trainer::progress(const Report& r) {
   char line[256];
   std::snprintf(line, sizeof line, "step %ld/%ld  loss %.5f%s  lr %.2e  %.2f steps/s  ETA %s", r.step, o_.steps, r.loss,
                 val, r.lr, r.stepsPerSecond, duration(eta).c_str());
-  if (tty_)
-    std::fprintf(stderr, "\r\033[K%s%s", line, important ? "\n" : "");
-  else
-    std::fprintf(stderr, "%s\n", line);
+  o_.report.show(important, "%s", line);
 }
 
-void Trainer::logJson(const Report& r) {
+void Trainer::logJson(const StepReport& r) {
   if (r.skipped || !log_) return;
   Json j{{"step", r.step}, {"loss", r.loss}, {"lr", r.lr}, {"elapsed_s", r.elapsed}};
   if (r.valMm >= 0) {
@@ -1585,12 +1581,11 @@ TrainResult Trainer::run() {
     if (ranks_ > 1) groupsNote += " over " + std::to_string(ranks_) + " ranks";
   }
   if (!o_.quiet && o_.steps == 0)
-    std::fprintf(stderr, "train: no network steps: the model is its linear basis (%zu %s scans to validate)\n",
+    o_.report.say("train: no network steps: the model is its linear basis (%zu %s scans to validate)",
                  valAll_.size(), valIsTrain_ ? "training" : "validation");
   else if (!o_.quiet)
-    std::fprintf(stderr,
-                 "train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
-                 "points) per step, %s loss%s%s, %zu in flight%s; steps %ld..%ld\n",
+    o_.report.say("train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
+                 "points) per step, %s loss%s%s, %zu in flight%s; steps %ld..%ld",
                  train_.size(), val_.size(), valIsTrain_ ? "training (no val split)" : "validation",
                  store_.topologies().size(), o_.batch, long(model_.samples->face.size()), o_.decoderPoints,
                  o_.distanceLoss ? "mean-distance" : "mean-squared",
@@ -1598,27 +1593,27 @@ TrainResult Trainer::run() {
                  delta, inFlight_, groupsNote.c_str(),
                  startStep_ + 1, o_.steps);
   TrainResult res;
-  Report last;
+  StepReport last;
   StepGraphStats stats;
   if (startStep_ < o_.steps) {
     std::function<bool(Plan&)> next = [this](Plan& p) { return nextPlan(p); };
     std::function<Batch(const Plan&)> assembleFn = [this](const Plan& p) { return assemble(p); };
-    std::function<Report(Batch&&)> consume = [this](Batch&& b) { return trainStep(std::move(b)); };
-    std::vector<std::function<void(const Report&)>> sinks;
-    sinks.push_back([this](const Report& r) { progress(r); });
-    sinks.push_back([this](const Report& r) { logJson(r); });
+    std::function<StepReport(Batch&&)> consume = [this](Batch&& b) { return trainStep(std::move(b)); };
+    std::vector<std::function<void(const StepReport&)>> sinks;
+    sinks.push_back([this](const StepReport& r) { progress(r); });
+    sinks.push_back([this](const StepReport& r) { logJson(r); });
     if (o_.onStep)
-      sinks.push_back([this](const Report& r) {
+      sinks.push_back([this](const StepReport& r) {
         if (!r.skipped) o_.onStep({r.step, o_.steps, r.loss, r.lr, r.valMm, r.elapsed, r.stepsPerSecond});
       });
     if (!o_.checkpointDir.empty() && rank_ == 0)
-      sinks.push_back([this](const Report& r) {
+      sinks.push_back([this](const StepReport& r) {
         if (!r.skipped && r.checkpoint) writeCheckpoint(*r.checkpoint);
       });
-    sinks.push_back([&last](const Report& r) {
+    sinks.push_back([&last](const StepReport& r) {
       if (!r.skipped) last = r;
     });
-    stats = runStepGraph<Plan, Batch, Report>({inFlight_, 1}, next, assembleFn, consume, sinks);
+    stats = runStepGraph<Plan, Batch, StepReport>({inFlight_, 1}, next, assembleFn, consume, sinks);
   }
   res.steps = done_;
   res.finalLoss = lastLoss_;
@@ -1635,7 +1630,7 @@ TrainResult Trainer::run() {
     if (rank_ == 0 && !o_.checkpointDir.empty() && done_ > startStep_ && (last.step != done_ || !last.checkpoint))
       writeCheckpoint(*snapshot());
     if (!o_.quiet)
-      std::fprintf(stderr, "\ntrain: interrupted after step %ld%s\n", done_,
+      o_.report.say("train: interrupted after step %ld%s", done_,
                    o_.checkpointDir.empty() ? "" : ("; resume with --resume --checkpoint-dir " + o_.checkpointDir).c_str());
     return res;
   }
@@ -1678,7 +1673,7 @@ TrainResult Trainer::run() {
     const auto t0 = Clock::now();
     model_.codeDistribution = codeDistribution();
     if (!o_.quiet && model_.codeDistribution)
-      std::fprintf(stderr, "train: code distribution of %ld training scans for `sample` (%.1f s)\n",
+      o_.report.say("train: code distribution of %ld training scans for `sample` (%.1f s)",
                    model_.codeDistribution->count, seconds(t0));
   }
   if (o_.disentangle) {  // where the training subjects' expressions move the canonical topology
@@ -1698,7 +1693,7 @@ TrainResult Trainer::run() {
     model_.expressionSupport.assign(rows.size(), 0.0f);
     for (size_t r = 0; r < rows.size(); ++r) model_.expressionSupport[size_t(main.permutation[r])] = rows[r];
     if (!o_.quiet)
-      std::fprintf(stderr, "train: expression support of %zu subjects' scans for --hold-static (%.1f s)%s\n",
+      o_.report.say("train: expression support of %zu subjects' scans for --hold-static (%.1f s)%s",
                    groups.size(), seconds(t0), rows.empty() ? ": none, no subject has two scans" : "");
   }
   model_.recipe = Json{{"batch", o_.batch},
@@ -1733,10 +1728,9 @@ TrainResult Trainer::run() {
   const std::string svg = fs::path(o_.out).replace_extension(".curves.svg").string();
   writeTrainingCurves(svg, steps, losses, vsteps, vals, valIsTrain_ ? "error on training scans (mm)" : "validation error (mm)");
   if (!o_.quiet)
-    std::fprintf(stderr,
-                 "%strain: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; trainer waited on data %.1f %% of "
-                 "the time; peak RSS %.0f MiB; wrote %s and %s\n",
-                 tty_ ? "\n" : "", done_, duration(seconds(start_)).c_str(), lastLoss_,
+    o_.report.say("train: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; trainer waited on data %.1f %% of "
+                 "the time; peak RSS %.0f MiB; wrote %s and %s",
+                 done_, duration(seconds(start_)).c_str(), lastLoss_,
                  valIsTrain_ ? "error on training scans" : "validation error", finalVal, valAll_.size(),
                  earlyStopped_ ? " (early stop: best weights restored)" : timeUp_ ? " (time limit)" : "",
                  100 * res.dataWaitFraction, peakMiB, o_.out.c_str(), svg.c_str());
@@ -1913,7 +1907,7 @@ TrainResult runTrain(const TrainOptions& options) {
   TrainOptions o = chooseRecipe(options, why);
   if (dist::rank() > 0) o.quiet = true;
   for (const std::string& w : why)
-    if (!o.quiet) std::fprintf(stderr, "train: recipe: %s\n", w.c_str());
+    if (!o.quiet) o.report.say("train: recipe: %s", w.c_str());
   o.recipeNotes = why;
   Trainer t(o);
   return t.run();

@@ -30,6 +30,7 @@
 
 #include "model/network.h"
 #include "pipeline/apps/model_input.h"
+#include "pipeline/report.h"
 
 namespace st::pipeline {
 
@@ -125,6 +126,7 @@ struct TrainOptions {
   /// Why the recipe is what it is (chooseRecipe's lines), recorded in the model with the options.
   std::vector<std::string> recipeNotes;
   bool quiet = false;            ///< no progress lines (tests)
+  Report report;                 ///< progress, the recipe and the summary (rank 0 only under MPI)
   std::atomic<bool>* stop = nullptr;  ///< set (e.g. by SIGINT) to stop after the step in progress
   /// Called after every step from the step graph's serial reporting node (one call at a
   /// time, in step order; not from the calling thread). It must not throw.
