@@ -1,7 +1,7 @@
 # The pipeline library, one folder per stage (docs/DESIGN.md "Source layout"),
 # and the `shape-transformer` executable: a thin command line over it (cli/).
 add_library(st_pipeline
-  version.cpp report.cpp
+  version.cpp report.cpp option_names.cpp
   data/bundled.cpp data/synth.cpp data/prepare.cpp
   train/train.cpp train/distributed.cpp
   apps/applications.cpp apps/model_input.cpp apps/model_codes.cpp

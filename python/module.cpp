@@ -38,6 +38,7 @@
 #include "pipeline/apps/model_codes.h"
 #include "pipeline/apps/model_input.h"
 #include "pipeline/train/train.h"
+#include "pipeline/option_names.h"
 #include "pipeline/version.h"
 
 namespace py = pybind11;
@@ -669,6 +670,14 @@ PYBIND11_MODULE(_core, mod) {
       PyErr_SetString(formatError.ptr(), e.what());
     } catch (const ShapeError& e) {
       PyErr_SetString(shapeError.ptr(), e.what());
+    } catch (const st::ParameterError& e) {  // named as the keyword arguments are
+      const std::string text = ParameterError::render(e.text(), [](const std::string& member) {
+        std::string name = pipeline::optionName(member);
+        for (char& ch : name)
+          if (ch == '-') ch = '_';
+        return name;
+      });
+      PyErr_SetString(PyExc_ValueError, text.c_str());
     } catch (const st::ValueError& e) {
       PyErr_SetString(PyExc_ValueError, e.what());
     } catch (const st::Error& e) {

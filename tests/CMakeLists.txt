@@ -7,6 +7,7 @@ add_executable(st_tests
   model/test_adamw.cpp
   model/test_implicit.cpp
   model/test_linear_basis.cpp
+  model/test_errors.cpp
   io/test_safetensors.cpp
   io/test_ply.cpp
   io/test_obj.cpp

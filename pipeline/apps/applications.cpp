@@ -100,7 +100,7 @@ PointSet randomSubset(const PointSet& points, long count, uint64_t seed) {
 
 EncoderSelection encoderSelection(const std::string& mask, const std::string& landmarks, long markers,
                                   long markerSeed, long points, long pointsSeed, Index vertices) {
-  if (markers < 0 || points < 0) throw ValueError("--markers and --points must be non-negative");
+  if (markers < 0 || points < 0) throw ParameterError("{markers} and {points} must be non-negative");
   if (markerSeed < 0 || pointsSeed < 0) throw ValueError("seeds must be non-negative");
   EncoderSelection sel;
   if (!mask.empty()) sel.keep = readVertexMask(mask, vertices);
@@ -312,7 +312,7 @@ FitStage fitStage(const std::string& name, const Parameters<float>& params, Deco
       st.prior.push_back(prior);
       loss += prior;
     }
-    if (!std::isfinite(loss)) throw ValueError("fit: the loss became non-finite (lower --lr)");
+    if (!std::isfinite(loss)) throw ParameterError("fit: the loss became non-finite (lower {learningRate})");
     losses.push_back(loss);
     st.error.push_back(scale * distance);
     if (loss < bestLoss) {
@@ -354,12 +354,12 @@ FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initi
       throw ShapeError("fit: positions and target offsets must both be N x 3 with N >= 1");
     if (!t->allFinite()) throw ValueError("fit: the target holds NaN or Inf");
   }
-  if (o.iterations < 0) throw ValueError("fit: --iterations must be non-negative");
-  if (o.points < 0) throw ValueError("fit: --points must be non-negative");
-  if (!(o.learningRate > 0) || !(o.localLearningRate > 0)) throw ValueError("fit: --lr and --local-lr must be positive");
-  if (!(o.tolerance >= 0)) throw ValueError("fit: --tolerance must be non-negative");
+  if (o.iterations < 0) throw ParameterError("fit: {iterations} must be non-negative");
+  if (o.points < 0) throw ParameterError("fit: {points} must be non-negative");
+  if (!(o.learningRate > 0) || !(o.localLearningRate > 0)) throw ParameterError("fit: {learningRate} and {localLearningRate} must be positive");
+  if (!(o.tolerance >= 0)) throw ParameterError("fit: {tolerance} must be non-negative");
   if (!(o.localPrior >= 0) || !std::isfinite(o.localPrior))
-    throw ValueError("fit: --local-prior must be non-negative and finite");
+    throw ParameterError("fit: {localPrior} must be non-negative and finite");
   if (o.fixedTail < 0 || o.fixedTail >= C)
     throw ShapeError("fit: " + std::to_string(o.fixedTail) + " fixed code entries of " + std::to_string(C));
   if (pointRegion && perPoint) throw ValueError("fit: per-region and per-vertex codes exclude each other");
@@ -442,7 +442,7 @@ FitResult fitCodesJointly(const Parameters<float>& params, const RowVec<float>& 
 // ---------------------------------------------------------------- code arithmetic
 
 std::vector<RowVec<float>> interpolateCodes(const RowVec<float>& a, const RowVec<float>& b, long count) {
-  if (count < 2) throw ValueError("interpolate: --steps must be at least 2 (the two ends)");
+  if (count < 2) throw ParameterError("interpolate: {steps} must be at least 2 (the two ends)");
   if (a.size() != b.size()) throw ShapeError("interpolate: the two codes differ in size");
   std::vector<RowVec<float>> out;
   for (long k = 0; k < count; ++k) {
@@ -465,8 +465,8 @@ io::CodeDistribution fitCodeDistribution(const Mat<double>& codes) {
 }
 
 std::vector<RowVec<float>> sampleCodes(const io::CodeDistribution& d, long count, uint64_t seed, double scale) {
-  if (count < 1) throw ValueError("sample: --count must be at least 1");
-  if (!(scale >= 0)) throw ValueError("sample: --scale must be non-negative");
+  if (count < 1) throw ParameterError("sample: {count} must be at least 1");
+  if (!(scale >= 0)) throw ParameterError("sample: {scale} must be non-negative");
   // A square root of the covariance that tolerates rank deficiency: U sqrt(max(l, 0)).
   Eigen::SelfAdjointEigenSolver<Mat<double>> eig(d.covariance);
   if (eig.info() != Eigen::Success) throw ValueError("sample: the code covariance could not be factorised");
@@ -622,10 +622,10 @@ double defaultStaticThreshold(const io::Model& model) { return 1e-3 * model.conf
 Eigen::VectorXf holdWeights(const io::Model& model, const Mat<float>& points, const io::Faces* faces, double threshold,
                             const std::string& modelPath) {
   if (model.expressionSupport.empty())
-    throw ValueError(modelPath +
-                     ": the model has no expression support (train --disentangle writes one; for an older model "
+    throw ParameterError(modelPath +
+                     ": the model has no expression support (train {disentangle} writes one; for an older model "
                      "run expression-support)");
-  if (!(threshold > 0) || !std::isfinite(threshold)) throw ValueError("--static-threshold must be positive");
+  if (!(threshold > 0) || !std::isfinite(threshold)) throw ParameterError("{staticThreshold} must be positive");
   const Eigen::Map<const Eigen::VectorXf> s(model.expressionSupport.data(), Index(model.expressionSupport.size()));
   const std::vector<SurfacePoint> located = canonicalLocations(model, points, faces, modelPath + ": decoded point");
   Eigen::VectorXf at(points.rows());

@@ -152,12 +152,12 @@ bool isImplicitModelFile(const std::string& path) {
 }
 
 ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
-  if (o.steps < 1 || o.batch < 1 || o.points < 1) throw ValueError("--steps, --batch and --points must be at least 1");
+  if (o.steps < 1 || o.batch < 1 || o.points < 1) throw ParameterError("{steps}, {batch} and {points} must be at least 1");
   if (!(o.lr > 0) || !(o.codeLr > 0) || o.warmup < 0 || o.halfLife < 1 || !(o.codeRegularisation >= 0))
-    throw ValueError(
-        "--lr and --code-lr must be positive, --warmup >= 0, --lr-half-life >= 1, "
-        "--code-regularisation >= 0");
-  if (o.timeLimit < 0) throw ValueError("--time-limit must be non-negative");
+    throw ParameterError(
+        "{learningRate} and {codeLr} must be positive, {warmup} >= 0, {lrHalfLife} >= 1, "
+        "{codeRegularisation} >= 0");
+  if (o.timeLimit < 0) throw ParameterError("{timeLimit} must be non-negative");
   const io::DatasetStore store(o.data);
   ImplicitConfig c;
   c.codeSize = int(o.codeSize);
@@ -241,7 +241,7 @@ ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
       for (Index k = 0; k < C; ++k) codeGrad[size_t(Index(i) * C + k)] += gz[k];
     }
     if (!std::isfinite(loss) || !std::all_of(grad.begin(), grad.end(), [](float x) { return std::isfinite(x); }))
-      throw ValueError("baseline implicit: training diverged at step " + std::to_string(step + 1) + ": lower --lr");
+      throw ParameterError("baseline implicit: training diverged at step " + std::to_string(step + 1) + ": lower {learningRate}");
     const double decay = std::pow(0.5, double(std::max(0L, step - o.warmup)) / double(o.halfLife));
     const double ramp = o.warmup > 0 ? std::min(1.0, double(step + 1) / double(o.warmup)) : 1.0;
     adam.step(m.net.values.data(), grad.data(), o.lr * ramp * decay);
@@ -270,7 +270,7 @@ ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
 }
 
 ImplicitTrainResult runBaselineImplicit(const ImplicitOptions& o) {
-  if (o.out.empty()) throw ValueError("--out is required");
+  if (o.out.empty()) throw ParameterError("{out} is required");
   ImplicitTrainResult r = trainImplicit(o);
   if (r.interrupted) {
     o.report.say("baseline implicit: interrupted after %ld steps; nothing written", r.steps);

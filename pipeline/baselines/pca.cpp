@@ -281,11 +281,11 @@ Mat<float> mirrorOffsets(const MirrorSymmetry& m, const Mat<float>& offsets) {
 }
 
 PcaResult trainPca(const PcaOptions& o) {
-  if (o.components < 1) throw ValueError("--components must be at least 1");
-  if (o.oversampling < 0 || o.powerIterations < 0) throw ValueError("--oversampling and --power-iterations must be >= 0");
-  if (o.regions < 1) throw ValueError("--regions must be at least 1");
+  if (o.components < 1) throw ParameterError("{components} must be at least 1");
+  if (o.oversampling < 0 || o.powerIterations < 0) throw ParameterError("{oversampling} and {powerIterations} must be >= 0");
+  if (o.regions < 1) throw ParameterError("{regions} must be at least 1");
   if (!(o.regionSoftness >= 0) || !std::isfinite(o.regionSoftness))
-    throw ValueError("--region-softness must be non-negative");
+    throw ParameterError("{regionSoftness} must be non-negative");
   const io::DatasetStore store(o.data);
   const io::StoreTopology& top = store.topologies()[0];
   std::vector<size_t> train = o.scans;
@@ -305,7 +305,7 @@ PcaResult trainPca(const PcaOptions& o) {
   if (o.mirror) {
     const MirrorSymmetry sym = mirrorSymmetry(top.canonical);
     if (!sym.symmetric())
-      throw ValueError(o.data + ": --mirror needs a mirror-symmetric canonical; the best plane (axis " +
+      throw ParameterError(o.data + ": {mirror} needs a mirror-symmetric canonical; the best plane (axis " +
                        std::string(1, char('x' + sym.axis)) + ") maps its vertices " + std::to_string(sym.meanDistance) +
                        " " + store.units() + " from its surface on average, at most " + std::to_string(sym.maxDistance));
     std::vector<Index> rowOf(size_t(top.vertices));
@@ -323,9 +323,9 @@ PcaResult trainPca(const PcaOptions& o) {
   }
   const Index S = o.similarity ? 6 : 0;
   if (o.similarity && o.components <= S)
-    throw ValueError("--similarity needs more than 6 components (6 are the similarity directions)");
+    throw ParameterError("{similarity} needs more than 6 components (6 are the similarity directions)");
   if (o.regions > o.components - S)
-    throw ValueError("--regions " + std::to_string(o.regions) + " needs at least one component per region");
+    throw ParameterError("{regions} " + std::to_string(o.regions) + " needs at least one component per region");
   // pass 1: the mean offset; pass 2: the total variance
   Eigen::VectorXd mean = Eigen::VectorXd::Zero(d);
   stream.forEachBatch(nullptr, [&](const Mat<float>& b, size_t) {
@@ -438,7 +438,7 @@ double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel&
 }
 
 void runBaselinePca(const PcaOptions& o) {
-  if (o.out.empty()) throw ValueError("--out is required");
+  if (o.out.empty()) throw ParameterError("{out} is required");
   const auto t0 = std::chrono::steady_clock::now();
   const PcaResult r = trainPca(o);
   writeLinearShapeModel(o.out, r.model);

@@ -10,6 +10,7 @@
 #include <filesystem>
 #include <sstream>
 
+#include "pipeline/option_names.h"
 #include "pipeline/version.h"
 
 namespace st::cli {
@@ -95,6 +96,13 @@ Args parseArgs(const Command& c, int argc, char** argv, int first, bool& help) {
   for (const Flag& f : c.flags)
     if (f.required && !args.count(f.name)) throw UsageError("missing required option " + f.name + " " + f.metavar);
   return args;
+}
+
+std::string renderParameterError(const Command& c, const ParameterError& e) {
+  return ParameterError::render(e.text(), [&](const std::string& member) {
+    const auto it = c.params.find(member);
+    return it != c.params.end() ? it->second : "--" + pipeline::optionName(member);
+  });
 }
 
 namespace {

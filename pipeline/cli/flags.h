@@ -42,6 +42,9 @@ struct Command {
   std::string doc{};
   /// The CLI.md section it belongs to (empty: its own, titled by name).
   std::string section{};
+  /// Options-struct members that a flag of another name sets ({"scans", "--count"}), for
+  /// ParameterError's {name}s; a member not listed is the flag --kebab-case-of-its-name.
+  std::map<std::string, std::string> params{};
 };
 
 /// A command-line error: the same on every MPI rank, printed once.
@@ -71,6 +74,9 @@ void holdStaticOptions(const Args& a, bool& hold, double& threshold);
 /// flag, a missing value, a value given to a switch, a flag given twice, a
 /// required flag missing. Sets help when --help/-h is met (and stops there).
 Args parseArgs(const Command& c, int argc, char** argv, int first, bool& help);
+
+/// The library's ParameterError in the command's flags ("{steps} must be ..." -> "--steps must be ...").
+std::string renderParameterError(const Command& c, const ParameterError& e);
 
 /// Every output location (OutFile, OutPrefix, OutFolder) checked; IoError naming the first bad one.
 void checkOutputs(const Command& c, const Args& args);

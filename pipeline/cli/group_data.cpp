@@ -64,6 +64,7 @@ the same files for any thread count.
                  o.faceModel = get(a, "--face-model");
                  pipeline::runSynthDenseActor(o);
                }});
+  c.back().params = {{"scans", "--count"}};
   c.back().doc = R"md(The stand-in for the paper's 24 dense scans of one actor (DATA.md), labelled
 for what it is: synthetic detail on real geometry. One ICT identity and `K`
 expression draws (default 24); the coarse meshes are subdivided linearly (edge

@@ -79,6 +79,9 @@ int runMain(int argc, char** argv) {
     gSameOnEveryRank = true;
     if (pipeline::dist::rank() == 0) std::fprintf(stderr, "shape-transformer %s: error: %s\n", name.c_str(), e.what());
     return 2;
+  } catch (const st::ParameterError& e) {
+    std::fprintf(stderr, "%s: error: %s\n", who.c_str(), cli::renderParameterError(*cmd, e).c_str());
+    return 2;
   } catch (const st::Error& e) {
     std::fprintf(stderr, "%s: error: %s\n", who.c_str(), e.what());
     return 2;

@@ -79,7 +79,7 @@ void streamScans(size_t n, size_t inFlight, Produce&& produce, Consume&& consume
 
 void runPrepare(const PrepareOptions& o) {
   if (o.canonical != "mean" && o.canonical != "manifest")
-    throw ValueError("--canonical must be 'mean' or 'manifest' (got '" + o.canonical + "')");
+    throw ParameterError("{canonical} must be 'mean' or 'manifest' (got '" + o.canonical + "')");
   const io::Manifest man = io::readManifest(o.manifest, true);
   const auto t0 = std::chrono::steady_clock::now();
 

@@ -88,8 +88,8 @@ void writeManifest(const std::string& out, const nlohmann::ordered_json& man) {
 }  // namespace
 
 void runSynthIct(const SynthIctOptions& o) {
-  if (o.count < 1) throw ValueError("--count must be at least 1");
-  if (o.perSubject < 1) throw ValueError("--per-subject must be at least 1");
+  if (o.count < 1) throw ParameterError("{count} must be at least 1");
+  if (o.perSubject < 1) throw ParameterError("{perSubject} must be at least 1");
   const long val = o.valCount < 0 ? std::max(1L, o.count / 10) : o.valCount;
   const std::string modelPath = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
   const io::LinearShapeModel m = openModelAndOutput(o.faceModel, o.out);
@@ -222,8 +222,8 @@ struct Detail {
 
 
 void runSynthDenseActor(const SynthDenseActorOptions& o) {
-  if (o.scans < 1) throw ValueError("--count must be at least 1");
-  if (o.vertices < 1 || o.vertices > 50000000) throw ValueError("--vertices must be in 1..50000000");
+  if (o.scans < 1) throw ParameterError("{scans} must be at least 1");
+  if (o.vertices < 1 || o.vertices > 50000000) throw ParameterError("{vertices} must be in 1..50000000");
   const io::LinearShapeModel m = openModelAndOutput(o.faceModel, o.out);
   namespace fs = std::filesystem;
   const auto t0 = std::chrono::steady_clock::now();

@@ -44,8 +44,8 @@ Mat<float> perturbedCanonical(const io::Model& m, const std::string& spec) {
   const double x = eq == std::string::npos ? 0 : std::strtod(spec.c_str() + eq + 1, &end);
   if (eq == std::string::npos || !end || *end || !std::isfinite(x) ||
       (kind != "scale" && kind != "rotate" && kind != "noise"))
-    throw ValueError("--perturb: cannot read '" + spec + "' (scale=S, rotate=DEG or noise=A)");
-  if (kind == "scale" && !(x > 0)) throw ValueError("--perturb: the scale must be positive");
+    throw ParameterError("{perturb}: cannot read '" + spec + "' (scale=S, rotate=DEG or noise=A)");
+  if (kind == "scale" && !(x > 0)) throw ParameterError("{perturb}: the scale must be positive");
   const ModelConfig& c = m.config();
   const double* centre = c.positionCenter.data();  // plain doubles: GCC 12 warns on AVX-512 loads of 3-vectors
   Mat<float> v = m.canonical.vertices;
@@ -73,8 +73,8 @@ Mat<float> perturbedCanonical(const io::Model& m, const std::string& spec) {
 
 EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
-    throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
-  if (o.chunk < 1) throw ValueError("--chunk must be at least 1");
+    throw ParameterError("{split} must be train, val, test or all (not '" + o.split + "')");
+  if (o.chunk < 1) throw ParameterError("{chunk} must be at least 1");
   // a transformer, or a linear baseline (baseline pca): the same scans, statistics and maps
   // the implicit MLP (baseline implicit) fits a code per scan the same way, on the same vertices
   const bool linear = isLinearModelFile(o.model), implicit = !linear && isImplicitModelFile(o.model);
@@ -84,15 +84,15 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (linear) {
     lin = io::readLinearShapeModel(o.model);
     if (o.markers || o.points || o.fitIterations || o.contextSize)
-      throw ValueError(o.model + ": a linear model fits its coefficients to the (masked or landmark) vertices; "
-                       "--markers, --points, --fit and --context-size are for transformers");
+      throw ParameterError(o.model + ": a linear model fits its coefficients to the (masked or landmark) vertices; "
+                       "{markers}, {points}, {fitIterations} and {contextSize} are for transformers");
     m.canonical.vertices = lin.neutral;
     m.canonical.faces = lin.faces;
   } else if (implicit) {
     imp = readImplicitModel(o.model);
     if (o.markers || o.points || o.contextSize)
-      throw ValueError(o.model + ": the implicit model fits its code to the (masked or landmark) vertices; "
-                       "--markers, --points and --context-size are for transformers (--fit N sets its iterations)");
+      throw ParameterError(o.model + ": the implicit model fits its code to the (masked or landmark) vertices; "
+                       "{markers}, {points} and {contextSize} are for transformers ({fitIterations} N sets its iterations)");
     m.canonical = imp->canonical;
   } else {
     m = io::loadModel(o.model);
@@ -101,9 +101,9 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   const double modelMm =
       millimetresPerUnit(linear ? lin.units : implicit ? imp->net.config.units : m.config().units);
   if ((o.contextRadius > 0 || !o.perturb.empty()) && (linear || implicit))
-    throw ValueError("--context-radius and --perturb are experiments on transformers");
-  if (o.contextRadius < 0 || o.probes < 1) throw ValueError("--context-radius must be positive, --probes at least 1");
-  if (o.contextRadius > 0 && o.contextSize > 0) throw ValueError("--context-radius and --context-size exclude each other");
+    throw ParameterError("{contextRadius} and {perturb} are experiments on transformers");
+  if (o.contextRadius < 0 || o.probes < 1) throw ParameterError("{contextRadius} must be positive, {probes} at least 1");
+  if (o.contextRadius > 0 && o.contextSize > 0) throw ParameterError("{contextRadius} and {contextSize} exclude each other");
   if (!o.perturb.empty()) m.canonical.vertices = perturbedCanonical(m, o.perturb);
   // topology transfer: the new points as (canonical surface point) -> (the same point on a scan)
   std::optional<geometry::Subdivision> subdivision;
@@ -111,16 +111,16 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (!o.resample.empty()) {
     if (linear || implicit || !o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations ||
         o.contextSize || o.contextRadius > 0)
-      throw ValueError("--resample takes a transformer and every new point (no other input or decoding option)");
+      throw ParameterError("{resample} takes a transformer and every new point (no other input or decoding option)");
     if (o.resample == "subdivide") {
       subdivision = geometry::Subdivision::ofLevels(m.canonical.faces, m.canonical.vertices.rows(), 1);
     } else if (o.resample.rfind("poisson=", 0) == 0) {
       char* end = nullptr;
       const long n = std::strtol(o.resample.c_str() + 8, &end, 10);
-      if (!end || *end || n < 1) throw ValueError("--resample: poisson=N needs a positive count");
+      if (!end || *end || n < 1) throw ParameterError("{resample}: poisson=N needs a positive count");
       resampled = geometry::poissonDiskSamples(m.canonical.vertices, m.canonical.faces, Index(n), 0x7e5a);
     } else {
-      throw ValueError("--resample must be subdivide or poisson=N (not '" + o.resample + "')");
+      throw ParameterError("{resample} must be subdivide or poisson=N (not '" + o.resample + "')");
     }
   }
   auto resample = [&](const Mat<float>& vertices) {
@@ -132,7 +132,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     if (o.split == "all" || s.split == o.split) scans.push_back(&s);
   if (scans.empty()) throw ValueError(o.manifest + ": no scans in split '" + o.split + "'");
   if (o.limit < 0 || o.fitIterations < 0 || o.contextSize < 0 || o.markers < 0 || o.points < 0)
-    throw ValueError("--limit, --fit, --context-size, --markers and --points must be non-negative");
+    throw ParameterError("{limit}, {fitIterations}, {contextSize}, {markers} and {points} must be non-negative");
   if (o.markerSeed < 0 || o.pointsSeed < 0) throw ValueError("seeds must be non-negative");
   if (o.limit > 0 && size_t(o.limit) < scans.size()) {
     std::vector<const io::ManifestScan*> some;
@@ -165,10 +165,10 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   std::vector<SurfacePoint> baselinePoints;
   if (!o.encoderSet.empty()) {
     if (!linear && !implicit)
-      throw ValueError("--encoder-set is for the baselines (a transformer always sees its own encoder set)");
+      throw ParameterError("{encoderSet} is for the baselines (a transformer always sees its own encoder set)");
     if (!o.landmarks.empty() || o.markers || o.points || !o.resample.empty())
-      throw ValueError("--encoder-set replaces the vertices the baseline sees; it takes --mask only (not --landmarks, "
-                       "--markers, --points or --resample)");
+      throw ParameterError("{encoderSet} replaces the vertices the baseline sees; it takes {mask} only (not {landmarks}, "
+                       "{markers}, {points} or {resample})");
     const io::Model set = io::loadModel(o.encoderSet);
     if (set.canonical.vertices.rows() != V || set.canonical.faces.rows() != m.canonical.faces.rows() ||
         set.canonical.faces != m.canonical.faces)
@@ -336,8 +336,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (o.fitIterations > 0 || implicit)
     o.summary.say("evaluate: %sfit of %ld iterations: %.2f s per scan", implicit ? "implicit model: code " : "",
                 o.fitIterations > 0 ? o.fitIterations : ImplicitFitOptions{}.iterations, r.fitSecondsPerScan);
-  if (!o.errorMap.empty() && !o.resample.empty()) throw ValueError("--error-map needs the canonical vertices (not --resample)");
-  if (!o.errorMap.empty() && o.contextRadius > 0) throw ValueError("--error-map needs every vertex (not --context-radius)");
+  if (!o.errorMap.empty() && !o.resample.empty()) throw ParameterError("{errorMap} needs the canonical vertices (not {resample})");
+  if (!o.errorMap.empty() && o.contextRadius > 0) throw ParameterError("{errorMap} needs every vertex (not {contextRadius})");
   if (o.contextRadius > 0)
     o.summary.say("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
                 "average", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
@@ -400,14 +400,14 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
 
 SwapResult runExpressionSwap(const EvaluateOptions& o) {
   if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
-    throw ValueError("--split must be train, val, test or all (not '" + o.split + "')");
+    throw ParameterError("{split} must be train, val, test or all (not '" + o.split + "')");
   if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.contextSize || !o.encoderSet.empty())
-    throw ValueError("--swap-expressions takes the whole encoder set (no --mask, --landmarks, --markers, --points, "
-                     "--context-size or --encoder-set)");
-  if (o.fitIterations < 0 || o.limit < 0) throw ValueError("--fit and --limit must be non-negative");
+    throw ParameterError("{swapExpressions} takes the whole encoder set (no {mask}, {landmarks}, {markers}, {points}, "
+                     "{contextSize} or {encoderSet})");
+  if (o.fitIterations < 0 || o.limit < 0) throw ParameterError("{fitIterations} and {limit} must be non-negative");
   const io::Model m = io::loadModel(o.model);
   if (!m.config().disentangled())
-    throw ValueError(o.model + ": --swap-expressions needs a disentangled model (train --disentangle)");
+    throw ParameterError(o.model + ": {swapExpressions} needs a disentangled model (train {disentangle})");
   const io::Manifest man = io::readManifest(o.manifest);
   const std::string facePath = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
   const io::LinearShapeModel face = io::readLinearShapeModel(facePath);
@@ -422,7 +422,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     for (size_t i = 0; i < size_t(o.limit); ++i) some.push_back(scans[i * scans.size() / size_t(o.limit)]);
     scans = some;
   }
-  if (scans.size() < 2) throw ValueError(o.manifest + ": --swap-expressions needs at least two scans in the split");
+  if (scans.size() < 2) throw ParameterError(o.manifest + ": {swapExpressions} needs at least two scans in the split");
   for (const io::ManifestScan* s : scans)
     if (s->identityCoefficients.empty())
       throw ValueError(o.manifest + ": " + s->path + " has no identity_coefficients (synth ict writes them)");
@@ -464,7 +464,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
   // --hold-static's weights at the canonical vertices, when the model has an expression support
   const double threshold = o.staticThreshold > 0 ? o.staticThreshold : defaultStaticThreshold(m);
   if (o.staticThreshold > 0 && m.expressionSupport.empty())
-    throw ValueError(o.model + ": --static-threshold: the model has no expression support (expression-support adds one)");
+    throw ParameterError(o.model + ": {staticThreshold}: the model has no expression support (expression-support adds one)");
   const Eigen::VectorXf holdW = m.expressionSupport.empty()
                                     ? Eigen::VectorXf()
                                     : holdWeights(m, m.canonical.vertices, &m.canonical.faces, threshold, o.model);
@@ -522,7 +522,7 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
         for (const io::ManifestScan& s : man.scans) {
           if ((o.split != "all" && s.split != o.split) || &s == &a || subjectOf(s) != subjectOf(a)) continue;
           if (s.blendweights.empty())
-            throw ValueError(o.manifest + ": " + s.path + " has no blend weights (--fit-subject fits at them)");
+            throw ParameterError(o.manifest + ": " + s.path + " has no blend weights ({fitSubject} fits at them)");
           targets.push_back(readScan(s).vertices - m.canonical.vertices);
           tails.push_back(disentangledCode(m.params, id0, modelBlend(s)).tail(fo.fixedTail));
         }

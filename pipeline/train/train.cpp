@@ -322,57 +322,57 @@ class Trainer {
 
 void Trainer::checkOptions() const {
   auto atLeast = [](long v, long lo, const char* name) {
-    if (v < lo) throw ValueError(std::string(name) + " must be at least " + std::to_string(lo));
+    if (v < lo) throw ParameterError(std::string(name) + " must be at least " + std::to_string(lo));
   };
-  atLeast(o_.steps, o_.linear > 0 ? 0 : 1, "--steps");  // 0 steps: the linear basis alone
-  atLeast(o_.batch, 1, "--batch");
-  atLeast(o_.encoderSamples, 1, "--encoder-samples");
-  atLeast(o_.decoderPoints, 1, "--decoder-points");
-  atLeast(o_.warmup, 0, "--warmup");
-  atLeast(o_.valEvery, 1, "--val-every");
-  atLeast(o_.valScans, 0, "--val-scans");
-  atLeast(o_.checkpointEvery, 1, "--checkpoint-every");
-  atLeast(o_.keep, 1, "--keep");
-  atLeast(o_.patience, 0, "--patience");
-  atLeast(o_.chunk, 1, "--chunk");
-  if (!(o_.learningRate > 0) || !std::isfinite(o_.learningRate)) throw ValueError("--lr must be positive");
-  if (!(o_.lrHalfLife > 0)) throw ValueError("--lr-half-life must be positive");
-  if (!(o_.weightDecay >= 0)) throw ValueError("--weight-decay must be non-negative");
-  if (!(o_.codeLr > 0) || !std::isfinite(o_.codeLr)) throw ValueError("--code-lr must be positive");
-  if (!(o_.augmentBlend >= 0 && o_.augmentBlend <= 1)) throw ValueError("--augment-blend must be in [0, 1]");
-  if (o_.augmentBlend > 0 && o_.codeTable) throw ValueError("--augment-blend does not combine with --code-table yet");
+  atLeast(o_.steps, o_.linear > 0 ? 0 : 1, "{steps}");  // 0 steps: the linear basis alone
+  atLeast(o_.batch, 1, "{batch}");
+  atLeast(o_.encoderSamples, 1, "{encoderSamples}");
+  atLeast(o_.decoderPoints, 1, "{decoderPoints}");
+  atLeast(o_.warmup, 0, "{warmup}");
+  atLeast(o_.valEvery, 1, "{valEvery}");
+  atLeast(o_.valScans, 0, "{valScans}");
+  atLeast(o_.checkpointEvery, 1, "{checkpointEvery}");
+  atLeast(o_.keep, 1, "{keep}");
+  atLeast(o_.patience, 0, "{patience}");
+  atLeast(o_.chunk, 1, "{chunk}");
+  if (!(o_.learningRate > 0) || !std::isfinite(o_.learningRate)) throw ParameterError("{learningRate} must be positive");
+  if (!(o_.lrHalfLife > 0)) throw ParameterError("{lrHalfLife} must be positive");
+  if (!(o_.weightDecay >= 0)) throw ParameterError("{weightDecay} must be non-negative");
+  if (!(o_.codeLr > 0) || !std::isfinite(o_.codeLr)) throw ParameterError("{codeLr} must be positive");
+  if (!(o_.augmentBlend >= 0 && o_.augmentBlend <= 1)) throw ParameterError("{augmentBlend} must be in [0, 1]");
+  if (o_.augmentBlend > 0 && o_.codeTable) throw ParameterError("{augmentBlend} does not combine with {codeTable} yet");
   if (!(o_.expressionDelta >= 0) || !std::isfinite(o_.expressionDelta))
-    throw ValueError("--expression-delta must be non-negative");
-  if (o_.expressionDelta > 0 && !o_.disentangle) throw ValueError("--expression-delta needs --disentangle");
+    throw ParameterError("{expressionDelta} must be non-negative");
+  if (o_.expressionDelta > 0 && !o_.disentangle) throw ParameterError("{expressionDelta} needs {disentangle}");
   if (o_.expressionDelta > 0 && o_.distanceLoss)
-    throw ValueError("--expression-delta needs --loss squared (it is a squared difference of changes)");
-  if (!(o_.timeLimit >= 0)) throw ValueError("--time-limit must be non-negative");
-  if (!(o_.memoryLimitMiB >= 0)) throw ValueError("--memory-limit must be non-negative");
-  if (o_.resume && o_.checkpointDir.empty()) throw ValueError("--resume needs --checkpoint-dir");
-  if (o_.linear < 0) throw ValueError("--linear must be non-negative");
-  if (o_.linearSimilarity && o_.linear == 0) throw ValueError("--linear-similarity needs --linear");
-  if (o_.linearRegions < 1) throw ValueError("--linear-regions must be at least 1");
-  if (o_.linearRegions > 1 && o_.linear == 0) throw ValueError("--linear-regions needs --linear");
-  if (o_.linearMirror && o_.linear == 0) throw ValueError("--linear-mirror needs --linear");
+    throw ParameterError("{expressionDelta} needs {loss} squared (it is a squared difference of changes)");
+  if (!(o_.timeLimit >= 0)) throw ParameterError("{timeLimit} must be non-negative");
+  if (!(o_.memoryLimitMiB >= 0)) throw ParameterError("{memoryLimitMiB} must be non-negative");
+  if (o_.resume && o_.checkpointDir.empty()) throw ParameterError("{resume} needs {checkpointDir}");
+  if (o_.linear < 0) throw ParameterError("{linear} must be non-negative");
+  if (o_.linearSimilarity && o_.linear == 0) throw ParameterError("{linearSimilarity} needs {linear}");
+  if (o_.linearRegions < 1) throw ParameterError("{linearRegions} must be at least 1");
+  if (o_.linearRegions > 1 && o_.linear == 0) throw ParameterError("{linearRegions} needs {linear}");
+  if (o_.linearMirror && o_.linear == 0) throw ParameterError("{linearMirror} needs {linear}");
   if (o_.linearRegionSeed >= 0 && o_.linearRegions < 2)
-    throw ValueError("--linear-region-seed needs --linear-regions of at least 2");
+    throw ParameterError("{linearRegionSeed} needs {linearRegions} of at least 2");
   if (!(o_.linearSoftness >= 0) || !std::isfinite(o_.linearSoftness))
-    throw ValueError("--linear-softness must be non-negative");
-  if (o_.linear > 0 && o_.disentangle) throw ValueError("--linear does not combine with --disentangle yet");
-  if (o_.linear > 0 && o_.codeTable) throw ValueError("--linear does not combine with --code-table yet");
+    throw ParameterError("{linearSoftness} must be non-negative");
+  if (o_.linear > 0 && o_.disentangle) throw ParameterError("{linear} does not combine with {disentangle} yet");
+  if (o_.linear > 0 && o_.codeTable) throw ParameterError("{linear} does not combine with {codeTable} yet");
   if (o_.disentangle && o_.batch < long(kScansPerSubject))
-    throw ValueError("--disentangle needs --batch of at least 2 (two scans of a subject per group)");
-  if (o_.out.empty()) throw ValueError("--out is required");
-  if (o_.gradientGroups < 0) throw ValueError("--gradient-groups must be non-negative");
+    throw ParameterError("{disentangle} needs {batch} of at least 2 (two scans of a subject per group)");
+  if (o_.out.empty()) throw ParameterError("{out} is required");
+  if (o_.gradientGroups < 0) throw ParameterError("{gradientGroups} must be non-negative");
   if (ranks_ > 1) {
     const size_t units = stepUnits();
     if (units < size_t(ranks_))
-      throw ValueError("--batch " + std::to_string(o_.batch) + " gives a step " + std::to_string(units) +
+      throw ParameterError("{batch} " + std::to_string(o_.batch) + " gives a step " + std::to_string(units) +
                        (o_.disentangle ? " subjects" : " scans") + " for " + std::to_string(ranks_) +
-                       " ranks: raise --batch or start fewer ranks");
+                       " ranks: raise {batch} or start fewer ranks");
     if (gradientGroups() < size_t(ranks_))
-      throw ValueError(std::to_string(ranks_) + " ranks but " + std::to_string(gradientGroups()) +
-                       " gradient groups per step: give --gradient-groups " + std::to_string(ranks_) +
+      throw ParameterError(std::to_string(ranks_) + " ranks but " + std::to_string(gradientGroups()) +
+                       " gradient groups per step: give {gradientGroups} " + std::to_string(ranks_) +
                        " or more (any rank count up to it gives the same weights)");
   }
 }
@@ -400,7 +400,7 @@ void Trainer::setUp() {
     for (size_t s : train_) {
       const io::StoreScan& sc = store_.scans()[s];
       if (sc.subject.empty())
-        throw ValueError(o_.data + ": --disentangle needs a subject for every training scan; " + sc.path + " has none");
+        throw ParameterError(o_.data + ": {disentangle} needs a subject for every training scan; " + sc.path + " has none");
       const auto [it, fresh] = subjectIndex.emplace(sc.subject, subjects_.size());
       if (fresh) subjects_.emplace_back();
       subjects_[it->second].push_back(s);
@@ -409,7 +409,7 @@ void Trainer::setUp() {
     std::set<std::string> names;
     for (const io::StoreScan& sc : store_.scans())
       for (const auto& [name, value] : sc.blendweights) names.insert(name);
-    if (names.empty()) throw ValueError(o_.data + ": --disentangle needs blend weights, and no scan has any");
+    if (names.empty()) throw ParameterError(o_.data + ": {disentangle} needs blend weights, and no scan has any");
     expressionNames.assign(names.begin(), names.end());
   }
   if (valAll_.empty()) {  // no val split: report the error on (some) training scans
@@ -443,7 +443,7 @@ void Trainer::setUp() {
   const io::StoreTopology& main = store_.topologies()[0];
   if (!checkpoint && !o_.init.empty()) {
     // Fine-tuning: the model's weights, config, normalisation and canonical surface; a fresh optimizer.
-    if (!o_.config.empty()) throw ValueError("--config and --init exclude each other (the model fixes the architecture)");
+    if (!o_.config.empty()) throw ParameterError("{config} and {init} exclude each other (the model fixes the architecture)");
     model_ = io::loadModel(o_.init);
     if (model_.canonical.vertices.rows() != main.canonical.vertices.rows() ||
         model_.canonical.faces.rows() != main.canonical.faces.rows())
@@ -494,16 +494,16 @@ void Trainer::setUp() {
         throw ValueError(where + ": " + e.what());
       }
     } else if (config.identityCodeSize || config.expressionInputs) {
-      throw ValueError(o_.config + ": identity_code_size / expression_inputs are for train --disentangle");
+      throw ParameterError(o_.config + ": identity_code_size / expression_inputs are for train {disentangle}");
     }
     if (config.linearCodeSize > 0 && o_.linear == 0)
-      throw ValueError(o_.config + ": linear_code_size is set by train --linear (the basis is fitted to the store)");
+      throw ParameterError(o_.config + ": linear_code_size is set by train {linear} (the basis is fitted to the store)");
     if (o_.linear > 0) {  // the basis of the training scans, before the network: its residual sets offset_scale
       if (o_.linear > config.codeSize)
-        throw ValueError("--linear " + std::to_string(o_.linear) + " is above the code size " +
+        throw ParameterError("{linear} " + std::to_string(o_.linear) + " is above the code size " +
                          std::to_string(config.codeSize));
       if (store_.topologies().size() > 1)
-        throw ValueError(o_.data + ": --linear needs a store of one topology (the basis lives on its vertices)");
+        throw ParameterError(o_.data + ": {linear} needs a store of one topology (the basis lives on its vertices)");
       const auto t0 = Clock::now();
       PcaOptions po;
       po.data = o_.data;
@@ -552,8 +552,8 @@ void Trainer::setUp() {
   }
   const std::string source = checkpoint ? *checkpoint : o_.init;  // where the model came from, if not fresh
   if (model_.config().disentangled() != o_.disentangle)
-    throw ValueError(source + ": the model is " + (o_.disentangle ? "not " : "") + "disentangled; train it " +
-                     (o_.disentangle ? "without" : "with") + " --disentangle");
+    throw ParameterError(source + ": the model is " + (o_.disentangle ? "not " : "") + "disentangled; train it " +
+                     (o_.disentangle ? "without" : "with") + " {disentangle}");
   if (o_.disentangle && model_.expressionNames != expressionNames)
     throw ValueError(o_.data + ": the store's blend-weight names differ from those of " + source);
   if (!o_.config.empty() && checkpoint) {
@@ -563,12 +563,12 @@ void Trainer::setUp() {
   }
   if (model_.config().linearCodeSize > 0 && !linRows_) {  // an --init model's or a checkpoint's basis
     if (o_.disentangle || o_.codeTable)
-      throw ValueError(source + ": a model with a linear basis does not train with --disentangle or --code-table yet");
+      throw ParameterError(source + ": a model with a linear basis does not train with {disentangle} or {codeTable} yet");
     if (store_.topologies().size() > 1)
       throw ValueError(o_.data + ": a model with a linear basis needs a store of one topology");
     setUpLinear(*model_.linear);
   } else if (o_.linear > 0 && model_.config().linearCodeSize == 0) {
-    throw ValueError(source + ": the model has no linear basis; --linear starts a new model (without --init)");
+    throw ParameterError(source + ": the model has no linear basis; {linear} starts a new model (without {init})");
   }
   grad_ = Parameters<float>(model_.params.layout);
   chunk_.chunk = o_.chunk;
@@ -724,9 +724,9 @@ void Trainer::setUp() {
     chunk_.memoryBudget = std::min(chunk_.memoryBudget, size_t(0.15 * limit));
     fixed += double(chunk_.memoryBudget);
     if (limit < fixed + 2 * perBatch)
-      throw ValueError("--memory-limit " + std::to_string(long(o_.memoryLimitMiB)) + " MiB is below what training " +
+      throw ParameterError("{memoryLimitMiB} " + std::to_string(long(o_.memoryLimitMiB)) + " MiB is below what training " +
                        "needs (about " + std::to_string(long((fixed + 2 * perBatch) / 1048576) + 1) +
-                       " MiB: the engine, the canonical surface and two batches); lower --batch or the point counts");
+                       " MiB: the engine, the canonical surface and two batches); lower {batch} or the point counts");
     inFlight_ = size_t(std::clamp((limit - fixed) / perBatch - 1, 1.0, 3.0));
   }
   if (uvs) attachUvs(model_.canonical, *uvs, o_.uvMesh);
@@ -774,8 +774,8 @@ void Trainer::checkRanksAgree() const {
   const std::vector<uint64_t> all = dist::allgather(h);
   for (size_t r = 1; r < all.size(); ++r)
     if (all[r] != all[0])
-      throw ValueError("rank " + std::to_string(r) + " set up another run than rank 0 (store, checkpoint step, " +
-                       "weights or linear basis differ): every rank must see the same --data and --checkpoint-dir");
+      throw ParameterError("rank " + std::to_string(r) + " set up another run than rank 0 (store, checkpoint step, " +
+                       "weights or linear basis differ): every rank must see the same {data} and {checkpointDir}");
 }
 
 StepLayout Trainer::layout(const std::vector<size_t>& subjectGroups, size_t shapes) const {
@@ -884,24 +884,24 @@ void Trainer::loadCheckpoint(const std::string& path) {
   // Options that change the trajectory must match (a mismatch is a user error, not a corrupt file).
   auto same = [&](const char* key, const Json& now, const char* option) {
     if (j.at(key) != now)
-      throw ValueError(path + ": " + option + " " + now.dump() + " differs from the checkpoint's " + j.at(key).dump() +
-                       " (resume with the same options, or start a new --checkpoint-dir)");
+      throw ParameterError(path + ": " + option + " " + now.dump() + " differs from the checkpoint's " + j.at(key).dump() +
+                       " (resume with the same options, or start a new {checkpointDir})");
   };
-  same("seed", o_.seed, "--seed");
-  same("batch", o_.batch, "--batch");
-  same("encoder_samples", o_.encoderSamples, "--encoder-samples");
-  same("decoder_points", o_.decoderPoints, "--decoder-points");
-  same("lr", o_.learningRate, "--lr");
-  same("warmup", o_.warmup, "--warmup");
-  same("lr_half_life", o_.lrHalfLife, "--lr-half-life");
-  same("weight_decay", o_.weightDecay, "--weight-decay");
+  same("seed", o_.seed, "{seed}");
+  same("batch", o_.batch, "{batch}");
+  same("encoder_samples", o_.encoderSamples, "{encoderSamples}");
+  same("decoder_points", o_.decoderPoints, "{decoderPoints}");
+  same("lr", o_.learningRate, "{learningRate}");
+  same("warmup", o_.warmup, "{warmup}");
+  same("lr_half_life", o_.lrHalfLife, "{lrHalfLife}");
+  same("weight_decay", o_.weightDecay, "{weightDecay}");
   if (j.value("vary_sampling", false) != o_.varySampling)  // absent in checkpoints from before the option: off
-    throw ValueError(path + ": the checkpoint was trained " + (o_.varySampling ? "without" : "with") +
-                     " --vary-sampling (resume with the same options, or start a new --checkpoint-dir)");
+    throw ParameterError(path + ": the checkpoint was trained " + (o_.varySampling ? "without" : "with") +
+                     " {varySampling} (resume with the same options, or start a new {checkpointDir})");
   const std::string loss = o_.distanceLoss ? "distance" : "squared";
   if (j.value("loss", std::string("squared")) != loss)  // absent in checkpoints from before the option: squared
-    throw ValueError(path + ": the checkpoint was trained with --loss " + j.value("loss", std::string("squared")) +
-                     ", not " + loss + " (resume with the same options, or start a new --checkpoint-dir)");
+    throw ParameterError(path + ": the checkpoint was trained with {loss} " + j.value("loss", std::string("squared")) +
+                     ", not " + loss + " (resume with the same options, or start a new {checkpointDir})");
   if (j.at("store") != storeFingerprint_)
     throw ValueError(path + ": the checkpoint was trained on a different store than " + o_.data);
   const size_t P = m.params.values.size();
@@ -923,18 +923,18 @@ void Trainer::loadCheckpoint(const std::string& path) {
     for (size_t i = 0; i + 2 < v.size(); i += 3) history_.push_back({v[i], v[i + 1], v[i + 2]});
   }
   if (j.value("augment_blend", 0.0) != o_.augmentBlend)  // absent in checkpoints from before the option: off
-    throw ValueError(path + ": --augment-blend " + Json(o_.augmentBlend).dump() + " differs from the checkpoint's " +
+    throw ParameterError(path + ": {augmentBlend} " + Json(o_.augmentBlend).dump() + " differs from the checkpoint's " +
                      Json(j.value("augment_blend", 0.0)).dump() +
-                     " (resume with the same options, or start a new --checkpoint-dir)");
+                     " (resume with the same options, or start a new {checkpointDir})");
   if (j.value("expression_delta", 0.0) != o_.expressionDelta)  // absent in checkpoints from before the option: off
-    throw ValueError(path + ": --expression-delta " + Json(o_.expressionDelta).dump() + " differs from the checkpoint's " +
+    throw ParameterError(path + ": {expressionDelta} " + Json(o_.expressionDelta).dump() + " differs from the checkpoint's " +
                      Json(j.value("expression_delta", 0.0)).dump() +
-                     " (resume with the same options, or start a new --checkpoint-dir)");
+                     " (resume with the same options, or start a new {checkpointDir})");
   if (j.value("code_table", false) != o_.codeTable)  // absent in checkpoints from before the option: off
-    throw ValueError(path + ": the checkpoint was trained " + (o_.codeTable ? "without" : "with") +
-                     " --code-table (resume with the same options, or start a new --checkpoint-dir)");
+    throw ParameterError(path + ": the checkpoint was trained " + (o_.codeTable ? "without" : "with") +
+                     " {codeTable} (resume with the same options, or start a new {checkpointDir})");
   if (o_.codeTable) {
-    same("code_lr", o_.codeLr, "--code-lr");
+    same("code_lr", o_.codeLr, "{codeLr}");
     const Index rows = Index(o_.disentangle ? subjects_.size() : train_.size());
     const Index cols = o_.disentangle ? Index(m.config().identityCodeSize) : Index(m.config().codeSize);
     const io::StTensor* t = f.find("training.code_table");
@@ -1492,7 +1492,7 @@ StepReport Trainer::trainStep(Batch&& b) {
     });
   }
   if (!std::isfinite(loss) || !finite)
-    throw ValueError("training diverged at step " + std::to_string(r.step) + " (non-finite loss or gradient): lower --lr");
+    throw ParameterError("training diverged at step " + std::to_string(r.step) + " (non-finite loss or gradient): lower {learningRate}");
   r.lr = learningRate(b.step);
   if (o_.codeTable) {  // the visited rows' gradients in unit order (a scan may recur across an epoch boundary)
     Mat<float> tableGrad = Mat<float>::Zero(table_.rows(), tc);
@@ -1501,8 +1501,8 @@ StepReport Trainer::trainStep(Batch&& b) {
       tableGrad.row(row) += unitTableGrad.row(Index(u)) + (2 * kTablePrior * w) * table_.row(row);
     }
     if (!tableGrad.allFinite())
-      throw ValueError("training diverged at step " + std::to_string(r.step) +
-                       " (non-finite code-table gradient): lower --code-lr");
+      throw ParameterError("training diverged at step " + std::to_string(r.step) +
+                       " (non-finite code-table gradient): lower {codeLr}");
     tableAdam_.step(table_.data(), tableGrad.data(), r.lr * o_.codeLr / o_.learningRate);
   }
   if (ranks_ > 1) {  // a sharded AdamW: this rank's slice, then every rank's weights

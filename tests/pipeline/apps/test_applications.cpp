@@ -313,7 +313,7 @@ TEST_F(Applications, ALocalPriorKeepsPerVertexCodesNearTheGlobalFitAtSomeCostInF
   FitOptions bad;
   bad.localPrior = -1;
   expectThrowContaining<ValueError>([&] { fitCodes(model().params, z, canonical(), offsets, bad, nullptr, true); },
-                                    "--local-prior must be non-negative");
+                                    "localPrior must be non-negative");
 }
 
 TEST_F(Applications, FitStopsOnToleranceAndTimeAndStartsFromZero) {

@@ -519,10 +519,10 @@ TEST_F(Baselines, EvaluateFitsBaselinesAtATransformersEncoderSamples) {
   o.mask.clear();
   // what it refuses: a transformer as the model, vertex selections, another topology
   o.model = tPath;
-  st::test::expectThrowContaining<ValueError>([&] { runEvaluate(o); }, "--encoder-set is for the baselines");
+  st::test::expectThrowContaining<ValueError>([&] { runEvaluate(o); }, "encoderSet is for the baselines");
   o.model = pcaPath;
   o.landmarks = dir_->file("set-mask.txt");
-  st::test::expectThrowContaining<ValueError>([&] { runEvaluate(o); }, "it takes --mask only");
+  st::test::expectThrowContaining<ValueError>([&] { runEvaluate(o); }, "it takes mask only");
   o.landmarks.clear();
   io::Model other = t;
   other.canonical.faces.row(0) = other.canonical.faces.row(1);

@@ -824,6 +824,9 @@ expect_error "give --reference-faces" "$tmp/es2" -- "$st" evaluate-surface --mes
 expect_error "--format must be ply or obj" "$tmp/batch3" -- "$st" decode-batch --model "$tm" \
   --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch3" --format stl
 
+# the library names its parameters as members; the command line as its flags, renamed ones included
+expect_error "--count must be at least 1" "$tmp/da0" -- "$st" synth dense-actor --out "$tmp/da0" --count 0
+expect_error "--lr must be positive" "$tmp/lr0" -- "${train[@]}" --out "$tmp/lr0.safetensors" --lr 0
 # docs/CLI.md is the flag table's Markdown
 if "$st" help --markdown | diff -q - "$root/docs/CLI.md" >/dev/null; then ok; else
   bad "docs/CLI.md differs from 'shape-transformer help --markdown' (regenerate it: build/shape-transformer help --markdown > docs/CLI.md)"

@@ -278,10 +278,10 @@ TEST_F(Train, LinearBasisStartsAtItsPcaAndTrainsTheResidualExactly) {
   // refusals
   TrainOptions bad = options("bad.safetensors", 1);
   bad.linear = 9;
-  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "--linear 9 is above the code size 8");
+  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "linear 9 is above the code size 8");
   bad.linear = 4;
   bad.disentangle = true;
-  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "--linear does not combine with --disentangle");
+  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "linear does not combine with disentangle");
   TrainOptions init = options("init.safetensors", 1);
   init.config.clear();
   init.init = local.file("plain.safetensors");
@@ -525,7 +525,7 @@ TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
   mixed.batch = 4;
   mixed.checkpointDir = local.file("ck");
   mixed.resume = true;
-  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "the model is disentangled; train it with --disentangle");
+  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "the model is disentangled; train it with disentangle");
 }
 
 TEST_F(Train, DisentangledConfigSetsTheIdentitySplit) {
@@ -720,7 +720,7 @@ TEST_F(Train, VarySamplingChangesTheBatchesResumesExactlyAndIgnoresThreads) {
   other.resume = true;
   other.varySampling = false;
   other.out = local.file("varyother.safetensors");
-  expectThrowContaining<ValueError>([&] { runTrain(other); }, "--vary-sampling");
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "varySampling");
 }
 
 TEST_F(Train, EarlyStoppingAfterPatienceValidations) {
@@ -783,12 +783,12 @@ TEST_F(Train, CodeTableResumesExactlyIgnoresThreadsAndLearns) {
     otherLr.checkpointDir = local.file(tag + "ck");
     otherLr.resume = true;
     otherLr.codeLr = 1e-3;
-    expectThrowContaining<ValueError>([&] { runTrain(otherLr); }, "--code-lr 0.001 differs from the checkpoint's 0.01");
+    expectThrowContaining<ValueError>([&] { runTrain(otherLr); }, "codeLr 0.001 differs from the checkpoint's 0.01");
     TrainOptions off = table("x.safetensors", 14);
     off.checkpointDir = local.file(tag + "ck");
     off.resume = true;
     off.codeTable = false;
-    expectThrowContaining<ValueError>([&] { runTrain(off); }, "trained with --code-table");
+    expectThrowContaining<ValueError>([&] { runTrain(off); }, "trained with codeTable");
   }
   // the decoder learns on the table's codes: the training loss falls (a quality check, skipped under
   // the sanitizers, ST_TEST_QUICK). On this tiny store (24 training scans) the encoder does not learn to
@@ -834,13 +834,13 @@ TEST_F(Train, AugmentBlendResumesExactlyIgnoresThreadsAndChangesTheBatches) {
   other.checkpointDir = local.file("ck");
   other.resume = true;
   other.augmentBlend = 1;
-  expectThrowContaining<ValueError>([&] { runTrain(other); }, "--augment-blend 1.0 differs from the checkpoint's 0.5");
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "augmentBlend 1.0 differs from the checkpoint's 0.5");
   TrainOptions bad = blend("b.safetensors", 1);
   bad.augmentBlend = 1.5;
-  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "--augment-blend must be in [0, 1]");
+  expectThrowContaining<ValueError>([&] { runTrain(bad); }, "augmentBlend must be in [0, 1]");
   TrainOptions mixed = blend("m.safetensors", 1);
   mixed.codeTable = true;
-  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "does not combine with --code-table");
+  expectThrowContaining<ValueError>([&] { runTrain(mixed); }, "does not combine with codeTable");
 }
 
 TEST_F(Train, VarySamplingBlendsEachShapeAtItsOwnPoints) {
@@ -1084,17 +1084,17 @@ TEST_F(Train, ExpressionDeltaDecodesEachGroupAtSharedPointsResumesExactlyAndChan
   other.checkpointDir = local.file("resumed-ck");
   other.resume = true;
   other.expressionDelta = 1;
-  expectThrowContaining<ValueError>([&] { runTrain(other); }, "--expression-delta 1.0 differs from the checkpoint's 2.0");
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "expressionDelta 1.0 differs from the checkpoint's 2.0");
   TrainOptions plain = options("p.safetensors", 1);
   plain.expressionDelta = 1;
-  expectThrowContaining<ValueError>([&] { runTrain(plain); }, "--expression-delta needs --disentangle");
+  expectThrowContaining<ValueError>([&] { runTrain(plain); }, "expressionDelta needs disentangle");
   TrainOptions distance = other;
   distance.resume = false;
   distance.distanceLoss = true;
-  expectThrowContaining<ValueError>([&] { runTrain(distance); }, "--expression-delta needs --loss squared");
+  expectThrowContaining<ValueError>([&] { runTrain(distance); }, "expressionDelta needs loss squared");
   distance.distanceLoss = false;
   distance.expressionDelta = -1;
-  expectThrowContaining<ValueError>([&] { runTrain(distance); }, "--expression-delta must be non-negative");
+  expectThrowContaining<ValueError>([&] { runTrain(distance); }, "expressionDelta must be non-negative");
 }
 
 TEST_F(Train, InitStartsFromTheModelsWeightsAndFineTunes) {
@@ -1126,7 +1126,7 @@ TEST_F(Train, InitStartsFromTheModelsWeightsAndFineTunes) {
   // refused: an architecture beside the model's, and a model of another canonical surface
   TrainOptions both = options("both.safetensors", 1);
   both.init = local.file("base.safetensors");
-  expectThrowContaining<ValueError>([&] { runTrain(both); }, "--config and --init exclude each other");
+  expectThrowContaining<ValueError>([&] { runTrain(both); }, "config and init exclude each other");
   io::Model moved = io::loadModel(local.file("base.safetensors"));
   moved.canonical.vertices *= 1.1f;
   io::saveModel(local.file("moved.safetensors"), moved);
@@ -1146,20 +1146,20 @@ TEST_F(Train, RejectsMismatchedResumeAndBadOptions) {
   other.checkpointDir = local.file("ck");
   other.resume = true;
   other.batch = 2;
-  expectThrowContaining<ValueError>([&] { runTrain(other); }, "--batch 2 differs from the checkpoint's 3");
+  expectThrowContaining<ValueError>([&] { runTrain(other); }, "batch 2 differs from the checkpoint's 3");
   TrainOptions otherLoss = options("m2.safetensors", 8);
   otherLoss.checkpointDir = local.file("ck");
   otherLoss.resume = true;
   otherLoss.distanceLoss = true;
-  expectThrowContaining<ValueError>([&] { runTrain(otherLoss); }, "trained with --loss squared, not distance");
+  expectThrowContaining<ValueError>([&] { runTrain(otherLoss); }, "trained with loss squared, not distance");
   TrainOptions tight = options("m3.safetensors", 4);
   tight.memoryLimitMiB = 8;
-  expectThrowContaining<ValueError>([&] { runTrain(tight); }, "--memory-limit 8 MiB is below");
+  expectThrowContaining<ValueError>([&] { runTrain(tight); }, "memoryLimitMiB 8 MiB is below");
   TrainOptions noData = options("m4.safetensors", 4);
   noData.data = local.file("missing-store");
   EXPECT_THROW(runTrain(noData), Error);
   TrainOptions zero = options("m5.safetensors", 0);
-  expectThrowContaining<ValueError>([&] { runTrain(zero); }, "--steps must be at least 1");
+  expectThrowContaining<ValueError>([&] { runTrain(zero); }, "steps must be at least 1");
   EXPECT_FALSE(fs::exists(local.file("m5.safetensors")));
 }
 

@@ -1,0 +1,25 @@
+#include "pipeline/option_names.h"
+
+#include <map>
+
+namespace st::pipeline {
+
+std::string optionName(const std::string& member) {
+  static const std::map<std::string, std::string> kRenamed = {{"learningRate", "lr"},
+                                                              {"localLearningRate", "local-lr"},
+                                                              {"memoryLimitMiB", "memory-limit"},
+                                                              {"fitIterations", "fit"}};
+  if (const auto it = kRenamed.find(member); it != kRenamed.end()) return it->second;
+  std::string name;
+  for (const char ch : member) {
+    if (ch >= 'A' && ch <= 'Z') {
+      name += '-';
+      name += char(ch - 'A' + 'a');
+    } else {
+      name += ch;
+    }
+  }
+  return name;
+}
+
+}  // namespace st::pipeline
