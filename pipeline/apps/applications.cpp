@@ -354,12 +354,7 @@ FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initi
       throw ShapeError("fit: positions and target offsets must both be N x 3 with N >= 1");
     if (!t->allFinite()) throw ValueError("fit: the target holds NaN or Inf");
   }
-  if (o.iterations < 0) throw ParameterError("fit: {iterations} must be non-negative");
-  if (o.points < 0) throw ParameterError("fit: {points} must be non-negative");
-  if (!(o.learningRate > 0) || !(o.localLearningRate > 0)) throw ParameterError("fit: {learningRate} and {localLearningRate} must be positive");
-  if (!(o.tolerance >= 0)) throw ParameterError("fit: {tolerance} must be non-negative");
-  if (!(o.localPrior >= 0) || !std::isfinite(o.localPrior))
-    throw ParameterError("fit: {localPrior} must be non-negative and finite");
+  o.check();
   if (o.fixedTail < 0 || o.fixedTail >= C)
     throw ShapeError("fit: " + std::to_string(o.fixedTail) + " fixed code entries of " + std::to_string(C));
   if (pointRegion && perPoint) throw ValueError("fit: per-region and per-vertex codes exclude each other");
@@ -415,6 +410,17 @@ FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initi
 }
 
 }  // namespace
+
+void FitOptions::check() const {
+  if (iterations < 0) throw ParameterError("fit: {iterations} must be non-negative");
+  if (points < 0) throw ParameterError("fit: {points} must be non-negative");
+  if (!(learningRate > 0) || !(localLearningRate > 0))
+    throw ParameterError("fit: {learningRate} and {localLearningRate} must be positive");
+  if (!(tolerance >= 0)) throw ParameterError("fit: {tolerance} must be non-negative");
+  if (!(localPrior >= 0) || !std::isfinite(localPrior))
+    throw ParameterError("fit: {localPrior} must be non-negative and finite");
+  if (!(timeLimit >= 0)) throw ParameterError("fit: {timeLimit} must be non-negative");
+}
 
 FitResult fitCodes(const Parameters<float>& params, const RowVec<float>& initial, const Mat<float>& positions,
                    const Mat<float>& targetOffsets, const FitOptions& o, const std::vector<int32_t>* pointRegion,

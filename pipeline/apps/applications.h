@@ -114,6 +114,10 @@ struct FitOptions {
   ChunkOptions chunk;
   /// Called after each iteration with (stage, iteration, mean distance in model units).
   std::function<void(const std::string&, long, double)> progress;
+
+  /// ParameterError for a value out of range. The fit functions check; a caller can check
+  /// before its own work (reading and encoding the targets).
+  void check() const;
 };
 
 struct FitStage {

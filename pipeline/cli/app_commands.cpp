@@ -152,7 +152,23 @@ RowVec<float> codeRow(const std::vector<float>& v) { return Eigen::Map<const Row
 }  // namespace
 
 void runFit(const FitCommandOptions& o) {
+  // the options first: a bad one is reported before the targets are read and encoded
   if (o.points < 0) throw ValueError("--points must be non-negative");
+  if (o.timeLimit < 0) throw ValueError("--time-limit must be non-negative");
+  if (o.perVertex && !o.regions.empty()) throw ValueError("--per-vertex and --regions exclude each other");
+  if (o.localPrior > 0 && o.regions.empty() && !o.perVertex)
+    throw ValueError("--local-prior goes with --per-vertex or --regions");
+  FitOptions fo;
+  fo.iterations = o.iterations;
+  fo.timeLimit = o.timeLimit;
+  fo.tolerance = o.tolerance;
+  fo.learningRate = o.learningRate;
+  fo.localLearningRate = o.localLearningRate;
+  fo.localPrior = o.localPrior;
+  fo.points = o.points;
+  fo.pointsSeed = uint64_t(o.pointsSeed);
+  fo.chunk = chunkOptions(o.chunk);
+  fo.check();
   const io::Model m = io::loadModel(o.model);
   // several targets (A1.ply,A2.ply: scans of one subject) share one identity, each at its own blend weights
   const std::vector<std::string> targetPaths = commaList(o.target);
@@ -180,7 +196,6 @@ void runFit(const FitCommandOptions& o) {
                        " has " + std::to_string(topo.vertices.rows()));
   }
   if (o.topology.empty()) topo = m.canonical;
-  if (o.perVertex && !o.regions.empty()) throw ValueError("--per-vertex and --regions exclude each other");
   std::optional<Regions> regions;
   if (!o.regions.empty()) regions = readRegions(o.regions, topo.vertices.rows());
   std::vector<Mat<float>> offsetsOf;
@@ -212,27 +227,14 @@ void runFit(const FitCommandOptions& o) {
   } else {
     initial = codeRow(io::readCode(o.init, C));
   }
-  FitOptions fo;
   if (!o.blendweights.empty()) {  // the expression is known: fit the identity part only
     initial = disentangledCode(m.params, RowVec<float>(initial.head(Cid)), codeRow(known));
     fo.fixedTail = C - Cid;
   }
-  fo.iterations = o.iterations;
-  fo.timeLimit = o.timeLimit;
-  fo.tolerance = o.tolerance;
-  fo.learningRate = o.learningRate;
-  fo.localLearningRate = o.localLearningRate;
-  fo.localPrior = o.localPrior;
-  fo.points = o.points;
-  fo.pointsSeed = uint64_t(o.pointsSeed);
-  if (o.localPrior > 0 && o.regions.empty() && !o.perVertex)
-    throw ValueError("--local-prior goes with --per-vertex or --regions");
-  fo.chunk = chunkOptions(o.chunk);
   if (m.linear) {  // format 2: the basis at the topology's points
     fo.linear = &*m.linear;
     fo.linearAt = canonicalLocations(m, topo.vertices, &topo.faces, (o.topology.empty() ? o.model : o.topology) + ": vertex");
   }
-  if (o.timeLimit < 0) throw ValueError("--time-limit must be non-negative");
   const std::string& units = m.config().units;
   Progress progress("fit");
   nlohmann::json log = nlohmann::json::array();

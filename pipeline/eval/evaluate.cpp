@@ -75,6 +75,10 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
     throw ParameterError("{split} must be train, val, test or all (not '" + o.split + "')");
   if (o.chunk < 1) throw ParameterError("{chunk} must be at least 1");
+  // before any scan is read
+  if (!o.errorMap.empty() && !o.resample.empty())
+    throw ParameterError("{errorMap} needs the canonical vertices (not {resample})");
+  if (!o.errorMap.empty() && o.contextRadius > 0) throw ParameterError("{errorMap} needs every vertex (not {contextRadius})");
   // a transformer, or a linear baseline (baseline pca): the same scans, statistics and maps
   // the implicit MLP (baseline implicit) fits a code per scan the same way, on the same vertices
   const bool linear = isLinearModelFile(o.model), implicit = !linear && isImplicitModelFile(o.model);
@@ -336,8 +340,6 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   if (o.fitIterations > 0 || implicit)
     o.summary.say("evaluate: %sfit of %ld iterations: %.2f s per scan", implicit ? "implicit model: code " : "",
                 o.fitIterations > 0 ? o.fitIterations : ImplicitFitOptions{}.iterations, r.fitSecondsPerScan);
-  if (!o.errorMap.empty() && !o.resample.empty()) throw ParameterError("{errorMap} needs the canonical vertices (not {resample})");
-  if (!o.errorMap.empty() && o.contextRadius > 0) throw ParameterError("{errorMap} needs every vertex (not {contextRadius})");
   if (o.contextRadius > 0)
     o.summary.say("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
                 "average", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);

@@ -824,6 +824,11 @@ expect_error "give --reference-faces" "$tmp/es2" -- "$st" evaluate-surface --mes
 expect_error "--format must be ply or obj" "$tmp/batch3" -- "$st" decode-batch --model "$tm" \
   --codes "$tmp/batch.json" --topology "$data/neutral.ply" --out-dir "$tmp/batch3" --format stl
 
+# option conflicts are found before any file is read (here: the files do not exist)
+expect_error "--local-prior goes with --per-vertex or --regions" "$tmp/lp.json" -- "$st" fit --model "$tmp/none.safetensors" \
+  --target "$tmp/none.ply" --out "$tmp/lp.json" --local-prior 1
+expect_error "--error-map needs the canonical vertices (not --resample)" "" -- "$st" evaluate \
+  --model "$tmp/none.safetensors" --manifest "$tmp/none.json" --error-map "$tmp/em2" --resample subdivide
 # the library names its parameters as members; the command line as its flags, renamed ones included
 expect_error "--count must be at least 1" "$tmp/da0" -- "$st" synth dense-actor --out "$tmp/da0" --count 0
 expect_error "--lr must be positive" "$tmp/lr0" -- "${train[@]}" --out "$tmp/lr0.safetensors" --lr 0
