@@ -81,8 +81,10 @@ DatasetStore::DatasetStore(const std::string& dir) : dir_(dir) {
   const std::string headerPath = (fs::path(dir) / "store.json").string();
   auto fail = [&](const std::string& what) { throw FormatError(headerPath + ": " + what); };
   nlohmann::json j;
+  const std::string header = readWholeFile(headerPath);
+  fingerprint_ = hex64(fnv1a64(header.data(), header.size()));
   try {
-    j = nlohmann::json::parse(readWholeFile(headerPath));
+    j = nlohmann::json::parse(header);
   } catch (const nlohmann::json::exception& e) {
     fail(std::string("not valid JSON (") + e.what() + ")");
   }
@@ -121,6 +123,8 @@ DatasetStore::DatasetStore(const std::string& dir) : dir_(dir) {
           fail("permutation." + std::to_string(t) + ".i32 is not a permutation");
         seen[size_t(v)] = 1;
       }
+      top.rowOf.resize(size_t(top.vertices));
+      for (Index r = 0; r < top.vertices; ++r) top.rowOf[size_t(top.permutation[size_t(r)])] = int32_t(r);
       topologies_.push_back(std::move(top));
     }
     const uint64_t total = j.at("offsets_bytes").get<uint64_t>();

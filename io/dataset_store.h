@@ -42,6 +42,7 @@ struct StoreTopology {
   Index vertices = 0;
   Mesh canonical;                    ///< original vertex order, with faces
   std::vector<int32_t> permutation;  ///< store row -> vertex
+  std::vector<int32_t> rowOf{};      ///< vertex -> store row (its inverse; set by DatasetStore)
 };
 
 struct StoreScan {
@@ -81,6 +82,8 @@ class DatasetStore {
   const StoreNormalisation& normalisation() const { return norm_; }
   const std::vector<StoreTopology>& topologies() const { return topologies_; }
   const std::vector<StoreScan>& scans() const { return scans_; }
+  /// FNV-1a 64 of store.json in hex: which store a checkpoint was trained on.
+  const std::string& fingerprint() const { return fingerprint_; }
 
   /// Rows [begin, begin + count) of scan s (permuted order) as count x 3 offsets.
   Mat<float> offsets(size_t scan, Index begin, Index count) const;
@@ -92,7 +95,7 @@ class DatasetStore {
   void verify() const;
 
  private:
-  std::string dir_, units_;
+  std::string dir_, units_, fingerprint_;
   uint64_t seed_ = 0;
   StoreNormalisation norm_;
   std::vector<StoreTopology> topologies_;

@@ -308,8 +308,7 @@ PcaResult trainPca(const PcaOptions& o) {
       throw ParameterError(o.data + ": {mirror} needs a mirror-symmetric canonical; the best plane (axis " +
                        std::string(1, char('x' + sym.axis)) + ") maps its vertices " + std::to_string(sym.meanDistance) +
                        " " + store.units() + " from its surface on average, at most " + std::to_string(sym.maxDistance));
-    std::vector<Index> rowOf(size_t(top.vertices));
-    for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = r;
+    const std::vector<int32_t>& rowOf = top.rowOf;
     rowMirror.axis = sym.axis;
     rowMirror.source.resize(size_t(top.vertices));
     rowMirror.weight.resize(size_t(top.vertices));

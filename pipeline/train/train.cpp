@@ -57,12 +57,6 @@ uint64_t hashMix(uint64_t a, uint64_t b) {
   return r.next();
 }
 
-std::string hex64(uint64_t v) {
-  char b[17];
-  std::snprintf(b, sizeof b, "%016llx", static_cast<unsigned long long>(v));
-  return b;
-}
-
 double seconds(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
 
 std::string duration(double s) {
@@ -385,8 +379,7 @@ void Trainer::setUp() {
     io::Mesh probe = store_.topologies()[0].canonical;
     attachUvs(probe, *uvs, o_.uvMesh);
   }
-  const std::string header = io::readWholeFile((fs::path(o_.data) / "store.json").string());
-  storeFingerprint_ = hex64(io::fnv1a64(header.data(), header.size()));
+  storeFingerprint_ = store_.fingerprint();
   for (size_t s = 0; s < store_.scans().size(); ++s) {
     const std::string& split = store_.scans()[s].split;
     if (split == "train") train_.push_back(s);
@@ -580,8 +573,7 @@ void Trainer::setUp() {
     TopologyData d;
     d.rows = top.vertices;
     d.canonicalRows = store_.canonicalRows(int(t));
-    std::vector<int32_t> rowOf(size_t(top.vertices));  // vertex -> store row
-    for (Index r = 0; r < top.vertices; ++r) rowOf[size_t(top.permutation[size_t(r)])] = int32_t(r);
+    const std::vector<int32_t>& rowOf = top.rowOf;  // vertex -> store row
     if (t == 0) {
       d.interpolated = true;
       std::vector<Index> rows;

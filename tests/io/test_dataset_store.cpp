@@ -4,12 +4,15 @@
 // flipped byte.
 #include <gtest/gtest.h>
 
+#include <cstdio>
+
 #include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <functional>
 #include <nlohmann/json.hpp>
 
+#include "io/atomic_file.h"
 #include "io/dataset_store.h"
 #include "io/ply.h"
 #include "model/errors.h"
@@ -101,6 +104,15 @@ TEST_F(Store, RowsComeBackAsWrittenAndTheHeaderRoundTrips) {
   const Mat<float> rows = s.canonicalRows(0);
   const int32_t perm[5] = {3, 0, 4, 1, 2};
   for (Index r = 0; r < 5; ++r) EXPECT_EQ(rows(r, 0), float(perm[r]));
+  // the store's own inverse: the row of every vertex
+  const StoreTopology& t = s.topologies()[0];
+  ASSERT_EQ(t.rowOf.size(), 5u);
+  for (Index r = 0; r < 5; ++r) EXPECT_EQ(t.rowOf[size_t(perm[r])], int32_t(r));
+  // the fingerprint is the header's FNV-1a, and follows its bytes
+  const std::string header = readWholeFile(dir.path() + "/store.json");
+  char hex[17];
+  std::snprintf(hex, sizeof hex, "%016llx", static_cast<unsigned long long>(fnv1a64(header.data(), header.size())));
+  EXPECT_EQ(s.fingerprint(), std::string(hex));
   EXPECT_NO_THROW(s.verify());
 }
 
