@@ -32,6 +32,7 @@ add_executable(st_tests
   pipeline/export/test_displacement.cpp
   pipeline/baselines/test_baselines.cpp
   pipeline/eval/test_statistics.cpp
+  pipeline/eval/test_surface_eval.cpp
 )
 target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
                       OpenEXR::OpenEXR ZLIB::ZLIB st_warnings)  # OpenEXR: test_exr reads mip levels; zlib: test_png inflates
