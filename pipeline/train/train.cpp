@@ -217,6 +217,14 @@ class Trainer {
   /// moments): this gathers the whole moments on every rank, before a checkpoint.
   void gatherMoments();
   void setUp();
+  // setUp's stages, in order
+  std::vector<std::string> setUpSplits();
+  bool setUpModel(const std::vector<std::string>& expressionNames);
+  void setUpTopologies();
+  void setUpCodeTable(bool resumed);
+  void setUpBlend();
+  void setUpMemoryLimit();
+  void openLog();
   void checkOptions() const;
   Json trainingMeta(const CheckpointState& s) const;
   void loadCheckpoint(const std::string& path);
@@ -380,13 +388,32 @@ void Trainer::setUp() {
     attachUvs(probe, *uvs, o_.uvMesh);
   }
   storeFingerprint_ = store_.fingerprint();
+  const std::vector<std::string> expressionNames = setUpSplits();
+  const bool resumed = setUpModel(expressionNames);
+  setUpTopologies();
+  setUpCodeTable(resumed);
+  setUpBlend();
+  setUpMemoryLimit();
+  if (uvs) attachUvs(model_.canonical, *uvs, o_.uvMesh);
+  tty_ = o_.report.live && !o_.quiet;
+  openLog();
+  if (!o_.checkpointDir.empty()) {
+    std::error_code ec;
+    fs::create_directories(o_.checkpointDir, ec);
+    if (ec) throw IoError(o_.checkpointDir + ": cannot create the checkpoint folder (" + ec.message() + ")");
+  }
+  if (ranks_ > 1) checkRanksAgree();
+}
+
+/// The training and validation scans and the subjects; returns the store's blend-weight names (--disentangle).
+std::vector<std::string> Trainer::setUpSplits() {
+  std::vector<std::string> expressionNames;
   for (size_t s = 0; s < store_.scans().size(); ++s) {
     const std::string& split = store_.scans()[s].split;
     if (split == "train") train_.push_back(s);
     if (split == "val") valAll_.push_back(s);
   }
   if (train_.empty()) throw ValueError(o_.data + ": the store has no training scans");
-  std::vector<std::string> expressionNames;
   if (o_.disentangle) {
     std::map<std::string, size_t> subjectIndex;
     subjectOf_.assign(store_.scans().size(), -1);
@@ -415,7 +442,11 @@ void Trainer::setUp() {
     for (long k = 0; k < o_.valScans; ++k) val_.push_back(valAll_[size_t(k) * valAll_.size() / size_t(o_.valScans)]);
   }
   if (valIsTrain_) valAll_ = val_;  // a sample of the training scans, at the end too
+  return expressionNames;
+}
 
+/// Returns whether the model came from a checkpoint.
+bool Trainer::setUpModel(const std::vector<std::string>& expressionNames) {
   // The model: a checkpoint's, or a fresh one for the store's canonical surface.
   std::optional<std::string> checkpoint;
   if (o_.resume) {
@@ -566,6 +597,10 @@ void Trainer::setUp() {
   grad_ = Parameters<float>(model_.params.layout);
   chunk_.chunk = o_.chunk;
   lossKind_ = o_.distanceLoss ? DecoderLoss::MeanDistance : DecoderLoss::MeanSquared;
+  return bool(checkpoint);
+}
+
+void Trainer::setUpTopologies() {
   // Per topology: canonical rows, the encoder set and how to fill it.
   const Index S = Index(model_.samples->face.size());
   for (size_t t = 0; t < store_.topologies().size(); ++t) {
@@ -613,7 +648,9 @@ void Trainer::setUp() {
     }
     topo_.push_back(std::move(d));
   }
+}
 
+void Trainer::setUpCodeTable(bool resumed) {
   // --code-table: one row per training scan, or per subject (its identity part). A fresh table
   // (a checkpoint brings its own) starts at the untrained encoder's codes (a subject: the mean
   // of its scans' identity parts), so that the decoder and the encoder start from the same codes.
@@ -625,7 +662,7 @@ void Trainer::setUp() {
     } else {
       for (size_t i = 0; i < train_.size(); ++i) tableRow_[train_[i]] = long(i);
     }
-    if (!checkpoint) {
+    if (!resumed) {
       const Index rows = Index(o_.disentangle ? subjects_.size() : train_.size()), cols = tableColumns();
       table_ = Mat<float>::Zero(rows, cols);
       std::vector<long> members(size_t(rows), 0);
@@ -641,7 +678,9 @@ void Trainer::setUp() {
       tableAdam_ = Adam<float>(size_t(table_.size()));
     }
   }
+}
 
+void Trainer::setUpBlend() {
   // --augment-blend: the mean offsets of each topology's training scans (one pass over them).
   if (o_.augmentBlend > 0) {
     const auto t0 = Clock::now();
@@ -675,7 +714,9 @@ void Trainer::setUp() {
       o_.report.say("train: mean offsets of %zu training scans for --augment-blend (%.1f s)", train_.size(),
                    seconds(t0));
   }
+}
 
+void Trainer::setUpMemoryLimit() {
   // Items in flight from the memory limit. Measured on the dense actor (w 64,
   // 4 + 4 blocks): about 1.8 KB per encoder or decoder token of a step (the
   // engine's stored activations), the canonical surface three times (store,
@@ -683,6 +724,7 @@ void Trainer::setUp() {
   // block-input budget, and ~32 MiB of program, libraries and model buffers;
   // the estimate came out 5-10 % above the measured peak RSS.
   const ModelConfig& c = model_.config();
+  const io::StoreTopology& main = store_.topologies()[0];
   Index maxRows = 0;
   for (const TopologyData& d : topo_) maxRows = std::max(maxRows, d.rows);
   // a batch's points, and with --vary-sampling the whole scan an area-uniform decoder set is read from
@@ -721,8 +763,9 @@ void Trainer::setUp() {
                        " MiB: the engine, the canonical surface and two batches); lower {batch} or the point counts");
     inFlight_ = size_t(std::clamp((limit - fixed) / perBatch - 1, 1.0, 3.0));
   }
-  if (uvs) attachUvs(model_.canonical, *uvs, o_.uvMesh);
-  tty_ = o_.report.live && !o_.quiet;
+}
+
+void Trainer::openLog() {
   if (!o_.logJson.empty() && rank_ == 0) {
     // On resume the log continues from the checkpoint's step: lines of steps
     // after it (a crash between checkpoints) and earlier summaries are dropped.
@@ -742,12 +785,6 @@ void Trainer::setUp() {
     if (*log_) *log_ << kept;
     if (!*log_) throw IoError(o_.logJson + ": cannot open for writing");
   }
-  if (!o_.checkpointDir.empty()) {
-    std::error_code ec;
-    fs::create_directories(o_.checkpointDir, ec);
-    if (ec) throw IoError(o_.checkpointDir + ": cannot create the checkpoint folder (" + ec.message() + ")");
-  }
-  if (ranks_ > 1) checkRanksAgree();
 }
 
 void Trainer::checkRanksAgree() const {
