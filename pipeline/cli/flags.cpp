@@ -53,6 +53,12 @@ std::string get(const Args& a, const std::string& k) {
   return it == a.end() ? std::string() : it->second;
 }
 
+uint64_t toSeed(const Args& a, const std::string& k) {
+  const long s = toLong(a, k, 0);
+  if (s < 0) throw UsageError(k + " must be non-negative");
+  return uint64_t(s);
+}
+
 void holdStaticOptions(const Args& a, bool& hold, double& threshold) {
   hold = a.count("--hold-static") > 0;
   threshold = 0;

@@ -7,6 +7,7 @@
 // of CLI.md.
 #pragma once
 #include <atomic>
+#include <cstdint>
 #include <functional>
 #include <map>
 #include <string>
@@ -66,6 +67,8 @@ const std::vector<Flag>& commonFlags();
 long toLong(const Args& a, const std::string& k, long def);
 double toDouble(const Args& a, const std::string& k, double def);
 std::string get(const Args& a, const std::string& k);
+/// A seed flag: a non-negative integer (default 0); UsageError otherwise.
+uint64_t toSeed(const Args& a, const std::string& k = "--seed");
 
 /// --hold-static and --static-threshold (decode, retarget): a threshold is positive and needs the flag.
 void holdStaticOptions(const Args& a, bool& hold, double& threshold);

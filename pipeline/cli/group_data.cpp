@@ -24,9 +24,7 @@ void addDataCommands(std::vector<Command>& c) {
                  o.report = pipeline::stderrReport();
                  o.out = get(a, "--out");
                  o.count = toLong(a, "--count", 2000);
-                 const long s = toLong(a, "--seed", 0);
-                 if (s < 0) throw UsageError("--seed must be non-negative");
-                 o.seed = uint64_t(s);
+                 o.seed = toSeed(a);
                  o.perSubject = toLong(a, "--per-subject", 10);
                  o.valCount = toLong(a, "--val-count", -1);
                  o.faceModel = get(a, "--face-model");
@@ -56,9 +54,7 @@ the same files for any thread count.
                  pipeline::SynthDenseActorOptions o;
                  o.report = pipeline::stderrReport();
                  o.out = get(a, "--out");
-                 const long s = toLong(a, "--seed", 0);
-                 if (s < 0) throw UsageError("--seed must be non-negative");
-                 o.seed = uint64_t(s);
+                 o.seed = toSeed(a);
                  o.vertices = toLong(a, "--vertices", 500000);
                  o.scans = toLong(a, "--count", 24);
                  o.faceModel = get(a, "--face-model");
@@ -92,9 +88,7 @@ does not grow with the number of scans (docs/PERFORMANCE.md).
                  o.manifest = get(a, "--manifest");
                  o.out = get(a, "--out");
                  if (a.count("--canonical")) o.canonical = get(a, "--canonical");
-                 const long s = toLong(a, "--seed", 0);
-                 if (s < 0) throw UsageError("--seed must be non-negative");
-                 o.seed = uint64_t(s);
+                 o.seed = toSeed(a);
                  pipeline::runPrepare(o);
                }});
   c.back().doc = R"md(Validates the manifest and every scan (vertex counts per topology, finite

@@ -328,8 +328,7 @@ learned models'.
                  o.warmup = toLong(a, "--warmup", o.warmup);
                  o.halfLife = toLong(a, "--lr-half-life", o.halfLife);
                  o.codeRegularisation = toDouble(a, "--code-regularisation", o.codeRegularisation);
-                 o.seed = toLong(a, "--seed", 0);
-                 if (o.seed < 0) throw UsageError("--seed must be non-negative");
+                 o.seed = long(toSeed(a));
                  o.logJson = get(a, "--log-json");
                  o.stop = &gStop;
                  std::signal(SIGINT, onInterrupt);

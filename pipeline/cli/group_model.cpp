@@ -20,9 +20,7 @@ void addModelCommands(std::vector<Command>& c) {
                  o.canonical = get(a, "--canonical");
                  o.out = get(a, "--out");
                  o.config = get(a, "--config");
-                 const long s = toLong(a, "--seed", 0);
-                 if (s < 0) throw UsageError("--seed must be non-negative");
-                 o.seed = uint64_t(s);
+                 o.seed = toSeed(a);
                  pipeline::runInit(o);
                }});
   c.back().doc = R"md(A freshly initialised model (MODEL-SPEC defaults: w 64, 4 heads, 4 + 4 blocks,

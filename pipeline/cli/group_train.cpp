@@ -112,9 +112,7 @@ void addTrainCommands(std::vector<Command>& c) {
                  o.logJson = get(a, "--log-json");
                  o.steps = toLong(a, "--steps", o.steps);
                  o.timeLimit = toDouble(a, "--time-limit", 0);
-                 const long s = toLong(a, "--seed", 0);
-                 if (s < 0) throw UsageError("--seed must be non-negative");
-                 o.seed = uint64_t(s);
+                 o.seed = toSeed(a);
                  o.resume = a.count("--resume") > 0;
                  o.batch = toLong(a, "--batch", o.batch);
                  o.encoderSamples = toLong(a, "--encoder-samples", o.encoderSamples);
