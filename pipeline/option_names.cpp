@@ -22,4 +22,15 @@ std::string optionName(const std::string& member) {
   return name;
 }
 
+std::string renderOptions(const ParameterError& e, const std::string& prefix, char separator,
+                          const std::map<std::string, std::string>& renamed) {
+  return ParameterError::render(e.text(), [&](const std::string& member) {
+    if (const auto it = renamed.find(member); it != renamed.end()) return it->second;
+    std::string name = optionName(member);
+    for (char& ch : name)
+      if (ch == '-') ch = separator;
+    return prefix + name;
+  });
+}
+
 }  // namespace st::pipeline

@@ -671,13 +671,7 @@ PYBIND11_MODULE(_core, mod) {
     } catch (const ShapeError& e) {
       PyErr_SetString(shapeError.ptr(), e.what());
     } catch (const st::ParameterError& e) {  // named as the keyword arguments are
-      const std::string text = ParameterError::render(e.text(), [](const std::string& member) {
-        std::string name = pipeline::optionName(member);
-        for (char& ch : name)
-          if (ch == '-') ch = '_';
-        return name;
-      });
-      PyErr_SetString(PyExc_ValueError, text.c_str());
+      PyErr_SetString(PyExc_ValueError, pipeline::renderOptions(e, "", '_').c_str());
     } catch (const st::ValueError& e) {
       PyErr_SetString(PyExc_ValueError, e.what());
     } catch (const st::Error& e) {

@@ -105,10 +105,7 @@ Args parseArgs(const Command& c, int argc, char** argv, int first, bool& help) {
 }
 
 std::string renderParameterError(const Command& c, const ParameterError& e) {
-  return ParameterError::render(e.text(), [&](const std::string& member) {
-    const auto it = c.params.find(member);
-    return it != c.params.end() ? it->second : "--" + pipeline::optionName(member);
-  });
+  return pipeline::renderOptions(e, "--", '-', c.params);
 }
 
 namespace {

@@ -7,6 +7,7 @@
 #include <cstdlib>
 #include <limits>
 #include <map>
+#include <memory>
 #include <numeric>
 #include <optional>
 #include <nlohmann/json.hpp>
@@ -68,6 +69,110 @@ Mat<float> perturbedCanonical(const io::Model& m, const std::string& spec) {
   }
   return v;
 }
+
+}  // namespace
+
+namespace {
+
+/// One model kind's reconstruction of a scan, as evaluate measures it: the offsets at
+/// every canonical vertex (rows left NaN are not measured), from the input the options
+/// select, with the points it saw and its fitting time summed over the scans.
+struct Reconstructor {
+  virtual ~Reconstructor() = default;
+  /// scan: in model units, the canonical topology; index: the scan's position (a seed).
+  virtual Mat<float> offsets(const io::Mesh& scan, size_t index, const std::string& path) = 0;
+  double tokens = 0, fitSeconds = 0;
+};
+
+/// A linear model (baseline pca): least squares at the points it sees.
+struct LinearReconstructor : Reconstructor {
+  const io::LinearShapeModel& model;
+  const Mat<float>& canonical;
+  const std::vector<SurfacePoint>& points;
+  LinearReconstructor(const io::LinearShapeModel& m, const Mat<float>& c, const std::vector<SurfacePoint>& p)
+      : model(m), canonical(c), points(p) {}
+  Mat<float> offsets(const io::Mesh& scan, size_t, const std::string&) override {
+    tokens += double(points.size());
+    return linearReconstructAt(model, scan.vertices, points) - canonical;
+  }
+};
+
+/// The implicit MLP (baseline implicit): its code fitted at the points it sees, then every vertex decoded.
+struct ImplicitReconstructor : Reconstructor {
+  const ImplicitModel& model;
+  const Mat<float>& canonical;
+  const std::vector<SurfacePoint>& points;
+  const Mat<float> positions;  // the points' canonical positions, the network's input
+  long iterations;
+  ImplicitReconstructor(const ImplicitModel& m, const Mat<float>& c, const std::vector<SurfacePoint>& p, long it)
+      : model(m), canonical(c), points(p), positions(interpolateAt(c, p)), iterations(it) {}
+  Mat<float> offsets(const io::Mesh& scan, size_t index, const std::string&) override {
+    const Mat<float> O = interpolateAt(Mat<float>(scan.vertices - canonical), points);
+    tokens += double(points.size());
+    ImplicitFitOptions fo;
+    if (iterations > 0) fo.iterations = iterations;
+    fo.seed = uint64_t(index);
+    const auto f0 = std::chrono::steady_clock::now();
+    const RowVec<float> z = fitImplicitCode(model, positions, O, fo);
+    fitSeconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - f0).count();
+    return implicitDecode(model.net, canonical, z);
+  }
+};
+
+/// A shape transformer: encoded from the selected input (then fitted, with --fit), decoded
+/// at every vertex, in groups (--context-size), or probe by probe in its neighbourhood
+/// (--context-radius).
+struct TransformerReconstructor : Reconstructor {
+  const io::Model& m;
+  const EncoderSelection& sel;
+  const EvaluateOptions& o;
+  const std::vector<std::pair<Index, std::vector<Index>>>& neighbourhoods;
+  ChunkOptions chunk;
+  const std::vector<SurfacePoint> canonicalAt;
+  Workspace<float> ws;
+  TransformerReconstructor(const io::Model& model, const EncoderSelection& s, const EvaluateOptions& options,
+                           const std::vector<std::pair<Index, std::vector<Index>>>& n, const ChunkOptions& c)
+      : m(model), sel(s), o(options), neighbourhoods(n), chunk(c), canonicalAt(vertexPoints(model.canonical.vertices.rows())) {}
+  Mat<float> offsets(const io::Mesh& mesh, size_t i, const std::string& path) override {
+    const Index V = m.canonical.vertices.rows();
+    const PointSet in = selectEncoderInput(m, mesh.vertices, sel, path);
+    tokens += double(in.positions.rows());
+    const PointSet fitIn = m.linear ? linearFitInput(m, mesh.vertices, sel) : PointSet{};
+    RowVec<float> z = encodeCode(m, in, m.linear ? &fitIn : nullptr, chunk, &ws);
+    if (o.fitIterations > 0) {
+      FitOptions fo;
+      fo.iterations = o.fitIterations;
+      fo.chunk = chunk;
+      if (m.linear) {
+        fo.linear = &*m.linear;
+        fo.linearAt = canonicalAt;
+      }
+      const FitResult fit = fitCodes(m.params, z, m.canonical.vertices, mesh.vertices - m.canonical.vertices, fo);
+      z = fit.codes.tables[0];
+      fitSeconds += fit.seconds;
+    }
+    const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
+    if (o.contextRadius > 0) {  // each probe with only its neighbourhood as context; the rest are not measured
+      Mat<float> off = Mat<float>::Constant(V, 3, std::numeric_limits<float>::quiet_NaN());
+      for (const auto& [probe, near] : neighbourhoods) {
+        Mat<float> P(Index(near.size()), 3);
+        std::vector<SurfacePoint> nearAt;
+        Index at = 0;
+        for (Index k = 0; k < Index(near.size()); ++k) {
+          P.row(k) = m.canonical.vertices.row(near[size_t(k)]);
+          nearAt.push_back(SurfacePoint::atVertex(near[size_t(k)]));
+          if (near[size_t(k)] == probe) at = k;
+        }
+        off.row(probe) = decodeOffsets(m, codes, P, chunk, &ws, &nearAt).row(at);
+      }
+      return off;
+    }
+    if (o.contextSize > 0)
+      return decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i, chunk) +
+             linearPart(m, codes, canonicalAt);
+    return decodeOffsets(m, codes, m.canonical.vertices, chunk, &ws, &canonicalAt);
+  }
+};
 
 }  // namespace
 
@@ -186,11 +291,17 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     for (Index v = 0; sel.vertices.empty() && v < V; ++v)
       if (sel.keep.empty() || sel.keep[size_t(v)]) baselinePoints.push_back(SurfacePoint::atVertex(v));
   }
-  const Mat<float> baselinePositions = interpolateAt(m.canonical.vertices, baselinePoints);  // the implicit's input
   ChunkOptions chunk;
   chunk.chunk = o.chunk;
   // a format-2 model's basis at the canonical vertices (what every scan is decoded on)
   const std::vector<SurfacePoint> canonicalAt = vertexPoints(V);
+  std::unique_ptr<Reconstructor> reconstruct;
+  if (linear)
+    reconstruct = std::make_unique<LinearReconstructor>(lin, m.canonical.vertices, baselinePoints);
+  else if (implicit)
+    reconstruct = std::make_unique<ImplicitReconstructor>(*imp, m.canonical.vertices, baselinePoints, o.fitIterations);
+  else
+    reconstruct = std::make_unique<TransformerReconstructor>(m, sel, o, neighbourhoods, chunk);
   double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
   Workspace<float> ws;
   std::vector<float> errors;  // mm, every vertex of every scan
@@ -218,56 +329,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
       const Mat<float> d = decodeOffsets(m, DecoderCodes<float>::global(z), Pc, chunk, &ws, &in.at);
       if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
       e = (Pc + d - Pt).rowwise().norm() * float(modelMm);
-    } else if (linear) {  // least squares at the points it sees
-      tokens += double(baselinePoints.size());
-      off = linearReconstructAt(lin, mesh.vertices, baselinePoints) - m.canonical.vertices;
-    } else if (implicit) {  // the code fitted at the points it sees, then every vertex decoded
-      const Mat<float> O = interpolateAt(Mat<float>(mesh.vertices - m.canonical.vertices), baselinePoints);
-      tokens += double(baselinePoints.size());
-      ImplicitFitOptions fo;
-      if (o.fitIterations > 0) fo.iterations = o.fitIterations;
-      fo.seed = uint64_t(i);
-      const auto f0 = std::chrono::steady_clock::now();
-      const RowVec<float> z = fitImplicitCode(*imp, baselinePositions, O, fo);
-      fitSeconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - f0).count();
-      off = implicitDecode(imp->net, m.canonical.vertices, z);
     } else {
-      const PointSet in = selectEncoderInput(m, mesh.vertices, sel, s.resolved);
-      tokens += double(in.positions.rows());
-      const PointSet fitIn = m.linear ? linearFitInput(m, mesh.vertices, sel) : PointSet{};
-      RowVec<float> z = encodeCode(m, in, m.linear ? &fitIn : nullptr, chunk, &ws);
-      if (o.fitIterations > 0) {
-        FitOptions fo;
-        fo.iterations = o.fitIterations;
-        fo.chunk = chunk;
-        if (m.linear) {
-          fo.linear = &*m.linear;
-          fo.linearAt = canonicalAt;
-        }
-        const FitResult fit = fitCodes(m.params, z, m.canonical.vertices, mesh.vertices - m.canonical.vertices, fo);
-        z = fit.codes.tables[0];
-        fitSeconds += fit.seconds;
-      }
-      const DecoderCodes<float> codes = DecoderCodes<float>::global(z);
-      if (o.contextRadius > 0) {  // each probe with only its neighbourhood as context; the rest are not measured
-        off = Mat<float>::Constant(V, 3, std::numeric_limits<float>::quiet_NaN());
-        for (const auto& [probe, near] : neighbourhoods) {
-          Mat<float> P(Index(near.size()), 3);
-          std::vector<SurfacePoint> nearAt;
-          Index at = 0;
-          for (Index k = 0; k < Index(near.size()); ++k) {
-            P.row(k) = m.canonical.vertices.row(near[size_t(k)]);
-            nearAt.push_back(SurfacePoint::atVertex(near[size_t(k)]));
-            if (near[size_t(k)] == probe) at = k;
-          }
-          off.row(probe) = decodeOffsets(m, codes, P, chunk, &ws, &nearAt).row(at);
-        }
-      } else {
-        off = o.contextSize > 0 ? Mat<float>(decodeInGroups(m.params, codes, m.canonical.vertices, o.contextSize, i,
-                                                            chunk) +
-                                             linearPart(m, codes, canonicalAt))
-                                : decodeOffsets(m, codes, m.canonical.vertices, chunk, &ws, &canonicalAt);
-      }
+      off = reconstruct->offsets(mesh, i, s.resolved);
     }
     if (subdivision || resampled) {
       // e is the new points' errors, set above
@@ -327,6 +390,8 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   r.medianMm = quantile(errors, 0.5);
   r.p95Mm = quantile(errors, 0.95);
   r.maxMm = double(*std::max_element(errors.begin(), errors.end()));
+  tokens += reconstruct->tokens;
+  fitSeconds += reconstruct->fitSeconds;
   r.encoderPoints = tokens / double(scans.size());
   r.fitSecondsPerScan = fitSeconds / double(scans.size());
   if (visibleCount > 0) r.visibleMeanMm = visibleSum / visibleCount;
