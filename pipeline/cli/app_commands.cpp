@@ -155,7 +155,6 @@ void runFit(const FitCommandOptions& o) {
   // the options first: a bad one is reported before the targets are read and encoded
   if (o.points < 0) throw ValueError("--points must be non-negative");
   if (o.timeLimit < 0) throw ValueError("--time-limit must be non-negative");
-  if (o.perVertex && !o.regions.empty()) throw ValueError("--per-vertex and --regions exclude each other");
   if (o.localPrior > 0 && o.regions.empty() && !o.perVertex)
     throw ValueError("--local-prior goes with --per-vertex or --regions");
   FitOptions fo;
@@ -356,8 +355,6 @@ void runSample(const SampleOptions& o) {
   if (!o.blendweights.empty() || !o.expressionOf.empty()) {  // new identities, one fixed expression
     if (!m.config().disentangled())
       throw ValueError(o.model + ": --blendweights / --expression-of need a disentangled model (train --disentangle)");
-    if (!o.blendweights.empty() && !o.expressionOf.empty())
-      throw ValueError("--blendweights and --expression-of exclude each other");
     const int Ce = m.config().expressionCodeSize();
     RowVec<float> x;
     if (!o.blendweights.empty()) {
@@ -783,7 +780,6 @@ void runExportOffsets(const ExportOffsetsOptions& o) {
   if (o.resolution < 1 || o.resolution > 16384) throw ValueError("--resolution must be in 1..16384");
   if (o.gutter < 0) throw ValueError("--gutter must be non-negative");
   if (!std::isfinite(o.midlevel)) throw ValueError("--midlevel must be a finite number");
-  if (o.texelContext && !o.contextMesh.empty()) throw ValueError("--texel-context and --context-mesh exclude each other");
   const io::ExrWriteOptions wo = exrOptions(o.compression, o.tiled);
   const io::Model m = io::loadModel(o.model);
   const std::vector<float> code = io::readCode(o.code, m.config().codeSize);

@@ -101,6 +101,10 @@ Args parseArgs(const Command& c, int argc, char** argv, int first, bool& help) {
   }
   for (const Flag& f : c.flags)
     if (f.required && !args.count(f.name)) throw UsageError("missing required option " + f.name + " " + f.metavar);
+  for (const auto& [a, b] : c.excludes)
+    if (args.count(a) && args.count(b)) throw UsageError(a + " and " + b + " exclude each other");
+  for (const auto& [a, b] : c.needs)
+    if (args.count(a) && !args.count(b)) throw UsageError(a + " goes with " + b);
   return args;
 }
 
@@ -241,9 +245,18 @@ std::string cell(std::string text) {
 std::string optionTable(const Command& c) {
   std::ostringstream s;
   s << "| option | |\n|---|---|\n";
-  for (const Flag& f : c.flags)
+  for (const Flag& f : c.flags) {
+    std::string with, without;
+    for (const auto& [a, b] : c.needs)
+      if (a == f.name) with += (with.empty() ? "" : ", ") + ("`" + b + "`");
+    for (const auto& [a, b] : c.excludes) {
+      if (a == f.name) without += (without.empty() ? "" : ", ") + ("`" + b + "`");
+      if (b == f.name) without += (without.empty() ? "" : ", ") + ("`" + a + "`");
+    }
     s << "| `" << cell(f.metavar.empty() ? f.name : f.name + " " + f.metavar) << "` | " << cell(f.help)
-      << (f.required ? " (required)" : "") << " |\n";
+      << (f.required ? " (required)" : "") << (with.empty() ? "" : "; with " + with)
+      << (without.empty() ? "" : "; not with " + without) << " |\n";
+  }
   return s.str();
 }
 

@@ -46,6 +46,9 @@ struct Command {
   /// Options-struct members that a flag of another name sets ({"scans", "--count"}), for
   /// ParameterError's {name}s; a member not listed is the flag --kebab-case-of-its-name.
   std::map<std::string, std::string> params{};
+  /// Relations between flags, checked with the parse (before any work) and listed in CLI.md:
+  /// needs {a, b}: a is given only with b ("--a goes with --b"); excludes {a, b}: not both.
+  std::vector<std::pair<std::string, std::string>> needs{}, excludes{};
 };
 
 /// A command-line error: the same on every MPI rank, printed once.

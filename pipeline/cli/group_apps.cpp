@@ -124,6 +124,7 @@ its single fit exactly. Extra scans pin down what one expression leaves
 open: the identity must decode each scan at its own weights, so the
 decoded change between expressions is constrained as well.
 )md";
+  c.back().excludes = {{"--per-vertex", "--regions"}};
   c.push_back({"interpolate",
                "K meshes between two codes (first = A, last = B)",
                "interpolate --model M --from A.json --to B.json --steps K --topology MESH --out-dir DIR [--format ply|obj]",
@@ -235,6 +236,7 @@ decoded change between expressions is constrained as well.
                  pipeline::runSample(o);
                }});
   c.back().section = "interpolate, sample, mix, retarget";
+  c.back().excludes = {{"--blendweights", "--expression-of"}};
   c.push_back({"retarget",
                "a performance onto other identities (disentangled models): every target x frame decoded",
                "retarget --model M (--frames F.json | --source-codes C.json) --targets A.json,B.json --topology MESH "

@@ -93,8 +93,6 @@ void addEvalCommands(std::vector<Command>& c) {
                  o.encoderSet = get(a, "--encoder-set");
                  o.maxError = toDouble(a, "--max-error", -1);
                  o.faceModel = get(a, "--face-model");
-                 if (o.poolIdentity && !o.swapExpressions)
-                   throw ValueError("--pool-identity goes with --swap-expressions");
                  o.fitPerVertex = a.count("--fit-per-vertex") > 0;
                  if (o.fitPerVertex && (!o.swapExpressions || o.fitIterations <= 0))
                    throw ValueError("--fit-per-vertex goes with --swap-expressions and --fit N");
@@ -102,13 +100,11 @@ void addEvalCommands(std::vector<Command>& c) {
                  if (o.fitSubject && (!o.swapExpressions || o.fitIterations <= 0))
                    throw ValueError("--fit-subject goes with --swap-expressions and --fit N");
                  if (a.count("--local-prior")) {
-                   if (!o.fitPerVertex) throw ValueError("--local-prior goes with --fit-per-vertex");
                    o.localPrior = toDouble(a, "--local-prior", 0);
                    if (!(o.localPrior >= 0) || !std::isfinite(o.localPrior))
                      throw UsageError("--local-prior: must be non-negative, not '" + get(a, "--local-prior") + "'");
                  }
                  if (a.count("--static-threshold")) {
-                   if (!o.swapExpressions) throw ValueError("--static-threshold goes with --swap-expressions");
                    o.staticThreshold = toDouble(a, "--static-threshold", 0);
                    if (!(o.staticThreshold > 0) || !std::isfinite(o.staticThreshold))
                      throw UsageError("--static-threshold: must be positive, not '" + get(a, "--static-threshold") +
@@ -216,6 +212,11 @@ times the change; `--static-threshold T` sets the threshold), with
 `held_swap_p95_mm`, `held_transfer_mean_mm`, `held_static_move_mm` and
 `static_threshold` in the JSON.
 )md";
+  c.back().needs = {{"--pool-identity", "--swap-expressions"},
+                    {"--fit-per-vertex", "--swap-expressions"},
+                    {"--fit-subject", "--swap-expressions"},
+                    {"--local-prior", "--fit-per-vertex"},
+                    {"--static-threshold", "--swap-expressions"}};
   c.push_back({"baseline pca",
                "the PCA baseline (a linear 3DMM) of a store's training scans, by randomized SVD; evaluate reads it",
                "baseline pca --data STORE --out PCA.safetensors [--components K]",

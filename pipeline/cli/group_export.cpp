@@ -82,6 +82,7 @@ default, PIZ); DWA, lossy on R, G, B even for float data, is refused.
 rounded down) for renderers that filter textures. Every
 file is encoded before any is written: the set appears whole or not at all.
 )md";
+  c.back().excludes = {{"--texel-context", "--context-mesh"}};
   c.push_back({"bake",
                "displacement EXRs of a dense surface on a base mesh's UVs, by Embree ray casting (PREFIX.<udim>.exr)",
                "bake --base LOW.obj --dense HIGH.ply --out PREFIX [--resolution R] [--search-distance D] "
