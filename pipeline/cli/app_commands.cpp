@@ -25,6 +25,7 @@
 #include "model/errors.h"
 #include "pipeline/apps/applications.h"
 #include "pipeline/apps/model_codes.h"
+#include "pipeline/cli/command_values.h"
 #include "pipeline/cli/commands.h"
 #include "pipeline/eval/surface_eval.h"
 #include "pipeline/export/displacement.h"

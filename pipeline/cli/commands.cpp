@@ -23,6 +23,7 @@
 #include "pipeline/apps/applications.h"
 #include "pipeline/apps/model_codes.h"
 #include "pipeline/apps/model_input.h"
+#include "pipeline/cli/command_values.h"
 
 namespace st::pipeline {
 

@@ -1,12 +1,14 @@
 // The commands behind the `shape-transformer` executable: one function per
 // subcommand, each taking parsed options. main.cpp only parses and dispatches.
 // Errors are thrown as st::Error (the CLI prints one line and exits with 2).
+// Only strings and numbers here, so that the flag tables (group_*.cpp) that
+// fill these structs compile without the engine's headers; command_values.h
+// has what the run* functions share.
 #pragma once
 #include <cstdint>
 #include <optional>
 #include <string>
-
-#include "model/network.h"
+#include <vector>
 
 namespace st::pipeline {
 
@@ -170,16 +172,5 @@ struct MaskOptions {
   std::string mesh, out, keep;  ///< keep: "x>0", "y<-20", "z>=5"... (model units)
 };
 void runMask(const MaskOptions& o);
-
-/// --chunk and --memory-budget checked and turned into engine options (ValueError when out of range).
-ChunkOptions chunkOptions(long chunk, double budgetMiB = 512);
-
-/// One code per vertex ({"codes": {"0": [...], ..., "N-1": [...]}}, as fit --per-vertex writes them): a table of
-/// `points` rows, vertex i taking row i. ShapeError when there are fewer codes, ValueError when one is missing,
-/// both naming the file.
-DecoderCodes<float> readPerVertexCodes(const std::string& path, int codeSize, Index points);
-
-/// "a,b,c" -> {"a", "b", "c"} (a file list option).
-std::vector<std::string> commaList(const std::string& text);
 
 }  // namespace st::pipeline
