@@ -12,7 +12,10 @@
 //    the encoder, 1 in the decoder;
 //    the query token std 0.02.
 #pragma once
+#include <cstddef>
 #include <cstdint>
+#include <utility>
+#include <vector>
 
 #include "model/parameters.h"
 
@@ -38,6 +41,19 @@ class Rng {
  private:
   uint64_t state_;
 };
+
+/// Fisher-Yates: v in a uniformly random order, drawing rng.next() % k for k = n, n - 1, ..., 2.
+template <class T>
+void shuffle(std::vector<T>& v, Rng& rng) {
+  for (size_t k = v.size(); k > 1; --k) std::swap(v[k - 1], v[rng.next() % k]);
+}
+
+/// The first min(take, n) entries of v become a uniform random sample of v without
+/// replacement, in random order (a partial Fisher-Yates: rng.next() % (n - k) for k = 0, 1, ...).
+template <class T>
+void partialShuffle(std::vector<T>& v, size_t take, Rng& rng) {
+  for (size_t k = 0; k < take && k < v.size(); ++k) std::swap(v[k], v[k + size_t(rng.next() % uint64_t(v.size() - k))]);
+}
 
 Parameters<float> initializeParameters(std::shared_ptr<const ParameterLayout> layout, uint64_t seed);
 

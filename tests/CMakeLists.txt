@@ -8,6 +8,7 @@ add_executable(st_tests
   model/test_implicit.cpp
   model/test_linear_basis.cpp
   model/test_errors.cpp
+  model/test_init.cpp
   io/test_safetensors.cpp
   io/test_ply.cpp
   io/test_obj.cpp

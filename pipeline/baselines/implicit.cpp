@@ -219,7 +219,7 @@ ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
       if (epoch != cachedEpoch) {  // a fresh order per epoch
         std::iota(order.begin(), order.end(), size_t(0));
         Rng r(mix(uint64_t(o.seed), 0x5ca7 + uint64_t(epoch)));
-        for (size_t k = order.size(); k > 1; --k) std::swap(order[k - 1], order[r.next() % k]);
+        shuffle(order, r);
         cachedEpoch = epoch;
       }
       const size_t i = order[g % train.size()], scan = train[i];
@@ -298,7 +298,7 @@ RowVec<float> fitImplicitCode(const ImplicitModel& m, const Mat<float>& position
   Mat<float> P(n, 3), O(n, 3);
   for (long it = 0; it < o.iterations; ++it) {
     if (n < N)  // a fresh random subset per iteration (a partial shuffle)
-      for (Index k = 0; k < n; ++k) std::swap(pick[size_t(k)], pick[size_t(k + Index(r.next() % uint64_t(N - k)))]);
+      partialShuffle(pick, size_t(n), r);
     for (Index k = 0; k < n; ++k) {
       P.row(k) = positions.row(pick[size_t(k)]);
       O.row(k) = offsets.row(pick[size_t(k)]);

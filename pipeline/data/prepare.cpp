@@ -153,8 +153,7 @@ void runPrepare(const PrepareOptions& o) {
     Rng rng(o.seed * 0x9E3779B97F4A7C15ull + t + 1);
     tops[t].permutation.resize(size_t(tops[t].vertices));
     for (Index i = 0; i < tops[t].vertices; ++i) tops[t].permutation[size_t(i)] = int32_t(i);
-    for (Index i = tops[t].vertices - 1; i > 0; --i)
-      std::swap(tops[t].permutation[size_t(i)], tops[t].permutation[size_t(rng.next() % uint64_t(i + 1))]);
+    shuffle(tops[t].permutation, rng);
   }
   const size_t main = size_t(firstTopology);
   io::StoreNormalisation norm;

@@ -255,7 +255,7 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
     Rng rng(0x9b0be);
     std::vector<Index> order(static_cast<size_t>(V));
     std::iota(order.begin(), order.end(), Index(0));
-    for (size_t k = order.size(); k > 1; --k) std::swap(order[k - 1], order[rng.next() % k]);
+    shuffle(order, rng);
     const double r2 = o.contextRadius * o.contextRadius;
     for (Index p = 0; p < std::min<Index>(Index(o.probes), V); ++p) {
       const Index probe = order[size_t(p)];

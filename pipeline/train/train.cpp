@@ -1070,14 +1070,14 @@ bool Trainer::nextPlan(Plan& p) {
         epochOrder_.resize(n);
         std::iota(epochOrder_.begin(), epochOrder_.end(), size_t(0));
         Rng r(hashMix(o_.seed, 0x5ca7 + uint64_t(epoch)));
-        for (size_t k = n; k > 1; --k) std::swap(epochOrder_[k - 1], epochOrder_[r.next() % k]);
+        shuffle(epochOrder_, r);
         epochCached_ = epoch;
       }
       std::vector<size_t> own = subjects_[epochOrder_[g % n]];
       Rng r(hashMix(o_.seed, 0x5b1ec7 + g));
       const size_t take = std::min(kScansPerSubject, own.size());
-      for (size_t k = 0; k < take; ++k) {  // a partial Fisher-Yates: `take` distinct scans
-        std::swap(own[k], own[k + size_t(r.next() % uint64_t(own.size() - k))]);
+      partialShuffle(own, take, r);  // `take` distinct scans
+      for (size_t k = 0; k < take; ++k) {
         p.scans.push_back(own[k]);
         p.visits.push_back(epoch);
       }
@@ -1093,7 +1093,7 @@ bool Trainer::nextPlan(Plan& p) {
       epochOrder_.resize(n);
       std::iota(epochOrder_.begin(), epochOrder_.end(), size_t(0));
       Rng r(hashMix(o_.seed, 0x5ca7 + uint64_t(epoch)));
-      for (size_t k = n; k > 1; --k) std::swap(epochOrder_[k - 1], epochOrder_[r.next() % k]);
+      shuffle(epochOrder_, r);
       epochCached_ = epoch;
     }
     p.scans.push_back(train_[epochOrder_[g % n]]);
@@ -1262,11 +1262,8 @@ void Trainer::blendGroup(long step, size_t g, size_t first, size_t n, Batch& b) 
   if (at != candidates.end() && pick >= size_t(at - candidates.begin())) ++pick;
   std::vector<size_t> partners = subjects_[candidates[pick]];
   const double angle = r.uniform() * 1.5707963267948966;
-  for (size_t k = 0; k < n; ++k) {  // distinct scans of the partner while it has them (a partial Fisher-Yates)
-    const size_t j = k % partners.size();
-    if (k < partners.size()) std::swap(partners[j], partners[j + size_t(r.next() % uint64_t(partners.size() - j))]);
-    mix(first + k, partners[j], angle, d, b);
-  }
+  partialShuffle(partners, n, r);  // distinct scans of the partner while it has them
+  for (size_t k = 0; k < n; ++k) mix(first + k, partners[k % partners.size()], angle, d, b);
 }
 
 namespace {
