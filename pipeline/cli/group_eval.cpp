@@ -251,7 +251,7 @@ times the change; `--static-threshold T` sets the threshold), with
                  o.components = toLong(a, "--components", 64);
                  o.oversampling = toLong(a, "--oversampling", 10);
                  o.powerIterations = toLong(a, "--power-iterations", 3);
-                 o.seed = toLong(a, "--seed", 0);
+                 o.seed = long(toSeed(a));
                  pipeline::runBaselinePca(o);
                }});
   c.back().doc = R"md(`--similarity`: the first 6 modes are a translation along and a scaling of

@@ -128,7 +128,7 @@ struct TransformerReconstructor : Reconstructor {
   const EvaluateOptions& o;
   const std::vector<std::pair<Index, std::vector<Index>>>& neighbourhoods;
   ChunkOptions chunk;
-  const std::vector<SurfacePoint> canonicalAt;
+  const std::vector<SurfacePoint> canonicalAt;  // a format-2 model's basis is read at every vertex
   Workspace<float> ws;
   TransformerReconstructor(const io::Model& model, const EncoderSelection& s, const EvaluateOptions& options,
                            const std::vector<std::pair<Index, std::vector<Index>>>& n, const ChunkOptions& c)
@@ -293,8 +293,6 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   }
   ChunkOptions chunk;
   chunk.chunk = o.chunk;
-  // a format-2 model's basis at the canonical vertices (what every scan is decoded on)
-  const std::vector<SurfacePoint> canonicalAt = vertexPoints(V);
   std::unique_ptr<Reconstructor> reconstruct;
   if (linear)
     reconstruct = std::make_unique<LinearReconstructor>(lin, m.canonical.vertices, baselinePoints);

@@ -157,6 +157,8 @@ expect_error "--encoder-set is for the baselines" "$tmp/es.json" -- "$st" evalua
   --manifest "$tmp/ict/manifest.json" --encoder-set "$tmp/t.safetensors" --json "$tmp/es.json"
 expect_error "nothere.safetensors" "$tmp/es.json" -- "$st" evaluate --model "$tmp/pca.safetensors" \
   --manifest "$tmp/ict/manifest.json" --encoder-set "$tmp/nothere.safetensors" --json "$tmp/es.json"
+expect_error "--seed must be non-negative" "$tmp/pcaneg" -- "$st" baseline pca --data "$tmp/store" \
+  --out "$tmp/pcaneg.safetensors" --seed -1
 expect_error "--components must be at least 1" "$tmp/pca0" -- "$st" baseline pca --data "$tmp/store" \
   --out "$tmp/pca0.safetensors" --components 0
 # a residual over a linear basis (format 2): with no network steps the model is the PCA baseline of the
