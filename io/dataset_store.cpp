@@ -178,6 +178,7 @@ void DatasetStore::readRows(size_t scan, Index begin, Index count, float* dst) c
     throw ShapeError(dir_ + ": rows [" + std::to_string(begin) + ", " + std::to_string(begin + count) +
                      ") outside scan " + s.path + " (" + std::to_string(V) + " rows)");
   if (count) data_->read(s.offset + uint64_t(begin) * 12, size_t(count) * 12, dst);
+  bytesRead_.fetch_add(uint64_t(count) * 12, std::memory_order_relaxed);
 }
 
 Mat<float> DatasetStore::canonicalRows(int topology) const {

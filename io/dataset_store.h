@@ -24,6 +24,7 @@
 // the size of offsets.f32, the permutations (each a permutation of 0..V-1) and
 // the canonical meshes' vertex counts; verify() recomputes every checksum.
 #pragma once
+#include <atomic>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -89,6 +90,9 @@ class DatasetStore {
   Mat<float> offsets(size_t scan, Index begin, Index count) const;
   /// The same into dst (count * 3 floats). Thread-safe: positioned reads.
   void readRows(size_t scan, Index begin, Index count, float* dst) const;
+  /// Offset bytes readRows (and offsets) returned since the store was opened, from every
+  /// thread; verify()'s reads are not counted.
+  uint64_t bytesRead() const { return bytesRead_.load(std::memory_order_relaxed); }
   /// The canonical positions of topology t in store (permuted) row order.
   Mat<float> canonicalRows(int topology) const;
   /// Recomputes every scan's checksum; throws FormatError naming the first bad scan.
@@ -101,6 +105,7 @@ class DatasetStore {
   std::vector<StoreTopology> topologies_;
   std::vector<StoreScan> scans_;
   std::unique_ptr<PositionalFile> data_;
+  mutable std::atomic<uint64_t> bytesRead_{0};
 };
 
 }  // namespace st::io

@@ -8,6 +8,7 @@ std::string optionName(const std::string& member) {
   static const std::map<std::string, std::string> kRenamed = {{"learningRate", "lr"},
                                                               {"localLearningRate", "local-lr"},
                                                               {"memoryLimitMiB", "memory-limit"},
+                                                              {"targetCacheMiB", "target-cache"},
                                                               {"fitIterations", "fit"}};
   if (const auto it = kRenamed.find(member); it != kRenamed.end()) return it->second;
   std::string name;

@@ -649,6 +649,7 @@ py::dict trainImpl(const pipeline::TrainOptions& given, py::handle progress) {
   out["final_val_mm"] = result.finalValMm >= 0 ? py::object(py::float_(result.finalValMm)) : py::object(py::none());
   out["early_stopped"] = result.earlyStopped;
   out["data_wait_fraction"] = result.dataWaitFraction;
+  out["store_read_mib"] = double(result.storeBytesRead) / 1048576.0;
   return out;
 }
 
@@ -861,6 +862,7 @@ PYBIND11_MODULE(_core, mod) {
       .def_readwrite("keep", &pipeline::TrainOptions::keep)
       .def_readwrite("patience", &pipeline::TrainOptions::patience)
       .def_readwrite("memory_limit", &pipeline::TrainOptions::memoryLimitMiB)
+      .def_readwrite("target_cache", &pipeline::TrainOptions::targetCacheMiB)
       .def_readwrite("chunk", &pipeline::TrainOptions::chunk)
       .def_readwrite("disentangle", &pipeline::TrainOptions::disentangle)
       .def_readwrite("vary_sampling", &pipeline::TrainOptions::varySampling)

@@ -48,6 +48,10 @@ void addTrainCommands(std::vector<Command>& c) {
                 {"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight; per rank under "
                                           "mpirun)",
                  false},
+                {"--target-cache", "MIB", "keep the scans' encoder targets in memory once computed, up to MIB "
+                                          "(default: up to 1024, a quarter of --memory-limit; 0: recompute them "
+                                          "on every visit)",
+                 false},
                 {"--gradient-groups", "G", "sum each step's gradient over G fixed groups of its scans: the same "
                                            "weights for any thread or MPI rank count up to G (default: one "
                                            "batched step; 8 under mpirun)",
@@ -131,6 +135,9 @@ void addTrainCommands(std::vector<Command>& c) {
                  o.checkpointEvery = toLong(a, "--checkpoint-every", o.checkpointEvery);
                  o.keep = toLong(a, "--keep", o.keep);
                  o.memoryLimitMiB = toDouble(a, "--memory-limit", 0);
+                 o.targetCacheMiB = toDouble(a, "--target-cache", -1);
+                 if (a.count("--target-cache") && !(o.targetCacheMiB >= 0))
+                   throw UsageError("--target-cache must be non-negative");
                  o.gradientGroups = toLong(a, "--gradient-groups", 0);
                  if (a.count("--gradient-groups") && o.gradientGroups < 1)
                    throw UsageError("--gradient-groups must be at least 1");
@@ -313,6 +320,11 @@ the rows a batch needs, so resident memory does not grow with the store), a
 - **Memory.** `--memory-limit MIB` sets how many batches may be in flight
   (1 to 3) from an estimate of what a batch and the engine take, and refuses
   a limit below what one step needs. Under `mpirun` it holds per rank.
+  The encoder targets of a scan (its offsets at the encoder samples, which
+  read most of a dense scan's rows) are computed on its first visit and kept
+  (`--target-cache MIB`, by default up to 1 GiB and a quarter of the limit),
+  so later epochs read only their decoder windows from the store; the final
+  line and the `--log-json` summary give the bytes read (`store_read_mib`).
 - **Output.** `M.safetensors` and `M.curves.svg` (training loss, log scale,
   and validation error against the step). Progress on stderr: one updating
   line on a terminal (step, loss, validation mm, learning rate, steps/s,

@@ -13,6 +13,7 @@
 #include <filesystem>
 #include <fstream>
 #include <memory>
+#include <mutex>
 #include <nlohmann/json.hpp>
 #include <numeric>
 #include <optional>
@@ -248,6 +249,7 @@ class Trainer {
   std::vector<SurfacePoint> surfacePoints(const TopologyData& d, Index n, Rng& rng) const;
   StepReport trainStep(Batch&& b);
   /// The scan's offsets at the encoder set; `whole` (optional): all its rows, already read.
+  /// The canonical topology's are kept once computed (TrainOptions::targetCacheMiB).
   void encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole = nullptr) const;
   double validate(const std::vector<size_t>& scans);
   /// The Gaussian of the codes of up to kDistributionScans training scans (evenly spread).
@@ -297,6 +299,12 @@ class Trainer {
   /// format 2: the code of a scan whose rows (all of them) and encoder targets are given
   RowVec<float> linearCode(size_t scan, const Mat<float>& rows, const Mat<float>& encoderOffsets);
   Workspace<float> ws_;                      // validation
+  // encoder targets kept once computed (from any batch-assembly thread): store scan -> targets,
+  // up to targetBudget_ bytes (set by setUpMemoryLimit; 0 until then)
+  mutable std::mutex targetMutex_;
+  mutable std::vector<std::shared_ptr<const Mat<float>>> targetOf_;
+  mutable size_t targetBytes_ = 0;
+  size_t targetBudget_ = 0;
   std::vector<Parameters<float>> groupGrad_;  // per gradient group of a step
   std::vector<Workspace<float>> groupWs_;
   ChunkOptions chunk_;
@@ -350,6 +358,8 @@ void Trainer::checkOptions() const {
     throw ParameterError("{expressionDelta} needs {loss} squared (it is a squared difference of changes)");
   if (!(o_.timeLimit >= 0)) throw ParameterError("{timeLimit} must be non-negative");
   if (!(o_.memoryLimitMiB >= 0)) throw ParameterError("{memoryLimitMiB} must be non-negative");
+  if (!(o_.targetCacheMiB >= 0 || o_.targetCacheMiB == -1))
+    throw ParameterError("{targetCacheMiB} must be non-negative (or -1: automatic)");
   if (o_.resume && o_.checkpointDir.empty()) throw ParameterError("{resume} needs {checkpointDir}");
   if (o_.linear < 0) throw ParameterError("{linear} must be non-negative");
   if (o_.linearSimilarity && o_.linear == 0) throw ParameterError("{linearSimilarity} needs {linear}");
@@ -648,6 +658,7 @@ void Trainer::setUpTopologies() {
     }
     topo_.push_back(std::move(d));
   }
+  targetOf_.assign(store_.scans().size(), nullptr);  // none kept before setUpMemoryLimit sets the budget
 }
 
 void Trainer::setUpCodeTable(bool resumed) {
@@ -752,17 +763,37 @@ void Trainer::setUpMemoryLimit() {
     fixed += double(linRows_->modes.size() + linRows_->mean.size()) * 4 * 2 +
              double(train_.size() * size_t(linRows_->size())) * 4;
   for (const TopologyData& d : topo_) fixed += double(d.meanRows.size() + d.meanEncoder.size()) * 4;
+  // the kept encoder targets: at most those of every training and validation scan of the
+  // canonical topology (the others read as many bytes as a copy would hold)
+  constexpr double MiB = 1024.0 * 1024.0;
+  double targets = 0;
+  {
+    std::vector<char> counted(store_.scans().size(), 0);
+    for (const std::vector<size_t>* scans : {&train_, &val_, &valAll_})
+      for (size_t scan : *scans)
+        if (!counted[scan] && topo_[size_t(store_.scans()[scan].topology)].interpolated) {
+          counted[scan] = 1;
+          targets += double(topo_[0].corner.size()) * 12;
+        }
+  }
+  const bool automatic = o_.targetCacheMiB < 0;
+  double cache = std::min(targets, automatic ? 1024 * MiB : o_.targetCacheMiB * MiB);
   if (o_.memoryLimitMiB > 0) {
-    const double limit = o_.memoryLimitMiB * 1024 * 1024;
+    const double limit = o_.memoryLimitMiB * MiB;
     // validation decodes whole scans: beyond this budget it recomputes block inputs
     chunk_.memoryBudget = std::min(chunk_.memoryBudget, size_t(0.15 * limit));
     fixed += double(chunk_.memoryBudget);
     if (limit < fixed + 2 * perBatch)
       throw ParameterError("{memoryLimitMiB} " + std::to_string(long(o_.memoryLimitMiB)) + " MiB is below what training " +
-                       "needs (about " + std::to_string(long((fixed + 2 * perBatch) / 1048576) + 1) +
+                       "needs (about " + std::to_string(long((fixed + 2 * perBatch) / MiB) + 1) +
                        " MiB: the engine, the canonical surface and two batches); lower {batch} or the point counts");
+    // automatic: a quarter of the limit at most; either way never at the expense of two batches
+    if (automatic) cache = std::min(cache, 0.25 * limit);
+    cache = std::min(cache, limit - fixed - 2 * perBatch);
+    fixed += cache;
     inFlight_ = size_t(std::clamp((limit - fixed) / perBatch - 1, 1.0, 3.0));
   }
+  targetBudget_ = size_t(std::max(cache, 0.0));
 }
 
 void Trainer::openLog() {
@@ -1104,13 +1135,20 @@ bool Trainer::nextPlan(Plan& p) {
 
 void Trainer::encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole) const {
   const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
-  if (!d.interpolated) {
+  if (!d.interpolated) {  // the first rows: one contiguous read, as many bytes as a kept copy
     offsets.resize(d.encoderPositions.rows(), 3);
     if (whole)
       offsets = whole->topRows(d.encoderPositions.rows());
     else
       store_.readRows(scan, 0, d.encoderPositions.rows(), offsets.data());
     return;
+  }
+  {
+    const std::lock_guard<std::mutex> lock(targetMutex_);
+    if (const std::shared_ptr<const Mat<float>>& kept = targetOf_[scan]) {
+      offsets = *kept;
+      return;
+    }
   }
   // The needed rows: from the whole scan when the caller has it, else read block
   // by block, each block from its first needed row to its last (bounded memory,
@@ -1138,6 +1176,12 @@ void Trainer::encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>*
     for (int j = 0; j < 3; ++j)
       offsets(s, j) = d.bary(s, 0) * gathered(c[0], j) + d.bary(s, 1) * gathered(c[1], j) +
                       d.bary(s, 2) * gathered(c[2], j);
+  }
+  const size_t bytes = size_t(offsets.size()) * sizeof(float);
+  const std::lock_guard<std::mutex> lock(targetMutex_);
+  if (!targetOf_[scan] && targetBytes_ + bytes <= targetBudget_) {
+    targetOf_[scan] = std::make_shared<const Mat<float>>(offsets);
+    targetBytes_ += bytes;
   }
 }
 
@@ -1646,6 +1690,8 @@ TrainResult Trainer::run() {
   res.dataWaitFraction = stats.dataWaitFraction();
   res.maxInFlight = stats.maxInFlight;
   res.earlyStopped = earlyStopped_;
+  res.storeBytesRead = store_.bytesRead();
+  res.targetCacheBytes = targetBytes_;
   bool interrupted = stopRequested_ || (o_.stop && o_.stop->load());
   if (ranks_ > 1) {
     interrupted = dist::anyBits(interrupted ? 1u : 0u) != 0;  // all ranks, or none
@@ -1674,6 +1720,7 @@ TrainResult Trainer::run() {
       history_.push_back({double(done_), lastLoss_, finalVal});
   }
   res.finalValMm = finalVal;
+  res.storeBytesRead = store_.bytesRead();
   struct rusage ru {};
   ::getrusage(RUSAGE_SELF, &ru);
   const double peakMiB = double(ru.ru_maxrss) / 1024.0;
@@ -1686,6 +1733,8 @@ TrainResult Trainer::run() {
            {"final", true},
            {"data_wait_fraction", res.dataWaitFraction},
            {"max_in_flight", res.maxInFlight},
+           {"store_read_mib", double(res.storeBytesRead) / 1048576.0},
+           {"target_cache_mib", double(res.targetCacheBytes) / 1048576.0},
            {"peak_rss_mib", peakMiB}};
     if (valIsTrain_) j["val_on_training_scans"] = true;
     if (earlyStopped_) j["restored_best"] = true;
@@ -1755,11 +1804,13 @@ TrainResult Trainer::run() {
   writeTrainingCurves(svg, steps, losses, vsteps, vals, valIsTrain_ ? "error on training scans (mm)" : "validation error (mm)");
   if (!o_.quiet)
     o_.report.say("train: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; trainer waited on data %.1f %% of "
-                 "the time; peak RSS %.0f MiB; wrote %s and %s",
+                 "the time; read %.0f MiB from the store (encoder targets kept: %.0f MiB); peak RSS %.0f MiB; "
+                 "wrote %s and %s",
                  done_, duration(seconds(start_)).c_str(), lastLoss_,
                  valIsTrain_ ? "error on training scans" : "validation error", finalVal, valAll_.size(),
                  earlyStopped_ ? " (early stop: best weights restored)" : timeUp_ ? " (time limit)" : "",
-                 100 * res.dataWaitFraction, peakMiB, o_.out.c_str(), svg.c_str());
+                 100 * res.dataWaitFraction, double(res.storeBytesRead) / 1048576.0,
+                 double(res.targetCacheBytes) / 1048576.0, peakMiB, o_.out.c_str(), svg.c_str());
   return res;
 }
 

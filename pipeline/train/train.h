@@ -83,6 +83,12 @@ struct TrainOptions {
   long keep = 3;                 ///< checkpoints kept
   long patience = 0;             ///< stop after this many validations without improvement (0: never)
   double memoryLimitMiB = 0;     ///< 0: no limit (2 batches in flight)
+  /// The encoder targets of the canonical topology's scans (barycentric at the encoder samples,
+  /// computed from most of a scan's rows) are kept once computed, up to this many MiB in all
+  /// and never beyond what memoryLimitMiB leaves beside two batches; -1: automatic (up to 1 GiB,
+  /// and a quarter of memoryLimitMiB when that is set); 0: recomputed on every visit. The
+  /// weights do not depend on it.
+  double targetCacheMiB = -1;
   long chunk = 256;
   /// The step's fixed reduction units: its scans (subjects when disentangled) are split into this
   /// many consecutive groups, each group's gradient is computed on its own and the groups' gradients
@@ -142,6 +148,8 @@ struct TrainResult {
   double finalValMm = -1;      ///< -1 when nothing was validated
   double dataWaitFraction = 0;
   size_t maxInFlight = 0;
+  uint64_t storeBytesRead = 0; ///< offset bytes read from the store (this rank's)
+  uint64_t targetCacheBytes = 0;  ///< encoder targets kept in memory at the end
   bool interrupted = false;    ///< stopped by options.stop: no --out written
   bool earlyStopped = false;
 };

@@ -199,13 +199,14 @@ _RECIPE_OPTIONS = {"config", "init", "steps", "batch", "encoder_samples", "decod
 def train(data, out, *, progress: Optional[Callable[[dict], None]] = None, **options) -> dict:
     """Trains a model on a dataset store (`prepare`'s output) and writes it to `out`, with
     the command line's flow graph and options (docs/CLI.md, train; --time-limit is
-    time_limit, --memory-limit memory_limit in MiB, --loss loss="squared"|"distance").
+    time_limit, --memory-limit memory_limit and --target-cache target_cache in MiB, --loss
+    loss="squared"|"distance").
     With no recipe option, train picks the recipe for the store and says why.
 
     progress is called on this thread with a dict per step (step, steps, loss, lr, val_mm
     or None, elapsed, steps_per_second). Ctrl-C (or an exception in progress) stops the
     run after the step in progress and raises; nothing is written to `out` then.
-    Returns steps, final_loss, final_val_mm, early_stopped, data_wait_fraction.
+    Returns steps, final_loss, final_val_mm, early_stopped, data_wait_fraction, store_read_mib.
     """
     o = _TrainOptions()
     o.data, o.out = str(data), str(out)

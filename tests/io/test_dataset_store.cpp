@@ -100,6 +100,7 @@ TEST_F(Store, RowsComeBackAsWrittenAndTheHeaderRoundTrips) {
   EXPECT_EQ(raw[0], 200.0f);
   EXPECT_EQ(raw[3], 201.0f);
   EXPECT_EQ(s.offsets(0, 5, 0).rows(), 0);
+  EXPECT_EQ(s.bytesRead(), uint64_t(3 + 2) * 12);  // the rows returned, 12 bytes each
   // the canonical positions in the store's row order: row r is vertex perm[r]
   const Mat<float> rows = s.canonicalRows(0);
   const int32_t perm[5] = {3, 0, 4, 1, 2};
@@ -114,6 +115,7 @@ TEST_F(Store, RowsComeBackAsWrittenAndTheHeaderRoundTrips) {
   std::snprintf(hex, sizeof hex, "%016llx", static_cast<unsigned long long>(fnv1a64(header.data(), header.size())));
   EXPECT_EQ(s.fingerprint(), std::string(hex));
   EXPECT_NO_THROW(s.verify());
+  EXPECT_EQ(s.bytesRead(), uint64_t(3 + 2) * 12);  // verify's reads are not counted
 }
 
 TEST_F(Store, ReadsOutsideAScanAreRefused) {

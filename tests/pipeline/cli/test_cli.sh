@@ -114,6 +114,16 @@ train=("$st" train --data "$tmp/store" --config "$tmp/tiny.json" --batch 2 --enc
 [ "$(wc -l <"$tmp/log.jsonl")" = 7 ] && ok || bad "log-json has $(wc -l <"$tmp/log.jsonl") lines, not 6 + summary"
 tail -1 "$tmp/log.jsonl" | grep -q '"val_mm"' && ok || bad "no val_mm at the last step"
 [ -s "$tmp/t.curves.svg" ] && ok || bad "no curves picture"
+# the encoder targets kept in memory change nothing but what is read from the store (12 steps of 2:
+# every training scan visited twice)
+"${train[@]}" --out "$tmp/tk.safetensors" --steps 12 --log-json "$tmp/logk.jsonl" 2>/dev/null &&
+  "${train[@]}" --out "$tmp/t0.safetensors" --steps 12 --target-cache 0 --log-json "$tmp/log0.jsonl" 2>/dev/null &&
+  cmp -s "$tmp/tk.safetensors" "$tmp/t0.safetensors" && ok || bad "--target-cache 0 changed the model"
+/usr/bin/python3 -c "import json; a = json.loads(open('$tmp/logk.jsonl').readlines()[-1]); b = json.loads(open('$tmp/log0.jsonl').readlines()[-1])
+assert a['target_cache_mib'] > 0 and b['target_cache_mib'] == 0 and a['store_read_mib'] < b['store_read_mib'], (a, b)" &&
+  ok || bad "--target-cache: the summary's store reads"
+expect_error "--target-cache must be non-negative" "$tmp/tc.safetensors" -- "${train[@]}" --out "$tmp/tc.safetensors" \
+  --steps 1 --target-cache -1
 "$st" evaluate --model "$tmp/t.safetensors" --manifest "$tmp/ict/manifest.json" --split val --json "$tmp/e.json" \
   2>/dev/null | grep -q "4 scans (val)" && ok || bad "evaluate"
 grep -q '"median_mm"' "$tmp/e.json" && ok || bad "evaluate --json lacks median_mm"

@@ -618,6 +618,31 @@ TEST_F(Train, EvaluateAgreesWithTrainingValidation) {
   EXPECT_GT(j.at("std_mm").get<double>(), 0.0);
 }
 
+TEST_F(Train, KeptEncoderTargetsChangeNothingButTheStoreReads) {
+  // 20 steps of 3 scans: every one of the 24 training scans is visited, most of them twice
+  TrainOptions kept = options("kept.safetensors", 20);
+  const TrainResult a = runTrain(kept);
+  TrainOptions recomputed = options("recomputed.safetensors", 20);
+  recomputed.targetCacheMiB = 0;
+  const TrainResult b = runTrain(recomputed);
+  EXPECT_EQ(weights(kept.out), weights(recomputed.out));
+  EXPECT_EQ(a.finalValMm, b.finalValMm);
+  // every training and validation scan's targets are kept (300 samples x 3 floats each) ...
+  const io::DatasetStore store(dir_->file("store"));
+  size_t scans = 0;
+  for (const io::StoreScan& sc : store.scans()) scans += sc.split == "train" || sc.split == "val";
+  EXPECT_EQ(a.targetCacheBytes, uint64_t(scans) * 300 * 12);
+  EXPECT_EQ(b.targetCacheBytes, 0u);
+  // ... and read once: each later visit of a scan read at least its targets' worth of rows before
+  EXPECT_GT(b.storeBytesRead, a.storeBytesRead + uint64_t(20 * 3 - 24) * 300 * 12 / 3);
+  // a budget below two scans' targets keeps one; a negative one is refused
+  TrainOptions one = options("one.safetensors", 4);
+  one.targetCacheMiB = 1.5 * 300 * 12 / 1048576.0;
+  EXPECT_EQ(runTrain(one).targetCacheBytes, 300u * 12);
+  one.targetCacheMiB = -2;
+  expectThrowContaining<ValueError>([&] { runTrain(one); }, "targetCacheMiB must be non-negative (or -1: automatic)");
+}
+
 TEST_F(Train, StopLeavesAGoodCheckpointThatResumesExactly) {
   std::atomic<bool> stop{false};
   TrainOptions o = options("stopped.safetensors", 400);
