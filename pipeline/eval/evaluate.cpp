@@ -176,188 +176,191 @@ struct TransformerReconstructor : Reconstructor {
 
 }  // namespace
 
-EvaluateResult runEvaluate(const EvaluateOptions& o) {
+namespace {
+
+/// The checks that need no file, before any is read.
+void checkEvaluateOptions(const EvaluateOptions& o) {
   if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
     throw ParameterError("{split} must be train, val, test or all (not '" + o.split + "')");
   if (o.chunk < 1) throw ParameterError("{chunk} must be at least 1");
-  // before any scan is read
   if (!o.errorMap.empty() && !o.resample.empty())
     throw ParameterError("{errorMap} needs the canonical vertices (not {resample})");
   if (!o.errorMap.empty() && o.contextRadius > 0) throw ParameterError("{errorMap} needs every vertex (not {contextRadius})");
-  // a transformer, or a linear baseline (baseline pca): the same scans, statistics and maps
-  // the implicit MLP (baseline implicit) fits a code per scan the same way, on the same vertices
-  const bool linear = isLinearModelFile(o.model), implicit = !linear && isImplicitModelFile(o.model);
-  io::Model m;
-  io::LinearShapeModel lin;
-  std::optional<ImplicitModel> imp;
-  if (linear) {
-    lin = io::readLinearShapeModel(o.model);
-    if (o.markers || o.points || o.fitIterations || o.contextSize)
-      throw ParameterError(o.model + ": a linear model fits its coefficients to the (masked or landmark) vertices; "
-                       "{markers}, {points}, {fitIterations} and {contextSize} are for transformers");
-    m.canonical.vertices = lin.neutral;
-    m.canonical.faces = lin.faces;
-  } else if (implicit) {
-    imp = readImplicitModel(o.model);
-    if (o.markers || o.points || o.contextSize)
-      throw ParameterError(o.model + ": the implicit model fits its code to the (masked or landmark) vertices; "
-                       "{markers}, {points} and {contextSize} are for transformers ({fitIterations} N sets its iterations)");
-    m.canonical = imp->canonical;
-  } else {
-    m = io::loadModel(o.model);
-  }
-  const io::Manifest man = io::readManifest(o.manifest);
-  const double modelMm =
-      millimetresPerUnit(linear ? lin.units : implicit ? imp->net.config.units : m.config().units);
-  if ((o.contextRadius > 0 || !o.perturb.empty()) && (linear || implicit))
-    throw ParameterError("{contextRadius} and {perturb} are experiments on transformers");
   if (o.contextRadius < 0 || o.probes < 1) throw ParameterError("{contextRadius} must be positive, {probes} at least 1");
   if (o.contextRadius > 0 && o.contextSize > 0) throw ParameterError("{contextRadius} and {contextSize} exclude each other");
-  if (!o.perturb.empty()) m.canonical.vertices = perturbedCanonical(m, o.perturb);
-  // topology transfer: the new points as (canonical surface point) -> (the same point on a scan)
-  std::optional<geometry::Subdivision> subdivision;
-  std::optional<geometry::SurfaceSamples> resampled;
-  if (!o.resample.empty()) {
-    if (linear || implicit || !o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.fitIterations ||
-        o.contextSize || o.contextRadius > 0)
-      throw ParameterError("{resample} takes a transformer and every new point (no other input or decoding option)");
-    if (o.resample == "subdivide") {
-      subdivision = geometry::Subdivision::ofLevels(m.canonical.faces, m.canonical.vertices.rows(), 1);
-    } else if (o.resample.rfind("poisson=", 0) == 0) {
-      char* end = nullptr;
-      const long n = std::strtol(o.resample.c_str() + 8, &end, 10);
-      if (!end || *end || n < 1) throw ParameterError("{resample}: poisson=N needs a positive count");
-      resampled = geometry::poissonDiskSamples(m.canonical.vertices, m.canonical.faces, Index(n), 0x7e5a);
-    } else {
-      throw ParameterError("{resample} must be subdivide or poisson=N (not '" + o.resample + "')");
-    }
+  if (o.limit < 0 || o.fitIterations < 0 || o.contextSize < 0 || o.markers < 0 || o.points < 0)
+    throw ParameterError("{limit}, {fitIterations}, {contextSize}, {markers} and {points} must be non-negative");
+  if (o.markerSeed < 0 || o.pointsSeed < 0) throw ValueError("seeds must be non-negative");
+}
+
+/// The model evaluate measures: a transformer, or a linear baseline (baseline pca) or the
+/// implicit MLP (baseline implicit), each with the canonical surface it is measured on.
+struct EvaluatedModel {
+  bool linear = false, implicit = false;
+  io::Model m;  ///< a transformer; for a baseline its canonical only
+  io::LinearShapeModel lin;
+  std::optional<ImplicitModel> imp;
+  double mm = 1;  ///< millimetres per model unit
+  bool baseline() const { return linear || implicit; }
+};
+
+/// Reads o.model, after the checks of the options against its kind.
+EvaluatedModel loadEvaluatedModel(const EvaluateOptions& o) {
+  EvaluatedModel e;
+  e.linear = isLinearModelFile(o.model);
+  e.implicit = !e.linear && isImplicitModelFile(o.model);
+  if (e.linear && (o.markers || o.points || o.fitIterations || o.contextSize))
+    throw ParameterError(o.model + ": a linear model fits its coefficients to the (masked or landmark) vertices; "
+                         "{markers}, {points}, {fitIterations} and {contextSize} are for transformers");
+  if (e.implicit && (o.markers || o.points || o.contextSize))
+    throw ParameterError(o.model + ": the implicit model fits its code to the (masked or landmark) vertices; "
+                         "{markers}, {points} and {contextSize} are for transformers ({fitIterations} N sets its iterations)");
+  if ((o.contextRadius > 0 || !o.perturb.empty()) && e.baseline())
+    throw ParameterError("{contextRadius} and {perturb} are experiments on transformers");
+  if (!o.resample.empty() && (e.baseline() || !o.mask.empty() || !o.landmarks.empty() || o.markers || o.points ||
+                              o.fitIterations || o.contextSize || o.contextRadius > 0))
+    throw ParameterError("{resample} takes a transformer and every new point (no other input or decoding option)");
+  if (!o.encoderSet.empty() && !e.baseline())
+    throw ParameterError("{encoderSet} is for the baselines (a transformer always sees its own encoder set)");
+  if (!o.encoderSet.empty() && (!o.landmarks.empty() || o.markers || o.points || !o.resample.empty()))
+    throw ParameterError("{encoderSet} replaces the vertices the baseline sees; it takes {mask} only (not {landmarks}, "
+                         "{markers}, {points} or {resample})");
+  if (e.linear) {
+    e.lin = io::readLinearShapeModel(o.model);
+    e.m.canonical.vertices = e.lin.neutral;
+    e.m.canonical.faces = e.lin.faces;
+    e.mm = millimetresPerUnit(e.lin.units);
+  } else if (e.implicit) {
+    e.imp = readImplicitModel(o.model);
+    e.m.canonical = e.imp->canonical;
+    e.mm = millimetresPerUnit(e.imp->net.config.units);
+  } else {
+    e.m = io::loadModel(o.model);
+    e.mm = millimetresPerUnit(e.m.config().units);
+    if (!o.perturb.empty()) e.m.canonical.vertices = perturbedCanonical(e.m, o.perturb);
   }
-  auto resample = [&](const Mat<float>& vertices) {
-    return subdivision ? subdivision->apply(vertices) : geometry::samplePositions(vertices, m.canonical.faces, *resampled);
-  };
-  const double toModel = millimetresPerUnit(man.units) / modelMm;  // manifest units -> model units
+  return e;
+}
+
+/// --resample: the new points of a mesh of the canonical topology.
+struct Resampling {
+  std::optional<geometry::Subdivision> subdivision;
+  std::optional<geometry::SurfaceSamples> samples;
+  const io::Faces* faces = nullptr;
+  explicit operator bool() const { return subdivision || samples; }
+  Mat<float> apply(const Mat<float>& vertices) const {
+    return subdivision ? subdivision->apply(vertices) : geometry::samplePositions(vertices, *faces, *samples);
+  }
+};
+
+Resampling resamplingOf(const std::string& spec, const io::Mesh& canonical) {
+  Resampling r;
+  r.faces = &canonical.faces;
+  if (spec.empty()) return r;
+  if (spec == "subdivide") {
+    r.subdivision = geometry::Subdivision::ofLevels(canonical.faces, canonical.vertices.rows(), 1);
+  } else if (spec.rfind("poisson=", 0) == 0) {
+    char* end = nullptr;
+    const long n = std::strtol(spec.c_str() + 8, &end, 10);
+    if (!end || *end || n < 1) throw ParameterError("{resample}: poisson=N needs a positive count");
+    r.samples = geometry::poissonDiskSamples(canonical.vertices, canonical.faces, Index(n), 0x7e5a);
+  } else {
+    throw ParameterError("{resample} must be subdivide or poisson=N (not '" + spec + "')");
+  }
+  return r;
+}
+
+/// The manifest's scans of the split, at most o.limit of them evenly spread.
+std::vector<const io::ManifestScan*> selectedScans(const io::Manifest& man, const EvaluateOptions& o) {
   std::vector<const io::ManifestScan*> scans;
   for (const io::ManifestScan& s : man.scans)
     if (o.split == "all" || s.split == o.split) scans.push_back(&s);
   if (scans.empty()) throw ValueError(o.manifest + ": no scans in split '" + o.split + "'");
-  if (o.limit < 0 || o.fitIterations < 0 || o.contextSize < 0 || o.markers < 0 || o.points < 0)
-    throw ParameterError("{limit}, {fitIterations}, {contextSize}, {markers} and {points} must be non-negative");
-  if (o.markerSeed < 0 || o.pointsSeed < 0) throw ValueError("seeds must be non-negative");
   if (o.limit > 0 && size_t(o.limit) < scans.size()) {
     std::vector<const io::ManifestScan*> some;
     for (size_t i = 0; i < size_t(o.limit); ++i) some.push_back(scans[i * scans.size() / size_t(o.limit)]);
     scans = some;
   }
-  const Index V = m.canonical.vertices.rows();
-  std::vector<std::pair<Index, std::vector<Index>>> neighbourhoods;  // probe -> its context, for --context-radius
-  double contextPoints = 0;
-  if (o.contextRadius > 0) {
-    Rng rng(0x9b0be);
-    std::vector<Index> order(static_cast<size_t>(V));
-    std::iota(order.begin(), order.end(), Index(0));
-    shuffle(order, rng);
-    const double r2 = o.contextRadius * o.contextRadius;
-    for (Index p = 0; p < std::min<Index>(Index(o.probes), V); ++p) {
-      const Index probe = order[size_t(p)];
-      std::vector<Index> near;
-      for (Index v = 0; v < V; ++v)
-        if ((m.canonical.vertices.row(v) - m.canonical.vertices.row(probe)).squaredNorm() <= r2) near.push_back(v);
-      contextPoints += double(near.size());
-      neighbourhoods.emplace_back(probe, std::move(near));
-    }
-    contextPoints /= double(neighbourhoods.size());
+  return scans;
+}
+
+/// --context-radius: random probe vertices, each with the canonical vertices within the radius.
+struct ContextProbes {
+  std::vector<std::pair<Index, std::vector<Index>>> neighbourhoods;  ///< probe -> its context
+  double meanPoints = 0;
+};
+
+ContextProbes contextProbes(const Mat<float>& canonical, double radius, long probes) {
+  ContextProbes c;
+  if (radius <= 0) return c;
+  const Index V = canonical.rows();
+  Rng rng(0x9b0be);
+  std::vector<Index> order(static_cast<size_t>(V));
+  std::iota(order.begin(), order.end(), Index(0));
+  shuffle(order, rng);
+  const double r2 = radius * radius;
+  for (Index p = 0; p < std::min<Index>(Index(probes), V); ++p) {
+    const Index probe = order[size_t(p)];
+    std::vector<Index> near;
+    for (Index v = 0; v < V; ++v)
+      if ((canonical.row(v) - canonical.row(probe)).squaredNorm() <= r2) near.push_back(v);
+    c.meanPoints += double(near.size());
+    c.neighbourhoods.emplace_back(probe, std::move(near));
   }
-  const EncoderSelection sel =
-      encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
-  // where a baseline is fitted: the seen vertices (masked, landmarks), or with --encoder-set
-  // where a transformer's encoder looks (its samples, within the mask)
-  std::vector<SurfacePoint> baselinePoints;
+  c.meanPoints /= double(c.neighbourhoods.size());
+  return c;
+}
+
+/// Where a baseline is fitted: the seen vertices (masked, landmarks), or with --encoder-set
+/// where a transformer's encoder looks (its samples, within the mask). Empty for a transformer.
+std::vector<SurfacePoint> baselinePoints(const EvaluateOptions& o, const EvaluatedModel& e, const EncoderSelection& sel) {
+  std::vector<SurfacePoint> points;
+  const io::Mesh& canonical = e.m.canonical;
+  const Index V = canonical.vertices.rows();
   if (!o.encoderSet.empty()) {
-    if (!linear && !implicit)
-      throw ParameterError("{encoderSet} is for the baselines (a transformer always sees its own encoder set)");
-    if (!o.landmarks.empty() || o.markers || o.points || !o.resample.empty())
-      throw ParameterError("{encoderSet} replaces the vertices the baseline sees; it takes {mask} only (not {landmarks}, "
-                       "{markers}, {points} or {resample})");
     const io::Model set = io::loadModel(o.encoderSet);
-    if (set.canonical.vertices.rows() != V || set.canonical.faces.rows() != m.canonical.faces.rows() ||
-        set.canonical.faces != m.canonical.faces)
+    if (set.canonical.vertices.rows() != V || set.canonical.faces.rows() != canonical.faces.rows() ||
+        set.canonical.faces != canonical.faces)
       throw ShapeError(o.encoderSet + ": its canonical (" + std::to_string(set.canonical.vertices.rows()) +
                        " vertices, " + std::to_string(set.canonical.faces.rows()) +
                        " triangles) is not the topology of " + o.model + " (" + std::to_string(V) + " vertices, " +
-                       std::to_string(m.canonical.faces.rows()) + " triangles)");
-    baselinePoints = encoderPoints(set, sel.keep.empty() ? nullptr : &sel.keep, o.encoderSet);
-  } else if (linear || implicit) {
-    for (Index v : sel.vertices) baselinePoints.push_back(SurfacePoint::atVertex(v));
-    for (Index v = 0; sel.vertices.empty() && v < V; ++v)
-      if (sel.keep.empty() || sel.keep[size_t(v)]) baselinePoints.push_back(SurfacePoint::atVertex(v));
+                       std::to_string(canonical.faces.rows()) + " triangles)");
+    return encoderPoints(set, sel.keep.empty() ? nullptr : &sel.keep, o.encoderSet);
   }
-  ChunkOptions chunk;
-  chunk.chunk = o.chunk;
-  std::unique_ptr<Reconstructor> reconstruct;
-  if (linear)
-    reconstruct = std::make_unique<LinearReconstructor>(lin, m.canonical.vertices, baselinePoints);
-  else if (implicit)
-    reconstruct = std::make_unique<ImplicitReconstructor>(*imp, m.canonical.vertices, baselinePoints, o.fitIterations);
-  else
-    reconstruct = std::make_unique<TransformerReconstructor>(m, sel, o, neighbourhoods, chunk);
-  double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0, tokens = 0, fitSeconds = 0;
-  Workspace<float> ws;
-  std::vector<float> errors;  // mm, every vertex of every scan
-  std::vector<double> vertexSum(static_cast<size_t>(V), 0.0);
+  if (!e.baseline()) return points;
+  for (Index v : sel.vertices) points.push_back(SurfacePoint::atVertex(v));
+  for (Index v = 0; sel.vertices.empty() && v < V; ++v)
+    if (sel.keep.empty() || sel.keep[size_t(v)]) points.push_back(SurfacePoint::atVertex(v));
+  return points;
+}
+
+/// The errors (mm) of every scan as they come: the overall statistics, a JSON row per scan,
+/// the per-vertex sums, the worst scan, and with a mask the visible and hidden means.
+struct ErrorTally {
+  std::vector<float> errors;  ///< mm, every measured point of every scan
+  std::vector<double> vertexSum;
   std::vector<float> worstScan;
   double worstMean = -1;
   std::string worstPath;
   nlohmann::json rows = nlohmann::json::array();
-  const auto t0 = std::chrono::steady_clock::now();
-  for (size_t i = 0; i < scans.size(); ++i) {
-    const io::ManifestScan& s = *scans[i];
-    io::Mesh mesh = io::readMesh(s.resolved);
-    mesh.vertices *= float(toModel);
-    if (mesh.vertices.rows() != V)
-      throw ShapeError(s.resolved + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
-                       std::to_string(V));
-    Eigen::VectorXf e;  // this scan's errors (mm): at every vertex, or at the probes or the new points
-    Mat<float> off;
-    if (subdivision || resampled) {  // another topology: encode all its points, decode them, measure there
-      const Mat<float> Pc = resample(m.canonical.vertices), Pt = resample(mesh.vertices);
-      tokens += double(Pc.rows());
-      PointSet in{Pc, Mat<float>(Pt - Pc), {}};
-      if (m.linear) in.at = canonicalLocations(m, Pc, nullptr, s.resolved + ": resampled point");
-      const RowVec<float> z = encodeCode(m, in, nullptr, chunk, &ws);
-      const Mat<float> d = decodeOffsets(m, DecoderCodes<float>::global(z), Pc, chunk, &ws, &in.at);
-      if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
-      e = (Pc + d - Pt).rowwise().norm() * float(modelMm);
-    } else {
-      off = reconstruct->offsets(mesh, i, s.resolved);
+  double visibleSum = 0, hiddenSum = 0, visibleCount = 0, hiddenCount = 0;
+
+  explicit ErrorTally(Index vertices) : vertexSum(static_cast<size_t>(vertices), 0.0) {}
+  /// e: the scan's errors; perVertex: e holds every canonical vertex (keep: the mask, or empty).
+  void add(const io::ManifestScan& s, const Eigen::VectorXf& e, bool perVertex, const std::vector<char>& keep) {
+    for (Index v = 0; !keep.empty() && perVertex && v < e.size(); ++v) {
+      (keep[size_t(v)] ? visibleSum : hiddenSum) += e[v];
+      (keep[size_t(v)] ? visibleCount : hiddenCount) += 1;
     }
-    if (subdivision || resampled) {
-      // e is the new points' errors, set above
-    } else if (o.contextRadius > 0) {
-      e.resize(Index(neighbourhoods.size()));
-      Index k = 0;
-      for (const auto& [probe, near] : neighbourhoods) {
-        if (!off.row(probe).allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
-        e[k++] = (m.canonical.vertices.row(probe) + off.row(probe) - mesh.vertices.row(probe)).norm() * float(modelMm);
-      }
-    } else {
-      if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
-      e = (m.canonical.vertices + off - mesh.vertices).rowwise().norm() * float(modelMm);
-    }
-    const bool perVertex = o.contextRadius <= 0 && !subdivision && !resampled;  // e holds every vertex
-    for (Index v = 0; !sel.keep.empty() && perVertex && v < V; ++v) {
-      (sel.keep[size_t(v)] ? visibleSum : hiddenSum) += e[v];
-      (sel.keep[size_t(v)] ? visibleCount : hiddenCount) += 1;
-    }
-    const size_t first = errors.size();
-    errors.insert(errors.end(), e.data(), e.data() + e.size());
     double sum = 0, sq = 0, worst = 0;
-    for (size_t k = first; k < errors.size(); ++k) {
-      sum += errors[k];
-      sq += double(errors[k]) * errors[k];
-      worst = std::max(worst, double(errors[k]));
+    for (Index k = 0; k < e.size(); ++k) {
+      sum += e[k];
+      sq += double(e[k]) * e[k];
+      worst = std::max(worst, double(e[k]));
     }
+    errors.insert(errors.end(), e.data(), e.data() + e.size());
     const double n = double(e.size());
-    for (Index v = 0; perVertex && v < V; ++v) vertexSum[size_t(v)] += e[v];
+    for (Index v = 0; perVertex && v < e.size(); ++v) vertexSum[size_t(v)] += e[v];
     if (sum / n > worstMean) {
       worstMean = sum / n;
       worstScan.assign(e.data(), e.data() + e.size());
@@ -369,6 +372,111 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
                     {"mean_mm", sum / n}, {"median_mm", at(0.5)}, {"p95_mm", at(0.95)},
                     {"std_mm", std::sqrt(std::max(0.0, sq / n - (sum / n) * (sum / n)))},
                     {"rms_mm", std::sqrt(sq / n)}, {"max_mm", worst}});
+  }
+  /// The statistics over every error.
+  void fill(EvaluateResult& r) const {
+    r.vertices = errors.size();
+    double sum = 0, sq = 0;
+    for (float v : errors) {
+      sum += v;
+      sq += double(v) * v;
+    }
+    const double n = double(errors.size());
+    r.meanMm = sum / n;
+    r.stdMm = std::sqrt(std::max(0.0, sq / n - r.meanMm * r.meanMm));
+    std::vector<float> values = errors;
+    r.medianMm = quantile(values, 0.5);
+    r.p95Mm = quantile(values, 0.95);
+    r.maxMm = double(*std::max_element(errors.begin(), errors.end()));
+    if (visibleCount > 0) r.visibleMeanMm = visibleSum / visibleCount;
+    if (hiddenCount > 0) r.hiddenMeanMm = hiddenSum / hiddenCount;
+  }
+};
+
+/// --error-map: PREFIX.mean and PREFIX.worst, each a coloured PLY and a PNG with a colour bar.
+void writeErrorMaps(const EvaluateOptions& o, const io::Mesh& canonical, const ErrorTally& t, size_t scans) {
+  const Index V = canonical.vertices.rows();
+  std::vector<float> mean(static_cast<size_t>(V));
+  for (Index v = 0; v < V; ++v) mean[size_t(v)] = float(t.vertexSum[size_t(v)] / double(scans));
+  std::vector<float> values = mean;
+  const double top = o.maxError > 0 ? o.maxError : std::max(quantile(values, 0.95), 1e-9);
+  auto write = [&](const std::string& tag, const std::vector<float>& err, const std::string& what) {
+    const std::vector<uint8_t> rgb = errorColours(err, top);
+    const std::string ply = o.errorMap + "." + tag + ".ply", png = o.errorMap + "." + tag + ".png";
+    io::writePly(ply, canonical, &rgb);
+    ColourBar bar;
+    bar.max = top;
+    bar.missKey = false;
+    const Image im = renderErrorMap(canonical, rgb, 1024, 768, bar);
+    char range[160];
+    std::snprintf(range, sizeof range, "0 .. %.4g mm (bottom .. top of the bar)", top);
+    io::writePng(png, im.width, im.height, im.rgb, {{"Title", what}, {"Comment", range}});
+    o.summary.say("evaluate: %s -> %s, %s (colour bar %s)", what.c_str(), ply.c_str(), png.c_str(), range);
+  };
+  write("mean", mean, "per-vertex error averaged over " + std::to_string(scans) + " scans");
+  write("worst", t.worstScan, "per-vertex error of the worst scan, " + t.worstPath);
+}
+
+}  // namespace
+
+EvaluateResult runEvaluate(const EvaluateOptions& o) {
+  checkEvaluateOptions(o);
+  EvaluatedModel em = loadEvaluatedModel(o);
+  const io::Model& m = em.m;
+  const io::Manifest man = io::readManifest(o.manifest);
+  const Resampling resampling = resamplingOf(o.resample, m.canonical);  // topology transfer
+  const double toModel = millimetresPerUnit(man.units) / em.mm;  // manifest units -> model units
+  const std::vector<const io::ManifestScan*> scans = selectedScans(man, o);
+  const Index V = m.canonical.vertices.rows();
+  const ContextProbes context = contextProbes(m.canonical.vertices, o.contextRadius, o.probes);
+  const EncoderSelection sel =
+      encoderSelection(o.mask, o.landmarks, o.markers, o.markerSeed, o.points, o.pointsSeed, V);
+  const std::vector<SurfacePoint> fitAt = baselinePoints(o, em, sel);
+  ChunkOptions chunk;
+  chunk.chunk = o.chunk;
+  std::unique_ptr<Reconstructor> reconstruct;
+  if (em.linear)
+    reconstruct = std::make_unique<LinearReconstructor>(em.lin, m.canonical.vertices, fitAt);
+  else if (em.implicit)
+    reconstruct = std::make_unique<ImplicitReconstructor>(*em.imp, m.canonical.vertices, fitAt, o.fitIterations);
+  else
+    reconstruct = std::make_unique<TransformerReconstructor>(m, sel, o, context.neighbourhoods, chunk);
+  const float mm = float(em.mm);
+  double tokens = 0;
+  Workspace<float> ws;
+  ErrorTally tally(V);
+  const auto t0 = std::chrono::steady_clock::now();
+  for (size_t i = 0; i < scans.size(); ++i) {
+    const io::ManifestScan& s = *scans[i];
+    io::Mesh mesh = io::readMesh(s.resolved);
+    mesh.vertices *= float(toModel);
+    if (mesh.vertices.rows() != V)
+      throw ShapeError(s.resolved + ": " + std::to_string(mesh.vertices.rows()) + " vertices, the model's canonical has " +
+                       std::to_string(V));
+    Eigen::VectorXf e;  // this scan's errors (mm): at every vertex, or at the probes or the new points
+    if (resampling) {  // another topology: encode all its points, decode them, measure there
+      const Mat<float> Pc = resampling.apply(m.canonical.vertices), Pt = resampling.apply(mesh.vertices);
+      tokens += double(Pc.rows());
+      PointSet in{Pc, Mat<float>(Pt - Pc), {}};
+      if (m.linear) in.at = canonicalLocations(m, Pc, nullptr, s.resolved + ": resampled point");
+      const RowVec<float> z = encodeCode(m, in, nullptr, chunk, &ws);
+      const Mat<float> d = decodeOffsets(m, DecoderCodes<float>::global(z), Pc, chunk, &ws, &in.at);
+      if (!d.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+      e = (Pc + d - Pt).rowwise().norm() * mm;
+    } else if (o.contextRadius > 0) {
+      const Mat<float> off = reconstruct->offsets(mesh, i, s.resolved);
+      e.resize(Index(context.neighbourhoods.size()));
+      Index k = 0;
+      for (const auto& [probe, near] : context.neighbourhoods) {
+        if (!off.row(probe).allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+        e[k++] = (m.canonical.vertices.row(probe) + off.row(probe) - mesh.vertices.row(probe)).norm() * mm;
+      }
+    } else {
+      const Mat<float> off = reconstruct->offsets(mesh, i, s.resolved);
+      if (!off.allFinite()) throw ValueError(o.model + ": non-finite offsets decoding " + s.resolved);
+      e = (m.canonical.vertices + off - mesh.vertices).rowwise().norm() * mm;
+    }
+    tally.add(s, e, o.contextRadius <= 0 && !resampling, sel.keep);
     if ((i + 1) % 50 == 0 || i + 1 == scans.size()) {
       const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       o.report.say("evaluate: %zu/%zu scans (%.1f scans/s)", i + 1, scans.size(), double(i + 1) / el);
@@ -376,81 +484,46 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   }
   EvaluateResult r;
   r.scans = scans.size();
-  r.vertices = errors.size();
-  double sum = 0, sq = 0;
-  for (float v : errors) {
-    sum += v;
-    sq += double(v) * v;
-  }
-  const double n = double(errors.size());
-  r.meanMm = sum / n;
-  r.stdMm = std::sqrt(std::max(0.0, sq / n - r.meanMm * r.meanMm));
-  r.medianMm = quantile(errors, 0.5);
-  r.p95Mm = quantile(errors, 0.95);
-  r.maxMm = double(*std::max_element(errors.begin(), errors.end()));
+  tally.fill(r);
   tokens += reconstruct->tokens;
-  fitSeconds += reconstruct->fitSeconds;
   r.encoderPoints = tokens / double(scans.size());
-  r.fitSecondsPerScan = fitSeconds / double(scans.size());
-  if (visibleCount > 0) r.visibleMeanMm = visibleSum / visibleCount;
-  if (hiddenCount > 0) r.hiddenMeanMm = hiddenSum / hiddenCount;
+  r.fitSecondsPerScan = reconstruct->fitSeconds / double(scans.size());
   o.summary.say("evaluate: %zu scans (%s), %zu vertices: mean %.4f mm, median %.4f mm, std %.4f mm, p95 %.4f mm, "
               "max %.4f mm; %.0f encoder points",
               r.scans, o.split.c_str(), r.vertices, r.meanMm, r.medianMm, r.stdMm, r.p95Mm, r.maxMm, r.encoderPoints);
-  if (visibleCount > 0)
+  if (tally.visibleCount > 0)
     o.summary.say("evaluate: masked-in (visible) vertices mean %.4f mm, the others (completed) %.4f mm",
                 r.visibleMeanMm, r.hiddenMeanMm);
-  if (o.fitIterations > 0 || implicit)
-    o.summary.say("evaluate: %sfit of %ld iterations: %.2f s per scan", implicit ? "implicit model: code " : "",
+  if (o.fitIterations > 0 || em.implicit)
+    o.summary.say("evaluate: %sfit of %ld iterations: %.2f s per scan", em.implicit ? "implicit model: code " : "",
                 o.fitIterations > 0 ? o.fitIterations : ImplicitFitOptions{}.iterations, r.fitSecondsPerScan);
   if (o.contextRadius > 0)
     o.summary.say("evaluate: spatial context of radius %.4g %s: %zu probes per scan, %.0f context points each on "
-                "average", o.contextRadius, m.config().units.c_str(), neighbourhoods.size(), contextPoints);
+                "average", o.contextRadius, m.config().units.c_str(), context.neighbourhoods.size(), context.meanPoints);
   if (!o.perturb.empty()) o.summary.say("evaluate: canonical perturbed by %s", o.perturb.c_str());
   if (!o.encoderSet.empty())
-    o.summary.say("evaluate: the baseline fitted at the %zu encoder points of %s", baselinePoints.size(),
+    o.summary.say("evaluate: the baseline fitted at the %zu encoder points of %s", fitAt.size(),
                 o.encoderSet.c_str());
   if (!o.resample.empty())
     o.summary.say("evaluate: scans resampled (%s) to %.0f points each, encoded and decoded there", o.resample.c_str(),
                 tokens / double(scans.size()));
-  if (!o.errorMap.empty()) {
-    std::vector<float> mean(static_cast<size_t>(V));
-    for (Index v = 0; v < V; ++v) mean[size_t(v)] = float(vertexSum[size_t(v)] / double(scans.size()));
-    std::vector<float> values = mean;
-    const double top = o.maxError > 0 ? o.maxError : std::max(quantile(values, 0.95), 1e-9);
-    auto write = [&](const std::string& tag, const std::vector<float>& err, const std::string& what) {
-      const std::vector<uint8_t> rgb = errorColours(err, top);
-      const std::string ply = o.errorMap + "." + tag + ".ply", png = o.errorMap + "." + tag + ".png";
-      io::writePly(ply, m.canonical, &rgb);
-      ColourBar bar;
-      bar.max = top;
-      bar.missKey = false;
-      const Image im = renderErrorMap(m.canonical, rgb, 1024, 768, bar);
-      char range[160];
-      std::snprintf(range, sizeof range, "0 .. %.4g mm (bottom .. top of the bar)", top);
-      io::writePng(png, im.width, im.height, im.rgb, {{"Title", what}, {"Comment", range}});
-      o.summary.say("evaluate: %s -> %s, %s (colour bar %s)", what.c_str(), ply.c_str(), png.c_str(), range);
-    };
-    write("mean", mean, "per-vertex error averaged over " + std::to_string(scans.size()) + " scans");
-    write("worst", worstScan, "per-vertex error of the worst scan, " + worstPath);
-  }
+  if (!o.errorMap.empty()) writeErrorMaps(o, m.canonical, tally, scans.size());
   if (!o.json.empty()) {
-    const nlohmann::json j{{"model", o.model},       {"manifest", o.manifest}, {"split", o.split},
-                           {"scans", r.scans},       {"vertices", r.vertices}, {"mean_mm", r.meanMm},
-                           {"median_mm", r.medianMm}, {"std_mm", r.stdMm},      {"p95_mm", r.p95Mm},
-                           {"max_mm", r.maxMm},       {"encoder_points", r.encoderPoints},
-                           {"per_scan", rows}};
-    nlohmann::json out = j;
-    if (visibleCount > 0) {
+    nlohmann::json out{{"model", o.model},        {"manifest", o.manifest}, {"split", o.split},
+                       {"scans", r.scans},        {"vertices", r.vertices}, {"mean_mm", r.meanMm},
+                       {"median_mm", r.medianMm}, {"std_mm", r.stdMm},      {"p95_mm", r.p95Mm},
+                       {"max_mm", r.maxMm},       {"encoder_points", r.encoderPoints},
+                       {"per_scan", tally.rows}};
+    if (tally.visibleCount > 0) {
       out["visible_mean_mm"] = r.visibleMeanMm;
       out["hidden_mean_mm"] = r.hiddenMeanMm;
     }
-    if (o.fitIterations > 0 || implicit) out["fit_seconds_per_scan"] = r.fitSecondsPerScan;
+    if (o.fitIterations > 0 || em.implicit) out["fit_seconds_per_scan"] = r.fitSecondsPerScan;
     if (o.contextSize > 0) out["context_size"] = o.contextSize;
     if (o.contextRadius > 0) {
       out["context_radius"] = o.contextRadius;
-      out["probes"] = neighbourhoods.size();
-      out["context_points"] = contextPoints;
+      out["probes"] = context.neighbourhoods.size();
+      out["context_points"] = context.meanPoints;
     }
     if (!o.perturb.empty()) out["perturb"] = o.perturb;
     if (!o.resample.empty()) out["resample"] = o.resample;
