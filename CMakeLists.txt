@@ -91,6 +91,19 @@ if(ST_BUILD_PYTHON AND NOT ST_SANITIZE)
   endif()
 endif()
 
+# Precompiled headers for the targets of many files that each include Eigen,
+# nlohmann::json (and GoogleTest): parsing them takes about 3 s per file, half of
+# a small file's compile time. Measured on the 2-core VM (CPU seconds to compile
+# the target): st_tests 189 -> 168, st_pipeline 129 -> 117; the other targets'
+# few, heavy files gained less than the 5-9 s their own header costs.
+option(ST_PCH "Precompile the common third-party and standard headers (st_tests, st_pipeline)" ON)
+function(st_precompile_headers target)
+  if(ST_PCH)
+    target_precompile_headers(${target} PRIVATE <algorithm> <cmath> <cstdint> <functional> <memory> <string>
+                              <vector> <Eigen/Dense> ${ARGN})
+  endif()
+endfunction()
+
 add_subdirectory(model)
 add_subdirectory(io)
 add_subdirectory(io/embree)

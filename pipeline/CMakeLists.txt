@@ -11,6 +11,7 @@ add_library(st_pipeline
 )
 target_link_libraries(st_pipeline PUBLIC st_geometry st_io st_embree st_model TBB::tbb
                       PRIVATE nlohmann_json::nlohmann_json st_warnings)
+st_precompile_headers(st_pipeline <nlohmann/json.hpp> <tbb/parallel_for.h>)
 target_compile_definitions(st_pipeline PRIVATE ST_VERSION="${PROJECT_VERSION}"
                            ST_INSTALL_DATADIR="${CMAKE_INSTALL_FULL_DATADIR}/shape-transformer")
 # MPI (docs/CLUSTER.md): the same binary runs alone or under mpirun/srun.

@@ -38,6 +38,7 @@ add_executable(st_tests
 target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
                       OpenEXR::OpenEXR ZLIB::ZLIB st_warnings)  # OpenEXR: test_exr reads mip levels; zlib: test_png inflates
 target_include_directories(st_tests PRIVATE ${PROJECT_SOURCE_DIR})
+st_precompile_headers(st_tests <gtest/gtest.h> <nlohmann/json.hpp> <filesystem> <fstream>)
 target_compile_definitions(st_tests PRIVATE ST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(st_tests DISCOVERY_TIMEOUT 60)
 
