@@ -28,24 +28,43 @@ const std::vector<Flag>& commonFlags() {
   return flags;
 }
 
-long toLong(const Args& a, const std::string& k, long def) {
-  auto it = a.find(k);
-  if (it == a.end()) return def;
+void parseValue(const std::string& k, const std::string& value, long& out) {
   errno = 0;
   char* end = nullptr;
-  const long v = std::strtol(it->second.c_str(), &end, 10);
-  if (errno || end == it->second.c_str() || *end) throw UsageError(k + ": not an integer: '" + it->second + "'");
-  return v;
+  const long v = std::strtol(value.c_str(), &end, 10);
+  if (errno || end == value.c_str() || *end) throw UsageError(k + ": not an integer: '" + value + "'");
+  out = v;
+}
+
+void parseValue(const std::string& k, const std::string& value, double& out) {
+  errno = 0;
+  char* end = nullptr;
+  const double v = std::strtod(value.c_str(), &end);
+  if (errno || end == value.c_str() || *end) throw UsageError(k + ": not a number: '" + value + "'");
+  out = v;
+}
+
+void parseValue(const std::string& k, const std::string& value, uint64_t& out) {
+  long s = 0;
+  parseValue(k, value, s);
+  if (s < 0) throw UsageError(k + " must be non-negative");
+  out = uint64_t(s);
+}
+
+void parseValue(const std::string&, const std::string& value, std::string& out) { out = value; }
+
+void parseValue(const std::string&, const std::string&, bool& out) { out = true; }
+
+long toLong(const Args& a, const std::string& k, long def) {
+  auto it = a.find(k);
+  if (it != a.end()) parseValue(k, it->second, def);
+  return def;
 }
 
 double toDouble(const Args& a, const std::string& k, double def) {
   auto it = a.find(k);
-  if (it == a.end()) return def;
-  errno = 0;
-  char* end = nullptr;
-  const double v = std::strtod(it->second.c_str(), &end);
-  if (errno || end == it->second.c_str() || *end) throw UsageError(k + ": not a number: '" + it->second + "'");
-  return v;
+  if (it != a.end()) parseValue(k, it->second, def);
+  return def;
 }
 
 std::string get(const Args& a, const std::string& k) {
@@ -54,9 +73,9 @@ std::string get(const Args& a, const std::string& k) {
 }
 
 uint64_t toSeed(const Args& a, const std::string& k) {
-  const long s = toLong(a, k, 0);
-  if (s < 0) throw UsageError(k + " must be non-negative");
-  return uint64_t(s);
+  uint64_t s = 0;
+  if (auto it = a.find(k); it != a.end()) parseValue(k, it->second, s);
+  return s;
 }
 
 void holdStaticOptions(const Args& a, bool& hold, double& threshold) {
@@ -71,6 +90,7 @@ void holdStaticOptions(const Args& a, bool& hold, double& threshold) {
 
 Args parseArgs(const Command& c, int argc, char** argv, int first, bool& help) {
   Args args;
+  args.command = &c;
   help = false;
   for (int i = first; i < argc; ++i) {
     std::string a = argv[i];

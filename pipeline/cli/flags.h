@@ -11,6 +11,7 @@
 #include <functional>
 #include <map>
 #include <string>
+#include <typeinfo>
 #include <vector>
 
 #include "model/errors.h"
@@ -24,16 +25,51 @@ namespace st::cli {
 ///              folder on its path is writable.
 enum class Kind { Auto, Switch, Value, OutFile, OutPrefix, OutFolder };
 
+/// Where a flag's value goes: a member of a command's options struct (Flag::to). Args::into
+/// sets every bound flag that was given, parsed by the member's type.
+struct Binding {
+  const std::type_info* options = nullptr;  ///< the struct; null: the command reads the flag itself
+  std::function<void(void* options, const std::string& flag, const std::string& value)> set;
+};
+
+/// A flag's value parsed as the member's type: long (an integer), double (a number), uint64_t
+/// (a seed: a non-negative integer), std::string (as given), bool (a switch: true). UsageError
+/// naming the flag otherwise.
+void parseValue(const std::string& flag, const std::string& value, long& out);
+void parseValue(const std::string& flag, const std::string& value, double& out);
+void parseValue(const std::string& flag, const std::string& value, uint64_t& out);
+void parseValue(const std::string& flag, const std::string& value, std::string& out);
+void parseValue(const std::string& flag, const std::string& value, bool& out);
+
 struct Flag {
   std::string name, metavar, help;
   bool required = false;
   Kind kind = Kind::Auto;  ///< Auto: a Switch when metavar is empty, else a Value
+  Binding binding{};
 
   Kind resolved() const { return kind != Kind::Auto ? kind : metavar.empty() ? Kind::Switch : Kind::Value; }
+  /// This flag, its value written into `member` of O by Args::into.
+  template <class O, class T>
+  Flag to(T O::*member) const {
+    Flag f = *this;
+    f.binding.options = &typeid(O);
+    f.binding.set = [member](void* o, const std::string& flag, const std::string& value) {
+      parseValue(flag, value, static_cast<O*>(o)->*member);
+    };
+    return f;
+  }
 };
 
-/// The parsed flags: name -> value ("1" for a switch).
-using Args = std::map<std::string, std::string>;
+struct Command;
+
+/// The parsed flags: name -> value ("1" for a switch), and the command they were parsed for.
+struct Args : std::map<std::string, std::string> {
+  const Command* command = nullptr;
+  /// Every given flag of the command that is bound to a member of O (Flag::to), set in o;
+  /// the others keep o's values. Returns o.
+  template <class O>
+  O& into(O& o) const;
+};
 
 struct Command {
   std::string name, summary, usage;
@@ -50,6 +86,14 @@ struct Command {
   /// needs {a, b}: a is given only with b ("--a goes with --b"); excludes {a, b}: not both.
   std::vector<std::pair<std::string, std::string>> needs{}, excludes{};
 };
+
+template <class O>
+O& Args::into(O& o) const {
+  for (const Flag& f : command->flags)
+    if (f.binding.options && *f.binding.options == typeid(O))
+      if (const auto it = find(f.name); it != end()) f.binding.set(&o, f.name, it->second);
+  return o;
+}
 
 /// A command-line error: the same on every MPI rank, printed once.
 struct UsageError : Error {

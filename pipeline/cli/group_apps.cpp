@@ -9,55 +9,53 @@
 namespace st::cli {
 
 void addAppCommands(std::vector<Command>& c) {
+  using Output = pipeline::BatchOutput;
+  using Fit = pipeline::FitCommandOptions;
+  using Interpolate = pipeline::InterpolateOptions;
+  using Sample = pipeline::SampleOptions;
+  using Retarget = pipeline::RetargetOptions;
+  using Mix = pipeline::MixOptions;
+  using DecodeBatch = pipeline::DecodeBatchOptions;
+  using CodeDistribution = pipeline::CodeDistributionOptions;
+  using ExpressionSupport = pipeline::ExpressionSupportOptions;
   c.push_back({"fit",
                "optimise a code (global, per region or per vertex) against a target mesh, through the decoder",
                "fit --model M --target MESH[,MESH...] --out CODE.json [--decoded OUT.ply] [--iterations N] "
                "[--per-vertex | --regions R.json] [--init encoder|zero|CODE.json] [--blendweights W.json] [--topology MESH]",
-               {{"--model", "M", "model file", true},
-                {"--target", "MESH", "the target, in the canonical topology (or --topology's); A1,A2,...: scans of "
-                                     "one subject, one identity (with as many --blendweights)", true},
-                {"--out", "CODE.json", "the fitted code(s)", true, Kind::OutFile},
-                {"--decoded", "OUT.ply", "the decoded fit", false, Kind::OutFile},
-                {"--topology", "MESH", "the target's topology mapped onto the canonical (map-topology)", false},
-                {"--init", "FROM", "start from the encoder's code (default), zero, or a code file", false},
-                {"--iterations", "N", "Adam iterations per stage (default 300)", false},
-                {"--time-limit", "SECONDS", "stop after this long (default: none)", false},
-                {"--tolerance", "T", "stop when 20 iterations improve the loss by less than T (default 1e-4)", false},
-                {"--lr", "RATE", "Adam step on the global code (default 0.03)", false},
-                {"--local-lr", "RATE", "Adam step on per-region / per-vertex codes (default 0.1)", false},
-                {"--local-prior", "W", "pull per-region / per-vertex codes toward the global fit: W x mean "
-                                       "|code - global|^2 is added to the loss (default 0)", false},
-                {"--regions", "R.json", "then one code per region ({\"regions\": {name: [vertex ids]}})", false},
-                {"--per-vertex", "", "then one code per vertex", false},
-                {"--blendweights", "W.json", "disentangled models: the target's expression; fit the identity only "
+               {Flag{"--model", "M", "model file", true}.to(&Fit::model),
+                Flag{"--target", "MESH", "the target, in the canonical topology (or --topology's); A1,A2,...: scans of "
+                                     "one subject, one identity (with as many --blendweights)", true}.to(&Fit::target),
+                Flag{"--out", "CODE.json", "the fitted code(s)", true, Kind::OutFile}.to(&Fit::out),
+                Flag{"--decoded", "OUT.ply", "the decoded fit", false, Kind::OutFile}.to(&Fit::decoded),
+                Flag{"--topology", "MESH", "the target's topology mapped onto the canonical (map-topology)", false}
+                 .to(&Fit::topology),
+                Flag{"--init", "FROM", "start from the encoder's code (default), zero, or a code file", false}
+                 .to(&Fit::init),
+                Flag{"--iterations", "N", "Adam iterations per stage (default 300)", false}.to(&Fit::iterations),
+                Flag{"--time-limit", "SECONDS", "stop after this long (default: none)", false}.to(&Fit::timeLimit),
+                Flag{"--tolerance", "T", "stop when 20 iterations improve the loss by less than T (default 1e-4)", false}
+                 .to(&Fit::tolerance),
+                Flag{"--lr", "RATE", "Adam step on the global code (default 0.03)", false}.to(&Fit::learningRate),
+                Flag{"--local-lr", "RATE", "Adam step on per-region / per-vertex codes (default 0.1)", false}
+                 .to(&Fit::localLearningRate),
+                Flag{"--local-prior", "W", "pull per-region / per-vertex codes toward the global fit: W x mean "
+                                       "|code - global|^2 is added to the loss (default 0)", false}
+                                        .to(&Fit::localPrior),
+                Flag{"--regions", "R.json", "then one code per region ({\"regions\": {name: [vertex ids]}})", false}
+                 .to(&Fit::regions),
+                Flag{"--per-vertex", "", "then one code per vertex", false}.to(&Fit::perVertex),
+                Flag{"--blendweights", "W.json", "disentangled models: the target's expression; fit the identity only "
                                              "(W1,W2,...: one per --target scan)",
-                 false},
-                {"--points", "N", "fit the global code on a random subset of N vertices, its own context "
-                                  "(default 4096; 0: all)", false},
-                {"--points-seed", "S", "seed of that subset (default 0)", false},
-                {"--log-json", "FILE", "one JSON line per iteration: stage, iteration, mean_error", false, Kind::OutFile},
-                {"--chunk", "N", "tokens per tile (default 256)", false}},
+                 false}.to(&Fit::blendweights),
+                Flag{"--points", "N", "fit the global code on a random subset of N vertices, its own context "
+                                  "(default 4096; 0: all)", false}.to(&Fit::points),
+                Flag{"--points-seed", "S", "seed of that subset (default 0)", false}.to(&Fit::pointsSeed),
+                Flag{"--log-json", "FILE", "one JSON line per iteration: stage, iteration, mean_error", false, Kind::OutFile}
+                 .to(&Fit::logJson),
+                Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Fit::chunk)},
                [](const auto& a) {
                  pipeline::FitCommandOptions o;
-                 o.model = get(a, "--model");
-                 o.target = get(a, "--target");
-                 o.out = get(a, "--out");
-                 o.decoded = get(a, "--decoded");
-                 o.topology = get(a, "--topology");
-                 if (a.count("--init")) o.init = get(a, "--init");
-                 o.iterations = toLong(a, "--iterations", 300);
-                 o.timeLimit = toDouble(a, "--time-limit", 0);
-                 o.tolerance = toDouble(a, "--tolerance", 1e-4);
-                 o.learningRate = toDouble(a, "--lr", 0.03);
-                 o.localLearningRate = toDouble(a, "--local-lr", 0.1);
-                 o.localPrior = toDouble(a, "--local-prior", 0);
-                 o.regions = get(a, "--regions");
-                 o.perVertex = a.count("--per-vertex") > 0;
-                 o.blendweights = get(a, "--blendweights");
-                 o.logJson = get(a, "--log-json");
-                 o.points = toLong(a, "--points", 4096);
-                 o.pointsSeed = toLong(a, "--points-seed", 0);
-                 o.chunk = toLong(a, "--chunk", 256);
+                 a.into(o);
                  pipeline::runFit(o);
                }});
   c.back().doc = R"md(Optimises codes by Adam through the decoder so that the decode matches a
@@ -128,29 +126,24 @@ decoded change between expressions is constrained as well.
   c.push_back({"interpolate",
                "K meshes between two codes (first = A, last = B)",
                "interpolate --model M --from A.json --to B.json --steps K --topology MESH --out-dir DIR [--format ply|obj]",
-               {{"--model", "M", "model file", true},
-                {"--from", "A.json", "first code", true},
-                {"--to", "B.json", "last code", true},
-                {"--steps", "K", "meshes, both ends included (>= 2)", true},
-                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
-                {"--out-dir", "DIR", "DIR/interp_000.ply ... and DIR/codes.json", true, Kind::OutFolder},
-                {"--part", "P", "all (default), identity or expression: only that part moves (disentangled models)",
-                 false},
-                {"--mask", "IDS.txt", "only these vertices change; the others keep --from (local codes)", false},
-                {"--format", "EXT", "ply (default) or obj", false},
-                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               {Flag{"--model", "M", "model file", true}.to(&Interpolate::model),
+                Flag{"--from", "A.json", "first code", true}.to(&Interpolate::from),
+                Flag{"--to", "B.json", "last code", true}.to(&Interpolate::to),
+                Flag{"--steps", "K", "meshes, both ends included (>= 2)", true}.to(&Interpolate::steps),
+                Flag{"--topology", "MESH", "canonical positions to decode; faces kept", true}
+                 .to(&Interpolate::topology),
+                Flag{"--out-dir", "DIR", "DIR/interp_000.ply ... and DIR/codes.json", true, Kind::OutFolder}
+                 .to(&Output::outDir),
+                Flag{"--part", "P", "all (default), identity or expression: only that part moves (disentangled models)",
+                 false}.to(&Interpolate::part),
+                Flag{"--mask", "IDS.txt", "only these vertices change; the others keep --from (local codes)", false}
+                 .to(&Interpolate::mask),
+                Flag{"--format", "EXT", "ply (default) or obj", false}.to(&Output::format),
+                Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Output::chunk)},
                [](const auto& a) {
                  pipeline::InterpolateOptions o;
-                 if (a.count("--part")) o.part = get(a, "--part");
-                 o.mask = get(a, "--mask");
-                 o.model = get(a, "--model");
-                 o.from = get(a, "--from");
-                 o.to = get(a, "--to");
-                 o.steps = toLong(a, "--steps", 5);
-                 o.topology = get(a, "--topology");
-                 o.output.outDir = get(a, "--out-dir");
-                 if (a.count("--format")) o.output.format = get(a, "--format");
-                 o.output.chunk = toLong(a, "--chunk", 256);
+                 a.into(o);
+                 a.into(o.output);
                  pipeline::runInterpolate(o);
                }});
   c.back().section = "interpolate, sample, mix, retarget";
@@ -211,28 +204,23 @@ decoded change between expressions is constrained as well.
   c.push_back({"sample",
                "new shapes from the Gaussian of the training codes (stored in the model by train)",
                "sample --model M --count K --seed S --topology MESH --out-dir DIR [--scale T] [--format ply|obj]",
-               {{"--model", "M", "model file (with a code distribution)", true},
-                {"--count", "K", "shapes to draw", true},
-                {"--seed", "S", "seed (default 0)", false},
-                {"--scale", "T", "scale of the deviation from the mean code (default 1)", false},
-                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
-                {"--out-dir", "DIR", "DIR/sample_000.ply ... and DIR/codes.json", true, Kind::OutFolder},
-                {"--blendweights", "W.json", "disentangled models: new identities, all with this expression", false},
-                {"--expression-of", "CODE.json", "disentangled models: ... or with this code's expression part", false},
-                {"--format", "EXT", "ply (default) or obj", false},
-                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               {Flag{"--model", "M", "model file (with a code distribution)", true}.to(&Sample::model),
+                Flag{"--count", "K", "shapes to draw", true}.to(&Sample::count),
+                Flag{"--seed", "S", "seed (default 0)", false}.to(&Sample::seed),
+                Flag{"--scale", "T", "scale of the deviation from the mean code (default 1)", false}.to(&Sample::scale),
+                Flag{"--topology", "MESH", "canonical positions to decode; faces kept", true}.to(&Sample::topology),
+                Flag{"--out-dir", "DIR", "DIR/sample_000.ply ... and DIR/codes.json", true, Kind::OutFolder}
+                 .to(&Output::outDir),
+                Flag{"--blendweights", "W.json", "disentangled models: new identities, all with this expression", false}
+                 .to(&Sample::blendweights),
+                Flag{"--expression-of", "CODE.json", "disentangled models: ... or with this code's expression part", false}
+                 .to(&Sample::expressionOf),
+                Flag{"--format", "EXT", "ply (default) or obj", false}.to(&Output::format),
+                Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Output::chunk)},
                [](const auto& a) {
                  pipeline::SampleOptions o;
-                 o.blendweights = get(a, "--blendweights");
-                 o.expressionOf = get(a, "--expression-of");
-                 o.model = get(a, "--model");
-                 o.count = toLong(a, "--count", 10);
-                 o.seed = toLong(a, "--seed", 0);
-                 o.scale = toDouble(a, "--scale", 1);
-                 o.topology = get(a, "--topology");
-                 o.output.outDir = get(a, "--out-dir");
-                 if (a.count("--format")) o.output.format = get(a, "--format");
-                 o.output.chunk = toLong(a, "--chunk", 256);
+                 a.into(o);
+                 a.into(o.output);
                  pipeline::runSample(o);
                }});
   c.back().section = "interpolate, sample, mix, retarget";
@@ -241,17 +229,20 @@ decoded change between expressions is constrained as well.
                "a performance onto other identities (disentangled models): every target x frame decoded",
                "retarget --model M (--frames F.json | --source-codes C.json) --targets A.json,B.json --topology MESH "
                "--out-dir DIR [--scans A.ply,B.ply] [--hold-static [--static-threshold T]]",
-               {{"--model", "M", "a disentangled model (train --disentangle)", true},
-                {"--frames", "F.json", "{\"frames\": {\"name\": {\"blendshape\": weight, ...}, ...}}", false},
-                {"--source-codes", "C.json", "... or the source actor's encoded frames ({\"codes\": {name: [...]}})",
-                 false},
-                {"--targets", "A.json,...", "the target identities: codes from encode (their identity parts)", true},
-                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
-                {"--out-dir", "DIR", "DIR/<target>_<frame>.ply ... and DIR/codes.json", true, Kind::OutFolder},
-                {"--scans", "A.ply,...",
+               {Flag{"--model", "M", "a disentangled model (train --disentangle)", true}.to(&Retarget::model),
+                Flag{"--frames", "F.json", "{\"frames\": {\"name\": {\"blendshape\": weight, ...}, ...}}", false}
+                 .to(&Retarget::frames),
+                Flag{"--source-codes", "C.json", "... or the source actor's encoded frames ({\"codes\": {name: [...]}})",
+                 false}.to(&Retarget::sourceCodes),
+                Flag{"--targets", "A.json,...", "the target identities: codes from encode (their identity parts)", true}
+                 .to(&Retarget::targets),
+                Flag{"--topology", "MESH", "canonical positions to decode; faces kept", true}.to(&Retarget::topology),
+                Flag{"--out-dir", "DIR", "DIR/<target>_<frame>.ply ... and DIR/codes.json", true, Kind::OutFolder}
+                 .to(&Output::outDir),
+                Flag{"--scans", "A.ply,...",
                  "the targets' scans (one per target, the topology's vertex order): write each scan plus the decoded "
                  "change from the target code's expression to the frame's",
-                 false},
+                 false}.to(&Retarget::scans),
                 {"--hold-static", "",
                  "scale the change from each target's own expression by the model's expression support, so what no "
                  "training expression moved stays where it was",
@@ -259,62 +250,50 @@ decoded change between expressions is constrained as well.
                 {"--static-threshold", "T",
                  "--hold-static: support (model units) from which a point moves freely (default 1e-3 position_scale)",
                  false},
-                {"--format", "EXT", "ply (default) or obj", false},
-                {"--in-flight", "N", "meshes decoded at once (default: the thread count)", false},
-                {"--chunk", "N", "tokens per tile (default 256)", false}},
+                Flag{"--format", "EXT", "ply (default) or obj", false}.to(&Output::format),
+                Flag{"--in-flight", "N", "meshes decoded at once (default: the thread count)", false}
+                 .to(&Output::inFlight),
+                Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Output::chunk)},
                [](const auto& a) {
                  pipeline::RetargetOptions o;
                  holdStaticOptions(a, o.holdStatic, o.staticThreshold);
-                 o.model = get(a, "--model");
-                 o.frames = get(a, "--frames");
-                 o.sourceCodes = get(a, "--source-codes");
-                 o.targets = get(a, "--targets");
-                 o.scans = get(a, "--scans");
-                 o.topology = get(a, "--topology");
-                 o.output.outDir = get(a, "--out-dir");
-                 if (a.count("--format")) o.output.format = get(a, "--format");
-                 o.output.inFlight = toLong(a, "--in-flight", 0);
-                 o.output.chunk = toLong(a, "--chunk", 256);
+                 a.into(o);
+                 a.into(o.output);
                  pipeline::runRetarget(o);
                }});
   c.back().section = "interpolate, sample, mix, retarget";
   c.push_back({"mix",
                "style mixing: one code per decoder block",
                "mix --model M --block-codes A.json,B.json,... --topology MESH --out OUT.ply",
-               {{"--model", "M", "model file", true},
-                {"--block-codes", "LIST", "comma-separated code files, one per decoder block (first = block 0)", true},
-                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
-                {"--out", "OUT.ply", "decoded mesh", true, Kind::OutFile},
-                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               {Flag{"--model", "M", "model file", true}.to(&Mix::model),
+                Flag{"--block-codes", "LIST", "comma-separated code files, one per decoder block (first = block 0)", true}
+                 .to(&Mix::blockCodes),
+                Flag{"--topology", "MESH", "canonical positions to decode; faces kept", true}.to(&Mix::topology),
+                Flag{"--out", "OUT.ply", "decoded mesh", true, Kind::OutFile}.to(&Mix::out),
+                Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Mix::chunk)},
                [](const auto& a) {
                  pipeline::MixOptions o;
-                 o.model = get(a, "--model");
-                 o.blockCodes = get(a, "--block-codes");
-                 o.topology = get(a, "--topology");
-                 o.out = get(a, "--out");
-                 o.chunk = toLong(a, "--chunk", 256);
+                 a.into(o);
                  pipeline::runMix(o);
                }});
   c.back().section = "interpolate, sample, mix, retarget";
   c.push_back({"decode-batch",
                "many codes x one topology -> one mesh per code (a TBB flow graph, ordered output)",
                "decode-batch --model M --codes CODES.json --topology MESH --out-dir DIR [--format ply|obj] [--in-flight N]",
-               {{"--model", "M", "model file", true},
-                {"--codes", "CODES.json", "{\"codes\": {name: [...], ...}} -> DIR/name.ply", true},
-                {"--topology", "MESH", "canonical positions to decode; faces kept", true},
-                {"--out-dir", "DIR", "output folder (created)", true, Kind::OutFolder},
-                {"--format", "EXT", "ply (default) or obj", false},
-                {"--in-flight", "N", "meshes in flight, bounds memory (default 2 x threads)", false},
-                {"--chunk", "N", "tokens per tile (default 256)", false}},
+               {Flag{"--model", "M", "model file", true}.to(&DecodeBatch::model),
+                Flag{"--codes", "CODES.json", "{\"codes\": {name: [...], ...}} -> DIR/name.ply", true}
+                 .to(&DecodeBatch::codes),
+                Flag{"--topology", "MESH", "canonical positions to decode; faces kept", true}
+                 .to(&DecodeBatch::topology),
+                Flag{"--out-dir", "DIR", "output folder (created)", true, Kind::OutFolder}.to(&Output::outDir),
+                Flag{"--format", "EXT", "ply (default) or obj", false}.to(&Output::format),
+                Flag{"--in-flight", "N", "meshes in flight, bounds memory (default 2 x threads)", false}
+                 .to(&Output::inFlight),
+                Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Output::chunk)},
                [](const auto& a) {
                  pipeline::DecodeBatchOptions o;
-                 o.model = get(a, "--model");
-                 o.codes = get(a, "--codes");
-                 o.topology = get(a, "--topology");
-                 o.output.outDir = get(a, "--out-dir");
-                 if (a.count("--format")) o.output.format = get(a, "--format");
-                 o.output.inFlight = toLong(a, "--in-flight", 0);
-                 o.output.chunk = toLong(a, "--chunk", 256);
+                 a.into(o);
+                 a.into(o.output);
                  pipeline::runDecodeBatch(o);
                }});
   c.back().doc = R"md(`{"codes": {name: [...], ...}}` → `DIR/name.ply`, e.g. the codes of a
@@ -334,39 +313,36 @@ of one process, byte for byte (docs/CLUSTER.md).
   c.push_back({"code-distribution",
                "store the Gaussian of a manifest's codes in a model (for sample; train does this itself)",
                "code-distribution --model M --manifest F [--split NAME] [--limit N] [--out M2]",
-               {{"--model", "M", "model file", true},
-                {"--manifest", "F", "the scans to encode (canonical topology)", true},
-                {"--split", "NAME", "train (default), val, test or all", false},
-                {"--limit", "N", "at most N scans, evenly spread (default 1024)", false},
-                {"--out", "M2", "write the model here (default: replace M)", false, Kind::OutFile}},
+               {Flag{"--model", "M", "model file", true}.to(&CodeDistribution::model),
+                Flag{"--manifest", "F", "the scans to encode (canonical topology)", true}
+                 .to(&CodeDistribution::manifest),
+                Flag{"--split", "NAME", "train (default), val, test or all", false}.to(&CodeDistribution::split),
+                Flag{"--limit", "N", "at most N scans, evenly spread (default 1024)", false}
+                 .to(&CodeDistribution::limit),
+                Flag{"--out", "M2", "write the model here (default: replace M)", false, Kind::OutFile}
+                 .to(&CodeDistribution::out)},
                [](const auto& a) {
                  pipeline::CodeDistributionOptions o;
-                 o.model = get(a, "--model");
-                 o.manifest = get(a, "--manifest");
-                 if (a.count("--split")) o.split = get(a, "--split");
-                 o.limit = toLong(a, "--limit", 1024);
-                 o.out = get(a, "--out");
+                 a.into(o);
                  pipeline::runCodeDistribution(o);
                }});
   c.push_back({"expression-support",
                "store where a manifest's subjects' expressions move the surface in a disentangled model (for "
                "--hold-static; train --disentangle does this itself)",
                "expression-support --model M --manifest F [--split NAME] [--out M2] [--map PREFIX]",
-               {{"--model", "M", "a disentangled model file", true},
-                {"--manifest", "F", "scans with subjects, in the canonical topology (two or more per subject)", true},
-                {"--split", "NAME", "train (default), val, test or all", false},
-                {"--out", "M2", "write the model here (default: replace M)", false, Kind::OutFile},
-                {"--map", "PREFIX",
+               {Flag{"--model", "M", "a disentangled model file", true}.to(&ExpressionSupport::model),
+                Flag{"--manifest", "F", "scans with subjects, in the canonical topology (two or more per subject)", true}
+                 .to(&ExpressionSupport::manifest),
+                Flag{"--split", "NAME", "train (default), val, test or all", false}.to(&ExpressionSupport::split),
+                Flag{"--out", "M2", "write the model here (default: replace M)", false, Kind::OutFile}
+                 .to(&ExpressionSupport::out),
+                Flag{"--map", "PREFIX",
                  "also write --hold-static's weight per vertex as PREFIX.ply (coloured canonical), PREFIX.png (front) and "
                  "PREFIX.back.png",
-                 false}},
+                 false}.to(&ExpressionSupport::map)},
                [](const auto& a) {
                  pipeline::ExpressionSupportOptions o;
-                 o.model = get(a, "--model");
-                 o.manifest = get(a, "--manifest");
-                 if (a.count("--split")) o.split = get(a, "--split");
-                 o.out = get(a, "--out");
-                 o.map = get(a, "--map");
+                 a.into(o);
                  pipeline::runExpressionSupport(o);
                }});
   c.back().doc = R"md(Computes a disentangled model's expression support from a manifest's

@@ -10,24 +10,26 @@
 namespace st::cli {
 
 void addDataCommands(std::vector<Command>& c) {
+  using SynthIct = pipeline::SynthIctOptions;
+  using SynthDenseActor = pipeline::SynthDenseActorOptions;
+  using Prepare = pipeline::PrepareOptions;
   c.push_back({"synth ict",
                "the ICT-bench data set: meshes + manifest with true coefficients (DATA.md)",
                "synth ict --out DIR --count N --seed S [--per-subject K] [--val-count M] [--face-model F]",
-               {{"--out", "DIR", "output folder (meshes in DIR/scans, DIR/manifest.json)", true, Kind::OutFolder},
-                {"--count", "N", "training meshes (default 2000)", false},
-                {"--seed", "S", "seed; the same seed gives the same set (default 0)", false},
-                {"--per-subject", "K", "expression draws per identity (default 10)", false},
-                {"--val-count", "M", "validation meshes of fresh identities (default N/10)", false},
-                {"--face-model", "F", "linear face model (default: the bundled ICT-FaceKit model)", false}},
+               {Flag{"--out", "DIR", "output folder (meshes in DIR/scans, DIR/manifest.json)", true, Kind::OutFolder}
+                .to(&SynthIct::out),
+                Flag{"--count", "N", "training meshes (default 2000)", false}.to(&SynthIct::count),
+                Flag{"--seed", "S", "seed; the same seed gives the same set (default 0)", false}.to(&SynthIct::seed),
+                Flag{"--per-subject", "K", "expression draws per identity (default 10)", false}
+                 .to(&SynthIct::perSubject),
+                Flag{"--val-count", "M", "validation meshes of fresh identities (default N/10)", false}
+                 .to(&SynthIct::valCount),
+                Flag{"--face-model", "F", "linear face model (default: the bundled ICT-FaceKit model)", false}
+                 .to(&SynthIct::faceModel)},
                [](const auto& a) {
                  pipeline::SynthIctOptions o;
                  o.report = pipeline::stderrReport();
-                 o.out = get(a, "--out");
-                 o.count = toLong(a, "--count", 2000);
-                 o.seed = toSeed(a);
-                 o.perSubject = toLong(a, "--per-subject", 10);
-                 o.valCount = toLong(a, "--val-count", -1);
-                 o.faceModel = get(a, "--face-model");
+                 a.into(o);
                  pipeline::runSynthIct(o);
                }});
   c.back().doc = R"md(The ICT-bench distribution of DATA.md from the bundled ICT-FaceKit model
@@ -45,19 +47,19 @@ the same files for any thread count.
   c.push_back({"synth dense-actor",
                "24 dense (>= 500k vertices) scans of one actor with synthetic fine detail",
                "synth dense-actor --out DIR --seed S [--vertices N] [--count K] [--face-model F]",
-               {{"--out", "DIR", "output folder (meshes in DIR/scans, DIR/manifest.json)", true, Kind::OutFolder},
-                {"--seed", "S", "seed (identity, expressions, detail); default 0", false},
-                {"--vertices", "N", "subdivide until at least N vertices (default 500000)", false},
-                {"--count", "K", "number of scans (default 24)", false},
-                {"--face-model", "F", "linear face model (default: the bundled ICT-FaceKit model)", false}},
+               {Flag{"--out", "DIR", "output folder (meshes in DIR/scans, DIR/manifest.json)", true, Kind::OutFolder}
+                .to(&SynthDenseActor::out),
+                Flag{"--seed", "S", "seed (identity, expressions, detail); default 0", false}
+                 .to(&SynthDenseActor::seed),
+                Flag{"--vertices", "N", "subdivide until at least N vertices (default 500000)", false}
+                 .to(&SynthDenseActor::vertices),
+                Flag{"--count", "K", "number of scans (default 24)", false}.to(&SynthDenseActor::scans),
+                Flag{"--face-model", "F", "linear face model (default: the bundled ICT-FaceKit model)", false}
+                 .to(&SynthDenseActor::faceModel)},
                [](const auto& a) {
                  pipeline::SynthDenseActorOptions o;
                  o.report = pipeline::stderrReport();
-                 o.out = get(a, "--out");
-                 o.seed = toSeed(a);
-                 o.vertices = toLong(a, "--vertices", 500000);
-                 o.scans = toLong(a, "--count", 24);
-                 o.faceModel = get(a, "--face-model");
+                 a.into(o);
                  pipeline::runSynthDenseActor(o);
                }});
   c.back().params = {{"scans", "--count"}};
@@ -77,18 +79,17 @@ does not grow with the number of scans (docs/PERFORMANCE.md).
   c.push_back({"prepare",
                "validate scans, build the canonical surface, normalisation and the dataset store",
                "prepare --manifest M.json --out STORE [--canonical mean|manifest] [--seed S]",
-               {{"--manifest", "M.json", "the scans (DESIGN.md's manifest)", true},
-                {"--out", "STORE", "store folder to write (an earlier store there is replaced)", true, Kind::OutFolder},
-                {"--canonical", "mean|manifest",
-                 "canonical positions: mean of the training scans (default) or the manifest's canonical mesh", false},
-                {"--seed", "S", "seed of the stored vertex order (default 0)", false}},
+               {Flag{"--manifest", "M.json", "the scans (DESIGN.md's manifest)", true}.to(&Prepare::manifest),
+                Flag{"--out", "STORE", "store folder to write (an earlier store there is replaced)", true, Kind::OutFolder}
+                 .to(&Prepare::out),
+                Flag{"--canonical", "mean|manifest",
+                 "canonical positions: mean of the training scans (default) or the manifest's canonical mesh", false}
+                  .to(&Prepare::canonical),
+                Flag{"--seed", "S", "seed of the stored vertex order (default 0)", false}.to(&Prepare::seed)},
                [](const auto& a) {
                  pipeline::PrepareOptions o;
                  o.report = pipeline::stderrReport();
-                 o.manifest = get(a, "--manifest");
-                 o.out = get(a, "--out");
-                 if (a.count("--canonical")) o.canonical = get(a, "--canonical");
-                 o.seed = toSeed(a);
+                 a.into(o);
                  pipeline::runPrepare(o);
                }});
   c.back().doc = R"md(Validates the manifest and every scan (vertex counts per topology, finite

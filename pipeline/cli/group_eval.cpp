@@ -12,100 +12,84 @@
 namespace st::cli {
 
 void addEvalCommands(std::vector<Command>& c) {
+  using Evaluate = pipeline::EvaluateOptions;
+  using Pca = pipeline::PcaOptions;
+  using Implicit = pipeline::ImplicitOptions;
   c.push_back({"evaluate",
                "per-vertex reconstruction error of a model on a manifest's scans, in mm",
                "evaluate --model M --manifest F [--split train|val|test|all] [--json OUT] [--limit N] "
                "[--mask IDS.txt] [--landmarks IDS.txt | --markers N] [--points N] [--fit N] [--context-size N] "
                "[--encoder-set T]",
-               {{"--model", "M", "model file", true},
-                {"--manifest", "F", "scans in the model's canonical topology", true},
-                {"--split", "NAME", "train, val, test or all (default all)", false},
-                {"--json", "OUT", "statistics and per-scan rows as JSON", false, Kind::OutFile},
-                {"--limit", "N", "at most N scans, evenly spread (default: all)", false},
-                {"--mask", "IDS.txt", "partial input: encode only these vertices; errors split visible / completed",
-                 false},
-                {"--landmarks", "IDS.txt", "sparse input: these vertices only (e.g. data/ict-face/landmarks68.txt)",
-                 false},
-                {"--markers", "N", "sparse input: N dart-thrown markers (inside --mask)", false},
-                {"--marker-seed", "S", "seed of the marker layout (default 0)", false},
-                {"--points", "N", "a random subset of N encoder points", false},
-                {"--points-seed", "S", "seed of that subset (default 0)", false},
-                {"--fit", "N", "refine every code by N iterations of fit (reports the time per scan); implicit models: the "
+               {Flag{"--model", "M", "model file", true}.to(&Evaluate::model),
+                Flag{"--manifest", "F", "scans in the model's canonical topology", true}.to(&Evaluate::manifest),
+                Flag{"--split", "NAME", "train, val, test or all (default all)", false}.to(&Evaluate::split),
+                Flag{"--json", "OUT", "statistics and per-scan rows as JSON", false, Kind::OutFile}.to(&Evaluate::json),
+                Flag{"--limit", "N", "at most N scans, evenly spread (default: all)", false}.to(&Evaluate::limit),
+                Flag{"--mask", "IDS.txt", "partial input: encode only these vertices; errors split visible / completed",
+                 false}.to(&Evaluate::mask),
+                Flag{"--landmarks", "IDS.txt", "sparse input: these vertices only (e.g. data/ict-face/landmarks68.txt)",
+                 false}.to(&Evaluate::landmarks),
+                Flag{"--markers", "N", "sparse input: N dart-thrown markers (inside --mask)", false}
+                 .to(&Evaluate::markers),
+                Flag{"--marker-seed", "S", "seed of the marker layout (default 0)", false}.to(&Evaluate::markerSeed),
+                Flag{"--points", "N", "a random subset of N encoder points", false}.to(&Evaluate::points),
+                Flag{"--points-seed", "S", "seed of that subset (default 0)", false}.to(&Evaluate::pointsSeed),
+                Flag{"--fit", "N", "refine every code by N iterations of fit (reports the time per scan); implicit models: the "
                                 "code fit's iterations (default 200); --swap-expressions: A's identity, at its "
-                                "own blend weights", false},
-                {"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false},
-                {"--context-radius", "R", "spatial context experiment: each probe decoded with the points within R",
-                 false},
-                {"--probes", "N", "probe vertices per scan for --context-radius (default 200)", false},
-                {"--perturb", "KIND=X", "perturbed canonical: scale=S, rotate=DEG (about y) or noise=A (smooth)",
-                 false},
-                {"--resample", "KIND", "topology transfer: scans resampled by subdivide or poisson=N, then encoded "
-                                       "and decoded at the new points", false},
-                {"--encoder-set", "T", "baselines: fitted at transformer T's encoder samples (within --mask) "
-                                       "instead of the vertices, the transformer's input", false},
-                {"--error-map", "PREFIX", "PREFIX.mean.ply/.png and PREFIX.worst.ply/.png: per-vertex error maps",
-                 false, Kind::OutPrefix},
-                {"--max-error", "E", "top of the error maps' colour scale in mm (default: p95 of the mean map)",
-                 false},
-                {"--swap-expressions", "", "disentangled models, synth data: identity of each scan + blend weights "
-                                           "of another subject's vs the generator's mesh", false},
-                {"--pool-identity", "", "--swap-expressions: A's identity pooled (averaged) over all its subject's "
-                                        "scans in the split, as training pools them", false},
-                {"--fit-per-vertex", "",
+                                "own blend weights", false}.to(&Evaluate::fitIterations),
+                Flag{"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false}
+                 .to(&Evaluate::contextSize),
+                Flag{"--context-radius", "R", "spatial context experiment: each probe decoded with the points within R",
+                 false}.to(&Evaluate::contextRadius),
+                Flag{"--probes", "N", "probe vertices per scan for --context-radius (default 200)", false}
+                 .to(&Evaluate::probes),
+                Flag{"--perturb", "KIND=X", "perturbed canonical: scale=S, rotate=DEG (about y) or noise=A (smooth)",
+                 false}.to(&Evaluate::perturb),
+                Flag{"--resample", "KIND", "topology transfer: scans resampled by subdivide or poisson=N, then encoded "
+                                       "and decoded at the new points", false}.to(&Evaluate::resample),
+                Flag{"--encoder-set", "T", "baselines: fitted at transformer T's encoder samples (within --mask) "
+                                       "instead of the vertices, the transformer's input", false}
+                                        .to(&Evaluate::encoderSet),
+                Flag{"--error-map", "PREFIX", "PREFIX.mean.ply/.png and PREFIX.worst.ply/.png: per-vertex error maps",
+                 false, Kind::OutPrefix}.to(&Evaluate::errorMap),
+                Flag{"--max-error", "E", "top of the error maps' colour scale in mm (default: p95 of the mean map)",
+                 false}.to(&Evaluate::maxError),
+                Flag{"--swap-expressions", "", "disentangled models, synth data: identity of each scan + blend weights "
+                                           "of another subject's vs the generator's mesh", false}
+                                            .to(&Evaluate::swapExpressions),
+                Flag{"--pool-identity", "", "--swap-expressions: A's identity pooled (averaged) over all its subject's "
+                                        "scans in the split, as training pools them", false}
+                                         .to(&Evaluate::poolIdentity),
+                Flag{"--fit-per-vertex", "",
                  "--swap-expressions --fit N: then N iterations of per-vertex identity codes; the swap gives each "
                  "vertex's code B's expression",
-                 false},
-                {"--fit-subject", "", "--swap-expressions --fit N: fit A's identity jointly to all its subject's "
-                                      "scans in the split, each at its own blend weights", false},
-                {"--local-prior", "W", "--fit-per-vertex: pull the per-vertex codes toward the global fit "
-                                       "(as fit --local-prior; default 0)", false},
-                {"--static-threshold", "T",
+                 false}.to(&Evaluate::fitPerVertex),
+                Flag{"--fit-subject", "", "--swap-expressions --fit N: fit A's identity jointly to all its subject's "
+                                      "scans in the split, each at its own blend weights", false}
+                                       .to(&Evaluate::fitSubject),
+                Flag{"--local-prior", "W", "--fit-per-vertex: pull the per-vertex codes toward the global fit "
+                                       "(as fit --local-prior; default 0)", false}.to(&Evaluate::localPrior),
+                Flag{"--static-threshold", "T",
                  "--swap-expressions: the threshold of the held scores (as decode --hold-static's; default 1e-3 "
                  "position_scale)",
-                 false},
-                {"--face-model", "F", "the generator for --swap-expressions (default: the bundled ICT model)", false},
-                {"--chunk", "N", "tokens per tile (default 256)", false}},
+                 false}.to(&Evaluate::staticThreshold),
+                Flag{"--face-model", "F", "the generator for --swap-expressions (default: the bundled ICT model)", false}
+                 .to(&Evaluate::faceModel),
+                Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Evaluate::chunk)},
                [](const auto& a) {
                  pipeline::EvaluateOptions o;
                  o.report = pipeline::stderrReport();
                  o.summary = pipeline::stdoutReport();
-                 o.model = get(a, "--model");
-                 o.manifest = get(a, "--manifest");
-                 if (a.count("--split")) o.split = get(a, "--split");
-                 o.json = get(a, "--json");
-                 o.chunk = toLong(a, "--chunk", 256);
-                 o.limit = toLong(a, "--limit", 0);
-                 o.mask = get(a, "--mask");
-                 o.landmarks = get(a, "--landmarks");
-                 o.markers = toLong(a, "--markers", 0);
-                 o.markerSeed = toLong(a, "--marker-seed", 0);
-                 o.points = toLong(a, "--points", 0);
-                 o.pointsSeed = toLong(a, "--points-seed", 0);
-                 o.fitIterations = toLong(a, "--fit", 0);
-                 o.contextSize = toLong(a, "--context-size", 0);
-                 o.swapExpressions = a.count("--swap-expressions") > 0;
-                 o.poolIdentity = a.count("--pool-identity") > 0;
-                 o.errorMap = get(a, "--error-map");
-                 o.contextRadius = toDouble(a, "--context-radius", 0);
-                 o.probes = toLong(a, "--probes", 200);
-                 o.perturb = get(a, "--perturb");
-                 o.resample = get(a, "--resample");
-                 o.encoderSet = get(a, "--encoder-set");
-                 o.maxError = toDouble(a, "--max-error", -1);
-                 o.faceModel = get(a, "--face-model");
-                 o.fitPerVertex = a.count("--fit-per-vertex") > 0;
+                 a.into(o);
                  if (o.fitPerVertex && (!o.swapExpressions || o.fitIterations <= 0))
                    throw ValueError("--fit-per-vertex goes with --swap-expressions and --fit N");
-                 o.fitSubject = a.count("--fit-subject") > 0;
                  if (o.fitSubject && (!o.swapExpressions || o.fitIterations <= 0))
                    throw ValueError("--fit-subject goes with --swap-expressions and --fit N");
                  if (a.count("--local-prior")) {
-                   o.localPrior = toDouble(a, "--local-prior", 0);
                    if (!(o.localPrior >= 0) || !std::isfinite(o.localPrior))
                      throw UsageError("--local-prior: must be non-negative, not '" + get(a, "--local-prior") + "'");
                  }
                  if (a.count("--static-threshold")) {
-                   o.staticThreshold = toDouble(a, "--static-threshold", 0);
                    if (!(o.staticThreshold > 0) || !std::isfinite(o.staticThreshold))
                      throw UsageError("--static-threshold: must be positive, not '" + get(a, "--static-threshold") +
                                       "'");
@@ -220,37 +204,33 @@ times the change; `--static-threshold T` sets the threshold), with
   c.push_back({"baseline pca",
                "the PCA baseline (a linear 3DMM) of a store's training scans, by randomized SVD; evaluate reads it",
                "baseline pca --data STORE --out PCA.safetensors [--components K]",
-               {{"--data", "STORE", "the dataset store (prepare); its training scans of the first topology", true},
-                {"--out", "PCA.safetensors", "a linear shape model: the mean and K modes scaled to N(0, 1) coefficients",
-                 true, Kind::OutFile},
-                {"--components", "K", "modes (default 64, the transformer's code size)", false},
-                {"--oversampling", "P", "extra random directions of the range finder (default 10)", false},
-                {"--power-iterations", "Q", "power iterations of the range finder (default 3)", false},
+               {Flag{"--data", "STORE", "the dataset store (prepare); its training scans of the first topology", true}
+                .to(&Pca::data),
+                Flag{"--out", "PCA.safetensors", "a linear shape model: the mean and K modes scaled to N(0, 1) coefficients",
+                 true, Kind::OutFile}.to(&Pca::out),
+                Flag{"--components", "K", "modes (default 64, the transformer's code size)", false}
+                 .to(&Pca::components),
+                Flag{"--oversampling", "P", "extra random directions of the range finder (default 10)", false}
+                 .to(&Pca::oversampling),
+                Flag{"--power-iterations", "Q", "power iterations of the range finder (default 3)", false}
+                 .to(&Pca::powerIterations),
                 {"--seed", "S", "seed of the random directions (default 0)", false},
-                {"--similarity", "", "the first 6 modes: a translation along and a scaling of each axis (posed "
+                Flag{"--similarity", "", "the first 6 modes: a translation along and a scaling of each axis (posed "
                                      "bodies of several heights)",
-                 false},
-                {"--regions", "R", "a local basis: R regions of the canonical (k-means), each with its share of the "
+                 false}.to(&Pca::similarity),
+                Flag{"--regions", "R", "a local basis: R regions of the canonical (k-means), each with its share of the "
                                    "modes (default 1)",
-                 false},
-                {"--region-softness", "S", "width of the regions' Gaussian blend, x position_scale (default 0.2; "
+                 false}.to(&Pca::regions),
+                Flag{"--region-softness", "S", "width of the regions' Gaussian blend, x position_scale (default 0.2; "
                                            "0: hard regions)",
-                 false},
-                {"--mirror", "", "the scans' mirror images join them (the canonical must be mirror-symmetric): "
+                 false}.to(&Pca::regionSoftness),
+                Flag{"--mirror", "", "the scans' mirror images join them (the canonical must be mirror-symmetric): "
                                  "an expression seen on one side is learnt on both",
-                 false}},
+                 false}.to(&Pca::mirror)},
                [](const auto& a) {
                  pipeline::PcaOptions o;
                  o.report = pipeline::stderrReport();
-                 o.similarity = a.count("--similarity") > 0;
-                 o.mirror = a.count("--mirror") > 0;
-                 o.regions = toLong(a, "--regions", o.regions);
-                 o.regionSoftness = toDouble(a, "--region-softness", o.regionSoftness);
-                 o.data = get(a, "--data");
-                 o.out = get(a, "--out");
-                 o.components = toLong(a, "--components", 64);
-                 o.oversampling = toLong(a, "--oversampling", 10);
-                 o.powerIterations = toLong(a, "--power-iterations", 3);
+                 a.into(o);
                  o.seed = long(toSeed(a));
                  pipeline::runBaselinePca(o);
                }});
@@ -294,43 +274,36 @@ learned models'.
   c.push_back({"baseline implicit",
                "the implicit per-point MLP baseline (DeepSDF-style auto-decoder, no attention); evaluate fits its codes",
                "baseline implicit --data STORE --out IMPLICIT.safetensors [--steps N] [--time-limit SECONDS]",
-               {{"--data", "STORE", "the dataset store (prepare); its training scans, every topology", true},
-                {"--out", "IMPLICIT.safetensors", "the network, the training codes and the canonical surface", true, Kind::OutFile},
-                {"--code-size", "C", "code size (default 64, the transformer's)", false},
-                {"--width", "W", "hidden width (default 256)", false},
-                {"--layers", "L", "Linear layers (default 8)", false},
-                {"--skip", "K", "the layer that takes the input again (default 4; 0: none)", false},
-                {"--steps", "N", "training steps (default 20000)", false},
-                {"--time-limit", "SECONDS", "stop after this long (then write the model)", false},
-                {"--batch", "K", "scans per step (default 8)", false},
-                {"--points", "N", "points per scan per step (default 1000)", false},
-                {"--lr", "RATE", "Adam rate of the network (default 5e-4)", false},
-                {"--code-lr", "RATE", "Adam rate of the training codes (default 1e-3)", false},
-                {"--warmup", "N", "linear warm-up steps (default 100)", false},
-                {"--lr-half-life", "N", "both rates halve every N steps after warm-up (default 20000)", false},
-                {"--code-regularisation", "L", "the code prior lambda |z|^2 per scan (default 1e-4)", false},
+               {Flag{"--data", "STORE", "the dataset store (prepare); its training scans, every topology", true}
+                .to(&Implicit::data),
+                Flag{"--out", "IMPLICIT.safetensors", "the network, the training codes and the canonical surface", true, Kind::OutFile}
+                 .to(&Implicit::out),
+                Flag{"--code-size", "C", "code size (default 64, the transformer's)", false}.to(&Implicit::codeSize),
+                Flag{"--width", "W", "hidden width (default 256)", false}.to(&Implicit::width),
+                Flag{"--layers", "L", "Linear layers (default 8)", false}.to(&Implicit::layers),
+                Flag{"--skip", "K", "the layer that takes the input again (default 4; 0: none)", false}
+                 .to(&Implicit::skip),
+                Flag{"--steps", "N", "training steps (default 20000)", false}.to(&Implicit::steps),
+                Flag{"--time-limit", "SECONDS", "stop after this long (then write the model)", false}
+                 .to(&Implicit::timeLimit),
+                Flag{"--batch", "K", "scans per step (default 8)", false}.to(&Implicit::batch),
+                Flag{"--points", "N", "points per scan per step (default 1000)", false}.to(&Implicit::points),
+                Flag{"--lr", "RATE", "Adam rate of the network (default 5e-4)", false}.to(&Implicit::lr),
+                Flag{"--code-lr", "RATE", "Adam rate of the training codes (default 1e-3)", false}
+                 .to(&Implicit::codeLr),
+                Flag{"--warmup", "N", "linear warm-up steps (default 100)", false}.to(&Implicit::warmup),
+                Flag{"--lr-half-life", "N", "both rates halve every N steps after warm-up (default 20000)", false}
+                 .to(&Implicit::halfLife),
+                Flag{"--code-regularisation", "L", "the code prior lambda |z|^2 per scan (default 1e-4)", false}
+                 .to(&Implicit::codeRegularisation),
                 {"--seed", "S", "seed of the weights, codes and batches (default 0)", false},
-                {"--log-json", "FILE", "one JSON line per step: step, loss, elapsed_s", false, Kind::OutFile}},
+                Flag{"--log-json", "FILE", "one JSON line per step: step, loss, elapsed_s", false, Kind::OutFile}
+                 .to(&Implicit::logJson)},
                [](const auto& a) {
                  pipeline::ImplicitOptions o;
                  o.report = pipeline::stderrReport();
-                 o.data = get(a, "--data");
-                 o.out = get(a, "--out");
-                 o.codeSize = toLong(a, "--code-size", o.codeSize);
-                 o.width = toLong(a, "--width", o.width);
-                 o.layers = toLong(a, "--layers", o.layers);
-                 o.skip = toLong(a, "--skip", o.skip);
-                 o.steps = toLong(a, "--steps", o.steps);
-                 o.timeLimit = toDouble(a, "--time-limit", 0);
-                 o.batch = toLong(a, "--batch", o.batch);
-                 o.points = toLong(a, "--points", o.points);
-                 o.lr = toDouble(a, "--lr", o.lr);
-                 o.codeLr = toDouble(a, "--code-lr", o.codeLr);
-                 o.warmup = toLong(a, "--warmup", o.warmup);
-                 o.halfLife = toLong(a, "--lr-half-life", o.halfLife);
-                 o.codeRegularisation = toDouble(a, "--code-regularisation", o.codeRegularisation);
+                 a.into(o);
                  o.seed = long(toSeed(a));
-                 o.logJson = get(a, "--log-json");
                  o.stop = &gStop;
                  std::signal(SIGINT, onInterrupt);
                  const pipeline::ImplicitTrainResult r = pipeline::runBaselineImplicit(o);

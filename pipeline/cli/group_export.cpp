@@ -8,43 +8,40 @@
 namespace st::cli {
 
 void addExportCommands(std::vector<Command>& c) {
+  using ExportOffsets = pipeline::ExportOffsetsOptions;
+  using Bake = pipeline::BakeCommandOptions;
+  using EvaluateSurface = pipeline::EvaluateSurfaceOptions;
+  using Displace = pipeline::DisplaceOptions;
   c.push_back({"export-offsets",
                "decoded offsets rasterised over a UV layout as displacement EXRs (PREFIX.<udim>.exr, no rays)",
                "export-offsets --model M --code CODE.json [--uv-mesh MESH] --out PREFIX [--resolution R] [--gutter G] "
                "[--midlevel M] [--context-mesh MESH | --texel-context] [--compression zip|piz] [--tiled]",
-               {{"--model", "M", "model file", true},
-                {"--code", "CODE.json", "the shape code to decode", true},
-                {"--uv-mesh", "MESH",
+               {Flag{"--model", "M", "model file", true}.to(&ExportOffsets::model),
+                Flag{"--code", "CODE.json", "the shape code to decode", true}.to(&ExportOffsets::code),
+                Flag{"--uv-mesh", "MESH",
                  "the canonical topology with UVs (e.g. data/ict-face/neutral_uv.obj; default: the model's own UVs)",
-                 false},
-                {"--out", "PREFIX",
+                 false}.to(&ExportOffsets::uvMesh),
+                Flag{"--out", "PREFIX",
                  "writes PREFIX.<udim>.exr (R, G, B: the offset), PREFIX.disp.<udim>.exr (Y: along the normal) and "
                  "PREFIX.mask.<udim>.exr (Y: coverage) for every UDIM tile the layout touches, and PREFIX.base.obj "
                  "(the surface they displace)",
-                 true, Kind::OutPrefix},
-                {"--midlevel", "M", "added to every stored value, for hosts that clamp negatives (default 0)", false},
-                {"--context-mesh", "MESH",
-                 "decode the texels against these canonical points (default: the canonical's vertices)", false},
-                {"--texel-context", "", "decode the texels as their own set (no context)", false},
-                {"--resolution", "R", "texels per tile side (default 1024)", false},
-                {"--gutter", "G", "rings of gutter padding (default 4)", false},
-                {"--compression", "zip|piz", "lossless EXR compression (default zip)", false},
-                {"--tiled", "", "tiled instead of scanline EXR", false},
-                {"--chunk", "N", "tokens per tile (default 256)", false}},
+                 true, Kind::OutPrefix}.to(&ExportOffsets::out),
+                Flag{"--midlevel", "M", "added to every stored value, for hosts that clamp negatives (default 0)", false}
+                 .to(&ExportOffsets::midlevel),
+                Flag{"--context-mesh", "MESH",
+                 "decode the texels against these canonical points (default: the canonical's vertices)", false}
+                  .to(&ExportOffsets::contextMesh),
+                Flag{"--texel-context", "", "decode the texels as their own set (no context)", false}
+                 .to(&ExportOffsets::texelContext),
+                Flag{"--resolution", "R", "texels per tile side (default 1024)", false}.to(&ExportOffsets::resolution),
+                Flag{"--gutter", "G", "rings of gutter padding (default 4)", false}.to(&ExportOffsets::gutter),
+                Flag{"--compression", "zip|piz", "lossless EXR compression (default zip)", false}
+                 .to(&ExportOffsets::compression),
+                Flag{"--tiled", "", "tiled instead of scanline EXR", false}.to(&ExportOffsets::tiled),
+                Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&ExportOffsets::chunk)},
                [](const auto& a) {
                  pipeline::ExportOffsetsOptions o;
-                 o.model = get(a, "--model");
-                 o.code = get(a, "--code");
-                 o.uvMesh = get(a, "--uv-mesh");
-                 o.out = get(a, "--out");
-                 o.resolution = toLong(a, "--resolution", 1024);
-                 o.gutter = toLong(a, "--gutter", 4);
-                 if (a.count("--compression")) o.compression = get(a, "--compression");
-                 o.tiled = a.count("--tiled") > 0;
-                 o.chunk = toLong(a, "--chunk", 256);
-                 o.midlevel = toDouble(a, "--midlevel", 0.0);
-                 if (a.count("--context-mesh")) o.contextMesh = get(a, "--context-mesh");
-                 o.texelContext = a.count("--texel-context") > 0;
+                 a.into(o);
                  pipeline::runExportOffsets(o);
                }});
   c.back().doc = R"md(The decoded offsets as displacement maps, without rays: every texel of the
@@ -87,45 +84,35 @@ file is encoded before any is written: the set appears whole or not at all.
                "displacement EXRs of a dense surface on a base mesh's UVs, by Embree ray casting (PREFIX.<udim>.exr)",
                "bake --base LOW.obj --dense HIGH.ply --out PREFIX [--resolution R] [--search-distance D] "
                "[--space tangent|object [--tangent-order tbn|tnb]] [--midlevel M] [--model M --code CODE.json]",
-               {{"--base", "LOW.obj", "the base mesh with UVs (per corner or per vertex)", true},
-                {"--dense", "HIGH.ply", "the dense surface (any topology); with --model: the topology to decode", true},
-                {"--dense-faces", "MESH", "faces for a vertices-only --dense (same vertex count)", false},
-                {"--out", "PREFIX", "writes PREFIX.<udim>.exr for every UDIM tile of the base's layout", true, Kind::OutPrefix},
-                {"--resolution", "R", "texels per tile side (default 1024)", false},
-                {"--search-distance", "D", "ray length each way (default 5 % of the base's bounding-box diagonal)",
-                 false},
-                {"--space", "SPACE", "vector displacement in tangent (default) or object space", false},
-                {"--tangent-order", "tbn|tnb",
+               {Flag{"--base", "LOW.obj", "the base mesh with UVs (per corner or per vertex)", true}.to(&Bake::base),
+                Flag{"--dense", "HIGH.ply", "the dense surface (any topology); with --model: the topology to decode", true}
+                 .to(&Bake::dense),
+                Flag{"--dense-faces", "MESH", "faces for a vertices-only --dense (same vertex count)", false}
+                 .to(&Bake::denseFaces),
+                Flag{"--out", "PREFIX", "writes PREFIX.<udim>.exr for every UDIM tile of the base's layout", true, Kind::OutPrefix}
+                 .to(&Bake::out),
+                Flag{"--resolution", "R", "texels per tile side (default 1024)", false}.to(&Bake::resolution),
+                Flag{"--search-distance", "D", "ray length each way (default 5 % of the base's bounding-box diagonal)",
+                 false}.to(&Bake::searchDistance),
+                Flag{"--space", "SPACE", "vector displacement in tangent (default) or object space", false}
+                 .to(&Bake::space),
+                Flag{"--tangent-order", "tbn|tnb",
                  "tangent space's channel order: R, G, B = T, B, N (default) or T, N, B (Blender's Vector "
                  "Displacement node)",
-                 false},
-                {"--midlevel", "M", "added to every stored R, G, B and disp value, for hosts that clamp negatives "
-                                    "(default 0)", false},
-                {"--gutter", "G", "rings of gutter padding (default 4)", false},
-                {"--compression", "zip|piz", "lossless EXR compression (default zip)", false},
-                {"--tiled", "", "tiled instead of scanline EXR", false},
-                {"--model", "M", "decode the dense surface from this model ...", false},
-                {"--code", "CODE.json", "... and this code, at --dense's vertices", false},
-                {"--units", "U", "units attribute for a mesh --dense (default mm)", false},
-                {"--chunk", "N", "tokens per tile when decoding (default 256)", false}},
+                 false}.to(&Bake::tangentOrder),
+                Flag{"--midlevel", "M", "added to every stored R, G, B and disp value, for hosts that clamp negatives "
+                                    "(default 0)", false}.to(&Bake::midlevel),
+                Flag{"--gutter", "G", "rings of gutter padding (default 4)", false}.to(&Bake::gutter),
+                Flag{"--compression", "zip|piz", "lossless EXR compression (default zip)", false}
+                 .to(&Bake::compression),
+                Flag{"--tiled", "", "tiled instead of scanline EXR", false}.to(&Bake::tiled),
+                Flag{"--model", "M", "decode the dense surface from this model ...", false}.to(&Bake::model),
+                Flag{"--code", "CODE.json", "... and this code, at --dense's vertices", false}.to(&Bake::code),
+                Flag{"--units", "U", "units attribute for a mesh --dense (default mm)", false}.to(&Bake::units),
+                Flag{"--chunk", "N", "tokens per tile when decoding (default 256)", false}.to(&Bake::chunk)},
                [](const auto& a) {
                  pipeline::BakeCommandOptions o;
-                 o.base = get(a, "--base");
-                 o.dense = get(a, "--dense");
-                 o.denseFaces = get(a, "--dense-faces");
-                 o.out = get(a, "--out");
-                 o.resolution = toLong(a, "--resolution", 1024);
-                 o.searchDistance = toDouble(a, "--search-distance", -1);
-                 o.midlevel = toDouble(a, "--midlevel", 0.0);
-                 if (a.count("--space")) o.space = get(a, "--space");
-                 if (a.count("--tangent-order")) o.tangentOrder = get(a, "--tangent-order");
-                 o.gutter = toLong(a, "--gutter", 4);
-                 if (a.count("--compression")) o.compression = get(a, "--compression");
-                 o.tiled = a.count("--tiled") > 0;
-                 o.model = get(a, "--model");
-                 o.code = get(a, "--code");
-                 if (a.count("--units")) o.units = get(a, "--units");
-                 o.chunk = toLong(a, "--chunk", 256);
+                 a.into(o);
                  pipeline::runBake(o);
                }});
   c.back().doc = R"md(Displacement maps of a dense surface on the base mesh's UV layout, by
@@ -165,29 +152,26 @@ its outward hits (a nearer hit is all that can win).
                "ray-tested distances between a mesh and a reference of any topology, both ways; error map PLY/PNG",
                "evaluate-surface --mesh DECODED.ply --reference SCAN.ply [--search-distance D] [--out-ply ERR.ply] "
                "[--png ERR.png] [--json OUT] [--max-error E]",
-               {{"--mesh", "MESH", "the mesh to test (e.g. a decode)", true},
-                {"--reference", "SCAN", "the reference surface, any topology", true},
-                {"--reference-faces", "MESH", "faces for a vertices-only reference (same vertex count)", false},
-                {"--search-distance", "D", "ray length each way (default 5 % of the mesh's bounding-box diagonal)",
-                 false},
-                {"--out-ply", "ERR.ply", "the mesh with per-vertex error colours", false, Kind::OutFile},
-                {"--png", "ERR.png", "a rendered front view of the error map with a colour bar", false, Kind::OutFile},
-                {"--size", "W", "PNG width in pixels (default 1024; height 3/4 of it)", false},
-                {"--max-error", "E", "the top of the colour scale (default: the p95 error)", false},
-                {"--json", "OUT", "the statistics as JSON", false, Kind::OutFile},
-                {"--units", "U", "units to print (default mm)", false}},
+               {Flag{"--mesh", "MESH", "the mesh to test (e.g. a decode)", true}.to(&EvaluateSurface::mesh),
+                Flag{"--reference", "SCAN", "the reference surface, any topology", true}
+                 .to(&EvaluateSurface::reference),
+                Flag{"--reference-faces", "MESH", "faces for a vertices-only reference (same vertex count)", false}
+                 .to(&EvaluateSurface::referenceFaces),
+                Flag{"--search-distance", "D", "ray length each way (default 5 % of the mesh's bounding-box diagonal)",
+                 false}.to(&EvaluateSurface::searchDistance),
+                Flag{"--out-ply", "ERR.ply", "the mesh with per-vertex error colours", false, Kind::OutFile}
+                 .to(&EvaluateSurface::outPly),
+                Flag{"--png", "ERR.png", "a rendered front view of the error map with a colour bar", false, Kind::OutFile}
+                 .to(&EvaluateSurface::png),
+                Flag{"--size", "W", "PNG width in pixels (default 1024; height 3/4 of it)", false}
+                 .to(&EvaluateSurface::size),
+                Flag{"--max-error", "E", "the top of the colour scale (default: the p95 error)", false}
+                 .to(&EvaluateSurface::maxError),
+                Flag{"--json", "OUT", "the statistics as JSON", false, Kind::OutFile}.to(&EvaluateSurface::json),
+                Flag{"--units", "U", "units to print (default mm)", false}.to(&EvaluateSurface::units)},
                [](const auto& a) {
                  pipeline::EvaluateSurfaceOptions o;
-                 o.mesh = get(a, "--mesh");
-                 o.reference = get(a, "--reference");
-                 o.referenceFaces = get(a, "--reference-faces");
-                 o.searchDistance = toDouble(a, "--search-distance", -1);
-                 o.outPly = get(a, "--out-ply");
-                 o.png = get(a, "--png");
-                 o.size = toLong(a, "--size", 1024);
-                 o.maxError = toDouble(a, "--max-error", -1);
-                 o.json = get(a, "--json");
-                 if (a.count("--units")) o.units = get(a, "--units");
+                 a.into(o);
                  pipeline::runEvaluateSurface(o);
                }});
   c.back().doc = R"md(How far a mesh (a decode) is from a reference surface of any topology, and
@@ -208,22 +192,20 @@ reference (the `synth` scans) takes its faces from `--reference-faces`.
                "a mesh with UVs moved by displacement maps: along its normals by the scalar map, or by the "
                "object-space vector (checks a bake or an export)",
                "displace --mesh MESH --maps PREFIX --out OUT.ply [--subdivide N | --vector]",
-               {{"--mesh", "MESH", "the base mesh with UVs (the one the maps were baked on)", true},
-                {"--maps", "PREFIX", "reads PREFIX.<udim>.exr (bake's or export-offsets' output)", true},
-                {"--out", "OUT.ply", "the displaced mesh", true, Kind::OutFile},
-                {"--subdivide", "N", "first split every triangle into 4, N times, along the base's interpolated "
-                                     "normals (as bake casts its rays; default 0)", false},
-                {"--vector", "",
+               {Flag{"--mesh", "MESH", "the base mesh with UVs (the one the maps were baked on)", true}
+                .to(&Displace::mesh),
+                Flag{"--maps", "PREFIX", "reads PREFIX.<udim>.exr (bake's or export-offsets' output)", true}
+                 .to(&Displace::maps),
+                Flag{"--out", "OUT.ply", "the displaced mesh", true, Kind::OutFile}.to(&Displace::out),
+                Flag{"--subdivide", "N", "first split every triangle into 4, N times, along the base's interpolated "
+                                     "normals (as bake casts its rays; default 0)", false}.to(&Displace::subdivide),
+                Flag{"--vector", "",
                  "move each vertex by R, G, B (object space: export-offsets' map, bake --space object) instead of "
                  "along its normal",
-                 false}},
+                 false}.to(&Displace::vector)},
                [](const auto& a) {
                  pipeline::DisplaceOptions o;
-                 o.mesh = get(a, "--mesh");
-                 o.maps = get(a, "--maps");
-                 o.out = get(a, "--out");
-                 o.subdivide = toLong(a, "--subdivide", 0);
-                 o.vector = a.count("--vector") > 0;
+                 a.into(o);
                  pipeline::runDisplace(o);
                }});
   c.back().doc = R"md(Moves every vertex of a mesh with UVs by a map set of `bake` or

@@ -8,19 +8,23 @@
 namespace st::cli {
 
 void addModelCommands(std::vector<Command>& c) {
+  using Init = pipeline::InitOptions;
+  using Encode = pipeline::EncodeOptions;
+  using Decode = pipeline::DecodeOptions;
+  using MapTopology = pipeline::MapTopologyOptions;
+  using Mask = pipeline::MaskOptions;
   c.push_back({"init",
                "a freshly initialised model for a canonical surface",
                "init --canonical MESH --out M.safetensors [--config C.json] [--seed S]",
-               {{"--canonical", "MESH", "canonical surface (triangulated PLY; its faces are kept)", true},
-                {"--out", "M.safetensors", "model file to write", true, Kind::OutFile},
-                {"--config", "C.json", "architecture/normalisation overrides (MODEL-SPEC.md keys)", false},
-                {"--seed", "S", "initialisation seed (default 0)", false}},
+               {Flag{"--canonical", "MESH", "canonical surface (triangulated PLY; its faces are kept)", true}
+                .to(&Init::canonical),
+                Flag{"--out", "M.safetensors", "model file to write", true, Kind::OutFile}.to(&Init::out),
+                Flag{"--config", "C.json", "architecture/normalisation overrides (MODEL-SPEC.md keys)", false}
+                 .to(&Init::config),
+                Flag{"--seed", "S", "initialisation seed (default 0)", false}.to(&Init::seed)},
                [](const auto& a) {
                  pipeline::InitOptions o;
-                 o.canonical = get(a, "--canonical");
-                 o.out = get(a, "--out");
-                 o.config = get(a, "--config");
-                 o.seed = toSeed(a);
+                 a.into(o);
                  pipeline::runInit(o);
                }});
   c.back().doc = R"md(A freshly initialised model (MODEL-SPEC defaults: w 64, 4 heads, 4 + 4 blocks,
@@ -35,34 +39,28 @@ model. `C.json` holds any of MODEL-SPEC's config keys (`width`, `heads`,
                "mesh (complete, partial, sparse, or another topology) -> shape code",
                "encode --model M --mesh MESH --out CODE.json [--mask IDS.txt] [--landmarks IDS.txt | --markers N] "
                "[--points N] [--topology MAPPED.ply]",
-               {{"--model", "M", "model file", true},
-                {"--mesh", "MESH", "mesh in the canonical topology (or in --topology's); disentangled models: "
+               {Flag{"--model", "M", "model file", true}.to(&Encode::model),
+                Flag{"--mesh", "MESH", "mesh in the canonical topology (or in --topology's); disentangled models: "
                                    "A.ply,B.ply,... of one subject pool the identity (their mean; the expression "
-                                   "part is the first's)", true},
-                {"--out", "CODE.json", "code file to write", true, Kind::OutFile},
-                {"--mask", "IDS.txt", "partial input: only these vertex indices (one per line) are seen", false},
-                {"--landmarks", "IDS.txt", "sparse input: exactly these vertices, e.g. data/ict-face/landmarks68.txt",
-                 false},
-                {"--markers", "N", "sparse input: N dart-thrown markers on the canonical surface (inside --mask)", false},
-                {"--marker-seed", "S", "seed of the marker layout (default 0)", false},
-                {"--points", "N", "a random subset of N of the selected points", false},
-                {"--points-seed", "S", "seed of that subset (default 0)", false},
-                {"--topology", "MAPPED.ply",
-                 "the mesh is in this topology, mapped onto the canonical surface by map-topology", false},
-                {"--chunk", "N", "tokens per tile (default 256); the result does not depend on it", false}},
+                                   "part is the first's)", true}.to(&Encode::mesh),
+                Flag{"--out", "CODE.json", "code file to write", true, Kind::OutFile}.to(&Encode::out),
+                Flag{"--mask", "IDS.txt", "partial input: only these vertex indices (one per line) are seen", false}
+                 .to(&Encode::mask),
+                Flag{"--landmarks", "IDS.txt", "sparse input: exactly these vertices, e.g. data/ict-face/landmarks68.txt",
+                 false}.to(&Encode::landmarks),
+                Flag{"--markers", "N", "sparse input: N dart-thrown markers on the canonical surface (inside --mask)", false}
+                 .to(&Encode::markers),
+                Flag{"--marker-seed", "S", "seed of the marker layout (default 0)", false}.to(&Encode::markerSeed),
+                Flag{"--points", "N", "a random subset of N of the selected points", false}.to(&Encode::points),
+                Flag{"--points-seed", "S", "seed of that subset (default 0)", false}.to(&Encode::pointsSeed),
+                Flag{"--topology", "MAPPED.ply",
+                 "the mesh is in this topology, mapped onto the canonical surface by map-topology", false}
+                  .to(&Encode::topology),
+                Flag{"--chunk", "N", "tokens per tile (default 256); the result does not depend on it", false}
+                 .to(&Encode::chunk)},
                [](const auto& a) {
                  pipeline::EncodeOptions o;
-                 o.model = get(a, "--model");
-                 o.mesh = get(a, "--mesh");
-                 o.mask = get(a, "--mask");
-                 o.out = get(a, "--out");
-                 o.landmarks = get(a, "--landmarks");
-                 o.topology = get(a, "--topology");
-                 o.markers = toLong(a, "--markers", 0);
-                 o.markerSeed = toLong(a, "--marker-seed", 0);
-                 o.points = toLong(a, "--points", 0);
-                 o.pointsSeed = toLong(a, "--points-seed", 0);
-                 o.chunk = toLong(a, "--chunk", 256);
+                 a.into(o);
                  pipeline::runEncode(o);
                }});
   c.back().doc = R"md(What the encoder sees, in this order:
@@ -102,29 +100,37 @@ docs/RESULTS.md.
                "--context-mesh MESH] "
                "[--local-code B.json --local-mask IDS.txt | --regions R.json | --per-vertex] [--blendweights W.json "
                "[--hold-static]] [--reference MESH]",
-               {{"--model", "M", "model file", true},
-                {"--code", "CODE.json", "code file ({\"code\": [...]}; per region / vertex: {\"codes\": {...}})", true},
-                {"--topology", "MESH", "its vertices are the canonical positions to decode; its faces are kept", true},
-                {"--out", "OUT.ply", "decoded mesh to write", true, Kind::OutFile},
-                {"--mask", "IDS.txt", "decode only these vertices (the context is then this subset)", false},
-                {"--context-size", "N",
+               {Flag{"--model", "M", "model file", true}.to(&Decode::model),
+                Flag{"--code", "CODE.json", "code file ({\"code\": [...]}; per region / vertex: {\"codes\": {...}})", true}
+                 .to(&Decode::code),
+                Flag{"--topology", "MESH", "its vertices are the canonical positions to decode; its faces are kept", true}
+                 .to(&Decode::topology),
+                Flag{"--out", "OUT.ply", "decoded mesh to write", true, Kind::OutFile}.to(&Decode::out),
+                Flag{"--mask", "IDS.txt", "decode only these vertices (the context is then this subset)", false}
+                 .to(&Decode::mask),
+                Flag{"--context-size", "N",
                  "decode in random groups of N points, each its own context (the paper's chunked decoding; default: "
                  "the whole set, exact)",
-                 false},
-                {"--context-seed", "S", "seed of those groups (default 0)", false},
-                {"--context-mesh", "MESH",
+                 false}.to(&Decode::contextSize),
+                Flag{"--context-seed", "S", "seed of those groups (default 0)", false}.to(&Decode::contextSeed),
+                Flag{"--context-mesh", "MESH",
                  "decode against this mesh's vertices instead (e.g. the full topology for a --mask crop): every "
                  "point gets the offset it has in that set (global codes only)",
-                 false},
-                {"--local-code", "B.json", "a second code for the vertices of --local-mask", false},
-                {"--local-mask", "IDS.txt", "the vertices that use --local-code", false},
-                {"--regions", "R.json", "per-region codes ({\"regions\": {name: [ids]}}, as fit --regions wrote them)",
-                 false},
-                {"--per-vertex", "", "CODE.json holds one code per vertex (as fit --per-vertex wrote it)", false},
-                {"--chunk", "N", "tokens per tile (default 256); the exact full-context result for any N", false},
-                {"--memory-budget", "MIB",
-                 "keep block inputs in memory up to this size, else recompute them (default 512)", false},
-                {"--blendweights", "W.json", "expression blend weights (disentangled models only)", false},
+                 false}.to(&Decode::contextMesh),
+                Flag{"--local-code", "B.json", "a second code for the vertices of --local-mask", false}
+                 .to(&Decode::localCode),
+                Flag{"--local-mask", "IDS.txt", "the vertices that use --local-code", false}.to(&Decode::localMask),
+                Flag{"--regions", "R.json", "per-region codes ({\"regions\": {name: [ids]}}, as fit --regions wrote them)",
+                 false}.to(&Decode::regions),
+                Flag{"--per-vertex", "", "CODE.json holds one code per vertex (as fit --per-vertex wrote it)", false}
+                 .to(&Decode::perVertex),
+                Flag{"--chunk", "N", "tokens per tile (default 256); the exact full-context result for any N", false}
+                 .to(&Decode::chunk),
+                Flag{"--memory-budget", "MIB",
+                 "keep block inputs in memory up to this size, else recompute them (default 512)", false}
+                  .to(&Decode::memoryBudgetMiB),
+                Flag{"--blendweights", "W.json", "expression blend weights (disentangled models only)", false}
+                 .to(&Decode::blendweights),
                 {"--hold-static", "",
                  "with --blendweights: scale the change from the code's own expression by the model's expression "
                  "support, so what no training expression moved stays where it was",
@@ -132,26 +138,12 @@ docs/RESULTS.md.
                 {"--static-threshold", "T",
                  "--hold-static: support (model units) from which a point moves freely (default 1e-3 position_scale)",
                  false},
-                {"--reference", "MESH", "print the per-vertex error against this mesh (same vertex count)", false}},
+                Flag{"--reference", "MESH", "print the per-vertex error against this mesh (same vertex count)", false}
+                 .to(&Decode::reference)},
                [](const auto& a) {
                  pipeline::DecodeOptions o;
                  holdStaticOptions(a, o.holdStatic, o.staticThreshold);
-                 o.model = get(a, "--model");
-                 o.code = get(a, "--code");
-                 o.topology = get(a, "--topology");
-                 o.out = get(a, "--out");
-                 o.blendweights = get(a, "--blendweights");
-                 o.reference = get(a, "--reference");
-                 o.mask = get(a, "--mask");
-                 o.localCode = get(a, "--local-code");
-                 o.localMask = get(a, "--local-mask");
-                 o.regions = get(a, "--regions");
-                 o.perVertex = a.count("--per-vertex") > 0;
-                 o.contextSize = toLong(a, "--context-size", 0);
-                 o.contextSeed = toLong(a, "--context-seed", 0);
-                 o.contextMesh = get(a, "--context-mesh");
-                 o.chunk = toLong(a, "--chunk", 256);
-                 o.memoryBudgetMiB = toDouble(a, "--memory-budget", 512);
+                 a.into(o);
                  pipeline::runDecode(o);
                }});
   c.back().doc = R"md(The vertices of `MESH` are the canonical positions to decode (any topology,
@@ -224,16 +216,16 @@ closest canonical-surface point. It costs a second decode.
   c.push_back({"map-topology",
                "project a mesh of another topology onto the model's canonical surface",
                "map-topology --model M --mesh MESH --out MAPPED.ply [--max-distance D]",
-               {{"--model", "M", "model file (its canonical surface)", true},
-                {"--mesh", "MESH", "a mesh aligned with the canonical, in any topology", true},
-                {"--out", "MAPPED.ply", "the mesh with its vertices moved to their closest canonical points", true, Kind::OutFile},
-                {"--max-distance", "D", "refuse vertices farther than D (default: 10% of position_scale)", false}},
+               {Flag{"--model", "M", "model file (its canonical surface)", true}.to(&MapTopology::model),
+                Flag{"--mesh", "MESH", "a mesh aligned with the canonical, in any topology", true}
+                 .to(&MapTopology::mesh),
+                Flag{"--out", "MAPPED.ply", "the mesh with its vertices moved to their closest canonical points", true, Kind::OutFile}
+                 .to(&MapTopology::out),
+                Flag{"--max-distance", "D", "refuse vertices farther than D (default: 10% of position_scale)", false}
+                 .to(&MapTopology::maxDistance)},
                [](const auto& a) {
                  pipeline::MapTopologyOptions o;
-                 o.model = get(a, "--model");
-                 o.mesh = get(a, "--mesh");
-                 o.out = get(a, "--out");
-                 o.maxDistance = toDouble(a, "--max-distance", -1);
+                 a.into(o);
                  pipeline::runMapTopology(o);
                }});
   c.back().doc = R"md(Projects every vertex of a mesh of another topology (aligned with the
@@ -247,14 +239,13 @@ the worst vertex, when the max exceeds `D` (default 10 % of the model's
   c.push_back({"mask",
                "vertex indices of a mesh inside a box of half-spaces (for --mask, --local-mask, crops)",
                "mask --mesh MESH --keep \"x>0,y<20\" --out IDS.txt",
-               {{"--mesh", "MESH", "the mesh (e.g. the canonical)", true},
-                {"--keep", "CONDS", "comma-separated AXIS OP VALUE conditions, all must hold (x>0, z<=-12.5)", true},
-                {"--out", "IDS.txt", "one vertex index per line", true, Kind::OutFile}},
+               {Flag{"--mesh", "MESH", "the mesh (e.g. the canonical)", true}.to(&Mask::mesh),
+                Flag{"--keep", "CONDS", "comma-separated AXIS OP VALUE conditions, all must hold (x>0, z<=-12.5)", true}
+                 .to(&Mask::keep),
+                Flag{"--out", "IDS.txt", "one vertex index per line", true, Kind::OutFile}.to(&Mask::out)},
                [](const auto& a) {
                  pipeline::MaskOptions o;
-                 o.mesh = get(a, "--mesh");
-                 o.keep = get(a, "--keep");
-                 o.out = get(a, "--out");
+                 a.into(o);
                  pipeline::runMask(o);
                }});
   c.back().doc = R"md(The vertices of `MESH` where every comma-separated condition `AXIS OP VALUE`

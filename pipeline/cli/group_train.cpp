@@ -11,83 +11,99 @@
 namespace st::cli {
 
 void addTrainCommands(std::vector<Command>& c) {
+  using Train = pipeline::TrainOptions;
   c.push_back({"train",
                "train a model on a dataset store (the TBB training graph)",
                "train --data STORE --out M.safetensors [--config C.json] [--steps N] [--time-limit SECONDS] [--seed S] "
                "[--checkpoint-dir D] [--resume] [--log-json FILE] ...",
-               {{"--data", "STORE", "the dataset store written by prepare", true},
-                {"--out", "M.safetensors", "the trained model (and M.curves.svg beside it)", true, Kind::OutFile},
-                {"--config", "C.json", "model architecture (MODEL-SPEC keys; default w 64, 4 + 4 blocks, code 64)", false},
-                {"--init", "M.safetensors", "start from this model's weights (fine-tuning; same canonical surface)",
-                 false},
-                {"--steps", "N", "training steps (default 2000)", false},
-                {"--time-limit", "SECONDS", "stop after this long (then validate and write the model)", false},
-                {"--seed", "S", "seed of the weights, samples and batches (default 0)", false},
-                {"--batch", "K", "scans per step (default 8)", false},
-                {"--encoder-samples", "N", "dart-thrown encoder samples on the canonical surface (default 20000)", false},
-                {"--decoder-points", "N", "decoder points per scan per step (default 20000; all when fewer)", false},
-                {"--lr", "RATE", "AdamW learning rate (default 3e-4; 1e-3 stalls the default model)", false},
-                {"--warmup", "N", "linear warm-up steps (default 100)", false},
-                {"--lr-half-life", "N", "the rate halves every N steps after warm-up (default 3000)", false},
-                {"--weight-decay", "W", "AdamW decoupled weight decay on matrices (default 0)", false},
+               {Flag{"--data", "STORE", "the dataset store written by prepare", true}.to(&Train::data),
+                Flag{"--out", "M.safetensors", "the trained model (and M.curves.svg beside it)", true, Kind::OutFile}
+                 .to(&Train::out),
+                Flag{"--config", "C.json", "model architecture (MODEL-SPEC keys; default w 64, 4 + 4 blocks, code 64)", false}
+                 .to(&Train::config),
+                Flag{"--init", "M.safetensors", "start from this model's weights (fine-tuning; same canonical surface)",
+                 false}.to(&Train::init),
+                Flag{"--steps", "N", "training steps (default 2000)", false}.to(&Train::steps),
+                Flag{"--time-limit", "SECONDS", "stop after this long (then validate and write the model)", false}
+                 .to(&Train::timeLimit),
+                Flag{"--seed", "S", "seed of the weights, samples and batches (default 0)", false}.to(&Train::seed),
+                Flag{"--batch", "K", "scans per step (default 8)", false}.to(&Train::batch),
+                Flag{"--encoder-samples", "N", "dart-thrown encoder samples on the canonical surface (default 20000)", false}
+                 .to(&Train::encoderSamples),
+                Flag{"--decoder-points", "N", "decoder points per scan per step (default 20000; all when fewer)", false}
+                 .to(&Train::decoderPoints),
+                Flag{"--lr", "RATE", "AdamW learning rate (default 3e-4; 1e-3 stalls the default model)", false}
+                 .to(&Train::learningRate),
+                Flag{"--warmup", "N", "linear warm-up steps (default 100)", false}.to(&Train::warmup),
+                Flag{"--lr-half-life", "N", "the rate halves every N steps after warm-up (default 3000)", false}
+                 .to(&Train::lrHalfLife),
+                Flag{"--weight-decay", "W", "AdamW decoupled weight decay on matrices (default 0)", false}
+                 .to(&Train::weightDecay),
                 {"--loss", "squared|distance", "mean squared offset error, or mean per-point distance (default squared)",
                  false},
-                {"--val-every", "N", "validate every N steps (default 100; also at the first and last)", false},
-                {"--val-scans", "N", "validation scans used during training (default 32; the last step uses all; 0: all)",
-                 false},
-                {"--patience", "N", "early stop after N validations without improvement, best weights kept (default off)",
-                 false},
-                {"--checkpoint-dir", "D", "write checkpoints there (atomically)", false, Kind::OutFolder},
-                {"--checkpoint-every", "N", "steps between checkpoints (default 100)", false},
-                {"--keep", "K", "checkpoints kept (default 3)", false},
-                {"--resume", "", "continue from the newest checkpoint in --checkpoint-dir", false},
-                {"--log-json", "FILE", "one JSON object per step: step, loss, lr, val_mm when validated", false, Kind::OutFile},
-                {"--uv-mesh", "MESH",
+                Flag{"--val-every", "N", "validate every N steps (default 100; also at the first and last)", false}
+                 .to(&Train::valEvery),
+                Flag{"--val-scans", "N", "validation scans used during training (default 32; the last step uses all; 0: all)",
+                 false}.to(&Train::valScans),
+                Flag{"--patience", "N", "early stop after N validations without improvement, best weights kept (default off)",
+                 false}.to(&Train::patience),
+                Flag{"--checkpoint-dir", "D", "write checkpoints there (atomically)", false, Kind::OutFolder}
+                 .to(&Train::checkpointDir),
+                Flag{"--checkpoint-every", "N", "steps between checkpoints (default 100)", false}
+                 .to(&Train::checkpointEvery),
+                Flag{"--keep", "K", "checkpoints kept (default 3)", false}.to(&Train::keep),
+                Flag{"--resume", "", "continue from the newest checkpoint in --checkpoint-dir", false}
+                 .to(&Train::resume),
+                Flag{"--log-json", "FILE", "one JSON object per step: step, loss, lr, val_mm when validated", false, Kind::OutFile}
+                 .to(&Train::logJson),
+                Flag{"--uv-mesh", "MESH",
                  "the canonical topology with UVs: stored in the model (export-offsets then needs no --uv-mesh)",
-                 false},
-                {"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight; per rank under "
+                 false}.to(&Train::uvMesh),
+                Flag{"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight; per rank under "
                                           "mpirun)",
-                 false},
-                {"--target-cache", "MIB", "keep the scans' encoder targets in memory once computed, up to MIB "
+                 false}.to(&Train::memoryLimitMiB),
+                Flag{"--target-cache", "MIB", "keep the scans' encoder targets in memory once computed, up to MIB "
                                           "(default: up to 1024, a quarter of --memory-limit; 0: recompute them "
                                           "on every visit)",
-                 false},
-                {"--gradient-groups", "G", "sum each step's gradient over G fixed groups of its scans: the same "
+                 false}.to(&Train::targetCacheMiB),
+                Flag{"--gradient-groups", "G", "sum each step's gradient over G fixed groups of its scans: the same "
                                            "weights for any thread or MPI rank count up to G (default: one "
                                            "batched step; 8 under mpirun)",
-                 false},
-                {"--chunk", "N", "tokens per tile of the engine (default 256)", false},
-                {"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
+                 false}.to(&Train::gradientGroups),
+                Flag{"--chunk", "N", "tokens per tile of the engine (default 256)", false}.to(&Train::chunk),
+                Flag{"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
                                       "from the scans' blend weights (identity_code_size: default half the code)",
-                 false},
-                {"--vary-sampling", "", "per scan and step: the encoder on the samples or a vertex window, the "
+                 false}.to(&Train::disentangle),
+                Flag{"--vary-sampling", "", "per scan and step: the encoder on the samples or a vertex window, the "
                                         "decoder on a vertex window or area-uniform points (other topologies)",
-                 false},
-                {"--code-table", "", "a learned code per training scan (the identity per subject with "
+                 false}.to(&Train::varySampling),
+                Flag{"--code-table", "", "a learned code per training scan (the identity per subject with "
                                      "--disentangle) for the decoder, the encoder trained to estimate it",
-                 false},
-                {"--code-lr", "RATE", "Adam rate of the --code-table codes (default 3e-2)", false},
-                {"--augment-blend", "P", "replace each training scan with probability P by its variance-preserving "
+                 false}.to(&Train::codeTable),
+                Flag{"--code-lr", "RATE", "Adam rate of the --code-table codes (default 3e-2)", false}
+                 .to(&Train::codeLr),
+                Flag{"--augment-blend", "P", "replace each training scan with probability P by its variance-preserving "
                                          "blend with another (new shapes; default 0)",
-                 false},
-                {"--expression-delta", "W", "with --disentangle: weight W of matching the decoded change between a "
+                 false}.to(&Train::augmentBlend),
+                Flag{"--expression-delta", "W", "with --disentangle: weight W of matching the decoded change between a "
                                             "subject's two scans to their change (default 0)",
-                 false},
-                {"--linear", "L", "a residual over a linear basis (format 2): the code's first L entries are the "
+                 false}.to(&Train::expressionDelta),
+                Flag{"--linear", "L", "a residual over a linear basis (format 2): the code's first L entries are the "
                                   "coefficients of the training scans' principal modes, the network learns what they "
                                   "leave (default 0: none)",
-                 false},
-                {"--linear-similarity", "", "with --linear: the basis' first 6 modes are the similarity directions "
+                 false}.to(&Train::linear),
+                Flag{"--linear-similarity", "", "with --linear: the basis' first 6 modes are the similarity directions "
                                             "(baseline pca --similarity)",
-                 false},
-                {"--linear-regions", "R", "with --linear: a local basis of R regions (baseline pca --regions)", false},
-                {"--linear-mirror", "", "with --linear: the scans' mirror images join them (baseline pca --mirror)",
-                 false},
-                {"--linear-region-seed", "S", "with --linear-regions: the regions' k-means seed (default: --seed)",
-                 false},
-                {"--linear-softness", "S", "with --linear-regions: the regions' blend width (baseline pca "
+                 false}.to(&Train::linearSimilarity),
+                Flag{"--linear-regions", "R", "with --linear: a local basis of R regions (baseline pca --regions)", false}
+                 .to(&Train::linearRegions),
+                Flag{"--linear-mirror", "", "with --linear: the scans' mirror images join them (baseline pca --mirror)",
+                 false}.to(&Train::linearMirror),
+                Flag{"--linear-region-seed", "S", "with --linear-regions: the regions' k-means seed (default: --seed)",
+                 false}.to(&Train::linearRegionSeed),
+                Flag{"--linear-softness", "S", "with --linear-regions: the regions' blend width (baseline pca "
                                            "--region-softness; default 0.2)",
-                 false}},
+                 false}.to(&Train::linearSoftness)},
                [](const auto& a) {
                  pipeline::TrainOptions o;
                  o.report = pipeline::stderrReport();
@@ -99,55 +115,17 @@ void addTrainCommands(std::vector<Command>& c) {
                      "--linear-similarity", "--linear-regions", "--linear-softness", "--linear-mirror", "--linear-region-seed", "--resume"};
                  o.autoRecipe = std::none_of(std::begin(recipeFlags), std::end(recipeFlags),
                                              [&](const char* f) { return a.count(f) > 0; });
-                 o.linear = toLong(a, "--linear", o.linear);
-                 o.linearSimilarity = a.count("--linear-similarity") > 0;
-                 o.linearMirror = a.count("--linear-mirror") > 0;
-                 o.linearRegionSeed = toLong(a, "--linear-region-seed", -1);
+                 a.into(o);
                  if (a.count("--linear-region-seed") && o.linearRegionSeed < 0)
                    throw UsageError("--linear-region-seed must be non-negative");
-                 o.linearRegions = toLong(a, "--linear-regions", o.linearRegions);
-                 o.linearSoftness = toDouble(a, "--linear-softness", o.linearSoftness);
-                 o.data = get(a, "--data");
-                 o.out = get(a, "--out");
-                 o.config = get(a, "--config");
-                 o.init = get(a, "--init");
-                 o.checkpointDir = get(a, "--checkpoint-dir");
-                 o.uvMesh = get(a, "--uv-mesh");
-                 o.logJson = get(a, "--log-json");
-                 o.steps = toLong(a, "--steps", o.steps);
-                 o.timeLimit = toDouble(a, "--time-limit", 0);
-                 o.seed = toSeed(a);
-                 o.resume = a.count("--resume") > 0;
-                 o.batch = toLong(a, "--batch", o.batch);
-                 o.encoderSamples = toLong(a, "--encoder-samples", o.encoderSamples);
-                 o.decoderPoints = toLong(a, "--decoder-points", o.decoderPoints);
-                 o.learningRate = toDouble(a, "--lr", o.learningRate);
-                 o.warmup = toLong(a, "--warmup", o.warmup);
-                 o.lrHalfLife = toDouble(a, "--lr-half-life", o.lrHalfLife);
-                 o.weightDecay = toDouble(a, "--weight-decay", o.weightDecay);
                  const std::string loss = a.count("--loss") ? get(a, "--loss") : "squared";
                  if (loss != "squared" && loss != "distance")
                    throw UsageError("--loss must be squared or distance, not '" + loss + "'");
                  o.distanceLoss = loss == "distance";
-                 o.valEvery = toLong(a, "--val-every", o.valEvery);
-                 o.valScans = toLong(a, "--val-scans", o.valScans);
-                 o.patience = toLong(a, "--patience", o.patience);
-                 o.checkpointEvery = toLong(a, "--checkpoint-every", o.checkpointEvery);
-                 o.keep = toLong(a, "--keep", o.keep);
-                 o.memoryLimitMiB = toDouble(a, "--memory-limit", 0);
-                 o.targetCacheMiB = toDouble(a, "--target-cache", -1);
                  if (a.count("--target-cache") && !(o.targetCacheMiB >= 0))
                    throw UsageError("--target-cache must be non-negative");
-                 o.gradientGroups = toLong(a, "--gradient-groups", 0);
                  if (a.count("--gradient-groups") && o.gradientGroups < 1)
                    throw UsageError("--gradient-groups must be at least 1");
-                 o.chunk = toLong(a, "--chunk", o.chunk);
-                 o.disentangle = a.count("--disentangle") > 0;
-                 o.varySampling = a.count("--vary-sampling") > 0;
-                 o.codeTable = a.count("--code-table") > 0;
-                 o.codeLr = toDouble(a, "--code-lr", o.codeLr);
-                 o.augmentBlend = toDouble(a, "--augment-blend", o.augmentBlend);
-                 o.expressionDelta = toDouble(a, "--expression-delta", o.expressionDelta);
                  o.stop = &gStop;
                  // Ctrl-C, and the signals a batch system sends before it ends a job (SIGTERM;
                  // SIGUSR1, which mpirun forwards to every rank): stop after the step, checkpoint
