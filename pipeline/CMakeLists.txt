@@ -20,7 +20,10 @@ if(MPI_CXX_FOUND)
   target_compile_definitions(st_pipeline PRIVATE ST_HAVE_MPI)
 endif()
 
-add_executable(shape-transformer cli/main.cpp cli/flags.cpp cli/group_model.cpp cli/group_apps.cpp cli/group_export.cpp
-               cli/group_data.cpp cli/group_train.cpp cli/group_eval.cpp cli/commands.cpp cli/app_commands.cpp)
-target_link_libraries(shape-transformer PRIVATE st_pipeline nlohmann_json::nlohmann_json st_warnings)
+# The command line: its flag table and commands (st_cli, which the tests link too) and main().
+add_library(st_cli STATIC cli/flags.cpp cli/group_model.cpp cli/group_apps.cpp cli/group_export.cpp
+            cli/group_data.cpp cli/group_train.cpp cli/group_eval.cpp cli/commands.cpp cli/app_commands.cpp)
+target_link_libraries(st_cli PUBLIC st_pipeline PRIVATE nlohmann_json::nlohmann_json st_warnings)
+add_executable(shape-transformer cli/main.cpp)
+target_link_libraries(shape-transformer PRIVATE st_cli st_pipeline nlohmann_json::nlohmann_json st_warnings)
 set_target_properties(shape-transformer PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR})

@@ -34,8 +34,9 @@ add_executable(st_tests
   pipeline/baselines/test_baselines.cpp
   pipeline/eval/test_statistics.cpp
   pipeline/eval/test_surface_eval.cpp
+  pipeline/cli/test_flags.cpp
 )
-target_link_libraries(st_tests PRIVATE st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
+target_link_libraries(st_tests PRIVATE st_cli st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
                       OpenEXR::OpenEXR ZLIB::ZLIB st_warnings)  # OpenEXR: test_exr reads mip levels; zlib: test_png inflates
 target_include_directories(st_tests PRIVATE ${PROJECT_SOURCE_DIR})
 st_precompile_headers(st_tests <gtest/gtest.h> <nlohmann/json.hpp> <filesystem> <fstream>)

@@ -55,6 +55,23 @@ void parseValue(const std::string&, const std::string& value, std::string& out) 
 
 void parseValue(const std::string&, const std::string&, bool& out) { out = true; }
 
+std::string valueText(long v) { return std::to_string(v); }
+
+std::string valueText(double v) {
+  char text[32];
+  for (int digits = 1; digits <= 17; ++digits) {
+    std::snprintf(text, sizeof text, "%.*g", digits, v);
+    if (std::strtod(text, nullptr) == v) break;
+  }
+  return text;
+}
+
+std::string valueText(uint64_t v) { return std::to_string(v); }
+
+std::string valueText(const std::string& v) { return v; }
+
+std::string valueText(bool) { return {}; }
+
 long toLong(const Args& a, const std::string& k, long def) {
   auto it = a.find(k);
   if (it != a.end()) parseValue(k, it->second, def);

@@ -30,6 +30,9 @@ enum class Kind { Auto, Switch, Value, OutFile, OutPrefix, OutFolder };
 struct Binding {
   const std::type_info* options = nullptr;  ///< the struct; null: the command reads the flag itself
   std::function<void(void* options, const std::string& flag, const std::string& value)> set;
+  /// The member's value in a default-constructed struct, as text (empty for a switch): what the
+  /// command uses when the flag is not given.
+  std::function<std::string()> defaultValue;
 };
 
 /// A flag's value parsed as the member's type: long (an integer), double (a number), uint64_t
@@ -40,6 +43,11 @@ void parseValue(const std::string& flag, const std::string& value, double& out);
 void parseValue(const std::string& flag, const std::string& value, uint64_t& out);
 void parseValue(const std::string& flag, const std::string& value, std::string& out);
 void parseValue(const std::string& flag, const std::string& value, bool& out);
+std::string valueText(long v);
+std::string valueText(double v);  ///< shortest text that reads back as v
+std::string valueText(uint64_t v);
+std::string valueText(const std::string& v);
+std::string valueText(bool v);  ///< empty: a switch has no default value
 
 struct Flag {
   std::string name, metavar, help;
@@ -56,6 +64,7 @@ struct Flag {
     f.binding.set = [member](void* o, const std::string& flag, const std::string& value) {
       parseValue(flag, value, static_cast<O*>(o)->*member);
     };
+    f.binding.defaultValue = [member] { return valueText(O{}.*member); };
     return f;
   }
 };

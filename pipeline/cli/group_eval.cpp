@@ -35,7 +35,7 @@ void addEvalCommands(std::vector<Command>& c) {
                 Flag{"--points", "N", "a random subset of N encoder points", false}.to(&Evaluate::points),
                 Flag{"--points-seed", "S", "seed of that subset (default 0)", false}.to(&Evaluate::pointsSeed),
                 Flag{"--fit", "N", "refine every code by N iterations of fit (reports the time per scan); implicit models: the "
-                                "code fit's iterations (default 200); --swap-expressions: A's identity, at its "
+                                "code fit's iterations (200 without --fit); --swap-expressions: A's identity, at its "
                                 "own blend weights", false}.to(&Evaluate::fitIterations),
                 Flag{"--context-size", "N", "decode in random groups of N points (the paper's chunked decoding)", false}
                  .to(&Evaluate::contextSize),
