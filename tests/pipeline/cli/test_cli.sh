@@ -236,7 +236,10 @@ a = json.load(open('$tmp/$mm.enc.json'))['code']; b = json.load(open('$tmp/$mm.t
 assert len(a) == len(b) and max(abs(x - y) for x, y in zip(a, b)) <= 1e-5 * max(1, max(abs(x) for x in a)), (a, b)" &&
     ok || bad "torch_reference encode of $mm.safetensors differs from encode"
 done
-# no recipe flags: train chooses (and says) a recipe for the store, and records it in the model
+# no recipe flags: train chooses (and says) a recipe for the store, and records it in the model.
+# Not under the sanitizers (ST_TEST_QUICK): there the recipe's checks (16 PCA fits) take 20 s a
+# store, and the gtests Train.ChosenRecipe* run the same code instrumented.
+if [ "${ST_TEST_QUICK:-0}" != 1 ]; then
 "$st" train --data "$tmp/store" --out "$tmp/auto.safetensors" 2>"$tmp/auto.err" && ok || bad "train with no recipe"
 grep -q "train: recipe: 12 training scans of 11248 vertices, 3 subjects: a linear basis of 64 modes" "$tmp/auto.err" &&
   grep -q "local basis of 6 regions" "$tmp/auto.err" && ok || bad "train's recipe lines: $(head -3 "$tmp/auto.err")"
@@ -245,6 +248,7 @@ head -c 4000 "$tmp/auto.safetensors" | grep -aq '"training_recipe"' && ok || bad
   >/dev/null 2>&1 && /usr/bin/python3 -c "import json
 a = json.load(open('$tmp/pe6.json')); b = json.load(open('$tmp/ae.json')); assert b['mean_mm'] < a['mean_mm'], (a, b)" &&
   ok || bad "the chosen recipe is not below PCA-6"
+fi
 expect_error "--linear does not combine with --disentangle" "$tmp/lx1" -- "${train[@]}" --out "$tmp/lx1.safetensors" \
   --linear 4 --disentangle --steps 1
 expect_error "--gradient-groups must be at least 1" "$tmp/gg" -- "${train[@]}" --out "$tmp/gg.safetensors" \
@@ -266,10 +270,12 @@ expect_error "--mirror needs a mirror-symmetric canonical" "$tmp/pm1" -- "$st" b
   grep -q "12 training scans and their mirror images, 22 components" && ok || bad "baseline pca --mirror: 12 scans and their images span 22 modes"
 expect_error "--linear-region-seed needs --linear-regions" "$tmp/lx5" -- "${train[@]}" --out "$tmp/lx5.safetensors" \
   --linear 4 --linear-region-seed 2 --steps 1
-"$st" train --data "$tmp/store-sym" --out "$tmp/auto-sym.safetensors" 2>"$tmp/autosym.err" &&
-  grep -Eq "train: recipe: mirror images (taken|left out): a basis of half the scans" "$tmp/autosym.err" &&
-  grep -q "train: recipe: the regions of k-means seed" "$tmp/autosym.err" && ok ||
-  bad "train's recipe for a symmetric canonical: $(grep recipe "$tmp/autosym.err")"
+if [ "${ST_TEST_QUICK:-0}" != 1 ]; then  # the recipe again (see above)
+  "$st" train --data "$tmp/store-sym" --out "$tmp/auto-sym.safetensors" 2>"$tmp/autosym.err" &&
+    grep -Eq "train: recipe: mirror images (taken|left out): a basis of half the scans" "$tmp/autosym.err" &&
+    grep -q "train: recipe: the regions of k-means seed" "$tmp/autosym.err" && ok ||
+    bad "train's recipe for a symmetric canonical: $(grep recipe "$tmp/autosym.err")"
+fi
 # the implicit per-point MLP baseline: trained on the store, its codes fitted by evaluate
 "$st" baseline implicit --data "$tmp/store" --out "$tmp/imp.safetensors" --steps 20 --batch 2 --points 300 \
   --width 80 --layers 4 --skip 2 --code-size 8 2>"$tmp/imp.err" && grep -q "20 steps" "$tmp/imp.err" && ok ||
