@@ -536,216 +536,214 @@ EvaluateResult runEvaluate(const EvaluateOptions& o) {
   return r;
 }
 
-SwapResult runExpressionSwap(const EvaluateOptions& o) {
-  if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
-    throw ParameterError("{split} must be train, val, test or all (not '" + o.split + "')");
-  if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.contextSize || !o.encoderSet.empty())
-    throw ParameterError("{swapExpressions} takes the whole encoder set (no {mask}, {landmarks}, {markers}, {points}, "
-                     "{contextSize} or {encoderSet})");
-  if (o.fitIterations < 0 || o.limit < 0) throw ParameterError("{fitIterations} and {limit} must be non-negative");
-  const io::Model m = io::loadModel(o.model);
-  if (!m.config().disentangled())
-    throw ParameterError(o.model + ": {swapExpressions} needs a disentangled model (train {disentangle})");
-  const io::Manifest man = io::readManifest(o.manifest);
-  const std::string facePath = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
-  const io::LinearShapeModel face = io::readLinearShapeModel(facePath);
-  if (face.neutral.rows() != m.canonical.vertices.rows())
-    throw ShapeError(facePath + ": " + std::to_string(face.neutral.rows()) + " vertices, the model's canonical has " +
-                     std::to_string(m.canonical.vertices.rows()));
-  std::vector<const io::ManifestScan*> scans;
-  for (const io::ManifestScan& s : man.scans)
-    if ((o.split == "all" || s.split == o.split)) scans.push_back(&s);
-  if (o.limit > 0 && size_t(o.limit) < scans.size()) {
-    std::vector<const io::ManifestScan*> some;
-    for (size_t i = 0; i < size_t(o.limit); ++i) some.push_back(scans[i * scans.size() / size_t(o.limit)]);
-    scans = some;
-  }
-  if (scans.size() < 2) throw ParameterError(o.manifest + ": {swapExpressions} needs at least two scans in the split");
-  for (const io::ManifestScan* s : scans)
-    if (s->identityCoefficients.empty())
-      throw ValueError(o.manifest + ": " + s->path + " has no identity_coefficients (synth ict writes them)");
-  const double modelMm = millimetresPerUnit(m.config().units);
-  const double toModel = millimetresPerUnit(face.units) / modelMm;
-  auto generatorBlend = [&](const io::ManifestScan& s) {  // in the face model's order
+namespace {
+
+/// The generator of a synth manifest (the face model) as the swap check uses it.
+struct SwapGenerator {
+  std::string path;
+  io::LinearShapeModel face;
+  std::vector<char> still;  ///< the vertices that no blendshape moves
+  double stillCount = 0;
+  double toModel = 1;       ///< face model units -> model units
+
+  /// A scan's blend weights in the face model's order.
+  std::vector<double> blend(const io::ManifestScan& s, const std::string& manifest) const {
     std::vector<double> b(face.expressionNames.size(), 0.0);
     for (const auto& [name, value] : s.blendweights) {
       const auto it = std::find(face.expressionNames.begin(), face.expressionNames.end(), name);
       if (it == face.expressionNames.end())
-        throw ValueError(o.manifest + ": blend weight '" + name + "' of " + s.path + " is not in " + facePath);
+        throw ValueError(manifest + ": blend weight '" + name + "' of " + s.path + " is not in " + path);
       b[size_t(it - face.expressionNames.begin())] = value;
     }
     return b;
-  };
-  auto modelBlend = [&](const io::ManifestScan& s) {
-    RowVec<float> e = RowVec<float>::Zero(m.config().expressionInputs);
-    for (const auto& [name, value] : s.blendweights) {
-      const auto it = std::find(m.expressionNames.begin(), m.expressionNames.end(), name);
-      if (it == m.expressionNames.end())
-        throw ValueError(o.manifest + ": blend weight '" + name + "' of " + s.path + " is not one of the model's");
-      e[Index(it - m.expressionNames.begin())] = float(value);
-    }
-    return e;
-  };
-  // the vertices that no blendshape moves
-  const Index V = face.neutral.rows();
-  std::vector<char> still(size_t(V), 1);
-  for (Index j = 0; j < face.expression.rows(); ++j)
+  }
+  /// The generator's mesh for identity coefficients `identity` and scan `expression`'s blend weights (model units).
+  Mat<float> mesh(const std::vector<double>& identity, const io::ManifestScan& expression,
+                  const std::string& manifest) const {
+    return face.evaluate(identity, blend(expression, manifest)) * float(toModel);
+  }
+};
+
+SwapGenerator swapGenerator(const EvaluateOptions& o, const io::Model& m, double modelMm) {
+  SwapGenerator g;
+  g.path = o.faceModel.empty() ? bundledFaceModel() : o.faceModel;
+  g.face = io::readLinearShapeModel(g.path);
+  if (g.face.neutral.rows() != m.canonical.vertices.rows())
+    throw ShapeError(g.path + ": " + std::to_string(g.face.neutral.rows()) + " vertices, the model's canonical has " +
+                     std::to_string(m.canonical.vertices.rows()));
+  g.toModel = millimetresPerUnit(g.face.units) / modelMm;
+  const Index V = g.face.neutral.rows();
+  g.still.assign(size_t(V), 1);
+  for (Index j = 0; j < g.face.expression.rows(); ++j)
     for (Index v = 0; v < V; ++v)
       for (int k = 0; k < 3; ++k)
-        if (face.expression(j, 3 * v + k) != 0.0f) still[size_t(v)] = 0;
+        if (g.face.expression(j, 3 * v + k) != 0.0f) g.still[size_t(v)] = 0;
+  g.stillCount = double(std::count(g.still.begin(), g.still.end(), char(1)));
+  return g;
+}
+
+/// A scan's blend weights in the model's expression order.
+RowVec<float> modelBlendweights(const io::Model& m, const io::ManifestScan& s, const std::string& manifest) {
+  RowVec<float> e = RowVec<float>::Zero(m.config().expressionInputs);
+  for (const auto& [name, value] : s.blendweights) {
+    const auto it = std::find(m.expressionNames.begin(), m.expressionNames.end(), name);
+    if (it == m.expressionNames.end())
+      throw ValueError(manifest + ": blend weight '" + name + "' of " + s.path + " is not one of the model's");
+    e[Index(it - m.expressionNames.begin())] = float(value);
+  }
+  return e;
+}
+
+/// The swap check's inputs: the model, the manifest's scans (model units) and the engine's buffers.
+struct SwapContext {
+  const EvaluateOptions& o;
+  const io::Model& m;
+  const io::Manifest& man;
+  double modelMm = 1;
+  int identitySize = 0;
   ChunkOptions chunk;
-  chunk.chunk = o.chunk;
   Workspace<float> ws;
-  const EncoderSelection all;
-  const int Cid = m.config().identityCodeSize;
-  std::vector<float> errors, transferErrors, heldErrors;
-  // --hold-static's weights at the canonical vertices, when the model has an expression support
-  const double threshold = o.staticThreshold > 0 ? o.staticThreshold : defaultStaticThreshold(m);
-  if (o.staticThreshold > 0 && m.expressionSupport.empty())
-    throw ParameterError(o.model + ": {staticThreshold}: the model has no expression support (expression-support adds one)");
-  const Eigen::VectorXf holdW = m.expressionSupport.empty()
-                                    ? Eigen::VectorXf()
-                                    : holdWeights(m, m.canonical.vertices, &m.canonical.faces, threshold, o.model);
-  double heldStaticSum = 0, heldTransferSum = 0;
-  const double stillCount = double(std::count(still.begin(), still.end(), char(1)));
-  double subjectScanSum = 0;
-  double staticSum = 0, shiftSum = 0, ownSum = 0, fitSeconds = 0, changeSum = 0, transferEncodedSum = 0, poolSum = 0;
-  auto readScan = [&](const io::ManifestScan& s) {  // in model units
+
+  io::Mesh readScan(const io::ManifestScan& s) const {
     io::Mesh mesh = io::readMesh(s.resolved);
     mesh.vertices *= float(millimetresPerUnit(man.units) / modelMm);
     return mesh;
-  };
-  auto subjectOf = [](const io::ManifestScan& s) { return s.subject.empty() ? s.resolved : s.subject; };
-  // --pool-identity: the mean identity part over each subject's scans in the split (not only --limit's)
+  }
+  static std::string subjectOf(const io::ManifestScan& s) { return s.subject.empty() ? s.resolved : s.subject; }
+  bool inSplit(const io::ManifestScan& s) const { return o.split == "all" || s.split == o.split; }
+  RowVec<float> encodeScan(const io::Mesh& mesh, const std::string& path) {
+    const PointSet in = selectEncoderInput(m, mesh.vertices, EncoderSelection{}, path);
+    return encode(m.params, in.positions, in.offsets, chunk, &ws);
+  }
+  RowVec<float> code(const RowVec<float>& identity, const io::ManifestScan& s) const {
+    return disentangledCode(m.params, identity, modelBlendweights(m, s, o.manifest));
+  }
+};
+
+/// --pool-identity: the mean identity part over each subject's scans in the split (not only --limit's).
+std::map<std::string, std::pair<RowVec<float>, size_t>> pooledIdentities(SwapContext& x) {
   std::map<std::string, std::pair<RowVec<float>, size_t>> pooled;
-  if (o.poolIdentity) {
-    for (const io::ManifestScan& s : man.scans) {
-      if (o.split != "all" && s.split != o.split) continue;
-      const io::Mesh mesh = readScan(s);
-      const PointSet in = selectEncoderInput(m, mesh.vertices, all, s.resolved);
-      const RowVec<float> id = encode(m.params, in.positions, in.offsets, chunk, &ws).head(Cid);
-      auto [it, fresh] = pooled.try_emplace(subjectOf(s), id, size_t(1));
-      if (!fresh) {
-        it->second.first += id;
-        ++it->second.second;
-      }
-    }
-    for (auto& [subject, sum] : pooled) sum.first /= float(sum.second);
-  }
-  for (size_t i = 0; i < scans.size(); ++i) {
-    const io::ManifestScan& a = *scans[i];
-    // half-way round the split: in synth's order another subject, when the split holds several
-    const io::ManifestScan& b = *scans[(i + scans.size() / 2) % scans.size()];
-    const io::Mesh mesh = readScan(a);
-    // the generator must reproduce scan A from its own coefficients, or the check means nothing
-    const Mat<float> own = face.evaluate(a.identityCoefficients, generatorBlend(a)) * float(toModel);
-    if (own.rows() != mesh.vertices.rows() || (own - mesh.vertices).cwiseAbs().maxCoeff() > 1e-3f / float(modelMm))
-      throw ValueError(a.resolved + ": the manifest's coefficients do not reproduce this scan with " + facePath);
-    const PointSet in = selectEncoderInput(m, mesh.vertices, all, a.resolved);
-    const RowVec<float> z = encode(m.params, in.positions, in.offsets, chunk, &ws);
-    const RowVec<float> id0 = o.poolIdentity ? pooled.at(subjectOf(a)).first : RowVec<float>(z.head(Cid));
-    poolSum += o.poolIdentity ? double(pooled.at(subjectOf(a)).second) : 1.0;
-    // A's codes with A's expression: one global code, or (--fit-per-vertex) one per vertex
-    DecoderCodes<float> codesA = DecoderCodes<float>::global(disentangledCode(m.params, id0, modelBlend(a)));
-    if (o.fitIterations > 0) {  // refine the identity on A's vertices, A's expression held at its blend weights
-      FitOptions fo;
-      fo.iterations = o.fitIterations;
-      fo.chunk = chunk;
-      fo.fixedTail = m.config().codeSize - Cid;
-      fo.localPrior = o.localPrior;
-      FitResult fit;
-      if (o.fitSubject) {  // jointly to every scan of A's subject in the split, A first, each at its own weights
-        std::vector<Mat<float>> targets{mesh.vertices - m.canonical.vertices};
-        std::vector<RowVec<float>> tails{codesA.tables[0].row(0).tail(fo.fixedTail)};
-        for (const io::ManifestScan& s : man.scans) {
-          if ((o.split != "all" && s.split != o.split) || &s == &a || subjectOf(s) != subjectOf(a)) continue;
-          if (s.blendweights.empty())
-            throw ParameterError(o.manifest + ": " + s.path + " has no blend weights ({fitSubject} fits at them)");
-          targets.push_back(readScan(s).vertices - m.canonical.vertices);
-          tails.push_back(disentangledCode(m.params, id0, modelBlend(s)).tail(fo.fixedTail));
-        }
-        subjectScanSum += double(targets.size());
-        fit = fitCodesJointly(m.params, codesA.tables[0].row(0), m.canonical.vertices, targets, tails, fo, nullptr,
-                              o.fitPerVertex);
-      } else {
-        fit = fitCodes(m.params, codesA.tables[0].row(0), m.canonical.vertices, mesh.vertices - m.canonical.vertices,
-                       fo, nullptr, o.fitPerVertex);
-      }
-      codesA = std::move(fit.codes);
-      fitSeconds += fit.seconds;
-    }
-    // the same codes with another expression part
-    auto withExpression = [&](RowVec<float> expression) {
-      DecoderCodes<float> c = codesA;
-      for (Mat<float>& t : c.tables) t.rightCols(expression.size()).rowwise() = expression;
-      return c;
-    };
-    const Mat<float> swapped =
-        m.canonical.vertices + decode(m.params, withExpression(disentangledCode(m.params, id0, modelBlend(b)).tail(
-                                                    m.config().codeSize - Cid)),
-                                      m.canonical.vertices, chunk, &ws);
-    const Mat<float> kept = m.canonical.vertices + decode(m.params, codesA, m.canonical.vertices, chunk, &ws);
-    const Mat<float> truth = face.evaluate(a.identityCoefficients, generatorBlend(b)) * float(toModel);
-    const Eigen::VectorXf e = (swapped - truth).rowwise().norm() * float(modelMm);
-    errors.insert(errors.end(), e.data(), e.data() + e.size());
-    const Eigen::VectorXf et = (mesh.vertices + (swapped - kept) - truth).rowwise().norm() * float(modelMm);
-    transferErrors.insert(transferErrors.end(), et.data(), et.data() + et.size());
-    {  // A's weights unknown: its own decode from the encoder's expression estimate
-      const Mat<float> keptEncoded =
-          m.canonical.vertices +
-          decode(m.params, withExpression(z.tail(m.config().codeSize - Cid)), m.canonical.vertices, chunk, &ws);
-      transferEncodedSum +=
-          double((mesh.vertices + (swapped - keptEncoded) - truth).rowwise().norm().mean()) * modelMm;
-    }
-    ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * modelMm;
-    changeSum += double((truth - mesh.vertices).rowwise().norm().mean()) * modelMm;
-    Eigen::RowVector3d shift = Eigen::RowVector3d::Zero();  // the static vertices' common translation
-    for (Index v = 0; v < V; ++v)
-      if (still[size_t(v)]) {
-        staticSum += double((swapped.row(v) - kept.row(v)).norm()) * modelMm;
-        shift += (swapped.row(v) - kept.row(v)).cast<double>();
-      }
-    if (stillCount > 0) shiftSum += (shift / stillCount).norm() * modelMm;
-    if (holdW.size()) {
-      const Mat<float> held = holdStatic(kept, swapped, holdW);
-      const Eigen::VectorXf eh = (held - truth).rowwise().norm() * float(modelMm);
-      heldErrors.insert(heldErrors.end(), eh.data(), eh.data() + eh.size());
-      heldTransferSum += double((mesh.vertices + (held - kept) - truth).rowwise().norm().mean()) * modelMm;
-      for (Index v = 0; v < V; ++v)
-        if (still[size_t(v)]) heldStaticSum += double((held.row(v) - kept.row(v)).norm()) * modelMm;
+  for (const io::ManifestScan& s : x.man.scans) {
+    if (!x.inSplit(s)) continue;
+    const RowVec<float> id = x.encodeScan(x.readScan(s), s.resolved).head(x.identitySize);
+    auto [it, fresh] = pooled.try_emplace(SwapContext::subjectOf(s), id, size_t(1));
+    if (!fresh) {
+      it->second.first += id;
+      ++it->second.second;
     }
   }
-  SwapResult r;
-  r.pairs = scans.size();
-  const auto summarise = [](std::vector<float>& v, double& mean, double& median, double& p95) {
-    double sum = 0;
-    for (float x : v) sum += x;
-    mean = sum / double(v.size());
-    median = quantile(v, 0.5);
-    p95 = quantile(v, 0.95);
+  for (auto& [subject, sum] : pooled) sum.first /= float(sum.second);
+  return pooled;
+}
+
+/// --fit N: A's identity refined on A's vertices (or with --fit-subject jointly on every scan of
+/// A's subject in the split, each at its own blend weights), the expression held; returns the
+/// codes, with the fit's time and the scans fitted added to `seconds` and `subjectScans`.
+DecoderCodes<float> fitIdentity(SwapContext& x, const io::ManifestScan& a, const io::Mesh& mesh,
+                                const RowVec<float>& identity, DecoderCodes<float> codes, double& seconds,
+                                double& subjectScans) {
+  const EvaluateOptions& o = x.o;
+  const io::Model& m = x.m;
+  FitOptions fo;
+  fo.iterations = o.fitIterations;
+  fo.chunk = x.chunk;
+  fo.fixedTail = m.config().codeSize - x.identitySize;
+  fo.localPrior = o.localPrior;
+  FitResult fit;
+  if (o.fitSubject) {  // A first
+    std::vector<Mat<float>> targets{mesh.vertices - m.canonical.vertices};
+    std::vector<RowVec<float>> tails{codes.tables[0].row(0).tail(fo.fixedTail)};
+    for (const io::ManifestScan& s : x.man.scans) {
+      if (!x.inSplit(s) || &s == &a || SwapContext::subjectOf(s) != SwapContext::subjectOf(a)) continue;
+      if (s.blendweights.empty())
+        throw ParameterError(o.manifest + ": " + s.path + " has no blend weights ({fitSubject} fits at them)");
+      targets.push_back(x.readScan(s).vertices - m.canonical.vertices);
+      tails.push_back(x.code(identity, s).tail(fo.fixedTail));
+    }
+    subjectScans += double(targets.size());
+    fit = fitCodesJointly(m.params, codes.tables[0].row(0), m.canonical.vertices, targets, tails, fo, nullptr,
+                          o.fitPerVertex);
+  } else {
+    fit = fitCodes(m.params, codes.tables[0].row(0), m.canonical.vertices, mesh.vertices - m.canonical.vertices, fo,
+                   nullptr, o.fitPerVertex);
+  }
+  seconds += fit.seconds;
+  return std::move(fit.codes);
+}
+
+/// What the swap check measures, pair by pair.
+struct SwapTally {
+  std::vector<float> errors, transferErrors, heldErrors;
+  double staticSum = 0, shiftSum = 0, ownSum = 0, changeSum = 0, transferEncodedSum = 0, poolSum = 0;
+  double heldStaticSum = 0, heldTransferSum = 0, fitSeconds = 0, subjectScans = 0;
+};
+
+/// One pair: A decoded with B's expression against the generator's (identity A, expression B).
+void measurePair(SwapContext& x, const SwapGenerator& g, const Eigen::VectorXf& holdW,
+                 const std::map<std::string, std::pair<RowVec<float>, size_t>>& pooled, const io::ManifestScan& a,
+                 const io::ManifestScan& b, SwapTally& t) {
+  const EvaluateOptions& o = x.o;
+  const io::Model& m = x.m;
+  const int Cid = x.identitySize, Cexp = m.config().codeSize - Cid;
+  const double mm = x.modelMm;
+  const Mat<float>& canonical = m.canonical.vertices;
+  const io::Mesh mesh = x.readScan(a);
+  // the generator must reproduce scan A from its own coefficients, or the check means nothing
+  const Mat<float> own = g.mesh(a.identityCoefficients, a, o.manifest);
+  if (own.rows() != mesh.vertices.rows() || (own - mesh.vertices).cwiseAbs().maxCoeff() > 1e-3f / float(mm))
+    throw ValueError(a.resolved + ": the manifest's coefficients do not reproduce this scan with " + g.path);
+  const RowVec<float> z = x.encodeScan(mesh, a.resolved);
+  const RowVec<float> id0 = o.poolIdentity ? pooled.at(SwapContext::subjectOf(a)).first : RowVec<float>(z.head(Cid));
+  t.poolSum += o.poolIdentity ? double(pooled.at(SwapContext::subjectOf(a)).second) : 1.0;
+  // A's codes with A's expression: one global code, or (--fit-per-vertex) one per vertex
+  DecoderCodes<float> codesA = DecoderCodes<float>::global(x.code(id0, a));
+  if (o.fitIterations > 0) codesA = fitIdentity(x, a, mesh, id0, std::move(codesA), t.fitSeconds, t.subjectScans);
+  // the same codes with another expression part
+  auto withExpression = [&](RowVec<float> expression) {
+    DecoderCodes<float> c = codesA;
+    for (Mat<float>& table : c.tables) table.rightCols(expression.size()).rowwise() = expression;
+    return c;
   };
-  summarise(errors, r.meanMm, r.medianMm, r.p95Mm);
-  summarise(transferErrors, r.transferMeanMm, r.transferMedianMm, r.transferP95Mm);
-  if (holdW.size()) {
-    r.held = true;
-    summarise(heldErrors, r.heldMeanMm, r.heldMedianMm, r.heldP95Mm);
-    r.heldStaticMoveMm = stillCount > 0 ? heldStaticSum / (stillCount * double(scans.size())) : 0;
-    r.heldTransferMeanMm = heldTransferSum / double(scans.size());
+  const Mat<float> swapped =
+      canonical + decode(m.params, withExpression(x.code(id0, b).tail(Cexp)), canonical, x.chunk, &x.ws);
+  const Mat<float> kept = canonical + decode(m.params, codesA, canonical, x.chunk, &x.ws);
+  const Mat<float> truth = g.mesh(a.identityCoefficients, b, o.manifest);
+  const Eigen::VectorXf e = (swapped - truth).rowwise().norm() * float(mm);
+  t.errors.insert(t.errors.end(), e.data(), e.data() + e.size());
+  const Eigen::VectorXf et = (mesh.vertices + (swapped - kept) - truth).rowwise().norm() * float(mm);
+  t.transferErrors.insert(t.transferErrors.end(), et.data(), et.data() + et.size());
+  {  // A's weights unknown: its own decode from the encoder's expression estimate
+    const Mat<float> keptEncoded = canonical + decode(m.params, withExpression(z.tail(Cexp)), canonical, x.chunk, &x.ws);
+    t.transferEncodedSum += double((mesh.vertices + (swapped - keptEncoded) - truth).rowwise().norm().mean()) * mm;
   }
-  r.staticVertices = size_t(stillCount);
-  r.staticMoveMm = stillCount > 0 ? staticSum / (stillCount * double(scans.size())) : 0;
-  r.staticShiftMm = shiftSum / double(scans.size());
-  r.ownMeanMm = ownSum / double(scans.size());
-  r.changeMeanMm = changeSum / double(scans.size());
-  r.transferEncodedMeanMm = transferEncodedSum / double(scans.size());
-  r.fitSecondsPerScan = fitSeconds / double(scans.size());
-  r.pooledScans = poolSum / double(scans.size());
+  t.ownSum += double((kept - mesh.vertices).rowwise().norm().mean()) * mm;
+  t.changeSum += double((truth - mesh.vertices).rowwise().norm().mean()) * mm;
+  Eigen::RowVector3d shift = Eigen::RowVector3d::Zero();  // the static vertices' common translation
+  const Index V = canonical.rows();
+  for (Index v = 0; v < V; ++v)
+    if (g.still[size_t(v)]) {
+      t.staticSum += double((swapped.row(v) - kept.row(v)).norm()) * mm;
+      shift += (swapped.row(v) - kept.row(v)).cast<double>();
+    }
+  if (g.stillCount > 0) t.shiftSum += (shift / g.stillCount).norm() * mm;
+  if (holdW.size()) {
+    const Mat<float> held = holdStatic(kept, swapped, holdW);
+    const Eigen::VectorXf eh = (held - truth).rowwise().norm() * float(mm);
+    t.heldErrors.insert(t.heldErrors.end(), eh.data(), eh.data() + eh.size());
+    t.heldTransferSum += double((mesh.vertices + (held - kept) - truth).rowwise().norm().mean()) * mm;
+    for (Index v = 0; v < V; ++v)
+      if (g.still[size_t(v)]) t.heldStaticSum += double((held.row(v) - kept.row(v)).norm()) * mm;
+  }
+}
+
+/// The result lines of the swap check (on options.summary).
+void reportSwap(const EvaluateOptions& o, const SwapResult& r, double subjectScans, double threshold,
+                const std::string& units) {
   char pooledText[96];
   std::snprintf(pooledText, sizeof pooledText, "identity of A pooled over its subject's scans (%.1f on average)",
                 r.pooledScans);
   char subjectText[96];
-  std::snprintf(subjectText, sizeof subjectText, ", jointly to its subject's %.1f scans on average",
-                subjectScanSum / double(scans.size()));
+  std::snprintf(subjectText, sizeof subjectText, ", jointly to its subject's %.1f scans on average", subjectScans);
   char priorText[48];
   std::snprintf(priorText, sizeof priorText, ", local prior %g", o.localPrior);
   const std::string fitted = "fitted to A (" + std::to_string(o.fitIterations) + " iterations" +
@@ -773,44 +771,107 @@ SwapResult runExpressionSwap(const EvaluateOptions& o) {
     o.summary.say("evaluate: held to the model's expression support (--hold-static, threshold %.4g %s): swap mean "
                 "%.4f mm, median %.4f mm, p95 %.4f mm; transfer onto A's scan %.4f mm; the static vertices moved "
                 "%.4f mm",
-                threshold, m.config().units.c_str(), r.heldMeanMm, r.heldMedianMm, r.heldP95Mm,
-                r.heldTransferMeanMm, r.heldStaticMoveMm);
-  if (!o.json.empty()) {
-    nlohmann::json j{{"model", o.model},
-                     {"manifest", o.manifest},
-                     {"split", o.split},
-                     {"pairs", r.pairs},
-                     {"swap_mean_mm", r.meanMm},
-                     {"swap_median_mm", r.medianMm},
-                     {"swap_p95_mm", r.p95Mm},
-                     {"static_vertices", r.staticVertices},
-                     {"static_move_mm", r.staticMoveMm},
-                     {"static_shift_mm", r.staticShiftMm},
-                     {"own_mean_mm", r.ownMeanMm},
-                     {"transfer_mean_mm", r.transferMeanMm},
-                     {"transfer_median_mm", r.transferMedianMm},
-                     {"transfer_p95_mm", r.transferP95Mm},
-                     {"transfer_encoded_mean_mm", r.transferEncodedMeanMm},
-                     {"pooled_scans", r.pooledScans},
-                     {"change_mean_mm", r.changeMeanMm},
-                     {"fit_iterations", o.fitIterations},
-                     {"fit_per_vertex", o.fitPerVertex},
-                     {"local_prior", o.localPrior},
-                     {"fit_subject_scans", o.fitSubject ? subjectScanSum / double(scans.size()) : 1.0}};
-    if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
-    if (r.held) {
-      j["held_swap_mean_mm"] = r.heldMeanMm;
-      j["held_swap_median_mm"] = r.heldMedianMm;
-      j["held_swap_p95_mm"] = r.heldP95Mm;
-      j["held_static_move_mm"] = r.heldStaticMoveMm;
-      j["held_transfer_mean_mm"] = r.heldTransferMeanMm;
-      j["static_threshold"] = threshold;
-    }
-    const std::string text = j.dump(1) + "\n";
-    io::AtomicFile f(o.json);
-    f.write(text.data(), text.size());
-    f.commit();
+                threshold, units.c_str(), r.heldMeanMm, r.heldMedianMm, r.heldP95Mm, r.heldTransferMeanMm,
+                r.heldStaticMoveMm);
+}
+
+void writeSwapJson(const EvaluateOptions& o, const SwapResult& r, double subjectScans, double threshold) {
+  nlohmann::json j{{"model", o.model},
+                   {"manifest", o.manifest},
+                   {"split", o.split},
+                   {"pairs", r.pairs},
+                   {"swap_mean_mm", r.meanMm},
+                   {"swap_median_mm", r.medianMm},
+                   {"swap_p95_mm", r.p95Mm},
+                   {"static_vertices", r.staticVertices},
+                   {"static_move_mm", r.staticMoveMm},
+                   {"static_shift_mm", r.staticShiftMm},
+                   {"own_mean_mm", r.ownMeanMm},
+                   {"transfer_mean_mm", r.transferMeanMm},
+                   {"transfer_median_mm", r.transferMedianMm},
+                   {"transfer_p95_mm", r.transferP95Mm},
+                   {"transfer_encoded_mean_mm", r.transferEncodedMeanMm},
+                   {"pooled_scans", r.pooledScans},
+                   {"change_mean_mm", r.changeMeanMm},
+                   {"fit_iterations", o.fitIterations},
+                   {"fit_per_vertex", o.fitPerVertex},
+                   {"local_prior", o.localPrior},
+                   {"fit_subject_scans", o.fitSubject ? subjectScans : 1.0}};
+  if (o.fitIterations > 0) j["fit_seconds_per_scan"] = r.fitSecondsPerScan;
+  if (r.held) {
+    j["held_swap_mean_mm"] = r.heldMeanMm;
+    j["held_swap_median_mm"] = r.heldMedianMm;
+    j["held_swap_p95_mm"] = r.heldP95Mm;
+    j["held_static_move_mm"] = r.heldStaticMoveMm;
+    j["held_transfer_mean_mm"] = r.heldTransferMeanMm;
+    j["static_threshold"] = threshold;
   }
+  const std::string text = j.dump(1) + "\n";
+  io::AtomicFile f(o.json);
+  f.write(text.data(), text.size());
+  f.commit();
+}
+
+}  // namespace
+
+SwapResult runExpressionSwap(const EvaluateOptions& o) {
+  if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
+    throw ParameterError("{split} must be train, val, test or all (not '" + o.split + "')");
+  if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.contextSize || !o.encoderSet.empty())
+    throw ParameterError("{swapExpressions} takes the whole encoder set (no {mask}, {landmarks}, {markers}, {points}, "
+                     "{contextSize} or {encoderSet})");
+  if (o.fitIterations < 0 || o.limit < 0) throw ParameterError("{fitIterations} and {limit} must be non-negative");
+  const io::Model m = io::loadModel(o.model);
+  if (!m.config().disentangled())
+    throw ParameterError(o.model + ": {swapExpressions} needs a disentangled model (train {disentangle})");
+  const io::Manifest man = io::readManifest(o.manifest);
+  SwapContext x{o, m, man, millimetresPerUnit(m.config().units), m.config().identityCodeSize, {}, {}};
+  x.chunk.chunk = o.chunk;
+  const SwapGenerator g = swapGenerator(o, m, x.modelMm);
+  const std::vector<const io::ManifestScan*> scans = selectedScans(man, o);
+  if (scans.size() < 2) throw ParameterError(o.manifest + ": {swapExpressions} needs at least two scans in the split");
+  for (const io::ManifestScan* s : scans)
+    if (s->identityCoefficients.empty())
+      throw ValueError(o.manifest + ": " + s->path + " has no identity_coefficients (synth ict writes them)");
+  // --hold-static's weights at the canonical vertices, when the model has an expression support
+  const double threshold = o.staticThreshold > 0 ? o.staticThreshold : defaultStaticThreshold(m);
+  if (o.staticThreshold > 0 && m.expressionSupport.empty())
+    throw ParameterError(o.model + ": {staticThreshold}: the model has no expression support (expression-support adds one)");
+  const Eigen::VectorXf holdW = m.expressionSupport.empty()
+                                    ? Eigen::VectorXf()
+                                    : holdWeights(m, m.canonical.vertices, &m.canonical.faces, threshold, o.model);
+  const auto pooled = o.poolIdentity ? pooledIdentities(x) : std::map<std::string, std::pair<RowVec<float>, size_t>>{};
+  SwapTally t;
+  for (size_t i = 0; i < scans.size(); ++i)  // B: half-way round the split (in synth's order another subject)
+    measurePair(x, g, holdW, pooled, *scans[i], *scans[(i + scans.size() / 2) % scans.size()], t);
+  SwapResult r;
+  r.pairs = scans.size();
+  const double n = double(scans.size());
+  const auto summarise = [](std::vector<float>& v, double& mean, double& median, double& p95) {
+    double sum = 0;
+    for (float e : v) sum += e;
+    mean = sum / double(v.size());
+    median = quantile(v, 0.5);
+    p95 = quantile(v, 0.95);
+  };
+  summarise(t.errors, r.meanMm, r.medianMm, r.p95Mm);
+  summarise(t.transferErrors, r.transferMeanMm, r.transferMedianMm, r.transferP95Mm);
+  if (holdW.size()) {
+    r.held = true;
+    summarise(t.heldErrors, r.heldMeanMm, r.heldMedianMm, r.heldP95Mm);
+    r.heldStaticMoveMm = g.stillCount > 0 ? t.heldStaticSum / (g.stillCount * n) : 0;
+    r.heldTransferMeanMm = t.heldTransferSum / n;
+  }
+  r.staticVertices = size_t(g.stillCount);
+  r.staticMoveMm = g.stillCount > 0 ? t.staticSum / (g.stillCount * n) : 0;
+  r.staticShiftMm = t.shiftSum / n;
+  r.ownMeanMm = t.ownSum / n;
+  r.changeMeanMm = t.changeSum / n;
+  r.transferEncodedMeanMm = t.transferEncodedSum / n;
+  r.fitSecondsPerScan = t.fitSeconds / n;
+  r.pooledScans = t.poolSum / n;
+  reportSwap(o, r, t.subjectScans / n, threshold, m.config().units);
+  if (!o.json.empty()) writeSwapJson(o, r, t.subjectScans / n, threshold);
   return r;
 }
 
