@@ -611,6 +611,15 @@ TEST_F(Train, EvaluateAgreesWithTrainingValidation) {
   const EvaluateResult ev = runEvaluate(e);
   EXPECT_EQ(ev.scans, 4u);
   EXPECT_NEAR(ev.meanMm, r.finalValMm, 1e-4 * r.finalValMm);
+  // a model over a linear basis (format 2): validation fits the coefficients at the store's rows,
+  // evaluate at the manifest's vertices; the same numbers either way
+  TrainOptions lin = options("lin.safetensors", 4);
+  lin.linear = 6;
+  const TrainResult rl = runTrain(lin);
+  EvaluateOptions el = e;
+  el.model = lin.out;
+  el.json.clear();
+  EXPECT_NEAR(runEvaluate(el).meanMm, rl.finalValMm, 1e-4 * rl.finalValMm);
   const nlohmann::json j = nlohmann::json::parse(io::readWholeFile(e.json));
   EXPECT_EQ(j.at("per_scan").size(), 4u);
   EXPECT_DOUBLE_EQ(j.at("mean_mm").get<double>(), ev.meanMm);
