@@ -150,6 +150,98 @@ void writeBatch(const io::Model& m, const std::vector<std::string>& names, const
 
 RowVec<float> codeRow(const std::vector<float>& v) { return Eigen::Map<const RowVec<float>>(v.data(), Index(v.size())); }
 
+/// fit's targets: one mesh, or several scans of one subject (one identity, each at its own
+/// blend weights), in the model's canonical topology or in --topology's.
+struct FitTargets {
+  std::vector<std::string> paths, weightPaths;
+  std::vector<io::Mesh> meshes;
+  io::Mesh topology;                      ///< where the targets' vertices are (the canonical, or --topology)
+  std::vector<Mat<float>> offsets;        ///< each target's vertices - the topology's
+  std::vector<std::vector<float>> known;  ///< --blendweights, in the model's order, one per target
+};
+
+FitTargets readFitTargets(const FitCommandOptions& o, const io::Model& m) {
+  FitTargets t;
+  t.paths = commaList(o.target);
+  t.weightPaths = o.blendweights.empty() ? std::vector<std::string>{} : commaList(o.blendweights);
+  if (t.paths.empty()) throw ValueError("--target: no mesh given");
+  if (t.paths.size() > 1 && t.weightPaths.size() != t.paths.size())
+    throw ValueError("--target: " + std::to_string(t.paths.size()) + " meshes need as many --blendweights files "
+                     "(one identity, each scan at its own expression), not " + std::to_string(t.weightPaths.size()));
+  if (t.paths.size() == 1 && t.weightPaths.size() > 1)
+    throw ValueError("--blendweights: " + std::to_string(t.weightPaths.size()) + " files for one --target mesh");
+  for (const std::string& path : t.paths) t.meshes.push_back(io::readMesh(path));
+  if (!o.topology.empty()) t.topology = io::readMesh(o.topology);
+  for (size_t k = 0; k < t.meshes.size(); ++k) {
+    const Index n = t.meshes[k].vertices.rows();
+    if (o.topology.empty() && n != m.canonical.vertices.rows())
+      throw ShapeError(t.paths[k] + ": " + std::to_string(n) + " vertices, the model's canonical has " +
+                       std::to_string(m.canonical.vertices.rows()) +
+                       " (give --topology for a target in another topology)");
+    if (!o.topology.empty() && n != t.topology.vertices.rows())
+      throw ShapeError(t.paths[k] + ": " + std::to_string(n) + " vertices, the topology " + o.topology + " has " +
+                       std::to_string(t.topology.vertices.rows()));
+  }
+  if (o.topology.empty()) t.topology = m.canonical;
+  for (const io::Mesh& mesh : t.meshes) t.offsets.push_back(mesh.vertices - t.topology.vertices);
+  if (!o.blendweights.empty()) {
+    if (!m.config().disentangled())
+      throw ValueError(o.model + ": --blendweights needs a disentangled model (train --disentangle)");
+    for (const std::string& path : t.weightPaths) t.known.push_back(io::readBlendweights(path, m.expressionNames));
+  }
+  return t;
+}
+
+/// The code the fit starts from: the encoder's (several targets: the mean of their codes, their
+/// identities pooled), zero, or a code file.
+RowVec<float> initialFitCode(const FitCommandOptions& o, const io::Model& m, const FitTargets& t) {
+  const int C = m.config().codeSize;
+  if (o.init == "zero") return RowVec<float>::Zero(C);
+  if (o.init != "encoder") return codeRow(io::readCode(o.init, C));
+  RowVec<float> initial = RowVec<float>::Zero(C);
+  for (size_t k = 0; k < t.meshes.size(); ++k) {
+    if (o.topology.empty()) {
+      initial += encodeMesh(m, t.meshes[k].vertices, EncoderSelection{}, t.paths[k], chunkOptions(o.chunk)) /
+                 float(t.meshes.size());
+      continue;
+    }
+    PointSet in = topologyEncoderInput(t.topology.vertices, t.meshes[k].vertices, {}, t.paths[k]);
+    if (m.linear) in.at = canonicalLocations(m, in.positions, nullptr, o.topology + ": vertex");
+    initial += encodeCode(m, in, nullptr, chunkOptions(o.chunk)) / float(t.meshes.size());
+  }
+  return initial;
+}
+
+/// fit's outputs: the code (or a code per region or vertex), --decoded, --log-json.
+void writeFitOutputs(const FitCommandOptions& o, const io::Model& m, const FitTargets& t, const FitResult& r,
+                     const FitOptions& fo, const std::optional<Regions>& regions, const nlohmann::json& log) {
+  const int C = m.config().codeSize;
+  const Mat<float>& table = r.codes.tables[0];
+  if (table.rows() == 1) {
+    io::writeCode(o.out, std::vector<float>(table.data(), table.data() + C), m.config().identityCodeSize);
+  } else {
+    std::vector<io::NamedCode> named;
+    for (Index k = 0; k < table.rows(); ++k) {
+      const RowVec<float> row = table.row(k);
+      named.push_back({regions ? regions->names[size_t(k)] : std::to_string(k),
+                       std::vector<float>(row.data(), row.data() + C)});
+    }
+    io::writeCodes(o.out, named);
+  }
+  if (!o.decoded.empty()) {
+    io::Mesh out = t.topology;
+    out.vertices = t.topology.vertices + decodeOffsets(m, r.codes, t.topology.vertices, fo.chunk, nullptr, &fo.linearAt);
+    io::writeMesh(o.decoded, out);
+  }
+  if (!o.logJson.empty()) {
+    std::string text;
+    for (const auto& row : log) text += row.dump() + "\n";
+    io::AtomicFile f(o.logJson);
+    f.write(text.data(), text.size());
+    f.commit();
+  }
+}
+
 }  // namespace
 
 void runFit(const FitCommandOptions& o) {
@@ -170,70 +262,19 @@ void runFit(const FitCommandOptions& o) {
   fo.chunk = chunkOptions(o.chunk);
   fo.check();
   const io::Model m = io::loadModel(o.model);
-  // several targets (A1.ply,A2.ply: scans of one subject) share one identity, each at its own blend weights
-  const std::vector<std::string> targetPaths = commaList(o.target);
-  const std::vector<std::string> weightPaths = o.blendweights.empty() ? std::vector<std::string>{}
-                                                                      : commaList(o.blendweights);
-  if (targetPaths.empty()) throw ValueError("--target: no mesh given");
-  if (targetPaths.size() > 1 && weightPaths.size() != targetPaths.size())
-    throw ValueError("--target: " + std::to_string(targetPaths.size()) + " meshes need as many --blendweights files "
-                     "(one identity, each scan at its own expression), not " + std::to_string(weightPaths.size()));
-  if (targetPaths.size() == 1 && weightPaths.size() > 1)
-    throw ValueError("--blendweights: " + std::to_string(weightPaths.size()) + " files for one --target mesh");
-  std::vector<io::Mesh> targets;
-  for (const std::string& path : targetPaths) targets.push_back(io::readMesh(path));
-  const int C = m.config().codeSize;
-  io::Mesh topo;
-  if (!o.topology.empty()) topo = io::readMesh(o.topology);
-  for (size_t t = 0; t < targets.size(); ++t) {
-    const Index n = targets[t].vertices.rows();
-    if (o.topology.empty() && n != m.canonical.vertices.rows())
-      throw ShapeError(targetPaths[t] + ": " + std::to_string(n) + " vertices, the model's canonical has " +
-                       std::to_string(m.canonical.vertices.rows()) +
-                       " (give --topology for a target in another topology)");
-    if (!o.topology.empty() && n != topo.vertices.rows())
-      throw ShapeError(targetPaths[t] + ": " + std::to_string(n) + " vertices, the topology " + o.topology +
-                       " has " + std::to_string(topo.vertices.rows()));
-  }
-  if (o.topology.empty()) topo = m.canonical;
+  const FitTargets t = readFitTargets(o, m);
+  const int C = m.config().codeSize, Cid = m.config().identityCodeSize;
   std::optional<Regions> regions;
-  if (!o.regions.empty()) regions = readRegions(o.regions, topo.vertices.rows());
-  std::vector<Mat<float>> offsetsOf;
-  for (const io::Mesh& t : targets) offsetsOf.push_back(t.vertices - topo.vertices);
-  const Mat<float>& offsets = offsetsOf[0];
-  const int Cid = m.config().identityCodeSize;
-  std::vector<std::vector<float>> knownOf;  // --blendweights, in the model's order, one per target
-  if (!o.blendweights.empty()) {
-    if (!m.config().disentangled())
-      throw ValueError(o.model + ": --blendweights needs a disentangled model (train --disentangle)");
-    for (const std::string& path : weightPaths) knownOf.push_back(io::readBlendweights(path, m.expressionNames));
-  }
-  const std::vector<float> known = knownOf.empty() ? std::vector<float>{} : knownOf[0];
-  RowVec<float> initial;
-  if (o.init == "encoder") {  // several targets: the mean of their codes (their identities pooled)
-    initial = RowVec<float>::Zero(C);
-    for (size_t t = 0; t < targets.size(); ++t) {
-      if (o.topology.empty()) {
-        initial += encodeMesh(m, targets[t].vertices, EncoderSelection{}, targetPaths[t], chunkOptions(o.chunk)) /
-                   float(targets.size());
-        continue;
-      }
-      PointSet in = topologyEncoderInput(topo.vertices, targets[t].vertices, {}, targetPaths[t]);
-      if (m.linear) in.at = canonicalLocations(m, in.positions, nullptr, o.topology + ": vertex");
-      initial += encodeCode(m, in, nullptr, chunkOptions(o.chunk)) / float(targets.size());
-    }
-  } else if (o.init == "zero") {
-    initial = RowVec<float>::Zero(C);
-  } else {
-    initial = codeRow(io::readCode(o.init, C));
-  }
+  if (!o.regions.empty()) regions = readRegions(o.regions, t.topology.vertices.rows());
+  RowVec<float> initial = initialFitCode(o, m, t);
   if (!o.blendweights.empty()) {  // the expression is known: fit the identity part only
-    initial = disentangledCode(m.params, RowVec<float>(initial.head(Cid)), codeRow(known));
+    initial = disentangledCode(m.params, RowVec<float>(initial.head(Cid)), codeRow(t.known[0]));
     fo.fixedTail = C - Cid;
   }
   if (m.linear) {  // format 2: the basis at the topology's points
     fo.linear = &*m.linear;
-    fo.linearAt = canonicalLocations(m, topo.vertices, &topo.faces, (o.topology.empty() ? o.model : o.topology) + ": vertex");
+    fo.linearAt = canonicalLocations(m, t.topology.vertices, &t.topology.faces,
+                                     (o.topology.empty() ? o.model : o.topology) + ": vertex");
   }
   const std::string& units = m.config().units;
   Progress progress("fit");
@@ -244,16 +285,16 @@ void runFit(const FitCommandOptions& o) {
   };
   // the expression part of each target (several targets only)
   std::vector<RowVec<float>> tails;
-  for (const std::vector<float>& w : knownOf)
+  for (const std::vector<float>& w : t.known)
     tails.push_back(disentangledCode(m.params, RowVec<float>(initial.head(Cid)), codeRow(w)).tail(C - Cid));
   const auto targetErrors = [&](const DecoderCodes<float>& codes) {  // each target at its own expression
     std::vector<double> errors;
-    for (size_t t = 0; t < targets.size(); ++t) {
+    for (size_t k = 0; k < t.meshes.size(); ++k) {
       DecoderCodes<float> c = codes;
-      if (targets.size() > 1)
-        for (Mat<float>& table : c.tables) table.rightCols(C - Cid).rowwise() = tails[t];
-      const Mat<float> off = decodeOffsets(m, c, topo.vertices, fo.chunk, nullptr, &fo.linearAt);
-      errors.push_back(double((off - offsetsOf[t]).rowwise().norm().mean()));
+      if (t.meshes.size() > 1)
+        for (Mat<float>& table : c.tables) table.rightCols(C - Cid).rowwise() = tails[k];
+      const Mat<float> off = decodeOffsets(m, c, t.topology.vertices, fo.chunk, nullptr, &fo.linearAt);
+      errors.push_back(double((off - t.offsets[k]).rowwise().norm().mean()));
     }
     return errors;
   };
@@ -263,50 +304,24 @@ void runFit(const FitCommandOptions& o) {
     return sum / double(v.size());
   };
   const std::vector<double> errorsBefore = targetErrors(DecoderCodes<float>::global(initial));
-  const double before = mean(errorsBefore);
+  const std::vector<int32_t>* regionOf = regions ? &regions->ofVertex : nullptr;
   const FitResult r =
-      targets.size() > 1
-          ? fitCodesJointly(m.params, initial, topo.vertices, offsetsOf, tails, fo,
-                            regions ? &regions->ofVertex : nullptr, o.perVertex)
-          : fitCodes(m.params, initial, topo.vertices, offsets, fo, regions ? &regions->ofVertex : nullptr,
-                     o.perVertex);
+      t.meshes.size() > 1
+          ? fitCodesJointly(m.params, initial, t.topology.vertices, t.offsets, tails, fo, regionOf, o.perVertex)
+          : fitCodes(m.params, initial, t.topology.vertices, t.offsets[0], fo, regionOf, o.perVertex);
   progress.done();
   const std::vector<double> errorsAfter = targetErrors(r.codes);
-  const double after = mean(errorsAfter);
   for (const FitStage& s : r.stages)
     std::fprintf(stderr, "fit: %s: %ld iterations (%s), mean error %.4f -> %.4f %s, %.2f s\n", s.name.c_str(),
                  s.iterations, s.stopReason.c_str(), s.error.front(), s.error.back(), units.c_str(), s.seconds);
-  if (targets.size() > 1)  // the mean hides a scan the shared identity fits badly
-    for (size_t t = 0; t < targets.size(); ++t)
-      std::fprintf(stderr, "fit: %s (at %s): mean error %.4f -> %.4f %s\n", targetPaths[t].c_str(),
-                   weightPaths[t].c_str(), errorsBefore[t], errorsAfter[t], units.c_str());
-  // outputs: the codes, then the decoded mesh
-  const Mat<float>& table = r.codes.tables[0];
-  if (table.rows() == 1) {
-    io::writeCode(o.out, std::vector<float>(table.data(), table.data() + C), Cid);
-  } else {
-    std::vector<io::NamedCode> named;
-    for (Index k = 0; k < table.rows(); ++k) {
-      const RowVec<float> row = table.row(k);
-      named.push_back({regions ? regions->names[size_t(k)] : std::to_string(k),
-                       std::vector<float>(row.data(), row.data() + C)});
-    }
-    io::writeCodes(o.out, named);
-  }
-  if (!o.decoded.empty()) {
-    io::Mesh out = topo;
-    out.vertices = topo.vertices + decodeOffsets(m, r.codes, topo.vertices, fo.chunk, nullptr, &fo.linearAt);
-    io::writeMesh(o.decoded, out);
-  }
-  if (!o.logJson.empty()) {
-    std::string text;
-    for (const auto& row : log) text += row.dump() + "\n";
-    io::AtomicFile f(o.logJson);
-    f.write(text.data(), text.size());
-    f.commit();
-  }
-  std::printf("fit: mean error %.4f %s (%s code) -> %.4f %s (%s) in %.2f s; wrote %s\n", before, units.c_str(),
-              o.init.c_str(), after, units.c_str(), r.stages.back().name.c_str(), r.seconds, o.out.c_str());
+  if (t.meshes.size() > 1)  // the mean hides a scan the shared identity fits badly
+    for (size_t k = 0; k < t.meshes.size(); ++k)
+      std::fprintf(stderr, "fit: %s (at %s): mean error %.4f -> %.4f %s\n", t.paths[k].c_str(),
+                   t.weightPaths[k].c_str(), errorsBefore[k], errorsAfter[k], units.c_str());
+  writeFitOutputs(o, m, t, r, fo, regions, log);
+  std::printf("fit: mean error %.4f %s (%s code) -> %.4f %s (%s) in %.2f s; wrote %s\n", mean(errorsBefore),
+              units.c_str(), o.init.c_str(), mean(errorsAfter), units.c_str(), r.stages.back().name.c_str(), r.seconds,
+              o.out.c_str());
 }
 
 void runInterpolate(const InterpolateOptions& o) {
