@@ -200,23 +200,28 @@ RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identit
 ///    decoder.expression(e_s), so that encoding a scan also estimates its
 ///    expression code; this term's gradient does not reach the expression MLP
 ///    (it is the target there).
-/// Adds weight * the gradient of reconstruction + expression to grad.
-///
-/// With a code table (train --code-table): `tableIdentity` (1 x C_id) is the
-/// subject's learned identity, used instead of the encoders' mean; the
-/// encoders' identity parts are trained towards it with the same weight as
-/// the expression estimate (mean squared difference; the table entry is the
-/// target there), and weight * d(reconstruction)/d(tableIdentity) is added to
-/// *tableGrad. `identity` reports that estimate term.
-///
-/// With deltaWeight > 0 (train --expression-delta; S >= 2 scans decoded at the
-/// same points, the mean-squared loss): delta = deltaWeight / (S - 1) * the sum
-/// over the pairs s < t of the mean squared difference between the decoded
-/// change (D_s - D_t) and the targets' change (Y_s - Y_t), in normalised
-/// offsets: the part of the error that the expression changes, which is zero
-/// wherever the subject's scans agree (where no blendshape moves). Its
-/// gradient is added with the reconstruction's; ShapeError when the scans'
-/// decoder points differ or the loss is another.
+/// Adds weight * the gradient of reconstruction + expression (+ delta) to grad.
+/// The terms beyond the reconstruction are DisentangledTerms'.
+template <class T>
+struct DisentangledTerms {
+  T expressionWeight = 0;  ///< the encoder's expression estimate (above)
+  DecoderLoss loss = DecoderLoss::MeanSquared;
+  /// A code table (train --code-table): the subject's learned identity (1 x C_id), used
+  /// instead of the encoders' mean; the encoders' identity parts are trained towards it
+  /// with expressionWeight (mean squared difference; the table entry is the target
+  /// there), and weight * d(reconstruction)/d(tableIdentity) is added to *tableGrad
+  /// (1 x C_id). DisentangledLoss::identity reports that estimate term. Both or neither.
+  const RowVec<T>* tableIdentity = nullptr;
+  RowVec<T>* tableGrad = nullptr;
+  /// > 0 (train --expression-delta; S >= 2 scans decoded at the same points, the
+  /// mean-squared loss): delta = deltaWeight / (S - 1) * the sum over the pairs s < t of
+  /// the mean squared difference between the decoded change (D_s - D_t) and the targets'
+  /// change (Y_s - Y_t), in normalised offsets: the part of the error that the expression
+  /// changes, which is zero wherever the subject's scans agree (where no blendshape
+  /// moves). Its gradient is added with the reconstruction's; ShapeError when the scans'
+  /// decoder points differ or the loss is another.
+  T deltaWeight = 0;
+};
 template <class T>
 struct DisentangledLoss {
   T reconstruction = 0, expression = 0, identity = 0, delta = 0;
@@ -224,11 +229,8 @@ struct DisentangledLoss {
 template <class T>
 DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
                                                 const Mat<T>& blendweights, Parameters<T>& grad, T weight,
-                                                T expressionWeight, const ChunkOptions& options = {},
-                                                Workspace<T>* workspace = nullptr,
-                                                DecoderLoss loss = DecoderLoss::MeanSquared,
-                                                const RowVec<T>* tableIdentity = nullptr, RowVec<T>* tableGrad = nullptr,
-                                                T deltaWeight = T(0));
+                                                const DisentangledTerms<T>& terms, const ChunkOptions& options = {},
+                                                Workspace<T>* workspace = nullptr);
 
 /// The code-table variant's training loss for one shape (train --code-table):
 /// the decoder is trained on a free, learned code per training scan (an
@@ -239,14 +241,18 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
 /// Adds weight * d(reconstruction + encoder)/dParams to grad and
 /// weight * d(reconstruction)/d(tableCode) to tableGrad (1 x C).
 template <class T>
+struct TableTerms {
+  T encoderWeight = 0;
+  DecoderLoss loss = DecoderLoss::MeanSquared;
+};
+template <class T>
 struct TableLoss {
   T reconstruction = 0, encoder = 0;
 };
 template <class T>
 TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, const RowVec<T>& tableCode,
-                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, T encoderWeight,
-                                  const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
-                                  DecoderLoss loss = DecoderLoss::MeanSquared);
+                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, const TableTerms<T>& terms,
+                                  const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.

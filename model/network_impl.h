@@ -1347,10 +1347,12 @@ RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identit
 template <class T>
 DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
                                                 const Mat<T>& blendweights, Parameters<T>& grad, T weight,
-                                                T expressionWeight, const ChunkOptions& options,
-                                                Workspace<T>* workspace, DecoderLoss kind,
-                                                const RowVec<T>* tableIdentity, RowVec<T>* tableGrad,
-                                                T deltaWeight) {
+                                                const DisentangledTerms<T>& terms, const ChunkOptions& options,
+                                                Workspace<T>* workspace) {
+  const T expressionWeight = terms.expressionWeight, deltaWeight = terms.deltaWeight;
+  const DecoderLoss kind = terms.loss;
+  const RowVec<T>* tableIdentity = terms.tableIdentity;
+  RowVec<T>* tableGrad = terms.tableGrad;
   const ModelConfig& c = params.config();
   const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
   if (S < 1) throw ShapeError("disentangled loss: no scans");
@@ -1441,8 +1443,10 @@ DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, con
 
 template <class T>
 TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, const RowVec<T>& tableCode,
-                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, T encoderWeight,
-                                  const ChunkOptions& options, Workspace<T>* workspace, DecoderLoss kind) {
+                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, const TableTerms<T>& terms,
+                                  const ChunkOptions& options, Workspace<T>* workspace) {
+  const T encoderWeight = terms.encoderWeight;
+  const DecoderLoss kind = terms.loss;
   const Index C = params.config().codeSize;
   if (grad.values.size() != params.values.size()) throw ShapeError("tableLossAndGradient: gradient buffer size mismatch");
   if (tableCode.size() != C || tableGrad.size() != C)
@@ -1487,11 +1491,13 @@ TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample
   template void expressionCodesBackward<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, Parameters<T>&, T);  \
   template RowVec<T> disentangledCode<T>(const Parameters<T>&, const RowVec<T>&, const RowVec<T>&);              \
   template struct DisentangledLoss<T>;                                                                               \
+  template struct DisentangledTerms<T>;                                                                              \
   template DisentangledLoss<T> disentangledLossAndGradient<T>(const Parameters<T>&, const std::vector<ShapeSample<T>>&, \
-                                                              const Mat<T>&, Parameters<T>&, T, T, const ChunkOptions&, \
-                                                              Workspace<T>*, DecoderLoss, const RowVec<T>*,         \
-                                                              RowVec<T>*, T);                                       \
+                                                              const Mat<T>&, Parameters<T>&, T,                     \
+                                                              const DisentangledTerms<T>&, const ChunkOptions&,     \
+                                                              Workspace<T>*);                                       \
+  template struct TableTerms<T>;                                                                                     \
   template TableLoss<T> tableLossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, const RowVec<T>&,       \
-                                                Parameters<T>&, RowVec<T>&, T, T, const ChunkOptions&, Workspace<T>*, \
-                                                DecoderLoss);
+                                                Parameters<T>&, RowVec<T>&, T, const TableTerms<T>&,                \
+                                                const ChunkOptions&, Workspace<T>*);
 }  // namespace st

@@ -1498,17 +1498,25 @@ StepReport Trainer::trainStep(Batch&& b) {
           identity = table_.row(tableRow_[b.scans[first]]);
           identityGrad = RowVec<float>::Zero(tc);
         }
+        DisentangledTerms<float> terms;
+        terms.expressionWeight = kExpressionWeight;
+        terms.loss = lossKind_;
+        if (o_.codeTable) {
+          terms.tableIdentity = &identity;
+          terms.tableGrad = &identityGrad;
+        }
+        if (b.sharedPoints[u]) terms.deltaWeight = float(o_.expressionDelta);
         const DisentangledLoss<float> l = disentangledLossAndGradient(
-            model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w,
-            kExpressionWeight, chunk_, &groupWs_[k], lossKind_, o_.codeTable ? &identity : nullptr,
-            o_.codeTable ? &identityGrad : nullptr, b.sharedPoints[u] ? float(o_.expressionDelta) : 0.0f);
+            model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w, terms, chunk_,
+            &groupWs_[k]);
         groupLoss[k] += double(l.reconstruction) * w;  // reported like plain training's loss
         if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
       } else {  // code table: the decoder on the scan's table code, the encoder estimating it
         const RowVec<float> code = table_.row(tableRow_[b.scans[first]]);
         RowVec<float> codeGrad = RowVec<float>::Zero(tc);
         const TableLoss<float> l = tableLossAndGradient(model_.params, b.shapes[first], code, grad, codeGrad, w,
-                                                        kTableEncoderWeight, chunk_, &groupWs_[k], lossKind_);
+                                                        TableTerms<float>{kTableEncoderWeight, lossKind_}, chunk_,
+                                                        &groupWs_[k]);
         groupLoss[k] += double(l.reconstruction) * w;
         unitTableGrad.row(Index(u)) = codeGrad;
       }

@@ -544,7 +544,7 @@ TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
     return subjectLossByForwardPasses(p, scans, e, opt, expressionWeight, 0.0);
   };
   Parameters<double> g(p.layout);
-  const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5, ew, opt);
+  const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5, DisentangledTerms<double>{.expressionWeight = ew}, opt);
   EXPECT_NEAR(0.5 * (l.reconstruction + l.expression), forward(ew), 1e-12);
   EXPECT_GT(l.expression, 0.0);
   // everything before the expression MLP: the gradient of the whole loss
@@ -564,10 +564,10 @@ TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
   MatD eSwapped(3, 2);
   eSwapped << e.row(2), e.row(0), e.row(1);
   Parameters<double> g3(p.layout);
-  const auto l3 = disentangledLossAndGradient(p, swapped, eSwapped, g3, 0.5, ew, opt);
+  const auto l3 = disentangledLossAndGradient(p, swapped, eSwapped, g3, 0.5, DisentangledTerms<double>{.expressionWeight = ew}, opt);
   EXPECT_NEAR(l3.reconstruction, l.reconstruction, 1e-12);
   EXPECT_LT(test::relativeError(g3.values.data(), g.values.data(), g.values.size()), 1e-12);
-  EXPECT_THROW(disentangledLossAndGradient(p, scans, MatD(test::randomMat(2, 2, 1)), g, 1.0, 0.0, opt), ShapeError);
+  EXPECT_THROW(disentangledLossAndGradient(p, scans, MatD(test::randomMat(2, 2, 1)), g, 1.0, DisentangledTerms<double>{}, opt), ShapeError);
 }
 
 TEST(Disentangled, ExpressionDeltaGradientMatchesFiniteDifferences) {
@@ -585,13 +585,13 @@ TEST(Disentangled, ExpressionDeltaGradientMatchesFiniteDifferences) {
     return subjectLossByForwardPasses(p, scans, e, opt, expressionWeight, deltaWeight);
   };
   Parameters<double> g(p.layout);
-  const auto l = disentangledLossAndGradient<double>(p, scans, e, g, 0.5, ew, opt, nullptr, DecoderLoss::MeanSquared, nullptr,
-                                             nullptr, dw);
+  const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5,
+                                             DisentangledTerms<double>{.expressionWeight = ew, .deltaWeight = dw}, opt);
   EXPECT_NEAR(0.5 * (l.reconstruction + l.expression + l.delta), forward(ew, dw), 1e-12);
   EXPECT_GT(l.delta, 1e-3);
   // without the term: the same reconstruction, no delta
   Parameters<double> g0(p.layout);
-  const auto l0 = disentangledLossAndGradient(p, scans, e, g0, 0.5, ew, opt);
+  const auto l0 = disentangledLossAndGradient(p, scans, e, g0, 0.5, DisentangledTerms<double>{.expressionWeight = ew}, opt);
   EXPECT_NEAR(l0.reconstruction, l.reconstruction, 1e-12);
   EXPECT_EQ(l0.delta, 0.0);
   const Index exprBegin = p.layout->decExpression[0].weight;
@@ -610,15 +610,16 @@ TEST(Disentangled, ExpressionDeltaGradientMatchesFiniteDifferences) {
   // refused: points that differ, the distance loss, a negative weight
   std::vector<ShapeSample<double>> moved = scans;
   moved[1].decoderPositions(2, 1) += 1e-3;
-  EXPECT_THROW(disentangledLossAndGradient<double>(p, moved, e, g, 1.0, ew, opt, nullptr, DecoderLoss::MeanSquared, nullptr,
-                                           nullptr, dw),
+  EXPECT_THROW(disentangledLossAndGradient(p, moved, e, g, 1.0,
+                                           DisentangledTerms<double>{.expressionWeight = ew, .deltaWeight = dw}, opt),
                ShapeError);
-  EXPECT_NO_THROW(disentangledLossAndGradient(p, moved, e, g, 1.0, ew, opt));  // no term: any points
-  EXPECT_THROW(disentangledLossAndGradient<double>(p, scans, e, g, 1.0, ew, opt, nullptr, DecoderLoss::MeanDistance, nullptr,
-                                           nullptr, dw),
+  EXPECT_NO_THROW(disentangledLossAndGradient(p, moved, e, g, 1.0, DisentangledTerms<double>{.expressionWeight = ew}, opt));  // no term: any points
+  EXPECT_THROW(disentangledLossAndGradient(p, scans, e, g, 1.0,
+                                           DisentangledTerms<double>{ew, DecoderLoss::MeanDistance, nullptr, nullptr, dw},
+                                           opt),
                ShapeError);
-  EXPECT_THROW(disentangledLossAndGradient<double>(p, scans, e, g, 1.0, ew, opt, nullptr, DecoderLoss::MeanSquared, nullptr,
-                                           nullptr, -1.0),
+  EXPECT_THROW(disentangledLossAndGradient(p, scans, e, g, 1.0,
+                                           DisentangledTerms<double>{.expressionWeight = ew, .deltaWeight = -1.0}, opt),
                ShapeError);
 }
 
@@ -643,7 +644,7 @@ TEST(CodeTable, TableLossGradientMatchesFiniteDifferences) {
   };
   Parameters<double> g(p.layout);
   RowVec<double> gt = RowVec<double>::Zero(c.codeSize);
-  const TableLoss<double> l = tableLossAndGradient(p, s, table, g, gt, 0.5, ew, opt);
+  const TableLoss<double> l = tableLossAndGradient(p, s, table, g, gt, 0.5, TableTerms<double>{ew}, opt);
   EXPECT_NEAR(0.5 * (l.reconstruction + l.encoder), forward(ew), 1e-12);
   EXPECT_GT(l.encoder, 0.0);
   const auto num = test::numericGradient([&] { return forward(ew); }, p.values.data(), p.values.size(), 1e-5);
@@ -657,7 +658,7 @@ TEST(CodeTable, TableLossGradientMatchesFiniteDifferences) {
   const RowVec<double> own = encode(p, s.encoderPositions, s.encoderOffsets, opt);
   Parameters<double> g2(p.layout), g3(p.layout);
   RowVec<double> gt2 = RowVec<double>::Zero(c.codeSize);
-  const TableLoss<double> l2 = tableLossAndGradient(p, s, own, g2, gt2, 1.0, ew, opt);
+  const TableLoss<double> l2 = tableLossAndGradient(p, s, own, g2, gt2, 1.0, TableTerms<double>{ew}, opt);
   EXPECT_NEAR(l2.encoder, 0.0, 1e-24);
   EXPECT_NEAR(l2.reconstruction, lossAndGradient(p, s, g3, 1.0, opt), 1e-12);
   const Index decBegin = p.layout->decPosition[0].weight;
@@ -666,7 +667,7 @@ TEST(CodeTable, TableLossGradientMatchesFiniteDifferences) {
                                 g2.values.size() - size_t(decBegin)),
             1e-12);
   RowVec<double> wrong = RowVec<double>::Zero(c.codeSize + 1);
-  EXPECT_THROW(tableLossAndGradient(p, s, table, g, wrong, 1.0, ew, opt), ShapeError);
+  EXPECT_THROW(tableLossAndGradient(p, s, table, g, wrong, 1.0, TableTerms<double>{ew}, opt), ShapeError);
 }
 
 TEST(CodeTable, DisentangledTableIdentityGradientMatchesFiniteDifferences) {
@@ -701,7 +702,8 @@ TEST(CodeTable, DisentangledTableIdentityGradientMatchesFiniteDifferences) {
   };
   Parameters<double> g(p.layout);
   RowVec<double> gt = RowVec<double>::Zero(Cid);
-  const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5, ew, opt, static_cast<Workspace<double>*>(nullptr), DecoderLoss::MeanSquared, &table, &gt);
+  const auto l = disentangledLossAndGradient(
+      p, scans, e, g, 0.5, DisentangledTerms<double>{.expressionWeight = ew, .tableIdentity = &table, .tableGrad = &gt}, opt);
   EXPECT_NEAR(0.5 * (l.reconstruction + l.expression + l.identity), forward(ew), 1e-12);
   EXPECT_GT(l.identity, 0.0);
   const Index exprBegin = p.layout->decExpression[0].weight;
@@ -720,7 +722,9 @@ TEST(CodeTable, DisentangledTableIdentityGradientMatchesFiniteDifferences) {
   const auto numTable = test::numericGradient([&] { return forward(ew); }, table.data(), size_t(Cid), 1e-3);
   EXPECT_LT(test::relativeError(gt.data(), numTable.data(), numTable.size()), 1e-6);
   RowVec<double> wrong = RowVec<double>::Zero(Cid + 1);
-  EXPECT_THROW(disentangledLossAndGradient(p, scans, e, g, 0.5, ew, opt, static_cast<Workspace<double>*>(nullptr), DecoderLoss::MeanSquared, &table, &wrong),
+  EXPECT_THROW(disentangledLossAndGradient(
+                   p, scans, e, g, 0.5,
+                   DisentangledTerms<double>{.expressionWeight = ew, .tableIdentity = &table, .tableGrad = &wrong}, opt),
                ShapeError);
 }
 
