@@ -221,6 +221,12 @@ class Trainer {
   // setUp's stages, in order
   std::vector<std::string> setUpSplits();
   bool setUpModel(const std::vector<std::string>& expressionNames);
+  // setUpModel's parts
+  std::optional<std::string> resumeFromCheckpoint();
+  void setUpFineTuning();
+  ModelConfig freshConfig(const std::vector<std::string>& expressionNames) const;
+  void setUpLinearBasis(ModelConfig& config);
+  void setUpFreshModel(const ModelConfig& config, const std::vector<std::string>& expressionNames);
   void setUpTopologies();
   void setUpCodeTable(bool resumed);
   void setUpBlend();
@@ -455,134 +461,159 @@ std::vector<std::string> Trainer::setUpSplits() {
   return expressionNames;
 }
 
-/// Returns whether the model came from a checkpoint.
-bool Trainer::setUpModel(const std::vector<std::string>& expressionNames) {
-  // The model: a checkpoint's, or a fresh one for the store's canonical surface.
-  std::optional<std::string> checkpoint;
-  if (o_.resume) {
-    for (const auto& [step, path] : listCheckpoints(o_.checkpointDir)) {
-      try {
-        loadCheckpoint(path);
-        checkpoint = path;
-        break;
-      } catch (const FormatError& e) {
-        o_.report.say("train: skipping unreadable checkpoint %s (%s)", path.c_str(), e.what());
-      } catch (const IoError& e) {
-        o_.report.say("train: skipping unreadable checkpoint %s (%s)", path.c_str(), e.what());
-      }
+/// --resume: the newest readable checkpoint of the folder, loaded; none: a fresh start.
+std::optional<std::string> Trainer::resumeFromCheckpoint() {
+  for (const auto& [step, path] : listCheckpoints(o_.checkpointDir)) {
+    try {
+      loadCheckpoint(path);
+      return path;
+    } catch (const FormatError& e) {
+      o_.report.say("train: skipping unreadable checkpoint %s (%s)", path.c_str(), e.what());
+    } catch (const IoError& e) {
+      o_.report.say("train: skipping unreadable checkpoint %s (%s)", path.c_str(), e.what());
     }
-    if (!checkpoint && !o_.quiet)
-      o_.report.say("train: no checkpoint in %s, starting at step 0", o_.checkpointDir.c_str());
   }
+  if (!o_.quiet) o_.report.say("train: no checkpoint in %s, starting at step 0", o_.checkpointDir.c_str());
+  return std::nullopt;
+}
+
+/// --init: the model's weights, config, normalisation and canonical surface (which must be the
+/// store's); a fresh optimizer.
+void Trainer::setUpFineTuning() {
   const io::StoreTopology& main = store_.topologies()[0];
-  if (!checkpoint && !o_.init.empty()) {
-    // Fine-tuning: the model's weights, config, normalisation and canonical surface; a fresh optimizer.
-    if (!o_.config.empty()) throw ParameterError("{config} and {init} exclude each other (the model fixes the architecture)");
-    model_ = io::loadModel(o_.init);
-    if (model_.canonical.vertices.rows() != main.canonical.vertices.rows() ||
-        model_.canonical.faces.rows() != main.canonical.faces.rows())
-      throw ValueError(o_.init + ": its canonical surface (" + std::to_string(model_.canonical.vertices.rows()) +
-                       " vertices, " + std::to_string(model_.canonical.faces.rows()) + " triangles) is not the store's (" +
-                       std::to_string(main.canonical.vertices.rows()) + ", " +
-                       std::to_string(main.canonical.faces.rows()) + ")");
-    const double gap = (model_.canonical.vertices - main.canonical.vertices).cwiseAbs().maxCoeff();
-    const double extent = (main.canonical.vertices.colwise().maxCoeff() - main.canonical.vertices.colwise().minCoeff())
-                              .cwiseAbs()
-                              .maxCoeff();
-    if (!(gap <= 1e-4 * std::max(extent, 1.0)))
-      throw ValueError(o_.init + ": its canonical surface differs from the store's (vertices up to " +
-                       std::to_string(gap) + " " + store_.units() + " apart)");
-    if (!model_.samples || Index(model_.samples->face.size()) != o_.encoderSamples) {
-      const geometry::SurfaceSamples s =
-          geometry::poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
-      model_.samples = io::EncoderSamples{s.face, s.barycentric};
-    }
-    model_.codeDistribution.reset();
-    newOptimiser();
-    if (!o_.quiet)
-      o_.report.say("train: starting from the weights of %s (%ld encoder samples)", o_.init.c_str(),
-                   long(model_.samples->face.size()));
-  } else if (!checkpoint) {
-    ModelConfig defaults;
-    const io::StoreNormalisation& n = store_.normalisation();
-    for (int k = 0; k < 3; ++k) defaults.positionCenter[size_t(k)] = n.positionCenter[k];
-    defaults.positionScale = n.positionScale;
-    defaults.offsetScale = n.offsetScale;
-    defaults.units = store_.units();
-    ModelConfig config = defaults;
-    // --disentangle completes the config before it is validated: the identity part defaults to half
-    // the code, and the inputs are the store's blend weights
-    if (!o_.config.empty())
-      config = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, defaults, !o_.disentangle);
-    if (o_.disentangle) {
-      const int E = int(expressionNames.size());
-      const std::string where = o_.config.empty() ? std::string("the model config") : o_.config;
-      if (config.expressionInputs != 0 && config.expressionInputs != E)
-        throw ValueError(where + ": expression_inputs " + std::to_string(config.expressionInputs) + ", the store has " +
-                         std::to_string(E) + " blend-weight names");
-      if (config.identityCodeSize == 0) config.identityCodeSize = config.codeSize / 2;
-      config.expressionInputs = E;
-      try {
-        config.validate();
-      } catch (const ValueError& e) {
-        throw ValueError(where + ": " + e.what());
-      }
-    } else if (config.identityCodeSize || config.expressionInputs) {
-      throw ParameterError(o_.config + ": identity_code_size / expression_inputs are for train {disentangle}");
-    }
-    if (config.linearCodeSize > 0 && o_.linear == 0)
-      throw ParameterError(o_.config + ": linear_code_size is set by train {linear} (the basis is fitted to the store)");
-    if (o_.linear > 0) {  // the basis of the training scans, before the network: its residual sets offset_scale
-      if (o_.linear > config.codeSize)
-        throw ParameterError("{linear} " + std::to_string(o_.linear) + " is above the code size " +
-                         std::to_string(config.codeSize));
-      if (store_.topologies().size() > 1)
-        throw ParameterError(o_.data + ": {linear} needs a store of one topology (the basis lives on its vertices)");
-      const auto t0 = Clock::now();
-      PcaOptions po;
-      po.data = o_.data;
-      po.components = o_.linear;
-      po.similarity = o_.linearSimilarity;
-      po.regions = o_.linearRegions;
-      po.regionSoftness = o_.linearSoftness;
-      po.mirror = o_.linearMirror;
-      po.seed = o_.linearRegionSeed >= 0 ? o_.linearRegionSeed : long(o_.seed);
-      const PcaResult pca = trainPca(po);
-      LinearBasis<float> basis;
-      basis.mean = pca.model.neutral - main.canonical.vertices;
-      basis.modes = pca.model.identity.transpose();
-      config.linearCodeSize = int(basis.size());
-      const double rms = setUpLinear(basis);
-      config.offsetScale = rms > 0 ? rms : config.offsetScale;
-      model_.linear = std::move(basis);
-      if (!o_.quiet)
-        o_.report.say("train: a linear basis of %d modes (%sprincipal modes of %zu training scans%s%s, %.2f %% of the "
-                     "variance); the network's offsets over it start at zero (its residual RMS %.4g %s) (%.1f s)",
-                     config.linearCodeSize, o_.linearSimilarity ? "6 similarity directions and " : "", pca.scans,
-                     o_.linearMirror ? " and their mirror images" : "", o_.linearRegions > 1 ? (" in " + std::to_string(o_.linearRegions) + " regions").c_str() : "",
-                     100 * pca.explainedFraction, config.offsetScale, store_.units().c_str(), seconds(t0));
-    }
-    model_.params = initializeParameters(std::make_shared<const ParameterLayout>(config), o_.seed);
-    if (config.linearCodeSize > 0) {  // the network's offsets start at zero: step 0 decodes the linear model
-      const ParameterLayout& lay = *model_.params.layout;
-      const LinearSlot& head = lay.decOffset[3];
-      std::fill(model_.params.data() + head.weight, model_.params.data() + head.weight + Index(head.in) * head.out,
-                0.0f);
-      std::fill(model_.params.data() + head.bias, model_.params.data() + head.bias + head.out, 0.0f);
-    }
-    model_.expressionNames = expressionNames;
-    model_.canonical = main.canonical;
-    if (main.canonical.faces.rows() == 0)
-      throw FormatError(store_.dir() + ": the canonical surface has no triangles (the encoder samples need them)");
+  if (!o_.config.empty()) throw ParameterError("{config} and {init} exclude each other (the model fixes the architecture)");
+  model_ = io::loadModel(o_.init);
+  if (model_.canonical.vertices.rows() != main.canonical.vertices.rows() ||
+      model_.canonical.faces.rows() != main.canonical.faces.rows())
+    throw ValueError(o_.init + ": its canonical surface (" + std::to_string(model_.canonical.vertices.rows()) +
+                     " vertices, " + std::to_string(model_.canonical.faces.rows()) + " triangles) is not the store's (" +
+                     std::to_string(main.canonical.vertices.rows()) + ", " +
+                     std::to_string(main.canonical.faces.rows()) + ")");
+  const double gap = (model_.canonical.vertices - main.canonical.vertices).cwiseAbs().maxCoeff();
+  const double extent = (main.canonical.vertices.colwise().maxCoeff() - main.canonical.vertices.colwise().minCoeff())
+                            .cwiseAbs()
+                            .maxCoeff();
+  if (!(gap <= 1e-4 * std::max(extent, 1.0)))
+    throw ValueError(o_.init + ": its canonical surface differs from the store's (vertices up to " +
+                     std::to_string(gap) + " " + store_.units() + " apart)");
+  if (!model_.samples || Index(model_.samples->face.size()) != o_.encoderSamples) {
     const geometry::SurfaceSamples s =
         geometry::poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
     model_.samples = io::EncoderSamples{s.face, s.barycentric};
-    if (!o_.quiet)
-      o_.report.say("train: %ld encoder samples on the canonical surface (Poisson disk, radius %.4g %s)",
-                   o_.encoderSamples, s.radius, store_.units().c_str());
-    newOptimiser();
-  } else if (!o_.quiet) {
-    o_.report.say("train: resuming from %s at step %ld", checkpoint->c_str(), startStep_);
+  }
+  model_.codeDistribution.reset();
+  newOptimiser();
+  if (!o_.quiet)
+    o_.report.say("train: starting from the weights of %s (%ld encoder samples)", o_.init.c_str(),
+                 long(model_.samples->face.size()));
+}
+
+/// A fresh model's config: the store's normalisation and units, --config, and with --disentangle
+/// the identity part (default half the code) and the store's blend weights as inputs.
+ModelConfig Trainer::freshConfig(const std::vector<std::string>& expressionNames) const {
+  ModelConfig defaults;
+  const io::StoreNormalisation& n = store_.normalisation();
+  for (int k = 0; k < 3; ++k) defaults.positionCenter[size_t(k)] = n.positionCenter[k];
+  defaults.positionScale = n.positionScale;
+  defaults.offsetScale = n.offsetScale;
+  defaults.units = store_.units();
+  ModelConfig config = defaults;
+  // --disentangle completes the config before it is validated: the identity part defaults to half
+  // the code, and the inputs are the store's blend weights
+  if (!o_.config.empty())
+    config = io::configFromJson(io::readWholeFile(o_.config), o_.config, false, defaults, !o_.disentangle);
+  if (o_.disentangle) {
+    const int E = int(expressionNames.size());
+    const std::string where = o_.config.empty() ? std::string("the model config") : o_.config;
+    if (config.expressionInputs != 0 && config.expressionInputs != E)
+      throw ValueError(where + ": expression_inputs " + std::to_string(config.expressionInputs) + ", the store has " +
+                       std::to_string(E) + " blend-weight names");
+    if (config.identityCodeSize == 0) config.identityCodeSize = config.codeSize / 2;
+    config.expressionInputs = E;
+    try {
+      config.validate();
+    } catch (const ValueError& e) {
+      throw ValueError(where + ": " + e.what());
+    }
+  } else if (config.identityCodeSize || config.expressionInputs) {
+    throw ParameterError(o_.config + ": identity_code_size / expression_inputs are for train {disentangle}");
+  }
+  if (config.linearCodeSize > 0 && o_.linear == 0)
+    throw ParameterError(o_.config + ": linear_code_size is set by train {linear} (the basis is fitted to the store)");
+  return config;
+}
+
+/// --linear: the training scans' basis (baseline pca's), which sets the config's linear code size
+/// and offset_scale (the RMS of what the basis leaves).
+void Trainer::setUpLinearBasis(ModelConfig& config) {
+  const io::StoreTopology& main = store_.topologies()[0];
+  if (o_.linear > config.codeSize)
+    throw ParameterError("{linear} " + std::to_string(o_.linear) + " is above the code size " +
+                     std::to_string(config.codeSize));
+  if (store_.topologies().size() > 1)
+    throw ParameterError(o_.data + ": {linear} needs a store of one topology (the basis lives on its vertices)");
+  const auto t0 = Clock::now();
+  PcaOptions po;
+  po.data = o_.data;
+  po.components = o_.linear;
+  po.similarity = o_.linearSimilarity;
+  po.regions = o_.linearRegions;
+  po.regionSoftness = o_.linearSoftness;
+  po.mirror = o_.linearMirror;
+  po.seed = o_.linearRegionSeed >= 0 ? o_.linearRegionSeed : long(o_.seed);
+  const PcaResult pca = trainPca(po);
+  LinearBasis<float> basis;
+  basis.mean = pca.model.neutral - main.canonical.vertices;
+  basis.modes = pca.model.identity.transpose();
+  config.linearCodeSize = int(basis.size());
+  const double rms = setUpLinear(basis);
+  config.offsetScale = rms > 0 ? rms : config.offsetScale;
+  model_.linear = std::move(basis);
+  if (!o_.quiet)
+    o_.report.say("train: a linear basis of %d modes (%sprincipal modes of %zu training scans%s%s, %.2f %% of the "
+                 "variance); the network's offsets over it start at zero (its residual RMS %.4g %s) (%.1f s)",
+                 config.linearCodeSize, o_.linearSimilarity ? "6 similarity directions and " : "", pca.scans,
+                 o_.linearMirror ? " and their mirror images" : "", o_.linearRegions > 1 ? (" in " + std::to_string(o_.linearRegions) + " regions").c_str() : "",
+                 100 * pca.explainedFraction, config.offsetScale, store_.units().c_str(), seconds(t0));
+}
+
+/// A fresh model: initial weights (a linear basis' network head at zero), the canonical surface
+/// and the encoder samples.
+void Trainer::setUpFreshModel(const ModelConfig& config, const std::vector<std::string>& expressionNames) {
+  const io::StoreTopology& main = store_.topologies()[0];
+  model_.params = initializeParameters(std::make_shared<const ParameterLayout>(config), o_.seed);
+  if (config.linearCodeSize > 0) {  // the network's offsets start at zero: step 0 decodes the linear model
+    const ParameterLayout& lay = *model_.params.layout;
+    const LinearSlot& head = lay.decOffset[3];
+    std::fill(model_.params.data() + head.weight, model_.params.data() + head.weight + Index(head.in) * head.out,
+              0.0f);
+    std::fill(model_.params.data() + head.bias, model_.params.data() + head.bias + head.out, 0.0f);
+  }
+  model_.expressionNames = expressionNames;
+  model_.canonical = main.canonical;
+  if (main.canonical.faces.rows() == 0)
+    throw FormatError(store_.dir() + ": the canonical surface has no triangles (the encoder samples need them)");
+  const geometry::SurfaceSamples s =
+      geometry::poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
+  model_.samples = io::EncoderSamples{s.face, s.barycentric};
+  if (!o_.quiet)
+    o_.report.say("train: %ld encoder samples on the canonical surface (Poisson disk, radius %.4g %s)",
+                 o_.encoderSamples, s.radius, store_.units().c_str());
+  newOptimiser();
+}
+
+/// Returns whether the model came from a checkpoint.
+bool Trainer::setUpModel(const std::vector<std::string>& expressionNames) {
+  // The model: a checkpoint's, an --init model's, or a fresh one for the store's canonical surface.
+  const std::optional<std::string> checkpoint = o_.resume ? resumeFromCheckpoint() : std::nullopt;
+  if (checkpoint) {
+    if (!o_.quiet) o_.report.say("train: resuming from %s at step %ld", checkpoint->c_str(), startStep_);
+  } else if (!o_.init.empty()) {
+    setUpFineTuning();
+  } else {
+    ModelConfig config = freshConfig(expressionNames);
+    if (o_.linear > 0) setUpLinearBasis(config);
+    setUpFreshModel(config, expressionNames);
   }
   const std::string source = checkpoint ? *checkpoint : o_.init;  // where the model came from, if not fresh
   if (model_.config().disentangled() != o_.disentangle)
@@ -1812,7 +1843,7 @@ TrainResult Trainer::run() {
   writeTrainingCurves(svg, steps, losses, vsteps, vals, valIsTrain_ ? "error on training scans (mm)" : "validation error (mm)");
   if (!o_.quiet)
     o_.report.say("train: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; trainer waited on data %.1f %% of "
-                 "the time; read %.0f MiB from the store (encoder targets kept: %.0f MiB); peak RSS %.0f MiB; "
+                 "the time; read %.1f MiB from the store (encoder targets kept: %.1f MiB); peak RSS %.0f MiB; "
                  "wrote %s and %s",
                  done_, duration(seconds(start_)).c_str(), lastLoss_,
                  valIsTrain_ ? "error on training scans" : "validation error", finalVal, valAll_.size(),
