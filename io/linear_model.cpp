@@ -36,17 +36,16 @@ float halfToFloat(uint16_t h) {
 
 namespace {
 
-[[noreturn]] void fail(const std::string& file, const std::string& what) { throw FormatError(file + ": " + what); }
 
 const StTensor& need(const SafetensorsFile& f, const std::string& file, const char* name) {
   const StTensor* t = f.find(name);
-  if (!t) fail(file, std::string("missing tensor '") + name + "'");
+  if (!t) formatError(file, std::string("missing tensor '") + name + "'");
   return *t;
 }
 
 Mat<float> modes(const StTensor& t, const std::string& file, int64_t V) {
   if (t.shape.size() != 3 || t.shape[1] != V || t.shape[2] != 3)
-    fail(file, "tensor '" + t.name + "' must have shape [K, " + std::to_string(V) + ", 3]");
+    formatError(file, "tensor '" + t.name + "' must have shape [K, " + std::to_string(V) + ", 3]");
   Mat<float> m(t.shape[0], 3 * V);
   if (t.dtype == DType::F32) {
     const std::vector<float> v = t.as<float>();
@@ -55,9 +54,9 @@ Mat<float> modes(const StTensor& t, const std::string& file, int64_t V) {
     const std::vector<uint16_t> v = t.as<uint16_t>();
     for (size_t i = 0; i < v.size(); ++i) m.data()[i] = halfToFloat(v[i]);
   } else {
-    fail(file, "tensor '" + t.name + "' must be F16 or F32");
+    formatError(file, "tensor '" + t.name + "' must be F16 or F32");
   }
-  if (!m.allFinite()) fail(file, "tensor '" + t.name + "' holds NaN or Inf");
+  if (!m.allFinite()) formatError(file, "tensor '" + t.name + "' holds NaN or Inf");
   return m;
 }
 
@@ -68,12 +67,12 @@ std::vector<std::string> names(const SafetensorsFile& f, const std::string& file
     try {
       out = nlohmann::json::parse(it->second).get<std::vector<std::string>>();
     } catch (const nlohmann::json::exception&) {
-      fail(file, std::string("metadata '") + key + "' is not a JSON array of strings");
+      formatError(file, std::string("metadata '") + key + "' is not a JSON array of strings");
     }
   }
   if (out.empty())
     for (Index i = 0; i < count; ++i) out.push_back(std::string(key).substr(0, 4) + std::to_string(i));
-  if (Index(out.size()) != count) fail(file, std::string("metadata '") + key + "' does not match the mode count");
+  if (Index(out.size()) != count) formatError(file, std::string("metadata '") + key + "' does not match the mode count");
   return out;
 }
 
@@ -84,17 +83,17 @@ LinearShapeModel readLinearShapeModel(const std::string& path) {
   LinearShapeModel m;
   const StTensor& n = need(f, path, "neutral");
   if (n.dtype != DType::F32 || n.shape.size() != 2 || n.shape[1] != 3 || n.shape[0] < 1)
-    fail(path, "tensor 'neutral' must be F32 [V, 3]");
+    formatError(path, "tensor 'neutral' must be F32 [V, 3]");
   const int64_t V = n.shape[0];
   const std::vector<float> nv = n.as<float>();
   m.neutral = Eigen::Map<const Mat<float>>(nv.data(), V, 3);
-  if (!m.neutral.allFinite()) fail(path, "tensor 'neutral' holds NaN or Inf");
+  if (!m.neutral.allFinite()) formatError(path, "tensor 'neutral' holds NaN or Inf");
   const StTensor& fc = need(f, path, "faces");
   if (fc.dtype != DType::I32 || fc.shape.size() != 2 || fc.shape[1] != 3)
-    fail(path, "tensor 'faces' must be I32 [F, 3]");
+    formatError(path, "tensor 'faces' must be I32 [F, 3]");
   const std::vector<int32_t> fv = fc.as<int32_t>();
   for (int32_t i : fv)
-    if (i < 0 || i >= V) fail(path, "tensor 'faces' holds vertex index " + std::to_string(i) + " out of range");
+    if (i < 0 || i >= V) formatError(path, "tensor 'faces' holds vertex index " + std::to_string(i) + " out of range");
   m.faces = Eigen::Map<const Faces>(fv.data(), fc.shape[0], 3);
   m.identity = modes(need(f, path, "identity"), path, V);
   m.expression = modes(need(f, path, "expression"), path, V);

@@ -12,7 +12,6 @@ namespace st::io {
 
 namespace {
 
-[[noreturn]] void fail(const std::string& file, const std::string& what) { throw FormatError(file + ": " + what); }
 
 std::string shapeString(const std::vector<int64_t>& s) {
   std::string out = "[";
@@ -23,15 +22,15 @@ std::string shapeString(const std::vector<int64_t>& s) {
 const StTensor& require(const SafetensorsFile& f, const std::string& file, const std::string& name, DType dtype,
                         const std::vector<int64_t>& shape) {
   const StTensor* t = f.find(name);
-  if (!t) fail(file, "missing tensor '" + name + "'");
+  if (!t) formatError(file, "missing tensor '" + name + "'");
   if (t->dtype != dtype)
-    fail(file, "tensor '" + name + "' has dtype " + dtypeName(t->dtype) + ", expected " + dtypeName(dtype));
+    formatError(file, "tensor '" + name + "' has dtype " + dtypeName(t->dtype) + ", expected " + dtypeName(dtype));
   bool ok = t->shape.size() == shape.size();
   for (size_t i = 0; ok && i < shape.size(); ++i) ok = shape[i] < 0 || t->shape[i] == shape[i];
   if (!ok) {
     std::string want = "[";
     for (size_t i = 0; i < shape.size(); ++i) want += (i ? ", " : "") + (shape[i] < 0 ? "N" : std::to_string(shape[i]));
-    fail(file, "tensor '" + name + "' has shape " + shapeString(t->shape) + ", expected " + want + "]");
+    formatError(file, "tensor '" + name + "' has shape " + shapeString(t->shape) + ", expected " + want + "]");
   }
   return *t;
 }
@@ -39,7 +38,7 @@ const StTensor& require(const SafetensorsFile& f, const std::string& file, const
 std::vector<float> finiteFloats(const StTensor& t, const std::string& file) {
   std::vector<float> v = t.as<float>();
   for (float x : v)
-    if (!std::isfinite(x)) fail(file, "tensor '" + t.name + "' holds NaN or Inf");
+    if (!std::isfinite(x)) formatError(file, "tensor '" + t.name + "' holds NaN or Inf");
   return v;
 }
 
@@ -168,7 +167,7 @@ Model modelFromBytes(const std::string& bytes, const std::string& path) {
 
 Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
   auto meta = f.metadata.find("shape_transformer");
-  if (meta == f.metadata.end()) fail(path, "no __metadata__[\"shape_transformer\"]: not a shape-transformer model");
+  if (meta == f.metadata.end()) formatError(path, "no __metadata__[\"shape_transformer\"]: not a shape-transformer model");
   const ModelConfig config = configFromJson(meta->second, path, true);
   auto layout = std::make_shared<const ParameterLayout>(config);
   Model m;
@@ -186,13 +185,13 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
   const StTensor& cf = require(f, path, "canonical.faces", DType::I32, {-1, 3});
   known.insert({"canonical.vertices", "canonical.faces"});
   const int64_t V = cv.shape[0], F = cf.shape[0];
-  if (V < 1) fail(path, "tensor 'canonical.vertices' is empty");
+  if (V < 1) formatError(path, "tensor 'canonical.vertices' is empty");
   const std::vector<float> vv = finiteFloats(cv, path);
   m.canonical.vertices = Eigen::Map<const Mat<float>>(vv.data(), V, 3);
   const std::vector<int32_t> ff = cf.as<int32_t>();
   for (int32_t i : ff)
     if (i < 0 || i >= V)
-      fail(path, "tensor 'canonical.faces' holds vertex index " + std::to_string(i) + " outside [0, " +
+      formatError(path, "tensor 'canonical.faces' holds vertex index " + std::to_string(i) + " outside [0, " +
                      std::to_string(V) + ")");
   m.canonical.faces = Eigen::Map<const Faces>(ff.data(), F, 3);
   if (f.find("canonical.uv")) {
@@ -202,7 +201,7 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
     known.insert("canonical.uv");
   }
   const bool hasTc = f.find("canonical.texcoords"), hasFtc = f.find("canonical.face_texcoords");
-  if (hasTc != hasFtc) fail(path, "canonical.texcoords and canonical.face_texcoords must come together");
+  if (hasTc != hasFtc) formatError(path, "canonical.texcoords and canonical.face_texcoords must come together");
   if (hasTc) {  // per-corner UVs (seams): texcoords indexed per face corner
     const StTensor& tc = require(f, path, "canonical.texcoords", DType::F32, {-1, 2});
     const StTensor& ftc = require(f, path, "canonical.face_texcoords", DType::I32, {F, 3});
@@ -212,36 +211,36 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
     const std::vector<int32_t> idx = ftc.as<int32_t>();
     for (int32_t i : idx)
       if (i < 0 || i >= T)
-        fail(path, "tensor 'canonical.face_texcoords' holds texcoord index " + std::to_string(i) + " outside [0, " +
+        formatError(path, "tensor 'canonical.face_texcoords' holds texcoord index " + std::to_string(i) + " outside [0, " +
                        std::to_string(T) + ")");
     m.canonical.texcoords = Eigen::Map<const Mat<float>>(t.data(), T, 2);
     m.canonical.faceTexcoords = Eigen::Map<const Faces>(idx.data(), F, 3);
   }
   const bool hasFace = f.find("encoder.samples.face"), hasBary = f.find("encoder.samples.barycentric");
-  if (hasFace != hasBary) fail(path, "encoder.samples.face and encoder.samples.barycentric must come together");
+  if (hasFace != hasBary) formatError(path, "encoder.samples.face and encoder.samples.barycentric must come together");
   if (hasFace) {
     const StTensor& sf = require(f, path, "encoder.samples.face", DType::I32, {-1});
     const int64_t S = sf.shape[0];
     const StTensor& sb = require(f, path, "encoder.samples.barycentric", DType::F32, {S, 3});
     known.insert({"encoder.samples.face", "encoder.samples.barycentric"});
-    if (S < 1) fail(path, "tensor 'encoder.samples.face' is empty");
+    if (S < 1) formatError(path, "tensor 'encoder.samples.face' is empty");
     EncoderSamples s;
     s.face = sf.as<int32_t>();
     for (int32_t i : s.face)
       if (i < 0 || i >= F)
-        fail(path, "tensor 'encoder.samples.face' holds face index " + std::to_string(i) + " outside [0, " +
+        formatError(path, "tensor 'encoder.samples.face' holds face index " + std::to_string(i) + " outside [0, " +
                        std::to_string(F) + ")");
     const std::vector<float> b = finiteFloats(sb, path);
     s.barycentric = Eigen::Map<const Mat<float>>(b.data(), S, 3);
     for (int64_t i = 0; i < S; ++i) {
       const auto r = s.barycentric.row(i);
       if (r.minCoeff() < -1e-4f || std::abs(r.sum() - 1.0f) > 1e-4f)
-        fail(path, "tensor 'encoder.samples.barycentric' row " + std::to_string(i) + " is not a barycentric weight");
+        formatError(path, "tensor 'encoder.samples.barycentric' row " + std::to_string(i) + " is not a barycentric weight");
     }
     m.samples = std::move(s);
   }
   const bool hasMean = f.find("statistics.code_mean"), hasCov = f.find("statistics.code_covariance");
-  if (hasMean != hasCov) fail(path, "statistics.code_mean and statistics.code_covariance must come together");
+  if (hasMean != hasCov) formatError(path, "statistics.code_mean and statistics.code_covariance must come together");
   if (hasMean) {
     const int64_t C = config.codeSize;
     const std::vector<float> mu = finiteFloats(require(f, path, "statistics.code_mean", DType::F32, {C}), path);
@@ -251,38 +250,38 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
     d.mean = Eigen::Map<const RowVec<float>>(mu.data(), C).cast<double>();
     d.covariance = Eigen::Map<const Mat<float>>(cov.data(), C, C).cast<double>();
     for (int64_t i = 0; i < C; ++i)
-      if (d.covariance(i, i) < 0) fail(path, "tensor 'statistics.code_covariance' has a negative diagonal entry");
+      if (d.covariance(i, i) < 0) formatError(path, "tensor 'statistics.code_covariance' has a negative diagonal entry");
     if (!d.covariance.isApprox(d.covariance.transpose(), 1e-4))
-      fail(path, "tensor 'statistics.code_covariance' is not symmetric");
+      formatError(path, "tensor 'statistics.code_covariance' is not symmetric");
     known.insert({"statistics.code_mean", "statistics.code_covariance"});
     m.codeDistribution = std::move(d);
   }
   if (config.disentangled()) {
     const auto names = f.metadata.find("expression_names");
     if (names == f.metadata.end())
-      fail(path, "a disentangled model needs __metadata__[\"expression_names\"] (its blend-weight names)");
+      formatError(path, "a disentangled model needs __metadata__[\"expression_names\"] (its blend-weight names)");
     nlohmann::json j;
     try {
       j = nlohmann::json::parse(names->second);
     } catch (const nlohmann::json::exception&) {
-      fail(path, "__metadata__[\"expression_names\"] is not JSON");
+      formatError(path, "__metadata__[\"expression_names\"] is not JSON");
     }
     if (!j.is_array() || j.size() != size_t(config.expressionInputs))
-      fail(path, "__metadata__[\"expression_names\"] must be an array of expression_inputs = " +
+      formatError(path, "__metadata__[\"expression_names\"] must be an array of expression_inputs = " +
                      std::to_string(config.expressionInputs) + " names");
     std::set<std::string> seen;
     for (const auto& n : j) {
       if (!n.is_string() || n.get<std::string>().empty() || !seen.insert(n.get<std::string>()).second)
-        fail(path, "__metadata__[\"expression_names\"] must hold distinct, non-empty strings");
+        formatError(path, "__metadata__[\"expression_names\"] must hold distinct, non-empty strings");
       m.expressionNames.push_back(n.get<std::string>());
     }
   }
   if (f.find("statistics.expression_support")) {
     if (!config.disentangled())
-      fail(path, "tensor 'statistics.expression_support' belongs to disentangled models; this one is not");
+      formatError(path, "tensor 'statistics.expression_support' belongs to disentangled models; this one is not");
     m.expressionSupport = finiteFloats(require(f, path, "statistics.expression_support", DType::F32, {V}), path);
     for (float x : m.expressionSupport)
-      if (x < 0) fail(path, "tensor 'statistics.expression_support' holds a negative extent");
+      if (x < 0) formatError(path, "tensor 'statistics.expression_support' holds a negative extent");
     known.insert("statistics.expression_support");
   }
   const bool hasLinearMean = f.find("linear.mean"), hasLinearBasis = f.find("linear.basis");
@@ -294,14 +293,14 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
     m.linear = LinearBasis<float>::fromModeMajor(Eigen::Map<const Mat<float>>(mean.data(), V, 3),
                                                  Eigen::Map<const Mat<float>>(basis.data(), L, 3 * V));
   } else if (hasLinearMean || hasLinearBasis) {
-    fail(path, "tensor '" + std::string(hasLinearMean ? "linear.mean" : "linear.basis") + "' belongs to format '" +
+    formatError(path, "tensor '" + std::string(hasLinearMean ? "linear.mean" : "linear.basis") + "' belongs to format '" +
                    kModelFormatLinear + "' models (linear_code_size > 0); this one has none");
   }
   if (const auto recipe = f.metadata.find("training_recipe"); recipe != f.metadata.end()) m.recipe = recipe->second;
   const bool checkpoint = f.metadata.count("training") > 0;
   for (const StTensor& t : f.tensors)
     if (!known.count(t.name) && !(checkpoint && t.name.rfind("training.", 0) == 0))
-      fail(path, "unknown tensor '" + t.name + "'");
+      formatError(path, "unknown tensor '" + t.name + "'");
   return m;
 }
 

@@ -25,7 +25,6 @@ constexpr DTypeInfo kDTypes[] = {
 
 constexpr uint64_t kMaxHeader = uint64_t(100) << 20;  // the reference implementation's limit
 
-[[noreturn]] void fail(const std::string& file, const std::string& what) { throw FormatError(file + ": " + what); }
 
 }  // namespace
 
@@ -66,20 +65,20 @@ StTensor& SafetensorsFile::add(std::string name, DType dtype, std::vector<int64_
 
 SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& file) {
   if (bytes.size() < 8)
-    fail(file, "truncated: " + std::to_string(bytes.size()) + " bytes, too short for the 8-byte header length");
+    formatError(file, "truncated: " + std::to_string(bytes.size()) + " bytes, too short for the 8-byte header length");
   uint64_t n = 0;
   for (int i = 7; i >= 0; --i) n = (n << 8) | uint8_t(bytes[size_t(i)]);
-  if (n > kMaxHeader) fail(file, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
+  if (n > kMaxHeader) formatError(file, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
   if (n > bytes.size() - 8)
-    fail(file,
+    formatError(file,
          "header length " + std::to_string(n) + " overruns the file (" + std::to_string(bytes.size()) + " bytes)");
   nlohmann::json header;
   try {
     header = nlohmann::json::parse(bytes.begin() + 8, bytes.begin() + 8 + std::ptrdiff_t(n));
   } catch (const nlohmann::json::exception& e) {
-    fail(file, std::string("header is not valid JSON (") + e.what() + ")");
+    formatError(file, std::string("header is not valid JSON (") + e.what() + ")");
   }
-  if (!header.is_object()) fail(file, "header is not a JSON object");
+  if (!header.is_object()) formatError(file, "header is not a JSON object");
   const uint64_t dataSize = bytes.size() - 8 - n;
   const char* data = bytes.data() + 8 + n;
 
@@ -93,22 +92,22 @@ SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& fi
     const std::string& key = it.key();
     const nlohmann::json& v = it.value();
     if (key == "__metadata__") {
-      if (!v.is_object()) fail(file, "__metadata__ is not an object");
+      if (!v.is_object()) formatError(file, "__metadata__ is not an object");
       for (auto m = v.begin(); m != v.end(); ++m) {
-        if (!m.value().is_string()) fail(file, "__metadata__[\"" + m.key() + "\"] is not a string");
+        if (!m.value().is_string()) formatError(file, "__metadata__[\"" + m.key() + "\"] is not a string");
         out.metadata[m.key()] = m.value().get<std::string>();
       }
       continue;
     }
     const std::string where = "tensor '" + key + "'";
-    if (!v.is_object()) fail(file, where + ": entry is not an object");
+    if (!v.is_object()) formatError(file, where + ": entry is not an object");
     for (auto f = v.begin(); f != v.end(); ++f)
       if (f.key() != "dtype" && f.key() != "shape" && f.key() != "data_offsets")
-        fail(file, where + ": unknown field '" + f.key() + "'");
-    if (!v.contains("dtype") || !v["dtype"].is_string()) fail(file, where + ": missing or non-string dtype");
-    if (!v.contains("shape") || !v["shape"].is_array()) fail(file, where + ": missing or non-array shape");
+        formatError(file, where + ": unknown field '" + f.key() + "'");
+    if (!v.contains("dtype") || !v["dtype"].is_string()) formatError(file, where + ": missing or non-string dtype");
+    if (!v.contains("shape") || !v["shape"].is_array()) formatError(file, where + ": missing or non-array shape");
     if (!v.contains("data_offsets") || !v["data_offsets"].is_array() || v["data_offsets"].size() != 2)
-      fail(file, where + ": data_offsets must be an array [begin, end]");
+      formatError(file, where + ": data_offsets must be an array [begin, end]");
     StTensor t;
     t.name = key;
     const std::string dt = v["dtype"].get<std::string>();
@@ -118,24 +117,24 @@ SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& fi
         t.dtype = i.type;
         known = true;
       }
-    if (!known) fail(file, where + ": unknown dtype '" + dt + "'");
+    if (!known) formatError(file, where + ": unknown dtype '" + dt + "'");
     uint64_t count = 1;
     for (const auto& d : v["shape"]) {
-      if (!d.is_number_unsigned()) fail(file, where + ": shape entries must be non-negative integers");
+      if (!d.is_number_unsigned()) formatError(file, where + ": shape entries must be non-negative integers");
       const uint64_t dim = d.get<uint64_t>();
-      if (dim != 0 && count > (uint64_t(1) << 62) / dim) fail(file, where + ": shape overflows");
+      if (dim != 0 && count > (uint64_t(1) << 62) / dim) formatError(file, where + ": shape overflows");
       count *= dim;
       t.shape.push_back(int64_t(dim));
     }
     for (const auto& o : v["data_offsets"])
-      if (!o.is_number_unsigned()) fail(file, where + ": data_offsets must be non-negative integers");
+      if (!o.is_number_unsigned()) formatError(file, where + ": data_offsets must be non-negative integers");
     const uint64_t b = v["data_offsets"][0].get<uint64_t>(), e = v["data_offsets"][1].get<uint64_t>();
-    if (b > e) fail(file, where + ": data_offsets begin > end");
+    if (b > e) formatError(file, where + ": data_offsets begin > end");
     if (e > dataSize)
-      fail(file, where + ": data_offsets [" + std::to_string(b) + ", " + std::to_string(e) +
+      formatError(file, where + ": data_offsets [" + std::to_string(b) + ", " + std::to_string(e) +
                      ") overrun the data region (" + std::to_string(dataSize) + " bytes)");
     if (e - b != count * dtypeSize(t.dtype))
-      fail(file, where + ": " + std::to_string(e - b) + " bytes for shape of " + std::to_string(count) + " " + dt +
+      formatError(file, where + ": " + std::to_string(e - b) + " bytes for shape of " + std::to_string(count) + " " + dt +
                      " elements");
     t.bytes.assign(data + b, data + e);
     ranges.push_back({b, e, out.tensors.size()});
@@ -144,11 +143,11 @@ SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& fi
   std::sort(ranges.begin(), ranges.end(), [](const Range& a, const Range& b) { return a.begin < b.begin; });
   uint64_t at = 0;
   for (const Range& r : ranges) {
-    if (r.begin < at) fail(file, "tensor '" + out.tensors[r.index].name + "' overlaps another tensor's bytes");
-    if (r.begin > at) fail(file, "tensor '" + out.tensors[r.index].name + "' leaves a gap in the data region");
+    if (r.begin < at) formatError(file, "tensor '" + out.tensors[r.index].name + "' overlaps another tensor's bytes");
+    if (r.begin > at) formatError(file, "tensor '" + out.tensors[r.index].name + "' leaves a gap in the data region");
     at = r.end;
   }
-  if (at != dataSize) fail(file, "the data region has " + std::to_string(dataSize - at) + " unused trailing bytes");
+  if (at != dataSize) formatError(file, "the data region has " + std::to_string(dataSize - at) + " unused trailing bytes");
   std::vector<StTensor> ordered;
   for (const Range& r : ranges) ordered.push_back(std::move(out.tensors[r.index]));
   out.tensors = std::move(ordered);

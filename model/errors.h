@@ -21,6 +21,10 @@ struct IoError : Error {
 struct FormatError : Error {
   using Error::Error;
 };
+/// Throws FormatError("FILE: what"), the one-line form of a file that does not read as its format.
+[[noreturn]] inline void formatError(const std::string& file, const std::string& what) {
+  throw FormatError(file + ": " + what);
+}
 /// Tensor or array dimensions do not fit together.
 struct ShapeError : Error {
   using Error::Error;

@@ -27,7 +27,7 @@ namespace {
 using Clock = std::chrono::steady_clock;
 double secondsSince(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
 
-PointSet interpolateAt(const io::Mesh& canonical, const Mat<float>& offsets, const io::EncoderSamples& s) {
+PointSet markerInput(const io::Mesh& canonical, const Mat<float>& offsets, const io::EncoderSamples& s) {
   const Index S = Index(s.face.size());
   PointSet out;
   out.positions.resize(S, 3);
@@ -136,7 +136,7 @@ PointSet selectEncoderInput(const io::Model& m, const Mat<float>& vertices, cons
       in.at.push_back(SurfacePoint::atVertex(v));
     }
   } else if (sel.markers > 0) {
-    in = interpolateAt(m.canonical, offsets, markerLayout(m.canonical, sel.markers, sel.markerSeed, sel.keep));
+    in = markerInput(m.canonical, offsets, markerLayout(m.canonical, sel.markers, sel.markerSeed, sel.keep));
   } else {
     in = encoderInputFromOffsets(m, offsets, sel.keep.empty() ? nullptr : &sel.keep, what);
   }

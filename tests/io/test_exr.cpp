@@ -46,7 +46,9 @@ TEST(Exr, RoundTripIsLosslessForZipPizScanlineAndTiled) {
       o.compression = c;
       o.tiled = tiled;
       o.tileSize = 16;
-      const std::string path = d.file("t" + std::to_string(k++) + ".exr");
+      std::string name = "t";  // not "t" + std::string: GCC 12 misreads that insert as an overflow when inlined
+      name += std::to_string(k++) + ".exr";
+      const std::string path = d.file(name);
       writeExr(path, im, o);
       const ExrImage back = readExr(path);
       ASSERT_EQ(back.width, im.width);

@@ -85,7 +85,7 @@ TEST(SurfaceEval, ColoursRenderAndFiles) {
   drawText(one, 6, 6, "88", 1, white);  // clipped at the border, no write outside
   // no room for the labels: the bar alone, as without them
   EXPECT_EQ(renderErrorMap(a, rgb, 64, 48, labelled).rgb, im.rgb);
-  test::TempDir d;
+  st::test::TempDir d;
   io::writePng(d.file("e.png"), im.width, im.height, im.rgb, {{"Comment", "scale"}});
   const std::string png = io::readWholeFile(d.file("e.png"));
   EXPECT_EQ(png.substr(0, 8), std::string("\x89PNG\r\n\x1a\n", 8));
