@@ -815,12 +815,10 @@ void writeSwapJson(const EvaluateOptions& o, const SwapResult& r, double subject
 }  // namespace
 
 SwapResult runExpressionSwap(const EvaluateOptions& o) {
-  if (o.split != "all" && o.split != "train" && o.split != "val" && o.split != "test")
-    throw ParameterError("{split} must be train, val, test or all (not '" + o.split + "')");
+  checkEvaluateOptions(o);
   if (!o.mask.empty() || !o.landmarks.empty() || o.markers || o.points || o.contextSize || !o.encoderSet.empty())
     throw ParameterError("{swapExpressions} takes the whole encoder set (no {mask}, {landmarks}, {markers}, {points}, "
                      "{contextSize} or {encoderSet})");
-  if (o.fitIterations < 0 || o.limit < 0) throw ParameterError("{fitIterations} and {limit} must be non-negative");
   const io::Model m = io::loadModel(o.model);
   if (!m.config().disentangled())
     throw ParameterError(o.model + ": {swapExpressions} needs a disentangled model (train {disentangle})");

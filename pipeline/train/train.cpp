@@ -227,6 +227,9 @@ class Trainer {
   ModelConfig freshConfig(const std::vector<std::string>& expressionNames) const;
   void setUpLinearBasis(ModelConfig& config);
   void setUpFreshModel(const ModelConfig& config, const std::vector<std::string>& expressionNames);
+  /// The model's encoder set: --encoder-samples Poisson-disk samples of the canonical surface
+  /// (seeded by --seed); returns their radius.
+  double drawEncoderSamples();
   void setUpTopologies();
   void setUpCodeTable(bool resumed);
   void setUpBlend();
@@ -496,11 +499,7 @@ void Trainer::setUpFineTuning() {
   if (!(gap <= 1e-4 * std::max(extent, 1.0)))
     throw ValueError(o_.init + ": its canonical surface differs from the store's (vertices up to " +
                      std::to_string(gap) + " " + store_.units() + " apart)");
-  if (!model_.samples || Index(model_.samples->face.size()) != o_.encoderSamples) {
-    const geometry::SurfaceSamples s =
-        geometry::poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
-    model_.samples = io::EncoderSamples{s.face, s.barycentric};
-  }
+  if (!model_.samples || Index(model_.samples->face.size()) != o_.encoderSamples) drawEncoderSamples();
   model_.codeDistribution.reset();
   newOptimiser();
   if (!o_.quiet)
@@ -593,13 +592,19 @@ void Trainer::setUpFreshModel(const ModelConfig& config, const std::vector<std::
   model_.canonical = main.canonical;
   if (main.canonical.faces.rows() == 0)
     throw FormatError(store_.dir() + ": the canonical surface has no triangles (the encoder samples need them)");
+  const double radius = drawEncoderSamples();
+  if (!o_.quiet)
+    o_.report.say("train: %ld encoder samples on the canonical surface (Poisson disk, radius %.4g %s)",
+                 o_.encoderSamples, radius, store_.units().c_str());
+  newOptimiser();
+}
+
+double Trainer::drawEncoderSamples() {
+  const io::StoreTopology& main = store_.topologies()[0];
   const geometry::SurfaceSamples s =
       geometry::poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
   model_.samples = io::EncoderSamples{s.face, s.barycentric};
-  if (!o_.quiet)
-    o_.report.say("train: %ld encoder samples on the canonical surface (Poisson disk, radius %.4g %s)",
-                 o_.encoderSamples, s.radius, store_.units().c_str());
-  newOptimiser();
+  return s.radius;
 }
 
 /// Returns whether the model came from a checkpoint.
