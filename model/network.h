@@ -167,14 +167,105 @@ T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& cod
                          const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr,
                          DecoderLoss loss = DecoderLoss::MeanSquared, Mat<T>* outputGrad = nullptr);
 
-/// The encoder's backward pass alone, for losses that combine codes (the
-/// disentangled variant pools identity codes over a subject's scans): adds
-/// weight * dL/dParams to grad, given dCode = dL/d(code of this point set)
-/// (1 x C). Recomputes the encoder's forward pass.
+// ------------------------------------------------------------------ passes
+// The engine's forward passes with the state their backward passes need, for
+// losses composed outside the engine (pipeline/train/losses.h: the disentangled
+// and code-table variants). A pass owns its stored block inputs (N x w per block,
+// as the fused calls above), so several may be kept at once; the workspace given
+// to a call serves only that call. A pass belongs to the parameters it was run
+// with: backward with other parameter values gives a wrong gradient, with
+// another model shape a ShapeError.
+
+/// How a backward pass writes its gradients: added to the buffer's contents
+/// (Accumulate), or replacing them (Overwrite).
+enum class GradientMode { Accumulate, Overwrite };
+
+/// The encoder's forward pass over one point set.
 template <class T>
-void encoderGradient(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
-                     const RowVec<T>& dCode, Parameters<T>& grad, T weight, const ChunkOptions& options = {},
-                     Workspace<T>* workspace = nullptr);
+class EncoderPass {
+ public:
+  EncoderPass();
+  ~EncoderPass();
+  EncoderPass(EncoderPass&&) noexcept;
+  EncoderPass& operator=(EncoderPass&&) noexcept;
+  /// The code of the set (1 x C): encode()'s result, bit for bit.
+  const RowVec<T>& code() const;
+  struct Impl;
+  /// (internal)
+  const Impl& impl() const { return *impl_; }
+  const Impl* implOrNull() const { return impl_.get(); }
+  explicit EncoderPass(std::unique_ptr<Impl> impl);
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+/// positions/offsets: N x 3 (N >= 1), as encode()'s.
+template <class T>
+EncoderPass<T> encoderForward(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
+                              const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
+
+/// dL/dParams given dCode = dL/d(pass.code()) (1 x C), into grad (params' layout)
+/// as `mode` says. Reads the pass's stored block inputs; the chunk is the forward's.
+template <class T>
+void encoderBackward(const Parameters<T>& params, const EncoderPass<T>& pass, const std::type_identity_t<RowVec<T>>& dCode,
+                     Parameters<T>& grad, GradientMode mode, Workspace<T>* workspace = nullptr);
+
+/// The decoder's forward pass over one point set.
+template <class T>
+class DecoderPass {
+ public:
+  DecoderPass();
+  ~DecoderPass();
+  DecoderPass(DecoderPass&&) noexcept;
+  DecoderPass& operator=(DecoderPass&&) noexcept;
+  /// N x 3, model units: decode()'s result, bit for bit.
+  const Mat<T>& offsets() const;
+  /// N x 3: the head's raw output, offsets() / offset_scale, in which the training
+  /// losses are defined (and the backward pass's input gradient).
+  const Mat<T>& normalisedOffsets() const;
+  struct Impl;
+  /// (internal)
+  const Impl& impl() const { return *impl_; }
+  const Impl* implOrNull() const { return impl_.get(); }
+  explicit DecoderPass(std::unique_ptr<Impl> impl);
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+/// codes/positions as decode()'s (N >= 1).
+template <class T>
+DecoderPass<T> decoderForward(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
+                              const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
+
+/// Where decoderBackward writes: either may be null (not wanted). Without parameter
+/// gradients the weight-gradient GEMMs are skipped (code fitting).
+template <class T>
+struct DecoderGradients {
+  Parameters<T>* params = nullptr;      ///< dL/dParams, params' layout
+  std::vector<Mat<T>>* codes = nullptr;  ///< dL/d(codes.tables), resized like the tables when their shape differs
+  GradientMode mode = GradientMode::Accumulate;  ///< for both
+};
+
+/// The gradients of a loss given dNormalised = dL/d(pass.normalisedOffsets()) (N x 3).
+template <class T>
+void decoderBackward(const Parameters<T>& params, const DecoderPass<T>& pass,
+                     const std::type_identity_t<Mat<T>>& dNormalised,
+                     const DecoderGradients<T>& out, Workspace<T>* workspace = nullptr);
+
+/// A decoder loss (`kind`, as lossAndGradient's) of a pass against target offsets
+/// (N x 3, model units) and weight * its gradient with respect to the pass's
+/// normalised offsets: the seed of decoderBackward. The loss and gradient are
+/// those the fused calls compute, bit for bit.
+template <class T>
+struct DecoderLossValue {
+  T loss = 0;
+  Mat<T> gradient;  ///< N x 3
+};
+template <class T>
+DecoderLossValue<T> decoderLoss(const DecoderPass<T>& pass, const std::type_identity_t<Mat<T>>& targetOffsets,
+                                DecoderLoss kind, std::type_identity_t<T> weight);
 
 /// Disentangled models (config().disentangled()): the expression part of the
 /// code, decoder.expression(e) = MLP4(E -> C - C_id), for every row of blend
@@ -188,71 +279,6 @@ void expressionCodesBackward(const Parameters<T>& params, const Mat<T>& blendwei
 /// The decoder's code of a disentangled model: [identity (1 x C_id) ; decoder.expression(e)].
 template <class T>
 RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identity, const RowVec<T>& blendweights);
-
-/// The disentangled variant's training loss for the scans of one subject
-/// (S >= 1 samples with their S x E blend weights):
-///  - identity = the mean over the scans of the encoder's identity part
-///    (code[0, C_id)): one identity per subject, whatever its expressions;
-///  - reconstruction = sum over the scans of the decoder loss (lossAndGradient's)
-///    with the code [identity ; decoder.expression(e_s)];
-///  - expression = expressionWeight * sum over the scans of the mean squared
-///    difference between the encoder's expression part (code[C_id, C)) and
-///    decoder.expression(e_s), so that encoding a scan also estimates its
-///    expression code; this term's gradient does not reach the expression MLP
-///    (it is the target there).
-/// Adds weight * the gradient of reconstruction + expression (+ delta) to grad.
-/// The terms beyond the reconstruction are DisentangledTerms'.
-template <class T>
-struct DisentangledTerms {
-  T expressionWeight = 0;  ///< the encoder's expression estimate (above)
-  DecoderLoss loss = DecoderLoss::MeanSquared;
-  /// A code table (train --code-table): the subject's learned identity (1 x C_id), used
-  /// instead of the encoders' mean; the encoders' identity parts are trained towards it
-  /// with expressionWeight (mean squared difference; the table entry is the target
-  /// there), and weight * d(reconstruction)/d(tableIdentity) is added to *tableGrad
-  /// (1 x C_id). DisentangledLoss::identity reports that estimate term. Both or neither.
-  const RowVec<T>* tableIdentity = nullptr;
-  RowVec<T>* tableGrad = nullptr;
-  /// > 0 (train --expression-delta; S >= 2 scans decoded at the same points, the
-  /// mean-squared loss): delta = deltaWeight / (S - 1) * the sum over the pairs s < t of
-  /// the mean squared difference between the decoded change (D_s - D_t) and the targets'
-  /// change (Y_s - Y_t), in normalised offsets: the part of the error that the expression
-  /// changes, which is zero wherever the subject's scans agree (where no blendshape
-  /// moves). Its gradient is added with the reconstruction's; ShapeError when the scans'
-  /// decoder points differ or the loss is another.
-  T deltaWeight = 0;
-};
-template <class T>
-struct DisentangledLoss {
-  T reconstruction = 0, expression = 0, identity = 0, delta = 0;
-};
-template <class T>
-DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
-                                                const Mat<T>& blendweights, Parameters<T>& grad, T weight,
-                                                const DisentangledTerms<T>& terms, const ChunkOptions& options = {},
-                                                Workspace<T>* workspace = nullptr);
-
-/// The code-table variant's training loss for one shape (train --code-table):
-/// the decoder is trained on a free, learned code per training scan (an
-/// auto-decoder's), and the encoder to estimate that code:
-///  - reconstruction = the decoder loss (lossAndGradient's) with `tableCode` (1 x C);
-///  - encoder = encoderWeight * mean over the C entries of (encode(sample) - tableCode)^2,
-///    the table entry being the target (this term sends it no gradient).
-/// Adds weight * d(reconstruction + encoder)/dParams to grad and
-/// weight * d(reconstruction)/d(tableCode) to tableGrad (1 x C).
-template <class T>
-struct TableTerms {
-  T encoderWeight = 0;
-  DecoderLoss loss = DecoderLoss::MeanSquared;
-};
-template <class T>
-struct TableLoss {
-  T reconstruction = 0, encoder = 0;
-};
-template <class T>
-TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, const RowVec<T>& tableCode,
-                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, const TableTerms<T>& terms,
-                                  const ChunkOptions& options = {}, Workspace<T>* workspace = nullptr);
 
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.

@@ -579,6 +579,7 @@ struct SetLayout {
 
 template <class T>
 struct EncoderRun {
+  std::vector<Mat<T>> own;  // (an EncoderPass) the storage X points into; else X is the arena's
   std::vector<Mat<T>*> X;  // block inputs X[0..L-1] (+ X[L] rows [0, S) hold the final query tokens), in the arena
   std::vector<std::vector<XcaAttention<T>>> att;  // per block, per set
   Mat<T> xhat;             // S x w: final LN of the query tokens
@@ -614,8 +615,9 @@ void encoderEmbedTile(const T* P, const ParameterLayout& L, const Mat<T>& pos, c
 /// N input points into consecutive sets. Token rows: the S query tokens, then
 /// each set's points in order (for one set: the query, then its points).
 template <class T>
-EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const ChunkOptions& opt,
-                             bool keepAll, Arena<T>& ar, const std::vector<Index>& counts = {}) {
+EncoderRun<T> encoderRunForward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const ChunkOptions& opt,
+                             bool keepAll, Arena<T>& ar, const std::vector<Index>& counts = {},
+                             bool owned = false) {
   checkSet(pos, off, "encode");
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
@@ -631,7 +633,12 @@ EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, con
     if (Index(sl.of.size()) != N + S) throw ShapeError("encode: the set sizes do not add up to the point count");
   }
   const Segments segs = S > 1 ? run.sets->segments() : Segments{};
-  for (Index k = 0; k < (keepAll ? nb + 1 : 1); ++k) run.X.push_back(&ar.mat("enc.X" + std::to_string(k), N + S, w));
+  if (owned) {
+    run.own.reserve(size_t(nb + 1));  // X points into it: no reallocation
+    for (Index k = 0; k <= nb; ++k) run.X.push_back(&run.own.emplace_back(N + S, w));
+  } else {
+    for (Index k = 0; k < (keepAll ? nb + 1 : 1); ++k) run.X.push_back(&ar.mat("enc.X" + std::to_string(k), N + S, w));
+  }
   Mat<T>& X0 = *run.X[0];
   for (Index k = 0; k < S; ++k) X0.row(k) = vecOf(P, L.encQuery, w);
   TilePlan ep(N, opt.chunk);
@@ -673,7 +680,7 @@ EncoderRun<T> encoderForward(const Parameters<T>& params, const Mat<T>& pos, con
 
 /// Backward of encoderForward given dcode (S x C, one row per set).
 template <class T>
-void encoderBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const EncoderRun<T>& run,
+void encoderRunBackward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const EncoderRun<T>& run,
                      const Mat<T>& dcode, T* grad, const ChunkOptions& opt, Arena<T>& ar) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
@@ -890,33 +897,33 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, P
   return out;
 }
 
-/// Decoder forward, loss, and (when asked) backward.
+/// The decoder's forward pass over every block with the block inputs stored:
+/// X[k] is block k's input, X[nb] the head's. The buffers are the arena's, or
+/// `own`'s (a DecoderPass keeps them).
 template <class T>
-/// With `sets` (several point sets decoded at once, codes.tokenCode the set of
-/// each point): attention per set, and the sum over the sets of each one's loss.
-T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos, const Mat<T>& target,
-               T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, Arena<T>& ar,
-               DecoderLoss kind = DecoderLoss::MeanSquared, Mat<T>* outputGrad = nullptr,
-               const SetLayout* sets = nullptr) {
-  checkDecodeInput(params, codes, pos);
-  if (target.rows() != pos.rows() || target.cols() != 3)
-    throw ShapeError("decoder loss: target offsets must be " + std::to_string(pos.rows()) + " x 3 (got " +
-                     std::to_string(target.rows()) + " x " + std::to_string(target.cols()) + ")");
-  if (pos.rows() < 1) throw ShapeError("decoder loss: the point set is empty");
+struct DecoderRun {
+  DecoderStyle<T> style;
+  std::vector<Mat<T>> own;
+  std::vector<Mat<T>*> X;
+  std::vector<std::vector<XcaAttention<T>>> att;  // per block, per set
+};
+
+template <class T>
+DecoderRun<T> decoderRun(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> pos,
+                         const TilePlan& plan, const Segments& segs, Arena<T>& ar, bool owned) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
   const Index N = pos.rows(), w = c.width, nb = c.decoderBlocks;
-  const bool backward = paramGrad || codeGrad || outputGrad;
-  if (outputGrad) outputGrad->resize(N, 3);
-  const DecoderStyle<T> st = decoderStyle(params, codes);
-  TilePlan plan(N, opt.chunk);
-  const Segments segs = sets ? sets->segments() : Segments{};
-  const Index S = segs.count;
-  std::vector<Mat<T>*> Xp;
-  for (Index k = 0; k <= nb; ++k) Xp.push_back(&ar.mat("dec.X" + std::to_string(k), N, w));
-  auto X = [&](size_t k) -> Mat<T>& { return *Xp[k]; };
-  std::vector<std::vector<XcaAttention<T>>> att;  // per block, per set
+  DecoderRun<T> run;
+  run.style = decoderStyle(params, codes);
+  if (owned) {
+    run.own.reserve(size_t(nb + 1));  // X points into it: no reallocation
+    for (Index k = 0; k <= nb; ++k) run.X.push_back(&run.own.emplace_back(N, w));
+  } else {
+    for (Index k = 0; k <= nb; ++k) run.X.push_back(&ar.mat("dec.X" + std::to_string(k), N, w));
+  }
+  auto X = [&](size_t k) -> Mat<T>& { return *run.X[k]; };
   forTiles(plan, [&](Index, Index b, Index e) {
     Work<T>& W = ar.pool.get(plan.chunk);
     decoderPositionTile(P, L, pos, b, e - b, W);
@@ -924,46 +931,33 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   });
   for (size_t bi = 0; bi < size_t(nb); ++bi) {
     Block<T> blk(P, L.decBlocks[bi], c, &segs);
-    const Modulation<T> mod = modulationOf(st, codes, bi);
-    att.push_back(blk.attentionSets(X(bi), mod, plan, ar));
-    blk.apply(X(bi), mod, att.back().data(), plan, N, X(bi + 1), ar);
+    const Modulation<T> mod = modulationOf(run.style, codes, bi);
+    run.att.push_back(blk.attentionSets(X(bi), mod, plan, ar));
+    blk.apply(X(bi), mod, run.att.back().data(), plan, N, X(bi + 1), ar);
   }
-  const bool wantParams = paramGrad != nullptr;  // false: code gradients only (fitting)
-  if (backward && !paramGrad)  // the parameter terms still computed on this path land in a scratch buffer
-    paramGrad = ar.zeros("scratch.grad", size_t(L.size()));
-  // Head, loss and head backward, per tile.
-  const Index headBegin = L.decNorm.weight, headEnd = L.size();
-  std::vector<double> slabLoss(size_t(plan.slabs * S), 0.0);  // [slab * S + set]
-  const Index headSize = headEnd - headBegin;
+  return run;
+}
+
+/// The head per tile of the run's last buffer; seed(slab, b, e, head, r) reads the
+/// tile's raw output and writes r = dL/d(raw) (n x 3; it may also accumulate a loss).
+/// When backward, the head's gradients go to slab buffers (reduced into
+/// paramGrad) and dL/d(head input) to dX (N x w).
+template <class T, class Seed>
+void decoderHeadPass(const Parameters<T>& params, const DecoderRun<T>& run, const TilePlan& plan, bool backward,
+                     bool wantParams, T* paramGrad, Mat<T>& dX, Arena<T>& ar, Seed&& seed) {
+  const ParameterLayout& L = *params.layout;
+  const T* P = params.data();
+  const Index w = L.config().width;
+  const Mat<T>& Xh = *run.X.back();
+  const Index headBegin = L.decNorm.weight, headSize = L.size() - headBegin;
   T* slabGrad = backward ? ar.zeros("head.grad", size_t(plan.slabs * headSize)) : nullptr;
-  Mat<T>& dX = ar.mat("dX", backward ? N : 0, w);
-  const bool distance = kind == DecoderLoss::MeanDistance;
-  const T invScale = T(1) / T(c.offsetScale), seed = distance ? weight / T(N) : T(2) * weight / T(3 * N);
   forTiles(plan, [&](Index slab, Index b, Index e) {
     const Index n = e - b;
     Work<T>& W = ar.pool.get(plan.chunk);
-    decoderHeadTile(P, L, X(size_t(nb)), b, n, W);
+    decoderHeadTile(P, L, Xh, b, n, W);
     auto r = W.dhead.topRows(n);
-    r = W.head.topRows(n) - target.middleRows(b, n) * invScale;
-    segs.runs(b, e, [&](Index rb, Index re, int32_t set) {
-      auto rr = r.middleRows(rb - b, re - rb);
-      double& acc = slabLoss[size_t(slab * S + set)];
-      // a set's loss is the mean over its own points
-      const T sd = sets ? (distance ? weight / T(sets->size[size_t(set)]) : T(2) * weight / T(3 * sets->size[size_t(set)]))
-                        : seed;
-      if (distance) {
-        for (Index i = 0; i < rr.rows(); ++i) {
-          const T d = std::sqrt(rr.row(i).squaredNorm() + T(1e-12));
-          acc += double(d);
-          if (backward) rr.row(i) *= sd / d;  // d|r|/dr = r / |r|
-        }
-      } else {
-        acc += double(rr.squaredNorm());
-        if (backward) rr *= sd;
-      }
-    });
+    seed(slab, b, e, W.head.topRows(n), r);
     if (!backward) return;
-    if (outputGrad) outputGrad->middleRows(b, n) = r * invScale;  // the head's output is offset / offset_scale
     GradView<T> G{slabGrad + slab * headSize, headBegin};
     auto dy = W.dy.topRows(n);
     MatRef<T> dyRef(dy);
@@ -973,20 +967,21 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     ops::layerNormBackward<T>(W.xh1.topRows(n), W.rs1.head(n), vecOf(P, L.decNorm.weight, w), dy, gg, gb, dy);
     dX.middleRows(b, n) = dy;
   });
-  double loss = 0;
-  if (!sets) {
-    for (double l : slabLoss) loss += l;
-    loss /= distance ? double(N) : double(3 * N);
-  } else {
-    for (Index set = 0; set < S; ++set) {
-      double l = 0;
-      for (Index sl = 0; sl < plan.slabs; ++sl) l += slabLoss[size_t(sl * S + set)];
-      loss += l / (distance ? double(sets->size[size_t(set)]) : double(3 * sets->size[size_t(set)]));
-    }
-  }
-  if (!backward) return T(loss);
-  reduceSlabs(paramGrad + headBegin, slabGrad, plan.slabs, headSize, SlabOrder::InTurn);
-  // Blocks, last to first.
+  if (backward) reduceSlabs(paramGrad + headBegin, slabGrad, plan.slabs, headSize, SlabOrder::InTurn);
+}
+
+/// The blocks' backward pass, last to first, from dX = dL/d(head input), then the
+/// position MLP and the style layers down to the codes. paramGrad: the whole
+/// buffer (a scratch one when !wantParams: terms still computed land there).
+template <class T>
+void decoderBlocksBackward(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> pos,
+                           const DecoderRun<T>& run, const TilePlan& plan, const Segments& segs, Mat<T>& dX,
+                           T* paramGrad, std::vector<Mat<T>>* codeGrad, bool wantParams, Arena<T>& ar) {
+  const ParameterLayout& L = *params.layout;
+  const ModelConfig& c = L.config();
+  const T* P = params.data();
+  const Index N = pos.rows(), w = c.width, nb = c.decoderBlocks;
+  const DecoderStyle<T>& st = run.style;
   Mat<T>& dXres = ar.mat("dXres", N, w);
   Mat<T>& dV = ar.mat("dV", N, w);
   std::vector<Mat<T>> dmod(static_cast<size_t>(nb));
@@ -994,8 +989,8 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     const BlockSlot& s = L.decBlocks[size_t(bi)];
     Block<T> blk(P, s, c, &segs);
     dmod[size_t(bi)] = Mat<T>::Zero(st.mod[size_t(bi)].rows(), w);
-    blk.backward(X(size_t(bi)), modulationOf(st, codes, size_t(bi)), att[size_t(bi)].data(), plan, N, dX, paramGrad + s.begin,
-                 &dmod[size_t(bi)], dXres, dV, ar, wantParams);
+    blk.backward(*run.X[size_t(bi)], modulationOf(st, codes, size_t(bi)), run.att[size_t(bi)].data(), plan, N, dX,
+                 paramGrad + s.begin, &dmod[size_t(bi)], dXres, dV, ar, wantParams);
   }
   // Position MLP (its gradient only feeds its own parameters).
   if (wantParams) {
@@ -1030,6 +1025,101 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
       cg += dtable;
     }
   }
+}
+
+/// Per slab and set, the loss terms of the raw output tile `head` against `target`
+/// rows [b, e) (model units), and r = seed * dLoss/d(raw) when `backward` (the
+/// mean over a set's own points: `sizes`, or N for one set).
+template <class T>
+struct LossSeed {
+  const Mat<T>& target;
+  const Segments& segs;
+  const std::vector<Index>* sizes;  // per set, or null: one set of N points
+  Index N;
+  T weight, invScale;
+  DecoderLoss kind;
+  bool backward;
+  std::vector<double>& slabLoss;  // [slab * sets + set]
+
+  template <class H, class R>
+  void operator()(Index slab, Index b, Index e, const H& head, R& r) const {
+    const bool distance = kind == DecoderLoss::MeanDistance;
+    r = head - target.middleRows(b, e - b) * invScale;
+    segs.runs(b, e, [&](Index rb, Index re, int32_t set) {
+      auto rr = r.middleRows(rb - b, re - rb);
+      double& acc = slabLoss[size_t(slab * segs.count + set)];
+      const Index n = sizes ? (*sizes)[size_t(set)] : N;
+      const T sd = distance ? weight / T(n) : T(2) * weight / T(3 * n);
+      if (distance) {
+        for (Index i = 0; i < rr.rows(); ++i) {
+          const T d = std::sqrt(rr.row(i).squaredNorm() + T(1e-12));
+          acc += double(d);
+          if (backward) rr.row(i) *= sd / d;  // d|r|/dr = r / |r|
+        }
+      } else {
+        acc += double(rr.squaredNorm());
+        if (backward) rr *= sd;
+      }
+    });
+  }
+  /// The sum over the sets of each one's mean, the slabs added in order.
+  double total(Index slabs) const {
+    const bool distance = kind == DecoderLoss::MeanDistance;
+    double loss = 0;
+    if (!sizes) {
+      for (double l : slabLoss) loss += l;
+      return loss / (distance ? double(N) : double(3 * N));
+    }
+    for (Index set = 0; set < segs.count; ++set) {
+      double l = 0;
+      for (Index sl = 0; sl < slabs; ++sl) l += slabLoss[size_t(sl * segs.count + set)];
+      loss += l / (distance ? double((*sizes)[size_t(set)]) : double(3 * (*sizes)[size_t(set)]));
+    }
+    return loss;
+  }
+};
+
+template <class T>
+void checkDecoderTarget(PointsRef<T> pos, const Mat<T>& target) {
+  if (target.rows() != pos.rows() || target.cols() != 3)
+    throw ShapeError("decoder loss: target offsets must be " + std::to_string(pos.rows()) + " x 3 (got " +
+                     std::to_string(target.rows()) + " x " + std::to_string(target.cols()) + ")");
+  if (pos.rows() < 1) throw ShapeError("decoder loss: the point set is empty");
+}
+
+/// Decoder forward, loss, and (when asked) backward, fused: the head's output is
+/// never stored. With `sets` (several point sets decoded at once, codes.tokenCode
+/// the set of each point): attention per set, and the sum over the sets of each
+/// one's loss.
+template <class T>
+T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const Mat<T>& pos, const Mat<T>& target,
+               T* paramGrad, std::vector<Mat<T>>* codeGrad, T weight, const ChunkOptions& opt, Arena<T>& ar,
+               DecoderLoss kind = DecoderLoss::MeanSquared, Mat<T>* outputGrad = nullptr,
+               const SetLayout* sets = nullptr) {
+  checkDecodeInput(params, codes, pos);
+  checkDecoderTarget<T>(pos, target);
+  const ParameterLayout& L = *params.layout;
+  const ModelConfig& c = L.config();
+  const Index N = pos.rows(), w = c.width;
+  const bool backward = paramGrad || codeGrad || outputGrad;
+  if (outputGrad) outputGrad->resize(N, 3);
+  TilePlan plan(N, opt.chunk);
+  const Segments segs = sets ? sets->segments() : Segments{};
+  const DecoderRun<T> run = decoderRun<T>(params, codes, pos, plan, segs, ar, false);
+  const bool wantParams = paramGrad != nullptr;  // false: code gradients only (fitting)
+  if (backward && !paramGrad)  // the parameter terms still computed on this path land in a scratch buffer
+    paramGrad = ar.zeros("scratch.grad", size_t(L.size()));
+  std::vector<double> slabLoss(size_t(plan.slabs * segs.count), 0.0);
+  const T invScale = T(1) / T(c.offsetScale);
+  const LossSeed<T> seed{target, segs, sets ? &sets->size : nullptr, N, weight, invScale, kind, backward, slabLoss};
+  Mat<T>& dX = ar.mat("dX", backward ? N : 0, w);
+  decoderHeadPass(params, run, plan, backward, wantParams, paramGrad, dX, ar,
+                  [&](Index slab, Index b, Index e, const auto& head, auto& r) {
+                    seed(slab, b, e, head, r);
+                    if (outputGrad) outputGrad->middleRows(b, e - b) = r * invScale;  // the head's output is offset / offset_scale
+                  });
+  const double loss = seed.total(plan.slabs);
+  if (backward) decoderBlocksBackward<T>(params, codes, pos, run, plan, segs, dX, paramGrad, codeGrad, wantParams, ar);
   return T(loss);
 }
 
@@ -1103,7 +1193,7 @@ template <class T>
 RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
                  const ChunkOptions& options, Workspace<T>* workspace) {
   ArenaFor<T> a(params.config(), workspace);
-  return encoderForward(params, positions, offsets, options, false, *a.arena).code.row(0);
+  return encoderRunForward(params, positions, offsets, options, false, *a.arena).code.row(0);
 }
 
 template <class T>
@@ -1170,7 +1260,7 @@ T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Par
                      std::to_string(C));
   ArenaFor<T> a(params.config(), workspace);
   Arena<T>& ar = *a.arena;
-  const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
+  const EncoderRun<T> run = encoderRunForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
   RowVec<T> code = run.code.row(0);
   if (L > 0) code.head(L) = *fixedHead;
   std::vector<Mat<T>> dcode;
@@ -1178,7 +1268,7 @@ T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Par
                               grad.data(), &dcode, weight, options, ar, kind);
   Mat<T> dz = dcode[0].row(0);
   if (L > 0) dz.leftCols(L).setZero();
-  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run, dz, grad.data(), options, ar);
+  encoderRunBackward(params, sample.encoderPositions, sample.encoderOffsets, run, dz, grad.data(), options, ar);
   return loss;
 }
 
@@ -1238,7 +1328,7 @@ T batchLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSampl
     codes.tables.emplace_back(S, C);
     for (Index s = 0; s < S; ++s) codes.tables[0].row(s) = (*fixedHeads)[size_t(s)];
   } else {
-    run.emplace(encoderForward(params, epos, eoff, eo, true, ar, encCounts));
+    run.emplace(encoderRunForward(params, epos, eoff, eo, true, ar, encCounts));
     codes.tables.push_back(run->code);
     if (fixedHeads)
       for (Index s = 0; s < S; ++s) {
@@ -1254,7 +1344,7 @@ T batchLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSampl
   if (run) {
     if (fixedHeads)
       for (Index s = 0; s < S; ++s) dcode[0].row(s).head((*fixedHeads)[size_t(s)].size()).setZero();
-    encoderBackward(params, epos, eoff, *run, dcode[0], grad.data(), eo, ar);
+    encoderRunBackward(params, epos, eoff, *run, dcode[0], grad.data(), eo, ar);
   }
   return loss;
 }
@@ -1271,17 +1361,185 @@ T decoderLossAndGradient(const Parameters<T>& params, const DecoderCodes<T>& cod
                       weight, options, *a.arena, loss, outputGrad);
 }
 
+// ------------------------------------------------------------------ passes
 template <class T>
-void encoderGradient(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
-                     const RowVec<T>& dCode, Parameters<T>& grad, T weight, const ChunkOptions& options,
-                     Workspace<T>* workspace) {
-  if (grad.values.size() != params.values.size()) throw ShapeError("encoderGradient: gradient buffer size mismatch");
-  if (dCode.size() != params.config().codeSize)
-    throw ShapeError("encoderGradient: the code gradient has " + std::to_string(dCode.size()) + " entries, the code " +
-                     std::to_string(params.config().codeSize));
+struct EncoderPass<T>::Impl {
+  ModelConfig config;
+  Index parameters = 0;
+  ChunkOptions options;
+  Mat<T> positions, offsets;
+  EncoderRun<T> run;
+  RowVec<T> code;
+};
+template <class T>
+EncoderPass<T>::EncoderPass() = default;
+template <class T>
+EncoderPass<T>::EncoderPass(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+template <class T>
+EncoderPass<T>::~EncoderPass() = default;
+template <class T>
+EncoderPass<T>::EncoderPass(EncoderPass&&) noexcept = default;
+template <class T>
+EncoderPass<T>& EncoderPass<T>::operator=(EncoderPass&&) noexcept = default;
+template <class T>
+const RowVec<T>& EncoderPass<T>::code() const {
+  if (!impl_) throw ShapeError("encoder pass: empty (not the result of encoderForward)");
+  return impl_->code;
+}
+
+template <class T>
+struct DecoderPass<T>::Impl {
+  ModelConfig config;
+  Index parameters = 0;
+  ChunkOptions options;
+  DecoderCodes<T> codes;
+  Mat<T> positions;
+  DecoderRun<T> run;
+  Mat<T> normalised, offsets;
+};
+template <class T>
+DecoderPass<T>::DecoderPass() = default;
+template <class T>
+DecoderPass<T>::DecoderPass(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+template <class T>
+DecoderPass<T>::~DecoderPass() = default;
+template <class T>
+DecoderPass<T>::DecoderPass(DecoderPass&&) noexcept = default;
+template <class T>
+DecoderPass<T>& DecoderPass<T>::operator=(DecoderPass&&) noexcept = default;
+template <class T>
+const Mat<T>& DecoderPass<T>::offsets() const {
+  if (!impl_) throw ShapeError("decoder pass: empty (not the result of decoderForward)");
+  return impl_->offsets;
+}
+template <class T>
+const Mat<T>& DecoderPass<T>::normalisedOffsets() const {
+  if (!impl_) throw ShapeError("decoder pass: empty (not the result of decoderForward)");
+  return impl_->normalised;
+}
+
+namespace {
+/// A pass's parameters: the same model shape as the forward's (the values cannot be checked).
+template <class T, class Impl>
+void checkPassModel(const Parameters<T>& params, const Impl* pass, const char* what) {
+  if (!pass) throw ShapeError(std::string(what) + ": an empty pass (not the result of a forward call)");
+  const ModelConfig &a = params.config(), &b = pass->config;
+  if (Index(params.values.size()) != pass->parameters || a.width != b.width || a.heads != b.heads ||
+      a.encoderBlocks != b.encoderBlocks || a.decoderBlocks != b.decoderBlocks || a.codeSize != b.codeSize)
+    throw ShapeError(std::string(what) + ": the parameters are of another model shape than the forward pass's");
+}
+template <class T>
+void prepareGradient(const Parameters<T>& params, Parameters<T>& grad, GradientMode mode, const char* what) {
+  if (grad.values.size() != params.values.size()) throw ShapeError(std::string(what) + ": gradient buffer size mismatch");
+  if (mode == GradientMode::Overwrite) std::fill(grad.values.begin(), grad.values.end(), T(0));
+}
+}  // namespace
+
+template <class T>
+EncoderPass<T> encoderForward(const Parameters<T>& params, const Mat<T>& positions, const Mat<T>& offsets,
+                              const ChunkOptions& options, Workspace<T>* workspace) {
   ArenaFor<T> a(params.config(), workspace);
-  const EncoderRun<T> run = encoderForward(params, positions, offsets, options, true, *a.arena);
-  encoderBackward(params, positions, offsets, run, Mat<T>(weight * dCode), grad.data(), options, *a.arena);
+  auto impl = std::make_unique<typename EncoderPass<T>::Impl>();
+  impl->run = encoderRunForward(params, positions, offsets, options, true, *a.arena, {}, true);
+  impl->config = params.config();
+  impl->parameters = Index(params.values.size());
+  impl->options = options;
+  impl->positions = positions;
+  impl->offsets = offsets;
+  impl->code = impl->run.code.row(0);
+  return EncoderPass<T>(std::move(impl));
+}
+
+template <class T>
+void encoderBackward(const Parameters<T>& params, const EncoderPass<T>& pass, const std::type_identity_t<RowVec<T>>& dCode,
+                     Parameters<T>& grad, GradientMode mode, Workspace<T>* workspace) {
+  checkPassModel(params, pass.implOrNull(), "encoderBackward");
+  if (dCode.size() != params.config().codeSize)
+    throw ShapeError("encoderBackward: the code gradient has " + std::to_string(dCode.size()) + " entries, the code " +
+                     std::to_string(params.config().codeSize));
+  prepareGradient(params, grad, mode, "encoderBackward");
+  const auto& p = pass.impl();
+  ArenaFor<T> a(params.config(), workspace);
+  encoderRunBackward(params, p.positions, p.offsets, p.run, Mat<T>(dCode), grad.data(), p.options, *a.arena);
+}
+
+template <class T>
+DecoderPass<T> decoderForward(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
+                              const ChunkOptions& options, Workspace<T>* workspace) {
+  checkDecodeInput(params, codes, positions);
+  if (positions.rows() < 1) throw ShapeError("decoderForward: the point set is empty");
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  const ParameterLayout& L = *params.layout;
+  auto impl = std::make_unique<typename DecoderPass<T>::Impl>();
+  impl->config = params.config();
+  impl->parameters = Index(params.values.size());
+  impl->options = options;
+  impl->codes = codes;
+  impl->positions = positions;
+  const Index N = positions.rows();
+  const TilePlan plan(N, options.chunk);
+  impl->run = decoderRun<T>(params, impl->codes, impl->positions, plan, Segments{}, ar, true);
+  impl->normalised.resize(N, 3);
+  impl->offsets.resize(N, 3);
+  const T scale = T(L.config().offsetScale);
+  Mat<T> unused;
+  decoderHeadPass(params, impl->run, plan, false, false, static_cast<T*>(nullptr), unused, ar,
+                  [&](Index, Index b, Index e, const auto& head, auto&) {
+                    impl->normalised.middleRows(b, e - b) = head;
+                    impl->offsets.middleRows(b, e - b) = head * scale;  // as decode's
+                  });
+  return DecoderPass<T>(std::move(impl));
+}
+
+template <class T>
+void decoderBackward(const Parameters<T>& params, const DecoderPass<T>& pass,
+                     const std::type_identity_t<Mat<T>>& dNormalised,
+                     const DecoderGradients<T>& out, Workspace<T>* workspace) {
+  checkPassModel(params, pass.implOrNull(), "decoderBackward");
+  const auto& p = pass.impl();
+  const Index N = p.positions.rows();
+  if (dNormalised.rows() != N || dNormalised.cols() != 3)
+    throw ShapeError("decoderBackward: the gradient must be " + std::to_string(N) + " x 3 (got " +
+                     std::to_string(dNormalised.rows()) + " x " + std::to_string(dNormalised.cols()) + ")");
+  if (out.params) prepareGradient(params, *out.params, out.mode, "decoderBackward");
+  if (out.codes && out.mode == GradientMode::Overwrite) out.codes->clear();
+  if (!out.params && !out.codes) return;
+  ArenaFor<T> a(params.config(), workspace);
+  Arena<T>& ar = *a.arena;
+  const TilePlan plan(N, p.options.chunk);
+  const bool wantParams = out.params != nullptr;
+  T* paramGrad = wantParams ? out.params->data() : ar.zeros("scratch.grad", size_t(params.layout->size()));
+  Mat<T>& dX = ar.mat("dX", N, params.config().width);
+  decoderHeadPass(params, p.run, plan, true, wantParams, paramGrad, dX, ar,
+                  [&](Index, Index b, Index e, const auto&, auto& r) { r = dNormalised.middleRows(b, e - b); });
+  decoderBlocksBackward<T>(params, p.codes, p.positions, p.run, plan, Segments{}, dX, paramGrad, out.codes, wantParams,
+                           ar);
+}
+
+template <class T>
+DecoderLossValue<T> decoderLoss(const DecoderPass<T>& pass, const std::type_identity_t<Mat<T>>& targetOffsets,
+                                DecoderLoss kind, std::type_identity_t<T> weight) {
+  const Mat<T>& raw = pass.normalisedOffsets();  // (throws for an empty pass)
+  const auto& p = pass.impl();
+  checkDecoderTarget<T>(p.positions, targetOffsets);
+  const Index N = raw.rows();
+  const TilePlan plan(N, p.options.chunk);
+  const Segments one;
+  std::vector<double> slabLoss(size_t(plan.slabs), 0.0);
+  const LossSeed<T> seed{targetOffsets, one, nullptr, N, weight, T(1) / T(p.config.offsetScale), kind, true,
+                         slabLoss};
+  DecoderLossValue<T> v;
+  v.gradient.resize(N, 3);
+  // the fused calls' tiles and slabs, in order (the loss sums are per slab)
+  for (Index slab = 0; slab < plan.slabs; ++slab)
+    for (Index t = plan.slabFirst(slab); t < plan.slabLast(slab); ++t) {
+      const Index b = plan.begin(t), e = plan.end(t);
+      auto r = v.gradient.middleRows(b, e - b);
+      seed(slab, b, e, raw.middleRows(b, e - b), r);
+    }
+  v.loss = T(seed.total(plan.slabs));
+  return v;
 }
 
 namespace {
@@ -1344,128 +1602,6 @@ RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identit
   return code;
 }
 
-template <class T>
-DisentangledLoss<T> disentangledLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSample<T>>& scans,
-                                                const Mat<T>& blendweights, Parameters<T>& grad, T weight,
-                                                const DisentangledTerms<T>& terms, const ChunkOptions& options,
-                                                Workspace<T>* workspace) {
-  const T expressionWeight = terms.expressionWeight, deltaWeight = terms.deltaWeight;
-  const DecoderLoss kind = terms.loss;
-  const RowVec<T>* tableIdentity = terms.tableIdentity;
-  RowVec<T>* tableGrad = terms.tableGrad;
-  const ModelConfig& c = params.config();
-  const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
-  if (S < 1) throw ShapeError("disentangled loss: no scans");
-  if (bool(tableIdentity) != bool(tableGrad) || (tableIdentity && (tableIdentity->size() != Cid || tableGrad->size() != Cid)))
-    throw ShapeError("disentangled loss: the table identity and its gradient need " + std::to_string(Cid) + " entries");
-  if (blendweights.rows() != S)
-    throw ShapeError("disentangled loss: " + std::to_string(blendweights.rows()) + " rows of blend weights for " +
-                     std::to_string(S) + " scans");
-  if (grad.values.size() != params.values.size()) throw ShapeError("disentangled loss: gradient buffer size mismatch");
-  if (!(deltaWeight >= T(0)) || !std::isfinite(double(deltaWeight)))
-    throw ShapeError("disentangled loss: the expression-delta weight must be finite and >= 0");
-  const bool delta = deltaWeight > T(0) && S > 1;
-  if (delta) {
-    if (kind != DecoderLoss::MeanSquared)
-      throw ShapeError("disentangled loss: the expression-delta term needs the mean-squared loss");
-    for (Index s = 1; s < S; ++s)
-      if (scans[size_t(s)].decoderPositions.rows() != scans[0].decoderPositions.rows() ||
-          scans[size_t(s)].decoderPositions != scans[0].decoderPositions)
-        throw ShapeError("disentangled loss: the expression-delta term needs every scan decoded at the same points");
-  }
-  const Mat<T> X = expressionCodes(params, blendweights);  // checks the model and E
-  Mat<T> Z(S, c.codeSize);
-  for (Index s = 0; s < S; ++s)
-    Z.row(s) = encode(params, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, options, workspace);
-  const RowVec<T> identity = tableIdentity ? *tableIdentity : RowVec<T>(Z.leftCols(Cid).colwise().mean());
-  DisentangledLoss<T> out;
-  Mat<T> dX = Mat<T>::Zero(S, Ce);
-  RowVec<T> dIdentity = RowVec<T>::Zero(Cid);
-  Mat<T> codes(S, c.codeSize);
-  for (Index s = 0; s < S; ++s) {
-    codes.row(s).head(Cid) = identity;
-    codes.row(s).tail(Ce) = X.row(s);
-  }
-  // The delta term's gradient with respect to D_s is (1 + w) r_s - w / (S - 1) sum_{t != s} r_t
-  // (r: the residuals, w: deltaWeight): the decoder loss of scan s, weighted 1 + w, against its
-  // target moved by w / ((1 + w)(S - 1)) sum_{t != s} r_t, which is fixed at this point.
-  std::vector<Mat<T>> residual;  // with the delta term: D_s - Y_s, raw offsets
-  Mat<T> residualSum;
-  if (delta) {
-    const T scale = T(1) / T(c.offsetScale);
-    for (Index s = 0; s < S; ++s) {
-      residual.push_back(decode(params, DecoderCodes<T>::global(RowVec<T>(codes.row(s))),
-                                scans[size_t(s)].decoderPositions, options, workspace) -
-                         scans[size_t(s)].decoderOffsets);
-      residualSum = s == 0 ? residual[0] : Mat<T>(residualSum + residual.back());
-      out.reconstruction += (residual.back() * scale).array().square().mean();
-    }
-    for (Index s = 0; s < S; ++s)
-      for (Index t = s + 1; t < S; ++t)
-        out.delta += deltaWeight / T(S - 1) *
-                     ((residual[size_t(s)] - residual[size_t(t)]) * scale).array().square().mean();
-  }
-  for (Index s = 0; s < S; ++s) {
-    std::vector<Mat<T>> cg;
-    const ShapeSample<T>& sc = scans[size_t(s)];
-    const DecoderCodes<T> code = DecoderCodes<T>::global(RowVec<T>(codes.row(s)));
-    if (delta) {
-      const T shift = deltaWeight / ((T(1) + deltaWeight) * T(S - 1));
-      const Mat<T> target = sc.decoderOffsets + shift * (residualSum - residual[size_t(s)]);
-      decoderLossAndGradient(params, code, sc.decoderPositions, target, &grad, &cg, weight * (T(1) + deltaWeight),
-                             options, workspace, kind);
-    } else {
-      out.reconstruction += decoderLossAndGradient(params, code, sc.decoderPositions, sc.decoderOffsets, &grad, &cg,
-                                                   weight, options, workspace, kind);
-    }
-    dIdentity += cg[0].row(0).head(Cid);
-    dX.row(s) = cg[0].row(0).tail(Ce);
-  }
-  for (Index s = 0; s < S; ++s) {
-    const RowVec<T> miss = Z.row(s).tail(Ce) - X.row(s);
-    out.expression += expressionWeight * miss.squaredNorm() / T(Ce);
-    RowVec<T> dz(c.codeSize);
-    if (tableIdentity) {  // the encoder estimates the table's identity; the decoder's gradient goes to the table
-      const RowVec<T> off = Z.row(s).head(Cid) - identity;
-      out.identity += expressionWeight * off.squaredNorm() / T(Cid);
-      dz.head(Cid) = (weight * T(2) * expressionWeight / T(Cid)) * off;
-    } else {
-      dz.head(Cid) = dIdentity / T(S);
-    }
-    dz.tail(Ce) = (weight * T(2) * expressionWeight / T(Ce)) * miss;
-    encoderGradient(params, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, dz, grad, T(1), options,
-                    workspace);
-  }
-  expressionCodesBackward(params, blendweights, dX, grad, T(1));
-  if (tableGrad) *tableGrad += dIdentity;
-  return out;
-}
-
-template <class T>
-TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, const RowVec<T>& tableCode,
-                                  Parameters<T>& grad, RowVec<T>& tableGrad, T weight, const TableTerms<T>& terms,
-                                  const ChunkOptions& options, Workspace<T>* workspace) {
-  const T encoderWeight = terms.encoderWeight;
-  const DecoderLoss kind = terms.loss;
-  const Index C = params.config().codeSize;
-  if (grad.values.size() != params.values.size()) throw ShapeError("tableLossAndGradient: gradient buffer size mismatch");
-  if (tableCode.size() != C || tableGrad.size() != C)
-    throw ShapeError("tableLossAndGradient: the table code and its gradient need " + std::to_string(C) + " entries");
-  ArenaFor<T> a(params.config(), workspace);
-  Arena<T>& ar = *a.arena;
-  const EncoderRun<T> run = encoderForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
-  std::vector<Mat<T>> dcode;
-  TableLoss<T> out;
-  out.reconstruction = decoderTrain(params, DecoderCodes<T>::global(tableCode), sample.decoderPositions,
-                                    sample.decoderOffsets, grad.data(), &dcode, weight, options, ar, kind);
-  tableGrad += dcode[0].row(0);
-  const RowVec<T> miss = run.code.row(0) - tableCode;
-  out.encoder = encoderWeight * miss.squaredNorm() / T(C);
-  encoderBackward(params, sample.encoderPositions, sample.encoderOffsets, run,
-                  Mat<T>((weight * T(2) * encoderWeight / T(C)) * miss), grad.data(), options, ar);
-  return out;
-}
-
 #define ST_INSTANTIATE(T)                                                                                            \
   template struct DecoderCodes<T>;                                                                                   \
   template class Workspace<T>;                                                                                       \
@@ -1485,19 +1621,18 @@ TableLoss<T> tableLossAndGradient(const Parameters<T>& params, const ShapeSample
   template T decoderLossAndGradient<T>(const Parameters<T>&, const DecoderCodes<T>&, const Mat<T>&, const Mat<T>&,   \
                                        Parameters<T>*, std::vector<Mat<T>>*, T, const ChunkOptions&, Workspace<T>*,   \
                                        DecoderLoss, Mat<T>*);                                                        \
-  template void encoderGradient<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const RowVec<T>&,            \
-                                   Parameters<T>&, T, const ChunkOptions&, Workspace<T>*);                          \
+  template class EncoderPass<T>;                                                                                     \
+  template EncoderPass<T> encoderForward<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, const ChunkOptions&, \
+                                            Workspace<T>*);                                                          \
+  template void encoderBackward<T>(const Parameters<T>&, const EncoderPass<T>&, const RowVec<T>&, Parameters<T>&,    \
+                                   GradientMode, Workspace<T>*);                                                     \
+  template class DecoderPass<T>;                                                                                     \
+  template DecoderPass<T> decoderForward<T>(const Parameters<T>&, const DecoderCodes<T>&, PointsRef<T>,              \
+                                            const ChunkOptions&, Workspace<T>*);                                     \
+  template void decoderBackward<T>(const Parameters<T>&, const DecoderPass<T>&, const Mat<T>&,                       \
+                                   const DecoderGradients<T>&, Workspace<T>*);                                       \
+  template DecoderLossValue<T> decoderLoss<T>(const DecoderPass<T>&, const Mat<T>&, DecoderLoss, T);                 \
   template Mat<T> expressionCodes<T>(const Parameters<T>&, const Mat<T>&);                                          \
   template void expressionCodesBackward<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, Parameters<T>&, T);  \
-  template RowVec<T> disentangledCode<T>(const Parameters<T>&, const RowVec<T>&, const RowVec<T>&);              \
-  template struct DisentangledLoss<T>;                                                                               \
-  template struct DisentangledTerms<T>;                                                                              \
-  template DisentangledLoss<T> disentangledLossAndGradient<T>(const Parameters<T>&, const std::vector<ShapeSample<T>>&, \
-                                                              const Mat<T>&, Parameters<T>&, T,                     \
-                                                              const DisentangledTerms<T>&, const ChunkOptions&,     \
-                                                              Workspace<T>*);                                       \
-  template struct TableTerms<T>;                                                                                     \
-  template TableLoss<T> tableLossAndGradient<T>(const Parameters<T>&, const ShapeSample<T>&, const RowVec<T>&,       \
-                                                Parameters<T>&, RowVec<T>&, T, const TableTerms<T>&,                \
-                                                const ChunkOptions&, Workspace<T>*);
+  template RowVec<T> disentangledCode<T>(const Parameters<T>&, const RowVec<T>&, const RowVec<T>&);
 }  // namespace st

@@ -3,7 +3,7 @@
 add_library(st_pipeline
   version.cpp report.cpp option_names.cpp
   data/bundled.cpp data/synth.cpp data/prepare.cpp
-  train/train.cpp train/distributed.cpp
+  train/train.cpp train/losses.cpp train/distributed.cpp
   apps/applications.cpp apps/model_input.cpp apps/model_codes.cpp
   eval/evaluate.cpp eval/surface_eval.cpp eval/plot.cpp
   export/displacement.cpp

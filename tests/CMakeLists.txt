@@ -30,6 +30,7 @@ add_executable(st_tests
   pipeline/data/test_synth.cpp
   pipeline/data/test_prepare.cpp
   pipeline/train/test_train.cpp
+  pipeline/train/test_losses.cpp
   pipeline/export/test_displacement.cpp
   pipeline/baselines/test_baselines.cpp
   pipeline/eval/test_statistics.cpp

@@ -40,6 +40,7 @@
 #include "pipeline/baselines/baselines.h"
 #include "pipeline/eval/plot.h"
 #include "pipeline/train/distributed.h"
+#include "pipeline/train/losses.h"
 #include "pipeline/train/step_graph.h"
 
 namespace st::pipeline {

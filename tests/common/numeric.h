@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "model/init.h"
+#include "model/network.h"
 #include "model/parameters.h"
 #include "model/tensor.h"
 #include "tests/common/temp_dir.h"
@@ -109,6 +110,15 @@ inline ModelConfig tinyConfig() {
   return c;
 }
 
+/// tinyConfig with the disentangled variant's code split (C_id 4 of 6, E = 3).
+inline ModelConfig tinyDisentangled() {
+  ModelConfig c = tinyConfig();
+  c.codeSize = 6;
+  c.identityCodeSize = 4;
+  c.expressionInputs = 3;
+  return c;
+}
+
 /// Initialised weights with every tensor perturbed, so that no tensor is left at
 /// a special value (gamma 1, bias 0) that could hide a swapped or missing term.
 inline Parameters<double> randomParameters(const ModelConfig& c, uint64_t seed, double noise = 0.2) {
@@ -117,6 +127,16 @@ inline Parameters<double> randomParameters(const ModelConfig& c, uint64_t seed, 
   Rng rng(seed + 77);
   for (double& v : p.values) v += noise * rng.normal();
   return p;
+}
+
+/// A random training shape: ne encoder and nd decoder points, offsets at half the positions' scale.
+inline ShapeSample<double> randomSample(Index ne, Index nd, uint64_t seed) {
+  ShapeSample<double> s;
+  s.encoderPositions = randomMat(ne, 3, seed);
+  s.encoderOffsets = randomMat(ne, 3, seed + 1, 0.5);
+  s.decoderPositions = randomMat(nd, 3, seed + 2);
+  s.decoderOffsets = randomMat(nd, 3, seed + 3, 0.5);
+  return s;
 }
 
 }  // namespace st::test

@@ -18,17 +18,9 @@ using test::numericGradient;
 using test::numericGradientAt;
 using test::randomMat;
 using test::randomParameters;
+using test::randomSample;
 using test::relativeError;
 using test::tinyConfig;
-
-ShapeSample<double> randomSample(Index ne, Index nd, uint64_t seed) {
-  ShapeSample<double> s;
-  s.encoderPositions = randomMat(ne, 3, seed);
-  s.encoderOffsets = randomMat(ne, 3, seed + 1, 0.5);
-  s.decoderPositions = randomMat(nd, 3, seed + 2);
-  s.decoderOffsets = randomMat(nd, 3, seed + 3, 0.5);
-  return s;
-}
 
 template <class T>
 ShapeSample<T> castSample(const ShapeSample<double>& s) {
@@ -426,13 +418,7 @@ TEST(Network, WorkspaceReuseGivesTheSameResults) {
 namespace st {
 namespace {
 
-ModelConfig tinyDisentangled() {
-  ModelConfig c = test::tinyConfig();
-  c.codeSize = 6;
-  c.identityCodeSize = 4;
-  c.expressionInputs = 3;
-  return c;
-}
+using test::tinyDisentangled;
 
 TEST(Disentangled, LayoutHasTheExpressionMlpLastAndConfigChecks) {
   const ParameterLayout L(tinyDisentangled());
@@ -468,264 +454,142 @@ TEST(Disentangled, ExpressionCodesAndTheirGradientMatchFiniteDifferences) {
   EXPECT_THROW(expressionCodes(plain, e), ShapeError);
 }
 
-TEST(Disentangled, EncoderGradientEqualsTheFusedLossGradient) {
-  ModelConfig c = test::tinyConfig();  // smaller: finite differences over every parameter
+}  // namespace
+}  // namespace st
+
+namespace st {
+namespace {
+
+using test::randomMat;
+using test::randomParameters;
+using test::randomSample;
+using test::tinyConfig;
+
+/// Small enough for finite differences over every parameter.
+ModelConfig passConfig() {
+  ModelConfig c = tinyConfig();
   c.width = 4;
   c.encoderBlocks = 2;
-  c.decoderBlocks = 1;
+  c.decoderBlocks = 2;
   c.mlpRatio = 1;
-  const Parameters<double> p = test::randomParameters(c, 27);
+  return c;
+}
+
+TEST(Passes, EncoderBackwardMatchesFiniteDifferences) {
+  const Parameters<double> p = randomParameters(passConfig(), 27);
   const ShapeSample<double> s = randomSample(5, 4, 200);
   ChunkOptions opt;
   opt.chunk = 2;
-  const RowVec<double> dz = test::randomMat(1, 5, 28);
+  const RowVec<double> dz = randomMat(1, 5, 28);
+  const EncoderPass<double> pass = encoderForward(p, s.encoderPositions, s.encoderOffsets, opt);
+  EXPECT_EQ(pass.code(), encode(p, s.encoderPositions, s.encoderOffsets, opt));
   Parameters<double> g(p.layout);
-  encoderGradient(p, s.encoderPositions, s.encoderOffsets, dz, g, 2.0, opt);
+  std::fill(g.values.begin(), g.values.end(), 1.0);  // overwritten
+  encoderBackward(p, pass, RowVec<double>(2.0 * dz), g, GradientMode::Overwrite);
   Parameters<double> q = p;
   auto f = [&] { return 2.0 * encode(q, s.encoderPositions, s.encoderOffsets, opt).dot(dz); };
   const auto num = test::numericGradient(f, q.values.data(), q.values.size(), 1e-5);
   EXPECT_LT(test::relativeError(g.values.data(), num.data(), num.size()), 1e-7);
-  // and it is the encoder's part of lossAndGradient: the decoder's tensors get nothing
+  // the decoder's tensors get nothing
   const Index decBegin = p.layout->decPosition[0].weight;
   for (size_t i = size_t(decBegin); i < g.values.size(); ++i) ASSERT_EQ(g.values[i], 0.0) << i;
+  // Accumulate adds to what is there
+  Parameters<double> acc(p.layout);
+  std::fill(acc.values.begin(), acc.values.end(), 1.0);
+  encoderBackward(p, pass, RowVec<double>(2.0 * dz), acc, GradientMode::Accumulate);
+  for (size_t i = 0; i < g.values.size(); ++i) ASSERT_NEAR(acc.values[i], 1.0 + g.values[i], 1e-12) << i;
 }
 
-/// A smaller disentangled model than tinyConfig's: the subject-loss tests' finite differences
-/// evaluate the whole loss 4 times per parameter.
-ModelConfig smallDisentangled() {
-  ModelConfig c = tinyDisentangled();
-  c.width = 4;
-  c.encoderBlocks = 1;
-  c.decoderBlocks = 1;
-  c.mlpRatio = 1;
-  c.expressionInputs = 2;
-  return c;
-}
-
-/// What disentangledLossAndGradient says it computes, by forward passes only, times 0.5 (the
-/// tests' weight): the pooled identity, each scan decoded with its expression code, the encoders'
-/// expression estimate and, over the pairs, the decoded changes against the targets' changes.
-double subjectLossByForwardPasses(const Parameters<double>& p, const std::vector<ShapeSample<double>>& scans,
-                                  const MatD& e, const ChunkOptions& opt, double expressionWeight,
-                                  double deltaWeight) {
-  const ModelConfig& c = p.config();
-  const Index S = Index(scans.size()), Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
-  MatD Z(S, c.codeSize);
-  for (Index s = 0; s < S; ++s) Z.row(s) = encode(p, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, opt);
-  const RowVec<double> id = Z.leftCols(Cid).colwise().mean();
-  const MatD X = expressionCodes(p, e);
-  std::vector<MatD> r;
-  double loss = 0;
-  for (Index s = 0; s < S; ++s) {
-    RowVec<double> code(c.codeSize);
-    code << id, X.row(s);
-    const MatD raw = decode(p, DecoderCodes<double>::global(code), scans[size_t(s)].decoderPositions, opt);
-    r.push_back((raw - scans[size_t(s)].decoderOffsets) / c.offsetScale);
-    loss += r.back().array().square().mean();
-    loss += expressionWeight * (Z.row(s).tail(Ce) - X.row(s)).squaredNorm() / double(Ce);
-  }
-  if (deltaWeight != 0.0)
-    for (size_t s = 0; s < size_t(S); ++s)
-      for (size_t t = s + 1; t < size_t(S); ++t)
-        loss += deltaWeight / double(S - 1) * (r[s] - r[t]).array().square().mean();
-  return 0.5 * loss;
-}
-
-TEST(Disentangled, SubjectLossGradientMatchesFiniteDifferences) {
-  const ModelConfig c = smallDisentangled();
-  Parameters<double> p = test::randomParameters(c, 29);
-  const std::vector<ShapeSample<double>> scans = {randomSample(4, 5, 300), randomSample(3, 4, 310),
-                                                  randomSample(5, 3, 320)};
-  const MatD e = test::randomMat(3, 2, 330, 0.7);
+TEST(Passes, DecoderBackwardMatchesFiniteDifferencesForParametersAndCodes) {
+  const Parameters<double> p = randomParameters(passConfig(), 31);
+  const MatD pos = randomMat(7, 3, 32), target = randomMat(7, 3, 33, 0.5);
+  DecoderCodes<double> codes;  // local codes: two rows, the points split between them
+  codes.tables = {randomMat(2, 5, 34)};
+  codes.tokenCode = {0, 1, 1, 0, 1, 0, 0};
   ChunkOptions opt;
-  opt.chunk = 2;
-  const double ew = 3.0;
-  auto forward = [&](double expressionWeight) {
-    return subjectLossByForwardPasses(p, scans, e, opt, expressionWeight, 0.0);
-  };
-  Parameters<double> g(p.layout);
-  const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5, DisentangledTerms<double>{.expressionWeight = ew}, opt);
-  EXPECT_NEAR(0.5 * (l.reconstruction + l.expression), forward(ew), 1e-12);
-  EXPECT_GT(l.expression, 0.0);
-  // everything before the expression MLP: the gradient of the whole loss
-  const Index exprBegin = p.layout->decExpression[0].weight;
-  const auto num = test::numericGradient([&] { return forward(ew); }, p.values.data(), size_t(exprBegin), 1e-5);
-  for (const TensorSlot& t : p.layout->tensors()) {
-    if (t.offset >= exprBegin) continue;
-    EXPECT_LT(test::relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9), 1e-6)
-        << t.name;
+  opt.chunk = 3;
+  for (DecoderLoss kind : {DecoderLoss::MeanSquared, DecoderLoss::MeanDistance}) {
+    const DecoderPass<double> pass = decoderForward(p, codes, pos, opt);
+    EXPECT_EQ(pass.offsets(), decode(p, codes, pos, opt));
+    EXPECT_LT((pass.normalisedOffsets() * p.config().offsetScale - pass.offsets()).norm(), 1e-14);
+    const DecoderLossValue<double> l = decoderLoss(pass, target, kind, 0.5);
+    Parameters<double> g(p.layout);
+    std::vector<MatD> cg = {MatD::Constant(3, 3, 9.0)};  // another shape: replaced
+    decoderBackward(p, pass, l.gradient, DecoderGradients<double>{&g, &cg, GradientMode::Overwrite});
+    Parameters<double> q = p;
+    DecoderCodes<double> qc = codes;
+    auto f = [&] { return 0.5 * decoderLoss(decoderForward(q, qc, pos, opt), target, kind, 1.0).loss; };
+    EXPECT_NEAR(l.loss, f() / 0.5, 1e-15);  // the loss value does not depend on the weight
+    const auto num = test::numericGradient(f, q.values.data(), q.values.size(), 1e-5);
+    EXPECT_LT(test::relativeError(g.values.data(), num.data(), num.size()), 1e-6);
+    ASSERT_EQ(cg.size(), 1u);
+    ASSERT_EQ(cg[0].rows(), 2);
+    const auto numCode = test::numericGradient(f, qc.tables[0].data(), size_t(qc.tables[0].size()), 1e-5);
+    EXPECT_LT(test::relativeError(cg[0].data(), numCode.data(), numCode.size()), 1e-6);
+    // the code gradient alone (no parameter GEMMs) is the same
+    std::vector<MatD> only;
+    decoderBackward(p, pass, l.gradient, DecoderGradients<double>{nullptr, &only, GradientMode::Accumulate});
+    EXPECT_LT((only[0] - cg[0]).norm(), 1e-14 * cg[0].norm());
   }
-  // the expression MLP: the reconstruction's gradient only (the expression term's target stops there)
-  const size_t nExpr = g.values.size() - size_t(exprBegin);
-  const auto numExpr = test::numericGradient([&] { return forward(0.0); }, p.values.data() + exprBegin, nExpr, 1e-5);
-  EXPECT_LT(test::relativeError(g.values.data() + exprBegin, numExpr.data(), nExpr), 1e-6);
-  // the identity is shared: permuting the scans changes nothing
-  const std::vector<ShapeSample<double>> swapped = {scans[2], scans[0], scans[1]};
-  MatD eSwapped(3, 2);
-  eSwapped << e.row(2), e.row(0), e.row(1);
-  Parameters<double> g3(p.layout);
-  const auto l3 = disentangledLossAndGradient(p, swapped, eSwapped, g3, 0.5, DisentangledTerms<double>{.expressionWeight = ew}, opt);
-  EXPECT_NEAR(l3.reconstruction, l.reconstruction, 1e-12);
-  EXPECT_LT(test::relativeError(g3.values.data(), g.values.data(), g.values.size()), 1e-12);
-  EXPECT_THROW(disentangledLossAndGradient(p, scans, MatD(test::randomMat(2, 2, 1)), g, 1.0, DisentangledTerms<double>{}, opt), ShapeError);
 }
 
-TEST(Disentangled, ExpressionDeltaGradientMatchesFiniteDifferences) {
-  ModelConfig c = smallDisentangled();
-  c.offsetScale = 0.8;  // the term is in normalised offsets
-  Parameters<double> p = test::randomParameters(c, 31);
-  // three scans of one subject at the same decoder points, each with its own targets and encoder input
-  std::vector<ShapeSample<double>> scans = {randomSample(4, 5, 500), randomSample(3, 5, 510), randomSample(5, 5, 520)};
-  for (ShapeSample<double>& s : scans) s.decoderPositions = scans[0].decoderPositions;
-  const MatD e = test::randomMat(3, 2, 530, 0.7);
+TEST(Passes, EqualTheFusedCallsBitForBit) {
+  // The fused calls are the passes' pieces run in one go: same tiles, same sums.
+  const Parameters<float> p = randomParameters(tinyConfig(), 41).cast<float>();
+  const ShapeSample<float> s = castSample<float>(randomSample(150, 133, 42));
   ChunkOptions opt;
-  opt.chunk = 2;
-  const double ew = 1.5, dw = 2.5;
-  auto forward = [&](double expressionWeight, double deltaWeight) {
-    return subjectLossByForwardPasses(p, scans, e, opt, expressionWeight, deltaWeight);
-  };
-  Parameters<double> g(p.layout);
-  const auto l = disentangledLossAndGradient(p, scans, e, g, 0.5,
-                                             DisentangledTerms<double>{.expressionWeight = ew, .deltaWeight = dw}, opt);
-  EXPECT_NEAR(0.5 * (l.reconstruction + l.expression + l.delta), forward(ew, dw), 1e-12);
-  EXPECT_GT(l.delta, 1e-3);
-  // without the term: the same reconstruction, no delta
-  Parameters<double> g0(p.layout);
-  const auto l0 = disentangledLossAndGradient(p, scans, e, g0, 0.5, DisentangledTerms<double>{.expressionWeight = ew}, opt);
-  EXPECT_NEAR(l0.reconstruction, l.reconstruction, 1e-12);
-  EXPECT_EQ(l0.delta, 0.0);
-  const Index exprBegin = p.layout->decExpression[0].weight;
-  const auto num = test::numericGradient([&] { return forward(ew, dw); }, p.values.data(), size_t(exprBegin), 1e-5);
-  for (const TensorSlot& t : p.layout->tensors()) {
-    if (t.offset >= exprBegin) continue;
-    EXPECT_LT(test::relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9), 1e-6)
-        << t.name;
+  opt.chunk = 16;  // 9 tiles, 8 slabs
+  Workspace<float> ws;
+  for (DecoderLoss kind : {DecoderLoss::MeanSquared, DecoderLoss::MeanDistance}) {
+    // the whole shape loss: lossAndGradient
+    Parameters<float> fused(p.layout), composed(p.layout);
+    const float lf = lossAndGradient(p, s, fused, 0.7f, opt, static_cast<Workspace<float>*>(nullptr), kind);
+    const EncoderPass<float> e = encoderForward(p, s.encoderPositions, s.encoderOffsets, opt, &ws);
+    ASSERT_EQ(e.code(), encode(p, s.encoderPositions, s.encoderOffsets, opt));
+    const DecoderCodes<float> codes = DecoderCodes<float>::global(e.code());
+    const DecoderPass<float> d = decoderForward(p, codes, s.decoderPositions, opt, &ws);
+    ASSERT_EQ(d.offsets(), decode(p, codes, s.decoderPositions, opt));
+    const DecoderLossValue<float> l = decoderLoss(d, s.decoderOffsets, kind, 0.7f);
+    EXPECT_EQ(l.loss, lf);
+    std::vector<Mat<float>> cg;
+    decoderBackward(p, d, l.gradient, DecoderGradients<float>{&composed, &cg}, &ws);
+    encoderBackward(p, e, RowVec<float>(cg[0].row(0)), composed, GradientMode::Accumulate, &ws);
+    EXPECT_EQ(composed.values, fused.values);
+    // the decoder alone, parameters and codes, and codes only: decoderLossAndGradient
+    Parameters<float> gf(p.layout);
+    std::vector<Mat<float>> cf, cp, cfOnly, cpOnly;
+    EXPECT_EQ(decoderLossAndGradient(p, codes, s.decoderPositions, s.decoderOffsets, &gf, &cf, 0.7f, opt, static_cast<Workspace<float>*>(nullptr), kind),
+              lf);
+    Parameters<float> gp(p.layout);
+    decoderBackward(p, d, l.gradient, DecoderGradients<float>{&gp, &cp, GradientMode::Overwrite});
+    EXPECT_EQ(gp.values, gf.values);
+    EXPECT_EQ(cp[0], cf[0]);
+    decoderLossAndGradient(p, codes, s.decoderPositions, s.decoderOffsets, static_cast<Parameters<float>*>(nullptr), &cfOnly, 0.7f, opt, static_cast<Workspace<float>*>(nullptr), kind);
+    decoderBackward(p, d, l.gradient, DecoderGradients<float>{nullptr, &cpOnly});
+    EXPECT_EQ(cpOnly[0], cfOnly[0]);
   }
-  const size_t nExpr = g.values.size() - size_t(exprBegin);
-  const auto numExpr =
-      test::numericGradient([&] { return forward(0.0, dw); }, p.values.data() + exprBegin, nExpr, 1e-5);
-  EXPECT_LT(test::relativeError(g.values.data() + exprBegin, numExpr.data(), nExpr), 1e-6);
-  // the term changes the gradient
-  EXPECT_GT(test::relativeError(g.values.data(), g0.values.data(), g.values.size()), 1e-3);
-  // refused: points that differ, the distance loss, a negative weight
-  std::vector<ShapeSample<double>> moved = scans;
-  moved[1].decoderPositions(2, 1) += 1e-3;
-  EXPECT_THROW(disentangledLossAndGradient(p, moved, e, g, 1.0,
-                                           DisentangledTerms<double>{.expressionWeight = ew, .deltaWeight = dw}, opt),
-               ShapeError);
-  EXPECT_NO_THROW(disentangledLossAndGradient(p, moved, e, g, 1.0, DisentangledTerms<double>{.expressionWeight = ew}, opt));  // no term: any points
-  EXPECT_THROW(disentangledLossAndGradient(p, scans, e, g, 1.0,
-                                           DisentangledTerms<double>{ew, DecoderLoss::MeanDistance, nullptr, nullptr, dw},
-                                           opt),
-               ShapeError);
-  EXPECT_THROW(disentangledLossAndGradient(p, scans, e, g, 1.0,
-                                           DisentangledTerms<double>{.expressionWeight = ew, .deltaWeight = -1.0}, opt),
-               ShapeError);
 }
 
-TEST(CodeTable, TableLossGradientMatchesFiniteDifferences) {
-  ModelConfig c = test::tinyConfig();
-  c.width = 4;
-  c.encoderBlocks = 1;
-  c.decoderBlocks = 1;
-  c.mlpRatio = 1;
-  Parameters<double> p = test::randomParameters(c, 41);
-  const ShapeSample<double> s = randomSample(5, 6, 400);
-  RowVec<double> table = test::randomMat(1, c.codeSize, 42);
-  const RowVec<double> target = table;  // the encoder term's target: no gradient reaches the table through it
-  ChunkOptions opt;
-  opt.chunk = 2;
-  const double ew = 2.0;
-  auto forward = [&](double encoderWeight) {
-    const MatD raw = decode(p, DecoderCodes<double>::global(table), s.decoderPositions, opt);
-    const double rec = ((raw - s.decoderOffsets) / c.offsetScale).array().square().mean();
-    const RowVec<double> z = encode(p, s.encoderPositions, s.encoderOffsets, opt);
-    return 0.5 * (rec + encoderWeight * (z - target).squaredNorm() / double(c.codeSize));
-  };
+TEST(Passes, RejectEmptyPassesOtherModelsAndBadGradients) {
+  const Parameters<double> p = randomParameters(passConfig(), 51);
+  const ShapeSample<double> s = randomSample(6, 5, 52);
   Parameters<double> g(p.layout);
-  RowVec<double> gt = RowVec<double>::Zero(c.codeSize);
-  const TableLoss<double> l = tableLossAndGradient(p, s, table, g, gt, 0.5, TableTerms<double>{ew}, opt);
-  EXPECT_NEAR(0.5 * (l.reconstruction + l.encoder), forward(ew), 1e-12);
-  EXPECT_GT(l.encoder, 0.0);
-  const auto num = test::numericGradient([&] { return forward(ew); }, p.values.data(), p.values.size(), 1e-5);
-  for (const TensorSlot& t : p.layout->tensors())
-    EXPECT_LT(test::relativeError(g.values.data() + t.offset, num.data() + t.offset, size_t(t.size()), 1e-9), 1e-6)
-        << t.name;
-  const auto numTable = test::numericGradient([&] { return forward(ew); }, table.data(), size_t(table.size()), 1e-5);
-  EXPECT_LT(test::relativeError(gt.data(), numTable.data(), numTable.size()), 1e-6);
-  // the encoder's tensors get the estimate term only, the decoder's the reconstruction only: with the
-  // encoder's own code as the table entry the estimate term vanishes and this is lossAndGradient
-  const RowVec<double> own = encode(p, s.encoderPositions, s.encoderOffsets, opt);
-  Parameters<double> g2(p.layout), g3(p.layout);
-  RowVec<double> gt2 = RowVec<double>::Zero(c.codeSize);
-  const TableLoss<double> l2 = tableLossAndGradient(p, s, own, g2, gt2, 1.0, TableTerms<double>{ew}, opt);
-  EXPECT_NEAR(l2.encoder, 0.0, 1e-24);
-  EXPECT_NEAR(l2.reconstruction, lossAndGradient(p, s, g3, 1.0, opt), 1e-12);
-  const Index decBegin = p.layout->decPosition[0].weight;
-  for (size_t i = 0; i < size_t(decBegin); ++i) ASSERT_EQ(g2.values[i], 0.0) << i;
-  EXPECT_LT(test::relativeError(g2.values.data() + decBegin, g3.values.data() + decBegin,
-                                g2.values.size() - size_t(decBegin)),
-            1e-12);
-  RowVec<double> wrong = RowVec<double>::Zero(c.codeSize + 1);
-  EXPECT_THROW(tableLossAndGradient(p, s, table, g, wrong, 1.0, TableTerms<double>{ew}, opt), ShapeError);
-}
-
-TEST(CodeTable, DisentangledTableIdentityGradientMatchesFiniteDifferences) {
-  ModelConfig c = tinyDisentangled();
-  c.width = 4;
-  c.encoderBlocks = 1;
-  c.decoderBlocks = 1;
-  c.mlpRatio = 1;
-  c.expressionInputs = 2;
-  Parameters<double> p = test::randomParameters(c, 43);
-  const std::vector<ShapeSample<double>> scans = {randomSample(4, 5, 500), randomSample(3, 4, 510)};
-  const MatD e = test::randomMat(2, 2, 520, 0.7);
-  const Index Cid = c.identityCodeSize, Ce = c.expressionCodeSize();
-  RowVec<double> table = test::randomMat(1, Cid, 44, 0.3);
-  const RowVec<double> target = table;
-  ChunkOptions opt;
-  opt.chunk = 2;
-  const double ew = 3.0;
-  auto forward = [&](double expressionWeight) {
-    const MatD X = expressionCodes(p, e);
-    double loss = 0;
-    for (Index s = 0; s < 2; ++s) {
-      const RowVec<double> z = encode(p, scans[size_t(s)].encoderPositions, scans[size_t(s)].encoderOffsets, opt);
-      RowVec<double> code(c.codeSize);
-      code << table, X.row(s);
-      const MatD raw = decode(p, DecoderCodes<double>::global(code), scans[size_t(s)].decoderPositions, opt);
-      loss += ((raw - scans[size_t(s)].decoderOffsets) / c.offsetScale).array().square().mean();
-      loss += expressionWeight * (z.tail(Ce) - X.row(s)).squaredNorm() / double(Ce);
-      loss += expressionWeight * (z.head(Cid) - target).squaredNorm() / double(Cid);
-    }
-    return 0.5 * loss;
-  };
-  Parameters<double> g(p.layout);
-  RowVec<double> gt = RowVec<double>::Zero(Cid);
-  const auto l = disentangledLossAndGradient(
-      p, scans, e, g, 0.5, DisentangledTerms<double>{.expressionWeight = ew, .tableIdentity = &table, .tableGrad = &gt}, opt);
-  EXPECT_NEAR(0.5 * (l.reconstruction + l.expression + l.identity), forward(ew), 1e-12);
-  EXPECT_GT(l.identity, 0.0);
-  const Index exprBegin = p.layout->decExpression[0].weight;
-  // steps of 1e-4 and 1e-3 (the 5-point stencil is 4th order): the gradients upstream of the identity are ~1e-6
-  // here, where a 1e-5 step's rounding noise would show
-  const auto num = test::numericGradient([&] { return forward(ew); }, p.values.data(), size_t(exprBegin), 1e-4);
-  const auto coarse = test::numericGradient([&] { return forward(ew); }, p.values.data(), size_t(exprBegin), 1e-3);
-  for (const TensorSlot& t : p.layout->tensors()) {
-    if (t.offset >= exprBegin) continue;
-    const bool upstream = t.name.rfind("decoder.style.", 0) == 0;  // the shared style MLP, fed by the identity
-    EXPECT_LT(test::relativeError(g.values.data() + t.offset, (upstream ? coarse : num).data() + t.offset,
-                                  size_t(t.size()), 1e-9),
-              1e-6)
-        << t.name;
-  }
-  const auto numTable = test::numericGradient([&] { return forward(ew); }, table.data(), size_t(Cid), 1e-3);
-  EXPECT_LT(test::relativeError(gt.data(), numTable.data(), numTable.size()), 1e-6);
-  RowVec<double> wrong = RowVec<double>::Zero(Cid + 1);
-  EXPECT_THROW(disentangledLossAndGradient(
-                   p, scans, e, g, 0.5,
-                   DisentangledTerms<double>{.expressionWeight = ew, .tableIdentity = &table, .tableGrad = &wrong}, opt),
+  EXPECT_THROW(encoderBackward(p, EncoderPass<double>(), RowVec<double>::Zero(5), g, GradientMode::Accumulate),
                ShapeError);
+  EXPECT_THROW(decoderBackward(p, DecoderPass<double>(), MatD::Zero(5, 3), DecoderGradients<double>{&g}), ShapeError);
+  EXPECT_THROW(DecoderPass<double>().offsets(), ShapeError);
+  EXPECT_THROW(decoderLoss(DecoderPass<double>(), s.decoderOffsets, DecoderLoss::MeanSquared, 1.0), ShapeError);
+  const EncoderPass<double> e = encoderForward(p, s.encoderPositions, s.encoderOffsets);
+  const DecoderPass<double> d = decoderForward(p, DecoderCodes<double>::global(e.code()), s.decoderPositions);
+  const Parameters<double> other = randomParameters(tinyConfig(), 53);
+  Parameters<double> og(other.layout);
+  EXPECT_THROW(encoderBackward(other, e, RowVec<double>::Zero(5), og, GradientMode::Accumulate), ShapeError);
+  EXPECT_THROW(decoderBackward(other, d, MatD::Zero(5, 3), DecoderGradients<double>{&og}), ShapeError);
+  EXPECT_THROW(encoderBackward(p, e, RowVec<double>::Zero(4), g, GradientMode::Accumulate), ShapeError);
+  EXPECT_THROW(encoderBackward(p, e, RowVec<double>::Zero(5), og, GradientMode::Accumulate), ShapeError);
+  EXPECT_THROW(decoderBackward(p, d, MatD::Zero(4, 3), DecoderGradients<double>{&g}), ShapeError);
+  EXPECT_THROW(decoderLoss(d, MatD::Zero(4, 3), DecoderLoss::MeanSquared, 1.0), ShapeError);
+  EXPECT_THROW(decoderForward(p, DecoderCodes<double>::global(e.code()), MatD(0, 3)), ShapeError);
 }
 
 }  // namespace
