@@ -42,6 +42,19 @@ class Rng {
   uint64_t state_;
 };
 
+/// The seed of stream `stream` of a run seeded `seed`: the second draw of
+/// Rng(seed * 0x9E3779B97F4A7C15 ^ (stream + 0x632BE59BD9B4E019)). The trainer
+/// and the baselines derive every stream (batches, samples, augmentation,
+/// initialisation) this way, so that streams of one seed are independent and a
+/// stream's draws do not depend on how many other streams were used.
+/// (`synth` keeps its own mixer, pipeline/data/synth.cpp: the generated
+/// benchmarks, ICT-bench among them, are defined by its output.)
+inline uint64_t mixSeed(uint64_t seed, uint64_t stream) {
+  Rng r(seed * 0x9E3779B97F4A7C15ull ^ (stream + 0x632BE59BD9B4E019ull));
+  r.next();
+  return r.next();
+}
+
 /// Fisher-Yates: v in a uniformly random order, drawing rng.next() % k for k = n, n - 1, ..., 2.
 template <class T>
 void shuffle(std::vector<T>& v, Rng& rng) {

@@ -26,13 +26,6 @@ namespace {
 constexpr const char* kImplicitFormat = "shape-transformer-implicit/1";
 constexpr const char* kImplicitKey = "shape_transformer_implicit";
 
-uint64_t mix(uint64_t a, uint64_t b) {
-  uint64_t z = a ^ (b + 0x9E3779B97F4A7C15ull + (a << 6) + (a >> 2));
-  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
-  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
-  return z ^ (z >> 31);
-}
-
 double since(std::chrono::steady_clock::time_point t) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t).count();
 }
@@ -177,12 +170,12 @@ ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
   std::vector<Mat<float>> rows;  // each topology's canonical positions in store row order
   for (size_t t = 0; t < store.topologies().size(); ++t) rows.push_back(store.canonicalRows(int(t)));
 
-  ImplicitModel m{initializeImplicit(c, mix(uint64_t(o.seed), 1)), {}, {}};
+  ImplicitModel m{initializeImplicit(c, mixSeed(uint64_t(o.seed), 1)), {}, {}};
   m.canonical = store.topologies()[0].canonical;
   const Index N = Index(train.size()), C = c.codeSize;
   m.trainingCodes.resize(N, C);
   {  // DeepSDF's code initialisation: N(0, 1 / C)
-    Rng r(mix(uint64_t(o.seed), 2));
+    Rng r(mixSeed(uint64_t(o.seed), 2));
     for (Index i = 0; i < m.trainingCodes.size(); ++i)
       m.trainingCodes.data()[i] = float(r.normal() / std::sqrt(double(C)));
   }
@@ -218,7 +211,7 @@ ImplicitTrainResult trainImplicit(const ImplicitOptions& o) {
       const long epoch = long(g / train.size());
       if (epoch != cachedEpoch) {  // a fresh order per epoch
         std::iota(order.begin(), order.end(), size_t(0));
-        Rng r(mix(uint64_t(o.seed), 0x5ca7 + uint64_t(epoch)));
+        Rng r(mixSeed(uint64_t(o.seed), 0x5ca7 + uint64_t(epoch)));
         shuffle(order, r);
         cachedEpoch = epoch;
       }
@@ -292,7 +285,7 @@ RowVec<float> fitImplicitCode(const ImplicitModel& m, const Mat<float>& position
   // start at the training codes' mean (the prior's centre)
   RowVec<float> z = m.trainingCodes.rows() ? RowVec<float>(m.trainingCodes.colwise().mean()) : RowVec<float>::Zero(C);
   Adam<float> adam(static_cast<size_t>(C));
-  Rng r(mix(o.seed, 0xf17));
+  Rng r(mixSeed(o.seed, 0xf17));
   std::vector<Index> pick(static_cast<size_t>(N));
   std::iota(pick.begin(), pick.end(), Index(0));
   Mat<float> P(n, 3), O(n, 3);

@@ -25,6 +25,9 @@ namespace st::pipeline {
 
 namespace {
 
+/// The generator's stream seeds: the first draw where model/init.h's mixSeed takes the
+/// second. Kept as it is: the generated benchmarks (ICT-bench is `synth ict --seed 7`)
+/// are defined by its output.
 uint64_t mix(uint64_t a, uint64_t b) {
   Rng r(a * 0x9E3779B97F4A7C15ull ^ (b + 0x632BE59BD9B4E019ull));
   return r.next();

@@ -53,12 +53,6 @@ inline constexpr const char* kCheckpointFormat = "shape-transformer-checkpoint/1
 
 namespace {
 
-uint64_t hashMix(uint64_t a, uint64_t b) {
-  Rng r(a * 0x9E3779B97F4A7C15ull ^ (b + 0x632BE59BD9B4E019ull));
-  r.next();
-  return r.next();
-}
-
 double seconds(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
 
 std::string duration(double s) {
@@ -603,7 +597,7 @@ void Trainer::setUpFreshModel(const ModelConfig& config, const std::vector<std::
 double Trainer::drawEncoderSamples() {
   const io::StoreTopology& main = store_.topologies()[0];
   const geometry::SurfaceSamples s =
-      geometry::poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, hashMix(o_.seed, 1));
+      geometry::poissonDiskSamples(main.canonical.vertices, main.canonical.faces, o_.encoderSamples, mixSeed(o_.seed, 1));
   model_.samples = io::EncoderSamples{s.face, s.barycentric};
   return s.radius;
 }
@@ -1137,12 +1131,12 @@ bool Trainer::nextPlan(Plan& p) {
       if (epoch != epochCached_) {
         epochOrder_.resize(n);
         std::iota(epochOrder_.begin(), epochOrder_.end(), size_t(0));
-        Rng r(hashMix(o_.seed, 0x5ca7 + uint64_t(epoch)));
+        Rng r(mixSeed(o_.seed, 0x5ca7 + uint64_t(epoch)));
         shuffle(epochOrder_, r);
         epochCached_ = epoch;
       }
       std::vector<size_t> own = subjects_[epochOrder_[g % n]];
-      Rng r(hashMix(o_.seed, 0x5b1ec7 + g));
+      Rng r(mixSeed(o_.seed, 0x5b1ec7 + g));
       const size_t take = std::min(kScansPerSubject, own.size());
       partialShuffle(own, take, r);  // `take` distinct scans
       for (size_t k = 0; k < take; ++k) {
@@ -1160,7 +1154,7 @@ bool Trainer::nextPlan(Plan& p) {
     if (epoch != epochCached_) {  // a fresh order per epoch (Fisher-Yates, seeded by epoch)
       epochOrder_.resize(n);
       std::iota(epochOrder_.begin(), epochOrder_.end(), size_t(0));
-      Rng r(hashMix(o_.seed, 0x5ca7 + uint64_t(epoch)));
+      Rng r(mixSeed(o_.seed, 0x5ca7 + uint64_t(epoch)));
       shuffle(epochOrder_, r);
       epochCached_ = epoch;
     }
@@ -1266,11 +1260,11 @@ Batch Trainer::assemble(const Plan& p) const {
     ShapeSample<float>& s = b.shapes[i];
     // --vary-sampling: per scan and step, a coin for each of the encoder (the fixed samples, or a
     // random vertex window: another density) and the decoder (a vertex window, or area-uniform points)
-    Rng coin(hashMix(hashMix(o_.seed, 0x7a51), uint64_t(p.step) * 4096 + i));
+    Rng coin(mixSeed(mixSeed(o_.seed, 0x7a51), uint64_t(p.step) * 4096 + i));
     const bool encoderOnVertices = o_.varySampling && (coin.next() & 1);
     const bool decoderOnSurface = o_.varySampling && (coin.next() & 1);
     if (encoderOnVertices) {
-      b.encoderWindow[i] = decoderWindow(hashMix(o_.seed, 0xe4c0), scan, p.visits[i], long(d.rows),
+      b.encoderWindow[i] = decoderWindow(mixSeed(o_.seed, 0xe4c0), scan, p.visits[i], long(d.rows),
                                          long(d.encoderPositions.rows()));
       readWindow(scan, d, *b.encoderWindow[i], s.encoderPositions, s.encoderOffsets);
     } else {
@@ -1319,7 +1313,7 @@ Batch Trainer::assemble(const Plan& p) const {
 }
 
 void Trainer::blend(long step, size_t i, size_t scan, const TopologyData& d, Batch& b) const {
-  Rng r(hashMix(hashMix(o_.seed, 0xb1e4d), uint64_t(step) * 4096 + i));
+  Rng r(mixSeed(mixSeed(o_.seed, 0xb1e4d), uint64_t(step) * 4096 + i));
   if (!(r.uniform() < o_.augmentBlend)) return;
   const size_t n = d.trainScans.size();
   size_t partner = d.trainScans[size_t(r.next() % uint64_t(n - 1))];
@@ -1328,7 +1322,7 @@ void Trainer::blend(long step, size_t i, size_t scan, const TopologyData& d, Bat
 }
 
 void Trainer::blendGroup(long step, size_t g, size_t first, size_t n, Batch& b) const {
-  Rng r(hashMix(hashMix(o_.seed, 0xb1e4d6), uint64_t(step) * 4096 + g));
+  Rng r(mixSeed(mixSeed(o_.seed, 0xb1e4d6), uint64_t(step) * 4096 + g));
   if (n == 0 || !(r.uniform() < o_.augmentBlend)) return;
   const int t = store_.scans()[b.scans[first]].topology;
   for (size_t k = first; k < first + n; ++k)
@@ -1866,7 +1860,7 @@ RowWindow decoderWindow(uint64_t seed, size_t scan, long visit, long rows, long 
   if (points >= rows) return {0, rows};
   const long perCycle = (rows + points - 1) / points;  // windows that tile every row once
   const long cycle = visit / perCycle, j = visit % perCycle;
-  const long phase = long(hashMix(hashMix(seed, 0xdec0de + scan), uint64_t(cycle)) % uint64_t(rows));
+  const long phase = long(mixSeed(mixSeed(seed, 0xdec0de + scan), uint64_t(cycle)) % uint64_t(rows));
   return {(phase + j * points) % rows, points};
 }
 
