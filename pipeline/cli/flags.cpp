@@ -2,6 +2,7 @@
 
 #include <unistd.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <csignal>
@@ -143,6 +144,15 @@ Args parseArgs(const Command& c, int argc, char** argv, int first, bool& help) {
   for (const auto& [a, b] : c.needs)
     if (args.count(a) && !args.count(b)) throw UsageError(a + " goes with " + b);
   return args;
+}
+
+std::string unreadFlag(const Args& a) {
+  if (!a.command) return {};
+  for (const Flag& f : a.command->flags)
+    if (f.binding.options && a.count(f.name) &&
+        std::find(a.read.begin(), a.read.end(), std::type_index(*f.binding.options)) == a.read.end())
+      return f.name;
+  return {};
 }
 
 std::string renderParameterError(const Command& c, const ParameterError& e) {

@@ -11,6 +11,7 @@
 #include <functional>
 #include <map>
 #include <string>
+#include <typeindex>
 #include <typeinfo>
 #include <vector>
 
@@ -78,7 +79,13 @@ struct Args : std::map<std::string, std::string> {
   /// the others keep o's values. Returns o.
   template <class O>
   O& into(O& o) const;
+  /// The options structs into() has filled (unreadFlag's record).
+  mutable std::vector<std::type_index> read{};
 };
+
+/// A given flag bound to an options struct that the command never passed to Args::into (so
+/// its value was ignored), or empty: checked after every command (an internal error).
+std::string unreadFlag(const Args& a);
 
 struct Command {
   std::string name, summary, usage;
@@ -98,6 +105,7 @@ struct Command {
 
 template <class O>
 O& Args::into(O& o) const {
+  read.emplace_back(typeid(O));
   for (const Flag& f : command->flags)
     if (f.binding.options && *f.binding.options == typeid(O))
       if (const auto it = find(f.name); it != end()) f.binding.set(&o, f.name, it->second);

@@ -72,6 +72,11 @@ int runMain(int argc, char** argv) {
     // under mpirun, train's outputs are rank 0's (the other ranks' nodes need not have the folders)
     if (pipeline::dist::rank() == 0 || name != "train") cli::checkOutputs(*cmd, args);
     cmd->run(args);
+    if (const std::string f = cli::unreadFlag(args); !f.empty()) {  // a flag table bug, caught by the tests
+      std::fprintf(stderr, "%s: internal error: %s was given but its options were never read\n", who.c_str(),
+                   f.c_str());
+      return 1;
+    }
     return 0;
   } catch (const cli::Interrupted&) {
     return 130;

@@ -785,7 +785,13 @@ void Trainer::setUpMemoryLimit() {
   const double engine = (double(o_.encoderSamples) + decoderPoints) * double(c.width) * 4 *
                         double(c.encoderBlocks + c.decoderBlocks) *
                         (batched ? std::ceil(double(std::max(o_.batch, 1L)) / allGroups) : 1.0);
-  double fixed = groups * (engine + 4.0 * double(model_.params.values.size())) +
+  // the disentangled loss (losses.h) keeps its passes' block inputs until the backward passes,
+  // in place of the workspace's: a subject's encoders (and, with --expression-delta, decoders) at once
+  const double morePasses = o_.disentangle ? double(kScansPerSubject) - 1 : 0.0;
+  const double passes = morePasses * double(c.width) * 4 *
+                        ((double(o_.encoderSamples) + 1) * double(c.encoderBlocks + 1) +
+                         (o_.expressionDelta > 0 ? decoderPoints * double(c.decoderBlocks + 1) : 0.0));
+  double fixed = groups * (engine + passes + 4.0 * double(model_.params.values.size())) +
                  4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
   fixed += double(main.canonical.faces.size()) * 4 * 2;

@@ -59,6 +59,33 @@ TEST(Flags, BoundFlagsSetTheirMembersByTypeAndTheOthersKeepTheirDefaults) {
   EXPECT_EQ(get(a, "--other"), "7");
 }
 
+struct Extra {
+  long more = 1;
+};
+
+TEST(Flags, AGivenFlagWhoseOptionsWereNeverReadIsNamed) {
+  Command c = testCommand();
+  c.flags.push_back(Flag{"--more", "N", "read into another struct"}.to(&Extra::more));
+  Options o;
+  Extra x;
+  // what is given is read: nothing to report
+  const Args a = parse(c, {"--count", "2", "--other", "7"});
+  EXPECT_EQ(unreadFlag(a), "--count");  // before into()
+  a.into(o);
+  EXPECT_EQ(unreadFlag(a), "");
+  // a flag bound to a struct the command never reads would be silently ignored
+  const Args b = parse(c, {"--count", "2", "--more", "5"});
+  b.into(o);
+  EXPECT_EQ(unreadFlag(b), "--more");
+  b.into(x);
+  EXPECT_EQ(unreadFlag(b), "");
+  EXPECT_EQ(x.more, 5);
+  // bound flags that were not given do not count
+  const Args d = parse(c, {"--name", "n"});
+  d.into(o);
+  EXPECT_EQ(unreadFlag(d), "");
+}
+
 TEST(Flags, ABoundValueThatDoesNotParseNamesTheFlag) {
   const Command c = testCommand();
   Options o;
