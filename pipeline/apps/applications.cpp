@@ -9,7 +9,6 @@
 #include <mutex>
 #include <nlohmann/json.hpp>
 #include <numeric>
-#include <random>
 #include <sstream>
 
 #include "geometry/surface_samples.h"
@@ -17,6 +16,7 @@
 #include "io/embree/scene.h"
 #include "model/adamw.h"
 #include "model/errors.h"
+#include "model/init.h"
 #include "pipeline/apps/model_codes.h"
 #include "pipeline/train/step_graph.h"
 
@@ -73,11 +73,8 @@ std::vector<Index> randomRows(Index N, long count, uint64_t seed) {
   std::vector<Index> order(static_cast<size_t>(N));
   std::iota(order.begin(), order.end(), Index(0));
   if (count <= 0 || count >= N) return order;
-  std::mt19937_64 rng(seed ^ 0x5eed5eedULL);
-  for (Index i = 0; i < Index(count); ++i) {  // partial Fisher-Yates
-    std::uniform_int_distribution<Index> pick(i, N - 1);
-    std::swap(order[size_t(i)], order[size_t(pick(rng))]);
-  }
+  Rng rng(mixSeed(seed, 0x5eed));
+  partialShuffle(order, size_t(count), rng);
   order.resize(size_t(count));
   std::sort(order.begin(), order.end());
   return order;
@@ -411,7 +408,7 @@ FitResult fitTargets(const Parameters<float>& params, const RowVec<float>& initi
 
 }  // namespace
 
-void FitOptions::check() const {
+void FitSettings::check() const {
   if (iterations < 0) throw ParameterError("fit: {iterations} must be non-negative");
   if (points < 0) throw ParameterError("fit: {points} must be non-negative");
   if (!(learningRate > 0) || !(localLearningRate > 0))
@@ -477,13 +474,12 @@ std::vector<RowVec<float>> sampleCodes(const io::CodeDistribution& d, long count
   Eigen::SelfAdjointEigenSolver<Mat<double>> eig(d.covariance);
   if (eig.info() != Eigen::Success) throw ValueError("sample: the code covariance could not be factorised");
   const Mat<double> root = eig.eigenvectors() * eig.eigenvalues().cwiseMax(0.0).cwiseSqrt().asDiagonal();
-  std::mt19937_64 rng(seed);
-  std::normal_distribution<double> normal;
+  Rng rng(mixSeed(seed, 0x5a3b1e));
   std::vector<RowVec<float>> out;
   const Index C = d.mean.size();
   for (long k = 0; k < count; ++k) {
     Eigen::VectorXd n(C);
-    for (Index i = 0; i < C; ++i) n[i] = normal(rng);
+    for (Index i = 0; i < C; ++i) n[i] = rng.normal();
     out.push_back((d.mean + scale * (root * n).transpose()).cast<float>());
   }
   return out;
@@ -500,8 +496,8 @@ Mat<float> decodeInGroups(const Parameters<float>& params, const DecoderCodes<fl
   const Index groups = (N + groupSize - 1) / groupSize;
   std::vector<Index> order(static_cast<size_t>(N));
   std::iota(order.begin(), order.end(), Index(0));
-  std::mt19937_64 rng(seed ^ 0xc0de7e57ULL);
-  std::shuffle(order.begin(), order.end(), rng);
+  Rng rng(mixSeed(seed, 0xc0de7e57));
+  shuffle(order, rng);
   Mat<float> out(N, 3);
   Workspace<float> ws;
   for (Index g = 0; g < groups; ++g) {

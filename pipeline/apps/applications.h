@@ -21,6 +21,7 @@
 #include "io/model_file.h"
 #include "model/linear_basis.h"
 #include "model/network.h"
+#include "pipeline/apps/fit_settings.h"
 #include "pipeline/apps/model_input.h"
 
 namespace st::pipeline {
@@ -85,18 +86,9 @@ Regions readRegions(const std::string& path, Index count);
 
 // ---------------------------------------------------------------- fitting
 
-struct FitOptions {
-  long iterations = 300;
-  double timeLimit = 0;      ///< seconds; 0: none
-  double tolerance = 1e-4;   ///< stop when the loss improved by less than this fraction over 20 iterations
-  double learningRate = 0.03;       ///< Adam step of the global code
-  double localLearningRate = 0.1;   ///< of per-region and per-vertex codes (each sees only its points' gradient)
-  /// Per-region and per-vertex stages minimise the distance plus
-  /// localPrior x the mean over the K codes of |code - global code|^2: each code
-  /// is pulled toward the global fit it started from (0: free). The codes then
-  /// keep more of what one code decodes well (an expression change), at some cost
-  /// in fit. The stages' `error` stays the distance alone.
-  double localPrior = 0;
+/// The fit's numeric settings (pipeline/apps/fit_settings.h), plus what only a
+/// library caller gives: the fixed tail, a format-2 basis, the chunk, progress.
+struct FitOptions : FitSettings {
   /// The last `fixedTail` entries of every code stay as given (a disentangled
   /// model's expression part, when the blend weights are known): only the rest is fitted.
   Index fixedTail = 0;
@@ -105,19 +97,9 @@ struct FitOptions {
   /// at the code's first L entries, and the fit's gradient takes both paths.
   const LinearBasis<float>* linear = nullptr;
   std::vector<SurfacePoint> linearAt;
-  /// The global stage fits on a fixed random subset of this many points (0 or >= N: all),
-  /// which is also its decoding context: an iteration costs about points / N of a full
-  /// one. The per-region and per-vertex stages, and the caller's final decode, use every
-  /// point. `error` of that stage is the subset's.
-  long points = 0;
-  uint64_t pointsSeed = 0;
   ChunkOptions chunk;
   /// Called after each iteration with (stage, iteration, mean distance in model units).
   std::function<void(const std::string&, long, double)> progress;
-
-  /// ParameterError for a value out of range. The fit functions check; a caller can check
-  /// before its own work (reading and encoding the targets).
-  void check() const;
 };
 
 struct FitStage {

@@ -246,21 +246,12 @@ void writeFitOutputs(const FitCommandOptions& o, const io::Model& m, const FitTa
 
 void runFit(const FitCommandOptions& o) {
   // the options first: a bad one is reported before the targets are read and encoded
-  if (o.points < 0) throw ValueError("--points must be non-negative");
-  if (o.timeLimit < 0) throw ValueError("--time-limit must be non-negative");
-  if (o.localPrior > 0 && o.regions.empty() && !o.perVertex)
-    throw ValueError("--local-prior goes with --per-vertex or --regions");
   FitOptions fo;
-  fo.iterations = o.iterations;
-  fo.timeLimit = o.timeLimit;
-  fo.tolerance = o.tolerance;
-  fo.learningRate = o.learningRate;
-  fo.localLearningRate = o.localLearningRate;
-  fo.localPrior = o.localPrior;
-  fo.points = o.points;
-  fo.pointsSeed = uint64_t(o.pointsSeed);
+  static_cast<FitSettings&>(fo) = o.fit;
   fo.chunk = chunkOptions(o.chunk);
   fo.check();
+  if (fo.localPrior > 0 && o.regions.empty() && !o.perVertex)
+    throw ValueError("--local-prior goes with --per-vertex or --regions");
   const io::Model m = io::loadModel(o.model);
   const FitTargets t = readFitTargets(o, m);
   const int C = m.config().codeSize, Cid = m.config().identityCodeSize;

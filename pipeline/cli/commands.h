@@ -10,6 +10,8 @@
 #include <string>
 #include <vector>
 
+#include "pipeline/apps/fit_settings.h"
+
 namespace st::pipeline {
 
 struct InitOptions {
@@ -54,10 +56,8 @@ struct FitCommandOptions {
   /// Disentangled models: the target's expression, held fixed; only the identity is fitted.
   std::string blendweights;
   bool perVertex = false;
-  long iterations = 300;
-  double timeLimit = 0, tolerance = 1e-4, learningRate = 0.03, localLearningRate = 0.1;
-  double localPrior = 0;  ///< --local-prior: per-region / per-vertex codes pulled toward the global fit
-  long points = 4096, pointsSeed = 0;  ///< --points: the global stage on a random subset of the vertices (0: all)
+  /// The fit's own settings (iterations, rates, prior, --points), bound to their flags.
+  FitSettings fit;
   long chunk = 256;
 };
 void runFit(const FitCommandOptions& o);

@@ -11,6 +11,7 @@ namespace st::cli {
 void addAppCommands(std::vector<Command>& c) {
   using Output = pipeline::BatchOutput;
   using Fit = pipeline::FitCommandOptions;
+  using FitO = pipeline::FitSettings;  // the fit's own settings, o.fit
   using Interpolate = pipeline::InterpolateOptions;
   using Sample = pipeline::SampleOptions;
   using Retarget = pipeline::RetargetOptions;
@@ -31,16 +32,16 @@ void addAppCommands(std::vector<Command>& c) {
                  .to(&Fit::topology),
                 Flag{"--init", "FROM", "start from the encoder's code (default), zero, or a code file", false}
                  .to(&Fit::init),
-                Flag{"--iterations", "N", "Adam iterations per stage (default 300)", false}.to(&Fit::iterations),
-                Flag{"--time-limit", "SECONDS", "stop after this long (default: none)", false}.to(&Fit::timeLimit),
+                Flag{"--iterations", "N", "Adam iterations per stage (default 300)", false}.to(&FitO::iterations),
+                Flag{"--time-limit", "SECONDS", "stop after this long (default: none)", false}.to(&FitO::timeLimit),
                 Flag{"--tolerance", "T", "stop when 20 iterations improve the loss by less than T (default 1e-4)", false}
-                 .to(&Fit::tolerance),
-                Flag{"--lr", "RATE", "Adam step on the global code (default 0.03)", false}.to(&Fit::learningRate),
+                 .to(&FitO::tolerance),
+                Flag{"--lr", "RATE", "Adam step on the global code (default 0.03)", false}.to(&FitO::learningRate),
                 Flag{"--local-lr", "RATE", "Adam step on per-region / per-vertex codes (default 0.1)", false}
-                 .to(&Fit::localLearningRate),
+                 .to(&FitO::localLearningRate),
                 Flag{"--local-prior", "W", "pull per-region / per-vertex codes toward the global fit: W x mean "
                                        "|code - global|^2 is added to the loss (default 0)", false}
-                                        .to(&Fit::localPrior),
+                                        .to(&FitO::localPrior),
                 Flag{"--regions", "R.json", "then one code per region ({\"regions\": {name: [vertex ids]}})", false}
                  .to(&Fit::regions),
                 Flag{"--per-vertex", "", "then one code per vertex", false}.to(&Fit::perVertex),
@@ -48,14 +49,15 @@ void addAppCommands(std::vector<Command>& c) {
                                              "(W1,W2,...: one per --target scan)",
                  false}.to(&Fit::blendweights),
                 Flag{"--points", "N", "fit the global code on a random subset of N vertices, its own context "
-                                  "(default 4096; 0: all)", false}.to(&Fit::points),
-                Flag{"--points-seed", "S", "seed of that subset (default 0)", false}.to(&Fit::pointsSeed),
+                                  "(default 4096; 0: all)", false}.to(&FitO::points),
+                Flag{"--points-seed", "S", "seed of that subset (default 0)", false}.to(&FitO::pointsSeed),
                 Flag{"--log-json", "FILE", "one JSON line per iteration: stage, iteration, mean_error", false, Kind::OutFile}
                  .to(&Fit::logJson),
                 Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Fit::chunk)},
                [](const auto& a) {
                  pipeline::FitCommandOptions o;
                  a.into(o);
+                 a.into(o.fit);
                  pipeline::runFit(o);
                }});
   c.back().doc = R"md(Optimises codes by Adam through the decoder so that the decode matches a

@@ -142,6 +142,7 @@ struct TransformerReconstructor : Reconstructor {
     if (o.fitIterations > 0) {
       FitOptions fo;
       fo.iterations = o.fitIterations;
+      fo.points = 0;  // every vertex
       fo.chunk = chunk;
       if (m.linear) {
         fo.linear = &*m.linear;
@@ -646,6 +647,7 @@ DecoderCodes<float> fitIdentity(SwapContext& x, const io::ManifestScan& a, const
   const io::Model& m = x.m;
   FitOptions fo;
   fo.iterations = o.fitIterations;
+  fo.points = 0;  // every vertex
   fo.chunk = x.chunk;
   fo.fixedTail = m.config().codeSize - x.identitySize;
   fo.localPrior = o.localPrior;

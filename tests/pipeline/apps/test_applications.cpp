@@ -238,6 +238,7 @@ TEST_F(Applications, FitImprovesOnTheEncoderAndPerVertexCodesHalveTheGlobalError
   const Mat<float> offsets = target - canonical();
   const RowVec<float> z = encodeFull(target);
   FitOptions o;
+  o.points = 0;  // every vertex (the default fits the global code on 4,096)
   o.iterations = 80;
   o.tolerance = 0;
   const double encoderError = meanError(decodeGlobal(z), target);
@@ -272,6 +273,7 @@ TEST_F(Applications, ALocalPriorKeepsPerVertexCodesNearTheGlobalFitAtSomeCostInF
   const RowVec<float> z = encodeFull(target);
   const double scale = model().config().offsetScale;
   FitOptions o;
+  o.points = 0;  // every vertex (the default fits the global code on 4,096)
   o.iterations = 30;
   o.tolerance = 0;
   // the anchor is the global stage's result: the same fit without the per-vertex stage reproduces it
@@ -319,6 +321,7 @@ TEST_F(Applications, ALocalPriorKeepsPerVertexCodesNearTheGlobalFitAtSomeCostInF
 TEST_F(Applications, FitStopsOnToleranceAndTimeAndStartsFromZero) {
   const Mat<float> offsets = val_[0] - canonical();
   FitOptions o;
+  o.points = 0;  // every vertex (the default fits the global code on 4,096)
   o.iterations = 5000;
   o.tolerance = 0.5;  // 20 iterations must halve the loss: stops early
   const FitResult r = fitCodes(model().params, RowVec<float>::Zero(model().config().codeSize), canonical(), offsets, o);
@@ -354,6 +357,7 @@ TEST_F(Applications, FitWithAFixedTailChangesOnlyTheRestOfTheCodeAndStillImprove
   RowVec<float> start = encodeFull(target);
   start.tail(tail) = encodeFull(train_[0]).tail(tail);  // another scan's tail: the head must make up for it
   FitOptions o;
+  o.points = 0;  // every vertex (the default fits the global code on 4,096)
   o.iterations = 40;
   o.tolerance = 0;
   o.fixedTail = tail;
@@ -384,6 +388,7 @@ TEST_F(Applications, AJointFitSharesTheHeadAcrossScansEachAtItsOwnTail) {
   const RowVec<float> tail0 = encodeFull(train_[2]).tail(tail), tail1 = encodeFull(train_[0]).tail(tail);
   const RowVec<float> start = encodeFull(train_[2]);
   FitOptions o;
+  o.points = 0;  // every vertex (the default fits the global code on 4,096)
   o.iterations = 15;
   o.tolerance = 0;
   o.fixedTail = tail;
