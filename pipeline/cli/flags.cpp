@@ -101,9 +101,8 @@ void holdStaticOptions(const Args& a, bool& hold, double& threshold) {
   threshold = 0;
   if (!a.count("--static-threshold")) return;
   if (!hold) throw UsageError("--static-threshold is for --hold-static");
+  checkRange("--static-threshold", get(a, "--static-threshold"), Range{0, true});
   threshold = toDouble(a, "--static-threshold", 0);
-  if (!(threshold > 0) || !std::isfinite(threshold))
-    throw UsageError("--static-threshold: must be positive, not '" + get(a, "--static-threshold") + "'");
 }
 
 Args parseArgs(const Command& c, int argc, char** argv, int first, bool& help) {
@@ -144,6 +143,15 @@ Args parseArgs(const Command& c, int argc, char** argv, int first, bool& help) {
   for (const auto& [a, b] : c.needs)
     if (args.count(a) && !args.count(b)) throw UsageError(a + " goes with " + b);
   return args;
+}
+
+void checkRange(const std::string& flag, const std::string& value, const Range& range) {
+  double v = 0;
+  parseValue(flag, value, v);
+  if (std::isfinite(v) && (range.open ? v > range.low : v >= range.low)) return;
+  const std::string what = range.low == 0 ? (range.open ? "positive" : "non-negative")
+                                          : (range.open ? "above " : "at least ") + valueText(range.low);
+  throw UsageError(flag + " must be " + what + ", not '" + value + "'");
 }
 
 std::string unreadFlag(const Args& a) {

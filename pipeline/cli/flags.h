@@ -10,6 +10,7 @@
 #include <cstdint>
 #include <functional>
 #include <map>
+#include <optional>
 #include <string>
 #include <typeindex>
 #include <typeinfo>
@@ -50,11 +51,31 @@ std::string valueText(uint64_t v);
 std::string valueText(const std::string& v);
 std::string valueText(bool v);  ///< empty: a switch has no default value
 
+/// A numeric flag's allowed values: finite, and at least (or, open, above) `low`.
+struct Range {
+  double low = 0;
+  bool open = false;
+};
+
 struct Flag {
   std::string name, metavar, help;
   bool required = false;
   Kind kind = Kind::Auto;  ///< Auto: a Switch when metavar is empty, else a Value
   Binding binding{};
+  /// Checked by Args::into with the value: UsageError "--flag must be at least 1, not '0'"
+  /// ("non-negative" for 0, "positive" for above 0).
+  std::optional<Range> range{};
+
+  Flag atLeast(double low) const {
+    Flag f = *this;
+    f.range = Range{low, false};
+    return f;
+  }
+  Flag above(double low) const {
+    Flag f = *this;
+    f.range = Range{low, true};
+    return f;
+  }
 
   Kind resolved() const { return kind != Kind::Auto ? kind : metavar.empty() ? Kind::Switch : Kind::Value; }
   /// This flag, its value written into `member` of O by Args::into.
@@ -83,6 +104,9 @@ struct Args : std::map<std::string, std::string> {
   mutable std::vector<std::type_index> read{};
 };
 
+/// UsageError unless value is a finite number in the range.
+void checkRange(const std::string& flag, const std::string& value, const Range& range);
+
 /// A given flag bound to an options struct that the command never passed to Args::into (so
 /// its value was ignored), or empty: checked after every command (an internal error).
 std::string unreadFlag(const Args& a);
@@ -108,7 +132,10 @@ O& Args::into(O& o) const {
   read.emplace_back(typeid(O));
   for (const Flag& f : command->flags)
     if (f.binding.options && *f.binding.options == typeid(O))
-      if (const auto it = find(f.name); it != end()) f.binding.set(&o, f.name, it->second);
+      if (const auto it = find(f.name); it != end()) {
+        if (f.range) checkRange(f.name, it->second, *f.range);
+        f.binding.set(&o, f.name, it->second);
+      }
   return o;
 }
 

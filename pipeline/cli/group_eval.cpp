@@ -68,11 +68,11 @@ void addEvalCommands(std::vector<Command>& c) {
                                       "scans in the split, each at its own blend weights", false}
                                        .to(&Evaluate::fitSubject),
                 Flag{"--local-prior", "W", "--fit-per-vertex: pull the per-vertex codes toward the global fit "
-                                       "(as fit --local-prior; default 0)", false}.to(&Evaluate::localPrior),
+                                       "(as fit --local-prior; default 0)", false}.to(&Evaluate::localPrior).atLeast(0),
                 Flag{"--static-threshold", "T",
                  "--swap-expressions: the threshold of the held scores (as decode --hold-static's; default 1e-3 "
                  "position_scale)",
-                 false}.to(&Evaluate::staticThreshold),
+                 false}.to(&Evaluate::staticThreshold).above(0),
                 Flag{"--face-model", "F", "the generator for --swap-expressions (default: the bundled ICT model)", false}
                  .to(&Evaluate::faceModel),
                 Flag{"--chunk", "N", "tokens per tile (default 256)", false}.to(&Evaluate::chunk)},
@@ -85,15 +85,6 @@ void addEvalCommands(std::vector<Command>& c) {
                    throw ValueError("--fit-per-vertex goes with --swap-expressions and --fit N");
                  if (o.fitSubject && (!o.swapExpressions || o.fitIterations <= 0))
                    throw ValueError("--fit-subject goes with --swap-expressions and --fit N");
-                 if (a.count("--local-prior")) {
-                   if (!(o.localPrior >= 0) || !std::isfinite(o.localPrior))
-                     throw UsageError("--local-prior: must be non-negative, not '" + get(a, "--local-prior") + "'");
-                 }
-                 if (a.count("--static-threshold")) {
-                   if (!(o.staticThreshold > 0) || !std::isfinite(o.staticThreshold))
-                     throw UsageError("--static-threshold: must be positive, not '" + get(a, "--static-threshold") +
-                                      "'");
-                 }
                  if (o.swapExpressions)
                    pipeline::runExpressionSwap(o);
                  else

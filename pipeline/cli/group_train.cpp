@@ -65,11 +65,11 @@ void addTrainCommands(std::vector<Command>& c) {
                 Flag{"--target-cache", "MIB", "keep the scans' encoder targets in memory once computed, up to MIB "
                                           "(default: up to 1024, a quarter of --memory-limit; 0: recompute them "
                                           "on every visit)",
-                 false}.to(&Train::targetCacheMiB),
+                 false}.to(&Train::targetCacheMiB).atLeast(0),
                 Flag{"--gradient-groups", "G", "sum each step's gradient over G fixed groups of its scans: the same "
                                            "weights for any thread or MPI rank count up to G (default: one "
                                            "batched step; 8 under mpirun)",
-                 false}.to(&Train::gradientGroups),
+                 false}.to(&Train::gradientGroups).atLeast(1),
                 Flag{"--chunk", "N", "tokens per tile of the engine (default 256)", false}.to(&Train::chunk),
                 Flag{"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
                                       "from the scans' blend weights (identity_code_size: default half the code)",
@@ -100,7 +100,7 @@ void addTrainCommands(std::vector<Command>& c) {
                 Flag{"--linear-mirror", "", "with --linear: the scans' mirror images join them (baseline pca --mirror)",
                  false}.to(&Train::linearMirror),
                 Flag{"--linear-region-seed", "S", "with --linear-regions: the regions' k-means seed (default: --seed)",
-                 false}.to(&Train::linearRegionSeed),
+                 false}.to(&Train::linearRegionSeed).atLeast(0),
                 Flag{"--linear-softness", "S", "with --linear-regions: the regions' blend width (baseline pca "
                                            "--region-softness; default 0.2)",
                  false}.to(&Train::linearSoftness)},
@@ -116,16 +116,10 @@ void addTrainCommands(std::vector<Command>& c) {
                  o.autoRecipe = std::none_of(std::begin(recipeFlags), std::end(recipeFlags),
                                              [&](const char* f) { return a.count(f) > 0; });
                  a.into(o);
-                 if (a.count("--linear-region-seed") && o.linearRegionSeed < 0)
-                   throw UsageError("--linear-region-seed must be non-negative");
                  const std::string loss = a.count("--loss") ? get(a, "--loss") : "squared";
                  if (loss != "squared" && loss != "distance")
                    throw UsageError("--loss must be squared or distance, not '" + loss + "'");
                  o.distanceLoss = loss == "distance";
-                 if (a.count("--target-cache") && !(o.targetCacheMiB >= 0))
-                   throw UsageError("--target-cache must be non-negative");
-                 if (a.count("--gradient-groups") && o.gradientGroups < 1)
-                   throw UsageError("--gradient-groups must be at least 1");
                  o.stop = &gStop;
                  // Ctrl-C, and the signals a batch system sends before it ends a job (SIGTERM;
                  // SIGUSR1, which mpirun forwards to every rank): stop after the step, checkpoint

@@ -367,7 +367,7 @@ assert abs(p['swap_mean_mm'] - g['swap_mean_mm']) < abs(v['swap_mean_mm'] - g['s
   ok || bad "evaluate --fit-per-vertex --local-prior"
 expect_error "--local-prior goes with --fit-per-vertex" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \
   --manifest "$tmp/ict/manifest.json" --swap-expressions --fit 3 --local-prior 1
-expect_error "--local-prior: must be non-negative" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \
+expect_error "--local-prior must be non-negative" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \
   --manifest "$tmp/ict/manifest.json" --swap-expressions --fit 3 --fit-per-vertex --local-prior -2
 # --fit-subject: A's identity fitted to all its subject's val scans (synth's 4 are one subject), each at its weights
 "$st" evaluate --model "$tmp/dis.safetensors" --manifest "$tmp/ict/manifest.json" --split val --swap-expressions \
@@ -605,7 +605,7 @@ expect_error "--hold-static holds what --blendweights changes" "$tmp/hs2" -- "$s
 expect_error "--static-threshold is for --hold-static" "$tmp/hs3" -- "$st" decode --model "$tmp/dis.safetensors" \
   --code "$tmp/dis.json" --blendweights "$tmp/bw.json" --static-threshold 1 --topology "$tmp/ict/neutral.ply" \
   --out "$tmp/hs3.ply"
-expect_error "--static-threshold: must be positive" "$tmp/hs4" -- "$st" retarget --model "$tmp/dis.safetensors" \
+expect_error "--static-threshold must be positive" "$tmp/hs4" -- "$st" retarget --model "$tmp/dis.safetensors" \
   --frames "$tmp/frames2.json" --targets "$tmp/fitid.json" --topology "$tmp/ict/neutral.ply" --out-dir "$tmp/hs4" \
   --hold-static --static-threshold -1
 expect_error "--static-threshold goes with --swap-expressions" "" -- "$st" evaluate --model "$tmp/dis.safetensors" \

@@ -86,6 +86,35 @@ TEST(Flags, AGivenFlagWhoseOptionsWereNeverReadIsNamed) {
   EXPECT_EQ(unreadFlag(d), "");
 }
 
+TEST(Flags, ARangeIsCheckedWithTheValueAndNamesFlagAndValue) {
+  Command c;
+  c.name = "test";
+  c.flags = {Flag{"--count", "N", "how many"}.to(&Options::count).atLeast(1),
+             Flag{"--rate", "R", "how fast"}.to(&Options::rate).above(0),
+             Flag{"--seed", "S", "seed"}.to(&Options::seed).atLeast(0)};
+  Options o;
+  parse(c, {"--count", "1", "--rate", "1e-9"}).into(o);
+  EXPECT_EQ(o.count, 1);
+  EXPECT_EQ(o.rate, 1e-9);
+  auto message = [&](std::vector<std::string> words) {
+    try {
+      Options p;
+      parse(c, std::move(words)).into(p);
+    } catch (const UsageError& e) {
+      return std::string(e.what());
+    }
+    return std::string("no error");
+  };
+  EXPECT_EQ(message({"--count", "0"}), "--count must be at least 1, not '0'");
+  EXPECT_EQ(message({"--rate", "0"}), "--rate must be positive, not '0'");
+  EXPECT_EQ(message({"--rate", "inf"}), "--rate must be positive, not 'inf'");
+  EXPECT_EQ(message({"--rate", "nan"}), "--rate must be positive, not 'nan'");
+  EXPECT_NE(message({"--count", "x"}).find("--count"), std::string::npos);  // not a number: the parser's error
+  Range nonNegative{0, false};
+  EXPECT_NO_THROW(checkRange("--w", "0", nonNegative));
+  EXPECT_THROW(checkRange("--w", "-1e-300", nonNegative), UsageError);
+}
+
 TEST(Flags, ABoundValueThatDoesNotParseNamesTheFlag) {
   const Command c = testCommand();
   Options o;
