@@ -4,6 +4,8 @@ include(GoogleTest)
 add_executable(st_tests
   model/test_ops.cpp
   model/test_network.cpp
+  model/test_parameters.cpp
+  model/test_config.cpp
   model/test_adamw.cpp
   model/test_implicit.cpp
   model/test_linear_basis.cpp
@@ -13,7 +15,9 @@ add_executable(st_tests
   io/test_ply.cpp
   io/test_obj.cpp
   io/test_manifest.cpp
-  io/test_embree.cpp
+  io/embree/test_scene.cpp
+  io/test_mesh_io.cpp
+  io/test_model_file.cpp
   io/test_code_json.cpp
   io/test_exr.cpp
   io/test_atomic_file.cpp
@@ -31,11 +35,17 @@ add_executable(st_tests
   pipeline/data/test_prepare.cpp
   pipeline/train/test_train.cpp
   pipeline/train/test_losses.cpp
+  pipeline/train/test_step_graph.cpp
+  pipeline/train/test_distributed.cpp
   pipeline/export/test_displacement.cpp
   pipeline/baselines/test_baselines.cpp
   pipeline/eval/test_statistics.cpp
   pipeline/eval/test_surface_eval.cpp
+  pipeline/eval/test_plot.cpp
+  pipeline/test_option_names.cpp
+  pipeline/test_report.cpp
   pipeline/cli/test_flags.cpp
+  pipeline/cli/test_command_values.cpp
 )
 target_link_libraries(st_tests PRIVATE st_cli st_pipeline st_embree st_io st_model nlohmann_json::nlohmann_json GTest::gtest_main
                       OpenEXR::OpenEXR ZLIB::ZLIB st_warnings)  # OpenEXR: test_exr reads mip levels; zlib: test_png inflates

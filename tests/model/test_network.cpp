@@ -420,22 +420,6 @@ namespace {
 
 using test::tinyDisentangled;
 
-TEST(Disentangled, LayoutHasTheExpressionMlpLastAndConfigChecks) {
-  const ParameterLayout L(tinyDisentangled());
-  const ParameterLayout plain(test::tinyConfig());
-  ASSERT_NE(L.find("decoder.expression.0.weight"), nullptr);
-  EXPECT_EQ(L.find("decoder.expression.0.weight")->shape, (std::vector<int>{8, 3}));
-  EXPECT_EQ(L.find("decoder.expression.3.weight")->shape, (std::vector<int>{2, 8}));
-  EXPECT_EQ(L.tensors().back().name, "decoder.expression.3.bias");
-  EXPECT_EQ(plain.find("decoder.expression.0.weight"), nullptr);
-  ModelConfig bad = tinyDisentangled();
-  bad.identityCodeSize = bad.codeSize;  // no room for the expression part
-  EXPECT_THROW(bad.validate(), ValueError);
-  bad.identityCodeSize = 2;
-  bad.expressionInputs = 0;
-  EXPECT_THROW(bad.validate(), ValueError);
-}
-
 TEST(Disentangled, ExpressionCodesAndTheirGradientMatchFiniteDifferences) {
   Parameters<double> p = test::randomParameters(tinyDisentangled(), 21);
   const MatD e = test::randomMat(4, 3, 22), dC = test::randomMat(4, 2, 23);

@@ -63,53 +63,6 @@ TEST(DecoderWindow, CoversEveryRowOverACycleAndMovesBetweenCycles) {
   EXPECT_EQ(all.count, 100);
 }
 
-TEST(StepGraph, BoundedInFlightWithASlowConsumerAndOrdered) {
-  std::atomic<long> produced{0}, consumed{0}, worst{0};
-  std::vector<long> order;
-  const long N = 40;
-  std::function<bool(long&)> next = [&](long& p) {
-    if (produced >= N) return false;
-    worst = std::max<long>(worst, produced - consumed);
-    p = produced++;
-    return true;
-  };
-  std::function<long(const long&)> assemble = [](const long& p) {
-    std::this_thread::sleep_for(std::chrono::microseconds(100 * ((p * 7) % 5)));  // out-of-order finishes
-    return p;
-  };
-  std::function<long(long&&)> consume = [&](long&& b) {
-    std::this_thread::sleep_for(std::chrono::milliseconds(3));
-    ++consumed;
-    return b;
-  };
-  std::vector<std::function<void(const long&)>> sinks = {[&](const long& r) { order.push_back(r); }};
-  const StepGraphStats s = runStepGraph<long, long, long>({2, 3}, next, assemble, consume, sinks);
-  EXPECT_EQ(s.items, size_t(N));
-  EXPECT_LE(s.maxInFlight, 2u);
-  // the source runs at most one item ahead of the limiter
-  EXPECT_LE(worst.load(), 3);
-  ASSERT_EQ(order.size(), size_t(N));
-  for (long i = 0; i < N; ++i) EXPECT_EQ(order[size_t(i)], i);
-  EXPECT_GT(s.consumeSeconds, 0.0);
-}
-
-TEST(StepGraph, AnExceptionCancelsTheGraphAndIsRethrown) {
-  std::atomic<long> produced{0};
-  std::function<bool(long&)> next = [&](long& p) {
-    p = produced++;
-    return produced < 100000;
-  };
-  std::function<long(const long&)> assemble = [](const long& p) { return p; };
-  std::function<long(long&&)> consume = [](long&& b) -> long {
-    if (b == 5) throw IoError("disk gone");
-    return b;
-  };
-  std::vector<std::function<void(const long&)>> sinks;
-  expectThrowContaining<IoError>(
-      [&] { runStepGraph<long, long, long>({2, 1}, next, assemble, consume, sinks); }, "disk gone");
-  EXPECT_LT(produced.load(), 20);  // the source stopped soon after
-}
-
 /// A small ICT-bench store and a tiny model config, shared by the train tests.
 class Train : public ::testing::Test {
  protected:
@@ -423,33 +376,6 @@ TEST_F(Train, GradientGroupsAreThreadIndependentResumeExactlyAndAgreeWithTheBatc
   TrainOptions bad = grouped("bad.safetensors");
   bad.gradientGroups = -1;
   EXPECT_THROW(runTrain(bad), ValueError);
-}
-
-TEST(Distributed, OneProcessSharesAndFoldsInGroupOrder) {
-  EXPECT_FALSE(dist::initialised());
-  EXPECT_EQ(dist::rank(), 0);
-  EXPECT_EQ(dist::size(), 1);
-  for (size_t n : {0, 1, 7, 8, 100})
-    for (int ranks : {1, 2, 3, 4}) {
-      size_t next = 0;
-      for (int r = 0; r < ranks; ++r) {  // consecutive, covering, at most one apart in size
-        const dist::Share s = dist::shareOf(n, r, ranks);
-        EXPECT_EQ(s.begin, next);
-        EXPECT_LE(s.end - s.begin, n / size_t(ranks) + 1);
-        EXPECT_GE(s.end - s.begin, n / size_t(ranks));
-        next = s.end;
-      }
-      EXPECT_EQ(next, n);
-    }
-  // the fold is ((g0 + g1) + g2), element by element: values where the order changes the float sum
-  const std::vector<float> g0{1e8f, 1.0f, 3.0f}, g1{-1e8f, 1e-8f, 4.0f}, g2{0.5f, -1.0f, 5.0f};
-  std::vector<float> out(3);
-  dist::sumInGroupOrder({g0.data(), g1.data(), g2.data()}, 3, {3}, out.data());
-  for (size_t i = 0; i < 3; ++i) EXPECT_EQ(out[i], (g0[i] + g1[i]) + g2[i]);
-  EXPECT_NE((g0[0] + g1[0]) + g2[0], g0[0] + (g1[0] + g2[0]));  // the case above tells the orders apart
-  EXPECT_THROW(dist::sumInGroupOrder({g0.data()}, 3, {2}, out.data()), ValueError);
-  EXPECT_EQ(dist::allgatherv(std::vector<double>{1, 2}), (std::vector<double>{1, 2}));
-  EXPECT_EQ(dist::anyBits(5u), 5u);
 }
 
 TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {

@@ -1,0 +1,50 @@
+// The MPI layer (pipeline/train/distributed.h) in one process: shares split
+// consecutive runs, the group-order sum is the in-order fold, collectives of one
+// rank return their input. Several ranks: tests/pipeline/cli/test_mpi.sh.
+#include "pipeline/train/distributed.h"
+
+#include <gtest/gtest.h>
+
+#include <vector>
+
+#include "model/errors.h"
+
+namespace st::pipeline::dist {
+namespace {
+
+TEST(Distributed, OneProcessSharesAndFoldsInGroupOrder) {
+  EXPECT_FALSE(dist::initialised());
+  EXPECT_EQ(dist::rank(), 0);
+  EXPECT_EQ(dist::size(), 1);
+  for (size_t n : {0, 1, 7, 8, 100})
+    for (int ranks : {1, 2, 3, 4}) {
+      size_t next = 0;
+      for (int r = 0; r < ranks; ++r) {  // consecutive, covering, at most one apart in size
+        const dist::Share s = dist::shareOf(n, r, ranks);
+        EXPECT_EQ(s.begin, next);
+        EXPECT_LE(s.end - s.begin, n / size_t(ranks) + 1);
+        EXPECT_GE(s.end - s.begin, n / size_t(ranks));
+        next = s.end;
+      }
+      EXPECT_EQ(next, n);
+    }
+  // the fold is ((g0 + g1) + g2), element by element: values where the order changes the float sum
+  const std::vector<float> g0{1e8f, 1.0f, 3.0f}, g1{-1e8f, 1e-8f, 4.0f}, g2{0.5f, -1.0f, 5.0f};
+  std::vector<float> out(3);
+  dist::sumInGroupOrder({g0.data(), g1.data(), g2.data()}, 3, {3}, out.data());
+  for (size_t i = 0; i < 3; ++i) EXPECT_EQ(out[i], (g0[i] + g1[i]) + g2[i]);
+  EXPECT_NE((g0[0] + g1[0]) + g2[0], g0[0] + (g1[0] + g2[0]));  // the case above tells the orders apart
+  EXPECT_THROW(dist::sumInGroupOrder({g0.data()}, 3, {2}, out.data()), ValueError);
+  EXPECT_EQ(dist::allgatherv(std::vector<double>{1, 2}), (std::vector<double>{1, 2}));
+  EXPECT_EQ(dist::anyBits(5u), 5u);
+}
+
+TEST(Distributed, TheCollectivesOfOneRankReturnItsOwnValues) {
+  EXPECT_EQ(rankPrefix(), "");
+  EXPECT_EQ(shareSizes(5), (std::vector<long>{5}));
+  EXPECT_EQ(allgather(uint64_t(42)), (std::vector<uint64_t>{42}));
+  EXPECT_EQ(allgatherv(std::vector<float>{1.5f, 2.5f}), (std::vector<float>{1.5f, 2.5f}));
+}
+
+}  // namespace
+}  // namespace st::pipeline::dist
