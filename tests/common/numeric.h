@@ -110,6 +110,16 @@ inline ModelConfig tinyConfig() {
   return c;
 }
 
+/// `base` at width 4 (one head dimension of 2), MLP ratio 1 and `blocks` blocks in the
+/// encoder and the decoder: small enough for finite differences over every parameter.
+inline ModelConfig narrowConfig(ModelConfig base, int blocks) {
+  base.width = 4;
+  base.encoderBlocks = blocks;
+  base.decoderBlocks = blocks;
+  base.mlpRatio = 1;
+  return base;
+}
+
 /// tinyConfig with the disentangled variant's code split (C_id 4 of 6, E = 3).
 inline ModelConfig tinyDisentangled() {
   ModelConfig c = tinyConfig();

@@ -449,15 +449,7 @@ using test::randomParameters;
 using test::randomSample;
 using test::tinyConfig;
 
-/// Small enough for finite differences over every parameter.
-ModelConfig passConfig() {
-  ModelConfig c = tinyConfig();
-  c.width = 4;
-  c.encoderBlocks = 2;
-  c.decoderBlocks = 2;
-  c.mlpRatio = 1;
-  return c;
-}
+ModelConfig passConfig() { return test::narrowConfig(tinyConfig(), 2); }
 
 TEST(Passes, EncoderBackwardMatchesFiniteDifferences) {
   const Parameters<double> p = randomParameters(passConfig(), 27);

@@ -16,11 +16,7 @@ using test::tinyDisentangled;
 /// A smaller disentangled model than tinyConfig's: the subject-loss tests' finite differences
 /// evaluate the whole loss 4 times per parameter.
 ModelConfig smallDisentangled() {
-  ModelConfig c = tinyDisentangled();
-  c.width = 4;
-  c.encoderBlocks = 1;
-  c.decoderBlocks = 1;
-  c.mlpRatio = 1;
+  ModelConfig c = test::narrowConfig(tinyDisentangled(), 1);
   c.expressionInputs = 2;
   return c;
 }
@@ -147,11 +143,7 @@ TEST(Disentangled, ExpressionDeltaGradientMatchesFiniteDifferences) {
 }
 
 TEST(CodeTable, TableLossGradientMatchesFiniteDifferences) {
-  ModelConfig c = test::tinyConfig();
-  c.width = 4;
-  c.encoderBlocks = 1;
-  c.decoderBlocks = 1;
-  c.mlpRatio = 1;
+  const ModelConfig c = test::narrowConfig(test::tinyConfig(), 1);
   Parameters<double> p = test::randomParameters(c, 41);
   const ShapeSample<double> s = randomSample(5, 6, 400);
   RowVec<double> table = test::randomMat(1, c.codeSize, 42);
@@ -194,12 +186,7 @@ TEST(CodeTable, TableLossGradientMatchesFiniteDifferences) {
 }
 
 TEST(CodeTable, DisentangledTableIdentityGradientMatchesFiniteDifferences) {
-  ModelConfig c = tinyDisentangled();
-  c.width = 4;
-  c.encoderBlocks = 1;
-  c.decoderBlocks = 1;
-  c.mlpRatio = 1;
-  c.expressionInputs = 2;
+  const ModelConfig c = smallDisentangled();
   Parameters<double> p = test::randomParameters(c, 43);
   const std::vector<ShapeSample<double>> scans = {randomSample(4, 5, 500), randomSample(3, 4, 510)};
   const MatD e = test::randomMat(2, 2, 520, 0.7);
