@@ -29,6 +29,12 @@ struct ChunkOptions {
   /// decode(): keep the N x w block inputs in memory while they fit in this many
   /// bytes; above it, recompute them per tile (exact, ~2x the arithmetic, O(chunk) memory).
   size_t memoryBudget = size_t(512) << 20;
+  /// Training calls (lossAndGradient, batchLossAndGradient, decoderLossAndGradient with
+  /// gradients): keep the first blocks' GEMM outputs ((7 + mlp_ratio) w floats per token
+  /// and block, in the workspace) for the backward pass, up to this many bytes per network,
+  /// instead of recomputing them per tile: the same results bit for bit, 7-12 % faster
+  /// steps (docs/ENGINE.md). 0: recompute every block.
+  size_t activationBudget = size_t(256) << 20;
 };
 
 /// Canonical positions to decode (N x 3, row-major): a Mat, or a Map of a caller's

@@ -302,6 +302,17 @@ class Block {
   Block(const T* P, const BlockSlot& s, const ModelConfig& c, const Segments* segs = nullptr)
       : P_(P), s_(s), c_(c), segs_(segs ? *segs : Segments{}) {}
 
+  /// The block's kept activations (N x stashWidth, or null): the GEMM outputs of the
+  /// forward pass that its backward pass reads instead of recomputing them per tile.
+  /// Columns: V, the projection's z, the LPI's pre-activation and output, the MLP's
+  /// pre-activation and output, [Q K]. attentionSets and apply write them, backward
+  /// reads them; the values are the same either way (bit for bit), only the work differs.
+  Block& keep(Mat<T>* stash) {
+    stash_ = stash;
+    return *this;
+  }
+  static Index stashWidth(const ModelConfig& c) { return 7 * Index(c.width) + Index(c.mlpRatio) * c.width; }
+
   /// Pass 1: XCA sums of LN1(xin) over each set's tokens -> one attention per set.
   std::vector<XcaAttention<T>> attentionSets(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan,
                                              Arena<T>& ar) const {
@@ -324,6 +335,7 @@ class Block {
       const Index n = e - b;
       Work<T>& W = ar.pool.get(plan.chunk);
       applyTile(X, b, b, n, mod, att, W);
+      if (stash_) keepTile(W, b, n);
       Xout.middleRows(b, n) = W.out.topRows(n);
     });
   }
@@ -334,6 +346,7 @@ class Block {
     const Index w = c_.width;
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
     norm1QK(W, n);
+    if (stash_) stash_->block(globalRow, 5 * w + hidden(), n, 2 * w) = W.qk.topRows(n);
     segs_.runs(globalRow, globalRow + n, [&](Index rb, Index re, int32_t set) {
       const size_t i = sums.at(slab, set);
       const Index r = rb - globalRow, m = re - rb;
@@ -375,7 +388,10 @@ class Block {
       Work<T>& W = ar.pool.get(plan.chunk);
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
-      forwardTile(W, b, n, att);
+      if (stash_)
+        restoreTile(W, b, n, att);
+      else
+        forwardTile(W, b, n, att);
       auto d = W.d.topRows(n);
       d = dX.middleRows(b, n);
       residualBranchBackward(W, n, d, W.u2, W.xh2, W.rs2, W.a2, W.h2, W.y2, s_.gamma2, s_.mlp0, s_.mlp1, s_.norm2, G,
@@ -420,7 +436,13 @@ class Block {
       Work<T>& W = ar.pool.get(plan.chunk);
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
-      norm1QK(W, n);
+      if (stash_) {
+        ops::layerNormForward<T>(W.xin.topRows(n), vecOf(P_, s_.norm1.weight, w), vecOf(P_, s_.norm1.bias, w),
+                                 T(c_.layerNormEps), W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
+        W.qk.topRows(n) = stash_->block(b, 5 * w + hidden(), n, 2 * w);
+      } else {
+        norm1QK(W, n);
+      }
       auto dqkv = W.dqkv.topRows(n);
       segs_.runs(b, e, [&](Index rb, Index re, int32_t set) {
         const Index r = rb - b, m = re - rb;
@@ -463,6 +485,46 @@ class Block {
   }
 
  private:
+  Index hidden() const { return Index(c_.mlpRatio) * c_.width; }
+
+  /// The tile's GEMM outputs (forwardTile's) into the stash rows [b, b + n).
+  void keepTile(const Work<T>& W, Index b, Index n) const {
+    const Index w = c_.width, r = hidden();
+    auto row = stash_->middleRows(b, n);
+    row.middleCols(0, w) = W.v.topRows(n);
+    row.middleCols(w, w) = W.z.topRows(n);
+    row.middleCols(2 * w, w) = W.a3.topRows(n);
+    row.middleCols(3 * w, w) = W.u3.topRows(n);
+    row.middleCols(4 * w, r) = W.a2.topRows(n);
+    row.middleCols(4 * w + r, w) = W.u2.topRows(n);
+  }
+
+  /// What backward's pass A reads of forwardTile (W.xin given), from the stash: the
+  /// GEMM outputs copied, the rest (attention apply, residuals, LayerNorms, GELUs)
+  /// recomputed by the same expressions as forwardTile's, so every value is its value.
+  void restoreTile(Work<T>& W, Index globalRow, Index n, const XcaAttention<T>* att) const {
+    const Index w = c_.width, r = hidden();
+    const T eps = T(c_.layerNormEps);
+    const auto row = stash_->middleRows(globalRow, n);
+    W.v.topRows(n) = row.middleCols(0, w);
+    segs_.runs(globalRow, globalRow + n, [&](Index rb, Index re, int32_t set) {
+      ops::xcaApply<T>(W.v.middleRows(rb - globalRow, re - rb), att[set].A, W.o.middleRows(rb - globalRow, re - rb));
+    });
+    W.z.topRows(n) = row.middleCols(w, w);
+    W.x1.topRows(n) = W.xin.topRows(n) + (W.z.topRows(n).array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
+    ops::layerNormForward<T>(W.x1.topRows(n), vecOf(P_, s_.norm3.weight, w), vecOf(P_, s_.norm3.bias, w), eps,
+                             W.xh3.topRows(n), W.rs3.head(n), W.y3.topRows(n));
+    W.a3.topRows(n) = row.middleCols(2 * w, w);
+    ops::geluForward<T>(W.a3.topRows(n), W.h3.topRows(n));
+    W.u3.topRows(n) = row.middleCols(3 * w, w);
+    W.x2.topRows(n) = W.x1.topRows(n) + (W.u3.topRows(n).array().rowwise() * vecOf(P_, s_.gamma3, w).array()).matrix();
+    ops::layerNormForward<T>(W.x2.topRows(n), vecOf(P_, s_.norm2.weight, w), vecOf(P_, s_.norm2.bias, w), eps,
+                             W.xh2.topRows(n), W.rs2.head(n), W.y2.topRows(n));
+    W.a2.topRows(n) = row.middleCols(4 * w, r);
+    ops::geluForward<T>(W.a2.topRows(n), W.h2.topRows(n));
+    W.u2.topRows(n) = row.middleCols(4 * w + r, w);
+  }
+
   /// W.y1 = LN1(W.xin), W.qk = [Q K] of the tile.
   void norm1QK(Work<T>& W, Index n) const {
     const Index w = c_.width;
@@ -528,9 +590,26 @@ class Block {
 
   const T* P_;
   const BlockSlot& s_;
+  Mat<T>* stash_ = nullptr;
   const ModelConfig& c_;
   Segments segs_;
 };
+
+/// How many of a network's `blocks` keep their activations for `rows` tokens within the
+/// options' budget (the first ones).
+template <class T>
+Index stashedBlocks(const ModelConfig& c, Index rows, Index blocks, const ChunkOptions& opt) {
+  const double perBlock = double(rows) * double(Block<T>::stashWidth(c)) * double(sizeof(T));
+  return std::min(blocks, Index(double(opt.activationBudget) / std::max(perBlock, 1.0)));
+}
+
+/// The stash matrices of `count` blocks, from the arena (`name`.k, rows x stashWidth).
+template <class T>
+std::vector<Mat<T>*> stashOf(Arena<T>& ar, const std::string& name, Index rows, Index count) {
+  std::vector<Mat<T>*> out;
+  for (Index k = 0; k < count; ++k) out.push_back(&ar.mat(name + std::to_string(k), rows, Block<T>::stashWidth(ar.config)));
+  return out;
+}
 
 // ------------------------------------------------------------------ style
 /// s = ReLU-MLP(table) with cached pre-activations; m_b = style_b(s).
@@ -581,6 +660,7 @@ template <class T>
 struct EncoderRun {
   std::vector<Mat<T>> own;  // (an EncoderPass) the storage X points into; else X is the arena's
   std::vector<Mat<T>*> X;  // block inputs X[0..L-1] (+ X[L] rows [0, S) hold the final query tokens), in the arena
+  std::vector<Mat<T>*> stash;  // the first blocks' kept activations (Block::keep), in the arena
   std::vector<std::vector<XcaAttention<T>>> att;  // per block, per set
   Mat<T> xhat;             // S x w: final LN of the query tokens
   std::vector<T> rstd;
@@ -617,7 +697,7 @@ void encoderEmbedTile(const T* P, const ParameterLayout& L, const Mat<T>& pos, c
 template <class T>
 EncoderRun<T> encoderRunForward(const Parameters<T>& params, const Mat<T>& pos, const Mat<T>& off, const ChunkOptions& opt,
                              bool keepAll, Arena<T>& ar, const std::vector<Index>& counts = {},
-                             bool owned = false) {
+                             bool owned = false, Index stashed = 0) {
   checkSet(pos, off, "encode");
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
@@ -651,8 +731,10 @@ EncoderRun<T> encoderRunForward(const Parameters<T>& params, const Mat<T>& pos, 
   });
   TilePlan plan(N + S, opt.chunk);
   Modulation<T> none;
+  run.stash = stashOf(ar, "enc.S", N + S, keepAll && !owned ? stashed : 0);
   for (Index bi = 0; bi < nb; ++bi) {
     Block<T> blk(P, L.encBlocks[size_t(bi)], c, &segs);
+    if (bi < Index(run.stash.size())) blk.keep(run.stash[size_t(bi)]);
     const Mat<T>& Xin = keepAll ? *run.X[size_t(bi)] : *run.X[0];
     run.att.push_back(blk.attentionSets(Xin, none, plan, ar));
     // Only the query tokens are read after the last block.
@@ -709,6 +791,7 @@ void encoderRunBackward(const Parameters<T>& params, const Mat<T>& pos, const Ma
   for (Index bi = nb - 1; bi >= 0; --bi) {
     const BlockSlot& s = L.encBlocks[size_t(bi)];
     Block<T> blk(P, s, c, &segs);
+    if (bi < Index(run.stash.size())) blk.keep(run.stash[size_t(bi)]);
     const Index active = bi + 1 == nb ? S : N + S;
     blk.backward(*run.X[size_t(bi)], none, run.att[size_t(bi)].data(), plan, active, dX, grad + s.begin, nullptr,
                  dXres, dV, ar);
@@ -905,12 +988,13 @@ struct DecoderRun {
   DecoderStyle<T> style;
   std::vector<Mat<T>> own;
   std::vector<Mat<T>*> X;
+  std::vector<Mat<T>*> stash;  // the first blocks' kept activations (Block::keep), in the arena
   std::vector<std::vector<XcaAttention<T>>> att;  // per block, per set
 };
 
 template <class T>
 DecoderRun<T> decoderRun(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> pos,
-                         const TilePlan& plan, const Segments& segs, Arena<T>& ar, bool owned) {
+                         const TilePlan& plan, const Segments& segs, Arena<T>& ar, bool owned, Index stashed = 0) {
   const ParameterLayout& L = *params.layout;
   const ModelConfig& c = L.config();
   const T* P = params.data();
@@ -929,8 +1013,10 @@ DecoderRun<T> decoderRun(const Parameters<T>& params, const DecoderCodes<T>& cod
     decoderPositionTile(P, L, pos, b, e - b, W);
     X(0).middleRows(b, e - b) = W.e1.topRows(e - b);
   });
+  run.stash = stashOf(ar, "dec.S", N, owned ? 0 : stashed);
   for (size_t bi = 0; bi < size_t(nb); ++bi) {
     Block<T> blk(P, L.decBlocks[bi], c, &segs);
+    if (bi < run.stash.size()) blk.keep(run.stash[bi]);
     const Modulation<T> mod = modulationOf(run.style, codes, bi);
     run.att.push_back(blk.attentionSets(X(bi), mod, plan, ar));
     blk.apply(X(bi), mod, run.att.back().data(), plan, N, X(bi + 1), ar);
@@ -988,6 +1074,7 @@ void decoderBlocksBackward(const Parameters<T>& params, const DecoderCodes<T>& c
   for (Index bi = nb - 1; bi >= 0; --bi) {
     const BlockSlot& s = L.decBlocks[size_t(bi)];
     Block<T> blk(P, s, c, &segs);
+    if (bi < Index(run.stash.size())) blk.keep(run.stash[size_t(bi)]);
     dmod[size_t(bi)] = Mat<T>::Zero(st.mod[size_t(bi)].rows(), w);
     blk.backward(*run.X[size_t(bi)], modulationOf(st, codes, size_t(bi)), run.att[size_t(bi)].data(), plan, N, dX,
                  paramGrad + s.begin, &dmod[size_t(bi)], dXres, dV, ar, wantParams);
@@ -1105,7 +1192,8 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   if (outputGrad) outputGrad->resize(N, 3);
   TilePlan plan(N, opt.chunk);
   const Segments segs = sets ? sets->segments() : Segments{};
-  const DecoderRun<T> run = decoderRun<T>(params, codes, pos, plan, segs, ar, false);
+  const DecoderRun<T> run = decoderRun<T>(params, codes, pos, plan, segs, ar, false,
+                                          backward ? stashedBlocks<T>(c, N, c.decoderBlocks, opt) : 0);
   const bool wantParams = paramGrad != nullptr;  // false: code gradients only (fitting)
   if (backward && !paramGrad)  // the parameter terms still computed on this path land in a scratch buffer
     paramGrad = ar.zeros("scratch.grad", size_t(L.size()));
@@ -1260,7 +1348,10 @@ T lossAndGradient(const Parameters<T>& params, const ShapeSample<T>& sample, Par
                      std::to_string(C));
   ArenaFor<T> a(params.config(), workspace);
   Arena<T>& ar = *a.arena;
-  const EncoderRun<T> run = encoderRunForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar);
+  const ModelConfig& c = params.config();
+  const EncoderRun<T> run =
+      encoderRunForward(params, sample.encoderPositions, sample.encoderOffsets, options, true, ar, {}, false,
+                        stashedBlocks<T>(c, sample.encoderPositions.rows() + 1, c.encoderBlocks, options));
   RowVec<T> code = run.code.row(0);
   if (L > 0) code.head(L) = *fixedHead;
   std::vector<Mat<T>> dcode;
@@ -1328,7 +1419,8 @@ T batchLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSampl
     codes.tables.emplace_back(S, C);
     for (Index s = 0; s < S; ++s) codes.tables[0].row(s) = (*fixedHeads)[size_t(s)];
   } else {
-    run.emplace(encoderRunForward(params, epos, eoff, eo, true, ar, encCounts));
+    run.emplace(encoderRunForward(params, epos, eoff, eo, true, ar, encCounts, false,
+                                  stashedBlocks<T>(params.config(), ne + S, params.config().encoderBlocks, eo)));
     codes.tables.push_back(run->code);
     if (fixedHeads)
       for (Index s = 0; s < S; ++s) {

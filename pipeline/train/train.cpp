@@ -791,7 +791,16 @@ void Trainer::setUpMemoryLimit() {
   const double passes = morePasses * double(c.width) * 4 *
                         ((double(o_.encoderSamples) + 1) * double(c.encoderBlocks + 1) +
                          (o_.expressionDelta > 0 ? decoderPoints * double(c.decoderBlocks + 1) : 0.0));
-  double fixed = groups * (engine + passes + 4.0 * double(model_.params.values.size())) +
+  // the engine's kept activations (ChunkOptions::activationBudget), per network and group
+  if (o_.memoryLimitMiB > 0)
+    chunk_.activationBudget = std::min(chunk_.activationBudget, size_t(0.1 * o_.memoryLimitMiB * 1024 * 1024));
+  const double stashRow = double(7 * c.width + c.mlpRatio * c.width) * 4;
+  const double scansPerGroup = batched ? std::ceil(double(std::max(o_.batch, 1L)) / allGroups) : 1.0;
+  const double kept =
+      std::min(double(chunk_.activationBudget), scansPerGroup * double(o_.encoderSamples + 1) * stashRow *
+                                                    double(c.encoderBlocks)) +
+      std::min(double(chunk_.activationBudget), scansPerGroup * decoderPoints * stashRow * double(c.decoderBlocks));
+  double fixed = groups * (engine + passes + kept + 4.0 * double(model_.params.values.size())) +
                  4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
   fixed += double(main.canonical.faces.size()) * 4 * 2;
