@@ -32,7 +32,7 @@ struct ChunkOptions {
   /// Training calls (lossAndGradient, batchLossAndGradient, decoderLossAndGradient with
   /// gradients): keep the first blocks' GEMM outputs ((7 + mlp_ratio) w floats per token
   /// and block, in the workspace) for the backward pass, up to this many bytes per network,
-  /// instead of recomputing them per tile: the same results bit for bit, 7-12 % faster
+  /// instead of recomputing them per tile: the same results bit for bit, 9-13 % faster
   /// steps (docs/ENGINE.md). 0: recompute every block.
   size_t activationBudget = size_t(256) << 20;
 };
