@@ -286,6 +286,11 @@ void expressionCodesBackward(const Parameters<T>& params, const Mat<T>& blendwei
 template <class T>
 RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identity, const RowVec<T>& blendweights);
 
+/// The bytes of kept activations (ChunkOptions::activationBudget) a training call holds for
+/// one network of `blocks` blocks over `tokens` tokens: whole blocks, the first ones that fit.
+template <class T>
+size_t keptActivationBytes(const ModelConfig& config, Index tokens, Index blocks, const ChunkOptions& options);
+
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.
 double encoderForwardFlops(const ModelConfig& config, Index points);

@@ -436,13 +436,11 @@ class Block {
       Work<T>& W = ar.pool.get(plan.chunk);
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
-      if (stash_) {
-        ops::layerNormForward<T>(W.xin.topRows(n), vecOf(P_, s_.norm1.weight, w), vecOf(P_, s_.norm1.bias, w),
-                                 T(c_.layerNormEps), W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
+      norm1(W, n);
+      if (stash_)
         W.qk.topRows(n) = stash_->block(b, 5 * w + hidden(), n, 2 * w);
-      } else {
-        norm1QK(W, n);
-      }
+      else
+        qkOf(W, n);
       auto dqkv = W.dqkv.topRows(n);
       segs_.runs(b, e, [&](Index rb, Index re, int32_t set) {
         const Index r = rb - b, m = re - rb;
@@ -527,9 +525,16 @@ class Block {
 
   /// W.y1 = LN1(W.xin), W.qk = [Q K] of the tile.
   void norm1QK(Work<T>& W, Index n) const {
+    norm1(W, n);
+    qkOf(W, n);
+  }
+  void norm1(Work<T>& W, Index n) const {
     const Index w = c_.width;
     ops::layerNormForward<T>(W.xin.topRows(n), vecOf(P_, s_.norm1.weight, w), vecOf(P_, s_.norm1.bias, w),
                              T(c_.layerNormEps), W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
+  }
+  void qkOf(Work<T>& W, Index n) const {
+    const Index w = c_.width;
     auto Wqk = weightOf(P_, s_.qkv).topRows(2 * w);
     auto bqk = biasOf(P_, s_.qkv).head(2 * w);
     ops::linearForward<T>(W.y1.topRows(n), Wqk, bqk, W.qk.topRows(n));
@@ -1694,6 +1699,12 @@ RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identit
   return code;
 }
 
+template <class T>
+size_t keptActivationBytes(const ModelConfig& config, Index tokens, Index blocks, const ChunkOptions& options) {
+  return size_t(stashedBlocks<T>(config, tokens, blocks, options)) * size_t(tokens) *
+         size_t(Block<T>::stashWidth(config)) * sizeof(T);
+}
+
 #define ST_INSTANTIATE(T)                                                                                            \
   template struct DecoderCodes<T>;                                                                                   \
   template class Workspace<T>;                                                                                       \
@@ -1724,6 +1735,7 @@ RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identit
   template void decoderBackward<T>(const Parameters<T>&, const DecoderPass<T>&, const Mat<T>&,                       \
                                    const DecoderGradients<T>&, Workspace<T>*);                                       \
   template DecoderLossValue<T> decoderLoss<T>(const DecoderPass<T>&, const Mat<T>&, DecoderLoss, T);                 \
+  template size_t keptActivationBytes<T>(const ModelConfig&, Index, Index, const ChunkOptions&);                  \
   template Mat<T> expressionCodes<T>(const Parameters<T>&, const Mat<T>&);                                          \
   template void expressionCodesBackward<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, Parameters<T>&, T);  \
   template RowVec<T> disentangledCode<T>(const Parameters<T>&, const RowVec<T>&, const RowVec<T>&);

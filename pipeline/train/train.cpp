@@ -782,24 +782,25 @@ void Trainer::setUpMemoryLimit() {
   const double allGroups =
       groupedSteps() ? double(std::min(size_t(std::max(o_.batch, 1L)), gradientGroups())) : 1.0;
   const double groups = std::ceil(allGroups / double(ranks_));
+  const double scansPerGroup = batched ? std::ceil(double(std::max(o_.batch, 1L)) / allGroups) : 1.0;
   const double engine = (double(o_.encoderSamples) + decoderPoints) * double(c.width) * 4 *
-                        double(c.encoderBlocks + c.decoderBlocks) *
-                        (batched ? std::ceil(double(std::max(o_.batch, 1L)) / allGroups) : 1.0);
+                        double(c.encoderBlocks + c.decoderBlocks) * scansPerGroup;
   // the disentangled loss (losses.h) keeps its passes' block inputs until the backward passes,
   // in place of the workspace's: a subject's encoders (and, with --expression-delta, decoders) at once
   const double morePasses = o_.disentangle ? double(kScansPerSubject) - 1 : 0.0;
   const double passes = morePasses * double(c.width) * 4 *
                         ((double(o_.encoderSamples) + 1) * double(c.encoderBlocks + 1) +
                          (o_.expressionDelta > 0 ? decoderPoints * double(c.decoderBlocks + 1) : 0.0));
-  // the engine's kept activations (ChunkOptions::activationBudget), per network and group
+  // the engine's kept activations (ChunkOptions::activationBudget), per network and group; the
+  // disentangled and code-table losses run on passes, which keep none
   if (o_.memoryLimitMiB > 0)
     chunk_.activationBudget = std::min(chunk_.activationBudget, size_t(0.1 * o_.memoryLimitMiB * 1024 * 1024));
-  const double stashRow = double(7 * c.width + c.mlpRatio * c.width) * 4;
-  const double scansPerGroup = batched ? std::ceil(double(std::max(o_.batch, 1L)) / allGroups) : 1.0;
   const double kept =
-      std::min(double(chunk_.activationBudget), scansPerGroup * double(o_.encoderSamples + 1) * stashRow *
-                                                    double(c.encoderBlocks)) +
-      std::min(double(chunk_.activationBudget), scansPerGroup * decoderPoints * stashRow * double(c.decoderBlocks));
+      o_.disentangle || o_.codeTable
+          ? 0.0
+          : double(keptActivationBytes<float>(c, Index(scansPerGroup * double(o_.encoderSamples + 1)),
+                                              c.encoderBlocks, chunk_) +
+                   keptActivationBytes<float>(c, Index(scansPerGroup * decoderPoints), c.decoderBlocks, chunk_));
   double fixed = groups * (engine + passes + kept + 4.0 * double(model_.params.values.size())) +
                  4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
