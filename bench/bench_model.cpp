@@ -90,7 +90,8 @@ void BM_TrainStep(benchmark::State& state) {
   AdamW<float> opt(*p.layout);
   ChunkOptions o;
   o.chunk = state.range(1);
-  Workspace<float> ws;  // a training loop keeps its buffers between steps
+  Workspace<float> ws;  // a training loop keeps its buffers between steps:
+  lossAndGradient(p, s, g, 1.0f, o, &ws);  // the first step's page faults are not a step's cost
   for (auto _ : state) {
     std::fill(g.values.begin(), g.values.end(), 0.0f);
     benchmark::DoNotOptimize(lossAndGradient(p, s, g, 1.0f, o, &ws));
@@ -122,6 +123,7 @@ void BM_TrainSmall(benchmark::State& state) {
   AdamW<float> opt(*p.layout);
   const bool batched = state.range(3) == 1;
   Workspace<float> bws;
+  if (batched) batchLossAndGradient(p, shapes, g, 1.0f / float(S), {}, &bws);  // warm, as in training
   for (auto _ : state) {
     if (batched) {
       std::fill(g.values.begin(), g.values.end(), 0.0f);

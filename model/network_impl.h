@@ -90,6 +90,7 @@ struct Work {
   Index rows = -1;
   Mat<T> xin, xh1, y1, v, o, z, x1, xh3, y3, a3, h3, u3, x2, xh2, y2, a2, h2, u2, out;
   Mat<T> qk, dqkv, dq, dk, d, du, dy, dhid;
+  Mat<T> t3, t2;  // the GELUs' tanh, kept from restoreTile for the backward pass
   RowVec<T> rs1, rs2, rs3;
   std::array<Mat<T>, 3> ma, mh;  // MLP4 pre-activations and activations
   std::array<Mat<T>, 3> na, nh;  // a second MLP4 (encoder offset branch)
@@ -104,6 +105,8 @@ struct Work {
       m->resize(n, w);
     a2.resize(n, r);
     h2.resize(n, r);
+    t3.resize(n, w);
+    t2.resize(n, r);
     dhid.resize(n, std::max(r, 2 * w));
     qk.resize(n, 2 * w);
     dqkv.resize(n, 3 * w);
@@ -334,9 +337,7 @@ class Block {
       if (e <= b) return;
       const Index n = e - b;
       Work<T>& W = ar.pool.get(plan.chunk);
-      applyTile(X, b, b, n, mod, att, W);
-      if (stash_) keepTile(W, b, n);
-      Xout.middleRows(b, n) = W.out.topRows(n);
+      applyTile(X, b, b, n, mod, att, W, Xout.middleRows(b, n));  // the tile's rows of X are read first
     });
   }
 
@@ -345,23 +346,25 @@ class Block {
                  XcaSums& sums, Index slab) const {
     const Index w = c_.width;
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
-    norm1QK(W, n);
-    if (stash_) stash_->block(globalRow, 5 * w + hidden(), n, 2 * w) = W.qk.topRows(n);
+    norm1(W, n);
+    MatRef<T> qk = qkRows(W, globalRow, n);
+    qkOf(W, n, qk);
     segs_.runs(globalRow, globalRow + n, [&](Index rb, Index re, int32_t set) {
       const size_t i = sums.at(slab, set);
       const Index r = rb - globalRow, m = re - rb;
-      ops::xcaAccumulateStats<T>(W.qk.middleRows(r, m).leftCols(w), W.qk.middleRows(r, m).rightCols(w), c_.heads,
+      ops::xcaAccumulateStats<T>(qk.middleRows(r, m).leftCols(w), qk.middleRows(r, m).rightCols(w), c_.heads,
                                  sums.G[i], sums.qsq[i], sums.ksq[i]);
     });
   }
 
   RowVec<T> temperature() const { return vecOf(P_, s_.temperature, c_.heads); }
 
-  /// The block on tokens [globalRow, globalRow + n) read from X rows [srcRow, ...) -> W.out.
+  /// The block on tokens [globalRow, globalRow + n) read from X rows [srcRow, ...) -> out
+  /// (n rows; may be those rows of X, which are read before it is written).
   void applyTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod,
-                 const XcaAttention<T>* att, Work<T>& W) const {
+                 const XcaAttention<T>* att, Work<T>& W, MatRef<T> out) const {
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
-    forwardTile(W, globalRow, n, att);
+    forwardTile(W, globalRow, n, att, outputs(W, globalRow, n), out);
   }
 
   /// Backward. dX: in dL/dXout, out dL/dX (block input, before modulation).
@@ -388,18 +391,19 @@ class Block {
       Work<T>& W = ar.pool.get(plan.chunk);
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
+      const TileOut t = outputs(W, b, n);
       if (stash_)
-        restoreTile(W, b, n, att);
+        restoreTile(W, n, att, b, t);
       else
-        forwardTile(W, b, n, att);
+        forwardTile(W, b, n, att, t, W.out.topRows(n));
       auto d = W.d.topRows(n);
       d = dX.middleRows(b, n);
-      residualBranchBackward(W, n, d, W.u2, W.xh2, W.rs2, W.a2, W.h2, W.y2, s_.gamma2, s_.mlp0, s_.mlp1, s_.norm2, G,
-                             wantParams);
-      residualBranchBackward(W, n, d, W.u3, W.xh3, W.rs3, W.a3, W.h3, W.y3, s_.gamma3, s_.lpi0, s_.lpi1, s_.norm3, G,
-                             wantParams);
+      residualBranchBackward(W, n, d, t.u2, W.xh2, W.rs2, t.a2, stash_ ? &W.t2 : nullptr, W.h2, W.y2, s_.gamma2,
+                             s_.mlp0, s_.mlp1, s_.norm2, G, wantParams);
+      residualBranchBackward(W, n, d, t.u3, W.xh3, W.rs3, t.a3, stash_ ? &W.t3 : nullptr, W.h3, W.y3, s_.gamma3,
+                             s_.lpi0, s_.lpi1, s_.norm3, G, wantParams);
       // attention: x1 = xin + gamma1 * (O Wp^T + bp)
-      ops::addColumnDots(G.v(s_.gamma1, w), d, W.z.topRows(n));
+      ops::addColumnDots(G.v(s_.gamma1, w), d, t.z);
       auto dz = W.du.topRows(n);
       dz = d.array().rowwise() * vecOf(P_, s_.gamma1, w).array();
       if (wantParams) ops::linearBackwardParams<T>(W.o.topRows(n), dz, G.W(s_.proj), G.b(s_.proj));
@@ -408,7 +412,7 @@ class Block {
       segs_.runs(b, eA, [&](Index rb, Index re, int32_t set) {
         Mat<T>& p = dP[size_t(slab * sets + set)];
         if (p.size() == 0) p = Mat<T>::Zero(w, dh);
-        ops::xcaBackwardTile<T>(dO.middleRows(rb - b, re - rb), W.v.middleRows(rb - b, re - rb), att[set].A, p,
+        ops::xcaBackwardTile<T>(dO.middleRows(rb - b, re - rb), t.v.middleRows(rb - b, re - rb), att[set].A, p,
                                 dV.middleRows(rb, re - rb));
       });
       dXres.middleRows(b, n) = d;
@@ -437,14 +441,12 @@ class Block {
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
       norm1(W, n);
-      if (stash_)
-        W.qk.topRows(n) = stash_->block(b, 5 * w + hidden(), n, 2 * w);
-      else
-        qkOf(W, n);
+      MatRef<T> qk = qkRows(W, b, n);
+      if (!stash_) qkOf(W, n, qk);
       auto dqkv = W.dqkv.topRows(n);
       segs_.runs(b, e, [&](Index rb, Index re, int32_t set) {
         const Index r = rb - b, m = re - rb;
-        ops::xcaBackwardQK<T>(W.qk.middleRows(r, m).leftCols(w), W.qk.middleRows(r, m).rightCols(w), att[set],
+        ops::xcaBackwardQK<T>(qk.middleRows(r, m).leftCols(w), qk.middleRows(r, m).rightCols(w), att[set],
                               sums[size_t(set)], W.dq.middleRows(r, m), W.dk.middleRows(r, m));
       });
       dqkv.leftCols(w) = W.dq.topRows(n);
@@ -485,105 +487,109 @@ class Block {
  private:
   Index hidden() const { return Index(c_.mlpRatio) * c_.width; }
 
-  /// The tile's GEMM outputs (forwardTile's) into the stash rows [b, b + n).
-  void keepTile(const Work<T>& W, Index b, Index n) const {
+  /// Where a tile's GEMM outputs (V, z, the LPI's and MLP's pre-activations and
+  /// outputs) are written and read: the block's kept rows [globalRow, globalRow + n)
+  /// when it keeps them, else the work buffers. Writing them in place keeps them at
+  /// no extra cost, and the backward pass reads them where they are.
+  struct TileOut {
+    MatRef<T> v, z, a3, u3, a2, u2;
+  };
+  TileOut outputs(Work<T>& W, Index globalRow, Index n) const {
+    if (!stash_)
+      return {W.v.topRows(n), W.z.topRows(n), W.a3.topRows(n), W.u3.topRows(n), W.a2.topRows(n), W.u2.topRows(n)};
     const Index w = c_.width, r = hidden();
-    auto row = stash_->middleRows(b, n);
-    row.middleCols(0, w) = W.v.topRows(n);
-    row.middleCols(w, w) = W.z.topRows(n);
-    row.middleCols(2 * w, w) = W.a3.topRows(n);
-    row.middleCols(3 * w, w) = W.u3.topRows(n);
-    row.middleCols(4 * w, r) = W.a2.topRows(n);
-    row.middleCols(4 * w + r, w) = W.u2.topRows(n);
+    auto row = stash_->middleRows(globalRow, n);
+    return {row.middleCols(0, w),     row.middleCols(w, w),     row.middleCols(2 * w, w),
+            row.middleCols(3 * w, w), row.middleCols(4 * w, r), row.middleCols(4 * w + r, w)};
+  }
+  /// [Q K] of the tile: the kept rows, or W.qk.
+  MatRef<T> qkRows(Work<T>& W, Index globalRow, Index n) const {
+    if (!stash_) return W.qk.topRows(n);
+    return stash_->block(globalRow, 5 * c_.width + hidden(), n, 2 * c_.width);
   }
 
-  /// What backward's pass A reads of forwardTile (W.xin given), from the stash: the
-  /// GEMM outputs copied, the rest (attention apply, residuals, LayerNorms, GELUs)
+  /// What backward's pass A reads of forwardTile (W.xin given) besides the kept GEMM
+  /// outputs `t`: the attention's apply, the residuals, LayerNorms and GELUs,
   /// recomputed by the same expressions as forwardTile's, so every value is its value.
-  void restoreTile(Work<T>& W, Index globalRow, Index n, const XcaAttention<T>* att) const {
-    const Index w = c_.width, r = hidden();
+  void restoreTile(Work<T>& W, Index n, const XcaAttention<T>* att, Index globalRow, const TileOut& t) const {
+    const Index w = c_.width;
     const T eps = T(c_.layerNormEps);
-    const auto row = stash_->middleRows(globalRow, n);
-    W.v.topRows(n) = row.middleCols(0, w);
     segs_.runs(globalRow, globalRow + n, [&](Index rb, Index re, int32_t set) {
-      ops::xcaApply<T>(W.v.middleRows(rb - globalRow, re - rb), att[set].A, W.o.middleRows(rb - globalRow, re - rb));
+      ops::xcaApply<T>(t.v.middleRows(rb - globalRow, re - rb), att[set].A, W.o.middleRows(rb - globalRow, re - rb));
     });
-    W.z.topRows(n) = row.middleCols(w, w);
-    W.x1.topRows(n) = W.xin.topRows(n) + (W.z.topRows(n).array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
+    W.x1.topRows(n) = W.xin.topRows(n) + (t.z.array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
     ops::layerNormForward<T>(W.x1.topRows(n), vecOf(P_, s_.norm3.weight, w), vecOf(P_, s_.norm3.bias, w), eps,
                              W.xh3.topRows(n), W.rs3.head(n), W.y3.topRows(n));
-    W.a3.topRows(n) = row.middleCols(2 * w, w);
-    ops::geluForward<T>(W.a3.topRows(n), W.h3.topRows(n));
-    W.u3.topRows(n) = row.middleCols(3 * w, w);
-    W.x2.topRows(n) = W.x1.topRows(n) + (W.u3.topRows(n).array().rowwise() * vecOf(P_, s_.gamma3, w).array()).matrix();
+    ops::geluForwardTanh<T>(t.a3, W.h3.topRows(n), W.t3.topRows(n));
+    W.x2.topRows(n) = W.x1.topRows(n) + (t.u3.array().rowwise() * vecOf(P_, s_.gamma3, w).array()).matrix();
     ops::layerNormForward<T>(W.x2.topRows(n), vecOf(P_, s_.norm2.weight, w), vecOf(P_, s_.norm2.bias, w), eps,
                              W.xh2.topRows(n), W.rs2.head(n), W.y2.topRows(n));
-    W.a2.topRows(n) = row.middleCols(4 * w, r);
-    ops::geluForward<T>(W.a2.topRows(n), W.h2.topRows(n));
-    W.u2.topRows(n) = row.middleCols(4 * w + r, w);
+    ops::geluForwardTanh<T>(t.a2, W.h2.topRows(n), W.t2.topRows(n));
   }
 
-  /// W.y1 = LN1(W.xin), W.qk = [Q K] of the tile.
-  void norm1QK(Work<T>& W, Index n) const {
-    norm1(W, n);
-    qkOf(W, n);
-  }
+  /// W.y1 = LN1(W.xin).
   void norm1(Work<T>& W, Index n) const {
     const Index w = c_.width;
     ops::layerNormForward<T>(W.xin.topRows(n), vecOf(P_, s_.norm1.weight, w), vecOf(P_, s_.norm1.bias, w),
                              T(c_.layerNormEps), W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
   }
-  void qkOf(Work<T>& W, Index n) const {
+  /// qk = [Q K] of the tile, from W.y1.
+  void qkOf(Work<T>& W, Index n, MatRef<T> qk) const {
     const Index w = c_.width;
     auto Wqk = weightOf(P_, s_.qkv).topRows(2 * w);
     auto bqk = biasOf(P_, s_.qkv).head(2 * w);
-    ops::linearForward<T>(W.y1.topRows(n), Wqk, bqk, W.qk.topRows(n));
+    ops::linearForward<T>(W.y1.topRows(n), Wqk, bqk, qk);
   }
 
-  /// The whole block on W.xin (n rows) -> W.out, keeping what backward needs.
-  void forwardTile(Work<T>& W, Index globalRow, Index n, const XcaAttention<T>* att) const {
+  /// The whole block on W.xin (n rows) -> out, keeping what backward needs (the GEMM
+  /// outputs in `t`, the rest in W).
+  void forwardTile(Work<T>& W, Index globalRow, Index n, const XcaAttention<T>* att, const TileOut& t,
+                   MatRef<T> out) const {
     const Index w = c_.width;
-    const T eps = T(c_.layerNormEps);
-    ops::layerNormForward<T>(W.xin.topRows(n), vecOf(P_, s_.norm1.weight, w), vecOf(P_, s_.norm1.bias, w), eps,
-                             W.xh1.topRows(n), W.rs1.head(n), W.y1.topRows(n));
-    ops::linearForward<T>(W.y1.topRows(n), weightOf(P_, s_.qkv).bottomRows(w), biasOf(P_, s_.qkv).tail(w),
-                          W.v.topRows(n));
+    norm1(W, n);
+    ops::linearForward<T>(W.y1.topRows(n), weightOf(P_, s_.qkv).bottomRows(w), biasOf(P_, s_.qkv).tail(w), t.v);
     segs_.runs(globalRow, globalRow + n, [&](Index rb, Index re, int32_t set) {
-      ops::xcaApply<T>(W.v.middleRows(rb - globalRow, re - rb), att[set].A, W.o.middleRows(rb - globalRow, re - rb));
+      ops::xcaApply<T>(t.v.middleRows(rb - globalRow, re - rb), att[set].A, W.o.middleRows(rb - globalRow, re - rb));
     });
-    ops::linearForward<T>(W.o.topRows(n), weightOf(P_, s_.proj), biasOf(P_, s_.proj), W.z.topRows(n));
-    W.x1.topRows(n) = W.xin.topRows(n) + (W.z.topRows(n).array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
-    residualBranch(n, W.x1, W.xh3, W.rs3, W.y3, W.a3, W.h3, W.u3, W.x2, s_.norm3, s_.lpi0, s_.lpi1, s_.gamma3);
-    residualBranch(n, W.x2, W.xh2, W.rs2, W.y2, W.a2, W.h2, W.u2, W.out, s_.norm2, s_.mlp0, s_.mlp1, s_.gamma2);
+    ops::linearForward<T>(W.o.topRows(n), weightOf(P_, s_.proj), biasOf(P_, s_.proj), t.z);
+    W.x1.topRows(n) = W.xin.topRows(n) + (t.z.array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
+    residualBranch(n, W.x1, W.xh3, W.rs3, W.y3, t.a3, W.h3, t.u3, W.x2.topRows(n), s_.norm3, s_.lpi0, s_.lpi1,
+                   s_.gamma3);
+    residualBranch(n, W.x2, W.xh2, W.rs2, W.y2, t.a2, W.h2, t.u2, out, s_.norm2, s_.mlp0, s_.mlp1, s_.gamma2);
   }
 
-  /// xout = xin + gamma * L1(GELU(L0(LN(xin))))
-  void residualBranch(Index n, const Mat<T>& xin, Mat<T>& xh, RowVec<T>& rs, Mat<T>& y, Mat<T>& a, Mat<T>& h, Mat<T>& u,
-                      Mat<T>& xout, const NormSlot& norm, const LinearSlot& l0, const LinearSlot& l1,
+  /// xout = xin + gamma * L1(GELU(L0(LN(xin)))); a, u, xout are the tile's n rows.
+  void residualBranch(Index n, const Mat<T>& xin, Mat<T>& xh, RowVec<T>& rs, Mat<T>& y, MatRef<T> a, Mat<T>& h,
+                      MatRef<T> u, MatRef<T> xout, const NormSlot& norm, const LinearSlot& l0, const LinearSlot& l1,
                       Index gamma) const {
     const Index w = c_.width;
     ops::layerNormForward<T>(xin.topRows(n), vecOf(P_, norm.weight, w), vecOf(P_, norm.bias, w), T(c_.layerNormEps),
                              xh.topRows(n), rs.head(n), y.topRows(n));
-    ops::linearForward<T>(y.topRows(n), weightOf(P_, l0), biasOf(P_, l0), a.topRows(n));
-    ops::geluForward<T>(a.topRows(n), h.topRows(n));
-    ops::linearForward<T>(h.topRows(n), weightOf(P_, l1), biasOf(P_, l1), u.topRows(n));
-    xout.topRows(n) = xin.topRows(n) + (u.topRows(n).array().rowwise() * vecOf(P_, gamma, w).array()).matrix();
+    ops::linearForward<T>(y.topRows(n), weightOf(P_, l0), biasOf(P_, l0), a);
+    ops::geluForward<T>(a, h.topRows(n));
+    ops::linearForward<T>(h.topRows(n), weightOf(P_, l1), biasOf(P_, l1), u);
+    xout = xin.topRows(n) + (u.array().rowwise() * vecOf(P_, gamma, w).array()).matrix();
   }
 
-  /// d: in dL/dxout, out dL/dxin of residualBranch. Destroys a (pre-activations).
-  void residualBranchBackward(Work<T>& W, Index n, Eigen::Ref<Mat<T>> d, const Mat<T>& u, const Mat<T>& xh,
-                              const RowVec<T>& rs, Mat<T>& a, const Mat<T>& h, const Mat<T>& y, Index gamma,
+  /// d: in dL/dxout, out dL/dxin of residualBranch; u, a: the tile's n rows; th: the
+  /// GELU's tanh of a (restoreTile's), or null to compute it.
+  void residualBranchBackward(Work<T>& W, Index n, Eigen::Ref<Mat<T>> d, CMatRef<T> u, const Mat<T>& xh,
+                              const RowVec<T>& rs, CMatRef<T> a, const Mat<T>* th, const Mat<T>& h, const Mat<T>& y,
+                              Index gamma,
                               const LinearSlot& l0, const LinearSlot& l1, const NormSlot& norm,
                               const GradView<T>& G, bool wantParams) const {
     const Index w = c_.width, hid = l0.out;
-    ops::addColumnDots(G.v(gamma, w), d, u.topRows(n));
+    ops::addColumnDots(G.v(gamma, w), d, u);
     auto du = W.du.topRows(n);
     du = d.array().rowwise() * vecOf(P_, gamma, w).array();
     if (wantParams) ops::linearBackwardParams<T>(h.topRows(n), du, G.W(l1), G.b(l1));
     auto dh = W.dhid.topRows(n).leftCols(hid);
     ops::linearBackwardInput<T>(du, weightOf(P_, l1), dh);
-    auto da = a.topRows(n);
-    ops::geluBackward<T>(da, dh, da);
+    auto da = dh;
+    if (th)
+      ops::geluBackward<T>(a, th->topRows(n), dh, da);
+    else
+      ops::geluBackward<T>(a, dh, da);
     if (wantParams) ops::linearBackwardParams<T>(y.topRows(n), da, G.W(l0), G.b(l0));
     auto dy = W.dy.topRows(n);
     ops::linearBackwardInput<T>(da, weightOf(P_, l0), dy);
@@ -899,8 +905,7 @@ Mat<T> decodeWithAttention(const Parameters<T>& params, const DecoderCodes<T>& c
     tileX.topRows(n) = W.e1.topRows(n);
     for (size_t j = 0; j < att.size(); ++j) {
       Block<T> blk(P, L.decBlocks[j], c);
-      blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, j), &att[j], W);
-      tileX.topRows(n) = W.out.topRows(n);
+      blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, j), &att[j], W, tileX.topRows(n));
     }
     decoderHeadTile(P, L, tileX, 0, n, W);
     out.middleRows(b, n) = W.head.topRows(n) * T(c.offsetScale);
@@ -931,8 +936,7 @@ std::vector<XcaAttention<T>> attentionRecompute(const Parameters<T>& params, con
       tileX.topRows(n) = W.e1.topRows(n);
       for (Index j = 0; j < k; ++j) {
         Block<T> blk(P, L.decBlocks[size_t(j)], c);
-        blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, size_t(j)), &att[size_t(j)], W);
-        tileX.topRows(n) = W.out.topRows(n);
+        blk.applyTile(tileX, 0, b, n, modulationOf(st, codes, size_t(j)), &att[size_t(j)], W, tileX.topRows(n));
       }
       Block<T>(P, L.decBlocks[size_t(k)], c).statsTile(tileX, 0, b, n, modulationOf(st, codes, size_t(k)), W, sums,
                                                        slab);

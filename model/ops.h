@@ -62,6 +62,15 @@ void geluForward(CMatRef<T> X, MatRef<T> Y) {
   Y.array() = T(0.5) * x * (T(1) + (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh());
 }
 
+/// geluForward that also writes the tanh it computes (n x cols) for geluBackward's
+/// second form; Y's values are geluForward's, bit for bit.
+template <class T>
+void geluForwardTanh(CMatRef<T> X, MatRef<T> Y, MatRef<T> Tanh) {
+  auto x = X.array();
+  Tanh.array() = (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh();
+  Y.array() = T(0.5) * x * (T(1) + Tanh.array());
+}
+
 /// dX = dY * gelu'(X) where X is the pre-activation; dX may alias dY.
 /// tanh is evaluated once per element, into a row buffer (written as one
 /// expression, Eigen evaluated it for each of its three uses: 3.4x the time).
@@ -84,6 +93,14 @@ void geluBackward(CMatRef<T> X, CMatRef<T> dY, MatRef<T> dX) {
     RowVec<T> t(X.cols());
     rows(t);
   }
+}
+/// geluBackward with the tanh geluForwardTanh wrote for X (same values, bit for bit).
+template <class T>
+void geluBackward(CMatRef<T> X, CMatRef<T> Tanh, CMatRef<T> dY, MatRef<T> dX) {
+  auto x = X.array();
+  auto th = Tanh.array();
+  dX.array() = dY.array() *
+               (T(0.5) * (T(1) + th) + T(0.5) * x * (T(1) - th * th) * kGeluC<T> * (T(1) + T(3) * kGeluA<T> * x * x));
 }
 
 // ---------------------------------------------------------------- ReLU

@@ -56,6 +56,29 @@ TEST(Ops, GeluMatchesTanhFormAndGradient) {
   EXPECT_LT(relativeError(dX.data(), numericGradient(f, X.data(), X.size()).data(), X.size()), kTol);
 }
 
+// The forms that pass the tanh from the forward to the backward give the one-pass
+// forms' values bit for bit (kept blocks use them, recomputed blocks do not), in
+// float on a width that is not a multiple of the packet size and in double.
+template <class T>
+void expectGeluTanhFormsEqual(Index cols) {
+  const Mat<T> X = (randomMat(7, cols, 9, 3.0)).cast<T>(), dY = randomMat(7, cols, 10).cast<T>();
+  Mat<T> Y(7, cols), Y2(7, cols), th(7, cols), dX(7, cols), dX2(7, cols);
+  ops::geluForward<T>(X, Y);
+  ops::geluForwardTanh<T>(X, Y2, th);
+  EXPECT_TRUE((Y.array() == Y2.array()).all());
+  ops::geluBackward<T>(X, dY, dX);
+  ops::geluBackward<T>(X, th, dY, dX2);
+  EXPECT_TRUE((dX.array() == dX2.array()).all());
+  dX2 = dY;  // in place
+  ops::geluBackward<T>(X, th, dX2, dX2);
+  EXPECT_TRUE((dX.array() == dX2.array()).all());
+}
+TEST(Ops, GeluTanhFormsEqualTheOnePassForms) {
+  expectGeluTanhFormsEqual<float>(64);
+  expectGeluTanhFormsEqual<float>(37);
+  expectGeluTanhFormsEqual<double>(21);
+}
+
 TEST(Ops, ReluGradientAwayFromKink) {
   MatD X = randomMat(6, 5, 7), R = randomMat(6, 5, 8);
   for (Index i = 0; i < X.size(); ++i)
