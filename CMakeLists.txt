@@ -56,6 +56,9 @@ if(ST_NATIVE)
 endif()
 # Eigen runs single-threaded inside each tile; TBB distributes the tiles.
 add_compile_definitions(EIGEN_DONT_PARALLELIZE)
+# Nothing reads errno after a math call; without the flag a loop with std::sqrt
+# (AdamW's) stays scalar for sqrt's errno path. Values are unchanged (IEEE sqrt).
+add_compile_options(-fno-math-errno)
 if(ST_SANITIZE)
   # The sanitizers turn GCC 12's AVX-512 intrinsics false positive (see above)
   # into -Wuninitialized as well.

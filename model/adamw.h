@@ -72,19 +72,26 @@ class AdamW {
     const T b1 = T(options_.beta1), b2 = T(options_.beta2);
     const T stepSize = T(rate / c1), invC2 = T(1.0 / c2), eps = T(options_.epsilon);
     const T decay = T(rate * options_.weightDecay);
-    T* __restrict p = params.data();
-    const T* __restrict g = grad.data();
-    T* __restrict m = m_.data();
-    T* __restrict v = v_.data();
-    const unsigned char* __restrict dk = decay_.data();
+    T* const pp = params.data();
+    const T* const gp = grad.data();
+    T* const mp = m_.data();
+    T* const vp = v_.data();
+    const unsigned char* const dp = decay_.data();
     // elementwise, so the result is the same however the range is split; branch-free
-    // (p - 0 * p is p) so that the loop vectorises
+    // (p - 0 * p is p), restrict pointers local to the loop (a lambda's captures lose
+    // it) and no errno for sqrt (CMakeLists.txt), so that the loop vectorises
     tbb::parallel_for(tbb::blocked_range<size_t>(begin, end, 16384), [&](const tbb::blocked_range<size_t>& r) {
+      T* __restrict p = pp;
+      const T* __restrict g = gp;
+      T* __restrict m = mp;
+      T* __restrict v = vp;
+      const unsigned char* __restrict dk = dp;
+      const T cb1 = b1, cb2 = b2, cs = stepSize, ci = invC2, ce = eps, cd = decay;
       for (size_t i = r.begin(); i < r.end(); ++i) {
-        m[i] = b1 * m[i] + (T(1) - b1) * g[i];
-        v[i] = b2 * v[i] + (T(1) - b2) * g[i] * g[i];
-        const T pi = p[i] - (dk[i] ? decay : T(0)) * p[i];
-        p[i] = pi - stepSize * m[i] / (std::sqrt(v[i] * invC2) + eps);
+        m[i] = cb1 * m[i] + (T(1) - cb1) * g[i];
+        v[i] = cb2 * v[i] + (T(1) - cb2) * g[i] * g[i];
+        const T pi = p[i] - (dk[i] ? cd : T(0)) * p[i];
+        p[i] = pi - cs * m[i] / (std::sqrt(v[i] * ci) + ce);
       }
     });
   }

@@ -57,19 +57,26 @@ void forTiles(const TilePlan& plan, F&& f) {
 ///  - SlabsFirst: dst[i] += ((s_0[i] + s_1[i]) + ...) + s_last[i];
 ///  - InTurn:     dst[i] = ((dst[i] + s_0[i]) + s_1[i]) + ...
 enum class SlabOrder { SlabsFirst, InTurn };
+/// Runs of 512 elements, slab by slab, so the sums vectorise over the elements (the
+/// order of each element's sum is the one above).
 template <class T>
 void reduceSlabs(T* dst, T* slabs, Index count, Index size, SlabOrder order) {
+  constexpr Index kRun = 512;
   tbb::parallel_for(tbb::blocked_range<Index>(0, size, 8192), [&](const tbb::blocked_range<Index>& r) {
-    for (Index i = r.begin(); i < r.end(); ++i) {
-      if (order == SlabOrder::SlabsFirst) {
-        T acc = slabs[i];
-        for (Index k = 1; k < count; ++k) acc += slabs[k * size + i];
-        dst[i] += acc;
-      } else {
-        T acc = dst[i];
-        for (Index k = 0; k < count; ++k) acc += slabs[k * size + i];
-        dst[i] = acc;
+    alignas(64) T acc[kRun];
+    for (Index i0 = r.begin(); i0 < r.end(); i0 += kRun) {
+      const Index n = std::min(kRun, r.end() - i0);
+      T* __restrict d = dst + i0;
+      const bool first = order == SlabOrder::SlabsFirst;
+      for (Index i = 0; i < n; ++i) acc[i] = first ? slabs[i0 + i] : d[i];
+      for (Index k = first ? 1 : 0; k < count; ++k) {
+        const T* __restrict s = slabs + k * size + i0;
+        for (Index i = 0; i < n; ++i) acc[i] += s[i];
       }
+      if (first)
+        for (Index i = 0; i < n; ++i) d[i] += acc[i];
+      else
+        for (Index i = 0; i < n; ++i) d[i] = acc[i];
     }
   });
 }
@@ -89,8 +96,9 @@ template <class T>
 struct Work {
   Index rows = -1;
   Mat<T> xin, xh1, y1, v, o, z, x1, xh3, y3, a3, h3, u3, x2, xh2, y2, a2, h2, u2, out;
-  Mat<T> qk, dqkv, dq, dk, d, du, dy, dhid;
+  Mat<T> qk, dqkv, d, du, dy, dhid;
   Mat<T> t3, t2;  // the GELUs' tanh, kept from restoreTile for the backward pass
+  Mat<T> qkhat;   // the normalised [Q K] (xcaBackwardQK's scratch)
   RowVec<T> rs1, rs2, rs3;
   std::array<Mat<T>, 3> ma, mh;  // MLP4 pre-activations and activations
   std::array<Mat<T>, 3> na, nh;  // a second MLP4 (encoder offset branch)
@@ -101,7 +109,7 @@ struct Work {
     rows = n;
     const Index w = c.width, r = Index(c.mlpRatio) * w;
     for (Mat<T>* m : {&xin, &xh1, &y1, &v,  &o,   &z,  &x1, &xh3, &y3, &a3, &h3, &u3,
-                      &x2,  &xh2, &y2, &u2, &out, &dq, &dk, &d,   &du, &dy, &e1, &e2})
+                      &x2,  &xh2, &y2, &u2, &out, &d,   &du, &dy, &e1, &e2})
       m->resize(n, w);
     a2.resize(n, r);
     h2.resize(n, r);
@@ -109,6 +117,7 @@ struct Work {
     t2.resize(n, r);
     dhid.resize(n, std::max(r, 2 * w));
     qk.resize(n, 2 * w);
+    qkhat.resize(n, 2 * w);
     dqkv.resize(n, 3 * w);
     cat.resize(n, 2 * w);
     dcat.resize(n, 2 * w);
@@ -208,11 +217,12 @@ struct XcaSums {
     return i;
   }
   /// Per set: the slabs reduced in order, the attention formed.
+  /// The sets are independent, so they run in parallel (a batch has one per scan).
   template <class T>
   std::vector<XcaAttention<T>> attention(const RowVec<T>& tau) {
-    std::vector<XcaAttention<T>> out;
+    std::vector<XcaAttention<T>> out(static_cast<size_t>(sets));
     const size_t slabs = G.size() / size_t(sets);
-    for (Index s = 0; s < sets; ++s) {
+    tbb::parallel_for(Index(0), sets, [&](Index s) {
       size_t first = G.size();
       for (size_t k = 0; k < slabs; ++k) {
         const size_t i = k * size_t(sets) + size_t(s);
@@ -226,8 +236,8 @@ struct XcaSums {
         ksq[first] += ksq[i];
       }
       if (first == G.size()) throw ShapeError("attention: a token set is empty");
-      out.push_back(ops::xcaAttention<T>(G[first], qsq[first], ksq[first], tau));
-    }
+      out[size_t(s)] = ops::xcaAttention<T>(G[first], qsq[first], ksq[first], tau);
+    });
     return out;
   }
 };
@@ -417,8 +427,8 @@ class Block {
       });
       dXres.middleRows(b, n) = d;
     });
-    std::vector<XcaBackwardSums<T>> sums;
-    for (Index set = 0; set < sets; ++set) {
+    std::vector<XcaBackwardSums<T>> sums(static_cast<size_t>(sets));
+    tbb::parallel_for(Index(0), sets, [&](Index set) {  // sets are independent
       Mat<T> total = Mat<T>::Zero(w, dh);  // a set whose tokens are all inactive gets no attention gradient
       bool first = true;
       for (Index sl = 0; sl < plan.slabs; ++sl) {
@@ -430,8 +440,8 @@ class Block {
           total += p;
         first = false;
       }
-      sums.push_back(ops::xcaBackwardReduce(att[set], total));
-    }
+      sums[size_t(set)] = ops::xcaBackwardReduce(att[set], total);
+    });
     const bool perToken = mod.perToken();
     std::vector<RowVec<T>> dm(plan.slabs, RowVec<T>::Zero(w));
     // Pass B: dQ, dK, the qkv layer and LN1 per tile; the input gradient.
@@ -447,10 +457,10 @@ class Block {
       segs_.runs(b, e, [&](Index rb, Index re, int32_t set) {
         const Index r = rb - b, m = re - rb;
         ops::xcaBackwardQK<T>(qk.middleRows(r, m).leftCols(w), qk.middleRows(r, m).rightCols(w), att[set],
-                              sums[size_t(set)], W.dq.middleRows(r, m), W.dk.middleRows(r, m));
+                              sums[size_t(set)], dqkv.middleRows(r, m).leftCols(w),
+                              dqkv.middleRows(r, m).middleCols(w, w), W.qkhat.middleRows(r, m).leftCols(w),
+                              W.qkhat.middleRows(r, m).rightCols(w));
       });
-      dqkv.leftCols(w) = W.dq.topRows(n);
-      dqkv.middleCols(w, w) = W.dk.topRows(n);
       dqkv.rightCols(w) = dV.middleRows(b, n);
       if (wantParams) ops::linearBackwardParams<T>(W.y1.topRows(n), dqkv, G.W(s_.qkv), G.b(s_.qkv));
       auto dy1 = W.dy.topRows(n);

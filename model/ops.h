@@ -279,29 +279,29 @@ XcaBackwardSums<T> xcaBackwardReduce(const XcaAttention<T>& att, const Mat<T>& d
   return r;
 }
 
-/// Per tile: dQ, dK from the raw Q, K of the tile (n x w each).
+/// Per tile: dQ, dK from the raw Q, K of the tile (n x w each). Qh, Kh: n x w
+/// scratch (the normalised Q and K). Row by row, so no pass strides over columns.
 template <class T>
 void xcaBackwardQK(CMatRef<T> Q, CMatRef<T> K, const XcaAttention<T>& att, const XcaBackwardSums<T>& s, MatRef<T> dQ,
-                   MatRef<T> dK) {
+                   MatRef<T> dK, MatRef<T> Qh, MatRef<T> Kh) {
   const Index w = att.A.rows(), dh = att.A.cols(), heads = w / dh;
-  Mat<T> Qh = Q.array().rowwise() / att.rq.array();
-  Mat<T> Kh = K.array().rowwise() / att.rk.array();
+  Qh = Q.array().rowwise() / att.rq.array();
+  Kh = K.array().rowwise() / att.rk.array();
   for (Index h = 0; h < heads; ++h) {
     const T tau = att.tau[h];
     auto dS = s.dS.middleRows(h * dh, dh);
     dQ.middleCols(h * dh, dh).noalias() = tau * Kh.middleCols(h * dh, dh) * dS.transpose();
     dK.middleCols(h * dh, dh).noalias() = tau * Qh.middleCols(h * dh, dh) * dS;
   }
-  for (Index j = 0; j < w; ++j) {
-    if (att.rq[j] > T(kXcaNormFloor))
-      dQ.col(j) = (dQ.col(j) - Qh.col(j) * s.cq[j]) / att.rq[j];
-    else
-      dQ.col(j) /= T(kXcaNormFloor);
-    if (att.rk[j] > T(kXcaNormFloor))
-      dK.col(j) = (dK.col(j) - Kh.col(j) * s.ck[j]) / att.rk[j];
-    else
-      dK.col(j) /= T(kXcaNormFloor);
-  }
+  // (dQ - Qh cq) / rq per column, or dQ / floor where the column's norm is at the floor
+  const auto finish = [&](MatRef<T> d, const MatRef<T>& hat, const RowVec<T>& r, const RowVec<T>& c) {
+    const auto live = (r.array() > T(kXcaNormFloor));
+    for (Index i = 0; i < d.rows(); ++i)
+      d.row(i).array() = live.select((d.row(i).array() - hat.row(i).array() * c.array()) / r.array(),
+                                     d.row(i).array() / T(kXcaNormFloor));
+  };
+  finish(dQ, Qh, att.rq, s.cq);
+  finish(dK, Kh, att.rk, s.ck);
 }
 
 }  // namespace st::ops

@@ -192,10 +192,11 @@ TEST(Ops, XcaGradientsChunked) {
     ops::xcaBackwardTile<double>(c.R.middleRows(b, m), c.V.middleRows(b, m), att.A, dP, dV.middleRows(b, m));
   }
   const auto sums = ops::xcaBackwardReduce(att, dP);
+  MatD qh(c.tile, c.w), kh(c.tile, c.w);
   for (Index b = 0; b < c.n; b += c.tile) {
     const Index m = std::min(c.tile, c.n - b);
     ops::xcaBackwardQK<double>(c.Q.middleRows(b, m), c.K.middleRows(b, m), att, sums, dQ.middleRows(b, m),
-                               dK.middleRows(b, m));
+                               dK.middleRows(b, m), qh.topRows(m), kh.topRows(m));
   }
   auto f = [&] { return contract(c.forward(), c.R); };
   EXPECT_LT(relativeError(dQ.data(), numericGradient(f, c.Q.data(), c.Q.size()).data(), c.Q.size()), kTol);
