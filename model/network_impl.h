@@ -357,8 +357,12 @@ class Block {
     const Index w = c_.width;
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
     norm1(W, n);
-    MatRef<T> qk = qkRows(W, globalRow, n);
+    auto qk = W.qk.topRows(n);
     qkOf(W, n, qk);
+    if (stash_) {
+      ops::copyStreaming<T>(keptQK(globalRow, n), qk);
+      ops::streamFence();
+    }
     segs_.runs(globalRow, globalRow + n, [&](Index rb, Index re, int32_t set) {
       const size_t i = sums.at(slab, set);
       const Index r = rb - globalRow, m = re - rb;
@@ -374,7 +378,9 @@ class Block {
   void applyTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod,
                  const XcaAttention<T>* att, Work<T>& W, MatRef<T> out) const {
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
-    forwardTile(W, globalRow, n, att, outputs(W, globalRow, n), out);
+    const TileOut t = workOut(W, n);
+    forwardTile(W, globalRow, n, att, t, out);
+    if (stash_) keepTile(t, globalRow, n);
   }
 
   /// Backward. dX: in dL/dXout, out dL/dX (block input, before modulation).
@@ -401,7 +407,7 @@ class Block {
       Work<T>& W = ar.pool.get(plan.chunk);
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
-      const TileOut t = outputs(W, b, n);
+      const TileOut t = stash_ ? keptOut(b, n) : workOut(W, n);
       if (stash_)
         restoreTile(W, n, att, b, t);
       else
@@ -451,7 +457,7 @@ class Block {
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
       norm1(W, n);
-      MatRef<T> qk = qkRows(W, b, n);
+      MatRef<T> qk = stash_ ? keptQK(b, n) : W.qk.topRows(n);
       if (!stash_) qkOf(W, n, qk);
       auto dqkv = W.dqkv.topRows(n);
       segs_.runs(b, e, [&](Index rb, Index re, int32_t set) {
@@ -497,25 +503,37 @@ class Block {
  private:
   Index hidden() const { return Index(c_.mlpRatio) * c_.width; }
 
-  /// Where a tile's GEMM outputs (V, z, the LPI's and MLP's pre-activations and
-  /// outputs) are written and read: the block's kept rows [globalRow, globalRow + n)
-  /// when it keeps them, else the work buffers. Writing them in place keeps them at
-  /// no extra cost, and the backward pass reads them where they are.
+  /// A tile's GEMM outputs (V, z, the LPI's and MLP's pre-activations and outputs):
+  /// the work buffers, where forwardTile writes them, or the block's kept rows
+  /// [globalRow, globalRow + n), which backward's pass A reads in place.
   struct TileOut {
     MatRef<T> v, z, a3, u3, a2, u2;
   };
-  TileOut outputs(Work<T>& W, Index globalRow, Index n) const {
-    if (!stash_)
-      return {W.v.topRows(n), W.z.topRows(n), W.a3.topRows(n), W.u3.topRows(n), W.a2.topRows(n), W.u2.topRows(n)};
+  TileOut workOut(Work<T>& W, Index n) const {
+    return {W.v.topRows(n), W.z.topRows(n), W.a3.topRows(n), W.u3.topRows(n), W.a2.topRows(n), W.u2.topRows(n)};
+  }
+  TileOut keptOut(Index globalRow, Index n) const {
     const Index w = c_.width, r = hidden();
     auto row = stash_->middleRows(globalRow, n);
     return {row.middleCols(0, w),     row.middleCols(w, w),     row.middleCols(2 * w, w),
             row.middleCols(3 * w, w), row.middleCols(4 * w, r), row.middleCols(4 * w + r, w)};
   }
-  /// [Q K] of the tile: the kept rows, or W.qk.
-  MatRef<T> qkRows(Work<T>& W, Index globalRow, Index n) const {
-    if (!stash_) return W.qk.topRows(n);
+  /// The kept [Q K] rows.
+  MatRef<T> keptQK(Index globalRow, Index n) const {
     return stash_->block(globalRow, 5 * c_.width + hidden(), n, 2 * c_.width);
+  }
+  /// The tile's GEMM outputs into its kept rows, with stores that bypass the caches:
+  /// they are read back only in the backward pass, after every other block's forward
+  /// (GEMMs writing there directly cost as much in cache misses and zeroing).
+  void keepTile(const TileOut& t, Index globalRow, Index n) const {
+    const TileOut k = keptOut(globalRow, n);
+    ops::copyStreaming<T>(k.v, t.v);
+    ops::copyStreaming<T>(k.z, t.z);
+    ops::copyStreaming<T>(k.a3, t.a3);
+    ops::copyStreaming<T>(k.u3, t.u3);
+    ops::copyStreaming<T>(k.a2, t.a2);
+    ops::copyStreaming<T>(k.u2, t.u2);
+    ops::streamFence();
   }
 
   /// What backward's pass A reads of forwardTile (W.xin given) besides the kept GEMM

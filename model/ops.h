@@ -7,7 +7,12 @@
 #pragma once
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <limits>
+#include <type_traits>
+#if defined(__SSE2__)
+#include <immintrin.h>
+#endif
 
 #include "model/tensor.h"
 
@@ -25,6 +30,37 @@ void addColumnSums(D&& dst, const Eigen::MatrixBase<M>& m) {
 template <class D, class MA, class MB>
 void addColumnDots(D&& dst, const Eigen::MatrixBase<MA>& a, const Eigen::MatrixBase<MB>& b) {
   for (Index i = 0; i < a.rows(); ++i) dst += a.row(i).cwiseProduct(b.row(i));
+}
+
+// ---------------------------------------------------------------- copies
+/// dst = src, with non-temporal stores (which bypass the caches) where they apply:
+/// float, AVX-512, dst rows 64-byte aligned and a multiple of 16 wide; else a plain
+/// copy. For data not read again soon. The values are src's either way; another
+/// thread may read dst only after this thread's streamFence().
+template <class T>
+void copyStreaming(MatRef<T> dst, CMatRef<T> src) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    const bool aligned = dst.cols() % 16 == 0 && dst.outerStride() % 16 == 0 &&
+                         reinterpret_cast<std::uintptr_t>(dst.data()) % 64 == 0;
+    if (aligned) {
+      for (Index i = 0; i < dst.rows(); ++i) {
+        float* d = dst.data() + i * dst.outerStride();
+        const float* s = src.data() + i * src.outerStride();
+        for (Index j = 0; j < dst.cols(); j += 16) _mm512_stream_ps(d + j, _mm512_loadu_ps(s + j));
+      }
+      return;
+    }
+  }
+#endif
+  dst = src;
+}
+/// Orders this thread's streaming stores before its later stores (and so before a
+/// task barrier that another thread waits on).
+inline void streamFence() {
+#if defined(__SSE2__)
+  _mm_sfence();
+#endif
 }
 
 // ---------------------------------------------------------------- Linear
