@@ -315,10 +315,11 @@ class Block {
   Block(const T* P, const BlockSlot& s, const ModelConfig& c, const Segments* segs = nullptr)
       : P_(P), s_(s), c_(c), segs_(segs ? *segs : Segments{}) {}
 
-  /// The block's kept activations (N x stashWidth, or null): the GEMM outputs of the
-  /// forward pass that its backward pass reads instead of recomputing them per tile.
-  /// Columns: V, the projection's z, the LPI's pre-activation and output, the MLP's
-  /// pre-activation and output, [Q K]. attentionSets and apply write them, backward
+  /// The block's kept activations (a buffer of N x stashWidth, or null): the GEMM outputs
+  /// of the forward pass that its backward pass reads instead of recomputing them per
+  /// tile: V, the projection's z, the LPI's pre-activation and output, the MLP's
+  /// pre-activation and output, [Q K], each an N-row matrix of its own in the buffer
+  /// (see kept()). attentionSets and apply write them, backward
   /// reads them; the values are the same either way (bit for bit), only the work differs.
   Block& keep(Mat<T>* stash) {
     stash_ = stash;
@@ -514,13 +515,16 @@ class Block {
   }
   TileOut keptOut(Index globalRow, Index n) const {
     const Index w = c_.width, r = hidden();
-    auto row = stash_->middleRows(globalRow, n);
-    return {row.middleCols(0, w),     row.middleCols(w, w),     row.middleCols(2 * w, w),
-            row.middleCols(3 * w, w), row.middleCols(4 * w, r), row.middleCols(4 * w + r, w)};
+    return {kept(0, w, globalRow, n),     kept(w, w, globalRow, n),     kept(2 * w, w, globalRow, n),
+            kept(3 * w, w, globalRow, n), kept(4 * w, r, globalRow, n), kept(4 * w + r, w, globalRow, n)};
   }
   /// The kept [Q K] rows.
-  MatRef<T> keptQK(Index globalRow, Index n) const {
-    return stash_->block(globalRow, 5 * c_.width + hidden(), n, 2 * c_.width);
+  MatRef<T> keptQK(Index globalRow, Index n) const { return kept(5 * c_.width + hidden(), 2 * c_.width, globalRow, n); }
+  /// Rows [globalRow, globalRow + n) of the kept N x width matrix at column `offset`: the
+  /// buffer (N x stashWidth floats) holds the matrices one after the other, each
+  /// contiguous, so that a tile's rows of each are one run of memory.
+  MatRef<T> kept(Index offset, Index width, Index globalRow, Index n) const {
+    return Eigen::Map<Mat<T>>(stash_->data() + stash_->rows() * offset + globalRow * width, n, width);
   }
   /// The tile's GEMM outputs into its kept rows, with stores that bypass the caches:
   /// they are read back only in the backward pass, after every other block's forward
