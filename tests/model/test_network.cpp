@@ -575,33 +575,39 @@ namespace st {
 namespace {
 
 TEST(Network, KeptActivationsChangeNothingButTheWork) {
-  // ChunkOptions::activationBudget: none, the first block of each network, all of them
-  const Parameters<float> p = test::randomParameters(test::tinyConfig(), 61).cast<float>();
-  const std::vector<ShapeSample<double>> batch = {test::randomSample(40, 37, 62), test::randomSample(29, 51, 63),
-                                                  test::randomSample(55, 20, 64)};
-  std::vector<ShapeSample<float>> shapes;
-  for (const auto& s : batch) shapes.push_back(castSample<float>(s));
-  const size_t row = size_t(7 * 8 + 2 * 8) * sizeof(float);  // stash floats per token of tinyConfig (w 8, ratio 2)
-  auto run = [&](size_t budget) {
-    ChunkOptions o;
-    o.chunk = 16;
-    o.activationBudget = budget;
-    Parameters<float> one(p.layout), many(p.layout);
-    std::vector<Mat<float>> codes;
-    const float l1 = lossAndGradient(p, shapes[0], one, 0.5f, o);
-    const float l2 = batchLossAndGradient(p, shapes, many, 0.5f, o);
-    decoderLossAndGradient(p, DecoderCodes<float>::global(RowVec<float>::Ones(5)), shapes[1].decoderPositions,
-                           shapes[1].decoderOffsets, static_cast<Parameters<float>*>(nullptr), &codes, 1.0f, o);
-    return std::make_tuple(l1, one.values, l2, many.values, codes[0]);
-  };
-  const auto none = run(0);
-  for (size_t budget : {row * 160, size_t(256) << 20}) {  // 160 rows: one block of the single shapes, none of the batch's
-    const auto kept = run(budget);
-    EXPECT_EQ(std::get<0>(kept), std::get<0>(none));
-    EXPECT_EQ(std::get<1>(kept), std::get<1>(none));
-    EXPECT_EQ(std::get<2>(kept), std::get<2>(none));
-    EXPECT_EQ(std::get<3>(kept), std::get<3>(none));
-    EXPECT_EQ(std::get<4>(kept), std::get<4>(none));
+  // ChunkOptions::activationBudget: none, the first block of each network, all of them;
+  // width 8 (plain copies into the kept rows) and 16 (streaming stores, where AVX-512 has them)
+  ModelConfig wide = test::tinyConfig();
+  wide.width = 16;
+  for (const ModelConfig& c : {test::tinyConfig(), wide}) {
+    SCOPED_TRACE(c.width);
+    const Parameters<float> p = test::randomParameters(c, 61).cast<float>();
+    const std::vector<ShapeSample<double>> batch = {test::randomSample(40, 37, 62), test::randomSample(29, 51, 63),
+                                                    test::randomSample(55, 20, 64)};
+    std::vector<ShapeSample<float>> shapes;
+    for (const auto& s : batch) shapes.push_back(castSample<float>(s));
+    const size_t row = size_t(7 * c.width + c.mlpRatio * c.width) * sizeof(float);  // kept floats per token
+    auto run = [&](size_t budget) {
+      ChunkOptions o;
+      o.chunk = 16;
+      o.activationBudget = budget;
+      Parameters<float> one(p.layout), many(p.layout);
+      std::vector<Mat<float>> codes;
+      const float l1 = lossAndGradient(p, shapes[0], one, 0.5f, o);
+      const float l2 = batchLossAndGradient(p, shapes, many, 0.5f, o);
+      decoderLossAndGradient(p, DecoderCodes<float>::global(RowVec<float>::Ones(5)), shapes[1].decoderPositions,
+                             shapes[1].decoderOffsets, static_cast<Parameters<float>*>(nullptr), &codes, 1.0f, o);
+      return std::make_tuple(l1, one.values, l2, many.values, codes[0]);
+    };
+    const auto none = run(0);
+    for (size_t budget : {row * 160, size_t(256) << 20}) {  // 160 rows: one block of the single shapes, none of the batch's
+      const auto kept = run(budget);
+      EXPECT_EQ(std::get<0>(kept), std::get<0>(none));
+      EXPECT_EQ(std::get<1>(kept), std::get<1>(none));
+      EXPECT_EQ(std::get<2>(kept), std::get<2>(none));
+      EXPECT_EQ(std::get<3>(kept), std::get<3>(none));
+      EXPECT_EQ(std::get<4>(kept), std::get<4>(none));
+    }
   }
 }
 

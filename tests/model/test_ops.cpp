@@ -79,6 +79,20 @@ TEST(Ops, GeluTanhFormsEqualTheOnePassForms) {
   expectGeluTanhFormsEqual<double>(21);
 }
 
+TEST(Ops, StreamingCopyCopies) {
+  // 64-byte aligned rows a multiple of 16 wide (the streaming path where AVX-512 has it),
+  // and an unaligned, odd-width block (the plain copy)
+  const Mat<float> src = randomMat(9, 40, 11).cast<float>();
+  Mat<float> dst = Mat<float>::Zero(9, 48);
+  ops::copyStreaming<float>(dst.leftCols(32), src.leftCols(32));
+  ops::copyStreaming<float>(dst.middleCols(33, 7), src.middleCols(33, 7));
+  ops::streamFence();
+  EXPECT_TRUE((dst.leftCols(32).array() == src.leftCols(32).array()).all());
+  EXPECT_TRUE((dst.middleCols(33, 7).array() == src.middleCols(33, 7).array()).all());
+  EXPECT_TRUE((dst.col(32).array() == 0.0f).all());
+  EXPECT_TRUE((dst.rightCols(8).array() == 0.0f).all());
+}
+
 TEST(Ops, ReluGradientAwayFromKink) {
   MatD X = randomMat(6, 5, 7), R = randomMat(6, 5, 8);
   for (Index i = 0; i < X.size(); ++i)
