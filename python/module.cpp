@@ -649,6 +649,8 @@ py::dict trainImpl(const pipeline::TrainOptions& given, py::handle progress) {
   out["final_val_mm"] = result.finalValMm >= 0 ? py::object(py::float_(result.finalValMm)) : py::object(py::none());
   out["early_stopped"] = result.earlyStopped;
   out["data_wait_fraction"] = result.dataWaitFraction;
+  out["val_every"] = result.valEvery;
+  out["validation_seconds"] = result.validationSeconds;
   out["store_read_mib"] = double(result.storeBytesRead) / 1048576.0;
   return out;
 }

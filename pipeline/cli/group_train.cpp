@@ -41,7 +41,7 @@ void addTrainCommands(std::vector<Command>& c) {
                  .to(&Train::weightDecay),
                 {"--loss", "squared|distance", "mean squared offset error, or mean per-point distance (default squared)",
                  false},
-                Flag{"--val-every", "N", "validate every N steps (default 100; also at the first and last)", false}
+                Flag{"--val-every", "N", "validate every N steps (default: automatic, below; also at the first and last)", false}
                  .to(&Train::valEvery),
                 Flag{"--val-scans", "N", "validation scans used during training (default 32; the last step uses all; 0: all)",
                  false}.to(&Train::valScans),
@@ -262,8 +262,16 @@ the rows a batch needs, so resident memory does not grow with the store), a
   val split): after the first step, every `--val-every` steps on
   `--val-scans` scans (default 32) spread evenly over the split, and at the
   end on all of the val split (on the same `--val-scans` training scans when
-  there is no val split). `--patience N` stops after N validations without improvement and
-  keeps the best weights.
+  there is no val split). A validation decodes every vertex of its scans,
+  which can cost more than the steps between: by default the interval is
+  100 steps, or as many hundreds as keep a validation's arithmetic at a
+  tenth of the steps' between (counted from the model's FLOPs, so the same
+  on every machine): 700 for the README's 16 x (64 + 64) recipe on
+  ICT-bench, where 100 spent more than a quarter of a long run validating.
+  Validation does not change the weights. The header line names the
+  interval, the last line the share of the time validation took.
+  `--patience N` stops after N validations without improvement and keeps
+  the best weights.
 - **Stopping.** `--steps` (default 2000), `--time-limit` (then the run
   validates and writes the model), or Ctrl-C: the run finishes the step in
   progress, writes a checkpoint, writes no model and exits with status 130;

@@ -256,6 +256,7 @@ class Trainer {
   /// The canonical topology's are kept once computed (TrainOptions::targetCacheMiB).
   void encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole = nullptr) const;
   double validate(const std::vector<size_t>& scans);
+  long automaticValEvery() const;
   /// The Gaussian of the codes of up to kDistributionScans training scans (evenly spread).
   std::optional<io::CodeDistribution> codeDistribution();
   double learningRate(long step) const;
@@ -316,6 +317,8 @@ class Trainer {
   long startStep_ = 0, done_ = 0;
   double bestVal_ = -1;
   long sinceBest_ = 0;
+  long valEvery_ = 100;        // o_.valEvery, or the automatic interval
+  double validationSeconds_ = 0;
   std::vector<float> best_;
   std::vector<HistoryRow> history_;
   // source state
@@ -343,7 +346,7 @@ void Trainer::checkOptions() const {
   atLeast(o_.encoderSamples, 1, "{encoderSamples}");
   atLeast(o_.decoderPoints, 1, "{decoderPoints}");
   atLeast(o_.warmup, 0, "{warmup}");
-  atLeast(o_.valEvery, 1, "{valEvery}");
+  atLeast(o_.valEvery, 0, "{valEvery}");
   atLeast(o_.valScans, 0, "{valScans}");
   atLeast(o_.checkpointEvery, 1, "{checkpointEvery}");
   atLeast(o_.keep, 1, "{keep}");
@@ -1417,6 +1420,24 @@ std::vector<SurfacePoint> Trainer::surfacePoints(const TopologyData& d, Index n,
   return points;
 }
 
+long Trainer::automaticValEvery() const {
+  constexpr long kEvery = 100;
+  constexpr double kShare = 0.1;  // a validation's arithmetic against the steps' between
+  const ModelConfig& c = model_.config();
+  double val = 0;
+  for (size_t scan : val_) {
+    const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+    val += encoderForwardFlops(c, d.encoderPositions.rows()) + decoderForwardFlops(c, d.rows);
+  }
+  const TopologyData& d0 = topo_[0];
+  const double step = 3.0 * double(o_.batch) *
+                      (encoderForwardFlops(c, Index(model_.samples->face.size())) +
+                       decoderForwardFlops(c, std::min<Index>(Index(o_.decoderPoints), d0.rows)));
+  if (!(step > 0)) return kEvery;
+  const double steps = val / (kShare * step);
+  return std::max(kEvery, long(std::ceil(steps / double(kEvery))) * kEvery);
+}
+
 double Trainer::validate(const std::vector<size_t>& scans) {
   // Per scan: the sum of its per-vertex distances and its vertex count. Under MPI each rank
   // takes a consecutive share of the scans; the sums are added in scan order either way.
@@ -1638,10 +1659,12 @@ StepReport Trainer::trainStep(Batch&& b) {
   }
   done_ = r.step;
   r.loss = lastLoss_ = loss;
-  const bool validation = r.step == startStep_ + 1 || r.step % o_.valEvery == 0 || r.step == o_.steps;
+  const bool validation = r.step == startStep_ + 1 || r.step % valEvery_ == 0 || r.step == o_.steps;
   if (validation) {
     const std::vector<size_t>& set = r.step == o_.steps ? valAll_ : val_;
+    const auto t0 = Clock::now();
     r.valMm = validate(set);
+    validationSeconds_ += seconds(t0);
     r.valScans = long(set.size());
     if (bestVal_ < 0 || r.valMm < bestVal_) {
       bestVal_ = r.valMm;
@@ -1705,18 +1728,19 @@ TrainResult Trainer::run() {
     groupsNote = ", " + std::to_string(std::min(stepUnits(), gradientGroups())) + " gradient groups";
     if (ranks_ > 1) groupsNote += " over " + std::to_string(ranks_) + " ranks";
   }
+  valEvery_ = o_.valEvery > 0 ? o_.valEvery : automaticValEvery();
   if (!o_.quiet && o_.steps == 0)
     o_.report.say("train: no network steps: the model is its linear basis (%zu %s scans to validate)",
                  valAll_.size(), valIsTrain_ ? "training" : "validation");
   else if (!o_.quiet)
     o_.report.say("train: %zu training scans, %zu %s scans, %zu topologies; %ld scans x (%ld encoder + %ld decoder "
-                 "points) per step, %s loss%s%s, %zu in flight%s; steps %ld..%ld",
+                 "points) per step, %s loss%s%s, %zu in flight%s; steps %ld..%ld, validated every %ld",
                  train_.size(), val_.size(), valIsTrain_ ? "training (no val split)" : "validation",
                  store_.topologies().size(), o_.batch, long(model_.samples->face.size()), o_.decoderPoints,
                  o_.distanceLoss ? "mean-distance" : "mean-squared",
                  o_.codeTable ? (o_.disentangle ? ", identity table" : ", code table") : "",
                  delta, inFlight_, groupsNote.c_str(),
-                 startStep_ + 1, o_.steps);
+                 startStep_ + 1, o_.steps, valEvery_);
   TrainResult res;
   StepReport last;
   StepGraphStats stats;
@@ -1768,7 +1792,9 @@ TrainResult Trainer::run() {
     finalVal = -1;  // validate the restored weights on the whole set
   }
   if (finalVal < 0) {
+    const auto t0 = Clock::now();
     finalVal = validate(valAll_);
+    validationSeconds_ += seconds(t0);
     if (!history_.empty() && history_.back().step == double(done_))
       history_.back().valMm = finalVal;
     else
@@ -1857,14 +1883,17 @@ TrainResult Trainer::run() {
   }
   const std::string svg = fs::path(o_.out).replace_extension(".curves.svg").string();
   writeTrainingCurves(svg, steps, losses, vsteps, vals, valIsTrain_ ? "error on training scans (mm)" : "validation error (mm)");
+  res.valEvery = valEvery_;
+  res.validationSeconds = validationSeconds_;
+  const double total = std::max(seconds(start_), 1e-9);
   if (!o_.quiet)
-    o_.report.say("train: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; trainer waited on data %.1f %% of "
-                 "the time; read %.1f MiB from the store (encoder targets kept: %.1f MiB); peak RSS %.0f MiB; "
+    o_.report.say("train: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; validating took %.1f %% of the time "
+                 "(every %ld steps), the trainer waited on data %.1f %%; read %.1f MiB from the store (encoder targets kept: %.1f MiB); peak RSS %.0f MiB; "
                  "wrote %s and %s",
                  done_, duration(seconds(start_)).c_str(), lastLoss_,
                  valIsTrain_ ? "error on training scans" : "validation error", finalVal, valAll_.size(),
                  earlyStopped_ ? " (early stop: best weights restored)" : timeUp_ ? " (time limit)" : "",
-                 100 * res.dataWaitFraction, double(res.storeBytesRead) / 1048576.0,
+                 100 * validationSeconds_ / total, valEvery_, 100 * res.dataWaitFraction, double(res.storeBytesRead) / 1048576.0,
                  double(res.targetCacheBytes) / 1048576.0, peakMiB, o_.out.c_str(), svg.c_str());
   return res;
 }

@@ -77,7 +77,11 @@ struct TrainOptions {
   /// The training loss on normalised offsets: false, the mean squared difference
   /// per coordinate; true, the mean per-point distance (what `evaluate` reports).
   bool distanceLoss = false;
-  long valEvery = 100;
+  /// Steps between validations; 0: automatic, every 100 steps or, where one validation's
+  /// arithmetic (its scans' encodes and full decodes) is more than a tenth of that of the
+  /// steps between, as many hundreds of steps as bring it to a tenth. Counted from the
+  /// model's FLOPs, not timed, so the schedule (and --patience) is the same on any machine.
+  long valEvery = 0;
   long valScans = 32;            ///< validation scans used during training (0: all)
   long checkpointEvery = 100;
   long keep = 3;                 ///< checkpoints kept
@@ -152,6 +156,8 @@ struct TrainResult {
   uint64_t targetCacheBytes = 0;  ///< encoder targets kept in memory at the end
   bool interrupted = false;    ///< stopped by options.stop: no --out written
   bool earlyStopped = false;
+  long valEvery = 0;            ///< the steps between validations used
+  double validationSeconds = 0; ///< time spent validating (this rank's)
 };
 
 TrainResult runTrain(const TrainOptions& options);

@@ -331,6 +331,7 @@ def test_train_reports_progress_and_a_raising_callback_stops_it(work, tmp_path):
     r = st.train(work["dir"] / "store", tmp_path / "t.safetensors", config=work["dir"] / "tiny.json", batch=2,
                  encoder_samples=200, decoder_points=300, steps=4, val_every=2, quiet=True, progress=seen.append)
     assert r["steps"] == 4 and [s["step"] for s in seen] == [1, 2, 3, 4]
+    assert r["val_every"] == 2 and r["validation_seconds"] >= 0
     assert seen[1]["val_mm"] is not None and seen[2]["val_mm"] is None and seen[3]["val_mm"] is not None
     assert st.Model.load(tmp_path / "t.safetensors").code_size == 8
 

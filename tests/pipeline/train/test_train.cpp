@@ -526,6 +526,34 @@ TEST_F(Train, LearnsAndLogsValidation) {
   EXPECT_EQ(m.samples->face.size(), 300u);
 }
 
+TEST_F(Train, AutomaticValidationIntervalKeepsValidationAtATenthOfTheArithmetic) {
+  // Steps of 1 x (300 + 8) points against validations that decode every vertex of 4
+  // scans: the interval is the hundreds of steps whose arithmetic is 10 validations'.
+  const io::DatasetStore store(dir_->file("store"));
+  long val = 0;
+  for (const io::StoreScan& sc : store.scans()) val += sc.split == "val";
+  const Index rows = store.topologies()[0].vertices;
+  TrainOptions o = options("auto.safetensors", 2);
+  o.valEvery = 0;
+  o.batch = 1;
+  o.decoderPoints = 8;
+  const TrainResult r = runTrain(o);
+  const ModelConfig c = io::loadModel(o.out).params.config();
+  const double valFlops = double(val) * (encoderForwardFlops(c, 300) + decoderForwardFlops(c, rows));
+  const double stepFlops = 3.0 * (encoderForwardFlops(c, 300) + decoderForwardFlops(c, 8));
+  const long expected = long(std::ceil(valFlops / (0.1 * stepFlops) / 100.0)) * 100;
+  ASSERT_GT(val, 0);
+  EXPECT_GT(expected, 100);
+  EXPECT_EQ(r.valEvery, expected);
+  EXPECT_GE(r.validationSeconds, 0.0);
+  // steps as large as the validations: every 100 steps; a given interval is kept
+  o.batch = 8;
+  o.decoderPoints = 100000;
+  EXPECT_EQ(runTrain(o).valEvery, 100);
+  o.valEvery = 7;
+  EXPECT_EQ(runTrain(o).valEvery, 7);
+}
+
 TEST_F(Train, EvaluateAgreesWithTrainingValidation) {
   TrainOptions o = options("m.safetensors", 8);
   const TrainResult r = runTrain(o);
