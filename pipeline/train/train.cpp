@@ -255,6 +255,7 @@ class Trainer {
   /// The scan's offsets at the encoder set; `whole` (optional): all its rows, already read.
   /// The canonical topology's are kept once computed (TrainOptions::targetCacheMiB).
   void encoderTargets(size_t scan, Mat<float>& offsets, const Mat<float>* whole = nullptr) const;
+  /// Mean per-vertex error in mm over the scans; adds its time to validationSeconds_.
   double validate(const std::vector<size_t>& scans);
   long automaticValEvery() const;
   /// The Gaussian of the codes of up to kDistributionScans training scans (evenly spread).
@@ -1429,7 +1430,7 @@ long Trainer::automaticValEvery() const {
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
     val += encoderForwardFlops(c, d.encoderPositions.rows()) + decoderForwardFlops(c, d.rows);
   }
-  const TopologyData& d0 = topo_[0];
+  const TopologyData& d0 = topo_[0];  // a step's points as on the canonical topology (mixed stores: an estimate)
   const double step = 3.0 * double(o_.batch) *
                       (encoderForwardFlops(c, Index(model_.samples->face.size())) +
                        decoderForwardFlops(c, std::min<Index>(Index(o_.decoderPoints), d0.rows)));
@@ -1441,6 +1442,7 @@ long Trainer::automaticValEvery() const {
 double Trainer::validate(const std::vector<size_t>& scans) {
   // Per scan: the sum of its per-vertex distances and its vertex count. Under MPI each rank
   // takes a consecutive share of the scans; the sums are added in scan order either way.
+  const auto t0 = Clock::now();
   std::vector<double> part;
   Mat<float> enc, all;
   const dist::Share mine = dist::shareOf(scans.size(), rank_, ranks_);
@@ -1463,6 +1465,7 @@ double Trainer::validate(const std::vector<size_t>& scans) {
     sum += part[k];
     count += part[k + 1];
   }
+  validationSeconds_ += seconds(t0);
   return sum / count * millimetresPerUnit(store_.units());
 }
 
@@ -1662,9 +1665,7 @@ StepReport Trainer::trainStep(Batch&& b) {
   const bool validation = r.step == startStep_ + 1 || r.step % valEvery_ == 0 || r.step == o_.steps;
   if (validation) {
     const std::vector<size_t>& set = r.step == o_.steps ? valAll_ : val_;
-    const auto t0 = Clock::now();
     r.valMm = validate(set);
-    validationSeconds_ += seconds(t0);
     r.valScans = long(set.size());
     if (bestVal_ < 0 || r.valMm < bestVal_) {
       bestVal_ = r.valMm;
@@ -1792,9 +1793,7 @@ TrainResult Trainer::run() {
     finalVal = -1;  // validate the restored weights on the whole set
   }
   if (finalVal < 0) {
-    const auto t0 = Clock::now();
     finalVal = validate(valAll_);
-    validationSeconds_ += seconds(t0);
     if (!history_.empty() && history_.back().step == double(done_))
       history_.back().valMm = finalVal;
     else
@@ -1888,12 +1887,13 @@ TrainResult Trainer::run() {
   const double total = std::max(seconds(start_), 1e-9);
   if (!o_.quiet)
     o_.report.say("train: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; validating took %.1f %% of the time "
-                 "(every %ld steps), the trainer waited on data %.1f %%; read %.1f MiB from the store (encoder targets kept: %.1f MiB); peak RSS %.0f MiB; "
-                 "wrote %s and %s",
+                 "(every %ld steps), the trainer waited on data %.1f %%; read %.1f MiB from the store (encoder "
+                 "targets kept: %.1f MiB); peak RSS %.0f MiB; wrote %s and %s",
                  done_, duration(seconds(start_)).c_str(), lastLoss_,
                  valIsTrain_ ? "error on training scans" : "validation error", finalVal, valAll_.size(),
                  earlyStopped_ ? " (early stop: best weights restored)" : timeUp_ ? " (time limit)" : "",
-                 100 * validationSeconds_ / total, valEvery_, 100 * res.dataWaitFraction, double(res.storeBytesRead) / 1048576.0,
+                 100 * validationSeconds_ / total, valEvery_, 100 * res.dataWaitFraction,
+                 double(res.storeBytesRead) / 1048576.0,
                  double(res.targetCacheBytes) / 1048576.0, peakMiB, o_.out.c_str(), svg.c_str());
   return res;
 }
