@@ -1,6 +1,7 @@
 # The network: tensors, ops with forward + backward, XCiT blocks, encoder and
 # decoder, losses, optimiser, exact chunked evaluation. Eigen + TBB loops only.
 add_library(st_model
+  gemm.cpp
   parameters.cpp
   network.cpp
   network_float.cpp
@@ -9,6 +10,10 @@ add_library(st_model
   implicit.cpp
   linear_basis.cpp
 )
+# gemm.cpp silences a GCC 12 false positive inside its AVX-512 shuffle intrinsics with a
+# pragma that must come before the first include of those headers: never batched
+# behind another source in a unity build.
+set_source_files_properties(gemm.cpp PROPERTIES SKIP_UNITY_BUILD_INCLUSION ON)
 target_include_directories(st_model PUBLIC $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}>
                            $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/shape-transformer>)
 # Code that includes these headers must see the same vector ISA and Eigen

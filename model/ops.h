@@ -10,10 +10,12 @@
 #include <cstdint>
 #include <limits>
 #include <type_traits>
+#include <vector>
 #if defined(__SSE2__)
 #include <immintrin.h>
 #endif
 
+#include "model/gemm.h"
 #include "model/tensor.h"
 
 namespace st::ops {
@@ -64,10 +66,45 @@ inline void streamFence() {
 }
 
 // ---------------------------------------------------------------- Linear
+// In float, where gemm::available() and the product's output width is a multiple
+// of 16, the products run on gemm.h's kernel (no packing, no zeroing of the
+// destination, the bias added as the result is stored); else on Eigen.
+namespace detail {
+/// A thread's scratch buffers for the kernel's operands (transposed, scaled or
+/// realigned small matrices; grown, never shrunk): slot 0 for linearForward, 1-2 for
+/// the attention, 3 for linearBackwardInput. 64-byte aligned (Eigen's heap alignment
+/// with AVX-512), so that the kernel's row loads of B do not straddle cache lines.
+inline float* scratch(int slot, size_t n) {
+  thread_local Eigen::VectorXf buf[4];
+  if (size_t(buf[slot].size()) < n) buf[slot].resize(Index(n));
+  return buf[slot].data();
+}
+/// Whether rows of ld floats from p all start on 64-byte boundaries.
+inline bool rowsAligned(const float* p, Index ld) {
+  return reinterpret_cast<std::uintptr_t>(p) % 64 == 0 && ld % 16 == 0;
+}
+/// Whether the attention's per-head products (dh x dh) run on the kernel.
+template <class T>
+bool headsOnKernel(Index dh) {
+  return std::is_same_v<T, float> && gemm::available() && dh % 16 == 0;
+}
+}  // namespace detail
+
 /// Y = X W^T + b.  X: n x in, W: out x in, b: 1 x out, Y: n x out.
 template <class T, class DX, class DW, class DB>
 void linearForward(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DW>& W, const Eigen::MatrixBase<DB>& b,
                    MatRef<T> Y) {
+  if constexpr (std::is_same_v<T, float>) {
+    if (gemm::available() && Y.cols() % 16 == 0) {
+      const CMatRef<float> x(X), w(W);
+      const Eigen::Ref<const RowVec<float>> bias(b);
+      float* wt = detail::scratch(0, size_t(w.size()));  // in x out: rows of B are contiguous
+      gemm::transpose(w.data(), w.rows(), w.cols(), w.outerStride(), wt, w.rows());
+      gemm::product(x.rows(), Y.cols(), x.cols(), x.data(), x.outerStride(), 1, wt, w.rows(), Y.data(),
+                    Y.outerStride(), bias.data(), false);
+      return;
+    }
+  }
   Y.noalias() = X * W.transpose();
   Y.rowwise() += b;
 }
@@ -75,6 +112,15 @@ void linearForward(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DW>& 
 /// dW += dY^T X, db += colsum(dY).
 template <class T, class DX, class DY>
 void linearBackwardParams(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DY>& dY, MatMap<T> dW, VecMap<T> db) {
+  if constexpr (std::is_same_v<T, float>) {
+    if (gemm::available() && dW.cols() % 16 == 0) {
+      const CMatRef<float> x(X), dy(dY);
+      gemm::product(dW.rows(), dW.cols(), x.rows(), dy.data(), 1, dy.outerStride(), x.data(), x.outerStride(),
+                    dW.data(), dW.outerStride(), nullptr, true);
+      addColumnSums(db, dy);
+      return;
+    }
+  }
   dW.noalias() += dY.transpose() * X;
   addColumnSums(db, dY);
 }
@@ -82,6 +128,24 @@ void linearBackwardParams(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBas
 /// dX = dY W.
 template <class T, class DY, class DW>
 void linearBackwardInput(const Eigen::MatrixBase<DY>& dY, const Eigen::MatrixBase<DW>& W, MatRef<T> dX) {
+  if constexpr (std::is_same_v<T, float>) {
+    if (gemm::available() && dX.cols() % 16 == 0) {
+      const CMatRef<float> dy(dY), w(W);
+      // W is B, read by rows per k: a weight inside the parameter buffer may start
+      // anywhere, and a copy costs less than the straddling loads
+      const float* b = w.data();
+      Index ldb = w.outerStride();
+      if (!detail::rowsAligned(b, ldb)) {
+        float* copy = detail::scratch(3, size_t(w.size()));
+        Eigen::Map<Mat<float>>(copy, w.rows(), w.cols()) = w;
+        b = copy;
+        ldb = w.cols();
+      }
+      gemm::product(dX.rows(), dX.cols(), dy.cols(), dy.data(), dy.outerStride(), 1, b, ldb, dX.data(),
+                    dX.outerStride(), nullptr, false);
+      return;
+    }
+  }
   dX.noalias() = dY * W;
 }
 
@@ -265,15 +329,36 @@ XcaAttention<T> xcaAttention(const Eigen::MatrixBase<A>& G, const RowVec<typenam
 /// O_h = V_h A_h^T per head (n x w).
 template <class T>
 void xcaApply(CMatRef<T> V, const Mat<T>& A, MatRef<T> O) {
-  const Index dh = A.cols(), heads = A.rows() / dh;
+  const Index dh = A.cols(), w = A.rows(), heads = w / dh;
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::headsOnKernel<T>(dh)) {
+      float* at = detail::scratch(1, size_t(A.size()));  // dh x w: head h's A_h^T at column h dh
+      gemm::transpose(A.data(), w, dh, dh, at, w);
+      for (Index h = 0; h < heads; ++h)
+        gemm::product(V.rows(), dh, dh, V.data() + h * dh, V.outerStride(), 1, at + h * dh, w, O.data() + h * dh,
+                      O.outerStride(), nullptr, false);
+      return;
+    }
+  }
   for (Index h = 0; h < heads; ++h)
     O.middleCols(h * dh, dh).noalias() = V.middleCols(h * dh, dh) * A.middleRows(h * dh, dh).transpose();
 }
 
 /// Per tile: dP_h += dO_h^T V_h (stacked w x dh); dV_h = dO_h A_h.
-template <class T, class DP>
-void xcaBackwardTile(CMatRef<T> dO, CMatRef<T> V, const Mat<T>& A, Eigen::MatrixBase<DP>& dP, MatRef<T> dV) {
+template <class T>
+void xcaBackwardTile(CMatRef<T> dO, CMatRef<T> V, const Mat<T>& A, Mat<T>& dP, MatRef<T> dV) {
   const Index dh = A.cols(), heads = A.rows() / dh;
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::headsOnKernel<T>(dh)) {
+      for (Index h = 0; h < heads; ++h) {
+        gemm::product(dh, dh, dO.rows(), dO.data() + h * dh, 1, dO.outerStride(), V.data() + h * dh, V.outerStride(),
+                      dP.data() + h * dh * dh, dh, nullptr, true);
+        gemm::product(dO.rows(), dh, dh, dO.data() + h * dh, dO.outerStride(), 1, A.data() + h * dh * dh, dh,
+                      dV.data() + h * dh, dV.outerStride(), nullptr, false);
+      }
+      return;
+    }
+  }
   for (Index h = 0; h < heads; ++h) {
     dP.middleRows(h * dh, dh).noalias() += dO.middleCols(h * dh, dh).transpose() * V.middleCols(h * dh, dh);
     dV.middleCols(h * dh, dh).noalias() = dO.middleCols(h * dh, dh) * A.middleRows(h * dh, dh);
@@ -323,7 +408,25 @@ void xcaBackwardQK(CMatRef<T> Q, CMatRef<T> K, const XcaAttention<T>& att, const
   const Index w = att.A.rows(), dh = att.A.cols(), heads = w / dh;
   Qh = Q.array().rowwise() / att.rq.array();
   Kh = K.array().rowwise() / att.rk.array();
-  for (Index h = 0; h < heads; ++h) {
+  bool done = false;
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::headsOnKernel<T>(dh)) {
+      done = true;
+      // tau_h dS_h^T (dh x w, head h at column h dh) and tau_h dS_h (w x dh)
+      float* bq = detail::scratch(1, size_t(w * dh));
+      float* bk = detail::scratch(2, size_t(w * dh));
+      for (Index r = 0; r < w; ++r)
+        for (Index j = 0; j < dh; ++j) bk[r * dh + j] = att.tau[r / dh] * s.dS(r, j);
+      gemm::transpose(bk, w, dh, dh, bq, w);
+      for (Index h = 0; h < heads; ++h) {
+        gemm::product(Kh.rows(), dh, dh, Kh.data() + h * dh, Kh.outerStride(), 1, bq + h * dh, w, dQ.data() + h * dh,
+                      dQ.outerStride(), nullptr, false);
+        gemm::product(Qh.rows(), dh, dh, Qh.data() + h * dh, Qh.outerStride(), 1, bk + h * dh * dh, dh,
+                      dK.data() + h * dh, dK.outerStride(), nullptr, false);
+      }
+    }
+  }
+  for (Index h = 0; h < heads && !done; ++h) {
     const T tau = att.tau[h];
     auto dS = s.dS.middleRows(h * dh, dh);
     dQ.middleCols(h * dh, dh).noalias() = tau * Kh.middleCols(h * dh, dh) * dS.transpose();

@@ -3,6 +3,7 @@ include(GoogleTest)
 
 add_executable(st_tests
   model/test_ops.cpp
+  model/test_gemm.cpp
   model/test_network.cpp
   model/test_parameters.cpp
   model/test_config.cpp

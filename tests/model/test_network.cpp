@@ -136,36 +136,52 @@ TEST(Network, ChunkedEqualsOneShotInFloat) {
   }
 }
 
+/// tinyConfig (width 8: the products on Eigen) and at width 16 with one head (every
+/// block product and the attention's a multiple of 16 wide: on model/gemm.h's kernel
+/// where AVX-512 has it).
+std::vector<ModelConfig> bothProductPaths() {
+  ModelConfig wide = tinyConfig();
+  wide.width = 16;
+  wide.heads = 1;
+  return {tinyConfig(), wide};
+}
+
 TEST(Network, RecomputedDecodeEqualsStoredDecode) {
-  const Parameters<float> p = randomParameters(tinyConfig(), 8).cast<float>();
-  const Mat<float> pos = randomMat(300, 3, 50).cast<float>();
-  const auto codes = DecoderCodes<float>::global(randomMat(1, 5, 51).cast<float>());
-  ChunkOptions stored, streamed;
-  stored.chunk = streamed.chunk = 64;
-  streamed.memoryBudget = 0;  // forces the recompute path
-  const Mat<float> a = decode(p, codes, pos, stored), b = decode(p, codes, pos, streamed);
-  EXPECT_EQ((a - b).cwiseAbs().maxCoeff(), 0.0f);  // same tiles, same arithmetic: bit-identical
+  for (const ModelConfig& c : bothProductPaths()) {
+    SCOPED_TRACE(c.width);
+    const Parameters<float> p = randomParameters(c, 8).cast<float>();
+    const Mat<float> pos = randomMat(300, 3, 50).cast<float>();
+    const auto codes = DecoderCodes<float>::global(randomMat(1, 5, 51).cast<float>());
+    ChunkOptions stored, streamed;
+    stored.chunk = streamed.chunk = 64;
+    streamed.memoryBudget = 0;  // forces the recompute path
+    const Mat<float> a = decode(p, codes, pos, stored), b = decode(p, codes, pos, streamed);
+    EXPECT_EQ((a - b).cwiseAbs().maxCoeff(), 0.0f);  // same tiles, same arithmetic: bit-identical
+  }
 }
 
 TEST(Network, OneAndTwoThreadsAreBitIdentical) {
-  const Parameters<float> p = randomParameters(tinyConfig(), 9).cast<float>();
-  const ShapeSample<float> s = castSample<float>(randomSample(700, 600, 300));
-  ChunkOptions o;
-  o.chunk = 32;
-  auto run = [&](int threads) {
-    tbb::task_arena arena(threads);
-    Parameters<float> g(p.layout);
-    float loss = 0;
-    arena.execute([&] { loss = lossAndGradient(p, s, g, 1.0f, o); });
-    g.values.push_back(loss);
-    return g.values;
-  };
-  const auto a = run(1), b = run(2);
-  ASSERT_EQ(a.size(), b.size());
-  for (const TensorSlot& ts : p.layout->tensors())
-    for (Index k = 0; k < ts.size(); ++k)
-      ASSERT_EQ(a[size_t(ts.offset + k)], b[size_t(ts.offset + k)]) << ts.name << "[" << k << "]";
-  EXPECT_EQ(a.back(), b.back()) << "loss";
+  for (const ModelConfig& c : bothProductPaths()) {
+    SCOPED_TRACE(c.width);
+    const Parameters<float> p = randomParameters(c, 9).cast<float>();
+    const ShapeSample<float> s = castSample<float>(randomSample(700, 600, 300));
+    ChunkOptions o;
+    o.chunk = 32;
+    auto run = [&](int threads) {
+      tbb::task_arena arena(threads);
+      Parameters<float> g(p.layout);
+      float loss = 0;
+      arena.execute([&] { loss = lossAndGradient(p, s, g, 1.0f, o); });
+      g.values.push_back(loss);
+      return g.values;
+    };
+    const auto a = run(1), b = run(2);
+    ASSERT_EQ(a.size(), b.size());
+    for (const TensorSlot& ts : p.layout->tensors())
+      for (Index k = 0; k < ts.size(); ++k)
+        ASSERT_EQ(a[size_t(ts.offset + k)], b[size_t(ts.offset + k)]) << ts.name << "[" << k << "]";
+    EXPECT_EQ(a.back(), b.back()) << "loss";
+  }
 }
 
 TEST(Network, FloatAgreesWithDouble) {
