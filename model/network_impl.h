@@ -358,9 +358,10 @@ class Block {
     const Index w = c_.width;
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
     norm1(W, n);
-    auto qk = W.qk.topRows(n);
+    const bool direct = stash_ && productsWriteKept();
+    MatRef<T> qk = direct ? keptQK(globalRow, n) : MatRef<T>(W.qk.topRows(n));
     qkOf(W, n, qk);
-    if (stash_) {
+    if (stash_ && !direct) {
       ops::copyStreaming<T>(keptQK(globalRow, n), qk);
       ops::streamFence();
     }
@@ -379,9 +380,10 @@ class Block {
   void applyTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod,
                  const XcaAttention<T>* att, Work<T>& W, MatRef<T> out) const {
     gatherInput(X, srcRow, globalRow, n, mod, W.xin);
-    const TileOut t = workOut(W, n);
+    const bool direct = stash_ && productsWriteKept();
+    const TileOut t = direct ? keptOut(globalRow, n) : workOut(W, n);
     forwardTile(W, globalRow, n, att, t, out);
-    if (stash_) keepTile(t, globalRow, n);
+    if (stash_ && !direct) keepTile(t, globalRow, n);
   }
 
   /// Backward. dX: in dL/dXout, out dL/dX (block input, before modulation).
@@ -526,9 +528,13 @@ class Block {
   MatRef<T> kept(Index offset, Index width, Index globalRow, Index n) const {
     return Eigen::Map<Mat<T>>(stash_->data() + stash_->rows() * offset + globalRow * width, n, width);
   }
+  /// Whether the forward's products write the kept rows themselves: on gemm.h's kernel,
+  /// which writes a destination once (3-4 % faster steps than a copy after the tile).
+  /// Eigen's products zero their destination first, and on the cold kept rows that
+  /// costs as much as the copy, so they write the work buffers and keepTile copies.
+  static bool productsWriteKept() { return std::is_same_v<T, float> && gemm::available(); }
   /// The tile's GEMM outputs into its kept rows, with stores that bypass the caches:
-  /// they are read back only in the backward pass, after every other block's forward
-  /// (GEMMs writing there directly cost as much in cache misses and zeroing).
+  /// they are read back only in the backward pass, after every other block's forward.
   void keepTile(const TileOut& t, Index globalRow, Index n) const {
     const TileOut k = keptOut(globalRow, n);
     ops::copyStreaming<T>(k.v, t.v);
