@@ -16,8 +16,10 @@
 #include <map>
 
 #include "model/adamw.h"
+#include "model/gemm.h"
 #include "model/init.h"
 #include "model/network.h"
+#include "model/ops.h"
 #include "pipeline/apps/applications.h"
 
 namespace st {
@@ -34,52 +36,115 @@ Parameters<float> defaultModel() {
   return initializeParameters(std::make_shared<const ParameterLayout>(ModelConfig{}), 1);
 }
 
-/// The machine's limit for the engine's arithmetic: an in-cache GEMM of the
-/// engine's tile shape (256 x 64 tokens by a 64 -> 256 layer, Eigen, as the
-/// engine calls it), run by every thread on its own buffers at once. Measured
-/// once per process (0.5 s) and reported beside the other benchmarks.
-double ceilingGflops(int threads) {
-  static std::map<int, double> cache;
-  if (cache.count(threads)) return cache[threads];
-  const Index n = 256, in = 64, out = 256;
+/// Runs `work` (returning the FLOPs it did) on every thread at once, on each
+/// thread's own buffers, for 0.5 s; GFLOP/s summed over the threads.
+template <class F>
+double everyThread(int threads, F&& work) {
   std::atomic<double> flops{0};
   const auto t0 = std::chrono::steady_clock::now();
   tbb::task_arena arena(threads);
   arena.execute([&] {
+    const auto running = [&] {
+      return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 0.5;
+    };
     tbb::parallel_for(0, threads, [&](int) {
-      Mat<float> X = Mat<float>::Random(n, in), W = Mat<float>::Random(out, in), Y(n, out);
-      long reps = 0;
-      while (std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 0.5) {
-        for (int k = 0; k < 50; ++k) Y.noalias() = X * W.transpose();
-        reps += 50;
-      }
-      benchmark::DoNotOptimize(Y.data());
+      const double f = work(running);
       double expected = flops.load();
-      while (!flops.compare_exchange_weak(expected, expected + 2.0 * double(n * in * out) * double(reps))) {
+      while (!flops.compare_exchange_weak(expected, expected + f)) {
       }
     }, tbb::static_partitioner());
   });
   const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return cache[threads] = flops.load() / seconds * 1e-9;
+  return flops.load() / seconds * 1e-9;
 }
 
-/// Adds the ceiling (all threads) and the run's fraction of it to a benchmark
-/// that reports "GFLOP/s" as an iteration-invariant rate of `flops` per iteration.
+/// The limit for the engine's arithmetic: an in-cache product of the engine's tile
+/// shape (256 tokens x 64 by a 64 -> 256 layer) as the engine computes it
+/// (ops::linearForward: gemm.h's kernel, or Eigen where that is off), run by every
+/// thread on its own buffers at once. Measured once per process and reported beside
+/// the other benchmarks.
+double ceilingGflops(int threads) {
+  static std::map<std::pair<int, bool>, double> cache;
+  const auto key = std::make_pair(threads, gemm::available());
+  if (cache.count(key)) return cache[key];
+  return cache[key] = everyThread(threads, [](auto running) {
+    const Index n = 256, in = 64, out = 256;
+    Mat<float> X = Mat<float>::Random(n, in), W = Mat<float>::Random(out, in), Y(n, out);
+    const RowVec<float> b = RowVec<float>::Zero(out);
+    long reps = 0;
+    while (running()) {
+      for (int k = 0; k < 50; ++k) ops::linearForward<float>(X, W, b, Y);
+      reps += 50;
+    }
+    benchmark::DoNotOptimize(Y.data());
+    return 2.0 * double(n * in * out) * double(reps);
+  });
+}
+
+/// The cores' peak: independent fused multiply-adds on registers only, the widest
+/// the build has (16 floats with AVX-512, 8 with AVX2), 24 chains per thread.
+double peakGflops(int threads) {
+  static std::map<int, double> cache;
+  if (cache.count(threads)) return cache[threads];
+  return cache[threads] = everyThread(threads, [](auto running) {
+    constexpr int chains = 24, lanes = int(Eigen::internal::packet_traits<float>::size);
+    using Packet = Eigen::internal::packet_traits<float>::type;
+    Packet acc[chains];
+    for (int i = 0; i < chains; ++i) acc[i] = Eigen::internal::pset1<Packet>(1.0f + float(i) * 1e-7f);
+    const Packet a = Eigen::internal::pset1<Packet>(0.9999999f), c = Eigen::internal::pset1<Packet>(1e-8f);
+    long reps = 0;
+    while (running()) {
+      for (int r = 0; r < 20000; ++r) {
+#pragma GCC unroll 24
+        for (int i = 0; i < chains; ++i) acc[i] = Eigen::internal::pmadd(acc[i], a, c);
+      }
+      reps += 20000;
+    }
+    Packet sum = acc[0];
+    for (int i = 1; i < chains; ++i) sum = Eigen::internal::padd(sum, acc[i]);
+    benchmark::DoNotOptimize(Eigen::internal::predux(sum));
+    return 2.0 * lanes * chains * double(reps);
+  });
+}
+
+/// Adds the ceiling and the peak (all threads) and the run's fraction of each to a
+/// benchmark that reports "GFLOP/s" as an iteration-invariant rate of `flops` per iteration.
 void reportCeiling(benchmark::State& state, double flops) {
-  const double ceiling = ceilingGflops(tbb::this_task_arena::max_concurrency());
+  const int threads = tbb::this_task_arena::max_concurrency();
+  const double ceiling = ceilingGflops(threads), peak = peakGflops(threads);
   state.counters["ceiling_GFLOP/s"] = ceiling;
   state.counters["of_ceiling"] =
       benchmark::Counter(flops * 1e-9 / ceiling, benchmark::Counter::kIsIterationInvariantRate);
+  state.counters["peak_GFLOP/s"] = peak;
+  state.counters["of_peak"] = benchmark::Counter(flops * 1e-9 / peak, benchmark::Counter::kIsIterationInvariantRate);
 }
 
+/// The ceiling as the engine computes it, and Eigen's product of the same shape
+/// (kernel:0; the engine's product before gemm.h) in the same run.
 void BM_GemmCeiling(benchmark::State& state) {
   const int threads = int(state.range(0));
+  const bool kernel = state.range(1) != 0, was = gemm::available();
   double g = 0;
+  gemm::setEnabled(kernel && was);
   for (auto _ : state) g = ceilingGflops(threads);
+  gemm::setEnabled(was);
   state.counters["GFLOP/s"] = g;
   state.counters["threads"] = threads;
 }
-BENCHMARK(BM_GemmCeiling)->ArgNames({"threads"})->Arg(1)->Arg(2)->Iterations(1)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_GemmCeiling)
+    ->ArgNames({"threads", "kernel"})
+    ->ArgsProduct({{1, 2}, {1, 0}})
+    ->Iterations(1)
+    ->Unit(benchmark::kMillisecond);
+
+void BM_FmaPeak(benchmark::State& state) {
+  const int threads = int(state.range(0));
+  double g = 0;
+  for (auto _ : state) g = peakGflops(threads);
+  state.counters["GFLOP/s"] = g;
+  state.counters["threads"] = threads;
+}
+BENCHMARK(BM_FmaPeak)->ArgNames({"threads"})->Arg(1)->Arg(2)->Iterations(1)->Unit(benchmark::kMillisecond);
 
 void BM_TrainStep(benchmark::State& state) {
   const Index n = state.range(0);
@@ -253,4 +318,20 @@ BENCHMARK(BM_DecodeBatch)->ArgNames({"graph"})->Arg(0)->Arg(1)->Unit(benchmark::
 }  // namespace
 }  // namespace st
 
-BENCHMARK_MAIN();
+// --eigen-products: every product on Eigen (gemm::setEnabled(false)), to compare
+// the engine before and after gemm.h with one binary.
+int main(int argc, char** argv) {
+  int kept = 1;
+  for (int i = 1; i < argc; ++i) {
+    if (std::string(argv[i]) == "--eigen-products")
+      st::gemm::setEnabled(false);
+    else
+      argv[kept++] = argv[i];
+  }
+  argc = kept;
+  benchmark::Initialize(&argc, argv);
+  if (benchmark::ReportUnrecognizedArguments(argc, argv)) return 1;
+  benchmark::RunSpecifiedBenchmarks();
+  benchmark::Shutdown();
+  return 0;
+}
