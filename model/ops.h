@@ -307,11 +307,11 @@ XcaAttention<T> xcaAttention(const Eigen::MatrixBase<A>& G, const RowVec<typenam
   }
   att.Ghat.resize(w, dh);
   att.A.resize(w, dh);
+  Eigen::Matrix<S, 1, Eigen::Dynamic> s(dh);  // a row's scores (one buffer: an allocation per row cost more)
   for (Index h = 0; h < heads; ++h) {
     for (Index i = 0; i < dh; ++i) {
       const Index r = h * dh + i;
       S mx = -std::numeric_limits<S>::infinity();
-      Eigen::Matrix<S, 1, Eigen::Dynamic> s(dh);
       for (Index j = 0; j < dh; ++j) {
         const S gh = G(r, j) / (S(att.rq[r]) * S(att.rk[h * dh + j]));
         att.Ghat(r, j) = T(gh);
