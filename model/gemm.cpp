@@ -50,9 +50,22 @@ inline void block(const float* A, Index aRow, Index aK, const float* B, Index ld
     }
 }
 
+/// The last m rows of a panel, m < R: one block of exactly m rows.
+template <int R, int NV, bool Accumulate, bool Bias>
+inline void lastRows(Index m, const float* A, Index aRow, Index aK, const float* B, Index ldb, Index K, float* C,
+                     Index ldc, const float* bias) {
+  if constexpr (R > 1) {
+    if (m == R - 1)
+      block<R - 1, NV, Accumulate, Bias>(A, aRow, aK, B, ldb, K, C, ldc, bias);
+    else
+      lastRows<R - 1, NV, Accumulate, Bias>(m, A, aRow, aK, B, ldb, K, C, ldc, bias);
+  }
+}
+
 /// All M rows of a 16 NV wide column panel, MR rows at a time: at least 12
 /// accumulators where the panel is narrow (two FMA pipes of 4 cycles' latency
-/// need 8 independent chains), at most 24.
+/// need 8 independent chains), at most 24; what is left, 6 rows at a time, then
+/// the last 1-5 rows.
 template <int NV, bool Accumulate, bool Bias>
 void panel(Index M, const float* A, Index aRow, Index aK, const float* B, Index ldb, Index K, float* C, Index ldc,
            const float* bias) {
@@ -60,35 +73,8 @@ void panel(Index M, const float* A, Index aRow, Index aK, const float* B, Index 
   Index r = 0;
   for (; r + MR <= M; r += MR)
     block<MR, NV, Accumulate, Bias>(A + r * aRow, aRow, aK, B, ldb, K, C + r * ldc, ldc, bias);
-  A += r * aRow;
-  C += r * ldc;
-  if constexpr (MR > 6) {
-    if (M - r >= 6) {
-      block<6, NV, Accumulate, Bias>(A, aRow, aK, B, ldb, K, C, ldc, bias);
-      r += 6;
-      A += 6 * aRow;
-      C += 6 * ldc;
-    }
-  }
-  switch (M - r) {
-    case 5:
-      block<5, NV, Accumulate, Bias>(A, aRow, aK, B, ldb, K, C, ldc, bias);
-      break;
-    case 4:
-      block<4, NV, Accumulate, Bias>(A, aRow, aK, B, ldb, K, C, ldc, bias);
-      break;
-    case 3:
-      block<3, NV, Accumulate, Bias>(A, aRow, aK, B, ldb, K, C, ldc, bias);
-      break;
-    case 2:
-      block<2, NV, Accumulate, Bias>(A, aRow, aK, B, ldb, K, C, ldc, bias);
-      break;
-    case 1:
-      block<1, NV, Accumulate, Bias>(A, aRow, aK, B, ldb, K, C, ldc, bias);
-      break;
-    default:
-      break;
-  }
+  for (; r + 6 <= M; r += 6) block<6, NV, Accumulate, Bias>(A + r * aRow, aRow, aK, B, ldb, K, C + r * ldc, ldc, bias);
+  lastRows<6, NV, Accumulate, Bias>(M - r, A + r * aRow, aRow, aK, B, ldb, K, C + r * ldc, ldc, bias);
 }
 
 /// Column panels of 64 (the last one 16, 32 or 48): a panel's rows of B stay in the
