@@ -1,5 +1,6 @@
 # The network: tensors, ops with forward + backward, XCiT blocks, encoder and
-# decoder, losses, optimiser, exact chunked evaluation. Eigen + TBB loops only.
+# decoder, losses, optimiser, exact chunked evaluation. Eigen + TBB loops, and the
+# float matrix product (gemm.cpp: an AVX-512 kernel, Eigen where it does not apply).
 add_library(st_model
   gemm.cpp
   parameters.cpp
