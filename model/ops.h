@@ -10,7 +10,6 @@
 #include <cstdint>
 #include <limits>
 #include <type_traits>
-#include <vector>
 #if defined(__SSE2__)
 #include <immintrin.h>
 #endif
@@ -83,7 +82,7 @@ inline float* scratch(int slot, size_t n) {
 inline bool rowsAligned(const float* p, Index ld) {
   return reinterpret_cast<std::uintptr_t>(p) % 64 == 0 && ld % 16 == 0;
 }
-/// Whether the attention's per-head products (dh x dh) run on the kernel.
+/// Whether the attention's per-head products (dh wide: apply, backward, dQ and dK) run on the kernel.
 template <class T>
 bool headsOnKernel(Index dh) {
   return std::is_same_v<T, float> && gemm::available() && dh % 16 == 0;
