@@ -148,41 +148,190 @@ void linearBackwardInput(const Eigen::MatrixBase<DY>& dY, const Eigen::MatrixBas
   dX.noalias() = dY * W;
 }
 
+// ---------------------------------------------------------------- row-wise kernels
+namespace detail {
+/// Whether the row-wise passes (LayerNorm, GELU) run on the AVX-512 loops below:
+/// float, gemm::available() (one switch for all of the engine's own kernels) and
+/// rows a multiple of 16 wide.
+template <class T>
+bool rowsOnKernel(Index w) {
+  return std::is_same_v<T, float> && gemm::available() && w % 16 == 0;
+}
+#if defined(__AVX512F__)
+/// layerNormForward on n rows of w floats (w % 16 == 0) in one sweep per row: the
+/// mean, the centred sum of squares, then xhat and y written together. Y may be X.
+inline void layerNormRows(const float* X, Index ldx, Index n, Index w, const float* gamma, const float* beta,
+                          float eps, float* Xh, Index ldh, float* rstd, float* Y, Index ldy) {
+  const float inv = 1.0f / float(w);
+  for (Index i = 0; i < n; ++i) {
+    const float* x = X + i * ldx;
+    __m512 s = _mm512_loadu_ps(x);
+    for (Index j = 16; j < w; j += 16) s = _mm512_add_ps(s, _mm512_loadu_ps(x + j));
+    const __m512 mean = _mm512_set1_ps(_mm512_reduce_add_ps(s) * inv);
+    __m512 q = _mm512_setzero_ps();
+    for (Index j = 0; j < w; j += 16) {
+      const __m512 c = _mm512_sub_ps(_mm512_loadu_ps(x + j), mean);
+      q = _mm512_fmadd_ps(c, c, q);
+    }
+    const float r = 1.0f / std::sqrt(_mm512_reduce_add_ps(q) * inv + eps);
+    rstd[i] = r;
+    const __m512 rv = _mm512_set1_ps(r);
+    float* xh = Xh + i * ldh;
+    float* y = Y + i * ldy;
+    for (Index j = 0; j < w; j += 16) {
+      const __m512 h = _mm512_mul_ps(_mm512_sub_ps(_mm512_loadu_ps(x + j), mean), rv);
+      _mm512_storeu_ps(xh + j, h);
+      _mm512_storeu_ps(y + j, _mm512_fmadd_ps(h, _mm512_loadu_ps(gamma + j), _mm512_loadu_ps(beta + j)));
+    }
+  }
+}
+/// layerNormBackward on n rows of w floats (w % 16 == 0), one sweep per row: dgamma
+/// and dbeta take each row's terms in row order (as addColumnDots / addColumnSums),
+/// the row's two means, then dX. dX may be dY.
+inline void layerNormBackwardRows(const float* Xh, Index ldh, Index n, Index w, const float* rstd,
+                                  const float* gamma, const float* dY, Index ldd, float* dgamma, float* dbeta,
+                                  float* dX, Index ldx) {
+  const float inv = 1.0f / float(w);
+  for (Index i = 0; i < n; ++i) {
+    const float* xh = Xh + i * ldh;
+    const float* dy = dY + i * ldd;
+    __m512 sg = _mm512_setzero_ps(), sgx = _mm512_setzero_ps();
+    for (Index j = 0; j < w; j += 16) {
+      const __m512 d = _mm512_loadu_ps(dy + j), h = _mm512_loadu_ps(xh + j);
+      _mm512_storeu_ps(dgamma + j, _mm512_fmadd_ps(d, h, _mm512_loadu_ps(dgamma + j)));
+      _mm512_storeu_ps(dbeta + j, _mm512_add_ps(_mm512_loadu_ps(dbeta + j), d));
+      const __m512 g = _mm512_mul_ps(d, _mm512_loadu_ps(gamma + j));
+      sg = _mm512_add_ps(sg, g);
+      sgx = _mm512_fmadd_ps(g, h, sgx);
+    }
+    const __m512 mg = _mm512_set1_ps(_mm512_reduce_add_ps(sg) * inv);
+    const __m512 mgx = _mm512_set1_ps(_mm512_reduce_add_ps(sgx) * inv);
+    const __m512 r = _mm512_set1_ps(rstd[i]);
+    float* dx = dX + i * ldx;
+    for (Index j = 0; j < w; j += 16) {
+      const __m512 g = _mm512_mul_ps(_mm512_loadu_ps(dy + j), _mm512_loadu_ps(gamma + j));
+      const __m512 c = _mm512_fnmadd_ps(_mm512_loadu_ps(xh + j), mgx, _mm512_sub_ps(g, mg));
+      _mm512_storeu_ps(dx + j, _mm512_mul_ps(c, r));
+    }
+  }
+}
+/// GELU's gate s = 1 / (1 + exp(-2u)) of 16 floats: exp(-2u) = 2^z, z = -2u log2(e),
+/// as 2^round(z) times a degree-6 polynomial in the remainder (relative error 1.1e-7
+/// on [-1/2, 1/2]); z clamped below at -120 (s = 1 in float), s = 0 from z = 120 on.
+inline __m512 geluGate(__m512 x) {
+  const __m512 t = _mm512_fmadd_ps(_mm512_mul_ps(x, x), _mm512_set1_ps(0.044715f), _mm512_set1_ps(1.0f));
+  __m512 z = _mm512_mul_ps(_mm512_mul_ps(x, _mm512_set1_ps(-2.0f * 0.7978845608028654f * 1.4426950408889634f)), t);
+  const __mmask16 open = _mm512_cmp_ps_mask(z, _mm512_set1_ps(120.0f), _CMP_LT_OQ);  // false for NaN: y = x s stays NaN
+  z = _mm512_min_ps(_mm512_max_ps(z, _mm512_set1_ps(-120.0f)), _mm512_set1_ps(120.0f));
+  const __m512 k = _mm512_roundscale_ps(z, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  const __m512 f = _mm512_sub_ps(z, k);
+  __m512 p = _mm512_set1_ps(0.00015394070942420512f);
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.0013408152153715491f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.009618324227631092f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.05550302192568779f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.24022647738456726f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.6931472420692444f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
+  const __m512 one = _mm512_set1_ps(1.0f);
+  return _mm512_maskz_div_ps(open, one, _mm512_add_ps(_mm512_scalef_ps(p, k), one));
+}
+/// GELU of n rows of w floats (w % 16 == 0); the gates into S unless it is null. Y may be X.
+inline void geluRows(const float* X, Index ldx, Index n, Index w, float* Y, Index ldy, float* S, Index lds) {
+  for (Index i = 0; i < n; ++i)
+    for (Index j = 0; j < w; j += 16) {
+      const __m512 x = _mm512_loadu_ps(X + i * ldx + j);
+      const __m512 s = geluGate(x);
+      if (S) _mm512_storeu_ps(S + i * lds + j, s);
+      _mm512_storeu_ps(Y + i * ldy + j, _mm512_mul_ps(x, s));
+    }
+}
+/// dX = dY gelu'(X) on n rows of w floats (w % 16 == 0), with the gates S (geluRows')
+/// or, S null, computing them. dX may be dY.
+inline void geluBackwardRows(const float* X, Index ldx, const float* S, Index lds, const float* dY, Index ldd,
+                             Index n, Index w, float* dX, Index ldo) {
+  const __m512 one = _mm512_set1_ps(1.0f), c2 = _mm512_set1_ps(2.0f * 0.7978845608028654f),
+               c6 = _mm512_set1_ps(6.0f * 0.044715f * 0.7978845608028654f);
+  for (Index i = 0; i < n; ++i)
+    for (Index j = 0; j < w; j += 16) {
+      const __m512 x = _mm512_loadu_ps(X + i * ldx + j);
+      const __m512 s = S ? _mm512_loadu_ps(S + i * lds + j) : geluGate(x);
+      // beyond |x| = 1e4, s (1 - s) is 0 in float: the clamp keeps 2 du/dx finite there
+      const __m512 xc = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-1e4f)), _mm512_set1_ps(1e4f));
+      const __m512 k = _mm512_fmadd_ps(_mm512_mul_ps(xc, xc), c6, c2);  // 2 du/dx
+      const __m512 g = _mm512_fmadd_ps(_mm512_mul_ps(_mm512_mul_ps(xc, s), _mm512_sub_ps(one, s)), k, s);
+      _mm512_storeu_ps(dX + i * ldo + j, _mm512_mul_ps(_mm512_loadu_ps(dY + i * ldd + j), g));
+    }
+}
+#endif
+}  // namespace detail
+
 // ---------------------------------------------------------------- GELU (tanh form)
 template <class T>
 constexpr T kGeluC = T(0.7978845608028654);  // sqrt(2/pi)
 template <class T>
 constexpr T kGeluA = T(0.044715);
 
-/// Y = 0.5 X (1 + tanh(sqrt(2/pi) (X + 0.044715 X^3))), elementwise; Y may alias X.
+// GELU(x) = 0.5 x (1 + tanh(u)), u = sqrt(2/pi) (x + 0.044715 x^3), written as
+// x s with the gate s = (1 + tanh(u)) / 2 = 1 / (1 + exp(-2u)); the derivative is
+// s + 2 x s (1 - s) du/dx. The forms that keep s for the backward pass give the
+// one-pass forms' values bit for bit. Where detail::rowsOnKernel holds, s is
+// 1 / (1 + 2^z) from an AVX-512 exp2 (within 2e-7 of s); else Eigen's tanh.
+
+/// Y = GELU(X), elementwise; Y may alias X.
 template <class T>
 void geluForward(CMatRef<T> X, MatRef<T> Y) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::rowsOnKernel<T>(X.cols())) {
+      detail::geluRows(X.data(), X.outerStride(), X.rows(), X.cols(), Y.data(), Y.outerStride(), nullptr, 0);
+      return;
+    }
+  }
+#endif
   auto x = X.array();
-  Y.array() = T(0.5) * x * (T(1) + (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh());
+  Y.array() = x * (T(0.5) + T(0.5) * (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh());
 }
 
-/// geluForward that also writes the tanh it computes (n x cols) for geluBackward's
+/// geluForward that also writes the gate s it computes (n x cols) for geluBackward's
 /// second form; Y's values are geluForward's, bit for bit.
 template <class T>
-void geluForwardTanh(CMatRef<T> X, MatRef<T> Y, MatRef<T> Tanh) {
+void geluForwardGate(CMatRef<T> X, MatRef<T> Y, MatRef<T> S) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::rowsOnKernel<T>(X.cols())) {
+      detail::geluRows(X.data(), X.outerStride(), X.rows(), X.cols(), Y.data(), Y.outerStride(), S.data(),
+                       S.outerStride());
+      return;
+    }
+  }
+#endif
   auto x = X.array();
-  Tanh.array() = (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh();
-  Y.array() = T(0.5) * x * (T(1) + Tanh.array());
+  S.array() = T(0.5) + T(0.5) * (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh();
+  Y.array() = x * S.array();
 }
 
 /// dX = dY * gelu'(X) where X is the pre-activation; dX may alias dY.
-/// tanh is evaluated once per element, into a row buffer (written as one
-/// expression, Eigen evaluated it for each of its three uses: 3.4x the time).
+/// The gate is evaluated once per element, into a row buffer (written as one
+/// expression, Eigen evaluated it for each of its uses: 3.4x the time).
 template <class T>
 void geluBackward(CMatRef<T> X, CMatRef<T> dY, MatRef<T> dX) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::rowsOnKernel<T>(X.cols())) {
+      detail::geluBackwardRows(X.data(), X.outerStride(), nullptr, 0, dY.data(), dY.outerStride(), X.rows(),
+                               X.cols(), dX.data(), dX.outerStride());
+      return;
+    }
+  }
+#endif
   const auto rows = [&](auto& t) {
     for (Index i = 0; i < X.rows(); ++i) {
       auto x = X.row(i).array();
-      t.array() = (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh();
-      auto th = t.array();
+      t.array() = T(0.5) + T(0.5) * (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh();
+      auto s = t.array();
+      auto xc = x.max(T(-1e4)).min(T(1e4));  // beyond |x| = 1e4 s (1 - s) is 0: keeps du/dx finite
       dX.row(i).array() =
-          dY.row(i).array() *
-          (T(0.5) * (T(1) + th) + T(0.5) * x * (T(1) - th * th) * kGeluC<T> * (T(1) + T(3) * kGeluA<T> * x * x));
+          dY.row(i).array() * (s + xc * s * (T(1) - s) * (T(2) * kGeluC<T>) * (T(1) + T(3) * kGeluA<T> * xc * xc));
     }
   };
   if (X.cols() <= 4096) {
@@ -193,13 +342,21 @@ void geluBackward(CMatRef<T> X, CMatRef<T> dY, MatRef<T> dX) {
     rows(t);
   }
 }
-/// geluBackward with the tanh geluForwardTanh wrote for X (same values, bit for bit).
+/// geluBackward with the gate geluForwardGate wrote for X (same values, bit for bit).
 template <class T>
-void geluBackward(CMatRef<T> X, CMatRef<T> Tanh, CMatRef<T> dY, MatRef<T> dX) {
-  auto x = X.array();
-  auto th = Tanh.array();
-  dX.array() = dY.array() *
-               (T(0.5) * (T(1) + th) + T(0.5) * x * (T(1) - th * th) * kGeluC<T> * (T(1) + T(3) * kGeluA<T> * x * x));
+void geluBackward(CMatRef<T> X, CMatRef<T> S, CMatRef<T> dY, MatRef<T> dX) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::rowsOnKernel<T>(X.cols())) {
+      detail::geluBackwardRows(X.data(), X.outerStride(), S.data(), S.outerStride(), dY.data(), dY.outerStride(),
+                               X.rows(), X.cols(), dX.data(), dX.outerStride());
+      return;
+    }
+  }
+#endif
+  auto xc = X.array().max(T(-1e4)).min(T(1e4));  // as in the one-pass form
+  auto s = S.array();
+  dX.array() = dY.array() * (s + xc * s * (T(1) - s) * (T(2) * kGeluC<T>) * (T(1) + T(3) * kGeluA<T> * xc * xc));
 }
 
 // ---------------------------------------------------------------- ReLU
@@ -220,6 +377,16 @@ template <class T, class DG, class DB>
 void layerNormForward(CMatRef<T> X, const Eigen::MatrixBase<DG>& gamma, const Eigen::MatrixBase<DB>& beta, T eps,
                       MatRef<T> Xhat, Eigen::Ref<RowVec<T>> rstd, MatRef<T> Y) {
   const Index w = X.cols();
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::rowsOnKernel<T>(w)) {
+      const Eigen::Ref<const RowVec<float>> g(gamma), b(beta);
+      detail::layerNormRows(X.data(), X.outerStride(), X.rows(), w, g.data(), b.data(), eps, Xhat.data(),
+                            Xhat.outerStride(), rstd.data(), Y.data(), Y.outerStride());
+      return;
+    }
+  }
+#endif
   for (Index i = 0; i < X.rows(); ++i) {
     const T mean = X.row(i).sum() / T(w);
     const T var = (X.row(i).array() - mean).square().sum() / T(w);
@@ -236,6 +403,17 @@ template <class T, class DG, class DGG, class DBB>
 void layerNormBackward(CMatRef<T> Xhat, const Eigen::Ref<const RowVec<T>>& rstd, const Eigen::MatrixBase<DG>& gamma,
                        CMatRef<T> dY, Eigen::MatrixBase<DGG>& dgamma, Eigen::MatrixBase<DBB>& dbeta, MatRef<T> dX) {
   const Index w = Xhat.cols();
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::rowsOnKernel<T>(w)) {
+      const Eigen::Ref<const RowVec<float>> g(gamma);
+      detail::layerNormBackwardRows(Xhat.data(), Xhat.outerStride(), Xhat.rows(), w, rstd.data(), g.data(),
+                                    dY.data(), dY.outerStride(), dgamma.derived().data(), dbeta.derived().data(),
+                                    dX.data(), dX.outerStride());
+      return;
+    }
+  }
+#endif
   addColumnDots(dgamma, dY, Xhat);
   addColumnSums(dbeta, dY);
   const auto rows = [&](auto& g) {

@@ -56,15 +56,16 @@ TEST(Ops, GeluMatchesTanhFormAndGradient) {
   EXPECT_LT(relativeError(dX.data(), numericGradient(f, X.data(), X.size()).data(), X.size()), kTol);
 }
 
-// The forms that pass the tanh from the forward to the backward give the one-pass
+// The forms that pass the gate from the forward to the backward give the one-pass
 // forms' values bit for bit (kept blocks use them, recomputed blocks do not), in
-// float on a width that is not a multiple of the packet size and in double.
+// float on the AVX-512 rows (64 wide), on a width that is not a multiple of 16
+// (Eigen's tanh) and in double.
 template <class T>
-void expectGeluTanhFormsEqual(Index cols) {
+void expectGeluGateFormsEqual(Index cols) {
   const Mat<T> X = (randomMat(7, cols, 9, 3.0)).cast<T>(), dY = randomMat(7, cols, 10).cast<T>();
   Mat<T> Y(7, cols), Y2(7, cols), th(7, cols), dX(7, cols), dX2(7, cols);
   ops::geluForward<T>(X, Y);
-  ops::geluForwardTanh<T>(X, Y2, th);
+  ops::geluForwardGate<T>(X, Y2, th);
   EXPECT_TRUE((Y.array() == Y2.array()).all());
   ops::geluBackward<T>(X, dY, dX);
   ops::geluBackward<T>(X, th, dY, dX2);
@@ -73,10 +74,40 @@ void expectGeluTanhFormsEqual(Index cols) {
   ops::geluBackward<T>(X, th, dX2, dX2);
   EXPECT_TRUE((dX.array() == dX2.array()).all());
 }
-TEST(Ops, GeluTanhFormsEqualTheOnePassForms) {
-  expectGeluTanhFormsEqual<float>(64);
-  expectGeluTanhFormsEqual<float>(37);
-  expectGeluTanhFormsEqual<double>(21);
+TEST(Ops, GeluGateFormsEqualTheOnePassForms) {
+  expectGeluGateFormsEqual<float>(64);
+  expectGeluGateFormsEqual<float>(37);
+  expectGeluGateFormsEqual<double>(21);
+}
+
+// GELU and its derivative in float, on every path the engine has for it (the AVX-512
+// rows where they exist, Eigen's tanh otherwise), against the double definition:
+// within a few float roundings of the value and of the derivative, over the whole
+// range including the far tails and zero.
+TEST(Ops, GeluInFloatMatchesTheDefinition) {
+  for (bool kernel : {true, false}) {
+    gemm::setEnabled(kernel);
+    const Index n = 40, w = 64;
+    Mat<float> X(n, w);
+    for (Index i = 0; i < X.size(); ++i) X.data()[i] = float(-14.0 + 28.0 * double(i) / double(X.size() - 1));
+    const float tails[] = {0.0f, -0.0f, 1e-30f, -1e-30f, 1e-4f, -1e-4f, 30.0f, -30.0f, 1e4f, -1e4f, 3e38f, -3e38f, 1e20f, -1e20f};
+    for (size_t k = 0; k < std::size(tails); ++k) X.data()[k * 7] = tails[k];
+    const Mat<float> dY = Mat<float>::Constant(n, w, 1.0f);
+    Mat<float> Y(n, w), dX(n, w);
+    ops::geluForward<float>(X, Y);
+    ops::geluBackward<float>(X, dY, dX);
+    for (Index i = 0; i < X.size(); ++i) {
+      const double x = X.data()[i], u = std::sqrt(2 / M_PI) * (x + 0.044715 * x * x * x);
+      const double th = std::isfinite(u) ? std::tanh(u) : (u > 0 ? 1.0 : -1.0);
+      const double y = 0.5 * x * (1 + th);
+      const double dy = 0.5 * (1 + th) +
+                        (std::abs(x) < 1e3 ? 0.5 * x * (1 - th * th) * std::sqrt(2 / M_PI) * (1 + 3 * 0.044715 * x * x) : 0.0);
+      EXPECT_NEAR(Y.data()[i], y, 1e-6 * std::max(1.0, std::abs(y))) << "x = " << x << " kernel " << kernel;
+      // Eigen's float tanh reaches +-1 early (|u| > 4.3): its tails' derivative is 0 where it is still ~3e-6
+      EXPECT_NEAR(dX.data()[i], dy, kernel ? 2e-6 : 1e-5) << "x = " << x << " kernel " << kernel;
+    }
+  }
+  gemm::setEnabled(true);
 }
 
 TEST(Ops, StreamingCopyCopies) {
