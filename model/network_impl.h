@@ -422,10 +422,11 @@ class Block {
       residualBranchBackward(W, n, d, t.u3, W.xh3, W.rs3, t.a3, stash_ ? &W.t3 : nullptr, W.h3, W.y3, s_.gamma3,
                              s_.lpi0, s_.lpi1, s_.norm3, G, wantParams);
       // attention: x1 = xin + gamma1 * (O Wp^T + bp)
-      ops::addColumnDots(G.v(s_.gamma1, w), d, t.z);
       auto dz = W.du.topRows(n);
-      dz = d.array().rowwise() * vecOf(P_, s_.gamma1, w).array();
-      if (wantParams) ops::linearBackwardParams<T>(W.o.topRows(n), dz, G.W(s_.proj), G.b(s_.proj));
+      VecMap<T> dgamma1 = G.v(s_.gamma1, w), dbProj = G.b(s_.proj);
+      ops::scaleRowsBackward<T>(d, t.z, vecOf(P_, s_.gamma1, w), wantParams ? &dgamma1 : nullptr, dz,
+                                wantParams ? &dbProj : nullptr);
+      if (wantParams) ops::linearBackwardWeight<T>(W.o.topRows(n), dz, G.W(s_.proj));
       auto dO = W.dy.topRows(n);
       ops::linearBackwardInput<T>(dz, weightOf(P_, s_.proj), dO);
       segs_.runs(b, eA, [&](Index rb, Index re, int32_t set) {
@@ -617,18 +618,23 @@ class Block {
                               const LinearSlot& l0, const LinearSlot& l1, const NormSlot& norm,
                               const GradView<T>& G, bool wantParams) const {
     const Index w = c_.width, hid = l0.out;
-    ops::addColumnDots(G.v(gamma, w), d, u);
     auto du = W.du.topRows(n);
-    du = d.array().rowwise() * vecOf(P_, gamma, w).array();
-    if (wantParams) ops::linearBackwardParams<T>(h.topRows(n), du, G.W(l1), G.b(l1));
+    VecMap<T> dgamma = G.v(gamma, w), db1 = G.b(l1);
+    ops::scaleRowsBackward<T>(d, u, vecOf(P_, gamma, w), wantParams ? &dgamma : nullptr, du,
+                              wantParams ? &db1 : nullptr);
+    if (wantParams) ops::linearBackwardWeight<T>(h.topRows(n), du, G.W(l1));
     auto dh = W.dhid.topRows(n).leftCols(hid);
     ops::linearBackwardInput<T>(du, weightOf(P_, l1), dh);
     auto da = dh;
-    if (th)
-      ops::geluBackward<T>(a, th->topRows(n), dh, da);
-    else
+    const CMatRef<T> gate = th ? CMatRef<T>(th->topRows(n)) : CMatRef<T>(a);  // (a: unused without th)
+    if (wantParams) {
+      ops::geluBackwardSums<T>(a, th ? &gate : nullptr, dh, da, G.b(l0));
+      ops::linearBackwardWeight<T>(y.topRows(n), da, G.W(l0));
+    } else if (th) {
+      ops::geluBackward<T>(a, gate, dh, da);
+    } else {
       ops::geluBackward<T>(a, dh, da);
-    if (wantParams) ops::linearBackwardParams<T>(y.topRows(n), da, G.W(l0), G.b(l0));
+    }
     auto dy = W.dy.topRows(n);
     ops::linearBackwardInput<T>(da, weightOf(P_, l0), dy);
     auto gg = G.v(norm.weight, w);

@@ -108,19 +108,25 @@ void linearForward(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DW>& 
   Y.rowwise() += b;
 }
 
-/// dW += dY^T X, db += colsum(dY).
+/// dW += dY^T X (the weight's part of linearBackwardParams, where the bias gradient
+/// is summed by the pass that wrote dY).
 template <class T, class DX, class DY>
-void linearBackwardParams(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DY>& dY, MatMap<T> dW, VecMap<T> db) {
+void linearBackwardWeight(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DY>& dY, MatMap<T> dW) {
   if constexpr (std::is_same_v<T, float>) {
     if (gemm::available() && dW.cols() % 16 == 0) {
       const CMatRef<float> x(X), dy(dY);
       gemm::product(dW.rows(), dW.cols(), x.rows(), dy.data(), 1, dy.outerStride(), x.data(), x.outerStride(),
                     dW.data(), dW.outerStride(), nullptr, true);
-      addColumnSums(db, dy);
       return;
     }
   }
   dW.noalias() += dY.transpose() * X;
+}
+
+/// dW += dY^T X, db += colsum(dY).
+template <class T, class DX, class DY>
+void linearBackwardParams(const Eigen::MatrixBase<DX>& X, const Eigen::MatrixBase<DY>& dY, MatMap<T> dW, VecMap<T> db) {
+  linearBackwardWeight<T>(X, dY, dW);
   addColumnSums(db, dY);
 }
 
@@ -246,9 +252,9 @@ inline void geluRows(const float* X, Index ldx, Index n, Index w, float* Y, Inde
     }
 }
 /// dX = dY gelu'(X) on n rows of w floats (w % 16 == 0), with the gates S (geluRows')
-/// or, S null, computing them. dX may be dY.
+/// or, S null, computing them; db (if not null) += the rows of dX, in row order. dX may be dY.
 inline void geluBackwardRows(const float* X, Index ldx, const float* S, Index lds, const float* dY, Index ldd,
-                             Index n, Index w, float* dX, Index ldo) {
+                             Index n, Index w, float* dX, Index ldo, float* db = nullptr) {
   const __m512 one = _mm512_set1_ps(1.0f), c2 = _mm512_set1_ps(2.0f * 0.7978845608028654f),
                c6 = _mm512_set1_ps(6.0f * 0.044715f * 0.7978845608028654f);
   for (Index i = 0; i < n; ++i)
@@ -259,7 +265,23 @@ inline void geluBackwardRows(const float* X, Index ldx, const float* S, Index ld
       const __m512 xc = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-1e4f)), _mm512_set1_ps(1e4f));
       const __m512 k = _mm512_fmadd_ps(_mm512_mul_ps(xc, xc), c6, c2);  // 2 du/dx
       const __m512 g = _mm512_fmadd_ps(_mm512_mul_ps(_mm512_mul_ps(xc, s), _mm512_sub_ps(one, s)), k, s);
-      _mm512_storeu_ps(dX + i * ldo + j, _mm512_mul_ps(_mm512_loadu_ps(dY + i * ldd + j), g));
+      const __m512 dx = _mm512_mul_ps(_mm512_loadu_ps(dY + i * ldd + j), g);
+      _mm512_storeu_ps(dX + i * ldo + j, dx);
+      if (db) _mm512_storeu_ps(db + j, _mm512_add_ps(_mm512_loadu_ps(db + j), dx));
+    }
+}
+/// scaleRowsBackward on n rows of w floats (w % 16 == 0): per row, dgamma += d u and
+/// db += d gamma (each if not null, in row order), D = d gamma. D may be d.
+inline void scaleRowsBackwardRows(const float* d, Index ldd, const float* u, Index ldu, const float* gamma, Index n,
+                                  Index w, float* dgamma, float* D, Index ldo, float* db) {
+  for (Index i = 0; i < n; ++i)
+    for (Index j = 0; j < w; j += 16) {
+      const __m512 x = _mm512_loadu_ps(d + i * ldd + j);
+      if (dgamma)
+        _mm512_storeu_ps(dgamma + j, _mm512_fmadd_ps(x, _mm512_loadu_ps(u + i * ldu + j), _mm512_loadu_ps(dgamma + j)));
+      const __m512 y = _mm512_mul_ps(x, _mm512_loadu_ps(gamma + j));
+      _mm512_storeu_ps(D + i * ldo + j, y);
+      if (db) _mm512_storeu_ps(db + j, _mm512_add_ps(_mm512_loadu_ps(db + j), y));
     }
 }
 #endif
@@ -357,6 +379,49 @@ void geluBackward(CMatRef<T> X, CMatRef<T> S, CMatRef<T> dY, MatRef<T> dX) {
   auto xc = X.array().max(T(-1e4)).min(T(1e4));  // as in the one-pass form
   auto s = S.array();
   dX.array() = dY.array() * (s + xc * s * (T(1) - s) * (T(2) * kGeluC<T>) * (T(1) + T(3) * kGeluA<T> * xc * xc));
+}
+/// geluBackward (with the gates S, or computing them where S is null) that also adds
+/// the rows of dX to db, the following layer's bias gradient, in the same sweep.
+template <class T>
+void geluBackwardSums(CMatRef<T> X, const CMatRef<T>* S, CMatRef<T> dY, MatRef<T> dX, VecMap<T> db) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::rowsOnKernel<T>(X.cols())) {
+      detail::geluBackwardRows(X.data(), X.outerStride(), S ? S->data() : nullptr, S ? S->outerStride() : 0,
+                               dY.data(), dY.outerStride(), X.rows(), X.cols(), dX.data(), dX.outerStride(),
+                               db.data());
+      return;
+    }
+  }
+#endif
+  if (S)
+    geluBackward<T>(X, *S, dY, dX);
+  else
+    geluBackward<T>(X, dY, dX);
+  addColumnSums(db, dX);
+}
+
+/// The backward of y = d-scaled rows, x -> gamma .* x, together with what its
+/// neighbours need: D = d .* gamma (per row), dgamma += colsum(d .* u) where u is
+/// what gamma scaled, db += colsum(D) (the bias gradient of the layer that wrote u);
+/// dgamma and db may be null. D may be d.
+template <class T, class DG>
+void scaleRowsBackward(CMatRef<T> d, CMatRef<T> u, const Eigen::MatrixBase<DG>& gamma, VecMap<T>* dgamma,
+                       MatRef<T> D, VecMap<T>* db) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::rowsOnKernel<T>(d.cols())) {
+      const Eigen::Ref<const RowVec<float>> g(gamma);
+      detail::scaleRowsBackwardRows(d.data(), d.outerStride(), u.data(), u.outerStride(), g.data(), d.rows(),
+                                    d.cols(), dgamma ? dgamma->data() : nullptr, D.data(), D.outerStride(),
+                                    db ? db->data() : nullptr);
+      return;
+    }
+  }
+#endif
+  if (dgamma) addColumnDots(*dgamma, d, u);
+  D = d.array().rowwise() * gamma.array();
+  if (db) addColumnSums(*db, D);
 }
 
 // ---------------------------------------------------------------- ReLU
