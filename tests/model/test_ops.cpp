@@ -171,6 +171,66 @@ TEST(Ops, LayerNormForwardAndGradients) {
   EXPECT_LT(relativeError(db.data(), numericGradient(f, b.data(), b.size()).data(), b.size()), kTol);
 }
 
+// The float row-wise passes (LayerNorm forward and backward, the fused scale and GELU
+// backward sweeps) on the AVX-512 rows (64 wide) and on Eigen (40 wide, or the kernel
+// switched off) against the same formulas in double: within float rounding, and the
+// parameter gradients accumulate (a second call adds the same again).
+float maxRelative(const Mat<float>& a, const MatD& b) {
+  return float((a.cast<double>() - b).cwiseAbs().maxCoeff() / std::max(1.0, b.cwiseAbs().maxCoeff()));
+}
+TEST(Ops, RowPassesInFloatMatchDoubleOnEveryPath) {
+  for (Index w : {Index(64), Index(40)})
+    for (bool kernel : {true, false}) {
+      gemm::setEnabled(kernel);
+      SCOPED_TRACE("width " + std::to_string(w) + (kernel ? " kernel" : " eigen"));
+      const Index n = 9;
+      const MatD X = randomMat(n, w, 31, 3.0), dY = randomMat(n, w, 32), U = randomMat(n, w, 33);
+      const RowVec<double> g = randomMat(1, w, 34), b = randomMat(1, w, 35);
+      const Mat<float> Xf = X.cast<float>(), dYf = dY.cast<float>(), Uf = U.cast<float>();
+      const RowVec<float> gf = g.cast<float>(), bf = b.cast<float>();
+      // LayerNorm
+      MatD Xh(n, w), Y(n, w), dX(n, w);
+      RowVec<double> rs(n), dg = RowVec<double>::Zero(w), db = RowVec<double>::Zero(w);
+      ops::layerNormForward<double>(X, g, b, 1e-6, Xh, rs, Y);
+      ops::layerNormBackward<double>(Xh, rs, g, dY, dg, db, dX);
+      Mat<float> Xhf(n, w), Yf(n, w), dXf(n, w);
+      RowVec<float> rsf(n), dgf = RowVec<float>::Zero(w), dbf = RowVec<float>::Zero(w);
+      ops::layerNormForward<float>(Xf, gf, bf, 1e-6f, Xhf, rsf, Yf);
+      ops::layerNormBackward<float>(Xhf, rsf, gf, dYf, dgf, dbf, dXf);
+      EXPECT_LT(maxRelative(Yf, Y), 2e-6);
+      EXPECT_LT(maxRelative(Xhf, Xh), 2e-6);
+      EXPECT_LT(maxRelative(dXf, dX), 2e-6);
+      EXPECT_LT(maxRelative(dgf, dg), 2e-6);
+      EXPECT_LT(maxRelative(dbf, db), 2e-6);
+      const RowVec<float> dg1 = dgf, db1 = dbf;
+      ops::layerNormBackward<float>(Xhf, rsf, gf, dYf, dgf, dbf, dXf);
+      EXPECT_LT(maxRelative(dgf, 2 * dg1.cast<double>()), 1e-6);
+      EXPECT_LT(maxRelative(dbf, 2 * db1.cast<double>()), 1e-6);
+      // D = d .* gamma, dgamma += colsum(d .* u), db += colsum(D); D in place
+      RowVec<float> sg = RowVec<float>::Zero(w), sb = RowVec<float>::Zero(w);
+      VecMap<float> sgm(sg.data(), w), sbm(sb.data(), w);
+      Mat<float> D = dYf;
+      ops::scaleRowsBackward<float>(D, Uf, gf, &sgm, D, &sbm);
+      const MatD Dd = dY.array().rowwise() * g.array();
+      EXPECT_LT(maxRelative(D, Dd), 1e-6);
+      EXPECT_LT(maxRelative(sg, (dY.array() * U.array()).colwise().sum().matrix()), 2e-6);
+      EXPECT_LT(maxRelative(sb, Dd.colwise().sum()), 2e-6);
+      // GELU backward with its bias sum, with and without the gates: the sums are dX's
+      Mat<float> Hf(n, w), Sf(n, w), dA(n, w), dA2(n, w);
+      ops::geluForwardGate<float>(Xf, Hf, Sf);
+      ops::geluBackward<float>(Xf, dYf, dA);
+      RowVec<float> gs = RowVec<float>::Zero(w), gs2 = RowVec<float>::Zero(w);
+      const CMatRef<float> Sref(Sf);
+      ops::geluBackwardSums<float>(Xf, &Sref, dYf, dA2, VecMap<float>(gs.data(), w));
+      EXPECT_TRUE((dA2.array() == dA.array()).all());
+      ops::geluBackwardSums<float>(Xf, nullptr, dYf, dA2, VecMap<float>(gs2.data(), w));
+      EXPECT_TRUE((dA2.array() == dA.array()).all());
+      EXPECT_TRUE((gs.array() == gs2.array()).all());
+      EXPECT_LT(maxRelative(gs, dA.cast<double>().colwise().sum()), 1e-6);
+    }
+  gemm::setEnabled(true);
+}
+
 /// XCA over a whole set assembled from the tile pieces, with the set split into tiles.
 struct XcaCase {
   int heads = 2;
