@@ -318,12 +318,13 @@ BENCHMARK(BM_DecodeBatch)->ArgNames({"graph"})->Arg(0)->Arg(1)->Unit(benchmark::
 }  // namespace
 }  // namespace st
 
-// --eigen-products: every product on Eigen (gemm::setEnabled(false)), to compare
-// the engine before and after gemm.h with one binary.
+// --eigen (or its first spelling, --eigen-products): the engine's own AVX-512 kernels
+// switched off (gemm::setEnabled(false)): every product and row-wise pass (LayerNorm,
+// GELU) on Eigen, to compare the engine with and without them in one binary.
 int main(int argc, char** argv) {
   int kept = 1;
   for (int i = 1; i < argc; ++i) {
-    if (std::string(argv[i]) == "--eigen-products")
+    if (std::string(argv[i]) == "--eigen" || std::string(argv[i]) == "--eigen-products")
       st::gemm::setEnabled(false);
     else
       argv[kept++] = argv[i];

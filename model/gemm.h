@@ -12,10 +12,12 @@
 
 namespace st::gemm {
 
-/// Whether ops.h uses the kernel: compiled in (AVX-512F) and not switched off.
+/// Whether ops.h uses the kernel: compiled in (AVX-512F) and not switched off. The
+/// same switch governs ops.h's AVX-512 row-wise passes (LayerNorm, GELU).
 bool available();
-/// Switches the kernel off (Eigen's products everywhere) or back on, for the whole
-/// process: for benchmarks and tests that compare the two. Not while a product runs.
+/// Switches the kernel (and ops.h's row-wise passes) off, Eigen everywhere, or back
+/// on, for the whole process: for benchmarks and tests that compare the two. Not
+/// while a product runs.
 void setEnabled(bool on);
 
 /// C[r, j] = (bias[j] +) sum_k a(r, k) B[k, j]     (accumulate false)
