@@ -103,7 +103,8 @@ TEST(Ops, GeluInFloatMatchesTheDefinition) {
       const double dy = 0.5 * (1 + th) +
                         (std::abs(x) < 1e3 ? 0.5 * x * (1 - th * th) * std::sqrt(2 / M_PI) * (1 + 3 * 0.044715 * x * x) : 0.0);
       EXPECT_NEAR(Y.data()[i], y, 1e-6 * std::max(1.0, std::abs(y))) << "x = " << x << " kernel " << kernel;
-      // Eigen's float tanh reaches +-1 early (|u| > 4.3): its tails' derivative is 0 where it is still ~3e-6
+      // the tanh form loses 1 +- tanh(u) to cancellation in float for |x| > ~4: its tails' derivative
+      // is 0 where it is still ~3e-6
       EXPECT_NEAR(dX.data()[i], dy, kernel ? 2e-6 : 1e-5) << "x = " << x << " kernel " << kernel;
     }
   }
