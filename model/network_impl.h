@@ -626,15 +626,10 @@ class Block {
     auto dh = W.dhid.topRows(n).leftCols(hid);
     ops::linearBackwardInput<T>(du, weightOf(P_, l1), dh);
     auto da = dh;
-    const CMatRef<T> gate = th ? CMatRef<T>(th->topRows(n)) : CMatRef<T>(a);  // (a: unused without th)
-    if (wantParams) {
-      ops::geluBackwardSums<T>(a, th ? &gate : nullptr, dh, da, G.b(l0));
-      ops::linearBackwardWeight<T>(y.topRows(n), da, G.W(l0));
-    } else if (th) {
-      ops::geluBackward<T>(a, gate, dh, da);
-    } else {
-      ops::geluBackward<T>(a, dh, da);
-    }
+    const std::optional<CMatRef<T>> gate = th ? std::optional<CMatRef<T>>(th->topRows(n)) : std::nullopt;
+    VecMap<T> db0 = G.b(l0);
+    ops::geluBackwardSums<T>(a, gate ? &*gate : nullptr, dh, da, wantParams ? &db0 : nullptr);
+    if (wantParams) ops::linearBackwardWeight<T>(y.topRows(n), da, G.W(l0));
     auto dy = W.dy.topRows(n);
     ops::linearBackwardInput<T>(da, weightOf(P_, l0), dy);
     auto gg = G.v(norm.weight, w);

@@ -380,16 +380,17 @@ void geluBackward(CMatRef<T> X, CMatRef<T> S, CMatRef<T> dY, MatRef<T> dX) {
   auto s = S.array();
   dX.array() = dY.array() * (s + xc * s * (T(1) - s) * (T(2) * kGeluC<T>) * (T(1) + T(3) * kGeluA<T> * xc * xc));
 }
-/// geluBackward (with the gates S, or computing them where S is null) that also adds
-/// the rows of dX to db, the following layer's bias gradient, in the same sweep.
+/// geluBackward with the gates S, or computing them where S is null, that also adds
+/// the rows of dX to db (if not null: the following layer's bias gradient) in the
+/// same sweep.
 template <class T>
-void geluBackwardSums(CMatRef<T> X, const CMatRef<T>* S, CMatRef<T> dY, MatRef<T> dX, VecMap<T> db) {
+void geluBackwardSums(CMatRef<T> X, const CMatRef<T>* S, CMatRef<T> dY, MatRef<T> dX, VecMap<T>* db) {
 #if defined(__AVX512F__)
   if constexpr (std::is_same_v<T, float>) {
     if (detail::rowsOnKernel<T>(X.cols())) {
       detail::geluBackwardRows(X.data(), X.outerStride(), S ? S->data() : nullptr, S ? S->outerStride() : 0,
                                dY.data(), dY.outerStride(), X.rows(), X.cols(), dX.data(), dX.outerStride(),
-                               db.data());
+                               db ? db->data() : nullptr);
       return;
     }
   }
@@ -398,7 +399,7 @@ void geluBackwardSums(CMatRef<T> X, const CMatRef<T>* S, CMatRef<T> dY, MatRef<T
     geluBackward<T>(X, *S, dY, dX);
   else
     geluBackward<T>(X, dY, dX);
-  addColumnSums(db, dX);
+  if (db) addColumnSums(*db, dX);
 }
 
 /// The backward of y = d-scaled rows, x -> gamma .* x, together with what its

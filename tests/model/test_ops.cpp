@@ -56,6 +56,43 @@ TEST(Ops, GeluMatchesTanhFormAndGradient) {
   EXPECT_LT(relativeError(dX.data(), numericGradient(f, X.data(), X.size()).data(), X.size()), kTol);
 }
 
+// The fused backward sweeps against finite differences in double: y = x + gamma .* (z + b)
+// per row gives scaleRowsBackward's D = dL/dz, dgamma and db; y = GELU(z + b) gives
+// geluBackwardSums' dX and db.
+TEST(Ops, FusedBackwardSweepsMatchFiniteDifferences) {
+  const Index n = 5, w = 4;
+  MatD X = randomMat(n, w, 41), Z = randomMat(n, w, 42, 2.0), R = randomMat(n, w, 43);
+  RowVec<double> g = randomMat(1, w, 44), b = randomMat(1, w, 45);
+  auto scaled = [&] {
+    const MatD u = Z.rowwise() + b;
+    return contract(X + MatD(u.array().rowwise() * g.array()), R);
+  };
+  const MatD U = Z.rowwise() + b;
+  MatD D(n, w);
+  RowVec<double> dg = RowVec<double>::Zero(w), db = RowVec<double>::Zero(w);
+  VecMap<double> dgm(dg.data(), w), dbm(db.data(), w);
+  ops::scaleRowsBackward<double>(R, U, g, &dgm, D, &dbm);
+  EXPECT_LT(relativeError(D.data(), numericGradient(scaled, Z.data(), Z.size()).data(), Z.size()), kTol);
+  EXPECT_LT(relativeError(dg.data(), numericGradient(scaled, g.data(), g.size()).data(), w), kTol);
+  EXPECT_LT(relativeError(db.data(), numericGradient(scaled, b.data(), b.size()).data(), w), kTol);
+  auto gelu = [&] {
+    MatD y(n, w);
+    ops::geluForward<double>(MatD(Z.rowwise() + b), y);
+    return contract(y, R);
+  };
+  const MatD A = Z.rowwise() + b;
+  MatD H(n, w), S(n, w), dA(n, w);
+  ops::geluForwardGate<double>(A, H, S);
+  const CMatRef<double> Sref(S);
+  for (const CMatRef<double>* gate : {&Sref, static_cast<const CMatRef<double>*>(nullptr)}) {
+    RowVec<double> dbg = RowVec<double>::Zero(w);
+    VecMap<double> dbgm(dbg.data(), w);
+    ops::geluBackwardSums<double>(A, gate, R, dA, &dbgm);
+    EXPECT_LT(relativeError(dA.data(), numericGradient(gelu, Z.data(), Z.size()).data(), Z.size()), kTol);
+    EXPECT_LT(relativeError(dbg.data(), numericGradient(gelu, b.data(), b.size()).data(), w), kTol);
+  }
+}
+
 // The forms that pass the gate from the forward to the backward give the one-pass
 // forms' values bit for bit (kept blocks use them, recomputed blocks do not), in
 // float on the AVX-512 rows (64 wide), on a width that is not a multiple of 16
@@ -222,9 +259,10 @@ TEST(Ops, RowPassesInFloatMatchDoubleOnEveryPath) {
       ops::geluBackward<float>(Xf, dYf, dA);
       RowVec<float> gs = RowVec<float>::Zero(w), gs2 = RowVec<float>::Zero(w);
       const CMatRef<float> Sref(Sf);
-      ops::geluBackwardSums<float>(Xf, &Sref, dYf, dA2, VecMap<float>(gs.data(), w));
+      VecMap<float> gsm(gs.data(), w), gsm2(gs2.data(), w);
+      ops::geluBackwardSums<float>(Xf, &Sref, dYf, dA2, &gsm);
       EXPECT_TRUE((dA2.array() == dA.array()).all());
-      ops::geluBackwardSums<float>(Xf, nullptr, dYf, dA2, VecMap<float>(gs2.data(), w));
+      ops::geluBackwardSums<float>(Xf, nullptr, dYf, dA2, &gsm2);
       EXPECT_TRUE((dA2.array() == dA.array()).all());
       EXPECT_TRUE((gs.array() == gs2.array()).all());
       EXPECT_LT(maxRelative(gs, dA.cast<double>().colwise().sum()), 1e-6);
