@@ -550,20 +550,20 @@ XcaAttention<T> xcaAttention(const Eigen::MatrixBase<A>& G, const RowVec<typenam
   }
   att.Ghat.resize(w, dh);
   att.A.resize(w, dh);
+  // Each element: S(tau_h) (G / (rq_i rk_j)); the max, the exponentials and the sum
+  // as whole-row expressions (vectorised; each element's arithmetic as written).
+  const Eigen::Array<S, 1, Eigen::Dynamic> rk = att.rk.template cast<S>().array();
   Eigen::Matrix<S, 1, Eigen::Dynamic> s(dh);  // a row's scores (one buffer: an allocation per row cost more)
   for (Index h = 0; h < heads; ++h) {
     for (Index i = 0; i < dh; ++i) {
       const Index r = h * dh + i;
-      S mx = -std::numeric_limits<S>::infinity();
-      for (Index j = 0; j < dh; ++j) {
-        const S gh = G(r, j) / (S(att.rq[r]) * S(att.rk[h * dh + j]));
-        att.Ghat(r, j) = T(gh);
-        s[j] = S(tau[h]) * gh;
-        mx = std::max(mx, s[j]);
-      }
+      s.array() = G.row(r).array() / (S(att.rq[r]) * rk.segment(h * dh, dh));
+      att.Ghat.row(r) = s.template cast<T>();
+      s *= S(tau[h]);
+      const S mx = s.maxCoeff();
       s = (s.array() - mx).exp();
       s /= s.sum();
-      for (Index j = 0; j < dh; ++j) att.A(r, j) = T(s[j]);
+      att.A.row(r) = s.template cast<T>();
     }
   }
   return att;
@@ -616,6 +616,68 @@ struct XcaBackwardSums {
   RowVec<T> cq, ck;  ///< w: Qhat[:, j] . dQhat[:, j] and Khat[:, j] . dKhat[:, j]
 };
 
+namespace detail {
+#if defined(__AVX512F__)
+/// xcaBackwardReduce on AVX-512 (dh a multiple of 16; r's vectors zero): every element
+/// gets the arithmetic of the scalar loops below, in their order, with the chains
+/// across rows (the dot of a row, cq) run 16 rows at a time on transposed copies:
+///   dot_i = (((0 + A_i0 dP_i0) + A_i1 dP_i1) + ...), each product rounded (no fused
+///   multiply-add: the mul and add are the AVX-512 rounding forms, which the compiler
+///   does not contract);
+///   dS_ij = A_ij (dP_ij - dot_i);
+///   dtau_h, cq_i, ck_j: fused multiply-adds of ds g, resp. (tau ds) g, over i then j.
+inline void xcaBackwardReduceKernel(const Mat<float>& A, const Mat<float>& dP, const Mat<float>& Ghat,
+                                    const RowVec<float>& tau, Mat<float>& dS, float* dtau, float* cq, float* ck) {
+  const Index w = A.rows(), dh = A.cols(), heads = w / dh, nv = dh / 16;
+  constexpr int kR = _MM_FROUND_CUR_DIRECTION;
+  float* t = scratch(1, size_t(4 * 16 * dh));  // a group of 16 rows, transposed: A, dP, dS, Ghat
+  float *at = t, *pt = t + 16 * dh, *st = t + 32 * dh, *gt = t + 48 * dh;
+  alignas(64) float dot[16];
+  for (Index h = 0; h < heads; ++h) {
+    const __m512 tv = _mm512_set1_ps(tau[h]);
+    float acc = 0.0f;  // dtau_h
+    for (Index g = 0; g < dh; g += 16) {
+      const Index r0 = h * dh + g;
+      gemm::transpose(A.data() + r0 * dh, 16, dh, dh, at, 16);
+      gemm::transpose(dP.data() + r0 * dh, 16, dh, dh, pt, 16);
+      __m512 d = _mm512_setzero_ps();
+      for (Index j = 0; j < dh; ++j)
+        d = _mm512_add_round_ps(d, _mm512_mul_round_ps(_mm512_loadu_ps(at + 16 * j), _mm512_loadu_ps(pt + 16 * j), kR), kR);
+      _mm512_store_ps(dot, d);
+      for (Index i = 0; i < 16; ++i) {
+        const Index r = r0 + i;
+        const __m512 di = _mm512_set1_ps(dot[i]);
+        for (Index v = 0; v < nv; ++v) {
+          const __m512 a = _mm512_loadu_ps(A.data() + r * dh + 16 * v), p = _mm512_loadu_ps(dP.data() + r * dh + 16 * v);
+          _mm512_storeu_ps(dS.data() + r * dh + 16 * v, _mm512_mul_ps(a, _mm512_sub_ps(p, di)));
+        }
+      }
+    }
+    for (Index g = 0; g < dh; g += 16) {
+      const Index r0 = h * dh + g;
+      for (Index i = 0; i < 16; ++i) {  // ck (lanes j) and dtau, row by row
+        const float* ds = dS.data() + (r0 + i) * dh;
+        const float* gh = Ghat.data() + (r0 + i) * dh;
+        for (Index v = 0; v < nv; ++v) {
+          const __m512 x = _mm512_loadu_ps(ds + 16 * v), y = _mm512_loadu_ps(gh + 16 * v);
+          float* c = ck + h * dh + 16 * v;
+          _mm512_storeu_ps(c, _mm512_fmadd_ps(_mm512_mul_ps(tv, x), y, _mm512_loadu_ps(c)));
+        }
+        for (Index j = 0; j < dh; ++j) acc = std::fma(ds[j], gh[j], acc);
+      }
+      gemm::transpose(dS.data() + r0 * dh, 16, dh, dh, st, 16);  // cq (lanes i), column by column
+      gemm::transpose(Ghat.data() + r0 * dh, 16, dh, dh, gt, 16);
+      __m512 q = _mm512_setzero_ps();
+      for (Index j = 0; j < dh; ++j)
+        q = _mm512_fmadd_ps(_mm512_mul_ps(tv, _mm512_loadu_ps(st + 16 * j)), _mm512_loadu_ps(gt + 16 * j), q);
+      _mm512_storeu_ps(cq + r0, q);
+    }
+    dtau[h] = acc;
+  }
+}
+#endif
+}  // namespace detail
+
 template <class T>
 XcaBackwardSums<T> xcaBackwardReduce(const XcaAttention<T>& att, const Mat<T>& dP) {
   const Index w = att.A.rows(), dh = att.A.cols(), heads = w / dh;
@@ -624,6 +686,14 @@ XcaBackwardSums<T> xcaBackwardReduce(const XcaAttention<T>& att, const Mat<T>& d
   r.dtau = RowVec<T>::Zero(heads);
   r.cq = RowVec<T>::Zero(w);
   r.ck = RowVec<T>::Zero(w);
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::headsOnKernel<T>(dh)) {
+      detail::xcaBackwardReduceKernel(att.A, dP, att.Ghat, att.tau, r.dS, r.dtau.data(), r.cq.data(), r.ck.data());
+      return r;
+    }
+  }
+#endif
   for (Index h = 0; h < heads; ++h) {
     const T tau = att.tau[h];
     for (Index i = 0; i < dh; ++i) {

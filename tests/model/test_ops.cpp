@@ -349,6 +349,38 @@ TEST(Ops, XcaGradientsChunked) {
   EXPECT_LT(relativeError(sums.dtau.data(), numericGradient(f, c.tau.data(), c.tau.size()).data(), c.tau.size()), kTol);
 }
 
+/// The set-level backward reduction in float: the AVX-512 form (16 rows at a time)
+/// gives the scalar loops' values bit for bit, and both are the double values to float
+/// precision; one and two row groups per head, a mixed-sign dP.
+TEST(Ops, XcaBackwardReduceInFloatIsTheSameOnEveryPath) {
+  for (Index dh : {Index(16), Index(32)}) {
+    SCOPED_TRACE("dh " + std::to_string(dh));
+    const Index heads = 3, w = heads * dh;
+    MatD G = randomMat(w, dh, 41, 20.0);
+    const RowVec<double> qsq = randomMat(1, w, 42, 5.0).array().abs() + 1.0;
+    const RowVec<double> ksq = randomMat(1, w, 43, 5.0).array().abs() + 1.0;
+    const RowVec<double> tau = randomMat(1, heads, 44).array() + 1.5;
+    const MatD dP = randomMat(w, dh, 45, 3.0);
+    const auto attD = ops::xcaAttention<double>(G, qsq, ksq, tau);
+    const auto ref = ops::xcaBackwardReduce(attD, dP);
+    const auto att = ops::xcaAttention<float>(G, qsq, ksq, RowVec<float>(tau.cast<float>()));
+    const Mat<float> dPf = dP.cast<float>();
+    gemm::setEnabled(true);
+    const auto kernel = ops::xcaBackwardReduce(att, dPf);
+    gemm::setEnabled(false);
+    const auto loops = ops::xcaBackwardReduce(att, dPf);
+    gemm::setEnabled(true);
+    EXPECT_EQ(kernel.dS, loops.dS);
+    EXPECT_EQ(kernel.dtau, loops.dtau);
+    EXPECT_EQ(kernel.cq, loops.cq);
+    EXPECT_EQ(kernel.ck, loops.ck);
+    EXPECT_LT((kernel.dS.cast<double>() - ref.dS).norm(), 1e-5 * ref.dS.norm());
+    EXPECT_LT((kernel.dtau.cast<double>() - ref.dtau).norm(), 1e-5 * ref.dtau.norm());
+    EXPECT_LT((kernel.cq.cast<double>() - ref.cq).norm(), 1e-5 * ref.cq.norm());
+    EXPECT_LT((kernel.ck.cast<double>() - ref.ck).norm(), 1e-5 * ref.ck.norm());
+  }
+}
+
 TEST(Ops, XcaZeroColumnIsFinite) {
   XcaCase c;
   c.Q.col(1).setZero();  // a channel with no energy: the 1e-12 floor keeps it finite
