@@ -352,6 +352,23 @@ class Block {
     });
   }
 
+  /// apply() and, in the same pass, `next`'s pass 1 on Xout: each tile, once this block
+  /// has written it, gives its sums to the next block while it is in cache. The sums
+  /// are those of next.attentionSets(Xout, ...), bit for bit (the same tiles in the same
+  /// slabs, in the same order). Every row is active (activeRows is plan.n).
+  std::vector<XcaAttention<T>> applyThenStats(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>* att,
+                                              const TilePlan& plan, Mat<T>& Xout, const Block& next,
+                                              const Modulation<T>& nextMod, Arena<T>& ar) const {
+    XcaSums sums(plan.slabs, c_.width, c_.headDim(), segs_.count);
+    forTiles(plan, [&](Index slab, Index b, Index e) {
+      const Index n = e - b;
+      Work<T>& W = ar.pool.get(plan.chunk);
+      applyTile(X, b, b, n, mod, att, W, Xout.middleRows(b, n));
+      next.statsTile(Xout, b, b, n, nextMod, W, sums, slab);
+    });
+    return sums.attention<T>(next.temperature());
+  }
+
   /// Adds the XCA sums of tokens [globalRow, globalRow + n), read from X rows [srcRow, srcRow + n).
   void statsTile(const Mat<T>& X, Index srcRow, Index globalRow, Index n, const Modulation<T>& mod, Work<T>& W,
                  XcaSums& sums, Index slab) const {
@@ -782,18 +799,22 @@ EncoderRun<T> encoderRunForward(const Parameters<T>& params, const Mat<T>& pos, 
   TilePlan plan(N + S, opt.chunk);
   Modulation<T> none;
   run.stash = stashOf(ar, "enc.S", N + S, keepAll && !owned ? stashed : 0);
-  for (Index bi = 0; bi < nb; ++bi) {
+  const auto block = [&](Index bi) {
     Block<T> blk(P, L.encBlocks[size_t(bi)], c, &segs);
     if (bi < Index(run.stash.size())) blk.keep(run.stash[size_t(bi)]);
+    return blk;
+  };
+  // Block k's output pass also gathers block k + 1's sums; the last one is applied to
+  // the query tokens alone (only they are read after it).
+  if (nb > 0) run.att.push_back(block(0).attentionSets(*run.X[0], none, plan, ar));
+  for (Index bi = 0; bi < nb; ++bi) {
+    const Block<T> blk = block(bi);
     const Mat<T>& Xin = keepAll ? *run.X[size_t(bi)] : *run.X[0];
-    run.att.push_back(blk.attentionSets(Xin, none, plan, ar));
-    // Only the query tokens are read after the last block.
-    const Index active = bi + 1 == nb ? S : N + S;
-    if (keepAll) {
-      blk.apply(Xin, none, run.att.back().data(), plan, active, *run.X[size_t(bi) + 1], ar);
-    } else {
-      blk.apply(*run.X[0], none, run.att.back().data(), plan, active, *run.X[0], ar);
-    }
+    Mat<T>& Xout = keepAll ? *run.X[size_t(bi) + 1] : *run.X[0];
+    if (bi + 1 < nb)
+      run.att.push_back(blk.applyThenStats(Xin, none, run.att.back().data(), plan, Xout, block(bi + 1), none, ar));
+    else
+      blk.apply(Xin, none, run.att.back().data(), plan, S, Xout, ar);
   }
   run.xhat.resize(S, w);
   run.code.resize(S, c.codeSize);
@@ -1010,15 +1031,23 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, P
     decoderPositionTile(P, L, pos, b, e - b, W);
     X.middleRows(b, e - b) = W.e1.topRows(e - b);
   });
-  for (size_t bi = 0; bi < L.decBlocks.size(); ++bi) {
-    Block<T> blk(P, L.decBlocks[bi], c);
+  const size_t nb = L.decBlocks.size();
+  // Block k's output pass also gathers block k + 1's sums.
+  XcaAttention<T> att;
+  if (nb > 0) att = Block<T>(P, L.decBlocks[0], c).attention(X, modulationOf(st, codes, 0), plan, ar);
+  for (size_t bi = 0; bi < nb; ++bi) {
+    const Block<T> blk(P, L.decBlocks[bi], c);
     const Modulation<T> mod = modulationOf(st, codes, bi);
-    const XcaAttention<T> att = blk.attention(X, mod, plan, ar);
     if (attentions) {
       attentions->push_back(att);
-      if (bi + 1 == L.decBlocks.size()) return out;  // the context needs no last apply or head
+      if (bi + 1 == nb) return out;  // the context needs no last apply or head
     }
-    blk.apply(X, mod, &att, plan, N, X, ar);
+    if (bi + 1 < nb) {
+      att = std::move(blk.applyThenStats(X, mod, &att, plan, X, Block<T>(P, L.decBlocks[bi + 1], c),
+                                         modulationOf(st, codes, bi + 1), ar)[0]);
+    } else {
+      blk.apply(X, mod, &att, plan, N, X, ar);
+    }
   }
   forTiles(plan, [&](Index, Index b, Index e) {
     Work<T>& W = ar.pool.get(plan.chunk);
@@ -1062,12 +1091,21 @@ DecoderRun<T> decoderRun(const Parameters<T>& params, const DecoderCodes<T>& cod
     X(0).middleRows(b, e - b) = W.e1.topRows(e - b);
   });
   run.stash = stashOf(ar, "dec.S", N, owned ? 0 : stashed);
-  for (size_t bi = 0; bi < size_t(nb); ++bi) {
+  const auto block = [&](size_t bi) {
     Block<T> blk(P, L.decBlocks[bi], c, &segs);
     if (bi < run.stash.size()) blk.keep(run.stash[bi]);
+    return blk;
+  };
+  // Block k's output pass also gathers block k + 1's sums.
+  if (nb > 0) run.att.push_back(block(0).attentionSets(X(0), modulationOf(run.style, codes, 0), plan, ar));
+  for (size_t bi = 0; bi < size_t(nb); ++bi) {
+    const Block<T> blk = block(bi);
     const Modulation<T> mod = modulationOf(run.style, codes, bi);
-    run.att.push_back(blk.attentionSets(X(bi), mod, plan, ar));
-    blk.apply(X(bi), mod, run.att.back().data(), plan, N, X(bi + 1), ar);
+    if (bi + 1 < size_t(nb))
+      run.att.push_back(blk.applyThenStats(X(bi), mod, run.att.back().data(), plan, X(bi + 1), block(bi + 1),
+                                           modulationOf(run.style, codes, bi + 1), ar));
+    else
+      blk.apply(X(bi), mod, run.att.back().data(), plan, N, X(bi + 1), ar);
   }
   return run;
 }
