@@ -512,6 +512,25 @@ void layerNormBackward(CMatRef<T> Xhat, const Eigen::Ref<const RowVec<T>>& rstd,
 template <class T, class S>
 void xcaAccumulateStats(CMatRef<T> Q, CMatRef<T> K, int heads, Mat<S>& G, RowVec<S>& qsq, RowVec<S>& ksq) {
   const Index dh = Q.cols() / heads;
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::headsOnKernel<T>(dh)) {  // the products on the kernel, the sums in scratch: no allocation
+      const Index w = Q.cols();
+      float* g = detail::scratch(1, size_t(w * dh));  // Q_h^T K_h stacked, w x dh
+      for (int h = 0; h < heads; ++h)
+        gemm::product(dh, dh, Q.rows(), Q.data() + h * dh, 1, Q.outerStride(), K.data() + h * dh, K.outerStride(),
+                      g + h * dh * dh, dh, nullptr, false);
+      G += Eigen::Map<const Mat<float>>(g, w, dh).template cast<S>();
+      float* sq = detail::scratch(2, size_t(2 * w));
+      VecMap<float> q2(sq, w), k2(sq + w, w);
+      q2.setZero();
+      k2.setZero();
+      addColumnDots(q2, Q, Q);
+      addColumnDots(k2, K, K);
+      qsq += q2.template cast<S>();
+      ksq += k2.template cast<S>();
+      return;
+    }
+  }
   for (int h = 0; h < heads; ++h) {
     Mat<T> g = Q.middleCols(h * dh, dh).transpose() * K.middleCols(h * dh, dh);
     G.middleRows(h * dh, dh) += g.template cast<S>();

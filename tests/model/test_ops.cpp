@@ -349,6 +349,34 @@ TEST(Ops, XcaGradientsChunked) {
   EXPECT_LT(relativeError(sums.dtau.data(), numericGradient(f, c.tau.data(), c.tau.size()).data(), c.tau.size()), kTol);
 }
 
+/// The attention's sums in float (the kernel's per-head products, or Eigen's), run
+/// after run as a tile's sets give them, against the double sums.
+TEST(Ops, XcaStatsInFloatMatchDoubleOnEveryPath) {
+  for (bool kernel : {true, false}) {
+    gemm::setEnabled(kernel);
+    SCOPED_TRACE(kernel ? "kernel" : "eigen");
+    const Index heads = 4, dh = 16, w = heads * dh, n = 70;
+    const MatD Q = randomMat(n, w, 51, 2.0), K = randomMat(n, w, 52, 2.0);
+    MatD G = MatD::Zero(w, dh), Gf = MatD::Zero(w, dh);
+    RowVec<double> qsq = RowVec<double>::Zero(w), ksq = qsq, qsqf = qsq, ksqf = qsq;
+    const Mat<float> Qf = Q.cast<float>(), Kf = K.cast<float>();
+    for (Index b : {Index(0), Index(33)}) {  // two runs of one set, 33 and 37 tokens
+      const Index m = b == 0 ? 33 : n - 33;
+      ops::xcaAccumulateStats<double>(Q.middleRows(b, m), K.middleRows(b, m), int(heads), G, qsq, ksq);
+      ops::xcaAccumulateStats<float>(Qf.middleRows(b, m), Kf.middleRows(b, m), int(heads), Gf, qsqf, ksqf);
+    }
+    EXPECT_LT((Gf - G).norm(), 1e-6 * G.norm());
+    EXPECT_LT((qsqf - qsq).norm(), 1e-6 * qsq.norm());
+    EXPECT_LT((ksqf - ksq).norm(), 1e-6 * ksq.norm());
+    MatD ref = MatD::Zero(w, dh);  // the definition: G_h = Q_h^T K_h over all tokens
+    for (Index h = 0; h < heads; ++h)
+      ref.middleRows(h * dh, dh) = Q.middleCols(h * dh, dh).transpose() * K.middleCols(h * dh, dh);
+    EXPECT_LT((G - ref).norm(), 1e-12 * ref.norm());
+    EXPECT_LT((qsq - Q.colwise().squaredNorm()).norm(), 1e-12 * qsq.norm());
+  }
+  gemm::setEnabled(true);
+}
+
 /// The set-level backward reduction in float: the AVX-512 form (16 rows at a time)
 /// gives the scalar loops' values bit for bit, and both are the double values to float
 /// precision; one and two row groups per head, a mixed-sign dP.
