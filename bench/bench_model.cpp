@@ -291,6 +291,63 @@ void BM_DecodeLarge(benchmark::State& state) {
 }
 BENCHMARK(BM_DecodeLarge)->Arg(4000000)->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
 
+/// The row-wise passes of a training step, one at a time on one tile (256 tokens x w
+/// channels, in cache, one thread): ns per element, the figures docs/ENGINE.md's floor
+/// of a step adds up ("What bounds a step now"). pass: 0 GELU (forward), 1 GELU with
+/// its gates kept (the backward's restore), 2 GELU backward from the gates with the
+/// bias sums, 3 LayerNorm forward, 4 LayerNorm backward, 5 a scaled branch's backward
+/// (ops::scaleRowsBackward), 6 a residual add (x + gamma u), 7 a copy.
+void BM_RowPass(benchmark::State& state) {
+  const int pass = int(state.range(0));
+  const Index n = 256, w = state.range(1);
+  Rng rng(31);
+  const auto random = [&](Index rows, Index cols, double scale) {
+    Mat<float> m(rows, cols);
+    for (Index i = 0; i < m.size(); ++i) m.data()[i] = float(scale * rng.normal());
+    return m;
+  };
+  const Mat<float> X = random(n, w, 2.0), dY = random(n, w, 1.0), U = random(n, w, 1.0);
+  const RowVec<float> g = random(1, w, 1.0), b = random(1, w, 1.0);
+  Mat<float> Y(n, w), S(n, w), Xh(n, w), D(n, w);
+  RowVec<float> rs(n), dg = RowVec<float>::Zero(w), db = RowVec<float>::Zero(w);
+  VecMap<float> dgm(dg.data(), w), dbm(db.data(), w);
+  ops::geluForwardGate<float>(X, Y, S);
+  ops::layerNormForward<float>(X, g, b, 1e-6f, Xh, rs, Y);
+  for (auto _ : state) {
+    switch (pass) {
+      case 0: ops::geluForward<float>(X, Y); break;
+      case 1: ops::geluForwardGate<float>(X, Y, S); break;
+      case 2: {
+        const CMatRef<float> gates(S);
+        ops::geluBackwardSums<float>(X, &gates, dY, D, &dbm);
+        break;
+      }
+      case 3: ops::layerNormForward<float>(X, g, b, 1e-6f, Xh, rs, Y); break;
+      case 4: ops::layerNormBackward<float>(Xh, rs, g, dY, dgm, dbm, D); break;
+      case 5: ops::scaleRowsBackward<float>(dY, U, g, &dgm, D, &dbm); break;
+      case 6: D = X + (U.array().rowwise() * g.array()).matrix(); break;
+      default: D = U; break;
+    }
+    benchmark::ClobberMemory();
+  }
+  benchmark::DoNotOptimize(D.data());
+  state.counters["ns_per_element"] =
+      benchmark::Counter(double(n * w) * 1e-9, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
+}
+BENCHMARK(BM_RowPass)->ArgNames({"pass", "w"})->ArgsProduct({{0, 1, 2, 3, 4, 5, 6, 7}, {64, 256}});
+
+/// The optimizer's step over the default model's parameters (566k), both threads: a
+/// cost per training step that does not shrink with the step's tokens.
+void BM_AdamW(benchmark::State& state) {
+  Parameters<float> p = defaultModel();
+  Parameters<float> g(p.layout);
+  for (size_t i = 0; i < g.values.size(); ++i) g.values[i] = float(1e-3 * double(i % 97));
+  AdamW<float> opt(*p.layout);
+  for (auto _ : state) opt.step(p, g);
+  state.counters["parameters"] = double(p.values.size());
+}
+BENCHMARK(BM_AdamW)->Unit(benchmark::kMicrosecond)->UseRealTime();
+
 /// decode-batch: 32 codes x an ICT-size topology (11,248 points), through the
 /// flow graph (concurrent decodes) against a plain loop of decodes; rates in meshes/s.
 void BM_DecodeBatch(benchmark::State& state) {
