@@ -638,7 +638,8 @@ struct XcaBackwardSums {
 namespace detail {
 #if defined(__AVX512F__)
 /// xcaBackwardReduce on AVX-512 (dh a multiple of 16; r's vectors zero): every element
-/// gets the arithmetic of the scalar loops below, in their order, with the chains
+/// gets the arithmetic of the loops below (what GCC 12 made of them at -O3 before they
+/// spelled it out), in their order, with the chains
 /// across rows (the dot of a row, cq) run 16 rows at a time on transposed copies:
 ///   dot_i = (((0 + A_i0 dP_i0) + A_i1 dP_i1) + ...), each product rounded (no fused
 ///   multiply-add: the mul and add are the AVX-512 rounding forms, which the compiler
@@ -713,20 +714,23 @@ XcaBackwardSums<T> xcaBackwardReduce(const XcaAttention<T>& att, const Mat<T>& d
     }
   }
 #endif
+  // Each operation's rounding is spelled out, so that no build contracts the sums
+  // differently (fma(a, b, 0) is the rounded product a b, which no compiler fuses
+  // with the add after it).
   for (Index h = 0; h < heads; ++h) {
     const T tau = att.tau[h];
     for (Index i = 0; i < dh; ++i) {
       const Index row = h * dh + i;
       T dot = 0;
-      for (Index j = 0; j < dh; ++j) dot += att.A(row, j) * dP(row, j);
+      for (Index j = 0; j < dh; ++j) dot += std::fma(att.A(row, j), dP(row, j), T(0));
       for (Index j = 0; j < dh; ++j) r.dS(row, j) = att.A(row, j) * (dP(row, j) - dot);
     }
     for (Index i = 0; i < dh; ++i)
       for (Index j = 0; j < dh; ++j) {
         const T ds = r.dS(h * dh + i, j), g = att.Ghat(h * dh + i, j);
-        r.dtau[h] += ds * g;
-        r.cq[h * dh + i] += tau * ds * g;  // row i of head h
-        r.ck[h * dh + j] += tau * ds * g;  // column j of head h
+        r.dtau[h] = std::fma(ds, g, r.dtau[h]);
+        r.cq[h * dh + i] = std::fma(tau * ds, g, r.cq[h * dh + i]);  // row i of head h
+        r.ck[h * dh + j] = std::fma(tau * ds, g, r.ck[h * dh + j]);  // column j of head h
       }
   }
   return r;
