@@ -159,8 +159,8 @@ T batchLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSampl
 
 /// The tile size batchLossAndGradient uses for `tokens` tokens and the options'
 /// chunk: the tokens split into a multiple of 4 tiles (at least 4) of at most
-/// about `chunk` rows, equal but for the last, rows rounded up to 16;
-/// independent of the thread count.
+/// about `chunk` rows (up to 5/4 chunk where that keeps 4 tiles), equal but for
+/// the last, rows rounded up to 16; independent of the thread count.
 Index batchChunk(Index tokens, Index chunk);
 
 /// The decoder loss with given codes instead of the encoder. Adds weight * gradients

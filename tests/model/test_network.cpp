@@ -379,14 +379,21 @@ TEST(Batch, RejectsBadBatches) {
 }
 
 TEST(Batch, ChunkSpreadsSmallBatchesOverEqualTiles) {
-  EXPECT_EQ(batchChunk(1040, 256), 144);  // 5 tiles of 256 would be uneven: 8 tiles (7 x 144 + 32)
+  EXPECT_EQ(batchChunk(1040, 256), 272);  // 5 tiles of 256 would be uneven: 4 tiles (3 x 272 + 224)
   EXPECT_EQ(batchChunk(1024, 256), 256);
-  EXPECT_EQ(batchChunk(16, 256), 16);  // tiles of 16 rows: one used
+  EXPECT_EQ(batchChunk(1300, 256), 176);  // 4 tiles would be over 5/4 of the chunk: 8 (7 x 176 + 68)
+  EXPECT_EQ(batchChunk(16, 256), 16);     // tiles of 16 rows: one used
+  EXPECT_EQ(batchChunk(3024, 256), 256);  // 12 tiles
   EXPECT_EQ(batchChunk(20000, 256), 256);
-  for (Index n : {1, 5, 100, 1040, 3024, 20000}) {
+  for (Index n : {1, 5, 100, 1040, 1280, 1300, 3024, 4100, 20000}) {
     const Index c = batchChunk(n, 256);
+    const Index tiles = (n + c - 1) / c;
     EXPECT_EQ(c % 16, 0) << n;
-    EXPECT_LE((n + c - 1) / c, std::max<Index>(4, (n + 255) / 256 + 3)) << n;
+    EXPECT_LE(c, 5 * 256 / 4 + 15) << n;
+    EXPECT_LE(tiles, std::max<Index>(4, (n + 255) / 256 + 3)) << n;
+    if (n <= 1280) {
+      EXPECT_LE(tiles, 4) << n;
+    }
   }
 }
 
