@@ -330,9 +330,18 @@ class Block {
   /// Pass 1: XCA sums of LN1(xin) over each set's tokens -> one attention per set.
   std::vector<XcaAttention<T>> attentionSets(const Mat<T>& X, const Modulation<T>& mod, const TilePlan& plan,
                                              Arena<T>& ar) const {
+    return attentionSetsAfter([](Index, Index, Work<T>&) {}, X, mod, plan, ar);
+  }
+  /// attentionSets with produce(b, n, W) run on each tile [b, b + n) first, in the same
+  /// pass: it writes the tile's rows of X, which the sums then read while in cache.
+  template <class F>
+  std::vector<XcaAttention<T>> attentionSetsAfter(F&& produce, const Mat<T>& X, const Modulation<T>& mod,
+                                                  const TilePlan& plan, Arena<T>& ar) const {
     XcaSums sums(plan.slabs, c_.width, c_.headDim(), segs_.count);
     forTiles(plan, [&](Index slab, Index b, Index e) {
-      statsTile(X, b, b, e - b, mod, ar.pool.get(plan.chunk), sums, slab);
+      Work<T>& W = ar.pool.get(plan.chunk);
+      produce(b, e - b, W);
+      statsTile(X, b, b, e - b, mod, W, sums, slab);
     });
     return sums.attention<T>(temperature());
   }
@@ -359,14 +368,9 @@ class Block {
   std::vector<XcaAttention<T>> applyThenStats(const Mat<T>& X, const Modulation<T>& mod, const XcaAttention<T>* att,
                                               const TilePlan& plan, Mat<T>& Xout, const Block& next,
                                               const Modulation<T>& nextMod, Arena<T>& ar) const {
-    XcaSums sums(plan.slabs, c_.width, c_.headDim(), segs_.count);
-    forTiles(plan, [&](Index slab, Index b, Index e) {
-      const Index n = e - b;
-      Work<T>& W = ar.pool.get(plan.chunk);
-      applyTile(X, b, b, n, mod, att, W, Xout.middleRows(b, n));
-      next.statsTile(Xout, b, b, n, nextMod, W, sums, slab);
-    });
-    return sums.attention<T>(next.temperature());
+    return next.attentionSetsAfter(
+        [&](Index b, Index n, Work<T>& W) { applyTile(X, b, b, n, mod, att, W, Xout.middleRows(b, n)); }, Xout,
+        nextMod, plan, ar);
   }
 
   /// Adds the XCA sums of tokens [globalRow, globalRow + n), read from X rows [srcRow, srcRow + n).
