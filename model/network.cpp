@@ -16,15 +16,16 @@ double mlp4Flops(double in, double w, double out) { return 2 * (in * w + 2 * w *
 }  // namespace
 
 Index batchChunk(Index tokens, Index chunk) {
-  // A multiple of 4 tiles (at least 4), equal but for the last, rows rounded up to 16:
-  // the tiles spread evenly over 2 or 4 threads, and a small batch still has
-  // tiles for every core without 8 slabs' gradient buffers to sum. Up to 5 chunks'
-  // worth of tokens stay 4 tiles (of up to 5/4 chunk): an ICT batch's 16 x 64 + 16
-  // encoder tokens make 4 tiles of 272, not 8 of 144 (half the slab buffers to zero
-  // and sum, 3 % faster steps).
+  // Up to 5 chunks' worth of tokens: the fewest tiles of up to 5/4 chunk (at most 4), so a
+  // gradient group of a few scans is one tile, one slab, adding straight into its gradient,
+  // and an ICT batch's 16 x 64 + 16 encoder tokens make 4 tiles of 272 (not 8 of 144: half
+  // the slab buffers to zero and sum, 3 % faster steps). More: a multiple of 4 tiles of at
+  // most a chunk, so they spread evenly over 2 or 4 threads. Equal tiles but for the last,
+  // rows rounded up to 16.
   chunk = std::max<Index>(1, chunk);
   const Index least = (tokens + chunk - 1) / chunk;
-  const Index tiles = 4 * tokens <= 5 * 4 * chunk ? 4 : (least + 3) / 4 * 4;
+  const Index tiles = 4 * tokens <= 5 * 4 * chunk ? std::max<Index>(1, (4 * tokens + 5 * chunk - 1) / (5 * chunk))
+                                                   : (least + 3) / 4 * 4;
   return std::max<Index>(1, ((tokens + tiles - 1) / tiles + 15) / 16 * 16);
 }
 

@@ -158,9 +158,9 @@ T batchLossAndGradient(const Parameters<T>& params, const std::vector<ShapeSampl
                        const std::vector<RowVec<T>>* fixedHeads = nullptr);
 
 /// The tile size batchLossAndGradient uses for `tokens` tokens and the options'
-/// chunk: the tokens split into a multiple of 4 tiles (at least 4) of at most
-/// about `chunk` rows (up to 5/4 chunk where that keeps 4 tiles), equal but for
-/// the last, rows rounded up to 16; independent of the thread count.
+/// chunk, independent of the thread count: up to 5 chunks' worth, the fewest tiles of
+/// at most 5/4 chunk (1 to 4); more, a multiple of 4 tiles of at most a chunk; equal
+/// but for the last, rows rounded up to 16.
 Index batchChunk(Index tokens, Index chunk);
 
 /// The decoder loss with given codes instead of the encoder. Adds weight * gradients

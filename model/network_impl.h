@@ -33,8 +33,8 @@ using ops::XcaBackwardSums;
 struct TilePlan {
   static constexpr Index kMaxSlabs = 8;
   Index n = 0, chunk = 1, tiles = 0, slabs = 0;
-  TilePlan(Index count, Index chunkSize) : n(count) {
-    chunk = std::max<Index>(1, std::min<Index>(chunkSize, std::max<Index>(count, 1)));
+  TilePlan(Index count, const ChunkOptions& opt) : n(count) {
+    chunk = std::max<Index>(1, std::min<Index>(opt.chunk, std::max<Index>(count, 1)));
     tiles = (n + chunk - 1) / chunk;
     slabs = std::min(tiles, kMaxSlabs);
   }
@@ -79,6 +79,18 @@ void reduceSlabs(T* dst, T* slabs, Index count, Index size, SlabOrder order) {
         for (Index i = 0; i < n; ++i) d[i] = acc[i];
     }
   });
+}
+
+/// The slab accumulators of a pass adding to dst[0, size): with one slab the
+/// tiles add straight into dst (the plan is serial); else zeroed buffers from
+/// the arena, which finishSlabs then sums into dst.
+template <class Ar, class T>
+T* slabBuffers(Ar& ar, const std::string& key, const TilePlan& plan, T* dst, Index size) {
+  return plan.slabs == 1 ? dst : ar.zeros(key, size_t(plan.slabs * size));
+}
+template <class T>
+void finishSlabs(const TilePlan& plan, T* dst, T* slabs, Index size, SlabOrder order) {
+  if (plan.slabs > 1) reduceSlabs(dst, slabs, plan.slabs, size, order);
 }
 
 // ------------------------------------------------------------------ views
@@ -417,7 +429,7 @@ class Block {
                 Index activeRows, Mat<T>& dX, T* gradBlock, Mat<T>* dmod, Mat<T>& dXres, Mat<T>& dV,
                 Arena<T>& ar, bool wantParams = true) const {
     const Index w = c_.width, dh = c_.headDim(), blockSize = s_.end - s_.begin, sets = segs_.count;
-    T* slabGrad = ar.zeros("block.grad", size_t(plan.slabs * blockSize));
+    T* slabGrad = slabBuffers(ar, "block.grad", plan, gradBlock, blockSize);
     std::vector<Mat<T>> dP(size_t(plan.slabs * sets));  // [slab * sets + set], zero when first met
     // Pass A: MLP, LPI and projection backward per tile; dP sums; dV per token.
     forTiles(plan, [&](Index slab, Index b, Index e) {
@@ -513,7 +525,7 @@ class Block {
       }
     });
     for (Index s = 1; s < plan.slabs; ++s) dm[0] += dm[s];
-    reduceSlabs(gradBlock, slabGrad, plan.slabs, blockSize, SlabOrder::SlabsFirst);
+    finishSlabs(plan, gradBlock, slabGrad, blockSize, SlabOrder::SlabsFirst);
     // temperature: dtau = sum dS * Ghat (over the sets in order)
     for (const XcaBackwardSums<T>& sm : sums)
       for (int h = 0; h < c_.heads; ++h) gradBlock[s_.temperature - s_.begin + h] += sm.dtau[h];
@@ -792,7 +804,7 @@ EncoderRun<T> encoderRunForward(const Parameters<T>& params, const Mat<T>& pos, 
   }
   Mat<T>& X0 = *run.X[0];
   for (Index k = 0; k < S; ++k) X0.row(k) = vecOf(P, L.encQuery, w);
-  TilePlan ep(N, opt.chunk);
+  TilePlan ep(N, opt);
   forTiles(ep, [&](Index, Index b, Index e) {
     const Index n = e - b;
     Work<T>& W = ar.pool.get(ep.chunk);
@@ -800,7 +812,7 @@ EncoderRun<T> encoderRunForward(const Parameters<T>& params, const Mat<T>& pos, 
     auto out = X0.middleRows(b + S, n);
     ops::linearForward<T>(W.cat.topRows(n), weightOf(P, L.encMerge), biasOf(P, L.encMerge), out);
   });
-  TilePlan plan(N + S, opt.chunk);
+  TilePlan plan(N + S, opt);
   Modulation<T> none;
   run.stash = stashOf(ar, "enc.S", N + S, keepAll && !owned ? stashed : 0);
   const auto block = [&](Index bi) {
@@ -859,7 +871,7 @@ void encoderRunBackward(const Parameters<T>& params, const Mat<T>& pos, const Ma
     dX.row(k) = (g.array() - mg - xhat.array() * mgx) * run.rstd[size_t(k)];
   }
   const Segments segs = run.sets ? run.sets->segments() : Segments{};
-  TilePlan plan(N + S, opt.chunk);
+  TilePlan plan(N + S, opt);
   Mat<T>& dXres = ar.mat("dXres", N + S, w);
   Mat<T>& dV = ar.mat("dV", N + S, w);
   Modulation<T> none;
@@ -872,10 +884,10 @@ void encoderRunBackward(const Parameters<T>& params, const Mat<T>& pos, const Ma
                  dXres, dV, ar);
   }
   for (Index k = 0; k < S; ++k) G.v(L.encQuery, w) += dX.row(k);
-  TilePlan ep(N, opt.chunk);
+  TilePlan ep(N, opt);
   // The embedding's parameters precede the blocks in the layout: accumulate per slab over that prefix only.
   const Index prefix = L.encQuery;
-  T* slabGrad = ar.zeros("embed.grad", size_t(ep.slabs * prefix));
+  T* slabGrad = slabBuffers(ar, "embed.grad", ep, grad, prefix);
   forTiles(ep, [&](Index slab, Index b, Index e) {
     const Index n = e - b;
     Work<T>& W = ar.pool.get(ep.chunk);
@@ -892,7 +904,7 @@ void encoderRunBackward(const Parameters<T>& params, const Mat<T>& pos, const Ma
     for (int k = 0; k < 3; ++k) W.in3.col(k).head(n) = (pos.col(k).segment(b, n).array() - T(c.positionCenter[k])) * s;
     mlp4Backward(P, L.encPosition, W.in3.topRows(n), n, W.ma, W.mh, dcat.leftCols(w), SG, W.e1, nullptr);
   });
-  reduceSlabs(grad, slabGrad, ep.slabs, prefix, SlabOrder::InTurn);
+  finishSlabs(ep, grad, slabGrad, prefix, SlabOrder::InTurn);
 }
 
 // ------------------------------------------------------------------ decoder
@@ -959,7 +971,7 @@ Mat<T> decodeWithAttention(const Parameters<T>& params, const DecoderCodes<T>& c
   const ModelConfig& c = L.config();
   const T* P = params.data();
   const DecoderStyle<T> st = decoderStyle(params, codes);
-  TilePlan plan(pos.rows(), opt.chunk);
+  TilePlan plan(pos.rows(), opt);
   Mat<T> out(pos.rows(), 3);
   forTiles(plan, [&](Index, Index b, Index e) {
     const Index n = e - b;
@@ -988,7 +1000,7 @@ std::vector<XcaAttention<T>> attentionRecompute(const Parameters<T>& params, con
   const T* P = params.data();
   const Index w = c.width, nb = c.decoderBlocks;
   const DecoderStyle<T> st = decoderStyle(params, codes);
-  TilePlan plan(pos.rows(), opt.chunk);
+  TilePlan plan(pos.rows(), opt);
   std::vector<XcaAttention<T>> att;
   for (Index k = 0; k < nb; ++k) {
     XcaSums sums(plan.slabs, w, c.headDim());
@@ -1027,7 +1039,7 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, P
   const T* P = params.data();
   const Index N = pos.rows(), w = c.width;
   const DecoderStyle<T> st = decoderStyle(params, codes);
-  TilePlan plan(N, opt.chunk);
+  TilePlan plan(N, opt);
   Mat<T>& X = ar.mat("X", N, w);
   Mat<T> out(N, 3);
   forTiles(plan, [&](Index, Index b, Index e) {
@@ -1126,7 +1138,7 @@ void decoderHeadPass(const Parameters<T>& params, const DecoderRun<T>& run, cons
   const Index w = L.config().width;
   const Mat<T>& Xh = *run.X.back();
   const Index headBegin = L.decNorm.weight, headSize = L.size() - headBegin;
-  T* slabGrad = backward ? ar.zeros("head.grad", size_t(plan.slabs * headSize)) : nullptr;
+  T* slabGrad = backward ? slabBuffers(ar, "head.grad", plan, paramGrad + headBegin, headSize) : nullptr;
   forTiles(plan, [&](Index slab, Index b, Index e) {
     const Index n = e - b;
     Work<T>& W = ar.pool.get(plan.chunk);
@@ -1143,7 +1155,7 @@ void decoderHeadPass(const Parameters<T>& params, const DecoderRun<T>& run, cons
     ops::layerNormBackward<T>(W.xh1.topRows(n), W.rs1.head(n), vecOf(P, L.decNorm.weight, w), dy, gg, gb, dy);
     dX.middleRows(b, n) = dy;
   });
-  if (backward) reduceSlabs(paramGrad + headBegin, slabGrad, plan.slabs, headSize, SlabOrder::InTurn);
+  if (backward) finishSlabs(plan, paramGrad + headBegin, slabGrad, headSize, SlabOrder::InTurn);
 }
 
 /// The blocks' backward pass, last to first, from dX = dL/d(head input), then the
@@ -1173,7 +1185,7 @@ void decoderBlocksBackward(const Parameters<T>& params, const DecoderCodes<T>& c
   if (wantParams) {
     const Index pBegin = L.decPosition[0].weight, pEnd = L.decStyle[0].weight;
     const Index pSize = pEnd - pBegin;
-    T* pg = ar.zeros("position.grad", size_t(plan.slabs * pSize));
+    T* pg = slabBuffers(ar, "position.grad", plan, paramGrad + pBegin, pSize);
     forTiles(plan, [&](Index slab, Index b, Index e) {
       const Index n = e - b;
       Work<T>& W = ar.pool.get(plan.chunk);
@@ -1181,7 +1193,7 @@ void decoderBlocksBackward(const Parameters<T>& params, const DecoderCodes<T>& c
       GradView<T> G{pg + slab * pSize, pBegin};
       mlp4Backward(P, L.decPosition, W.in3.topRows(n), n, W.ma, W.mh, dX.middleRows(b, n), G, W.e2, nullptr);
     });
-    reduceSlabs(paramGrad + pBegin, pg, plan.slabs, pSize, SlabOrder::InTurn);
+    finishSlabs(plan, paramGrad + pBegin, pg, pSize, SlabOrder::InTurn);
   }
   // Style layers and the shared style MLP, down to the codes.
   GradView<T> G{paramGrad, 0};
@@ -1280,7 +1292,7 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   const Index N = pos.rows(), w = c.width;
   const bool backward = paramGrad || codeGrad || outputGrad;
   if (outputGrad) outputGrad->resize(N, 3);
-  TilePlan plan(N, opt.chunk);
+  TilePlan plan(N, opt);
   const Segments segs = sets ? sets->segments() : Segments{};
   const DecoderRun<T> run = decoderRun<T>(params, codes, pos, plan, segs, ar, false,
                                           backward ? stashedBlocks<T>(c, N, c.decoderBlocks, opt) : 0);
@@ -1660,7 +1672,7 @@ DecoderPass<T> decoderForward(const Parameters<T>& params, const DecoderCodes<T>
   impl->codes = codes;
   impl->positions = positions;
   const Index N = positions.rows();
-  const TilePlan plan(N, options.chunk);
+  const TilePlan plan(N, options);
   impl->run = decoderRun<T>(params, impl->codes, impl->positions, plan, Segments{}, ar, true);
   impl->normalised.resize(N, 3);
   impl->offsets.resize(N, 3);
@@ -1689,7 +1701,7 @@ void decoderBackward(const Parameters<T>& params, const DecoderPass<T>& pass,
   if (!out.params && !out.codes) return;
   ArenaFor<T> a(params.config(), workspace);
   Arena<T>& ar = *a.arena;
-  const TilePlan plan(N, p.options.chunk);
+  const TilePlan plan(N, p.options);
   const bool wantParams = out.params != nullptr;
   T* paramGrad = wantParams ? out.params->data() : ar.zeros("scratch.grad", size_t(params.layout->size()));
   Mat<T>& dX = ar.mat("dX", N, params.config().width);
@@ -1706,7 +1718,7 @@ DecoderLossValue<T> decoderLoss(const DecoderPass<T>& pass, const std::type_iden
   const auto& p = pass.impl();
   checkDecoderTarget<T>(p.positions, targetOffsets);
   const Index N = raw.rows();
-  const TilePlan plan(N, p.options.chunk);
+  const TilePlan plan(N, p.options);
   const Segments one;
   std::vector<double> slabLoss(size_t(plan.slabs), 0.0);
   const LossSeed<T> seed{targetOffsets, one, nullptr, N, weight, T(1) / T(p.config.offsetScale), kind, true,

@@ -382,19 +382,49 @@ TEST(Batch, ChunkSpreadsSmallBatchesOverEqualTiles) {
   EXPECT_EQ(batchChunk(1040, 256), 272);  // 5 tiles of 256 would be uneven: 4 tiles (3 x 272 + 224)
   EXPECT_EQ(batchChunk(1024, 256), 256);
   EXPECT_EQ(batchChunk(1300, 256), 176);  // 4 tiles would be over 5/4 of the chunk: 8 (7 x 176 + 68)
-  EXPECT_EQ(batchChunk(16, 256), 16);     // tiles of 16 rows: one used
+  EXPECT_EQ(batchChunk(16, 256), 16);     // one tile
+  EXPECT_EQ(batchChunk(260, 256), 272);   // a gradient group of 4 ICT scans: one tile, not 4 of 80
+  EXPECT_EQ(batchChunk(520, 256), 272);   // two (272 + 248), not 256 + 256 + 8
+  EXPECT_EQ(batchChunk(800, 256), 272);   // three
   EXPECT_EQ(batchChunk(3024, 256), 256);  // 12 tiles
   EXPECT_EQ(batchChunk(20000, 256), 256);
-  for (Index n : {1, 5, 100, 1040, 1280, 1300, 3024, 4100, 20000}) {
+  for (Index n : {1, 5, 100, 260, 321, 520, 800, 1040, 1280, 1300, 3024, 4100, 20000}) {
     const Index c = batchChunk(n, 256);
     const Index tiles = (n + c - 1) / c;
     EXPECT_EQ(c % 16, 0) << n;
     EXPECT_LE(c, 5 * 256 / 4 + 15) << n;
     EXPECT_LE(tiles, std::max<Index>(4, (n + 255) / 256 + 3)) << n;
-    if (n <= 1280) {
-      EXPECT_LE(tiles, 4) << n;
+    if (n <= 1280) {  // the fewest tiles of at most 5/4 chunk
+      EXPECT_EQ(tiles, std::max<Index>(1, (4 * n + 5 * 256 - 1) / (5 * 256))) << n;
     }
   }
+}
+
+TEST(Batch, OneSlabCallsAddStraightIntoTheGradient) {
+  // A call of one slab (every tile in one task: a gradient group of a few scans) adds into the
+  // caller's gradient as it goes, without slab buffers; the buffer's contents must stay under
+  // the sum (a gradient group's buffer, a code table's accumulation).
+  const Parameters<double> p = randomParameters(tinyConfig(), 25);
+  const std::vector<ShapeSample<double>> shapes = randomBatch(950);
+  const Parameters<double> start = randomParameters(tinyConfig(), 26);  // any non-zero contents
+  for (Index chunk : {3, 256})  // many slabs; one tile, one slab (36 + 24 tokens)
+    for (DecoderLoss kind : {DecoderLoss::MeanSquared, DecoderLoss::MeanDistance}) {
+      ChunkOptions o;
+      o.chunk = chunk;
+      Parameters<double> fresh(p.layout), added = start, one(p.layout), oneAdded = start;
+      const double lf = batchLossAndGradient<double>(p, shapes, fresh, 0.5, o, nullptr, kind);
+      const double la = batchLossAndGradient<double>(p, shapes, added, 0.5, o, nullptr, kind);
+      lossAndGradient<double>(p, shapes[2], one, 0.5, o, nullptr, kind);
+      lossAndGradient<double>(p, shapes[2], oneAdded, 0.5, o, nullptr, kind);
+      for (size_t i = 0; i < added.values.size(); ++i) {
+        added.values[i] -= start.values[i];
+        oneAdded.values[i] -= start.values[i];
+      }
+      const std::string what = "chunk " + std::to_string(chunk) + (kind == DecoderLoss::MeanDistance ? " distance" : "");
+      EXPECT_EQ(la, lf) << what;
+      EXPECT_LT(relativeError(added.values.data(), fresh.values.data(), fresh.values.size()), 1e-12) << what;
+      EXPECT_LT(relativeError(oneAdded.values.data(), one.values.data(), one.values.size()), 1e-12) << what;
+    }
 }
 
 TEST(Network, RejectsMismatchedShapes) {
