@@ -198,8 +198,25 @@ class Trainer {
   bool batchedSteps() const { return !o_.disentangle && !o_.codeTable; }
   /// Whether a step is split into gradient groups; otherwise (plain and linear-basis training,
   /// one process, no --gradient-groups) it is one batched call over all its shapes.
-  bool groupedSteps() const { return !batchedSteps() || dist::initialised() || o_.gradientGroups > 0; }
-  size_t gradientGroups() const { return o_.gradientGroups > 0 ? size_t(o_.gradientGroups) : kGradientGroups; }
+  bool groupedSteps() const {
+    return !batchedSteps() || dist::initialised() || o_.gradientGroups > 0 || automaticGroups() > 1;
+  }
+  size_t gradientGroups() const {
+    if (o_.gradientGroups > 0) return size_t(o_.gradientGroups);
+    return batchedSteps() && !dist::initialised() ? automaticGroups() : kGradientGroups;
+  }
+  /// A plain or linear-basis step's groups in one process without --gradient-groups, from the
+  /// step's shape alone (never the thread count, so the weights are the same on any machine):
+  /// a step of at least 4 scans falls into 4 to 8 groups, about one per 1,536 tokens (4 for the
+  /// README's ICT recipe, 8 for the dense actor's), the step's parallel units (a group of a few
+  /// scans is one tile per network, adding straight into its gradient, with no barrier between
+  /// threads inside it); a smaller step is one call over every scan.
+  size_t automaticGroups() const {
+    const size_t scans = size_t(std::max(o_.batch, 1L));
+    if (scans < 4) return 1;
+    const double tokens = double(scans) * double(o_.encoderSamples + 1 + o_.decoderPoints);
+    return std::min({scans, size_t(8), std::max(size_t(4), size_t(std::ceil(tokens / 1536.0)))});
+  }
   /// A step's units: its scans, or its subjects when disentangled.
   size_t stepUnits() const { return o_.disentangle ? size_t(o_.batch) / kScansPerSubject : size_t(o_.batch); }
   /// The layout of a step of `shapes` shapes in subject groups `subjectGroups` (disentangled).
@@ -1534,6 +1551,7 @@ StepReport Trainer::trainStep(Batch&& b) {
   const std::vector<size_t>& unitFirst = lay.unitFirst;
   const size_t units = lay.units, local = lay.mine.end - lay.mine.begin;
   const bool batched = batchedSteps();
+  const ChunkOptions& chunk = chunk_;
   while (groupGrad_.size() < local) groupGrad_.emplace_back(model_.params.layout);
   while (groupWs_.size() < local) groupWs_.emplace_back();
   std::vector<double> groupLoss(local, 0.0);
@@ -1546,7 +1564,7 @@ StepReport Trainer::trainStep(Batch&& b) {
     if (batched) {
       const size_t first = lay.shapeBegin(g), end = lay.shapeBegin(g + 1);
       if (first == 0 && end == b.shapes.size()) {  // one group: every shape, as it is
-        groupLoss[k] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk_, &groupWs_[k], lossKind_,
+        groupLoss[k] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk, &groupWs_[k], lossKind_,
                                                    linRows_ ? &b.linear : nullptr)) *
                        double(w);
         return;
@@ -1555,7 +1573,7 @@ StepReport Trainer::trainStep(Batch&& b) {
                                            std::make_move_iterator(b.shapes.begin() + long(end)));
       std::vector<RowVec<float>> lin;
       if (linRows_) lin.assign(b.linear.begin() + long(first), b.linear.begin() + long(end));
-      groupLoss[k] = double(batchLossAndGradient(model_.params, part, grad, w, chunk_, &groupWs_[k], lossKind_,
+      groupLoss[k] = double(batchLossAndGradient(model_.params, part, grad, w, chunk, &groupWs_[k], lossKind_,
                                                  linRows_ ? &lin : nullptr)) *
                      double(w);
       return;
@@ -1578,7 +1596,7 @@ StepReport Trainer::trainStep(Batch&& b) {
         }
         if (b.sharedPoints[u]) terms.deltaWeight = float(o_.expressionDelta);
         const DisentangledLoss<float> l = disentangledLossAndGradient(
-            model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w, terms, chunk_,
+            model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w, terms, chunk,
             &groupWs_[k]);
         groupLoss[k] += double(l.reconstruction) * w;  // reported like plain training's loss
         if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
@@ -1586,7 +1604,7 @@ StepReport Trainer::trainStep(Batch&& b) {
         const RowVec<float> code = table_.row(tableRow_[b.scans[first]]);
         RowVec<float> codeGrad = RowVec<float>::Zero(tc);
         const TableLoss<float> l = tableLossAndGradient(model_.params, b.shapes[first], code, grad, codeGrad, w,
-                                                        TableTerms<float>{kTableEncoderWeight, lossKind_}, chunk_,
+                                                        TableTerms<float>{kTableEncoderWeight, lossKind_}, chunk,
                                                         &groupWs_[k]);
         groupLoss[k] += double(l.reconstruction) * w;
         unitTableGrad.row(Index(u)) = codeGrad;

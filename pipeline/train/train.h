@@ -97,8 +97,9 @@ struct TrainOptions {
   /// The step's fixed reduction units: its scans (subjects when disentangled) are split into this
   /// many consecutive groups, each group's gradient is computed on its own and the groups' gradients
   /// are summed in group order, so that the weights do not depend on how the groups are spread over
-  /// threads or MPI ranks (docs/CLUSTER.md). 0: one batched engine call per step for plain and
-  /// linear-basis training, 8 groups for the others; under mpirun, 8 groups always.
+  /// threads or MPI ranks (docs/CLUSTER.md). 0: automatic, from the step's shape alone: for plain
+  /// and linear-basis training 4 to 8 groups of a step of at least 4 scans (about one per 1,536
+  /// tokens), else one batched engine call; 8 groups for the others; under mpirun, 8 groups always.
   long gradientGroups = 0;
   bool disentangle = false;
   /// Per scan and step, the encoder gets the fixed samples or a random vertex window (half and

@@ -76,7 +76,7 @@ on 2 "$st" "${train[@]}" --batch 8 --steps 6 --out "$tmp/default.2.safetensors" 
   bad "2 ranks, default groups"
 cmp -s "$tmp/g8.safetensors" "$tmp/default.2.safetensors" || bad "mpirun's default is not 8 gradient groups"
 grep -q "8 gradient groups over 2 ranks" "$tmp/default.err" || bad "train does not say how the step is split"
-# one process without --gradient-groups: one batched call, the same run to float rounding
+# one process without --gradient-groups: its automatic groups (4 here), the same run to float rounding
 "$st" "${train[@]}" --batch 8 --steps 6 --log-json "$tmp/plain.log" --out "$tmp/one.safetensors" 2>/dev/null
 "$st" "${train[@]}" --batch 8 --steps 6 --gradient-groups 8 --log-json "$tmp/g8.log" --out "$tmp/g8b.safetensors" \
   2>/dev/null

@@ -360,9 +360,10 @@ TEST_F(Train, GradientGroupsAreThreadIndependentResumeExactlyAndAgreeWithTheBatc
   const TrainOptions g = grouped("g.safetensors");
   runTrain(g);
   expectExactAndChangedBy(g, 3, [](TrainOptions& off) { off.gradientGroups = 2; });
-  // one batched call over every scan: the same sums in another order, to float rounding
+  // one group: one parallel batched call over every scan, the same sums in another order, to
+  // float rounding
   TrainOptions batched = grouped("batched.safetensors");
-  batched.gradientGroups = 0;
+  batched.gradientGroups = 1;
   runTrain(batched);
   const std::vector<float> a = weights(g.out), b = weights(batched.out);
   ASSERT_EQ(a.size(), b.size());
@@ -376,6 +377,24 @@ TEST_F(Train, GradientGroupsAreThreadIndependentResumeExactlyAndAgreeWithTheBatc
   TrainOptions bad = grouped("bad.safetensors");
   bad.gradientGroups = -1;
   EXPECT_THROW(runTrain(bad), ValueError);
+}
+
+TEST_F(Train, AutomaticGroupsFollowTheStepsShapeAlone) {
+  // without --gradient-groups: one parallel call below 4 scans, else 4 to 8 groups, about one
+  // per 1,536 tokens; the same weights as those groups given explicitly
+  auto run = [&](const std::string& out, long batch, long groups) {
+    TrainOptions o = options(out, 2);
+    o.batch = batch;
+    o.gradientGroups = groups;
+    o.valEvery = 100;
+    runTrain(o);
+    return weights(o.out);
+  };
+  EXPECT_EQ(run("a3.safetensors", 3, 0), run("g1.safetensors", 3, 1));
+  EXPECT_EQ(run("a5.safetensors", 5, 0), run("g4.safetensors", 5, 4));  // 5 x 801 tokens: 4 groups
+  const std::vector<float> a12 = run("a12.safetensors", 12, 0);          // 12 x 801 tokens: 7 groups
+  EXPECT_EQ(a12, run("g7.safetensors", 12, 7));
+  EXPECT_NE(a12, run("g8.safetensors", 12, 8));
 }
 
 TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
