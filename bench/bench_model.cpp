@@ -171,7 +171,13 @@ void BM_TrainStep(benchmark::State& state) {
 BENCHMARK(BM_TrainStep)->ArgNames({"tokens", "chunk"})->Args({20000, 256})->Args({20000, 128})->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
 
 /// A training step of the README recipes' shape: S scans x (Ne + Nd) points,
-/// summed as the trainer does (fixed gradient groups, one workspace each).
+/// summed as the trainer does, + AdamW. batched:1: one batched call over every
+/// scan (`train --gradient-groups 1`); batched:G >= 2: G gradient groups of
+/// consecutive scans, each a batched call on its own workspace and gradient, the
+/// groups in parallel and summed in group order (`--gradient-groups G`; the
+/// trainer's default is 4 groups for the ICT and format-2 recipes, 8 for the
+/// dense actor's); batched:0: per-scan calls in 8 such groups (the trainer
+/// before batched calls).
 void BM_TrainSmall(benchmark::State& state) {
   const size_t S = size_t(state.range(0));
   const Index ne = state.range(1), nd = state.range(2);
@@ -180,32 +186,43 @@ void BM_TrainSmall(benchmark::State& state) {
   for (size_t i = 0; i < S; ++i)
     shapes.push_back({randomPoints(ne, 11 + 4 * i, 1.0), randomPoints(ne, 12 + 4 * i, 0.1),
                       randomPoints(nd, 13 + 4 * i, 1.0), randomPoints(nd, 14 + 4 * i, 0.1)});
-  const size_t groups = std::min<size_t>(S, 8);
+  const size_t batched = size_t(state.range(3));
+  const size_t groups = std::min<size_t>(S, batched == 0 ? 8 : batched);
+  std::vector<std::vector<ShapeSample<float>>> parts(groups);
+  for (size_t k = 0; k < groups; ++k)
+    parts[k].assign(shapes.begin() + long(k * S / groups), shapes.begin() + long((k + 1) * S / groups));
   std::vector<Parameters<float>> gg;
   std::vector<Workspace<float>> ws(groups);
   for (size_t g = 0; g < groups; ++g) gg.emplace_back(p.layout);
   Parameters<float> g(p.layout);
   AdamW<float> opt(*p.layout);
-  const bool batched = state.range(3) == 1;
-  Workspace<float> bws;
-  if (batched) batchLossAndGradient(p, shapes, g, 1.0f / float(S), {}, &bws);  // warm, as in training
+  const ChunkOptions chunk;
+  const float w = 1.0f / float(S);
+  auto group = [&](size_t k) {  // group k's gradient into gg[k]
+    std::fill(gg[k].values.begin(), gg[k].values.end(), 0.0f);
+    if (batched > 0) {
+      benchmark::DoNotOptimize(batchLossAndGradient(p, parts[k], gg[k], w, chunk, &ws[k]));
+      return;
+    }
+    for (const ShapeSample<float>& sh : parts[k]) lossAndGradient(p, sh, gg[k], w, chunk, &ws[k]);
+  };
+  if (batched == 1) batchLossAndGradient(p, shapes, g, w, {}, &ws[0]);  // warm, as in training
+  if (batched > 1) tbb::parallel_for(size_t(0), groups, group);
   for (auto _ : state) {
-    if (batched) {
+    if (batched == 1) {
       std::fill(g.values.begin(), g.values.end(), 0.0f);
-      benchmark::DoNotOptimize(batchLossAndGradient(p, shapes, g, 1.0f / float(S), {}, &bws));
+      benchmark::DoNotOptimize(batchLossAndGradient(p, shapes, g, w, {}, &ws[0]));
       opt.step(p, g);
       continue;
     }
-    tbb::parallel_for(size_t(0), groups, [&](size_t k) {
-      std::fill(gg[k].values.begin(), gg[k].values.end(), 0.0f);
-      for (size_t u = k * S / groups; u < (k + 1) * S / groups; ++u)
-        lossAndGradient(p, shapes[u], gg[k], 1.0f / float(S), {}, &ws[k]);
+    tbb::parallel_for(size_t(0), groups, group);
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, g.values.size(), 16384), [&](const tbb::blocked_range<size_t>& r) {
+      for (size_t i = r.begin(); i < r.end(); ++i) {
+        float s = gg[0].values[i];
+        for (size_t k = 1; k < groups; ++k) s += gg[k].values[i];
+        g.values[i] = s;
+      }
     });
-    for (size_t i = 0; i < g.values.size(); ++i) {
-      float s = gg[0].values[i];
-      for (size_t k = 1; k < groups; ++k) s += gg[k].values[i];
-      g.values[i] = s;
-    }
     opt.step(p, g);
   }
   const double flops = 3 * double(S) * (encoderForwardFlops(p.config(), ne) + decoderForwardFlops(p.config(), nd));
@@ -213,7 +230,7 @@ void BM_TrainSmall(benchmark::State& state) {
   reportCeiling(state, flops);
   state.counters["steps_per_s"] = benchmark::Counter(1.0, benchmark::Counter::kIsIterationInvariantRate);
 }
-BENCHMARK(BM_TrainSmall)->ArgNames({"scans", "enc", "dec", "batched"})->Args({16, 64, 64, 0})->Args({16, 64, 64, 1})->Args({16, 64, 128, 0})->Args({16, 64, 128, 1})->Args({24, 125, 375, 0})->Args({24, 125, 375, 1})->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
+BENCHMARK(BM_TrainSmall)->ArgNames({"scans", "enc", "dec", "batched"})->ArgsProduct({{16}, {64}, {64, 128}, {0, 1, 2, 4}})->Args({24, 125, 375, 0})->Args({24, 125, 375, 1})->Args({24, 125, 375, 4})->Args({24, 125, 375, 8})->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
 
 void BM_Decode(benchmark::State& state) {
   const Index n = state.range(0);
