@@ -290,6 +290,10 @@ RowVec<T> disentangledCode(const Parameters<T>& params, const RowVec<T>& identit
 /// one network of `blocks` blocks over `tokens` tokens: whole blocks, the first ones that fit.
 template <class T>
 size_t keptActivationBytes(const ModelConfig& config, Index tokens, Index blocks, const ChunkOptions& options);
+/// The bytes of one thread's tile buffers in a workspace whose calls use tiles of up to
+/// `rows` rows (each workspace holds one set per thread that has run its tiles).
+template <class T>
+size_t tileBufferBytes(const ModelConfig& config, Index rows);
 
 /// Floating-point operations of one forward pass (multiply-adds count 2) that
 /// the network needs, for GFLOP/s reports; the engine's recomputation is not counted.

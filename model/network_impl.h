@@ -1802,6 +1802,22 @@ size_t keptActivationBytes(const ModelConfig& config, Index tokens, Index blocks
          size_t(Block<T>::stashWidth(config)) * sizeof(T);
 }
 
+template <class T>
+size_t tileBufferBytes(const ModelConfig& config, Index rows) {
+  Work<T> w;
+  w.ensure(std::max<Index>(rows, 1), config);
+  size_t n = 0;
+  for (const Mat<T>* m : {&w.xin, &w.xh1, &w.y1, &w.v,  &w.o,  &w.z,    &w.x1,   &w.xh3,  &w.y3,   &w.a3, &w.h3,
+                          &w.u3,  &w.x2,  &w.xh2, &w.y2, &w.a2, &w.h2,   &w.u2,   &w.out,  &w.qk,   &w.dqkv, &w.d,
+                          &w.du,  &w.dy,  &w.dhid, &w.t3, &w.t2, &w.qkhat, &w.in3, &w.cat, &w.e1, &w.e2,
+                          &w.head, &w.dhead, &w.dcat})
+    n += size_t(m->size());
+  for (const auto* arr : {&w.ma, &w.mh, &w.na, &w.nh})
+    for (const Mat<T>& m : *arr) n += size_t(m.size());
+  n += size_t(w.rs1.size() + w.rs2.size() + w.rs3.size());
+  return n * sizeof(T);
+}
+
 #define ST_INSTANTIATE(T)                                                                                            \
   template struct DecoderCodes<T>;                                                                                   \
   template class Workspace<T>;                                                                                       \
@@ -1833,6 +1849,7 @@ size_t keptActivationBytes(const ModelConfig& config, Index tokens, Index blocks
                                    const DecoderGradients<T>&, Workspace<T>*);                                       \
   template DecoderLossValue<T> decoderLoss<T>(const DecoderPass<T>&, const Mat<T>&, DecoderLoss, T);                 \
   template size_t keptActivationBytes<T>(const ModelConfig&, Index, Index, const ChunkOptions&);                  \
+  template size_t tileBufferBytes<T>(const ModelConfig&, Index);                                                     \
   template Mat<T> expressionCodes<T>(const Parameters<T>&, const Mat<T>&);                                          \
   template void expressionCodesBackward<T>(const Parameters<T>&, const Mat<T>&, const Mat<T>&, Parameters<T>&, T);  \
   template RowVec<T> disentangledCode<T>(const Parameters<T>&, const RowVec<T>&, const RowVec<T>&);

@@ -21,6 +21,7 @@
 
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
 
 #include "geometry/surface_samples.h"
 #include "io/atomic_file.h"
@@ -822,7 +823,10 @@ void Trainer::setUpMemoryLimit() {
           : double(keptActivationBytes<float>(c, Index(scansPerGroup * double(o_.encoderSamples + 1)),
                                               c.encoderBlocks, chunk_) +
                    keptActivationBytes<float>(c, Index(scansPerGroup * decoderPoints), c.decoderBlocks, chunk_));
-  double fixed = groups * (engine + passes + kept + 4.0 * double(model_.params.values.size())) +
+  // each group's workspace holds tile buffers for every thread that has run its tiles
+  const double threads = double(tbb::this_task_arena::max_concurrency());
+  const double tileBuffers = threads * double(tileBufferBytes<float>(c, chunk_.chunk * 5 / 4 + 16));
+  double fixed = groups * (engine + passes + kept + tileBuffers + 4.0 * double(model_.params.values.size())) +
                  4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
   fixed += double(main.canonical.faces.size()) * 4 * 2;
