@@ -67,8 +67,9 @@ void addTrainCommands(std::vector<Command>& c) {
                                           "on every visit)",
                  false}.to(&Train::targetCacheMiB).atLeast(0),
                 Flag{"--gradient-groups", "G", "sum each step's gradient over G fixed groups of its scans: the same "
-                                           "weights for any thread or MPI rank count up to G (default: one "
-                                           "batched step; 8 under mpirun)",
+                                           "weights for any thread or MPI rank count up to G (default: plain and "
+                                           "linear-basis steps of at least 4 scans 4 to 8 groups by their size, "
+                                           "smaller ones 1; the other losses 8; 8 under mpirun)",
                  false}.to(&Train::gradientGroups).atLeast(1),
                 Flag{"--chunk", "N", "tokens per tile of the engine (default 256)", false}.to(&Train::chunk),
                 Flag{"--disentangle", "", "identity/expression variant: one identity per subject, the expression "
@@ -290,8 +291,12 @@ the rows a batch needs, so resident memory does not grow with the store), a
   count. `--gradient-groups G` sums each step's gradient over G fixed groups
   of its scans in group order: the same weights for one process and for any
   number of MPI ranks up to G (`mpirun -np N shape-transformer train ...`,
-  where G defaults to 8; docs/CLUSTER.md). Without it, plain and
-  linear-basis steps are one batched engine call over all their scans.
+  where G defaults to 8; docs/CLUSTER.md). Without it, one process splits
+  a plain or linear-basis step of at least 4 scans into 4 to 8 groups by
+  the step's shape alone (about one per 1,536 tokens: 4 for the README's
+  ICT recipe, 8 for the dense actor's), the step's parallel units, and
+  takes a smaller step as one batched engine call (`--gradient-groups 1`
+  asks for that at any size); the progress line says how many groups.
 - **Across machines.** Under `mpirun` or `srun` each rank assembles and
   computes its own groups' scans, the gradients are summed in group order,
   rank 0 writes the log, checkpoints and model; `--resume` works with
