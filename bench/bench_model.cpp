@@ -206,12 +206,12 @@ void BM_TrainSmall(benchmark::State& state) {
     }
     for (const ShapeSample<float>& sh : parts[k]) lossAndGradient(p, sh, gg[k], w, chunk, &ws[k]);
   };
-  if (batched == 1) batchLossAndGradient(p, shapes, g, w, {}, &ws[0]);  // warm, as in training
+  if (batched == 1) batchLossAndGradient(p, shapes, g, w, chunk, &ws[0]);  // warm, as in training
   if (batched > 1) tbb::parallel_for(size_t(0), groups, group);
   for (auto _ : state) {
     if (batched == 1) {
       std::fill(g.values.begin(), g.values.end(), 0.0f);
-      benchmark::DoNotOptimize(batchLossAndGradient(p, shapes, g, w, {}, &ws[0]));
+      benchmark::DoNotOptimize(batchLossAndGradient(p, shapes, g, w, chunk, &ws[0]));
       opt.step(p, g);
       continue;
     }

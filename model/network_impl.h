@@ -33,8 +33,8 @@ using ops::XcaBackwardSums;
 struct TilePlan {
   static constexpr Index kMaxSlabs = 8;
   Index n = 0, chunk = 1, tiles = 0, slabs = 0;
-  TilePlan(Index count, const ChunkOptions& opt) : n(count) {
-    chunk = std::max<Index>(1, std::min<Index>(opt.chunk, std::max<Index>(count, 1)));
+  TilePlan(Index count, Index chunkSize) : n(count) {
+    chunk = std::max<Index>(1, std::min<Index>(chunkSize, std::max<Index>(count, 1)));
     tiles = (n + chunk - 1) / chunk;
     slabs = std::min(tiles, kMaxSlabs);
   }
@@ -81,9 +81,9 @@ void reduceSlabs(T* dst, T* slabs, Index count, Index size, SlabOrder order) {
   });
 }
 
-/// The slab accumulators of a pass adding to dst[0, size): with one slab the
-/// tiles add straight into dst (the plan is serial); else zeroed buffers from
-/// the arena, which finishSlabs then sums into dst.
+/// The slab accumulators of a pass adding to dst[0, size): with one slab (every
+/// tile in one task, in order) dst itself; else zeroed buffers from the arena,
+/// which finishSlabs then sums into dst.
 template <class Ar, class T>
 T* slabBuffers(Ar& ar, const std::string& key, const TilePlan& plan, T* dst, Index size) {
   return plan.slabs == 1 ? dst : ar.zeros(key, size_t(plan.slabs * size));
@@ -141,6 +141,17 @@ struct Work {
     rs1.resize(n);
     rs2.resize(n);
     rs3.resize(n);
+  }
+  /// The floats held (after ensure).
+  size_t floats() const {
+    size_t f = size_t(rs1.size() + rs2.size() + rs3.size());
+    for (const Mat<T>* m : {&xin, &xh1, &y1, &v,  &o,    &z,   &x1,    &xh3, &y3,  &a3, &h3,  &u3,
+                            &x2,  &xh2, &y2, &a2, &h2,   &u2,  &out,   &qk,  &dqkv, &d, &du,  &dy,
+                            &dhid, &t3, &t2, &qkhat, &in3, &cat, &e1, &e2, &head, &dhead, &dcat})
+      f += size_t(m->size());
+    for (const auto* arr : {&ma, &mh, &na, &nh})
+      for (const Mat<T>& m : *arr) f += size_t(m.size());
+    return f;
   }
 };
 
@@ -804,7 +815,7 @@ EncoderRun<T> encoderRunForward(const Parameters<T>& params, const Mat<T>& pos, 
   }
   Mat<T>& X0 = *run.X[0];
   for (Index k = 0; k < S; ++k) X0.row(k) = vecOf(P, L.encQuery, w);
-  TilePlan ep(N, opt);
+  TilePlan ep(N, opt.chunk);
   forTiles(ep, [&](Index, Index b, Index e) {
     const Index n = e - b;
     Work<T>& W = ar.pool.get(ep.chunk);
@@ -812,7 +823,7 @@ EncoderRun<T> encoderRunForward(const Parameters<T>& params, const Mat<T>& pos, 
     auto out = X0.middleRows(b + S, n);
     ops::linearForward<T>(W.cat.topRows(n), weightOf(P, L.encMerge), biasOf(P, L.encMerge), out);
   });
-  TilePlan plan(N + S, opt);
+  TilePlan plan(N + S, opt.chunk);
   Modulation<T> none;
   run.stash = stashOf(ar, "enc.S", N + S, keepAll && !owned ? stashed : 0);
   const auto block = [&](Index bi) {
@@ -871,7 +882,7 @@ void encoderRunBackward(const Parameters<T>& params, const Mat<T>& pos, const Ma
     dX.row(k) = (g.array() - mg - xhat.array() * mgx) * run.rstd[size_t(k)];
   }
   const Segments segs = run.sets ? run.sets->segments() : Segments{};
-  TilePlan plan(N + S, opt);
+  TilePlan plan(N + S, opt.chunk);
   Mat<T>& dXres = ar.mat("dXres", N + S, w);
   Mat<T>& dV = ar.mat("dV", N + S, w);
   Modulation<T> none;
@@ -884,7 +895,7 @@ void encoderRunBackward(const Parameters<T>& params, const Mat<T>& pos, const Ma
                  dXres, dV, ar);
   }
   for (Index k = 0; k < S; ++k) G.v(L.encQuery, w) += dX.row(k);
-  TilePlan ep(N, opt);
+  TilePlan ep(N, opt.chunk);
   // The embedding's parameters precede the blocks in the layout: accumulate per slab over that prefix only.
   const Index prefix = L.encQuery;
   T* slabGrad = slabBuffers(ar, "embed.grad", ep, grad, prefix);
@@ -971,7 +982,7 @@ Mat<T> decodeWithAttention(const Parameters<T>& params, const DecoderCodes<T>& c
   const ModelConfig& c = L.config();
   const T* P = params.data();
   const DecoderStyle<T> st = decoderStyle(params, codes);
-  TilePlan plan(pos.rows(), opt);
+  TilePlan plan(pos.rows(), opt.chunk);
   Mat<T> out(pos.rows(), 3);
   forTiles(plan, [&](Index, Index b, Index e) {
     const Index n = e - b;
@@ -1000,7 +1011,7 @@ std::vector<XcaAttention<T>> attentionRecompute(const Parameters<T>& params, con
   const T* P = params.data();
   const Index w = c.width, nb = c.decoderBlocks;
   const DecoderStyle<T> st = decoderStyle(params, codes);
-  TilePlan plan(pos.rows(), opt);
+  TilePlan plan(pos.rows(), opt.chunk);
   std::vector<XcaAttention<T>> att;
   for (Index k = 0; k < nb; ++k) {
     XcaSums sums(plan.slabs, w, c.headDim());
@@ -1039,7 +1050,7 @@ Mat<T> decodeStored(const Parameters<T>& params, const DecoderCodes<T>& codes, P
   const T* P = params.data();
   const Index N = pos.rows(), w = c.width;
   const DecoderStyle<T> st = decoderStyle(params, codes);
-  TilePlan plan(N, opt);
+  TilePlan plan(N, opt.chunk);
   Mat<T>& X = ar.mat("X", N, w);
   Mat<T> out(N, 3);
   forTiles(plan, [&](Index, Index b, Index e) {
@@ -1292,7 +1303,7 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   const Index N = pos.rows(), w = c.width;
   const bool backward = paramGrad || codeGrad || outputGrad;
   if (outputGrad) outputGrad->resize(N, 3);
-  TilePlan plan(N, opt);
+  TilePlan plan(N, opt.chunk);
   const Segments segs = sets ? sets->segments() : Segments{};
   const DecoderRun<T> run = decoderRun<T>(params, codes, pos, plan, segs, ar, false,
                                           backward ? stashedBlocks<T>(c, N, c.decoderBlocks, opt) : 0);
@@ -1672,7 +1683,7 @@ DecoderPass<T> decoderForward(const Parameters<T>& params, const DecoderCodes<T>
   impl->codes = codes;
   impl->positions = positions;
   const Index N = positions.rows();
-  const TilePlan plan(N, options);
+  const TilePlan plan(N, options.chunk);
   impl->run = decoderRun<T>(params, impl->codes, impl->positions, plan, Segments{}, ar, true);
   impl->normalised.resize(N, 3);
   impl->offsets.resize(N, 3);
@@ -1701,7 +1712,7 @@ void decoderBackward(const Parameters<T>& params, const DecoderPass<T>& pass,
   if (!out.params && !out.codes) return;
   ArenaFor<T> a(params.config(), workspace);
   Arena<T>& ar = *a.arena;
-  const TilePlan plan(N, p.options);
+  const TilePlan plan(N, p.options.chunk);
   const bool wantParams = out.params != nullptr;
   T* paramGrad = wantParams ? out.params->data() : ar.zeros("scratch.grad", size_t(params.layout->size()));
   Mat<T>& dX = ar.mat("dX", N, params.config().width);
@@ -1718,7 +1729,7 @@ DecoderLossValue<T> decoderLoss(const DecoderPass<T>& pass, const std::type_iden
   const auto& p = pass.impl();
   checkDecoderTarget<T>(p.positions, targetOffsets);
   const Index N = raw.rows();
-  const TilePlan plan(N, p.options);
+  const TilePlan plan(N, p.options.chunk);
   const Segments one;
   std::vector<double> slabLoss(size_t(plan.slabs), 0.0);
   const LossSeed<T> seed{targetOffsets, one, nullptr, N, weight, T(1) / T(p.config.offsetScale), kind, true,
@@ -1806,16 +1817,7 @@ template <class T>
 size_t tileBufferBytes(const ModelConfig& config, Index rows) {
   Work<T> w;
   w.ensure(std::max<Index>(rows, 1), config);
-  size_t n = 0;
-  for (const Mat<T>* m : {&w.xin, &w.xh1, &w.y1, &w.v,  &w.o,  &w.z,    &w.x1,   &w.xh3,  &w.y3,   &w.a3, &w.h3,
-                          &w.u3,  &w.x2,  &w.xh2, &w.y2, &w.a2, &w.h2,   &w.u2,   &w.out,  &w.qk,   &w.dqkv, &w.d,
-                          &w.du,  &w.dy,  &w.dhid, &w.t3, &w.t2, &w.qkhat, &w.in3, &w.cat, &w.e1, &w.e2,
-                          &w.head, &w.dhead, &w.dcat})
-    n += size_t(m->size());
-  for (const auto* arr : {&w.ma, &w.mh, &w.na, &w.nh})
-    for (const Mat<T>& m : *arr) n += size_t(m.size());
-  n += size_t(w.rs1.size() + w.rs2.size() + w.rs3.size());
-  return n * sizeof(T);
+  return w.floats() * sizeof(T);
 }
 
 #define ST_INSTANTIATE(T)                                                                                            \

@@ -1555,7 +1555,6 @@ StepReport Trainer::trainStep(Batch&& b) {
   const std::vector<size_t>& unitFirst = lay.unitFirst;
   const size_t units = lay.units, local = lay.mine.end - lay.mine.begin;
   const bool batched = batchedSteps();
-  const ChunkOptions& chunk = chunk_;
   while (groupGrad_.size() < local) groupGrad_.emplace_back(model_.params.layout);
   while (groupWs_.size() < local) groupWs_.emplace_back();
   std::vector<double> groupLoss(local, 0.0);
@@ -1568,7 +1567,7 @@ StepReport Trainer::trainStep(Batch&& b) {
     if (batched) {
       const size_t first = lay.shapeBegin(g), end = lay.shapeBegin(g + 1);
       if (first == 0 && end == b.shapes.size()) {  // one group: every shape, as it is
-        groupLoss[k] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk, &groupWs_[k], lossKind_,
+        groupLoss[k] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk_, &groupWs_[k], lossKind_,
                                                    linRows_ ? &b.linear : nullptr)) *
                        double(w);
         return;
@@ -1577,7 +1576,7 @@ StepReport Trainer::trainStep(Batch&& b) {
                                            std::make_move_iterator(b.shapes.begin() + long(end)));
       std::vector<RowVec<float>> lin;
       if (linRows_) lin.assign(b.linear.begin() + long(first), b.linear.begin() + long(end));
-      groupLoss[k] = double(batchLossAndGradient(model_.params, part, grad, w, chunk, &groupWs_[k], lossKind_,
+      groupLoss[k] = double(batchLossAndGradient(model_.params, part, grad, w, chunk_, &groupWs_[k], lossKind_,
                                                  linRows_ ? &lin : nullptr)) *
                      double(w);
       return;
@@ -1600,7 +1599,7 @@ StepReport Trainer::trainStep(Batch&& b) {
         }
         if (b.sharedPoints[u]) terms.deltaWeight = float(o_.expressionDelta);
         const DisentangledLoss<float> l = disentangledLossAndGradient(
-            model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w, terms, chunk,
+            model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w, terms, chunk_,
             &groupWs_[k]);
         groupLoss[k] += double(l.reconstruction) * w;  // reported like plain training's loss
         if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
@@ -1608,7 +1607,7 @@ StepReport Trainer::trainStep(Batch&& b) {
         const RowVec<float> code = table_.row(tableRow_[b.scans[first]]);
         RowVec<float> codeGrad = RowVec<float>::Zero(tc);
         const TableLoss<float> l = tableLossAndGradient(model_.params, b.shapes[first], code, grad, codeGrad, w,
-                                                        TableTerms<float>{kTableEncoderWeight, lossKind_}, chunk,
+                                                        TableTerms<float>{kTableEncoderWeight, lossKind_}, chunk_,
                                                         &groupWs_[k]);
         groupLoss[k] += double(l.reconstruction) * w;
         unitTableGrad.row(Index(u)) = codeGrad;
