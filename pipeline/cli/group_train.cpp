@@ -59,8 +59,9 @@ void addTrainCommands(std::vector<Command>& c) {
                 Flag{"--uv-mesh", "MESH",
                  "the canonical topology with UVs: stored in the model (export-offsets then needs no --uv-mesh)",
                  false}.to(&Train::uvMesh),
-                Flag{"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight; per rank under "
-                                          "mpirun)",
+                Flag{"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight, and a step's "
+                                          "scans go through the engine a few at a time where they do not fit at "
+                                          "once; per rank under mpirun)",
                  false}.to(&Train::memoryLimitMiB),
                 Flag{"--target-cache", "MIB", "keep the scans' encoder targets in memory once computed, up to MIB "
                                           "(default: up to 1024, a quarter of --memory-limit; 0: recompute them "
@@ -303,8 +304,14 @@ the rows a batch needs, so resident memory does not grow with the store), a
   another rank count; `SIGUSR1` or `SIGTERM` stops every rank after the same
   step with a checkpoint (docs/CLUSTER.md).
 - **Memory.** `--memory-limit MIB` sets how many batches may be in flight
-  (1 to 3) from an estimate of what a batch and the engine take, and refuses
-  a limit below what one step needs. Under `mpirun` it holds per rank.
+  (1 to 3) from an estimate of what a batch and the engine take. Where a
+  step's scans would not fit in the engine at once (large scans, a tight
+  limit), one process without `--gradient-groups` runs them through it a
+  few at a time (the most that fit), into one gradient: the same results on
+  any thread count, equal to the unlimited step's to float rounding; the
+  progress line says so. A limit below what one scan at a time needs is
+  refused, naming the least limit that would do. Under `mpirun` it holds
+  per rank.
   The encoder targets of a scan (its offsets at the encoder samples, which
   read most of a dense scan's rows) are computed on its first visit and kept
   (`--target-cache MIB`, by default up to 1 GiB and a quarter of the limit),

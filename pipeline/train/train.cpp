@@ -212,9 +212,11 @@ class Trainer {
   /// README's ICT recipe, 8 for the dense actor's), the step's parallel units (a group of a few
   /// scans is one tile per network, adding straight into its gradient, with no barrier between
   /// threads inside it); a smaller step is one call over every scan.
+  /// Under --memory-limit, where a step's scans do not fit in memory as the automatic groups
+  /// would hold them, they are one group of calls of `callScans_` scans each, in turn.
   size_t automaticGroups() const {
     const size_t scans = size_t(std::max(o_.batch, 1L));
-    if (scans < 4) return 1;
+    if (scans < 4 || callScans_ > 0) return 1;
     const double tokens = double(scans) * double(o_.encoderSamples + 1 + o_.decoderPoints);
     return std::min({scans, size_t(8), std::max(size_t(4), size_t(std::ceil(tokens / 1536.0)))});
   }
@@ -330,6 +332,7 @@ class Trainer {
   mutable size_t targetBytes_ = 0;
   size_t targetBudget_ = 0;
   std::vector<Parameters<float>> groupGrad_;  // per gradient group of a step
+  size_t callScans_ = 0;  // > 0: a step's scans in calls of this many, in turn (setUpMemoryLimit)
   std::vector<Workspace<float>> groupWs_;
   ChunkOptions chunk_;
   DecoderLoss lossKind_ = DecoderLoss::MeanSquared;
@@ -797,37 +800,38 @@ void Trainer::setUpMemoryLimit() {
   const double decoderPoints = double(o_.decoderPoints) * (o_.expressionDelta > 0 ? double(kScansPerSubject) : 1.0);
   const double perBatch = double(o_.batch) * (double(o_.encoderSamples) + decoderPoints) * 6 * 4 +
                           (o_.varySampling ? double(maxRows) * 12 * (o_.augmentBlend > 0 ? 2 : 1) : 0.0);
-  // per gradient group of a step: its engine workspace and its gradient buffer; a batched
-  // step (plain and linear-basis training) is one group holding every scan's tokens
-  // (per rank under MPI: its share of the groups)
+  // per gradient group of a step: its engine workspace and its gradient buffer, for calls of
+  // `callScans` scans (a batched step, plain and linear-basis training: a group's scans in one
+  // call, unless callScans_ splits it; per rank under MPI: its share of the groups)
   const bool batched = batchedSteps();
+  const auto groupBytes = [&](double groups, double callScans, const ChunkOptions& ch) {
+    const double engine = (double(o_.encoderSamples) + decoderPoints) * double(c.width) * 4 *
+                          double(c.encoderBlocks + c.decoderBlocks) * callScans;
+    // the disentangled loss (losses.h) keeps its passes' block inputs until the backward passes,
+    // in place of the workspace's: a subject's encoders (and, with --expression-delta, decoders) at once
+    const double morePasses = o_.disentangle ? double(kScansPerSubject) - 1 : 0.0;
+    const double passes = morePasses * double(c.width) * 4 *
+                          ((double(o_.encoderSamples) + 1) * double(c.encoderBlocks + 1) +
+                           (o_.expressionDelta > 0 ? decoderPoints * double(c.decoderBlocks + 1) : 0.0));
+    // the engine's kept activations (ChunkOptions::activationBudget), per network; the
+    // disentangled and code-table losses run on passes, which keep none
+    const double kept =
+        o_.disentangle || o_.codeTable
+            ? 0.0
+            : double(keptActivationBytes<float>(c, Index(callScans * double(o_.encoderSamples + 1)), c.encoderBlocks,
+                                                ch) +
+                     keptActivationBytes<float>(c, Index(callScans * decoderPoints), c.decoderBlocks, ch));
+    // each group's workspace holds tile buffers for every thread that has run its tiles
+    const double threads = double(tbb::this_task_arena::max_concurrency());
+    const double tileBuffers = threads * double(tileBufferBytes<float>(c, ch.chunk * 5 / 4 + 16));
+    return groups * (engine + passes + kept + tileBuffers + 4.0 * double(model_.params.values.size()));
+  };
   const double allGroups =
       groupedSteps() ? double(std::min(size_t(std::max(o_.batch, 1L)), gradientGroups())) : 1.0;
   const double groups = std::ceil(allGroups / double(ranks_));
   const double scansPerGroup = batched ? std::ceil(double(std::max(o_.batch, 1L)) / allGroups) : 1.0;
-  const double engine = (double(o_.encoderSamples) + decoderPoints) * double(c.width) * 4 *
-                        double(c.encoderBlocks + c.decoderBlocks) * scansPerGroup;
-  // the disentangled loss (losses.h) keeps its passes' block inputs until the backward passes,
-  // in place of the workspace's: a subject's encoders (and, with --expression-delta, decoders) at once
-  const double morePasses = o_.disentangle ? double(kScansPerSubject) - 1 : 0.0;
-  const double passes = morePasses * double(c.width) * 4 *
-                        ((double(o_.encoderSamples) + 1) * double(c.encoderBlocks + 1) +
-                         (o_.expressionDelta > 0 ? decoderPoints * double(c.decoderBlocks + 1) : 0.0));
-  // the engine's kept activations (ChunkOptions::activationBudget), per network and group; the
-  // disentangled and code-table losses run on passes, which keep none
-  if (o_.memoryLimitMiB > 0)
-    chunk_.activationBudget = std::min(chunk_.activationBudget, size_t(0.1 * o_.memoryLimitMiB * 1024 * 1024));
-  const double kept =
-      o_.disentangle || o_.codeTable
-          ? 0.0
-          : double(keptActivationBytes<float>(c, Index(scansPerGroup * double(o_.encoderSamples + 1)),
-                                              c.encoderBlocks, chunk_) +
-                   keptActivationBytes<float>(c, Index(scansPerGroup * decoderPoints), c.decoderBlocks, chunk_));
-  // each group's workspace holds tile buffers for every thread that has run its tiles
-  const double threads = double(tbb::this_task_arena::max_concurrency());
-  const double tileBuffers = threads * double(tileBufferBytes<float>(c, chunk_.chunk * 5 / 4 + 16));
-  double fixed = groups * (engine + passes + kept + tileBuffers + 4.0 * double(model_.params.values.size())) +
-                 4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
+  // the rest: AdamW's buffers, the program, the canonical surface and the per-topology data
+  double fixed = 4.0 * double(model_.params.values.size()) * 8 + 32.0 * 1024 * 1024;
   for (const TopologyData& d : topo_) fixed += double(d.rows) * 12 * 4;
   fixed += double(main.canonical.faces.size()) * 4 * 2;
   fixed += double(table_.size()) * 4 * 4;  // --code-table: the codes, their moments and gradient
@@ -851,14 +855,45 @@ void Trainer::setUpMemoryLimit() {
   const bool automatic = o_.targetCacheMiB < 0;
   double cache = std::min(targets, automatic ? 1024 * MiB : o_.targetCacheMiB * MiB);
   if (o_.memoryLimitMiB > 0) {
+    // under a limit of L bytes the engine keeps activations up to L / 10 per network, and
+    // validation, which decodes whole scans, keeps block inputs up to 0.15 L (beyond that
+    // budget it recomputes them): what a run holds under L, for calls of callScans scans in
+    // one group (0: the step's groups as they are), with two batches in flight
+    const ChunkOptions unlimited = chunk_;
+    const auto budgets = [&](double L) {
+      ChunkOptions ch = unlimited;
+      ch.activationBudget = std::min(unlimited.activationBudget, size_t(0.1 * L));
+      ch.memoryBudget = std::min(unlimited.memoryBudget, size_t(0.15 * L));
+      return ch;
+    };
+    const auto need = [&](double L, size_t callScans) {
+      const ChunkOptions ch = budgets(L);
+      return fixed + double(ch.memoryBudget) +
+             (callScans > 0 ? groupBytes(1, double(callScans), ch) : groupBytes(groups, scansPerGroup, ch)) +
+             2 * perBatch;
+    };
     const double limit = o_.memoryLimitMiB * MiB;
-    // validation decodes whole scans: beyond this budget it recomputes block inputs
-    chunk_.memoryBudget = std::min(chunk_.memoryBudget, size_t(0.15 * limit));
-    fixed += double(chunk_.memoryBudget);
-    if (limit < fixed + 2 * perBatch)
+    chunk_ = budgets(limit);
+    double needed = need(limit, 0);
+    // one process, plain or linear-basis steps, automatic groups: where the step's groups do
+    // not fit, one group whose scans go through the engine a few at a time, the most that fit
+    // (none: the least need is that of one at a time)
+    if (needed > limit && batched && ranks_ == 1 && o_.gradientGroups == 0)
+      for (size_t s = size_t(scansPerGroup); s >= 1; --s) {
+        callScans_ = s;
+        needed = need(limit, s);
+        if (needed <= limit) break;
+      }
+    if (needed > limit) {
+      // the least limit that would do: the need grows with the limit (its budgets), by at
+      // most 0.35 of it, so iterating it converges from below
+      double least = limit;
+      for (int i = 0; i < 200 && need(least, callScans_) > least; ++i) least = need(least, callScans_);
       throw ParameterError("{memoryLimitMiB} " + std::to_string(long(o_.memoryLimitMiB)) + " MiB is below what training " +
-                       "needs (about " + std::to_string(long((fixed + 2 * perBatch) / MiB) + 1) +
-                       " MiB: the engine, the canonical surface and two batches); lower {batch} or the point counts");
+                           "needs (about " + std::to_string(long(std::ceil(least / MiB))) +
+                           " MiB: the engine, the canonical surface and two batches); lower {batch} or the point counts");
+    }
+    fixed = needed - 2 * perBatch;
     // automatic: a quarter of the limit at most; either way never at the expense of two batches
     if (automatic) cache = std::min(cache, 0.25 * limit);
     cache = std::min(cache, limit - fixed - 2 * perBatch);
@@ -1566,19 +1601,24 @@ StepReport Trainer::trainStep(Batch&& b) {
     std::fill(grad.values.begin(), grad.values.end(), 0.0f);
     if (batched) {
       const size_t first = lay.shapeBegin(g), end = lay.shapeBegin(g + 1);
-      if (first == 0 && end == b.shapes.size()) {  // one group: every shape, as it is
+      if (first == 0 && end == b.shapes.size() && callScans_ == 0) {  // one group: every shape, as it is
         groupLoss[k] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk_, &groupWs_[k], lossKind_,
                                                    linRows_ ? &b.linear : nullptr)) *
                        double(w);
         return;
       }
-      std::vector<ShapeSample<float>> part(std::make_move_iterator(b.shapes.begin() + long(first)),
-                                           std::make_move_iterator(b.shapes.begin() + long(end)));
-      std::vector<RowVec<float>> lin;
-      if (linRows_) lin.assign(b.linear.begin() + long(first), b.linear.begin() + long(end));
-      groupLoss[k] = double(batchLossAndGradient(model_.params, part, grad, w, chunk_, &groupWs_[k], lossKind_,
-                                                 linRows_ ? &lin : nullptr)) *
-                     double(w);
+      // the group's shapes in one call, or (--memory-limit) in calls of callScans_ in turn
+      const size_t per = callScans_ > 0 ? callScans_ : end - first;
+      for (size_t at = first; at < end; at += per) {
+        const size_t to = std::min(end, at + per);
+        std::vector<ShapeSample<float>> part(std::make_move_iterator(b.shapes.begin() + long(at)),
+                                             std::make_move_iterator(b.shapes.begin() + long(to)));
+        std::vector<RowVec<float>> lin;
+        if (linRows_) lin.assign(b.linear.begin() + long(at), b.linear.begin() + long(to));
+        groupLoss[k] += double(batchLossAndGradient(model_.params, part, grad, w, chunk_, &groupWs_[k], lossKind_,
+                                                    linRows_ ? &lin : nullptr)) *
+                        double(w);
+      }
       return;
     }
     for (size_t u = lay.unitBegin(g); u < lay.unitBegin(g + 1); ++u) {
@@ -1750,6 +1790,9 @@ TrainResult Trainer::run() {
     groupsNote = ", " + std::to_string(std::min(stepUnits(), gradientGroups())) + " gradient groups";
     if (ranks_ > 1) groupsNote += " over " + std::to_string(ranks_) + " ranks";
   }
+  if (callScans_ > 0 && o_.steps > 0)
+    groupsNote += ", " + std::to_string(callScans_) + (callScans_ == 1 ? " scan" : " scans") +
+                  " through the engine at a time (--memory-limit)";
   valEvery_ = o_.valEvery > 0 ? o_.valEvery : automaticValEvery();
   if (!o_.quiet && o_.steps == 0)
     o_.report.say("train: no network steps: the model is its linear basis (%zu %s scans to validate)",

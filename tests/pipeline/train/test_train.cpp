@@ -397,6 +397,55 @@ TEST_F(Train, AutomaticGroupsFollowTheStepsShapeAlone) {
   EXPECT_NE(a12, run("g8.safetensors", 12, 8));
 }
 
+TEST_F(Train, MemoryLimitRunsAStepsScansInTurnWhereTheyDoNotFitAtOnce) {
+  // a limit below what the step's one call needs, above what one scan at a time needs: the
+  // step's scans go through the engine in calls of fewer scans, into one gradient, in turn
+  TrainOptions o = options("limited.safetensors", 3);
+  o.valEvery = 100;
+  o.memoryLimitMiB = 8;  // below anything: the error names the least the run needs
+  std::string need;
+  try {
+    runTrain(o);
+  } catch (const ValueError& e) {
+    need = e.what();
+  }
+  const size_t at = need.find("about ");
+  ASSERT_NE(at, std::string::npos) << need;
+  o.memoryLimitMiB = std::stod(need.substr(at + 6));
+  std::vector<std::string> lines;
+  o.quiet = false;
+  o.report.line = [&](const std::string& l) { lines.push_back(l); };
+  runTrain(o);
+  const bool inTurn = std::any_of(lines.begin(), lines.end(), [](const std::string& l) {
+    return l.find("through the engine at a time (--memory-limit)") != std::string::npos;
+  });
+  EXPECT_TRUE(inTurn);
+  const std::vector<float> limited = weights(o.out);
+  {  // the calls' arithmetic is the same on any thread count
+    tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
+    TrainOptions single = o;
+    single.out = local.file("limited-one.safetensors");
+    single.report = {};
+    runTrain(single);
+    EXPECT_EQ(limited, weights(single.out));
+  }
+  // the same step as one call over every scan, to float rounding
+  TrainOptions free = options("free.safetensors", 3);
+  free.valEvery = 100;
+  runTrain(free);
+  const std::vector<float> all = weights(free.out);
+  ASSERT_EQ(limited.size(), all.size());
+  double worst = 0, scale = 0;
+  for (size_t i = 0; i < all.size(); ++i) {
+    worst = std::max(worst, std::abs(double(limited[i]) - double(all[i])));
+    scale = std::max(scale, std::abs(double(all[i])));
+  }
+  EXPECT_LT(worst, 1e-5 * scale);
+  // a limit below one scan at a time is refused, naming that need
+  o.memoryLimitMiB -= 1;
+  expectThrowContaining<ValueError>([&] { runTrain(o); }, need.substr(at, need.find(" MiB", at) - at));
+}
+
 TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
   auto dis = [&](const std::string& out, long steps) {
     TrainOptions o = options(out, steps);
