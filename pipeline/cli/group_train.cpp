@@ -309,7 +309,8 @@ the rows a batch needs, so resident memory does not grow with the store), a
   limit), one process without `--gradient-groups` runs them through it a
   few at a time (the most that fit), into one gradient: the same results on
   any thread count, equal to the unlimited step's to float rounding; the
-  progress line says so. A limit below what one scan at a time needs is
+  progress line says so, and the model's recipe records it
+  (`scans_per_call`). A limit below what one scan at a time needs is
   refused, naming the least limit that would do. Under `mpirun` it holds
   per rank.
   The encoder targets of a scan (its offsets at the encoder samples, which

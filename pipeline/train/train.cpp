@@ -1930,6 +1930,7 @@ TrainResult Trainer::run() {
                        {"linear_mirror", o_.linearMirror},
                        {"linear_region_seed", o_.linearRegionSeed >= 0 ? o_.linearRegionSeed : long(o_.seed)},
                        {"gradient_groups", groupedSteps() ? long(gradientGroups()) : 0L},
+                       {"scans_per_call", long(callScans_)},  // > 0: --memory-limit split a step's calls
                        {"chosen_by_train", !o_.recipeNotes.empty()},
                        {"why", o_.recipeNotes}}
                       .dump();

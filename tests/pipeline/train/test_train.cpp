@@ -420,6 +420,9 @@ TEST_F(Train, MemoryLimitRunsAStepsScansInTurnWhereTheyDoNotFitAtOnce) {
     return l.find("through the engine at a time (--memory-limit)") != std::string::npos;
   });
   EXPECT_TRUE(inTurn);
+  const nlohmann::json recipe = nlohmann::json::parse(io::loadModel(o.out).recipe);
+  EXPECT_GE(recipe.at("scans_per_call").get<long>(), 1);
+  EXPECT_LT(recipe.at("scans_per_call").get<long>(), o.batch);
   const std::vector<float> limited = weights(o.out);
   {  // the calls' arithmetic is the same on any thread count
     tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
