@@ -9,6 +9,9 @@
 #    train 12 steps with the default 20,000 + 20,000 points per scan.
 # 2. a 128-scan dense actor (1.1 GB store) and train --memory-limit 256
 #    (more than 4x smaller than the store).
+# 3. batches of 4 scans (4 gradient groups), without a limit and with
+#    --memory-limit 384, under which the groups run one after another: the
+#    two models must be the same, bit for bit ("same_model").
 set -euo pipefail
 build="${1:-build}"
 work="${2:-$(mktemp -d)}"
@@ -39,3 +42,19 @@ report dense-actor "$work/store" "" "$work/l1.jsonl"
 "$st" train --data "$work/store128" --out "$work/m2.safetensors" "${common[@]}" --memory-limit 256 \
   --log-json "$work/l2.jsonl" >&2
 report dense-actor-128-scans-limit-256 "$work/store128" 256 "$work/l2.jsonl"
+four=(--steps 6 --batch 4 --val-every 1000 --val-scans 1 --seed 1)
+"$st" train --data "$work/store" --out "$work/m3.safetensors" "${four[@]}" --log-json "$work/l3.jsonl" >&2
+report dense-actor-batch-4 "$work/store" "" "$work/l3.jsonl"
+"$st" train --data "$work/store" --out "$work/m4.safetensors" "${four[@]}" --memory-limit 384 \
+  --log-json "$work/l4.jsonl" >&2
+report dense-actor-batch-4-limit-384 "$work/store" 384 "$work/l4.jsonl"
+/usr/bin/python3 - "$work/m3.safetensors" "$work/m4.safetensors" <<'PY'
+import json, struct, sys
+def tensors(path):  # the weights, without the metadata (which names the run's options)
+    b = open(path, "rb").read()
+    n = struct.unpack("<Q", b[:8])[0]
+    header = json.loads(b[8:8 + n])
+    header.pop("__metadata__", None)
+    return {k: b[8 + n + v["data_offsets"][0]:8 + n + v["data_offsets"][1]] for k, v in header.items()}
+print(json.dumps({"run": "dense-actor-batch-4, limit 384 against none", "same_model": tensors(sys.argv[1]) == tensors(sys.argv[2])}))
+PY

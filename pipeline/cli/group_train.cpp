@@ -59,9 +59,9 @@ void addTrainCommands(std::vector<Command>& c) {
                 Flag{"--uv-mesh", "MESH",
                  "the canonical topology with UVs: stored in the model (export-offsets then needs no --uv-mesh)",
                  false}.to(&Train::uvMesh),
-                Flag{"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight, and a step's "
-                                          "scans go through the engine a few at a time where they do not fit at "
-                                          "once; per rank under mpirun)",
+                Flag{"--memory-limit", "MIB", "bound the resident memory (sets the batches in flight; a step's gradient "
+                                          "groups, or its scans, go through the engine in turn where they do not "
+                                          "fit at once; per rank under mpirun)",
                  false}.to(&Train::memoryLimitMiB),
                 Flag{"--target-cache", "MIB", "keep the scans' encoder targets in memory once computed, up to MIB "
                                           "(default: up to 1024, a quarter of --memory-limit; 0: recompute them "
@@ -304,15 +304,17 @@ the rows a batch needs, so resident memory does not grow with the store), a
   another rank count; `SIGUSR1` or `SIGTERM` stops every rank after the same
   step with a checkpoint (docs/CLUSTER.md).
 - **Memory.** `--memory-limit MIB` sets how many batches may be in flight
-  (1 to 3) from an estimate of what a batch and the engine take. Where a
-  step's scans would not fit in the engine at once (large scans, a tight
-  limit), one process without `--gradient-groups` runs them through it a
-  few at a time (the most that fit), into one gradient: the same results on
-  any thread count, equal to the unlimited step's to float rounding; the
-  progress line says so, and the model's recipe records it
-  (`scans_per_call`). A limit below what one scan at a time needs is
-  refused, naming the least limit that would do. Under `mpirun` it holds
-  per rank.
+  (1 to 3) from an estimate of what a batch and the engine take, and fits
+  the step to it. Gradient groups that do not fit at once run one after
+  another on one workspace, with the same results (a batch of 4 dense-actor
+  scans: 240 MiB instead of 2.1 GiB, the same model). Where one group does
+  not fit either, one process without `--gradient-groups` runs the step's
+  scans through the engine a few at a time (the most that fit), into one
+  gradient: the same results on any thread count, equal to the unlimited
+  step's to float rounding, recorded in the model's recipe
+  (`scans_per_call`). The progress line says which. A limit below what that
+  needs is refused, naming the least limit that would do. Under `mpirun` it
+  holds per rank (groups one after another; no split calls).
   The encoder targets of a scan (its offsets at the encoder samples, which
   read most of a dense scan's rows) are computed on its first visit and kept
   (`--target-cache MIB`, by default up to 1 GiB and a quarter of the limit),

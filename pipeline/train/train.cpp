@@ -332,7 +332,8 @@ class Trainer {
   mutable size_t targetBytes_ = 0;
   size_t targetBudget_ = 0;
   std::vector<Parameters<float>> groupGrad_;  // per gradient group of a step
-  size_t callScans_ = 0;  // > 0: a step's scans in calls of this many, in turn (setUpMemoryLimit)
+  size_t callScans_ = 0;      // > 0: a step's scans in calls of this many, in turn (setUpMemoryLimit)
+  bool groupsInTurn_ = false;  // a step's gradient groups one after another, on one workspace (setUpMemoryLimit)
   std::vector<Workspace<float>> groupWs_;
   ChunkOptions chunk_;
   DecoderLoss lossKind_ = DecoderLoss::MeanSquared;
@@ -866,29 +867,41 @@ void Trainer::setUpMemoryLimit() {
       ch.memoryBudget = std::min(unlimited.memoryBudget, size_t(0.15 * L));
       return ch;
     };
-    const auto need = [&](double L, size_t callScans) {
+    // the step's groups at once, or one after another on one workspace (each keeping its
+    // gradient buffer), or one group in calls of callScans scans
+    const double P = double(model_.params.values.size());
+    const auto need = [&](double L, bool inTurn, size_t callScans) {
       const ChunkOptions ch = budgets(L);
-      return fixed + double(ch.memoryBudget) +
-             (callScans > 0 ? groupBytes(1, double(callScans), ch) : groupBytes(groups, scansPerGroup, ch)) +
-             2 * perBatch;
+      const double engine = callScans > 0 ? groupBytes(1, double(callScans), ch)
+                            : inTurn      ? groupBytes(1, scansPerGroup, ch) + (groups - 1) * 4.0 * P
+                                          : groupBytes(groups, scansPerGroup, ch);
+      return fixed + double(ch.memoryBudget) + engine + 2 * perBatch;
     };
     const double limit = o_.memoryLimitMiB * MiB;
     chunk_ = budgets(limit);
-    double needed = need(limit, 0);
-    // one process, plain or linear-basis steps, automatic groups: where the step's groups do
-    // not fit, one group whose scans go through the engine a few at a time, the most that fit
+    double needed = need(limit, false, 0);
+    // where the groups do not fit at once: one after another, the same arithmetic
+    if (needed > limit && groups > 1) {
+      groupsInTurn_ = true;
+      needed = need(limit, true, 0);
+    }
+    // one process, plain or linear-basis steps, automatic groups: where a group does not
+    // fit, one group whose scans go through the engine a few at a time, the most that fit
     // (none: the least need is that of one at a time)
-    if (needed > limit && batched && ranks_ == 1 && o_.gradientGroups == 0)
+    if (needed > limit && batched && ranks_ == 1 && o_.gradientGroups == 0) {
+      groupsInTurn_ = false;
       for (size_t s = size_t(scansPerGroup); s >= 1; --s) {
         callScans_ = s;
-        needed = need(limit, s);
+        needed = need(limit, false, s);
         if (needed <= limit) break;
       }
+    }
     if (needed > limit) {
       // the least limit that would do: the need grows with the limit (its budgets), by at
       // most 0.35 of it, so iterating it converges from below
       double least = limit;
-      for (int i = 0; i < 200 && need(least, callScans_) > least; ++i) least = need(least, callScans_);
+      for (int i = 0; i < 200 && need(least, groupsInTurn_, callScans_) > least; ++i)
+        least = need(least, groupsInTurn_, callScans_);
       throw ParameterError("{memoryLimitMiB} " + std::to_string(long(o_.memoryLimitMiB)) + " MiB is below what training " +
                            "needs (about " + std::to_string(long(std::ceil(least / MiB))) +
                            " MiB: the engine, the canonical surface and two batches); lower {batch} or the point counts");
@@ -1595,14 +1608,15 @@ StepReport Trainer::trainStep(Batch&& b) {
   std::vector<double> groupLoss(local, 0.0);
   const Index tc = o_.codeTable ? table_.cols() : 0;
   Mat<float> unitTableGrad = Mat<float>::Zero(o_.codeTable ? Index(units) : 0, tc);  // per unit: d/d(its table row)
-  tbb::parallel_for(size_t(0), local, [&](size_t k) {
+  const auto group = [&](size_t k) {
     const size_t g = lay.mine.begin + k;
     Parameters<float>& grad = groupGrad_[k];
+    Workspace<float>& ws = groupWs_[groupsInTurn_ ? 0 : k];
     std::fill(grad.values.begin(), grad.values.end(), 0.0f);
     if (batched) {
       const size_t first = lay.shapeBegin(g), end = lay.shapeBegin(g + 1);
       if (first == 0 && end == b.shapes.size() && callScans_ == 0) {  // one group: every shape, as it is
-        groupLoss[k] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk_, &groupWs_[k], lossKind_,
+        groupLoss[k] = double(batchLossAndGradient(model_.params, b.shapes, grad, w, chunk_, &ws, lossKind_,
                                                    linRows_ ? &b.linear : nullptr)) *
                        double(w);
         return;
@@ -1615,7 +1629,7 @@ StepReport Trainer::trainStep(Batch&& b) {
                                              std::make_move_iterator(b.shapes.begin() + long(to)));
         std::vector<RowVec<float>> lin;
         if (linRows_) lin.assign(b.linear.begin() + long(at), b.linear.begin() + long(to));
-        groupLoss[k] += double(batchLossAndGradient(model_.params, part, grad, w, chunk_, &groupWs_[k], lossKind_,
+        groupLoss[k] += double(batchLossAndGradient(model_.params, part, grad, w, chunk_, &ws, lossKind_,
                                                     linRows_ ? &lin : nullptr)) *
                         double(w);
       }
@@ -1640,7 +1654,7 @@ StepReport Trainer::trainStep(Batch&& b) {
         if (b.sharedPoints[u]) terms.deltaWeight = float(o_.expressionDelta);
         const DisentangledLoss<float> l = disentangledLossAndGradient(
             model_.params, group, Mat<float>(b.blendweights.middleRows(Index(first), Index(n))), grad, w, terms, chunk_,
-            &groupWs_[k]);
+            &ws);
         groupLoss[k] += double(l.reconstruction) * w;  // reported like plain training's loss
         if (o_.codeTable) unitTableGrad.row(Index(u)) = identityGrad;
       } else {  // code table: the decoder on the scan's table code, the encoder estimating it
@@ -1648,12 +1662,16 @@ StepReport Trainer::trainStep(Batch&& b) {
         RowVec<float> codeGrad = RowVec<float>::Zero(tc);
         const TableLoss<float> l = tableLossAndGradient(model_.params, b.shapes[first], code, grad, codeGrad, w,
                                                         TableTerms<float>{kTableEncoderWeight, lossKind_}, chunk_,
-                                                        &groupWs_[k]);
+                                                        &ws);
         groupLoss[k] += double(l.reconstruction) * w;
         unitTableGrad.row(Index(u)) = codeGrad;
       }
     }
-  });
+  };
+  if (groupsInTurn_)  // --memory-limit: one workspace, the groups one after another (the same values)
+    for (size_t k = 0; k < local; ++k) group(k);
+  else
+    tbb::parallel_for(size_t(0), local, group);
   double loss = 0;
   const size_t P = grad_.values.size();
   std::atomic<bool> finite{true};
@@ -1790,6 +1808,7 @@ TrainResult Trainer::run() {
     groupsNote = ", " + std::to_string(std::min(stepUnits(), gradientGroups())) + " gradient groups";
     if (ranks_ > 1) groupsNote += " over " + std::to_string(ranks_) + " ranks";
   }
+  if (groupsInTurn_ && !groupsNote.empty()) groupsNote += ", one after another (--memory-limit)";
   if (callScans_ > 0 && o_.steps > 0)
     groupsNote += ", " + std::to_string(callScans_) + (callScans_ == 1 ? " scan" : " scans") +
                   " through the engine at a time (--memory-limit)";

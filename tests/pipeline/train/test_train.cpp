@@ -449,6 +449,36 @@ TEST_F(Train, MemoryLimitRunsAStepsScansInTurnWhereTheyDoNotFitAtOnce) {
   expectThrowContaining<ValueError>([&] { runTrain(o); }, need.substr(at, need.find(" MiB", at) - at));
 }
 
+TEST_F(Train, MemoryLimitRunsTheGroupsOneAfterAnotherWithTheSameWeights) {
+  // --gradient-groups 3 under a limit below what 3 groups at once need: the groups run one
+  // after another on one workspace, the same arithmetic as at once
+  TrainOptions o = options("turn.safetensors", 3);
+  o.valEvery = 100;
+  o.gradientGroups = 3;
+  o.memoryLimitMiB = 8;
+  std::string need;
+  try {
+    runTrain(o);
+  } catch (const ValueError& e) {
+    need = e.what();
+  }
+  const size_t at = need.find("about ");
+  ASSERT_NE(at, std::string::npos) << need;
+  o.memoryLimitMiB = std::stod(need.substr(at + 6));
+  std::vector<std::string> lines;
+  o.quiet = false;
+  o.report.line = [&](const std::string& l) { lines.push_back(l); };
+  runTrain(o);
+  EXPECT_TRUE(std::any_of(lines.begin(), lines.end(), [](const std::string& l) {
+    return l.find("3 gradient groups, one after another (--memory-limit)") != std::string::npos;
+  }));
+  TrainOptions free = options("turn-free.safetensors", 3);
+  free.valEvery = 100;
+  free.gradientGroups = 3;
+  runTrain(free);
+  EXPECT_EQ(weights(o.out), weights(free.out));
+}
+
 TEST_F(Train, DisentangledResumesExactlyIndependentOfThreadsAndLearns) {
   auto dis = [&](const std::string& out, long steps) {
     TrainOptions o = options(out, steps);
