@@ -858,8 +858,7 @@ void Trainer::setUpMemoryLimit() {
   if (o_.memoryLimitMiB > 0) {
     // under a limit of L bytes the engine keeps activations up to L / 10 per network, and
     // validation, which decodes whole scans, keeps block inputs up to 0.15 L (beyond that
-    // budget it recomputes them): what a run holds under L, for calls of callScans scans in
-    // one group (0: the step's groups as they are), with two batches in flight
+    // budget it recomputes them)
     const ChunkOptions unlimited = chunk_;
     const auto budgets = [&](double L) {
       ChunkOptions ch = unlimited;
@@ -867,8 +866,9 @@ void Trainer::setUpMemoryLimit() {
       ch.memoryBudget = std::min(unlimited.memoryBudget, size_t(0.15 * L));
       return ch;
     };
-    // the step's groups at once, or one after another on one workspace (each keeping its
-    // gradient buffer), or one group in calls of callScans scans
+    // what a run holds under L, with two batches in flight: the step's groups at once, or one
+    // after another on one workspace (each keeping its gradient buffer), or (callScans > 0)
+    // one group in calls of callScans scans
     const double P = double(model_.params.values.size());
     const auto need = [&](double L, bool inTurn, size_t callScans) {
       const ChunkOptions ch = budgets(L);

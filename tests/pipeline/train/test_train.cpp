@@ -397,29 +397,38 @@ TEST_F(Train, AutomaticGroupsFollowTheStepsShapeAlone) {
   EXPECT_NE(a12, run("g8.safetensors", 12, 8));
 }
 
+/// The least --memory-limit (MiB) that `train` names for o when refusing one of 8 MiB.
+double leastMemoryLimit(TrainOptions o) {
+  o.memoryLimitMiB = 8;
+  try {
+    runTrain(o);
+  } catch (const ValueError& e) {
+    const std::string what = e.what(), key = "MiB is below what training needs (about ";
+    const size_t at = what.find(key);
+    if (at != std::string::npos) return std::stod(what.substr(at + key.size()));
+    ADD_FAILURE() << what;
+  }
+  ADD_FAILURE() << "8 MiB was not refused";
+  return 0;
+}
+
+/// o run with its progress lines: whether one of them contains `part`.
+bool trainSays(TrainOptions o, const std::string& part) {
+  std::vector<std::string> lines;
+  o.quiet = false;
+  o.report.line = [&](const std::string& l) { lines.push_back(l); };
+  runTrain(o);
+  return std::any_of(lines.begin(), lines.end(), [&](const std::string& l) { return l.find(part) != std::string::npos; });
+}
+
 TEST_F(Train, MemoryLimitRunsAStepsScansInTurnWhereTheyDoNotFitAtOnce) {
   // a limit below what the step's one call needs, above what one scan at a time needs: the
   // step's scans go through the engine in calls of fewer scans, into one gradient, in turn
   TrainOptions o = options("limited.safetensors", 3);
   o.valEvery = 100;
-  o.memoryLimitMiB = 8;  // below anything: the error names the least the run needs
-  std::string need;
-  try {
-    runTrain(o);
-  } catch (const ValueError& e) {
-    need = e.what();
-  }
-  const size_t at = need.find("about ");
-  ASSERT_NE(at, std::string::npos) << need;
-  o.memoryLimitMiB = std::stod(need.substr(at + 6));
-  std::vector<std::string> lines;
-  o.quiet = false;
-  o.report.line = [&](const std::string& l) { lines.push_back(l); };
-  runTrain(o);
-  const bool inTurn = std::any_of(lines.begin(), lines.end(), [](const std::string& l) {
-    return l.find("through the engine at a time (--memory-limit)") != std::string::npos;
-  });
-  EXPECT_TRUE(inTurn);
+  o.memoryLimitMiB = leastMemoryLimit(o);
+  ASSERT_GT(o.memoryLimitMiB, 8);
+  EXPECT_TRUE(trainSays(o, "through the engine at a time (--memory-limit)"));
   const nlohmann::json recipe = nlohmann::json::parse(io::loadModel(o.out).recipe);
   EXPECT_GE(recipe.at("scans_per_call").get<long>(), 1);
   EXPECT_LT(recipe.at("scans_per_call").get<long>(), o.batch);
@@ -428,7 +437,6 @@ TEST_F(Train, MemoryLimitRunsAStepsScansInTurnWhereTheyDoNotFitAtOnce) {
     tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
     TrainOptions single = o;
     single.out = local.file("limited-one.safetensors");
-    single.report = {};
     runTrain(single);
     EXPECT_EQ(limited, weights(single.out));
   }
@@ -445,8 +453,9 @@ TEST_F(Train, MemoryLimitRunsAStepsScansInTurnWhereTheyDoNotFitAtOnce) {
   }
   EXPECT_LT(worst, 1e-5 * scale);
   // a limit below one scan at a time is refused, naming that need
+  const long least = long(o.memoryLimitMiB);
   o.memoryLimitMiB -= 1;
-  expectThrowContaining<ValueError>([&] { runTrain(o); }, need.substr(at, need.find(" MiB", at) - at));
+  expectThrowContaining<ValueError>([&] { runTrain(o); }, "(about " + std::to_string(least) + " MiB");
 }
 
 TEST_F(Train, MemoryLimitRunsTheGroupsOneAfterAnotherWithTheSameWeights) {
@@ -455,26 +464,12 @@ TEST_F(Train, MemoryLimitRunsTheGroupsOneAfterAnotherWithTheSameWeights) {
   TrainOptions o = options("turn.safetensors", 3);
   o.valEvery = 100;
   o.gradientGroups = 3;
-  o.memoryLimitMiB = 8;
-  std::string need;
-  try {
-    runTrain(o);
-  } catch (const ValueError& e) {
-    need = e.what();
-  }
-  const size_t at = need.find("about ");
-  ASSERT_NE(at, std::string::npos) << need;
-  o.memoryLimitMiB = std::stod(need.substr(at + 6));
-  std::vector<std::string> lines;
-  o.quiet = false;
-  o.report.line = [&](const std::string& l) { lines.push_back(l); };
-  runTrain(o);
-  EXPECT_TRUE(std::any_of(lines.begin(), lines.end(), [](const std::string& l) {
-    return l.find("3 gradient groups, one after another (--memory-limit)") != std::string::npos;
-  }));
-  TrainOptions free = options("turn-free.safetensors", 3);
-  free.valEvery = 100;
-  free.gradientGroups = 3;
+  o.memoryLimitMiB = leastMemoryLimit(o);
+  ASSERT_GT(o.memoryLimitMiB, 8);
+  EXPECT_TRUE(trainSays(o, "3 gradient groups, one after another (--memory-limit)"));
+  TrainOptions free = o;
+  free.out = local.file("turn-free.safetensors");
+  free.memoryLimitMiB = 0;
   runTrain(free);
   EXPECT_EQ(weights(o.out), weights(free.out));
 }
