@@ -899,12 +899,21 @@ void Trainer::setUpMemoryLimit() {
     if (needed > limit) {
       // the least limit that would do: the need grows with the limit (its budgets), by at
       // most 0.35 of it, so iterating it converges from below
-      double least = limit;
-      for (int i = 0; i < 200 && need(least, groupsInTurn_, callScans_) > least; ++i)
-        least = need(least, groupsInTurn_, callScans_);
+      const auto leastFor = [&](bool inTurn, size_t callScans) {
+        double least = limit;
+        for (int i = 0; i < 200 && need(least, inTurn, callScans) > least; ++i) least = need(least, inTurn, callScans);
+        return long(std::ceil(least / MiB));
+      };
+      // with --gradient-groups (one process, a batched step), splitting the step's scans into
+      // calls would need less, but changes the arithmetic the option asks for: say so
+      const bool couldSplit = batched && ranks_ == 1 && o_.gradientGroups > 0 && scansPerGroup > 1;
+      const long split = couldSplit ? leastFor(false, 1) : 0;
       throw ParameterError("{memoryLimitMiB} " + std::to_string(long(o_.memoryLimitMiB)) + " MiB is below what training " +
-                           "needs (about " + std::to_string(long(std::ceil(least / MiB))) +
-                           " MiB: the engine, the canonical surface and two batches); lower {batch} or the point counts");
+                           "needs (about " + std::to_string(leastFor(groupsInTurn_, callScans_)) +
+                           " MiB: the engine, the canonical surface and two batches); lower {batch} or the point counts" +
+                           (couldSplit ? ", or leave out {gradientGroups} (about " + std::to_string(split) +
+                                             " MiB: a step's scans through the engine one at a time)"
+                                       : std::string()));
     }
     fixed = needed - 2 * perBatch;
     // automatic: a quarter of the limit at most; either way never at the expense of two batches

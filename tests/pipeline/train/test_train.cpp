@@ -452,8 +452,13 @@ TEST_F(Train, MemoryLimitRunsAStepsScansInTurnWhereTheyDoNotFitAtOnce) {
     scale = std::max(scale, std::abs(double(all[i])));
   }
   EXPECT_LT(worst, 1e-5 * scale);
-  // a limit below one scan at a time is refused, naming that need
+  // a limit below one scan at a time is refused, naming that need; with --gradient-groups,
+  // which asks for its arithmetic, the split is not taken: the refusal names what it would need
   const long least = long(o.memoryLimitMiB);
+  TrainOptions asked = o;
+  asked.gradientGroups = 1;
+  expectThrowContaining<ValueError>([&] { runTrain(asked); },
+                                    "or leave out gradientGroups (about " + std::to_string(least) + " MiB");
   o.memoryLimitMiB -= 1;
   expectThrowContaining<ValueError>([&] { runTrain(o); }, "(about " + std::to_string(least) + " MiB");
 }
