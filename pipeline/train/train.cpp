@@ -1602,11 +1602,13 @@ StepReport Trainer::trainStep(Batch&& b) {
   // of consecutive units. Each group's gradient is accumulated serially in its own
   // buffer and workspace (plain and linear-basis training: one batched engine call
   // over the group's shapes, per-token layers over all their tokens at once,
-  // attention per scan), the groups in parallel, and the groups' gradients are
-  // summed in group order. Under MPI each rank computes its own run of groups and
-  // the sum keeps that order (dist::foldInGroupOrder). Either way the arithmetic is
-  // the same whatever the thread or rank count. Plain and linear-basis training in
-  // one process without --gradient-groups is one group: one call over every shape.
+  // attention per scan), the groups in parallel (under --memory-limit, where they do
+  // not fit at once, one after another on one workspace: the same values), and the
+  // groups' gradients are summed in group order. Under MPI each rank computes its own
+  // run of groups and the sum keeps that order (dist::foldInGroupOrder). Either way
+  // the arithmetic is the same whatever the thread or rank count. Without
+  // --gradient-groups, one process takes automaticGroups(); a step of one group is one
+  // call over every shape, or (--memory-limit, callScans_) calls of a few in turn.
   const float w = 1.0f / float(b.shapes.size());
   const StepLayout lay = layout(b.groups, b.shapes.size());
   const std::vector<size_t>& unitFirst = lay.unitFirst;
