@@ -311,8 +311,8 @@ BENCHMARK(BM_DecodeLarge)->Arg(4000000)->Unit(benchmark::kMillisecond)->UseRealT
 /// The row-wise passes of a training step, one at a time on one tile (256 tokens x w
 /// channels, in cache, one thread): ns per element, the figures docs/ENGINE.md's floor
 /// of a step adds up ("What bounds a step now"). pass: 0 GELU (forward), 1 GELU with
-/// its gates kept (the backward's restore), 2 GELU backward from the gates with the
-/// bias sums, 3 LayerNorm forward, 4 LayerNorm backward, 5 a scaled branch's backward
+/// its derivatives kept (the backward's restore), 2 GELU backward from the kept
+/// derivatives with the bias sums, 3 LayerNorm forward, 4 LayerNorm backward, 5 a scaled branch's backward
 /// (ops::scaleRowsBackward), 6 a residual add (x + gamma u), 7 a copy.
 void BM_RowPass(benchmark::State& state) {
   const int pass = int(state.range(0));
@@ -328,12 +328,12 @@ void BM_RowPass(benchmark::State& state) {
   Mat<float> Y(n, w), S(n, w), Xh(n, w), D(n, w);
   RowVec<float> rs(n), dg = RowVec<float>::Zero(w), db = RowVec<float>::Zero(w);
   VecMap<float> dgm(dg.data(), w), dbm(db.data(), w);
-  ops::geluForwardGate<float>(X, Y, S);
+  ops::geluForwardKeep<float>(X, Y, S);
   ops::layerNormForward<float>(X, g, b, 1e-6f, Xh, rs, Y);
   for (auto _ : state) {
     switch (pass) {
       case 0: ops::geluForward<float>(X, Y); break;
-      case 1: ops::geluForwardGate<float>(X, Y, S); break;
+      case 1: ops::geluForwardKeep<float>(X, Y, S); break;
       case 2: {
         const CMatRef<float> gates(S);
         ops::geluBackwardSums<float>(X, &gates, dY, D, &dbm);

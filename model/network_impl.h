@@ -109,7 +109,7 @@ struct Work {
   Index rows = -1;
   Mat<T> xin, xh1, y1, v, o, z, x1, xh3, y3, a3, h3, u3, x2, xh2, y2, a2, h2, u2, out;
   Mat<T> qk, dqkv, d, du, dy, dhid;
-  Mat<T> t3, t2;  // the GELUs' gates, kept from restoreTile for the backward pass
+  Mat<T> t3, t2;  // what the GELUs' backward reads (ops::geluForwardKeep), from restoreTile
   Mat<T> qkhat;   // the normalised [Q K] (xcaBackwardQK's scratch)
   RowVec<T> rs1, rs2, rs3;
   std::array<Mat<T>, 3> ma, mh;  // MLP4 pre-activations and activations
@@ -603,11 +603,11 @@ class Block {
     W.x1.topRows(n) = W.xin.topRows(n) + (t.z.array().rowwise() * vecOf(P_, s_.gamma1, w).array()).matrix();
     ops::layerNormForward<T>(W.x1.topRows(n), vecOf(P_, s_.norm3.weight, w), vecOf(P_, s_.norm3.bias, w), eps,
                              W.xh3.topRows(n), W.rs3.head(n), W.y3.topRows(n));
-    ops::geluForwardGate<T>(t.a3, W.h3.topRows(n), W.t3.topRows(n));
+    ops::geluForwardKeep<T>(t.a3, W.h3.topRows(n), W.t3.topRows(n));
     W.x2.topRows(n) = W.x1.topRows(n) + (t.u3.array().rowwise() * vecOf(P_, s_.gamma3, w).array()).matrix();
     ops::layerNormForward<T>(W.x2.topRows(n), vecOf(P_, s_.norm2.weight, w), vecOf(P_, s_.norm2.bias, w), eps,
                              W.xh2.topRows(n), W.rs2.head(n), W.y2.topRows(n));
-    ops::geluForwardGate<T>(t.a2, W.h2.topRows(n), W.t2.topRows(n));
+    ops::geluForwardKeep<T>(t.a2, W.h2.topRows(n), W.t2.topRows(n));
   }
 
   /// W.y1 = LN1(W.xin).
@@ -655,7 +655,7 @@ class Block {
   }
 
   /// d: in dL/dxout, out dL/dxin of residualBranch; u, a: the tile's n rows; th: the
-  /// GELU's gate of a (restoreTile's), or null to compute it.
+  /// GELU's kept derivative for a (restoreTile's, ops::geluForwardKeep), or null to compute it.
   void residualBranchBackward(Work<T>& W, Index n, Eigen::Ref<Mat<T>> d, CMatRef<T> u, const Mat<T>& xh,
                               const RowVec<T>& rs, CMatRef<T> a, const Mat<T>* th, const Mat<T>& h, const Mat<T>& y,
                               Index gamma,

@@ -241,30 +241,39 @@ inline __m512 geluGate(__m512 x) {
   const __m512 one = _mm512_set1_ps(1.0f);
   return _mm512_maskz_div_ps(open, one, _mm512_add_ps(_mm512_scalef_ps(p, k), one));
 }
-/// GELU of n rows of w floats (w % 16 == 0); the gates into S unless it is null. Y may be X.
-inline void geluRows(const float* X, Index ldx, Index n, Index w, float* Y, Index ldy, float* S, Index lds) {
+/// GELU's derivative s + 2 x s (1 - s) du/dx of 16 floats x with their gate s.
+inline __m512 geluSlope(__m512 x, __m512 s) {
+  const __m512 one = _mm512_set1_ps(1.0f), c2 = _mm512_set1_ps(2.0f * 0.7978845608028654f),
+               c6 = _mm512_set1_ps(6.0f * 0.044715f * 0.7978845608028654f);
+  // beyond |x| = 1e4, s (1 - s) is 0 in float: the clamp keeps 2 du/dx finite there
+  const __m512 xc = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-1e4f)), _mm512_set1_ps(1e4f));
+  const __m512 k = _mm512_fmadd_ps(_mm512_mul_ps(xc, xc), c6, c2);  // 2 du/dx
+  return _mm512_fmadd_ps(_mm512_mul_ps(_mm512_mul_ps(xc, s), _mm512_sub_ps(one, s)), k, s);
+}
+/// GELU of n rows of w floats (w % 16 == 0); the derivatives into G unless it is null. Y may be X.
+inline void geluRows(const float* X, Index ldx, Index n, Index w, float* Y, Index ldy, float* G, Index ldg) {
   for (Index i = 0; i < n; ++i)
     for (Index j = 0; j < w; j += 16) {
       const __m512 x = _mm512_loadu_ps(X + i * ldx + j);
       const __m512 s = geluGate(x);
-      if (S) _mm512_storeu_ps(S + i * lds + j, s);
+      if (G) _mm512_storeu_ps(G + i * ldg + j, geluSlope(x, s));
       _mm512_storeu_ps(Y + i * ldy + j, _mm512_mul_ps(x, s));
     }
 }
-/// dX = dY gelu'(X) on n rows of w floats (w % 16 == 0), with the gates S (geluRows')
-/// or, S null, computing them; db (if not null) += the rows of dX, in row order. dX may be dY.
-inline void geluBackwardRows(const float* X, Index ldx, const float* S, Index lds, const float* dY, Index ldd,
+/// dX = dY gelu'(X) on n rows of w floats (w % 16 == 0), with the derivatives G
+/// (geluRows'; X is not read then) or, G null, computing them; db (if not null) += the
+/// rows of dX, in row order. dX may be dY.
+inline void geluBackwardRows(const float* X, Index ldx, const float* G, Index ldg, const float* dY, Index ldd,
                              Index n, Index w, float* dX, Index ldo, float* db = nullptr) {
-  const __m512 one = _mm512_set1_ps(1.0f), c2 = _mm512_set1_ps(2.0f * 0.7978845608028654f),
-               c6 = _mm512_set1_ps(6.0f * 0.044715f * 0.7978845608028654f);
   for (Index i = 0; i < n; ++i)
     for (Index j = 0; j < w; j += 16) {
-      const __m512 x = _mm512_loadu_ps(X + i * ldx + j);
-      const __m512 s = S ? _mm512_loadu_ps(S + i * lds + j) : geluGate(x);
-      // beyond |x| = 1e4, s (1 - s) is 0 in float: the clamp keeps 2 du/dx finite there
-      const __m512 xc = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-1e4f)), _mm512_set1_ps(1e4f));
-      const __m512 k = _mm512_fmadd_ps(_mm512_mul_ps(xc, xc), c6, c2);  // 2 du/dx
-      const __m512 g = _mm512_fmadd_ps(_mm512_mul_ps(_mm512_mul_ps(xc, s), _mm512_sub_ps(one, s)), k, s);
+      __m512 g;
+      if (G) {
+        g = _mm512_loadu_ps(G + i * ldg + j);
+      } else {
+        const __m512 x = _mm512_loadu_ps(X + i * ldx + j);
+        g = geluSlope(x, geluGate(x));
+      }
       const __m512 dx = _mm512_mul_ps(_mm512_loadu_ps(dY + i * ldd + j), g);
       _mm512_storeu_ps(dX + i * ldo + j, dx);
       if (db) _mm512_storeu_ps(db + j, _mm512_add_ps(_mm512_loadu_ps(db + j), dx));
@@ -295,8 +304,9 @@ constexpr T kGeluA = T(0.044715);
 
 // GELU(x) = 0.5 x (1 + tanh(u)), u = sqrt(2/pi) (x + 0.044715 x^3), written as
 // x s with the gate s = (1 + tanh(u)) / 2 = 1 / (1 + exp(-2u)); the derivative is
-// s + 2 x s (1 - s) du/dx. The forms that keep s for the backward pass give the
-// one-pass forms' values bit for bit. Where detail::rowsOnKernel holds, s is
+// s + 2 x s (1 - s) du/dx. The forms that keep what the backward pass needs (K: the
+// derivative itself on the AVX-512 rows, else the gate s) give the one-pass forms'
+// values bit for bit. Where detail::rowsOnKernel holds, s is
 // 1 / (1 + 2^z) from an AVX-512 exp2 (within 2e-7 of s); else Eigen's tanh.
 
 /// Y = GELU(X), elementwise; Y may alias X.
@@ -314,10 +324,12 @@ void geluForward(CMatRef<T> X, MatRef<T> Y) {
   Y.array() = x * (T(0.5) + T(0.5) * (kGeluC<T> * (x + kGeluA<T> * x * x * x)).tanh());
 }
 
-/// geluForward that also writes the gate s it computes (n x cols) for geluBackward's
-/// second form; Y's values are geluForward's, bit for bit.
+/// geluForward that also writes K (n x cols), what geluBackward's second form reads
+/// instead of evaluating the gate again: on the AVX-512 rows the derivative gelu'(X)
+/// (so that the backward does not read X either), else the gate s. Y's values are
+/// geluForward's, bit for bit.
 template <class T>
-void geluForwardGate(CMatRef<T> X, MatRef<T> Y, MatRef<T> S) {
+void geluForwardKeep(CMatRef<T> X, MatRef<T> Y, MatRef<T> S) {
 #if defined(__AVX512F__)
   if constexpr (std::is_same_v<T, float>) {
     if (detail::rowsOnKernel<T>(X.cols())) {
@@ -364,7 +376,7 @@ void geluBackward(CMatRef<T> X, CMatRef<T> dY, MatRef<T> dX) {
     rows(t);
   }
 }
-/// geluBackward with the gate geluForwardGate wrote for X (same values, bit for bit).
+/// geluBackward with the K that geluForwardKeep wrote for X (same values, bit for bit).
 template <class T>
 void geluBackward(CMatRef<T> X, CMatRef<T> S, CMatRef<T> dY, MatRef<T> dX) {
 #if defined(__AVX512F__)
@@ -380,7 +392,7 @@ void geluBackward(CMatRef<T> X, CMatRef<T> S, CMatRef<T> dY, MatRef<T> dX) {
   auto s = S.array();
   dX.array() = dY.array() * (s + xc * s * (T(1) - s) * (T(2) * kGeluC<T>) * (T(1) + T(3) * kGeluA<T> * xc * xc));
 }
-/// geluBackward with the gates S, or computing them where S is null, that also adds
+/// geluBackward with geluForwardKeep's K for X (S), or computing it where S is null, that also adds
 /// the rows of dX to db (if not null: the following layer's bias gradient) in the
 /// same sweep.
 template <class T>

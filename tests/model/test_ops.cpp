@@ -82,7 +82,7 @@ TEST(Ops, FusedBackwardSweepsMatchFiniteDifferences) {
   };
   const MatD A = Z.rowwise() + b;
   MatD H(n, w), S(n, w), dA(n, w);
-  ops::geluForwardGate<double>(A, H, S);
+  ops::geluForwardKeep<double>(A, H, S);
   const CMatRef<double> Sref(S);
   for (const CMatRef<double>* gate : {&Sref, static_cast<const CMatRef<double>*>(nullptr)}) {
     RowVec<double> dbg = RowVec<double>::Zero(w);
@@ -93,16 +93,17 @@ TEST(Ops, FusedBackwardSweepsMatchFiniteDifferences) {
   }
 }
 
-// The forms that pass the gate from the forward to the backward give the one-pass
-// forms' values bit for bit (kept blocks use them, recomputed blocks do not), in
-// float on the AVX-512 rows (64 wide), on a width that is not a multiple of 16
-// (Eigen's tanh) and in double.
+// The forms that pass what the backward needs from the forward to the backward give
+// the one-pass forms' values bit for bit (kept blocks use them, recomputed blocks do
+// not), in float on the AVX-512 rows (64 wide), on a width that is not a multiple of
+// 16 (Eigen's tanh) and in double. On the AVX-512 rows the kept values are the
+// derivative itself: the backward then does not read X.
 template <class T>
-void expectGeluGateFormsEqual(Index cols) {
+void expectGeluKeptFormsEqual(Index cols) {
   const Mat<T> X = (randomMat(7, cols, 9, 3.0)).cast<T>(), dY = randomMat(7, cols, 10).cast<T>();
   Mat<T> Y(7, cols), Y2(7, cols), th(7, cols), dX(7, cols), dX2(7, cols);
   ops::geluForward<T>(X, Y);
-  ops::geluForwardGate<T>(X, Y2, th);
+  ops::geluForwardKeep<T>(X, Y2, th);
   EXPECT_TRUE((Y.array() == Y2.array()).all());
   ops::geluBackward<T>(X, dY, dX);
   ops::geluBackward<T>(X, th, dY, dX2);
@@ -110,11 +111,18 @@ void expectGeluGateFormsEqual(Index cols) {
   dX2 = dY;  // in place
   ops::geluBackward<T>(X, th, dX2, dX2);
   EXPECT_TRUE((dX.array() == dX2.array()).all());
+  if (ops::detail::rowsOnKernel<T>(cols)) {
+    const Mat<T> ones = Mat<T>::Ones(7, cols), zeros = Mat<T>::Zero(7, cols);
+    ops::geluBackward<T>(X, ones, dX2);
+    EXPECT_TRUE((th.array() == dX2.array()).all());  // the derivative, bit for bit
+    ops::geluBackward<T>(zeros, th, dY, dX2);          // X not read
+    EXPECT_TRUE((dX.array() == dX2.array()).all());
+  }
 }
-TEST(Ops, GeluGateFormsEqualTheOnePassForms) {
-  expectGeluGateFormsEqual<float>(64);
-  expectGeluGateFormsEqual<float>(37);
-  expectGeluGateFormsEqual<double>(21);
+TEST(Ops, GeluKeptFormsEqualTheOnePassForms) {
+  expectGeluKeptFormsEqual<float>(64);
+  expectGeluKeptFormsEqual<float>(37);
+  expectGeluKeptFormsEqual<double>(21);
 }
 
 // GELU and its derivative in float, on every path the engine has for it (the AVX-512
@@ -253,9 +261,9 @@ TEST(Ops, RowPassesInFloatMatchDoubleOnEveryPath) {
       EXPECT_LT(maxRelative(D, Dd), 1e-6);
       EXPECT_LT(maxRelative(sg, (dY.array() * U.array()).colwise().sum().matrix()), 2e-6);
       EXPECT_LT(maxRelative(sb, Dd.colwise().sum()), 2e-6);
-      // GELU backward with its bias sum, with and without the gates: the sums are dX's
+      // GELU backward with its bias sum, with and without the kept derivatives: the sums are dX's
       Mat<float> Hf(n, w), Sf(n, w), dA(n, w), dA2(n, w);
-      ops::geluForwardGate<float>(Xf, Hf, Sf);
+      ops::geluForwardKeep<float>(Xf, Hf, Sf);
       ops::geluBackward<float>(Xf, dYf, dA);
       RowVec<float> gs = RowVec<float>::Zero(w), gs2 = RowVec<float>::Zero(w);
       const CMatRef<float> Sref(Sf);
