@@ -454,7 +454,11 @@ class Block {
       Work<T>& W = ar.pool.get(plan.chunk);
       GradView<T> G{slabGrad + slab * blockSize, s_.begin};
       gatherInput(X, b, b, n, mod, W.xin);
-      const TileOut t = stash_ ? keptOut(b, n) : workOut(W, n);
+      // Kept: V, z and the LPI's output are read twice here (by the restore, then by the
+      // attention's and the scaled branches' backward), so they are copied into the tile's
+      // work buffers first and the second read finds them in cache; the other kept rows
+      // are read once, in place.
+      const TileOut t = stash_ ? cachedOut(W, b, n) : workOut(W, n);
       if (stash_)
         restoreTile(W, n, att, b, t);
       else
@@ -564,6 +568,14 @@ class Block {
     const Index w = c_.width, r = hidden();
     return {kept(0, w, globalRow, n),     kept(w, w, globalRow, n),     kept(2 * w, w, globalRow, n),
             kept(3 * w, w, globalRow, n), kept(4 * w, r, globalRow, n), kept(4 * w + r, w, globalRow, n)};
+  }
+  /// keptOut with V, z and the LPI's output copied into the work buffers (pass A).
+  TileOut cachedOut(Work<T>& W, Index globalRow, Index n) const {
+    const TileOut k = keptOut(globalRow, n);
+    W.v.topRows(n) = k.v;
+    W.z.topRows(n) = k.z;
+    W.u3.topRows(n) = k.u3;
+    return {W.v.topRows(n), W.z.topRows(n), k.a3, W.u3.topRows(n), k.a2, k.u2};
   }
   /// The kept [Q K] rows.
   MatRef<T> keptQK(Index globalRow, Index n) const { return kept(5 * c_.width + hidden(), 2 * c_.width, globalRow, n); }
