@@ -312,8 +312,9 @@ BENCHMARK(BM_DecodeLarge)->Arg(4000000)->Unit(benchmark::kMillisecond)->UseRealT
 /// channels, in cache, one thread): ns per element, the figures docs/ENGINE.md's floor
 /// of a step adds up ("What bounds a step now"). pass: 0 GELU (forward), 1 GELU with
 /// its derivatives kept (the backward's restore), 2 GELU backward from the kept
-/// derivatives with the bias sums, 3 LayerNorm forward, 4 LayerNorm backward, 5 a scaled branch's backward
-/// (ops::scaleRowsBackward), 6 a residual add (x + gamma u), 7 a copy.
+/// derivatives with the bias sums, 3 LayerNorm forward, 4 LayerNorm backward, 5 a
+/// scaled branch's backward (ops::scaleRowsBackward), 6 a residual add (x + gamma u),
+/// 7 a copy.
 void BM_RowPass(benchmark::State& state) {
   const int pass = int(state.range(0));
   const Index n = 256, w = state.range(1);
@@ -335,8 +336,8 @@ void BM_RowPass(benchmark::State& state) {
       case 0: ops::geluForward<float>(X, Y); break;
       case 1: ops::geluForwardKeep<float>(X, Y, S); break;
       case 2: {
-        const CMatRef<float> gates(S);
-        ops::geluBackwardSums<float>(X, &gates, dY, D, &dbm);
+        const CMatRef<float> kept(S);
+        ops::geluBackwardSums<float>(X, &kept, dY, D, &dbm);
         break;
       }
       case 3: ops::layerNormForward<float>(X, g, b, 1e-6f, Xh, rs, Y); break;

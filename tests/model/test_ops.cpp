@@ -115,7 +115,7 @@ void expectGeluKeptFormsEqual(Index cols) {
     const Mat<T> ones = Mat<T>::Ones(7, cols), zeros = Mat<T>::Zero(7, cols);
     ops::geluBackward<T>(X, ones, dX2);
     EXPECT_TRUE((th.array() == dX2.array()).all());  // the derivative, bit for bit
-    ops::geluBackward<T>(zeros, th, dY, dX2);          // X not read
+    ops::geluBackward<T>(zeros, th, dY, dX2);        // X not read
     EXPECT_TRUE((dX.array() == dX2.array()).all());
   }
 }
