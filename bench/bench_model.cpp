@@ -21,6 +21,7 @@
 #include "model/network.h"
 #include "model/ops.h"
 #include "pipeline/apps/applications.h"
+#include "pipeline/train/distributed.h"
 
 namespace st {
 namespace {
@@ -206,6 +207,8 @@ void BM_TrainSmall(benchmark::State& state) {
     }
     for (const ShapeSample<float>& sh : parts[k]) lossAndGradient(p, sh, gg[k], w, chunk, &ws[k]);
   };
+  std::vector<const float*> sums;  // the groups' gradients, summed in group order as the trainer does
+  for (const Parameters<float>& x : gg) sums.push_back(x.values.data());
   if (batched == 1) batchLossAndGradient(p, shapes, g, w, chunk, &ws[0]);  // warm, as in training
   if (batched > 1) tbb::parallel_for(size_t(0), groups, group);
   for (auto _ : state) {
@@ -216,13 +219,11 @@ void BM_TrainSmall(benchmark::State& state) {
       continue;
     }
     tbb::parallel_for(size_t(0), groups, group);
+    std::atomic<bool> finite{true};
     tbb::parallel_for(tbb::blocked_range<size_t>(0, g.values.size(), 16384), [&](const tbb::blocked_range<size_t>& r) {
-      for (size_t i = r.begin(); i < r.end(); ++i) {
-        float s = gg[0].values[i];
-        for (size_t k = 1; k < groups; ++k) s += gg[k].values[i];
-        g.values[i] = s;
-      }
+      if (!pipeline::dist::addGroupsInOrder(sums, r.begin(), r.end(), g.values.data())) finite = false;
     });
+    if (!finite) state.SkipWithError("non-finite gradient");
     opt.step(p, g);
   }
   const double flops = 3 * double(S) * (encoderForwardFlops(p.config(), ne) + decoderForwardFlops(p.config(), nd));

@@ -1,5 +1,6 @@
 #include "pipeline/train/distributed.h"
 
+#include <bit>
 #include <cstdlib>
 #include <cstring>
 #include <limits>
@@ -194,6 +195,30 @@ std::vector<long> shareSizes(size_t n) {
 }
 
 std::string rankPrefix() { return size() > 1 ? "rank " + std::to_string(rank()) + ": " : std::string(); }
+
+namespace {
+/// 1 where v is an infinity or a NaN (its exponent's bits all set), else 0.
+inline uint32_t nonFinite(float v) { return uint32_t((std::bit_cast<uint32_t>(v) & 0x7f800000u) == 0x7f800000u); }
+}  // namespace
+
+bool addGroupsInOrder(const std::vector<const float*>& groups, size_t begin, size_t end, float* out) {
+  if (groups.empty()) throw ValueError("addGroupsInOrder: no groups");
+  const size_t G = groups.size();
+  uint32_t bad = 0;
+  for (size_t i = begin; i < end; ++i) {
+    float s = groups[0][i];
+    for (size_t g = 1; g < G; ++g) s += groups[g][i];
+    out[i] = s;
+    bad |= nonFinite(s);
+  }
+  return bad == 0;
+}
+
+bool allFinite(const float* data, size_t begin, size_t end) {
+  uint32_t bad = 0;
+  for (size_t i = begin; i < end; ++i) bad |= nonFinite(data[i]);
+  return bad == 0;
+}
 
 Share foldInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,
                        float* out) {

@@ -73,6 +73,14 @@ void barrier();
 /// allreduce, whose order of additions depends on N.
 void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,
                      float* out);
+/// One process's fold of its gradient groups over elements [begin, end): out[i] =
+/// ((groups[0][i] + groups[1][i]) + ...) + groups[G-1][i], the order sumInGroupOrder
+/// keeps. Returns whether every sum is finite (the test is on the exponent's bits, so
+/// that the loop vectorises: a std::isfinite in a short-circuit chain kept it scalar,
+/// about 5 times slower).
+bool addGroupsInOrder(const std::vector<const float*>& groups, size_t begin, size_t end, float* out);
+/// Whether data[begin, end) holds no infinity or NaN (the same test).
+bool allFinite(const float* data, size_t begin, size_t end);
 /// The first half of sumInGroupOrder: this rank's slice of the sum (returned) written into
 /// `out` at its place; the rest of `out` is left as it was.
 Share foldInGroupOrder(const std::vector<const float*>& mine, size_t count, const std::vector<long>& groupsOf,

@@ -1693,9 +1693,7 @@ StepReport Trainer::trainStep(Batch&& b) {
     for (size_t k = 0; k < local; ++k) mine.push_back(groupGrad_[k].values.data());
     const std::vector<long> groupsOf = dist::shareSizes(lay.groups);
     slice = dist::foldInGroupOrder(mine, P, groupsOf, grad_.values.data());
-    const bool sliceFinite = std::all_of(grad_.values.begin() + long(slice.begin),
-                                         grad_.values.begin() + long(slice.end),
-                                         [](float v) { return std::isfinite(v); });
+    const bool sliceFinite = dist::allFinite(grad_.values.data(), slice.begin, slice.end);
     // one gather: each rank's group losses, then its flags (a non-finite slice, a stop
     // request, the time limit), so that every rank takes the same decisions
     std::vector<double> sent = groupLoss;
@@ -1717,17 +1715,11 @@ StepReport Trainer::trainStep(Batch&& b) {
       std::copy(all.begin(), all.end(), unitTableGrad.data());
     }
   } else {
-    const size_t groups = local;
     for (const double l : groupLoss) loss += l;
+    std::vector<const float*> groups;
+    for (size_t k = 0; k < local; ++k) groups.push_back(groupGrad_[k].values.data());
     tbb::parallel_for(tbb::blocked_range<size_t>(0, P, 16384), [&](const tbb::blocked_range<size_t>& r) {
-      bool ok = true;
-      for (size_t i = r.begin(); i < r.end(); ++i) {
-        float s = groupGrad_[0].values[i];
-        for (size_t g = 1; g < groups; ++g) s += groupGrad_[g].values[i];
-        grad_.values[i] = s;
-        ok = ok && std::isfinite(s);
-      }
-      if (!ok) finite = false;
+      if (!dist::addGroupsInOrder(groups, r.begin(), r.end(), grad_.values.data())) finite = false;
     });
   }
   if (!std::isfinite(loss) || !finite)

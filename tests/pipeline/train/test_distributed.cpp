@@ -5,6 +5,8 @@
 
 #include <gtest/gtest.h>
 
+#include <cmath>
+#include <limits>
 #include <vector>
 
 #include "model/errors.h"
@@ -37,6 +39,43 @@ TEST(Distributed, OneProcessSharesAndFoldsInGroupOrder) {
   EXPECT_THROW(dist::sumInGroupOrder({g0.data()}, 3, {2}, out.data()), ValueError);
   EXPECT_EQ(dist::allgatherv(std::vector<double>{1, 2}), (std::vector<double>{1, 2}));
   EXPECT_EQ(dist::anyBits(5u), 5u);
+}
+
+TEST(Distributed, AddingGroupsInOrderSumsThemAndFindsEveryNonFiniteSum) {
+  // the trainer's single-process sum: the same order as sumInGroupOrder, over a range
+  const std::vector<float> g0{1e8f, 1.0f, 3.0f, 7.0f}, g1{-1e8f, 1e-8f, 4.0f, 8.0f}, g2{0.5f, -1.0f, 5.0f, 9.0f};
+  std::vector<float> out(4, -1.0f);
+  EXPECT_TRUE(dist::addGroupsInOrder({g0.data(), g1.data(), g2.data()}, 1, 3, out.data()));
+  EXPECT_EQ(out[0], -1.0f);  // outside the range: untouched
+  EXPECT_EQ(out[3], -1.0f);
+  for (size_t i = 1; i < 3; ++i) EXPECT_EQ(out[i], (g0[i] + g1[i]) + g2[i]);
+  EXPECT_TRUE(dist::addGroupsInOrder({g0.data(), g1.data(), g2.data()}, 0, 4, out.data()));
+  EXPECT_EQ(out[0], (g0[0] + g1[0]) + g2[0]);
+  EXPECT_NE(out[0], g0[0] + (g1[0] + g2[0]));
+  EXPECT_THROW(dist::addGroupsInOrder({}, 0, 4, out.data()), ValueError);
+  // finite: the largest float, the smallest subnormal, zeros of both signs; else not
+  const float inf = std::numeric_limits<float>::infinity(), nan = std::numeric_limits<float>::quiet_NaN();
+  const float big = std::numeric_limits<float>::max(), tiny = std::numeric_limits<float>::denorm_min();
+  for (const float v : {big, -big, tiny, 0.0f, -0.0f}) {
+    std::vector<float> b(37, 0.0f), sum(37);
+    b[29] = v;
+    EXPECT_TRUE(dist::addGroupsInOrder({b.data()}, 0, 37, sum.data())) << v;
+    EXPECT_EQ(sum[29], v);
+    EXPECT_TRUE(dist::allFinite(b.data(), 0, 37)) << v;
+  }
+  for (const float v : {inf, -inf, nan}) {
+    std::vector<float> a(37, 1.0f), b(37, 0.0f), sum(37);
+    b[29] = v;
+    EXPECT_FALSE(dist::addGroupsInOrder({a.data(), b.data()}, 0, 37, sum.data())) << v;
+    EXPECT_TRUE(dist::addGroupsInOrder({a.data(), b.data()}, 0, 29, sum.data())) << v;  // not in the range
+    EXPECT_FALSE(dist::allFinite(b.data(), 0, 37)) << v;
+    EXPECT_TRUE(dist::allFinite(b.data(), 30, 37)) << v;
+  }
+  // two finite groups whose sum overflows
+  const std::vector<float> h{big, big};
+  std::vector<float> sum(2);
+  EXPECT_FALSE(dist::addGroupsInOrder({h.data(), h.data()}, 0, 2, sum.data()));
+  EXPECT_TRUE(std::isinf(sum[0]));
 }
 
 TEST(Distributed, TheCollectivesOfOneRankReturnItsOwnValues) {
