@@ -33,6 +33,12 @@ struct ShapeError : Error {
 struct ValueError : Error {
   using Error::Error;
 };
+/// A value that must be finite holds an infinity or NaN: a decoder's code or a
+/// context's attention, given or computed. A training step that meets one has
+/// diverged (the trainer says so).
+struct NonFiniteError : ValueError {
+  using ValueError::ValueError;
+};
 
 /// A parameter of a library call that is out of range, or parameters that do
 /// not combine. The text names each parameter as {name}, the member of the

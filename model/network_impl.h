@@ -1389,7 +1389,7 @@ void DecoderCodes<T>::validate(const ModelConfig& config, Index points) const {
       throw ShapeError("decoder codes: code size " + std::to_string(t.cols()) + ", the model expects " +
                        std::to_string(config.codeSize));
     if (t.rows() != K || K < 1) throw ShapeError("decoder codes: every table must have the same, positive row count");
-    if (!t.allFinite()) throw ValueError("decoder codes: a code holds NaN or Inf");
+    if (!t.allFinite()) throw NonFiniteError("decoder codes: a code holds NaN or Inf");
   }
   if (tokenCode.empty()) {
     if (K != 1) throw ShapeError("decoder codes: " + std::to_string(K) + " codes per table but no per-point index");
@@ -1455,7 +1455,7 @@ Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsR
       throw ShapeError("decode: a context attention of " + std::to_string(A.rows()) + " x " +
                        std::to_string(A.cols()) + ", the model's is " + std::to_string(c.width) + " x " +
                        std::to_string(c.headDim()));
-    if (!A.allFinite()) throw ValueError("decode: the context's attention holds NaN or Inf");
+    if (!A.allFinite()) throw NonFiniteError("decode: the context's attention holds NaN or Inf");
     att[b].A = A;
   }
   if (positions.rows() == 0) return Mat<T>(0, 3);

@@ -1524,18 +1524,27 @@ double Trainer::validate(const std::vector<size_t>& scans) {
   std::vector<double> part;
   Mat<float> enc, all;
   const dist::Share mine = dist::shareOf(scans.size(), rank_, ranks_);
-  for (size_t k = mine.begin; k < mine.end; ++k) {
-    const size_t scan = scans[k];
-    const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
-    all.resize(d.rows, 3);
-    store_.readRows(scan, 0, d.rows, all.data());  // once: the encoder's targets and the reference
-    encoderTargets(scan, enc, &all);
-    const RowVec<float> z = linRows_ ? linearCode(scan, all, enc) : validationCode(scan, enc);
-    Mat<float> dec = decode(model_.params, DecoderCodes<float>::global(z), d.canonicalRows, chunk_, &ws_);
-    if (linRows_)
-      dec += linearOffsets(*linRows_, d.rowAt, Mat<float>(z.head(model_.config().linearCodeSize)));
-    part.push_back(double((dec - all).rowwise().norm().cast<double>().sum()));
-    part.push_back(double(d.rows));
+  const auto diverged = [&] {  // the scans are finite (the store is checked): the weights are not usable
+    return ParameterError("training diverged by step " + std::to_string(done_) +
+                          " (the validation's codes or offsets are not finite): lower {learningRate}");
+  };
+  try {
+    for (size_t k = mine.begin; k < mine.end; ++k) {
+      const size_t scan = scans[k];
+      const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+      all.resize(d.rows, 3);
+      store_.readRows(scan, 0, d.rows, all.data());  // once: the encoder's targets and the reference
+      encoderTargets(scan, enc, &all);
+      const RowVec<float> z = linRows_ ? linearCode(scan, all, enc) : validationCode(scan, enc);
+      Mat<float> dec = decode(model_.params, DecoderCodes<float>::global(z), d.canonicalRows, chunk_, &ws_);
+      if (linRows_)
+        dec += linearOffsets(*linRows_, d.rowAt, Mat<float>(z.head(model_.config().linearCodeSize)));
+      part.push_back(double((dec - all).rowwise().norm().cast<double>().sum()));
+      part.push_back(double(d.rows));
+      if (!std::isfinite(part[part.size() - 2])) throw diverged();
+    }
+  } catch (const NonFiniteError&) {
+    throw diverged();
   }
   if (ranks_ > 1) part = dist::allgatherv(part);
   double sum = 0, count = 0;
@@ -1679,10 +1688,15 @@ StepReport Trainer::trainStep(Batch&& b) {
       }
     }
   };
-  if (groupsInTurn_)  // --memory-limit: one workspace, the groups one after another (the same values)
-    for (size_t k = 0; k < local; ++k) group(k);
-  else
-    tbb::parallel_for(size_t(0), local, group);
+  try {
+    if (groupsInTurn_)  // --memory-limit: one workspace, the groups one after another (the same values)
+      for (size_t k = 0; k < local; ++k) group(k);
+    else
+      tbb::parallel_for(size_t(0), local, group);
+  } catch (const NonFiniteError&) {  // the inputs are checked finite: the weights made a code or attention that is not
+    throw ParameterError("training diverged at step " + std::to_string(r.step) +
+                         " (non-finite codes or activations): lower {learningRate}");
+  }
   double loss = 0;
   const size_t P = grad_.values.size();
   std::atomic<bool> finite{true};

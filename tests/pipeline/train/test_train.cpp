@@ -379,6 +379,22 @@ TEST_F(Train, GradientGroupsAreThreadIndependentResumeExactlyAndAgreeWithTheBatc
   EXPECT_THROW(runTrain(bad), ValueError);
 }
 
+TEST_F(Train, ADivergingRunStopsWithAnErrorAndWritesNoModel) {
+  // a learning rate that throws the weights to float's limits after the first step: the
+  // codes are no longer finite (here first in the validation after step 1), and the run
+  // stops with the trainer's error, not the decoder's, with or without gradient groups
+  for (const long groups : {0L, 1L, 3L}) {
+    SCOPED_TRACE(groups);
+    TrainOptions o = options("diverged.safetensors", 20);
+    o.learningRate = 1e30;
+    o.warmup = 0;
+    o.batch = 3;
+    o.gradientGroups = groups;
+    expectThrowContaining<ParameterError>([&] { runTrain(o); }, "training diverged");
+    EXPECT_FALSE(fs::exists(o.out));
+  }
+}
+
 TEST_F(Train, AutomaticGroupsFollowTheStepsShapeAlone) {
   // without --gradient-groups: one parallel call below 4 scans, else 4 to 8 groups, about one
   // per 1,536 tokens; the same weights as those groups given explicitly
