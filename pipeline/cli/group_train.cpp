@@ -213,10 +213,13 @@ the rows a batch needs, so resident memory does not grow with the store), a
   3e-4; 1e-3 stalls the default model on ICT-bench; linear warm-up over
   `--warmup` steps, default 100; the rate halves
   every `--lr-half-life` steps, independently of `--steps`, so a resumed run
-  follows the same schedule). A non-finite loss or gradient stops the run
-  with an error naming the step. The scans of a step (the subjects, with
-  `--disentangle`) are split into eight fixed groups that run in parallel,
-  each into its own gradient buffer, summed in group order: a step of many
+  follows the same schedule). A non-finite loss, gradient, code or
+  validation error stops the run with an error naming the step (`training
+  diverged at step N ...: lower --lr`; exit code 2, no model written). The
+  scans of a step are split into gradient groups (`--gradient-groups`; by
+  default 4 to 8 by the step's size, one call below 4 scans; with
+  `--disentangle` or `--code-table`, 8 groups of subjects or scans) that run
+  in parallel, each into its own gradient buffer, summed in group order: a step of many
   small scans uses every core, and the sum is the same for any thread count.
 - **Code table** (`--code-table`). The auto-decoder's way of training a
   decoder: every training scan (every subject with `--disentangle`: its
