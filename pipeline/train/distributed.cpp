@@ -232,10 +232,8 @@ Share foldInGroupOrder(const std::vector<const float*>& mine, size_t count, cons
     std::memset(out + own.begin, 0, (own.end - own.begin) * sizeof(float));
     return own;
   }
-  if (N == 1) {  // the fold in place: out = g0, out += g1, ...
-    std::memcpy(out, mine[0], count * sizeof(float));
-    for (size_t g = 1; g < mine.size(); ++g)
-      for (size_t i = 0; i < count; ++i) out[i] += mine[g][i];
+  if (N == 1) {  // the fold: out = (g0 + g1) + ...
+    addGroupsInOrder(mine, 0, count, out);
     return own;
   }
 #ifdef ST_HAVE_MPI
@@ -276,12 +274,7 @@ Share foldInGroupOrder(const std::vector<const float*>& mine, size_t count, cons
   check(MPI_Waitall(int(requests.size()), requests.data(), MPI_STATUSES_IGNORE), "MPI_Waitall");
   // the fold of my slice over the groups in group order (my own groups' slices may alias `out`
   // only if the caller passes one of them: it does not)
-  float* folded = out + own.begin;
-  std::memcpy(folded, from[0], myLen * sizeof(float));
-  for (long g = 1; g < G; ++g) {
-    const float* f = from[size_t(g)];
-    for (size_t i = 0; i < myLen; ++i) folded[i] += f[i];
-  }
+  addGroupsInOrder(from, 0, myLen, out + own.begin);
   return own;
 #else
   throw ValueError("foldInGroupOrder: several ranks in a build without MPI");

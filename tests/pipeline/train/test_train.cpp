@@ -393,6 +393,17 @@ TEST_F(Train, ADivergingRunStopsWithAnErrorAndWritesNoModel) {
     expectThrowContaining<ParameterError>([&] { runTrain(o); }, "training diverged");
     EXPECT_FALSE(fs::exists(o.out));
   }
+  // weights whose activations overflow from the start: the first step's codes are not
+  // finite, and the step (before any validation) says so
+  runTrain(options("sane.safetensors", 1));
+  io::Model huge = io::loadModel(local.file("sane.safetensors"));
+  for (float& v : huge.params.values) v *= 1e20f;
+  io::saveModel(local.file("huge.safetensors"), huge);
+  TrainOptions o = options("from-huge.safetensors", 5);
+  o.config.clear();
+  o.init = local.file("huge.safetensors");
+  expectThrowContaining<ParameterError>([&] { runTrain(o); }, "training diverged at step 1 (non-finite codes");
+  EXPECT_FALSE(fs::exists(o.out));
 }
 
 TEST_F(Train, AutomaticGroupsFollowTheStepsShapeAlone) {
