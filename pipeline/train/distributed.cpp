@@ -1,5 +1,6 @@
 #include "pipeline/train/distributed.h"
 
+#include <algorithm>
 #include <bit>
 #include <cstdlib>
 #include <cstring>
@@ -199,11 +200,12 @@ std::string rankPrefix() { return size() > 1 ? "rank " + std::to_string(rank()) 
 namespace {
 /// 1 where v is an infinity or a NaN (its exponent's bits all set), else 0.
 inline uint32_t nonFinite(float v) { return uint32_t((std::bit_cast<uint32_t>(v) & 0x7f800000u) == 0x7f800000u); }
-}  // namespace
 
-bool addGroupsInOrder(const std::vector<const float*>& groups, size_t begin, size_t end, float* out) {
-  if (groups.empty()) throw ValueError("addGroupsInOrder: no groups");
-  const size_t G = groups.size();
+/// The fold for a group count known at compile time: the loop over groups unrolls and the
+/// loop over elements vectorises (with a run-time count the compiler kept it scalar, 6
+/// times slower, 4.8 % of the README ICT step in 4 groups).
+template <size_t G>
+bool addFixed(const float* const* groups, size_t begin, size_t end, float* __restrict out) {
   uint32_t bad = 0;
   for (size_t i = begin; i < end; ++i) {
     float s = groups[0][i];
@@ -212,6 +214,41 @@ bool addGroupsInOrder(const std::vector<const float*>& groups, size_t begin, siz
     bad |= nonFinite(s);
   }
   return bad == 0;
+}
+
+/// Any group count: in runs of 512 elements, out = g0, then out += g1, ... (the same
+/// additions in the same order), each a vectorised loop over a run that stays in cache.
+bool addAny(const float* const* groups, size_t G, size_t begin, size_t end, float* __restrict out) {
+  constexpr size_t kRun = 512;
+  uint32_t bad = 0;
+  for (size_t i0 = begin; i0 < end; i0 += kRun) {
+    const size_t i1 = std::min(end, i0 + kRun);
+    const float* __restrict first = groups[0];
+    for (size_t i = i0; i < i1; ++i) out[i] = first[i];
+    for (size_t g = 1; g < G; ++g) {
+      const float* __restrict x = groups[g];
+      for (size_t i = i0; i < i1; ++i) out[i] += x[i];
+    }
+    for (size_t i = i0; i < i1; ++i) bad |= nonFinite(out[i]);
+  }
+  return bad == 0;
+}
+}  // namespace
+
+bool addGroupsInOrder(const std::vector<const float*>& groups, size_t begin, size_t end, float* out) {
+  if (groups.empty()) throw ValueError("addGroupsInOrder: no groups");
+  const float* const* g = groups.data();
+  switch (groups.size()) {
+    case 1: return addFixed<1>(g, begin, end, out);
+    case 2: return addFixed<2>(g, begin, end, out);
+    case 3: return addFixed<3>(g, begin, end, out);
+    case 4: return addFixed<4>(g, begin, end, out);
+    case 5: return addFixed<5>(g, begin, end, out);
+    case 6: return addFixed<6>(g, begin, end, out);
+    case 7: return addFixed<7>(g, begin, end, out);
+    case 8: return addFixed<8>(g, begin, end, out);
+    default: return addAny(g, groups.size(), begin, end, out);
+  }
 }
 
 bool allFinite(const float* data, size_t begin, size_t end) {

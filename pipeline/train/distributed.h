@@ -75,9 +75,10 @@ void sumInGroupOrder(const std::vector<const float*>& mine, size_t count, const 
                      float* out);
 /// One process's fold of its gradient groups over elements [begin, end): out[i] =
 /// ((groups[0][i] + groups[1][i]) + ...) + groups[G-1][i], the order sumInGroupOrder
-/// keeps. Returns whether every sum is finite (the test is on the exponent's bits, so
-/// that the loop vectorises: a std::isfinite in a short-circuit chain kept it scalar,
-/// about 5 times slower).
+/// keeps. Returns whether every sum is finite. The loop vectorises: the finite test is
+/// on the exponent's bits (a std::isfinite in a short-circuit chain kept it scalar), and
+/// 1 to 8 groups have loops of their own (over a run-time group count the compiler kept
+/// it scalar too; more groups are added a run of elements at a time).
 bool addGroupsInOrder(const std::vector<const float*>& groups, size_t begin, size_t end, float* out);
 /// Whether data[begin, end) holds no infinity or NaN (the same test).
 bool allFinite(const float* data, size_t begin, size_t end);

@@ -1,6 +1,7 @@
 // The MPI layer (pipeline/train/distributed.h) in one process: shares split
 // consecutive runs, the group-order sum is the in-order fold, collectives of one
 // rank return their input. Several ranks: tests/pipeline/cli/test_mpi.sh.
+#include <bit>
 #include "pipeline/train/distributed.h"
 
 #include <gtest/gtest.h>
@@ -76,6 +77,50 @@ TEST(Distributed, AddingGroupsInOrderSumsThemAndFindsEveryNonFiniteSum) {
   std::vector<float> sum(2);
   EXPECT_FALSE(dist::addGroupsInOrder({h.data(), h.data()}, 0, 2, sum.data()));
   EXPECT_TRUE(std::isinf(sum[0]));
+}
+
+TEST(Distributed, AddingGroupsInOrderIsTheSameFoldForEveryGroupCount) {
+  // each group count has its own loop (1 to 8 unrolled, more in runs): every one must add
+  // in group order, over a range that starts and ends inside a run, and see a non-finite
+  // value in any group
+  const size_t n = 1300, begin = 3, end = 1201;
+  for (size_t G = 1; G <= 11; ++G) {
+    std::vector<std::vector<float>> g(G, std::vector<float>(n));
+    uint64_t state = 12345 + G;
+    for (size_t k = 0; k < G; ++k)
+      for (size_t i = 0; i < n; ++i) {  // signs and magnitudes over 2^-12 .. 2^12: the order shows in the bits
+        state = state * 6364136223846793005ull + 1442695040888963407ull;
+        const float m = 1.0f + float((state >> 40) & 0xffffff) / float(1 << 24);
+        g[k][i] = std::ldexp((state >> 33) & 1 ? -m : m, int((state >> 34) % 25) - 12);
+      }
+    std::vector<const float*> ptr;
+    for (const auto& x : g) ptr.push_back(x.data());
+    std::vector<float> out(n, -5.0f);
+    ASSERT_TRUE(dist::addGroupsInOrder(ptr, begin, end, out.data())) << G;
+    size_t orderShows = 0;
+    for (size_t i = 0; i < n; ++i) {
+      if (i < begin || i >= end) {
+        EXPECT_EQ(out[i], -5.0f) << G << " " << i;
+        continue;
+      }
+      float s = g[0][i], r = g[G - 1][i];
+      for (size_t k = 1; k < G; ++k) s += g[k][i];
+      for (size_t k = G - 1; k-- > 0;) r += g[k][i];
+      EXPECT_EQ(std::bit_cast<uint32_t>(out[i]), std::bit_cast<uint32_t>(s)) << G << " " << i;
+      orderShows += s != r;
+    }
+    if (G >= 3) {
+      EXPECT_GT(orderShows, 0u) << G;  // the data can tell the orders apart
+    }
+    for (size_t k = 0; k < G; ++k) {
+      std::vector<float> bad = g[k];
+      bad[end - 1] = std::numeric_limits<float>::quiet_NaN();
+      std::vector<const float*> q = ptr;
+      q[k] = bad.data();
+      EXPECT_FALSE(dist::addGroupsInOrder(q, begin, end, out.data())) << G << " " << k;
+      EXPECT_TRUE(dist::addGroupsInOrder(q, begin, end - 1, out.data())) << G << " " << k;
+    }
+  }
 }
 
 TEST(Distributed, TheCollectivesOfOneRankReturnItsOwnValues) {
