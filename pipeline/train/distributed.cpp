@@ -239,15 +239,24 @@ bool addGroupsInOrder(const std::vector<const float*>& groups, size_t begin, siz
   if (groups.empty()) throw ValueError("addGroupsInOrder: no groups");
   const float* const* g = groups.data();
   switch (groups.size()) {
-    case 1: return addFixed<1>(g, begin, end, out);
-    case 2: return addFixed<2>(g, begin, end, out);
-    case 3: return addFixed<3>(g, begin, end, out);
-    case 4: return addFixed<4>(g, begin, end, out);
-    case 5: return addFixed<5>(g, begin, end, out);
-    case 6: return addFixed<6>(g, begin, end, out);
-    case 7: return addFixed<7>(g, begin, end, out);
-    case 8: return addFixed<8>(g, begin, end, out);
-    default: return addAny(g, groups.size(), begin, end, out);
+    case 1:
+      return addFixed<1>(g, begin, end, out);
+    case 2:
+      return addFixed<2>(g, begin, end, out);
+    case 3:
+      return addFixed<3>(g, begin, end, out);
+    case 4:
+      return addFixed<4>(g, begin, end, out);
+    case 5:
+      return addFixed<5>(g, begin, end, out);
+    case 6:
+      return addFixed<6>(g, begin, end, out);
+    case 7:
+      return addFixed<7>(g, begin, end, out);
+    case 8:
+      return addFixed<8>(g, begin, end, out);
+    default:
+      return addAny(g, groups.size(), begin, end, out);
   }
 }
 

@@ -135,7 +135,8 @@ TEST(Ops, GeluInFloatMatchesTheDefinition) {
     const Index n = 40, w = 64;
     Mat<float> X(n, w);
     for (Index i = 0; i < X.size(); ++i) X.data()[i] = float(-14.0 + 28.0 * double(i) / double(X.size() - 1));
-    const float tails[] = {0.0f, -0.0f, 1e-30f, -1e-30f, 1e-4f, -1e-4f, 30.0f, -30.0f, 1e4f, -1e4f, 3e38f, -3e38f, 1e20f, -1e20f};
+    const float tails[] = {0.0f,   -0.0f, 1e-30f, -1e-30f, 1e-4f,  -1e-4f, 30.0f,
+                           -30.0f, 1e4f,  -1e4f,  3e38f,   -3e38f, 1e20f,  -1e20f};
     for (size_t k = 0; k < std::size(tails); ++k) X.data()[k * 7] = tails[k];
     const Mat<float> dY = Mat<float>::Constant(n, w, 1.0f);
     Mat<float> Y(n, w), dX(n, w);
@@ -145,8 +146,9 @@ TEST(Ops, GeluInFloatMatchesTheDefinition) {
       const double x = X.data()[i], u = std::sqrt(2 / M_PI) * (x + 0.044715 * x * x * x);
       const double th = std::isfinite(u) ? std::tanh(u) : (u > 0 ? 1.0 : -1.0);
       const double y = 0.5 * x * (1 + th);
-      const double dy = 0.5 * (1 + th) +
-                        (std::abs(x) < 1e3 ? 0.5 * x * (1 - th * th) * std::sqrt(2 / M_PI) * (1 + 3 * 0.044715 * x * x) : 0.0);
+      const double dy =
+          0.5 * (1 + th) +
+          (std::abs(x) < 1e3 ? 0.5 * x * (1 - th * th) * std::sqrt(2 / M_PI) * (1 + 3 * 0.044715 * x * x) : 0.0);
       EXPECT_NEAR(Y.data()[i], y, 1e-6 * std::max(1.0, std::abs(y))) << "x = " << x << " kernel " << kernel;
       // the tanh form loses 1 +- tanh(u) to cancellation in float for |x| > ~4: its tails' derivative
       // is 0 where it is still ~3e-6
@@ -415,6 +417,67 @@ TEST(Ops, XcaBackwardReduceInFloatIsTheSameOnEveryPath) {
     EXPECT_LT((kernel.cq.cast<double>() - ref.cq).norm(), 1e-5 * ref.cq.norm());
     EXPECT_LT((kernel.ck.cast<double>() - ref.ck).norm(), 1e-5 * ref.ck.norm());
   }
+}
+
+/// xcaBackwardQK against its formula, element by element, with a column of Q and one of K
+/// whose norms are under the floor: dQ_h = (tau_h Khat_h dS_h^T - Qhat_h diag(cq)) / rq, and where a
+/// column's norm is at the floor, only the first term over the floor.
+template <class T>
+void checkBackwardQKAtTheFloor(Index heads, Index dh, double tol) {
+  const Index n = 21, w = heads * dh;
+  uint64_t seed = 91;
+  auto random = [&](Index r, Index c) { return Mat<T>(randomMat(r, c, seed++).cast<T>()); };
+  Mat<T> Q = random(n, w), K = random(n, w);
+  Q.col(1) *= T(1e-14);  // norms under the floor, but not zero: Qhat's column is not zero either
+  K.col(w - 2) *= T(1e-14);
+  ops::XcaAttention<T> att;
+  att.A = random(w, dh);
+  att.tau = random(1, heads).cwiseAbs();
+  att.rq.resize(w);
+  att.rk.resize(w);
+  for (Index j = 0; j < w; ++j) {
+    att.rq[j] = T(std::max(std::sqrt(double(Q.col(j).squaredNorm())), ops::kXcaNormFloor));
+    att.rk[j] = T(std::max(std::sqrt(double(K.col(j).squaredNorm())), ops::kXcaNormFloor));
+  }
+  ops::XcaBackwardSums<T> sums;
+  sums.dS = random(w, dh);
+  sums.cq = random(1, w);
+  sums.ck = random(1, w);
+  Mat<T> dQ(n, w), dK(n, w), qh(n, w), kh(n, w);
+  ops::xcaBackwardQK<T>(Q, K, att, sums, dQ, dK, qh, kh);
+  for (Index i = 0; i < n; ++i)
+    for (Index c = 0; c < w; ++c) {
+      const Index h = c / dh, a = c % dh;
+      double q = 0, k = 0, qs = 0, ks = 0;  // the sums and the sums of their terms' magnitudes
+      for (Index b = 0; b < dh; ++b) {
+        const double tq =
+            double(att.tau[h]) * double(K(i, h * dh + b)) / double(att.rk[h * dh + b]) * double(sums.dS(c, b));
+        const double tk =
+            double(att.tau[h]) * double(Q(i, h * dh + b)) / double(att.rq[h * dh + b]) * double(sums.dS(h * dh + b, a));
+        q += tq;
+        k += tk;
+        qs += std::abs(tq);
+        ks += std::abs(tk);
+      }
+      const bool qLive = double(att.rq[c]) > ops::kXcaNormFloor, kLive = double(att.rk[c]) > ops::kXcaNormFloor;
+      EXPECT_EQ(qLive, c != 1);
+      EXPECT_EQ(kLive, c != w - 2);
+      const double eq = qLive ? (q - double(Q(i, c)) / double(att.rq[c]) * double(sums.cq[c])) / double(att.rq[c])
+                              : q / ops::kXcaNormFloor;
+      const double ek = kLive ? (k - double(K(i, c)) / double(att.rk[c]) * double(sums.ck[c])) / double(att.rk[c])
+                              : k / ops::kXcaNormFloor;
+      const double sq = (qs + std::abs(double(Q(i, c)) / double(att.rq[c]) * double(sums.cq[c]))) /
+                        std::max(double(att.rq[c]), ops::kXcaNormFloor),
+                   sk = (ks + std::abs(double(K(i, c)) / double(att.rk[c]) * double(sums.ck[c]))) /
+                        std::max(double(att.rk[c]), ops::kXcaNormFloor);
+      EXPECT_NEAR(double(dQ(i, c)), eq, tol * sq) << i << " " << c;
+      EXPECT_NEAR(double(dK(i, c)), ek, tol * sk) << i << " " << c;
+    }
+}
+
+TEST(Ops, XcaBackwardQKAtTheNormFloorFollowsItsFormula) {
+  checkBackwardQKAtTheFloor<double>(2, 3, 1e-12);
+  checkBackwardQKAtTheFloor<float>(2, 16, 1e-5);  // heads 16 wide: the products on the kernel where it runs
 }
 
 TEST(Ops, XcaZeroColumnIsFinite) {

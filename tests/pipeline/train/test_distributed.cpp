@@ -1,11 +1,11 @@
 // The MPI layer (pipeline/train/distributed.h) in one process: shares split
 // consecutive runs, the group-order sum is the in-order fold, collectives of one
 // rank return their input. Several ranks: tests/pipeline/cli/test_mpi.sh.
-#include <bit>
 #include "pipeline/train/distributed.h"
 
 #include <gtest/gtest.h>
 
+#include <bit>
 #include <cmath>
 #include <limits>
 #include <vector>
