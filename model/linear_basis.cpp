@@ -93,6 +93,53 @@ void linearOffsetsBackward(const LinearBasis<T>& b, const std::vector<SurfacePoi
   }
 }
 
+namespace {
+/// The basis at point p: cols (3 x L) = sum_k w_k B(corner_k), and r = offset - mean(p).
+template <class T>
+void basisAt(const LinearBasis<T>& b, const SurfacePoint& p, Eigen::MatrixXd& cols) {
+  cols.setZero();
+  for (int k = 0; k < 3; ++k) {
+    if (p.weight[k] == 0) continue;
+    cols.noalias() += double(p.weight[k]) * b.modes.middleRows(3 * p.corner[k], 3).template cast<double>();
+  }
+}
+}  // namespace
+
+template <class T>
+LinearFit<T>::LinearFit(const LinearBasis<T>& b, std::vector<SurfacePoint> points)
+    : basis_(&b), points_(std::move(points)) {
+  checkPoints(b, points_);
+  if (points_.empty()) throw ShapeError("linear basis: no points to fit the coefficients to");
+  const Index L = b.size();
+  Eigen::MatrixXd G = Eigen::MatrixXd::Zero(L, L), cols(3, L);
+  for (const SurfacePoint& p : points_) {
+    basisAt(b, p, cols);
+    G.noalias() += cols.transpose() * cols;
+  }
+  const double ridge = 1e-6 * std::max(G.trace() / double(L), 1e-30);
+  G.diagonal().array() += ridge;
+  normal_.compute(G);
+}
+
+template <class T>
+RowVec<T> LinearFit<T>::operator()(const Mat<T>& offsets) const {
+  if (offsets.rows() != Index(points_.size()) || offsets.cols() != 3)
+    throw ShapeError("linear basis: " + std::to_string(offsets.rows()) + " offsets for " +
+                     std::to_string(points_.size()) + " points");
+  const LinearBasis<T>& b = *basis_;
+  Eigen::VectorXd rhs = Eigen::VectorXd::Zero(b.size());
+  Eigen::MatrixXd cols(3, b.size());
+  for (size_t i = 0; i < points_.size(); ++i) {
+    const SurfacePoint& p = points_[i];
+    basisAt(b, p, cols);
+    Eigen::Vector3d r = offsets.row(Index(i)).template cast<double>().transpose();
+    for (int k = 0; k < 3; ++k)
+      if (p.weight[k] != 0) r -= double(p.weight[k]) * b.mean.row(p.corner[k]).template cast<double>().transpose();
+    rhs.noalias() += cols.transpose() * r;
+  }
+  return normal_.solve(rhs).transpose().template cast<T>();
+}
+
 template <class T>
 RowVec<T> fitLinearCoefficients(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points,
                                 const Mat<T>& offsets) {
@@ -101,27 +148,7 @@ RowVec<T> fitLinearCoefficients(const LinearBasis<T>& b, const std::vector<Surfa
   if (offsets.rows() != Index(points.size()) || offsets.cols() != 3)
     throw ShapeError("linear basis: " + std::to_string(offsets.rows()) + " offsets for " +
                      std::to_string(points.size()) + " points");
-  using MatX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
-  const Index L = b.size();
-  MatX G = MatX::Zero(L, L);
-  Eigen::VectorXd rhs = Eigen::VectorXd::Zero(L);
-  MatX cols(3, L);
-  for (size_t i = 0; i < points.size(); ++i) {
-    const SurfacePoint& p = points[i];
-    cols.setZero();
-    Eigen::Vector3d r = offsets.row(Index(i)).template cast<double>().transpose();
-    for (int k = 0; k < 3; ++k) {
-      if (p.weight[k] == 0) continue;
-      const double w = double(p.weight[k]);
-      cols.noalias() += w * b.modes.middleRows(3 * p.corner[k], 3).template cast<double>();
-      r -= w * b.mean.row(p.corner[k]).template cast<double>().transpose();
-    }
-    G.noalias() += cols.transpose() * cols;
-    rhs.noalias() += cols.transpose() * r;
-  }
-  const double ridge = 1e-6 * std::max(G.trace() / double(L), 1e-30);
-  G.diagonal().array() += ridge;
-  return G.ldlt().solve(rhs).transpose().cast<T>();
+  return LinearFit<T>(b, points)(offsets);
 }
 
 std::vector<SurfacePoint> vertexPoints(Index vertices) {
@@ -131,13 +158,14 @@ std::vector<SurfacePoint> vertexPoints(Index vertices) {
   return p;
 }
 
-#define ST_LINEAR_INSTANTIATE(T)                                                                                      \
-  template struct LinearBasis<T>;                                                                                     \
-  template Mat<T> linearOffsets(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,               \
-                                const std::vector<int32_t>&);                                                         \
-  template void linearOffsetsBackward(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,         \
-                                      const std::vector<int32_t>&, Mat<T>&);                                          \
-  template RowVec<T> fitLinearCoefficients(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&);
+#define ST_LINEAR_INSTANTIATE(T)                                                                                    \
+  template struct LinearBasis<T>;                                                                                   \
+  template Mat<T> linearOffsets(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,             \
+                                const std::vector<int32_t>&);                                                       \
+  template void linearOffsetsBackward(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,       \
+                                      const std::vector<int32_t>&, Mat<T>&);                                        \
+  template RowVec<T> fitLinearCoefficients(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&); \
+  template class LinearFit<T>;
 ST_LINEAR_INSTANTIATE(float)
 ST_LINEAR_INSTANTIATE(double)
 #undef ST_LINEAR_INSTANTIATE

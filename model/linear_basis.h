@@ -11,6 +11,7 @@
 //
 // Shapes: V canonical vertices, L modes, N points, K codes.
 #pragma once
+#include <Eigen/Cholesky>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -63,6 +64,26 @@ void linearOffsetsBackward(const LinearBasis<T>& basis, const std::vector<Surfac
 template <class T>
 RowVec<T> fitLinearCoefficients(const LinearBasis<T>& basis, const std::vector<SurfacePoint>& points,
                                 const Mat<T>& offsets);
+
+/// fitLinearCoefficients for many offset sets at the same points: the normal matrix
+/// sum_i B(p_i)^T B(p_i) and its factorisation are made once (they do not depend on the
+/// offsets), each fit then costs the right-hand side, about 3 L flops per point instead of
+/// 3 L^2. The coefficients are fitLinearCoefficients' bit for bit (the same sums in the
+/// same order). The basis must outlive the object; fits may run concurrently.
+template <class T>
+class LinearFit {
+ public:
+  /// ShapeError for a corner outside the basis or no points.
+  LinearFit(const LinearBasis<T>& basis, std::vector<SurfacePoint> points);
+  /// ShapeError when offsets is not one row of 3 per point.
+  RowVec<T> operator()(const Mat<T>& offsets) const;
+  const std::vector<SurfacePoint>& points() const { return points_; }
+
+ private:
+  const LinearBasis<T>* basis_;
+  std::vector<SurfacePoint> points_;
+  Eigen::LDLT<Eigen::MatrixXd> normal_;  ///< of the ridged normal matrix
+};
 
 /// The canonical vertices as surface points (0 .. V - 1).
 std::vector<SurfacePoint> vertexPoints(Index vertices);

@@ -54,12 +54,14 @@ class ScanStream {
   /// f(batch (b x dim, float), index of its first scan), over all scans in order.
   template <class F>
   void forEachBatch(const Eigen::VectorXd* mean, F&& f) const {
-    Mat<float> b;
     // with mirror images a batch holds whole (scan, image) pairs: each scan is read once
     const size_t total = entries(), per = mirror_ ? 2 : 1, step = std::max(per, batch_ / per * per);
+    Mat<float> last;
     for (size_t first = 0; first < total; first += step) {
       const size_t n = std::min(step, total - first);
-      b.resize(Index(n), dim());
+      // full batches reuse one buffer for every pass (a fresh 64 MB buffer faults its pages in again)
+      Mat<float>& b = n == step ? buffer_ : last;
+      if (b.rows() != Index(n) || b.cols() != dim()) b.resize(Index(n), dim());
       tbb::parallel_for(size_t(0), n / per, [&](size_t k) {
         const Index i = Index(k * per);
         store_.readRows(scans_[(first + size_t(i)) / per], 0, rows_, b.row(i).data());
@@ -73,15 +75,18 @@ class ScanStream {
               b(i + 1, 3 * r + c) = c == mirror_->axis ? -v : v;
             }
           }
-        for (Index e = i; e < i + Index(per); ++e) {
-          if (mean && deflate_.cols() > 0) {
-            const Eigen::RowVectorXd x = b.row(e).cast<double>();
-            b.row(e) = (x - (x * deflate_) * deflate_.transpose()).cast<float>();
-          }
-          if (mean && weights_.size() > 0)
-            for (Index v = 0; v < rows_; ++v) b.row(e).segment(3 * v, 3) *= float(weights_[v]);
-        }
       });
+      if (mean && deflate_.cols() > 0)  // x - (x D) D^T, as products over fixed blocks of 32 rows
+        tbb::parallel_for(Index(0), (b.rows() + 31) / 32, [&](Index blk) {
+          const Index r0 = blk * 32, m = std::min<Index>(32, b.rows() - r0);
+          const Eigen::MatrixXd x = b.middleRows(r0, m).cast<double>();
+          const Eigen::MatrixXd c = x * deflate_;
+          b.middleRows(r0, m) = (x - c * deflate_.transpose()).cast<float>();
+        });
+      if (mean && weights_.size() > 0)
+        tbb::parallel_for(Index(0), b.rows(), [&](Index e) {
+          for (Index v = 0; v < rows_; ++v) b.row(e).segment(3 * v, 3) *= float(weights_[v]);
+        });
       f(b, first);
     }
   }
@@ -94,6 +99,7 @@ class ScanStream {
   Eigen::MatrixXd deflate_;
   Eigen::VectorXd weights_;
   const RowMirror* mirror_ = nullptr;
+  mutable Mat<float> buffer_;
 };
 
 /// PcaOptions::similarity's directions in store row order (dim x 6, orthonormal columns).
@@ -103,7 +109,7 @@ MatX similarityDirections(const Mat<float>& canonicalRows) {
   MatX S = MatX::Zero(3 * V, 6);
   for (Index r = 0; r < V; ++r)
     for (int c = 0; c < 3; ++c) {
-      S(3 * r + c, c) = 1;                                          // translation along axis c
+      S(3 * r + c, c) = 1;                                            // translation along axis c
       S(3 * r + c, 3 + c) = double(canonicalRows(r, c)) - centre[c];  // scaling of axis c
     }
   Eigen::HouseholderQR<MatX> qr(S);
@@ -114,6 +120,22 @@ MatX similarityDirections(const Mat<float>& canonicalRows) {
 MatX orthonormal(const MatX& Y) {
   Eigen::HouseholderQR<MatX> qr(Y);
   return qr.householderQ() * MatX::Identity(Y.rows(), Y.cols());
+}
+
+/// f(r0, m, x) over a batch's rows in fixed blocks of kBlockRows, in parallel, x the
+/// block's rows in double (m x dim); returns f's values in block order, so that a sum
+/// of them is the same for any thread count. Blocks keep the double copies small: a
+/// copy of the whole batch is 2 x 64 MB, whose fresh pages cost more than the products.
+constexpr Index kBlockRows = 32;
+template <class F>
+std::vector<double> overRowBlocks(const Mat<float>& b, F&& f) {
+  std::vector<double> out(size_t((b.rows() + kBlockRows - 1) / kBlockRows), 0.0);
+  tbb::parallel_for(size_t(0), out.size(), [&](size_t k) {
+    const Index r0 = Index(k) * kBlockRows, m = std::min(kBlockRows, b.rows() - r0);
+    const MatX x = b.middleRows(r0, m).cast<double>();
+    out[k] = f(r0, m, x);
+  });
+  return out;
 }
 
 /// Z (dim x k) = A^T Y (A: the centred scans, n x dim; Y: n x k), in parallel over row blocks of Z.
@@ -129,12 +151,24 @@ MatX timesTransposed(const ScanStream& s, const Eigen::VectorXd& mean, const Mat
   return Z;
 }
 
-/// Y (n x k) = A Z (Z: dim x k).
+/// Y (n x k) = A Z (Z: dim x k). Products of 64 rows by 2,048 columns of A at a time: Z is
+/// read once per 64 rows (a product per row read all of it, 20 MB for ICT-bench's 64 + 10
+/// columns, for every scan). The blocks are fixed, so every element's sum is the same
+/// for any thread count.
 MatX times(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Z) {
+  constexpr Index kRows = 64, kCols = 2048;
   MatX Y(Index(s.size()), Z.cols());
   s.forEachBatch(&mean, [&](const Mat<float>& b, size_t first) {
-    tbb::parallel_for(Index(0), b.rows(), [&](Index i) {
-      Y.row(Index(first) + i) = b.row(i).cast<double>() * Z;
+    tbb::parallel_for(Index(0), (b.rows() + kRows - 1) / kRows, [&](Index blk) {
+      const Index r0 = blk * kRows, m = std::min(kRows, b.rows() - r0);
+      auto y = Y.middleRows(Index(first) + r0, m);
+      y.setZero();
+      MatX a;
+      for (Index c0 = 0; c0 < b.cols(); c0 += kCols) {
+        const Index nc = std::min(kCols, b.cols() - c0);
+        a = b.block(r0, c0, m, nc).cast<double>();
+        y.noalias() += a * Z.middleRows(c0, nc);
+      }
     });
   });
   return Y;
@@ -145,12 +179,13 @@ MatX times(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Z) {
 namespace {
 
 struct Principal {
-  MatX directions;          ///< dim x K, orthonormal columns (descending variance)
-  std::vector<double> s;    ///< K singular values of the stream's (centred, deflated, weighted) data
+  MatX directions;        ///< dim x K, orthonormal columns (descending variance)
+  std::vector<double> s;  ///< K singular values of the stream's (centred, deflated, weighted) data
 };
 
 /// The top K principal directions of the stream's data by randomized SVD (Halko et al.).
-Principal principal(const ScanStream& stream, const Eigen::VectorXd& mean, Index K, const PcaOptions& o, uint64_t salt) {
+Principal principal(const ScanStream& stream, const Eigen::VectorXd& mean, Index K, const PcaOptions& o,
+                    uint64_t salt) {
   const Index n = Index(stream.size()), d = stream.dim();
   const Index k = std::min<Index>(K + o.oversampling, std::min(n, d));
   // the range finder: Y = A Omega, then power iterations Y = A (A^T Y), re-orthonormalised
@@ -225,8 +260,10 @@ Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double s
     const double sigma = softness * scale;
     double total = 0;
     for (long r = 0; r < R; ++r) total += w(v, r) = std::exp(-(X.row(v) - c.row(r)).squaredNorm() / (sigma * sigma));
-    if (total > 0) w.row(v) /= total;
-    else w(v, label[size_t(v)]) = 1;  // far from every centre: its own region
+    if (total > 0)
+      w.row(v) /= total;
+    else
+      w(v, label[size_t(v)]) = 1;  // far from every centre: its own region
   }
   return w;
 }
@@ -282,7 +319,8 @@ Mat<float> mirrorOffsets(const MirrorSymmetry& m, const Mat<float>& offsets) {
 
 PcaResult trainPca(const PcaOptions& o) {
   if (o.components < 1) throw ParameterError("{components} must be at least 1");
-  if (o.oversampling < 0 || o.powerIterations < 0) throw ParameterError("{oversampling} and {powerIterations} must be >= 0");
+  if (o.oversampling < 0 || o.powerIterations < 0)
+    throw ParameterError("{oversampling} and {powerIterations} must be >= 0");
   if (o.regions < 1) throw ParameterError("{regions} must be at least 1");
   if (!(o.regionSoftness >= 0) || !std::isfinite(o.regionSoftness))
     throw ParameterError("{regionSoftness} must be non-negative");
@@ -306,8 +344,9 @@ PcaResult trainPca(const PcaOptions& o) {
     const MirrorSymmetry sym = mirrorSymmetry(top.canonical);
     if (!sym.symmetric())
       throw ParameterError(o.data + ": {mirror} needs a mirror-symmetric canonical; the best plane (axis " +
-                       std::string(1, char('x' + sym.axis)) + ") maps its vertices " + std::to_string(sym.meanDistance) +
-                       " " + store.units() + " from its surface on average, at most " + std::to_string(sym.maxDistance));
+                           std::string(1, char('x' + sym.axis)) + ") maps its vertices " +
+                           std::to_string(sym.meanDistance) + " " + store.units() +
+                           " from its surface on average, at most " + std::to_string(sym.maxDistance));
     const std::vector<int32_t>& rowOf = top.rowOf;
     rowMirror.axis = sym.axis;
     rowMirror.source.resize(size_t(top.vertices));
@@ -327,9 +366,8 @@ PcaResult trainPca(const PcaOptions& o) {
     throw ParameterError("{regions} " + std::to_string(o.regions) + " needs at least one component per region");
   // pass 1: the mean offset; pass 2: the total variance
   Eigen::VectorXd mean = Eigen::VectorXd::Zero(d);
-  stream.forEachBatch(nullptr, [&](const Mat<float>& b, size_t) {
-    mean += b.cast<double>().colwise().sum().transpose();
-  });
+  stream.forEachBatch(nullptr,
+                      [&](const Mat<float>& b, size_t) { mean += b.cast<double>().colwise().sum().transpose(); });
   mean /= double(n);
   double total = 0;
   stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) { total += b.cast<double>().squaredNorm(); });
@@ -347,8 +385,7 @@ PcaResult trainPca(const PcaOptions& o) {
   m.faces = top.canonical.faces;
   m.units = store.units();
   for (Index rr = 0; rr < V; ++rr)
-    for (int c = 0; c < 3; ++c)
-      m.neutral(top.permutation[size_t(rr)], c) = canonical(rr, c) + float(mean[3 * rr + c]);
+    for (int c = 0; c < 3; ++c) m.neutral(top.permutation[size_t(rr)], c) = canonical(rr, c) + float(mean[3 * rr + c]);
   // the modes in store row order (columns, scaled to the data's standard deviation along them)
   std::vector<Eigen::VectorXd> modes;
   auto addMode = [&](const Eigen::VectorXd& v, double sd, const std::string& name) {
@@ -360,7 +397,12 @@ PcaResult trainPca(const PcaOptions& o) {
     const MatX similar = similarityDirections(canonical);
     Eigen::VectorXd sq = Eigen::VectorXd::Zero(S);
     stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
-      sq += (b.cast<double>() * similar).colwise().squaredNorm().transpose();
+      MatX c(b.rows(), S);  // the batch's coordinates along the directions, by row blocks
+      overRowBlocks(b, [&](Index r0, Index m, const MatX& x) {
+        c.middleRows(r0, m).noalias() = x * similar;
+        return 0.0;
+      });
+      sq += c.colwise().squaredNorm().transpose();
     });
     const char* names[6] = {"translate_x", "translate_y", "translate_z", "scale_x", "scale_y", "scale_z"};
     for (Index j = 0; j < S; ++j) addMode(similar.col(j), std::sqrt(sq[j] / double(rows - 1)), names[j]);
@@ -386,7 +428,8 @@ PcaResult trainPca(const PcaOptions& o) {
   m.identity.resize(Index(modes.size()), 3 * V);
   for (size_t j = 0; j < modes.size(); ++j)
     for (Index rr = 0; rr < V; ++rr)
-      for (int c = 0; c < 3; ++c) m.identity(Index(j), 3 * top.permutation[size_t(rr)] + c) = float(modes[j][3 * rr + c]);
+      for (int c = 0; c < 3; ++c)
+        m.identity(Index(j), 3 * top.permutation[size_t(rr)] + c) = float(modes[j][3 * rr + c]);
   // the variance the modes explain: the least-squares projection of every scan onto them
   MatX Bm(d, Index(modes.size()));
   for (size_t j = 0; j < modes.size(); ++j) Bm.col(Index(j)) = modes[j];
@@ -396,9 +439,11 @@ PcaResult trainPca(const PcaOptions& o) {
   stream.weigh(Eigen::VectorXd());
   stream.mirror(nullptr);
   stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
-    const MatX x = b.cast<double>();
-    const MatX a = G.solve(Bm.transpose() * x.transpose());
-    residual += (x - (Bm * a).transpose()).squaredNorm();
+    for (const double e : overRowBlocks(b, [&](Index, Index, const MatX& x) {
+           const MatX a = G.solve(Bm.transpose() * x.transpose());
+           return (x - (Bm * a).transpose()).squaredNorm();
+         }))
+      residual += e;
   });
   r.explainedFraction = total > 0 ? std::max(0.0, 1 - residual / total) : 0;
   return r;
@@ -424,7 +469,8 @@ double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel&
     Eigen::VectorXd r(3 * V);  // target - neutral, in vertex order
     for (Index rr = 0; rr < V; ++rr) {
       const Index v = top.permutation[size_t(rr)];
-      for (int c = 0; c < 3; ++c) r[3 * v + c] = double(canonical(rr, c)) + double(rows(rr, c)) - double(m.neutral(v, c));
+      for (int c = 0; c < 3; ++c)
+        r[3 * v + c] = double(canonical(rr, c)) + double(rows(rr, c)) - double(m.neutral(v, c));
     }
     const Eigen::VectorXd left = r - U.transpose() * solver.solve(U * r);
     double sum = 0;
@@ -441,11 +487,12 @@ void runBaselinePca(const PcaOptions& o) {
   const auto t0 = std::chrono::steady_clock::now();
   const PcaResult r = trainPca(o);
   writeLinearShapeModel(o.out, r.model);
-  o.report.say("baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) by randomized SVD "
-               "(oversampling %ld, %ld power iterations) -> %s (%.1f s)",
-               r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()),
-               100 * r.explainedFraction, o.oversampling, o.powerIterations,
-               o.out.c_str(), std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+  o.report.say(
+      "baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) by randomized SVD "
+      "(oversampling %ld, %ld power iterations) -> %s (%.1f s)",
+      r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()), 100 * r.explainedFraction,
+      o.oversampling, o.powerIterations, o.out.c_str(),
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
 }
 
 Mat<float> linearReconstruct(const io::LinearShapeModel& m, const Mat<float>& target, const std::vector<char>& keep) {
@@ -512,8 +559,8 @@ bool isLinearModelFile(const std::string& path) {
   // and the transformer loader then names the problem
   const nlohmann::json j = nlohmann::json::parse(io::readSafetensorsHeaderText(path), nullptr, false);
   if (!j.is_object()) return false;
-  const bool transformer = j.contains("__metadata__") && j["__metadata__"].is_object() &&
-                           j["__metadata__"].contains("shape_transformer");
+  const bool transformer =
+      j.contains("__metadata__") && j["__metadata__"].is_object() && j["__metadata__"].contains("shape_transformer");
   return !transformer && j.contains("neutral");
 }
 

@@ -324,6 +324,7 @@ class Trainer {
   double setUpLinear(const LinearBasis<float>& basis);
   /// format 2: the code of a scan whose rows (all of them) and encoder targets are given
   RowVec<float> linearCode(size_t scan, const Mat<float>& rows, const Mat<float>& encoderOffsets);
+  std::vector<std::unique_ptr<LinearFit<float>>> linFitOf_;  // per topology: the fit at its rows (linearCode)
   Workspace<float> ws_;                      // validation
   // encoder targets kept once computed (from any batch-assembly thread): store scan -> targets,
   // up to targetBudget_ bytes (set by setUpMemoryLimit; 0 until then)
@@ -1008,15 +1009,22 @@ double Trainer::setUpLinear(const LinearBasis<float>& basis) {
     rows.modes.middleRows(3 * r, 3) = basis.modes.middleRows(3 * v, 3);
   }
   linRows_ = std::move(rows);
+  linFitOf_.clear();  // they point at the basis before
   // every training scan's coefficients, fitted to all its rows, and the RMS of what they leave
-  const std::vector<SurfacePoint> at = vertexPoints(V);
+  // (the scans in parallel, one factorisation for all; their squares summed in scan order)
+  const LinearFit<float> fit(*linRows_, vertexPoints(V));
   linCode_.assign(store_.scans().size(), RowVec<float>());
-  double sumSq = 0, count = 0;
-  Mat<float> all(V, 3);
-  for (size_t scan : train_) {
+  std::vector<double> sq(train_.size(), 0.0);
+  tbb::parallel_for(size_t(0), train_.size(), [&](size_t i) {
+    const size_t scan = train_[i];
+    Mat<float> all(V, 3);
     store_.readRows(scan, 0, V, all.data());
-    linCode_[scan] = fitLinearCoefficients(*linRows_, at, all);
-    sumSq += double((all - linearOffsets(*linRows_, at, Mat<float>(linCode_[scan]))).cast<double>().squaredNorm());
+    linCode_[scan] = fit(all);
+    sq[i] = double((all - linearOffsets(*linRows_, fit.points(), Mat<float>(linCode_[scan]))).cast<double>().squaredNorm());
+  });
+  double sumSq = 0, count = 0;
+  for (const double e : sq) {
+    sumSq += e;
     count += double(3 * V);
   }
   return count > 0 ? std::sqrt(sumSq / count) : 0.0;
@@ -1025,7 +1033,10 @@ double Trainer::setUpLinear(const LinearBasis<float>& basis) {
 RowVec<float> Trainer::linearCode(size_t scan, const Mat<float>& rows, const Mat<float>& enc) {
   const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
   const Index L = model_.config().linearCodeSize, C = model_.config().codeSize;
-  const RowVec<float> a = fitLinearCoefficients(*linRows_, d.rowAt, rows);
+  const int t = store_.scans()[scan].topology;
+  if (linFitOf_.size() <= size_t(t)) linFitOf_.resize(size_t(t) + 1);
+  if (!linFitOf_[size_t(t)]) linFitOf_[size_t(t)] = std::make_unique<LinearFit<float>>(*linRows_, d.rowAt);
+  const RowVec<float> a = (*linFitOf_[size_t(t)])(rows);  // fitLinearCoefficients at d.rowAt
   if (L == C) return a;
   const Mat<float> residual = enc - linearOffsets(*linRows_, d.encoderAt, Mat<float>(a));
   RowVec<float> z = encode(model_.params, d.encoderPositions, residual, chunk_, &ws_);

@@ -5,6 +5,8 @@
 // decoderLossAndGradient.
 #include <gtest/gtest.h>
 
+#include <tbb/parallel_for.h>
+
 #include <Eigen/Cholesky>
 
 #include "model/errors.h"
@@ -108,6 +110,34 @@ TEST(LinearBasis, FitSolvesTheRidgeNormalEquations) {
   EXPECT_LT((fitLinearCoefficients(b, pts, noisy).transpose() - expect).cwiseAbs().maxCoeff(), 1e-10);
   // one point is an under-determined fit: the ridge keeps it finite
   EXPECT_TRUE(fitLinearCoefficients(b, {SurfacePoint::atVertex(2)}, MatD(noisy.topRows(1))).allFinite());
+}
+
+TEST(LinearBasis, OneFitServesManyOffsetSetsBitForBit) {
+  // the factorisation made once: each set's coefficients are those of a fit of its own,
+  // bit for bit, in float and double, and fits may run at once
+  const Index V = 12, L = 6;
+  const LinearBasis<double> b = randomBasis(V, L, 40);
+  const LinearBasis<float> bf = b.cast<float>();
+  const std::vector<SurfacePoint> pts = somePoints(V, 40, 41);
+  const LinearFit<double> fit(b, pts);
+  const LinearFit<float> fitf(bf, pts);
+  std::vector<MatD> sets;
+  for (uint64_t k = 0; k < 8; ++k) sets.push_back(randomMat(Index(pts.size()), 3, 50 + k));
+  std::vector<RowVec<double>> got(sets.size());
+  std::vector<RowVec<float>> gotf(sets.size());
+  tbb::parallel_for(size_t(0), sets.size(), [&](size_t k) {
+    got[k] = fit(sets[k]);
+    gotf[k] = fitf(Mat<float>(sets[k].cast<float>()));
+  });
+  for (size_t k = 0; k < sets.size(); ++k) {
+    EXPECT_EQ(got[k], fitLinearCoefficients(b, pts, sets[k])) << k;
+    EXPECT_EQ(gotf[k], fitLinearCoefficients(bf, pts, Mat<float>(sets[k].cast<float>()))) << k;
+    if (k > 0) EXPECT_NE(got[k], got[0]);  // the sets give different coefficients
+  }
+  EXPECT_EQ(fit.points().size(), pts.size());
+  EXPECT_THROW(fit(randomMat(Index(pts.size()) - 1, 3, 60)), ShapeError);
+  EXPECT_THROW(LinearFit<double>(b, {}), ShapeError);
+  EXPECT_THROW(LinearFit<double>(b, {SurfacePoint::atVertex(V)}), ShapeError);
 }
 
 TEST(LinearBasis, RejectsWhatDoesNotFit) {

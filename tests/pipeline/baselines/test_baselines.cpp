@@ -104,6 +104,27 @@ TEST_F(Baselines, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
   EXPECT_EQ(back.expression.rows(), 0);
 }
 
+TEST_F(Baselines, PcaIsTheSameOnOneAndTwoThreads) {
+  // enough scans for several of the products' fixed row blocks (64 rows, 32 in the
+  // deflation and the residual), with the similarity directions projected out and two
+  // regions: the model is the same bit for bit on one thread and on two
+  TempDir d;
+  test::synthIctStore(d.path(), 140, 4, 2, 8);
+  PcaOptions o;
+  o.data = d.file("store");
+  o.components = 12;
+  o.similarity = true;
+  o.regions = 2;
+  PcaResult one, two;
+  tbb::task_arena(1).execute([&] { one = trainPca(o); });
+  tbb::task_arena(2).execute([&] { two = trainPca(o); });
+  ASSERT_GT(one.scans, size_t(64));
+  EXPECT_EQ(one.model.identity, two.model.identity);
+  EXPECT_EQ(one.model.neutral, two.model.neutral);
+  EXPECT_EQ(one.singularValues, two.singularValues);
+  EXPECT_EQ(one.explainedFraction, two.explainedFraction);
+}
+
 TEST_F(Baselines, TheIctFaceIsMirrorSymmetricAndALopsidedOneIsNot) {
   const io::Mesh face = io::readPly(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral.ply");
   const MirrorSymmetry sym = mirrorSymmetry(face);
