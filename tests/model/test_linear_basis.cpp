@@ -132,7 +132,9 @@ TEST(LinearBasis, OneFitServesManyOffsetSetsBitForBit) {
   for (size_t k = 0; k < sets.size(); ++k) {
     EXPECT_EQ(got[k], fitLinearCoefficients(b, pts, sets[k])) << k;
     EXPECT_EQ(gotf[k], fitLinearCoefficients(bf, pts, Mat<float>(sets[k].cast<float>()))) << k;
-    if (k > 0) EXPECT_NE(got[k], got[0]);  // the sets give different coefficients
+    if (k > 0) {
+      EXPECT_NE(got[k], got[0]);  // the sets give different coefficients
+    }
   }
   EXPECT_EQ(fit.points().size(), pts.size());
   EXPECT_THROW(fit(randomMat(Index(pts.size()) - 1, 3, 60)), ShapeError);
