@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <bit>
+#include <iterator>
 #include <cstdlib>
 #include <cstring>
 #include <limits>
@@ -237,27 +238,12 @@ bool addAny(const float* const* groups, size_t G, size_t begin, size_t end, floa
 
 bool addGroupsInOrder(const std::vector<const float*>& groups, size_t begin, size_t end, float* out) {
   if (groups.empty()) throw ValueError("addGroupsInOrder: no groups");
-  const float* const* g = groups.data();
-  switch (groups.size()) {
-    case 1:
-      return addFixed<1>(g, begin, end, out);
-    case 2:
-      return addFixed<2>(g, begin, end, out);
-    case 3:
-      return addFixed<3>(g, begin, end, out);
-    case 4:
-      return addFixed<4>(g, begin, end, out);
-    case 5:
-      return addFixed<5>(g, begin, end, out);
-    case 6:
-      return addFixed<6>(g, begin, end, out);
-    case 7:
-      return addFixed<7>(g, begin, end, out);
-    case 8:
-      return addFixed<8>(g, begin, end, out);
-    default:
-      return addAny(g, groups.size(), begin, end, out);
-  }
+  using Fold = bool (*)(const float* const*, size_t, size_t, float*);
+  static constexpr Fold kFixed[] = {addFixed<1>, addFixed<2>, addFixed<3>, addFixed<4>,
+                                    addFixed<5>, addFixed<6>, addFixed<7>, addFixed<8>};
+  const size_t G = groups.size();
+  return G <= std::size(kFixed) ? kFixed[G - 1](groups.data(), begin, end, out)
+                                : addAny(groups.data(), G, begin, end, out);
 }
 
 bool allFinite(const float* data, size_t begin, size_t end) {
