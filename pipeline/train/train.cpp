@@ -1020,7 +1020,8 @@ double Trainer::setUpLinear(const LinearBasis<float>& basis) {
     Mat<float> all(V, 3);
     store_.readRows(scan, 0, V, all.data());
     linCode_[scan] = fit(all);
-    sq[i] = double((all - linearOffsets(*linRows_, fit.points(), Mat<float>(linCode_[scan]))).cast<double>().squaredNorm());
+    sq[i] = double(
+        (all - linearOffsets(*linRows_, fit.points(), Mat<float>(linCode_[scan]))).cast<double>().squaredNorm());
   });
   double sumSq = 0, count = 0;
   for (const double e : sq) {
