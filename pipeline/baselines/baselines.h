@@ -33,6 +33,8 @@
 
 namespace st::pipeline {
 
+struct MirrorSymmetry;
+
 struct PcaOptions {
   std::string data, out;
   Report report;  ///< the summary line
@@ -63,6 +65,11 @@ struct PcaOptions {
   bool mirror = false;
   /// The store scans to fit (empty: its training scans of the first topology).
   std::vector<size_t> scans;
+  /// With mirror: mirrorSymmetry() of the store's canonical, when the caller has it (a check
+  /// that builds many bases of one store); nullptr: computed here (seconds on a dense scan).
+  const MirrorSymmetry* symmetry = nullptr;
+  /// Tests: the range finder even where the exact decomposition applies (PcaResult::exact).
+  bool forceRangeFinder = false;
 };
 
 /// A canonical surface's mirror symmetry: the plane x_axis = plane (through the
@@ -88,6 +95,10 @@ struct PcaResult {
   std::vector<double> singularValues;  ///< of the centred data matrix, descending
   size_t scans = 0;
   double explainedFraction = 0;  ///< of the total variance, by the K modes
+  /// Decomposed exactly (the Gram matrix of the rows, held in memory: there are at most twice
+  /// each region's K + oversampling), not by the range finder, whose oversampling, power
+  /// iterations and seed then do not matter.
+  bool exact = false;
 };
 
 /// PCA of the store's training scans of topology 0 (in original vertex order).

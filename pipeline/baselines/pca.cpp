@@ -8,10 +8,12 @@
 #include <Eigen/QR>
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <nlohmann/json.hpp>
+#include <type_traits>
 
 #include "io/dataset_store.h"
 #include "io/embree/scene.h"
@@ -24,6 +26,31 @@ namespace st::pipeline {
 namespace {
 
 using MatX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
+
+/// f(r0, m, x) over a batch's rows in fixed blocks of kBlockRows, in parallel, x the
+/// block's rows in double (m x dim); returns f's values in block order (when f returns
+/// one), so that a sum of them is the same for any thread count. Blocks keep the double
+/// copies small: a copy of the whole batch is 2 x 64 MB, whose fresh pages cost more
+/// than the products.
+constexpr Index kBlockRows = 32;
+template <class F>
+auto overRowBlocks(const Mat<float>& b, F&& f) {
+  const size_t blocks = size_t((b.rows() + kBlockRows - 1) / kBlockRows);
+  auto each = [&](size_t k, auto&& use) {
+    const Index r0 = Index(k) * kBlockRows, m = std::min(kBlockRows, b.rows() - r0);
+    const MatX x = b.middleRows(r0, m).cast<double>();
+    use(r0, m, x);
+  };
+  if constexpr (std::is_void_v<std::invoke_result_t<F&, Index, Index, const MatX&>>) {
+    tbb::parallel_for(size_t(0), blocks, [&](size_t k) { each(k, f); });
+  } else {
+    std::vector<double> out(blocks, 0.0);
+    tbb::parallel_for(size_t(0), blocks, [&](size_t k) {
+      each(k, [&](Index r0, Index m, const MatX& x) { out[k] = f(r0, m, x); });
+    });
+    return out;
+  }
+}
 
 /// The training scans of topology 0, streamed from the store in batches of
 /// rows (scan-major, centred by `mean` when given), for the passes of the SVD.
@@ -51,6 +78,12 @@ class ScanStream {
   };
   void mirror(const RowMirror* m) { mirror_ = m; }
   size_t entries() const { return scans_.size() * (mirror_ ? 2 : 1); }
+  /// Every row at once (entries() x dim, float), centred by `mean`, deflated and weighted as set.
+  Mat<float> gather(const Eigen::VectorXd& mean) const {
+    Mat<float> all(Index(entries()), dim());
+    forEachBatch(&mean, [&](const Mat<float>& b, size_t first) { all.middleRows(Index(first), b.rows()) = b; });
+    return all;
+  }
   /// f(batch (b x dim, float), index of its first scan), over all scans in order.
   template <class F>
   void forEachBatch(const Eigen::VectorXd* mean, F&& f) const {
@@ -76,11 +109,9 @@ class ScanStream {
             }
           }
       });
-      if (mean && deflate_.cols() > 0)  // x - (x D) D^T, as products over fixed blocks of 32 rows
-        tbb::parallel_for(Index(0), (b.rows() + 31) / 32, [&](Index blk) {
-          const Index r0 = blk * 32, m = std::min<Index>(32, b.rows() - r0);
-          const Eigen::MatrixXd x = b.middleRows(r0, m).cast<double>();
-          const Eigen::MatrixXd c = x * deflate_;
+      if (mean && deflate_.cols() > 0)  // x - (x D) D^T, each block written back in place
+        overRowBlocks(b, [&](Index r0, Index m, const MatX& x) {
+          const MatX c = x * deflate_;
           b.middleRows(r0, m) = (x - c * deflate_.transpose()).cast<float>();
         });
       if (mean && weights_.size() > 0)
@@ -120,22 +151,6 @@ MatX similarityDirections(const Mat<float>& canonicalRows) {
 MatX orthonormal(const MatX& Y) {
   Eigen::HouseholderQR<MatX> qr(Y);
   return qr.householderQ() * MatX::Identity(Y.rows(), Y.cols());
-}
-
-/// f(r0, m, x) over a batch's rows in fixed blocks of kBlockRows, in parallel, x the
-/// block's rows in double (m x dim); returns f's values in block order, so that a sum
-/// of them is the same for any thread count. Blocks keep the double copies small: a
-/// copy of the whole batch is 2 x 64 MB, whose fresh pages cost more than the products.
-constexpr Index kBlockRows = 32;
-template <class F>
-std::vector<double> overRowBlocks(const Mat<float>& b, F&& f) {
-  std::vector<double> out(size_t((b.rows() + kBlockRows - 1) / kBlockRows), 0.0);
-  tbb::parallel_for(size_t(0), out.size(), [&](size_t k) {
-    const Index r0 = Index(k) * kBlockRows, m = std::min(kBlockRows, b.rows() - r0);
-    const MatX x = b.middleRows(r0, m).cast<double>();
-    out[k] = f(r0, m, x);
-  });
-  return out;
 }
 
 /// Z (dim x k) = A^T Y (A: the centred scans, n x dim; Y: n x k), in parallel over row blocks of Z.
@@ -210,6 +225,51 @@ Principal principal(const ScanStream& stream, const Eigen::VectorXd& mean, Index
   return p;
 }
 
+/// The top K principal directions of A's rows (n x dim, in memory), each column of A
+/// multiplied by its vertex's weight (empty: none), exactly: the eigenvectors u of the
+/// n x n Gram matrix G = A W^2 A^T, then v = W A^T u / s. It takes 2 products where the
+/// range finder takes 2 + 2 x its power iterations, and no orthonormalisation of
+/// dim-long columns; principal() with a sketch of n or more columns spans the same rows.
+/// The products run over fixed blocks of columns (G's added in block order), so the
+/// result is the same for any thread count.
+Principal exactPrincipal(const Mat<float>& A, const Eigen::VectorXd& vertexWeight, Index K) {
+  constexpr Index kCols = 2048;
+  const Index n = A.rows(), d = A.cols(), blocks = (d + kCols - 1) / kCols;
+  auto columns = [&](Index blk) {  // the block's columns of W A^T (nc x n, double)
+    const Index c0 = blk * kCols, nc = std::min(kCols, d - c0);
+    MatX x = A.middleCols(c0, nc).transpose().cast<double>();
+    if (vertexWeight.size() > 0)
+      for (Index c = 0; c < nc; ++c) x.row(c) *= vertexWeight[(c0 + c) / 3];
+    return x;
+  };
+  std::vector<MatX> part(static_cast<size_t>(blocks));
+  tbb::parallel_for(Index(0), blocks, [&](Index blk) {
+    const MatX x = columns(blk);
+    MatX& g = part[size_t(blk)];
+    g = MatX::Zero(n, n);
+    g.selfadjointView<Eigen::Lower>().rankUpdate(x.transpose());
+  });
+  MatX G = MatX::Zero(n, n);
+  for (const MatX& g : part) G += g;
+  G = G.selfadjointView<Eigen::Lower>();
+  const Eigen::SelfAdjointEigenSolver<MatX> eig(G);  // ascending
+  Principal p;
+  MatX U(n, K);  // u_j / s_j, descending
+  for (Index j = 0; j < K; ++j) {
+    const Index col = n - 1 - j;
+    const double sv = std::sqrt(std::max(0.0, eig.eigenvalues()[col]));
+    p.s.push_back(sv);
+    U.col(j) = sv > 0 ? Eigen::VectorXd(eig.eigenvectors().col(col) / sv) : Eigen::VectorXd::Zero(n);
+  }
+  p.directions.resize(d, K);
+  tbb::parallel_for(Index(0), blocks, [&](Index blk) {
+    const Index c0 = blk * kCols;
+    const MatX x = columns(blk);
+    p.directions.middleRows(c0, x.rows()).noalias() = x * U;
+  });
+  return p;
+}
+
 /// PcaOptions::regions' partition of unity over the canonical rows (V x R): k-means of the
 /// positions (seeded), then hard labels or Gaussian weights of width softness x scale.
 Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double scale, long seed) {
@@ -231,17 +291,24 @@ Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double s
     c.row(r) = X.row(pick);
     best = best.cwiseMin((X.rowwise() - c.row(r)).rowwise().squaredNorm());
   }
-  std::vector<Index> label(size_t(V), 0);
+  std::vector<Index> label(size_t(V), -1);
   for (int it = 0; it < 50; ++it) {
-    for (Index v = 0; v < V; ++v) {
-      Index arg = 0;
-      double dmin = INFINITY;
-      for (long r = 0; r < R; ++r) {
-        const double dd = (X.row(v) - c.row(r)).squaredNorm();
-        if (dd < dmin) dmin = dd, arg = r;
+    std::atomic<bool> moved{false};  // no label moved: the centres are those of the last round (a fixed point)
+    tbb::parallel_for(tbb::blocked_range<Index>(0, V, 4096), [&](const tbb::blocked_range<Index>& range) {
+      bool any = false;
+      for (Index v = range.begin(); v < range.end(); ++v) {
+        Index arg = 0;
+        double dmin = INFINITY;
+        for (long r = 0; r < R; ++r) {
+          const double dd = (X.row(v) - c.row(r)).squaredNorm();
+          if (dd < dmin) dmin = dd, arg = r;
+        }
+        any = any || label[size_t(v)] != arg;
+        label[size_t(v)] = arg;
       }
-      label[size_t(v)] = arg;
-    }
+      if (any) moved = true;
+    });
+    if (!moved) break;
     Mat<double> sum = Mat<double>::Zero(R, 3);
     Eigen::VectorXd count = Eigen::VectorXd::Zero(R);
     for (Index v = 0; v < V; ++v) {
@@ -252,10 +319,10 @@ Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double s
       if (count[r] > 0) c.row(r) = sum.row(r) / count[r];
   }
   Mat<double> w = Mat<double>::Zero(V, R);
-  for (Index v = 0; v < V; ++v) {
+  tbb::parallel_for(Index(0), V, [&](Index v) {
     if (softness <= 0) {
       w(v, label[size_t(v)]) = 1;
-      continue;
+      return;
     }
     const double sigma = softness * scale;
     double total = 0;
@@ -264,7 +331,7 @@ Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double s
       w.row(v) /= total;
     else
       w(v, label[size_t(v)]) = 1;  // far from every centre: its own region
-  }
+  });
   return w;
 }
 
@@ -341,7 +408,10 @@ PcaResult trainPca(const PcaOptions& o) {
   // PcaOptions::mirror: the canonical's symmetry in store row order
   ScanStream::RowMirror rowMirror;
   if (o.mirror) {
-    const MirrorSymmetry sym = mirrorSymmetry(top.canonical);
+    const MirrorSymmetry own = o.symmetry ? MirrorSymmetry() : mirrorSymmetry(top.canonical);
+    const MirrorSymmetry& sym = o.symmetry ? *o.symmetry : own;
+    if (sym.image.size() != size_t(top.canonical.vertices.rows()))
+      throw ShapeError(o.data + ": {mirror}: the symmetry given is not of the store's canonical");
     if (!sym.symmetric())
       throw ParameterError(o.data + ": {mirror} needs a mirror-symmetric canonical; the best plane (axis " +
                            std::string(1, char('x' + sym.axis)) + ") maps its vertices " +
@@ -398,10 +468,7 @@ PcaResult trainPca(const PcaOptions& o) {
     Eigen::VectorXd sq = Eigen::VectorXd::Zero(S);
     stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
       MatX c(b.rows(), S);  // the batch's coordinates along the directions, by row blocks
-      overRowBlocks(b, [&](Index r0, Index m, const MatX& x) {
-        c.middleRows(r0, m).noalias() = x * similar;
-        return 0.0;
-      });
+      overRowBlocks(b, [&](Index r0, Index m, const MatX& x) { c.middleRows(r0, m).noalias() = x * similar; });
       sq += c.colwise().squaredNorm().transpose();
     });
     const char* names[6] = {"translate_x", "translate_y", "translate_z", "scale_x", "scale_y", "scale_z"};
@@ -413,11 +480,22 @@ PcaResult trainPca(const PcaOptions& o) {
   const Mat<double> weights =
       o.regions > 1 ? regionWeights(canonical, o.regions, o.regionSoftness, store.normalisation().positionScale, o.seed)
                     : Mat<double>();
-  for (long reg = 0; reg < o.regions; ++reg) {
+  // The range finder holds sketches of K + oversampling columns in double. When the rows
+  // themselves take no more memory (in float: up to twice as many rows as the sketch has
+  // columns; a per-actor set of a few dozen scans), the exact decomposition of the rows in
+  // memory costs a fraction of the range finder's passes, and it is exact.
+  auto shareOf = [&](long reg) {
     const Index share = rest / o.regions + (reg < rest % o.regions ? 1 : 0);
-    const Index K = std::min<Index>(share, std::min<Index>(span, d));
-    if (o.regions > 1) stream.weigh(Eigen::VectorXd(weights.col(reg)));
-    const Principal p = principal(stream, mean, K, o, uint64_t(reg));
+    return std::min<Index>(share, std::min<Index>(span, d));
+  };
+  r.exact = !o.forceRangeFinder && rows <= d;
+  for (long reg = 0; reg < o.regions; ++reg) r.exact = r.exact && rows <= 2 * (shareOf(reg) + o.oversampling);
+  const Mat<float> all = r.exact ? stream.gather(mean) : Mat<float>();
+  for (long reg = 0; reg < o.regions; ++reg) {
+    const Index K = shareOf(reg);
+    const Eigen::VectorXd regionWeight = o.regions > 1 ? Eigen::VectorXd(weights.col(reg)) : Eigen::VectorXd();
+    if (!r.exact) stream.weigh(regionWeight);
+    const Principal p = r.exact ? exactPrincipal(all, regionWeight, K) : principal(stream, mean, K, o, uint64_t(reg));
     for (Index j = 0; j < K; ++j) {
       r.singularValues.push_back(p.s[size_t(j)]);
       std::string name = o.regions > 1 ? std::string("r").append(std::to_string(reg)) : std::string();
@@ -451,34 +529,65 @@ PcaResult trainPca(const PcaOptions& o) {
 
 double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel& m, const std::vector<size_t>& scans) {
   const io::StoreTopology& top = store.topologies()[0];
-  const Index V = top.vertices, K = m.identity.rows();
+  const Index V = top.vertices, K = m.identity.rows(), d = 3 * V;
   if (m.neutral.rows() != V || m.identity.cols() != 3 * V)
     throw ShapeError("linear fit error: the model does not match the store's " + std::to_string(V) + " vertices");
   if (scans.empty()) throw ValueError("linear fit error: no scans");
+  for (size_t s : scans)
+    if (store.scans()[s].topology != 0) throw ValueError("linear fit error: a scan of another topology");
+  // Products over fixed blocks of whole vertices' columns of the modes U (K x 3V), each
+  // block's part added in block order: the same for any thread count, U read once per
+  // batch of scans (a product per scan read all of it: 750 MB for a dense actor's basis).
+  constexpr Index kCols = 3 * 1024;
+  const Index blocks = (d + kCols - 1) / kCols;
+  auto modes = [&](Index b) { return MatX(m.identity.middleCols(b * kCols, std::min(kCols, d - b * kCols)).cast<double>()); };
   // one factorisation for every scan: all vertices are seen, so G is the same (the ridge of linearReconstructAt)
-  const MatX U = m.identity.cast<double>();
-  MatX G = U * U.transpose();
+  std::vector<MatX> part(static_cast<size_t>(blocks));
+  tbb::parallel_for(Index(0), blocks, [&](Index b) {
+    part[size_t(b)] = MatX::Zero(K, K);
+    part[size_t(b)].selfadjointView<Eigen::Lower>().rankUpdate(modes(b));
+  });
+  MatX G = MatX::Zero(K, K);
+  for (const MatX& g : part) G += g;
+  G = G.selfadjointView<Eigen::Lower>();
   G.diagonal().array() += 1e-6 * std::max(G.trace() / double(std::max<Index>(K, 1)), 1e-30);
   const Eigen::LDLT<MatX> solver(G);
   const Mat<float> canonical = store.canonicalRows(0);
-  std::vector<double> perScan(scans.size(), 0.0);
-  tbb::parallel_for(size_t(0), scans.size(), [&](size_t i) {
-    if (store.scans()[scans[i]].topology != 0) throw ValueError("linear fit error: a scan of another topology");
-    Mat<float> rows(V, 3);
-    store.readRows(scans[i], 0, V, rows.data());
-    Eigen::VectorXd r(3 * V);  // target - neutral, in vertex order
-    for (Index rr = 0; rr < V; ++rr) {
-      const Index v = top.permutation[size_t(rr)];
-      for (int c = 0; c < 3; ++c)
-        r[3 * v + c] = double(canonical(rr, c)) + double(rows(rr, c)) - double(m.neutral(v, c));
-    }
-    const Eigen::VectorXd left = r - U.transpose() * solver.solve(U * r);
-    double sum = 0;
-    for (Index v = 0; v < V; ++v) sum += left.segment<3>(3 * v).norm();
-    perScan[i] = sum / double(V);
-  });
+  constexpr size_t kScans = 16;
   double total = 0;
-  for (double e : perScan) total += e;
+  for (size_t s0 = 0; s0 < scans.size(); s0 += kScans) {
+    const Index S = Index(std::min(kScans, scans.size() - s0));
+    MatX R(d, S);  // target - neutral, in vertex order, a column per scan
+    tbb::parallel_for(Index(0), S, [&](Index i) {
+      Mat<float> rows(V, 3);
+      store.readRows(scans[s0 + size_t(i)], 0, V, rows.data());
+      for (Index rr = 0; rr < V; ++rr) {
+        const Index v = top.permutation[size_t(rr)];
+        for (int c = 0; c < 3; ++c)
+          R(3 * v + c, i) = double(canonical(rr, c)) + double(rows(rr, c)) - double(m.neutral(v, c));
+      }
+    });
+    std::vector<MatX> ur(static_cast<size_t>(blocks));
+    tbb::parallel_for(Index(0), blocks, [&](Index b) {
+      const Index c0 = b * kCols, nc = std::min(kCols, d - c0);
+      ur[size_t(b)].noalias() = modes(b) * R.middleRows(c0, nc);
+    });
+    MatX UR = MatX::Zero(K, S);
+    for (const MatX& p : ur) UR += p;
+    const MatX A = solver.solve(UR);  // K x S coefficients
+    std::vector<Eigen::VectorXd> err(static_cast<size_t>(blocks));  // per block: each scan's sum of distances
+    tbb::parallel_for(Index(0), blocks, [&](Index b) {
+      const Index c0 = b * kCols, nc = std::min(kCols, d - c0);
+      const MatX left = R.middleRows(c0, nc) - modes(b).transpose() * A;
+      Eigen::VectorXd& e = err[size_t(b)];
+      e = Eigen::VectorXd::Zero(S);
+      for (Index i = 0; i < S; ++i)
+        for (Index v = 0; v < nc; v += 3) e[i] += left.col(i).segment<3>(v).norm();
+    });
+    Eigen::VectorXd perScan = Eigen::VectorXd::Zero(S);
+    for (const Eigen::VectorXd& e : err) perScan += e;
+    for (Index i = 0; i < S; ++i) total += perScan[i] / double(V);
+  }
   return total / double(scans.size());
 }
 
@@ -487,12 +596,13 @@ void runBaselinePca(const PcaOptions& o) {
   const auto t0 = std::chrono::steady_clock::now();
   const PcaResult r = trainPca(o);
   writeLinearShapeModel(o.out, r.model);
-  o.report.say(
-      "baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) by randomized SVD "
-      "(oversampling %ld, %ld power iterations) -> %s (%.1f s)",
-      r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()), 100 * r.explainedFraction,
-      o.oversampling, o.powerIterations, o.out.c_str(),
-      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+  const std::string how = r.exact ? "exactly (the Gram matrix of the rows: no more than components + oversampling)"
+                                   : format("by randomized SVD (oversampling %ld, %ld power iterations)",
+                                            o.oversampling, o.powerIterations);
+  o.report.say("baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) %s -> %s (%.1f s)",
+               r.scans, o.mirror ? " and their mirror images" : "", long(r.model.identity.rows()),
+               100 * r.explainedFraction, how.c_str(), o.out.c_str(),
+               std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
 }
 
 Mat<float> linearReconstruct(const io::LinearShapeModel& m, const Mat<float>& target, const std::vector<char>& keep) {

@@ -193,7 +193,8 @@ times the change; `--static-threshold T` sets the threshold), with
                     {"--local-prior", "--fit-per-vertex"},
                     {"--static-threshold", "--swap-expressions"}};
   c.push_back({"baseline pca",
-               "the PCA baseline (a linear 3DMM) of a store's training scans, by randomized SVD; evaluate reads it",
+               "the PCA baseline (a linear 3DMM) of a store's training scans, by randomized SVD (exact for few scans); "
+               "evaluate reads it",
                "baseline pca --data STORE --out PCA.safetensors [--components K]",
                {Flag{"--data", "STORE", "the dataset store (prepare); its training scans of the first topology", true}
                 .to(&Pca::data),
@@ -252,7 +253,15 @@ topology: the mean shape and the top K (default 64, the transformer's code
 size) principal directions, by a randomized SVD (Gaussian range finder with
 P = 10 extra directions and Q = 3 power iterations, Halko, Martinsson & Tropp
 2011) that streams the scans from the store in passes, so memory is
-O(K x 3V) whatever the scan count. The file is a linear shape model
+O(K x 3V) whatever the scan count. Where the scans number at most
+2 (K + P) (a per-actor set of a few dozen scans; with `--mirror`, the scans
+and their images; with `--regions`, K is each region's share), it is exact
+instead, and several times faster: the scans in memory (in float, no more
+than the range finder's K + P columns in double), the eigenvectors of their
+scan-by-scan Gram matrix, and the modes from those, in 2 products where the
+range finder takes 8; `--oversampling`, `--power-iterations` and `--seed`'s
+random directions then do not matter (`--seed` still places the regions).
+The summary line says which it used. The file is a linear shape model
 (`neutral` = the mean, `identity` = the modes scaled by their standard
 deviations, no expression modes: the format of the bundled face model).
 `evaluate --model PCA.safetensors` reads it: each scan's coefficients are

@@ -64,7 +64,9 @@ TEST_F(Baselines, RandomizedSvdMatchesTheExactOneAndTheFileRoundTrips) {
   PcaOptions o;
   o.data = dir_->file("store");
   o.components = 5;
+  o.forceRangeFinder = true;  // 24 scans: at most 2 x (5 + 10), the exact path's
   const PcaResult r = trainPca(o);
+  ASSERT_FALSE(r.exact);
   Eigen::RowVectorXd mean;
   const Eigen::MatrixXd A = centred(mean);
   // The exact top of the SVD A = U S V^T in double: A A^T = U S^2 U^T (a
@@ -202,6 +204,82 @@ TEST_F(Baselines, MirroredPcaIsTheSvdOfTheScansAndTheirImages) {
   EXPECT_EQ(trainPca(o).model.identity.rows(), 2 * (A.rows() - 1));
   o.mirror = false;
   EXPECT_EQ(trainPca(o).model.identity.rows(), A.rows() - 1);
+}
+
+TEST_F(Baselines, FewScansAreDecomposedExactly) {
+  // 24 scans, at most 2 x (7 modes + 10 oversampling): the exact path
+  PcaOptions o;
+  o.data = dir_->file("store");
+  o.components = 7;
+  const PcaResult r = trainPca(o);
+  ASSERT_TRUE(r.exact);
+  Eigen::RowVectorXd mean;
+  const Eigen::MatrixXd A = centred(mean);
+  ASSERT_EQ(A.rows(), 24);
+  const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(A * A.transpose());
+  ASSERT_EQ(eig.info(), Eigen::Success);
+  const double top = std::sqrt(eig.eigenvalues()[A.rows() - 1]);
+  ASSERT_EQ(r.model.identity.rows(), 7);
+  for (Index j = 0; j < 7; ++j) {
+    const Index k = A.rows() - 1 - j;
+    const double s = std::sqrt(eig.eigenvalues()[k]);
+    EXPECT_NEAR(r.singularValues[size_t(j)], s, 1e-6 * top) << "mode " << j;
+    const Eigen::VectorXd v = A.transpose() * eig.eigenvectors().col(k) / s;
+    const Eigen::VectorXd m = r.model.identity.row(j).cast<double>().transpose();
+    EXPECT_GT(std::abs(m.dot(v)) / m.norm(), 1 - 1e-6) << "mode " << j;
+    EXPECT_NEAR(m.norm(), s / std::sqrt(double(A.rows() - 1)), 1e-5 * s) << "mode " << j;
+  }
+  double explained = 0;
+  for (Index j = 0; j < 7; ++j) explained += eig.eigenvalues()[A.rows() - 1 - j];
+  EXPECT_NEAR(r.explainedFraction, explained / A.squaredNorm(), 1e-6);
+  // more than 2 x (7 + 4): the range finder
+  o.oversampling = 4;
+  EXPECT_FALSE(trainPca(o).exact);
+  o.oversampling = 5;
+  EXPECT_TRUE(trainPca(o).exact);
+}
+
+TEST_F(Baselines, ExactPcaIsTheRangeFinderOfAllRowsWithRegionsMirrorAndSimilarity) {
+  // the range finder with a sketch of every row spans them all, as the exact path does:
+  // the two agree to rounding, with the similarity directions projected out, the mirror
+  // images and two regions; the exact path is the same bit for bit on 1 and 2 threads
+  TempDir d;
+  test::synthIctStore(d.path(), 14, 2, 2, 11);
+  PrepareOptions p;
+  p.manifest = d.file("ict/manifest.json");
+  p.out = d.file("store-sym");
+  p.canonical = "manifest";
+  runPrepare(p);
+  PcaOptions o;
+  o.data = d.file("store-sym");
+  o.components = 16;
+  o.similarity = true;
+  o.regions = 2;
+  o.mirror = true;
+  o.oversampling = 30;  // 28 rows, 5 modes a region: a sketch of 35 columns holds every row
+  PcaResult exact, exact2, sketch;
+  tbb::task_arena(1).execute([&] { exact = trainPca(o); });
+  tbb::task_arena(2).execute([&] { exact2 = trainPca(o); });
+  o.forceRangeFinder = true;
+  sketch = trainPca(o);
+  ASSERT_TRUE(exact.exact);
+  ASSERT_FALSE(sketch.exact);
+  ASSERT_EQ(exact.model.identity.rows(), 16);
+  ASSERT_EQ(sketch.model.identity.rows(), 16);
+  EXPECT_EQ(exact.model.identity, exact2.model.identity);
+  EXPECT_EQ(exact.singularValues, exact2.singularValues);
+  EXPECT_EQ(exact.explainedFraction, exact2.explainedFraction);
+  EXPECT_EQ(exact.model.neutral, sketch.model.neutral);
+  ASSERT_EQ(exact.singularValues.size(), sketch.singularValues.size());
+  for (size_t j = 0; j < exact.singularValues.size(); ++j)
+    EXPECT_NEAR(exact.singularValues[j], sketch.singularValues[j], 1e-6 * exact.singularValues[0]) << "mode " << j;
+  for (Index j = 0; j < 16; ++j) {  // the same mode, up to its sign
+    const Eigen::VectorXd a = exact.model.identity.row(j).cast<double>().transpose();
+    const Eigen::VectorXd b = sketch.model.identity.row(j).cast<double>().transpose();
+    EXPECT_GT(std::abs(a.dot(b)) / (a.norm() * b.norm()), 1 - 1e-6) << "mode " << j;
+    EXPECT_NEAR(a.norm(), b.norm(), 1e-5 * b.norm()) << "mode " << j;
+  }
+  EXPECT_NEAR(exact.explainedFraction, sketch.explainedFraction, 1e-6);
 }
 
 TEST_F(Baselines, AllModesReconstructTrainingScansAndMasksFitTheSeenPart) {
