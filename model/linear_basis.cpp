@@ -105,17 +105,39 @@ void basisAt(const LinearBasis<T>& b, const SurfacePoint& p, Eigen::MatrixXd& co
 }
 }  // namespace
 
+/// The basis at points [p0, p0 + n) as rows of C (3n x L: point i's 3 rows at 3 i).
+template <class T>
+void basisRows(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points, size_t p0, Index n,
+               Eigen::MatrixXd& C) {
+  C.resize(3 * n, b.size());
+  Eigen::MatrixXd cols(3, b.size());
+  for (Index i = 0; i < n; ++i) {
+    basisAt(b, points[p0 + size_t(i)], cols);
+    C.middleRows(3 * i, 3) = cols;
+  }
+}
+
+/// LinearFit's points are taken in fixed blocks of this many, each block's sums added in
+/// block order: the same for any thread count.
+constexpr Index kFitBlock = 256;
+
 template <class T>
 LinearFit<T>::LinearFit(const LinearBasis<T>& b, std::vector<SurfacePoint> points)
     : basis_(&b), points_(std::move(points)) {
   checkPoints(b, points_);
   if (points_.empty()) throw ShapeError("linear basis: no points to fit the coefficients to");
-  const Index L = b.size();
-  Eigen::MatrixXd G = Eigen::MatrixXd::Zero(L, L), cols(3, L);
-  for (const SurfacePoint& p : points_) {
-    basisAt(b, p, cols);
-    G.noalias() += cols.transpose() * cols;
-  }
+  const Index L = b.size(), P = Index(points_.size()), blocks = (P + kFitBlock - 1) / kFitBlock;
+  // sum_i B(p_i)^T B(p_i) as a product per block (C_b^T C_b), in parallel
+  std::vector<Eigen::MatrixXd> part(static_cast<size_t>(blocks));
+  tbb::parallel_for(Index(0), blocks, [&](Index k) {
+    Eigen::MatrixXd C;
+    basisRows(b, points_, size_t(k * kFitBlock), std::min(kFitBlock, P - k * kFitBlock), C);
+    part[size_t(k)] = Eigen::MatrixXd::Zero(L, L);
+    part[size_t(k)].template selfadjointView<Eigen::Lower>().rankUpdate(C.transpose());
+  });
+  Eigen::MatrixXd G = Eigen::MatrixXd::Zero(L, L);
+  for (const Eigen::MatrixXd& g : part) G += g;
+  G = G.template selfadjointView<Eigen::Lower>();
   const double ridge = 1e-6 * std::max(G.trace() / double(L), 1e-30);
   G.diagonal().array() += ridge;
   normal_.compute(G);
@@ -127,15 +149,21 @@ RowVec<T> LinearFit<T>::operator()(const Mat<T>& offsets) const {
     throw ShapeError("linear basis: " + std::to_string(offsets.rows()) + " offsets for " +
                      std::to_string(points_.size()) + " points");
   const LinearBasis<T>& b = *basis_;
-  Eigen::VectorXd rhs = Eigen::VectorXd::Zero(b.size());
-  Eigen::MatrixXd cols(3, b.size());
-  for (size_t i = 0; i < points_.size(); ++i) {
-    const SurfacePoint& p = points_[i];
-    basisAt(b, p, cols);
-    Eigen::Vector3d r = offsets.row(Index(i)).template cast<double>().transpose();
-    for (int k = 0; k < 3; ++k)
-      if (p.weight[k] != 0) r -= double(p.weight[k]) * b.mean.row(p.corner[k]).template cast<double>().transpose();
-    rhs.noalias() += cols.transpose() * r;
+  const Index P = Index(points_.size());
+  Eigen::VectorXd rhs = Eigen::VectorXd::Zero(b.size()), r;
+  Eigen::MatrixXd C;
+  for (Index p0 = 0; p0 < P; p0 += kFitBlock) {  // C_b^T r_b per block (the fits themselves run concurrently)
+    const Index n = std::min(kFitBlock, P - p0);
+    basisRows(b, points_, size_t(p0), n, C);
+    r.resize(3 * n);
+    for (Index i = 0; i < n; ++i) {
+      const SurfacePoint& p = points_[size_t(p0 + i)];
+      Eigen::Vector3d ri = offsets.row(p0 + i).template cast<double>().transpose();
+      for (int k = 0; k < 3; ++k)
+        if (p.weight[k] != 0) ri -= double(p.weight[k]) * b.mean.row(p.corner[k]).template cast<double>().transpose();
+      r.segment<3>(3 * i) = ri;
+    }
+    rhs.noalias() += C.transpose() * r;
   }
   return normal_.solve(rhs).transpose().template cast<T>();
 }

@@ -68,8 +68,10 @@ RowVec<T> fitLinearCoefficients(const LinearBasis<T>& basis, const std::vector<S
 /// fitLinearCoefficients for many offset sets at the same points: the normal matrix
 /// sum_i B(p_i)^T B(p_i) and its factorisation are made once (they do not depend on the
 /// offsets), each fit then costs the right-hand side, about 3 L flops per point instead of
-/// 3 L^2. The coefficients are fitLinearCoefficients' bit for bit (the same sums in the
-/// same order). The basis must outlive the object; fits may run concurrently.
+/// 3 L^2. The sums run over fixed blocks of 256 points, as products, added in block
+/// order (the normal matrix's blocks in parallel), so the coefficients are the same for
+/// any thread count, and fitLinearCoefficients' bit for bit (it is this object used once).
+/// The basis must outlive the object; fits may run concurrently.
 template <class T>
 class LinearFit {
  public:
