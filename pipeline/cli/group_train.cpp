@@ -133,8 +133,10 @@ void addTrainCommands(std::vector<Command>& c) {
   c.back().doc = R"md(**With no recipe flag** (none of `--config`, `--init`, `--steps`, `--batch`,
 the point counts, the rate options, `--loss`, the variants, `--linear*`,
 `--resume`), `train` picks the recipe for the store, prints one
-`train: recipe:` line per choice and records the options and those lines in
-the model (`__metadata__["training_recipe"]`). For a store of one topology
+`train: recipe:` line per choice as it makes it and records the options and
+those lines in the model (`__metadata__["training_recipe"]`). Each basis of
+the checks below is announced (`train: recipe: checking ...`) before it is
+built, and Ctrl-C or SIGTERM ends the choice there, with nothing written. For a store of one topology
 with 3 or more training scans: a linear basis of 64 modes (format 2, below).
 When the training scans span fewer modes than the code (scans - 1 < 64), the
 checks below fit a basis to half the training scans (alternate scans, or

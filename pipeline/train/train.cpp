@@ -2040,6 +2040,19 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
   const long n = long(train.size()), C = ModelConfig{}.codeSize;
   const io::StoreTopology& top = store.topologies()[0];
   char line[320];
+  const bool speak = !given.quiet && dist::rank() == 0;
+  auto note = [&](const char* text) {  // a choice: said now, recorded in the model
+    why.push_back(text);
+    if (speak) given.report.say("train: recipe: %s", text);
+  };
+  // Before each basis of the checks: progress, and a stop (Ctrl-C, SIGTERM) ends the choice
+  // there (on every rank, or none). The dense actor's checks take minutes.
+  auto checking = [&](const std::string& what) {
+    bool stop = given.stop && given.stop->load();
+    if (dist::size() > 1) stop = dist::anyBits(stop ? 1u : 0u) != 0;
+    if (stop) throw RecipeInterrupted{};
+    if (speak) given.report.show(false, "train: recipe: checking %s", what.c_str());
+  };
   if (store.topologies().size() > 1 || n < 3) {  // no basis: the network alone, the README's recipe
     o.steps = given.timeLimit > 0 ? 1000000 : given.steps;
     o.batch = 16;
@@ -2052,7 +2065,7 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
                   "%s: the network alone (a linear basis needs one topology and 3 training scans), 16 scans x "
                   "(64 + 64) points per step, blended training shapes",
                   store.topologies().size() > 1 ? "several topologies" : "fewer than 3 training scans");
-    why.push_back(line);
+    note(line);
     return o;
   }
   o.linear = C;
@@ -2060,7 +2073,7 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
   o.encoderSamples = 64;
   std::snprintf(line, sizeof line, "%ld training scans of %ld vertices, %zu subject%s: a linear basis of %ld modes",
                 n, long(top.vertices), bySubject.size(), bySubject.size() == 1 ? "" : "s", C);
-  why.push_back(line);
+  note(line);
   const double mm = millimetresPerUnit(store.units());
   if (n - 1 < C) {  // the scans span n - 1 modes: regions recombine them locally
     // Two halves of the training scans (whole subjects when there are several) for the
@@ -2076,10 +2089,13 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
       for (size_t i = 0; i < train.size(); ++i) half[i % 2].push_back(train[i]);
     }
     const bool checks = half[0].size() >= 3 && half[1].size() >= 3;
-    auto crossError = [&](const PcaOptions& base) {
+    const MirrorSymmetry sym = mirrorSymmetry(top.canonical);  // computed once for every basis below
+    auto crossError = [&](const PcaOptions& base, const std::string& what) {
       double e = 0;
       for (int h = 0; h < 2; ++h) {
+        checking(what + format(" (basis %d of 2)", h + 1));
         PcaOptions po = base;
+        po.symmetry = &sym;
         po.data = given.data;
         po.components = C;
         po.scans = half[h];
@@ -2088,25 +2104,25 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
       return e;
     };
     // The scans' mirror images, when the canonical is symmetric and they generalise.
-    const MirrorSymmetry sym = mirrorSymmetry(top.canonical);
     if (!sym.symmetric()) {
       std::snprintf(line, sizeof line,
                     "no mirror images: the canonical is not mirror-symmetric (its best plane maps the vertices "
                     "%.3g mm from its surface on average; a symmetric template as the canonical, prepare "
                     "--canonical manifest, allows them)",
                     sym.meanDistance * mm);
-      why.push_back(line);
+      note(line);
     } else if (checks) {
       PcaOptions plain, mirrored;
       mirrored.mirror = true;
       plain.seed = mirrored.seed = long(given.seed);
-      const double without = crossError(plain), with = crossError(mirrored);
+      const double without = crossError(plain, "the basis without mirror images"),
+                   with = crossError(mirrored, "the basis with mirror images");
       o.linearMirror = with < without;
       std::snprintf(line, sizeof line,
                     "mirror images %s: a basis of half the scans%s fits the other half to %.4g mm, %.4g mm without",
                     o.linearMirror ? "taken" : "left out", o.linearMirror ? " and their images" : " and their images",
                     with * mm, without * mm);
-      why.push_back(line);
+      note(line);
     }
     const long span = o.linearMirror ? 2 * (n - 1) : n - 1;
     o.linearRegions = (C + span - 1) / span;
@@ -2114,7 +2130,7 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
                   "%ld scans%s span %ld modes of the %ld-entry code: a local basis of %ld regions of about %ld modes",
                   n, o.linearMirror ? " and their mirror images" : "", span, C, o.linearRegions,
                   C / o.linearRegions);
-    why.push_back(line);
+    note(line);
     // The regions' partition (k-means of the canonical from a seed): the one whose basis of
     // half the scans fits the other half best. Partitions differ by up to 0.2 mm on the dense
     // actor's held-out scans (docs/notebook/2026-12-17-fidelity.md, sections 5 and 6).
@@ -2128,7 +2144,7 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
         po.regions = o.linearRegions;
         po.regionSoftness = o.linearSoftness;
         po.seed = seed;
-        const double e = crossError(po);
+        const double e = crossError(po, format("the regions of k-means seed %ld of 0-%ld", seed, kRegionSeeds - 1));
         char item[32];
         std::snprintf(item, sizeof item, "%s%.4g", seed ? ", " : "", e * mm);
         tried += item;
@@ -2139,7 +2155,7 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
                     "the regions of k-means seed %ld: of seeds 0-%ld, its basis of half the scans fits the other "
                     "half best (mm: %s)",
                     bestSeed, kRegionSeeds - 1, tried.c_str());
-      why.push_back(line);
+      note(line);
     }
   } else if (bySubject.size() >= 2) {
     // the similarity directions, if they generalise: fit on half the subjects, measure on the other half
@@ -2152,6 +2168,8 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
     double error[2] = {0, 0};
     for (int similarity = 0; similarity < 2; ++similarity)
       for (int h = 0; h < 2; ++h) {
+        checking(format("the basis %s the similarity directions (basis %d of 2)", similarity ? "with" : "without",
+                        h + 1));
         PcaOptions po;
         po.data = given.data;
         po.components = C;
@@ -2165,10 +2183,10 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
                   "similarity directions %s: fitted to half the subjects, the other half's error is %.4g mm with "
                   "them, %.4g mm without",
                   o.linearSimilarity ? "taken" : "left out", error[1] * mm, error[0] * mm);
-    why.push_back(line);
+    note(line);
   }
-  why.push_back("the network's corrective over the basis is not trained: on the project's benchmarks it fits the "
-                "training scans' residual and raises held-out error (docs/RESULTS.md); recipe flags train it");
+  note("the network's corrective over the basis is not trained: on the project's benchmarks it fits the "
+       "training scans' residual and raises held-out error (docs/RESULTS.md); recipe flags train it");
   return o;
 }
 
@@ -2178,10 +2196,17 @@ TrainResult runTrain(const TrainOptions& options) {
     return t.run();
   }
   std::vector<std::string> why;
-  TrainOptions o = chooseRecipe(options, why);
+  TrainOptions o;
+  try {
+    o = chooseRecipe(options, why);  // it says its lines as it goes
+  } catch (const RecipeInterrupted&) {
+    if (!options.quiet && dist::rank() == 0)
+      options.report.say("train: interrupted while choosing the recipe; nothing written");
+    TrainResult r;
+    r.interrupted = true;
+    return r;
+  }
   if (dist::rank() > 0) o.quiet = true;
-  for (const std::string& w : why)
-    if (!o.quiet) o.report.say("train: recipe: %s", w.c_str());
   o.recipeNotes = why;
   Trainer t(o);
   return t.run();

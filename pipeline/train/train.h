@@ -171,7 +171,10 @@ TrainResult runTrain(const TrainOptions& options);
 /// similarity directions when a held-out check over the training subjects (half
 /// against half, both ways) says they generalise better. Several topologies train the
 /// network alone with the README's recipe. Returns the options and, in `why`, one line
-/// per choice.
+/// per choice, which it also says (given.report, unless quiet) as it makes them. Before each
+/// basis of its checks it shows what it checks, and a set given.stop ends it there with
+/// RecipeInterrupted (runTrain: an interrupted result, nothing written).
+struct RecipeInterrupted {};
 TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& why);
 
 /// The first row and the row count of scan `scan`'s decoder window on its

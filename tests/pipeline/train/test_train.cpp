@@ -288,6 +288,41 @@ TEST_F(Train, ChosenRecipeSaysWhyAndFillsTheCode) {
   EXPECT_EQ(recipe.at("why").size(), why.size());
 }
 
+TEST_F(Train, ARecipeChoiceStopsAtItsNextBasisAndWritesNothing) {
+  // the choice says each line as it makes it and shows each basis of its checks before it
+  // builds it; a stop set while it checks ends it at the next basis
+  TrainOptions o;
+  o.data = dir_->file("store");
+  o.out = local.file("stopped.safetensors");
+  o.autoRecipe = true;
+  std::atomic<bool> stop{false};
+  o.stop = &stop;
+  std::vector<std::string> said, shown;
+  o.report.line = [&](const std::string& s) { said.push_back(s); };
+  o.report.status = [&](const std::string& s, bool) {
+    shown.push_back(s);
+    if (s.find("seed 2 of 0-5 (basis 1 of 2)") != std::string::npos) stop = true;
+  };
+  std::vector<std::string> why;
+  EXPECT_THROW(chooseRecipe(o, why), RecipeInterrupted);
+  ASSERT_EQ(shown.size(), 5u);  // seeds 0 and 1 (2 bases each), then seed 2's first
+  EXPECT_EQ(shown[0], "train: recipe: checking the regions of k-means seed 0 of 0-5 (basis 1 of 2)");
+  EXPECT_EQ(shown[4], "train: recipe: checking the regions of k-means seed 2 of 0-5 (basis 1 of 2)");
+  ASSERT_EQ(said.size(), why.size());  // each choice made so far, said as it was made
+  for (size_t i = 0; i < why.size(); ++i) EXPECT_EQ(said[i], "train: recipe: " + why[i]);
+  EXPECT_NE(why.back().find("local basis of 3 regions"), std::string::npos) << why.back();
+  // runTrain: interrupted (already stopped: at the first basis), nothing written
+  said.clear();
+  shown.clear();
+  const TrainResult t = runTrain(o);
+  EXPECT_TRUE(t.interrupted);
+  EXPECT_EQ(t.steps, 0);
+  EXPECT_FALSE(std::filesystem::exists(o.out));
+  ASSERT_FALSE(said.empty());
+  EXPECT_EQ(said.back(), "train: interrupted while choosing the recipe; nothing written");
+  EXPECT_TRUE(shown.empty());
+}
+
 TEST_F(Train, ChosenRecipeTakesMirrorImagesOfASymmetricCanonicalWhenTheyGeneralise) {
   PrepareOptions p;
   p.manifest = dir_->file("ict/manifest.json");
