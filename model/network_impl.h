@@ -1409,11 +1409,26 @@ RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat
   return encoderRunForward(params, positions, offsets, options, false, *a.arena).code.row(0);
 }
 
+/// The decoder's offset head (the last Linear of its MLP) is zero, weights and bias, and the
+/// positions are finite (the codes are checked already): every offset is then exactly 0,
+/// whatever the blocks compute (a format-2 model of train's default recipe, which takes no
+/// network steps, is its basis alone). Non-finite positions take the full path.
+template <class T>
+bool offsetsAreZero(const Parameters<T>& params, PointsRef<T> positions) {
+  const LinearSlot& head = params.layout->decOffset[3];
+  const T* p = params.data();
+  if (std::any_of(p + head.weight, p + head.weight + Index(head.in) * head.out, [](T v) { return v != T(0); }) ||
+      std::any_of(p + head.bias, p + head.bias + head.out, [](T v) { return v != T(0); }))
+    return false;
+  return positions.allFinite();
+}
+
 template <class T>
 Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsRef<T> positions,
               const ChunkOptions& options, Workspace<T>* workspace) {
   checkDecodeInput(params, codes, positions);
   if (positions.rows() == 0) return Mat<T>(0, 3);
+  if (offsetsAreZero(params, positions)) return Mat<T>::Zero(positions.rows(), 3);
   ArenaFor<T> a(params.config(), workspace);
   Arena<T>& ar = *a.arena;
   const double stored = double(positions.rows()) * params.config().width * sizeof(T);
@@ -1459,6 +1474,7 @@ Mat<T> decode(const Parameters<T>& params, const DecoderCodes<T>& codes, PointsR
     att[b].A = A;
   }
   if (positions.rows() == 0) return Mat<T>(0, 3);
+  if (offsetsAreZero(params, positions)) return Mat<T>::Zero(positions.rows(), 3);
   ArenaFor<T> a(c, workspace);
   return decodeWithAttention(params, codes, positions, att, options, *a.arena);
 }

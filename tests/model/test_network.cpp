@@ -250,6 +250,41 @@ TEST(Network, DecodingAgainstItsOwnContextIsTheDecode) {
   }
 }
 
+TEST(Network, AZeroOffsetHeadDecodesToZeroAndOnlyThen) {
+  // a format-2 model that trained no steps: its network's offsets are exactly zero, and
+  // decode returns them without running the blocks; a bias alone gives its constant
+  // (the blocks ran, and W = 0 passes none of them on); a non-finite position runs them
+  Parameters<float> p = randomParameters(tinyConfig(), 16).cast<float>();
+  const LinearSlot& head = p.layout->decOffset[3];
+  std::fill(p.data() + head.weight, p.data() + head.weight + Index(head.in) * head.out, 0.0f);
+  std::fill(p.data() + head.bias, p.data() + head.bias + head.out, 0.0f);
+  const Mat<float> pos = randomMat(200, 3, 84).cast<float>();
+  DecoderCodes<float> mixed;
+  mixed.tables = {randomMat(1, 5, 85).cast<float>(), randomMat(1, 5, 86).cast<float>()};
+  ChunkOptions opt;
+  opt.chunk = 64;
+  for (const DecoderCodes<float>& codes : {DecoderCodes<float>::global(randomMat(1, 5, 87).cast<float>()), mixed}) {
+    EXPECT_EQ(decode(p, codes, pos, opt), Mat<float>::Zero(200, 3));
+    EXPECT_EQ(decode(p, codes, pos, decoderContext(p, codes, pos, opt), opt), Mat<float>::Zero(200, 3));
+  }
+  const DecoderCodes<float> one = DecoderCodes<float>::global(randomMat(1, 5, 87).cast<float>());
+  Parameters<float> biased = p;
+  biased.data()[head.bias + 1] = 0.25f;
+  const Mat<float> b = decode(biased, one, pos, opt);
+  const float expect = 0.25f * float(p.config().offsetScale);
+  EXPECT_EQ(b.col(1), Eigen::VectorXf::Constant(200, expect));
+  EXPECT_EQ(b.col(0), Eigen::VectorXf::Zero(200));
+  biased.data()[head.bias + 1] = 0.0f;
+  biased.data()[head.weight] = 1e-3f;  // one weight: the offsets vary over the points
+  const Mat<float> w = decode(biased, one, pos, opt);
+  EXPECT_GT(w.col(0).cwiseAbs().maxCoeff(), 0.0f);
+  EXPECT_GT(w.col(0).maxCoeff() - w.col(0).minCoeff(), 0.0f);
+  Mat<float> bad = pos;
+  bad(3, 1) = std::numeric_limits<float>::quiet_NaN();
+  const Mat<float> out = decode(p, one, bad, opt);
+  EXPECT_FALSE(out.allFinite());
+}
+
 TEST(Network, PointsDecodedAgainstAContextGetTheirOffsetInThatSet) {
   // a subset (a crop, a chunk, a map's texels at the vertices) decoded against the
   // full set's context gives the full decode's rows, whatever else is decoded with it
