@@ -456,10 +456,17 @@ PcaResult trainPca(const PcaOptions& o) {
   m.units = store.units();
   for (Index rr = 0; rr < V; ++rr)
     for (int c = 0; c < 3; ++c) m.neutral(top.permutation[size_t(rr)], c) = canonical(rr, c) + float(mean[3 * rr + c]);
-  // the modes in store row order (columns, scaled to the data's standard deviation along them)
-  std::vector<Eigen::VectorXd> modes;
+  // the modes in store row order (columns of Bm, scaled to the data's standard deviation along them)
+  const Index rest = o.components - S;
+  auto shareOf = [&](long reg) {
+    const Index share = rest / o.regions + (reg < rest % o.regions ? 1 : 0);
+    return std::min<Index>(share, std::min<Index>(span, d));
+  };
+  Index modeCount = S;
+  for (long reg = 0; reg < o.regions; ++reg) modeCount += shareOf(reg);
+  MatX Bm(d, modeCount);
   auto addMode = [&](const Eigen::VectorXd& v, double sd, const std::string& name) {
-    modes.push_back(v * sd);
+    Bm.col(Index(m.identityNames.size())) = v * sd;
     m.identityNames.push_back(name);
   };
   // the similarity directions first: the data's spread along them, then the rest without them
@@ -476,7 +483,6 @@ PcaResult trainPca(const PcaOptions& o) {
     stream.deflate(similar);
   }
   // then the principal modes of each region (one region: of the whole surface)
-  const Index rest = o.components - S;
   const Mat<double> weights =
       o.regions > 1 ? regionWeights(canonical, o.regions, o.regionSoftness, store.normalisation().positionScale, o.seed)
                     : Mat<double>();
@@ -484,10 +490,6 @@ PcaResult trainPca(const PcaOptions& o) {
   // themselves take no more memory (in float: up to twice as many rows as the sketch has
   // columns; a per-actor set of a few dozen scans), the exact decomposition of the rows in
   // memory costs a fraction of the range finder's passes, and it is exact.
-  auto shareOf = [&](long reg) {
-    const Index share = rest / o.regions + (reg < rest % o.regions ? 1 : 0);
-    return std::min<Index>(share, std::min<Index>(span, d));
-  };
   r.exact = !o.forceRangeFinder && rows <= d;
   for (long reg = 0; reg < o.regions; ++reg) r.exact = r.exact && rows <= 2 * (shareOf(reg) + o.oversampling);
   const Mat<float> all = r.exact ? stream.gather(mean) : Mat<float>();
@@ -503,25 +505,52 @@ PcaResult trainPca(const PcaOptions& o) {
       addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(rows - 1)), name);
     }
   }
-  m.identity.resize(Index(modes.size()), 3 * V);
-  for (size_t j = 0; j < modes.size(); ++j)
+  m.identity.resize(modeCount, 3 * V);
+  tbb::parallel_for(Index(0), modeCount, [&](Index j) {  // a mode per task: its column of Bm read in order
+    const double* from = Bm.col(j).data();
+    float* to = m.identity.row(j).data();
     for (Index rr = 0; rr < V; ++rr)
-      for (int c = 0; c < 3; ++c)
-        m.identity(Index(j), 3 * top.permutation[size_t(rr)] + c) = float(modes[j][3 * rr + c]);
-  // the variance the modes explain: the least-squares projection of every scan onto them
-  MatX Bm(d, Index(modes.size()));
-  for (size_t j = 0; j < modes.size(); ++j) Bm.col(Index(j)) = modes[j];
-  const Eigen::LDLT<MatX> G(Bm.transpose() * Bm + 1e-12 * MatX::Identity(Bm.cols(), Bm.cols()));
+      for (int c = 0; c < 3; ++c) to[3 * top.permutation[size_t(rr)] + c] = float(from[3 * rr + c]);
+  });
+  // The variance the modes explain: the least-squares projection of every scan onto them.
+  // With p = Bm^T x and a = G^-1 p (G = Bm^T Bm + eps I), |x - Bm a|^2 = |x|^2 - a^T p - eps |a|^2.
+  // Bm^T Bm and the batches' X Bm are products over fixed blocks of its rows, added in block
+  // order (in parallel, and the same for any thread count).
+  constexpr Index kCols = 3 * 1024;
+  const Index blocks = (d + kCols - 1) / kCols;
+  constexpr double eps = 1e-12;
+  std::vector<MatX> part(static_cast<size_t>(blocks));
+  tbb::parallel_for(Index(0), blocks, [&](Index k) {
+    part[size_t(k)] = MatX::Zero(modeCount, modeCount);
+    part[size_t(k)].selfadjointView<Eigen::Lower>().rankUpdate(
+        Bm.middleRows(k * kCols, std::min(kCols, d - k * kCols)).transpose());
+  });
+  MatX BtB = MatX::Zero(modeCount, modeCount);
+  for (const MatX& g : part) BtB += g;
+  BtB = BtB.selfadjointView<Eigen::Lower>();
+  const Eigen::LDLT<MatX> G(BtB + eps * MatX::Identity(modeCount, modeCount));
   double residual = 0;
   stream.deflate(Eigen::MatrixXd());
   stream.weigh(Eigen::VectorXd());
   stream.mirror(nullptr);
   stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
-    for (const double e : overRowBlocks(b, [&](Index, Index, const MatX& x) {
-           const MatX a = G.solve(Bm.transpose() * x.transpose());
-           return (x - (Bm * a).transpose()).squaredNorm();
-         }))
-      residual += e;
+    std::vector<MatX> xb(static_cast<size_t>(blocks));
+    std::vector<Eigen::VectorXd> sq(static_cast<size_t>(blocks));
+    tbb::parallel_for(Index(0), blocks, [&](Index k) {
+      const Index c0 = k * kCols, nc = std::min(kCols, d - c0);
+      const MatX x = b.middleCols(c0, nc).cast<double>();
+      xb[size_t(k)].noalias() = x * Bm.middleRows(c0, nc);
+      sq[size_t(k)] = x.rowwise().squaredNorm();
+    });
+    MatX P = MatX::Zero(b.rows(), modeCount);
+    Eigen::VectorXd norms = Eigen::VectorXd::Zero(b.rows());
+    for (Index k = 0; k < blocks; ++k) {
+      P += xb[size_t(k)];
+      norms += sq[size_t(k)];
+    }
+    const MatX a = G.solve(P.transpose());  // modes x rows
+    for (Index i = 0; i < b.rows(); ++i)
+      residual += std::max(0.0, norms[i] - a.col(i).dot(P.row(i).transpose()) - eps * a.col(i).squaredNorm());
   });
   r.explainedFraction = total > 0 ? std::max(0.0, 1 - residual / total) : 0;
   return r;
