@@ -625,7 +625,7 @@ void runBaselinePca(const PcaOptions& o) {
   const auto t0 = std::chrono::steady_clock::now();
   const PcaResult r = trainPca(o);
   writeLinearShapeModel(o.out, r.model);
-  const std::string how = r.exact ? "exactly (the Gram matrix of the rows: no more than components + oversampling)"
+  const std::string how = r.exact ? std::string("exactly (from the scans' Gram matrix: they are few)")
                                    : format("by randomized SVD (oversampling %ld, %ld power iterations)",
                                             o.oversampling, o.powerIterations);
   o.report.say("baseline pca: %zu training scans%s, %ld components (%.2f %% of the variance) %s -> %s (%.1f s)",
