@@ -152,7 +152,9 @@ better after fitting the other half (both ways round). Always: no network
 steps, because on every benchmark of the project the network's corrective
 over the basis raised the held-out error (docs/RESULTS.md). Several
 topologies train the network alone with 16 scans x (64 + 64) points per
-step and `--augment-blend 1`. `--time-limit` bounds the run either way.
+step and `--augment-blend 1`. `--time-limit` bounds the network steps either
+way; the checks and the basis come before them and are not counted (with
+2 cores: ICT-bench's 15 s, the dense actor's 2.5 minutes in all).
 
 **A residual over a linear basis** (`--linear L`): the fresh model is of
 format 2 (MODEL-SPEC "Linear basis"). Its basis is `baseline pca` of the
