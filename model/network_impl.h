@@ -1299,6 +1299,20 @@ void checkDecoderTarget(PointsRef<T> pos, const Mat<T>& target) {
   if (pos.rows() < 1) throw ShapeError("decoder loss: the point set is empty");
 }
 
+/// The decoder's offset head (the last Linear of its MLP) is zero, weights and bias, and the
+/// positions are finite (the codes are checked already): every offset is then exactly 0,
+/// whatever the blocks compute (a format-2 model of train's default recipe, which takes no
+/// network steps, is its basis alone). Non-finite positions take the full path.
+template <class T>
+bool offsetsAreZero(const Parameters<T>& params, PointsRef<T> positions) {
+  const LinearSlot& head = params.layout->decOffset[3];
+  const T* p = params.data();
+  if (std::any_of(p + head.weight, p + head.weight + Index(head.in) * head.out, [](T v) { return v != T(0); }) ||
+      std::any_of(p + head.bias, p + head.bias + head.out, [](T v) { return v != T(0); }))
+    return false;
+  return positions.allFinite();
+}
+
 /// Decoder forward, loss, and (when asked) backward, fused: the head's output is
 /// never stored. With `sets` (several point sets decoded at once, codes.tokenCode
 /// the set of each point): attention per set, and the sum over the sets of each
@@ -1317,6 +1331,29 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
   if (outputGrad) outputGrad->resize(N, 3);
   TilePlan plan(N, opt.chunk);
   const Segments segs = sets ? sets->segments() : Segments{};
+  if (!paramGrad && offsetsAreZero(params, pos)) {
+    // No parameter gradients (fitting) and a zero head: the network's offsets are exactly 0
+    // and pass the codes no gradient. The loss of that zero output, tile by tile in the
+    // same slabs as the full pass below, which gives the same loss and outputGrad.
+    std::vector<double> slabLoss(size_t(plan.slabs * segs.count), 0.0);
+    const T invScale = T(1) / T(c.offsetScale);
+    const LossSeed<T> seed{target, segs, sets ? &sets->size : nullptr, N, weight, invScale, kind, backward, slabLoss};
+    forTiles(plan, [&](Index slab, Index b, Index e) {
+      const Mat<T> zero = Mat<T>::Zero(e - b, 3);
+      Mat<T> r(e - b, 3);
+      seed(slab, b, e, zero, r);
+      if (outputGrad) outputGrad->middleRows(b, e - b) = r * invScale;
+    });
+    if (codeGrad) {
+      codeGrad->resize(codes.tables.size());
+      for (size_t t = 0; t < codes.tables.size(); ++t) {
+        Mat<T>& cg = (*codeGrad)[t];
+        const Mat<T>& table = codes.tables[t];
+        if (cg.rows() != table.rows() || cg.cols() != table.cols()) cg = Mat<T>::Zero(table.rows(), table.cols());
+      }
+    }
+    return T(seed.total(plan.slabs));
+  }
   const DecoderRun<T> run = decoderRun<T>(params, codes, pos, plan, segs, ar, false,
                                           backward ? stashedBlocks<T>(c, N, c.decoderBlocks, opt) : 0);
   const bool wantParams = paramGrad != nullptr;  // false: code gradients only (fitting)
@@ -1407,20 +1444,6 @@ RowVec<T> encode(const Parameters<T>& params, const Mat<T>& positions, const Mat
                  const ChunkOptions& options, Workspace<T>* workspace) {
   ArenaFor<T> a(params.config(), workspace);
   return encoderRunForward(params, positions, offsets, options, false, *a.arena).code.row(0);
-}
-
-/// The decoder's offset head (the last Linear of its MLP) is zero, weights and bias, and the
-/// positions are finite (the codes are checked already): every offset is then exactly 0,
-/// whatever the blocks compute (a format-2 model of train's default recipe, which takes no
-/// network steps, is its basis alone). Non-finite positions take the full path.
-template <class T>
-bool offsetsAreZero(const Parameters<T>& params, PointsRef<T> positions) {
-  const LinearSlot& head = params.layout->decOffset[3];
-  const T* p = params.data();
-  if (std::any_of(p + head.weight, p + head.weight + Index(head.in) * head.out, [](T v) { return v != T(0); }) ||
-      std::any_of(p + head.bias, p + head.bias + head.out, [](T v) { return v != T(0); }))
-    return false;
-  return positions.allFinite();
 }
 
 template <class T>

@@ -283,6 +283,29 @@ TEST(Network, AZeroOffsetHeadDecodesToZeroAndOnlyThen) {
   bad(3, 1) = std::numeric_limits<float>::quiet_NaN();
   const Mat<float> out = decode(p, one, bad, opt);
   EXPECT_FALSE(out.allFinite());
+  // the fitting call (code gradients, no parameter gradients) skips the blocks too: the
+  // same loss, output gradient and (zero) code gradient as the full pass, which runs
+  // when parameter gradients are asked for
+  const Mat<float> target = randomMat(200, 3, 89).cast<float>();
+  for (DecoderLoss kind : {DecoderLoss::MeanSquared, DecoderLoss::MeanDistance})
+    for (const DecoderCodes<float>& codes : {one, mixed}) {
+      Parameters<float> pg(p.layout);
+      std::vector<Mat<float>> fullCode, fitCode;
+      Mat<float> fullOut, fitOut;
+      const float full = decoderLossAndGradient<float>(p, codes, pos, target, &pg, &fullCode, 0.5f, opt, nullptr,
+                                                       kind, &fullOut);
+      const float fit =
+          decoderLossAndGradient<float>(p, codes, pos, target, nullptr, &fitCode, 0.5f, opt, nullptr, kind, &fitOut);
+      EXPECT_EQ(fit, full);
+      EXPECT_GT(fit, 0.0f);
+      EXPECT_EQ(fitOut, fullOut);
+      ASSERT_EQ(fitCode.size(), codes.tables.size());
+      ASSERT_EQ(fullCode.size(), codes.tables.size());
+      for (size_t t = 0; t < fitCode.size(); ++t) {
+        EXPECT_EQ(fitCode[t], fullCode[t]);
+        EXPECT_EQ(fitCode[t], Mat<float>::Zero(codes.tables[t].rows(), codes.tables[t].cols()));
+      }
+    }
 }
 
 TEST(Network, PointsDecodedAgainstAContextGetTheirOffsetInThatSet) {
