@@ -94,7 +94,7 @@ void linearOffsetsBackward(const LinearBasis<T>& b, const std::vector<SurfacePoi
 }
 
 namespace {
-/// The basis at point p: cols (3 x L) = sum_k w_k B(corner_k), and r = offset - mean(p).
+/// The basis at point p: cols (3 x L) = sum_k w_k B(corner_k).
 template <class T>
 void basisAt(const LinearBasis<T>& b, const SurfacePoint& p, Eigen::MatrixXd& cols) {
   cols.setZero();
@@ -103,7 +103,6 @@ void basisAt(const LinearBasis<T>& b, const SurfacePoint& p, Eigen::MatrixXd& co
     cols.noalias() += double(p.weight[k]) * b.modes.middleRows(3 * p.corner[k], 3).template cast<double>();
   }
 }
-}  // namespace
 
 /// The basis at points [p0, p0 + n) as rows of C (3n x L: point i's 3 rows at 3 i).
 template <class T>
@@ -120,6 +119,7 @@ void basisRows(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points,
 /// LinearFit's points are taken in fixed blocks of this many, each block's sums added in
 /// block order: the same for any thread count.
 constexpr Index kFitBlock = 256;
+}  // namespace
 
 template <class T>
 LinearFit<T>::LinearFit(const LinearBasis<T>& b, std::vector<SurfacePoint> points)

@@ -1181,6 +1181,14 @@ void decoderHeadPass(const Parameters<T>& params, const DecoderRun<T>& run, cons
   if (backward) finishSlabs(plan, paramGrad + headBegin, slabGrad, headSize, SlabOrder::InTurn);
 }
 
+/// Code table t's gradient accumulator: zero when it does not have the table's shape yet.
+template <class T>
+Mat<T>& codeGradOf(std::vector<Mat<T>>& codeGrad, size_t t, const Mat<T>& table) {
+  Mat<T>& g = codeGrad[t];
+  if (g.rows() != table.rows() || g.cols() != table.cols()) g = Mat<T>::Zero(table.rows(), table.cols());
+  return g;
+}
+
 /// The blocks' backward pass, last to first, from dX = dL/d(head input), then the
 /// position MLP and the style layers down to the codes. paramGrad: the whole
 /// buffer (a scratch one when !wantParams: terms still computed land there).
@@ -1231,11 +1239,7 @@ void decoderBlocksBackward(const Parameters<T>& params, const DecoderCodes<T>& c
   if (codeGrad) codeGrad->resize(codes.tables.size());
   for (size_t t = 0; t < ds.size(); ++t) {
     Mat<T> dtable = styleBackward(P, L, codes.tables[t], st.perTable[t], ds[t], wantParams ? &G : nullptr);
-    if (codeGrad) {
-      Mat<T>& cg = (*codeGrad)[t];
-      if (cg.rows() != dtable.rows() || cg.cols() != dtable.cols()) cg = Mat<T>::Zero(dtable.rows(), dtable.cols());
-      cg += dtable;
-    }
+    if (codeGrad) codeGradOf(*codeGrad, t, codes.tables[t]) += dtable;
   }
 }
 
@@ -1339,18 +1343,13 @@ T decoderTrain(const Parameters<T>& params, const DecoderCodes<T>& codes, const 
     const T invScale = T(1) / T(c.offsetScale);
     const LossSeed<T> seed{target, segs, sets ? &sets->size : nullptr, N, weight, invScale, kind, backward, slabLoss};
     forTiles(plan, [&](Index slab, Index b, Index e) {
-      const Mat<T> zero = Mat<T>::Zero(e - b, 3);
       Mat<T> r(e - b, 3);
-      seed(slab, b, e, zero, r);
+      seed(slab, b, e, Mat<T>::Zero(e - b, 3), r);
       if (outputGrad) outputGrad->middleRows(b, e - b) = r * invScale;
     });
     if (codeGrad) {
       codeGrad->resize(codes.tables.size());
-      for (size_t t = 0; t < codes.tables.size(); ++t) {
-        Mat<T>& cg = (*codeGrad)[t];
-        const Mat<T>& table = codes.tables[t];
-        if (cg.rows() != table.rows() || cg.cols() != table.cols()) cg = Mat<T>::Zero(table.rows(), table.cols());
-      }
+      for (size_t t = 0; t < codes.tables.size(); ++t) codeGradOf(*codeGrad, t, codes.tables[t]);
     }
     return T(seed.total(plan.slabs));
   }
