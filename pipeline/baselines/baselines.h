@@ -21,6 +21,7 @@
 #pragma once
 #include <atomic>
 #include <cstdint>
+#include <deque>
 #include <string>
 #include <vector>
 
@@ -34,6 +35,29 @@
 namespace st::pipeline {
 
 struct MirrorSymmetry;
+
+/// What trainPca keeps between calls that decompose the same scans exactly (PcaResult::exact;
+/// a check that builds many bases of them, as train's recipe does), so that they are read,
+/// centred and mirrored once: the scans' mean and centred rows (with their images), the last
+/// two such sets (the two halves of a split), and the last region weights (k-means of the
+/// canonical). Not for similarity directions. The results are the same bit for bit.
+struct PcaCache {
+  struct Rows {
+    std::string data;
+    std::vector<size_t> scans;
+    bool mirror = false;
+    Eigen::VectorXd mean;
+    Mat<float> all;
+  };
+  std::deque<Rows> rows;
+  struct Regions {
+    std::string data;
+    long regions = 0;
+    double softness = 0;
+    long seed = 0;
+    Mat<double> weights;
+  } regions;
+};
 
 struct PcaOptions {
   std::string data, out;
@@ -68,6 +92,11 @@ struct PcaOptions {
   /// With mirror: mirrorSymmetry() of the store's canonical, when the caller has it (a check
   /// that builds many bases of one store); nullptr: computed here (seconds on a dense scan).
   const MirrorSymmetry* symmetry = nullptr;
+  /// PcaResult::explainedFraction (a pass over the scans and the modes' normal matrix); false:
+  /// left at 0, for a check that builds many bases and only fits them.
+  bool explained = true;
+  /// Kept rows and region weights shared with other calls (nullptr: none).
+  PcaCache* cache = nullptr;
   /// Tests: the range finder even where the exact decomposition applies (PcaResult::exact).
   bool forceRangeFinder = false;
 };
@@ -94,7 +123,7 @@ struct PcaResult {
   io::LinearShapeModel model;
   std::vector<double> singularValues;  ///< of the centred data matrix, descending
   size_t scans = 0;
-  double explainedFraction = 0;  ///< of the total variance, by the K modes
+  double explainedFraction = 0;  ///< of the total variance, by the K modes (PcaOptions::explained)
   /// Decomposed exactly (the Gram matrix of the rows, held in memory: there are at most twice
   /// each region's K + oversampling), not by the range finder, whose oversampling, power
   /// iterations and seed then do not matter.

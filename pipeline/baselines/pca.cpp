@@ -26,6 +26,7 @@ namespace st::pipeline {
 namespace {
 
 using MatX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
+using MatXf = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic>;
 
 /// f(r0, m, x) over a batch's rows in fixed blocks of kBlockRows, in parallel, x the
 /// block's rows in double (m x dim); returns f's values in block order (when f returns
@@ -230,16 +231,27 @@ Principal principal(const ScanStream& stream, const Eigen::VectorXd& mean, Index
 /// n x n Gram matrix G = A W^2 A^T, then v = W A^T u / s. It takes 2 products where the
 /// range finder takes 2 + 2 x its power iterations, and no orthonormalisation of
 /// dim-long columns; principal() with a sketch of n or more columns spans the same rows.
+/// The directions, each times scale(s) of its singular value s, are written into `out`
+/// (dim x K, a block of the caller's mode matrix: no dim x K matrix of its own, which on a
+/// dense scan is hundreds of MB of fresh pages per region); the singular values are returned.
 /// The products run over fixed blocks of columns (G's added in block order), so the
 /// result is the same for any thread count.
-Principal exactPrincipal(const Mat<float>& A, const Eigen::VectorXd& vertexWeight, Index K) {
+template <class Scale>
+std::vector<double> exactPrincipal(const Mat<float>& A, const Eigen::VectorXd& vertexWeight, Index K,
+                                   Eigen::Ref<MatXf> out, Scale&& scale) {
   constexpr Index kCols = 2048;
   const Index n = A.rows(), d = A.cols(), blocks = (d + kCols - 1) / kCols;
-  auto columns = [&](Index blk) {  // the block's columns of W A^T (nc x n, double)
+  auto columns = [&](Index blk) {  // the block's columns of W A^T (nc x n, double), A's rows read in order
     const Index c0 = blk * kCols, nc = std::min(kCols, d - c0);
-    MatX x = A.middleCols(c0, nc).transpose().cast<double>();
-    if (vertexWeight.size() > 0)
-      for (Index c = 0; c < nc; ++c) x.row(c) *= vertexWeight[(c0 + c) / 3];
+    MatX x(nc, n);
+    for (Index i = 0; i < n; ++i) {
+      const float* a = A.row(i).data() + c0;
+      double* to = x.col(i).data();
+      if (vertexWeight.size() > 0)
+        for (Index c = 0; c < nc; ++c) to[c] = double(a[c]) * vertexWeight[(c0 + c) / 3];
+      else
+        for (Index c = 0; c < nc; ++c) to[c] = double(a[c]);
+    }
     return x;
   };
   std::vector<MatX> part(static_cast<size_t>(blocks));
@@ -253,21 +265,20 @@ Principal exactPrincipal(const Mat<float>& A, const Eigen::VectorXd& vertexWeigh
   for (const MatX& g : part) G += g;
   G = G.selfadjointView<Eigen::Lower>();
   const Eigen::SelfAdjointEigenSolver<MatX> eig(G);  // ascending
-  Principal p;
-  MatX U(n, K);  // u_j / s_j, descending
+  std::vector<double> s;
+  MatX U(n, K);  // u_j scale(s_j) / s_j, descending
   for (Index j = 0; j < K; ++j) {
     const Index col = n - 1 - j;
     const double sv = std::sqrt(std::max(0.0, eig.eigenvalues()[col]));
-    p.s.push_back(sv);
-    U.col(j) = sv > 0 ? Eigen::VectorXd(eig.eigenvectors().col(col) / sv) : Eigen::VectorXd::Zero(n);
+    s.push_back(sv);
+    U.col(j) = sv > 0 ? Eigen::VectorXd(eig.eigenvectors().col(col) * (scale(sv) / sv)) : Eigen::VectorXd::Zero(n);
   }
-  p.directions.resize(d, K);
   tbb::parallel_for(Index(0), blocks, [&](Index blk) {
     const Index c0 = blk * kCols;
     const MatX x = columns(blk);
-    p.directions.middleRows(c0, x.rows()).noalias() = x * U;
+    out.middleRows(c0, x.rows()) = (x * U).cast<float>();
   });
-  return p;
+  return s;
 }
 
 /// PcaOptions::regions' partition of unity over the canonical rows (V x R): k-means of the
@@ -343,29 +354,58 @@ MirrorSymmetry mirrorSymmetry(const io::Mesh& canonical) {
   const Eigen::RowVector3f lo = P.colwise().minCoeff(), hi = P.colwise().maxCoeff();
   io::embree::Device device;
   const io::embree::TriangleScene scene(device, P, canonical.faces);
-  MirrorSymmetry best;
-  best.scale = std::max(0.5 * double((hi - lo).maxCoeff()), 1e-12);
-  bool found = false;
-  for (int axis = 0; axis < 3; ++axis) {
+  const Index N = P.rows();
+  const double scale = std::max(0.5 * double((hi - lo).maxCoeff()), 1e-12);
+  auto images = [&](int axis, Index first, Index count, Index step) {  // vertices first + k step, reflected
+    Mat<float> Q(count, 3);
+    for (Index k = 0; k < count; ++k) Q.row(k) = P.row(first + k * step);
     const float plane = 0.5f * (lo[axis] + hi[axis]);
-    Mat<float> Q = P;
     Q.col(axis) = (2 * plane - Q.col(axis).array()).matrix();
-    const std::vector<io::embree::ClosestPoint> hits = scene.closest(Q);
+    return scene.closest(Q);
+  };
+  // The best axis has the least mean distance over all vertices (the lowest axis of a tie).
+  // A mean is a sum of non-negative distances, so a partial sum past the best mean's rules
+  // an axis out: the axes are tried in the order of a sample's mean (every 64th vertex),
+  // each in chunks of vertices (a 32nd of them, at least 4,096) that stop there. On a
+  // symmetric canonical the other two axes' far-off queries, most of the work, stop after
+  // one chunk; the result is the same.
+  constexpr Index kSample = 64;
+  const Index chunk = std::max<Index>(4096, N / 32);
+  std::array<std::pair<double, int>, 3> order;
+  for (int axis = 0; axis < 3; ++axis) {
+    double sum = 0;
+    for (const io::embree::ClosestPoint& h : images(axis, 0, (N + kSample - 1) / kSample, kSample)) sum += h.distance;
+    order[size_t(axis)] = {sum, axis};
+  }
+  std::sort(order.begin(), order.end());
+  MirrorSymmetry best;
+  best.scale = scale;
+  bool found = false;
+  for (const auto& [estimate, axis] : order) {
+    (void)estimate;
     MirrorSymmetry m;
     m.axis = axis;
-    m.plane = plane;
-    m.scale = best.scale;
-    m.image.resize(hits.size());
+    m.plane = 0.5f * (lo[axis] + hi[axis]);
+    m.scale = scale;
+    m.image.resize(size_t(N));
     double sum = 0;
-    for (size_t i = 0; i < hits.size(); ++i) {
-      const io::embree::ClosestPoint& h = hits[i];
-      const auto f = canonical.faces.row(h.face);
-      m.image[i] = {{Index(f[0]), Index(f[1]), Index(f[2])}, {h.bary[0], h.bary[1], h.bary[2]}};
-      sum += h.distance;
-      m.maxDistance = std::max(m.maxDistance, double(h.distance));
+    bool out = false;
+    for (Index c0 = 0; c0 < N && !out; c0 += chunk) {
+      const std::vector<io::embree::ClosestPoint> hits = images(axis, c0, std::min(chunk, N - c0), 1);
+      for (size_t k = 0; k < hits.size(); ++k) {
+        const io::embree::ClosestPoint& h = hits[k];
+        const auto f = canonical.faces.row(h.face);
+        m.image[size_t(c0) + k] = {{Index(f[0]), Index(f[1]), Index(f[2])}, {h.bary[0], h.bary[1], h.bary[2]}};
+        sum += h.distance;
+        m.maxDistance = std::max(m.maxDistance, double(h.distance));
+      }
+      const double partial = sum / double(N);  // at most the whole mean
+      out = found && (partial > best.meanDistance || (partial == best.meanDistance && axis > best.axis));
     }
-    m.meanDistance = sum / double(hits.size());
-    if (!found || m.meanDistance < best.meanDistance) best = std::move(m), found = true;
+    if (out) continue;
+    m.meanDistance = sum / double(N);
+    if (!found || m.meanDistance < best.meanDistance || (m.meanDistance == best.meanDistance && axis < best.axis))
+      best = std::move(m), found = true;
   }
   return best;
 }
@@ -383,6 +423,53 @@ Mat<float> mirrorOffsets(const MirrorSymmetry& m, const Mat<float>& offsets) {
   }
   return out;
 }
+
+namespace {
+
+/// What the modes (Bm, dim x modes) leave of the stream's scans: the squared residual of the
+/// least-squares projection of every scan onto them.
+/// With p = Bm^T x and a = G^-1 p (G = Bm^T Bm + eps I), |x - Bm a|^2 = |x|^2 - a^T p - eps |a|^2.
+/// Bm^T Bm and the batches' X Bm are products over fixed blocks of its rows, added in block
+/// order (in parallel, and the same for any thread count).
+double residualVariance(const ScanStream& stream, const Eigen::VectorXd& mean, const MatXf& Bm) {
+  const Index d = stream.dim(), modeCount = Bm.cols();
+  constexpr Index kCols = 3 * 1024;
+  const Index blocks = (d + kCols - 1) / kCols;
+  constexpr double eps = 1e-12;
+  std::vector<MatX> part(static_cast<size_t>(blocks));
+  tbb::parallel_for(Index(0), blocks, [&](Index k) {
+    part[size_t(k)] = MatX::Zero(modeCount, modeCount);
+    const MatX b = Bm.middleRows(k * kCols, std::min(kCols, d - k * kCols)).cast<double>();
+    part[size_t(k)].selfadjointView<Eigen::Lower>().rankUpdate(b.transpose());
+  });
+  MatX BtB = MatX::Zero(modeCount, modeCount);
+  for (const MatX& g : part) BtB += g;
+  BtB = BtB.selfadjointView<Eigen::Lower>();
+  const Eigen::LDLT<MatX> G(BtB + eps * MatX::Identity(modeCount, modeCount));
+  double residual = 0;
+  stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
+    std::vector<MatX> xb(static_cast<size_t>(blocks));
+    std::vector<Eigen::VectorXd> sq(static_cast<size_t>(blocks));
+    tbb::parallel_for(Index(0), blocks, [&](Index k) {
+      const Index c0 = k * kCols, nc = std::min(kCols, d - c0);
+      const MatX x = b.middleCols(c0, nc).cast<double>();
+      xb[size_t(k)].noalias() = x * MatX(Bm.middleRows(c0, nc).cast<double>());
+      sq[size_t(k)] = x.rowwise().squaredNorm();
+    });
+    MatX P = MatX::Zero(b.rows(), modeCount);
+    Eigen::VectorXd norms = Eigen::VectorXd::Zero(b.rows());
+    for (Index k = 0; k < blocks; ++k) {
+      P += xb[size_t(k)];
+      norms += sq[size_t(k)];
+    }
+    const MatX a = G.solve(P.transpose());  // modes x rows
+    for (Index i = 0; i < b.rows(); ++i)
+      residual += std::max(0.0, norms[i] - a.col(i).dot(P.row(i).transpose()) - eps * a.col(i).squaredNorm());
+  });
+  return residual;
+}
+
+}  // namespace
 
 PcaResult trainPca(const PcaOptions& o) {
   if (o.components < 1) throw ParameterError("{components} must be at least 1");
@@ -434,14 +521,21 @@ PcaResult trainPca(const PcaOptions& o) {
     throw ParameterError("{similarity} needs more than 6 components (6 are the similarity directions)");
   if (o.regions > o.components - S)
     throw ParameterError("{regions} " + std::to_string(o.regions) + " needs at least one component per region");
-  // pass 1: the mean offset; pass 2: the total variance
+  // PcaOptions::cache: the mean and the rows of an earlier call on these scans
+  PcaCache::Rows* kept = nullptr;
+  if (o.cache && S == 0)
+    for (PcaCache::Rows& k : o.cache->rows)
+      if (k.data == o.data && k.scans == train && k.mirror == o.mirror) kept = &k;
+  // the mean offset
   Eigen::VectorXd mean = Eigen::VectorXd::Zero(d);
-  stream.forEachBatch(nullptr,
-                      [&](const Mat<float>& b, size_t) { mean += b.cast<double>().colwise().sum().transpose(); });
-  mean /= double(n);
-  double total = 0;
-  stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) { total += b.cast<double>().squaredNorm(); });
-  // the mirror images join the data after the mean and the variance (both of the scans themselves)
+  if (kept) {
+    mean = kept->mean;
+  } else {
+    stream.forEachBatch(nullptr,
+                        [&](const Mat<float>& b, size_t) { mean += b.cast<double>().colwise().sum().transpose(); });
+    mean /= double(n);
+  }
+  // the mirror images join the data after the mean (of the scans themselves)
   if (o.mirror) stream.mirror(&rowMirror);
   const Index rows = Index(stream.size());  // the data's rows: the scans, and their images
   const Index span = o.mirror ? 2 * (n - 1) : n - 1;
@@ -464,9 +558,9 @@ PcaResult trainPca(const PcaOptions& o) {
   };
   Index modeCount = S;
   for (long reg = 0; reg < o.regions; ++reg) modeCount += shareOf(reg);
-  MatX Bm(d, modeCount);
+  MatXf Bm(d, modeCount);  // float: the model's precision (half the memory of double)
   auto addMode = [&](const Eigen::VectorXd& v, double sd, const std::string& name) {
-    Bm.col(Index(m.identityNames.size())) = v * sd;
+    Bm.col(Index(m.identityNames.size())) = (v * sd).cast<float>();
     m.identityNames.push_back(name);
   };
   // the similarity directions first: the data's spread along them, then the rest without them
@@ -483,76 +577,73 @@ PcaResult trainPca(const PcaOptions& o) {
     stream.deflate(similar);
   }
   // then the principal modes of each region (one region: of the whole surface)
-  const Mat<double> weights =
-      o.regions > 1 ? regionWeights(canonical, o.regions, o.regionSoftness, store.normalisation().positionScale, o.seed)
-                    : Mat<double>();
+  Mat<double> own;
+  const Mat<double>* weights = &own;
+  if (o.regions > 1) {
+    PcaCache::Regions* c = o.cache ? &o.cache->regions : nullptr;
+    if (c && c->data == o.data && c->regions == o.regions && c->softness == o.regionSoftness && c->seed == o.seed) {
+      weights = &c->weights;
+    } else {
+      own = regionWeights(canonical, o.regions, o.regionSoftness, store.normalisation().positionScale, o.seed);
+      if (c) {
+        *c = {o.data, o.regions, o.regionSoftness, o.seed, std::move(own)};
+        weights = &c->weights;
+      }
+    }
+  }
   // The range finder holds sketches of K + oversampling columns in double. When the rows
   // themselves take no more memory (in float: up to twice as many rows as the sketch has
   // columns; a per-actor set of a few dozen scans), the exact decomposition of the rows in
   // memory costs a fraction of the range finder's passes, and it is exact.
   r.exact = !o.forceRangeFinder && rows <= d;
   for (long reg = 0; reg < o.regions; ++reg) r.exact = r.exact && rows <= 2 * (shareOf(reg) + o.oversampling);
-  const Mat<float> all = r.exact ? stream.gather(mean) : Mat<float>();
+  Mat<float> gathered;
+  if (r.exact && !kept) gathered = stream.gather(mean);
+  if (r.exact && !kept && o.cache && S == 0) {  // kept for the next calls (the last two sets of rows)
+    o.cache->rows.push_back({o.data, train, o.mirror, mean, std::move(gathered)});
+    if (o.cache->rows.size() > 2) o.cache->rows.pop_front();
+    kept = &o.cache->rows.back();
+  }
+  const Mat<float>& all = kept ? kept->all : gathered;
   for (long reg = 0; reg < o.regions; ++reg) {
     const Index K = shareOf(reg);
-    const Eigen::VectorXd regionWeight = o.regions > 1 ? Eigen::VectorXd(weights.col(reg)) : Eigen::VectorXd();
-    if (!r.exact) stream.weigh(regionWeight);
-    const Principal p = r.exact ? exactPrincipal(all, regionWeight, K) : principal(stream, mean, K, o, uint64_t(reg));
+    const Eigen::VectorXd regionWeight = o.regions > 1 ? Eigen::VectorXd(weights->col(reg)) : Eigen::VectorXd();
+    auto name = [&](Index j) {
+      std::string n = o.regions > 1 ? std::string("r").append(std::to_string(reg)) : std::string();
+      return n.append("pc").append(std::to_string(j));
+    };
+    const Index first = Index(m.identityNames.size());
+    if (r.exact) {  // the modes straight into Bm's columns, scaled to the data's standard deviation
+      const std::vector<double> sv = exactPrincipal(all, regionWeight, K, Bm.middleCols(first, K),
+                                                    [&](double s) { return s / std::sqrt(double(rows - 1)); });
+      for (Index j = 0; j < K; ++j) {
+        r.singularValues.push_back(sv[size_t(j)]);
+        m.identityNames.push_back(name(j));
+      }
+      continue;
+    }
+    stream.weigh(regionWeight);
+    const Principal p = principal(stream, mean, K, o, uint64_t(reg));
     for (Index j = 0; j < K; ++j) {
       r.singularValues.push_back(p.s[size_t(j)]);
-      std::string name = o.regions > 1 ? std::string("r").append(std::to_string(reg)) : std::string();
-      name.append("pc").append(std::to_string(j));
-      addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(rows - 1)), name);
+      addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(rows - 1)), name(j));
     }
   }
   m.identity.resize(modeCount, 3 * V);
   tbb::parallel_for(Index(0), modeCount, [&](Index j) {  // a mode per task: its column of Bm read in order
-    const double* from = Bm.col(j).data();
+    const float* from = Bm.col(j).data();
     float* to = m.identity.row(j).data();
     for (Index rr = 0; rr < V; ++rr)
-      for (int c = 0; c < 3; ++c) to[3 * top.permutation[size_t(rr)] + c] = float(from[3 * rr + c]);
+      for (int c = 0; c < 3; ++c) to[3 * top.permutation[size_t(rr)] + c] = from[3 * rr + c];
   });
-  // The variance the modes explain: the least-squares projection of every scan onto them.
-  // With p = Bm^T x and a = G^-1 p (G = Bm^T Bm + eps I), |x - Bm a|^2 = |x|^2 - a^T p - eps |a|^2.
-  // Bm^T Bm and the batches' X Bm are products over fixed blocks of its rows, added in block
-  // order (in parallel, and the same for any thread count).
-  constexpr Index kCols = 3 * 1024;
-  const Index blocks = (d + kCols - 1) / kCols;
-  constexpr double eps = 1e-12;
-  std::vector<MatX> part(static_cast<size_t>(blocks));
-  tbb::parallel_for(Index(0), blocks, [&](Index k) {
-    part[size_t(k)] = MatX::Zero(modeCount, modeCount);
-    part[size_t(k)].selfadjointView<Eigen::Lower>().rankUpdate(
-        Bm.middleRows(k * kCols, std::min(kCols, d - k * kCols)).transpose());
-  });
-  MatX BtB = MatX::Zero(modeCount, modeCount);
-  for (const MatX& g : part) BtB += g;
-  BtB = BtB.selfadjointView<Eigen::Lower>();
-  const Eigen::LDLT<MatX> G(BtB + eps * MatX::Identity(modeCount, modeCount));
-  double residual = 0;
-  stream.deflate(Eigen::MatrixXd());
-  stream.weigh(Eigen::VectorXd());
-  stream.mirror(nullptr);
-  stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) {
-    std::vector<MatX> xb(static_cast<size_t>(blocks));
-    std::vector<Eigen::VectorXd> sq(static_cast<size_t>(blocks));
-    tbb::parallel_for(Index(0), blocks, [&](Index k) {
-      const Index c0 = k * kCols, nc = std::min(kCols, d - c0);
-      const MatX x = b.middleCols(c0, nc).cast<double>();
-      xb[size_t(k)].noalias() = x * Bm.middleRows(c0, nc);
-      sq[size_t(k)] = x.rowwise().squaredNorm();
-    });
-    MatX P = MatX::Zero(b.rows(), modeCount);
-    Eigen::VectorXd norms = Eigen::VectorXd::Zero(b.rows());
-    for (Index k = 0; k < blocks; ++k) {
-      P += xb[size_t(k)];
-      norms += sq[size_t(k)];
-    }
-    const MatX a = G.solve(P.transpose());  // modes x rows
-    for (Index i = 0; i < b.rows(); ++i)
-      residual += std::max(0.0, norms[i] - a.col(i).dot(P.row(i).transpose()) - eps * a.col(i).squaredNorm());
-  });
-  r.explainedFraction = total > 0 ? std::max(0.0, 1 - residual / total) : 0;
+  if (o.explained) {
+    double total = 0;  // of the scans themselves
+    stream.deflate(Eigen::MatrixXd());
+    stream.weigh(Eigen::VectorXd());
+    stream.mirror(nullptr);
+    stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) { total += b.cast<double>().squaredNorm(); });
+    r.explainedFraction = total > 0 ? std::max(0.0, 1 - residualVariance(stream, mean, Bm) / total) : 0;
+  }
   return r;
 }
 

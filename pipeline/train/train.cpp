@@ -2090,15 +2090,18 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
     }
     const bool checks = half[0].size() >= 3 && half[1].size() >= 3;
     const MirrorSymmetry sym = mirrorSymmetry(top.canonical);  // computed once for every basis below
+    PcaCache cache;  // each half read once (with its mirror images) for every basis below
     auto crossError = [&](const PcaOptions& base, const std::string& what) {
       double e = 0;
       for (int h = 0; h < 2; ++h) {
         checking(what + format(" (basis %d of 2)", h + 1));
         PcaOptions po = base;
         po.symmetry = &sym;
+        po.cache = &cache;
         po.data = given.data;
         po.components = C;
         po.scans = half[h];
+        po.explained = false;  // the fit of the other half is the measure
         e += 0.5 * linearFitError(store, trainPca(po).model, half[1 - h]);
       }
       return e;
@@ -2175,6 +2178,7 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
         po.components = C;
         po.similarity = similarity == 1;
         po.scans = half[h];
+        po.explained = false;  // the fit of the other half is the measure
         po.seed = long(given.seed);
         error[similarity] += 0.5 * linearFitError(store, trainPca(po).model, half[1 - h]);
       }

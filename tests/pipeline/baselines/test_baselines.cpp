@@ -7,6 +7,7 @@
 #include <tbb/task_arena.h>
 
 #include <Eigen/Eigenvalues>
+#include <algorithm>
 #include <cstring>
 #include <fstream>
 #include <functional>
@@ -15,6 +16,7 @@
 
 #include "geometry/surface_samples.h"
 #include "io/dataset_store.h"
+#include "io/embree/scene.h"
 #include "io/linear_model.h"
 #include "io/ply.h"
 #include "io/safetensors.h"
@@ -157,6 +159,50 @@ TEST_F(Baselines, TheIctFaceIsMirrorSymmetricAndALopsidedOneIsNot) {
   EXPECT_FALSE(mirrorSymmetry(lopsided).symmetric());
 }
 
+// mirrorSymmetry tries the axes in the order of a sample's mean and stops an axis once its
+// partial sum is past the best mean: the result must be that of every vertex on every axis.
+TEST_F(Baselines, TheMirrorPlaneIsTheBestOfAllThreeAxesOverEveryVertex) {
+  const io::Mesh face = io::readPly(std::string(ST_SOURCE_DIR) + "/data/ict-face/neutral.ply");
+  io::Mesh turned = face;  // the plane of symmetry across y: x and y swapped
+  turned.vertices.col(0) = face.vertices.col(1);
+  turned.vertices.col(1) = face.vertices.col(0);
+  io::Mesh lopsided = face;  // no plane fits: each axis' whole mean is needed
+  for (Index v = 0; v < lopsided.vertices.rows(); ++v)
+    if (lopsided.vertices(v, 0) > 20) lopsided.vertices(v, 2) += 5.0f;
+  for (const io::Mesh* mesh : std::vector<const io::Mesh*>{&face, &turned, &lopsided}) {
+    const Mat<float>& P = mesh->vertices;
+    const Eigen::RowVector3f lo = P.colwise().minCoeff(), hi = P.colwise().maxCoeff();
+    io::embree::Device device;
+    const io::embree::TriangleScene scene(device, P, mesh->faces);
+    int bestAxis = -1;
+    double bestMean = 0, bestMax = 0;
+    std::vector<io::embree::ClosestPoint> bestHits;
+    for (int axis = 0; axis < 3; ++axis) {
+      const float plane = 0.5f * (lo[axis] + hi[axis]);
+      Mat<float> Q = P;
+      Q.col(axis) = (2 * plane - Q.col(axis).array()).matrix();
+      const std::vector<io::embree::ClosestPoint> hits = scene.closest(Q);
+      double sum = 0, most = 0;
+      for (const io::embree::ClosestPoint& h : hits) sum += h.distance, most = std::max(most, double(h.distance));
+      const double mean = sum / double(hits.size());
+      if (bestAxis < 0 || mean < bestMean) bestAxis = axis, bestMean = mean, bestMax = most, bestHits = hits;
+    }
+    const MirrorSymmetry sym = mirrorSymmetry(*mesh);
+    EXPECT_EQ(sym.axis, bestAxis);
+    EXPECT_EQ(sym.plane, double(0.5f * (lo[bestAxis] + hi[bestAxis])));
+    EXPECT_EQ(sym.meanDistance, bestMean);
+    EXPECT_EQ(sym.maxDistance, bestMax);
+    ASSERT_EQ(sym.image.size(), bestHits.size());
+    for (size_t v = 0; v < bestHits.size(); ++v) {
+      const auto f = mesh->faces.row(bestHits[v].face);
+      ASSERT_EQ(sym.image[v].corner[0], Index(f[0])) << v;
+      ASSERT_EQ(sym.image[v].weight[1], bestHits[v].bary[1]) << v;
+    }
+  }
+  EXPECT_EQ(mirrorSymmetry(turned).axis, 1);
+  EXPECT_FALSE(mirrorSymmetry(lopsided).symmetric());
+}
+
 TEST_F(Baselines, MirroredPcaIsTheSvdOfTheScansAndTheirImages) {
   // the store's canonical is the scans' mean by default, which is not symmetric: refused
   PcaOptions o;
@@ -280,6 +326,67 @@ TEST_F(Baselines, ExactPcaIsTheRangeFinderOfAllRowsWithRegionsMirrorAndSimilarit
     EXPECT_NEAR(a.norm(), b.norm(), 1e-5 * b.norm()) << "mode " << j;
   }
   EXPECT_NEAR(exact.explainedFraction, sketch.explainedFraction, 1e-6);
+}
+
+TEST_F(Baselines, BasesFromACacheOfTheRowsAreTheSameBitForBitAndReadTheKeptRows) {
+  // train's recipe builds many bases of two halves of the scans: with a PcaCache each half's
+  // rows are read, centred and mirrored once, and each seed's region weights computed once
+  TempDir d;
+  test::synthIctStore(d.path(), 14, 2, 2, 11);
+  PrepareOptions p;
+  p.manifest = d.file("ict/manifest.json");
+  p.out = d.file("store-sym");
+  p.canonical = "manifest";
+  runPrepare(p);
+  const io::DatasetStore store(d.file("store-sym"));
+  std::vector<size_t> half[2];
+  for (size_t s = 0; s < store.scans().size(); ++s)
+    if (store.scans()[s].split == "train") half[half[0].size() > half[1].size() ? 1 : 0].push_back(s);
+  ASSERT_GE(half[1].size(), 3u);
+  const MirrorSymmetry sym = mirrorSymmetry(store.topologies()[0].canonical);
+  PcaCache cache;
+  for (int mirror = 0; mirror < 2; ++mirror)
+    for (long seed = 0; seed < 2; ++seed)
+      for (int h = 0; h < 2; ++h) {
+        PcaOptions o;
+        o.data = d.file("store-sym");
+        o.components = 8;
+        o.regions = 2;
+        o.mirror = mirror == 1;
+        o.symmetry = &sym;
+        o.seed = seed;
+        o.scans = half[h];
+        const PcaResult plain = trainPca(o);
+        o.cache = &cache;
+        const PcaResult kept = trainPca(o);
+        ASSERT_TRUE(kept.exact);
+        EXPECT_EQ(kept.model.identity, plain.model.identity) << mirror << seed << h;
+        EXPECT_EQ(kept.model.neutral, plain.model.neutral);
+        EXPECT_EQ(kept.singularValues, plain.singularValues);
+        EXPECT_EQ(kept.explainedFraction, plain.explainedFraction);
+        ASSERT_LE(cache.rows.size(), 2u);  // the last two sets of rows, this one among them
+        EXPECT_TRUE(std::any_of(cache.rows.begin(), cache.rows.end(), [&](const PcaCache::Rows& k) {
+          return k.scans == half[h] && k.mirror == (mirror == 1);
+        }));
+        EXPECT_EQ(cache.regions.seed, seed);
+      }
+  ASSERT_EQ(cache.rows.size(), 2u);
+  EXPECT_EQ(cache.rows.front().scans, half[0]);
+  // the kept rows are what a later call decomposes: changed, its modes change
+  PcaOptions o;
+  o.data = d.file("store-sym");
+  o.components = 8;
+  o.regions = 2;
+  o.mirror = true;
+  o.symmetry = &sym;
+  o.seed = 1;
+  o.scans = half[1];
+  o.cache = &cache;
+  const PcaResult before = trainPca(o);
+  cache.rows.back().all.row(0) *= 3.0f;
+  EXPECT_NE(trainPca(o).singularValues, before.singularValues);
+  o.cache = nullptr;
+  EXPECT_EQ(trainPca(o).singularValues, before.singularValues);
 }
 
 TEST_F(Baselines, AllModesReconstructTrainingScansAndMasksFitTheSeenPart) {
