@@ -1598,6 +1598,11 @@ std::optional<io::CodeDistribution> Trainer::codeDistribution() {
   for (size_t i = 0; i < n; ++i) {
     const size_t scan = train_[i * train_.size() / n];
     const TopologyData& d = topo_[size_t(store_.scans()[scan].topology)];
+    if (linRows_ && model_.config().linearCodeSize == model_.config().codeSize && scan < linCode_.size() &&
+        linCode_[scan].size() > 0) {  // the code is the basis' coefficients: setUpLinear's fit of these rows
+      codes.row(Index(i)) = linCode_[scan].cast<double>();
+      continue;
+    }
     if (linRows_) {
       Mat<float> all(d.rows, 3);
       store_.readRows(scan, 0, d.rows, all.data());
