@@ -63,6 +63,27 @@ int openRegular(const std::string& path, size_t& size) {
 }
 }  // namespace
 
+FileReader::FileReader(const std::string& path) : path_(path) {
+  size_t size = 0;
+  fd_ = openRegular(path, size);
+  size_ = size;
+}
+
+FileReader::~FileReader() {
+  if (fd_ >= 0) ::close(fd_);
+}
+
+void FileReader::read(uint64_t offset, void* to, size_t bytes) const {
+  size_t got = 0;
+  while (got < bytes) {
+    const ssize_t r = ::pread(fd_, static_cast<char*>(to) + got, bytes - got, off_t(offset + got));
+    if (r < 0 && errno == EINTR) continue;
+    if (r <= 0)
+      throw IoError(path_ + ": read failed (" + (r < 0 ? std::strerror(errno) : "file shrank while reading") + ")");
+    got += size_t(r);
+  }
+}
+
 std::string readWholeFile(const std::string& path) {
   size_t size = 0;
   const int fd = openRegular(path, size);

@@ -35,6 +35,24 @@ class AtomicFile {
 /// Reads a whole regular file; throws IoError naming the path.
 std::string readWholeFile(const std::string& path);
 
+/// Byte ranges of a regular file, read as asked (pread): no copy of the whole file. Throws
+/// IoError naming the path when it cannot be opened or read, or shrank since it was opened.
+class FileReader {
+ public:
+  explicit FileReader(const std::string& path);
+  ~FileReader();
+  FileReader(const FileReader&) = delete;
+  FileReader& operator=(const FileReader&) = delete;
+  /// Its size when it was opened.
+  uint64_t size() const { return size_; }
+  void read(uint64_t offset, void* to, size_t bytes) const;
+
+ private:
+  std::string path_;
+  int fd_ = -1;
+  uint64_t size_ = 0;
+};
+
 /// A read-only memory mapping of a whole regular file (RAII).
 class MappedFile {
  public:

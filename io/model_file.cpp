@@ -1,6 +1,7 @@
 #include "io/model_file.h"
 
 #include <cmath>
+#include <new>
 #include <nlohmann/json.hpp>
 #include <set>
 
@@ -33,6 +34,17 @@ const StTensor& require(const SafetensorsFile& f, const std::string& file, const
     formatError(file, "tensor '" + name + "' has shape " + shapeString(t->shape) + ", expected " + want + "]");
   }
   return *t;
+}
+
+/// An F32 tensor of rows x cols floats (its shape checked by require) as a matrix over its
+/// bytes, without a copy (they are float objects: the byte buffer's storage holds them,
+/// written in the host's little-endian order), FormatError unless every value is finite.
+Eigen::Map<const Mat<float>> finiteView(const StTensor& t, Index rows, Index cols, const std::string& file) {
+  if (t.bytes.size() != size_t(rows * cols) * sizeof(float))
+    formatError(file, "tensor '" + t.name + "' does not hold " + std::to_string(rows * cols) + " floats");
+  const Eigen::Map<const Mat<float>> m(std::launder(reinterpret_cast<const float*>(t.bytes.data())), rows, cols);
+  if (!m.allFinite()) formatError(file, "tensor '" + t.name + "' holds NaN or Inf");
+  return m;
 }
 
 std::vector<float> finiteFloats(const StTensor& t, const std::string& file) {
@@ -159,7 +171,7 @@ ModelConfig configFromJson(const std::string& text, const std::string& where, bo
   return c;
 }
 
-Model loadModel(const std::string& path) { return modelFromBytes(readWholeFile(path), path); }
+Model loadModel(const std::string& path) { return modelFromSafetensors(readSafetensors(path), path); }
 
 Model modelFromBytes(const std::string& bytes, const std::string& path) {
   return modelFromSafetensors(parseSafetensors(bytes, path), path);
@@ -288,10 +300,11 @@ Model modelFromSafetensors(const SafetensorsFile& f, const std::string& path) {
   if (config.linearCodeSize > 0) {
     const int64_t L = config.linearCodeSize;
     const std::vector<float> mean = finiteFloats(require(f, path, "linear.mean", DType::F32, {V, 3}), path);
-    const std::vector<float> basis = finiteFloats(require(f, path, "linear.basis", DType::F32, {L, V, 3}), path);
+    // the basis (hundreds of MB on a dense scan) read in place: no copy of it but its transpose
+    const Eigen::Map<const Mat<float>> basis = finiteView(require(f, path, "linear.basis", DType::F32, {L, V, 3}),
+                                                          L, 3 * V, path);
     known.insert({"linear.mean", "linear.basis"});
-    m.linear = LinearBasis<float>::fromModeMajor(Eigen::Map<const Mat<float>>(mean.data(), V, 3),
-                                                 Eigen::Map<const Mat<float>>(basis.data(), L, 3 * V));
+    m.linear = LinearBasis<float>::fromModeMajor(Eigen::Map<const Mat<float>>(mean.data(), V, 3), basis);
   } else if (hasLinearMean || hasLinearBasis) {
     formatError(path, "tensor '" + std::string(hasLinearMean ? "linear.mean" : "linear.basis") + "' belongs to format '" +
                    kModelFormatLinear + "' models (linear_code_size > 0); this one has none");

@@ -6,6 +6,7 @@
 
 #include "io/atomic_file.h"
 #include "model/errors.h"
+#include "model/memory.h"
 
 namespace st::io {
 
@@ -63,24 +64,18 @@ StTensor& SafetensorsFile::add(std::string name, DType dtype, std::vector<int64_
   return tensors.back();
 }
 
-SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& file) {
-  if (bytes.size() < 8)
-    formatError(file, "truncated: " + std::to_string(bytes.size()) + " bytes, too short for the 8-byte header length");
-  uint64_t n = 0;
-  for (int i = 7; i >= 0; --i) n = (n << 8) | uint8_t(bytes[size_t(i)]);
-  if (n > kMaxHeader) formatError(file, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
-  if (n > bytes.size() - 8)
-    formatError(file,
-         "header length " + std::to_string(n) + " overruns the file (" + std::to_string(bytes.size()) + " bytes)");
+/// The tensors of a header (`text`, the JSON) over a data region of dataSize bytes, every
+/// field and range checked; then each tensor's bytes [begin, end) of the region read by
+/// fill(begin, end, bytes), in file order.
+template <class Fill>
+SafetensorsFile parseHeader(std::string_view text, uint64_t dataSize, const std::string& file, Fill&& fill) {
   nlohmann::json header;
   try {
-    header = nlohmann::json::parse(bytes.begin() + 8, bytes.begin() + 8 + std::ptrdiff_t(n));
+    header = nlohmann::json::parse(text.begin(), text.end());
   } catch (const nlohmann::json::exception& e) {
     formatError(file, std::string("header is not valid JSON (") + e.what() + ")");
   }
   if (!header.is_object()) formatError(file, "header is not a JSON object");
-  const uint64_t dataSize = bytes.size() - 8 - n;
-  const char* data = bytes.data() + 8 + n;
 
   SafetensorsFile out;
   struct Range {
@@ -136,7 +131,6 @@ SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& fi
     if (e - b != count * dtypeSize(t.dtype))
       formatError(file, where + ": " + std::to_string(e - b) + " bytes for shape of " + std::to_string(count) + " " + dt +
                      " elements");
-    t.bytes.assign(data + b, data + e);
     ranges.push_back({b, e, out.tensors.size()});
     out.tensors.push_back(std::move(t));
   }
@@ -148,13 +142,52 @@ SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& fi
     at = r.end;
   }
   if (at != dataSize) formatError(file, "the data region has " + std::to_string(dataSize - at) + " unused trailing bytes");
-  std::vector<StTensor> ordered;
-  for (const Range& r : ranges) ordered.push_back(std::move(out.tensors[r.index]));
+  std::vector<StTensor> ordered;  // in file order, their bytes read only now that the ranges tile the region
+  for (const Range& r : ranges) {
+    ordered.push_back(std::move(out.tensors[r.index]));
+    fill(r.begin, r.end, ordered.back().bytes);
+  }
   out.tensors = std::move(ordered);
   return out;
 }
 
-SafetensorsFile readSafetensors(const std::string& path) { return parseSafetensors(readWholeFile(path), path); }
+
+SafetensorsFile parseSafetensors(std::string_view bytes, const std::string& file) {
+  if (bytes.size() < 8)
+    formatError(file, "truncated: " + std::to_string(bytes.size()) + " bytes, too short for the 8-byte header length");
+  uint64_t n = 0;
+  for (int i = 7; i >= 0; --i) n = (n << 8) | uint8_t(bytes[size_t(i)]);
+  if (n > kMaxHeader) formatError(file, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
+  if (n > bytes.size() - 8)
+    formatError(file,
+         "header length " + std::to_string(n) + " overruns the file (" + std::to_string(bytes.size()) + " bytes)");
+  const char* data = bytes.data() + 8 + n;
+  return parseHeader(bytes.substr(8, size_t(n)), bytes.size() - 8 - n, file,
+                     [&](uint64_t b, uint64_t e, std::vector<uint8_t>& to) { to.assign(data + b, data + e); });
+}
+
+SafetensorsFile readSafetensors(const std::string& path) {
+  // The header first, then each tensor read straight into its bytes: no copy of the whole
+  // file (a dense actor's linear model is 585 MB), the same checks and errors as parseSafetensors.
+  FileReader in(path);
+  const uint64_t size = in.size();
+  if (size < 8) formatError(path, "truncated: " + std::to_string(size) + " bytes, too short for the 8-byte header length");
+  uint8_t len[8];
+  in.read(0, len, 8);
+  uint64_t n = 0;
+  for (int i = 7; i >= 0; --i) n = (n << 8) | len[i];
+  if (n > kMaxHeader) formatError(path, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
+  if (n > size - 8)
+    formatError(path, "header length " + std::to_string(n) + " overruns the file (" + std::to_string(size) + " bytes)");
+  std::string text(size_t(n), '\0');
+  in.read(8, text.data(), size_t(n));
+  return parseHeader(text, size - 8 - n, path, [&](uint64_t b, uint64_t e, std::vector<uint8_t>& to) {
+    to.reserve(size_t(e - b));  // allocated, then advised before its pages are first written
+    adviseHugePages(to.data(), size_t(e - b));
+    to.resize(size_t(e - b));
+    in.read(8 + n + b, to.data(), to.size());
+  });
+}
 
 std::string serializeSafetensors(const SafetensorsFile& file) {
   // nlohmann::ordered_json keeps our tensor order in the header.

@@ -19,6 +19,7 @@
 #include <cstring>
 #include <map>
 #include <string>
+#include <string_view>
 #include <vector>
 
 namespace st::io {
@@ -53,7 +54,7 @@ SafetensorsFile readSafetensors(const std::string& path);
 /// kinds of model file apart; empty when the file cannot be read as one (the caller's
 /// full reader then names the problem).
 std::string readSafetensorsHeaderText(const std::string& path);
-SafetensorsFile parseSafetensors(const std::string& bytes, const std::string& nameForErrors);
+SafetensorsFile parseSafetensors(std::string_view bytes, const std::string& nameForErrors);
 /// Serialises deterministically (tensors in the given order); atomic write.
 void writeSafetensors(const std::string& path, const SafetensorsFile& file);
 std::string serializeSafetensors(const SafetensorsFile& file);

@@ -179,6 +179,23 @@ RowVec<T> fitLinearCoefficients(const LinearBasis<T>& b, const std::vector<Surfa
   return LinearFit<T>(b, points)(offsets);
 }
 
+template <class T>
+const LinearFit<T>& LinearFitCache<T>::at(const LinearBasis<T>& basis, const std::vector<SurfacePoint>& points) {
+  auto same = [&] {
+    const std::vector<SurfacePoint>& kept = fit_->points();
+    if (kept.size() != points.size()) return false;
+    for (size_t i = 0; i < kept.size(); ++i)
+      for (int k = 0; k < 3; ++k)
+        if (kept[i].corner[k] != points[i].corner[k] || kept[i].weight[k] != points[i].weight[k]) return false;
+    return true;
+  };
+  if (!fit_ || basis_ != &basis || !same()) {
+    fit_ = std::make_unique<LinearFit<T>>(basis, points);
+    basis_ = &basis;
+  }
+  return *fit_;
+}
+
 std::vector<SurfacePoint> vertexPoints(Index vertices) {
   std::vector<SurfacePoint> p;
   p.reserve(size_t(vertices));
@@ -193,7 +210,8 @@ std::vector<SurfacePoint> vertexPoints(Index vertices) {
   template void linearOffsetsBackward(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,       \
                                       const std::vector<int32_t>&, Mat<T>&);                                        \
   template RowVec<T> fitLinearCoefficients(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&); \
-  template class LinearFit<T>;
+  template class LinearFit<T>;                                                                                      \
+  template class LinearFitCache<T>;
 ST_LINEAR_INSTANTIATE(float)
 ST_LINEAR_INSTANTIATE(double)
 #undef ST_LINEAR_INSTANTIATE

@@ -12,10 +12,13 @@
 // Shapes: V canonical vertices, L modes, N points, K codes.
 #pragma once
 #include <Eigen/Cholesky>
+#include <algorithm>
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
+#include "model/memory.h"
 #include "model/surface_point.h"
 #include "model/tensor.h"
 
@@ -32,8 +35,18 @@ struct LinearBasis {
   Index size() const { return modes.cols(); }
   /// The modes as the weight file stores them: L x 3V (mode-major, then vertex, then coordinate).
   Mat<T> modeMajor() const { return modes.transpose(); }
-  static LinearBasis fromModeMajor(Mat<T> mean, const Mat<T>& modeMajor) {
-    return LinearBasis{std::move(mean), modeMajor.transpose()};
+  /// From the file's layout (L x 3V), transposed in blocks of 256 columns (a dense basis'
+  /// 3V is millions: a column-by-column transpose misses the cache on every element).
+  template <class D>
+  static LinearBasis fromModeMajor(Mat<T> mean, const Eigen::MatrixBase<D>& modeMajor) {
+    LinearBasis b{std::move(mean), Mat<T>(modeMajor.cols(), modeMajor.rows())};
+    adviseHugePages(b.modes.data(), size_t(b.modes.size()) * sizeof(T));
+    constexpr Index kBlock = 256;
+    for (Index c0 = 0; c0 < modeMajor.cols(); c0 += kBlock) {
+      const Index n = std::min(kBlock, modeMajor.cols() - c0);
+      b.modes.middleRows(c0, n) = modeMajor.middleCols(c0, n).transpose();
+    }
+    return b;
   }
   template <class U>
   LinearBasis<U> cast() const {
@@ -85,6 +98,20 @@ class LinearFit {
   const LinearBasis<T>* basis_;
   std::vector<SurfacePoint> points_;
   Eigen::LDLT<Eigen::MatrixXd> normal_;  ///< of the ridged normal matrix
+};
+
+/// A LinearFit kept for the next fit with the same basis at the same points: the normal
+/// matrix is a pass over the whole basis (seconds on a dense scan), the fit itself one pass
+/// over the points' rows of it. An evaluation fits every vertex of each of its scans.
+template <class T>
+class LinearFitCache {
+ public:
+  /// The fit at these points, built on the first call or when the basis or the points differ.
+  const LinearFit<T>& at(const LinearBasis<T>& basis, const std::vector<SurfacePoint>& points);
+
+ private:
+  const LinearBasis<T>* basis_ = nullptr;
+  std::unique_ptr<LinearFit<T>> fit_;
 };
 
 /// The canonical vertices as surface points (0 .. V - 1).

@@ -32,14 +32,15 @@ std::vector<SurfacePoint> canonicalLocations(const io::Model& model, PointsRef<f
 }
 
 RowVec<float> encodeCode(const io::Model& m, const PointSet& tokens, const PointSet* fit, const ChunkOptions& options,
-                         Workspace<float>* ws) {
+                         Workspace<float>* ws, LinearFitCache<float>* cache) {
   const ModelConfig& c = m.config();
   const Index L = c.linearCodeSize, C = c.codeSize;
   if (L == 0) return encode(m.params, tokens.positions, tokens.offsets, options, ws);
   const PointSet& f = fit ? *fit : tokens;
   if (f.at.size() != size_t(f.offsets.rows()))
     throw ShapeError("encode: the points of a linear fit need their canonical surface locations");
-  const RowVec<float> a = fitLinearCoefficients(*m.linear, f.at, f.offsets);
+  const RowVec<float> a =
+      cache ? cache->at(*m.linear, f.at)(f.offsets) : fitLinearCoefficients(*m.linear, f.at, f.offsets);
   if (L == C) return a;
   if (tokens.at.size() != size_t(tokens.offsets.rows()))
     throw ShapeError("encode: the encoder's tokens need their canonical surface locations");

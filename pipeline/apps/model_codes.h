@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "io/model_file.h"
+#include "model/linear_basis.h"
 #include "model/network.h"
 #include "pipeline/apps/applications.h"
 #include "pipeline/apps/model_input.h"
@@ -35,8 +36,10 @@ std::vector<SurfacePoint> canonicalLocations(const io::Model& model, PointsRef<f
 /// The code of a scan: `tokens` is the network encoder's input; `fit` (format 2)
 /// the points the linear coefficients are fitted to. Both need `at` for a
 /// format-2 model (ShapeError otherwise); `fit` null: the tokens.
+/// `cache` (may be null) keeps the linear fit's factorisation for the next call at the same points.
 RowVec<float> encodeCode(const io::Model& model, const PointSet& tokens, const PointSet* fit,
-                         const ChunkOptions& options = {}, Workspace<float>* workspace = nullptr);
+                         const ChunkOptions& options = {}, Workspace<float>* workspace = nullptr,
+                         LinearFitCache<float>* cache = nullptr);
 
 /// A format-2 model's linear fit for a mesh in the canonical topology (V x 3):
 /// the selected vertices (every kept one, a random subset of them with --points),

@@ -130,6 +130,7 @@ struct TransformerReconstructor : Reconstructor {
   ChunkOptions chunk;
   const std::vector<SurfacePoint> canonicalAt;  // a format-2 model's basis is read at every vertex
   Workspace<float> ws;
+  LinearFitCache<float> linearFit;  // its factorisation, for every scan fitted at the same vertices
   TransformerReconstructor(const io::Model& model, const EncoderSelection& s, const EvaluateOptions& options,
                            const std::vector<std::pair<Index, std::vector<Index>>>& n, const ChunkOptions& c)
       : m(model), sel(s), o(options), neighbourhoods(n), chunk(c), canonicalAt(vertexPoints(model.canonical.vertices.rows())) {}
@@ -138,7 +139,7 @@ struct TransformerReconstructor : Reconstructor {
     const PointSet in = selectEncoderInput(m, mesh.vertices, sel, path);
     tokens += double(in.positions.rows());
     const PointSet fitIn = m.linear ? linearFitInput(m, mesh.vertices, sel) : PointSet{};
-    RowVec<float> z = encodeCode(m, in, m.linear ? &fitIn : nullptr, chunk, &ws);
+    RowVec<float> z = encodeCode(m, in, m.linear ? &fitIn : nullptr, chunk, &ws, &linearFit);
     if (o.fitIterations > 0) {
       FitOptions fo;
       fo.iterations = o.fitIterations;

@@ -84,5 +84,49 @@ TEST(Safetensors, RejectsMalformedContainers) {
   expectThrowContaining<IoError>([] { readSafetensors("/nonexistent/m.safetensors"); }, "/nonexistent/m.safetensors");
 }
 
+// readSafetensors reads the header, then each tensor straight from the file: the same
+// tensors as parsing the whole file's bytes, and the same error for every malformed one.
+TEST(Safetensors, ReadingTheFileIsParsingItsBytes) {
+  TempDir dir;
+  SafetensorsFile f;
+  f.metadata["k"] = "v";
+  std::vector<float> big(3 << 20);  // 12 MiB: past the huge-page advice's threshold
+  for (size_t i = 0; i < big.size(); ++i) big[i] = float(i % 977) - 0.5f;
+  const std::vector<int32_t> small = {4, -5, 6};
+  f.add("small", DType::I32, {3}, small.data());
+  f.add("big", DType::F32, {int64_t(big.size())}, big.data());
+  writeSafetensors(dir.file("x.safetensors"), f);
+  const std::string bytes = readWholeFile(dir.file("x.safetensors"));
+  const SafetensorsFile read = readSafetensors(dir.file("x.safetensors")), parsed = parseSafetensors(bytes, "x");
+  ASSERT_EQ(read.tensors.size(), 2u);
+  for (size_t i = 0; i < 2; ++i) {
+    EXPECT_EQ(read.tensors[i].name, parsed.tensors[i].name);
+    EXPECT_EQ(read.tensors[i].shape, parsed.tensors[i].shape);
+    EXPECT_EQ(read.tensors[i].bytes, parsed.tensors[i].bytes);
+  }
+  EXPECT_EQ(read.find("big")->as<float>(), big);
+  EXPECT_EQ(serializeSafetensors(read), bytes);
+  const std::string good = R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})";
+  std::string lying = rawFile(good, std::string(8, '\0'));
+  lying[0] = char(0xff);
+  lying[1] = char(0x7f);
+  const std::vector<std::pair<std::string, std::string>> bad = {
+      {"abc", "truncated"},
+      {lying, "overruns the file"},
+      {rawFile("{not json", std::string(8, '\0')), "not valid JSON"},
+      {rawFile(R"({"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}})", std::string(8, '\0')),
+       "overrun the data region"},
+      {rawFile(good, std::string(12, '\0')), "unused trailing bytes"},
+  };
+  for (const auto& [file, why] : bad) {
+    AtomicFile out(dir.file("bad.st"));
+    out.write(file);
+    out.commit();
+    expectThrowContaining<FormatError>([&] { parseSafetensors(file, dir.file("bad.st")); }, why);
+    expectThrowContaining<FormatError>([&] { readSafetensors(dir.file("bad.st")); }, why);
+    expectThrowContaining<FormatError>([&] { readSafetensors(dir.file("bad.st")); }, dir.file("bad.st") + ": ");
+  }
+}
+
 }  // namespace
 }  // namespace st::io

@@ -142,6 +142,27 @@ TEST(LinearBasis, OneFitServesManyOffsetSetsBitForBit) {
   EXPECT_THROW(LinearFit<double>(b, {SurfacePoint::atVertex(V)}), ShapeError);
 }
 
+TEST(LinearBasis, AFitCacheKeepsTheFitForTheSameBasisAndPointsOnly) {
+  const Index V = 12, L = 6;
+  const LinearBasis<double> b = randomBasis(V, L, 70), other = randomBasis(V, L, 71);
+  const std::vector<SurfacePoint> pts = somePoints(V, 40, 72);
+  std::vector<SurfacePoint> moved = pts;
+  moved[7].weight[0] += 0.125f;
+  moved[7].weight[1] -= 0.125f;
+  const MatD offsets = randomMat(Index(pts.size()), 3, 73);
+  LinearFitCache<double> cache;
+  const LinearFit<double>* first = &cache.at(b, pts);
+  EXPECT_EQ((*first)(offsets), fitLinearCoefficients(b, pts, offsets));
+  EXPECT_EQ(&cache.at(b, std::vector<SurfacePoint>(pts)), first);  // equal points (a copy): kept
+  EXPECT_EQ(cache.at(b, pts)(offsets), fitLinearCoefficients(b, pts, offsets));
+  // another point, or another basis: a fit of its own
+  EXPECT_EQ(cache.at(b, moved)(offsets), fitLinearCoefficients(b, moved, offsets));
+  EXPECT_NE(cache.at(b, moved)(offsets), fitLinearCoefficients(b, pts, offsets));
+  EXPECT_EQ(cache.at(other, moved)(offsets), fitLinearCoefficients(other, moved, offsets));
+  EXPECT_EQ(cache.at(b, std::vector<SurfacePoint>(pts.begin(), pts.end() - 1))(offsets.topRows(39)),
+            fitLinearCoefficients(b, std::vector<SurfacePoint>(pts.begin(), pts.end() - 1), MatD(offsets.topRows(39))));
+}
+
 TEST(LinearBasis, RejectsWhatDoesNotFit) {
   const LinearBasis<double> b = randomBasis(4, 2, 30);
   const MatD a = randomMat(1, 2, 31);
