@@ -20,6 +20,7 @@
 #include "io/safetensors.h"
 #include "model/errors.h"
 #include "model/init.h"
+#include "model/memory.h"
 
 namespace st::pipeline {
 
@@ -82,6 +83,7 @@ class ScanStream {
   /// Every row at once (entries() x dim, float), centred by `mean`, deflated and weighted as set.
   Mat<float> gather(const Eigen::VectorXd& mean) const {
     Mat<float> all(Index(entries()), dim());
+    adviseHugePages(all.data(), size_t(all.size()) * sizeof(float));
     forEachBatch(&mean, [&](const Mat<float>& b, size_t first) { all.middleRows(Index(first), b.rows()) = b; });
     return all;
   }
@@ -559,6 +561,7 @@ PcaResult trainPca(const PcaOptions& o) {
   Index modeCount = S;
   for (long reg = 0; reg < o.regions; ++reg) modeCount += shareOf(reg);
   MatXf Bm(d, modeCount);  // float: the model's precision (half the memory of double)
+  adviseHugePages(Bm.data(), size_t(Bm.size()) * sizeof(float));
   auto addMode = [&](const Eigen::VectorXd& v, double sd, const std::string& name) {
     Bm.col(Index(m.identityNames.size())) = (v * sd).cast<float>();
     m.identityNames.push_back(name);
@@ -630,6 +633,7 @@ PcaResult trainPca(const PcaOptions& o) {
     }
   }
   m.identity.resize(modeCount, 3 * V);
+  adviseHugePages(m.identity.data(), size_t(m.identity.size()) * sizeof(float));
   tbb::parallel_for(Index(0), modeCount, [&](Index j) {  // a mode per task: its column of Bm read in order
     const float* from = Bm.col(j).data();
     float* to = m.identity.row(j).data();
@@ -678,6 +682,7 @@ double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel&
   for (size_t s0 = 0; s0 < scans.size(); s0 += kScans) {
     const Index S = Index(std::min(kScans, scans.size() - s0));
     MatX R(d, S);  // target - neutral, in vertex order, a column per scan
+    adviseHugePages(R.data(), size_t(R.size()) * sizeof(double));
     tbb::parallel_for(Index(0), S, [&](Index i) {
       Mat<float> rows(V, 3);
       store.readRows(scans[s0 + size_t(i)], 0, V, rows.data());

@@ -34,6 +34,7 @@
 #include "model/implicit.h"
 #include "model/init.h"
 #include "model/linear_basis.h"
+#include "model/memory.h"
 #include "model/network.h"
 #include "pipeline/apps/applications.h"
 #include "pipeline/apps/model_codes.h"
@@ -583,9 +584,9 @@ void Trainer::setUpLinearBasis(ModelConfig& config) {
   po.mirror = o_.linearMirror;
   po.seed = o_.linearRegionSeed >= 0 ? o_.linearRegionSeed : long(o_.seed);
   const PcaResult pca = trainPca(po);
-  LinearBasis<float> basis;
-  basis.mean = pca.model.neutral - main.canonical.vertices;
-  basis.modes = pca.model.identity.transpose();
+  // the modes are the identity rows of the PCA model (mode-major), transposed in blocks
+  LinearBasis<float> basis =
+      LinearBasis<float>::fromModeMajor(pca.model.neutral - main.canonical.vertices, pca.model.identity);
   config.linearCodeSize = int(basis.size());
   const double rms = setUpLinear(basis);
   config.offsetScale = rms > 0 ? rms : config.offsetScale;
@@ -1003,6 +1004,7 @@ double Trainer::setUpLinear(const LinearBasis<float>& basis) {
     throw ValueError(o_.data + ": the linear basis has " + std::to_string(basis.vertices()) + " vertices, the store " +
                      std::to_string(V));
   LinearBasis<float> rows{Mat<float>(V, 3), Mat<float>(3 * V, L)};
+  adviseHugePages(rows.modes.data(), size_t(rows.modes.size()) * sizeof(float));
   for (Index r = 0; r < V; ++r) {
     const Index v = top.permutation[size_t(r)];
     rows.mean.row(r) = basis.mean.row(v);
