@@ -285,17 +285,22 @@ TEST_F(Baselines, FewScansAreDecomposedExactly) {
   EXPECT_TRUE(trainPca(o).exact);
 }
 
-TEST_F(Baselines, ExactPcaIsTheRangeFinderOfAllRowsWithRegionsMirrorAndSimilarity) {
-  // the range finder with a sketch of every row spans them all, as the exact path does:
-  // the two agree to rounding, with the similarity directions projected out, the mirror
-  // images and two regions; the exact path is the same bit for bit on 1 and 2 threads
-  TempDir d;
+/// A synthetic ICT store of 14 scans (d/store-sym) with the manifest's mirror-symmetric canonical.
+void symmetricStore(const TempDir& d) {
   test::synthIctStore(d.path(), 14, 2, 2, 11);
   PrepareOptions p;
   p.manifest = d.file("ict/manifest.json");
   p.out = d.file("store-sym");
   p.canonical = "manifest";
   runPrepare(p);
+}
+
+TEST_F(Baselines, ExactPcaIsTheRangeFinderOfAllRowsWithRegionsMirrorAndSimilarity) {
+  // the range finder with a sketch of every row spans them all, as the exact path does:
+  // the two agree to rounding, with the similarity directions projected out, the mirror
+  // images and two regions; the exact path is the same bit for bit on 1 and 2 threads
+  TempDir d;
+  symmetricStore(d);
   PcaOptions o;
   o.data = d.file("store-sym");
   o.components = 16;
@@ -332,12 +337,7 @@ TEST_F(Baselines, BasesFromACacheOfTheRowsAreTheSameBitForBitAndReadTheKeptRows)
   // train's recipe builds many bases of two halves of the scans: with a PcaCache each half's
   // rows are read, centred and mirrored once, and each seed's region weights computed once
   TempDir d;
-  test::synthIctStore(d.path(), 14, 2, 2, 11);
-  PrepareOptions p;
-  p.manifest = d.file("ict/manifest.json");
-  p.out = d.file("store-sym");
-  p.canonical = "manifest";
-  runPrepare(p);
+  symmetricStore(d);
   const io::DatasetStore store(d.file("store-sym"));
   std::vector<size_t> half[2];
   for (size_t s = 0; s < store.scans().size(); ++s)
