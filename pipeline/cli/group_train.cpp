@@ -136,8 +136,9 @@ the point counts, the rate options, `--loss`, the variants, `--linear*`,
 `train: recipe:` line per choice as it makes it and records the options and
 those lines in the model (`__metadata__["training_recipe"]`). Each basis of
 the checks below is announced (`train: recipe: checking ...`) before it is
-built, and Ctrl-C or SIGTERM ends the choice there, with nothing written. For a store of one topology
-with 3 or more training scans: a linear basis of 64 modes (format 2, below).
+built, and Ctrl-C or SIGTERM ends the choice there, with nothing written; so
+does a stop while the chosen basis is built (before its decomposition, or
+when it ends). For a store of one topology with 3 or more training scans: a linear basis of 64 modes (format 2, below).
 When the training scans span fewer modes than the code (scans - 1 < 64), the
 checks below fit a basis to half the training scans (alternate scans, or
 whole subjects when there are several) and measure it on the other half,

@@ -228,6 +228,9 @@ class Trainer {
   /// Before a step: whether the run stops here (a stop request, the time limit, an early
   /// stop); under MPI decided by all ranks together, so that they stop at the same step.
   bool stopBeforeStep();
+  /// Between the linear basis' stages (seconds to a minute on a dense store): a stop, on any
+  /// rank, ends the setup there with RecipeInterrupted (runTrain: nothing written).
+  void stopPoint() const;
   /// Under MPI: refuse to go on unless every rank set up the same run (weights, step, store).
   void checkRanksAgree() const;
   /// Under MPI each rank's AdamW updates its slice of the parameters (and keeps that slice's
@@ -583,7 +586,12 @@ void Trainer::setUpLinearBasis(ModelConfig& config) {
   po.regionSoftness = o_.linearSoftness;
   po.mirror = o_.linearMirror;
   po.seed = o_.linearRegionSeed >= 0 ? o_.linearRegionSeed : long(o_.seed);
+  stopPoint();
+  if (!o_.quiet)
+    o_.report.show(false, "train: building the linear basis of %ld modes from %zu training scans", o_.linear,
+                   train_.size());
   const PcaResult pca = trainPca(po);
+  stopPoint();
   // the modes are the identity rows of the PCA model (mode-major), transposed in blocks
   LinearBasis<float> basis =
       LinearBasis<float>::fromModeMajor(pca.model.neutral - main.canonical.vertices, pca.model.identity);
@@ -989,6 +997,12 @@ bool Trainer::stopBeforeStep() {
   // under MPI the ranks exchange their stop requests and time limits with each step's
   // losses (trainStep): a request seen during step k stops every rank before step k + 1
   return collectiveStop_ || earlyStopped_;
+}
+
+void Trainer::stopPoint() const {
+  bool stop = o_.stop && o_.stop->load();
+  if (ranks_ > 1) stop = dist::anyBits(stop ? 1u : 0u) != 0;
+  if (stop) throw RecipeInterrupted{"building the linear basis"};
 }
 
 void Trainer::gatherMoments() {
@@ -2202,25 +2216,33 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
 }
 
 TrainResult runTrain(const TrainOptions& options) {
-  if (!options.autoRecipe) {
-    Trainer t(options);
-    return t.run();
-  }
+  auto interrupted = [&](const RecipeInterrupted& e) {
+    if (!options.quiet && dist::rank() == 0)
+      options.report.say("train: interrupted while %s; nothing written", e.during);
+    TrainResult r;
+    r.interrupted = true;
+    return r;
+  };
+  auto trained = [&](const TrainOptions& o) {
+    std::optional<Trainer> t;
+    try {
+      t.emplace(o);  // a stop while it builds a linear basis: nothing is written yet
+    } catch (const RecipeInterrupted& e) {
+      return interrupted(e);
+    }
+    return t->run();
+  };
+  if (!options.autoRecipe) return trained(options);
   std::vector<std::string> why;
   TrainOptions o;
   try {
     o = chooseRecipe(options, why);  // it says its lines as it goes
-  } catch (const RecipeInterrupted&) {
-    if (!options.quiet && dist::rank() == 0)
-      options.report.say("train: interrupted while choosing the recipe; nothing written");
-    TrainResult r;
-    r.interrupted = true;
-    return r;
+  } catch (const RecipeInterrupted& e) {
+    return interrupted(e);
   }
   if (dist::rank() > 0) o.quiet = true;
   o.recipeNotes = why;
-  Trainer t(o);
-  return t.run();
+  return trained(o);
 }
 
 }  // namespace st::pipeline

@@ -173,8 +173,11 @@ TrainResult runTrain(const TrainOptions& options);
 /// network alone with the README's recipe. Returns the options and, in `why`, one line
 /// per choice, which it also says (given.report, unless quiet) as it makes them. Before each
 /// basis of its checks it shows what it checks, and a set given.stop ends it there with
-/// RecipeInterrupted (runTrain: an interrupted result, nothing written).
-struct RecipeInterrupted {};
+/// RecipeInterrupted (runTrain: an interrupted result, nothing written). The trainer throws it
+/// too when a stop comes while it builds a linear basis (train --linear, the recipe's basis).
+struct RecipeInterrupted {
+  const char* during = "choosing the recipe";  ///< what was stopped, for runTrain's line
+};
 TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& why);
 
 /// The first row and the row count of scan `scan`'s decoder window on its

@@ -323,6 +323,48 @@ TEST_F(Train, ARecipeChoiceStopsAtItsNextBasisAndWritesNothing) {
   EXPECT_TRUE(shown.empty());
 }
 
+TEST_F(Train, AStopWhileTheBasisIsBuiltEndsTheSetupAndWritesNothing) {
+  // after the recipe is chosen the trainer builds its basis: a stop is answered before the
+  // decomposition and after it, and nothing is written either way
+  TrainOptions o;
+  o.data = dir_->file("store");
+  o.out = local.file("basis-stopped.safetensors");
+  o.autoRecipe = true;
+  std::atomic<bool> stop{false};
+  o.stop = &stop;
+  std::vector<std::string> said, shown;
+  const std::string building = "train: building the linear basis of 64 modes";
+  o.report.line = [&](const std::string& s) {
+    said.push_back(s);
+    if (s.find("corrective over the basis is not trained") != std::string::npos) stop = true;  // the last choice
+  };
+  o.report.status = [&](const std::string& s, bool) { shown.push_back(s); };
+  TrainResult t = runTrain(o);
+  EXPECT_TRUE(t.interrupted);
+  EXPECT_EQ(t.steps, 0);
+  EXPECT_FALSE(std::filesystem::exists(o.out));
+  ASSERT_FALSE(said.empty());
+  EXPECT_EQ(said.back(), "train: interrupted while building the linear basis; nothing written");
+  EXPECT_TRUE(std::none_of(shown.begin(), shown.end(), [&](const std::string& s) { return s.rfind(building, 0) == 0; }));
+  // a stop that comes while it decomposes the scans: answered when the decomposition ends
+  stop = false;
+  said.clear();
+  shown.clear();
+  o.report.line = [&](const std::string& s) { said.push_back(s); };
+  o.report.status = [&](const std::string& s, bool) {
+    shown.push_back(s);
+    if (s.rfind(building, 0) == 0) stop = true;
+  };
+  t = runTrain(o);
+  EXPECT_TRUE(t.interrupted);
+  EXPECT_FALSE(std::filesystem::exists(o.out));
+  ASSERT_FALSE(shown.empty());
+  EXPECT_EQ(shown.back().rfind(building, 0), 0u) << shown.back();
+  EXPECT_EQ(said.back(), "train: interrupted while building the linear basis; nothing written");
+  EXPECT_TRUE(std::none_of(said.begin(), said.end(),
+                           [](const std::string& s) { return s.find("train: a linear basis of") == 0; }));
+}
+
 TEST_F(Train, ChosenRecipeTakesMirrorImagesOfASymmetricCanonicalWhenTheyGeneralise) {
   PrepareOptions p;
   p.manifest = dir_->file("ict/manifest.json");
