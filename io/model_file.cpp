@@ -370,8 +370,9 @@ SafetensorsFile modelToSafetensors(const Model& m) {
                        std::to_string(m.linear->size()) + " modes) does not match the canonical surface (" +
                        std::to_string(V) + ") and linear_code_size (" + std::to_string(modes) + ")");
     f.add("linear.mean", DType::F32, {V, 3}, m.linear->mean.data());
-    const Mat<float> modeMajor = m.linear->modeMajor();
-    f.add("linear.basis", DType::F32, {modes, V, 3}, modeMajor.data());
+    // transposed straight into the tensor's bytes (hundreds of MB on a dense scan: no copy)
+    StTensor& basis = f.add("linear.basis", DType::F32, {modes, V, 3}, nullptr);
+    m.linear->modeMajorInto(std::launder(reinterpret_cast<float*>(basis.bytes.data())));
   } else if (m.linear) {
     throw ShapeError("model: a linear basis needs linear_code_size > 0 in the config");
   }

@@ -58,8 +58,11 @@ StTensor& SafetensorsFile::add(std::string name, DType dtype, std::vector<int64_
   t.name = std::move(name);
   t.dtype = dtype;
   t.shape = std::move(shape);
-  t.bytes.resize(size_t(t.elementCount()) * dtypeSize(dtype));
-  if (!t.bytes.empty()) std::memcpy(t.bytes.data(), data, t.bytes.size());
+  const size_t n = size_t(t.elementCount()) * dtypeSize(dtype);
+  t.bytes.reserve(n);  // allocated, then advised before its pages are first written
+  adviseHugePages(t.bytes.data(), n);
+  t.bytes.resize(n);
+  if (data && n > 0) std::memcpy(t.bytes.data(), data, n);
   tensors.push_back(std::move(t));
   return tensors.back();
 }
@@ -189,7 +192,9 @@ SafetensorsFile readSafetensors(const std::string& path) {
   });
 }
 
-std::string serializeSafetensors(const SafetensorsFile& file) {
+namespace {
+/// The file's first part: the 8-byte header length and the JSON header (padded to 8 bytes).
+std::string headerBytes(const SafetensorsFile& file) {
   // nlohmann::ordered_json keeps our tensor order in the header.
   nlohmann::ordered_json header;
   if (!file.metadata.empty()) {
@@ -212,14 +217,23 @@ std::string serializeSafetensors(const SafetensorsFile& file) {
   uint64_t n = h.size();
   for (int i = 0; i < 8; ++i) out[size_t(i)] = char((n >> (8 * i)) & 0xff);
   out += h;
-  out.reserve(out.size() + offset);
+  return out;
+}
+}  // namespace
+
+std::string serializeSafetensors(const SafetensorsFile& file) {
+  std::string out = headerBytes(file);
+  size_t total = out.size();
+  for (const StTensor& t : file.tensors) total += t.bytes.size();
+  out.reserve(total);
   for (const StTensor& t : file.tensors) out.append(reinterpret_cast<const char*>(t.bytes.data()), t.bytes.size());
   return out;
 }
 
 void writeSafetensors(const std::string& path, const SafetensorsFile& file) {
-  AtomicFile f(path);
-  f.write(serializeSafetensors(file));
+  AtomicFile f(path);  // the header, then each tensor's bytes: serializeSafetensors' bytes, without a copy of them
+  f.write(headerBytes(file));
+  for (const StTensor& t : file.tensors) f.write(t.bytes.data(), t.bytes.size());
   f.commit();
 }
 

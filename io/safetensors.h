@@ -46,6 +46,7 @@ struct SafetensorsFile {
   std::vector<StTensor> tensors;  ///< in data-offset order
 
   const StTensor* find(const std::string& name) const;
+  /// A tensor of the shape's element count, copied from data (null: zeros, for the caller to fill).
   StTensor& add(std::string name, DType dtype, std::vector<int64_t> shape, const void* data);
 };
 

@@ -34,7 +34,21 @@ struct LinearBasis {
   Index vertices() const { return mean.rows(); }
   Index size() const { return modes.cols(); }
   /// The modes as the weight file stores them: L x 3V (mode-major, then vertex, then coordinate).
-  Mat<T> modeMajor() const { return modes.transpose(); }
+  Mat<T> modeMajor() const {
+    Mat<T> out(modes.cols(), modes.rows());
+    modeMajorInto(out.data());
+    return out;
+  }
+  /// modeMajor() written to `to` (L x 3V floats, row-major), in blocks of 256 rows of the modes.
+  void modeMajorInto(T* to) const {
+    Eigen::Map<Mat<T>> out(to, modes.cols(), modes.rows());
+    adviseHugePages(to, size_t(out.size()) * sizeof(T));
+    constexpr Index kBlock = 256;
+    for (Index r0 = 0; r0 < modes.rows(); r0 += kBlock) {
+      const Index n = std::min(kBlock, modes.rows() - r0);
+      out.middleCols(r0, n) = modes.middleRows(r0, n).transpose();
+    }
+  }
   /// From the file's layout (L x 3V), transposed in blocks of 256 columns (a dense basis'
   /// 3V is millions: a column-by-column transpose misses the cache on every element).
   template <class D>

@@ -174,8 +174,12 @@ TEST(LinearBasis, RejectsWhatDoesNotFit) {
   EXPECT_THROW(fitLinearCoefficients(b, {SurfacePoint::atVertex(0)}, randomMat(2, 3, 33)), ShapeError);
   const LinearBasis<double> bad{randomMat(4, 3, 34), randomMat(11, 2, 35)};
   EXPECT_THROW(bad.validate(), ShapeError);
-  // the file layout is the transpose, and back
+  // the file layout is the transpose, and back, in blocks of 256 rows (here 3 V = 600: three)
   EXPECT_EQ(LinearBasis<double>::fromModeMajor(b.mean, b.modeMajor()).modes, b.modes);
+  const LinearBasis<double> wide = randomBasis(200, 7, 36);
+  const MatD fileLayout = wide.modeMajor();
+  EXPECT_EQ(fileLayout, MatD(wide.modes.transpose()));
+  EXPECT_EQ(LinearBasis<double>::fromModeMajor(wide.mean, fileLayout).modes, wide.modes);
 }
 
 TEST(LinearBasis, FixedCodeHeadReplacesTheEncodersEntries) {
