@@ -85,20 +85,9 @@ void FileReader::read(uint64_t offset, void* to, size_t bytes) const {
 }
 
 std::string readWholeFile(const std::string& path) {
-  size_t size = 0;
-  const int fd = openRegular(path, size);
-  std::string out(size, '\0');
-  size_t got = 0;
-  while (got < out.size()) {
-    const ssize_t r = ::read(fd, out.data() + got, out.size() - got);
-    if (r < 0 && errno == EINTR) continue;
-    if (r <= 0) {
-      ::close(fd);
-      throw IoError(path + ": read failed (" + (r < 0 ? std::strerror(errno) : "file shrank while reading") + ")");
-    }
-    got += size_t(r);
-  }
-  ::close(fd);
+  const FileReader in(path);
+  std::string out(size_t(in.size()), '\0');
+  in.read(0, out.data(), out.size());
   return out;
 }
 

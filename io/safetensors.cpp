@@ -26,6 +26,26 @@ constexpr DTypeInfo kDTypes[] = {
 
 constexpr uint64_t kMaxHeader = uint64_t(100) << 20;  // the reference implementation's limit
 
+/// The header's length from the first 8 bytes of a file of `size` bytes (`first`: those
+/// bytes, unread when the file is shorter), checked against the limit and the file.
+uint64_t headerLength(const uint8_t* first, uint64_t size, const std::string& file) {
+  if (size < 8) formatError(file, "truncated: " + std::to_string(size) + " bytes, too short for the 8-byte header length");
+  uint64_t n = 0;
+  for (int i = 7; i >= 0; --i) n = (n << 8) | first[i];
+  if (n > kMaxHeader) formatError(file, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
+  if (n > size - 8)
+    formatError(file, "header length " + std::to_string(n) + " overruns the file (" + std::to_string(size) + " bytes)");
+  return n;
+}
+
+/// bytes.resize(n) with the storage allocated first and advised to take huge pages before
+/// its pages are first written (a dense basis is hundreds of MB).
+void resizeAdvised(std::vector<uint8_t>& bytes, size_t n) {
+  bytes.reserve(n);
+  adviseHugePages(bytes.data(), n);
+  bytes.resize(n);
+}
+
 
 }  // namespace
 
@@ -59,9 +79,7 @@ StTensor& SafetensorsFile::add(std::string name, DType dtype, std::vector<int64_
   t.dtype = dtype;
   t.shape = std::move(shape);
   const size_t n = size_t(t.elementCount()) * dtypeSize(dtype);
-  t.bytes.reserve(n);  // allocated, then advised before its pages are first written
-  adviseHugePages(t.bytes.data(), n);
-  t.bytes.resize(n);
+  resizeAdvised(t.bytes, n);
   if (data && n > 0) std::memcpy(t.bytes.data(), data, n);
   tensors.push_back(std::move(t));
   return tensors.back();
@@ -156,14 +174,7 @@ SafetensorsFile parseHeader(std::string_view text, uint64_t dataSize, const std:
 
 
 SafetensorsFile parseSafetensors(std::string_view bytes, const std::string& file) {
-  if (bytes.size() < 8)
-    formatError(file, "truncated: " + std::to_string(bytes.size()) + " bytes, too short for the 8-byte header length");
-  uint64_t n = 0;
-  for (int i = 7; i >= 0; --i) n = (n << 8) | uint8_t(bytes[size_t(i)]);
-  if (n > kMaxHeader) formatError(file, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
-  if (n > bytes.size() - 8)
-    formatError(file,
-         "header length " + std::to_string(n) + " overruns the file (" + std::to_string(bytes.size()) + " bytes)");
+  const uint64_t n = headerLength(reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size(), file);
   const char* data = bytes.data() + 8 + n;
   return parseHeader(bytes.substr(8, size_t(n)), bytes.size() - 8 - n, file,
                      [&](uint64_t b, uint64_t e, std::vector<uint8_t>& to) { to.assign(data + b, data + e); });
@@ -174,20 +185,13 @@ SafetensorsFile readSafetensors(const std::string& path) {
   // file (a dense actor's linear model is 585 MB), the same checks and errors as parseSafetensors.
   FileReader in(path);
   const uint64_t size = in.size();
-  if (size < 8) formatError(path, "truncated: " + std::to_string(size) + " bytes, too short for the 8-byte header length");
-  uint8_t len[8];
-  in.read(0, len, 8);
-  uint64_t n = 0;
-  for (int i = 7; i >= 0; --i) n = (n << 8) | len[i];
-  if (n > kMaxHeader) formatError(path, "header length " + std::to_string(n) + " exceeds the 100 MiB limit");
-  if (n > size - 8)
-    formatError(path, "header length " + std::to_string(n) + " overruns the file (" + std::to_string(size) + " bytes)");
+  uint8_t first[8] = {};
+  if (size >= 8) in.read(0, first, 8);
+  const uint64_t n = headerLength(first, size, path);
   std::string text(size_t(n), '\0');
   in.read(8, text.data(), size_t(n));
   return parseHeader(text, size - 8 - n, path, [&](uint64_t b, uint64_t e, std::vector<uint8_t>& to) {
-    to.reserve(size_t(e - b));  // allocated, then advised before its pages are first written
-    adviseHugePages(to.data(), size_t(e - b));
-    to.resize(size_t(e - b));
+    resizeAdvised(to, size_t(e - b));
     in.read(8 + n + b, to.data(), to.size());
   });
 }
