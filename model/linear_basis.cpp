@@ -43,6 +43,20 @@ void LinearBasis<T>::validate() const {
                      std::to_string(modes.rows()) + " x " + std::to_string(modes.cols()) + ")");
 }
 
+namespace {
+/// Channel c of mean(p) + B(p) a, the one expression of linearOffsets and subtractLinearOffsets.
+template <class T, class Row>
+inline T offsetAt(const LinearBasis<T>& b, const SurfacePoint& p, int c, const Row& a) {
+  T o = 0;
+  for (int k = 0; k < 3; ++k) {
+    if (p.weight[k] == 0) continue;
+    const Index v = p.corner[k];
+    o += T(p.weight[k]) * (b.mean(v, c) + b.modes.row(3 * v + c).dot(a));
+  }
+  return o;
+}
+}  // namespace
+
 template <class T>
 Mat<T> linearOffsets(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points, const Mat<T>& coefficients,
                      const std::vector<int32_t>& codeOf) {
@@ -57,18 +71,29 @@ Mat<T> linearOffsets(const LinearBasis<T>& b, const std::vector<SurfacePoint>& p
     for (Index i = r.begin(); i < r.end(); ++i) {
       const SurfacePoint& p = points[size_t(i)];
       const auto a = coefficients.row(codeOf.empty() ? 0 : codeOf[size_t(i)]);
-      for (int c = 0; c < 3; ++c) {
-        T o = 0;
-        for (int k = 0; k < 3; ++k) {
-          if (p.weight[k] == 0) continue;
-          const Index v = p.corner[k];
-          o += T(p.weight[k]) * (b.mean(v, c) + b.modes.row(3 * v + c).dot(a));
-        }
-        out(i, c) = o;
-      }
+      for (int c = 0; c < 3; ++c) out(i, c) = offsetAt(b, p, c, a);
     }
   });
   return out;
+}
+
+template <class T>
+void subtractLinearOffsets(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points,
+                           const std::vector<RowVec<T>>& coefficients, const std::vector<Mat<T>*>& rows) {
+  checkPoints(b, points);
+  if (coefficients.size() != rows.size())
+    throw ShapeError("linear basis: " + std::to_string(coefficients.size()) + " coefficient rows for " +
+                     std::to_string(rows.size()) + " offset sets");
+  for (size_t s = 0; s < rows.size(); ++s) {
+    if (coefficients[s].size() != b.size())
+      throw ShapeError("linear basis: coefficients must be 1 x " + std::to_string(b.size()));
+    if (rows[s]->rows() != Index(points.size()) || rows[s]->cols() != 3)
+      throw ShapeError("linear basis: " + std::to_string(rows[s]->rows()) + " offsets for " +
+                       std::to_string(points.size()) + " points");
+  }
+  for (size_t i = 0; i < points.size(); ++i)
+    for (int c = 0; c < 3; ++c)
+      for (size_t s = 0; s < rows.size(); ++s) (*rows[s])(Index(i), c) -= offsetAt(b, points[i], c, coefficients[s]);
 }
 
 template <class T>
@@ -104,15 +129,30 @@ void basisAt(const LinearBasis<T>& b, const SurfacePoint& p, Eigen::MatrixXd& co
   }
 }
 
-/// The basis at points [p0, p0 + n) as rows of C (3n x L: point i's 3 rows at 3 i).
+/// The basis at points [p0, p0 + n) as rows of C (3n x L: point i's 3 rows at 3 i). A run
+/// of points at consecutive vertices (weights 1, 0, 0: vertexPoints) is one block copy of the
+/// modes' rows, the same values basisAt gives them.
 template <class T>
 void basisRows(const LinearBasis<T>& b, const std::vector<SurfacePoint>& points, size_t p0, Index n,
                Eigen::MatrixXd& C) {
   C.resize(3 * n, b.size());
   Eigen::MatrixXd cols(3, b.size());
-  for (Index i = 0; i < n; ++i) {
-    basisAt(b, points[p0 + size_t(i)], cols);
-    C.middleRows(3 * i, 3) = cols;
+  auto atVertex = [&](Index i) {
+    const SurfacePoint& p = points[p0 + size_t(i)];
+    return p.weight[0] == 1 && p.weight[1] == 0 && p.weight[2] == 0;
+  };
+  for (Index i = 0; i < n;) {
+    if (!atVertex(i)) {
+      basisAt(b, points[p0 + size_t(i)], cols);
+      C.middleRows(3 * i, 3) = cols;
+      ++i;
+      continue;
+    }
+    const Index v0 = points[p0 + size_t(i)].corner[0];
+    Index m = 1;
+    while (i + m < n && atVertex(i + m) && points[p0 + size_t(i + m)].corner[0] == v0 + m) ++m;
+    C.middleRows(3 * i, 3 * m) = b.modes.middleRows(3 * v0, 3 * m).template cast<double>();
+    i += m;
   }
 }
 
@@ -145,27 +185,39 @@ LinearFit<T>::LinearFit(const LinearBasis<T>& b, std::vector<SurfacePoint> point
 
 template <class T>
 RowVec<T> LinearFit<T>::operator()(const Mat<T>& offsets) const {
-  if (offsets.rows() != Index(points_.size()) || offsets.cols() != 3)
-    throw ShapeError("linear basis: " + std::to_string(offsets.rows()) + " offsets for " +
-                     std::to_string(points_.size()) + " points");
+  return (*this)(std::vector<const Mat<T>*>{&offsets})[0];
+}
+
+template <class T>
+std::vector<RowVec<T>> LinearFit<T>::operator()(const std::vector<const Mat<T>*>& offsets) const {
+  for (const Mat<T>* o : offsets)
+    if (o->rows() != Index(points_.size()) || o->cols() != 3)
+      throw ShapeError("linear basis: " + std::to_string(o->rows()) + " offsets for " + std::to_string(points_.size()) +
+                       " points");
   const LinearBasis<T>& b = *basis_;
   const Index P = Index(points_.size());
-  Eigen::VectorXd rhs = Eigen::VectorXd::Zero(b.size()), r;
+  std::vector<Eigen::VectorXd> rhs(offsets.size(), Eigen::VectorXd::Zero(b.size()));
+  Eigen::VectorXd r;
   Eigen::MatrixXd C;
-  for (Index p0 = 0; p0 < P; p0 += kFitBlock) {  // C_b^T r_b per block (the fits themselves run concurrently)
+  for (Index p0 = 0; p0 < P; p0 += kFitBlock) {  // C_b^T r_b per block, for every set in turn
     const Index n = std::min(kFitBlock, P - p0);
     basisRows(b, points_, size_t(p0), n, C);
     r.resize(3 * n);
-    for (Index i = 0; i < n; ++i) {
-      const SurfacePoint& p = points_[size_t(p0 + i)];
-      Eigen::Vector3d ri = offsets.row(p0 + i).template cast<double>().transpose();
-      for (int k = 0; k < 3; ++k)
-        if (p.weight[k] != 0) ri -= double(p.weight[k]) * b.mean.row(p.corner[k]).template cast<double>().transpose();
-      r.segment<3>(3 * i) = ri;
+    for (size_t s = 0; s < offsets.size(); ++s) {
+      for (Index i = 0; i < n; ++i) {
+        const SurfacePoint& p = points_[size_t(p0 + i)];
+        Eigen::Vector3d ri = offsets[s]->row(p0 + i).template cast<double>().transpose();
+        for (int k = 0; k < 3; ++k)
+          if (p.weight[k] != 0) ri -= double(p.weight[k]) * b.mean.row(p.corner[k]).template cast<double>().transpose();
+        r.segment<3>(3 * i) = ri;
+      }
+      rhs[s].noalias() += C.transpose() * r;
     }
-    rhs.noalias() += C.transpose() * r;
   }
-  return normal_.solve(rhs).transpose().template cast<T>();
+  std::vector<RowVec<T>> out;
+  out.reserve(offsets.size());
+  for (const Eigen::VectorXd& q : rhs) out.push_back(normal_.solve(q).transpose().template cast<T>());
+  return out;
 }
 
 template <class T>
@@ -207,6 +259,8 @@ std::vector<SurfacePoint> vertexPoints(Index vertices) {
   template struct LinearBasis<T>;                                                                                   \
   template Mat<T> linearOffsets(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,             \
                                 const std::vector<int32_t>&);                                                       \
+  template void subtractLinearOffsets(const LinearBasis<T>&, const std::vector<SurfacePoint>&,                      \
+                                      const std::vector<RowVec<T>>&, const std::vector<Mat<T>*>&);                  \
   template void linearOffsetsBackward(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&,       \
                                       const std::vector<int32_t>&, Mat<T>&);                                        \
   template RowVec<T> fitLinearCoefficients(const LinearBasis<T>&, const std::vector<SurfacePoint>&, const Mat<T>&); \

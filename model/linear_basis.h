@@ -78,6 +78,14 @@ template <class T>
 Mat<T> linearOffsets(const LinearBasis<T>& basis, const std::vector<SurfacePoint>& points, const Mat<T>& coefficients,
                      const std::vector<int32_t>& codeOf = {});
 
+/// linearOffsets for several coefficient rows at the same points, subtracted from the
+/// offset sets in place (rows_s -= linearOffsets(basis, points, coefficients_s)), the same
+/// bits per element; each point's rows of the basis are read once for all the sets. Runs on
+/// the calling thread. ShapeError as linearOffsets, or when the counts differ.
+template <class T>
+void subtractLinearOffsets(const LinearBasis<T>& basis, const std::vector<SurfacePoint>& points,
+                           const std::vector<RowVec<T>>& coefficients, const std::vector<Mat<T>*>& rows);
+
 /// The backward pass of linearOffsets: adds d/d(coefficients) = sum_i B(p_i)^T dOffsets_i
 /// (into row codeOf[i]) to dCoefficients (K x L, resized and zeroed when empty).
 template <class T>
@@ -106,6 +114,11 @@ class LinearFit {
   LinearFit(const LinearBasis<T>& basis, std::vector<SurfacePoint> points);
   /// ShapeError when offsets is not one row of 3 per point.
   RowVec<T> operator()(const Mat<T>& offsets) const;
+  /// The fits of several offset sets, each the same bits as its own call: each block of the
+  /// basis' rows is built once and used for every set while it is in cache (a fit alone
+  /// builds every block for itself, a pass over the whole basis per fit). Runs on the
+  /// calling thread; the caller runs batches concurrently.
+  std::vector<RowVec<T>> operator()(const std::vector<const Mat<T>*>& offsets) const;
   const std::vector<SurfacePoint>& points() const { return points_; }
 
  private:

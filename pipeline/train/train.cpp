@@ -1027,17 +1027,32 @@ double Trainer::setUpLinear(const LinearBasis<float>& basis) {
   linRows_ = std::move(rows);
   linFitOf_.clear();  // they point at the basis before
   // every training scan's coefficients, fitted to all its rows, and the RMS of what they leave
-  // (the scans in parallel, one factorisation for all; their squares summed in scan order)
+  // (one factorisation for all; the scans in batches that run in parallel, each batch's
+  // scans fitted in one pass over the basis; their squares summed in scan order)
   const LinearFit<float> fit(*linRows_, vertexPoints(V));
   linCode_.assign(store_.scans().size(), RowVec<float>());
   std::vector<double> sq(train_.size(), 0.0);
-  tbb::parallel_for(size_t(0), train_.size(), [&](size_t i) {
-    const size_t scan = train_[i];
-    Mat<float> all(V, 3);
-    store_.readRows(scan, 0, V, all.data());
-    linCode_[scan] = fit(all);
-    sq[i] = double(
-        (all - linearOffsets(*linRows_, fit.points(), Mat<float>(linCode_[scan]))).cast<double>().squaredNorm());
+  const size_t perScan = size_t(3 * V) * sizeof(float);
+  const size_t threads = size_t(std::max(1, tbb::this_task_arena::max_concurrency()));
+  const size_t batch = std::max<size_t>(
+      1, std::min({size_t(64), (size_t(128) << 20) / perScan, (train_.size() + threads - 1) / threads}));
+  const size_t batches = (train_.size() + batch - 1) / batch;
+  tbb::parallel_for(size_t(0), batches, [&](size_t k) {
+    const size_t i0 = k * batch, n = std::min(batch, train_.size() - i0);
+    std::vector<Mat<float>> all(n, Mat<float>(V, 3));
+    std::vector<const Mat<float>*> in;
+    std::vector<Mat<float>*> out;
+    for (size_t j = 0; j < n; ++j) {
+      store_.readRows(train_[i0 + j], 0, V, all[j].data());
+      in.push_back(&all[j]);
+      out.push_back(&all[j]);
+    }
+    const std::vector<RowVec<float>> codes = fit(in);
+    subtractLinearOffsets(*linRows_, fit.points(), codes, out);  // all[j] is its residual now
+    for (size_t j = 0; j < n; ++j) {
+      linCode_[train_[i0 + j]] = codes[j];
+      sq[i0 + j] = double(all[j].cast<double>().squaredNorm());
+    }
   });
   double sumSq = 0, count = 0;
   for (const double e : sq) {

@@ -4,7 +4,6 @@
 // hooks for it: a fixed code head in lossAndGradient, the offsets' gradient from
 // decoderLossAndGradient.
 #include <gtest/gtest.h>
-
 #include <tbb/parallel_for.h>
 
 #include <Eigen/Cholesky>
@@ -142,6 +141,119 @@ TEST(LinearBasis, OneFitServesManyOffsetSetsBitForBit) {
   EXPECT_THROW(LinearFit<double>(b, {SurfacePoint::atVertex(V)}), ShapeError);
 }
 
+TEST(LinearBasis, AFitOfSeveralSetsGivesEachTheBitsOfItsOwnFit) {
+  // a batch spanning several blocks of the basis' rows (kFitBlock = 256 points): each set's
+  // coefficients are those of its own call, bit for bit, in any batch and in any order
+  const Index V = 40, L = 7;
+  const LinearBasis<double> b = randomBasis(V, L, 80);
+  const LinearBasis<float> bf = b.cast<float>();
+  const std::vector<SurfacePoint> pts = somePoints(V, 600, 81);
+  const LinearFit<double> fit(b, pts);
+  const LinearFit<float> fitf(bf, pts);
+  std::vector<MatD> sets;
+  std::vector<Mat<float>> setsf;
+  for (uint64_t k = 0; k < 5; ++k) {
+    sets.push_back(randomMat(Index(pts.size()), 3, 90 + k));
+    setsf.emplace_back(sets.back().cast<float>());
+  }
+  std::vector<const MatD*> all, reversed;
+  std::vector<const Mat<float>*> allf;
+  for (size_t k = 0; k < sets.size(); ++k) {
+    all.push_back(&sets[k]);
+    reversed.insert(reversed.begin(), &sets[k]);
+    allf.push_back(&setsf[k]);
+  }
+  const std::vector<RowVec<double>> got = fit(all), back = fit(reversed);
+  const std::vector<RowVec<float>> gotf = fitf(allf);
+  ASSERT_EQ(got.size(), sets.size());
+  ASSERT_EQ(gotf.size(), sets.size());
+  for (size_t k = 0; k < sets.size(); ++k) {
+    EXPECT_EQ(got[k], fit(sets[k])) << k;
+    EXPECT_EQ(back[sets.size() - 1 - k], got[k]) << k;
+    EXPECT_EQ(gotf[k], fitf(setsf[k])) << k;
+  }
+  EXPECT_NE(got[1], got[0]);
+  // the same set twice in one batch: the same coefficients twice
+  const std::vector<RowVec<double>> twice = fit(std::vector<const MatD*>{&sets[2], &sets[2]});
+  EXPECT_EQ(twice[0], got[2]);
+  EXPECT_EQ(twice[1], got[2]);
+  EXPECT_TRUE(fit(std::vector<const MatD*>{}).empty());
+  // one set of the wrong size rejects the batch
+  const MatD shortSet = randomMat(Index(pts.size()) - 1, 3, 99);
+  EXPECT_THROW(fit(std::vector<const MatD*>{&sets[0], &shortSet}), ShapeError);
+}
+
+TEST(LinearBasis, AFitAtRunsOfVerticesMatchesTheSamePointsWrittenAsWeights) {
+  // vertexPoints (runs of consecutive vertices, weights 1, 0, 0) read the basis' rows as one
+  // block; the same vertices written with their weight on another corner go point by point:
+  // the same bits. Out of order, the same fit to rounding.
+  const Index V = 700, L = 6;  // 700 points: three blocks of rows
+  const LinearBasis<double> b = randomBasis(V, L, 100);
+  const LinearBasis<float> bf = b.cast<float>();
+  const std::vector<SurfacePoint> run = vertexPoints(V);
+  std::vector<SurfacePoint> weighted, shuffled = run;
+  for (Index v = 0; v < V; ++v) weighted.push_back({{(v + 1) % V, v, (v + 2) % V}, {0.f, 1.f, 0.f}});
+  Rng rng(101);
+  for (size_t i = shuffled.size() - 1; i > 0; --i) std::swap(shuffled[i], shuffled[rng.next() % (i + 1)]);
+  const MatD offsets = randomMat(V, 3, 102);
+  MatD shuffledOffsets(V, 3);
+  for (Index i = 0; i < V; ++i) shuffledOffsets.row(i) = offsets.row(shuffled[size_t(i)].corner[0]);
+  const RowVec<double> a = fitLinearCoefficients(b, run, offsets);
+  EXPECT_EQ(a, fitLinearCoefficients(b, weighted, offsets));
+  EXPECT_LT((fitLinearCoefficients(b, shuffled, shuffledOffsets) - a).cwiseAbs().maxCoeff(),
+            1e-10 * (1 + a.cwiseAbs().maxCoeff()));
+  const Mat<float> offsetsf = offsets.cast<float>();
+  EXPECT_EQ(fitLinearCoefficients(bf, run, offsetsf), fitLinearCoefficients(bf, weighted, offsetsf));
+  // a run broken in the middle (one vertex left out) fits as the points it holds
+  std::vector<SurfacePoint> gap = run, gapWeighted = weighted;
+  gap.erase(gap.begin() + 300);
+  gapWeighted.erase(gapWeighted.begin() + 300);
+  MatD gapOffsets(V - 1, 3);
+  gapOffsets << offsets.topRows(300), offsets.bottomRows(V - 301);
+  EXPECT_EQ(fitLinearCoefficients(b, gap, gapOffsets), fitLinearCoefficients(b, gapWeighted, gapOffsets));
+  EXPECT_NE(fitLinearCoefficients(b, gap, gapOffsets), a);
+}
+
+TEST(LinearBasis, SubtractingOffsetsInPlaceIsTheirDifferenceBitForBit) {
+  const Index V = 15, L = 5;
+  const LinearBasis<double> b = randomBasis(V, L, 110);
+  const LinearBasis<float> bf = b.cast<float>();
+  const std::vector<SurfacePoint> pts = somePoints(V, 50, 111);
+  std::vector<RowVec<double>> codes;
+  std::vector<RowVec<float>> codesf;
+  std::vector<MatD> sets, expect;
+  std::vector<Mat<float>> setsf, expectf;
+  for (uint64_t k = 0; k < 4; ++k) {
+    codes.emplace_back(randomMat(1, L, 120 + k));
+    codesf.emplace_back(codes.back().cast<float>());
+    sets.push_back(randomMat(Index(pts.size()), 3, 130 + k));
+    setsf.emplace_back(sets.back().cast<float>());
+    expect.push_back(sets.back() - linearOffsets(b, pts, MatD(codes.back())));
+    expectf.emplace_back(setsf.back() - linearOffsets(bf, pts, Mat<float>(codesf.back())));
+  }
+  std::vector<MatD*> rows;
+  std::vector<Mat<float>*> rowsf;
+  for (size_t k = 0; k < sets.size(); ++k) {
+    rows.push_back(&sets[k]);
+    rowsf.push_back(&setsf[k]);
+  }
+  subtractLinearOffsets(b, pts, codes, rows);
+  subtractLinearOffsets(bf, pts, codesf, rowsf);
+  for (size_t k = 0; k < sets.size(); ++k) {
+    EXPECT_EQ(sets[k], expect[k]) << k;
+    EXPECT_EQ(setsf[k], expectf[k]) << k;
+  }
+  // what does not fit: nothing is changed
+  const MatD before = sets[0];
+  EXPECT_THROW(subtractLinearOffsets(b, pts, {codes[0]}, rows), ShapeError);  // counts differ
+  EXPECT_THROW(subtractLinearOffsets(b, pts, {RowVec<double>(randomMat(1, L + 1, 140))}, {rows[0]}),
+               ShapeError);  // width
+  MatD fewer = randomMat(Index(pts.size()) - 1, 3, 141);
+  EXPECT_THROW(subtractLinearOffsets(b, pts, {codes[0], codes[1]}, {rows[0], &fewer}), ShapeError);
+  EXPECT_THROW(subtractLinearOffsets(b, {SurfacePoint::atVertex(V)}, {codes[0]}, {rows[0]}), ShapeError);
+  EXPECT_EQ(sets[0], before);
+}
+
 TEST(LinearBasis, AFitCacheKeepsTheFitForTheSameBasisAndPointsOnly) {
   const Index V = 12, L = 6;
   const LinearBasis<double> b = randomBasis(V, L, 70), other = randomBasis(V, L, 71);
@@ -166,10 +278,10 @@ TEST(LinearBasis, AFitCacheKeepsTheFitForTheSameBasisAndPointsOnly) {
 TEST(LinearBasis, RejectsWhatDoesNotFit) {
   const LinearBasis<double> b = randomBasis(4, 2, 30);
   const MatD a = randomMat(1, 2, 31);
-  EXPECT_THROW(linearOffsets(b, {SurfacePoint::atVertex(4)}, a), ShapeError);        // corner outside
+  EXPECT_THROW(linearOffsets(b, {SurfacePoint::atVertex(4)}, a), ShapeError);                    // corner outside
   EXPECT_THROW(linearOffsets(b, {SurfacePoint::atVertex(0)}, randomMat(1, 3, 32)), ShapeError);  // width
-  EXPECT_THROW(linearOffsets(b, {SurfacePoint::atVertex(0)}, a, {1}), ShapeError);   // code index
-  EXPECT_THROW(linearOffsets(b, {SurfacePoint::atVertex(0)}, a, {0, 0}), ShapeError);  // count
+  EXPECT_THROW(linearOffsets(b, {SurfacePoint::atVertex(0)}, a, {1}), ShapeError);               // code index
+  EXPECT_THROW(linearOffsets(b, {SurfacePoint::atVertex(0)}, a, {0, 0}), ShapeError);            // count
   EXPECT_THROW(fitLinearCoefficients(b, {}, MatD(0, 3)), ShapeError);
   EXPECT_THROW(fitLinearCoefficients(b, {SurfacePoint::atVertex(0)}, randomMat(2, 3, 33)), ShapeError);
   const LinearBasis<double> bad{randomMat(4, 3, 34), randomMat(11, 2, 35)};
@@ -194,8 +306,8 @@ TEST(LinearBasis, FixedCodeHeadReplacesTheEncodersEntries) {
   RowVec<double> z = encode(p, s.encoderPositions, s.encoderOffsets, opt);
   z.head(2) = head;
   EXPECT_NEAR(loss,
-              decoderLossAndGradient<double>(p, DecoderCodes<double>::global(z), s.decoderPositions,
-                                             s.decoderOffsets, nullptr, nullptr, 0.0, opt),
+              decoderLossAndGradient<double>(p, DecoderCodes<double>::global(z), s.decoderPositions, s.decoderOffsets,
+                                             nullptr, nullptr, 0.0, opt),
               1e-12);
   // and every parameter's gradient is that loss's (the head is a constant)
   auto f = [&] {
