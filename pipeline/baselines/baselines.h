@@ -57,6 +57,16 @@ struct PcaCache {
     long seed = 0;
     Mat<double> weights;
   } regions;
+  /// Buffers for the next call of the same size to write into, rather than into fresh pages
+  /// (which the kernel zeroes on first touch: half a GB each for a dense actor's 64 modes):
+  /// trainPca's modes in store row order (kept at its end), a result's modes the caller is
+  /// done with (recycle), and linearFitError's rows of the scans it fits. Every element is
+  /// written before it is read, so the results do not depend on them.
+  Eigen::MatrixXf modes;
+  Mat<float> identity;
+  Eigen::MatrixXd fitRows;
+  /// A model of trainPca that is no longer needed: its modes' buffer for the next call.
+  void recycle(io::LinearShapeModel&& m) { identity = std::move(m.identity); }
 };
 
 struct PcaOptions {
@@ -135,9 +145,10 @@ PcaResult trainPca(const PcaOptions& options);
 
 /// The mean per-vertex error (model units) of the least-squares fit of `model` (a PCA of
 /// the same store) to each of the store's `scans` at every vertex: how well a basis
-/// fitted to some scans generalises to others.
+/// fitted to some scans generalises to others. With a cache, its buffer of the scans' rows
+/// is used (PcaCache::fitRows); the result is the same.
 double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel& model,
-                      const std::vector<size_t>& scans);
+                      const std::vector<size_t>& scans, PcaCache* cache = nullptr);
 void runBaselinePca(const PcaOptions& options);
 
 /// Least-squares coefficients of `target` (V x 3) over the model's modes, fitted

@@ -560,7 +560,9 @@ PcaResult trainPca(const PcaOptions& o) {
   };
   Index modeCount = S;
   for (long reg = 0; reg < o.regions; ++reg) modeCount += shareOf(reg);
-  MatXf Bm(d, modeCount);  // float: the model's precision (half the memory of double)
+  MatXf Bm;  // float: the model's precision (half the memory of double)
+  if (o.cache && o.cache->modes.size() == d * modeCount) Bm = std::move(o.cache->modes);
+  Bm.resize(d, modeCount);  // (the cache's buffer: the same size, kept)
   adviseHugePages(Bm.data(), size_t(Bm.size()) * sizeof(float));
   auto addMode = [&](const Eigen::VectorXd& v, double sd, const std::string& name) {
     Bm.col(Index(m.identityNames.size())) = (v * sd).cast<float>();
@@ -632,7 +634,8 @@ PcaResult trainPca(const PcaOptions& o) {
       addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(rows - 1)), name(j));
     }
   }
-  m.identity.resize(modeCount, 3 * V);
+  if (o.cache && o.cache->identity.size() == modeCount * 3 * V) m.identity = std::move(o.cache->identity);
+  m.identity.resize(modeCount, 3 * V);  // every element written below
   adviseHugePages(m.identity.data(), size_t(m.identity.size()) * sizeof(float));
   tbb::parallel_for(Index(0), modeCount, [&](Index j) {  // a mode per task: its column of Bm read in order
     const float* from = Bm.col(j).data();
@@ -648,10 +651,12 @@ PcaResult trainPca(const PcaOptions& o) {
     stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) { total += b.cast<double>().squaredNorm(); });
     r.explainedFraction = total > 0 ? std::max(0.0, 1 - residualVariance(stream, mean, Bm) / total) : 0;
   }
+  if (o.cache) o.cache->modes = std::move(Bm);
   return r;
 }
 
-double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel& m, const std::vector<size_t>& scans) {
+double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel& m, const std::vector<size_t>& scans,
+                      PcaCache* cache) {
   const io::StoreTopology& top = store.topologies()[0];
   const Index V = top.vertices, K = m.identity.rows(), d = 3 * V;
   if (m.neutral.rows() != V || m.identity.cols() != 3 * V)
@@ -679,9 +684,11 @@ double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel&
   const Mat<float> canonical = store.canonicalRows(0);
   constexpr size_t kScans = 16;
   double total = 0;
+  MatX own;
+  MatX& R = cache ? cache->fitRows : own;  // target - neutral, in vertex order, a column per scan
   for (size_t s0 = 0; s0 < scans.size(); s0 += kScans) {
     const Index S = Index(std::min(kScans, scans.size() - s0));
-    MatX R(d, S);  // target - neutral, in vertex order, a column per scan
+    R.resize(d, S);  // every element written below
     adviseHugePages(R.data(), size_t(R.size()) * sizeof(double));
     tbb::parallel_for(Index(0), S, [&](Index i) {
       Mat<float> rows(V, 3);

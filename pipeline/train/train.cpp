@@ -2126,7 +2126,7 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
     }
     const bool checks = half[0].size() >= 3 && half[1].size() >= 3;
     const MirrorSymmetry sym = mirrorSymmetry(top.canonical);  // computed once for every basis below
-    PcaCache cache;  // each half read once (with its mirror images) for every basis below
+    PcaCache cache;  // each half read once (with its mirror images), the bases' buffers reused, for every basis below
     auto crossError = [&](const PcaOptions& base, const std::string& what) {
       double e = 0;
       for (int h = 0; h < 2; ++h) {
@@ -2138,7 +2138,9 @@ TrainOptions chooseRecipe(const TrainOptions& given, std::vector<std::string>& w
         po.components = C;
         po.scans = half[h];
         po.explained = false;  // the fit of the other half is the measure
-        e += 0.5 * linearFitError(store, trainPca(po).model, half[1 - h]);
+        PcaResult basis = trainPca(po);
+        e += 0.5 * linearFitError(store, basis.model, half[1 - h], &cache);
+        cache.recycle(std::move(basis.model));
       }
       return e;
     };

@@ -389,6 +389,68 @@ TEST_F(Baselines, BasesFromACacheOfTheRowsAreTheSameBitForBitAndReadTheKeptRows)
   EXPECT_EQ(trainPca(o).singularValues, before.singularValues);
 }
 
+TEST_F(Baselines, BasesAndFitErrorsWriteIntoTheCachesBuffersWithTheSameBits) {
+  // the recipe's loop: a basis of each half, its fit error on the other half, the model handed
+  // back (recycle). The cache's buffers, poisoned with NaN (every element must be written),
+  // are reused where the sizes match, and the results are those of calls without a cache
+  TempDir d;
+  symmetricStore(d);
+  const io::DatasetStore store(d.file("store-sym"));
+  std::vector<size_t> half[2];
+  for (size_t s = 0; s < store.scans().size(); ++s)
+    if (store.scans()[s].split == "train") half[half[0].size() > half[1].size() ? 1 : 0].push_back(s);
+  ASSERT_GE(half[1].size(), 3u);
+  const MirrorSymmetry sym = mirrorSymmetry(store.topologies()[0].canonical);
+  PcaCache cache;
+  int reused = 0;
+  for (int mirror = 0; mirror < 2; ++mirror)
+    for (long seed = 0; seed < 2; ++seed)
+      for (int h = 0; h < 2; ++h) {
+        PcaOptions o;
+        o.data = d.file("store-sym");
+        o.components = 8;
+        o.regions = 1 + seed;
+        o.mirror = mirror == 1;
+        o.symmetry = &sym;
+        o.scans = half[h];
+        o.explained = h == 0;  // the modes are read after their copy, too
+        const PcaResult plain = trainPca(o);
+        const double plainError = linearFitError(store, plain.model, half[1 - h]);
+        const float nan = std::numeric_limits<float>::quiet_NaN();
+        cache.modes.setConstant(nan);
+        cache.identity.setConstant(nan);
+        cache.fitRows.setConstant(std::numeric_limits<double>::quiet_NaN());
+        const Index modesSize = cache.modes.size(), identitySize = cache.identity.size();
+        const float* modes = cache.modes.data();
+        const float* identity = cache.identity.data();
+        const double* fitRows = cache.fitRows.data();
+        o.cache = &cache;
+        PcaResult kept = trainPca(o);
+        EXPECT_EQ(kept.model.identity, plain.model.identity) << mirror << seed << h;
+        EXPECT_EQ(kept.model.neutral, plain.model.neutral);
+        EXPECT_EQ(kept.singularValues, plain.singularValues);
+        EXPECT_EQ(kept.explainedFraction, plain.explainedFraction);
+        const double keptError = linearFitError(store, kept.model, half[1 - h], &cache);
+        EXPECT_EQ(keptError, plainError) << mirror << seed << h;
+        EXPECT_TRUE(std::isfinite(keptError));
+        ASSERT_EQ(cache.fitRows.cols(), Index(half[1 - h].size()));
+        if (identitySize == kept.model.identity.size()) {  // the same size: the buffers themselves
+          EXPECT_EQ(kept.model.identity.data(), identity);
+          ++reused;
+        }
+        if (modesSize == cache.modes.size()) {
+          EXPECT_EQ(cache.modes.data(), modes);
+        }
+        if (half[0].size() == half[1].size() && h == 1) {
+          EXPECT_EQ(cache.fitRows.data(), fitRows);
+        }
+        EXPECT_EQ(cache.modes.rows(), 3 * store.topologies()[0].vertices);  // the last call's, kept
+        cache.recycle(std::move(kept.model));
+        EXPECT_EQ(cache.identity.size(), plain.model.identity.size());
+      }
+  EXPECT_GE(reused, 4);  // the second half of every setting at least
+}
+
 TEST_F(Baselines, AllModesReconstructTrainingScansAndMasksFitTheSeenPart) {
   PcaOptions o;
   o.data = dir_->file("store");
