@@ -665,22 +665,16 @@ double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel&
   for (size_t s : scans)
     if (store.scans()[s].topology != 0) throw ValueError("linear fit error: a scan of another topology");
   // Products over fixed blocks of whole vertices' columns of the modes U (K x 3V), each
-  // block's part added in block order: the same for any thread count, U read once per
-  // batch of scans (a product per scan read all of it: 750 MB for a dense actor's basis).
+  // block's part added in block order: the same for any thread count, U read twice per
+  // batch of scans (U R, then what the fit leaves; a product per scan read all of it: 750 MB
+  // for a dense actor's basis), its normal matrix formed in the first batch's first pass.
   constexpr Index kCols = 3 * 1024;
   const Index blocks = (d + kCols - 1) / kCols;
   auto modes = [&](Index b) { return MatX(m.identity.middleCols(b * kCols, std::min(kCols, d - b * kCols)).cast<double>()); };
-  // one factorisation for every scan: all vertices are seen, so G is the same (the ridge of linearReconstructAt)
+  // one factorisation for every scan: all vertices are seen, so G is the same (the ridge of
+  // linearReconstructAt); its blocks' parts are formed in the first batch's pass over U
   std::vector<MatX> part(static_cast<size_t>(blocks));
-  tbb::parallel_for(Index(0), blocks, [&](Index b) {
-    part[size_t(b)] = MatX::Zero(K, K);
-    part[size_t(b)].selfadjointView<Eigen::Lower>().rankUpdate(modes(b));
-  });
-  MatX G = MatX::Zero(K, K);
-  for (const MatX& g : part) G += g;
-  G = G.selfadjointView<Eigen::Lower>();
-  G.diagonal().array() += 1e-6 * std::max(G.trace() / double(std::max<Index>(K, 1)), 1e-30);
-  const Eigen::LDLT<MatX> solver(G);
+  Eigen::LDLT<MatX> solver;
   const Mat<float> canonical = store.canonicalRows(0);
   constexpr size_t kScans = 16;
   double total = 0;
@@ -700,10 +694,23 @@ double linearFitError(const io::DatasetStore& store, const io::LinearShapeModel&
       }
     });
     std::vector<MatX> ur(static_cast<size_t>(blocks));
+    const bool first = s0 == 0;
     tbb::parallel_for(Index(0), blocks, [&](Index b) {
       const Index c0 = b * kCols, nc = std::min(kCols, d - c0);
-      ur[size_t(b)].noalias() = modes(b) * R.middleRows(c0, nc);
+      const MatX u = modes(b);
+      if (first) {
+        part[size_t(b)] = MatX::Zero(K, K);
+        part[size_t(b)].selfadjointView<Eigen::Lower>().rankUpdate(u);
+      }
+      ur[size_t(b)].noalias() = u * R.middleRows(c0, nc);
     });
+    if (first) {
+      MatX G = MatX::Zero(K, K);
+      for (const MatX& g : part) G += g;
+      G = G.selfadjointView<Eigen::Lower>();
+      G.diagonal().array() += 1e-6 * std::max(G.trace() / double(std::max<Index>(K, 1)), 1e-30);
+      solver.compute(G);
+    }
     MatX UR = MatX::Zero(K, S);
     for (const MatX& p : ur) UR += p;
     const MatX A = solver.solve(UR);  // K x S coefficients
