@@ -87,9 +87,26 @@ class ScanStream {
     forEachBatch(&mean, [&](const Mat<float>& b, size_t first) { all.middleRows(Index(first), b.rows()) = b; });
     return all;
   }
-  /// f(batch (b x dim, float), index of its first scan), over all scans in order.
+  /// The deflation and weights as a factor on the right of the centred rows A:
+  /// A' = A (I - D D^T) W. The range finder's products take it on their small operand
+  /// (A' Z = A (factor(Z)), A'^T Y = factorTransposed(A^T Y)) and stream A plain: two
+  /// products of k columns instead of a deflation and a weighting of every row in every pass.
+  MatX factor(const MatX& Z) const {  // (I - D D^T) W Z
+    MatX out = Z;
+    weighRows(out);
+    if (deflate_.cols() > 0) out -= deflate_ * (deflate_.transpose() * out);
+    return out;
+  }
+  MatX factorTransposed(const MatX& Z) const {  // W (I - D D^T) Z
+    MatX out = Z;
+    if (deflate_.cols() > 0) out -= deflate_ * (deflate_.transpose() * out);
+    weighRows(out);
+    return out;
+  }
+  /// f(batch (b x dim, float), index of its first scan), over all scans in order; with
+  /// plain, centred (and mirrored) but not deflated or weighted (factor() applies those).
   template <class F>
-  void forEachBatch(const Eigen::VectorXd* mean, F&& f) const {
+  void forEachBatch(const Eigen::VectorXd* mean, F&& f, bool plain = false) const {
     // with mirror images a batch holds whole (scan, image) pairs: each scan is read once
     const size_t total = entries(), per = mirror_ ? 2 : 1, step = std::max(per, batch_ / per * per);
     Mat<float> last;
@@ -112,12 +129,12 @@ class ScanStream {
             }
           }
       });
-      if (mean && deflate_.cols() > 0)  // x - (x D) D^T, each block written back in place
+      if (mean && !plain && deflate_.cols() > 0)  // x - (x D) D^T, each block written back in place
         overRowBlocks(b, [&](Index r0, Index m, const MatX& x) {
           const MatX c = x * deflate_;
           b.middleRows(r0, m) = (x - c * deflate_.transpose()).cast<float>();
         });
-      if (mean && weights_.size() > 0)
+      if (mean && !plain && weights_.size() > 0)
         tbb::parallel_for(Index(0), b.rows(), [&](Index e) {
           for (Index v = 0; v < rows_; ++v) b.row(e).segment(3 * v, 3) *= float(weights_[v]);
         });
@@ -126,6 +143,10 @@ class ScanStream {
   }
 
  private:
+  void weighRows(MatX& Z) const {  // row 3 v + c times vertex v's weight
+    if (weights_.size() == 0) return;
+    for (Index r = 0; r < Z.rows(); ++r) Z.row(r) *= weights_[r / 3];
+  }
   const io::DatasetStore& store_;
   std::vector<size_t> scans_;
   Index rows_;
@@ -156,7 +177,8 @@ MatX orthonormal(const MatX& Y) {
   return qr.householderQ() * MatX::Identity(Y.rows(), Y.cols());
 }
 
-/// Z (dim x k) = A^T Y (A: the centred scans, n x dim; Y: n x k), in parallel over row blocks of Z.
+/// Z (dim x k) = A^T Y (A: the centred scans, n x dim, deflated and weighted by the stream's
+/// factor; Y: n x k), in parallel over row blocks of Z.
 MatX timesTransposed(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Y) {
   MatX Z = MatX::Zero(s.dim(), Y.cols());
   s.forEachBatch(&mean, [&](const Mat<float>& b, size_t first) {
@@ -165,16 +187,18 @@ MatX timesTransposed(const ScanStream& s, const Eigen::VectorXd& mean, const Mat
       Z.middleRows(r.begin(), Index(r.size())).noalias() +=
           b.middleCols(r.begin(), Index(r.size())).cast<double>().transpose() * Yb;
     });
-  });
-  return Z;
+  }, true);
+  return s.factorTransposed(Z);
 }
 
-/// Y (n x k) = A Z (Z: dim x k). Products of 64 rows by 2,048 columns of A at a time: Z is
-/// read once per 64 rows (a product per row read all of it, 20 MB for ICT-bench's 64 + 10
-/// columns, for every scan). The blocks are fixed, so every element's sum is the same
-/// for any thread count.
-MatX times(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Z) {
+/// Y (n x k) = A Z (Z: dim x k; A deflated and weighted by the stream's factor, which is
+/// applied to Z). Products of 64 rows by 2,048 columns of A at a time: Z is read once per
+/// 64 rows (a product per row read all of it, 20 MB for ICT-bench's 64 + 10 columns, for
+/// every scan). The blocks are fixed, so every element's sum is the same for any thread
+/// count.
+MatX times(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Zin) {
   constexpr Index kRows = 64, kCols = 2048;
+  const MatX Z = s.factor(Zin);  // the plain rows times the factored Z
   MatX Y(Index(s.size()), Z.cols());
   s.forEachBatch(&mean, [&](const Mat<float>& b, size_t first) {
     tbb::parallel_for(Index(0), (b.rows() + kRows - 1) / kRows, [&](Index blk) {
@@ -188,7 +212,7 @@ MatX times(const ScanStream& s, const Eigen::VectorXd& mean, const MatX& Z) {
         y.noalias() += a * Z.middleRows(c0, nc);
       }
     });
-  });
+  }, true);
   return Y;
 }
 
