@@ -334,10 +334,15 @@ Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double s
     tbb::parallel_for(tbb::blocked_range<Index>(0, V, 4096), [&](const tbb::blocked_range<Index>& range) {
       bool any = false;
       for (Index v = range.begin(); v < range.end(); ++v) {
+        const double* x = X.row(v).data();  // rows of 3: the squared distance summed x, y, z
         Index arg = 0;
         double dmin = INFINITY;
         for (long r = 0; r < R; ++r) {
-          const double dd = (X.row(v) - c.row(r)).squaredNorm();
+          const double* m = c.row(r).data();
+          const double e0 = x[0] - m[0], e1 = x[1] - m[1], e2 = x[2] - m[2];
+          double dd = e0 * e0;
+          dd += e1 * e1;
+          dd += e2 * e2;
           if (dd < dmin) dmin = dd, arg = r;
         }
         any = any || label[size_t(v)] != arg;
@@ -348,9 +353,10 @@ Mat<double> regionWeights(const Mat<float>& P, long R, double softness, double s
     if (!moved) break;
     Mat<double> sum = Mat<double>::Zero(R, 3);
     Eigen::VectorXd count = Eigen::VectorXd::Zero(R);
-    for (Index v = 0; v < V; ++v) {
-      sum.row(label[size_t(v)]) += X.row(v);
-      count[label[size_t(v)]] += 1;
+    for (Index v = 0; v < V; ++v) {  // in vertex order
+      const Index l = label[size_t(v)];
+      for (int k = 0; k < 3; ++k) sum(l, k) += X(v, k);
+      count[l] += 1;
     }
     for (long r = 0; r < R; ++r)
       if (count[r] > 0) c.row(r) = sum.row(r) / count[r];
