@@ -58,11 +58,10 @@ struct PcaCache {
     Mat<double> weights;
   } regions;
   /// Buffers for the next call of the same size to write into, rather than into fresh pages
-  /// (which the kernel zeroes on first touch: half a GB each for a dense actor's 64 modes):
-  /// trainPca's modes in store row order (kept at its end), a result's modes the caller is
-  /// done with (recycle), and linearFitError's rows of the scans it fits. Every element is
-  /// written before it is read, so the results do not depend on them.
-  Eigen::MatrixXf modes;
+  /// (which the kernel zeroes on first touch: half a GB for a dense actor's 64 modes): the
+  /// modes of a result the caller is done with (recycle), for trainPca's modes, and
+  /// linearFitError's rows of the scans it fits. Every element is written before it is
+  /// read, so the results do not depend on them.
   Mat<float> identity;
   Eigen::MatrixXd fitRows;
   /// A model of trainPca that is no longer needed: its modes' buffer for the next call.

@@ -1,6 +1,7 @@
 #include "pipeline/baselines/baselines.h"
 
 #include <tbb/blocked_range.h>
+#include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
 
 #include <Eigen/Cholesky>
@@ -27,7 +28,6 @@ namespace st::pipeline {
 namespace {
 
 using MatX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
-using MatXf = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic>;
 
 /// f(r0, m, x) over a batch's rows in fixed blocks of kBlockRows, in parallel, x the
 /// block's rows in double (m x dim); returns f's values in block order (when f returns
@@ -257,14 +257,15 @@ Principal principal(const ScanStream& stream, const Eigen::VectorXd& mean, Index
 /// n x n Gram matrix G = A W^2 A^T, then v = W A^T u / s. It takes 2 products where the
 /// range finder takes 2 + 2 x its power iterations, and no orthonormalisation of
 /// dim-long columns; principal() with a sketch of n or more columns spans the same rows.
-/// The directions, each times scale(s) of its singular value s, are written into `out`
-/// (dim x K, a block of the caller's mode matrix: no dim x K matrix of its own, which on a
-/// dense scan is hundreds of MB of fresh pages per region); the singular values are returned.
+/// The directions, each times scale(s) of its singular value s, are written into the rows
+/// of `out` (K x dim, a block of the caller's mode matrix: no dim x K matrix of its own,
+/// which on a dense scan is hundreds of MB of fresh pages per region); the singular values
+/// are returned.
 /// The products run over fixed blocks of columns (G's added in block order), so the
 /// result is the same for any thread count.
 template <class Scale>
 std::vector<double> exactPrincipal(const Mat<float>& A, const Eigen::VectorXd& vertexWeight, Index K,
-                                   Eigen::Ref<MatXf> out, Scale&& scale) {
+                                   Eigen::Ref<Mat<float>> out, Scale&& scale) {
   constexpr Index kCols = 2048;
   const Index n = A.rows(), d = A.cols(), blocks = (d + kCols - 1) / kCols;
   auto columns = [&](Index blk) {  // the block's columns of W A^T (nc x n, double), A's rows read in order
@@ -302,7 +303,7 @@ std::vector<double> exactPrincipal(const Mat<float>& A, const Eigen::VectorXd& v
   tbb::parallel_for(Index(0), blocks, [&](Index blk) {
     const Index c0 = blk * kCols;
     const MatX x = columns(blk);
-    out.middleRows(c0, x.rows()) = (x * U).cast<float>();
+    out.middleCols(c0, x.rows()) = (x * U).transpose().cast<float>();
   });
   return s;
 }
@@ -458,20 +459,21 @@ Mat<float> mirrorOffsets(const MirrorSymmetry& m, const Mat<float>& offsets) {
 
 namespace {
 
-/// What the modes (Bm, dim x modes) leave of the stream's scans: the squared residual of the
-/// least-squares projection of every scan onto them.
+/// What the modes (the rows of M, modes x dim; Bm = M^T) leave of the stream's scans: the
+/// squared residual of the least-squares projection of every scan onto them.
 /// With p = Bm^T x and a = G^-1 p (G = Bm^T Bm + eps I), |x - Bm a|^2 = |x|^2 - a^T p - eps |a|^2.
 /// Bm^T Bm and the batches' X Bm are products over fixed blocks of its rows, added in block
 /// order (in parallel, and the same for any thread count).
-double residualVariance(const ScanStream& stream, const Eigen::VectorXd& mean, const MatXf& Bm) {
-  const Index d = stream.dim(), modeCount = Bm.cols();
+double residualVariance(const ScanStream& stream, const Eigen::VectorXd& mean, const Mat<float>& M) {
+  const Index d = stream.dim(), modeCount = M.rows();
+  auto Bm = [&](Index c0, Index nc) { return MatX(M.middleCols(c0, nc).transpose().cast<double>()); };
   constexpr Index kCols = 3 * 1024;
   const Index blocks = (d + kCols - 1) / kCols;
   constexpr double eps = 1e-12;
   std::vector<MatX> part(static_cast<size_t>(blocks));
   tbb::parallel_for(Index(0), blocks, [&](Index k) {
     part[size_t(k)] = MatX::Zero(modeCount, modeCount);
-    const MatX b = Bm.middleRows(k * kCols, std::min(kCols, d - k * kCols)).cast<double>();
+    const MatX b = Bm(k * kCols, std::min(kCols, d - k * kCols));
     part[size_t(k)].selfadjointView<Eigen::Lower>().rankUpdate(b.transpose());
   });
   MatX BtB = MatX::Zero(modeCount, modeCount);
@@ -485,7 +487,7 @@ double residualVariance(const ScanStream& stream, const Eigen::VectorXd& mean, c
     tbb::parallel_for(Index(0), blocks, [&](Index k) {
       const Index c0 = k * kCols, nc = std::min(kCols, d - c0);
       const MatX x = b.middleCols(c0, nc).cast<double>();
-      xb[size_t(k)].noalias() = x * MatX(Bm.middleRows(c0, nc).cast<double>());
+      xb[size_t(k)].noalias() = x * Bm(c0, nc);
       sq[size_t(k)] = x.rowwise().squaredNorm();
     });
     MatX P = MatX::Zero(b.rows(), modeCount);
@@ -582,7 +584,8 @@ PcaResult trainPca(const PcaOptions& o) {
   m.units = store.units();
   for (Index rr = 0; rr < V; ++rr)
     for (int c = 0; c < 3; ++c) m.neutral(top.permutation[size_t(rr)], c) = canonical(rr, c) + float(mean[3 * rr + c]);
-  // the modes in store row order (columns of Bm, scaled to the data's standard deviation along them)
+  // the modes in store row order (rows of M, scaled to the data's standard deviation along
+  // them), then permuted in place into the model's vertex order: M becomes m.identity
   const Index rest = o.components - S;
   auto shareOf = [&](long reg) {
     const Index share = rest / o.regions + (reg < rest % o.regions ? 1 : 0);
@@ -590,12 +593,12 @@ PcaResult trainPca(const PcaOptions& o) {
   };
   Index modeCount = S;
   for (long reg = 0; reg < o.regions; ++reg) modeCount += shareOf(reg);
-  MatXf Bm;  // float: the model's precision (half the memory of double)
-  if (o.cache && o.cache->modes.size() == d * modeCount) Bm = std::move(o.cache->modes);
-  Bm.resize(d, modeCount);  // (the cache's buffer: the same size, kept)
-  adviseHugePages(Bm.data(), size_t(Bm.size()) * sizeof(float));
+  Mat<float> M;  // float: the model's precision (half the memory of double)
+  if (o.cache && o.cache->identity.size() == d * modeCount) M = std::move(o.cache->identity);
+  M.resize(modeCount, d);  // (the cache's buffer: the same size, kept); every element written below
+  adviseHugePages(M.data(), size_t(M.size()) * sizeof(float));
   auto addMode = [&](const Eigen::VectorXd& v, double sd, const std::string& name) {
-    Bm.col(Index(m.identityNames.size())) = (v * sd).cast<float>();
+    M.row(Index(m.identityNames.size())) = (v * sd).cast<float>().transpose();
     m.identityNames.push_back(name);
   };
   // the similarity directions first: the data's spread along them, then the rest without them
@@ -648,8 +651,8 @@ PcaResult trainPca(const PcaOptions& o) {
       return n.append("pc").append(std::to_string(j));
     };
     const Index first = Index(m.identityNames.size());
-    if (r.exact) {  // the modes straight into Bm's columns, scaled to the data's standard deviation
-      const std::vector<double> sv = exactPrincipal(all, regionWeight, K, Bm.middleCols(first, K),
+    if (r.exact) {  // the modes straight into M's rows, scaled to the data's standard deviation
+      const std::vector<double> sv = exactPrincipal(all, regionWeight, K, M.middleRows(first, K),
                                                     [&](double s) { return s / std::sqrt(double(rows - 1)); });
       for (Index j = 0; j < K; ++j) {
         r.singularValues.push_back(sv[size_t(j)]);
@@ -664,24 +667,25 @@ PcaResult trainPca(const PcaOptions& o) {
       addMode(p.directions.col(j), p.s[size_t(j)] / std::sqrt(double(rows - 1)), name(j));
     }
   }
-  if (o.cache && o.cache->identity.size() == modeCount * 3 * V) m.identity = std::move(o.cache->identity);
-  m.identity.resize(modeCount, 3 * V);  // every element written below
-  adviseHugePages(m.identity.data(), size_t(m.identity.size()) * sizeof(float));
-  tbb::parallel_for(Index(0), modeCount, [&](Index j) {  // a mode per task: its column of Bm read in order
-    const float* from = Bm.col(j).data();
-    float* to = m.identity.row(j).data();
-    for (Index rr = 0; rr < V; ++rr)
-      for (int c = 0; c < 3; ++c) to[3 * top.permutation[size_t(rr)] + c] = from[3 * rr + c];
-  });
-  if (o.explained) {
+  if (o.explained) {  // in store row order
     double total = 0;  // of the scans themselves
     stream.deflate(Eigen::MatrixXd());
     stream.weigh(Eigen::VectorXd());
     stream.mirror(nullptr);
     stream.forEachBatch(&mean, [&](const Mat<float>& b, size_t) { total += b.cast<double>().squaredNorm(); });
-    r.explainedFraction = total > 0 ? std::max(0.0, 1 - residualVariance(stream, mean, Bm) / total) : 0;
+    r.explainedFraction = total > 0 ? std::max(0.0, 1 - residualVariance(stream, mean, M) / total) : 0;
   }
-  if (o.cache) o.cache->modes = std::move(Bm);
+  // each mode to vertex order in place, from a copy of it in a buffer per thread (a second
+  // modes x dim matrix would be another half GB of a dense actor's memory)
+  tbb::enumerable_thread_specific<std::vector<float>> copies;
+  tbb::parallel_for(Index(0), modeCount, [&](Index j) {  // a mode per task: its copy read in order
+    std::vector<float>& from = copies.local();
+    float* to = M.row(j).data();
+    from.assign(to, to + d);
+    for (Index rr = 0; rr < V; ++rr)
+      for (int c = 0; c < 3; ++c) to[3 * top.permutation[size_t(rr)] + c] = from[size_t(3 * rr + c)];
+  });
+  m.identity = std::move(M);
   return r;
 }
 

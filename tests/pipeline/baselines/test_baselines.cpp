@@ -417,11 +417,9 @@ TEST_F(Baselines, BasesAndFitErrorsWriteIntoTheCachesBuffersWithTheSameBits) {
         const PcaResult plain = trainPca(o);
         const double plainError = linearFitError(store, plain.model, half[1 - h]);
         const float nan = std::numeric_limits<float>::quiet_NaN();
-        cache.modes.setConstant(nan);
         cache.identity.setConstant(nan);
         cache.fitRows.setConstant(std::numeric_limits<double>::quiet_NaN());
-        const Index modesSize = cache.modes.size(), identitySize = cache.identity.size();
-        const float* modes = cache.modes.data();
+        const Index identitySize = cache.identity.size();
         const float* identity = cache.identity.data();
         const double* fitRows = cache.fitRows.data();
         o.cache = &cache;
@@ -436,15 +434,12 @@ TEST_F(Baselines, BasesAndFitErrorsWriteIntoTheCachesBuffersWithTheSameBits) {
         ASSERT_EQ(cache.fitRows.cols(), Index(half[1 - h].size()));
         if (identitySize == kept.model.identity.size()) {  // the same size: the buffers themselves
           EXPECT_EQ(kept.model.identity.data(), identity);
+          EXPECT_EQ(cache.identity.size(), 0);  // taken by the result
           ++reused;
-        }
-        if (modesSize == cache.modes.size()) {
-          EXPECT_EQ(cache.modes.data(), modes);
         }
         if (half[0].size() == half[1].size() && h == 1) {
           EXPECT_EQ(cache.fitRows.data(), fitRows);
         }
-        EXPECT_EQ(cache.modes.rows(), 3 * store.topologies()[0].vertices);  // the last call's, kept
         cache.recycle(std::move(kept.model));
         EXPECT_EQ(cache.identity.size(), plain.model.identity.size());
       }
