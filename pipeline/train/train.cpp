@@ -590,11 +590,12 @@ void Trainer::setUpLinearBasis(ModelConfig& config) {
   if (!o_.quiet)
     o_.report.show(false, "train: building the linear basis of %ld modes from %zu training scans", o_.linear,
                    train_.size());
-  const PcaResult pca = trainPca(po);
+  PcaResult pca = trainPca(po);
   stopPoint();
   // the modes are the identity rows of the PCA model (mode-major), transposed in blocks
   LinearBasis<float> basis =
       LinearBasis<float>::fromModeMajor(pca.model.neutral - main.canonical.vertices, pca.model.identity);
+  pca.model.identity = Mat<float>();  // freed before the store-order copy below (a dense actor's: 0.5 GB)
   config.linearCodeSize = int(basis.size());
   const double rms = setUpLinear(basis);
   config.offsetScale = rms > 0 ? rms : config.offsetScale;
@@ -1019,11 +1020,13 @@ double Trainer::setUpLinear(const LinearBasis<float>& basis) {
                      std::to_string(V));
   LinearBasis<float> rows{Mat<float>(V, 3), Mat<float>(3 * V, L)};
   adviseHugePages(rows.modes.data(), size_t(rows.modes.size()) * sizeof(float));
-  for (Index r = 0; r < V; ++r) {
-    const Index v = top.permutation[size_t(r)];
-    rows.mean.row(r) = basis.mean.row(v);
-    rows.modes.middleRows(3 * r, 3) = basis.modes.middleRows(3 * v, 3);
-  }
+  tbb::parallel_for(tbb::blocked_range<Index>(0, V, 4096), [&](const tbb::blocked_range<Index>& range) {
+    for (Index r = range.begin(); r < range.end(); ++r) {
+      const Index v = top.permutation[size_t(r)];
+      rows.mean.row(r) = basis.mean.row(v);
+      rows.modes.middleRows(3 * r, 3) = basis.modes.middleRows(3 * v, 3);
+    }
+  });
   linRows_ = std::move(rows);
   linFitOf_.clear();  // they point at the basis before
   // every training scan's coefficients, fitted to all its rows, and the RMS of what they leave
@@ -2018,6 +2021,10 @@ TrainResult Trainer::run() {
                        {"chosen_by_train", !o_.recipeNotes.empty()},
                        {"why", o_.recipeNotes}}
                       .dump();
+  // the basis in store row order served training and validation only: freed before the
+  // model's file is formed in memory (a dense actor's is 0.5 GB of the run's peak)
+  linFitOf_.clear();
+  linRows_.reset();
   io::saveModel(o_.out, model_);
   // The curves, as a picture beside the model.
   std::vector<double> steps, losses, vsteps, vals;
@@ -2034,6 +2041,7 @@ TrainResult Trainer::run() {
   res.valEvery = valEvery_;
   res.validationSeconds = validationSeconds_;
   const double total = std::max(seconds(start_), 1e-9);
+  ::getrusage(RUSAGE_SELF, &ru);  // the peak again: writing the model is part of the run
   if (!o_.quiet)
     o_.report.say("train: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; validating took %.1f %% of the time "
                  "(every %ld steps), the trainer waited on data %.1f %%; read %.1f MiB from the store (encoder "
@@ -2043,7 +2051,7 @@ TrainResult Trainer::run() {
                  earlyStopped_ ? " (early stop: best weights restored)" : timeUp_ ? " (time limit)" : "",
                  100 * validationSeconds_ / total, valEvery_, 100 * res.dataWaitFraction,
                  double(res.storeBytesRead) / 1048576.0,
-                 double(res.targetCacheBytes) / 1048576.0, peakMiB, o_.out.c_str(), svg.c_str());
+                 double(res.targetCacheBytes) / 1048576.0, double(ru.ru_maxrss) / 1024.0, o_.out.c_str(), svg.c_str());
   return res;
 }
 
