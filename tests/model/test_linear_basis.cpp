@@ -113,49 +113,26 @@ TEST(LinearBasis, FitSolvesTheRidgeNormalEquations) {
 
 TEST(LinearBasis, OneFitServesManyOffsetSetsBitForBit) {
   // the factorisation made once: each set's coefficients are those of a fit of its own,
-  // bit for bit, in float and double, and fits may run at once
-  const Index V = 12, L = 6;
+  // bit for bit, in float and double, whether the fits run at once or as one batch (in any
+  // order), over several blocks of the basis' rows (kFitBlock = 256 points)
+  const Index V = 40, L = 7;
   const LinearBasis<double> b = randomBasis(V, L, 40);
   const LinearBasis<float> bf = b.cast<float>();
-  const std::vector<SurfacePoint> pts = somePoints(V, 40, 41);
-  const LinearFit<double> fit(b, pts);
-  const LinearFit<float> fitf(bf, pts);
-  std::vector<MatD> sets;
-  for (uint64_t k = 0; k < 8; ++k) sets.push_back(randomMat(Index(pts.size()), 3, 50 + k));
-  std::vector<RowVec<double>> got(sets.size());
-  std::vector<RowVec<float>> gotf(sets.size());
-  tbb::parallel_for(size_t(0), sets.size(), [&](size_t k) {
-    got[k] = fit(sets[k]);
-    gotf[k] = fitf(Mat<float>(sets[k].cast<float>()));
-  });
-  for (size_t k = 0; k < sets.size(); ++k) {
-    EXPECT_EQ(got[k], fitLinearCoefficients(b, pts, sets[k])) << k;
-    EXPECT_EQ(gotf[k], fitLinearCoefficients(bf, pts, Mat<float>(sets[k].cast<float>()))) << k;
-    if (k > 0) {
-      EXPECT_NE(got[k], got[0]);  // the sets give different coefficients
-    }
-  }
-  EXPECT_EQ(fit.points().size(), pts.size());
-  EXPECT_THROW(fit(randomMat(Index(pts.size()) - 1, 3, 60)), ShapeError);
-  EXPECT_THROW(LinearFit<double>(b, {}), ShapeError);
-  EXPECT_THROW(LinearFit<double>(b, {SurfacePoint::atVertex(V)}), ShapeError);
-}
-
-TEST(LinearBasis, AFitOfSeveralSetsGivesEachTheBitsOfItsOwnFit) {
-  // a batch spanning several blocks of the basis' rows (kFitBlock = 256 points): each set's
-  // coefficients are those of its own call, bit for bit, in any batch and in any order
-  const Index V = 40, L = 7;
-  const LinearBasis<double> b = randomBasis(V, L, 80);
-  const LinearBasis<float> bf = b.cast<float>();
-  const std::vector<SurfacePoint> pts = somePoints(V, 600, 81);
+  const std::vector<SurfacePoint> pts = somePoints(V, 600, 41);
   const LinearFit<double> fit(b, pts);
   const LinearFit<float> fitf(bf, pts);
   std::vector<MatD> sets;
   std::vector<Mat<float>> setsf;
-  for (uint64_t k = 0; k < 5; ++k) {
-    sets.push_back(randomMat(Index(pts.size()), 3, 90 + k));
+  for (uint64_t k = 0; k < 6; ++k) {
+    sets.push_back(randomMat(Index(pts.size()), 3, 50 + k));
     setsf.emplace_back(sets.back().cast<float>());
   }
+  std::vector<RowVec<double>> got(sets.size());
+  std::vector<RowVec<float>> gotf(sets.size());
+  tbb::parallel_for(size_t(0), sets.size(), [&](size_t k) {
+    got[k] = fit(sets[k]);
+    gotf[k] = fitf(setsf[k]);
+  });
   std::vector<const MatD*> all, reversed;
   std::vector<const Mat<float>*> allf;
   for (size_t k = 0; k < sets.size(); ++k) {
@@ -163,24 +140,31 @@ TEST(LinearBasis, AFitOfSeveralSetsGivesEachTheBitsOfItsOwnFit) {
     reversed.insert(reversed.begin(), &sets[k]);
     allf.push_back(&setsf[k]);
   }
-  const std::vector<RowVec<double>> got = fit(all), back = fit(reversed);
-  const std::vector<RowVec<float>> gotf = fitf(allf);
-  ASSERT_EQ(got.size(), sets.size());
-  ASSERT_EQ(gotf.size(), sets.size());
+  const std::vector<RowVec<double>> batch = fit(all), back = fit(reversed);
+  const std::vector<RowVec<float>> batchf = fitf(allf);
+  ASSERT_EQ(batch.size(), sets.size());
+  ASSERT_EQ(batchf.size(), sets.size());
   for (size_t k = 0; k < sets.size(); ++k) {
-    EXPECT_EQ(got[k], fit(sets[k])) << k;
+    EXPECT_EQ(got[k], fitLinearCoefficients(b, pts, sets[k])) << k;
+    EXPECT_EQ(gotf[k], fitLinearCoefficients(bf, pts, setsf[k])) << k;
+    EXPECT_EQ(batch[k], got[k]) << k;
     EXPECT_EQ(back[sets.size() - 1 - k], got[k]) << k;
-    EXPECT_EQ(gotf[k], fitf(setsf[k])) << k;
+    EXPECT_EQ(batchf[k], gotf[k]) << k;
+    if (k > 0) {
+      EXPECT_NE(got[k], got[0]);  // the sets give different coefficients
+    }
   }
-  EXPECT_NE(got[1], got[0]);
-  // the same set twice in one batch: the same coefficients twice
+  // the same set twice in one batch: the same coefficients twice; an empty batch: none
   const std::vector<RowVec<double>> twice = fit(std::vector<const MatD*>{&sets[2], &sets[2]});
   EXPECT_EQ(twice[0], got[2]);
   EXPECT_EQ(twice[1], got[2]);
   EXPECT_TRUE(fit(std::vector<const MatD*>{}).empty());
-  // one set of the wrong size rejects the batch
-  const MatD shortSet = randomMat(Index(pts.size()) - 1, 3, 99);
-  EXPECT_THROW(fit(std::vector<const MatD*>{&sets[0], &shortSet}), ShapeError);
+  EXPECT_EQ(fit.points().size(), pts.size());
+  const MatD shortSet = randomMat(Index(pts.size()) - 1, 3, 60);
+  EXPECT_THROW(fit(shortSet), ShapeError);
+  EXPECT_THROW(fit(std::vector<const MatD*>{&sets[0], &shortSet}), ShapeError);  // one set rejects the batch
+  EXPECT_THROW(LinearFit<double>(b, {}), ShapeError);
+  EXPECT_THROW(LinearFit<double>(b, {SurfacePoint::atVertex(V)}), ShapeError);
 }
 
 TEST(LinearBasis, AFitAtRunsOfVerticesMatchesTheSamePointsWrittenAsWeights) {

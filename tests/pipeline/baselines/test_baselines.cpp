@@ -8,10 +8,12 @@
 
 #include <Eigen/Eigenvalues>
 #include <algorithm>
+#include <array>
 #include <cstring>
 #include <fstream>
 #include <functional>
 #include <limits>
+#include <memory>
 #include <nlohmann/json.hpp>
 
 #include "geometry/surface_samples.h"
@@ -295,6 +297,32 @@ void symmetricStore(const TempDir& d) {
   runPrepare(p);
 }
 
+/// symmetricStore's training scans in two halves, as train's recipe checks them, and the
+/// canonical's symmetry; options(): a basis of one half (8 modes, mirrored or not).
+struct RecipeHalves {
+  TempDir d;
+  std::string data = d.file("store-sym");
+  std::unique_ptr<io::DatasetStore> store;
+  std::array<std::vector<size_t>, 2> half;
+  MirrorSymmetry sym;
+  RecipeHalves() {
+    symmetricStore(d);
+    store = std::make_unique<io::DatasetStore>(data);
+    for (size_t s = 0; s < store->scans().size(); ++s)
+      if (store->scans()[s].split == "train") half[half[0].size() > half[1].size() ? 1 : 0].push_back(s);
+    sym = mirrorSymmetry(store->topologies()[0].canonical);
+  }
+  PcaOptions options(bool mirror, int h) const {
+    PcaOptions o;
+    o.data = data;
+    o.components = 8;
+    o.mirror = mirror;
+    o.symmetry = &sym;
+    o.scans = half[size_t(h)];
+    return o;
+  }
+};
+
 TEST_F(Baselines, ExactPcaIsTheRangeFinderOfAllRowsWithRegionsMirrorAndSimilarity) {
   // the range finder with a sketch of every row spans them all, as the exact path does:
   // the two agree to rounding, with the similarity directions projected out, the mirror
@@ -336,26 +364,16 @@ TEST_F(Baselines, ExactPcaIsTheRangeFinderOfAllRowsWithRegionsMirrorAndSimilarit
 TEST_F(Baselines, BasesFromACacheOfTheRowsAreTheSameBitForBitAndReadTheKeptRows) {
   // train's recipe builds many bases of two halves of the scans: with a PcaCache each half's
   // rows are read, centred and mirrored once, and each seed's region weights computed once
-  TempDir d;
-  symmetricStore(d);
-  const io::DatasetStore store(d.file("store-sym"));
-  std::vector<size_t> half[2];
-  for (size_t s = 0; s < store.scans().size(); ++s)
-    if (store.scans()[s].split == "train") half[half[0].size() > half[1].size() ? 1 : 0].push_back(s);
+  const RecipeHalves r;
+  const std::array<std::vector<size_t>, 2>& half = r.half;
   ASSERT_GE(half[1].size(), 3u);
-  const MirrorSymmetry sym = mirrorSymmetry(store.topologies()[0].canonical);
   PcaCache cache;
   for (int mirror = 0; mirror < 2; ++mirror)
     for (long seed = 0; seed < 2; ++seed)
       for (int h = 0; h < 2; ++h) {
-        PcaOptions o;
-        o.data = d.file("store-sym");
-        o.components = 8;
+        PcaOptions o = r.options(mirror == 1, h);
         o.regions = 2;
-        o.mirror = mirror == 1;
-        o.symmetry = &sym;
         o.seed = seed;
-        o.scans = half[h];
         const PcaResult plain = trainPca(o);
         o.cache = &cache;
         const PcaResult kept = trainPca(o);
@@ -373,14 +391,9 @@ TEST_F(Baselines, BasesFromACacheOfTheRowsAreTheSameBitForBitAndReadTheKeptRows)
   ASSERT_EQ(cache.rows.size(), 2u);
   EXPECT_EQ(cache.rows.front().scans, half[0]);
   // the kept rows are what a later call decomposes: changed, its modes change
-  PcaOptions o;
-  o.data = d.file("store-sym");
-  o.components = 8;
+  PcaOptions o = r.options(true, 1);
   o.regions = 2;
-  o.mirror = true;
-  o.symmetry = &sym;
   o.seed = 1;
-  o.scans = half[1];
   o.cache = &cache;
   const PcaResult before = trainPca(o);
   cache.rows.back().all.row(0) *= 3.0f;
@@ -393,29 +406,19 @@ TEST_F(Baselines, BasesAndFitErrorsWriteIntoTheCachesBuffersWithTheSameBits) {
   // the recipe's loop: a basis of each half, its fit error on the other half, the model handed
   // back (recycle). The cache's buffers, poisoned with NaN (every element must be written),
   // are reused where the sizes match, and the results are those of calls without a cache
-  TempDir d;
-  symmetricStore(d);
-  const io::DatasetStore store(d.file("store-sym"));
-  std::vector<size_t> half[2];
-  for (size_t s = 0; s < store.scans().size(); ++s)
-    if (store.scans()[s].split == "train") half[half[0].size() > half[1].size() ? 1 : 0].push_back(s);
+  const RecipeHalves r;
+  const std::array<std::vector<size_t>, 2>& half = r.half;
   ASSERT_GE(half[1].size(), 3u);
-  const MirrorSymmetry sym = mirrorSymmetry(store.topologies()[0].canonical);
   PcaCache cache;
   int reused = 0;
   for (int mirror = 0; mirror < 2; ++mirror)
     for (long seed = 0; seed < 2; ++seed)
       for (int h = 0; h < 2; ++h) {
-        PcaOptions o;
-        o.data = d.file("store-sym");
-        o.components = 8;
+        PcaOptions o = r.options(mirror == 1, h);
         o.regions = 1 + seed;
-        o.mirror = mirror == 1;
-        o.symmetry = &sym;
-        o.scans = half[h];
         o.explained = h == 0;  // the modes are read after their copy, too
         const PcaResult plain = trainPca(o);
-        const double plainError = linearFitError(store, plain.model, half[1 - h]);
+        const double plainError = linearFitError(*r.store, plain.model, half[1 - h]);
         const float nan = std::numeric_limits<float>::quiet_NaN();
         cache.identity.setConstant(nan);
         cache.fitRows.setConstant(std::numeric_limits<double>::quiet_NaN());
@@ -428,7 +431,7 @@ TEST_F(Baselines, BasesAndFitErrorsWriteIntoTheCachesBuffersWithTheSameBits) {
         EXPECT_EQ(kept.model.neutral, plain.model.neutral);
         EXPECT_EQ(kept.singularValues, plain.singularValues);
         EXPECT_EQ(kept.explainedFraction, plain.explainedFraction);
-        const double keptError = linearFitError(store, kept.model, half[1 - h], &cache);
+        const double keptError = linearFitError(*r.store, kept.model, half[1 - h], &cache);
         EXPECT_EQ(keptError, plainError) << mirror << seed << h;
         EXPECT_TRUE(std::isfinite(keptError));
         ASSERT_EQ(cache.fitRows.cols(), Index(half[1 - h].size()));
