@@ -1952,10 +1952,14 @@ TrainResult Trainer::run() {
   }
   res.finalValMm = finalVal;
   res.storeBytesRead = store_.bytesRead();
-  struct rusage ru {};
-  ::getrusage(RUSAGE_SELF, &ru);
-  const double peakMiB = double(ru.ru_maxrss) / 1024.0;
-  if (log_) {  // the run's summary: the last step's values plus the pipeline's statistics
+  auto peakMiB = [] {
+    struct rusage ru {};
+    ::getrusage(RUSAGE_SELF, &ru);
+    return double(ru.ru_maxrss) / 1024.0;
+  };
+  // the run's summary in the log, once the run's work is done (rank 0: the model written)
+  auto logFinal = [&] {
+    if (!log_) return;
     Json j{{"step", done_},
            {"loss", lastLoss_},
            {"val_mm", finalVal},
@@ -1966,13 +1970,16 @@ TrainResult Trainer::run() {
            {"max_in_flight", res.maxInFlight},
            {"store_read_mib", double(res.storeBytesRead) / 1048576.0},
            {"target_cache_mib", double(res.targetCacheBytes) / 1048576.0},
-           {"peak_rss_mib", peakMiB}};
+           {"peak_rss_mib", peakMiB()}};
     if (valIsTrain_) j["val_on_training_scans"] = true;
     if (earlyStopped_) j["restored_best"] = true;
     *log_ << j.dump() << '\n';
     log_->flush();
+  };
+  if (rank_ > 0) {  // rank 0 writes the checkpoint and the model
+    logFinal();
+    return res;
   }
-  if (rank_ > 0) return res;  // rank 0 writes the checkpoint and the model
   if (!o_.checkpointDir.empty() && (last.step != done_ || !last.checkpoint) && done_ > startStep_)
     writeCheckpoint(*snapshot());
   {
@@ -2041,7 +2048,7 @@ TrainResult Trainer::run() {
   res.valEvery = valEvery_;
   res.validationSeconds = validationSeconds_;
   const double total = std::max(seconds(start_), 1e-9);
-  ::getrusage(RUSAGE_SELF, &ru);  // the peak again: writing the model is part of the run
+  logFinal();
   if (!o_.quiet)
     o_.report.say("train: %ld steps in %s, loss %.5f, %s %.4f mm (%zu scans)%s; validating took %.1f %% of the time "
                  "(every %ld steps), the trainer waited on data %.1f %%; read %.1f MiB from the store (encoder "
@@ -2051,7 +2058,7 @@ TrainResult Trainer::run() {
                  earlyStopped_ ? " (early stop: best weights restored)" : timeUp_ ? " (time limit)" : "",
                  100 * validationSeconds_ / total, valEvery_, 100 * res.dataWaitFraction,
                  double(res.storeBytesRead) / 1048576.0,
-                 double(res.targetCacheBytes) / 1048576.0, double(ru.ru_maxrss) / 1024.0, o_.out.c_str(), svg.c_str());
+                 double(res.targetCacheBytes) / 1048576.0, peakMiB(), o_.out.c_str(), svg.c_str());
   return res;
 }
 
